@@ -1,0 +1,139 @@
+//! The headless GPU context: instance, adapter choice, device and queue.
+
+use std::sync::Arc;
+
+use crate::{Error, Result};
+
+use super::pipeline::PipelineCache;
+use super::tensor::{BufferPool, TransferCounter};
+
+/// Environment variable naming the adapter to use: a case-insensitive substring of its name
+/// (e.g. `llvmpipe`, `nvidia`). wgpu's own `WGPU_BACKEND` and `WGPU_POWER_PREF` are honoured too.
+pub const ADAPTER_ENV: &str = "CODEMAPPING_ADAPTER";
+
+/// Everything needed to run kernels: the device, its queue, the pipeline cache, the buffer pool
+/// and the transfer counter. Cheap to clone (all shared).
+#[derive(Clone)]
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub adapter_info: wgpu::AdapterInfo,
+    pub features: wgpu::Features,
+    pub limits: wgpu::Limits,
+    pub(crate) pipelines: Arc<PipelineCache>,
+    pub(crate) pool: Arc<BufferPool>,
+    pub transfers: Arc<TransferCounter>,
+}
+
+impl GpuContext {
+    /// Creates a context on the adapter chosen by [`ADAPTER_ENV`] when set, otherwise on the best
+    /// one (discrete > integrated > virtual > CPU).
+    pub fn new() -> Result<Self> {
+        pollster::block_on(Self::new_async())
+    }
+
+    async fn new_async() -> Result<Self> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
+        let adapters = instance.enumerate_adapters(backends).await;
+        if adapters.is_empty() {
+            return Err(Error::Gpu(no_adapter_message()));
+        }
+        let wanted = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
+        let adapter = choose_adapter(adapters, wanted.as_deref())?;
+        let adapter_info = adapter.get_info();
+
+        // Optional features we use when present; nothing here is required.
+        let optional = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16;
+        let features = adapter.features() & optional;
+        let limits = adapter.limits();
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("codemapping"),
+                required_features: features,
+                required_limits: limits.clone(),
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await
+            .map_err(|e| Error::Gpu(format!("could not open device on '{}': {e}", adapter_info.name)))?;
+        Ok(GpuContext {
+            device,
+            queue,
+            adapter_info,
+            features,
+            limits,
+            pipelines: Arc::new(PipelineCache::default()),
+            pool: Arc::new(BufferPool::default()),
+            transfers: Arc::new(TransferCounter::default()),
+        })
+    }
+
+    /// A one-line description: adapter name, backend and device type.
+    pub fn describe(&self) -> String {
+        let i = &self.adapter_info;
+        format!("{} ({:?}, {:?}, driver {} {})", i.name, i.backend, i.device_type, i.driver, i.driver_info)
+    }
+
+    /// Blocks until all submitted work is done.
+    pub fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| Error::Gpu(format!("waiting for the device failed: {e}")))
+    }
+}
+
+fn no_adapter_message() -> String {
+    let mut msg = String::from("no GPU adapter found.");
+    if cfg!(target_os = "linux") {
+        msg.push_str(
+            " On Linux without a GPU, install the Mesa software Vulkan driver (lavapipe): \
+             `sudo apt-get install -y mesa-vulkan-drivers`.",
+        );
+    }
+    if let Ok(b) = std::env::var("WGPU_BACKEND") {
+        msg.push_str(&format!(" WGPU_BACKEND is set to '{b}': unset it to try every backend."));
+    }
+    msg
+}
+
+fn device_rank(t: wgpu::DeviceType) -> u8 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 4,
+        wgpu::DeviceType::IntegratedGpu => 3,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 1,
+        wgpu::DeviceType::Other => 0,
+    }
+}
+
+fn backend_rank(b: wgpu::Backend) -> u8 {
+    // Prefer the native compute APIs over GL.
+    match b {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 1,
+        _ => 0,
+    }
+}
+
+fn choose_adapter(adapters: Vec<wgpu::Adapter>, wanted: Option<&str>) -> Result<wgpu::Adapter> {
+    if let Some(wanted) = wanted {
+        let needle = wanted.to_lowercase();
+        let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
+        return adapters
+            .into_iter()
+            .find(|a| a.get_info().name.to_lowercase().contains(&needle))
+            .ok_or_else(|| {
+                Error::Gpu(format!("{ADAPTER_ENV}='{wanted}' matches no adapter; available: {}", names.join(", ")))
+            });
+    }
+    let best = adapters
+        .into_iter()
+        .max_by_key(|a| {
+            let i = a.get_info();
+            (device_rank(i.device_type), backend_rank(i.backend))
+        })
+        .expect("adapters is not empty");
+    Ok(best)
+}

@@ -1,0 +1,258 @@
+//! Device tensors, the buffer pool they are recycled from, and the host<->device transfer counter.
+//!
+//! Layout: every tensor is f32 `NCHW`, W fastest, in a storage buffer. A tensor may be a *channel
+//! view* into a larger buffer: channels `[channel_offset, channel_offset + c)` of a buffer that holds
+//! `channel_stride` channels per batch item. This is how concatenation works without copies:
+//! producers write straight into their slice of the concatenated buffer.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use crate::{Error, Result};
+
+use super::GpuContext;
+
+/// Counts every host<->device transfer made through this crate. Later stages prove that
+/// keyframe data stays on the GPU by reading this before and after their work.
+#[derive(Default, Debug)]
+pub struct TransferCounter {
+    uploads: AtomicU64,
+    upload_bytes: AtomicU64,
+    downloads: AtomicU64,
+    download_bytes: AtomicU64,
+}
+
+/// A snapshot of [`TransferCounter`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Transfers {
+    pub uploads: u64,
+    pub upload_bytes: u64,
+    pub downloads: u64,
+    pub download_bytes: u64,
+}
+
+impl TransferCounter {
+    pub fn snapshot(&self) -> Transfers {
+        Transfers {
+            uploads: self.uploads.load(Ordering::Relaxed),
+            upload_bytes: self.upload_bytes.load(Ordering::Relaxed),
+            downloads: self.downloads.load(Ordering::Relaxed),
+            download_bytes: self.download_bytes.load(Ordering::Relaxed),
+        }
+    }
+    fn count_upload(&self, bytes: u64) {
+        self.uploads.fetch_add(1, Ordering::Relaxed);
+        self.upload_bytes.fetch_add(bytes, Ordering::Relaxed);
+    }
+    fn count_download(&self, bytes: u64) {
+        self.downloads.fetch_add(1, Ordering::Relaxed);
+        self.download_bytes.fetch_add(bytes, Ordering::Relaxed);
+    }
+}
+
+impl std::ops::Sub for Transfers {
+    type Output = Transfers;
+    fn sub(self, o: Transfers) -> Transfers {
+        Transfers {
+            uploads: self.uploads - o.uploads,
+            upload_bytes: self.upload_bytes - o.upload_bytes,
+            downloads: self.downloads - o.downloads,
+            download_bytes: self.download_bytes - o.download_bytes,
+        }
+    }
+}
+
+/// Storage buffers recycled by exact size: a network runs the same shapes every keyframe, so after
+/// the first keyframe no buffer is allocated.
+#[derive(Default)]
+pub struct BufferPool {
+    free: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
+    allocated: AtomicU64,
+}
+
+impl BufferPool {
+    fn take(&self, device: &wgpu::Device, bytes: u64) -> wgpu::Buffer {
+        if let Some(buf) = self.free.lock().unwrap().get_mut(&bytes).and_then(|v| v.pop()) {
+            return buf;
+        }
+        self.allocated.fetch_add(1, Ordering::Relaxed);
+        device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("tensor"),
+            size: bytes,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+    fn give_back(&self, buf: wgpu::Buffer) {
+        self.free.lock().unwrap().entry(buf.size()).or_default().push(buf);
+    }
+    /// How many buffers were ever created (not recycled).
+    pub fn allocated(&self) -> u64 {
+        self.allocated.load(Ordering::Relaxed)
+    }
+}
+
+/// A buffer that goes back to its pool when the last tensor using it drops.
+pub struct PooledBuffer {
+    buffer: Option<wgpu::Buffer>,
+    pool: Arc<BufferPool>,
+}
+
+impl PooledBuffer {
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.buffer.as_ref().expect("buffer present until drop")
+    }
+}
+
+impl Drop for PooledBuffer {
+    fn drop(&mut self) {
+        if let Some(b) = self.buffer.take() {
+            self.pool.give_back(b);
+        }
+    }
+}
+
+/// Shape of an `NCHW` tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Shape {
+    pub n: u32,
+    pub c: u32,
+    pub h: u32,
+    pub w: u32,
+}
+
+impl Shape {
+    pub const fn new(n: u32, c: u32, h: u32, w: u32) -> Self {
+        Shape { n, c, h, w }
+    }
+    pub fn numel(&self) -> usize {
+        self.n as usize * self.c as usize * self.h as usize * self.w as usize
+    }
+    pub fn hw(&self) -> usize {
+        self.h as usize * self.w as usize
+    }
+}
+
+impl std::fmt::Display for Shape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "[{}, {}, {}, {}]", self.n, self.c, self.h, self.w)
+    }
+}
+
+/// A tensor on the device (see the module docs for the layout).
+#[derive(Clone)]
+pub struct Tensor {
+    storage: Arc<PooledBuffer>,
+    pub shape: Shape,
+    /// First channel of this tensor within its buffer.
+    pub channel_offset: u32,
+    /// Channels per batch item in the buffer (= `shape.c` unless this is a channel view).
+    pub channel_stride: u32,
+}
+
+impl Tensor {
+    /// A new tensor with undefined contents, from the pool.
+    pub fn empty(ctx: &GpuContext, shape: Shape) -> Tensor {
+        // Zero-sized buffers are not allowed; keep at least one element.
+        let bytes = (shape.numel().max(1) * 4) as u64;
+        let buffer = ctx.pool.take(&ctx.device, bytes);
+        Tensor {
+            storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }),
+            shape,
+            channel_offset: 0,
+            channel_stride: shape.c,
+        }
+    }
+
+    /// Uploads host data (`NCHW`, W fastest). Counted as one upload.
+    pub fn upload(ctx: &GpuContext, shape: Shape, data: &[f32]) -> Result<Tensor> {
+        let t = Tensor::empty(ctx, shape);
+        t.write(ctx, data)?;
+        Ok(t)
+    }
+
+    /// Overwrites the whole tensor with host data. Counted as one upload.
+    pub fn write(&self, ctx: &GpuContext, data: &[f32]) -> Result<()> {
+        if data.len() != self.shape.numel() {
+            return Err(Error::invalid(
+                "tensor upload",
+                format!("{} values for shape {} ({} values)", data.len(), self.shape, self.shape.numel()),
+            ));
+        }
+        if !self.is_contiguous() {
+            return Err(Error::invalid("tensor upload", "cannot upload into a channel view"));
+        }
+        ctx.queue.write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
+        ctx.transfers.count_upload((data.len() * 4) as u64);
+        Ok(())
+    }
+
+    /// A view of channels `[first, first + count)` of this tensor.
+    pub fn channels(&self, first: u32, count: u32) -> Tensor {
+        assert!(first + count <= self.shape.c, "channel view out of range");
+        Tensor {
+            storage: self.storage.clone(),
+            shape: Shape { c: count, ..self.shape },
+            channel_offset: self.channel_offset + first,
+            channel_stride: self.channel_stride,
+        }
+    }
+
+    /// The same buffer seen with another shape of the same size (contiguous tensors only).
+    pub fn reshaped(&self, shape: Shape) -> Result<Tensor> {
+        if !self.is_contiguous() || shape.numel() != self.shape.numel() {
+            return Err(Error::invalid("reshape", format!("cannot view {} as {}", self.shape, shape)));
+        }
+        Ok(Tensor { storage: self.storage.clone(), shape, channel_offset: 0, channel_stride: shape.c })
+    }
+
+    pub fn is_contiguous(&self) -> bool {
+        self.channel_offset == 0 && self.channel_stride == self.shape.c
+    }
+
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        self.storage.buffer()
+    }
+
+    /// Downloads the tensor (`NCHW`, W fastest). Blocks until the GPU is done. Counted as one download.
+    pub fn download(&self, ctx: &GpuContext) -> Result<Vec<f32>> {
+        let full_bytes = (self.shape.n as u64) * (self.channel_stride as u64) * (self.shape.hw() as u64) * 4;
+        let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("download"),
+            size: full_bytes.max(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("download") });
+        enc.copy_buffer_to_buffer(self.buffer(), 0, &staging, 0, full_bytes.max(4));
+        ctx.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        ctx.wait()?;
+        rx.recv()
+            .map_err(|_| Error::Gpu("download: map callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("download: mapping failed: {e}")))?;
+        let all: Vec<f32> = {
+            let view = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("download: {e}")))?;
+            bytemuck::cast_slice(&view).to_vec()
+        };
+        staging.unmap();
+        ctx.transfers.count_download(self.shape.numel() as u64 * 4);
+        if self.is_contiguous() {
+            let mut all = all;
+            all.truncate(self.shape.numel());
+            return Ok(all);
+        }
+        let hw = self.shape.hw();
+        let mut out = Vec::with_capacity(self.shape.numel());
+        for n in 0..self.shape.n as usize {
+            let base = (n * self.channel_stride as usize + self.channel_offset as usize) * hw;
+            out.extend_from_slice(&all[base..base + self.shape.c as usize * hw]);
+        }
+        Ok(out)
+    }
+}

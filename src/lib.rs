@@ -1,0 +1,14 @@
+//! codemapping: a GPU-first dense mapper for sparse visual SLAM.
+//!
+//! Stages, one module each (see DEVELOPERS.md): `gpu` (context, tensors, kernels), `net` (the
+//! conditional VAE and its Jacobian), `keyframe` (SLAM keyframe types, network input), `data`
+//! (dataset readers, simulated sparse SLAM), `eval` (metrics, classical baselines).
+
+pub mod data;
+pub mod error;
+pub mod eval;
+pub mod gpu;
+pub mod keyframe;
+pub mod net;
+
+pub use error::{Error, Result};

@@ -1,0 +1,268 @@
+//! The network's operations: each is a WGSL kernel (in `wgsl/net/`) plus a plain-Rust reference
+//! written to the same spec, which the tests hold the kernel to.
+
+pub mod conv2d;
+
+use std::fmt::Write;
+
+use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::{Error, Result};
+
+pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
+
+const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
+const LINEAR_SRC: &str = include_str!("../../../wgsl/net/linear.wgsl");
+const ELTWISE_SRC: &str = include_str!("../../../wgsl/net/eltwise.wgsl");
+
+/// Activation fused into a layer or applied alone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Activation {
+    None,
+    Relu,
+    Sigmoid,
+}
+
+impl Activation {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "none" => Some(Activation::None),
+            "relu" => Some(Activation::Relu),
+            "sigmoid" => Some(Activation::Sigmoid),
+            _ => None,
+        }
+    }
+    pub fn apply_f64(self, v: f64) -> f64 {
+        match self {
+            Activation::None => v,
+            Activation::Relu => v.max(0.0),
+            Activation::Sigmoid => 1.0 / (1.0 + (-v).exp()),
+        }
+    }
+}
+
+/// x2 upsampling mode (PyTorch `F.interpolate`, `align_corners=False`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Upsample {
+    Nearest,
+    Bilinear,
+}
+
+/// Prepends `const NAME: u32 = v;` lines to a kernel template.
+pub(crate) fn with_constants(template: &str, constants: &[(&str, u32)]) -> String {
+    let mut src = String::new();
+    for (name, v) in constants {
+        writeln!(src, "const {name}: u32 = {v}u;").unwrap();
+    }
+    src.push_str(template);
+    src
+}
+
+fn check_shape(what: &str, got: Shape, want: Shape) -> Result<()> {
+    if got != want {
+        return Err(Error::invalid(what, format!("shape {got}, expected {want}")));
+    }
+    Ok(())
+}
+
+/// Records `output = upsample2x(input)`; both may be channel views.
+pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, mode: Upsample, output: &Tensor) -> Result<()> {
+    let s = input.shape;
+    check_shape("upsample2x output", output.shape, Shape::new(s.n, s.c, 2 * s.h, 2 * s.w))?;
+    let bilinear = mode == Upsample::Bilinear;
+    let key = format!(
+        "upsample2x_{}_{}x{}x{}x{}_in{}of{}_out{}of{}",
+        if bilinear { "bilinear" } else { "nearest" },
+        s.n,
+        s.c,
+        s.h,
+        s.w,
+        input.channel_offset,
+        input.channel_stride,
+        output.channel_offset,
+        output.channel_stride
+    );
+    let kernel = ctx.kernel(&key, || {
+        let src = with_constants(
+            UPSAMPLE_SRC,
+            &[
+                ("N", s.n),
+                ("C", s.c),
+                ("H", s.h),
+                ("W", s.w),
+                ("IN_COFF", input.channel_offset),
+                ("IN_CSTRIDE", input.channel_stride),
+                ("OUT_COFF", output.channel_offset),
+                ("OUT_CSTRIDE", output.channel_stride),
+            ],
+        );
+        format!("const BILINEAR: bool = {bilinear};\n{src}")
+    })?;
+    rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16), (2 * s.h).div_ceil(16), s.n * s.c])
+}
+
+/// Plain-Rust reference of [`record_upsample2x`] on `[n, c, h, w]`.
+pub fn upsample2x_ref(x: &[f32], n: usize, c: usize, h: usize, w: usize, mode: Upsample) -> Vec<f32> {
+    let (ho, wo) = (2 * h, 2 * w);
+    let mut y = vec![0.0f32; n * c * ho * wo];
+    for p in 0..n * c {
+        let src = &x[p * h * w..(p + 1) * h * w];
+        for oy in 0..ho {
+            for ox in 0..wo {
+                let v = match mode {
+                    Upsample::Nearest => src[(oy / 2) * w + ox / 2] as f64,
+                    Upsample::Bilinear => {
+                        let sx = (ox as f64 * 0.5 - 0.25).max(0.0);
+                        let sy = (oy as f64 * 0.5 - 0.25).max(0.0);
+                        let (x0, y0) = (sx as usize, sy as usize);
+                        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+                        let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+                        let at = |yy: usize, xx: usize| src[yy * w + xx] as f64;
+                        let top = at(y0, x0) * (1.0 - fx) + at(y0, x1) * fx;
+                        let bot = at(y1, x0) * (1.0 - fx) + at(y1, x1) * fx;
+                        top * (1.0 - fy) + bot * fy
+                    }
+                };
+                y[p * ho * wo + oy * wo + ox] = v as f32;
+            }
+        }
+    }
+    y
+}
+
+/// Fully connected weights on the device. `weight` is `[out, in]` row-major (PyTorch).
+pub struct LinearWeights {
+    pub in_features: u32,
+    pub out_features: u32,
+    pub weight: Tensor,
+    pub bias: Tensor,
+}
+
+impl LinearWeights {
+    pub fn upload(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, out_features: u32, in_features: u32) -> Result<Self> {
+        let (o, i) = (out_features as usize, in_features as usize);
+        if weight.len() != o * i {
+            return Err(Error::weights("linear weight", format!("{} values, expected {o}x{i}", weight.len())));
+        }
+        let zeros = vec![0.0f32; o];
+        let bias = bias.unwrap_or(&zeros);
+        if bias.len() != o {
+            return Err(Error::weights("linear bias", format!("{} values, expected {o}", bias.len())));
+        }
+        Ok(LinearWeights {
+            in_features,
+            out_features,
+            weight: Tensor::upload(ctx, Shape::new(1, 1, out_features, in_features), weight)?,
+            bias: Tensor::upload(ctx, Shape::new(1, 1, 1, out_features), bias)?,
+        })
+    }
+}
+
+/// Records `output = input * W^T + b` for `input` `[n, in]` (any NCHW shape with n rows of `in`
+/// values) into a contiguous `output` with n rows of `out` values.
+pub fn record_linear(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, weights: &LinearWeights, output: &Tensor) -> Result<()> {
+    let n = input.shape.n;
+    if !input.is_contiguous() || !output.is_contiguous() {
+        return Err(Error::invalid("linear", "input and output must be contiguous"));
+    }
+    if input.shape.numel() != (n * weights.in_features) as usize {
+        return Err(Error::invalid("linear input", format!("shape {}, expected {n} rows of {}", input.shape, weights.in_features)));
+    }
+    if output.shape.numel() != (n * weights.out_features) as usize || output.shape.n != n {
+        return Err(Error::invalid("linear output", format!("shape {}, expected {n} rows of {}", output.shape, weights.out_features)));
+    }
+    let key = format!("linear_n{n}_in{}_out{}", weights.in_features, weights.out_features);
+    let kernel = ctx.kernel(&key, || {
+        with_constants(LINEAR_SRC, &[("N", n), ("IN", weights.in_features), ("OUT", weights.out_features)])
+    })?;
+    rec.dispatch(&kernel, &[input, &weights.weight, &weights.bias, output], [weights.out_features.div_ceil(64), n, 1])
+}
+
+/// Plain-Rust reference of [`record_linear`].
+pub fn linear_ref(x: &[f32], n: usize, weight: &[f32], bias: Option<&[f32]>, out_f: usize, in_f: usize) -> Vec<f32> {
+    let mut y = vec![0.0f32; n * out_f];
+    for b in 0..n {
+        for o in 0..out_f {
+            let mut acc = bias.map_or(0.0, |bb| bb[o] as f64);
+            for i in 0..in_f {
+                acc += weight[o * in_f + i] as f64 * x[b * in_f + i] as f64;
+            }
+            y[b * out_f + o] = acc as f32;
+        }
+    }
+    y
+}
+
+/// Element-wise operations (kernel `wgsl/net/eltwise.wgsl`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Eltwise {
+    Copy,
+    Act(Activation),
+    /// Multiply by a second tensor with the same C, H, W and either the same batch or batch 1.
+    Mul,
+}
+
+/// Records `output = op(a[, b])`. All three may be channel views.
+pub fn record_eltwise(ctx: &GpuContext, rec: &mut Recorder, op: Eltwise, a: &Tensor, b: Option<&Tensor>, output: &Tensor) -> Result<()> {
+    let s = a.shape;
+    check_shape("element-wise output", output.shape, s)?;
+    let op_code = match op {
+        Eltwise::Copy | Eltwise::Act(Activation::None) => 0,
+        Eltwise::Act(Activation::Relu) => 1,
+        Eltwise::Act(Activation::Sigmoid) => 2,
+        Eltwise::Mul => 3,
+    };
+    let b = match (op, b) {
+        (Eltwise::Mul, Some(b)) => {
+            if b.shape.c != s.c || b.shape.h != s.h || b.shape.w != s.w || (b.shape.n != s.n && b.shape.n != 1) {
+                return Err(Error::invalid("mul operand", format!("shape {} does not match {}", b.shape, s)));
+            }
+            b
+        }
+        (Eltwise::Mul, None) => return Err(Error::invalid("mul", "needs a second operand")),
+        (_, _) => a,
+    };
+    let key = format!(
+        "eltwise{op_code}_{}x{}x{}x{}_a{}of{}_b{}of{}n{}_out{}of{}",
+        s.n, s.c, s.h, s.w, a.channel_offset, a.channel_stride, b.channel_offset, b.channel_stride, b.shape.n,
+        output.channel_offset, output.channel_stride
+    );
+    let hw = s.h * s.w;
+    let kernel = ctx.kernel(&key, || {
+        with_constants(
+            ELTWISE_SRC,
+            &[
+                ("OP", op_code),
+                ("N", s.n),
+                ("C", s.c),
+                ("HW", hw),
+                ("NB", b.shape.n),
+                ("A_COFF", a.channel_offset),
+                ("A_CSTRIDE", a.channel_stride),
+                ("B_COFF", b.channel_offset),
+                ("B_CSTRIDE", b.channel_stride),
+                ("OUT_COFF", output.channel_offset),
+                ("OUT_CSTRIDE", output.channel_stride),
+            ],
+        )
+    })?;
+    rec.dispatch(&kernel, &[a, b, output], [hw.div_ceil(256), s.c, s.n])
+}
+
+/// Plain-Rust reference of [`record_eltwise`] for `a` `[n, c, h, w]` and `b` `[nb, c, h, w]`.
+pub fn eltwise_ref(op: Eltwise, a: &[f32], b: Option<&[f32]>, nb: usize) -> Vec<f32> {
+    match op {
+        Eltwise::Copy => a.to_vec(),
+        Eltwise::Act(act) => a.iter().map(|&v| act.apply_f64(v as f64) as f32).collect(),
+        Eltwise::Mul => {
+            let b = b.expect("mul needs b");
+            let per_item = b.len() / nb;
+            a.iter()
+                .enumerate()
+                .map(|(i, &v)| {
+                    let j = if nb == 1 { i % per_item } else { i };
+                    (v as f64 * b[j] as f64) as f32
+                })
+                .collect()
+        }
+    }
+}

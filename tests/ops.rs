@@ -1,0 +1,218 @@
+//! Every network op's WGSL kernel against its plain-Rust reference, on fresh random inputs, at odd
+//! and even sizes, with the output poisoned (NaN) before the kernel runs.
+//! Tolerance: 1e-5 relative to the output's max (f32 accumulation vs the f64 reference).
+
+mod common;
+
+use codemapping::gpu::common::{downsample2x_ref, proximity_ref, record_downsample2x, record_proximity, Proximity};
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::net::layers::*;
+use common::*;
+
+const TOL: f64 = 1e-5;
+
+#[allow(clippy::too_many_arguments)]
+fn check_conv(rng: &mut Rng, n: u32, cin: u32, h: u32, w: u32, cout: u32, k: u32, stride: u32, act: Activation) {
+    let ctx = ctx();
+    let x = rng.vec((n * cin * h * w) as usize, -1.0, 1.0);
+    let wt = rng.vec((cout * cin * k * k) as usize, -0.5, 0.5);
+    let b = rng.vec(cout as usize, -0.5, 0.5);
+    let input = Tensor::upload(ctx, Shape::new(n, cin, h, w), &x).unwrap();
+    let weights = ConvWeights::upload(ctx, &wt, Some(&b), cout, cin, k).unwrap();
+    let (ho, wo) = conv2d::out_size(h, w, k, stride);
+    let out = poisoned(Shape::new(n, cout, ho, wo));
+    let mut rec = ctx.recorder("test");
+    record_conv2d(ctx, &mut rec, &input, &weights, stride, act, &out).unwrap();
+    rec.submit();
+    let got = out.download(ctx).unwrap();
+    let want = conv2d_ref(&x, n as usize, cin as usize, h as usize, w as usize, &wt, Some(&b), cout as usize, k as usize, stride as usize, act);
+    assert_close(&format!("conv n{n} ci{cin} {h}x{w} co{cout} k{k} s{stride} {act:?}"), &got, &want, TOL);
+}
+
+#[test]
+fn conv2d_matches_reference() {
+    let mut rng = Rng::fresh("conv2d_matches_reference");
+    for &(n, cin, h, w, cout, k, s, act) in &[
+        (1, 4, 24, 32, 16, 3, 1, Activation::Relu),
+        (1, 5, 13, 7, 3, 3, 1, Activation::None),
+        (2, 3, 11, 9, 6, 3, 2, Activation::Sigmoid),
+        (1, 16, 48, 64, 24, 3, 2, Activation::Relu),
+        (1, 7, 17, 70, 5, 3, 1, Activation::Relu),
+        (3, 8, 9, 11, 4, 1, 1, Activation::None),
+        (1, 13, 10, 67, 1, 1, 1, Activation::Sigmoid),
+        (1, 2, 1, 1, 4, 3, 1, Activation::None),
+        (1, 3, 5, 5, 2, 1, 2, Activation::None),
+    ] {
+        check_conv(&mut rng, n, cin, h, w, cout, k, s, act);
+    }
+}
+
+#[test]
+fn conv2d_reads_and_writes_channel_views() {
+    // Input: channels 2..7 of a 9-channel buffer; output: channels 3..7 of an 8-channel buffer.
+    let ctx = ctx();
+    let mut rng = Rng::fresh("conv2d_reads_and_writes_channel_views");
+    let (n, h, w) = (2u32, 9u32, 13u32);
+    let big = rng.vec((n * 9 * h * w) as usize, -1.0, 1.0);
+    let big_t = Tensor::upload(ctx, Shape::new(n, 9, h, w), &big).unwrap();
+    let input = big_t.channels(2, 5);
+    let wt = rng.vec(4 * 5 * 9, -0.5, 0.5);
+    let b = rng.vec(4, -0.5, 0.5);
+    let weights = ConvWeights::upload(ctx, &wt, Some(&b), 4, 5, 3).unwrap();
+    let out_big = poisoned(Shape::new(n, 8, h, w));
+    let mut rec = ctx.recorder("test");
+    record_conv2d(ctx, &mut rec, &input, &weights, 1, Activation::Relu, &out_big.channels(3, 4)).unwrap();
+    rec.submit();
+    let all = out_big.download(ctx).unwrap();
+    let hw = (h * w) as usize;
+    let mut x = Vec::new();
+    for b in 0..n as usize {
+        x.extend_from_slice(&big[(b * 9 + 2) * hw..(b * 9 + 7) * hw]);
+    }
+    let want = conv2d_ref(&x, n as usize, 5, h as usize, w as usize, &wt, Some(&b), 4, 3, 1, Activation::Relu);
+    for b in 0..n as usize {
+        let got = &all[(b * 8 + 3) * hw..(b * 8 + 7) * hw];
+        assert_close("conv into view", got, &want[b * 4 * hw..(b + 1) * 4 * hw], TOL);
+        // Channels outside the view stay untouched (still NaN).
+        assert!(all[(b * 8) * hw..(b * 8 + 3) * hw].iter().all(|v| v.is_nan()));
+        assert!(all[(b * 8 + 7) * hw..(b * 8 + 8) * hw].iter().all(|v| v.is_nan()));
+    }
+}
+
+#[test]
+fn upsample2x_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("upsample2x_matches_reference");
+    for &(n, c, h, w) in &[(1u32, 3u32, 6u32, 8u32), (2, 2, 5, 7), (1, 1, 1, 1), (1, 4, 3, 9)] {
+        for mode in [Upsample::Nearest, Upsample::Bilinear] {
+            let x = rng.vec((n * c * h * w) as usize, -1.0, 1.0);
+            let input = Tensor::upload(ctx, Shape::new(n, c, h, w), &x).unwrap();
+            let out = poisoned(Shape::new(n, c, 2 * h, 2 * w));
+            let mut rec = ctx.recorder("test");
+            record_upsample2x(ctx, &mut rec, &input, mode, &out).unwrap();
+            rec.submit();
+            let want = upsample2x_ref(&x, n as usize, c as usize, h as usize, w as usize, mode);
+            assert_close(&format!("upsample {mode:?} {n}x{c}x{h}x{w}"), &out.download(ctx).unwrap(), &want, TOL);
+        }
+    }
+}
+
+#[test]
+fn linear_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("linear_matches_reference");
+    for &(n, i, o) in &[(1u32, 32u32, 96u32), (4, 32, 1536), (3, 7, 5)] {
+        let x = rng.vec((n * i) as usize, -1.0, 1.0);
+        let wt = rng.vec((o * i) as usize, -0.5, 0.5);
+        let b = rng.vec(o as usize, -0.5, 0.5);
+        let input = Tensor::upload(ctx, Shape::new(n, 1, 1, i), &x).unwrap();
+        let weights = LinearWeights::upload(ctx, &wt, Some(&b), o, i).unwrap();
+        let out = poisoned(Shape::new(n, 1, 1, o));
+        let mut rec = ctx.recorder("test");
+        record_linear(ctx, &mut rec, &input, &weights, &out).unwrap();
+        rec.submit();
+        let want = linear_ref(&x, n as usize, &wt, Some(&b), o as usize, i as usize);
+        assert_close(&format!("linear {n}x{i}->{o}"), &out.download(ctx).unwrap(), &want, TOL);
+    }
+}
+
+#[test]
+fn eltwise_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("eltwise_matches_reference");
+    let s = Shape::new(3, 5, 7, 9);
+    let a = rng.vec(s.numel(), -3.0, 3.0);
+    let a_t = Tensor::upload(ctx, s, &a).unwrap();
+    for op in [Eltwise::Copy, Eltwise::Act(Activation::Relu), Eltwise::Act(Activation::Sigmoid)] {
+        let out = poisoned(s);
+        let mut rec = ctx.recorder("test");
+        record_eltwise(ctx, &mut rec, op, &a_t, None, &out).unwrap();
+        rec.submit();
+        assert_close(&format!("{op:?}"), &out.download(ctx).unwrap(), &eltwise_ref(op, &a, None, 1), TOL);
+    }
+    for nb in [1u32, 3] {
+        let bs = Shape::new(nb, 5, 7, 9);
+        let b = rng.vec(bs.numel(), -2.0, 2.0);
+        let b_t = Tensor::upload(ctx, bs, &b).unwrap();
+        let out = poisoned(s);
+        let mut rec = ctx.recorder("test");
+        record_eltwise(ctx, &mut rec, Eltwise::Mul, &a_t, Some(&b_t), &out).unwrap();
+        rec.submit();
+        let want = eltwise_ref(Eltwise::Mul, &a, Some(&b), nb as usize);
+        assert_close(&format!("mul nb={nb}"), &out.download(ctx).unwrap(), &want, TOL);
+    }
+}
+
+#[test]
+fn concat_by_channel_offsets() {
+    // Two producers write into their slices of one buffer; the result equals torch.cat.
+    let ctx = ctx();
+    let mut rng = Rng::fresh("concat_by_channel_offsets");
+    let (n, h, w) = (2u32, 5u32, 6u32);
+    let a = rng.vec((n * 3 * h * w) as usize, -1.0, 1.0);
+    let b = rng.vec((n * 4 * h * w) as usize, -1.0, 1.0);
+    let a_t = Tensor::upload(ctx, Shape::new(n, 3, h, w), &a).unwrap();
+    let b_t = Tensor::upload(ctx, Shape::new(n, 4, h, w), &b).unwrap();
+    let cat = poisoned(Shape::new(n, 7, h, w));
+    let mut rec = ctx.recorder("test");
+    record_eltwise(ctx, &mut rec, Eltwise::Copy, &a_t, None, &cat.channels(0, 3)).unwrap();
+    record_eltwise(ctx, &mut rec, Eltwise::Act(Activation::None), &b_t, None, &cat.channels(3, 4)).unwrap();
+    rec.submit();
+    let hw = (h * w) as usize;
+    let mut want = Vec::new();
+    for i in 0..n as usize {
+        want.extend_from_slice(&a[i * 3 * hw..(i + 1) * 3 * hw]);
+        want.extend_from_slice(&b[i * 4 * hw..(i + 1) * 4 * hw]);
+    }
+    assert_close("concat", &cat.download(ctx).unwrap(), &want, 0.0);
+}
+
+#[test]
+fn downsample2x_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("downsample2x_matches_reference");
+    for &(nc, h, w) in &[(1u32, 192u32, 256u32), (3, 7, 9), (2, 2, 2)] {
+        for masked in [false, true] {
+            // Some samples invalid (<= 0) for the masked variant.
+            let x: Vec<f32> = (0..nc * h * w).map(|_| { let v = rng.uniform(-0.3, 1.0); if masked && v < 0.0 { 0.0 } else { v } }).collect();
+            let input = Tensor::upload(ctx, Shape::new(1, nc, h, w), &x).unwrap();
+            let out = poisoned(Shape::new(1, nc, h / 2, w / 2));
+            let mut rec = ctx.recorder("test");
+            record_downsample2x(ctx, &mut rec, &input, masked, &out).unwrap();
+            rec.submit();
+            let want = downsample2x_ref(&x, nc as usize, h as usize, w as usize, masked);
+            assert_close(&format!("downsample {nc}x{h}x{w} masked={masked}"), &out.download(ctx).unwrap(), &want, TOL);
+        }
+    }
+}
+
+#[test]
+fn proximity_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("proximity_matches_reference");
+    let mut depth = rng.vec(1000, 0.1, 10.0);
+    depth[0] = 0.0;
+    depth[1] = -1.0;
+    depth[2] = f32::NAN;
+    depth[3] = f32::INFINITY;
+    let s = Shape::new(1, 1, 1, depth.len() as u32);
+    let d_t = Tensor::upload(ctx, s, &depth).unwrap();
+    let p_t = poisoned(s);
+    let back = poisoned(s);
+    let a = rng.uniform(0.5, 4.0);
+    let mut rec = ctx.recorder("test");
+    record_proximity(ctx, &mut rec, &d_t, Proximity::FromDepth, a, &p_t).unwrap();
+    record_proximity(ctx, &mut rec, &p_t, Proximity::ToDepth, a, &back).unwrap();
+    rec.submit();
+    let p = p_t.download(ctx).unwrap();
+    let want: Vec<f32> = depth.iter().map(|&d| proximity_ref(d, Proximity::FromDepth, a)).collect();
+    assert_close("depth->proximity", &p, &want, TOL);
+    assert_eq!(&p[..4], &[0.0; 4], "invalid depth must map to proximity 0");
+    let want_back: Vec<f32> = p.iter().map(|&v| proximity_ref(v, Proximity::ToDepth, a)).collect();
+    assert_close("proximity->depth", &back.download(ctx).unwrap(), &want_back, TOL);
+    // Round trip on valid depth.
+    let d2 = back.download(ctx).unwrap();
+    for i in 4..depth.len() {
+        assert!((d2[i] - depth[i]).abs() <= 1e-4 * depth[i].max(1.0), "round trip {} -> {}", depth[i], d2[i]);
+    }
+}
