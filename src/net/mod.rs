@@ -1,3 +1,11 @@
-//! The conditional VAE: layers, the network built from the weights' metadata, its Jacobian.
+//! The conditional VAE: layers (WGSL kernels + Rust references), the weights file and its
+//! architecture graph, the network forward pass and its Jacobian w.r.t. the code.
 
+pub mod graph;
 pub mod layers;
+pub mod network;
+pub mod weights;
+
+pub use graph::Architecture;
+pub use network::{ForwardOutputs, Network, Prediction};
+pub use weights::Weights;

@@ -1,0 +1,304 @@
+//! The architecture graph read from the weights' metadata (`codemapping.arch`, see
+//! weights_tools/ARCHITECTURE.md): parsing, shape inference, code dependence and the affinity check
+//! that makes `p(c) = p0 + J c` exact.
+
+use serde_json::Value;
+
+use crate::gpu::Shape;
+use crate::{Error, Result};
+
+use super::layers::{Activation, Upsample};
+
+/// One operation of the graph.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Op {
+    Conv2d { out_channels: u32, kernel: u32, stride: u32, act: Activation, weight: String, bias: Option<String> },
+    Linear { out_features: u32, weight: String, bias: Option<String> },
+    Reshape { c: u32, h: u32, w: u32 },
+    Upsample2x(Upsample),
+    Concat,
+    Mul,
+    Act(Activation),
+}
+
+/// A node: its op, the indices of its inputs (see [`Source`]) and its inferred output shape
+/// (batch 1).
+#[derive(Clone, Debug)]
+pub struct Node {
+    pub name: String,
+    pub op: Op,
+    pub inputs: Vec<Source>,
+    pub shape: Shape,
+    /// Whether the output depends on the code (then the node is affine in it).
+    pub code_dependent: bool,
+}
+
+/// Where a node input comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Source {
+    /// The `[1, 4, H, W]` network input.
+    Input,
+    /// The `[1, code_size]` code.
+    Code,
+    /// The output of node `i`.
+    Node(usize),
+}
+
+#[derive(Clone, Debug)]
+pub struct Architecture {
+    pub input_channels: u32,
+    pub input_height: u32,
+    pub input_width: u32,
+    pub code_size: u32,
+    pub nodes: Vec<Node>,
+    /// Proximity outputs, fine to coarse (node indices).
+    pub prox: Vec<usize>,
+    /// log b outputs, fine to coarse.
+    pub log_b: Vec<usize>,
+}
+
+fn err(what: impl Into<String>, problem: impl Into<String>) -> Error {
+    Error::weights(format!("codemapping.arch {}", what.into()), problem)
+}
+
+fn field<'a>(v: &'a Value, key: &str, ctx: &str) -> Result<&'a Value> {
+    v.get(key).ok_or_else(|| err(ctx, format!("field '{key}' is missing")))
+}
+
+fn uint(v: &Value, key: &str, ctx: &str) -> Result<u32> {
+    field(v, key, ctx)?
+        .as_u64()
+        .filter(|&x| x > 0 && x <= u32::MAX as u64)
+        .map(|x| x as u32)
+        .ok_or_else(|| err(ctx, format!("field '{key}' must be a positive integer")))
+}
+
+fn string(v: &Value, key: &str, ctx: &str) -> Result<String> {
+    field(v, key, ctx)?.as_str().map(str::to_string).ok_or_else(|| err(ctx, format!("field '{key}' must be a string")))
+}
+
+fn activation(v: &Value, ctx: &str) -> Result<Activation> {
+    let s = string(v, "act", ctx)?;
+    Activation::parse(&s).ok_or_else(|| err(ctx, format!("unknown activation '{s}' (none, relu, sigmoid)")))
+}
+
+impl Architecture {
+    pub fn parse(json: &str) -> Result<Architecture> {
+        let v: Value = serde_json::from_str(json).map_err(|e| err("", format!("is not valid JSON: {e}")))?;
+        let input = field(&v, "input", "")?;
+        let input_name = string(input, "name", "input")?;
+        let (input_channels, input_height, input_width) =
+            (uint(input, "channels", "input")?, uint(input, "height", "input")?, uint(input, "width", "input")?);
+        let code = field(&v, "code", "")?;
+        let code_name = string(code, "name", "code")?;
+        let code_size = uint(code, "size", "code")?;
+
+        let node_values = field(&v, "nodes", "")?.as_array().ok_or_else(|| err("nodes", "must be a list"))?;
+        let mut nodes: Vec<Node> = Vec::with_capacity(node_values.len());
+        let input_shape = Shape::new(1, input_channels, input_height, input_width);
+        let code_shape = Shape::new(1, code_size, 1, 1);
+        for nv in node_values {
+            let name = string(nv, "name", "node")?;
+            let ctx = format!("node '{name}'");
+            if name == input_name || name == code_name || nodes.iter().any(|n| n.name == name) {
+                return Err(err(&ctx, "name is used twice"));
+            }
+            let input_names = field(nv, "inputs", &ctx)?.as_array().ok_or_else(|| err(&ctx, "'inputs' must be a list"))?;
+            let mut inputs = Vec::new();
+            for iv in input_names {
+                let s = iv.as_str().ok_or_else(|| err(&ctx, "inputs must be names"))?;
+                let src = if s == input_name {
+                    Source::Input
+                } else if s == code_name {
+                    Source::Code
+                } else {
+                    let i = nodes.iter().position(|n| n.name == s).ok_or_else(|| {
+                        err(&ctx, format!("input '{s}' is not an earlier node (nodes must be in execution order)"))
+                    })?;
+                    Source::Node(i)
+                };
+                inputs.push(src);
+            }
+            let shape_of = |s: Source| match s {
+                Source::Input => input_shape,
+                Source::Code => code_shape,
+                Source::Node(i) => nodes[i].shape,
+            };
+            let depends = |s: Source| match s {
+                Source::Input => false,
+                Source::Code => true,
+                Source::Node(i) => nodes[i].code_dependent,
+            };
+            let arity = |n: usize| -> Result<()> {
+                if inputs.len() != n {
+                    return Err(err(&ctx, format!("takes {n} input(s), has {}", inputs.len())));
+                }
+                Ok(())
+            };
+            let op_name = string(nv, "op", &ctx)?;
+            let bias = nv.get("bias").and_then(|b| b.as_str()).map(str::to_string);
+            let (op, shape) = match op_name.as_str() {
+                "conv2d" => {
+                    arity(1)?;
+                    let kernel = uint(nv, "kernel", &ctx)?;
+                    let stride = uint(nv, "stride", &ctx)?;
+                    if kernel != 1 && kernel != 3 {
+                        return Err(err(&ctx, format!("kernel {kernel} is not supported (1 or 3)")));
+                    }
+                    if stride != 1 && stride != 2 {
+                        return Err(err(&ctx, format!("stride {stride} is not supported (1 or 2)")));
+                    }
+                    let out_channels = uint(nv, "out_channels", &ctx)?;
+                    let s = shape_of(inputs[0]);
+                    let (h, w) = super::layers::conv2d::out_size(s.h, s.w, kernel, stride);
+                    let op = Op::Conv2d { out_channels, kernel, stride, act: activation(nv, &ctx)?, weight: string(nv, "weight", &ctx)?, bias };
+                    (op, Shape::new(1, out_channels, h, w))
+                }
+                "linear" => {
+                    arity(1)?;
+                    let out_features = uint(nv, "out_features", &ctx)?;
+                    (Op::Linear { out_features, weight: string(nv, "weight", &ctx)?, bias }, Shape::new(1, out_features, 1, 1))
+                }
+                "reshape" => {
+                    arity(1)?;
+                    let dims = field(nv, "shape", &ctx)?.as_array().filter(|a| a.len() == 3).ok_or_else(|| err(&ctx, "'shape' must be [C, H, W]"))?;
+                    let d: Vec<u32> = dims.iter().map(|x| x.as_u64().unwrap_or(0) as u32).collect();
+                    if d.contains(&0) {
+                        return Err(err(&ctx, "'shape' entries must be positive integers"));
+                    }
+                    let s = shape_of(inputs[0]);
+                    if (d[0] * d[1] * d[2]) as usize != s.numel() {
+                        return Err(err(&ctx, format!("cannot reshape {} values to {:?}", s.numel(), d)));
+                    }
+                    (Op::Reshape { c: d[0], h: d[1], w: d[2] }, Shape::new(1, d[0], d[1], d[2]))
+                }
+                "upsample2x" => {
+                    arity(1)?;
+                    let mode = match string(nv, "mode", &ctx)?.as_str() {
+                        "nearest" => Upsample::Nearest,
+                        "bilinear" => Upsample::Bilinear,
+                        m => return Err(err(&ctx, format!("unknown upsampling mode '{m}'"))),
+                    };
+                    let s = shape_of(inputs[0]);
+                    (Op::Upsample2x(mode), Shape::new(1, s.c, 2 * s.h, 2 * s.w))
+                }
+                "concat" => {
+                    if inputs.len() < 2 {
+                        return Err(err(&ctx, "concat needs at least 2 inputs"));
+                    }
+                    let first = shape_of(inputs[0]);
+                    let mut c = 0;
+                    for &i in &inputs {
+                        let s = shape_of(i);
+                        if (s.h, s.w) != (first.h, first.w) {
+                            return Err(err(&ctx, format!("inputs differ in size: {} vs {}", first, s)));
+                        }
+                        c += s.c;
+                    }
+                    (Op::Concat, Shape::new(1, c, first.h, first.w))
+                }
+                "mul" => {
+                    arity(2)?;
+                    let (a, b) = (shape_of(inputs[0]), shape_of(inputs[1]));
+                    if a != b {
+                        return Err(err(&ctx, format!("operands differ in shape: {a} vs {b}")));
+                    }
+                    (Op::Mul, a)
+                }
+                "act" => {
+                    arity(1)?;
+                    (Op::Act(activation(nv, &ctx)?), shape_of(inputs[0]))
+                }
+                other => return Err(err(&ctx, format!("unknown op '{other}'"))),
+            };
+            if matches!(op, Op::Conv2d { .. } | Op::Upsample2x(_) | Op::Concat | Op::Mul | Op::Act(_)) {
+                for &i in &inputs {
+                    if i == Source::Code {
+                        return Err(err(&ctx, "the code is a vector: only 'linear' may take it"));
+                    }
+                }
+            }
+            let dependent_inputs = inputs.iter().filter(|&&i| depends(i)).count();
+            let code_dependent = dependent_inputs > 0;
+            // Affinity: a code-dependent node must be affine in the code.
+            if code_dependent {
+                let affine = match &op {
+                    Op::Conv2d { act, .. } => *act == Activation::None,
+                    Op::Act(act) => *act == Activation::None,
+                    Op::Mul => dependent_inputs == 1,
+                    Op::Linear { .. } | Op::Reshape { .. } | Op::Upsample2x(_) | Op::Concat => true,
+                };
+                if !affine {
+                    return Err(err(&ctx, "depends on the code but is not affine in it (activation or product of two code-dependent tensors)"));
+                }
+            }
+            nodes.push(Node { name, op, inputs, shape, code_dependent });
+        }
+
+        let outputs = field(&v, "outputs", "")?;
+        let list = |key: &str| -> Result<Vec<usize>> {
+            let names = field(outputs, key, "outputs")?.as_array().ok_or_else(|| err("outputs", format!("'{key}' must be a list")))?;
+            names
+                .iter()
+                .map(|n| {
+                    let s = n.as_str().unwrap_or("");
+                    nodes.iter().position(|x| x.name == s).ok_or_else(|| err("outputs", format!("'{s}' is not a node")))
+                })
+                .collect()
+        };
+        let prox = list("prox")?;
+        let log_b = list("log_b")?;
+        if prox.is_empty() || prox.len() != log_b.len() {
+            return Err(err("outputs", "needs one or more levels, as many 'prox' as 'log_b'"));
+        }
+        for (l, (&p, &b)) in prox.iter().zip(&log_b).enumerate() {
+            let (ps, bs) = (nodes[p].shape, nodes[b].shape);
+            let (eh, ew) = (input_height >> l, input_width >> l);
+            if ps.c != 1 || bs.c != 1 || (ps.h, ps.w) != (eh, ew) || (bs.h, bs.w) != (eh, ew) {
+                return Err(err("outputs", format!("level {l} must be 1 x {eh} x {ew}; prox is {ps}, log_b is {bs}")));
+            }
+            if !nodes[p].code_dependent {
+                return Err(err("outputs", format!("prox level {l} does not depend on the code")));
+            }
+            if nodes[b].code_dependent {
+                return Err(err("outputs", format!("log_b level {l} must not depend on the code")));
+            }
+        }
+        Ok(Architecture { input_channels, input_height, input_width, code_size, nodes, prox, log_b })
+    }
+
+    /// Shape of a source at batch 1.
+    pub fn shape_of(&self, s: Source) -> Shape {
+        match s {
+            Source::Input => Shape::new(1, self.input_channels, self.input_height, self.input_width),
+            Source::Code => Shape::new(1, self.code_size, 1, 1),
+            Source::Node(i) => self.nodes[i].shape,
+        }
+    }
+
+    pub fn depends_on_code(&self, s: Source) -> bool {
+        match s {
+            Source::Input => false,
+            Source::Code => true,
+            Source::Node(i) => self.nodes[i].code_dependent,
+        }
+    }
+
+    /// Multiply-adds x 2 of one forward at the stored input size (convs and linears).
+    pub fn flops(&self) -> u64 {
+        let mut f = 0u64;
+        for n in &self.nodes {
+            match &n.op {
+                Op::Conv2d { kernel, .. } => {
+                    let cin = self.shape_of(n.inputs[0]).c as u64;
+                    f += 2 * n.shape.numel() as u64 * cin * (*kernel as u64).pow(2);
+                }
+                Op::Linear { out_features, .. } => {
+                    f += 2 * *out_features as u64 * self.shape_of(n.inputs[0]).numel() as u64;
+                }
+                _ => {}
+            }
+        }
+        f
+    }
+}

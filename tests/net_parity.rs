@@ -1,0 +1,173 @@
+//! Parity of the WGSL network with its PyTorch twin (fixtures written by
+//! weights_tools/make_fixtures.py): every op, the whole forward, the Jacobian (torch.func.jacfwd),
+//! and the affinity p(c) = p0 + J c. Tolerance: max|err| / max|ref| <= 1e-4 at every level.
+
+mod common;
+
+use std::path::PathBuf;
+
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::net::layers::*;
+use codemapping::net::weights::read_tensor_f32;
+use codemapping::net::{Network, Weights};
+use common::*;
+use safetensors::SafeTensors;
+
+const TOL: f64 = 1e-4;
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+fn shape4(s: &[usize]) -> Shape {
+    let mut d = [1u32; 4];
+    let off = 4 - s.len();
+    for (i, &v) in s.iter().enumerate() {
+        d[off + i] = v as u32;
+    }
+    if s.len() == 2 {
+        // [n, features] -> [n, features, 1, 1]
+        return Shape::new(s[0] as u32, s[1] as u32, 1, 1);
+    }
+    Shape::new(d[0], d[1], d[2], d[3])
+}
+
+#[test]
+fn every_op_matches_pytorch() {
+    let ctx = ctx();
+    let bytes = std::fs::read(fixture("ops.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
+    let cases: serde_json::Value = serde_json::from_str(&header.metadata().as_ref().unwrap()["ops"]).unwrap();
+    let mut checked = 0;
+    for (case, spec) in cases.as_object().unwrap() {
+        let get = |t: &str| read_tensor_f32(&st, "ops", &format!("op.{case}.{t}")).unwrap();
+        let x = get("x");
+        let y = get("y");
+        let xt = Tensor::upload(ctx, shape4(&x.shape), &x.data).unwrap();
+        let out = poisoned(shape4(&y.shape));
+        let mut rec = ctx.recorder("op");
+        let act = |s: &serde_json::Value| Activation::parse(s["act"].as_str().unwrap()).unwrap();
+        match spec["op"].as_str().unwrap() {
+            "conv2d" => {
+                let w = get("w");
+                let b = get("b");
+                let (cout, cin, k) = (w.shape[0] as u32, w.shape[1] as u32, w.shape[2] as u32);
+                let cw = ConvWeights::upload(ctx, &w.data, Some(&b.data), cout, cin, k).unwrap();
+                record_conv2d(ctx, &mut rec, &xt, &cw, spec["stride"].as_u64().unwrap() as u32, act(spec), &out).unwrap();
+            }
+            "linear" => {
+                let w = get("w");
+                let b = get("b");
+                let lw = LinearWeights::upload(ctx, &w.data, Some(&b.data), w.shape[0] as u32, w.shape[1] as u32).unwrap();
+                record_linear(ctx, &mut rec, &xt, &lw, &out).unwrap();
+            }
+            "upsample2x" => {
+                let mode = if spec["mode"] == "bilinear" { Upsample::Bilinear } else { Upsample::Nearest };
+                record_upsample2x(ctx, &mut rec, &xt, mode, &out).unwrap();
+            }
+            "concat" => {
+                let x2 = get("x2");
+                let x2t = Tensor::upload(ctx, shape4(&x2.shape), &x2.data).unwrap();
+                let c1 = xt.shape.c;
+                record_eltwise(ctx, &mut rec, Eltwise::Copy, &xt, None, &out.channels(0, c1)).unwrap();
+                record_eltwise(ctx, &mut rec, Eltwise::Copy, &x2t, None, &out.channels(c1, x2t.shape.c)).unwrap();
+            }
+            "mul" => {
+                let x2 = get("x2");
+                let x2t = Tensor::upload(ctx, shape4(&x2.shape), &x2.data).unwrap();
+                record_eltwise(ctx, &mut rec, Eltwise::Mul, &xt, Some(&x2t), &out).unwrap();
+            }
+            "act" => record_eltwise(ctx, &mut rec, Eltwise::Act(act(spec)), &xt, None, &out).unwrap(),
+            other => panic!("fixture has an op this test does not know: {other}"),
+        }
+        rec.submit();
+        assert_close(&format!("op {case}"), &out.download(ctx).unwrap(), &y.data, TOL);
+        checked += 1;
+    }
+    assert!(checked >= 20, "only {checked} op cases in the fixture");
+}
+
+struct Fixture {
+    net: Network,
+    input: Tensor,
+    code: Tensor,
+    code_host: Vec<f32>,
+    st_bytes: Vec<u8>,
+}
+
+fn load_net(name: &str) -> Fixture {
+    let ctx = ctx();
+    let path = fixture(name);
+    let weights = Weights::load(&path).unwrap();
+    let net = Network::new(ctx, &weights).unwrap();
+    let st_bytes = std::fs::read(&path).unwrap();
+    let st = SafeTensors::deserialize(&st_bytes).unwrap();
+    let x = read_tensor_f32(&st, name, "fixture.input").unwrap();
+    let c = read_tensor_f32(&st, name, "fixture.code").unwrap();
+    let input = Tensor::upload(ctx, net.input_shape(), &x.data).unwrap();
+    let code = Tensor::upload(ctx, Shape::new(1, net.code_size(), 1, 1), &c.data).unwrap();
+    Fixture { net, input, code, code_host: c.data, st_bytes }
+}
+
+fn expected(f: &Fixture, name: &str) -> Vec<f32> {
+    let st = SafeTensors::deserialize(&f.st_bytes).unwrap();
+    read_tensor_f32(&st, "fixture", name).unwrap().data
+}
+
+fn check_forward(name: &str) {
+    let ctx = ctx();
+    let f = load_net(name);
+    let at_code = f.net.forward(ctx, &f.input, &f.code).unwrap();
+    let at_zero = f.net.forward(ctx, &f.input, f.net.zero_code()).unwrap();
+    for l in 0..f.net.levels() {
+        assert_close(&format!("{name} prox at code, level {l}"), &at_code.prox[l].download(ctx).unwrap(), &expected(&f, &format!("fixture.prox_code{l}")), TOL);
+        assert_close(&format!("{name} prox0, level {l}"), &at_zero.prox[l].download(ctx).unwrap(), &expected(&f, &format!("fixture.prox0_{l}")), TOL);
+        assert_close(&format!("{name} log b, level {l}"), &at_zero.log_b[l].download(ctx).unwrap(), &expected(&f, &format!("fixture.logb{l}")), TOL);
+    }
+}
+
+#[test]
+fn forward_matches_pytorch_small() {
+    check_forward("net_small.safetensors");
+}
+
+#[test]
+fn forward_matches_pytorch_full_size() {
+    check_forward("net_full.safetensors");
+}
+
+#[test]
+fn jacobian_matches_jacfwd() {
+    let ctx = ctx();
+    let f = load_net("net_small.safetensors");
+    let pred = f.net.predict(ctx, &f.input).unwrap();
+    for l in 0..f.net.levels() {
+        let got = pred.jacobian[l].download(ctx).unwrap();
+        assert_close(&format!("J level {l}"), &got, &expected(&f, &format!("fixture.jac{l}")), TOL);
+    }
+}
+
+#[test]
+fn decoder_is_affine_in_the_code() {
+    // p(c) from the full decoder equals p0 + J c, for fresh random codes.
+    let ctx = ctx();
+    let f = load_net("net_small.safetensors");
+    let pred = f.net.predict(ctx, &f.input).unwrap();
+    let p0: Vec<Vec<f32>> = pred.prox0.iter().map(|t| t.download(ctx).unwrap()).collect();
+    let jac: Vec<Vec<f32>> = pred.jacobian.iter().map(|t| t.download(ctx).unwrap()).collect();
+    let mut rng = Rng::fresh("decoder_is_affine_in_the_code");
+    let k = f.net.code_size() as usize;
+    for trial in 0..3 {
+        let code: Vec<f32> = if trial == 0 { f.code_host.clone() } else { rng.vec(k, -2.0, 2.0) };
+        let code_t = Tensor::upload(ctx, Shape::new(1, k as u32, 1, 1), &code).unwrap();
+        let out = f.net.forward(ctx, &f.input, &code_t).unwrap();
+        for l in 0..f.net.levels() {
+            let hw = p0[l].len();
+            let want: Vec<f32> = (0..hw)
+                .map(|i| (p0[l][i] as f64 + (0..k).map(|j| jac[l][j * hw + i] as f64 * code[j] as f64).sum::<f64>()) as f32)
+                .collect();
+            assert_close(&format!("p(c) vs p0 + J c, trial {trial}, level {l}"), &out.prox[l].download(ctx).unwrap(), &want, TOL);
+        }
+    }
+}
