@@ -4,6 +4,7 @@
 //! conditional VAE and its Jacobian), `keyframe` (SLAM keyframe types, network input), `data`
 //! (dataset readers, simulated sparse SLAM), `eval` (metrics, classical baselines).
 
+pub mod bench;
 pub mod data;
 pub mod error;
 pub mod eval;
