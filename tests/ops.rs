@@ -42,6 +42,11 @@ fn conv2d_matches_reference() {
         (1, 13, 10, 67, 1, 1, 1, Activation::Sigmoid),
         (1, 2, 1, 1, 4, 3, 1, Activation::None),
         (1, 3, 5, 5, 2, 1, 2, Activation::None),
+        // vec4 row loads with 8-pixel tiles (W % 4 == 0, wide outputs), stride 1 and 2, 3x3 and 1x1.
+        (1, 3, 7, 128, 5, 3, 2, Activation::Relu),
+        (2, 4, 5, 64, 4, 3, 1, Activation::None),
+        (1, 6, 3, 72, 7, 1, 1, Activation::Sigmoid),
+        (1, 5, 9, 132, 3, 1, 2, Activation::None),
     ] {
         check_conv(&mut rng, n, cin, h, w, cout, k, s, act);
     }
@@ -120,26 +125,28 @@ fn linear_matches_reference() {
 fn eltwise_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("eltwise_matches_reference");
-    let s = Shape::new(3, 5, 7, 9);
-    let a = rng.vec(s.numel(), -3.0, 3.0);
-    let a_t = Tensor::upload(ctx, s, &a).unwrap();
-    for op in [Eltwise::Copy, Eltwise::Act(Activation::Relu), Eltwise::Act(Activation::Sigmoid)] {
-        let out = poisoned(s);
-        let mut rec = ctx.recorder("test");
-        record_eltwise(ctx, &mut rec, op, &a_t, None, &out).unwrap();
-        rec.submit();
-        assert_close(&format!("{op:?}"), &out.download(ctx).unwrap(), &eltwise_ref(op, &a, None, 1), TOL);
-    }
-    for nb in [1u32, 3] {
-        let bs = Shape::new(nb, 5, 7, 9);
-        let b = rng.vec(bs.numel(), -2.0, 2.0);
-        let b_t = Tensor::upload(ctx, bs, &b).unwrap();
-        let out = poisoned(s);
-        let mut rec = ctx.recorder("test");
-        record_eltwise(ctx, &mut rec, Eltwise::Mul, &a_t, Some(&b_t), &out).unwrap();
-        rec.submit();
-        let want = eltwise_ref(Eltwise::Mul, &a, Some(&b), nb as usize);
-        assert_close(&format!("mul nb={nb}"), &out.download(ctx).unwrap(), &want, TOL);
+    // H*W = 63 runs the scalar kernel, 32 the vec4 one.
+    for s in [Shape::new(3, 5, 7, 9), Shape::new(2, 3, 4, 8)] {
+        let a = rng.vec(s.numel(), -3.0, 3.0);
+        let a_t = Tensor::upload(ctx, s, &a).unwrap();
+        for op in [Eltwise::Copy, Eltwise::Act(Activation::Relu), Eltwise::Act(Activation::Sigmoid)] {
+            let out = poisoned(s);
+            let mut rec = ctx.recorder("test");
+            record_eltwise(ctx, &mut rec, op, &a_t, None, &out).unwrap();
+            rec.submit();
+            assert_close(&format!("{op:?} {s}"), &out.download(ctx).unwrap(), &eltwise_ref(op, &a, None, 1), TOL);
+        }
+        for nb in [1u32, s.n] {
+            let bs = Shape::new(nb, s.c, s.h, s.w);
+            let b = rng.vec(bs.numel(), -2.0, 2.0);
+            let b_t = Tensor::upload(ctx, bs, &b).unwrap();
+            let out = poisoned(s);
+            let mut rec = ctx.recorder("test");
+            record_eltwise(ctx, &mut rec, Eltwise::Mul, &a_t, Some(&b_t), &out).unwrap();
+            rec.submit();
+            let want = eltwise_ref(Eltwise::Mul, &a, Some(&b), nb as usize);
+            assert_close(&format!("mul nb={nb} {s}"), &out.download(ctx).unwrap(), &want, TOL);
+        }
     }
 }
 

@@ -9,10 +9,10 @@
 // Each invocation computes PX pixels along x, ROWS rows and 4 output channels; 8x8 workgroups;
 // dispatch (ceil(WO / (8 PX)), ceil(HO / (8 ROWS)), N * GROUPS).
 
-@group(0) @binding(0) var<storage, read> inp: array<f32>;
+///INPUT_DECL
 @group(0) @binding(1) var<storage, read> wts: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> outp: array<f32>;
+///OUTPUT_DECL
 
 ///STAGING_DECL
 
@@ -36,7 +36,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
 ///ACCUMULATORS
     let in_batch = (n * IN_CSTRIDE + IN_COFF) * H * W;
     for (var ci = 0u; ci < CIN; ci++) {
-        let cb = in_batch + ci * H * W;
+///CHANNEL_BASE
 ///BODY
     }
     let bv = bias[g];

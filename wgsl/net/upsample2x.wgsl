@@ -1,23 +1,13 @@
 // x2 upsampling, nearest or bilinear (PyTorch F.interpolate, align_corners=False), NCHW f32.
-// Host-prepended constants: N, C, H, W (input), BILINEAR (bool), and the channel views
-// IN_COFF/IN_CSTRIDE, OUT_COFF/OUT_CSTRIDE. One invocation per output pixel;
-// dispatch (ceil(2W / 16), ceil(2H / 16), N * C).
+// Host-prepended constants: N, C, H, W (input, W even), BILINEAR (bool), and the channel views
+// IN_COFF/IN_CSTRIDE, OUT_COFF/OUT_CSTRIDE. One invocation per 4 consecutive output pixels of a
+// row, written as one vec4 (lavapipe scatters per-lane stores: wide stores are cheaper);
+// dispatch (ceil(2W / 4 / 16), ceil(2H / 16), N * C).
 
 @group(0) @binding(0) var<storage, read> inp: array<f32>;
-@group(0) @binding(1) var<storage, read_write> outp: array<f32>;
+@group(0) @binding(1) var<storage, read_write> outp: array<vec4<f32>>;
 
-@compute @workgroup_size(16, 16, 1)
-fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let x = gid.x;
-    let y = gid.y;
-    if (x >= 2u * W || y >= 2u * H) {
-        return;
-    }
-    let n = gid.z / C;
-    let c = gid.z % C;
-    let ib = (n * IN_CSTRIDE + IN_COFF + c) * H * W;
-    let ob = (n * OUT_CSTRIDE + OUT_COFF + c) * 4u * H * W;
-    var v: f32;
+fn sample(ib: u32, x: u32, y: u32) -> f32 {
     if (BILINEAR) {
         // Source coordinate (x + 0.5) / 2 - 0.5, clamped at 0 as PyTorch does.
         let sx = max(f32(x) * 0.5 - 0.25, 0.0);
@@ -30,9 +20,22 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         let fy = sy - f32(y0);
         let top = mix(inp[ib + y0 * W + x0], inp[ib + y0 * W + x1], fx);
         let bot = mix(inp[ib + y1 * W + x0], inp[ib + y1 * W + x1], fx);
-        v = mix(top, bot, fy);
-    } else {
-        v = inp[ib + (y / 2u) * W + x / 2u];
+        return mix(top, bot, fy);
     }
-    outp[ob + y * 2u * W + x] = v;
+    return inp[ib + (y / 2u) * W + x / 2u];
+}
+
+@compute @workgroup_size(16, 16, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let x = gid.x * 4u;
+    let y = gid.y;
+    if (x >= 2u * W || y >= 2u * H) {
+        return;
+    }
+    let n = gid.z / C;
+    let c = gid.z % C;
+    let ib = (n * IN_CSTRIDE + IN_COFF + c) * H * W;
+    let ob = (n * OUT_CSTRIDE + OUT_COFF + c) * 4u * H * W;
+    let v = vec4<f32>(sample(ib, x, y), sample(ib, x + 1u, y), sample(ib, x + 2u, y), sample(ib, x + 3u, y));
+    outp[(ob + y * 2u * W + x) / 4u] = v;
 }

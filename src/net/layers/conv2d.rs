@@ -10,6 +10,8 @@ use super::Activation;
 
 const TEMPLATE: &str = include_str!("../../../wgsl/net/conv2d.wgsl");
 
+const COMPONENTS: [&str; 4] = ["x", "y", "z", "w"];
+
 /// Output channels per invocation (one vec4).
 const CO: u32 = 4;
 
@@ -37,6 +39,14 @@ pub struct ConvSpec {
 impl ConvSpec {
     pub fn out_hw(&self) -> (u32, u32) {
         out_size(self.h, self.w, self.kernel, self.stride)
+    }
+    /// Rows can be read as vec4 when they are whole vec4s and the tile starts on one.
+    fn vec4_loads(&self) -> bool {
+        self.w % 4 == 0 && self.px % 4 == 0
+    }
+    /// Output rows as vec4 stores: whole vec4 rows, tiles starting on one.
+    fn vec4_stores(&self) -> bool {
+        self.out_hw().1 % 4 == 0 && self.px % 4 == 0
     }
     fn groups(&self) -> u32 {
         self.cout.div_ceil(CO)
@@ -89,7 +99,11 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
     let (ho, wo) = spec.out_hw();
     let in_rows = (spec.rows - 1) * s + k;
     let in_cols = (spec.px - 1) * s + k;
-    let staged = spec.cin * kk * 16 <= max_workgroup_bytes;
+    let staged = spec.cin * kk * 16 <= max_workgroup_bytes && std::env::var("CM_NOSTAGE").is_err();
+    let vec4_loads = spec.vec4_loads();
+    let vec4_stores = spec.vec4_stores();
+    // vec4 loads covering input columns x0*S - pad + pad .. the tile's last column.
+    let n_vec = (in_cols - pad).div_ceil(4);
 
     let mut src = String::new();
     for (name, v) in [
@@ -127,12 +141,29 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
     for r in 0..in_rows {
         writeln!(geometry, "    let iy{r} = i32(y0 * {s}u + {r}u) - {pad};").unwrap();
         writeln!(geometry, "    let rv{r} = iy{r} >= 0 && iy{r} < i32(H);").unwrap();
-        writeln!(geometry, "    let ro{r} = u32(clamp(iy{r}, 0, i32(H) - 1)) * W;").unwrap();
+        if vec4_loads {
+            writeln!(geometry, "    let ro4_{r} = u32(clamp(iy{r}, 0, i32(H) - 1)) * (W / 4u);").unwrap();
+        } else {
+            writeln!(geometry, "    let ro{r} = u32(clamp(iy{r}, 0, i32(H) - 1)) * W;").unwrap();
+        }
     }
-    for c in 0..in_cols {
-        writeln!(geometry, "    let ix{c} = i32(x0 * {s}u + {c}u) - {pad};").unwrap();
-        writeln!(geometry, "    let cv{c} = ix{c} >= 0 && ix{c} < i32(W);").unwrap();
-        writeln!(geometry, "    let co{c} = u32(clamp(ix{c}, 0, i32(W) - 1));").unwrap();
+    if vec4_loads {
+        // q0: the vec4 holding input column x0 * S (aligned: x0 is a multiple of PX, PX of 4).
+        writeln!(geometry, "    let q0 = x0 * {s}u / 4u;").unwrap();
+        if pad == 1 {
+            writeln!(geometry, "    let lv = q0 > 0u;").unwrap();
+            writeln!(geometry, "    let ql = select(0u, q0 - 1u, lv);").unwrap();
+        }
+        for v in 0..n_vec {
+            writeln!(geometry, "    let qv{v} = q0 + {v}u < W / 4u;").unwrap();
+            writeln!(geometry, "    let qc{v} = min(q0 + {v}u, W / 4u - 1u);").unwrap();
+        }
+    } else {
+        for c in 0..in_cols {
+            writeln!(geometry, "    let ix{c} = i32(x0 * {s}u + {c}u) - {pad};").unwrap();
+            writeln!(geometry, "    let cv{c} = ix{c} >= 0 && ix{c} < i32(W);").unwrap();
+            writeln!(geometry, "    let co{c} = u32(clamp(ix{c}, 0, i32(W) - 1));").unwrap();
+        }
     }
     let mut accumulators = String::new();
     for r in 0..spec.rows {
@@ -141,12 +172,48 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
         }
     }
 
+    // Input loads. With W % 4 == 0 (every level of the network) rows are read as vec4: a tile row
+    // of 8 pixels needs 2-3 vector loads instead of 10 scalar ones.
     let mut body = String::new();
-    for r in 0..in_rows {
-        for c in 0..in_cols {
-            writeln!(body, "        let v{r}_{c} = select(0.0, inp[cb + ro{r} + co{c}], rv{r} && cv{c});").unwrap();
+    let val: Box<dyn Fn(u32, u32) -> String> = if vec4_loads {
+        for r in 0..in_rows {
+            if pad == 1 {
+                writeln!(body, "        let l{r} = select(0.0, inp[cb4 + ro4_{r} + ql].w, rv{r} && lv);").unwrap();
+            }
+            for v in 0..n_vec {
+                let needed = (in_cols - pad - 4 * v).min(4);
+                if needed == 4 {
+                    writeln!(body, "        let m{r}_{v} = select(vec4<f32>(0.0), inp[cb4 + ro4_{r} + qc{v}], rv{r} && qv{v});").unwrap();
+                } else {
+                    // A partly used vector: load only the components the tile needs.
+                    for comp in &COMPONENTS[..needed as usize] {
+                        writeln!(body, "        let m{r}_{v}{comp} = select(0.0, inp[cb4 + ro4_{r} + qc{v}].{comp}, rv{r} && qv{v});").unwrap();
+                    }
+                }
+            }
         }
-    }
+        Box::new(move |r, c| {
+            if pad == 1 && c == 0 {
+                format!("l{r}")
+            } else {
+                let i = c - pad;
+                let v = i / 4;
+                let comp = COMPONENTS[(i % 4) as usize];
+                if (in_cols - pad - 4 * v) >= 4 {
+                    format!("m{r}_{v}.{comp}")
+                } else {
+                    format!("m{r}_{v}{comp}")
+                }
+            }
+        })
+    } else {
+        for r in 0..in_rows {
+            for c in 0..in_cols {
+                writeln!(body, "        let v{r}_{c} = select(0.0, inp[cb + ro{r} + co{c}], rv{r} && cv{c});").unwrap();
+            }
+        }
+        Box::new(|r, c| format!("v{r}_{c}"))
+    };
     for ky in 0..k {
         for kx in 0..k {
             let tap = ky * k + kx;
@@ -159,7 +226,7 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
                 for j in 0..spec.px {
                     let ir = r * s + ky;
                     let ic = j * s + kx;
-                    writeln!(body, "        a{r}_{j} = fma(vec4<f32>(v{ir}_{ic}), w{tap}, a{r}_{j});").unwrap();
+                    writeln!(body, "        a{r}_{j} = fma(vec4<f32>({}), w{tap}, a{r}_{j});", val(ir, ic)).unwrap();
                 }
             }
         }
@@ -167,27 +234,65 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
 
     let mut store = String::new();
     let channel_guard = spec.cout % CO != 0;
+    let guarded = |q: usize, line: String| {
+        if channel_guard && q > 0 {
+            format!("            if (g * 4u + {q}u < COUT) {{ {line} }}\n")
+        } else {
+            format!("            {line}\n")
+        }
+    };
     for r in 0..spec.rows {
         writeln!(store, "    if (y0 + {r}u < HO) {{").unwrap();
-        for j in 0..spec.px {
-            writeln!(store, "        if (x0 + {j}u < WO) {{").unwrap();
-            writeln!(store, "            let o{r}_{j} = activate(a{r}_{j} + bv);").unwrap();
-            writeln!(store, "            let p{r}_{j} = out_batch + (y0 + {r}u) * WO + x0 + {j}u;").unwrap();
-            for (q, comp) in ["x", "y", "z", "w"].iter().enumerate() {
-                let line = format!("outp[p{r}_{j} + {q}u * HO * WO] = o{r}_{j}.{comp};");
-                if channel_guard && q > 0 {
-                    writeln!(store, "            if (g * 4u + {q}u < COUT) {{ {line} }}").unwrap();
-                } else {
-                    writeln!(store, "            {line}").unwrap();
+        if vec4_stores {
+            // Four pixels of one channel per store: lavapipe scatters each lane's store, so fewer,
+            // wider stores are faster.
+            for j4 in 0..spec.px / 4 {
+                writeln!(store, "        if (x0 + {}u < WO) {{", 4 * j4).unwrap();
+                for j in 4 * j4..4 * j4 + 4 {
+                    writeln!(store, "            let o{r}_{j} = activate(a{r}_{j} + bv);").unwrap();
                 }
+                writeln!(store, "            let p{r}_{j4} = (out_batch + (y0 + {r}u) * WO + x0) / 4u + {j4}u;").unwrap();
+                for (q, comp) in ["x", "y", "z", "w"].iter().enumerate() {
+                    let j = 4 * j4;
+                    let line = format!(
+                        "outp[p{r}_{j4} + {q}u * HO * WO / 4u] = vec4<f32>(o{r}_{}.{comp}, o{r}_{}.{comp}, o{r}_{}.{comp}, o{r}_{}.{comp});",
+                        j, j + 1, j + 2, j + 3
+                    );
+                    store.push_str(&guarded(q, line));
+                }
+                writeln!(store, "        }}").unwrap();
             }
-            writeln!(store, "        }}").unwrap();
+        } else {
+            for j in 0..spec.px {
+                writeln!(store, "        if (x0 + {j}u < WO) {{").unwrap();
+                writeln!(store, "            let o{r}_{j} = activate(a{r}_{j} + bv);").unwrap();
+                writeln!(store, "            let p{r}_{j} = out_batch + (y0 + {r}u) * WO + x0 + {j}u;").unwrap();
+                for (q, comp) in ["x", "y", "z", "w"].iter().enumerate() {
+                    store.push_str(&guarded(q, format!("outp[p{r}_{j} + {q}u * HO * WO] = o{r}_{j}.{comp};")));
+                }
+                writeln!(store, "        }}").unwrap();
+            }
         }
         writeln!(store, "    }}").unwrap();
     }
 
     src.push_str(
         &TEMPLATE
+            .replace("///OUTPUT_DECL", if vec4_stores {
+                "@group(0) @binding(3) var<storage, read_write> outp: array<vec4<f32>>;"
+            } else {
+                "@group(0) @binding(3) var<storage, read_write> outp: array<f32>;"
+            })
+            .replace("///INPUT_DECL", if vec4_loads {
+                "@group(0) @binding(0) var<storage, read> inp: array<vec4<f32>>;"
+            } else {
+                "@group(0) @binding(0) var<storage, read> inp: array<f32>;"
+            })
+            .replace("///CHANNEL_BASE", if vec4_loads {
+                "        let cb4 = (in_batch + ci * H * W) / 4u;"
+            } else {
+                "        let cb = in_batch + ci * H * W;"
+            })
             .replace("///STAGING_DECL", &staging_decl)
             .replace("///STAGING_LOAD", &staging_load)
             .replace("///ACTIVATION", activation)
@@ -255,6 +360,22 @@ pub fn record_conv2d(
     act: Activation,
     output: &Tensor,
 ) -> Result<()> {
+    record_conv2d_tiled(ctx, rec, input, weights, stride, act, output, None)
+}
+
+/// [`record_conv2d`] with an explicit register tile `(px, rows)` (kernel benchmarks), or the
+/// default for the shape.
+#[allow(clippy::too_many_arguments)]
+pub fn record_conv2d_tiled(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    input: &Tensor,
+    weights: &ConvWeights,
+    stride: u32,
+    act: Activation,
+    output: &Tensor,
+    tile: Option<(u32, u32)>,
+) -> Result<()> {
     let (h, w) = (input.shape.h, input.shape.w);
     if input.shape.c != weights.cin {
         return Err(Error::invalid("conv2d input", format!("{} channels, weights take {}", input.shape.c, weights.cin)));
@@ -267,7 +388,10 @@ pub fn record_conv2d(
     if output.shape != want {
         return Err(Error::invalid("conv2d output", format!("shape {} but the conv gives {}", output.shape, want)));
     }
-    let (px, rows) = default_tile(weights.kernel, stride, wo);
+    let (px, rows) = tile.unwrap_or_else(|| default_tile(weights.kernel, stride, wo));
+    if px == 0 || rows == 0 || px > 16 || rows > 8 {
+        return Err(Error::invalid("conv2d tile", format!("{px} x {rows} (px 1..=16, rows 1..=8)")));
+    }
     let spec = ConvSpec {
         n: input.shape.n,
         cin: weights.cin,

@@ -11,6 +11,7 @@ use crate::{Error, Result};
 pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
+const UPSAMPLE_SCALAR_SRC: &str = include_str!("../../../wgsl/net/upsample2x_scalar.wgsl");
 const LINEAR_SRC: &str = include_str!("../../../wgsl/net/linear.wgsl");
 const ELTWISE_SRC: &str = include_str!("../../../wgsl/net/eltwise.wgsl");
 
@@ -69,9 +70,12 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
     let s = input.shape;
     check_shape("upsample2x output", output.shape, Shape::new(s.n, s.c, 2 * s.h, 2 * s.w))?;
     let bilinear = mode == Upsample::Bilinear;
+    // Even input width: output rows are whole vec4s, written 4 pixels per invocation.
+    let wide = s.w % 2 == 0;
     let key = format!(
-        "upsample2x_{}_{}x{}x{}x{}_in{}of{}_out{}of{}",
+        "upsample2x_{}{}_{}x{}x{}x{}_in{}of{}_out{}of{}",
         if bilinear { "bilinear" } else { "nearest" },
+        if wide { "_vec4" } else { "" },
         s.n,
         s.c,
         s.h,
@@ -83,7 +87,7 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
     );
     let kernel = ctx.kernel(&key, || {
         let src = with_constants(
-            UPSAMPLE_SRC,
+            if wide { UPSAMPLE_SRC } else { UPSAMPLE_SCALAR_SRC },
             &[
                 ("N", s.n),
                 ("C", s.c),
@@ -97,7 +101,8 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
         );
         format!("const BILINEAR: bool = {bilinear};\n{src}")
     })?;
-    rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16), (2 * s.h).div_ceil(16), s.n * s.c])
+    let per_invocation = if wide { 4 } else { 1 };
+    rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16 * per_invocation), (2 * s.h).div_ceil(16), s.n * s.c])
 }
 
 /// Plain-Rust reference of [`record_upsample2x`] on `[n, c, h, w]`.
@@ -227,14 +232,18 @@ pub fn record_eltwise(ctx: &GpuContext, rec: &mut Recorder, op: Eltwise, a: &Ten
         output.channel_offset, output.channel_stride
     );
     let hw = s.h * s.w;
-    let kernel = ctx.kernel(&key, || {
-        with_constants(
+    // Whole vec4s per plane (every network level): 4 elements per invocation.
+    let lanes = if hw % 4 == 0 { 4 } else { 1 };
+    let hwv = hw / lanes;
+    let kernel = ctx.kernel(&format!("{key}_v{lanes}"), || {
+        let alias = if lanes == 4 { "alias V = vec4<f32>;\n" } else { "alias V = f32;\n" };
+        let body = with_constants(
             ELTWISE_SRC,
             &[
                 ("OP", op_code),
                 ("N", s.n),
                 ("C", s.c),
-                ("HW", hw),
+                ("HWV", hwv),
                 ("NB", b.shape.n),
                 ("A_COFF", a.channel_offset),
                 ("A_CSTRIDE", a.channel_stride),
@@ -243,9 +252,10 @@ pub fn record_eltwise(ctx: &GpuContext, rec: &mut Recorder, op: Eltwise, a: &Ten
                 ("OUT_COFF", output.channel_offset),
                 ("OUT_CSTRIDE", output.channel_stride),
             ],
-        )
+        );
+        format!("{alias}{body}")
     })?;
-    rec.dispatch(&kernel, &[a, b, output], [hw.div_ceil(256), s.c, s.n])
+    rec.dispatch(&kernel, &[a, b, output], [hwv.div_ceil(256), s.c, s.n])
 }
 
 /// Plain-Rust reference of [`record_eltwise`] for `a` `[n, c, h, w]` and `b` `[nb, c, h, w]`.

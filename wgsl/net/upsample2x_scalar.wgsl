@@ -1,0 +1,36 @@
+// x2 upsampling for odd input widths (rows that are not whole vec4s): one output pixel per
+// invocation. Same constants and semantics as upsample2x.wgsl; dispatch (ceil(2W / 16), ceil(2H / 16), N * C).
+
+@group(0) @binding(0) var<storage, read> inp: array<f32>;
+@group(0) @binding(1) var<storage, read_write> outp: array<f32>;
+
+fn sample(ib: u32, x: u32, y: u32) -> f32 {
+    if (BILINEAR) {
+        let sx = max(f32(x) * 0.5 - 0.25, 0.0);
+        let sy = max(f32(y) * 0.5 - 0.25, 0.0);
+        let x0 = u32(sx);
+        let y0 = u32(sy);
+        let x1 = min(x0 + 1u, W - 1u);
+        let y1 = min(y0 + 1u, H - 1u);
+        let fx = sx - f32(x0);
+        let fy = sy - f32(y0);
+        let top = mix(inp[ib + y0 * W + x0], inp[ib + y0 * W + x1], fx);
+        let bot = mix(inp[ib + y1 * W + x0], inp[ib + y1 * W + x1], fx);
+        return mix(top, bot, fy);
+    }
+    return inp[ib + (y / 2u) * W + x / 2u];
+}
+
+@compute @workgroup_size(16, 16, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let x = gid.x;
+    let y = gid.y;
+    if (x >= 2u * W || y >= 2u * H) {
+        return;
+    }
+    let n = gid.z / C;
+    let c = gid.z % C;
+    let ib = (n * IN_CSTRIDE + IN_COFF + c) * H * W;
+    let ob = (n * OUT_CSTRIDE + OUT_COFF + c) * 4u * H * W;
+    outp[ob + y * 2u * W + x] = sample(ib, x, y);
+}
