@@ -1,1 +1,225 @@
-//! (in progress)
+//! Evaluation: depth metrics, classical baselines, and the dataset-level evaluation behind
+//! `codemapping eval` (DESIGN.md, "Command line").
+//!
+//! Measured with [`evaluate_baselines`] on TUM fr1/rpy (all 694 frames, 256x192, seed 0), MAE in m:
+//!
+//! | points | noise | sparse | nearest | linear (depth) | linear (inverse depth) = `interp` |
+//! |---|---|---|---|---|---|
+//! | 1000 | paper | 0.0187 | 0.0838 | 0.0786 | 0.0741 |
+//! | 500 | paper | 0.0168 | 0.1262 | 0.1183 | 0.1114 |
+//! | 200 | paper | 0.0163 | 0.1800 | 0.1669 | 0.1619 |
+//! | 1000 | none | 0 | 0.0747 | 0.0730 | 0.0685 |
+//! | 500 | none | 0 | 0.1194 | 0.1142 | 0.1073 |
+//! | 200 | none | 0 | 0.1753 | 0.1641 | 0.1592 |
+//!
+//! DESIGN.md's reference for linear fill with the noise rule is 0.084 / 0.124 / 0.175 m; inverse-depth
+//! interpolation (exact on planes) is the strongest classical fill here and is reported as `interp`.
+
+pub mod baselines;
+pub mod delaunay;
+pub mod metrics;
+
+use crate::data::resize::{to_network_resolution, NETWORK_HEIGHT, NETWORK_WIDTH};
+use crate::data::sparse_sim::{camera_centres, simulate_frame, NoiseMode, SimConfig};
+use crate::data::{Dataset, Frame};
+use crate::Result;
+
+pub use baselines::{Baseline, SparsePoint, INTERP_BASELINE};
+pub use metrics::{depth_metrics, DepthMetrics, MetricSums};
+
+/// Per-method metrics of one evaluation run, aggregated over frames pixel-weighted (all valid
+/// ground-truth pixels of all frames count equally).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalReport {
+    /// Layout name: `tum` or `7scenes`.
+    pub dataset: String,
+    /// Folder name of the sequence.
+    pub sequence: String,
+    /// Frames evaluated.
+    pub frames: usize,
+    pub noise: NoiseMode,
+    /// Corners requested per frame.
+    pub points: usize,
+    /// Sparse points actually used, mean per frame.
+    pub mean_points: f64,
+    pub seed: u64,
+    /// Evaluation resolution (256x192).
+    pub width: u32,
+    pub height: u32,
+    /// `(name, metrics)`: `sparse`, `interp` (= [`INTERP_BASELINE`]), then every baseline by name.
+    pub methods: Vec<(String, DepthMetrics)>,
+}
+
+impl EvalReport {
+    /// Metrics of a method by name.
+    pub fn method(&self, name: &str) -> Option<&DepthMetrics> {
+        self.methods.iter().find(|(n, _)| n == name).map(|(_, m)| m)
+    }
+
+    /// Adds (or replaces) a method's metrics, e.g. the network's, so that one report carries all.
+    pub fn set_method(&mut self, name: &str, metrics: DepthMetrics) {
+        match self.methods.iter_mut().find(|(n, _)| n == name) {
+            Some(entry) => entry.1 = metrics,
+            None => self.methods.push((name.to_string(), metrics)),
+        }
+    }
+
+    /// The JSON of DESIGN.md: `{"dataset", "frames", "noise", "points", "methods": {NAME: {"mae",
+    /// "rmse", "absrel", "delta1", "coverage", ...}}, ...}`.
+    pub fn to_json(&self) -> serde_json::Value {
+        let mut methods = serde_json::Map::new();
+        for (name, m) in &self.methods {
+            methods.insert(name.clone(), m.to_json());
+        }
+        serde_json::json!({
+            "dataset": self.dataset,
+            "sequence": self.sequence,
+            "frames": self.frames,
+            "noise": self.noise.name(),
+            "points": self.points,
+            "mean_points": self.mean_points,
+            "seed": self.seed,
+            "resolution": [self.width, self.height],
+            "interp_method": INTERP_BASELINE.name(),
+            "methods": serde_json::Value::Object(methods),
+        })
+    }
+}
+
+/// The sparse points and ground truth of one frame at the network resolution.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalInput {
+    /// The frame resized to 256x192 (its depth is the ground truth).
+    pub frame: Frame,
+    pub points: Vec<SparsePoint>,
+}
+
+/// Resizes a frame to 256x192 and simulates its sparse points there.
+pub fn prepare_frame(
+    frame: &Frame,
+    centres: &[glam::DVec3],
+    config: &SimConfig,
+) -> Result<EvalInput> {
+    let small = to_network_resolution(frame)?;
+    let sim = simulate_frame(&small, centres, config)?;
+    let points = sim
+        .points
+        .iter()
+        .map(|p| SparsePoint {
+            u: p.u,
+            v: p.v,
+            depth: p.depth,
+        })
+        .collect();
+    Ok(EvalInput {
+        frame: small,
+        points,
+    })
+}
+
+/// Metric sums of every [`Baseline`] on one prepared frame, in [`Baseline::ALL`] order.
+pub fn evaluate_frame_baselines(input: &EvalInput) -> Result<Vec<MetricSums>> {
+    let gt = &input.frame.depth;
+    Baseline::ALL
+        .iter()
+        .map(|b| {
+            let pred = b.predict(&input.points, gt.width, gt.height);
+            let mut s = MetricSums::default();
+            s.accumulate(&pred, &gt.data)?;
+            Ok(s)
+        })
+        .collect()
+}
+
+/// Evaluates the classical baselines on the first `frames` frames of `dataset` (all when `None`):
+/// each frame resized to 256x192, `points` corners simulated with `noise` (seeded), metrics against the
+/// resized sensor depth. Runs on all CPU cores; the result does not depend on their number.
+pub fn evaluate_baselines(
+    dataset: &Dataset,
+    frames: Option<usize>,
+    points: usize,
+    noise: NoiseMode,
+    seed: u64,
+) -> Result<EvalReport> {
+    let n = frames.unwrap_or(dataset.len()).min(dataset.len());
+    let config = SimConfig {
+        max_points: points,
+        noise,
+        seed,
+        ..SimConfig::default()
+    };
+    let centres = camera_centres(&dataset.poses());
+    let workers = std::thread::available_parallelism()
+        .map(|p| p.get())
+        .unwrap_or(1)
+        .clamp(1, 16)
+        .min(n.max(1));
+
+    // Each worker takes frames w, w + workers, ...; results go back in frame order.
+    type FrameResult = Result<(Vec<MetricSums>, usize)>;
+    let mut results: Vec<Option<FrameResult>> = (0..n).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers)
+            .map(|w| {
+                let (centres, config) = (&centres, &config);
+                scope.spawn(move || {
+                    (w..n)
+                        .step_by(workers)
+                        .map(|i| {
+                            let r = dataset.frame(i).and_then(|f| {
+                                let input = prepare_frame(&f, centres, config)?;
+                                Ok((evaluate_frame_baselines(&input)?, input.points.len()))
+                            });
+                            (i, r)
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for h in handles {
+            for (i, r) in h.join().expect("evaluation worker panicked") {
+                results[i] = Some(r);
+            }
+        }
+    });
+
+    let mut sums = vec![MetricSums::default(); Baseline::ALL.len()];
+    let mut total_points = 0usize;
+    for r in results {
+        let (frame_sums, npts) = r.expect("every frame evaluated")?;
+        for (s, f) in sums.iter_mut().zip(&frame_sums) {
+            s.add(f);
+        }
+        total_points += npts;
+    }
+    let metric_of = |b: Baseline| {
+        let i = Baseline::ALL
+            .iter()
+            .position(|x| *x == b)
+            .expect("baseline listed");
+        sums[i].metrics()
+    };
+    let mut methods = vec![
+        ("sparse".to_string(), metric_of(Baseline::Sparse)),
+        ("interp".to_string(), metric_of(INTERP_BASELINE)),
+    ];
+    for b in Baseline::ALL.iter().filter(|b| **b != Baseline::Sparse) {
+        methods.push((b.name().to_string(), metric_of(*b)));
+    }
+    Ok(EvalReport {
+        dataset: dataset.kind().name().to_string(),
+        sequence: dataset.name(),
+        frames: n,
+        noise,
+        points,
+        mean_points: if n > 0 {
+            total_points as f64 / n as f64
+        } else {
+            0.0
+        },
+        seed,
+        width: NETWORK_WIDTH,
+        height: NETWORK_HEIGHT,
+        methods,
+    })
+}

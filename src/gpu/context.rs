@@ -20,7 +20,7 @@ pub struct GpuContext {
     pub adapter_info: wgpu::AdapterInfo,
     pub features: wgpu::Features,
     pub limits: wgpu::Limits,
-    pub(crate) pipelines: Arc<PipelineCache>,
+    pub pipelines: Arc<PipelineCache>,
     pub(crate) pool: Arc<BufferPool>,
     pub transfers: Arc<TransferCounter>,
 }

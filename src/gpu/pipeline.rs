@@ -15,6 +15,8 @@ pub struct Kernel {
     pub pipeline: wgpu::ComputePipeline,
     pub layout: wgpu::BindGroupLayout,
     pub bindings: u32,
+    /// The specialised WGSL source it was compiled from.
+    pub source: String,
 }
 
 /// Pipelines keyed by `kernel name + specialisation`; each is compiled once per context.
@@ -30,33 +32,74 @@ impl PipelineCache {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// `(key, specialised source)` of every kernel compiled so far, sorted by key.
+    pub fn sources(&self) -> Vec<(String, String)> {
+        let mut v: Vec<_> = self.kernels.lock().unwrap().values().map(|k| (k.key.clone(), k.source.clone())).collect();
+        v.sort();
+        v
+    }
 }
 
 impl GpuContext {
-    /// The kernel for `key`, compiling `source()` the first time the key is seen.
+    /// The kernel for `key` (entry point `main`), compiling `source()` the first time the key is seen.
     pub fn kernel(&self, key: &str, source: impl FnOnce() -> String) -> Result<Arc<Kernel>> {
-        if let Some(k) = self.pipelines.kernels.lock().unwrap().get(key) {
+        self.kernel_entry(key, "main", source)
+    }
+
+    /// The kernel for `key` at entry point `entry`. The bind group layout is built from every
+    /// storage binding the module declares (not just those the entry point uses), so the entry
+    /// points of one module share one binding list.
+    pub fn kernel_entry(&self, key: &str, entry: &str, source: impl FnOnce() -> String) -> Result<Arc<Kernel>> {
+        let full_key = format!("{key}@{entry}");
+        if let Some(k) = self.pipelines.kernels.lock().unwrap().get(&full_key) {
             return Ok(k.clone());
         }
         let source = source();
-        let bindings = count_bindings(&source);
         // Validate with naga first: a bad generated kernel must be a clear error, not a wgpu panic.
-        validate_wgsl(key, &source)?;
+        let module_ir = validate_wgsl(key, &source)?;
+        let mut entries = Vec::new();
+        for (_, var) in module_ir.global_variables.iter() {
+            if let (Some(binding), naga::AddressSpace::Storage { access }) = (&var.binding, var.space) {
+                if binding.group != 0 {
+                    return Err(Error::Gpu(format!("kernel {key}: only bind group 0 is supported")));
+                }
+                entries.push(wgpu::BindGroupLayoutEntry {
+                    binding: binding.binding,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage { read_only: !access.contains(naga::StorageAccess::STORE) },
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                });
+            }
+        }
+        entries.sort_by_key(|e| e.binding);
+        if entries.iter().enumerate().any(|(i, e)| e.binding != i as u32) {
+            return Err(Error::Gpu(format!("kernel {key}: bindings must be numbered 0..n")));
+        }
+        let bindings = entries.len() as u32;
+        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(key), entries: &entries });
+        let pipeline_layout = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some(key),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
         let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(key),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
+            source: wgpu::ShaderSource::Wgsl(source.as_str().into()),
         });
         let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(key),
-            layout: None,
+            label: Some(&full_key),
+            layout: Some(&pipeline_layout),
             module: &module,
-            entry_point: Some("main"),
+            entry_point: Some(entry),
             compilation_options: Default::default(),
             cache: None,
         });
-        let layout = pipeline.get_bind_group_layout(0);
-        let kernel = Arc::new(Kernel { key: key.to_string(), pipeline, layout, bindings });
-        self.pipelines.kernels.lock().unwrap().insert(key.to_string(), kernel.clone());
+        let kernel = Arc::new(Kernel { key: full_key.clone(), pipeline, layout, bindings, source });
+        self.pipelines.kernels.lock().unwrap().insert(full_key, kernel.clone());
         Ok(kernel)
     }
 
@@ -69,11 +112,6 @@ impl GpuContext {
             profiler: None,
         }
     }
-}
-
-/// Number of `@binding(` declarations in a source (all kernels use group 0 only).
-fn count_bindings(source: &str) -> u32 {
-    source.matches("@binding(").count() as u32
 }
 
 /// Parses and validates WGSL with naga (the same front end wgpu uses).

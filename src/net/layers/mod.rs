@@ -73,9 +73,9 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
     // Even input width: output rows are whole vec4s, written 4 pixels per invocation.
     let wide = s.w % 2 == 0;
     let key = format!(
-        "upsample2x_{}{}_{}x{}x{}x{}_in{}of{}_out{}of{}",
+        "{}_{}_{}x{}x{}x{}_in{}of{}_out{}of{}",
+        if wide { "upsample2x" } else { "upsample2x_scalar" },
         if bilinear { "bilinear" } else { "nearest" },
-        if wide { "_vec4" } else { "" },
         s.n,
         s.c,
         s.h,
@@ -227,7 +227,7 @@ pub fn record_eltwise(ctx: &GpuContext, rec: &mut Recorder, op: Eltwise, a: &Ten
         (_, _) => a,
     };
     let key = format!(
-        "eltwise{op_code}_{}x{}x{}x{}_a{}of{}_b{}of{}n{}_out{}of{}",
+        "eltwise_op{op_code}_{}x{}x{}x{}_a{}of{}_b{}of{}n{}_out{}of{}",
         s.n, s.c, s.h, s.w, a.channel_offset, a.channel_stride, b.channel_offset, b.channel_stride, b.shape.n,
         output.channel_offset, output.channel_stride
     );

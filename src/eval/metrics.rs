@@ -1,0 +1,134 @@
+//! Depth metrics over pixels with valid ground truth: MAE, RMSE, AbsRel, delta < 1.25 and coverage.
+//! A prediction of 0, negative or non-finite is "not covered": it counts against coverage only.
+
+use crate::{Error, Result};
+
+/// Running sums, so that metrics over many frames are pixel-weighted (sum first, divide once).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct MetricSums {
+    /// Pixels with valid ground truth (> 0 and finite).
+    pub valid_gt: u64,
+    /// Of those, pixels with a prediction.
+    pub covered: u64,
+    pub sum_abs: f64,
+    pub sum_sq: f64,
+    pub sum_abs_rel: f64,
+    /// Covered pixels with `max(pred/gt, gt/pred) < 1.25`.
+    pub delta1: u64,
+}
+
+/// Whether a depth value is a measurement / prediction.
+pub fn is_valid_depth(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
+impl MetricSums {
+    /// Adds one image's pixels (`prediction` and `ground_truth` of equal length, metres).
+    pub fn accumulate(&mut self, prediction: &[f32], ground_truth: &[f32]) -> Result<()> {
+        if prediction.len() != ground_truth.len() {
+            return Err(Error::invalid(
+                "metrics",
+                format!(
+                    "prediction has {} pixels, ground truth {}",
+                    prediction.len(),
+                    ground_truth.len()
+                ),
+            ));
+        }
+        for (p, g) in prediction.iter().zip(ground_truth) {
+            if !is_valid_depth(*g) {
+                continue;
+            }
+            self.valid_gt += 1;
+            if !is_valid_depth(*p) {
+                continue;
+            }
+            let (p, g) = (*p as f64, *g as f64);
+            let e = (p - g).abs();
+            self.covered += 1;
+            self.sum_abs += e;
+            self.sum_sq += e * e;
+            self.sum_abs_rel += e / g;
+            if (p / g).max(g / p) < 1.25 {
+                self.delta1 += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Adds another set of sums.
+    pub fn add(&mut self, other: &MetricSums) {
+        self.valid_gt += other.valid_gt;
+        self.covered += other.covered;
+        self.sum_abs += other.sum_abs;
+        self.sum_sq += other.sum_sq;
+        self.sum_abs_rel += other.sum_abs_rel;
+        self.delta1 += other.delta1;
+    }
+
+    /// The metrics; error metrics are NaN where nothing is covered.
+    pub fn metrics(&self) -> DepthMetrics {
+        let n = self.covered as f64;
+        let div = |x: f64| if self.covered > 0 { x / n } else { f64::NAN };
+        DepthMetrics {
+            mae: div(self.sum_abs),
+            rmse: div(self.sum_sq).sqrt(),
+            absrel: div(self.sum_abs_rel),
+            delta1: div(self.delta1 as f64),
+            coverage: if self.valid_gt > 0 {
+                n / self.valid_gt as f64
+            } else {
+                f64::NAN
+            },
+            covered_pixels: self.covered,
+            valid_pixels: self.valid_gt,
+        }
+    }
+}
+
+/// Depth metrics (metres; delta1 and coverage as fractions in [0, 1]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DepthMetrics {
+    /// Mean |pred - gt| over covered pixels.
+    pub mae: f64,
+    /// sqrt(mean (pred - gt)^2) over covered pixels.
+    pub rmse: f64,
+    /// Mean |pred - gt| / gt over covered pixels.
+    pub absrel: f64,
+    /// Share of covered pixels with max(pred/gt, gt/pred) < 1.25.
+    pub delta1: f64,
+    /// Covered pixels / pixels with valid ground truth.
+    pub coverage: f64,
+    pub covered_pixels: u64,
+    pub valid_pixels: u64,
+}
+
+impl DepthMetrics {
+    /// The JSON object of DESIGN.md (`mae`, `rmse`, `absrel`, `delta1`, `coverage`; NaN as null) plus
+    /// the pixel counts.
+    pub fn to_json(&self) -> serde_json::Value {
+        let num = |x: f64| {
+            if x.is_finite() {
+                serde_json::json!(x)
+            } else {
+                serde_json::Value::Null
+            }
+        };
+        serde_json::json!({
+            "mae": num(self.mae),
+            "rmse": num(self.rmse),
+            "absrel": num(self.absrel),
+            "delta1": num(self.delta1),
+            "coverage": num(self.coverage),
+            "covered_pixels": self.covered_pixels,
+            "valid_pixels": self.valid_pixels,
+        })
+    }
+}
+
+/// Metrics of one prediction against one ground truth.
+pub fn depth_metrics(prediction: &[f32], ground_truth: &[f32]) -> Result<DepthMetrics> {
+    let mut s = MetricSums::default();
+    s.accumulate(prediction, ground_truth)?;
+    Ok(s.metrics())
+}

@@ -1,0 +1,90 @@
+//! The GPU network-input kernel against its Rust reference, on fresh random images and points:
+//! resize (area filter), proximity splatting with collisions (closest wins, ties to the lowest
+//! index), points outside the image. Output poisoned first. Tolerance 1e-5 (f32 vs f64 filter sums).
+
+mod common;
+
+use codemapping::gpu::Shape;
+use codemapping::keyframe::input::{network_input_ref, record_network_input, KeyframeUpload};
+use codemapping::keyframe::{GrayImage, Observation};
+use common::*;
+
+fn random_case(rng: &mut Rng, sw: u32, sh: u32, n: usize) -> (GrayImage, Vec<Observation>) {
+    let gray = GrayImage { width: sw, height: sh, data: rng.vec((sw * sh) as usize, 0.0, 1.0) };
+    let mut obs: Vec<Observation> = (0..n)
+        .map(|i| Observation {
+            u: rng.uniform(-3.0, sw as f32 + 3.0),
+            v: rng.uniform(-3.0, sh as f32 + 3.0),
+            depth_z: rng.uniform(0.3, 8.0),
+            reprojection_error_px: rng.uniform(0.0, 10.0),
+            landmark_id: i as u64,
+        })
+        .collect();
+    // Collisions: a point on top of another one, closer; and an exact tie in depth.
+    if n >= 4 {
+        let mut closer = obs[0];
+        closer.depth_z *= 0.5;
+        closer.reprojection_error_px = 0.25;
+        obs.push(closer);
+        let mut tie = obs[1];
+        tie.reprojection_error_px = 7.0;
+        obs.push(tie);
+    }
+    (gray, obs)
+}
+
+#[test]
+fn network_input_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("network_input_matches_reference");
+    for &(sw, sh, n, w, h) in &[(320u32, 240u32, 800usize, 256u32, 192u32), (97, 61, 300, 256, 192), (256, 192, 50, 256, 192), (33, 17, 0, 20, 12)] {
+        let (gray, obs) = random_case(&mut rng, sw, sh, n);
+        let (a, ar) = (rng.uniform(1.0, 3.0), rng.uniform(0.5, 2.0));
+        let kf = KeyframeUpload::new(ctx, &gray, &obs).unwrap();
+        let out = poisoned(Shape::new(1, 4, h, w));
+        let mut rec = ctx.recorder("test");
+        record_network_input(ctx, &mut rec, &kf, a, ar, &out).unwrap();
+        rec.submit();
+        let got = out.download(ctx).unwrap();
+        let want = network_input_ref(&gray, &obs, w, h, a, ar).unwrap();
+        let plane = (w * h) as usize;
+        assert_close(&format!("gray {sw}x{sh} -> {w}x{h}"), &got[..plane], &want[..plane], 1e-5);
+        assert_close(&format!("sparse channels {sw}x{sh}, {n} points"), &got[plane..], &want[plane..], 1e-6);
+        let placed = want[3 * plane..].iter().filter(|&&m| m == 1.0).count();
+        if n > 0 {
+            assert!(placed > n / 2, "only {placed} of {n} points placed");
+        } else {
+            assert_eq!(placed, 0);
+        }
+    }
+}
+
+#[test]
+fn closest_point_wins_a_pixel() {
+    let ctx = ctx();
+    let gray = GrayImage { width: 8, height: 8, data: vec![0.5; 64] };
+    let obs = |d: f32, r: f32| Observation { u: 3.0, v: 4.0, depth_z: d, reprojection_error_px: r, landmark_id: 0 };
+    let points = [obs(2.0, 1.0), obs(1.0, 3.0), obs(1.0, 9.0), obs(4.0, 0.0)];
+    let kf = KeyframeUpload::new(ctx, &gray, &points).unwrap();
+    let out = poisoned(Shape::new(1, 4, 8, 8));
+    let mut rec = ctx.recorder("test");
+    record_network_input(ctx, &mut rec, &kf, 2.0, 1.0, &out).unwrap();
+    rec.submit();
+    let got = out.download(ctx).unwrap();
+    let p = 4 * 8 + 3;
+    assert!((got[64 + p] - 2.0 / 3.0).abs() < 1e-6, "proximity of depth 1 at a = 2");
+    assert!((got[128 + p] - 0.25).abs() < 1e-6, "error proximity of the first depth-1 point (r = 3)");
+    assert_eq!(got[192 + p], 1.0);
+    assert_eq!(got[192..].iter().filter(|&&m| m == 1.0).count(), 1);
+}
+
+#[test]
+fn bad_points_are_rejected() {
+    let ctx = ctx();
+    let gray = GrayImage { width: 4, height: 4, data: vec![0.5; 16] };
+    for (d, r) in [(f32::NAN, 1.0), (-1.0, 1.0), (0.0, 1.0), (f32::INFINITY, 1.0), (1.0, -2.0), (1.0, f32::NAN)] {
+        let o = Observation { u: 1.0, v: 1.0, depth_z: d, reprojection_error_px: r, landmark_id: 0 };
+        let err = KeyframeUpload::new(ctx, &gray, &[o]).err().expect("invalid point accepted").to_string();
+        assert!(err.contains("observation 0"), "{err}");
+    }
+}

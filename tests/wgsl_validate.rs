@@ -1,0 +1,73 @@
+//! Every WGSL source in wgsl/ is compiled in at least one variant, and every variant the network
+//! and the input stage use validates with naga (independently of the validation at load).
+
+mod common;
+
+use std::path::Path;
+
+use codemapping::gpu::common::{record_downsample2x, record_fill, record_proximity, Proximity};
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
+use codemapping::keyframe::{GrayImage, Observation};
+use codemapping::net::{Network, Weights};
+use common::*;
+
+fn wgsl_files(dir: &Path, out: &mut Vec<String>) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            wgsl_files(&p, out);
+        } else if p.extension().is_some_and(|x| x == "wgsl") {
+            out.push(p.file_stem().unwrap().to_string_lossy().to_string());
+        }
+    }
+}
+
+#[test]
+fn every_used_variant_validates_and_every_source_is_used() {
+    let ctx = ctx();
+    // The whole network at full size (forward + Jacobian) ...
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_full.safetensors");
+    let net = Network::new(ctx, &Weights::load(&path).unwrap()).unwrap();
+    let input = Tensor::empty(ctx, net.input_shape());
+    // ... fed by the input kernel ...
+    let gray = GrayImage { width: 320, height: 240, data: vec![0.5; 320 * 240] };
+    let obs = [Observation { u: 10.0, v: 20.0, depth_z: 1.5, reprojection_error_px: 0.5, landmark_id: 1 }];
+    let kf = KeyframeUpload::new(ctx, &gray, &obs).unwrap();
+    let mut rec = ctx.recorder("validate");
+    record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input).unwrap();
+    let pred = net.record_predict(ctx, &mut rec, &input).unwrap();
+    // ... and the shared kernels, as the later stages use them.
+    let p0 = &pred.prox0[0];
+    let small = Tensor::empty(ctx, Shape::new(1, 1, p0.shape.h / 2, p0.shape.w / 2));
+    record_downsample2x(ctx, &mut rec, p0, true, &small).unwrap();
+    let depth = Tensor::empty(ctx, p0.shape);
+    record_proximity(ctx, &mut rec, p0, Proximity::ToDepth, net.avg_depth, &depth).unwrap();
+    record_fill(ctx, &mut rec, &small, 0.0).unwrap();
+    // Odd widths take the scalar upsampling kernel.
+    let odd = Tensor::empty(ctx, Shape::new(1, 2, 3, 5));
+    let odd_up = Tensor::empty(ctx, Shape::new(1, 2, 6, 10));
+    codemapping::net::layers::record_upsample2x(ctx, &mut rec, &odd, codemapping::net::layers::Upsample::Nearest, &odd_up).unwrap();
+    rec.submit();
+    ctx.wait().unwrap();
+
+    let sources = ctx.pipelines.sources();
+    assert!(sources.len() > 30, "only {} kernels compiled", sources.len());
+    for (key, src) in &sources {
+        let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{key}: {}", e.emit_to_string(src)));
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+            .validate(&module)
+            .unwrap_or_else(|e| panic!("{key}: {e:?}"));
+    }
+    let mut files = Vec::new();
+    wgsl_files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("wgsl"), &mut files);
+    // Kernel keys start with their source file's name (conv2d_..., upsample2x_scalar_...): map each
+    // key to the longest file name it starts with; every file needs at least one key.
+    for f in &files {
+        let used = sources.iter().any(|(k, _)| {
+            let owner = files.iter().filter(|g| k.starts_with(&format!("{g}_"))).max_by_key(|g| g.len());
+            owner == Some(f)
+        });
+        assert!(used, "wgsl/{f}.wgsl is compiled in no variant");
+    }
+}
