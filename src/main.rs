@@ -5,12 +5,20 @@ use std::process::ExitCode;
 
 use codemapping::gpu::GpuContext;
 use codemapping::net::{Network, Weights};
-use codemapping::{bench, Error, Result};
+use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
+use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
 
 const USAGE: &str = "\
 codemapping: a GPU-first dense mapper for sparse visual SLAM
 
 USAGE:
+    codemapping demo [--out DIR] [--frames N] [--weights FILE]
+                                              the bundled TUM sample end to end: depth PNGs,
+                                              previews, metrics.json
+    codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
+                     [--noise paper|none] [--seed S] [--weights FILE] [--json]
+                                              depth metrics of the classical baselines (and of
+                                              the network when --weights is given)
     codemapping info                          adapter, backend, features and limits
     codemapping bench [--json] [--profile] [--weights FILE] [--runs N]
                                               network timings (medians) on the current adapter
@@ -20,9 +28,11 @@ ENVIRONMENT:
     WGPU_BACKEND          restrict backends (vulkan, metal, dx12, gl)
 ";
 
-/// Weights used when none are given: the architecture with random (untrained) parameters, from
-/// the parity fixtures. Enough for timing; trained weights replace this default in [training].
-const DEFAULT_BENCH_WEIGHTS: &[u8] = include_bytes!("../tests/fixtures/net_full.safetensors");
+/// Weights used when none are given: the v1 architecture with random (untrained) parameters,
+/// from the parity fixtures. Right for timing; its depth is meaningless until trained weights
+/// replace this default (issue [training]).
+const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../tests/fixtures/net_full.safetensors");
+const DEFAULT_WEIGHTS_NOTE: &str = "embedded v1 weights, UNTRAINED (random initialisation): timing only, depth is meaningless";
 
 /// Minimal flag parser: `--name value` pairs and boolean `--name` switches.
 struct Args {
@@ -70,6 +80,8 @@ fn main() -> ExitCode {
     let args = Args { rest: argv };
     let result = match command.as_str() {
         "info" => info(args),
+        "demo" => demo(args),
+        "eval" => eval(args),
         "bench" => bench_cmd(args),
         other => Err(Error::invalid("command", format!("unknown command '{other}'; run `codemapping --help`"))),
     };
@@ -105,7 +117,7 @@ fn info(args: Args) -> Result<()> {
 fn load_weights(path: Option<String>) -> Result<Weights> {
     match path {
         Some(p) => Weights::load(&PathBuf::from(p)),
-        None => Weights::from_bytes(DEFAULT_BENCH_WEIGHTS, "embedded bench weights"),
+        None => Weights::from_bytes(DEFAULT_WEIGHTS, "embedded weights"),
     }
 }
 
@@ -152,6 +164,67 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             None if profile => println!("(this adapter has no timestamp queries: no per-kernel profile)"),
             None => {}
         }
+    }
+    Ok(())
+}
+
+fn demo(mut args: Args) -> Result<()> {
+    let out = PathBuf::from(args.value("--out")?.unwrap_or_else(|| "codemapping-demo".into()));
+    let frames: Option<usize> = args.number("--frames")?;
+    let weights_path = args.value("--weights")?;
+    args.finish()?;
+    let note = match &weights_path {
+        Some(p) => format!("weights file {p}"),
+        None => DEFAULT_WEIGHTS_NOTE.to_string(),
+    };
+    let ctx = GpuContext::new()?;
+    let net = Network::new(&ctx, &load_weights(weights_path)?)?;
+    let t0 = std::time::Instant::now();
+    let summary = demo_lib::run_demo(&ctx, &net, &note, &demo_lib::bundled_sample(), &out, frames)?;
+    println!("codemapping demo: {} frames of the bundled TUM fr1/rpy sample on {}", summary.frames, ctx.describe());
+    println!("weights: {note}");
+    let m = &summary.metrics["methods"];
+    for name in ["sparse", "interp", "single_view"] {
+        let x = &m[name];
+        println!("  {name:12} MAE {:.4} m  RMSE {:.4} m  delta1 {:.3}  coverage {:.3}", x["mae"].as_f64().unwrap_or(f64::NAN), x["rmse"].as_f64().unwrap_or(f64::NAN), x["delta1"].as_f64().unwrap_or(f64::NAN), x["coverage"].as_f64().unwrap_or(f64::NAN));
+    }
+    println!("wrote {}/depth/*.png, {}/preview/*.png, {}/metrics.json in {:.1} s", out.display(), out.display(), out.display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn eval(mut args: Args) -> Result<()> {
+    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
+    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
+    let frames: Option<usize> = args.number("--frames")?;
+    let points: usize = args.number("--points")?.unwrap_or(1000);
+    let noise = match args.value("--noise")? {
+        Some(n) => NoiseMode::parse(&n)?,
+        None => NoiseMode::Paper,
+    };
+    let seed: u64 = args.number("--seed")?.unwrap_or(0);
+    let weights_path = args.value("--weights")?;
+    let json = args.flag("--json");
+    args.finish()?;
+    if points == 0 {
+        return Err(Error::invalid("--points", "must be at least 1"));
+    }
+    let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
+    let mut report = eval_lib::evaluate_baselines(&dataset, frames, points, noise, seed)?;
+    // The network's methods appear only with weights given: the embedded default is untrained.
+    if let Some(p) = &weights_path {
+        let ctx = GpuContext::new()?;
+        let net = Network::new(&ctx, &Weights::load(&PathBuf::from(p))?)?;
+        let m = eval_lib::network::evaluate_network(&ctx, &net, &dataset, frames, points, noise, seed)?;
+        report.set_method("single_view", m);
+    }
+    let mut obj = report.to_json();
+    if let Some(p) = weights_path {
+        obj["weights"] = serde_json::Value::String(p);
+    }
+    if json {
+        println!("{obj}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&obj).expect("JSON"));
     }
     Ok(())
 }

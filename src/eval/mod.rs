@@ -18,6 +18,8 @@
 pub mod baselines;
 pub mod delaunay;
 pub mod metrics;
+pub mod network;
+pub mod preview;
 
 use crate::data::resize::{to_network_resolution, NETWORK_HEIGHT, NETWORK_WIDTH};
 use crate::data::sparse_sim::{camera_centres, simulate_frame, NoiseMode, SimConfig};
@@ -92,29 +94,28 @@ pub struct EvalInput {
     /// The frame resized to 256x192 (its depth is the ground truth).
     pub frame: Frame,
     pub points: Vec<SparsePoint>,
+    /// The same points as a SLAM system hands them over (with their reprojection errors).
+    pub observations: Vec<crate::keyframe::Observation>,
 }
 
 /// Resizes a frame to 256x192 and simulates its sparse points there.
-pub fn prepare_frame(
-    frame: &Frame,
-    centres: &[glam::DVec3],
-    config: &SimConfig,
-) -> Result<EvalInput> {
+pub fn prepare_frame(frame: &Frame, centres: &[glam::DVec3], config: &SimConfig) -> Result<EvalInput> {
     let small = to_network_resolution(frame)?;
     let sim = simulate_frame(&small, centres, config)?;
-    let points = sim
+    let points = sim.points.iter().map(|p| SparsePoint { u: p.u, v: p.v, depth: p.depth }).collect();
+    let observations = sim
         .points
         .iter()
-        .map(|p| SparsePoint {
+        .enumerate()
+        .map(|(i, p)| crate::keyframe::Observation {
             u: p.u,
             v: p.v,
-            depth: p.depth,
+            depth_z: p.depth,
+            reprojection_error_px: p.error_px,
+            landmark_id: i as u64,
         })
         .collect();
-    Ok(EvalInput {
-        frame: small,
-        points,
-    })
+    Ok(EvalInput { frame: small, points, observations })
 }
 
 /// Metric sums of every [`Baseline`] on one prepared frame, in [`Baseline::ALL`] order.

@@ -94,16 +94,11 @@ pub fn default_tile(kernel: u32, stride: u32, wo: u32) -> (u32, u32) {
 pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
     let k = spec.kernel;
     let s = spec.stride;
-    let pad = k / 2;
     let kk = k * k;
     let (ho, wo) = spec.out_hw();
-    let in_rows = (spec.rows - 1) * s + k;
-    let in_cols = (spec.px - 1) * s + k;
-    let staged = spec.cin * kk * 16 <= max_workgroup_bytes && std::env::var("CM_NOSTAGE").is_err();
+    let staged = spec.cin * kk * 16 <= max_workgroup_bytes;
     let vec4_loads = spec.vec4_loads();
     let vec4_stores = spec.vec4_stores();
-    // vec4 loads covering input columns x0*S - pad + pad .. the tile's last column.
-    let n_vec = (in_cols - pad).div_ceil(4);
 
     let mut src = String::new();
     for (name, v) in [
@@ -137,34 +132,6 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
         Activation::Sigmoid => "    return 1.0 / (1.0 + exp(-v));",
     };
 
-    let mut geometry = String::new();
-    for r in 0..in_rows {
-        writeln!(geometry, "    let iy{r} = i32(y0 * {s}u + {r}u) - {pad};").unwrap();
-        writeln!(geometry, "    let rv{r} = iy{r} >= 0 && iy{r} < i32(H);").unwrap();
-        if vec4_loads {
-            writeln!(geometry, "    let ro4_{r} = u32(clamp(iy{r}, 0, i32(H) - 1)) * (W / 4u);").unwrap();
-        } else {
-            writeln!(geometry, "    let ro{r} = u32(clamp(iy{r}, 0, i32(H) - 1)) * W;").unwrap();
-        }
-    }
-    if vec4_loads {
-        // q0: the vec4 holding input column x0 * S (aligned: x0 is a multiple of PX, PX of 4).
-        writeln!(geometry, "    let q0 = x0 * {s}u / 4u;").unwrap();
-        if pad == 1 {
-            writeln!(geometry, "    let lv = q0 > 0u;").unwrap();
-            writeln!(geometry, "    let ql = select(0u, q0 - 1u, lv);").unwrap();
-        }
-        for v in 0..n_vec {
-            writeln!(geometry, "    let qv{v} = q0 + {v}u < W / 4u;").unwrap();
-            writeln!(geometry, "    let qc{v} = min(q0 + {v}u, W / 4u - 1u);").unwrap();
-        }
-    } else {
-        for c in 0..in_cols {
-            writeln!(geometry, "    let ix{c} = i32(x0 * {s}u + {c}u) - {pad};").unwrap();
-            writeln!(geometry, "    let cv{c} = ix{c} >= 0 && ix{c} < i32(W);").unwrap();
-            writeln!(geometry, "    let co{c} = u32(clamp(ix{c}, 0, i32(W) - 1));").unwrap();
-        }
-    }
     let mut accumulators = String::new();
     for r in 0..spec.rows {
         for j in 0..spec.px {
@@ -172,48 +139,8 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
         }
     }
 
-    // Input loads. With W % 4 == 0 (every level of the network) rows are read as vec4: a tile row
-    // of 8 pixels needs 2-3 vector loads instead of 10 scalar ones.
-    let mut body = String::new();
-    let val: Box<dyn Fn(u32, u32) -> String> = if vec4_loads {
-        for r in 0..in_rows {
-            if pad == 1 {
-                writeln!(body, "        let l{r} = select(0.0, inp[cb4 + ro4_{r} + ql].w, rv{r} && lv);").unwrap();
-            }
-            for v in 0..n_vec {
-                let needed = (in_cols - pad - 4 * v).min(4);
-                if needed == 4 {
-                    writeln!(body, "        let m{r}_{v} = select(vec4<f32>(0.0), inp[cb4 + ro4_{r} + qc{v}], rv{r} && qv{v});").unwrap();
-                } else {
-                    // A partly used vector: load only the components the tile needs.
-                    for comp in &COMPONENTS[..needed as usize] {
-                        writeln!(body, "        let m{r}_{v}{comp} = select(0.0, inp[cb4 + ro4_{r} + qc{v}].{comp}, rv{r} && qv{v});").unwrap();
-                    }
-                }
-            }
-        }
-        Box::new(move |r, c| {
-            if pad == 1 && c == 0 {
-                format!("l{r}")
-            } else {
-                let i = c - pad;
-                let v = i / 4;
-                let comp = COMPONENTS[(i % 4) as usize];
-                if (in_cols - pad - 4 * v) >= 4 {
-                    format!("m{r}_{v}.{comp}")
-                } else {
-                    format!("m{r}_{v}{comp}")
-                }
-            }
-        })
-    } else {
-        for r in 0..in_rows {
-            for c in 0..in_cols {
-                writeln!(body, "        let v{r}_{c} = select(0.0, inp[cb + ro{r} + co{c}], rv{r} && cv{c});").unwrap();
-            }
-        }
-        Box::new(|r, c| format!("v{r}_{c}"))
-    };
+    let InputCode { geometry, loads, val } = input_code(spec);
+    let mut body = loads;
     for ky in 0..k {
         for kx in 0..k {
             let tap = ky * k + kx;
@@ -302,6 +229,96 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
             .replace("///STORE", &store),
     );
     src
+}
+
+/// Generated input addressing (outside the channel loop), per-channel loads, and the expression of
+/// the input value at tile row `r`, column `c` (rows/columns counted from the tile's first input).
+struct InputCode {
+    geometry: String,
+    loads: String,
+    val: Box<dyn Fn(u32, u32) -> String>,
+}
+
+fn input_code(spec: &ConvSpec) -> InputCode {
+    let k = spec.kernel;
+    let s = spec.stride;
+    let pad = k / 2;
+    let in_rows = (spec.rows - 1) * s + k;
+    let in_cols = (spec.px - 1) * s + k;
+    let vec4_loads = spec.vec4_loads();
+    // vec4 loads covering input columns x0*S - pad + pad .. the tile's last column.
+    let n_vec = (in_cols - pad).div_ceil(4);
+    let mut geometry = String::new();
+    for r in 0..in_rows {
+        writeln!(geometry, "    let iy{r} = i32(y0 * {s}u + {r}u) - {pad};").unwrap();
+        writeln!(geometry, "    let rv{r} = iy{r} >= 0 && iy{r} < i32(H);").unwrap();
+        if vec4_loads {
+            writeln!(geometry, "    let ro4_{r} = u32(clamp(iy{r}, 0, i32(H) - 1)) * (W / 4u);").unwrap();
+        } else {
+            writeln!(geometry, "    let ro{r} = u32(clamp(iy{r}, 0, i32(H) - 1)) * W;").unwrap();
+        }
+    }
+    if vec4_loads {
+        // q0: the vec4 holding input column x0 * S (aligned: x0 is a multiple of PX, PX of 4).
+        writeln!(geometry, "    let q0 = x0 * {s}u / 4u;").unwrap();
+        if pad == 1 {
+            writeln!(geometry, "    let lv = q0 > 0u;").unwrap();
+            writeln!(geometry, "    let ql = select(0u, q0 - 1u, lv);").unwrap();
+        }
+        for v in 0..n_vec {
+            writeln!(geometry, "    let qv{v} = q0 + {v}u < W / 4u;").unwrap();
+            writeln!(geometry, "    let qc{v} = min(q0 + {v}u, W / 4u - 1u);").unwrap();
+        }
+    } else {
+        for c in 0..in_cols {
+            writeln!(geometry, "    let ix{c} = i32(x0 * {s}u + {c}u) - {pad};").unwrap();
+            writeln!(geometry, "    let cv{c} = ix{c} >= 0 && ix{c} < i32(W);").unwrap();
+            writeln!(geometry, "    let co{c} = u32(clamp(ix{c}, 0, i32(W) - 1));").unwrap();
+        }
+    }
+    // Input loads. With W % 4 == 0 (every level of the network) rows are read as vec4: a tile row
+    // of 8 pixels needs 2-3 vector loads instead of 10 scalar ones.
+    let mut loads = String::new();
+    let val: Box<dyn Fn(u32, u32) -> String> = if vec4_loads {
+        for r in 0..in_rows {
+            if pad == 1 {
+                writeln!(loads, "        let l{r} = select(0.0, inp[cb4 + ro4_{r} + ql].w, rv{r} && lv);").unwrap();
+            }
+            for v in 0..n_vec {
+                let needed = (in_cols - pad - 4 * v).min(4);
+                if needed == 4 {
+                    writeln!(loads, "        let m{r}_{v} = select(vec4<f32>(0.0), inp[cb4 + ro4_{r} + qc{v}], rv{r} && qv{v});").unwrap();
+                } else {
+                    // A partly used vector: load only the components the tile needs.
+                    for comp in &COMPONENTS[..needed as usize] {
+                        writeln!(loads, "        let m{r}_{v}{comp} = select(0.0, inp[cb4 + ro4_{r} + qc{v}].{comp}, rv{r} && qv{v});").unwrap();
+                    }
+                }
+            }
+        }
+        Box::new(move |r, c| {
+            if pad == 1 && c == 0 {
+                format!("l{r}")
+            } else {
+                let i = c - pad;
+                let v = i / 4;
+                let comp = COMPONENTS[(i % 4) as usize];
+                if (in_cols - pad - 4 * v) >= 4 {
+                    format!("m{r}_{v}.{comp}")
+                } else {
+                    format!("m{r}_{v}{comp}")
+                }
+            }
+        })
+    } else {
+        for r in 0..in_rows {
+            for c in 0..in_cols {
+                writeln!(loads, "        let v{r}_{c} = select(0.0, inp[cb + ro{r} + co{c}], rv{r} && cv{c});").unwrap();
+            }
+        }
+        Box::new(|r, c| format!("v{r}_{c}"))
+    };
+    InputCode { geometry, loads, val }
 }
 
 /// Conv weights on the device, packed for the kernel (see the template's header).

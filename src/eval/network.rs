@@ -1,0 +1,61 @@
+//! The network as a depth-completion method (`single_view`): a frame's gray image and sparse points
+//! go up once, the input is built on the GPU, the network predicts p0, and p0 becomes depth on the
+//! GPU; only the depth map (and log b) come back.
+
+use crate::gpu::common::{record_proximity, Proximity};
+use crate::gpu::{GpuContext, Tensor};
+use crate::keyframe::input::{record_network_input, KeyframeUpload};
+use crate::keyframe::{GrayImage, Observation};
+use crate::net::Network;
+use crate::Result;
+
+/// Dense depth (metres, 0 where the prediction is not a valid proximity) and log b at level 0.
+pub struct DensePrediction {
+    pub width: u32,
+    pub height: u32,
+    pub depth: Vec<f32>,
+    pub log_b: Vec<f32>,
+}
+
+/// Runs the network on one keyframe (zero code) in one submit; downloads depth and log b.
+pub fn predict_depth(ctx: &GpuContext, net: &Network, gray: &GrayImage, obs: &[Observation]) -> Result<DensePrediction> {
+    let kf = KeyframeUpload::new(ctx, gray, obs)?;
+    let input = Tensor::empty(ctx, net.input_shape());
+    let mut rec = ctx.recorder("single view");
+    record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input)?;
+    let fwd = net.record_forward(ctx, &mut rec, &input, net.zero_code())?;
+    let p0 = &fwd.prox[0];
+    let depth = Tensor::empty(ctx, p0.shape);
+    record_proximity(ctx, &mut rec, p0, Proximity::ToDepth, net.avg_depth, &depth)?;
+    rec.submit();
+    Ok(DensePrediction {
+        width: p0.shape.w,
+        height: p0.shape.h,
+        depth: depth.download(ctx)?,
+        log_b: fwd.log_b[0].download(ctx)?,
+    })
+}
+
+/// `single_view` on a dataset: the first `frames` frames (all when `None`), each resized to
+/// 256x192 with `points` simulated sparse points (`noise`, `seed`: the same points the baselines
+/// of [`super::evaluate_baselines`] see), metrics of the zero-code prediction against sensor depth.
+pub fn evaluate_network(
+    ctx: &GpuContext,
+    net: &Network,
+    dataset: &crate::data::Dataset,
+    frames: Option<usize>,
+    points: usize,
+    noise: crate::data::NoiseMode,
+    seed: u64,
+) -> Result<super::DepthMetrics> {
+    let n = frames.unwrap_or(dataset.len()).min(dataset.len());
+    let config = crate::data::SimConfig { max_points: points, noise, seed, ..Default::default() };
+    let centres = crate::data::sparse_sim::camera_centres(&dataset.poses());
+    let mut sums = super::MetricSums::default();
+    for i in 0..n {
+        let input = super::prepare_frame(&dataset.frame(i)?, &centres, &config)?;
+        let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
+        sums.accumulate(&pred.depth, &input.frame.depth.data)?;
+    }
+    Ok(sums.metrics())
+}
