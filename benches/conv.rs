@@ -1,4 +1,5 @@
-//! Kernel benchmark: one conv2d shape across register tiles, on the current adapter.
+//! Kernel benchmark: one conv2d shape across register tiles (output channels x pixels x rows per
+//! invocation), on the current adapter.
 //! `cargo bench --bench conv -- [CIN COUT H W K STRIDE]` (default: 32 32 192 256 3 1, the shape of
 //! the lavapipe probe in ../shared/notes). Prints the median of 10 runs after 2 warm-ups per tile.
 
@@ -16,12 +17,12 @@ fn main() {
     let x: Vec<f32> = (0..cin * h * w).map(|i| ((i % 97) as f32) / 97.0).collect();
     let wt: Vec<f32> = (0..cout * cin * k * k).map(|i| ((i % 13) as f32 - 6.0) / 50.0).collect();
     let input = Tensor::upload(&ctx, Shape::new(1, cin, h, w), &x).unwrap();
-    let weights = ConvWeights::upload(&ctx, &wt, None, cout, cin, k).unwrap();
     let (ho, wo) = out_size(h, w, k, s);
     let out = Tensor::empty(&ctx, Shape::new(1, cout, ho, wo));
     let flop = 2.0 * (cout * ho * wo) as f64 * (cin * k * k) as f64;
     println!("conv {cin}->{cout} {h}x{w} k{k} s{s} on {}: {:.3} GFLOP", ctx.describe(), flop / 1e9);
-    for (px, rows) in [(4, 2), (4, 3), (8, 1), (8, 2), (8, 3), (8, 4), (4, 4), (12, 2), (16, 1), (16, 2)] {
+    for (nv, px, rows) in [(1, 8, 3), (1, 8, 4), (2, 8, 2), (2, 4, 3), (2, 8, 3), (4, 4, 2), (4, 4, 1), (4, 8, 1), (4, 2, 2), (4, 4, 3)] {
+        let weights = ConvWeights::upload_for(&ctx, &wt, None, cout, cin, k, nv).unwrap();
         let mut times = Vec::new();
         for i in 0..12 {
             let t0 = Instant::now();
@@ -34,6 +35,6 @@ fn main() {
             }
         }
         let m = median(&times);
-        println!("  tile {px:2} px x {rows} rows: {m:7.2} ms  {:6.1} GFLOP/s", flop / m / 1e6);
+        println!("  {:2} channels x {px:2} px x {rows} rows: {m:7.2} ms  {:6.1} GFLOP/s", 4 * weights.nv, flop / m / 1e6);
     }
 }

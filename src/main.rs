@@ -19,6 +19,12 @@ USAGE:
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
                                               depth metrics of the classical baselines (and of
                                               the network when --weights is given)
+    codemapping make-training-data --dataset tum|7scenes --path DIR --out DIR
+                     [--samples-per-frame 3] [--points-min 200] [--points-max 1000]
+                     [--noise paper|none] [--seed S] [--frames N] [--stride K]
+                     [--samples-per-shard 256] [--avg-depth 2.0] [--reproj-avg-px 1.0]
+                     [--crop-probability 0.5] [--f32] [--overwrite]
+                                              training shards for weights_tools/train.py
     codemapping info                          adapter, backend, features and limits
     codemapping bench [--json] [--profile] [--weights FILE] [--runs N]
                                               network timings (medians) on the current adapter
@@ -82,6 +88,7 @@ fn main() -> ExitCode {
         "info" => info(args),
         "demo" => demo(args),
         "eval" => eval(args),
+        "make-training-data" => make_training_data(args),
         "bench" => bench_cmd(args),
         other => Err(Error::invalid("command", format!("unknown command '{other}'; run `codemapping --help`"))),
     };
@@ -106,6 +113,8 @@ fn info(args: Args) -> Result<()> {
     let l = &ctx.limits;
     println!("limits:");
     println!("  max_storage_buffer_binding_size: {}", l.max_storage_buffer_binding_size);
+    println!("  max_uniform_buffer_binding_size: {}", l.max_uniform_buffer_binding_size);
+    println!("  max_uniform_buffers_per_shader_stage: {}", l.max_uniform_buffers_per_shader_stage);
     println!("  max_buffer_size: {}", l.max_buffer_size);
     println!("  max_storage_buffers_per_shader_stage: {}", l.max_storage_buffers_per_shader_stage);
     println!("  max_compute_workgroup_storage_size: {}", l.max_compute_workgroup_storage_size);
@@ -226,5 +235,40 @@ fn eval(mut args: Args) -> Result<()> {
     } else {
         println!("{}", serde_json::to_string_pretty(&obj).expect("JSON"));
     }
+    Ok(())
+}
+
+fn make_training_data(mut args: Args) -> Result<()> {
+    use codemapping::data::shards::{make_training_shards, ShardOptions};
+    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
+    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
+    let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required"))?);
+    let d = ShardOptions::default();
+    let options = ShardOptions {
+        samples_per_frame: args.number("--samples-per-frame")?.unwrap_or(d.samples_per_frame),
+        points_min: args.number("--points-min")?.unwrap_or(d.points_min),
+        points_max: args.number("--points-max")?.unwrap_or(d.points_max),
+        noise: match args.value("--noise")? {
+            Some(n) => NoiseMode::parse(&n)?,
+            None => d.noise,
+        },
+        seed: args.number("--seed")?.unwrap_or(d.seed),
+        frames: args.number("--frames")?,
+        stride: args.number("--stride")?.unwrap_or(d.stride),
+        samples_per_shard: args.number("--samples-per-shard")?.unwrap_or(d.samples_per_shard),
+        avg_depth: args.number("--avg-depth")?.unwrap_or(d.avg_depth),
+        reproj_avg_px: args.number("--reproj-avg-px")?.unwrap_or(d.reproj_avg_px),
+        crop_probability: args.number("--crop-probability")?.unwrap_or(d.crop_probability),
+        f16: !args.flag("--f32"),
+        overwrite: args.flag("--overwrite"),
+        ..d
+    };
+    args.finish()?;
+    let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
+    let ctx = GpuContext::new()?;
+    let t = std::time::Instant::now();
+    let mut report = make_training_shards(&ctx, &dataset, &out, &options)?.to_json();
+    report["seconds"] = t.elapsed().as_secs_f64().into();
+    println!("{}", serde_json::to_string_pretty(&report).expect("JSON"));
     Ok(())
 }

@@ -7,6 +7,7 @@ pub mod image_io;
 pub mod resize;
 pub mod rng;
 pub mod seven_scenes;
+pub mod shards;
 pub mod sparse_sim;
 pub mod tum;
 

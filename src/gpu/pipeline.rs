@@ -59,21 +59,23 @@ impl GpuContext {
         let module_ir = validate_wgsl(key, &source)?;
         let mut entries = Vec::new();
         for (_, var) in module_ir.global_variables.iter() {
-            if let (Some(binding), naga::AddressSpace::Storage { access }) = (&var.binding, var.space) {
-                if binding.group != 0 {
-                    return Err(Error::Gpu(format!("kernel {key}: only bind group 0 is supported")));
+            let Some(binding) = &var.binding else { continue };
+            let ty = match var.space {
+                naga::AddressSpace::Storage { access } => {
+                    wgpu::BufferBindingType::Storage { read_only: !access.contains(naga::StorageAccess::STORE) }
                 }
-                entries.push(wgpu::BindGroupLayoutEntry {
-                    binding: binding.binding,
-                    visibility: wgpu::ShaderStages::COMPUTE,
-                    ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage { read_only: !access.contains(naga::StorageAccess::STORE) },
-                        has_dynamic_offset: false,
-                        min_binding_size: None,
-                    },
-                    count: None,
-                });
+                naga::AddressSpace::Uniform => wgpu::BufferBindingType::Uniform,
+                _ => continue,
+            };
+            if binding.group != 0 {
+                return Err(Error::Gpu(format!("kernel {key}: only bind group 0 is supported")));
             }
+            entries.push(wgpu::BindGroupLayoutEntry {
+                binding: binding.binding,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer { ty, has_dynamic_offset: false, min_binding_size: None },
+                count: None,
+            });
         }
         entries.sort_by_key(|e| e.binding);
         if entries.iter().enumerate().any(|(i, e)| e.binding != i as u32) {
@@ -124,6 +126,22 @@ pub fn validate_wgsl(name: &str, source: &str) -> Result<naga::Module> {
     Ok(module)
 }
 
+/// A buffer bound to a kernel: the whole buffer behind a tensor, or a byte range of it.
+pub struct Binding<'t> {
+    pub tensor: &'t Tensor,
+    pub range: Option<(u64, u64)>,
+}
+
+impl<'t> Binding<'t> {
+    pub fn whole(tensor: &'t Tensor) -> Self {
+        Binding { tensor, range: None }
+    }
+    /// `size` bytes from byte `offset`.
+    pub fn range(tensor: &'t Tensor, offset: u64, size: u64) -> Self {
+        Binding { tensor, range: Some((offset, size)) }
+    }
+}
+
 /// Records the dispatches of one stage into one encoder; [`Recorder::submit`] submits them at once.
 pub struct Recorder<'a> {
     ctx: &'a GpuContext,
@@ -139,8 +157,14 @@ impl<'a> Recorder<'a> {
         self
     }
 
-    /// Records one dispatch of `kernel` over `workgroups`, binding `buffers` at 0..n.
+    /// Records one dispatch of `kernel` over `workgroups`, binding `buffers` (whole) at 0..n.
     pub fn dispatch(&mut self, kernel: &Kernel, buffers: &[&Tensor], workgroups: [u32; 3]) -> Result<()> {
+        let bindings: Vec<Binding> = buffers.iter().map(|t| Binding::whole(t)).collect();
+        self.dispatch_bindings(kernel, &bindings, workgroups)
+    }
+
+    /// [`Recorder::dispatch`] with buffer ranges.
+    pub fn dispatch_bindings(&mut self, kernel: &Kernel, buffers: &[Binding], workgroups: [u32; 3]) -> Result<()> {
         if buffers.len() as u32 != kernel.bindings {
             return Err(Error::Gpu(format!(
                 "kernel {} takes {} buffers, {} given",
@@ -159,7 +183,17 @@ impl<'a> Recorder<'a> {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
-            .map(|(i, t)| wgpu::BindGroupEntry { binding: i as u32, resource: t.buffer().as_entire_binding() })
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: match b.range {
+                    None => b.tensor.buffer().as_entire_binding(),
+                    Some((offset, size)) => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: b.tensor.buffer(),
+                        offset,
+                        size: std::num::NonZeroU64::new(size),
+                    }),
+                },
+            })
             .collect();
         let bind_group = self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(&kernel.key),

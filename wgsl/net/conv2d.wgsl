@@ -4,17 +4,19 @@
 //
 // Layout: NCHW f32. The input is channels [IN_COFF, IN_COFF + CIN) of a buffer holding IN_CSTRIDE
 // channels per batch item; the output likewise (OUT_COFF, OUT_CSTRIDE): concatenation is free.
-// Weights are packed on the host as vec4 over 4 consecutive output channels:
-//   wts[(g * CIN + ci) * KK + tap] = w[4g .. 4g+3][ci][tap]   (zero beyond COUT)
-// Each invocation computes PX pixels along x, ROWS rows and 4 output channels; 8x8 workgroups;
-// dispatch (ceil(WO / (8 PX)), ceil(HO / (8 ROWS)), N * GROUPS).
+// Each invocation computes PX pixels along x, ROWS rows and 4 NV output channels (NV vec4
+// accumulators per pixel); 8x8 workgroups; one dispatch covers GROUPS channel groups (a chunk):
+// dispatch (ceil(WO / (8 PX)), ceil(HO / (8 ROWS)), N * GROUPS), first group G0.
+// Weights and bias are uniform buffers: every invocation of a workgroup reads the same weight, and
+// lavapipe turns a uniform-buffer load at a workgroup-uniform offset into one load + broadcast
+// (storage and workgroup-memory loads go lane by lane). Weights packed on the host per group g:
+//   wts[g_local * GSTRIDE + (ci * KK + tap) * NV + v] = w[4 NV g + 4v .. +3][ci][tap]  (0 beyond COUT)
+//   bias[g * NV + v] = b[4 NV g + 4v .. +3]
 
 ///INPUT_DECL
-@group(0) @binding(1) var<storage, read> wts: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
+@group(0) @binding(1) var<uniform> wts: array<vec4<f32>, WLEN>;
+@group(0) @binding(2) var<uniform> bias: array<vec4<f32>, BLEN>;
 ///OUTPUT_DECL
-
-///STAGING_DECL
 
 fn activate(v: vec4<f32>) -> vec4<f32> {
 ///ACTIVATION
@@ -22,10 +24,10 @@ fn activate(v: vec4<f32>) -> vec4<f32> {
 
 @compute @workgroup_size(8, 8, 1)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
-    let g = wg.z % GROUPS;
+    let gl = wg.z % GROUPS;
+    let g = G0 + gl;
     let n = wg.z / GROUPS;
-    let wbase = g * CIN * KK;
-///STAGING_LOAD
+    let wbase = gl * GSTRIDE;
     let x0 = (wg.x * 8u + lid.x) * PX;
     let y0 = (wg.y * 8u + lid.y) * ROWS;
     if (x0 >= WO || y0 >= HO) {
@@ -39,7 +41,6 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
 ///CHANNEL_BASE
 ///BODY
     }
-    let bv = bias[g];
-    let out_batch = (n * OUT_CSTRIDE + OUT_COFF + g * 4u) * HO * WO;
+    let out_batch = (n * OUT_CSTRIDE + OUT_COFF + g * 4u * NV) * HO * WO;
 ///STORE
 }

@@ -3,7 +3,7 @@
 
 use std::fmt::Write;
 
-use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Binding, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 use super::Activation;
@@ -11,9 +11,6 @@ use super::Activation;
 const TEMPLATE: &str = include_str!("../../../wgsl/net/conv2d.wgsl");
 
 const COMPONENTS: [&str; 4] = ["x", "y", "z", "w"];
-
-/// Output channels per invocation (one vec4).
-const CO: u32 = 4;
 
 /// Everything a conv kernel is specialised on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -34,6 +31,13 @@ pub struct ConvSpec {
     pub px: u32,
     /// Output rows per invocation.
     pub rows: u32,
+    /// vec4 accumulators (4 output channels each) per pixel.
+    pub nv: u32,
+    /// First channel group of this dispatch, and how many groups it covers.
+    pub g0: u32,
+    pub groups: u32,
+    /// vec4s per group in the weight buffer (padded for uniform-buffer offset alignment).
+    pub gstride: u32,
 }
 
 impl ConvSpec {
@@ -48,12 +52,9 @@ impl ConvSpec {
     fn vec4_stores(&self) -> bool {
         self.out_hw().1 % 4 == 0 && self.px % 4 == 0
     }
-    fn groups(&self) -> u32 {
-        self.cout.div_ceil(CO)
-    }
     fn key(&self) -> String {
         format!(
-            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}",
+            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}x{}_g{}+{}",
             self.n,
             self.cin,
             self.h,
@@ -67,12 +68,15 @@ impl ConvSpec {
             self.out_coff,
             self.out_cstride,
             self.px,
-            self.rows
+            self.rows,
+            self.nv,
+            self.g0,
+            self.groups
         )
     }
     pub fn workgroups(&self) -> [u32; 3] {
         let (ho, wo) = self.out_hw();
-        [wo.div_ceil(8 * self.px), ho.div_ceil(8 * self.rows), self.n * self.groups()]
+        [wo.div_ceil(8 * self.px), ho.div_ceil(8 * self.rows), self.n * self.groups]
     }
 }
 
@@ -82,23 +86,31 @@ pub fn out_size(h: u32, w: u32, kernel: u32, stride: u32) -> (u32, u32) {
     ((h + 2 * pad - kernel) / stride + 1, (w + 2 * pad - kernel) / stride + 1)
 }
 
-/// Register tile chosen by shape: wide tiles where the image is wide enough (measured fastest on
-/// lavapipe: 8 px x 3 rows for 3x3 stride 1), narrower ones for small images and strided convs.
-pub fn default_tile(kernel: u32, stride: u32, wo: u32) -> (u32, u32) {
-    let px = if wo >= 64 { 8 } else if wo >= 32 { 4 } else { 2 };
-    let rows = if kernel == 1 { 2 } else if stride == 1 { 3 } else { 2 };
-    (px, rows)
+/// Register tile `(px, rows)`: 8 pixels x 3 rows where the image is wide enough, narrower for
+/// small images. `cargo bench --bench conv` measured 4-8 channels x 8 px x 3 rows at 20-37 GFLOP/s
+/// on lavapipe, the other tiles tried within noise of it or slower (benches/RESULTS.md).
+pub fn default_tile(wo: u32) -> (u32, u32) {
+    let px = if wo >= 64 { 8 } else if wo >= 16 { 4 } else { 2 };
+    (px, 3)
+}
+
+/// vec4 output-channel groups per invocation (1 or 2): more channels per invocation reuse each
+/// input load for more FMAs; beyond 8 channels register pressure cancels the gain. Picks the
+/// count that wastes fewest padded channels (24 -> 3 groups of 8, 1 -> 1 group of 4).
+pub fn default_nv(cout: u32) -> u32 {
+    (1..=2u32).rev().min_by_key(|&nv| cout.div_ceil(4 * nv) * 4 * nv - cout).expect("non-empty")
 }
 
 /// Generates the specialised WGSL source.
-pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
+pub fn generate(spec: &ConvSpec) -> String {
     let k = spec.kernel;
     let s = spec.stride;
     let kk = k * k;
+    let nv = spec.nv;
     let (ho, wo) = spec.out_hw();
-    let staged = spec.cin * kk * 16 <= max_workgroup_bytes;
     let vec4_loads = spec.vec4_loads();
     let vec4_stores = spec.vec4_stores();
+    let total_groups = spec.cout.div_ceil(4 * nv);
 
     let mut src = String::new();
     for (name, v) in [
@@ -109,7 +121,12 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
         ("HO", ho),
         ("WO", wo),
         ("KK", kk),
-        ("GROUPS", spec.groups()),
+        ("NV", nv),
+        ("G0", spec.g0),
+        ("GROUPS", spec.groups),
+        ("GSTRIDE", spec.gstride),
+        ("WLEN", spec.groups * spec.gstride),
+        ("BLEN", total_groups * nv),
         ("PX", spec.px),
         ("ROWS", spec.rows),
         ("IN_COFF", spec.in_coff),
@@ -119,13 +136,6 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
     ] {
         writeln!(src, "const {name}: u32 = {v}u;").unwrap();
     }
-
-    let staging_decl = if staged { format!("var<workgroup> sw: array<vec4<f32>, {}>;", spec.cin * kk) } else { String::new() };
-    let staging_load = if staged {
-        "    let lidx = lid.y * 8u + lid.x;\n    for (var i = lidx; i < CIN * KK; i += 64u) {\n        sw[i] = wts[wbase + i];\n    }\n    workgroupBarrier();".to_string()
-    } else {
-        String::new()
-    };
     let activation = match spec.act {
         Activation::None => "    return v;",
         Activation::Relu => "    return max(v, vec4<f32>(0.0));",
@@ -135,35 +145,37 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
     let mut accumulators = String::new();
     for r in 0..spec.rows {
         for j in 0..spec.px {
-            writeln!(accumulators, "    var a{r}_{j} = vec4<f32>(0.0);").unwrap();
+            for v in 0..nv {
+                writeln!(accumulators, "    var a{r}_{j}_{v} = vec4<f32>(0.0);").unwrap();
+            }
         }
     }
-
     let InputCode { geometry, loads, val } = input_code(spec);
     let mut body = loads;
     for ky in 0..k {
         for kx in 0..k {
             let tap = ky * k + kx;
-            if staged {
-                writeln!(body, "        let w{tap} = sw[ci * KK + {tap}u];").unwrap();
-            } else {
-                writeln!(body, "        let w{tap} = wts[wbase + ci * KK + {tap}u];").unwrap();
+            for v in 0..nv {
+                writeln!(body, "        let w{tap}_{v} = wts[wbase + (ci * KK + {tap}u) * NV + {v}u];").unwrap();
             }
             for r in 0..spec.rows {
                 for j in 0..spec.px {
-                    let ir = r * s + ky;
-                    let ic = j * s + kx;
-                    writeln!(body, "        a{r}_{j} = fma(vec4<f32>({}), w{tap}, a{r}_{j});", val(ir, ic)).unwrap();
+                    let x = val(r * s + ky, j * s + kx);
+                    for v in 0..nv {
+                        writeln!(body, "        a{r}_{j}_{v} = fma(vec4<f32>({x}), w{tap}_{v}, a{r}_{j}_{v});").unwrap();
+                    }
                 }
             }
         }
     }
 
     let mut store = String::new();
-    let channel_guard = spec.cout % CO != 0;
-    let guarded = |q: usize, line: String| {
-        if channel_guard && q > 0 {
-            format!("            if (g * 4u + {q}u < COUT) {{ {line} }}\n")
+    for v in 0..nv {
+        writeln!(store, "    let bv{v} = bias[g * NV + {v}u];").unwrap();
+    }
+    let guarded = |v: u32, q: usize, line: String| {
+        if spec.cout % (4 * nv) != 0 {
+            format!("            if (g * 4u * NV + {}u < COUT) {{ {line} }}\n", 4 * v as usize + q)
         } else {
             format!("            {line}\n")
         }
@@ -171,31 +183,37 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
     for r in 0..spec.rows {
         writeln!(store, "    if (y0 + {r}u < HO) {{").unwrap();
         if vec4_stores {
-            // Four pixels of one channel per store: lavapipe scatters each lane's store, so fewer,
-            // wider stores are faster.
+            // Four pixels of one channel per store: lavapipe stores lane by lane, so fewer, wider
+            // stores are faster.
             for j4 in 0..spec.px / 4 {
                 writeln!(store, "        if (x0 + {}u < WO) {{", 4 * j4).unwrap();
-                for j in 4 * j4..4 * j4 + 4 {
-                    writeln!(store, "            let o{r}_{j} = activate(a{r}_{j} + bv);").unwrap();
-                }
                 writeln!(store, "            let p{r}_{j4} = (out_batch + (y0 + {r}u) * WO + x0) / 4u + {j4}u;").unwrap();
-                for (q, comp) in ["x", "y", "z", "w"].iter().enumerate() {
-                    let j = 4 * j4;
-                    let line = format!(
-                        "outp[p{r}_{j4} + {q}u * HO * WO / 4u] = vec4<f32>(o{r}_{}.{comp}, o{r}_{}.{comp}, o{r}_{}.{comp}, o{r}_{}.{comp});",
-                        j, j + 1, j + 2, j + 3
-                    );
-                    store.push_str(&guarded(q, line));
+                for v in 0..nv {
+                    for j in 4 * j4..4 * j4 + 4 {
+                        writeln!(store, "            let o{r}_{j}_{v} = activate(a{r}_{j}_{v} + bv{v});").unwrap();
+                    }
+                    for (q, comp) in COMPONENTS.iter().enumerate() {
+                        let j = 4 * j4;
+                        let c = 4 * v as usize + q;
+                        let line = format!(
+                            "outp[p{r}_{j4} + {c}u * HO * WO / 4u] = vec4<f32>(o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp});",
+                            j, j + 1, j + 2, j + 3
+                        );
+                        store.push_str(&guarded(v, q, line));
+                    }
                 }
                 writeln!(store, "        }}").unwrap();
             }
         } else {
             for j in 0..spec.px {
                 writeln!(store, "        if (x0 + {j}u < WO) {{").unwrap();
-                writeln!(store, "            let o{r}_{j} = activate(a{r}_{j} + bv);").unwrap();
                 writeln!(store, "            let p{r}_{j} = out_batch + (y0 + {r}u) * WO + x0 + {j}u;").unwrap();
-                for (q, comp) in ["x", "y", "z", "w"].iter().enumerate() {
-                    store.push_str(&guarded(q, format!("outp[p{r}_{j} + {q}u * HO * WO] = o{r}_{j}.{comp};")));
+                for v in 0..nv {
+                    writeln!(store, "            let o{r}_{j}_{v} = activate(a{r}_{j}_{v} + bv{v});").unwrap();
+                    for (q, comp) in COMPONENTS.iter().enumerate() {
+                        let c = 4 * v as usize + q;
+                        store.push_str(&guarded(v, q, format!("outp[p{r}_{j} + {c}u * HO * WO] = o{r}_{j}_{v}.{comp};")));
+                    }
                 }
                 writeln!(store, "        }}").unwrap();
             }
@@ -205,23 +223,26 @@ pub fn generate(spec: &ConvSpec, max_workgroup_bytes: u32) -> String {
 
     src.push_str(
         &TEMPLATE
-            .replace("///OUTPUT_DECL", if vec4_stores {
-                "@group(0) @binding(3) var<storage, read_write> outp: array<vec4<f32>>;"
-            } else {
-                "@group(0) @binding(3) var<storage, read_write> outp: array<f32>;"
-            })
-            .replace("///INPUT_DECL", if vec4_loads {
-                "@group(0) @binding(0) var<storage, read> inp: array<vec4<f32>>;"
-            } else {
-                "@group(0) @binding(0) var<storage, read> inp: array<f32>;"
-            })
-            .replace("///CHANNEL_BASE", if vec4_loads {
-                "        let cb4 = (in_batch + ci * H * W) / 4u;"
-            } else {
-                "        let cb = in_batch + ci * H * W;"
-            })
-            .replace("///STAGING_DECL", &staging_decl)
-            .replace("///STAGING_LOAD", &staging_load)
+            .replace(
+                "///OUTPUT_DECL",
+                if vec4_stores {
+                    "@group(0) @binding(3) var<storage, read_write> outp: array<vec4<f32>>;"
+                } else {
+                    "@group(0) @binding(3) var<storage, read_write> outp: array<f32>;"
+                },
+            )
+            .replace(
+                "///INPUT_DECL",
+                if vec4_loads {
+                    "@group(0) @binding(0) var<storage, read> inp: array<vec4<f32>>;"
+                } else {
+                    "@group(0) @binding(0) var<storage, read> inp: array<f32>;"
+                },
+            )
+            .replace(
+                "///CHANNEL_BASE",
+                if vec4_loads { "        let cb4 = (in_batch + ci * H * W) / 4u;" } else { "        let cb = in_batch + ci * H * W;" },
+            )
             .replace("///ACTIVATION", activation)
             .replace("///GEOMETRY", &geometry)
             .replace("///ACCUMULATORS", &accumulators)
@@ -321,11 +342,19 @@ fn input_code(spec: &ConvSpec) -> InputCode {
     InputCode { geometry, loads, val }
 }
 
-/// Conv weights on the device, packed for the kernel (see the template's header).
+/// Conv weights on the device, packed for the kernel (see the template's header), in chunks of
+/// channel groups that each fit one uniform-buffer binding.
 pub struct ConvWeights {
     pub cout: u32,
     pub cin: u32,
     pub kernel: u32,
+    /// vec4 output-channel groups per invocation the packing is for.
+    pub nv: u32,
+    /// vec4s per channel group (padded to the uniform-buffer offset alignment).
+    pub gstride: u32,
+    /// Channel groups per chunk (one dispatch each).
+    pub chunk_groups: u32,
+    pub total_groups: u32,
     pub packed: Tensor,
     pub bias: Tensor,
 }
@@ -333,6 +362,11 @@ pub struct ConvWeights {
 impl ConvWeights {
     /// `weight`: `[cout, cin, k, k]` row-major (PyTorch); `bias`: `[cout]` or `None` (zero).
     pub fn upload(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, cout: u32, cin: u32, kernel: u32) -> Result<Self> {
+        Self::upload_for(ctx, weight, bias, cout, cin, kernel, default_nv(cout))
+    }
+
+    /// [`ConvWeights::upload`] packed for `nv` vec4 channel groups per invocation (benchmarks).
+    pub fn upload_for(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, cout: u32, cin: u32, kernel: u32, nv: u32) -> Result<Self> {
         let kk = (kernel * kernel) as usize;
         let (co, ci) = (cout as usize, cin as usize);
         if weight.len() != co * ci * kk {
@@ -343,17 +377,43 @@ impl ConvWeights {
                 return Err(Error::weights("conv2d bias", format!("{} values, expected {cout}", b.len())));
             }
         }
-        let groups = co.div_ceil(CO as usize);
-        let mut packed = vec![0.0f32; groups * ci * kk * 4];
+        if !(1..=4).contains(&nv) {
+            return Err(Error::invalid("conv2d channel groups", format!("{nv} (1..=4)")));
+        }
+        let max_bytes = ctx.limits.max_uniform_buffer_binding_size.min(u32::MAX as u64) as u32;
+        let align_vec4 = (ctx.limits.min_uniform_buffer_offset_alignment / 16).max(1);
+        // Fewer channels per invocation when one group's weights would not fit a binding.
+        let mut nv = nv;
+        let gstride = loop {
+            let g = (ci * kk) as u32 * nv;
+            let g = g.div_ceil(align_vec4) * align_vec4;
+            if g * 16 <= max_bytes {
+                break g;
+            }
+            if nv == 1 {
+                return Err(Error::weights(
+                    "conv2d weight",
+                    format!("{cin} input channels x {kernel}x{kernel} exceed one uniform binding ({max_bytes} bytes)"),
+                ));
+            }
+            nv -= 1;
+        };
+        let nvu = nv as usize;
+        let total_groups = cout.div_ceil(4 * nv);
+        let chunk_groups = (max_bytes / (gstride * 16)).clamp(1, total_groups);
+        let padded_groups = total_groups.div_ceil(chunk_groups) * chunk_groups;
+        let mut packed = vec![0.0f32; (padded_groups * gstride) as usize * 4];
         for o in 0..co {
-            let (g, q) = (o / 4, o % 4);
+            let (g, within) = (o / (4 * nvu), o % (4 * nvu));
+            let (v, q) = (within / 4, within % 4);
             for i in 0..ci {
                 for t in 0..kk {
-                    packed[((g * ci + i) * kk + t) * 4 + q] = weight[(o * ci + i) * kk + t];
+                    let vec = g * gstride as usize + (i * kk + t) * nvu + v;
+                    packed[vec * 4 + q] = weight[(o * ci + i) * kk + t];
                 }
             }
         }
-        let mut b4 = vec![0.0f32; groups * 4];
+        let mut b4 = vec![0.0f32; (total_groups * nv) as usize * 4];
         if let Some(b) = bias {
             b4[..co].copy_from_slice(b);
         }
@@ -361,6 +421,10 @@ impl ConvWeights {
             cout,
             cin,
             kernel,
+            nv,
+            gstride,
+            chunk_groups,
+            total_groups,
             packed: Tensor::upload(ctx, Shape::new(1, 1, 1, packed.len() as u32), &packed)?,
             bias: Tensor::upload(ctx, Shape::new(1, 1, 1, b4.len() as u32), &b4)?,
         })
@@ -405,29 +469,43 @@ pub fn record_conv2d_tiled(
     if output.shape != want {
         return Err(Error::invalid("conv2d output", format!("shape {} but the conv gives {}", output.shape, want)));
     }
-    let (px, rows) = tile.unwrap_or_else(|| default_tile(weights.kernel, stride, wo));
+    let (px, rows) = tile.unwrap_or_else(|| default_tile(wo));
     if px == 0 || rows == 0 || px > 16 || rows > 8 {
         return Err(Error::invalid("conv2d tile", format!("{px} x {rows} (px 1..=16, rows 1..=8)")));
     }
-    let spec = ConvSpec {
-        n: input.shape.n,
-        cin: weights.cin,
-        h,
-        w,
-        cout: weights.cout,
-        kernel: weights.kernel,
-        stride,
-        act,
-        in_coff: input.channel_offset,
-        in_cstride: input.channel_stride,
-        out_coff: output.channel_offset,
-        out_cstride: output.channel_stride,
-        px,
-        rows,
-    };
-    let max_wg = ctx.limits.max_compute_workgroup_storage_size;
-    let kernel = ctx.kernel(&spec.key(), || generate(&spec, max_wg))?;
-    rec.dispatch(&kernel, &[input, &weights.packed, &weights.bias, output], spec.workgroups())
+    let chunk_bytes = (weights.chunk_groups * weights.gstride * 16) as u64;
+    for (chunk, g0) in (0..weights.total_groups).step_by(weights.chunk_groups as usize).enumerate() {
+        let spec = ConvSpec {
+            n: input.shape.n,
+            cin: weights.cin,
+            h,
+            w,
+            cout: weights.cout,
+            kernel: weights.kernel,
+            stride,
+            act,
+            in_coff: input.channel_offset,
+            in_cstride: input.channel_stride,
+            out_coff: output.channel_offset,
+            out_cstride: output.channel_stride,
+            px,
+            rows,
+            nv: weights.nv,
+            g0,
+            groups: weights.chunk_groups.min(weights.total_groups - g0),
+            gstride: weights.gstride,
+        };
+        let kernel = ctx.kernel(&spec.key(), || generate(&spec))?;
+        // The chunk's weights are bound at its offset; the shader declares a full chunk.
+        let bindings = [
+            Binding::whole(input),
+            Binding::range(&weights.packed, chunk as u64 * chunk_bytes, (spec.groups * spec.gstride * 16) as u64),
+            Binding::whole(&weights.bias),
+            Binding::whole(output),
+        ];
+        rec.dispatch_bindings(&kernel, &bindings, spec.workgroups())?;
+    }
+    Ok(())
 }
 
 /// Plain-Rust reference (f64 accumulation): `x` `[n, cin, h, w]`, `weight` `[cout, cin, k, k]`.
