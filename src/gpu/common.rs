@@ -1,10 +1,9 @@
 //! Small kernels every stage uses (`wgsl/common/`): fill, 2x2 pyramid downsampling, proximity
 //! conversions; each with its plain-Rust reference.
 
-use crate::net::layers::with_constants;
 use crate::{Error, Result};
 
-use super::{GpuContext, Recorder, Shape, Tensor};
+use super::{with_constants, GpuContext, Recorder, Shape, Tensor};
 
 const FILL_SRC: &str = include_str!("../../wgsl/common/fill.wgsl");
 const DOWNSAMPLE_SRC: &str = include_str!("../../wgsl/common/downsample2x.wgsl");

@@ -21,7 +21,7 @@ pub struct GpuContext {
     pub features: wgpu::Features,
     pub limits: wgpu::Limits,
     pub pipelines: Arc<PipelineCache>,
-    pub(crate) pool: Arc<BufferPool>,
+    pub pool: Arc<BufferPool>,
     pub transfers: Arc<TransferCounter>,
 }
 

@@ -2,6 +2,7 @@
 //! into one command encoder and one submit.
 
 use std::collections::HashMap;
+use std::fmt::Write;
 use std::sync::{Arc, Mutex};
 
 use crate::{Error, Result};
@@ -114,6 +115,16 @@ impl GpuContext {
             profiler: None,
         }
     }
+}
+
+/// Prepends `const NAME: u32 = v;` lines to a kernel template.
+pub fn with_constants(template: &str, constants: &[(&str, u32)]) -> String {
+    let mut src = String::new();
+    for (name, v) in constants {
+        writeln!(src, "const {name}: u32 = {v}u;").unwrap();
+    }
+    src.push_str(template);
+    src
 }
 
 /// Parses and validates WGSL with naga (the same front end wgpu uses).

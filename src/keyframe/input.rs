@@ -3,8 +3,7 @@
 //! splats the points (proximity, error proximity, validity) at the network resolution.
 //! [`network_input_ref`] is the plain-Rust reference.
 
-use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
-use crate::net::layers::with_constants;
+use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 use super::{GrayImage, Observation};

@@ -8,7 +8,7 @@ use safetensors::{Dtype, SafeTensors};
 
 use crate::{Error, Result};
 
-use super::graph::Architecture;
+use super::graph::{Architecture, Op};
 
 /// The only metadata format version this runtime reads.
 pub const FORMAT_VERSION: &str = "1";
@@ -95,7 +95,36 @@ impl Weights {
             }
             tensors.insert(tname.clone(), to_host(name, &tname, &view)?);
         }
-        Ok(Weights { arch, avg_depth, reproj_avg_px, code_size, input_width, input_height, tensors, metadata })
+        let weights = Weights { arch, avg_depth, reproj_avg_px, code_size, input_width, input_height, tensors, metadata };
+        weights.check_tensors().map_err(|e| match e {
+            Error::Weights { what, problem } => Error::weights(format!("{name}: {what}"), problem),
+            other => other,
+        })?;
+        Ok(weights)
+    }
+
+    /// Every tensor the architecture names is present with the shape its node needs.
+    fn check_tensors(&self) -> Result<()> {
+        for node in &self.arch.nodes {
+            let input = self.arch.shape_of(node.inputs[0]);
+            match &node.op {
+                Op::Conv2d { out_channels, kernel, weight, bias, .. } => {
+                    let (co, ci, k) = (*out_channels as usize, input.c as usize, *kernel as usize);
+                    self.tensor(weight, &[co, ci, k, k])?;
+                    if let Some(b) = bias {
+                        self.tensor(b, &[co])?;
+                    }
+                }
+                Op::Linear { out_features, weight, bias } => {
+                    self.tensor(weight, &[*out_features as usize, input.numel()])?;
+                    if let Some(b) = bias {
+                        self.tensor(b, &[*out_features as usize])?;
+                    }
+                }
+                _ => {}
+            }
+        }
+        Ok(())
     }
 
     /// A tensor by name, checked against the expected shape.

@@ -3,9 +3,7 @@
 
 pub mod conv2d;
 
-use std::fmt::Write;
-
-use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
@@ -48,15 +46,6 @@ pub enum Upsample {
     Bilinear,
 }
 
-/// Prepends `const NAME: u32 = v;` lines to a kernel template.
-pub(crate) fn with_constants(template: &str, constants: &[(&str, u32)]) -> String {
-    let mut src = String::new();
-    for (name, v) in constants {
-        writeln!(src, "const {name}: u32 = {v}u;").unwrap();
-    }
-    src.push_str(template);
-    src
-}
 
 fn check_shape(what: &str, got: Shape, want: Shape) -> Result<()> {
     if got != want {

@@ -1,0 +1,71 @@
+//! The command line: clear errors (exit status 1, a message naming the problem) for a missing GPU
+//! adapter, unknown commands and arguments, missing datasets; `info` and a short `demo` run.
+
+use std::process::Command;
+
+fn codemapping(args: &[&str], env: &[(&str, &str)]) -> (bool, String, String) {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_codemapping"));
+    cmd.args(args).env("XDG_RUNTIME_DIR", "/tmp");
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().expect("run codemapping");
+    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+}
+
+#[test]
+fn no_adapter_tells_what_to_install() {
+    // A backend this platform has no adapter for stands in for a machine without any.
+    let backend = if cfg!(target_os = "linux") { "dx12" } else { "gl" };
+    let (ok, _, err) = codemapping(&["info"], &[("WGPU_BACKEND", backend)]);
+    assert!(!ok);
+    assert!(err.contains("no GPU adapter"), "{err}");
+    if cfg!(target_os = "linux") {
+        assert!(err.contains("mesa-vulkan-drivers"), "{err}");
+    }
+}
+
+#[test]
+fn unknown_adapter_name_lists_the_available_ones() {
+    let (ok, _, err) = codemapping(&["info"], &[("CODEMAPPING_ADAPTER", "no-such-gpu-xyz")]);
+    assert!(!ok);
+    assert!(err.contains("no-such-gpu-xyz") && err.contains("available"), "{err}");
+}
+
+#[test]
+fn bad_command_lines_are_errors() {
+    let (ok, _, err) = codemapping(&["frobnicate"], &[]);
+    assert!(!ok && err.contains("unknown command 'frobnicate'"), "{err}");
+    let (ok, _, err) = codemapping(&["bench", "--runs"], &[]);
+    assert!(!ok && err.contains("--runs") && err.contains("needs a value"), "{err}");
+    let (ok, _, err) = codemapping(&["bench", "--runs", "many"], &[]);
+    assert!(!ok && err.contains("'many' is not a valid number"), "{err}");
+    let (ok, _, err) = codemapping(&["eval", "--dataset", "tum"], &[]);
+    assert!(!ok && err.contains("--path"), "{err}");
+    let (ok, _, err) = codemapping(&["eval", "--dataset", "kitti", "--path", "."], &[]);
+    assert!(!ok && err.contains("kitti"), "{err}");
+    let (ok, _, err) = codemapping(&["info", "--verbose"], &[]);
+    assert!(!ok && err.contains("unexpected argument '--verbose'"), "{err}");
+}
+
+#[test]
+fn missing_dataset_folder_is_named() {
+    let (ok, _, err) = codemapping(&["eval", "--dataset", "tum", "--path", "/nonexistent/tum_seq"], &[]);
+    assert!(!ok && err.contains("/nonexistent/tum_seq"), "{err}");
+}
+
+#[test]
+fn info_and_a_short_demo_run() {
+    let (ok, out, err) = codemapping(&["info"], &[]);
+    assert!(ok, "{err}");
+    assert!(out.contains("adapter:") && out.contains("max_storage_buffer_binding_size"), "{out}");
+    let dir = std::env::temp_dir().join(format!("codemapping-demo-test-{}", std::process::id()));
+    let (ok, out, err) = codemapping(&["demo", "--out", dir.to_str().unwrap(), "--frames", "2"], &[]);
+    assert!(ok, "{err}");
+    assert!(out.contains("interp") && out.contains("single_view"), "{out}");
+    let metrics: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["frames"], 2);
+    assert!(metrics["methods"]["interp"]["mae"].as_f64().unwrap() > 0.0);
+    assert!(dir.join("depth/000001.png").exists() && dir.join("preview/000001_network.png").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,63 @@
+//! The runtime's bookkeeping: transfers are counted and only happen where asked, buffers are
+//! recycled from the pool, pipelines are compiled once per specialisation. Each test has its own
+//! context: the counters are per context and tests run in parallel.
+
+use std::path::Path;
+
+use codemapping::gpu::{GpuContext, Shape, Tensor};
+use codemapping::net::{Network, Weights};
+
+fn own_ctx() -> GpuContext {
+    std::env::set_var("XDG_RUNTIME_DIR", "/tmp");
+    GpuContext::new().expect("a GPU adapter (on Linux: apt-get install -y mesa-vulkan-drivers)")
+}
+
+#[test]
+fn transfers_are_counted_and_a_prediction_makes_none() {
+    let ctx = &own_ctx();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
+    let net = Network::new(ctx, &Weights::load(&path).unwrap()).unwrap();
+    let input_data = vec![0.25f32; net.input_shape().numel()];
+
+    let before = ctx.transfers.snapshot();
+    let input = Tensor::upload(ctx, net.input_shape(), &input_data).unwrap();
+    let after_upload = ctx.transfers.snapshot();
+    let d = after_upload - before;
+    assert_eq!((d.uploads, d.upload_bytes, d.downloads), (1, input_data.len() as u64 * 4, 0));
+
+    // Forward + Jacobian: everything stays on the device.
+    let pred = net.predict(ctx, &input).unwrap();
+    ctx.wait().unwrap();
+    let after_predict = ctx.transfers.snapshot();
+    assert_eq!(after_predict - after_upload, Default::default(), "predict must not transfer");
+
+    // Reading one level back is one counted download of exactly its bytes.
+    let p0 = pred.prox0[0].download(ctx).unwrap();
+    let d = ctx.transfers.snapshot() - after_predict;
+    assert_eq!((d.uploads, d.downloads, d.download_bytes), (0, 1, p0.len() as u64 * 4));
+}
+
+#[test]
+fn buffers_and_pipelines_are_reused_across_keyframes() {
+    let ctx = &own_ctx();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
+    let net = Network::new(ctx, &Weights::load(&path).unwrap()).unwrap();
+    let input = Tensor::upload(ctx, net.input_shape(), &vec![0.5f32; net.input_shape().numel()]).unwrap();
+    drop(net.predict(ctx, &input).unwrap());
+    ctx.wait().unwrap();
+    let pipelines = ctx.pipelines.len();
+    let allocated = ctx.pool.allocated();
+    for _ in 0..3 {
+        drop(net.predict(ctx, &input).unwrap());
+        ctx.wait().unwrap();
+    }
+    assert_eq!(ctx.pipelines.len(), pipelines, "no new pipelines after the first keyframe");
+    assert_eq!(ctx.pool.allocated(), allocated, "no new buffers after the first keyframe");
+}
+
+#[test]
+fn uploads_of_the_wrong_size_are_errors() {
+    let ctx = &own_ctx();
+    let err = Tensor::upload(ctx, Shape::new(1, 2, 3, 4), &[0.0; 5]).err().expect("accepted 5 values for 24").to_string();
+    assert!(err.contains("5 values") && err.contains("[1, 2, 3, 4]"), "{err}");
+}
