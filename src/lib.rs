@@ -12,5 +12,6 @@ pub mod eval;
 pub mod gpu;
 pub mod keyframe;
 pub mod net;
+pub mod optim;
 
 pub use error::{Error, Result};

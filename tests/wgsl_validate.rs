@@ -10,6 +10,7 @@ use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
+use codemapping::optim::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
 use common::*;
 
 fn wgsl_files(dir: &Path, out: &mut Vec<String>) {
@@ -48,6 +49,12 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let odd = Tensor::empty(ctx, Shape::new(1, 2, 3, 5));
     let odd_up = Tensor::empty(ctx, Shape::new(1, 2, 6, 10));
     codemapping::net::layers::record_upsample2x(ctx, &mut rec, &odd, codemapping::net::layers::Upsample::Nearest, &odd_up).unwrap();
+    // The optimiser's reduction and solve on a small system.
+    let jac = Tensor::empty(ctx, Shape::new(1, 1, 10, 4));
+    let res = Tensor::empty(ctx, Shape::new(1, 1, 1, 10));
+    let system = Tensor::empty(ctx, system_shape(10, 4, 4));
+    record_normal_equations(ctx, &mut rec, &jac, &res, &res, 4, 4, &system).unwrap();
+    record_damped_solve(ctx, &mut rec, &system, 4, 0.1, 1.0, &Tensor::empty(ctx, Shape::new(1, 1, 1, 5))).unwrap();
     rec.submit();
     ctx.wait().unwrap();
 

@@ -1,0 +1,137 @@
+//! `H = sum w J^T J`, `g = sum w J^T e` by a deterministic tiled reduction
+//! (`wgsl/optim/normal_equations.wgsl`), and the damped Cholesky solve
+//! `(H + lambda diag(H) + mu I) delta = -g` (`wgsl/optim/cholesky.wgsl`), with Rust references.
+
+use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::{Error, Result};
+
+const REDUCE_SRC: &str = include_str!("../../wgsl/optim/normal_equations.wgsl");
+const CHOLESKY_SRC: &str = include_str!("../../wgsl/optim/cholesky.wgsl");
+
+/// Largest number of unknowns the solver takes (the window is at most 4 x 32 = 128).
+pub const MAX_UNKNOWNS: u32 = 256;
+
+/// Shape of the reduction buffer for `m` residuals, `k` unknowns, `rows_per_partial` rows per tile.
+pub fn system_shape(m: u32, k: u32, rows_per_partial: u32) -> Shape {
+    Shape::new(1, 1, m.div_ceil(rows_per_partial.max(1)), k * k + k)
+}
+
+/// Records the reduction of `m` residuals (`jac` `[m, k]` row-major, `res` and `wts` `[m]`) into
+/// `out` ([`system_shape`]), whose first `k * k + k` values end up as `H` (row-major) then `g`. Sums
+/// run over tiles of `rows_per_partial` rows in row order, then pairwise over tiles: the same bytes
+/// on every run.
+#[allow(clippy::too_many_arguments)]
+pub fn record_normal_equations(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    jac: &Tensor,
+    res: &Tensor,
+    wts: &Tensor,
+    k: u32,
+    rows_per_partial: u32,
+    out: &Tensor,
+) -> Result<()> {
+    if k == 0 || k > MAX_UNKNOWNS {
+        return Err(Error::invalid("normal equations", format!("{k} unknowns (1..={MAX_UNKNOWNS})")));
+    }
+    let m = res.shape.numel() as u32;
+    if m == 0 {
+        return Err(Error::invalid("normal equations", "no residuals"));
+    }
+    if jac.shape.numel() != (m * k) as usize || wts.shape.numel() != m as usize {
+        return Err(Error::invalid(
+            "normal equations",
+            format!("jacobian {} / weights {} do not match {m} residuals x {k} unknowns", jac.shape, wts.shape),
+        ));
+    }
+    if rows_per_partial == 0 {
+        return Err(Error::invalid("normal equations", "rows per partial sum must be > 0"));
+    }
+    let partials = m.div_ceil(rows_per_partial);
+    let entries = k * k + k;
+    if out.shape != system_shape(m, k, rows_per_partial) || !out.is_contiguous() {
+        return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
+    }
+    let constants = |stride: u32| {
+        with_constants(REDUCE_SRC, &[("M", m), ("K", k), ("ROWS", rows_per_partial), ("PARTIALS", partials), ("STRIDE", stride)])
+    };
+    let base = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
+    let kernel = ctx.kernel_entry(&format!("{base}_s0"), "partial_sums", || constants(0))?;
+    rec.dispatch(&kernel, &[jac, res, wts, out], [entries.div_ceil(64), partials, 1])?;
+    let mut stride = 1;
+    while stride < partials {
+        let kernel = ctx.kernel_entry(&format!("{base}_s{stride}"), "tree_level", || constants(stride))?;
+        rec.dispatch(&kernel, &[jac, res, wts, out], [entries.div_ceil(64), partials.div_ceil(2 * stride), 1])?;
+        stride *= 2;
+    }
+    Ok(())
+}
+
+/// Records the damped solve of the system in `system` (as [`record_normal_equations`] leaves it)
+/// into `out` (`k + 1` values): `delta`, then 1.0 if the damped matrix was positive definite (else
+/// 0.0, with `delta = 0`).
+pub fn record_damped_solve(ctx: &GpuContext, rec: &mut Recorder, system: &Tensor, k: u32, lambda: f32, mu: f32, out: &Tensor) -> Result<()> {
+    if k == 0 || k > MAX_UNKNOWNS {
+        return Err(Error::invalid("damped solve", format!("{k} unknowns (1..={MAX_UNKNOWNS})")));
+    }
+    if system.shape.numel() < (k * k + k) as usize {
+        return Err(Error::invalid("damped solve", format!("system {} holds fewer than {k}x{k} + {k} values", system.shape)));
+    }
+    for (name, v) in [("damping lambda", lambda), ("damping mu", mu)] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(Error::invalid(name, format!("{v} must be finite and >= 0")));
+        }
+    }
+    if out.shape.numel() != (k + 1) as usize || !out.is_contiguous() {
+        return Err(Error::invalid("damped solve output", format!("shape {}, expected {} values", out.shape, k + 1)));
+    }
+    let work = Tensor::empty(ctx, Shape::new(1, 1, k, k));
+    let key = format!("cholesky_k{k}_{:08x}_{:08x}", lambda.to_bits(), mu.to_bits());
+    let kernel = ctx.kernel(&key, || {
+        format!("const LAMBDA: f32 = {lambda:?}f;\nconst MU: f32 = {mu:?}f;\n{}", with_constants(CHOLESKY_SRC, &[("K", k)]))
+    })?;
+    rec.dispatch(&kernel, &[system, &work, out], [1, 1, 1])
+}
+
+/// Plain-Rust reference of [`record_normal_equations`] (f64): `(H row-major, g)`.
+pub fn normal_equations_ref(jac: &[f32], res: &[f32], wts: &[f32], k: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut h = vec![0.0f64; k * k];
+    let mut g = vec![0.0f64; k];
+    for (r, (&e, &w)) in res.iter().zip(wts).enumerate() {
+        let row = &jac[r * k..(r + 1) * k];
+        for i in 0..k {
+            let wi = w as f64 * row[i] as f64;
+            for j in 0..k {
+                h[i * k + j] += wi * row[j] as f64;
+            }
+            g[i] += wi * e as f64;
+        }
+    }
+    (h, g)
+}
+
+/// Plain-Rust reference of [`record_damped_solve`] (f64): `None` when the damped matrix is not
+/// positive definite.
+pub fn damped_solve_ref(h: &[f64], g: &[f64], k: usize, lambda: f64, mu: f64) -> Option<Vec<f64>> {
+    let mut l = vec![0.0f64; k * k];
+    let a = |i: usize, j: usize| if i == j { h[i * k + j] * (1.0 + lambda) + mu } else { h[i * k + j] };
+    for j in 0..k {
+        let d = a(j, j) - (0..j).map(|p| l[j * k + p] * l[j * k + p]).sum::<f64>();
+        if !(d > 0.0) {
+            return None;
+        }
+        l[j * k + j] = d.sqrt();
+        for i in j + 1..k {
+            l[i * k + j] = (a(i, j) - (0..j).map(|p| l[i * k + p] * l[j * k + p]).sum::<f64>()) / l[j * k + j];
+        }
+    }
+    let mut y = vec![0.0f64; k];
+    for i in 0..k {
+        y[i] = (-g[i] - (0..i).map(|p| l[i * k + p] * y[p]).sum::<f64>()) / l[i * k + i];
+    }
+    let mut x = vec![0.0f64; k];
+    for i in (0..k).rev() {
+        x[i] = (y[i] - (i + 1..k).map(|p| l[p * k + i] * x[p]).sum::<f64>()) / l[i * k + i];
+    }
+    Some(x)
+}

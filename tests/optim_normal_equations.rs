@@ -1,0 +1,111 @@
+//! The normal-equation reduction and the damped Cholesky solve against their f64 Rust references,
+//! on fresh random problems (outputs poisoned first); the reduction's determinism (identical bytes
+//! on rerun); the solver's status on a matrix that is not positive definite.
+//! Tolerances: H, g 1e-5 relative to their max (f32 sums of up to 3001 terms); delta 1e-3
+//! relative (f32 Cholesky of a well-conditioned 128 x 128 system).
+
+mod common;
+
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::optim::normal_equations::*;
+use common::*;
+
+struct Problem {
+    jac: Vec<f32>,
+    res: Vec<f32>,
+    wts: Vec<f32>,
+    k: usize,
+}
+
+fn problem(rng: &mut Rng, m: usize, k: usize) -> Problem {
+    Problem { jac: rng.vec(m * k, -1.0, 1.0), res: rng.vec(m, -2.0, 2.0), wts: rng.vec(m, 0.0, 1.0), k }
+}
+
+fn reduce(p: &Problem, rows: u32) -> (Tensor, Vec<f32>) {
+    let ctx = ctx();
+    let m = p.res.len() as u32;
+    let jac = Tensor::upload(ctx, Shape::new(1, 1, m, p.k as u32), &p.jac).unwrap();
+    let res = Tensor::upload(ctx, Shape::new(1, 1, 1, m), &p.res).unwrap();
+    let wts = Tensor::upload(ctx, Shape::new(1, 1, 1, m), &p.wts).unwrap();
+    let out = poisoned(system_shape(m, p.k as u32, rows));
+    let mut rec = ctx.recorder("test");
+    record_normal_equations(ctx, &mut rec, &jac, &res, &wts, p.k as u32, rows, &out).unwrap();
+    rec.submit();
+    let all = out.download(ctx).unwrap();
+    (out, all[..p.k * p.k + p.k].to_vec())
+}
+
+#[test]
+fn reduction_matches_reference_and_is_deterministic() {
+    let mut rng = Rng::fresh("reduction_matches_reference_and_is_deterministic");
+    for &(m, k, rows) in &[(3001usize, 128usize, 256u32), (517, 37, 64), (5, 3, 1), (64, 128, 1000)] {
+        let p = problem(&mut rng, m, k);
+        let (_, got) = reduce(&p, rows);
+        let (h, g) = normal_equations_ref(&p.jac, &p.res, &p.wts, k);
+        let want: Vec<f32> = h.iter().chain(&g).map(|&v| v as f32).collect();
+        assert_close(&format!("H, g for m={m} k={k} rows={rows}"), &got, &want, 1e-5);
+        let (_, again) = reduce(&p, rows);
+        let same = got.iter().zip(&again).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "reduction is not bit-identical on rerun (m={m} k={k})");
+    }
+}
+
+#[test]
+fn damped_solve_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("damped_solve_matches_reference");
+    for &(m, k, lambda, mu) in &[(3000usize, 128usize, 0.0f32, 1.0f32), (400, 33, 0.1, 0.0), (10, 1, 0.5, 0.5)] {
+        let p = problem(&mut rng, m, k);
+        let (system, _) = reduce(&p, 128);
+        let out = poisoned(Shape::new(1, 1, 1, k as u32 + 1));
+        let mut rec = ctx.recorder("test");
+        record_damped_solve(ctx, &mut rec, &system, k as u32, lambda, mu, &out).unwrap();
+        rec.submit();
+        let got = out.download(ctx).unwrap();
+        let (h, g) = normal_equations_ref(&p.jac, &p.res, &p.wts, k);
+        let want = damped_solve_ref(&h, &g, k, lambda as f64, mu as f64).expect("positive definite");
+        let want: Vec<f32> = want.iter().map(|&v| v as f32).collect();
+        assert_close(&format!("delta k={k} lambda={lambda} mu={mu}"), &got[..k], &want, 1e-3);
+        assert_eq!(got[k], 1.0, "status must say positive definite");
+    }
+}
+
+#[test]
+fn not_positive_definite_is_reported_not_nan() {
+    let ctx = ctx();
+    let k = 4u32;
+    // H = -I, g = 1: not positive definite without damping.
+    let mut sys = vec![0.0f32; (k * k + k) as usize];
+    for i in 0..k as usize {
+        sys[i * k as usize + i] = -1.0;
+        sys[(k * k) as usize + i] = 1.0;
+    }
+    let system = Tensor::upload(ctx, Shape::new(1, 1, 1, sys.len() as u32), &sys).unwrap();
+    let out = poisoned(Shape::new(1, 1, 1, k + 1));
+    let mut rec = ctx.recorder("test");
+    record_damped_solve(ctx, &mut rec, &system, k, 0.0, 0.0, &out).unwrap();
+    rec.submit();
+    let got = out.download(ctx).unwrap();
+    assert_eq!(got, vec![0.0; 5], "delta 0 and status 0 expected, got {got:?}");
+    // Enough damping (mu > 1) makes it solvable: (-1 + 2) delta = -1.
+    let out = poisoned(Shape::new(1, 1, 1, k + 1));
+    let mut rec = ctx.recorder("test");
+    record_damped_solve(ctx, &mut rec, &system, k, 0.0, 2.0, &out).unwrap();
+    rec.submit();
+    assert_close("damped", &out.download(ctx).unwrap(), &[-1.0, -1.0, -1.0, -1.0, 1.0], 1e-6);
+}
+
+#[test]
+fn bad_sizes_are_errors() {
+    let ctx = ctx();
+    let t = Tensor::upload(ctx, Shape::new(1, 1, 1, 6), &[0.0; 6]).unwrap();
+    let out = Tensor::empty(ctx, system_shape(6, 2, 4));
+    let mut rec = ctx.recorder("test");
+    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 0, 4, &out).is_err());
+    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 300, 4, &out).is_err());
+    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 2, 4, &out).is_err(), "6 residuals need 12 jacobian values");
+    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 1, 4, &t).is_err(), "output of the wrong shape");
+    let solved = Tensor::empty(ctx, Shape::new(1, 1, 1, 5));
+    assert!(record_damped_solve(ctx, &mut rec, &t, 4, 0.0, 0.0, &solved).is_err(), "6 values cannot hold a 4x4 system");
+    assert!(record_damped_solve(ctx, &mut rec, &t, 1, f32::NAN, 0.0, &Tensor::empty(ctx, Shape::new(1, 1, 1, 2))).is_err());
+}
