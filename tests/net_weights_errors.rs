@@ -28,7 +28,10 @@ fn rewrite(edit: impl FnOnce(&mut Vec<(String, Dtype, Vec<usize>, Vec<u8>)>, &mu
 }
 
 fn error_of(bytes: &[u8]) -> String {
-    Weights::from_bytes(bytes, "test.safetensors").err().expect("bad weights accepted").to_string()
+    match Weights::from_bytes(bytes, "test.safetensors") {
+        Ok(_) => panic!("bad weights accepted"),
+        Err(e) => e.to_string(),
+    }
 }
 
 #[test]

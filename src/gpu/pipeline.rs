@@ -9,8 +9,8 @@ use crate::{Error, Result};
 
 use super::{GpuContext, Tensor};
 
-/// A compiled compute kernel: one WGSL source (already specialised), entry point `main`, bind group 0
-/// holding storage buffers at bindings 0..n in the order the kernel declares them.
+/// A compiled compute kernel: one WGSL source (already specialised), one entry point, bind group 0
+/// holding storage or uniform buffers at bindings 0..n.
 pub struct Kernel {
     pub key: String,
     pub pipeline: wgpu::ComputePipeline,
@@ -48,7 +48,7 @@ impl GpuContext {
     }
 
     /// The kernel for `key` at entry point `entry`. The bind group layout is built from every
-    /// storage binding the module declares (not just those the entry point uses), so the entry
+    /// buffer binding the module declares (not just those the entry point uses), so the entry
     /// points of one module share one binding list.
     pub fn kernel_entry(&self, key: &str, entry: &str, source: impl FnOnce() -> String) -> Result<Arc<Kernel>> {
         let full_key = format!("{key}@{entry}");

@@ -117,7 +117,8 @@ pub fn damped_solve_ref(h: &[f64], g: &[f64], k: usize, lambda: f64, mu: f64) ->
     let a = |i: usize, j: usize| if i == j { h[i * k + j] * (1.0 + lambda) + mu } else { h[i * k + j] };
     for j in 0..k {
         let d = a(j, j) - (0..j).map(|p| l[j * k + p] * l[j * k + p]).sum::<f64>();
-        if !(d > 0.0) {
+        // NaN counts as not positive definite too.
+        if d.is_nan() || d <= 0.0 {
             return None;
         }
         l[j * k + j] = d.sqrt();
