@@ -11,6 +11,7 @@ use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
 use codemapping::optim::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
+use codemapping::optim::photometric::{record_image_level, record_photometric, PairParams, PhotometricOutputs};
 use common::*;
 
 fn wgsl_files(dir: &Path, out: &mut Vec<String>) {
@@ -55,6 +56,18 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let system = Tensor::empty(ctx, system_shape(10, 4, 4));
     record_normal_equations(ctx, &mut rec, &jac, &res, &res, 4, 4, &system).unwrap();
     record_damped_solve(ctx, &mut rec, &system, 4, 0.1, 1.0, &Tensor::empty(ctx, Shape::new(1, 1, 1, 5))).unwrap();
+    // The photometric factor at the finest level.
+    let (h, w) = (p0.shape.h, p0.shape.w);
+    let level = Tensor::empty(ctx, Shape::new(1, 3, h, w));
+    let gray_level = Tensor::empty(ctx, Shape::new(1, 1, h, w));
+    record_image_level(ctx, &mut rec, &gray_level, &level).unwrap();
+    let k = codemapping::keyframe::Intrinsics::new(200.0, 200.0, 128.0, 96.0, w, h).unwrap();
+    let pose = codemapping::keyframe::Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::ZERO).unwrap();
+    let pair = PairParams::new(&pose, &pose, &k, 2.0, 0.1).unwrap().upload(ctx).unwrap();
+    let (rows, res, wts) = (Tensor::empty(ctx, Shape::new(1, 1, h * w, 32)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)));
+    let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
+    let code = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
+    record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, &out).unwrap();
     rec.submit();
     ctx.wait().unwrap();
 

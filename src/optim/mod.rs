@@ -4,3 +4,4 @@
 //! [optimisation]).
 
 pub mod normal_equations;
+pub mod photometric;

@@ -1,0 +1,199 @@
+//! The photometric factor between two keyframes at one pyramid level: per-pixel residuals, Huber
+//! weights and Jacobian rows w.r.t. the reference keyframe's code (`wgsl/optim/photometric.wgsl`),
+//! the image level it samples (`wgsl/optim/sobel.wgsl`), and their plain-Rust references.
+
+use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::keyframe::{Intrinsics, Pose};
+use crate::{Error, Result};
+
+const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
+const PHOTOMETRIC_SRC: &str = include_str!("../../wgsl/optim/photometric.wgsl");
+
+/// The per-pair constants of the photometric kernel (its uniform `Pair`), built on the host in f64.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PairParams {
+    /// `T_ji`: rotation rows with the translation in the 4th column.
+    pub rt: [[f32; 4]; 3],
+    /// fx, fy, cx, cy at the level.
+    pub intrinsics: [f32; 4],
+    pub avg_depth: f32,
+    pub huber_delta: f32,
+}
+
+impl PairParams {
+    /// `t_wi`, `t_wj`: camera-to-world poses of the reference keyframe i and the other keyframe j;
+    /// `k`: intrinsics at the level.
+    pub fn new(t_wi: &Pose, t_wj: &Pose, k: &Intrinsics, avg_depth: f32, huber_delta: f32) -> Result<PairParams> {
+        k.validate()?;
+        for (name, v) in [("average depth", avg_depth), ("Huber delta", huber_delta)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::invalid(name, format!("{v} must be finite and > 0")));
+            }
+        }
+        let t_ji = Pose::relative(t_wi, t_wj);
+        let r = t_ji.rotation_matrix();
+        let t = t_ji.translation();
+        let mut rt = [[0.0f32; 4]; 3];
+        for (row, out) in rt.iter_mut().enumerate() {
+            let rr = r.row(row);
+            *out = [rr.x as f32, rr.y as f32, rr.z as f32, t[row] as f32];
+        }
+        Ok(PairParams { rt, intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], avg_depth, huber_delta })
+    }
+
+    /// The uniform's 20 floats: three (R row, t) vec4s, intrinsics, (a, delta, 0, 0).
+    pub fn to_uniform(&self) -> [f32; 20] {
+        let mut u = [0.0f32; 20];
+        for r in 0..3 {
+            u[4 * r..4 * r + 4].copy_from_slice(&self.rt[r]);
+        }
+        u[12..16].copy_from_slice(&self.intrinsics);
+        u[16] = self.avg_depth;
+        u[17] = self.huber_delta;
+        u
+    }
+
+    pub fn upload(&self, ctx: &GpuContext) -> Result<Tensor> {
+        Tensor::upload(ctx, Shape::new(1, 1, 1, 20), &self.to_uniform())
+    }
+}
+
+/// Records the image level `[1, 3, H, W]` = (I, dI/du, dI/dv) of a gray image `[1, 1, H, W]`.
+pub fn record_image_level(ctx: &GpuContext, rec: &mut Recorder, gray: &Tensor, out: &Tensor) -> Result<()> {
+    let s = gray.shape;
+    if s.n != 1 || s.c != 1 || !gray.is_contiguous() || out.shape != Shape::new(1, 3, s.h, s.w) || !out.is_contiguous() {
+        return Err(Error::invalid("image level", format!("{} -> {}, expected [1, 1, H, W] -> [1, 3, H, W]", s, out.shape)));
+    }
+    let kernel = ctx.kernel(&format!("sobel_{}x{}", s.h, s.w), || with_constants(SOBEL_SRC, &[("H", s.h), ("W", s.w)]))?;
+    rec.dispatch(&kernel, &[gray, out], [s.w.div_ceil(16), s.h.div_ceil(16), 1])
+}
+
+/// Plain-Rust reference of [`record_image_level`]: `[3, h, w]`.
+pub fn image_level_ref(gray: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let at = |x: isize, y: isize| gray[(y.clamp(0, h as isize - 1) as usize) * w + x.clamp(0, w as isize - 1) as usize] as f64;
+    let mut out = vec![0.0f32; 3 * h * w];
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            let gx = (at(x + 1, y - 1) + 2.0 * at(x + 1, y) + at(x + 1, y + 1)) - (at(x - 1, y - 1) + 2.0 * at(x - 1, y) + at(x - 1, y + 1));
+            let gy = (at(x - 1, y + 1) + 2.0 * at(x, y + 1) + at(x + 1, y + 1)) - (at(x - 1, y - 1) + 2.0 * at(x, y - 1) + at(x + 1, y - 1));
+            let p = y as usize * w + x as usize;
+            out[p] = gray[p];
+            out[h * w + p] = (gx / 8.0) as f32;
+            out[2 * h * w + p] = (gy / 8.0) as f32;
+        }
+    }
+    out
+}
+
+/// Outputs of the photometric factor, one entry per pixel of keyframe i (pixel order).
+pub struct PhotometricOutputs<'a> {
+    /// `[H * W, NC]` Jacobian rows w.r.t. code i.
+    pub rows: &'a Tensor,
+    /// `[H * W]` residuals `I_i - I_j(warp)`; 0 where invalid.
+    pub res: &'a Tensor,
+    /// `[H * W]` Huber weights; 0 where invalid.
+    pub wts: &'a Tensor,
+}
+
+/// Records the photometric factor of keyframe i against j at one level: `img_i`, `img_j`
+/// `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i` `NC` values,
+/// `pair` from [`PairParams::upload`].
+#[allow(clippy::too_many_arguments)]
+pub fn record_photometric(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    img_i: &Tensor,
+    img_j: &Tensor,
+    p0: &Tensor,
+    jac_i: &Tensor,
+    code_i: &Tensor,
+    pair: &Tensor,
+    out: &PhotometricOutputs,
+) -> Result<()> {
+    let (h, w) = (p0.shape.h, p0.shape.w);
+    let nc = jac_i.shape.n;
+    let hw = (h * w) as usize;
+    let checks = [
+        ("image i", img_i.shape == Shape::new(1, 3, h, w)),
+        ("image j", img_j.shape == Shape::new(1, 3, h, w)),
+        ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
+        ("code", code_i.shape.numel() == nc as usize),
+        ("pair parameters", pair.shape.numel() == 20),
+        ("rows", out.rows.shape.numel() == hw * nc as usize),
+        ("residuals", out.res.shape.numel() == hw),
+        ("weights", out.wts.shape.numel() == hw),
+    ];
+    for (what, ok) in checks {
+        if !ok {
+            return Err(Error::invalid(format!("photometric factor {what}"), format!("does not match a {w}x{h} level with {nc} code values")));
+        }
+    }
+    if h < 2 || w < 2 {
+        return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
+    }
+    let kernel = ctx.kernel(&format!("photometric_{h}x{w}_nc{nc}"), || {
+        with_constants(PHOTOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc)])
+    })?;
+    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [w.div_ceil(16), h.div_ceil(16), 1])
+}
+
+/// Plain-Rust reference of [`record_photometric`] (f64 arithmetic): `(rows, res, wts)`.
+#[allow(clippy::too_many_arguments)]
+pub fn photometric_ref(
+    img_i: &[f32],
+    img_j: &[f32],
+    p0: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    pair: &PairParams,
+    h: usize,
+    w: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let nc = code_i.len();
+    let hw = h * w;
+    let (mut rows, mut res, mut wts) = (vec![0.0f32; hw * nc], vec![0.0f32; hw], vec![0.0f32; hw]);
+    let [fx, fy, cx, cy] = pair.intrinsics.map(|v| v as f64);
+    let a = pair.avg_depth as f64;
+    let rt = pair.rt.map(|r| r.map(|v| v as f64));
+    let bilinear = |c: usize, x: f64, y: f64| {
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (fxr, fyr) = (x - x0 as f64, y - y0 as f64);
+        let at = |yy: usize, xx: usize| img_j[c * hw + yy * w + xx] as f64;
+        let top = at(y0, x0) * (1.0 - fxr) + at(y0, x0 + 1) * fxr;
+        let bot = at(y0 + 1, x0) * (1.0 - fxr) + at(y0 + 1, x0 + 1) * fxr;
+        top * (1.0 - fyr) + bot * fyr
+    };
+    for v in 0..h {
+        for u in 0..w {
+            let pix = v * w + u;
+            let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
+            if !(p > 0.0 && p <= 1.0) {
+                continue;
+            }
+            let d = a / p - a;
+            let ray = [(u as f64 - cx) / fx, (v as f64 - cy) / fy, 1.0];
+            let r_ray: [f64; 3] = std::array::from_fn(|r| rt[r][0] * ray[0] + rt[r][1] * ray[1] + rt[r][2] * ray[2]);
+            let y: [f64; 3] = std::array::from_fn(|r| d * r_ray[r] + rt[r][3]);
+            if y[2] <= 1e-6 {
+                continue;
+            }
+            let (u2, v2) = (fx * y[0] / y[2] + cx, fy * y[1] / y[2] + cy);
+            if !(u2 >= 0.0 && v2 >= 0.0 && u2 < (w - 1) as f64 && v2 < (h - 1) as f64) {
+                continue;
+            }
+            let e = img_i[pix] as f64 - bilinear(0, u2, v2);
+            let (gu, gv) = (bilinear(1, u2, v2), bilinear(2, u2, v2));
+            let iz = 1.0 / y[2];
+            let du = fx * iz * (r_ray[0] - y[0] * iz * r_ray[2]);
+            let dv = fy * iz * (r_ray[1] - y[1] * iz * r_ray[2]);
+            let s = (gu * du + gv * dv) * a / (p * p);
+            for k in 0..nc {
+                rows[pix * nc + k] = (s * jac_i[k * hw + pix] as f64) as f32;
+            }
+            let delta = pair.huber_delta as f64;
+            res[pix] = e as f32;
+            wts[pix] = if e.abs() <= delta { 1.0 } else { (delta / e.abs()) as f32 };
+        }
+    }
+    (rows, res, wts)
+}

@@ -1,0 +1,136 @@
+//! The photometric factor's kernels against their f64 references on fresh random inputs (outputs
+//! poisoned first), and the reference's Jacobian against central finite differences.
+//! Tolerances: image level 1e-5; residuals and rows 1e-3 relative to their max over pixels valid in
+//! both (f32 warps); validity may differ only where a warp lands within rounding of the border.
+
+mod common;
+
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::keyframe::{Intrinsics, Pose};
+use codemapping::optim::photometric::*;
+use common::*;
+use glam::{DQuat, DVec3};
+
+fn smooth_image(rng: &mut Rng, h: usize, w: usize) -> Vec<f32> {
+    let (a, b, c, d) = (rng.uniform(0.02, 0.2), rng.uniform(0.02, 0.2), rng.uniform(0.0, 6.0), rng.uniform(0.0, 6.0));
+    (0..h * w)
+        .map(|i| {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            0.5 + 0.25 * (a * x + c).sin() * (b * y + d).cos() + 0.1 * (0.37 * x + 0.11 * y).sin()
+        })
+        .collect()
+}
+
+fn small_motion(rng: &mut Rng) -> (Pose, Pose) {
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let axis = DVec3::new(rng.uniform(-1.0, 1.0) as f64, rng.uniform(-1.0, 1.0) as f64, rng.uniform(-1.0, 1.0) as f64).normalize();
+    let rot = DQuat::from_axis_angle(axis, rng.uniform(0.01, 0.05) as f64);
+    let t = DVec3::new(rng.uniform(-0.05, 0.05) as f64, rng.uniform(-0.05, 0.05) as f64, rng.uniform(-0.05, 0.05) as f64);
+    (t_wi, Pose::from_quat_translation(rot, t).unwrap())
+}
+
+#[test]
+fn image_level_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("image_level_matches_reference");
+    for &(h, w) in &[(48usize, 64usize), (7, 13), (1, 1)] {
+        let gray = rng.vec(h * w, 0.0, 1.0);
+        let g = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &gray).unwrap();
+        let out = poisoned(Shape::new(1, 3, h as u32, w as u32));
+        let mut rec = ctx.recorder("test");
+        record_image_level(ctx, &mut rec, &g, &out).unwrap();
+        rec.submit();
+        assert_close(&format!("image level {h}x{w}"), &out.download(ctx).unwrap(), &image_level_ref(&gray, h, w), 1e-5);
+    }
+}
+
+#[test]
+fn photometric_factor_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("photometric_factor_matches_reference");
+    for &(h, w, nc) in &[(48usize, 64usize, 32usize), (24, 37, 8)] {
+        let (img_i, img_j) = (smooth_image(&mut rng, h, w), smooth_image(&mut rng, h, w));
+        let level_i = image_level_ref(&img_i, h, w);
+        let level_j = image_level_ref(&img_j, h, w);
+        let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
+        let jac = rng.vec(nc * h * w, -0.01, 0.01);
+        let code = rng.vec(nc, -1.0, 1.0);
+        let (t_wi, t_wj) = small_motion(&mut rng);
+        let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0 - 0.3, h as f64 / 2.0 + 0.2, w as u32, h as u32).unwrap();
+        let pair = PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap();
+
+        let s3 = Shape::new(1, 3, h as u32, w as u32);
+        let (li, lj) = (Tensor::upload(ctx, s3, &level_i).unwrap(), Tensor::upload(ctx, s3, &level_j).unwrap());
+        let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
+        let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+        let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
+        let pair_t = pair.upload(ctx).unwrap();
+        let rows = poisoned(Shape::new(1, 1, (h * w) as u32, nc as u32));
+        let res = poisoned(Shape::new(1, 1, 1, (h * w) as u32));
+        let wts = poisoned(Shape::new(1, 1, 1, (h * w) as u32));
+        let mut rec = ctx.recorder("test");
+        let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
+        record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, &out).unwrap();
+        rec.submit();
+        let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+        let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w);
+
+        assert!(g_rows.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
+        let both: Vec<usize> = (0..h * w).filter(|&p| g_wts[p] > 0.0 && r_wts[p] > 0.0).collect();
+        let differ = (0..h * w).filter(|&p| (g_wts[p] > 0.0) != (r_wts[p] > 0.0)).count();
+        assert!(both.len() > h * w / 2, "only {} of {} pixels valid", both.len(), h * w);
+        assert!(differ <= (h * w) / 500 + 1, "{differ} pixels differ in validity");
+        let pick = |v: &[f32], stride: usize| -> Vec<f32> { both.iter().flat_map(|&p| v[p * stride..(p + 1) * stride].to_vec()).collect() };
+        assert_close("residuals", &pick(&g_res, 1), &pick(&r_res, 1), 1e-3);
+        assert_close("weights", &pick(&g_wts, 1), &pick(&r_wts, 1), 1e-3);
+        assert_close("jacobian rows", &pick(&g_rows, nc), &pick(&r_rows, nc), 1e-3);
+    }
+}
+
+#[test]
+fn reference_jacobian_matches_finite_differences() {
+    // On a linear intensity ramp, Sobel/8 is the exact gradient and bilinear sampling is exact, so
+    // the analytic rows must equal central differences of the residual (away from the border).
+    let mut rng = Rng::fresh("reference_jacobian_matches_finite_differences");
+    let (h, w, nc) = (40usize, 56usize, 4usize);
+    let ramp: Vec<f32> = (0..h * w).map(|i| 0.2 + 0.004 * (i % w) as f32 + 0.003 * (i / w) as f32).collect();
+    let level_j = image_level_ref(&ramp, h, w);
+    let level_i = image_level_ref(&smooth_image(&mut rng, h, w), h, w);
+    let p0: Vec<f32> = rng.vec(h * w, 0.4, 0.6);
+    let jac = rng.vec(nc * h * w, -0.02, 0.02);
+    let code = rng.vec(nc, -0.5, 0.5);
+    let (t_wi, t_wj) = small_motion(&mut rng);
+    let k = Intrinsics::new(45.0, 45.0, 27.5, 19.5, w as u32, h as u32).unwrap();
+    let pair = PairParams::new(&t_wi, &t_wj, &k, 2.0, 10.0).unwrap();
+    let (rows, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w);
+    let eps = 1e-2f32;
+    let mut checked = 0;
+    for kk in 0..nc {
+        let mut plus = code.clone();
+        plus[kk] += eps;
+        let mut minus = code.clone();
+        minus[kk] -= eps;
+        let (_, rp, wp) = photometric_ref(&level_i, &level_j, &p0, &jac, &plus, &pair, h, w);
+        let (_, rm, wm) = photometric_ref(&level_i, &level_j, &p0, &jac, &minus, &pair, h, w);
+        for p in 0..h * w {
+            let (x, y) = (p % w, p / w);
+            if wts[p] == 0.0 || wp[p] == 0.0 || wm[p] == 0.0 || x < 3 || y < 3 || x + 4 > w || y + 4 > h {
+                continue;
+            }
+            let fd = (rp[p] as f64 - rm[p] as f64) / (2.0 * eps as f64);
+            let an = rows[p * nc + kk] as f64;
+            assert!((fd - an).abs() <= 2e-4 + 1e-2 * an.abs(), "pixel {p} code {kk}: analytic {an} vs finite difference {fd}");
+            checked += 1;
+        }
+    }
+    assert!(checked > 1000, "only {checked} derivatives checked");
+    let _ = res;
+}
+
+#[test]
+fn bad_pair_parameters_are_errors() {
+    let k = Intrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48).unwrap();
+    let p = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    assert!(PairParams::new(&p, &p, &k, 0.0, 0.1).is_err());
+    assert!(PairParams::new(&p, &p, &k, 2.0, f32::NAN).is_err());
+}

@@ -1,0 +1,92 @@
+// Photometric factor between keyframes i and j at one pyramid level (DESIGN.md, "Multi-view
+// optimisation"), per pixel x of keyframe i:
+//   p = p0_i(x) + J_i(x) c_i,  d = a/p - a,  Y = R_ji d K^-1 (x, 1) + t_ji,  x' = pi(Y),
+//   e = I_i(x) - I_j(x')  (bilinear),  de/dc_i = -(grad I_j(x') . dpi/dY . R_ji K^-1 (x, 1)) (-a/p^2) J_i(x)
+// with Huber weight w = min(1, delta / |e|). Pixels whose proximity is outside (0, 1], whose warp
+// lands behind the camera or outside the valid border of I_j (bilinear neighbours inside) get
+// e = 0, w = 0 and a zero row: the residual vector keeps one entry per pixel, in pixel order.
+// Host-prepended constants: H, W, NC (code size). Per-pair parameters in the uniform `pair`.
+// Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0 [H, W]; jac_i [NC, H, W];
+// rows [H * W, NC]; res, wts [H * W]. dispatch (ceil(W / 16), ceil(H / 16), 1).
+
+struct Pair {
+    // Rotation R_ji, rows; translation t_ji in the w components.
+    r0: vec4<f32>,
+    r1: vec4<f32>,
+    r2: vec4<f32>,
+    // fx, fy, cx, cy at this level.
+    intrinsics: vec4<f32>,
+    // avg_depth a, Huber delta, unused, unused.
+    params: vec4<f32>,
+}
+
+@group(0) @binding(0) var<storage, read> img_i: array<f32>;
+@group(0) @binding(1) var<storage, read> img_j: array<f32>;
+@group(0) @binding(2) var<storage, read> p0: array<f32>;
+@group(0) @binding(3) var<storage, read> jac_i: array<f32>;
+@group(0) @binding(4) var<storage, read> code_i: array<f32>;
+@group(0) @binding(5) var<uniform> pair: Pair;
+@group(0) @binding(6) var<storage, read_write> rows: array<f32>;
+@group(0) @binding(7) var<storage, read_write> res: array<f32>;
+@group(0) @binding(8) var<storage, read_write> wts: array<f32>;
+
+// Bilinear sample of channel `c` of img_j at (x, y), which lies inside [0, W-1) x [0, H-1).
+fn bilinear(c: u32, x: f32, y: f32) -> f32 {
+    let x0 = u32(floor(x));
+    let y0 = u32(floor(y));
+    let fx = x - f32(x0);
+    let fy = y - f32(y0);
+    let i = c * H * W + y0 * W + x0;
+    let top = mix(img_j[i], img_j[i + 1u], fx);
+    let bot = mix(img_j[i + W], img_j[i + W + 1u], fx);
+    return mix(top, bot, fy);
+}
+
+@compute @workgroup_size(16, 16, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= W || gid.y >= H) {
+        return;
+    }
+    let pix = gid.y * W + gid.x;
+    var p = p0[pix];
+    for (var k = 0u; k < NC; k++) {
+        p = fma(jac_i[k * H * W + pix], code_i[k], p);
+    }
+    let a = pair.params.x;
+    let fx = pair.intrinsics.x;
+    let fy = pair.intrinsics.y;
+    let cx = pair.intrinsics.z;
+    let cy = pair.intrinsics.w;
+    let ray = vec3<f32>((f32(gid.x) - cx) / fx, (f32(gid.y) - cy) / fy, 1.0);
+    let rot = mat3x3<f32>(pair.r0.xyz, pair.r1.xyz, pair.r2.xyz); // columns = rows of R: use transpose
+    let r_ray = ray * rot; // row-vector times the matrix whose columns are R's rows = R ray
+    let t = vec3<f32>(pair.r0.w, pair.r1.w, pair.r2.w);
+    var valid = p > 0.0 && p <= 1.0;
+    let d = a / p - a;
+    let y = d * r_ray + t;
+    valid = valid && y.z > 1e-6;
+    let u2 = fx * y.x / y.z + cx;
+    let v2 = fy * y.y / y.z + cy;
+    valid = valid && u2 >= 0.0 && v2 >= 0.0 && u2 < f32(W - 1u) && v2 < f32(H - 1u);
+    var e = 0.0;
+    var w = 0.0;
+    var s = 0.0;
+    if (valid) {
+        e = img_i[pix] - bilinear(0u, u2, v2);
+        let gu = bilinear(1u, u2, v2);
+        let gv = bilinear(2u, u2, v2);
+        let iz = 1.0 / y.z;
+        // d x' / d d = dpi/dY . R ray
+        let du = fx * iz * (r_ray.x - y.x * iz * r_ray.z);
+        let dv = fy * iz * (r_ray.y - y.y * iz * r_ray.z);
+        // de/dp = -(grad . dx'/dd) . dd/dp, dd/dp = -a / p^2
+        s = (gu * du + gv * dv) * a / (p * p);
+        let delta = pair.params.y;
+        w = select(delta / abs(e), 1.0, abs(e) <= delta);
+    }
+    for (var k = 0u; k < NC; k++) {
+        rows[pix * NC + k] = s * jac_i[k * H * W + pix];
+    }
+    res[pix] = e;
+    wts[pix] = w;
+}
