@@ -11,6 +11,7 @@ use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
 use codemapping::optim::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
+use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel};
 use codemapping::optim::photometric::{record_image_level, record_photometric, PairParams, PhotometricOutputs};
 use common::*;
 
@@ -68,6 +69,11 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
     let code = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, &out).unwrap();
+    // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).
+    let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
+    let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c };
+    let options = GaussNewtonOptions { iterations: 1, ..Default::default() };
+    record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &[(0, 1)], &options).unwrap();
     rec.submit();
     ctx.wait().unwrap();
 

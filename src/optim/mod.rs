@@ -3,5 +3,6 @@
 //! photometric / reprojection / geometric factors and the Gauss-Newton loop come next (issue
 //! [optimisation]).
 
+pub mod gauss_newton;
 pub mod normal_equations;
 pub mod photometric;

@@ -1,0 +1,130 @@
+//! Gauss-Newton on the codes of a keyframe window with poses fixed, entirely on the GPU: per
+//! iteration, each photometric pair is evaluated, reduced to its 32 x 32 block and added into the
+//! window's system; the zero-code prior is added; the damped system is solved and the step applied
+//! to the codes. Nothing is read back. Kernels: `wgsl/optim/accumulate.wgsl` plus the factor,
+//! reduction and solve kernels of this stage.
+//!
+//! Not yet here (issue [optimisation]): the reprojection and sparse geometric factors, step
+//! acceptance by cost, coarse-to-fine over the pyramid with per-level iteration counts (the caller
+//! runs levels in turn), window selection by covisibility.
+
+use crate::gpu::common::record_fill;
+use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::keyframe::{Intrinsics, Pose};
+use crate::{Error, Result};
+
+use super::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
+use super::photometric::{record_photometric, PairParams, PhotometricOutputs};
+
+const ACCUMULATE_SRC: &str = include_str!("../../wgsl/optim/accumulate.wgsl");
+
+/// One keyframe of the window at one pyramid level, on the device.
+pub struct KeyframeLevel<'a> {
+    pub pose: Pose,
+    /// Intrinsics at this level.
+    pub intrinsics: Intrinsics,
+    /// `[1, 3, H, W]` image level (see `photometric::record_image_level`).
+    pub image: &'a Tensor,
+    /// `[1, 1, H, W]` zero-code proximity and `[NC, 1, H, W]` its Jacobian.
+    pub prox0: &'a Tensor,
+    pub jacobian: &'a Tensor,
+    /// The keyframe's code (`NC` values), updated in place.
+    pub code: &'a Tensor,
+}
+
+/// Options of [`record_gauss_newton`].
+#[derive(Clone, Copy, Debug)]
+pub struct GaussNewtonOptions {
+    pub iterations: u32,
+    /// Huber threshold of the photometric residual (intensity units).
+    pub huber_delta: f32,
+    /// Weight of the zero-code prior `|c|^2 / 2`.
+    pub prior: f32,
+    /// Levenberg-Marquardt damping: `lambda diag(H) + mu I`.
+    pub lambda: f32,
+    pub mu: f32,
+    /// Proximity constant `a`.
+    pub avg_depth: f32,
+    /// Rows per partial sum in the reduction.
+    pub rows_per_partial: u32,
+}
+
+impl Default for GaussNewtonOptions {
+    fn default() -> Self {
+        GaussNewtonOptions { iterations: 10, huber_delta: 0.1, prior: 1.0, lambda: 0.0, mu: 1e-3, avg_depth: 2.0, rows_per_partial: 256 }
+    }
+}
+
+fn accumulate_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, i0: u32, j0: u32, prior: f32) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
+    let key = format!("accumulate_k{k}_kb{kb}_i{i0}_j{j0}_{:08x}", prior.to_bits());
+    ctx.kernel_entry(&key, entry, || {
+        format!("const PRIOR: f32 = {prior:?}f;\n{}", with_constants(ACCUMULATE_SRC, &[("K", k), ("KB", kb), ("I0", i0), ("J0", j0)]))
+    })
+}
+
+/// Records `options.iterations` Gauss-Newton iterations over the photometric factors `pairs`
+/// (`(i, j)`: keyframe i's pixels compared with keyframe j) of the window `keyframes`.
+pub fn record_gauss_newton(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    keyframes: &[KeyframeLevel],
+    pairs: &[(usize, usize)],
+    options: &GaussNewtonOptions,
+) -> Result<()> {
+    let n = keyframes.len() as u32;
+    if n == 0 || pairs.is_empty() {
+        return Err(Error::invalid("window", format!("{n} keyframes and {} pairs: needs at least one of each", pairs.len())));
+    }
+    let nc = keyframes[0].jacobian.shape.n;
+    let (h, w) = (keyframes[0].prox0.shape.h, keyframes[0].prox0.shape.w);
+    for (i, kf) in keyframes.iter().enumerate() {
+        if kf.jacobian.shape.n != nc || kf.prox0.shape.h != h || kf.prox0.shape.w != w || kf.code.shape.numel() != nc as usize {
+            return Err(Error::invalid(format!("window keyframe {i}"), "level size or code size differs from keyframe 0"));
+        }
+    }
+    for &(i, j) in pairs {
+        if i >= n as usize || j >= n as usize || i == j {
+            return Err(Error::invalid("window pair", format!("({i}, {j}) with {n} keyframes")));
+        }
+    }
+    let k = n * nc;
+    let m = h * w;
+    // Per-pair constants and buffers: built once, reused by every iteration.
+    let params: Vec<Tensor> = pairs
+        .iter()
+        .map(|&(i, j)| {
+            let (a, b) = (&keyframes[i], &keyframes[j]);
+            PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, options.huber_delta)?.upload(ctx)
+        })
+        .collect::<Result<_>>()?;
+    let rows = Tensor::empty(ctx, Shape::new(1, 1, m, nc));
+    let res = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
+    let wts = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
+    let block = Tensor::empty(ctx, system_shape(m, nc, options.rows_per_partial));
+    let total = Tensor::empty(ctx, Shape::new(1, 1, 1, k * k + k));
+    let step = Tensor::empty(ctx, Shape::new(1, 1, 1, k + 1));
+    let groups = |count: u32| [count.div_ceil(64), 1, 1];
+
+    for _ in 0..options.iterations {
+        record_fill(ctx, rec, &total, 0.0)?;
+        for (&(i, j), pair) in pairs.iter().zip(&params) {
+            let (a, b) = (&keyframes[i], &keyframes[j]);
+            let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
+            record_photometric(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, pair, &out)?;
+            record_normal_equations(ctx, rec, &rows, &res, &wts, nc, options.rows_per_partial, &block)?;
+            let i0 = i as u32 * nc;
+            let add = accumulate_kernel(ctx, "add_block", k, nc, i0, i0, options.prior)?;
+            rec.dispatch(&add, &[&total, &block, a.code], groups(nc * nc))?;
+        }
+        for (i, kf) in keyframes.iter().enumerate() {
+            let prior = accumulate_kernel(ctx, "add_prior", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;
+            rec.dispatch(&prior, &[&total, &block, kf.code], groups(nc))?;
+        }
+        record_damped_solve(ctx, rec, &total, k, options.lambda, options.mu, &step)?;
+        for (i, kf) in keyframes.iter().enumerate() {
+            let apply = accumulate_kernel(ctx, "apply_step", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;
+            rec.dispatch(&apply, &[&total, &step, kf.code], groups(nc))?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,87 @@
+//! Gauss-Newton on the GPU recovers a known code: keyframe i's image is rendered from keyframe j's
+//! texture through the depth p0 + J c*, and the optimisation, started at c = 0 with poses fixed,
+//! must bring c close to c* and the photometric cost down by orders of magnitude.
+
+mod common;
+
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::keyframe::{Intrinsics, Pose};
+use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel};
+use codemapping::optim::photometric::{image_level_ref, photometric_ref, PairParams};
+use common::*;
+use glam::{DQuat, DVec3};
+
+fn texture(u: f64, v: f64) -> f64 {
+    0.5 + 0.2 * (0.21 * u + 0.4).sin() * (0.17 * v).cos() + 0.1 * (0.05 * u + 0.08 * v).sin()
+}
+
+#[test]
+fn recovers_a_known_code() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("recovers_a_known_code");
+    let (h, w, nc) = (48usize, 64usize, 8usize);
+    let a = 2.0f64;
+    let k = Intrinsics::new(60.0, 60.0, 31.5, 23.5, w as u32, h as u32).unwrap();
+    // Smooth code basis, zero-code proximity 0.5 (depth 2 m).
+    let jac: Vec<f32> = (0..nc * h * w)
+        .map(|i| {
+            let (kk, p) = (i / (h * w), i % (h * w));
+            let (u, v) = ((p % w) as f64 / w as f64, (p / w) as f64 / h as f64);
+            let phase = kk as f64 * 0.7;
+            (0.03 * ((kk as f64 + 1.0) * 1.3 * u + phase).sin() * ((kk % 3) as f64 * 1.7 * v + phase).cos()) as f32
+        })
+        .collect();
+    let p0 = vec![0.5f32; h * w];
+    let c_true: Vec<f32> = rng.vec(nc, -1.0, 1.0);
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let t_wj = Pose::from_quat_translation(DQuat::from_rotation_y(0.02), DVec3::new(0.15, 0.02, 0.03)).unwrap();
+    let pair = PairParams::new(&t_wi, &t_wj, &k, a as f32, 0.1).unwrap();
+
+    // Keyframe j: the texture on its pixel grid. Keyframe i: the texture seen through the true depth.
+    let gray_j: Vec<f32> = (0..h * w).map(|p| texture((p % w) as f64, (p / w) as f64) as f32).collect();
+    let t_ji = Pose::relative(&t_wi, &t_wj);
+    let gray_i: Vec<f32> = (0..h * w)
+        .map(|p| {
+            let (u, v) = ((p % w) as f64, (p / w) as f64);
+            let prox = 0.5 + (0..nc).map(|kk| jac[kk * h * w + p] as f64 * c_true[kk] as f64).sum::<f64>();
+            let d = a / prox - a;
+            let x = t_ji.transform_point(d * DVec3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0));
+            texture(k.fx * x.x / x.z + k.cx, k.fy * x.y / x.z + k.cy) as f32
+        })
+        .collect();
+    let (level_i, level_j) = (image_level_ref(&gray_i, h, w), image_level_ref(&gray_j, h, w));
+
+    let s3 = Shape::new(1, 3, h as u32, w as u32);
+    let img_i = Tensor::upload(ctx, s3, &level_i).unwrap();
+    let img_j = Tensor::upload(ctx, s3, &level_j).unwrap();
+    let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
+    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+    let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
+    let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
+    let window = [
+        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i },
+        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j },
+    ];
+    let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, ..Default::default() };
+    let before = ctx.transfers.snapshot();
+    let mut rec = ctx.recorder("gauss-newton");
+    record_gauss_newton(ctx, &mut rec, &window, &[(0, 1)], &options).unwrap();
+    rec.submit();
+    ctx.wait().unwrap();
+    let d = ctx.transfers.snapshot() - before;
+    assert_eq!(d.downloads, 0, "the optimisation reads nothing back");
+    assert_eq!(d.uploads, 1, "one upload: the pair's constants");
+
+    let c = code_i.download(ctx).unwrap();
+    let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+    let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
+    let cost = |code: &[f32]| {
+        let (_, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, code, &pair, h, w);
+        res.iter().zip(&wts).map(|(e, w)| (w * e * e) as f64).sum::<f64>()
+    };
+    let (c0, c1) = (cost(&vec![0.0; nc]), cost(&c));
+    eprintln!("code error {err:.4} of {norm:.4}; cost {c0:.4e} -> {c1:.4e}; c = {c:?}, c* = {c_true:?}");
+    assert!(err < 0.1 * norm, "code error {err} of |c*| = {norm}");
+    assert!(c1 < 0.01 * c0, "cost {c0} -> {c1}");
+    assert_eq!(code_j.download(ctx).unwrap(), vec![0.0; nc], "keyframe j has no factor of its own: only the prior, at its minimum");
+}

@@ -1,0 +1,51 @@
+// Assembling the window's normal equations and applying the step, all on the GPU. The system
+// buffers hold H (K x K, row-major) then g (K values), as normal_equations.wgsl leaves them.
+// Entry points (host-prepended constants K: unknowns of the window, KB: unknowns of one keyframe,
+// I0, J0: block offsets, PRIOR: f32 weight of the zero-code prior):
+//   add_block:  total.H[I0.., J0..] += block.H (KB x KB); when I0 == J0 also total.g[I0..] += block.g
+//   add_prior:  total.H[d, d] += PRIOR, total.g[d] += PRIOR * code[d - I0]  for d in [I0, I0 + KB)
+//   apply_step: code[d] += delta[I0 + d] when the solve succeeded (status delta[K] == 1)
+// Each call is its own dispatch, in the order the host records them: the sums are deterministic.
+// dispatch (ceil(KB * KB / 64), 1, 1).
+
+@group(0) @binding(0) var<storage, read_write> total: array<f32>;
+@group(0) @binding(1) var<storage, read> block: array<f32>;
+@group(0) @binding(2) var<storage, read_write> code: array<f32>;
+
+@compute @workgroup_size(64, 1, 1)
+fn add_block(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let e = gid.x;
+    if (e >= KB * KB) {
+        return;
+    }
+    let r = e / KB;
+    let c = e % KB;
+    let t = (I0 + r) * K + J0 + c;
+    total[t] = total[t] + block[e];
+    if (I0 == J0 && c == 0u) {
+        total[K * K + I0 + r] = total[K * K + I0 + r] + block[KB * KB + r];
+    }
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn add_prior(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let d = gid.x;
+    if (d >= KB) {
+        return;
+    }
+    let t = (I0 + d) * K + I0 + d;
+    total[t] = total[t] + PRIOR;
+    total[K * K + I0 + d] = total[K * K + I0 + d] + PRIOR * code[d];
+}
+
+// Here `block` is the solver's output: delta (K values) then its status.
+@compute @workgroup_size(64, 1, 1)
+fn apply_step(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let d = gid.x;
+    if (d >= KB) {
+        return;
+    }
+    if (block[K] == 1.0) {
+        code[d] = code[d] + block[I0 + d];
+    }
+}
