@@ -72,7 +72,7 @@ fn every_used_variant_validates_and_every_source_is_used() {
     // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).
     let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c };
-    let options = GaussNewtonOptions { iterations: 1, ..Default::default() };
+    let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), ..Default::default() };
     record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &[(0, 1)], &options).unwrap();
     rec.submit();
     ctx.wait().unwrap();

@@ -1,10 +1,11 @@
 //! Gauss-Newton on the codes of a keyframe window with poses fixed, entirely on the GPU: per
-//! iteration, each photometric pair is evaluated, reduced to its 32 x 32 block and added into the
-//! window's system; the zero-code prior is added; the damped system is solved and the step applied
+//! iteration, each pair's photometric factor is evaluated, reduced to its 32 x 32 block and added
+//! into the window's system, and its sparse geometric factor (coupling both codes) to its 64 x 64
+//! block; the zero-code prior is added; the damped system is solved and the step applied
 //! to the codes. Nothing is read back. Kernels: `wgsl/optim/accumulate.wgsl` plus the factor,
 //! reduction and solve kernels of this stage.
 //!
-//! Not yet here (issue [optimisation]): the reprojection and sparse geometric factors, step
+//! Not yet here (issue [optimisation]): the reprojection factor, step
 //! acceptance by cost, coarse-to-fine over the pyramid with per-level iteration counts (the caller
 //! runs levels in turn), window selection by covisibility.
 
@@ -13,6 +14,7 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
+use super::geometric::{record_geometric, sample_grid, GeometricInputs, GeometricOutputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
 use super::photometric::{record_photometric, PairParams, PhotometricOutputs};
 
@@ -47,11 +49,30 @@ pub struct GaussNewtonOptions {
     pub avg_depth: f32,
     /// Rows per partial sum in the reduction.
     pub rows_per_partial: u32,
+    /// Weight of the photometric factor (1 / variance of the intensity residual).
+    pub photometric_weight: f32,
+    /// The sparse geometric factor: grid spacing in pixels (`None`: not used), weight (1 / variance
+    /// of the proximity residual) and Huber threshold (proximity units).
+    pub geometric_step: Option<u32>,
+    pub geometric_weight: f32,
+    pub geometric_huber: f32,
 }
 
 impl Default for GaussNewtonOptions {
     fn default() -> Self {
-        GaussNewtonOptions { iterations: 10, huber_delta: 0.1, prior: 1.0, lambda: 0.0, mu: 1e-3, avg_depth: 2.0, rows_per_partial: 256 }
+        GaussNewtonOptions {
+            iterations: 10,
+            huber_delta: 0.1,
+            prior: 1.0,
+            lambda: 0.0,
+            mu: 1e-3,
+            avg_depth: 2.0,
+            rows_per_partial: 256,
+            photometric_weight: 1.0,
+            geometric_step: None,
+            geometric_weight: 1.0,
+            geometric_huber: 0.05,
+        }
     }
 }
 
@@ -62,8 +83,9 @@ fn accumulate_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, i0: u32, j0
     })
 }
 
-/// Records `options.iterations` Gauss-Newton iterations over the photometric factors `pairs`
-/// (`(i, j)`: keyframe i's pixels compared with keyframe j) of the window `keyframes`.
+/// Records `options.iterations` Gauss-Newton iterations over the factors of `pairs` (`(i, j)`:
+/// keyframe i's pixels compared with keyframe j): photometric, and sparse geometric when
+/// `options.geometric_step` is set.
 pub fn record_gauss_newton(
     ctx: &GpuContext,
     rec: &mut Recorder,
@@ -90,13 +112,31 @@ pub fn record_gauss_newton(
     let k = n * nc;
     let m = h * w;
     // Per-pair constants and buffers: built once, reused by every iteration.
-    let params: Vec<Tensor> = pairs
-        .iter()
-        .map(|&(i, j)| {
-            let (a, b) = (&keyframes[i], &keyframes[j]);
-            PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, options.huber_delta)?.upload(ctx)
-        })
-        .collect::<Result<_>>()?;
+    let pair_params = |delta: f32, weight: f32| -> Result<Vec<Tensor>> {
+        pairs
+            .iter()
+            .map(|&(i, j)| {
+                let (a, b) = (&keyframes[i], &keyframes[j]);
+                PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, delta)?.with_weight(weight)?.upload(ctx)
+            })
+            .collect()
+    };
+    let params = pair_params(options.huber_delta, options.photometric_weight)?;
+    let geometric = match options.geometric_step {
+        Some(step) => {
+            let (sw, sh) = sample_grid(h, w, step);
+            let samples = sw * sh;
+            Some((
+                step,
+                pair_params(options.geometric_huber, options.geometric_weight)?,
+                Tensor::empty(ctx, Shape::new(1, 1, samples, 2 * nc)),
+                Tensor::empty(ctx, Shape::new(1, 1, 1, samples)),
+                Tensor::empty(ctx, Shape::new(1, 1, 1, samples)),
+                Tensor::empty(ctx, system_shape(samples, 2 * nc, options.rows_per_partial)),
+            ))
+        }
+        None => None,
+    };
     let rows = Tensor::empty(ctx, Shape::new(1, 1, m, nc));
     let res = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
     let wts = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
@@ -115,6 +155,16 @@ pub fn record_gauss_newton(
             let i0 = i as u32 * nc;
             let add = accumulate_kernel(ctx, "add_block", k, nc, i0, i0, options.prior)?;
             rec.dispatch(&add, &[&total, &block, a.code], groups(nc * nc))?;
+        }
+        if let Some((step, gparams, grows, gres, gwts, gblock)) = &geometric {
+            for (&(i, j), pair) in pairs.iter().zip(gparams) {
+                let (a, b) = (&keyframes[i], &keyframes[j]);
+                let inp = GeometricInputs { p0_i: a.prox0, jac_i: a.jacobian, code_i: a.code, p0_j: b.prox0, jac_j: b.jacobian, code_j: b.code };
+                record_geometric(ctx, rec, &inp, pair, *step, &GeometricOutputs { rows: grows, res: gres, wts: gwts })?;
+                record_normal_equations(ctx, rec, grows, gres, gwts, 2 * nc, options.rows_per_partial, gblock)?;
+                let add = accumulate_kernel(ctx, "add_pair_block", k, nc, i as u32 * nc, j as u32 * nc, options.prior)?;
+                rec.dispatch(&add, &[&total, gblock, a.code], groups(4 * nc * nc))?;
+            }
         }
         for (i, kf) in keyframes.iter().enumerate() {
             let prior = accumulate_kernel(ctx, "add_prior", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;

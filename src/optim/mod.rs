@@ -4,5 +4,6 @@
 //! [optimisation]).
 
 pub mod gauss_newton;
+pub mod geometric;
 pub mod normal_equations;
 pub mod photometric;

@@ -18,6 +18,8 @@ pub struct PairParams {
     pub intrinsics: [f32; 4],
     pub avg_depth: f32,
     pub huber_delta: f32,
+    /// The factor's weight (inverse variance of its residual), multiplied into the Huber weight.
+    pub weight: f32,
 }
 
 impl PairParams {
@@ -38,10 +40,18 @@ impl PairParams {
             let rr = r.row(row);
             *out = [rr.x as f32, rr.y as f32, rr.z as f32, t[row] as f32];
         }
-        Ok(PairParams { rt, intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], avg_depth, huber_delta })
+        Ok(PairParams { rt, intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], avg_depth, huber_delta, weight: 1.0 })
     }
 
-    /// The uniform's 20 floats: three (R row, t) vec4s, intrinsics, (a, delta, 0, 0).
+    /// The same with another factor weight.
+    pub fn with_weight(self, weight: f32) -> Result<PairParams> {
+        if !(weight.is_finite() && weight >= 0.0) {
+            return Err(Error::invalid("factor weight", format!("{weight} must be finite and >= 0")));
+        }
+        Ok(PairParams { weight, ..self })
+    }
+
+    /// The uniform's 20 floats: three (R row, t) vec4s, intrinsics, (a, delta, weight, 0).
     pub fn to_uniform(&self) -> [f32; 20] {
         let mut u = [0.0f32; 20];
         for r in 0..3 {
@@ -50,6 +60,7 @@ impl PairParams {
         u[12..16].copy_from_slice(&self.intrinsics);
         u[16] = self.avg_depth;
         u[17] = self.huber_delta;
+        u[18] = self.weight;
         u
     }
 
@@ -192,7 +203,8 @@ pub fn photometric_ref(
             }
             let delta = pair.huber_delta as f64;
             res[pix] = e as f32;
-            wts[pix] = if e.abs() <= delta { 1.0 } else { (delta / e.abs()) as f32 };
+            let huber = if e.abs() <= delta { 1.0 } else { delta / e.abs() };
+            wts[pix] = (huber * pair.weight as f64) as f32;
         }
     }
     (rows, res, wts)

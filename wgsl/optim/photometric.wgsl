@@ -2,7 +2,7 @@
 // optimisation"), per pixel x of keyframe i:
 //   p = p0_i(x) + J_i(x) c_i,  d = a/p - a,  Y = R_ji d K^-1 (x, 1) + t_ji,  x' = pi(Y),
 //   e = I_i(x) - I_j(x')  (bilinear),  de/dc_i = -(grad I_j(x') . dpi/dY . R_ji K^-1 (x, 1)) (-a/p^2) J_i(x)
-// with Huber weight w = min(1, delta / |e|). Pixels whose proximity is outside (0, 1], whose warp
+// with weight w = factor weight x Huber min(1, delta / |e|). Pixels whose proximity is outside (0, 1], whose warp
 // lands behind the camera or outside the valid border of I_j (bilinear neighbours inside) get
 // e = 0, w = 0 and a zero row: the residual vector keeps one entry per pixel, in pixel order.
 // Host-prepended constants: H, W, NC (code size). Per-pair parameters in the uniform `pair`.
@@ -16,7 +16,7 @@ struct Pair {
     r2: vec4<f32>,
     // fx, fy, cx, cy at this level.
     intrinsics: vec4<f32>,
-    // avg_depth a, Huber delta, unused, unused.
+    // avg_depth a, Huber delta, factor weight (multiplies the Huber weight), unused.
     params: vec4<f32>,
 }
 
@@ -82,7 +82,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         // de/dp = -(grad . dx'/dd) . dd/dp, dd/dp = -a / p^2
         s = (gu * du + gv * dv) * a / (p * p);
         let delta = pair.params.y;
-        w = select(delta / abs(e), 1.0, abs(e) <= delta);
+        w = select(delta / abs(e), 1.0, abs(e) <= delta) * pair.params.z;
     }
     for (var k = 0u; k < NC; k++) {
         rows[pix * NC + k] = s * jac_i[k * H * W + pix];

@@ -1,0 +1,144 @@
+//! The sparse geometric factor between two keyframes at one level (`wgsl/optim/geometric.wgsl`):
+//! on a fixed grid of pixels of keyframe i, the proximity of the warped point against keyframe j's
+//! proximity where it lands; residual, Huber weight and a Jacobian row over both codes. With its
+//! plain-Rust reference.
+
+use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::{Error, Result};
+
+use super::photometric::PairParams;
+
+const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
+
+/// Samples per row and column of the grid with spacing `step` on a `w x h` level.
+pub fn sample_grid(h: u32, w: u32, step: u32) -> (u32, u32) {
+    let step = step.max(1);
+    ((w - step / 2).div_ceil(step), (h - step / 2).div_ceil(step))
+}
+
+/// Outputs, one entry per grid sample (row-major over the grid).
+pub struct GeometricOutputs<'a> {
+    /// `[samples, 2 NC]`: d r / d c_i, then d r / d c_j.
+    pub rows: &'a Tensor,
+    pub res: &'a Tensor,
+    pub wts: &'a Tensor,
+}
+
+/// The two keyframes' proximity, Jacobian and code at one level.
+pub struct GeometricInputs<'a> {
+    pub p0_i: &'a Tensor,
+    pub jac_i: &'a Tensor,
+    pub code_i: &'a Tensor,
+    pub p0_j: &'a Tensor,
+    pub jac_j: &'a Tensor,
+    pub code_j: &'a Tensor,
+}
+
+/// Records the geometric factor of the pair (`pair` from [`PairParams::upload`], T_ji and keyframe
+/// i's intrinsics; both keyframes share the level size) on a grid with spacing `step`.
+pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInputs, pair: &Tensor, step: u32, out: &GeometricOutputs) -> Result<()> {
+    let (h, w) = (inp.p0_i.shape.h, inp.p0_i.shape.w);
+    let nc = inp.jac_i.shape.n;
+    if step == 0 || step > h.min(w) {
+        return Err(Error::invalid("geometric factor step", format!("{step} on a {w}x{h} level")));
+    }
+    let (sw, sh) = sample_grid(h, w, step);
+    let samples = (sw * sh) as usize;
+    let checks = [
+        ("proximity j", inp.p0_j.shape == inp.p0_i.shape),
+        ("jacobian i", inp.jac_i.shape == Shape::new(nc, 1, h, w)),
+        ("jacobian j", inp.jac_j.shape == Shape::new(nc, 1, h, w)),
+        ("codes", inp.code_i.shape.numel() == nc as usize && inp.code_j.shape.numel() == nc as usize),
+        ("pair parameters", pair.shape.numel() == 20),
+        ("rows", out.rows.shape.numel() == samples * 2 * nc as usize),
+        ("residuals", out.res.shape.numel() == samples),
+        ("weights", out.wts.shape.numel() == samples),
+    ];
+    for (what, ok) in checks {
+        if !ok {
+            return Err(Error::invalid(format!("geometric factor {what}"), format!("does not match a {w}x{h} level, {nc} code values, {samples} samples")));
+        }
+    }
+    let kernel = ctx.kernel(&format!("geometric_{h}x{w}_nc{nc}_s{step}"), || {
+        with_constants(GEOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)])
+    })?;
+    let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts];
+    rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])
+}
+
+/// Plain-Rust reference of [`record_geometric`] (f64 arithmetic): `(rows, res, wts)`.
+#[allow(clippy::too_many_arguments)]
+pub fn geometric_ref(
+    p0_i: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    p0_j: &[f32],
+    jac_j: &[f32],
+    code_j: &[f32],
+    pair: &PairParams,
+    h: usize,
+    w: usize,
+    step: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let nc = code_i.len();
+    let hw = h * w;
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let (sw, sh) = (sw as usize, sh as usize);
+    let (mut rows, mut res, mut wts) = (vec![0.0f32; sw * sh * 2 * nc], vec![0.0f32; sw * sh], vec![0.0f32; sw * sh]);
+    let [fx, fy, cx, cy] = pair.intrinsics.map(|v| v as f64);
+    let a = pair.avg_depth as f64;
+    let rt = pair.rt.map(|r| r.map(|v| v as f64));
+    let prox = |p0: &[f32], jac: &[f32], code: &[f32], pix: usize| {
+        p0[pix] as f64 + (0..nc).map(|k| jac[k * hw + pix] as f64 * code[k] as f64).sum::<f64>()
+    };
+    for gy in 0..sh {
+        for gx in 0..sw {
+            let s = gy * sw + gx;
+            let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
+            let pix = v * w + u;
+            let p = prox(p0_i, jac_i, code_i, pix);
+            if !(p > 0.0 && p <= 1.0) {
+                continue;
+            }
+            let d = a / p - a;
+            let ray = [(u as f64 - cx) / fx, (v as f64 - cy) / fy, 1.0];
+            let r_ray: [f64; 3] = std::array::from_fn(|r| rt[r][0] * ray[0] + rt[r][1] * ray[1] + rt[r][2] * ray[2]);
+            let y: [f64; 3] = std::array::from_fn(|r| d * r_ray[r] + rt[r][3]);
+            if y[2] <= 1e-6 {
+                continue;
+            }
+            let (u2, v2) = (fx * y[0] / y[2] + cx, fy * y[1] / y[2] + cy);
+            if !(u2 >= 0.0 && v2 >= 0.0 && u2 < (w - 1) as f64 && v2 < (h - 1) as f64) {
+                continue;
+            }
+            let (x0, y0) = (u2.floor() as usize, v2.floor() as usize);
+            let (fu, fv) = (u2 - x0 as f64, v2 - y0 as f64);
+            let i00 = y0 * w + x0;
+            let q = [i00, i00 + 1, i00 + w, i00 + w + 1].map(|i| prox(p0_j, jac_j, code_j, i));
+            let pj = (q[0] * (1.0 - fu) + q[1] * fu) * (1.0 - fv) + (q[2] * (1.0 - fu) + q[3] * fu) * fv;
+            if !(pj > 0.0 && pj <= 1.0) {
+                continue;
+            }
+            let dpj_du = (q[1] - q[0]) * (1.0 - fv) + (q[3] - q[2]) * fv;
+            let dpj_dv = (q[2] - q[0]) * (1.0 - fu) + (q[3] - q[1]) * fu;
+            let r = a / (y[2] + a) - pj;
+            let iz = 1.0 / y[2];
+            let du = fx * iz * (r_ray[0] - y[0] * iz * r_ray[2]);
+            let dv = fy * iz * (r_ray[1] - y[1] * iz * r_ray[2]);
+            let dr_dd = -a / ((y[2] + a) * (y[2] + a)) * r_ray[2] - (dpj_du * du + dpj_dv * dv);
+            let si = dr_dd * (-a / (p * p));
+            for k in 0..nc {
+                rows[s * 2 * nc + k] = (si * jac_i[k * hw + pix] as f64) as f32;
+                let b = k * hw + i00;
+                let jj = (jac_j[b] as f64 * (1.0 - fu) + jac_j[b + 1] as f64 * fu) * (1.0 - fv)
+                    + (jac_j[b + w] as f64 * (1.0 - fu) + jac_j[b + w + 1] as f64 * fu) * fv;
+                rows[s * 2 * nc + nc + k] = -jj as f32;
+            }
+            let delta = pair.huber_delta as f64;
+            res[s] = r as f32;
+            let huber = if r.abs() <= delta { 1.0 } else { delta / r.abs() };
+            wts[s] = (huber * pair.weight as f64) as f32;
+        }
+    }
+    (rows, res, wts)
+}

@@ -1,0 +1,130 @@
+//! The sparse geometric factor's kernel against its f64 reference on fresh random inputs (outputs
+//! poisoned first), and the reference's two-code Jacobian against central finite differences.
+//! Tolerance 1e-3 relative over samples valid in both (f32 warps).
+
+mod common;
+
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::keyframe::{Intrinsics, Pose};
+use codemapping::optim::geometric::*;
+use codemapping::optim::photometric::PairParams;
+use common::*;
+use glam::{DQuat, DVec3};
+
+struct Case {
+    h: usize,
+    w: usize,
+    nc: usize,
+    p0_i: Vec<f32>,
+    jac_i: Vec<f32>,
+    code_i: Vec<f32>,
+    p0_j: Vec<f32>,
+    jac_j: Vec<f32>,
+    code_j: Vec<f32>,
+    pair: PairParams,
+}
+
+fn smooth(rng: &mut Rng, n: usize, w: usize, amp: f32, base: f32) -> Vec<f32> {
+    let (a, b, c) = (rng.uniform(0.02, 0.15), rng.uniform(0.02, 0.15), rng.uniform(0.0, 6.0));
+    (0..n).map(|i| base + amp * ((a * (i % w) as f32 + c).sin() * (b * ((i / w) % 1000) as f32).cos())).collect()
+}
+
+fn case(rng: &mut Rng, h: usize, w: usize, nc: usize) -> Case {
+    let k = Intrinsics::new(0.9 * w as f64, 0.9 * w as f64, w as f64 / 2.0, h as f64 / 2.0, w as u32, h as u32).unwrap();
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let t_wj = Pose::from_quat_translation(DQuat::from_rotation_x(0.02), DVec3::new(0.1, -0.03, 0.05)).unwrap();
+    Case {
+        h,
+        w,
+        nc,
+        p0_i: smooth(rng, h * w, w, 0.1, 0.5),
+        jac_i: smooth(rng, nc * h * w, w, 0.02, 0.0),
+        code_i: rng.vec(nc, -1.0, 1.0),
+        p0_j: smooth(rng, h * w, w, 0.1, 0.5),
+        jac_j: smooth(rng, nc * h * w, w, 0.02, 0.0),
+        code_j: rng.vec(nc, -1.0, 1.0),
+        pair: PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap().with_weight(2.5).unwrap(),
+    }
+}
+
+#[test]
+fn geometric_factor_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("geometric_factor_matches_reference");
+    for &(h, w, nc, step) in &[(48usize, 64usize, 32usize, 4usize), (23, 41, 5, 3)] {
+        let c = case(&mut rng, h, w, nc);
+        let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+        let samples = (sw * sh) as usize;
+        let lvl = Shape::new(1, 1, h as u32, w as u32);
+        let jac = Shape::new(nc as u32, 1, h as u32, w as u32);
+        let code = Shape::new(1, nc as u32, 1, 1);
+        let up = |s: Shape, v: &[f32]| Tensor::upload(ctx, s, v).unwrap();
+        let (p0_i, jac_i, code_i) = (up(lvl, &c.p0_i), up(jac, &c.jac_i), up(code, &c.code_i));
+        let (p0_j, jac_j, code_j) = (up(lvl, &c.p0_j), up(jac, &c.jac_j), up(code, &c.code_j));
+        let pair = c.pair.upload(ctx).unwrap();
+        let rows = poisoned(Shape::new(1, 1, samples as u32, 2 * nc as u32));
+        let res = poisoned(Shape::new(1, 1, 1, samples as u32));
+        let wts = poisoned(Shape::new(1, 1, 1, samples as u32));
+        let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j };
+        let mut rec = ctx.recorder("test");
+        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, &GeometricOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        rec.submit();
+        let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+        let (r_rows, r_res, r_wts) = geometric_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step);
+        assert!(g_rows.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written");
+        let both: Vec<usize> = (0..samples).filter(|&s| g_wts[s] > 0.0 && r_wts[s] > 0.0).collect();
+        let differ = (0..samples).filter(|&s| (g_wts[s] > 0.0) != (r_wts[s] > 0.0)).count();
+        assert!(both.len() > samples / 2, "only {} of {samples} samples valid", both.len());
+        assert!(differ <= samples / 200 + 1, "{differ} samples differ in validity");
+        let pick = |v: &[f32], n: usize| -> Vec<f32> { both.iter().flat_map(|&s| v[s * n..(s + 1) * n].to_vec()).collect() };
+        assert_close("residuals", &pick(&g_res, 1), &pick(&r_res, 1), 1e-3);
+        assert_close("weights", &pick(&g_wts, 1), &pick(&r_wts, 1), 1e-3);
+        assert_close("rows", &pick(&g_rows, 2 * nc), &pick(&r_rows, 2 * nc), 1e-3);
+    }
+}
+
+#[test]
+fn reference_jacobian_matches_finite_differences() {
+    let mut rng = Rng::fresh("geometric reference_jacobian_matches_finite_differences");
+    let (h, w, nc, step) = (40usize, 56usize, 3usize, 3usize);
+    let c = case(&mut rng, h, w, nc);
+    let eval = |ci: &[f32], cj: &[f32]| geometric_ref(&c.p0_i, &c.jac_i, ci, &c.p0_j, &c.jac_j, cj, &c.pair, h, w, step);
+    let (rows, _, wts) = eval(&c.code_i, &c.code_j);
+    let eps = 1e-3f32;
+    let (mut checked, mut off) = (0, 0);
+    for which in 0..2 {
+        for k in 0..nc {
+            let bump = |sign: f32| {
+                let (mut ci, mut cj) = (c.code_i.clone(), c.code_j.clone());
+                if which == 0 { ci[k] += sign * eps } else { cj[k] += sign * eps }
+                eval(&ci, &cj)
+            };
+            let ((_, rp, wp), (_, rm, wm)) = (bump(1.0), bump(-1.0));
+            for s in 0..wts.len() {
+                if wts[s] == 0.0 || wp[s] == 0.0 || wm[s] == 0.0 {
+                    continue;
+                }
+                let fd = (rp[s] as f64 - rm[s] as f64) / (2.0 * eps as f64);
+                let an = rows[s * 2 * nc + which * nc + k] as f64;
+                checked += 1;
+                // A finite difference across a bilinear cell edge averages two slopes: allow a few.
+                if (fd - an).abs() > 1e-5 + 1e-2 * an.abs() {
+                    off += 1;
+                }
+            }
+        }
+    }
+    assert!(checked > 500, "only {checked} derivatives checked");
+    assert!(off * 50 <= checked, "{off} of {checked} derivatives disagree with finite differences");
+}
+
+#[test]
+fn bad_step_is_an_error() {
+    let ctx = ctx();
+    let t = Tensor::empty(ctx, Shape::new(1, 1, 8, 8));
+    let inp = GeometricInputs { p0_i: &t, jac_i: &t, code_i: &t, p0_j: &t, jac_j: &t, code_j: &t };
+    let out = GeometricOutputs { rows: &t, res: &t, wts: &t };
+    let mut rec = ctx.recorder("test");
+    assert!(record_geometric(ctx, &mut rec, &inp, &t, 0, &out).is_err());
+    assert!(record_geometric(ctx, &mut rec, &inp, &t, 9, &out).is_err());
+}
