@@ -12,9 +12,6 @@ use common::*;
 use glam::{DQuat, DVec3};
 
 struct Case {
-    h: usize,
-    w: usize,
-    nc: usize,
     p0_i: Vec<f32>,
     jac_i: Vec<f32>,
     code_i: Vec<f32>,
@@ -34,9 +31,6 @@ fn case(rng: &mut Rng, h: usize, w: usize, nc: usize) -> Case {
     let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
     let t_wj = Pose::from_quat_translation(DQuat::from_rotation_x(0.02), DVec3::new(0.1, -0.03, 0.05)).unwrap();
     Case {
-        h,
-        w,
-        nc,
         p0_i: smooth(rng, h * w, w, 0.1, 0.5),
         jac_i: smooth(rng, nc * h * w, w, 0.02, 0.0),
         code_i: rng.vec(nc, -1.0, 1.0),
