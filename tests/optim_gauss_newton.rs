@@ -7,7 +7,7 @@ mod common;
 
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
-use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel};
+use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
 use codemapping::optim::photometric::{image_level_ref, photometric_ref, PairParams};
 use common::*;
 use glam::{DQuat, DVec3};
@@ -68,7 +68,7 @@ fn recovers_a_known_code() {
     let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, ..Default::default() };
     let before = ctx.transfers.snapshot();
     let mut rec = ctx.recorder("gauss-newton");
-    record_gauss_newton(ctx, &mut rec, &window, &[(0, 1)], &options).unwrap();
+    record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
     rec.submit();
     ctx.wait().unwrap();
     let d = ctx.transfers.snapshot() - before;
@@ -126,7 +126,7 @@ fn geometric_factor_carries_depth_to_the_second_keyframe() {
     ];
     let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, geometric_step: Some(4), geometric_weight: 100.0, ..Default::default() };
     let mut rec = ctx.recorder("gauss-newton");
-    record_gauss_newton(ctx, &mut rec, &window, &[(0, 1)], &options).unwrap();
+    record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
     rec.submit();
     let (ci, cj) = (code_i.download(ctx).unwrap(), code_j.download(ctx).unwrap());
     eprintln!("c_i {ci:?} (true {c_i_true:?}), c_j {cj:?} (true {c_j_true:?})");
@@ -134,4 +134,43 @@ fn geometric_factor_carries_depth_to_the_second_keyframe() {
         assert!((got[0] - want[0]).abs() < 0.05 * want[0].abs(), "{name}[0] = {} vs {}", got[0], want[0]);
         assert!(got[1].abs() < 0.1, "{name}[1] = {} (plane has no slope)", got[1]);
     }
+}
+
+#[test]
+fn reprojection_alone_recovers_the_depth_of_matched_keypoints() {
+    // Photometric weight 0: only keypoint matches (projected through a plane at 2.4 m) constrain c_i.
+    let ctx = ctx();
+    let (h, w, nc) = (48usize, 64usize, 2usize);
+    let a = 2.0f64;
+    let k = Intrinsics::new(60.0, 60.0, 31.5, 23.5, w as u32, h as u32).unwrap();
+    let jac: Vec<f32> = (0..nc * h * w).map(|i| if i < h * w { 0.03 } else { (0.03 * ((i % w) as f64 / w as f64 - 0.5)) as f32 }).collect();
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let t_wj = Pose::from_quat_translation(DQuat::from_rotation_y(-0.03), DVec3::new(0.2, 0.0, 0.05)).unwrap();
+    let t_ji = Pose::relative(&t_wi, &t_wj);
+    let mut matches = Vec::new();
+    for v in (4..h - 4).step_by(5) {
+        for u in (4..w - 4).step_by(5) {
+            let (uf, vf) = (u as f64 + 0.3, v as f64 + 0.6);
+            let x = t_ji.transform_point(2.4 * DVec3::new((uf - k.cx) / k.fx, (vf - k.cy) / k.fy, 1.0));
+            matches.push([uf as f32, vf as f32, (k.fx * x.x / x.z + k.cx) as f32, (k.fy * x.y / x.z + k.cy) as f32]);
+        }
+    }
+    let m_t = codemapping::optim::reprojection::upload_matches(ctx, &matches).unwrap();
+    let s3 = Shape::new(1, 3, h as u32, w as u32);
+    let img = Tensor::upload(ctx, s3, &vec![0.5; 3 * h * w]).unwrap();
+    let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &vec![0.5; h * w]).unwrap();
+    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+    let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
+    let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
+    let window = [
+        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_i },
+        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_j },
+    ];
+    let options = GaussNewtonOptions { iterations: 10, prior: 1e-4, photometric_weight: 0.0, ..Default::default() };
+    let mut rec = ctx.recorder("gauss-newton");
+    record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: Some(&m_t) }], &options).unwrap();
+    rec.submit();
+    let ci = code_i.download(ctx).unwrap();
+    let want = ((a / (2.4 + a) - 0.5) / 0.03) as f32;
+    assert!((ci[0] - want).abs() < 0.01 * want.abs() && ci[1].abs() < 0.05, "c_i = {ci:?}, want [{want}, 0]");
 }

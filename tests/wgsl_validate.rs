@@ -11,7 +11,7 @@ use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
 use codemapping::optim::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
-use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel};
+use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
 use codemapping::optim::photometric::{record_image_level, record_photometric, PairParams, PhotometricOutputs};
 use common::*;
 
@@ -73,7 +73,9 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c };
     let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), ..Default::default() };
-    record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &[(0, 1)], &options).unwrap();
+    let matches = codemapping::optim::reprojection::upload_matches(ctx, &[[10.0, 10.0, 12.0, 11.0]]).unwrap();
+    let pairs = [WindowPair { i: 0, j: 1, matches: Some(&matches) }];
+    record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &pairs, &options).unwrap();
     rec.submit();
     ctx.wait().unwrap();
 

@@ -5,7 +5,9 @@
 //! to the codes. Nothing is read back. Kernels: `wgsl/optim/accumulate.wgsl` plus the factor,
 //! reduction and solve kernels of this stage.
 //!
-//! Not yet here (issue [optimisation]): the reprojection factor, step
+//! Matched keypoints add the reprojection factor (32 x 32 block).
+//!
+//! Not yet here (issue [optimisation]): step
 //! acceptance by cost, coarse-to-fine over the pyramid with per-level iteration counts (the caller
 //! runs levels in turn), window selection by covisibility.
 
@@ -17,6 +19,7 @@ use crate::{Error, Result};
 use super::geometric::{record_geometric, sample_grid, GeometricInputs, GeometricOutputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
 use super::photometric::{record_photometric, PairParams, PhotometricOutputs};
+use super::reprojection::{record_reprojection, ReprojectionOutputs};
 
 const ACCUMULATE_SRC: &str = include_str!("../../wgsl/optim/accumulate.wgsl");
 
@@ -32,6 +35,15 @@ pub struct KeyframeLevel<'a> {
     pub jacobian: &'a Tensor,
     /// The keyframe's code (`NC` values), updated in place.
     pub code: &'a Tensor,
+}
+
+/// A factor pair of the window: keyframe i's pixels (and keypoints) against keyframe j.
+#[derive(Clone, Copy)]
+pub struct WindowPair<'a> {
+    pub i: usize,
+    pub j: usize,
+    /// Matched keypoints for the reprojection factor (from `reprojection::upload_matches`).
+    pub matches: Option<&'a Tensor>,
 }
 
 /// Options of [`record_gauss_newton`].
@@ -56,6 +68,12 @@ pub struct GaussNewtonOptions {
     pub geometric_step: Option<u32>,
     pub geometric_weight: f32,
     pub geometric_huber: f32,
+    /// The reprojection factor (pairs with matches): weight (1 / variance in pixels^2) and Huber
+    /// threshold (pixels of this level).
+    pub reprojection_weight: f32,
+    pub reprojection_huber: f32,
+    /// The pyramid level the keyframes are at (keypoints are scaled from level 0).
+    pub level: u32,
 }
 
 impl Default for GaussNewtonOptions {
@@ -72,6 +90,9 @@ impl Default for GaussNewtonOptions {
             geometric_step: None,
             geometric_weight: 1.0,
             geometric_huber: 0.05,
+            reprojection_weight: 1.0,
+            reprojection_huber: 2.0,
+            level: 0,
         }
     }
 }
@@ -83,14 +104,14 @@ fn accumulate_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, i0: u32, j0
     })
 }
 
-/// Records `options.iterations` Gauss-Newton iterations over the factors of `pairs` (`(i, j)`:
-/// keyframe i's pixels compared with keyframe j): photometric, and sparse geometric when
-/// `options.geometric_step` is set.
+/// Records `options.iterations` Gauss-Newton iterations over the factors of `pairs`:
+/// photometric, sparse geometric when `options.geometric_step` is set, reprojection for pairs
+/// with matches.
 pub fn record_gauss_newton(
     ctx: &GpuContext,
     rec: &mut Recorder,
     keyframes: &[KeyframeLevel],
-    pairs: &[(usize, usize)],
+    pairs: &[WindowPair],
     options: &GaussNewtonOptions,
 ) -> Result<()> {
     let n = keyframes.len() as u32;
@@ -104,7 +125,7 @@ pub fn record_gauss_newton(
             return Err(Error::invalid(format!("window keyframe {i}"), "level size or code size differs from keyframe 0"));
         }
     }
-    for &(i, j) in pairs {
+    for &WindowPair { i, j, .. } in pairs {
         if i >= n as usize || j >= n as usize || i == j {
             return Err(Error::invalid("window pair", format!("({i}, {j}) with {n} keyframes")));
         }
@@ -115,9 +136,12 @@ pub fn record_gauss_newton(
     let pair_params = |delta: f32, weight: f32| -> Result<Vec<Tensor>> {
         pairs
             .iter()
-            .map(|&(i, j)| {
-                let (a, b) = (&keyframes[i], &keyframes[j]);
-                PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, delta)?.with_weight(weight)?.upload(ctx)
+            .map(|p| {
+                let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
+                PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, delta)?
+                    .with_weight(weight)?
+                    .at_level(options.level)
+                    .upload(ctx)
             })
             .collect()
     };
@@ -137,6 +161,26 @@ pub fn record_gauss_newton(
         }
         None => None,
     };
+    // Reprojection buffers per pair with matches (sizes differ by pair).
+    let reprojection: Vec<Option<(Tensor, Tensor, Tensor, Tensor, Tensor)>> = pairs
+        .iter()
+        .map(|p| -> Result<_> {
+            let Some(m) = p.matches else { return Ok(None) };
+            let n = 2 * (m.shape.numel() / 4) as u32;
+            let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
+            let params = PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, options.reprojection_huber)?
+                .with_weight(options.reprojection_weight)?
+                .at_level(options.level)
+                .upload(ctx)?;
+            Ok(Some((
+                params,
+                Tensor::empty(ctx, Shape::new(1, 1, n, nc)),
+                Tensor::empty(ctx, Shape::new(1, 1, 1, n)),
+                Tensor::empty(ctx, Shape::new(1, 1, 1, n)),
+                Tensor::empty(ctx, system_shape(n, nc, options.rows_per_partial)),
+            )))
+        })
+        .collect::<Result<_>>()?;
     let rows = Tensor::empty(ctx, Shape::new(1, 1, m, nc));
     let res = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
     let wts = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
@@ -147,8 +191,8 @@ pub fn record_gauss_newton(
 
     for _ in 0..options.iterations {
         record_fill(ctx, rec, &total, 0.0)?;
-        for (&(i, j), pair) in pairs.iter().zip(&params) {
-            let (a, b) = (&keyframes[i], &keyframes[j]);
+        for (p, pair) in pairs.iter().zip(&params) {
+            let (i, a, b) = (p.i, &keyframes[p.i], &keyframes[p.j]);
             let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
             record_photometric(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, pair, &out)?;
             record_normal_equations(ctx, rec, &rows, &res, &wts, nc, options.rows_per_partial, &block)?;
@@ -157,14 +201,24 @@ pub fn record_gauss_newton(
             rec.dispatch(&add, &[&total, &block, a.code], groups(nc * nc))?;
         }
         if let Some((step, gparams, grows, gres, gwts, gblock)) = &geometric {
-            for (&(i, j), pair) in pairs.iter().zip(gparams) {
-                let (a, b) = (&keyframes[i], &keyframes[j]);
+            for (p, pair) in pairs.iter().zip(gparams) {
+                let (i, j, a, b) = (p.i, p.j, &keyframes[p.i], &keyframes[p.j]);
                 let inp = GeometricInputs { p0_i: a.prox0, jac_i: a.jacobian, code_i: a.code, p0_j: b.prox0, jac_j: b.jacobian, code_j: b.code };
                 record_geometric(ctx, rec, &inp, pair, *step, &GeometricOutputs { rows: grows, res: gres, wts: gwts })?;
                 record_normal_equations(ctx, rec, grows, gres, gwts, 2 * nc, options.rows_per_partial, gblock)?;
                 let add = accumulate_kernel(ctx, "add_pair_block", k, nc, i as u32 * nc, j as u32 * nc, options.prior)?;
                 rec.dispatch(&add, &[&total, gblock, a.code], groups(4 * nc * nc))?;
             }
+        }
+        for (p, r) in pairs.iter().zip(&reprojection) {
+            let (Some(matches), Some((params, rrows, rres, rwts, rblock))) = (p.matches, r) else { continue };
+            let a = &keyframes[p.i];
+            let out = ReprojectionOutputs { rows: rrows, res: rres, wts: rwts };
+            record_reprojection(ctx, rec, a.prox0, a.jacobian, a.code, matches, params, &out)?;
+            record_normal_equations(ctx, rec, rrows, rres, rwts, nc, options.rows_per_partial, rblock)?;
+            let i0 = p.i as u32 * nc;
+            let add = accumulate_kernel(ctx, "add_block", k, nc, i0, i0, options.prior)?;
+            rec.dispatch(&add, &[&total, rblock, a.code], groups(nc * nc))?;
         }
         for (i, kf) in keyframes.iter().enumerate() {
             let prior = accumulate_kernel(ctx, "add_prior", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;

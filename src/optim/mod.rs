@@ -7,3 +7,4 @@ pub mod gauss_newton;
 pub mod geometric;
 pub mod normal_equations;
 pub mod photometric;
+pub mod reprojection;

@@ -20,6 +20,9 @@ pub struct PairParams {
     pub huber_delta: f32,
     /// The factor's weight (inverse variance of its residual), multiplied into the Huber weight.
     pub weight: f32,
+    /// Pixel scale from level 0 to this level (`1 / 2^level`), for inputs given in level-0 pixels
+    /// (the reprojection factor's keypoints).
+    pub level_scale: f32,
 }
 
 impl PairParams {
@@ -40,7 +43,7 @@ impl PairParams {
             let rr = r.row(row);
             *out = [rr.x as f32, rr.y as f32, rr.z as f32, t[row] as f32];
         }
-        Ok(PairParams { rt, intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], avg_depth, huber_delta, weight: 1.0 })
+        Ok(PairParams { rt, intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], avg_depth, huber_delta, weight: 1.0, level_scale: 1.0 })
     }
 
     /// The same with another factor weight.
@@ -51,7 +54,12 @@ impl PairParams {
         Ok(PairParams { weight, ..self })
     }
 
-    /// The uniform's 20 floats: three (R row, t) vec4s, intrinsics, (a, delta, weight, 0).
+    /// The same at pyramid level `level` (keypoint coordinates scaled by `1 / 2^level`).
+    pub fn at_level(self, level: u32) -> PairParams {
+        PairParams { level_scale: 0.5f32.powi(level as i32), ..self }
+    }
+
+    /// The uniform's 20 floats: three (R row, t) vec4s, intrinsics, (a, delta, weight, level scale).
     pub fn to_uniform(&self) -> [f32; 20] {
         let mut u = [0.0f32; 20];
         for r in 0..3 {
@@ -61,6 +69,7 @@ impl PairParams {
         u[16] = self.avg_depth;
         u[17] = self.huber_delta;
         u[18] = self.weight;
+        u[19] = self.level_scale;
         u
     }
 

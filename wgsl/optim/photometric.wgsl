@@ -16,7 +16,7 @@ struct Pair {
     r2: vec4<f32>,
     // fx, fy, cx, cy at this level.
     intrinsics: vec4<f32>,
-    // avg_depth a, Huber delta, factor weight (multiplies the Huber weight), unused.
+    // avg_depth a, Huber delta, factor weight (multiplies the Huber weight), level scale.
     params: vec4<f32>,
 }
 

@@ -1,0 +1,151 @@
+//! The reprojection factor between two keyframes at one level (`wgsl/optim/reprojection.wgsl`):
+//! matched keypoints (observations of the same landmark in both), keyframe i's depth at its
+//! keypoint warped into j against the keypoint in j; two residuals per match, a Jacobian w.r.t.
+//! code i. With its plain-Rust reference.
+
+use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::keyframe::Observation;
+use crate::{Error, Result};
+
+use super::photometric::PairParams;
+
+const REPROJECTION_SRC: &str = include_str!("../../wgsl/optim/reprojection.wgsl");
+
+/// Matches between keyframes i and j: observations with the same landmark id, as
+/// `(u_i, v_i, u_j, v_j)` in level-0 pixels, in the order of `obs_i`. A landmark seen twice in one
+/// keyframe is ambiguous and left out.
+pub fn matches_by_landmark(obs_i: &[Observation], obs_j: &[Observation]) -> Vec<[f32; 4]> {
+    use std::collections::HashMap;
+    let mut in_j: HashMap<u64, Option<&Observation>> = HashMap::new();
+    for o in obs_j {
+        in_j.entry(o.landmark_id).and_modify(|e| *e = None).or_insert(Some(o));
+    }
+    let mut count_i: HashMap<u64, u32> = HashMap::new();
+    for o in obs_i {
+        *count_i.entry(o.landmark_id).or_default() += 1;
+    }
+    obs_i
+        .iter()
+        .filter(|o| count_i[&o.landmark_id] == 1)
+        .filter_map(|o| match in_j.get(&o.landmark_id) {
+            Some(Some(q)) => Some([o.u, o.v, q.u, q.v]),
+            _ => None,
+        })
+        .collect()
+}
+
+/// Uploads matches (at least one entry: an empty list becomes one invalid placeholder match).
+pub fn upload_matches(ctx: &GpuContext, matches: &[[f32; 4]]) -> Result<Tensor> {
+    if let Some((i, m)) = matches.iter().enumerate().find(|(_, m)| m.iter().any(|v| !v.is_finite())) {
+        return Err(Error::invalid(format!("match {i}"), format!("{m:?} is not finite")));
+    }
+    let mut flat: Vec<f32> = matches.iter().flatten().copied().collect();
+    if flat.is_empty() {
+        flat = vec![-10.0; 4];
+    }
+    Tensor::upload(ctx, Shape::new(1, 1, 1, flat.len() as u32), &flat)
+}
+
+/// Outputs, two entries per match (u then v).
+pub struct ReprojectionOutputs<'a> {
+    /// `[2 NM, NC]` rows w.r.t. code i.
+    pub rows: &'a Tensor,
+    pub res: &'a Tensor,
+    pub wts: &'a Tensor,
+}
+
+/// Records the reprojection factor: `p0_i` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i`,
+/// `matches` from [`upload_matches`], `pair` from [`PairParams::upload`] (with the level scale).
+#[allow(clippy::too_many_arguments)]
+pub fn record_reprojection(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    p0_i: &Tensor,
+    jac_i: &Tensor,
+    code_i: &Tensor,
+    matches: &Tensor,
+    pair: &Tensor,
+    out: &ReprojectionOutputs,
+) -> Result<()> {
+    let (h, w) = (p0_i.shape.h, p0_i.shape.w);
+    let nc = jac_i.shape.n;
+    if matches.shape.numel() % 4 != 0 || matches.shape.numel() == 0 {
+        return Err(Error::invalid("reprojection matches", format!("{} values: 4 per match expected", matches.shape.numel())));
+    }
+    let nm = (matches.shape.numel() / 4) as u32;
+    let n = 2 * nm as usize;
+    let checks = [
+        ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
+        ("code", code_i.shape.numel() == nc as usize),
+        ("pair parameters", pair.shape.numel() == 20),
+        ("rows", out.rows.shape.numel() == n * nc as usize),
+        ("residuals", out.res.shape.numel() == n),
+        ("weights", out.wts.shape.numel() == n),
+    ];
+    for (what, ok) in checks {
+        if !ok {
+            return Err(Error::invalid(format!("reprojection factor {what}"), format!("does not match {nm} matches on a {w}x{h} level, {nc} code values")));
+        }
+    }
+    let kernel = ctx.kernel(&format!("reprojection_{h}x{w}_nc{nc}_m{nm}"), || {
+        with_constants(REPROJECTION_SRC, &[("H", h), ("W", w), ("NC", nc), ("NM", nm)])
+    })?;
+    rec.dispatch(&kernel, &[p0_i, jac_i, code_i, matches, pair, out.rows, out.res, out.wts], [nm.div_ceil(64), 1, 1])
+}
+
+/// Plain-Rust reference of [`record_reprojection`] (f64 arithmetic): `(rows, res, wts)`.
+#[allow(clippy::too_many_arguments)]
+pub fn reprojection_ref(
+    p0_i: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    matches: &[[f32; 4]],
+    pair: &PairParams,
+    h: usize,
+    w: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let nc = code_i.len();
+    let hw = h * w;
+    let n = 2 * matches.len();
+    let (mut rows, mut res, mut wts) = (vec![0.0f32; n * nc], vec![0.0f32; n], vec![0.0f32; n]);
+    let [fx, fy, cx, cy] = pair.intrinsics.map(|v| v as f64);
+    let (a, sc) = (pair.avg_depth as f64, pair.level_scale as f64);
+    let rt = pair.rt.map(|r| r.map(|v| v as f64));
+    let prox = |pix: usize| p0_i[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
+    for (m, mt) in matches.iter().enumerate() {
+        let [ui, vi, uj, vj] = mt.map(|v| (v as f64 + 0.5) * sc - 0.5);
+        if !(ui >= 0.0 && vi >= 0.0 && ui < (w - 1) as f64 && vi < (h - 1) as f64) {
+            continue;
+        }
+        let (x0, y0) = (ui.floor() as usize, vi.floor() as usize);
+        let (fu, fv) = (ui - x0 as f64, vi - y0 as f64);
+        let i00 = y0 * w + x0;
+        let bil = |f: &dyn Fn(usize) -> f64| (f(i00) * (1.0 - fu) + f(i00 + 1) * fu) * (1.0 - fv) + (f(i00 + w) * (1.0 - fu) + f(i00 + w + 1) * fu) * fv;
+        let p = bil(&prox);
+        let ray = [(ui - cx) / fx, (vi - cy) / fy, 1.0];
+        let r_ray: [f64; 3] = std::array::from_fn(|r| rt[r][0] * ray[0] + rt[r][1] * ray[1] + rt[r][2] * ray[2]);
+        let d = a / p - a;
+        let y: [f64; 3] = std::array::from_fn(|r| d * r_ray[r] + rt[r][3]);
+        if !(p > 0.0 && p <= 1.0 && y[2] > 1e-6) {
+            continue;
+        }
+        let iz = 1.0 / y[2];
+        let r = [fx * y[0] * iz + cx - uj, fy * y[1] * iz + cy - vj];
+        let du = fx * iz * (r_ray[0] - y[0] * iz * r_ray[2]);
+        let dv = fy * iz * (r_ray[1] - y[1] * iz * r_ray[2]);
+        let dd_dp = -a / (p * p);
+        for k in 0..nc {
+            let jk = bil(&|pix| jac_i[k * hw + pix] as f64);
+            rows[2 * m * nc + k] = (du * dd_dp * jk) as f32;
+            rows[(2 * m + 1) * nc + k] = (dv * dd_dp * jk) as f32;
+        }
+        let norm = (r[0] * r[0] + r[1] * r[1]).sqrt();
+        let delta = pair.huber_delta as f64;
+        let huber = if norm <= delta { 1.0 } else { delta / norm };
+        res[2 * m] = r[0] as f32;
+        res[2 * m + 1] = r[1] as f32;
+        wts[2 * m] = (huber * pair.weight as f64) as f32;
+        wts[2 * m + 1] = wts[2 * m];
+    }
+    (rows, res, wts)
+}

@@ -1,0 +1,102 @@
+// Reprojection factor between keyframes i and j at one level: for each matched keypoint (the same
+// landmark observed in both), keyframe i's depth at its keypoint, warped into j, must land on its
+// keypoint in j:
+//   p = bilinear(p0_i + J_i c_i) at x_i,  d = a/p - a,  Y = R_ji d K^-1 (x_i, 1) + t_ji,
+//   r = pi(Y) - x_j  (2 residuals, pixels of this level),
+//   dr/dc_i = dpi/dY . R_ji K^-1 (x_i, 1) . (-a/p^2) . bilinear(J_i) at x_i,
+// one Huber weight min(1, delta / |r|) (on the 2-D error) x factor weight for both residuals.
+// Matches are given in level-0 pixels (u_i, v_i, u_j, v_j) and scaled to this level by
+// u_l = (u + 0.5) s - 0.5 with s = pair.params.w. Matches whose keypoint in i is outside the
+// bilinear interior, whose proximity is invalid or whose warp lands behind the camera get zero
+// rows, residuals and weights. Host-prepended constants: H, W, NC, NM (matches).
+// Layouts: matches [NM, 4]; rows [2 NM, NC]; res, wts [2 NM]. dispatch (ceil(NM / 64), 1, 1).
+
+struct Pair {
+    r0: vec4<f32>,
+    r1: vec4<f32>,
+    r2: vec4<f32>,
+    intrinsics: vec4<f32>,
+    params: vec4<f32>,
+}
+
+@group(0) @binding(0) var<storage, read> p0_i: array<f32>;
+@group(0) @binding(1) var<storage, read> jac_i: array<f32>;
+@group(0) @binding(2) var<storage, read> code_i: array<f32>;
+@group(0) @binding(3) var<storage, read> matches: array<vec4<f32>>;
+@group(0) @binding(4) var<uniform> pair: Pair;
+@group(0) @binding(5) var<storage, read_write> rows: array<f32>;
+@group(0) @binding(6) var<storage, read_write> res: array<f32>;
+@group(0) @binding(7) var<storage, read_write> wts: array<f32>;
+
+fn prox_i(pix: u32) -> f32 {
+    var p = p0_i[pix];
+    for (var k = 0u; k < NC; k++) {
+        p = fma(jac_i[k * H * W + pix], code_i[k], p);
+    }
+    return p;
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let m = gid.x;
+    if (m >= NM) {
+        return;
+    }
+    let sc = pair.params.w;
+    let mt = matches[m];
+    let ui = (mt.x + 0.5) * sc - 0.5;
+    let vi = (mt.y + 0.5) * sc - 0.5;
+    let uj = (mt.z + 0.5) * sc - 0.5;
+    let vj = (mt.w + 0.5) * sc - 0.5;
+    var valid = ui >= 0.0 && vi >= 0.0 && ui < f32(W - 1u) && vi < f32(H - 1u);
+    var s = vec2<f32>(0.0);
+    var r = vec2<f32>(0.0);
+    var w = 0.0;
+    var i00 = 0u;
+    var fu = 0.0;
+    var fv = 0.0;
+    if (valid) {
+        let x0 = u32(floor(ui));
+        let y0 = u32(floor(vi));
+        fu = ui - f32(x0);
+        fv = vi - f32(y0);
+        i00 = y0 * W + x0;
+        let p = mix(mix(prox_i(i00), prox_i(i00 + 1u), fu), mix(prox_i(i00 + W), prox_i(i00 + W + 1u), fu), fv);
+        let a = pair.params.x;
+        let fx = pair.intrinsics.x;
+        let fy = pair.intrinsics.y;
+        let cx = pair.intrinsics.z;
+        let cy = pair.intrinsics.w;
+        let ray = vec3<f32>((ui - cx) / fx, (vi - cy) / fy, 1.0);
+        let r_ray = ray * mat3x3<f32>(pair.r0.xyz, pair.r1.xyz, pair.r2.xyz);
+        let t = vec3<f32>(pair.r0.w, pair.r1.w, pair.r2.w);
+        let d = a / p - a;
+        let y = d * r_ray + t;
+        valid = p > 0.0 && p <= 1.0 && y.z > 1e-6;
+        if (valid) {
+            let iz = 1.0 / y.z;
+            r = vec2<f32>(fx * y.x * iz + cx - uj, fy * y.y * iz + cy - vj);
+            let du = fx * iz * (r_ray.x - y.x * iz * r_ray.z);
+            let dv = fy * iz * (r_ray.y - y.y * iz * r_ray.z);
+            s = vec2<f32>(du, dv) * (-a / (p * p));
+            let delta = pair.params.y;
+            let n = length(r);
+            w = select(delta / n, 1.0, n <= delta) * pair.params.z;
+        } else {
+            r = vec2<f32>(0.0);
+        }
+    }
+    for (var k = 0u; k < NC; k++) {
+        var jk = 0.0;
+        if (valid) {
+            let b = k * H * W + i00;
+            jk = mix(mix(jac_i[b], jac_i[b + 1u], fu), mix(jac_i[b + W], jac_i[b + W + 1u], fu), fv);
+        }
+        rows[(2u * m) * NC + k] = s.x * jk;
+        rows[(2u * m + 1u) * NC + k] = s.y * jk;
+    }
+    res[2u * m] = r.x;
+    res[2u * m + 1u] = r.y;
+    wts[2u * m] = w;
+    wts[2u * m + 1u] = w;
+}
