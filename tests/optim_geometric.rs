@@ -7,6 +7,7 @@ mod common;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
 use codemapping::optim::geometric::*;
+use codemapping::optim::FactorOutputs;
 use codemapping::optim::photometric::PairParams;
 use common::*;
 use glam::{DQuat, DVec3};
@@ -61,7 +62,7 @@ fn geometric_factor_matches_reference() {
         let wts = poisoned(Shape::new(1, 1, 1, samples as u32));
         let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j };
         let mut rec = ctx.recorder("test");
-        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, &GeometricOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
         let (r_rows, r_res, r_wts) = geometric_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step);
@@ -117,7 +118,7 @@ fn bad_step_is_an_error() {
     let ctx = ctx();
     let t = Tensor::empty(ctx, Shape::new(1, 1, 8, 8));
     let inp = GeometricInputs { p0_i: &t, jac_i: &t, code_i: &t, p0_j: &t, jac_j: &t, code_j: &t };
-    let out = GeometricOutputs { rows: &t, res: &t, wts: &t };
+    let out = FactorOutputs { rows: &t, res: &t, wts: &t };
     let mut rec = ctx.recorder("test");
     assert!(record_geometric(ctx, &mut rec, &inp, &t, 0, &out).is_err());
     assert!(record_geometric(ctx, &mut rec, &inp, &t, 9, &out).is_err());

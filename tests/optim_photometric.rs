@@ -8,6 +8,7 @@ mod common;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
 use codemapping::optim::photometric::*;
+use codemapping::optim::FactorOutputs;
 use common::*;
 use glam::{DQuat, DVec3};
 
@@ -69,7 +70,7 @@ fn photometric_factor_matches_reference() {
         let res = poisoned(Shape::new(1, 1, 1, (h * w) as u32));
         let wts = poisoned(Shape::new(1, 1, 1, (h * w) as u32));
         let mut rec = ctx.recorder("test");
-        let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
+        let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
         record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, &out).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());

@@ -8,10 +8,14 @@ use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Observation, Pose};
 use codemapping::optim::photometric::PairParams;
 use codemapping::optim::reprojection::*;
+use codemapping::optim::FactorOutputs;
 use common::*;
 use glam::{DQuat, DVec3};
 
-fn setup(rng: &mut Rng, h: usize, w: usize, nc: usize, nm: usize, level: u32) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<[f32; 4]>, PairParams) {
+/// p0, J, code, matches, pair parameters.
+type Setup = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<[f32; 4]>, PairParams);
+
+fn setup(rng: &mut Rng, h: usize, w: usize, nc: usize, nm: usize, level: u32) -> Setup {
     let p0: Vec<f32> = (0..h * w).map(|i| 0.45 + 0.1 * ((i % w) as f32 * 0.1).sin()).collect();
     let jac: Vec<f32> = (0..nc * h * w).map(|i| 0.02 * ((i % w) as f32 * 0.07 + (i / (h * w)) as f32).cos()).collect();
     let code = rng.vec(nc, -1.0, 1.0);
@@ -40,7 +44,7 @@ fn reprojection_factor_matches_reference() {
         let n = 2 * nm as u32;
         let (rows, res, wts) = (poisoned(Shape::new(1, 1, n, nc as u32)), poisoned(Shape::new(1, 1, 1, n)), poisoned(Shape::new(1, 1, 1, n)));
         let mut rec = ctx.recorder("test");
-        record_reprojection(ctx, &mut rec, &p0_t, &jac_t, &code_t, &m_t, &pair_t, &ReprojectionOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        record_reprojection(ctx, &mut rec, &p0_t, &jac_t, &code_t, &m_t, &pair_t, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
         let (r_rows, r_res, r_wts) = reprojection_ref(&p0, &jac, &code, &matches, &pair, h, w);

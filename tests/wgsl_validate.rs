@@ -12,7 +12,8 @@ use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
 use codemapping::optim::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
 use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
-use codemapping::optim::photometric::{record_image_level, record_photometric, PairParams, PhotometricOutputs};
+use codemapping::optim::photometric::{record_image_level, record_photometric, PairParams};
+use codemapping::optim::FactorOutputs;
 use common::*;
 
 fn wgsl_files(dir: &Path, out: &mut Vec<String>) {
@@ -66,7 +67,7 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let pose = codemapping::keyframe::Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::ZERO).unwrap();
     let pair = PairParams::new(&pose, &pose, &k, 2.0, 0.1).unwrap().upload(ctx).unwrap();
     let (rows, res, wts) = (Tensor::empty(ctx, Shape::new(1, 1, h * w, 32)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)));
-    let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
+    let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
     let code = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, &out).unwrap();
     // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).

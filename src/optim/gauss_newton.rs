@@ -16,10 +16,11 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
-use super::geometric::{record_geometric, sample_grid, GeometricInputs, GeometricOutputs};
+use super::geometric::{record_geometric, sample_grid, GeometricInputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
-use super::photometric::{record_photometric, PairParams, PhotometricOutputs};
-use super::reprojection::{record_reprojection, ReprojectionOutputs};
+use super::photometric::{record_photometric, PairParams};
+use super::reprojection::record_reprojection;
+use super::FactorOutputs;
 
 const ACCUMULATE_SRC: &str = include_str!("../../wgsl/optim/accumulate.wgsl");
 
@@ -44,6 +45,28 @@ pub struct WindowPair<'a> {
     pub j: usize,
     /// Matched keypoints for the reprojection factor (from `reprojection::upload_matches`).
     pub matches: Option<&'a Tensor>,
+}
+
+/// A factor's per-residual outputs and its reduced block, reused by every iteration.
+struct FactorBuffers {
+    rows: Tensor,
+    res: Tensor,
+    wts: Tensor,
+    block: Tensor,
+}
+
+impl FactorBuffers {
+    fn new(ctx: &GpuContext, residuals: u32, unknowns: u32, rows_per_partial: u32) -> FactorBuffers {
+        FactorBuffers {
+            rows: Tensor::empty(ctx, Shape::new(1, 1, residuals, unknowns)),
+            res: Tensor::empty(ctx, Shape::new(1, 1, 1, residuals)),
+            wts: Tensor::empty(ctx, Shape::new(1, 1, 1, residuals)),
+            block: Tensor::empty(ctx, system_shape(residuals, unknowns, rows_per_partial)),
+        }
+    }
+    fn outputs(&self) -> FactorOutputs<'_> {
+        FactorOutputs { rows: &self.rows, res: &self.res, wts: &self.wts }
+    }
 }
 
 /// Options of [`record_gauss_newton`].
@@ -131,98 +154,73 @@ pub fn record_gauss_newton(
         }
     }
     let k = n * nc;
-    let m = h * w;
     // Per-pair constants and buffers: built once, reused by every iteration.
-    let pair_params = |delta: f32, weight: f32| -> Result<Vec<Tensor>> {
-        pairs
-            .iter()
-            .map(|p| {
-                let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
-                PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, delta)?
-                    .with_weight(weight)?
-                    .at_level(options.level)
-                    .upload(ctx)
-            })
-            .collect()
+    let params_for = |p: &WindowPair, delta: f32, weight: f32| -> Result<Tensor> {
+        let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
+        PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, delta)?
+            .with_weight(weight)?
+            .at_level(options.level)
+            .upload(ctx)
     };
-    let params = pair_params(options.huber_delta, options.photometric_weight)?;
+    let rows_per_partial = options.rows_per_partial;
+    let photometric = FactorBuffers::new(ctx, h * w, nc, rows_per_partial);
+    let photometric_params: Vec<Tensor> =
+        pairs.iter().map(|p| params_for(p, options.huber_delta, options.photometric_weight)).collect::<Result<_>>()?;
     let geometric = match options.geometric_step {
         Some(step) => {
             let (sw, sh) = sample_grid(h, w, step);
-            let samples = sw * sh;
-            Some((
-                step,
-                pair_params(options.geometric_huber, options.geometric_weight)?,
-                Tensor::empty(ctx, Shape::new(1, 1, samples, 2 * nc)),
-                Tensor::empty(ctx, Shape::new(1, 1, 1, samples)),
-                Tensor::empty(ctx, Shape::new(1, 1, 1, samples)),
-                Tensor::empty(ctx, system_shape(samples, 2 * nc, options.rows_per_partial)),
-            ))
+            let params: Vec<Tensor> =
+                pairs.iter().map(|p| params_for(p, options.geometric_huber, options.geometric_weight)).collect::<Result<_>>()?;
+            Some((step, params, FactorBuffers::new(ctx, sw * sh, 2 * nc, rows_per_partial)))
         }
         None => None,
     };
-    // Reprojection buffers per pair with matches (sizes differ by pair).
-    let reprojection: Vec<Option<(Tensor, Tensor, Tensor, Tensor, Tensor)>> = pairs
+    // Reprojection: per pair with matches (sizes differ by pair).
+    let reprojection: Vec<Option<(Tensor, FactorBuffers)>> = pairs
         .iter()
         .map(|p| -> Result<_> {
             let Some(m) = p.matches else { return Ok(None) };
-            let n = 2 * (m.shape.numel() / 4) as u32;
-            let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
-            let params = PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, options.reprojection_huber)?
-                .with_weight(options.reprojection_weight)?
-                .at_level(options.level)
-                .upload(ctx)?;
-            Ok(Some((
-                params,
-                Tensor::empty(ctx, Shape::new(1, 1, n, nc)),
-                Tensor::empty(ctx, Shape::new(1, 1, 1, n)),
-                Tensor::empty(ctx, Shape::new(1, 1, 1, n)),
-                Tensor::empty(ctx, system_shape(n, nc, options.rows_per_partial)),
-            )))
+            let residuals = 2 * (m.shape.numel() / 4) as u32;
+            let params = params_for(p, options.reprojection_huber, options.reprojection_weight)?;
+            Ok(Some((params, FactorBuffers::new(ctx, residuals, nc, rows_per_partial))))
         })
         .collect::<Result<_>>()?;
-    let rows = Tensor::empty(ctx, Shape::new(1, 1, m, nc));
-    let res = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
-    let wts = Tensor::empty(ctx, Shape::new(1, 1, 1, m));
-    let block = Tensor::empty(ctx, system_shape(m, nc, options.rows_per_partial));
     let total = Tensor::empty(ctx, Shape::new(1, 1, 1, k * k + k));
     let step = Tensor::empty(ctx, Shape::new(1, 1, 1, k + 1));
     let groups = |count: u32| [count.div_ceil(64), 1, 1];
+    // Reduces a factor's buffers and adds the block at keyframes (i, j) (i == j: one code).
+    let reduce_and_add = |rec: &mut Recorder, f: &FactorBuffers, i: usize, j: usize, code: &Tensor| -> Result<()> {
+        let unknowns = if i == j { nc } else { 2 * nc };
+        record_normal_equations(ctx, rec, &f.rows, &f.res, &f.wts, unknowns, rows_per_partial, &f.block)?;
+        let (entry, count) = if i == j { ("add_block", nc * nc) } else { ("add_pair_block", 4 * nc * nc) };
+        let add = accumulate_kernel(ctx, entry, k, nc, i as u32 * nc, j as u32 * nc, options.prior)?;
+        rec.dispatch(&add, &[&total, &f.block, code], groups(count))
+    };
 
     for _ in 0..options.iterations {
         record_fill(ctx, rec, &total, 0.0)?;
-        for (p, pair) in pairs.iter().zip(&params) {
-            let (i, a, b) = (p.i, &keyframes[p.i], &keyframes[p.j]);
-            let out = PhotometricOutputs { rows: &rows, res: &res, wts: &wts };
-            record_photometric(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, pair, &out)?;
-            record_normal_equations(ctx, rec, &rows, &res, &wts, nc, options.rows_per_partial, &block)?;
-            let i0 = i as u32 * nc;
-            let add = accumulate_kernel(ctx, "add_block", k, nc, i0, i0, options.prior)?;
-            rec.dispatch(&add, &[&total, &block, a.code], groups(nc * nc))?;
+        for (p, params) in pairs.iter().zip(&photometric_params) {
+            let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
+            record_photometric(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, &photometric.outputs())?;
+            reduce_and_add(rec, &photometric, p.i, p.i, a.code)?;
         }
-        if let Some((step, gparams, grows, gres, gwts, gblock)) = &geometric {
-            for (p, pair) in pairs.iter().zip(gparams) {
-                let (i, j, a, b) = (p.i, p.j, &keyframes[p.i], &keyframes[p.j]);
+        if let Some((grid_step, params, buffers)) = &geometric {
+            for (p, params) in pairs.iter().zip(params) {
+                let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
                 let inp = GeometricInputs { p0_i: a.prox0, jac_i: a.jacobian, code_i: a.code, p0_j: b.prox0, jac_j: b.jacobian, code_j: b.code };
-                record_geometric(ctx, rec, &inp, pair, *step, &GeometricOutputs { rows: grows, res: gres, wts: gwts })?;
-                record_normal_equations(ctx, rec, grows, gres, gwts, 2 * nc, options.rows_per_partial, gblock)?;
-                let add = accumulate_kernel(ctx, "add_pair_block", k, nc, i as u32 * nc, j as u32 * nc, options.prior)?;
-                rec.dispatch(&add, &[&total, gblock, a.code], groups(4 * nc * nc))?;
+                record_geometric(ctx, rec, &inp, params, *grid_step, &buffers.outputs())?;
+                reduce_and_add(rec, buffers, p.i, p.j, a.code)?;
             }
         }
         for (p, r) in pairs.iter().zip(&reprojection) {
-            let (Some(matches), Some((params, rrows, rres, rwts, rblock))) = (p.matches, r) else { continue };
+            let (Some(matches), Some((params, buffers))) = (p.matches, r) else { continue };
             let a = &keyframes[p.i];
-            let out = ReprojectionOutputs { rows: rrows, res: rres, wts: rwts };
-            record_reprojection(ctx, rec, a.prox0, a.jacobian, a.code, matches, params, &out)?;
-            record_normal_equations(ctx, rec, rrows, rres, rwts, nc, options.rows_per_partial, rblock)?;
-            let i0 = p.i as u32 * nc;
-            let add = accumulate_kernel(ctx, "add_block", k, nc, i0, i0, options.prior)?;
-            rec.dispatch(&add, &[&total, rblock, a.code], groups(nc * nc))?;
+            record_reprojection(ctx, rec, a.prox0, a.jacobian, a.code, matches, params, &buffers.outputs())?;
+            reduce_and_add(rec, buffers, p.i, p.i, a.code)?;
         }
         for (i, kf) in keyframes.iter().enumerate() {
             let prior = accumulate_kernel(ctx, "add_prior", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;
-            rec.dispatch(&prior, &[&total, &block, kf.code], groups(nc))?;
+            rec.dispatch(&prior, &[&total, &step, kf.code], groups(nc))?;
         }
         record_damped_solve(ctx, rec, &total, k, options.lambda, options.mu, &step)?;
         for (i, kf) in keyframes.iter().enumerate() {

@@ -7,6 +7,7 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 use super::photometric::PairParams;
+use super::FactorOutputs;
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
 
@@ -16,13 +17,6 @@ pub fn sample_grid(h: u32, w: u32, step: u32) -> (u32, u32) {
     ((w - step / 2).div_ceil(step), (h - step / 2).div_ceil(step))
 }
 
-/// Outputs, one entry per grid sample (row-major over the grid).
-pub struct GeometricOutputs<'a> {
-    /// `[samples, 2 NC]`: d r / d c_i, then d r / d c_j.
-    pub rows: &'a Tensor,
-    pub res: &'a Tensor,
-    pub wts: &'a Tensor,
-}
 
 /// The two keyframes' proximity, Jacobian and code at one level.
 pub struct GeometricInputs<'a> {
@@ -36,7 +30,7 @@ pub struct GeometricInputs<'a> {
 
 /// Records the geometric factor of the pair (`pair` from [`PairParams::upload`], T_ji and keyframe
 /// i's intrinsics; both keyframes share the level size) on a grid with spacing `step`.
-pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInputs, pair: &Tensor, step: u32, out: &GeometricOutputs) -> Result<()> {
+pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInputs, pair: &Tensor, step: u32, out: &FactorOutputs) -> Result<()> {
     let (h, w) = (inp.p0_i.shape.h, inp.p0_i.shape.w);
     let nc = inp.jac_i.shape.n;
     if step == 0 || step > h.min(w) {

@@ -8,3 +8,14 @@ pub mod geometric;
 pub mod normal_equations;
 pub mod photometric;
 pub mod reprojection;
+
+use crate::gpu::Tensor;
+
+/// A factor kernel's outputs, one entry per residual in a fixed order: the Jacobian rows
+/// (`[residuals, unknowns]`), the residuals and their weights (robust x factor weight; 0 marks an
+/// invalid residual, whose row is zero too). They feed `normal_equations` directly.
+pub struct FactorOutputs<'a> {
+    pub rows: &'a Tensor,
+    pub res: &'a Tensor,
+    pub wts: &'a Tensor,
+}

@@ -6,6 +6,8 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
+use super::FactorOutputs;
+
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
 const PHOTOMETRIC_SRC: &str = include_str!("../../wgsl/optim/photometric.wgsl");
 
@@ -105,15 +107,6 @@ pub fn image_level_ref(gray: &[f32], h: usize, w: usize) -> Vec<f32> {
     out
 }
 
-/// Outputs of the photometric factor, one entry per pixel of keyframe i (pixel order).
-pub struct PhotometricOutputs<'a> {
-    /// `[H * W, NC]` Jacobian rows w.r.t. code i.
-    pub rows: &'a Tensor,
-    /// `[H * W]` residuals `I_i - I_j(warp)`; 0 where invalid.
-    pub res: &'a Tensor,
-    /// `[H * W]` Huber weights; 0 where invalid.
-    pub wts: &'a Tensor,
-}
 
 /// Records the photometric factor of keyframe i against j at one level: `img_i`, `img_j`
 /// `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i` `NC` values,
@@ -128,7 +121,7 @@ pub fn record_photometric(
     jac_i: &Tensor,
     code_i: &Tensor,
     pair: &Tensor,
-    out: &PhotometricOutputs,
+    out: &FactorOutputs,
 ) -> Result<()> {
     let (h, w) = (p0.shape.h, p0.shape.w);
     let nc = jac_i.shape.n;

@@ -8,6 +8,7 @@ use crate::keyframe::Observation;
 use crate::{Error, Result};
 
 use super::photometric::PairParams;
+use super::FactorOutputs;
 
 const REPROJECTION_SRC: &str = include_str!("../../wgsl/optim/reprojection.wgsl");
 
@@ -46,13 +47,6 @@ pub fn upload_matches(ctx: &GpuContext, matches: &[[f32; 4]]) -> Result<Tensor> 
     Tensor::upload(ctx, Shape::new(1, 1, 1, flat.len() as u32), &flat)
 }
 
-/// Outputs, two entries per match (u then v).
-pub struct ReprojectionOutputs<'a> {
-    /// `[2 NM, NC]` rows w.r.t. code i.
-    pub rows: &'a Tensor,
-    pub res: &'a Tensor,
-    pub wts: &'a Tensor,
-}
 
 /// Records the reprojection factor: `p0_i` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i`,
 /// `matches` from [`upload_matches`], `pair` from [`PairParams::upload`] (with the level scale).
@@ -65,7 +59,7 @@ pub fn record_reprojection(
     code_i: &Tensor,
     matches: &Tensor,
     pair: &Tensor,
-    out: &ReprojectionOutputs,
+    out: &FactorOutputs,
 ) -> Result<()> {
     let (h, w) = (p0_i.shape.h, p0_i.shape.w);
     let nc = jac_i.shape.n;
