@@ -61,3 +61,21 @@ fn uploads_of_the_wrong_size_are_errors() {
     let err = Tensor::upload(ctx, Shape::new(1, 2, 3, 4), &[0.0; 5]).err().expect("accepted 5 values for 24").to_string();
     assert!(err.contains("5 values") && err.contains("[1, 2, 3, 4]"), "{err}");
 }
+
+#[test]
+fn an_upload_never_overwrites_data_a_pending_dispatch_reads() {
+    // Regression: a dropped input went back to the pool and the next upload of the same size
+    // took it and queued its write, which wgpu executes before the pending dispatch.
+    use codemapping::net::layers::{record_eltwise, Eltwise};
+    let ctx = &own_ctx();
+    let s = Shape::new(1, 1, 4, 8);
+    let out = Tensor::empty(ctx, s);
+    let mut rec = ctx.recorder("hazard");
+    {
+        let a = Tensor::upload(ctx, s, &[1.0; 32]).unwrap();
+        record_eltwise(ctx, &mut rec, Eltwise::Copy, &a, None, &out).unwrap();
+    }
+    let _b = Tensor::upload(ctx, s, &[2.0; 32]).unwrap();
+    rec.submit();
+    assert_eq!(out.download(ctx).unwrap(), vec![1.0; 32]);
+}

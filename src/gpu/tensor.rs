@@ -76,6 +76,10 @@ impl BufferPool {
         if let Some(buf) = self.free.lock().unwrap().get_mut(&bytes).and_then(|v| v.pop()) {
             return buf;
         }
+        self.new_buffer(device, bytes, false)
+    }
+
+    fn new_buffer(&self, device: &wgpu::Device, bytes: u64, mapped: bool) -> wgpu::Buffer {
         self.allocated.fetch_add(1, Ordering::Relaxed);
         device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("tensor"),
@@ -85,7 +89,7 @@ impl BufferPool {
                 | wgpu::BufferUsages::UNIFORM
                 | wgpu::BufferUsages::COPY_SRC
                 | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
+            mapped_at_creation: mapped,
         })
     }
     fn give_back(&self, buf: wgpu::Buffer) {
@@ -169,14 +173,34 @@ impl Tensor {
         }
     }
 
-    /// Uploads host data (`NCHW`, W fastest). Counted as one upload.
+    /// Uploads host data (`NCHW`, W fastest) into a new buffer. Counted as one upload.
+    ///
+    /// The buffer is created holding the data, never taken from the pool: a pooled buffer may
+    /// still be read by dispatches recorded but not yet submitted, and a queued write would land
+    /// before them. (When dropped, the buffer joins the pool for kernel outputs.)
     pub fn upload(ctx: &GpuContext, shape: Shape, data: &[f32]) -> Result<Tensor> {
-        let t = Tensor::empty(ctx, shape);
-        t.write(ctx, data)?;
-        Ok(t)
+        if data.len() != shape.numel() {
+            return Err(Error::invalid("tensor upload", format!("{} values for shape {} ({} values)", data.len(), shape, shape.numel())));
+        }
+        let bytes = (shape.numel().max(1) * 4) as u64;
+        let buffer = ctx.pool.new_buffer(&ctx.device, bytes, true);
+        {
+            let mut view = buffer.slice(..).get_mapped_range_mut().map_err(|e| Error::Gpu(format!("upload: {e}")))?;
+            view.slice(..data.len() * 4).copy_from_slice(bytemuck::cast_slice(data));
+        }
+        buffer.unmap();
+        ctx.transfers.count_upload((data.len() * 4) as u64);
+        Ok(Tensor {
+            storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }),
+            shape,
+            channel_offset: 0,
+            channel_stride: shape.c,
+        })
     }
 
-    /// Overwrites the whole tensor with host data. Counted as one upload.
+    /// Overwrites the whole tensor with host data. Counted as one upload. The write happens before
+    /// the next submit's commands (wgpu's `write_buffer`): do not overwrite a tensor that dispatches
+    /// recorded but not yet submitted still read.
     pub fn write(&self, ctx: &GpuContext, data: &[f32]) -> Result<()> {
         if data.len() != self.shape.numel() {
             return Err(Error::invalid(

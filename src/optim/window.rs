@@ -1,0 +1,122 @@
+//! The optimisation window (DESIGN.md): the newest keyframe and its most covisible ones, factors
+//! between consecutive keyframes in both directions, and the coarse-to-fine Gauss-Newton over the
+//! pyramid. Each keyframe's GPU data (image levels, p0, J, code) is built once and stays resident.
+
+use crate::gpu::common::record_downsample2x;
+use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::keyframe::{Intrinsics, Keyframe, Pose};
+use crate::net::Prediction;
+use crate::{Error, Result};
+
+use super::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
+use super::photometric::record_image_level;
+
+/// Keyframes per window: the newest and its 3 most covisible.
+pub const WINDOW_SIZE: usize = 4;
+
+/// The window of `newest`: itself, then up to `size - 1` keyframes of `candidates` with the most
+/// landmarks shared with it (by `newest.covisibility`; ties to the lower id), ordered by timestamp.
+pub fn select_window<'a>(newest: &'a Keyframe, candidates: &'a [Keyframe], size: usize) -> Result<Vec<&'a Keyframe>> {
+    if size < 2 {
+        return Err(Error::invalid("window size", format!("{size}: a window needs at least 2 keyframes")));
+    }
+    let mut scored: Vec<(&Keyframe, u32)> = candidates
+        .iter()
+        .filter(|k| k.id != newest.id)
+        .filter_map(|k| newest.covisibility.iter().find(|(id, _)| *id == k.id).map(|&(_, shared)| (k, shared)))
+        .filter(|&(_, shared)| shared > 0)
+        .collect();
+    scored.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.id.cmp(&b.0.id)));
+    let mut window: Vec<&Keyframe> = std::iter::once(newest).chain(scored.into_iter().take(size - 1).map(|(k, _)| k)).collect();
+    if window.len() < 2 {
+        return Err(Error::invalid(format!("keyframe {}", newest.id), "shares no landmark with any other keyframe: no window"));
+    }
+    window.sort_by(|a, b| a.timestamp.total_cmp(&b.timestamp).then(a.id.cmp(&b.id)));
+    Ok(window)
+}
+
+/// Factor pairs between consecutive window keyframes, both directions: (0,1), (1,0), (1,2), ...
+pub fn consecutive_pairs(n: usize) -> Vec<(usize, usize)> {
+    (1..n).flat_map(|i| [(i - 1, i), (i, i - 1)]).collect()
+}
+
+/// A keyframe's data for the optimisation, on the device, built once.
+pub struct KeyframeOnGpu {
+    pub pose: Pose,
+    /// Intrinsics at level 0 (the network resolution).
+    pub intrinsics: Intrinsics,
+    /// Per level: `[1, 3, H, W]` = (I, dI/du, dI/dv).
+    pub images: Vec<Tensor>,
+    pub prediction: Prediction,
+    /// The code, `[1, NC]`, refined in place.
+    pub code: Tensor,
+}
+
+impl KeyframeOnGpu {
+    /// Records the image pyramid of `gray` (`[1, 1, H, W]` at the network resolution, on the
+    /// device) and takes the network's prediction for this keyframe; the code starts at zero.
+    pub fn record(ctx: &GpuContext, rec: &mut Recorder, pose: Pose, intrinsics: Intrinsics, gray: &Tensor, prediction: Prediction) -> Result<KeyframeOnGpu> {
+        let levels = prediction.prox0.len();
+        let mut images = Vec::with_capacity(levels);
+        let mut level_gray = gray.clone();
+        for l in 0..levels {
+            if l > 0 {
+                let s = level_gray.shape;
+                let smaller = Tensor::empty(ctx, Shape::new(1, 1, s.h / 2, s.w / 2));
+                record_downsample2x(ctx, rec, &level_gray, false, &smaller)?;
+                level_gray = smaller;
+            }
+            let want = prediction.prox0[l].shape;
+            if (level_gray.shape.h, level_gray.shape.w) != (want.h, want.w) {
+                return Err(Error::invalid("keyframe image", format!("level {l} is {}, the prediction's is {want}", level_gray.shape)));
+            }
+            let image = Tensor::empty(ctx, Shape::new(1, 3, want.h, want.w));
+            record_image_level(ctx, rec, &level_gray, &image)?;
+            images.push(image);
+        }
+        let nc = prediction.jacobian[0].shape.n;
+        let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
+        Ok(KeyframeOnGpu { pose, intrinsics, images, prediction, code })
+    }
+}
+
+/// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton
+/// iterations at level l, run from the coarsest level to level 0 (DeepFactors used 15/8/4, coarse
+/// to fine: `iterations = [4, 8, 15]` for levels 0, 1, 2). `matches[p]`: keypoint matches of pair p
+/// of `pairs` (level-0 pixels), if any.
+pub fn record_optimise_window(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    window: &[&KeyframeOnGpu],
+    pairs: &[(usize, usize)],
+    matches: &[Option<&Tensor>],
+    iterations: &[u32],
+    options: &GaussNewtonOptions,
+) -> Result<()> {
+    let levels = window.first().map_or(0, |k| k.images.len());
+    if iterations.len() != levels {
+        return Err(Error::invalid("iterations per level", format!("{} values for {levels} levels", iterations.len())));
+    }
+    if matches.len() != pairs.len() {
+        return Err(Error::invalid("matches", format!("{} lists for {} pairs", matches.len(), pairs.len())));
+    }
+    let window_pairs: Vec<WindowPair> = pairs.iter().zip(matches).map(|(&(i, j), m)| WindowPair { i, j, matches: *m }).collect();
+    for level in (0..levels).rev() {
+        let kfs: Vec<KeyframeLevel> = window
+            .iter()
+            .map(|k| -> Result<KeyframeLevel> {
+                Ok(KeyframeLevel {
+                    pose: k.pose,
+                    intrinsics: k.intrinsics.pyramid_level(level as u32)?,
+                    image: &k.images[level],
+                    prox0: &k.prediction.prox0[level],
+                    jacobian: &k.prediction.jacobian[level],
+                    code: &k.code,
+                })
+            })
+            .collect::<Result<_>>()?;
+        let opts = GaussNewtonOptions { iterations: iterations[level], level: level as u32, ..*options };
+        record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)?;
+    }
+    Ok(())
+}

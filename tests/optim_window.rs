@@ -1,0 +1,106 @@
+//! Window selection by covisibility, its factor pairs, and the coarse-to-fine optimisation of a
+//! rendered two-keyframe window over a 3-level pyramid built on the GPU.
+
+mod common;
+
+use codemapping::data::resize::{resize_gray_area};
+use codemapping::gpu::common::downsample2x_ref;
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Pose};
+use codemapping::net::Prediction;
+use codemapping::optim::gauss_newton::GaussNewtonOptions;
+use codemapping::optim::window::*;
+use common::*;
+use glam::{DQuat, DVec3};
+
+fn keyframe(id: u64, timestamp: f64, covisibility: Vec<(u64, u32)>) -> Keyframe {
+    let k = Intrinsics::new(50.0, 50.0, 16.0, 12.0, 32, 24).unwrap();
+    Keyframe {
+        id,
+        timestamp,
+        intrinsics: k,
+        pose: Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap(),
+        gray: GrayImage { width: 32, height: 24, data: vec![0.5; 32 * 24] },
+        observations: Vec::new(),
+        covisibility,
+    }
+}
+
+#[test]
+fn window_is_the_newest_and_its_most_covisible_in_time_order() {
+    let others: Vec<Keyframe> = (0..6).map(|i| keyframe(i, i as f64, Vec::new())).collect();
+    let newest = keyframe(9, 9.0, vec![(0, 5), (1, 80), (2, 80), (3, 10), (4, 0), (5, 40), (77, 500)]);
+    let ids: Vec<u64> = select_window(&newest, &others, 4).unwrap().iter().map(|k| k.id).collect();
+    // Top 3 by shared landmarks: 1 and 2 (80, tie to the lower id first), 5 (40); 77 is unknown.
+    assert_eq!(ids, vec![1, 2, 5, 9]);
+    let lonely = keyframe(10, 10.0, vec![(4, 0)]);
+    let err = select_window(&lonely, &others, 4).err().expect("a window without covisible keyframes").to_string();
+    assert!(err.contains("keyframe 10"), "{err}");
+    assert!(select_window(&newest, &others, 1).is_err());
+    assert_eq!(consecutive_pairs(3), vec![(0, 1), (1, 0), (1, 2), (2, 1)]);
+}
+
+fn texture(u: f64, v: f64) -> f64 {
+    0.5 + 0.2 * (0.11 * u + 0.4).sin() * (0.09 * v).cos() + 0.1 * (0.03 * u + 0.05 * v).sin()
+}
+
+#[test]
+fn coarse_to_fine_recovers_a_known_code() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("coarse_to_fine_recovers_a_known_code");
+    let (h, w, nc) = (96usize, 128usize, 4usize);
+    let a = 2.0f64;
+    let k = Intrinsics::new(120.0, 120.0, 63.5, 47.5, w as u32, h as u32).unwrap();
+    let jac: Vec<f32> = (0..nc * h * w)
+        .map(|i| {
+            let (kk, p) = (i / (h * w), i % (h * w));
+            let (u, v) = ((p % w) as f64 / w as f64, (p / w) as f64 / h as f64);
+            (0.04 * ((kk as f64 + 1.0) * 1.1 * u + kk as f64).sin() * ((kk % 2) as f64 * 1.9 * v + 0.3).cos()) as f32
+        })
+        .collect();
+    let p0 = vec![0.5f32; h * w];
+    let c_true = rng.vec(nc, -1.0, 1.0);
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let t_wj = Pose::from_quat_translation(DQuat::from_rotation_y(0.02), DVec3::new(0.15, 0.02, 0.03)).unwrap();
+    let t_ji = Pose::relative(&t_wi, &t_wj);
+    let gray_j: Vec<f32> = (0..h * w).map(|p| texture((p % w) as f64, (p / w) as f64) as f32).collect();
+    let gray_i: Vec<f32> = (0..h * w)
+        .map(|p| {
+            let (u, v) = ((p % w) as f64, (p / w) as f64);
+            let prox = 0.5 + (0..nc).map(|kk| jac[kk * h * w + p] as f64 * c_true[kk] as f64).sum::<f64>();
+            let x = t_ji.transform_point((a / prox - a) * DVec3::new((u - k.cx) / k.fx, (v - k.cy) / k.fy, 1.0));
+            texture(k.fx * x.x / x.z + k.cx, k.fy * x.y / x.z + k.cy) as f32
+        })
+        .collect();
+    let _ = resize_gray_area; // (the pyramid below is the box filter the GPU uses)
+    // The prediction's pyramid: 2x2 box averages of p0 and J (affine in the code at every level).
+    let prediction = || {
+        let (mut prox0, mut jacobian, mut log_b) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut p, mut j, mut hh, mut ww) = (p0.clone(), jac.clone(), h, w);
+        for l in 0..3 {
+            if l > 0 {
+                p = downsample2x_ref(&p, 1, hh, ww, false);
+                j = downsample2x_ref(&j, nc, hh, ww, false);
+                hh /= 2;
+                ww /= 2;
+            }
+            prox0.push(Tensor::upload(ctx, Shape::new(1, 1, hh as u32, ww as u32), &p).unwrap());
+            jacobian.push(Tensor::upload(ctx, Shape::new(nc as u32, 1, hh as u32, ww as u32), &j).unwrap());
+            log_b.push(Tensor::upload(ctx, Shape::new(1, 1, hh as u32, ww as u32), &vec![0.0; hh * ww]).unwrap());
+        }
+        Prediction { prox0, log_b, jacobian }
+    };
+    let gray = |g: &[f32]| Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), g).unwrap();
+    let mut rec = ctx.recorder("window");
+    let kf_i = KeyframeOnGpu::record(ctx, &mut rec, t_wi, k, &gray(&gray_i), prediction()).unwrap();
+    let kf_j = KeyframeOnGpu::record(ctx, &mut rec, t_wj, k, &gray(&gray_j), prediction()).unwrap();
+    let options = GaussNewtonOptions { prior: 1e-4, ..Default::default() };
+    record_optimise_window(ctx, &mut rec, &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6, 6], &options).unwrap();
+    rec.submit();
+    let c = kf_i.code.download(ctx).unwrap();
+    let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+    let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
+    eprintln!("c = {c:?}, c* = {c_true:?}, error {err:.4} of {norm:.4}");
+    assert!(err < 0.1 * norm, "code error {err} of |c*| {norm}");
+    assert!(record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options).is_err());
+}
