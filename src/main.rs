@@ -27,7 +27,7 @@ USAGE:
                                               training shards for weights_tools/train.py
     codemapping info                          adapter, backend, features and limits
     codemapping bench [--json] [--profile] [--weights FILE] [--runs N]
-                                              network timings (medians) on the current adapter
+                                              network and window-optimisation timings (medians)
 
 ENVIRONMENT:
     CODEMAPPING_ADAPTER   substring of the adapter name to use (e.g. llvmpipe)
@@ -144,11 +144,18 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     let net = Network::new(&ctx, &weights)?;
     let t = bench::time_network(&ctx, &net, 3, runs)?;
     let profile_rows = if profile { bench::profile_network(&ctx, &net)? } else { None };
+    // DeepFactors' iteration counts, 15/8/4 coarse to fine (here fine to coarse).
+    let window_iterations = [4, 8, 15];
+    let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, 1, runs.min(5))?;
+    // One iteration per level: the profile's composition per iteration, within the query limit.
+    let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1])? } else { None };
     if json {
         let mut obj = serde_json::json!({
             "adapter": t.adapter,
             "forward_ms": t.forward_ms,
             "jacobian_ms": t.jacobian_ms,
+            "optimise_ms": optimise_ms,
+            "optimise_iterations": window_iterations,
             "runs": runs,
             "input": format!("{}x{}", net.arch.input_width, net.arch.input_height),
             "gflop_forward": net.arch.flops() as f64 / 1e9,
@@ -156,11 +163,18 @@ fn bench_cmd(mut args: Args) -> Result<()> {
         if let Some(rows) = &profile_rows {
             obj["profile_ms"] = rows.iter().map(|(k, ms)| serde_json::json!([k, ms])).collect();
         }
+        if let Some(rows) = &window_profile {
+            obj["optimise_profile_ms"] = rows.iter().map(|(k, ms)| serde_json::json!([k, ms])).collect();
+        }
         println!("{obj}");
     } else {
         println!("adapter:     {}", t.adapter);
         println!("forward:     {:.2} ms (median of {runs}; {:.2} GFLOP)", t.forward_ms, net.arch.flops() as f64 / 1e9);
         println!("jacobian:    {:.2} ms (median of {runs}; {} code tangents)", t.jacobian_ms, net.code_size());
+        println!(
+            "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric + geometric, {window_iterations:?} iterations at levels 0/1/2)",
+            runs.min(5)
+        );
         match profile_rows {
             Some(rows) => {
                 println!("per-kernel GPU time of one forward + Jacobian (timestamp queries):");
@@ -172,6 +186,12 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             }
             None if profile => println!("(this adapter has no timestamp queries: no per-kernel profile)"),
             None => {}
+        }
+        if let Some(rows) = window_profile {
+            println!("GPU time per kernel family of one window optimisation with 1 iteration per level:");
+            for (k, ms) in &rows {
+                println!("  {ms:9.2} ms  {k}");
+            }
         }
     }
     Ok(())

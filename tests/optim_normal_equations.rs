@@ -32,18 +32,19 @@ fn reduce(p: &Problem, rows: u32) -> (Tensor, Vec<f32>) {
     record_normal_equations(ctx, &mut rec, &jac, &res, &wts, p.k as u32, rows, &out).unwrap();
     rec.submit();
     let all = out.download(ctx).unwrap();
-    (out, all[..p.k * p.k + p.k].to_vec())
+    (out, all[..p.k * p.k + p.k + 1].to_vec())
 }
 
 #[test]
 fn reduction_matches_reference_and_is_deterministic() {
     let mut rng = Rng::fresh("reduction_matches_reference_and_is_deterministic");
-    for &(m, k, rows) in &[(3001usize, 128usize, 256u32), (517, 37, 64), (5, 3, 1), (64, 128, 1000)] {
+    for &(m, k, rows) in &[(3001usize, 128usize, 256u32), (517, 37, 64), (5, 3, 1), (64, 128, 1000), (300, 7, 16), (49, 8, 7)] {
         let p = problem(&mut rng, m, k);
         let (_, got) = reduce(&p, rows);
-        let (h, g) = normal_equations_ref(&p.jac, &p.res, &p.wts, k);
+        let (h, g, cost) = normal_equations_ref(&p.jac, &p.res, &p.wts, k);
         let want: Vec<f32> = h.iter().chain(&g).map(|&v| v as f32).collect();
-        assert_close(&format!("H, g for m={m} k={k} rows={rows}"), &got, &want, 1e-5);
+        assert_close(&format!("H, g for m={m} k={k} rows={rows}"), &got[..k * k + k], &want, 1e-5);
+        assert_close(&format!("cost for m={m} k={k}"), &got[k * k + k..], &[cost as f32], 1e-5);
         let (_, again) = reduce(&p, rows);
         let same = got.iter().zip(&again).all(|(a, b)| a.to_bits() == b.to_bits());
         assert!(same, "reduction is not bit-identical on rerun (m={m} k={k})");
@@ -62,7 +63,7 @@ fn damped_solve_matches_reference() {
         record_damped_solve(ctx, &mut rec, &system, k as u32, lambda, mu, &out).unwrap();
         rec.submit();
         let got = out.download(ctx).unwrap();
-        let (h, g) = normal_equations_ref(&p.jac, &p.res, &p.wts, k);
+        let (h, g, _) = normal_equations_ref(&p.jac, &p.res, &p.wts, k);
         let want = damped_solve_ref(&h, &g, k, lambda as f64, mu as f64).expect("positive definite");
         let want: Vec<f32> = want.iter().map(|&v| v as f32).collect();
         assert_close(&format!("delta k={k} lambda={lambda} mu={mu}"), &got[..k], &want, 1e-3);
@@ -75,7 +76,7 @@ fn not_positive_definite_is_reported_not_nan() {
     let ctx = ctx();
     let k = 4u32;
     // H = -I, g = 1: not positive definite without damping.
-    let mut sys = vec![0.0f32; (k * k + k) as usize];
+    let mut sys = vec![0.0f32; (k * k + k + 1) as usize];
     for i in 0..k as usize {
         sys[i * k as usize + i] = -1.0;
         sys[(k * k) as usize + i] = 1.0;

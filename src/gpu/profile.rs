@@ -14,11 +14,13 @@ pub struct Profiler {
 }
 
 impl Profiler {
-    /// `None` when the device cannot write timestamps.
+    /// `None` when the device cannot write timestamps. Dispatches beyond `max_dispatches` (at most
+    /// 2048: wgpu's limit of 4096 queries per set) are not timed.
     pub fn new(ctx: &GpuContext, max_dispatches: u32) -> Option<Profiler> {
         if !ctx.features.contains(wgpu::Features::TIMESTAMP_QUERY) {
             return None;
         }
+        let max_dispatches = max_dispatches.clamp(1, 2048);
         let count = max_dispatches * 2;
         let queries = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
             label: Some("profiler"),

@@ -185,7 +185,8 @@ pub fn record_gauss_newton(
             Ok(Some((params, FactorBuffers::new(ctx, residuals, nc, rows_per_partial))))
         })
         .collect::<Result<_>>()?;
-    let total = Tensor::empty(ctx, Shape::new(1, 1, 1, k * k + k));
+    // H, g and the cost of the whole window.
+    let total = Tensor::empty(ctx, Shape::new(1, 1, 1, k * k + k + 1));
     let step = Tensor::empty(ctx, Shape::new(1, 1, 1, k + 1));
     let groups = |count: u32| [count.div_ceil(64), 1, 1];
     // Reduces a factor's buffers and adds the block at keyframes (i, j) (i == j: one code).

@@ -2,6 +2,8 @@
 //! (`wgsl/optim/normal_equations.wgsl`), and the damped Cholesky solve
 //! `(H + lambda diag(H) + mu I) delta = -g` (`wgsl/optim/cholesky.wgsl`), with Rust references.
 
+use std::fmt::Write;
+
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -11,15 +13,39 @@ const CHOLESKY_SRC: &str = include_str!("../../wgsl/optim/cholesky.wgsl");
 /// Largest number of unknowns the solver takes (the window is at most 4 x 32 = 128).
 pub const MAX_UNKNOWNS: u32 = 256;
 
-/// Shape of the reduction buffer for `m` residuals, `k` unknowns, `rows_per_partial` rows per tile.
+/// Shape of the reduction buffer for `m` residuals, `k` unknowns, `rows_per_partial` rows per tile:
+/// per tile `H` (k x k), `g` (k), cost (1).
 pub fn system_shape(m: u32, k: u32, rows_per_partial: u32) -> Shape {
-    Shape::new(1, 1, m.div_ceil(rows_per_partial.max(1)), k * k + k)
+    Shape::new(1, 1, m.div_ceil(rows_per_partial.max(1)), k * k + k + 1)
+}
+
+/// The reduction kernel's source: the template with its 8 x 8 block of accumulators unrolled.
+fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, stride: u32) -> String {
+    let ka = (k + 1).div_ceil(8) * 8;
+    let mut acc = String::new();
+    let mut body = String::new();
+    let mut store = String::new();
+    for a in 0..8 {
+        writeln!(body, "        let x{a} = w * aug(r, i0 + {a}u);").unwrap();
+        writeln!(body, "        let y{a} = aug(r, j0 + {a}u);").unwrap();
+    }
+    for a in 0..8 {
+        for b in 0..8 {
+            writeln!(acc, "    var a{a}_{b} = 0.0;").unwrap();
+            writeln!(body, "        a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
+            writeln!(store, "    store(t, i0 + {a}u, j0 + {b}u, a{a}_{b});").unwrap();
+        }
+    }
+    with_constants(
+        &REDUCE_SRC.replace("///ACCUMULATORS", &acc).replace("///BODY", &body).replace("///STORE", &store),
+        &[("M", m), ("K", k), ("KA", ka), ("NB", ka / 8), ("ROWS", rows), ("PARTIALS", partials), ("STRIDE", stride)],
+    )
 }
 
 /// Records the reduction of `m` residuals (`jac` `[m, k]` row-major, `res` and `wts` `[m]`) into
-/// `out` ([`system_shape`]), whose first `k * k + k` values end up as `H` (row-major) then `g`. Sums
-/// run over tiles of `rows_per_partial` rows in row order, then pairwise over tiles: the same bytes
-/// on every run.
+/// `out` ([`system_shape`]), whose first `k * k + k + 1` values end up as `H` (row-major), `g` and
+/// the cost `sum w e^2`. Sums run over tiles of `rows_per_partial` rows in row order, then pairwise
+/// over tiles: the same bytes on every run.
 #[allow(clippy::too_many_arguments)]
 pub fn record_normal_equations(
     ctx: &GpuContext,
@@ -48,16 +74,18 @@ pub fn record_normal_equations(
         return Err(Error::invalid("normal equations", "rows per partial sum must be > 0"));
     }
     let partials = m.div_ceil(rows_per_partial);
-    let entries = k * k + k;
+    let entries = k * k + k + 1;
+    let blocks = {
+        let nb = (k + 1).div_ceil(8);
+        nb * (nb + 1) / 2
+    };
     if out.shape != system_shape(m, k, rows_per_partial) || !out.is_contiguous() {
         return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
     }
-    let constants = |stride: u32| {
-        with_constants(REDUCE_SRC, &[("M", m), ("K", k), ("ROWS", rows_per_partial), ("PARTIALS", partials), ("STRIDE", stride)])
-    };
+    let constants = |stride: u32| reduction_source(m, k, rows_per_partial, partials, stride);
     let base = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
     let kernel = ctx.kernel_entry(&format!("{base}_s0"), "partial_sums", || constants(0))?;
-    rec.dispatch(&kernel, &[jac, res, wts, out], [entries.div_ceil(64), partials, 1])?;
+    rec.dispatch(&kernel, &[jac, res, wts, out], [blocks.div_ceil(64), partials, 1])?;
     let mut stride = 1;
     while stride < partials {
         let kernel = ctx.kernel_entry(&format!("{base}_s{stride}"), "tree_level", || constants(stride))?;
@@ -74,8 +102,8 @@ pub fn record_damped_solve(ctx: &GpuContext, rec: &mut Recorder, system: &Tensor
     if k == 0 || k > MAX_UNKNOWNS {
         return Err(Error::invalid("damped solve", format!("{k} unknowns (1..={MAX_UNKNOWNS})")));
     }
-    if system.shape.numel() < (k * k + k) as usize {
-        return Err(Error::invalid("damped solve", format!("system {} holds fewer than {k}x{k} + {k} values", system.shape)));
+    if system.shape.numel() < (k * k + k + 1) as usize {
+        return Err(Error::invalid("damped solve", format!("system {} holds fewer than {k}x{k} + {k} + 1 values", system.shape)));
     }
     for (name, v) in [("damping lambda", lambda), ("damping mu", mu)] {
         if !(v.is_finite() && v >= 0.0) {
@@ -93,11 +121,13 @@ pub fn record_damped_solve(ctx: &GpuContext, rec: &mut Recorder, system: &Tensor
     rec.dispatch(&kernel, &[system, &work, out], [1, 1, 1])
 }
 
-/// Plain-Rust reference of [`record_normal_equations`] (f64): `(H row-major, g)`.
-pub fn normal_equations_ref(jac: &[f32], res: &[f32], wts: &[f32], k: usize) -> (Vec<f64>, Vec<f64>) {
+/// Plain-Rust reference of [`record_normal_equations`] (f64): `(H row-major, g, cost)`.
+pub fn normal_equations_ref(jac: &[f32], res: &[f32], wts: &[f32], k: usize) -> (Vec<f64>, Vec<f64>, f64) {
     let mut h = vec![0.0f64; k * k];
     let mut g = vec![0.0f64; k];
+    let mut cost = 0.0f64;
     for (r, (&e, &w)) in res.iter().zip(wts).enumerate() {
+        cost += w as f64 * e as f64 * e as f64;
         let row = &jac[r * k..(r + 1) * k];
         for i in 0..k {
             let wi = w as f64 * row[i] as f64;
@@ -107,7 +137,7 @@ pub fn normal_equations_ref(jac: &[f32], res: &[f32], wts: &[f32], k: usize) -> 
             g[i] += wi * e as f64;
         }
     }
-    (h, g)
+    (h, g, cost)
 }
 
 /// Plain-Rust reference of [`record_damped_solve`] (f64): `None` when the damped matrix is not

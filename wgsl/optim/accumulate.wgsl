@@ -3,8 +3,9 @@
 // Entry points (host-prepended constants K: unknowns of the window, KB: unknowns of one keyframe,
 // I0, J0: block offsets, PRIOR: f32 weight of the zero-code prior):
 //   add_block:  total.H[I0.., J0..] += block.H (KB x KB); when I0 == J0 also total.g[I0..] += block.g
+//               and total.cost += block.cost
 //   add_pair_block: a factor coupling two keyframes, block (2 KB x 2 KB, unknowns [c_i, c_j]):
-//               its rows/columns < KB go to I0.., the others to J0..; g likewise
+//               its rows/columns < KB go to I0.., the others to J0..; g likewise; cost added
 //   add_prior:  total.H[d, d] += PRIOR, total.g[d] += PRIOR * code[d - I0]  for d in [I0, I0 + KB)
 //   apply_step: code[d] += delta[I0 + d] when the solve succeeded (status delta[K] == 1)
 // Each call is its own dispatch, in the order the host records them: the sums are deterministic.
@@ -27,6 +28,9 @@ fn add_block(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (I0 == J0 && c == 0u) {
         total[K * K + I0 + r] = total[K * K + I0 + r] + block[KB * KB + r];
     }
+    if (I0 == J0 && e == 0u) {
+        total[K * K + K] = total[K * K + K] + block[KB * KB + KB];
+    }
 }
 
 fn pair_index(r: u32) -> u32 {
@@ -47,6 +51,9 @@ fn add_pair_block(@builtin(global_invocation_id) gid: vec3<u32>) {
     total[t] = total[t] + block[e];
     if (c == 0u) {
         total[K * K + pair_index(r)] = total[K * K + pair_index(r)] + block[n * n + r];
+    }
+    if (e == 0u) {
+        total[K * K + K] = total[K * K + K] + block[n * n + n];
     }
 }
 

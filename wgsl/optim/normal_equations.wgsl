@@ -1,55 +1,81 @@
 // Normal equations of a weighted least-squares problem, accumulated deterministically (no float
 // atomics, a fixed summation order, identical bytes on every run):
-//   H = sum_r w_r J_r^T J_r,   g = sum_r w_r J_r^T e_r
-// for M residuals e_r with weights w_r and Jacobian rows J_r of K unknowns (K <= 4 * 64).
+//   H = sum_r w_r J_r^T J_r,   g = sum_r w_r J_r^T e_r,   cost = sum_r w_r e_r^2
+// for M residuals e_r with weights w_r and Jacobian rows J_r of K unknowns. They are the blocks of
+// A = sum_r w_r a_r^T a_r with the augmented row a_r = [J_r, e_r, 0...] of KA (a multiple of 8)
+// values; each invocation owns one 8 x 8 block of A on or above the diagonal.
 // Entry points, run in order:
-//   `partial_sums`: workgroup t sums rows [t ROWS, (t+1) ROWS) in row order into partial t;
-//   `tree_level`:   partial i (i < COUNT) += partial i + STRIDE (i + STRIDE < TOTAL), run with
+//   `partial_sums`: workgroup column t sums rows [t ROWS, (t+1) ROWS) in row order into partial t;
+//   `tree_level`:   partial i += partial i + STRIDE (for i a multiple of 2 STRIDE), run with
 //                   STRIDE = 1, 2, 4, ... as separate specialisations, so partial 0 ends up with the
 //                   sum in a fixed pairwise order.
-// Host-prepended constants: M, K, ROWS (rows per partial), PARTIALS, STRIDE (tree_level only).
-// Layouts: jac [M, K] row-major; res, wts [M]; partials [PARTIALS, K * K + K] (H row-major, then g).
+// Template: src/optim/normal_equations.rs prepends M, K, KA, NB (blocks per side of A), ROWS,
+// PARTIALS, STRIDE and expands the ///-markers into unrolled code (named accumulators).
+// Layouts: jac [M, K] row-major; res, wts [M]; partials [PARTIALS, K * K + K + 1] (H row-major,
+// g, cost).
 
 @group(0) @binding(0) var<storage, read> jac: array<f32>;
 @group(0) @binding(1) var<storage, read> res: array<f32>;
 @group(0) @binding(2) var<storage, read> wts: array<f32>;
 @group(0) @binding(3) var<storage, read_write> partials: array<f32>;
 
-const STRIDE_H: u32 = K * K + K;
+const ENTRIES: u32 = K * K + K + 1u;
 
-// One invocation per entry of H (i, j) or of g (K * K + i); dispatch (ceil((K*K + K) / 64), PARTIALS, 1).
-@compute @workgroup_size(64, 1, 1)
-fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let e = gid.x;
-    let t = gid.y;
-    if (e >= STRIDE_H) {
-        return;
+// Value c of the augmented row r: J_r[c], then e_r, then zeros.
+fn aug(r: u32, c: u32) -> f32 {
+    if (c < K) {
+        return jac[r * K + c];
     }
-    let first = t * ROWS;
-    let last = min(first + ROWS, M);
-    var acc = 0.0;
-    if (e < K * K) {
-        let i = e / K;
-        let j = e % K;
-        for (var r = first; r < last; r++) {
-            acc = fma(wts[r] * jac[r * K + i], jac[r * K + j], acc);
-        }
-    } else {
-        let i = e - K * K;
-        for (var r = first; r < last; r++) {
-            acc = fma(wts[r] * jac[r * K + i], res[r], acc);
-        }
-    }
-    partials[t * STRIDE_H + e] = acc;
+    return select(0.0, res[r], c == K);
 }
 
-// dispatch (ceil((K*K + K) / 64), ceil(PARTIALS / (2 STRIDE)), 1).
+// Writes A[i][j] (and its mirror) into partial t's H / g / cost.
+fn store(t: u32, i: u32, j: u32, v: f32) {
+    let base = t * ENTRIES;
+    if (i < K && j < K) {
+        partials[base + i * K + j] = v;
+        partials[base + j * K + i] = v;
+    } else if (i < K && j == K) {
+        partials[base + K * K + i] = v;
+    } else if (i == K && j == K) {
+        partials[base + K * K + K] = v;
+    }
+}
+
+// One invocation per upper block (bi <= bj) of A: dispatch (ceil(NB (NB + 1) / 2 / 64), PARTIALS, 1).
+@compute @workgroup_size(64, 1, 1)
+fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let t = gid.y;
+    // Block index -> (bi, bj) with bi <= bj, row by row of the upper triangle.
+    var b = gid.x;
+    if (b >= NB * (NB + 1u) / 2u) {
+        return;
+    }
+    var bi = 0u;
+    while (b >= NB - bi) {
+        b -= NB - bi;
+        bi += 1u;
+    }
+    let bj = bi + b;
+    let i0 = bi * 8u;
+    let j0 = bj * 8u;
+    let first = t * ROWS;
+    let last = min(first + ROWS, M);
+///ACCUMULATORS
+    for (var r = first; r < last; r++) {
+        let w = wts[r];
+///BODY
+    }
+///STORE
+}
+
+// dispatch (ceil(ENTRIES / 64), ceil(PARTIALS / (2 STRIDE)), 1).
 @compute @workgroup_size(64, 1, 1)
 fn tree_level(@builtin(global_invocation_id) gid: vec3<u32>) {
     let e = gid.x;
     let i = gid.y * 2u * STRIDE;
-    if (e >= STRIDE_H || i + STRIDE >= PARTIALS) {
+    if (e >= ENTRIES || i + STRIDE >= PARTIALS) {
         return;
     }
-    partials[i * STRIDE_H + e] = partials[i * STRIDE_H + e] + partials[(i + STRIDE) * STRIDE_H + e];
+    partials[i * ENTRIES + e] = partials[i * ENTRIES + e] + partials[(i + STRIDE) * ENTRIES + e];
 }
