@@ -3,7 +3,6 @@
 
 mod common;
 
-use codemapping::data::resize::{resize_gray_area};
 use codemapping::gpu::common::downsample2x_ref;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Pose};
@@ -34,7 +33,10 @@ fn window_is_the_newest_and_its_most_covisible_in_time_order() {
     // Top 3 by shared landmarks: 1 and 2 (80, tie to the lower id first), 5 (40); 77 is unknown.
     assert_eq!(ids, vec![1, 2, 5, 9]);
     let lonely = keyframe(10, 10.0, vec![(4, 0)]);
-    let err = select_window(&lonely, &others, 4).err().expect("a window without covisible keyframes").to_string();
+    let err = match select_window(&lonely, &others, 4) {
+        Ok(_) => panic!("a window without covisible keyframes"),
+        Err(e) => e.to_string(),
+    };
     assert!(err.contains("keyframe 10"), "{err}");
     assert!(select_window(&newest, &others, 1).is_err());
     assert_eq!(consecutive_pairs(3), vec![(0, 1), (1, 0), (1, 2), (2, 1)]);
@@ -72,7 +74,6 @@ fn coarse_to_fine_recovers_a_known_code() {
             texture(k.fx * x.x / x.z + k.cx, k.fy * x.y / x.z + k.cy) as f32
         })
         .collect();
-    let _ = resize_gray_area; // (the pyramid below is the box filter the GPU uses)
     // The prediction's pyramid: 2x2 box averages of p0 and J (affine in the code at every level).
     let prediction = || {
         let (mut prox0, mut jacobian, mut log_b) = (Vec::new(), Vec::new(), Vec::new());
