@@ -17,8 +17,11 @@ USAGE:
                                               previews, metrics.json
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
+                     [--multiview [--stride K] [--iterations I0,I1,I2]]
                                               depth metrics of the classical baselines (and of
-                                              the network when --weights is given)
+                                              the network when --weights is given; with
+                                              --multiview also `full`: every K-th frame a
+                                              keyframe, windows optimised on the GPU)
     codemapping make-training-data --dataset tum|7scenes --path DIR --out DIR
                      [--samples-per-frame 3] [--points-min 200] [--points-max 1000]
                      [--noise paper|none] [--seed S] [--frames N] [--stride K]
@@ -233,7 +236,20 @@ fn eval(mut args: Args) -> Result<()> {
     let seed: u64 = args.number("--seed")?.unwrap_or(0);
     let weights_path = args.value("--weights")?;
     let json = args.flag("--json");
+    let multiview = args.flag("--multiview");
+    let stride: Option<usize> = args.number("--stride")?;
+    let iterations: Option<Vec<u32>> = match args.value("--iterations")? {
+        None => None,
+        Some(list) => Some(
+            list.split(',')
+                .map(|v| v.trim().parse::<u32>().map_err(|_| Error::invalid("--iterations", format!("'{list}' is not a comma-separated list of counts"))))
+                .collect::<Result<_>>()?,
+        ),
+    };
     args.finish()?;
+    if multiview && weights_path.is_none() {
+        return Err(Error::invalid("--multiview", "needs --weights (the embedded weights are untrained)"));
+    }
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
@@ -245,6 +261,20 @@ fn eval(mut args: Args) -> Result<()> {
         let net = Network::new(&ctx, &Weights::load(&PathBuf::from(p))?)?;
         let m = eval_lib::network::evaluate_network(&ctx, &net, &dataset, frames, points, noise, seed)?;
         report.set_method("single_view", m);
+        if multiview {
+            let d = eval_lib::multiview::MultiviewOptions::default();
+            let options = eval_lib::multiview::MultiviewOptions {
+                sim: codemapping::data::SimConfig { max_points: points, noise, seed, ..Default::default() },
+                stride: stride.unwrap_or(d.stride),
+                frames,
+                iterations: iterations.unwrap_or(d.iterations.clone()),
+                ..d
+            };
+            let (full, keyframes_single) = eval_lib::multiview::evaluate_multiview(&ctx, &net, &dataset, &options)?;
+            report.set_method("full", full);
+            // The zero-code prediction on the same keyframes, for a like-for-like comparison.
+            report.set_method("single_view_keyframes", keyframes_single);
+        }
     }
     let mut obj = report.to_json();
     if let Some(p) = weights_path {

@@ -69,3 +69,24 @@ fn info_and_a_short_demo_run() {
     assert!(dir.join("depth/000001.png").exists() && dir.join("preview/000001_network.png").exists());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn eval_json_with_the_network_and_multiview() {
+    // Plumbing on the bundled sample with the untrained fixture weights: the methods appear with
+    // the DESIGN.md keys; their values mean nothing until trained weights are given.
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/net_full.safetensors");
+    let sample = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tum_fr1_rpy");
+    let args = ["eval", "--dataset", "tum", "--path", sample, "--frames", "6", "--weights", weights, "--multiview", "--stride", "3", "--iterations", "1,1,1", "--json"];
+    let (ok, out, err) = codemapping(&args, &[]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(v["dataset"], "tum");
+    assert_eq!(v["frames"], 6);
+    for m in ["sparse", "interp", "single_view", "full", "single_view_keyframes"] {
+        for key in ["mae", "rmse", "absrel", "delta1", "coverage"] {
+            assert!(v["methods"][m].get(key).is_some(), "{m}.{key} missing: {out}");
+        }
+    }
+    let (ok, _, err) = codemapping(&["eval", "--dataset", "tum", "--path", sample, "--multiview"], &[]);
+    assert!(!ok && err.contains("--weights"), "{err}");
+}

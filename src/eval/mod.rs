@@ -18,6 +18,7 @@
 pub mod baselines;
 pub mod delaunay;
 pub mod metrics;
+pub mod multiview;
 pub mod network;
 pub mod preview;
 

@@ -1,0 +1,121 @@
+//! The `full` method: multi-view code optimisation over a dataset. Keyframes (every `stride`-th
+//! frame at 256x192) get simulated sparse SLAM points with shared landmark ids and covisibility;
+//! each is predicted by the network once; each new keyframe's window (itself and its 3 most
+//! covisible among the recent keyframes) is optimised on the GPU with photometric, geometric and
+//! reprojection factors; the keyframe's refined depth is then scored. Poses are the dataset's.
+
+use std::collections::VecDeque;
+
+use crate::data::resize::to_network_resolution;
+use crate::data::sparse_sim::{camera_centres, simulate_keyframes};
+use crate::data::{Dataset, SimConfig};
+use crate::gpu::common::{record_proximity, Proximity};
+use crate::gpu::{GpuContext, Shape, Tensor};
+use crate::keyframe::input::{record_network_input, KeyframeUpload};
+use crate::keyframe::Keyframe;
+use crate::net::Network;
+use crate::optim::gauss_newton::GaussNewtonOptions;
+use crate::optim::reprojection::{matches_by_landmark, upload_matches};
+use crate::optim::window::{consecutive_pairs, record_optimise_window, select_window, KeyframeOnGpu, WINDOW_SIZE};
+use crate::{Error, Result};
+
+use super::{DepthMetrics, MetricSums};
+
+/// Settings of [`evaluate_multiview`].
+#[derive(Clone, Debug)]
+pub struct MultiviewOptions {
+    pub sim: SimConfig,
+    /// Every `stride`-th frame is a keyframe.
+    pub stride: usize,
+    /// Frames considered (all when `None`).
+    pub frames: Option<usize>,
+    /// Keyframes kept on the GPU as window candidates (a sliding set, newest last).
+    pub recent: usize,
+    /// Gauss-Newton iterations per level, fine to coarse.
+    pub iterations: Vec<u32>,
+    pub gauss_newton: GaussNewtonOptions,
+}
+
+impl Default for MultiviewOptions {
+    fn default() -> Self {
+        MultiviewOptions {
+            sim: SimConfig::default(),
+            stride: 5,
+            frames: None,
+            recent: 8,
+            iterations: vec![4, 8, 15],
+            gauss_newton: GaussNewtonOptions { geometric_step: Some(8), prior: 1.0, ..Default::default() },
+        }
+    }
+}
+
+/// Metrics of the refined depth of every keyframe but the first (which has no window), and of
+/// the same keyframes' zero-code prediction, `(full, single_view)`.
+pub fn evaluate_multiview(ctx: &GpuContext, net: &Network, dataset: &Dataset, options: &MultiviewOptions) -> Result<(DepthMetrics, DepthMetrics)> {
+    if options.stride == 0 || options.recent < 2 {
+        return Err(Error::invalid("multi-view evaluation", format!("stride {} (>= 1), recent {} (>= 2)", options.stride, options.recent)));
+    }
+    let n = options.frames.unwrap_or(dataset.len()).min(dataset.len());
+    let indices: Vec<usize> = (0..n).step_by(options.stride).collect();
+    if indices.len() < 2 {
+        return Err(Error::dataset(dataset.root(), format!("{n} frames at stride {} give fewer than 2 keyframes", options.stride)));
+    }
+    let frames = indices.iter().map(|&i| dataset.frame(i).and_then(|f| to_network_resolution(&f))).collect::<Result<Vec<_>>>()?;
+    let centres = camera_centres(&dataset.poses());
+    let keyframes: Vec<Keyframe> = simulate_keyframes(&frames, &centres, &options.sim)?;
+    let gn = GaussNewtonOptions { avg_depth: net.avg_depth, ..options.gauss_newton };
+
+    let (mut full, mut single) = (MetricSums::default(), MetricSums::default());
+    // (index into `keyframes`, its GPU data), newest last.
+    let mut recent: VecDeque<(usize, KeyframeOnGpu)> = VecDeque::new();
+    for (idx, kf) in keyframes.iter().enumerate() {
+        // Prediction and image pyramid, once per keyframe.
+        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations)?;
+        let gray = Tensor::upload(ctx, Shape::new(1, 1, kf.gray.height, kf.gray.width), &kf.gray.data)?;
+        let input = Tensor::empty(ctx, net.input_shape());
+        let mut rec = ctx.recorder("keyframe");
+        record_network_input(ctx, &mut rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
+        let prediction = net.record_predict(ctx, &mut rec, &input)?;
+        let on_gpu = KeyframeOnGpu::record(ctx, &mut rec, kf.pose, kf.intrinsics, &gray, prediction)?;
+        rec.submit();
+        recent.push_back((idx, on_gpu));
+        if recent.len() > options.recent {
+            recent.pop_front();
+        }
+        if recent.len() < 2 {
+            continue;
+        }
+        // The window among the recent keyframes, by covisibility.
+        let candidates: Vec<Keyframe> = recent.iter().map(|(i, _)| keyframes[*i].clone()).collect();
+        let Ok(window) = select_window(kf, &candidates, WINDOW_SIZE) else { continue };
+        let members: Vec<&KeyframeOnGpu> = window
+            .iter()
+            .map(|w| &recent.iter().find(|(i, _)| keyframes[*i].id == w.id).expect("window keyframe is recent").1)
+            .collect();
+        let pairs = consecutive_pairs(members.len());
+        let match_tensors: Vec<Option<Tensor>> = pairs
+            .iter()
+            .map(|&(i, j)| {
+                let m = matches_by_landmark(&window[i].observations, &window[j].observations);
+                if m.is_empty() { Ok(None) } else { upload_matches(ctx, &m).map(Some) }
+            })
+            .collect::<Result<_>>()?;
+        let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
+        let mut rec = ctx.recorder("window");
+        record_optimise_window(ctx, &mut rec, &members, &pairs, &matches, &options.iterations, &gn)?;
+        // Refined and zero-code depth of the new keyframe.
+        let newest = &recent.back().expect("just pushed").1;
+        let refined = net.record_forward(ctx, &mut rec, &input, &newest.code)?;
+        let depth = |p: &Tensor, rec: &mut crate::gpu::Recorder| -> Result<Tensor> {
+            let d = Tensor::empty(ctx, p.shape);
+            record_proximity(ctx, rec, p, Proximity::ToDepth, net.avg_depth, &d)?;
+            Ok(d)
+        };
+        let d_full = depth(&refined.prox[0], &mut rec)?;
+        let d_single = depth(&newest.prediction.prox0[0], &mut rec)?;
+        rec.submit();
+        full.accumulate(&d_full.download(ctx)?, &frames[idx].depth.data)?;
+        single.accumulate(&d_single.download(ctx)?, &frames[idx].depth.data)?;
+    }
+    Ok((full.metrics(), single.metrics()))
+}
