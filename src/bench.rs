@@ -110,6 +110,42 @@ pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: 
     Ok(window_run(ctx, net, iterations, warmup, runs, false)?.0)
 }
 
+/// Median milliseconds of a whole window from scratch: 4 network predictions (forward +
+/// Jacobian) with their image pyramids, then the optimisation as in [`time_window`], in one submit.
+pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
+    use crate::keyframe::{Intrinsics, Pose};
+    use crate::optim::gauss_newton::GaussNewtonOptions;
+    use crate::optim::window::{consecutive_pairs, record_optimise_window, KeyframeOnGpu, WINDOW_SIZE};
+    let input_data = sample_input(net);
+    let input = Tensor::upload(ctx, net.input_shape(), &input_data)?;
+    let s = net.input_shape();
+    let plane = (s.h * s.w) as usize;
+    let gray = Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, s.h, s.w), &input_data[..plane])?;
+    let k = Intrinsics::new(0.8 * s.w as f64, 0.8 * s.w as f64, s.w as f64 / 2.0, s.h as f64 / 2.0, s.w, s.h)?;
+    let pairs = consecutive_pairs(WINDOW_SIZE);
+    let matches = vec![None; pairs.len()];
+    let options = GaussNewtonOptions { geometric_step: Some(8), avg_depth: net.avg_depth, ..Default::default() };
+    let mut samples = Vec::new();
+    for i in 0..warmup + runs {
+        let t0 = Instant::now();
+        let mut rec = ctx.recorder("bench window from scratch");
+        let mut window = Vec::new();
+        for kf in 0..WINDOW_SIZE {
+            let pose = Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.03 * kf as f64, 0.0, 0.0))?;
+            let pred = net.record_predict(ctx, &mut rec, &input)?;
+            window.push(KeyframeOnGpu::record(ctx, &mut rec, pose, k, &gray, pred)?);
+        }
+        let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
+        record_optimise_window(ctx, &mut rec, &refs, &pairs, &matches, iterations, &options)?;
+        rec.submit();
+        ctx.wait()?;
+        if i >= warmup {
+            samples.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    Ok(median(&samples))
+}
+
 /// GPU time per kernel family (the key up to its first `_`), summed over one window
 /// optimisation with `iterations` per level after a warm-up (keep them small: at most 2048
 /// dispatches are timed); `None` without timestamp queries.

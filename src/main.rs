@@ -150,6 +150,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     // DeepFactors' iteration counts, 15/8/4 coarse to fine (here fine to coarse).
     let window_iterations = [4, 8, 15];
     let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, 1, runs.min(5))?;
+    let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, 1, runs.min(5))?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
     let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1])? } else { None };
     if json {
@@ -158,6 +159,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             "forward_ms": t.forward_ms,
             "jacobian_ms": t.jacobian_ms,
             "optimise_ms": optimise_ms,
+            "window_ms": window_ms,
             "optimise_iterations": window_iterations,
             "runs": runs,
             "input": format!("{}x{}", net.arch.input_width, net.arch.input_height),
@@ -178,6 +180,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric + geometric, {window_iterations:?} iterations at levels 0/1/2)",
             runs.min(5)
         );
+        println!("window:      {window_ms:.1} ms (median of {}; 4 predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
         match profile_rows {
             Some(rows) => {
                 println!("per-kernel GPU time of one forward + Jacobian (timestamp queries):");
