@@ -16,13 +16,14 @@ use codemapping::optim::photometric::{record_image_level, record_photometric, Pa
 use codemapping::optim::FactorOutputs;
 use common::*;
 
-fn wgsl_files(dir: &Path, out: &mut Vec<String>) {
+/// `(file stem, text)` of every WGSL file under `dir`.
+fn wgsl_files(dir: &Path, out: &mut Vec<(String, String)>) {
     for e in std::fs::read_dir(dir).unwrap() {
         let p = e.unwrap().path();
         if p.is_dir() {
             wgsl_files(&p, out);
         } else if p.extension().is_some_and(|x| x == "wgsl") {
-            out.push(p.file_stem().unwrap().to_string_lossy().to_string());
+            out.push((p.file_stem().unwrap().to_string_lossy().to_string(), std::fs::read_to_string(&p).unwrap()));
         }
     }
 }
@@ -91,11 +92,12 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let mut files = Vec::new();
     wgsl_files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("wgsl"), &mut files);
     // Kernel keys start with their source file's name (conv2d_..., upsample2x_scalar_...): map each
-    // key to the longest file name it starts with; every file needs at least one key.
-    for f in &files {
-        let used = sources.iter().any(|(k, _)| {
-            let owner = files.iter().filter(|g| k.starts_with(&format!("{g}_"))).max_by_key(|g| g.len());
-            owner == Some(f)
+    // key to the longest file name it starts with; every file needs at least one key, or, for a
+    // snippet prepended to other kernels (warp.wgsl), its text inside a compiled source.
+    for (f, text) in &files {
+        let used = sources.iter().any(|(k, src)| {
+            let owner = files.iter().filter(|(g, _)| k.starts_with(&format!("{g}_"))).max_by_key(|(g, _)| g.len());
+            owner.map(|(g, _)| g) == Some(f) || src.contains(text.as_str())
         });
         assert!(used, "wgsl/{f}.wgsl is compiled in no variant");
     }

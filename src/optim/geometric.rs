@@ -3,10 +3,11 @@
 //! proximity where it lands; residual, Huber weight and a Jacobian row over both codes. With its
 //! plain-Rust reference.
 
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 use super::photometric::PairParams;
+use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
 use super::FactorOutputs;
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
@@ -54,7 +55,7 @@ pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInp
         }
     }
     let kernel = ctx.kernel(&format!("geometric_{h}x{w}_nc{nc}_s{step}"), || {
-        with_constants(GEOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)])
+        factor_source(GEOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)])
     })?;
     let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])
@@ -79,9 +80,7 @@ pub fn geometric_ref(
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     let (sw, sh) = (sw as usize, sh as usize);
     let (mut rows, mut res, mut wts) = (vec![0.0f32; sw * sh * 2 * nc], vec![0.0f32; sw * sh], vec![0.0f32; sw * sh]);
-    let [fx, fy, cx, cy] = pair.intrinsics.map(|v| v as f64);
     let a = pair.avg_depth as f64;
-    let rt = pair.rt.map(|r| r.map(|v| v as f64));
     let prox = |p0: &[f32], jac: &[f32], code: &[f32], pix: usize| {
         p0[pix] as f64 + (0..nc).map(|k| jac[k * hw + pix] as f64 * code[k] as f64).sum::<f64>()
     };
@@ -91,20 +90,8 @@ pub fn geometric_ref(
             let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
             let pix = v * w + u;
             let p = prox(p0_i, jac_i, code_i, pix);
-            if !(p > 0.0 && p <= 1.0) {
-                continue;
-            }
-            let d = a / p - a;
-            let ray = [(u as f64 - cx) / fx, (v as f64 - cy) / fy, 1.0];
-            let r_ray: [f64; 3] = std::array::from_fn(|r| rt[r][0] * ray[0] + rt[r][1] * ray[1] + rt[r][2] * ray[2]);
-            let y: [f64; 3] = std::array::from_fn(|r| d * r_ray[r] + rt[r][3]);
-            if y[2] <= 1e-6 {
-                continue;
-            }
-            let (u2, v2) = (fx * y[0] / y[2] + cx, fy * y[1] / y[2] + cy);
-            if !(u2 >= 0.0 && v2 >= 0.0 && u2 < (w - 1) as f64 && v2 < (h - 1) as f64) {
-                continue;
-            }
+            let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
+            let [u2, v2] = wp.uv;
             let (x0, y0) = (u2.floor() as usize, v2.floor() as usize);
             let (fu, fv) = (u2 - x0 as f64, v2 - y0 as f64);
             let i00 = y0 * w + x0;
@@ -115,11 +102,9 @@ pub fn geometric_ref(
             }
             let dpj_du = (q[1] - q[0]) * (1.0 - fv) + (q[3] - q[2]) * fv;
             let dpj_dv = (q[2] - q[0]) * (1.0 - fu) + (q[3] - q[1]) * fu;
-            let r = a / (y[2] + a) - pj;
-            let iz = 1.0 / y[2];
-            let du = fx * iz * (r_ray[0] - y[0] * iz * r_ray[2]);
-            let dv = fy * iz * (r_ray[1] - y[1] * iz * r_ray[2]);
-            let dr_dd = -a / ((y[2] + a) * (y[2] + a)) * r_ray[2] - (dpj_du * du + dpj_dv * dv);
+            let yz = wp.y[2];
+            let r = a / (yz + a) - pj;
+            let dr_dd = -a / ((yz + a) * (yz + a)) * wp.r_ray[2] - (dpj_du * wp.duv_dd[0] + dpj_dv * wp.duv_dd[1]);
             let si = dr_dd * (-a / (p * p));
             for k in 0..nc {
                 rows[s * 2 * nc + k] = (si * jac_i[k * hw + pix] as f64) as f32;
@@ -128,10 +113,8 @@ pub fn geometric_ref(
                     + (jac_j[b + w] as f64 * (1.0 - fu) + jac_j[b + w + 1] as f64 * fu) * fv;
                 rows[s * 2 * nc + nc + k] = -jj as f32;
             }
-            let delta = pair.huber_delta as f64;
             res[s] = r as f32;
-            let huber = if r.abs() <= delta { 1.0 } else { delta / r.abs() };
-            wts[s] = (huber * pair.weight as f64) as f32;
+            wts[s] = robust_weight_ref(pair, r.abs());
         }
     }
     (rows, res, wts)

@@ -8,6 +8,7 @@ pub mod geometric;
 pub mod normal_equations;
 pub mod photometric;
 pub mod reprojection;
+pub mod warp;
 pub mod window;
 
 use crate::gpu::Tensor;

@@ -6,6 +6,7 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
+use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
 use super::FactorOutputs;
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
@@ -144,9 +145,8 @@ pub fn record_photometric(
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
-    let kernel = ctx.kernel(&format!("photometric_{h}x{w}_nc{nc}"), || {
-        with_constants(PHOTOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc)])
-    })?;
+    let kernel =
+        ctx.kernel(&format!("photometric_{h}x{w}_nc{nc}"), || factor_source(PHOTOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc)]))?;
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [w.div_ceil(16), h.div_ceil(16), 1])
 }
 
@@ -165,9 +165,7 @@ pub fn photometric_ref(
     let nc = code_i.len();
     let hw = h * w;
     let (mut rows, mut res, mut wts) = (vec![0.0f32; hw * nc], vec![0.0f32; hw], vec![0.0f32; hw]);
-    let [fx, fy, cx, cy] = pair.intrinsics.map(|v| v as f64);
     let a = pair.avg_depth as f64;
-    let rt = pair.rt.map(|r| r.map(|v| v as f64));
     let bilinear = |c: usize, x: f64, y: f64| {
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
         let (fxr, fyr) = (x - x0 as f64, y - y0 as f64);
@@ -180,33 +178,16 @@ pub fn photometric_ref(
         for u in 0..w {
             let pix = v * w + u;
             let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
-            if !(p > 0.0 && p <= 1.0) {
-                continue;
-            }
-            let d = a / p - a;
-            let ray = [(u as f64 - cx) / fx, (v as f64 - cy) / fy, 1.0];
-            let r_ray: [f64; 3] = std::array::from_fn(|r| rt[r][0] * ray[0] + rt[r][1] * ray[1] + rt[r][2] * ray[2]);
-            let y: [f64; 3] = std::array::from_fn(|r| d * r_ray[r] + rt[r][3]);
-            if y[2] <= 1e-6 {
-                continue;
-            }
-            let (u2, v2) = (fx * y[0] / y[2] + cx, fy * y[1] / y[2] + cy);
-            if !(u2 >= 0.0 && v2 >= 0.0 && u2 < (w - 1) as f64 && v2 < (h - 1) as f64) {
-                continue;
-            }
+            let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
+            let [u2, v2] = wp.uv;
             let e = img_i[pix] as f64 - bilinear(0, u2, v2);
             let (gu, gv) = (bilinear(1, u2, v2), bilinear(2, u2, v2));
-            let iz = 1.0 / y[2];
-            let du = fx * iz * (r_ray[0] - y[0] * iz * r_ray[2]);
-            let dv = fy * iz * (r_ray[1] - y[1] * iz * r_ray[2]);
-            let s = (gu * du + gv * dv) * a / (p * p);
+            let s = (gu * wp.duv_dd[0] + gv * wp.duv_dd[1]) * a / (p * p);
             for k in 0..nc {
                 rows[pix * nc + k] = (s * jac_i[k * hw + pix] as f64) as f32;
             }
-            let delta = pair.huber_delta as f64;
             res[pix] = e as f32;
-            let huber = if e.abs() <= delta { 1.0 } else { delta / e.abs() };
-            wts[pix] = (huber * pair.weight as f64) as f32;
+            wts[pix] = robust_weight_ref(pair, e.abs());
         }
     }
     (rows, res, wts)

@@ -3,11 +3,12 @@
 //! keypoint warped into j against the keypoint in j; two residuals per match, a Jacobian w.r.t.
 //! code i. With its plain-Rust reference.
 
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::Observation;
 use crate::{Error, Result};
 
 use super::photometric::PairParams;
+use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
 use super::FactorOutputs;
 
 const REPROJECTION_SRC: &str = include_str!("../../wgsl/optim/reprojection.wgsl");
@@ -82,7 +83,7 @@ pub fn record_reprojection(
         }
     }
     let kernel = ctx.kernel(&format!("reprojection_{h}x{w}_nc{nc}_m{nm}"), || {
-        with_constants(REPROJECTION_SRC, &[("H", h), ("W", w), ("NC", nc), ("NM", nm)])
+        factor_source(REPROJECTION_SRC, &[("H", h), ("W", w), ("NC", nc), ("NM", nm)])
     })?;
     rec.dispatch(&kernel, &[p0_i, jac_i, code_i, matches, pair, out.rows, out.res, out.wts], [nm.div_ceil(64), 1, 1])
 }
@@ -102,13 +103,11 @@ pub fn reprojection_ref(
     let hw = h * w;
     let n = 2 * matches.len();
     let (mut rows, mut res, mut wts) = (vec![0.0f32; n * nc], vec![0.0f32; n], vec![0.0f32; n]);
-    let [fx, fy, cx, cy] = pair.intrinsics.map(|v| v as f64);
     let (a, sc) = (pair.avg_depth as f64, pair.level_scale as f64);
-    let rt = pair.rt.map(|r| r.map(|v| v as f64));
     let prox = |pix: usize| p0_i[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
     for (m, mt) in matches.iter().enumerate() {
         let [ui, vi, uj, vj] = mt.map(|v| (v as f64 + 0.5) * sc - 0.5);
-        if !(ui >= 0.0 && vi >= 0.0 && ui < (w - 1) as f64 && vi < (h - 1) as f64) {
+        if !inside_ref([ui, vi], h, w) {
             continue;
         }
         let (x0, y0) = (ui.floor() as usize, vi.floor() as usize);
@@ -116,29 +115,17 @@ pub fn reprojection_ref(
         let i00 = y0 * w + x0;
         let bil = |f: &dyn Fn(usize) -> f64| (f(i00) * (1.0 - fu) + f(i00 + 1) * fu) * (1.0 - fv) + (f(i00 + w) * (1.0 - fu) + f(i00 + w + 1) * fu) * fv;
         let p = bil(&prox);
-        let ray = [(ui - cx) / fx, (vi - cy) / fy, 1.0];
-        let r_ray: [f64; 3] = std::array::from_fn(|r| rt[r][0] * ray[0] + rt[r][1] * ray[1] + rt[r][2] * ray[2]);
-        let d = a / p - a;
-        let y: [f64; 3] = std::array::from_fn(|r| d * r_ray[r] + rt[r][3]);
-        if !(p > 0.0 && p <= 1.0 && y[2] > 1e-6) {
-            continue;
-        }
-        let iz = 1.0 / y[2];
-        let r = [fx * y[0] * iz + cx - uj, fy * y[1] * iz + cy - vj];
-        let du = fx * iz * (r_ray[0] - y[0] * iz * r_ray[2]);
-        let dv = fy * iz * (r_ray[1] - y[1] * iz * r_ray[2]);
+        let Some(wp) = warp_ref(pair, ui, vi, p) else { continue };
+        let r = [wp.uv[0] - uj, wp.uv[1] - vj];
         let dd_dp = -a / (p * p);
         for k in 0..nc {
             let jk = bil(&|pix| jac_i[k * hw + pix] as f64);
-            rows[2 * m * nc + k] = (du * dd_dp * jk) as f32;
-            rows[(2 * m + 1) * nc + k] = (dv * dd_dp * jk) as f32;
+            rows[2 * m * nc + k] = (wp.duv_dd[0] * dd_dp * jk) as f32;
+            rows[(2 * m + 1) * nc + k] = (wp.duv_dd[1] * dd_dp * jk) as f32;
         }
-        let norm = (r[0] * r[0] + r[1] * r[1]).sqrt();
-        let delta = pair.huber_delta as f64;
-        let huber = if norm <= delta { 1.0 } else { delta / norm };
         res[2 * m] = r[0] as f32;
         res[2 * m + 1] = r[1] as f32;
-        wts[2 * m] = (huber * pair.weight as f64) as f32;
+        wts[2 * m] = robust_weight_ref(pair, (r[0] * r[0] + r[1] * r[1]).sqrt());
         wts[2 * m + 1] = wts[2 * m];
     }
     (rows, res, wts)

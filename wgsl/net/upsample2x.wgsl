@@ -1,11 +1,12 @@
 // x2 upsampling, nearest or bilinear (PyTorch F.interpolate, align_corners=False), NCHW f32.
-// Host-prepended constants: N, C, H, W (input, W even), BILINEAR (bool), and the channel views
-// IN_COFF/IN_CSTRIDE, OUT_COFF/OUT_CSTRIDE. One invocation per 4 consecutive output pixels of a
-// row, written as one vec4 (lavapipe scatters per-lane stores: wide stores are cheaper);
-// dispatch (ceil(2W / 4 / 16), ceil(2H / 16), N * C).
+// Host-prepended: constants N, C, H, W (input), BILINEAR (bool), LANES (output pixels per
+// invocation: 4 when the input width is even, so that output rows are whole vec4s and each
+// invocation writes one vec4 -- lavapipe stores lane by lane, wide stores are cheaper -- else 1),
+// `alias V` (vec4<f32> or f32), the channel views IN_COFF/IN_CSTRIDE, OUT_COFF/OUT_CSTRIDE; and
+// the ///STORE line. dispatch (ceil(2W / LANES / 16), ceil(2H / 16), N * C).
 
 @group(0) @binding(0) var<storage, read> inp: array<f32>;
-@group(0) @binding(1) var<storage, read_write> outp: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read_write> outp: array<V>;
 
 fn sample(ib: u32, x: u32, y: u32) -> f32 {
     if (BILINEAR) {
@@ -27,7 +28,7 @@ fn sample(ib: u32, x: u32, y: u32) -> f32 {
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let x = gid.x * 4u;
+    let x = gid.x * LANES;
     let y = gid.y;
     if (x >= 2u * W || y >= 2u * H) {
         return;
@@ -36,6 +37,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let c = gid.z % C;
     let ib = (n * IN_CSTRIDE + IN_COFF + c) * H * W;
     let ob = (n * OUT_CSTRIDE + OUT_COFF + c) * 4u * H * W;
-    let v = vec4<f32>(sample(ib, x, y), sample(ib, x + 1u, y), sample(ib, x + 2u, y), sample(ib, x + 3u, y));
-    outp[(ob + y * 2u * W + x) / 4u] = v;
+///STORE
 }

@@ -6,16 +6,9 @@
 // It couples both codes: row = [dr/dc_i, dr/dc_j] (2 NC values), weight = factor weight x Huber min(1, delta/|r|).
 // Invalid samples (proximity outside (0, 1], behind the camera, outside the valid border) get
 // r = 0, w = 0, a zero row. Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row /
-// column). Per-pair parameters: the uniform `pair` of photometric.wgsl (avg_depth a, delta).
+// column), and warp.wgsl (the uniform `pair`, the warp).
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
-struct Pair {
-    r0: vec4<f32>,
-    r1: vec4<f32>,
-    r2: vec4<f32>,
-    intrinsics: vec4<f32>,
-    params: vec4<f32>,
-}
 
 @group(0) @binding(0) var<storage, read> p0_i: array<f32>;
 @group(0) @binding(1) var<storage, read> jac_i: array<f32>;
@@ -49,21 +42,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var k = 0u; k < NC; k++) {
         p = fma(jac_i[k * H * W + pix], code_i[k], p);
     }
-    let a = pair.params.x;
-    let fx = pair.intrinsics.x;
-    let fy = pair.intrinsics.y;
-    let cx = pair.intrinsics.z;
-    let cy = pair.intrinsics.w;
-    let ray = vec3<f32>((f32(u) - cx) / fx, (f32(v) - cy) / fy, 1.0);
-    let r_ray = ray * mat3x3<f32>(pair.r0.xyz, pair.r1.xyz, pair.r2.xyz);
-    let t = vec3<f32>(pair.r0.w, pair.r1.w, pair.r2.w);
-    var valid = p > 0.0 && p <= 1.0;
-    let d = a / p - a;
-    let y = d * r_ray + t;
-    valid = valid && y.z > 1e-6;
-    let u2 = fx * y.x / y.z + cx;
-    let v2 = fy * y.y / y.z + cy;
-    valid = valid && u2 >= 0.0 && v2 >= 0.0 && u2 < f32(W - 1u) && v2 < f32(H - 1u);
+    let wp = warp(f32(u), f32(v), p);
+    var valid = wp.ok && inside(wp.uv);
     var r = 0.0;
     var w = 0.0;
     var si = 0.0;
@@ -72,10 +52,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     var fu = 0.0;
     var fv = 0.0;
     if (valid) {
-        let x0 = u32(floor(u2));
-        let y0 = u32(floor(v2));
-        fu = u2 - f32(x0);
-        fv = v2 - f32(y0);
+        let x0 = u32(floor(wp.uv.x));
+        let y0 = u32(floor(wp.uv.y));
+        fu = wp.uv.x - f32(x0);
+        fv = wp.uv.y - f32(y0);
         i00 = y0 * W + x0;
         let q00 = prox_j(i00);
         let q01 = prox_j(i00 + 1u);
@@ -83,22 +63,15 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         let q11 = prox_j(i00 + W + 1u);
         let pj = mix(mix(q00, q01, fu), mix(q10, q11, fu), fv);
         // The bilinear interpolant's own derivatives, so the Jacobian is exact for it.
-        let dpj_du = mix(q01 - q00, q11 - q10, fv);
-        let dpj_dv = mix(q10 - q00, q11 - q01, fu);
+        let dpj = vec2<f32>(mix(q01 - q00, q11 - q10, fv), mix(q10 - q00, q11 - q01, fu));
         valid = pj > 0.0 && pj <= 1.0;
         if (valid) {
-            let warped = a / (y.z + a);
-            r = warped - pj;
-            let iz = 1.0 / y.z;
-            let du = fx * iz * (r_ray.x - y.x * iz * r_ray.z);
-            let dv = fy * iz * (r_ray.y - y.y * iz * r_ray.z);
-            let dr_dd = -a / ((y.z + a) * (y.z + a)) * r_ray.z - (dpj_du * du + dpj_dv * dv);
+            let a = pair.params.x;
+            r = a / (wp.y.z + a) - pj;
+            let dr_dd = -a / ((wp.y.z + a) * (wp.y.z + a)) * wp.r_ray.z - dot(dpj, wp.duv_dd);
             si = dr_dd * (-a / (p * p));
             sj = -1.0;
-            let delta = pair.params.y;
-            w = select(delta / abs(r), 1.0, abs(r) <= delta) * pair.params.z;
-        } else {
-            r = 0.0;
+            w = robust_weight(abs(r));
         }
     }
     for (var k = 0u; k < NC; k++) {

@@ -5,20 +5,10 @@
 // with weight w = factor weight x Huber min(1, delta / |e|). Pixels whose proximity is outside (0, 1], whose warp
 // lands behind the camera or outside the valid border of I_j (bilinear neighbours inside) get
 // e = 0, w = 0 and a zero row: the residual vector keeps one entry per pixel, in pixel order.
-// Host-prepended constants: H, W, NC (code size). Per-pair parameters in the uniform `pair`.
+// Host-prepended constants: H, W, NC (code size), and warp.wgsl (the uniform `pair`, the warp).
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0 [H, W]; jac_i [NC, H, W];
 // rows [H * W, NC]; res, wts [H * W]. dispatch (ceil(W / 16), ceil(H / 16), 1).
 
-struct Pair {
-    // Rotation R_ji, rows; translation t_ji in the w components.
-    r0: vec4<f32>,
-    r1: vec4<f32>,
-    r2: vec4<f32>,
-    // fx, fy, cx, cy at this level.
-    intrinsics: vec4<f32>,
-    // avg_depth a, Huber delta, factor weight (multiplies the Huber weight), level scale.
-    params: vec4<f32>,
-}
 
 @group(0) @binding(0) var<storage, read> img_i: array<f32>;
 @group(0) @binding(1) var<storage, read> img_j: array<f32>;
@@ -52,37 +42,17 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var k = 0u; k < NC; k++) {
         p = fma(jac_i[k * H * W + pix], code_i[k], p);
     }
-    let a = pair.params.x;
-    let fx = pair.intrinsics.x;
-    let fy = pair.intrinsics.y;
-    let cx = pair.intrinsics.z;
-    let cy = pair.intrinsics.w;
-    let ray = vec3<f32>((f32(gid.x) - cx) / fx, (f32(gid.y) - cy) / fy, 1.0);
-    let rot = mat3x3<f32>(pair.r0.xyz, pair.r1.xyz, pair.r2.xyz); // columns = rows of R: use transpose
-    let r_ray = ray * rot; // row-vector times the matrix whose columns are R's rows = R ray
-    let t = vec3<f32>(pair.r0.w, pair.r1.w, pair.r2.w);
-    var valid = p > 0.0 && p <= 1.0;
-    let d = a / p - a;
-    let y = d * r_ray + t;
-    valid = valid && y.z > 1e-6;
-    let u2 = fx * y.x / y.z + cx;
-    let v2 = fy * y.y / y.z + cy;
-    valid = valid && u2 >= 0.0 && v2 >= 0.0 && u2 < f32(W - 1u) && v2 < f32(H - 1u);
+    let wp = warp(f32(gid.x), f32(gid.y), p);
+    let valid = wp.ok && inside(wp.uv);
     var e = 0.0;
     var w = 0.0;
     var s = 0.0;
     if (valid) {
-        e = img_i[pix] - bilinear(0u, u2, v2);
-        let gu = bilinear(1u, u2, v2);
-        let gv = bilinear(2u, u2, v2);
-        let iz = 1.0 / y.z;
-        // d x' / d d = dpi/dY . R ray
-        let du = fx * iz * (r_ray.x - y.x * iz * r_ray.z);
-        let dv = fy * iz * (r_ray.y - y.y * iz * r_ray.z);
+        e = img_i[pix] - bilinear(0u, wp.uv.x, wp.uv.y);
+        let grad = vec2<f32>(bilinear(1u, wp.uv.x, wp.uv.y), bilinear(2u, wp.uv.x, wp.uv.y));
         // de/dp = -(grad . dx'/dd) . dd/dp, dd/dp = -a / p^2
-        s = (gu * du + gv * dv) * a / (p * p);
-        let delta = pair.params.y;
-        w = select(delta / abs(e), 1.0, abs(e) <= delta) * pair.params.z;
+        s = dot(grad, wp.duv_dd) * pair.params.x / (p * p);
+        w = robust_weight(abs(e));
     }
     for (var k = 0u; k < NC; k++) {
         rows[pix * NC + k] = s * jac_i[k * H * W + pix];

@@ -8,16 +8,9 @@
 // Matches are given in level-0 pixels (u_i, v_i, u_j, v_j) and scaled to this level by
 // u_l = (u + 0.5) s - 0.5 with s = pair.params.w. Matches whose keypoint in i is outside the
 // bilinear interior, whose proximity is invalid or whose warp lands behind the camera get zero
-// rows, residuals and weights. Host-prepended constants: H, W, NC, NM (matches).
+// rows, residuals and weights. Host-prepended constants: H, W, NC, NM (matches), and warp.wgsl.
 // Layouts: matches [NM, 4]; rows [2 NM, NC]; res, wts [2 NM]. dispatch (ceil(NM / 64), 1, 1).
 
-struct Pair {
-    r0: vec4<f32>,
-    r1: vec4<f32>,
-    r2: vec4<f32>,
-    intrinsics: vec4<f32>,
-    params: vec4<f32>,
-}
 
 @group(0) @binding(0) var<storage, read> p0_i: array<f32>;
 @group(0) @binding(1) var<storage, read> jac_i: array<f32>;
@@ -46,9 +39,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let mt = matches[m];
     let ui = (mt.x + 0.5) * sc - 0.5;
     let vi = (mt.y + 0.5) * sc - 0.5;
-    let uj = (mt.z + 0.5) * sc - 0.5;
-    let vj = (mt.w + 0.5) * sc - 0.5;
-    var valid = ui >= 0.0 && vi >= 0.0 && ui < f32(W - 1u) && vi < f32(H - 1u);
+    let uvj = (mt.zw + 0.5) * sc - 0.5;
+    var valid = inside(vec2<f32>(ui, vi));
     var s = vec2<f32>(0.0);
     var r = vec2<f32>(0.0);
     var w = 0.0;
@@ -62,28 +54,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         fv = vi - f32(y0);
         i00 = y0 * W + x0;
         let p = mix(mix(prox_i(i00), prox_i(i00 + 1u), fu), mix(prox_i(i00 + W), prox_i(i00 + W + 1u), fu), fv);
-        let a = pair.params.x;
-        let fx = pair.intrinsics.x;
-        let fy = pair.intrinsics.y;
-        let cx = pair.intrinsics.z;
-        let cy = pair.intrinsics.w;
-        let ray = vec3<f32>((ui - cx) / fx, (vi - cy) / fy, 1.0);
-        let r_ray = ray * mat3x3<f32>(pair.r0.xyz, pair.r1.xyz, pair.r2.xyz);
-        let t = vec3<f32>(pair.r0.w, pair.r1.w, pair.r2.w);
-        let d = a / p - a;
-        let y = d * r_ray + t;
-        valid = p > 0.0 && p <= 1.0 && y.z > 1e-6;
+        let wp = warp(ui, vi, p);
+        valid = wp.ok;
         if (valid) {
-            let iz = 1.0 / y.z;
-            r = vec2<f32>(fx * y.x * iz + cx - uj, fy * y.y * iz + cy - vj);
-            let du = fx * iz * (r_ray.x - y.x * iz * r_ray.z);
-            let dv = fy * iz * (r_ray.y - y.y * iz * r_ray.z);
-            s = vec2<f32>(du, dv) * (-a / (p * p));
-            let delta = pair.params.y;
-            let n = length(r);
-            w = select(delta / n, 1.0, n <= delta) * pair.params.z;
-        } else {
-            r = vec2<f32>(0.0);
+            r = wp.uv - uvj;
+            s = wp.duv_dd * (-pair.params.x / (p * p));
+            w = robust_weight(length(r));
         }
     }
     for (var k = 0u; k < NC; k++) {

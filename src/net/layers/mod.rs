@@ -9,7 +9,6 @@ use crate::{Error, Result};
 pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
-const UPSAMPLE_SCALAR_SRC: &str = include_str!("../../../wgsl/net/upsample2x_scalar.wgsl");
 const LINEAR_SRC: &str = include_str!("../../../wgsl/net/linear.wgsl");
 const ELTWISE_SRC: &str = include_str!("../../../wgsl/net/eltwise.wgsl");
 
@@ -63,7 +62,7 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
     let wide = s.w % 2 == 0;
     let key = format!(
         "{}_{}_{}x{}x{}x{}_in{}of{}_out{}of{}",
-        if wide { "upsample2x" } else { "upsample2x_scalar" },
+        if wide { "upsample2x_vec4" } else { "upsample2x_scalar" },
         if bilinear { "bilinear" } else { "nearest" },
         s.n,
         s.c,
@@ -74,24 +73,31 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
         output.channel_offset,
         output.channel_stride
     );
+    let lanes = if wide { 4 } else { 1 };
     let kernel = ctx.kernel(&key, || {
+        let store = if wide {
+            "    outp[(ob + y * 2u * W + x) / 4u] = vec4<f32>(sample(ib, x, y), sample(ib, x + 1u, y), sample(ib, x + 2u, y), sample(ib, x + 3u, y));"
+        } else {
+            "    outp[ob + y * 2u * W + x] = sample(ib, x, y);"
+        };
         let src = with_constants(
-            if wide { UPSAMPLE_SRC } else { UPSAMPLE_SCALAR_SRC },
+            &UPSAMPLE_SRC.replace("///STORE", store),
             &[
                 ("N", s.n),
                 ("C", s.c),
                 ("H", s.h),
                 ("W", s.w),
+                ("LANES", lanes),
                 ("IN_COFF", input.channel_offset),
                 ("IN_CSTRIDE", input.channel_stride),
                 ("OUT_COFF", output.channel_offset),
                 ("OUT_CSTRIDE", output.channel_stride),
             ],
         );
-        format!("const BILINEAR: bool = {bilinear};\n{src}")
+        let alias = if wide { "vec4<f32>" } else { "f32" };
+        format!("const BILINEAR: bool = {bilinear};\nalias V = {alias};\n{src}")
     })?;
-    let per_invocation = if wide { 4 } else { 1 };
-    rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16 * per_invocation), (2 * s.h).div_ceil(16), s.n * s.c])
+    rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16 * lanes), (2 * s.h).div_ceil(16), s.n * s.c])
 }
 
 /// Plain-Rust reference of [`record_upsample2x`] on `[n, c, h, w]`.
