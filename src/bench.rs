@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use crate::gpu::{GpuContext, Profiler, Tensor};
+use crate::gpu::{GpuContext, Profiler, Recorder, Tensor};
 use crate::net::Network;
 use crate::Result;
 
@@ -102,41 +102,55 @@ pub fn profile_network(ctx: &GpuContext, net: &Network) -> Result<Option<Vec<(St
     Ok(Some(profiler.read(ctx)?))
 }
 
-/// Median milliseconds of one window optimisation: 4 keyframes predicted by `net` from the sample
-/// input, poses a few centimetres apart, consecutive pairs both ways, photometric + geometric
-/// factors, `iterations` per level (fine to coarse). The predictions are made once, outside the
-/// timing: this is the cost of the Gauss-Newton itself.
-pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
-    Ok(window_run(ctx, net, iterations, warmup, runs, false)?.0)
+/// The benchmark window: 4 keyframes of the sample input, poses 3 cm apart along x, consecutive
+/// pairs both ways, photometric + geometric factors.
+struct BenchWindow {
+    input: Tensor,
+    gray: Tensor,
+    intrinsics: crate::keyframe::Intrinsics,
+    pairs: Vec<(usize, usize)>,
+    options: crate::optim::gauss_newton::GaussNewtonOptions,
 }
 
-/// Median milliseconds of a whole window from scratch: 4 network predictions (forward +
-/// Jacobian) with their image pyramids, then the optimisation as in [`time_window`], in one submit.
-pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
-    use crate::keyframe::{Intrinsics, Pose};
-    use crate::optim::gauss_newton::GaussNewtonOptions;
-    use crate::optim::window::{consecutive_pairs, record_optimise_window, KeyframeOnGpu, WINDOW_SIZE};
-    let input_data = sample_input(net);
-    let input = Tensor::upload(ctx, net.input_shape(), &input_data)?;
-    let s = net.input_shape();
-    let plane = (s.h * s.w) as usize;
-    let gray = Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, s.h, s.w), &input_data[..plane])?;
-    let k = Intrinsics::new(0.8 * s.w as f64, 0.8 * s.w as f64, s.w as f64 / 2.0, s.h as f64 / 2.0, s.w, s.h)?;
-    let pairs = consecutive_pairs(WINDOW_SIZE);
-    let matches = vec![None; pairs.len()];
-    let options = GaussNewtonOptions { geometric_step: Some(8), avg_depth: net.avg_depth, ..Default::default() };
+impl BenchWindow {
+    fn new(ctx: &GpuContext, net: &Network) -> Result<BenchWindow> {
+        let input_data = sample_input(net);
+        let s = net.input_shape();
+        let plane = (s.h * s.w) as usize;
+        Ok(BenchWindow {
+            input: Tensor::upload(ctx, s, &input_data)?,
+            gray: Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, s.h, s.w), &input_data[..plane])?,
+            intrinsics: crate::keyframe::Intrinsics::new(0.8 * s.w as f64, 0.8 * s.w as f64, s.w as f64 / 2.0, s.h as f64 / 2.0, s.w, s.h)?,
+            pairs: crate::optim::window::consecutive_pairs(crate::optim::window::WINDOW_SIZE),
+            options: crate::optim::gauss_newton::GaussNewtonOptions { geometric_step: Some(8), avg_depth: net.avg_depth, ..Default::default() },
+        })
+    }
+
+    /// Records the 4 predictions and image pyramids.
+    fn record_keyframes(&self, ctx: &GpuContext, rec: &mut Recorder, net: &Network) -> Result<Vec<crate::optim::window::KeyframeOnGpu>> {
+        (0..crate::optim::window::WINDOW_SIZE)
+            .map(|i| {
+                let pose = crate::keyframe::Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.03 * i as f64, 0.0, 0.0))?;
+                let pred = net.record_predict(ctx, rec, &self.input)?;
+                crate::optim::window::KeyframeOnGpu::record(ctx, rec, pose, self.intrinsics, &self.gray, pred)
+            })
+            .collect()
+    }
+
+    fn record_optimise(&self, ctx: &GpuContext, rec: &mut Recorder, window: &[crate::optim::window::KeyframeOnGpu], iterations: &[u32]) -> Result<()> {
+        let refs: Vec<&crate::optim::window::KeyframeOnGpu> = window.iter().collect();
+        let matches = vec![None; self.pairs.len()];
+        crate::optim::window::record_optimise_window(ctx, rec, &refs, &self.pairs, &matches, iterations, &self.options)
+    }
+}
+
+/// Median of `runs` timings of `f` (record + submit + wait inside) after `warmup` untimed ones.
+fn median_ms(ctx: &GpuContext, warmup: usize, runs: usize, mut f: impl FnMut(&mut Recorder) -> Result<()>) -> Result<f64> {
     let mut samples = Vec::new();
     for i in 0..warmup + runs {
         let t0 = Instant::now();
-        let mut rec = ctx.recorder("bench window from scratch");
-        let mut window = Vec::new();
-        for kf in 0..WINDOW_SIZE {
-            let pose = Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.03 * kf as f64, 0.0, 0.0))?;
-            let pred = net.record_predict(ctx, &mut rec, &input)?;
-            window.push(KeyframeOnGpu::record(ctx, &mut rec, pose, k, &gray, pred)?);
-        }
-        let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
-        record_optimise_window(ctx, &mut rec, &refs, &pairs, &matches, iterations, &options)?;
+        let mut rec = ctx.recorder("bench");
+        f(&mut rec)?;
         rec.submit();
         ctx.wait()?;
         if i >= warmup {
@@ -146,65 +160,49 @@ pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u
     Ok(median(&samples))
 }
 
+/// Median milliseconds of one window optimisation ([`BenchWindow`]) with `iterations` per level
+/// (fine to coarse). The predictions are made once, outside the timing: this is the cost of the
+/// Gauss-Newton itself.
+pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
+    let bench = BenchWindow::new(ctx, net)?;
+    let mut rec = ctx.recorder("bench window setup");
+    let window = bench.record_keyframes(ctx, &mut rec, net)?;
+    rec.submit();
+    median_ms(ctx, warmup, runs, |rec| bench.record_optimise(ctx, rec, &window, iterations))
+}
+
+/// Median milliseconds of a whole window from scratch: 4 network predictions (forward +
+/// Jacobian) with their image pyramids, then the optimisation as in [`time_window`], in one submit.
+pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
+    let bench = BenchWindow::new(ctx, net)?;
+    median_ms(ctx, warmup, runs, |rec| {
+        let window = bench.record_keyframes(ctx, rec, net)?;
+        bench.record_optimise(ctx, rec, &window, iterations)
+    })
+}
+
 /// GPU time per kernel family (the key up to its first `_`), summed over one window
 /// optimisation with `iterations` per level after a warm-up (keep them small: at most 2048
 /// dispatches are timed); `None` without timestamp queries.
 pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32]) -> Result<Option<Vec<(String, f64)>>> {
-    Ok(window_run(ctx, net, iterations, 1, 1, true)?.1)
-}
-
-#[allow(clippy::type_complexity)]
-fn window_run(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize, profile: bool) -> Result<(f64, Option<Vec<(String, f64)>>)> {
-    use crate::keyframe::{Intrinsics, Pose};
-    use crate::optim::gauss_newton::GaussNewtonOptions;
-    use crate::optim::window::{consecutive_pairs, record_optimise_window, KeyframeOnGpu, WINDOW_SIZE};
-    let input_data = sample_input(net);
-    let input = Tensor::upload(ctx, net.input_shape(), &input_data)?;
-    let s = net.input_shape();
-    let plane = (s.h * s.w) as usize;
-    let gray = Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, s.h, s.w), &input_data[..plane])?;
-    let k = Intrinsics::new(0.8 * s.w as f64, 0.8 * s.w as f64, s.w as f64 / 2.0, s.h as f64 / 2.0, s.w, s.h)?;
+    let bench = BenchWindow::new(ctx, net)?;
     let mut rec = ctx.recorder("bench window setup");
-    let mut window = Vec::new();
-    for i in 0..WINDOW_SIZE {
-        let pose = Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.03 * i as f64, 0.0, 0.0))?;
-        let pred = net.record_predict(ctx, &mut rec, &input)?;
-        window.push(KeyframeOnGpu::record(ctx, &mut rec, pose, k, &gray, pred)?);
-    }
+    let window = bench.record_keyframes(ctx, &mut rec, net)?;
+    bench.record_optimise(ctx, &mut rec, &window, iterations)?;
     rec.submit();
     ctx.wait()?;
-    let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
-    let pairs = consecutive_pairs(WINDOW_SIZE);
-    let matches = vec![None; pairs.len()];
-    let options = GaussNewtonOptions { geometric_step: Some(8), avg_depth: net.avg_depth, ..Default::default() };
-    let mut samples = Vec::new();
-    for i in 0..warmup + runs {
-        let t0 = Instant::now();
-        let mut rec = ctx.recorder("bench window");
-        record_optimise_window(ctx, &mut rec, &refs, &pairs, &matches, iterations, &options)?;
-        rec.submit();
-        ctx.wait()?;
-        if i >= warmup {
-            samples.push(t0.elapsed().as_secs_f64() * 1e3);
+    let Some(mut profiler) = Profiler::new(ctx, 2048) else { return Ok(None) };
+    let mut rec = ctx.recorder("profile window").with_profiler(&mut profiler);
+    bench.record_optimise(ctx, &mut rec, &window, iterations)?;
+    rec.submit();
+    ctx.wait()?;
+    let mut sums: Vec<(String, f64)> = Vec::new();
+    for (key, ms) in profiler.read(ctx)? {
+        let family = key.split('_').next().unwrap_or(&key).to_string();
+        match sums.iter_mut().find(|(f, _)| *f == family) {
+            Some(e) => e.1 += ms,
+            None => sums.push((family, ms)),
         }
     }
-    let mut families: Option<Vec<(String, f64)>> = None;
-    if profile {
-        if let Some(mut profiler) = Profiler::new(ctx, 2048) {
-            let mut rec = ctx.recorder("profile window").with_profiler(&mut profiler);
-            record_optimise_window(ctx, &mut rec, &refs, &pairs, &matches, iterations, &options)?;
-            rec.submit();
-            ctx.wait()?;
-            let mut sums: Vec<(String, f64)> = Vec::new();
-            for (key, ms) in profiler.read(ctx)? {
-                let family = key.split('_').next().unwrap_or(&key).to_string();
-                match sums.iter_mut().find(|(f, _)| *f == family) {
-                    Some(e) => e.1 += ms,
-                    None => sums.push((family, ms)),
-                }
-            }
-            families = Some(sums);
-        }
-    }
-    Ok((median(&samples), families))
+    Ok(Some(sums))
 }
