@@ -18,10 +18,10 @@ USAGE:
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
                      [--multiview [--stride K] [--iterations I0,I1,I2]]
-                                              depth metrics of the classical baselines (and of
-                                              the network when --weights is given; with
+                                              depth metrics of the classical baselines and of the
+                                              network (embedded weights unless --weights); with
                                               --multiview also `full`: every K-th frame a
-                                              keyframe, windows optimised on the GPU)
+                                              keyframe, windows optimised on the GPU
     codemapping make-training-data --dataset tum|7scenes --path DIR --out DIR
                      [--samples-per-frame 3] [--points-min 200] [--points-max 1000]
                      [--noise paper|none] [--seed S] [--frames N] [--stride K]
@@ -37,11 +37,11 @@ ENVIRONMENT:
     WGPU_BACKEND          restrict backends (vulkan, metal, dx12, gl)
 ";
 
-/// Weights used when none are given: the v1 architecture with random (untrained) parameters,
-/// from the parity fixtures. Right for timing; its depth is meaningless until trained weights
-/// replace this default (issue [training]).
-const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../tests/fixtures/net_full.safetensors");
-const DEFAULT_WEIGHTS_NOTE: &str = "embedded v1 weights, UNTRAINED (random initialisation): timing only, depth is meaningless";
+/// Weights used when none are given: architecture v1 trained on 7-Scenes redkitchen and HoloLens
+/// office (weights_tools/MODEL_CARD.md), f16, 326 KB.
+const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../assets/weights/codemapping_v1.safetensors");
+const DEFAULT_WEIGHTS_NOTE: &str =
+    "embedded v1 weights (first training run, weights_tools/MODEL_CARD.md; on TUM fr1/rpy its MAE is 1.57x the classical interp's)";
 
 /// Minimal flag parser: `--name value` pairs and boolean `--name` switches.
 struct Args {
@@ -250,18 +250,14 @@ fn eval(mut args: Args) -> Result<()> {
         ),
     };
     args.finish()?;
-    if multiview && weights_path.is_none() {
-        return Err(Error::invalid("--multiview", "needs --weights (the embedded weights are untrained)"));
-    }
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
     let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
     let mut report = eval_lib::evaluate_baselines(&dataset, frames, points, noise, seed)?;
-    // The network's methods appear only with weights given: the embedded default is untrained.
-    if let Some(p) = &weights_path {
+    {
         let ctx = GpuContext::new()?;
-        let net = Network::new(&ctx, &Weights::load(&PathBuf::from(p))?)?;
+        let net = Network::new(&ctx, &load_weights(weights_path.clone())?)?;
         let m = eval_lib::network::evaluate_network(&ctx, &net, &dataset, frames, points, noise, seed)?;
         report.set_method("single_view", m);
         if multiview {
@@ -280,9 +276,7 @@ fn eval(mut args: Args) -> Result<()> {
         }
     }
     let mut obj = report.to_json();
-    if let Some(p) = weights_path {
-        obj["weights"] = serde_json::Value::String(p);
-    }
+    obj["weights"] = serde_json::Value::String(weights_path.unwrap_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string()));
     if json {
         println!("{obj}");
     } else {

@@ -72,11 +72,9 @@ fn info_and_a_short_demo_run() {
 
 #[test]
 fn eval_json_with_the_network_and_multiview() {
-    // Plumbing on the bundled sample with the untrained fixture weights: the methods appear with
-    // the DESIGN.md keys; their values mean nothing until trained weights are given.
-    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/net_full.safetensors");
+    // The bundled sample with the embedded weights: the methods appear with the DESIGN.md keys.
     let sample = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tum_fr1_rpy");
-    let args = ["eval", "--dataset", "tum", "--path", sample, "--frames", "6", "--weights", weights, "--multiview", "--stride", "3", "--iterations", "1,1,1", "--json"];
+    let args = ["eval", "--dataset", "tum", "--path", sample, "--frames", "6", "--multiview", "--stride", "3", "--iterations", "1,1,1", "--json"];
     let (ok, out, err) = codemapping(&args, &[]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
@@ -87,6 +85,7 @@ fn eval_json_with_the_network_and_multiview() {
             assert!(v["methods"][m].get(key).is_some(), "{m}.{key} missing: {out}");
         }
     }
-    let (ok, _, err) = codemapping(&["eval", "--dataset", "tum", "--path", sample, "--multiview"], &[]);
-    assert!(!ok && err.contains("--weights"), "{err}");
+    // The embedded network is a real one: on these frames it is in the range of the baselines.
+    let mae = v["methods"]["single_view"]["mae"].as_f64().unwrap();
+    assert!(mae > 0.0 && mae < 0.5, "single_view MAE {mae} m");
 }

@@ -1,0 +1,468 @@
+#!/usr/bin/env python3
+"""Train the codemapping CodeVAE (architecture v1, 256x192) on training-shard folders.
+
+    weights_tools/.venv/bin/python weights_tools/train.py \
+        --train /work/shards/7scenes:1 --train /work/shards/hololens_office:1 \
+        --val /work/shards/tum_fr3_cabinet --out /work/checkpoints/run1 --minutes 50
+
+Each `--train FOLDER[:WEIGHT]` is a shard folder written by `codemapping make-training-data`; a batch draws
+its samples from the folders with probability proportional to WEIGHT (default 1), uniformly within one.
+All shards are held in memory (as stored, F16), about 0.54 MB per sample.
+
+Per step: random horizontal flip, gray gain/bias jitter, depth-scale augmentation (GT depth and the
+sparse depths multiplied by one s per sample, log-uniform in [--scale-min, --scale-max]; the sparse
+proximity channel is recomputed from d = a/p - a where the validity channel is set), then the VAE pass
+(encoder -> mu, logvar -> sampled code -> decoder) and the loss of DESIGN.md: Laplace NLL
+|p - p_gt| / b + log b summed over valid pixels at every level, plus KL of the code. With
+--zero-code-weight w > 0 the NLL of the decoder at code 0 (what `single_view` evaluates) is added with
+weight w.
+
+Adam; learning rate: linear warm-up over --warmup steps, then cosine decay from --lr to --lr-min over
+the wall-time budget (--minutes; the schedule follows elapsed training time, so a resumed run continues
+where it stopped). Validation every --val-every seconds: MAE in metres of the zero-code level-0 prediction
+on the --val folder (all samples, no augmentation); the best-on-validation weights are kept in best.pt.
+
+Output folder (--out, keep it out of git): last.pt (resumable: model, optimiser, step, elapsed time, RNG),
+best.pt, train.csv (per step), val.csv (per validation), loss.png (if matplotlib is installed).
+`--resume` continues from last.pt; `--init CKPT` starts from a checkpoint's weights with a fresh optimiser
+and schedule.
+
+Shipping (no training):
+    weights_tools/.venv/bin/python weights_tools/train.py --ship /work/checkpoints/v1/best.pt \
+        --val /work/shards/tum_fr3_cabinet
+writes assets/weights/codemapping_v1.safetensors (F16 when the f16 quantisation error of the twin is below
+0.9 x --f16-tol at every level, else F32) and tests/fixtures/shipped_expected.safetensors (the expected
+outputs of tests/net_shipped.rs); see ship().
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from model import CodeVAE, init_weights, loss as vae_loss, LEVELS, gt_pyramid  # noqa: E402
+from shards import ShardSet  # noqa: E402
+
+
+# --------------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------------
+class MemoryShards:
+    """All samples of one shard folder in memory: input [S,4,H,W], depth [S,1,H,W] (stored dtypes)."""
+
+    def __init__(self, folder: str, avg_depth: float, reproj_avg_px: float, max_samples: int = 0):
+        s = ShardSet(folder, avg_depth=avg_depth, reproj_avg_px=reproj_avg_px, width=256, height=192)
+        inputs, depths = [], []
+        n = 0
+        for i in range(len(s.files)):
+            a = s.read(i)
+            inputs.append(a["input"])
+            d = a["depth"]
+            d = np.where(np.isfinite(d) & (d > 0) & (d < 60.0), d, 0).astype(d.dtype)
+            depths.append(d)
+            n += a["input"].shape[0]
+            if max_samples and n >= max_samples:
+                break
+        self.input = np.concatenate(inputs)
+        self.depth = np.concatenate(depths)
+        if max_samples:
+            self.input, self.depth = self.input[:max_samples], self.depth[:max_samples]
+        self.folder = folder
+        self.metadata = s.metadata
+
+    def __len__(self):
+        return self.input.shape[0]
+
+    def batch(self, idx):
+        inp = torch.from_numpy(self.input[idx].astype(np.float32))
+        depth = torch.from_numpy(self.depth[idx].astype(np.float32))
+        return inp, depth
+
+
+def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Generator, args):
+    """In place on float32 batch tensors; returns (inp, depth, mask)."""
+    n = inp.shape[0]
+    flip = rng.random(n) < 0.5
+    if flip.any():
+        fi = torch.from_numpy(np.nonzero(flip)[0])
+        inp[fi] = inp[fi].flip(-1)
+        depth[fi] = depth[fi].flip(-1)
+    gain = torch.from_numpy(rng.uniform(1 - args.gain_jitter, 1 + args.gain_jitter, n).astype(np.float32))
+    bias = torch.from_numpy(rng.uniform(-args.bias_jitter, args.bias_jitter, n).astype(np.float32))
+    inp[:, 0] = (inp[:, 0] * gain[:, None, None] + bias[:, None, None]).clamp(0.0, 1.0)
+    if args.scale_max > args.scale_min:
+        s = np.exp(rng.uniform(math.log(args.scale_min), math.log(args.scale_max), n)).astype(np.float32)
+        s = torch.from_numpy(s)[:, None, None]
+        valid = inp[:, 3] > 0
+        p = inp[:, 1].clamp_min(1e-6)
+        d = (a / p - a) * s
+        inp[:, 1] = torch.where(valid, a / (d + a), torch.zeros_like(p))
+        depth.mul_(s[:, None])
+    mask = (depth > 0).to(torch.float32)
+    return inp, depth, mask
+
+
+def prox_of_depth(depth, mask, a):
+    return torch.where(mask > 0, a / (depth + a), torch.zeros_like(depth))
+
+
+def depth_of_prox(p, a):
+    p = p.clamp(1e-3, 1.0 - 1e-6)
+    return a / p - a
+
+
+# --------------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------------
+@torch.no_grad()
+def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8) -> dict:
+    model.eval()
+    abs_sum, sq_sum, rel_sum, cnt, nll_sum = 0.0, 0.0, 0.0, 0.0, 0.0
+    for i in range(0, len(val), batch):
+        idx = np.arange(i, min(i + batch, len(val)))
+        inp, depth = val.batch(idx)
+        mask = (depth > 0).to(torch.float32)
+        prox, logb = model(inp)
+        d = depth_of_prox(prox[0], a)
+        err = (d - depth).abs() * mask
+        abs_sum += float(err.sum())
+        sq_sum += float((err ** 2).sum())
+        rel_sum += float((err / depth.clamp_min(1e-6) * mask).sum())
+        cnt += float(mask.sum())
+        g = prox_of_depth(depth, mask, a)
+        nll_sum += float(((torch.abs(prox[0] - g) * torch.exp(-logb[0]) + logb[0]) * mask).sum())
+    model.train()
+    return {"val_mae": abs_sum / cnt, "val_rmse": math.sqrt(sq_sum / cnt), "val_absrel": rel_sum / cnt,
+            "val_nll0_per_px": nll_sum / cnt}
+
+
+def val_sparse_baseline(val: MemoryShards, a: float) -> dict:
+    """MAE of the sparse points themselves on the validation set (context for the number above)."""
+    abs_sum, cnt = 0.0, 0.0
+    for i in range(len(val)):
+        inp, depth = val.batch(np.array([i]))
+        m = (inp[:, 3:4] > 0) & (depth > 0)
+        d = depth_of_prox(inp[:, 1:2], a)
+        abs_sum += float(((d - depth).abs() * m).sum())
+        cnt += float(m.sum())
+    return {"sparse_mae": abs_sum / max(cnt, 1)}
+
+
+# --------------------------------------------------------------------------------------------------
+# Checkpoints, plot
+# --------------------------------------------------------------------------------------------------
+def save_ckpt(path, model, opt, state, args):
+    tmp = path + ".tmp"
+    torch.save({"model": model.state_dict(), "arch": model.arch, "opt": opt.state_dict() if opt else None,
+                "state": state, "args": vars(args),
+                "torch_rng": torch.get_rng_state()}, tmp)
+    os.replace(tmp, path)
+
+
+def plot(out_dir: str, png: str):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib not installed: no plot", file=sys.stderr)
+        return False
+    tr = list(csv.DictReader(open(os.path.join(out_dir, "train.csv"))))
+    vpath = os.path.join(out_dir, "val.csv")
+    va = list(csv.DictReader(open(vpath))) if os.path.exists(vpath) else []
+    fig, ax = plt.subplots(1, 2, figsize=(8, 3), dpi=80)
+    st = np.array([int(r["step"]) for r in tr])
+    px = np.array([float(r["nll_per_px"]) for r in tr])
+    pz = np.array([float(r["nll0_zero_per_px"]) for r in tr])
+    k = max(1, len(st) // 100)
+
+    def smooth(y):
+        if len(y) < k:
+            return y
+        return np.convolve(y, np.ones(k) / k, mode="valid")
+
+    ax[0].plot(st, px, color="0.8", lw=0.5)
+    ax[0].plot(st[k - 1:] if len(st) >= k else st, smooth(px), label="NLL/px (sampled code, 3 levels)")
+    ax[0].plot(st[k - 1:] if len(st) >= k else st, smooth(pz), label="NLL/px level 0, code 0")
+    ax[0].set_xlabel("step")
+    ax[0].set_ylabel("Laplace NLL per valid pixel")
+    ax[0].legend(fontsize=7)
+    ax[0].grid(alpha=0.3)
+    if va:
+        ax[1].plot([int(r["step"]) for r in va], [float(r["val_mae"]) for r in va], "o-", ms=3,
+                   label="network, code 0")
+        ax[1].set_xlabel("step")
+        ax[1].set_ylabel("validation MAE [m] (tum_fr3_cabinet)")
+        ax[1].set_yscale("log")
+        ax[1].grid(alpha=0.3)
+        ax[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+    return True
+
+
+
+# --------------------------------------------------------------------------------------------------
+# Shipping: export the runtime weights and the parity fixture of tests/net_shipped.rs
+# --------------------------------------------------------------------------------------------------
+def rel_err(got: torch.Tensor, want: torch.Tensor) -> float:
+    """max |got - want| / max |want|, as tests/common/mod.rs computes it."""
+    return float((got.double() - want.double()).abs().max() / want.double().abs().max().clamp_min(1e-30))
+
+
+def ship(args):
+    """--ship CKPT: writes --ship-out (f16 when the f16-rounded weights reproduce the f32 twin within
+    --f16-tol at every level on the fixture input, else f32) and --ship-fixture: one validation input
+    (stored F16, exactly the shard's values), a code, and the twin's outputs computed in float64 from the
+    trained float32 weights: fixture.prox0_{l}, fixture.logb{l} (code 0, every level) and
+    fixture.prox_code{1,2} (at the code). So the Rust test on the f16 file checks quantisation and
+    runtime together."""
+    from export import export, save_safetensors, load_checkpoint
+    model = load_checkpoint(args.ship, 192, 256).eval()
+    val = MemoryShards(args.val, args.avg_depth, args.reproj_avg_px)
+    inp16 = torch.from_numpy(val.input[args.ship_sample:args.ship_sample + 1].astype(np.float16))
+    inp = inp16.double()
+    g = torch.Generator().manual_seed(1234)
+    code = (torch.randn(1, model.code_size, generator=g) * 0.5).float()
+    m64 = CodeVAE(192, 256, with_vae=False).double()
+    m64.load_state_dict({k: v.double() for k, v in model.runtime_state_dict().items()})
+    with torch.no_grad():
+        p0, lb = m64(inp)
+        pc, _ = m64(inp, code.double())
+        # quantisation error alone: the twin on f16-rounded weights (computed in float64)
+        m16 = CodeVAE(192, 256, with_vae=False).double()
+        m16.load_state_dict({k: v.half().double() for k, v in model.runtime_state_dict().items()})
+        q0, qb = m16(inp)
+        qc, _ = m16(inp, code.double())
+    errs = {}
+    for l in range(LEVELS):
+        errs[f"prox0_{l}"] = rel_err(q0[l], p0[l])
+        errs[f"logb{l}"] = rel_err(qb[l], lb[l])
+        errs[f"prox_code{l}"] = rel_err(qc[l], pc[l])
+    worst = max(errs.values())
+    use_f16 = worst <= 0.9 * args.f16_tol  # the runtime itself adds ~1e-6 (measured); the test is deterministic
+    print(f"f16 quantisation error (twin, float64): worst {worst:.2e} {json.dumps({k: float(f'{v:.3e}') for k, v in errs.items()})}")
+    print(f"shipping {'f16' if use_f16 else 'f32'}")
+    os.makedirs(os.path.dirname(os.path.abspath(args.ship_out)), exist_ok=True)
+    export(model, args.ship_out, avg_depth=args.avg_depth, dtype=torch.float16 if use_f16 else torch.float32,
+           reproj_avg_px=args.reproj_avg_px)
+    t = {"fixture.input": inp16.contiguous(), "fixture.code": code.contiguous()}
+    for l in range(LEVELS):
+        t[f"fixture.prox0_{l}"] = p0[l].float()[0, 0].contiguous()
+        t[f"fixture.logb{l}"] = lb[l].float()[0, 0].contiguous()
+    for l in (1, 2):
+        t[f"fixture.prox_code{l}"] = pc[l].float()[0, 0].contiguous()
+    meta = {"weights": os.path.basename(args.ship_out), "weights_dtype": "F16" if use_f16 else "F32",
+            "source": f"{val.metadata.get('sequence')} validation shard sample {args.ship_sample} (TUM RGB-D, CC BY 4.0)",
+            "f16_quantisation_rel_err": json.dumps({k: float(f"{v:.3e}") for k, v in errs.items()}),
+            "reference": "float64 twin (weights_tools/model.py) of the trained float32 weights"}
+    save_safetensors(args.ship_fixture, t, meta)
+    print(f"wrote {args.ship_out} ({os.path.getsize(args.ship_out)} bytes) and {args.ship_fixture} "
+          f"({os.path.getsize(args.ship_fixture)} bytes)")
+
+# --------------------------------------------------------------------------------------------------
+# Main loop
+# --------------------------------------------------------------------------------------------------
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--train", action="append", help="FOLDER[:WEIGHT]")
+    ap.add_argument("--val", required=True, help="held-out shard folder (validation)")
+    ap.add_argument("--out")
+    ap.add_argument("--minutes", type=float, default=50.0, help="wall-time budget of the training loop")
+    ap.add_argument("--max-steps", type=int, default=0)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-min", type=float, default=2e-5)
+    ap.add_argument("--warmup", type=int, default=50)
+    ap.add_argument("--kl-weight", type=float, default=1.0)
+    ap.add_argument("--zero-code-weight", type=float, default=1.0)
+    ap.add_argument("--gain-jitter", type=float, default=0.2)
+    ap.add_argument("--bias-jitter", type=float, default=0.1)
+    ap.add_argument("--scale-min", type=float, default=0.5)
+    ap.add_argument("--scale-max", type=float, default=2.0)
+    ap.add_argument("--avg-depth", type=float, default=2.0)
+    ap.add_argument("--reproj-avg-px", type=float, default=1.0)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--val-every", type=float, default=240.0, help="seconds between validations")
+    ap.add_argument("--ckpt-every", type=float, default=300.0, help="seconds between last.pt saves")
+    ap.add_argument("--max-train-samples", type=int, default=0, help="per folder (0 = all; for smoke tests)")
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init", default="", help="start from this checkpoint's weights (fresh optimiser and schedule)")
+    ap.add_argument("--plot", default="", help="also write the loss plot here (e.g. weights_tools/plots/loss.png)")
+    ap.add_argument("--ship", default="", help="checkpoint to export instead of training (see ship())")
+    ap.add_argument("--ship-out", default="assets/weights/codemapping_v1.safetensors")
+    ap.add_argument("--ship-fixture", default="tests/fixtures/shipped_expected.safetensors")
+    ap.add_argument("--ship-sample", type=int, default=0, help="index of the validation sample in the fixture")
+    ap.add_argument("--f16-tol", type=float, default=1e-3)
+    args = ap.parse_args(argv)
+    if args.ship:
+        torch.set_num_threads(args.threads)
+        return ship(args)
+    if not args.train or not args.out:
+        ap.error("--train and --out are required for training")
+
+    torch.set_num_threads(args.threads)
+    os.makedirs(args.out, exist_ok=True)
+    a = args.avg_depth
+    rng = np.random.default_rng(args.seed)
+    torch.manual_seed(args.seed)
+
+    t0 = time.time()
+    sets, weights = [], []
+    for spec in args.train:
+        folder, _, w = spec.partition(":")
+        sets.append(MemoryShards(folder, a, args.reproj_avg_px, args.max_train_samples))
+        weights.append(float(w) if w else 1.0)
+    probs = np.array(weights) / sum(weights)
+    val = MemoryShards(args.val, a, args.reproj_avg_px)
+    print(f"loaded {[len(s) for s in sets]} training samples (weights {probs.round(3).tolist()}), "
+          f"{len(val)} validation, in {time.time() - t0:.1f} s", flush=True)
+    base = val_sparse_baseline(val, a)
+
+    model = CodeVAE(192, 256, with_vae=True)
+    init_weights(model)
+    with torch.no_grad():  # start near the mean proximity with a moderate b
+        for l in range(LEVELS):
+            model.get_parameter(f"prox{l}.bias").fill_(0.5)
+            model.get_parameter(f"logb{l}.bias").fill_(math.log(0.05))
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    state = {"step": 0, "elapsed": 0.0, "best_val_mae": float("inf"), "best_step": -1, "samples": 0}
+    last_path, best_path = os.path.join(args.out, "last.pt"), os.path.join(args.out, "best.pt")
+    if args.init:
+        ck = torch.load(args.init, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        print(f"initialised from {args.init} (step {ck['state']['step']})", flush=True)
+    if args.resume and os.path.exists(last_path):
+        ck = torch.load(last_path, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        state = ck["state"]
+        torch.set_rng_state(ck["torch_rng"])
+        rng = np.random.default_rng(args.seed + 1000003 * state["step"])
+        print(f"resumed at step {state['step']}, {state['elapsed']:.0f} s trained", flush=True)
+    with open(os.path.join(args.out, "config.json"), "w") as f:
+        json.dump({"args": vars(args), "train_samples": [len(s) for s in sets], "val_samples": len(val),
+                   "val_baseline": base,
+                   "parameters_runtime": sum(v.numel() for v in model.runtime_state_dict().values()),
+                   "parameters_total": sum(p.numel() for p in model.parameters())}, f, indent=1)
+
+    tr_path, va_path = os.path.join(args.out, "train.csv"), os.path.join(args.out, "val.csv")
+    tr_new = not (args.resume and os.path.exists(tr_path))
+    trf = open(tr_path, "w" if tr_new else "a", newline="")
+    trw = csv.writer(trf)
+    if tr_new:
+        trw.writerow(["step", "elapsed_s", "lr", "loss", "nll", "nll0", "nll1", "nll2", "kl", "nll0_zero",
+                      "nll_per_px", "nll0_zero_per_px", "samples_per_s"])
+    va_new = not (args.resume and os.path.exists(va_path))
+    vaf = open(va_path, "w" if va_new else "a", newline="")
+    vaw = csv.writer(vaf)
+    if va_new:
+        vaw.writerow(["step", "elapsed_s", "samples", "val_mae", "val_rmse", "val_absrel", "val_nll0_per_px",
+                      "sparse_mae"])
+
+    def do_val():
+        r = validate(model, val, a)
+        vaw.writerow([state["step"], f"{state['elapsed']:.1f}", state["samples"], f"{r['val_mae']:.5f}",
+                      f"{r['val_rmse']:.5f}", f"{r['val_absrel']:.5f}", f"{r['val_nll0_per_px']:.5f}",
+                      f"{base['sparse_mae']:.5f}"])
+        vaf.flush()
+        if r["val_mae"] < state["best_val_mae"]:
+            state["best_val_mae"], state["best_step"] = r["val_mae"], state["step"]
+            save_ckpt(best_path, model, None, state, args)
+        print(f"[val] step {state['step']} elapsed {state['elapsed']:.0f}s MAE {r['val_mae']:.4f} m "
+              f"RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
+              f"@ {state['best_step']})", flush=True)
+
+    budget = args.minutes * 60.0
+    if state["step"] == 0:
+        do_val()
+    last_val = last_ck = time.time()
+    model.train()
+    while state["elapsed"] < budget and (not args.max_steps or state["step"] < args.max_steps):
+        ts = time.time()
+        step = state["step"]
+        frac = min(1.0, state["elapsed"] / budget)
+        lr = args.lr_min + 0.5 * (args.lr - args.lr_min) * (1 + math.cos(math.pi * frac))
+        if step < args.warmup:
+            lr *= (step + 1) / args.warmup
+        for g in opt.param_groups:
+            g["lr"] = lr
+        # batch
+        which = rng.choice(len(sets), size=args.batch, p=probs)
+        inps, deps = [], []
+        for k in range(len(sets)):
+            nk = int((which == k).sum())
+            if nk:
+                i, d = sets[k].batch(np.sort(rng.integers(0, len(sets[k]), nk)))
+                inps.append(i)
+                deps.append(d)
+        inp, depth = torch.cat(inps), torch.cat(deps)
+        inp, depth, mask = augment(inp, depth, a, rng, args)
+        prox_gt = prox_of_depth(depth, mask, a)
+        # VAE pass: features once, decode at the sampled code and (optionally) at code 0
+        env = model.features(inp)
+        mu, logvar = model.vae(prox_gt, mask, env[model.vae_feature])
+        code = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+        prox = model.decode(env, code)
+        logb = [env[k] for k in model.logb_names]
+        total, parts = vae_loss(prox, logb, prox_gt, mask, mu, logvar, kl_weight=args.kl_weight)
+        nz = torch.zeros(())
+        if args.zero_code_weight > 0:
+            prox_z = model.decode(env, torch.zeros_like(mu))
+            _, pz = vae_loss(prox_z[:1], logb[:1], prox_gt, mask, mu.detach(), logvar.detach())
+            nz = pz["nll0"]
+            total = total + args.zero_code_weight * nz
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=1e5)
+        opt.step()
+        dt = time.time() - ts
+        state["elapsed"] += dt
+        state["step"] += 1
+        state["samples"] += args.batch
+        gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
+        npx = sum(float(m.sum()) for m in masks) / args.batch
+        npx0 = float(masks[0].sum()) / args.batch
+        trw.writerow([state["step"], f"{state['elapsed']:.2f}", f"{lr:.3e}", f"{float(total.detach()):.2f}",
+                      f"{float(parts['nll']):.2f}", f"{float(parts['nll0']):.2f}", f"{float(parts['nll1']):.2f}",
+                      f"{float(parts['nll2']):.2f}", f"{float(parts['kl']):.3f}", f"{float(nz):.2f}",
+                      f"{float(parts['nll']) / max(npx, 1):.4f}", f"{float(nz) / max(npx0, 1):.4f}",
+                      f"{args.batch / dt:.2f}"])
+        if state["step"] % 10 == 0:
+            trf.flush()
+            print(f"step {state['step']} {state['elapsed']:.0f}s lr {lr:.2e} nll/px "
+                  f"{float(parts['nll']) / max(npx, 1):.3f} zero-code nll0/px {float(nz) / max(npx0, 1):.3f} "
+                  f"kl {float(parts['kl']):.2f} {args.batch / dt:.2f} samples/s", flush=True)
+        now = time.time()
+        if now - last_val >= args.val_every:
+            do_val()
+            last_val = time.time()
+        if now - last_ck >= args.ckpt_every:
+            save_ckpt(last_path, model, opt, state, args)
+            if args.plot:
+                plot(args.out, args.plot)
+            last_ck = time.time()
+    trf.flush()
+    do_val()
+    save_ckpt(last_path, model, opt, state, args)
+    plot(args.out, os.path.join(args.out, "loss.png"))
+    if args.plot:
+        plot(args.out, args.plot)
+    print(json.dumps({"steps": state["step"], "elapsed_s": state["elapsed"], "samples": state["samples"],
+                      "samples_per_s": state["samples"] / max(state["elapsed"], 1e-9),
+                      "best_val_mae": state["best_val_mae"], "best_step": state["best_step"],
+                      "val_sparse_mae": base["sparse_mae"]}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
