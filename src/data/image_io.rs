@@ -40,8 +40,14 @@ pub fn luma(r: f32, g: f32, b: f32) -> f32 {
     (0.299 * r + 0.587 * g + 0.114 * b).clamp(0.0, 1.0)
 }
 
+/// Luma of interleaved 8-bit RGB(A) pixels with `channels` values each.
+fn luma_of_8bit(raw: &[u8], channels: usize) -> Vec<f32> {
+    raw.chunks_exact(channels).map(|p| luma(p[0] as f32 / 255.0, p[1] as f32 / 255.0, p[2] as f32 / 255.0)).collect()
+}
+
 /// Loads a gray image in [0, 1]: 8- or 16-bit gray as is, colour (the TUM `rgb/` originals) converted to
 /// luma; alpha is ignored.
+
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
     let img = decode(path)?;
     let (w, h) = (img.width(), img.height());
@@ -53,28 +59,8 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
             .chunks_exact(2)
             .map(|p| p[0] as f32 / 255.0)
             .collect(),
-        DynamicImage::ImageRgb8(b) => b
-            .as_raw()
-            .chunks_exact(3)
-            .map(|p| {
-                luma(
-                    p[0] as f32 / 255.0,
-                    p[1] as f32 / 255.0,
-                    p[2] as f32 / 255.0,
-                )
-            })
-            .collect(),
-        DynamicImage::ImageRgba8(b) => b
-            .as_raw()
-            .chunks_exact(4)
-            .map(|p| {
-                luma(
-                    p[0] as f32 / 255.0,
-                    p[1] as f32 / 255.0,
-                    p[2] as f32 / 255.0,
-                )
-            })
-            .collect(),
+        DynamicImage::ImageRgb8(b) => luma_of_8bit(b.as_raw(), 3),
+        DynamicImage::ImageRgba8(b) => luma_of_8bit(b.as_raw(), 4),
         other => other
             .to_rgb32f()
             .as_raw()

@@ -124,6 +124,13 @@ pub fn open(root: &Path, options: &DatasetOptions) -> Result<Dataset> {
     Ok(ds)
 }
 
+/// The error for malformed line `n` (0-based) of a text file: the file, the line number, `why`
+/// (may be empty), the expected form and the line itself.
+fn line_error(path: &Path, n: usize, line: &str, why: &str, expected: &str) -> Error {
+    let why = if why.is_empty() { String::new() } else { format!("{why}; ") };
+    Error::dataset(path, format!("line {}: {why}expected '{expected}', got '{}'", n + 1, line.trim()))
+}
+
 /// Parses `associations.txt`. Either column order is accepted (image first, as TUM's associate.py run
 /// on rgb.txt depth.txt writes it, or depth first): the column whose path names `depth` is the depth.
 pub fn parse_associations(path: &Path) -> Result<Vec<Association>> {
@@ -132,16 +139,7 @@ pub fn parse_associations(path: &Path) -> Result<Vec<Association>> {
     for (n, line) in text.lines().enumerate() {
         let Some(s) = content_of(line) else { continue };
         let t: Vec<&str> = s.split_whitespace().collect();
-        let bad = || {
-            Error::dataset(
-                path,
-                format!(
-                    "line {}: expected 'timestamp image timestamp depth', got '{}'",
-                    n + 1,
-                    line.trim()
-                ),
-            )
-        };
+        let bad = || line_error(path, n, line, "", "timestamp image timestamp depth");
         if t.len() != 4 {
             return Err(bad());
         }
@@ -177,16 +175,7 @@ pub fn parse_file_list(path: &Path) -> Result<Vec<(f64, String)>> {
     for (n, line) in text.lines().enumerate() {
         let Some(s) = content_of(line) else { continue };
         let t: Vec<&str> = s.split_whitespace().collect();
-        let bad = || {
-            Error::dataset(
-                path,
-                format!(
-                    "line {}: expected 'timestamp path', got '{}'",
-                    n + 1,
-                    line.trim()
-                ),
-            )
-        };
+        let bad = || line_error(path, n, line, "", "timestamp path");
         if t.len() != 2 {
             return Err(bad());
         }
@@ -237,16 +226,7 @@ pub fn parse_groundtruth(path: &Path) -> Result<Vec<(f64, Pose)>> {
     let mut out = Vec::new();
     for (n, line) in text.lines().enumerate() {
         let Some(s) = content_of(line) else { continue };
-        let bad = |why: &str| {
-            Error::dataset(
-                path,
-                format!(
-                    "line {}: {why}; expected 'timestamp tx ty tz qx qy qz qw', got '{}'",
-                    n + 1,
-                    line.trim()
-                ),
-            )
-        };
+        let bad = |why: &str| line_error(path, n, line, why, "timestamp tx ty tz qx qy qz qw");
         let v = parse_numbers(s).ok_or_else(|| bad("not a number"))?;
         if v.len() != 8 {
             return Err(bad(&format!("{} values instead of 8", v.len())));
