@@ -47,7 +47,6 @@ fn luma_of_8bit(raw: &[u8], channels: usize) -> Vec<f32> {
 
 /// Loads a gray image in [0, 1]: 8- or 16-bit gray as is, colour (the TUM `rgb/` originals) converted to
 /// luma; alpha is ignored.
-
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
     let img = decode(path)?;
     let (w, h) = (img.width(), img.height());
