@@ -8,7 +8,7 @@ use crate::{Error, Result};
 
 use super::photometric::PairParams;
 use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
-use super::FactorOutputs;
+use super::{check_factor_shapes, FactorOutputs};
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
 
@@ -45,15 +45,10 @@ pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInp
         ("jacobian j", inp.jac_j.shape == Shape::new(nc, 1, h, w)),
         ("codes", inp.code_i.shape.numel() == nc as usize && inp.code_j.shape.numel() == nc as usize),
         ("pair parameters", pair.shape.numel() == 20),
-        ("rows", out.rows.shape.numel() == samples * 2 * nc as usize),
-        ("residuals", out.res.shape.numel() == samples),
-        ("weights", out.wts.shape.numel() == samples),
     ];
-    for (what, ok) in checks {
-        if !ok {
-            return Err(Error::invalid(format!("geometric factor {what}"), format!("does not match a {w}x{h} level, {nc} code values, {samples} samples")));
-        }
-    }
+    let expected = format!("a {w}x{h} level, {nc} code values, {samples} samples");
+    check_factor_shapes("geometric", &expected, &checks)?;
+    check_factor_shapes("geometric", &expected, &out.shape_checks(samples, 2 * nc as usize))?;
     let kernel = ctx.kernel(&format!("geometric_{h}x{w}_nc{nc}_s{step}"), || {
         factor_source(GEOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)])
     })?;

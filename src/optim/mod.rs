@@ -12,6 +12,7 @@ pub mod warp;
 pub mod window;
 
 use crate::gpu::Tensor;
+use crate::{Error, Result};
 
 /// A factor kernel's outputs, one entry per residual in a fixed order: the Jacobian rows
 /// (`[residuals, unknowns]`), the residuals and their weights (robust x factor weight; 0 marks an
@@ -20,4 +21,25 @@ pub struct FactorOutputs<'a> {
     pub rows: &'a Tensor,
     pub res: &'a Tensor,
     pub wts: &'a Tensor,
+}
+
+impl FactorOutputs<'_> {
+    /// Shape checks of the outputs for `residuals` rows of `unknowns` values, as used by
+    /// [`check_factor_shapes`].
+    pub(crate) fn shape_checks(&self, residuals: usize, unknowns: usize) -> [(&'static str, bool); 3] {
+        [
+            ("rows", self.rows.shape.numel() == residuals * unknowns),
+            ("residuals", self.res.shape.numel() == residuals),
+            ("weights", self.wts.shape.numel() == residuals),
+        ]
+    }
+}
+
+/// The error for the first failed `(input, ok)` check of factor `factor`, naming the input and the
+/// sizes it should match (`expected`).
+pub(crate) fn check_factor_shapes(factor: &str, expected: &str, checks: &[(&str, bool)]) -> Result<()> {
+    match checks.iter().find(|(_, ok)| !ok) {
+        Some((what, _)) => Err(Error::invalid(format!("{factor} factor {what}"), format!("does not match {expected}"))),
+        None => Ok(()),
+    }
 }

@@ -7,7 +7,7 @@ use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
 use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
-use super::FactorOutputs;
+use super::{check_factor_shapes, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
 const PHOTOMETRIC_SRC: &str = include_str!("../../wgsl/optim/photometric.wgsl");
@@ -133,15 +133,10 @@ pub fn record_photometric(
         ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
         ("code", code_i.shape.numel() == nc as usize),
         ("pair parameters", pair.shape.numel() == 20),
-        ("rows", out.rows.shape.numel() == hw * nc as usize),
-        ("residuals", out.res.shape.numel() == hw),
-        ("weights", out.wts.shape.numel() == hw),
     ];
-    for (what, ok) in checks {
-        if !ok {
-            return Err(Error::invalid(format!("photometric factor {what}"), format!("does not match a {w}x{h} level with {nc} code values")));
-        }
-    }
+    let expected = format!("a {w}x{h} level with {nc} code values");
+    check_factor_shapes("photometric", &expected, &checks)?;
+    check_factor_shapes("photometric", &expected, &out.shape_checks(hw, nc as usize))?;
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }

@@ -9,7 +9,7 @@ use crate::{Error, Result};
 
 use super::photometric::PairParams;
 use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
-use super::FactorOutputs;
+use super::{check_factor_shapes, FactorOutputs};
 
 const REPROJECTION_SRC: &str = include_str!("../../wgsl/optim/reprojection.wgsl");
 
@@ -73,15 +73,10 @@ pub fn record_reprojection(
         ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
         ("code", code_i.shape.numel() == nc as usize),
         ("pair parameters", pair.shape.numel() == 20),
-        ("rows", out.rows.shape.numel() == n * nc as usize),
-        ("residuals", out.res.shape.numel() == n),
-        ("weights", out.wts.shape.numel() == n),
     ];
-    for (what, ok) in checks {
-        if !ok {
-            return Err(Error::invalid(format!("reprojection factor {what}"), format!("does not match {nm} matches on a {w}x{h} level, {nc} code values")));
-        }
-    }
+    let expected = format!("{nm} matches on a {w}x{h} level, {nc} code values");
+    check_factor_shapes("reprojection", &expected, &checks)?;
+    check_factor_shapes("reprojection", &expected, &out.shape_checks(n, nc as usize))?;
     let kernel = ctx.kernel(&format!("reprojection_{h}x{w}_nc{nc}_m{nm}"), || {
         factor_source(REPROJECTION_SRC, &[("H", h), ("W", w), ("NC", nc), ("NM", nm)])
     })?;
