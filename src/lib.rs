@@ -9,6 +9,7 @@ pub mod data;
 pub mod demo;
 pub mod error;
 pub mod eval;
+pub mod fusion;
 pub mod gpu;
 pub mod keyframe;
 pub mod net;

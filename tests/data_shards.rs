@@ -110,7 +110,7 @@ fn shards_match_the_reference_and_are_deterministic() {
 
     // index.json
     let index: serde_json::Value = serde_json::from_str(&fs::read_to_string(out.join("index.json")).unwrap()).unwrap();
-    assert_eq!(index["version"], 1);
+    assert_eq!(index["version"], 2);
     assert_eq!(index["samples"], 6);
     assert_eq!(index["shards"][0]["file"], "shard-00000.safetensors");
     assert_eq!(index["shards"][1]["samples"], 2);
@@ -128,7 +128,7 @@ fn shards_match_the_reference_and_are_deterministic() {
         let meta = meta.metadata().as_ref().expect("metadata");
         assert_eq!(meta.len(), 1);
         let m: serde_json::Value = serde_json::from_str(&meta[METADATA_KEY]).unwrap();
-        assert_eq!(m["version"], 1);
+        assert_eq!(m["version"], 2);
         assert_eq!(m["dataset"], "tum");
         assert_eq!(m["sequence"], "tum_fr1_rpy");
         assert_eq!(m["noise"], "paper");
@@ -152,7 +152,7 @@ fn shards_match_the_reference_and_are_deterministic() {
             assert_eq!(t.shape(), shape, "{name} shape");
             t
         };
-        let input = floats(&check("input", Dtype::F16, &[s, 4, H, W]));
+        let input = floats(&check("input", Dtype::F16, &[s, 5, H, W]));
         let depth = floats(&check("depth", Dtype::F16, &[s, 1, H, W]));
         let mask = check("mask", Dtype::U8, &[s, 1, H, W]).data().to_vec();
         let intr = floats(&check("intrinsics", Dtype::F32, &[s, 4]));
@@ -180,7 +180,7 @@ fn shards_match_the_reference_and_are_deterministic() {
             assert!(prep.observations.len() <= plan.points);
             seen_points += prep.observations.len();
 
-            let got = &input[4 * plane * i..4 * plane * (i + 1)];
+            let got = &input[5 * plane * i..5 * plane * (i + 1)];
             let what = format!("shard {si} sample {i} (frame {f}, sample {k}, view {r:?})");
             assert_f16_close(&format!("{what}: gray"), &got[..plane], &prep.view.gray.data, 0.0);
             // The GPU kernel's sparse channels equal the reference on the same points.
@@ -189,6 +189,7 @@ fn shards_match_the_reference_and_are_deterministic() {
                 &prep.observations,
                 NETWORK_WIDTH,
                 NETWORK_HEIGHT,
+                5,
                 a,
                 ar,
             )
@@ -200,7 +201,7 @@ fn shards_match_the_reference_and_are_deterministic() {
                 1e-5,
             );
             assert_f16_close(&format!("{what}: sparse channels"), &got[plane..], &want[plane..], 1e-6);
-            let placed = got[3 * plane..].iter().filter(|&&v| v == 1.0).count();
+            let placed = got[3 * plane..4 * plane].iter().filter(|&&v| v == 1.0).count();
             assert!(
                 placed * 2 > prep.observations.len(),
                 "{what}: only {placed} points placed"
@@ -312,6 +313,7 @@ fn f32_shards_equal_the_reference() {
         &prep.observations,
         NETWORK_WIDTH,
         NETWORK_HEIGHT,
+        5,
         1.5,
         0.5,
     )

@@ -40,21 +40,29 @@ fn network_input_matches_reference() {
     for &(sw, sh, n, w, h) in &[(320u32, 240u32, 800usize, 256u32, 192u32), (97, 61, 300, 256, 192), (256, 192, 50, 256, 192), (33, 17, 0, 20, 12)] {
         let (gray, obs) = random_case(&mut rng, sw, sh, n);
         let (a, ar) = (rng.uniform(1.0, 3.0), rng.uniform(0.5, 2.0));
-        let kf = KeyframeUpload::new(ctx, &gray, &obs).unwrap();
-        let out = poisoned(Shape::new(1, 4, h, w));
-        let mut rec = ctx.recorder("test");
-        record_network_input(ctx, &mut rec, &kf, a, ar, &out).unwrap();
-        rec.submit();
-        let got = out.download(ctx).unwrap();
-        let want = network_input_ref(&gray, &obs, w, h, a, ar).unwrap();
-        let plane = (w * h) as usize;
-        assert_close(&format!("gray {sw}x{sh} -> {w}x{h}"), &got[..plane], &want[..plane], 1e-5);
-        assert_close(&format!("sparse channels {sw}x{sh}, {n} points"), &got[plane..], &want[plane..], 1e-6);
-        let placed = want[3 * plane..].iter().filter(|&&m| m == 1.0).count();
-        if n > 0 {
-            assert!(placed > n / 2, "only {placed} of {n} points placed");
-        } else {
-            assert_eq!(placed, 0);
+        let kf = KeyframeUpload::new(ctx, &gray, &obs, w, h).unwrap();
+        for c in [4u32, 5] {
+            let out = poisoned(Shape::new(1, c, h, w));
+            let mut rec = ctx.recorder("test");
+            record_network_input(ctx, &mut rec, &kf, a, ar, &out).unwrap();
+            rec.submit();
+            let got = out.download(ctx).unwrap();
+            let want = network_input_ref(&gray, &obs, w, h, c, a, ar).unwrap();
+            let plane = (w * h) as usize;
+            assert_close(&format!("gray {sw}x{sh} -> {w}x{h}"), &got[..plane], &want[..plane], 1e-5);
+            assert_close(&format!("sparse channels {sw}x{sh}, {n} points"), &got[plane..4 * plane], &want[plane..4 * plane], 1e-6);
+            if c == 5 {
+                // f32 proximity of the host fill vs the f64 reference.
+                assert_close(&format!("interpolation channel {sw}x{sh}, {n} points"), &got[4 * plane..], &want[4 * plane..], 1e-6);
+                let filled = want[4 * plane..].iter().filter(|&&p| p > 0.0).count();
+                assert_eq!(filled, if n > 0 { plane } else { 0 }, "the fill covers every pixel when a point lands");
+            }
+            let placed = want[3 * plane..4 * plane].iter().filter(|&&m| m == 1.0).count();
+            if n > 0 {
+                assert!(placed > n / 2, "only {placed} of {n} points placed");
+            } else {
+                assert_eq!(placed, 0);
+            }
         }
     }
 }
@@ -65,7 +73,7 @@ fn closest_point_wins_a_pixel() {
     let gray = GrayImage { width: 8, height: 8, data: vec![0.5; 64] };
     let obs = |d: f32, r: f32| Observation { u: 3.0, v: 4.0, depth_z: d, reprojection_error_px: r, landmark_id: 0 };
     let points = [obs(2.0, 1.0), obs(1.0, 3.0), obs(1.0, 9.0), obs(4.0, 0.0)];
-    let kf = KeyframeUpload::new(ctx, &gray, &points).unwrap();
+    let kf = KeyframeUpload::new(ctx, &gray, &points, 8, 8).unwrap();
     let out = poisoned(Shape::new(1, 4, 8, 8));
     let mut rec = ctx.recorder("test");
     record_network_input(ctx, &mut rec, &kf, 2.0, 1.0, &out).unwrap();
@@ -84,7 +92,36 @@ fn bad_points_are_rejected() {
     let gray = GrayImage { width: 4, height: 4, data: vec![0.5; 16] };
     for (d, r) in [(f32::NAN, 1.0), (-1.0, 1.0), (0.0, 1.0), (f32::INFINITY, 1.0), (1.0, -2.0), (1.0, f32::NAN)] {
         let o = Observation { u: 1.0, v: 1.0, depth_z: d, reprojection_error_px: r, landmark_id: 0 };
-        let err = KeyframeUpload::new(ctx, &gray, &[o]).err().expect("invalid point accepted").to_string();
+        let err = KeyframeUpload::new(ctx, &gray, &[o], 4, 4).err().expect("invalid point accepted").to_string();
         assert!(err.contains("observation 0"), "{err}");
     }
+}
+
+/// The interpolation channel is linear in inverse depth inside the points' hull: points on a plane
+/// whose inverse depth is affine in the pixel (any plane, seen by a pinhole camera) are reproduced.
+#[test]
+fn interpolation_channel_is_exact_on_a_plane() {
+    let ctx = ctx();
+    let (w, h) = (40u32, 30u32);
+    let inv_depth = |x: f32, y: f32| 0.5 + 0.01 * x - 0.005 * y;
+    let mut rng = Rng::fresh("interpolation_channel_is_exact_on_a_plane");
+    let mut obs: Vec<Observation> = [(0.0, 0.0), (39.0, 0.0), (0.0, 29.0), (39.0, 29.0)]
+        .iter()
+        .map(|&(x, y)| (x, y))
+        .chain((0..30).map(|_| (rng.uniform(0.0, 39.0).round(), rng.uniform(0.0, 29.0).round())))
+        .enumerate()
+        .map(|(i, (x, y))| Observation { u: x, v: y, depth_z: 1.0 / inv_depth(x, y), reprojection_error_px: 1.0, landmark_id: i as u64 })
+        .collect();
+    obs.dedup_by(|a, b| a.u == b.u && a.v == b.v);
+    let gray = GrayImage { width: w, height: h, data: vec![0.5; (w * h) as usize] };
+    let kf = KeyframeUpload::new(ctx, &gray, &obs, w, h).unwrap();
+    let out = poisoned(Shape::new(1, 5, h, w));
+    let mut rec = ctx.recorder("test");
+    record_network_input(ctx, &mut rec, &kf, 2.0, 1.0, &out).unwrap();
+    rec.submit();
+    let got = out.download(ctx).unwrap();
+    let plane = (w * h) as usize;
+    let want: Vec<f32> =
+        (0..plane).map(|p| 2.0 / (1.0 / inv_depth((p % w as usize) as f32, (p / w as usize) as f32) + 2.0)).collect();
+    assert_close("interpolated proximity of a plane", &got[4 * plane..], &want, 1e-5);
 }

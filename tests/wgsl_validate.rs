@@ -38,7 +38,7 @@ fn every_used_variant_validates_and_every_source_is_used() {
     // ... fed by the input kernel ...
     let gray = GrayImage { width: 320, height: 240, data: vec![0.5; 320 * 240] };
     let obs = [Observation { u: 10.0, v: 20.0, depth_z: 1.5, reprojection_error_px: 0.5, landmark_id: 1 }];
-    let kf = KeyframeUpload::new(ctx, &gray, &obs).unwrap();
+    let kf = KeyframeUpload::new(ctx, &gray, &obs, input.shape.w, input.shape.h).unwrap();
     let mut rec = ctx.recorder("validate");
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input).unwrap();
     let pred = net.record_predict(ctx, &mut rec, &input).unwrap();

@@ -34,9 +34,10 @@ REPROJ_AVG_PX = 1.0
 
 
 def fixture_input(height: int, width: int, density: float = 0.05) -> torch.Tensor:
-    """[1,4,H,W] float32 from the global generator: gray U(0,1); ~5% sparse points with proximity of a
+    """[1,5,H,W] float32 from the global generator: gray U(0,1); ~5% sparse points with proximity of a
     depth U(0.5, 5) m, reprojection error ~ exponnorm(K=4.31, loc=0.44, scale=0.2) px (10 px for ~10%,
-    the 'matched nowhere' value), normalised a_r/(r + a_r); validity mask 0/1."""
+    the 'matched nowhere' value), normalised a_r/(r + a_r); validity mask 0/1; a smooth stand-in for
+    the interpolation channel (proximity of a depth field bilinear from a coarse U(0.5, 5) m grid)."""
     gray = torch.rand(1, 1, height, width)
     mask = (torch.rand(1, 1, height, width) < density).float()
     depth = 0.5 + 4.5 * torch.rand(1, 1, height, width)
@@ -45,7 +46,10 @@ def fixture_input(height: int, width: int, density: float = 0.05) -> torch.Tenso
          - 4.31 * 0.2 * torch.log(torch.rand(1, 1, height, width).clamp_min(1e-12))).clamp_min(0.0)
     r = torch.where(torch.rand(1, 1, height, width) < 0.1, torch.full_like(r, 10.0), r)
     err = REPROJ_AVG_PX / (r + REPROJ_AVG_PX)
-    return torch.cat([gray, prox * mask, err * mask, mask], dim=1).contiguous()
+    coarse = 0.5 + 4.5 * torch.rand(1, 1, max(height // 8, 2), max(width // 8, 2))
+    smooth = F.interpolate(coarse, size=(height, width), mode="bilinear", align_corners=False)
+    fill = AVG_DEPTH / (smooth + AVG_DEPTH)
+    return torch.cat([gray, prox * mask, err * mask, mask, fill], dim=1).contiguous()
 
 
 def make_net(height: int, width: int, with_jac: bool, report: bool):
@@ -182,6 +186,9 @@ OP_CASES = [
     ("mul_c8_7x5", _mul_case, (1, 8, 7, 5)),
     ("act_relu_c3_7x5", _act_case, (1, 3, 7, 5, "relu")),
     ("act_sigmoid_c3_7x5", _act_case, (1, 3, 7, 5, "sigmoid")),
+    # v2 residual heads and bases
+    ("conv3x3_s2_none_c5to1_12x16", _conv_case, (1, 5, 1, 12, 16, 3, 2, "none")),
+    ("conv1x1_s1_none_c13to1_12x16", _conv_case, (1, 13, 1, 12, 16, 1, 1, "none")),
 ]
 
 

@@ -25,17 +25,22 @@ import torch.nn.functional as F
 
 CODE_SIZE = 32
 CODE_CHANNELS = 8  # code channels per pyramid level in the decoder
-INPUT_CHANNELS = 4
+INPUT_CHANNELS = 5  # gray, sparse proximity, error proximity, validity, interpolation proximity
+FILL_CHANNEL = 4
 LEVELS = 3
 ACTS = ("none", "relu", "sigmoid")
 OPS = ("conv2d", "linear", "reshape", "upsample2x", "concat", "mul", "act")
 
 
 # --------------------------------------------------------------------------------------------------
-# The architecture (v1) as metadata
+# The architecture (v2) as metadata
 # --------------------------------------------------------------------------------------------------
 def arch_json(height: int = 192, width: int = 256) -> dict:
-    """The exact `codemapping.arch` dict of the v1 architecture for an input of `height` x `width`."""
+    """The exact `codemapping.arch` dict of the v2 architecture for an input of `height` x `width`.
+    v2 = v1 (U-Net + gated code decoder) with the interpolation channel in the input and residual
+    heads: prox_l = conv1x1([h_l, base_l]) where base_0 is the input itself and base_1, base_2 are
+    learned stride-2 downsamplings of it (initialised by residual_init to the 2x2 mean of the
+    interpolation channel), so that a fresh network predicts the interpolation exactly."""
     if height % 16 or width % 16 or height <= 0 or width <= 0:
         raise ValueError(f"input size {width}x{height} must be divisible by 16")
     nodes: List[dict] = []
@@ -73,6 +78,9 @@ def arch_json(height: int = 192, width: int = 256) -> dict:
     conv("feat0", "cat0", 16, 3)
     for l in range(LEVELS):
         conv(f"logb{l}", f"feat{l}", 1, 1, 1, "none")
+    # The interpolation at levels 1 and 2 (residual bases)
+    conv("base1", "input", 1, 3, 2, "none")
+    conv("base2", "base1", 1, 3, 2, "none")
 
     # Code decoder, affine in the code
     h16, w16 = height // 16, width // 16
@@ -88,21 +96,24 @@ def arch_json(height: int = 192, width: int = 256) -> dict:
     conv("lin2", "ccat2", CODE_CHANNELS, 3, 1, "none")
     conv("gate2", "feat2", CODE_CHANNELS, 1, 1, "sigmoid")
     mul("h2", "lin2", "gate2")
-    conv("prox2", "h2", 1, 1, 1, "none")
+    cat("res2", ["h2", "base2"])
+    conv("prox2", "res2", 1, 1, 1, "none")
     # level 1
     up("hup1", "h2", "bilinear")
     cat("ccat1", ["hup1", "feat1"])
     conv("lin1", "ccat1", CODE_CHANNELS, 3, 1, "none")
     conv("gate1", "feat1", CODE_CHANNELS, 1, 1, "sigmoid")
     mul("h1", "lin1", "gate1")
-    conv("prox1", "h1", 1, 1, 1, "none")
+    cat("res1", ["h1", "base1"])
+    conv("prox1", "res1", 1, 1, 1, "none")
     # level 0
     up("hup0", "h1", "bilinear")
     cat("ccat0", ["hup0", "feat0"])
     conv("lin0", "ccat0", CODE_CHANNELS, 1, 1, "none")
     conv("gate0", "feat0", CODE_CHANNELS, 1, 1, "sigmoid")
     mul("h0", "lin0", "gate0")
-    conv("prox0", "h0", 1, 1, 1, "none")
+    cat("res0", ["h0", "input"])
+    conv("prox0", "res0", 1, 1, 1, "none")
 
     return {
         "input": {"name": "input", "channels": INPUT_CHANNELS, "height": height, "width": width},
@@ -224,8 +235,8 @@ class VAEEncoder(nn.Module):
 # The twin
 # --------------------------------------------------------------------------------------------------
 class CodeVAE(nn.Module):
-    """CodeVAE(height=192, width=256) builds v1; CodeVAE(arch=dict) builds any arch (e.g. from metadata).
-    forward(inp [N,4,H,W], code [N,32]) -> (prox list fine-to-coarse, logb list), each [N,1,H_l,W_l]."""
+    """CodeVAE(height=192, width=256) builds v2; CodeVAE(arch=dict) builds any arch (e.g. from metadata).
+    forward(inp [N,5,H,W], code [N,32]) -> (prox list fine-to-coarse, logb list), each [N,1,H_l,W_l]."""
 
     def __init__(self, height: int = 192, width: int = 256, arch: Optional[dict] = None,
                  with_vae: bool = True, vae_feature: str = "feat0"):
@@ -405,6 +416,26 @@ def init_weights(model: CodeVAE, bias_std: float = 0.0, generator: Optional[torc
             b.copy_(torch.randn(b.shape, generator=generator) * bias_std)
 
 
+def residual_init(model: CodeVAE, decoder_scale: float = 0.0):
+    """v2 training init on top of init_weights: base1/base2 = exact 2x2 means of the interpolation
+    channel (taps (1,1), (1,2), (2,1), (2,2) of a stride-2 3x3 conv cover pixels 2i, 2i+1), each prox
+    head passes its base through with weight 1 (other input channels 0) and sees the decoder
+    features h_l scaled by `decoder_scale`; biases 0. A fresh network then predicts the
+    interpolation at every level, and training learns the residual."""
+    with torch.no_grad():
+        for name, channel in (("base1", FILL_CHANNEL), ("base2", 0)):
+            w, b = model.get_parameter(f"{name}.weight"), model.get_parameter(f"{name}.bias")
+            w.zero_()
+            w[0, channel, 1:3, 1:3] = 0.25
+            b.zero_()
+        for l in range(LEVELS):
+            w, b = model.get_parameter(f"prox{l}.weight"), model.get_parameter(f"prox{l}.bias")
+            w[:, :CODE_CHANNELS] *= decoder_scale
+            w[:, CODE_CHANNELS:] = 0.0
+            w[0, CODE_CHANNELS + (FILL_CHANNEL if l == 0 else 0)] = 1.0
+            b.zero_()
+
+
 def calibrate_code_path(model: CodeVAE, inp: torch.Tensor, target: Optional[float] = None) -> Dict[str, float]:
     """Data-dependent rescaling of the code path (used for the random-weight fixtures). With plain fan-in
     init the code's share shrinks at every level (8 of 40/32/24 concat channels, gates ~0.5), so J at
@@ -523,7 +554,7 @@ def stats(height: int = 192, width: int = 256) -> dict:
             di = [i for i in n["inputs"] if i in dep][0]
             cdep_ch[n["name"]] = cdep_ch[di] if n["op"] != "reshape" else shapes[n["name"]][0]
     return {
-        "input": f"1x4x{height}x{width}",
+        "input": f"1x{INPUT_CHANNELS}x{height}x{width}",
         "params_runtime": runtime_params,
         "params_vae_encoder": vae_params,
         "macs_unet_and_heads": unet,

@@ -2,7 +2,8 @@
 """Reader of the training shards written by `codemapping make-training-data` (src/data/shards.rs).
 
 A shard folder holds `index.json` and `shard-00000.safetensors`, ... Each shard has the tensors
-`input` [S,4,192,256] (F16 or F32: gray, sparse proximity, sparse error proximity, validity),
+`input` [S,5,192,256] (F16 or F32: gray, sparse proximity, sparse error proximity, validity, interpolation
+proximity),
 `depth` [S,1,192,256] (metres, 0 = invalid), `mask` [S,1,192,256] U8 (depth > 0), `intrinsics` [S,4]
 F32 (fx, fy, cx, cy at 256x192), `frame_index`, `sample_index`, `num_points` [S] I64 and `view` [S,4]
 I64 (source rectangle x0, y0, width, height), and one metadata key `codemapping.shards`: JSON with
@@ -30,7 +31,8 @@ from typing import Dict, Iterator, List, Optional, Tuple
 import numpy as np
 from safetensors import safe_open
 
-VERSION = 1
+VERSION = 2
+INPUT_CHANNELS = 5  # gray, sparse proximity, error proximity, validity, interpolation proximity
 METADATA_KEY = "codemapping.shards"
 INDEX_FILE = "index.json"
 _REQUIRED = ("input", "depth", "mask")
@@ -64,7 +66,7 @@ def read_index(folder: str) -> dict:
 def check_metadata(meta: dict, where: str, avg_depth: Optional[float] = None,
                    reproj_avg_px: Optional[float] = None, width: Optional[int] = None,
                    height: Optional[int] = None) -> None:
-    """Raises ShardError unless `meta` is a version-1 description matching the given constants."""
+    """Raises ShardError unless `meta` is a version-2 description matching the given constants."""
     if meta.get("version") != VERSION:
         raise ShardError(f"{where}: shard format version {meta.get('version')!r}, this reader reads {VERSION}")
     for key in ("avg_depth", "reproj_avg_px", "width", "height", "noise", "dataset"):
@@ -109,7 +111,7 @@ def read_shard(path: str, **expect) -> Tuple[Dict[str, np.ndarray], dict]:
         raise ShardError(f"{path}: cannot read: {e}") from e
     h, w = int(meta["height"]), int(meta["width"])
     s = arrays["input"].shape[0]
-    for name, c in (("input", 4), ("depth", 1), ("mask", 1)):
+    for name, c in (("input", INPUT_CHANNELS), ("depth", 1), ("mask", 1)):
         if arrays[name].shape != (s, c, h, w):
             raise ShardError(f"{path}: {name} has shape {arrays[name].shape}, expected {(s, c, h, w)}")
     return arrays, meta
@@ -145,7 +147,7 @@ class ShardSet:
 
 
 def sample_of(arrays: Dict[str, np.ndarray], j: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(input [4,H,W], depth [1,H,W], mask [1,H,W]) of row j, all float32."""
+    """(input [5,H,W], depth [1,H,W], mask [1,H,W]) of row j, all float32."""
     return (arrays["input"][j].astype(np.float32), arrays["depth"][j].astype(np.float32),
             arrays["mask"][j].astype(np.float32))
 
@@ -153,7 +155,7 @@ def sample_of(arrays: Dict[str, np.ndarray], j: int) -> Tuple[np.ndarray, np.nda
 def load_shards(folder: str, avg_depth: Optional[float] = None, reproj_avg_px: Optional[float] = None,
                 width: Optional[int] = None, height: Optional[int] = None
                 ) -> Iterator[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Iterates over all samples in order: (input float32 [4,H,W], depth float32 [1,H,W] in metres,
+    """Iterates over all samples in order: (input float32 [5,H,W], depth float32 [1,H,W] in metres,
     mask float32 [1,H,W] in {0, 1}). Reads one shard at a time. Checks are done before the first
     sample is produced (folder, index) and per shard (metadata, shapes)."""
     shards = ShardSet(folder, avg_depth, reproj_avg_px, width, height)
@@ -181,7 +183,7 @@ except ImportError:  # torch is optional for reading
 
 
 class ShardDataset(_TorchDataset):
-    """torch Dataset over a shard folder: item i -> (input [4,H,W], depth [1,H,W], mask [1,H,W]) float32
+    """torch Dataset over a shard folder: item i -> (input [5,H,W], depth [1,H,W], mask [1,H,W]) float32
     tensors. Keeps the last-read shard in memory (shuffled access reads shards repeatedly; for large
     folders shuffle shard order and rows within a shard instead, e.g. with `shard_order_sampler`)."""
 

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from model import CodeVAE, init_weights, loss as vae_loss, LEVELS, gt_pyramid  # noqa: E402
+from model import CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS, gt_pyramid, residual_init  # noqa: E402
 from shards import ShardSet  # noqa: E402
 
 
@@ -101,10 +101,11 @@ def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Gen
     if args.scale_max > args.scale_min:
         s = np.exp(rng.uniform(math.log(args.scale_min), math.log(args.scale_max), n)).astype(np.float32)
         s = torch.from_numpy(s)[:, None, None]
-        valid = inp[:, 3] > 0
-        p = inp[:, 1].clamp_min(1e-6)
-        d = (a / p - a) * s
-        inp[:, 1] = torch.where(valid, a / (d + a), torch.zeros_like(p))
+        # p = a / (d + a) -> a / (s d + a) = p / (s (1 - p) + p): exact for the sparse points, and
+        # for the interpolation channel too (linear interpolation in inverse depth commutes with s).
+        for ch, valid in ((1, inp[:, 3] > 0), (FILL_CHANNEL, inp[:, FILL_CHANNEL] > 0)):
+            p = inp[:, ch]
+            inp[:, ch] = torch.where(valid, p / (s * (1 - p) + p).clamp_min(1e-12), torch.zeros_like(p))
         depth.mul_(s[:, None])
     mask = (depth > 0).to(torch.float32)
     return inp, depth, mask
@@ -125,7 +126,7 @@ def depth_of_prox(p, a):
 @torch.no_grad()
 def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8) -> dict:
     model.eval()
-    abs_sum, sq_sum, rel_sum, cnt, nll_sum = 0.0, 0.0, 0.0, 0.0, 0.0
+    abs_sum, sq_sum, rel_sum, cnt, nll_sum, interp_sum = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for i in range(0, len(val), batch):
         idx = np.arange(i, min(i + batch, len(val)))
         inp, depth = val.batch(idx)
@@ -134,13 +135,14 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8) -> dic
         d = depth_of_prox(prox[0], a)
         err = (d - depth).abs() * mask
         abs_sum += float(err.sum())
+        interp_sum += float(((depth_of_prox(inp[:, FILL_CHANNEL:FILL_CHANNEL + 1], a) - depth).abs() * mask).sum())
         sq_sum += float((err ** 2).sum())
         rel_sum += float((err / depth.clamp_min(1e-6) * mask).sum())
         cnt += float(mask.sum())
         g = prox_of_depth(depth, mask, a)
         nll_sum += float(((torch.abs(prox[0] - g) * torch.exp(-logb[0]) + logb[0]) * mask).sum())
     model.train()
-    return {"val_mae": abs_sum / cnt, "val_rmse": math.sqrt(sq_sum / cnt), "val_absrel": rel_sum / cnt,
+    return {"val_mae": abs_sum / cnt, "val_interp_mae": interp_sum / cnt, "val_rmse": math.sqrt(sq_sum / cnt), "val_absrel": rel_sum / cnt,
             "val_nll0_per_px": nll_sum / cnt}
 
 
@@ -331,9 +333,9 @@ def main(argv=None):
 
     model = CodeVAE(192, 256, with_vae=True)
     init_weights(model)
-    with torch.no_grad():  # start near the mean proximity with a moderate b
+    residual_init(model)  # a fresh network predicts the interpolation channel
+    with torch.no_grad():  # with a moderate b
         for l in range(LEVELS):
-            model.get_parameter(f"prox{l}.bias").fill_(0.5)
             model.get_parameter(f"logb{l}.bias").fill_(math.log(0.05))
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     state = {"step": 0, "elapsed": 0.0, "best_val_mae": float("inf"), "best_step": -1, "samples": 0}
@@ -368,19 +370,19 @@ def main(argv=None):
     vaw = csv.writer(vaf)
     if va_new:
         vaw.writerow(["step", "elapsed_s", "samples", "val_mae", "val_rmse", "val_absrel", "val_nll0_per_px",
-                      "sparse_mae"])
+                      "sparse_mae", "interp_mae"])
 
     def do_val():
         r = validate(model, val, a)
         vaw.writerow([state["step"], f"{state['elapsed']:.1f}", state["samples"], f"{r['val_mae']:.5f}",
                       f"{r['val_rmse']:.5f}", f"{r['val_absrel']:.5f}", f"{r['val_nll0_per_px']:.5f}",
-                      f"{base['sparse_mae']:.5f}"])
+                      f"{base['sparse_mae']:.5f}", f"{r['val_interp_mae']:.5f}"])
         vaf.flush()
         if r["val_mae"] < state["best_val_mae"]:
             state["best_val_mae"], state["best_step"] = r["val_mae"], state["step"]
             save_ckpt(best_path, model, None, state, args)
         print(f"[val] step {state['step']} elapsed {state['elapsed']:.0f}s MAE {r['val_mae']:.4f} m "
-              f"RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
+              f"(interp {r['val_interp_mae']:.4f}) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
               f"@ {state['best_step']})", flush=True)
 
     budget = args.minutes * 60.0

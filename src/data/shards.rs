@@ -1,5 +1,5 @@
 //! Training shards (issue 3, item 5; DESIGN.md "Training data"): randomised 256x192 samples of a
-//! dataset's frames, each with freshly simulated sparse points, the 4-channel network input built by
+//! dataset's frames, each with freshly simulated sparse points, the 5-channel network input built by
 //! the GPU kernel the runtime uses ([`record_network_input`]), and the ground-truth depth. Written as
 //! `.safetensors` shards that `weights_tools/shards.py` reads for training, so the simulation and the
 //! input encoding exist once, here.
@@ -21,7 +21,7 @@
 //! 4. **Ground truth**: the view's depth (metres, 0 = invalid) and the mask `depth > 0`.
 //!
 //! Files: `shard-00000.safetensors`, ... with `samples_per_shard` samples each (the last may hold
-//! fewer), in (frame, sample) order, and `index.json`. Tensors (S samples): `input` `[S,4,192,256]`,
+//! fewer), in (frame, sample) order, and `index.json`. Tensors (S samples): `input` `[S,5,192,256]`,
 //! `depth` `[S,1,192,256]` (F16 or F32), `mask` `[S,1,192,256]` U8, `intrinsics` `[S,4]` F32 (fx, fy,
 //! cx, cy at 256x192), `frame_index`, `sample_index`, `num_points` `[S]` I64, `view` `[S,4]` I64 (x0, y0,
 //! width, height of the source rectangle in frame pixels). Metadata: one key, [`METADATA_KEY`], a
@@ -44,7 +44,10 @@ use crate::keyframe::{DepthImage, GrayImage, Intrinsics, Observation};
 use crate::{Error, Result};
 
 /// Shard format version (the `version` field of the metadata).
-pub const SHARDS_VERSION: u32 = 1;
+pub const SHARDS_VERSION: u32 = 2;
+/// Channels of the stored network input (version 2: gray, sparse proximity, error proximity,
+/// validity, interpolation proximity; a v1 network reads the first 4).
+pub const INPUT_CHANNELS: u32 = 5;
 /// The safetensors metadata key holding the shard description (JSON).
 pub const METADATA_KEY: &str = "codemapping.shards";
 /// Name of the index file in the output folder.
@@ -417,7 +420,7 @@ pub fn prepare_frame_samples(
         .collect()
 }
 
-/// The network input `[4, 192, 256]` of a prepared sample, built on the GPU by the runtime's kernel.
+/// The network input `[5, 192, 256]` of a prepared sample, built on the GPU by the runtime's kernel.
 /// The upload is padded to `pad_to` points with off-image dummies (ignored by the kernel) so that the
 /// kernel's specialisation does not depend on the point count.
 pub fn network_input_gpu(
@@ -436,8 +439,8 @@ pub fn network_input_gpu(
         landmark_id: u64::MAX,
     };
     obs.resize(obs.len().max(pad_to), dummy);
-    let kf = KeyframeUpload::new(ctx, &sample.view.gray, &obs)?;
-    let out = Tensor::empty(ctx, Shape::new(1, 4, NETWORK_HEIGHT, NETWORK_WIDTH));
+    let kf = KeyframeUpload::new(ctx, &sample.view.gray, &obs, NETWORK_WIDTH, NETWORK_HEIGHT)?;
+    let out = Tensor::empty(ctx, Shape::new(1, INPUT_CHANNELS, NETWORK_HEIGHT, NETWORK_WIDTH));
     let mut rec = ctx.recorder("training shard input");
     record_network_input(ctx, &mut rec, &kf, avg_depth, reproj_avg_px, &out)?;
     rec.submit();
@@ -515,7 +518,7 @@ impl ShardBuffers {
                 .map_err(|e| Error::invalid("training shard", format!("tensor layout: {e}")))
         }
         let tensors = vec![
-            ("input", view(fdt, vec![s, 4, h, w], &self.input)?),
+            ("input", view(fdt, vec![s, INPUT_CHANNELS as usize, h, w], &self.input)?),
             ("depth", view(fdt, vec![s, 1, h, w], &self.depth)?),
             ("mask", view(Dtype::U8, vec![s, 1, h, w], &self.mask)?),
             ("intrinsics", view(Dtype::F32, vec![s, 4], &self.intrinsics)?),

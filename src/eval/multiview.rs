@@ -70,9 +70,9 @@ pub fn evaluate_multiview(ctx: &GpuContext, net: &Network, dataset: &Dataset, op
     let mut recent: VecDeque<(usize, KeyframeOnGpu)> = VecDeque::new();
     for (idx, kf) in keyframes.iter().enumerate() {
         // Prediction and image pyramid, once per keyframe.
-        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations)?;
-        let gray = Tensor::upload(ctx, Shape::new(1, 1, kf.gray.height, kf.gray.width), &kf.gray.data)?;
         let input = Tensor::empty(ctx, net.input_shape());
+        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
+        let gray = Tensor::upload(ctx, Shape::new(1, 1, kf.gray.height, kf.gray.width), &kf.gray.data)?;
         let mut rec = ctx.recorder("keyframe");
         record_network_input(ctx, &mut rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
         let prediction = net.record_predict(ctx, &mut rec, &input)?;

@@ -19,8 +19,8 @@ pub struct DensePrediction {
 
 /// Runs the network on one keyframe (zero code) in one submit; downloads depth and log b.
 pub fn predict_depth(ctx: &GpuContext, net: &Network, gray: &GrayImage, obs: &[Observation]) -> Result<DensePrediction> {
-    let kf = KeyframeUpload::new(ctx, gray, obs)?;
     let input = Tensor::empty(ctx, net.input_shape());
+    let kf = KeyframeUpload::new(ctx, gray, obs, input.shape.w, input.shape.h)?;
     let mut rec = ctx.recorder("single view");
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input)?;
     let fwd = net.record_forward(ctx, &mut rec, &input, net.zero_code())?;

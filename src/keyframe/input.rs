@@ -2,7 +2,14 @@
 //! image and sparse points are uploaded once; the kernel resizes the gray image (area filter) and
 //! splats the points (proximity, error proximity, validity) at the network resolution.
 //! [`network_input_ref`] is the plain-Rust reference.
+//!
+//! Networks with a 5-channel input (architecture v2) also get the *interpolation* channel: the
+//! piecewise-linear fill, in inverse depth, of the splatted points over their Delaunay triangulation
+//! (nearest point outside the hull), as proximity. It is the one host step of the input: the points
+//! are few (~1000), the triangulation is O(n^2) Bowyer-Watson with exact predicates, and the
+//! rasterised fill is uploaded with the image ([`interp_fill_depth`], ~1 ms per keyframe).
 
+use crate::eval::baselines::{linear_fill, SparsePoint};
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -10,22 +17,39 @@ use super::{GrayImage, Observation};
 
 const SRC: &str = include_str!("../../wgsl/keyframe/network_input.wgsl");
 
-/// A keyframe's image and points on the device (uploaded once: two uploads).
+/// A keyframe's image, points and interpolation fill on the device (uploaded once: three uploads).
 pub struct KeyframeUpload {
+    /// Source image size.
     pub width: u32,
     pub height: u32,
+    /// Network input size the fill was made for.
+    pub input_width: u32,
+    pub input_height: u32,
     /// `[1, 1, height, width]` gray in [0, 1].
     pub gray: Tensor,
     /// `(u, v, depth_z, reprojection_error_px)` per point; at least one entry (a placeholder with
     /// depth 0 when there are no points).
     pub points: Tensor,
     pub num_points: u32,
+    /// `[1, 1, input_height, input_width]` interpolated depth (m) of the splatted points, 0 where
+    /// there are none at all ([`interp_fill_depth`]).
+    pub fill: Tensor,
 }
 
 impl KeyframeUpload {
-    /// Validates and uploads. Points with invalid depth are an error here, not silently dropped.
-    pub fn new(ctx: &GpuContext, gray: &GrayImage, observations: &[Observation]) -> Result<KeyframeUpload> {
+    /// Validates and uploads, for a network input of `input_width x input_height`. Points with
+    /// invalid depth are an error here, not silently dropped.
+    pub fn new(
+        ctx: &GpuContext,
+        gray: &GrayImage,
+        observations: &[Observation],
+        input_width: u32,
+        input_height: u32,
+    ) -> Result<KeyframeUpload> {
         gray.validate()?;
+        if input_width == 0 || input_height == 0 {
+            return Err(Error::invalid("network input size", format!("{input_width}x{input_height} is empty")));
+        }
         let mut packed = Vec::with_capacity(observations.len().max(1) * 4);
         for (i, o) in observations.iter().enumerate() {
             if !(o.depth_z.is_finite() && o.depth_z > 0.0) {
@@ -45,18 +69,23 @@ impl KeyframeUpload {
         if observations.is_empty() {
             packed.extend_from_slice(&[-1.0, -1.0, 0.0, 0.0]);
         }
+        let fill = interp_fill_depth(gray.width, gray.height, observations, input_width, input_height);
         Ok(KeyframeUpload {
             width: gray.width,
             height: gray.height,
+            input_width,
+            input_height,
             gray: Tensor::upload(ctx, Shape::new(1, 1, gray.height, gray.width), &gray.data)?,
             points: Tensor::upload(ctx, Shape::new(1, 1, 1, packed.len() as u32), &packed)?,
             num_points: observations.len() as u32,
+            fill: Tensor::upload(ctx, Shape::new(1, 1, input_height, input_width), &fill)?,
         })
     }
 }
 
-/// Records the construction of the `[1, 4, H, W]` network input `output` from `kf`.
-/// `avg_depth` is the proximity constant `a`, `reproj_avg_px` the error channel's `a_r`.
+/// Records the construction of the `[1, C, H, W]` network input `output` from `kf`, `C` = 4 (v1
+/// networks) or 5 (v2: plus the interpolation channel). `avg_depth` is the proximity constant `a`,
+/// `reproj_avg_px` the error channel's `a_r`.
 pub fn record_network_input(
     ctx: &GpuContext,
     rec: &mut Recorder,
@@ -66,8 +95,14 @@ pub fn record_network_input(
     output: &Tensor,
 ) -> Result<()> {
     let s = output.shape;
-    if s.n != 1 || s.c != 4 || !output.is_contiguous() {
-        return Err(Error::invalid("network input", format!("output shape {s}, expected a contiguous [1, 4, H, W]")));
+    if s.n != 1 || !(s.c == 4 || s.c == 5) || !output.is_contiguous() {
+        return Err(Error::invalid("network input", format!("output shape {s}, expected a contiguous [1, 4 or 5, H, W]")));
+    }
+    if (s.w, s.h) != (kf.input_width, kf.input_height) {
+        return Err(Error::invalid(
+            "network input",
+            format!("output is {}x{} but the keyframe was uploaded for {}x{}", s.w, s.h, kf.input_width, kf.input_height),
+        ));
     }
     for (name, v) in [("average depth", avg_depth), ("reprojection-error constant", reproj_avg_px)] {
         if !(v.is_finite() && v > 0.0) {
@@ -76,9 +111,10 @@ pub fn record_network_input(
     }
     let npoints = kf.num_points.max(1);
     let key = format!(
-        "network_input_{}x{}_to_{}x{}_n{}_{:08x}_{:08x}",
+        "network_input_{}x{}_to_{}x{}x{}_n{}_{:08x}_{:08x}",
         kf.width,
         kf.height,
+        s.c,
         s.w,
         s.h,
         npoints,
@@ -88,11 +124,14 @@ pub fn record_network_input(
     let source = || {
         format!(
             "const AVG_DEPTH: f32 = {avg_depth:?}f;\nconst REPROJ_AVG: f32 = {reproj_avg_px:?}f;\n{}",
-            with_constants(SRC, &[("SW", kf.width), ("SH", kf.height), ("W", s.w), ("H", s.h), ("NPOINTS", npoints)])
+            with_constants(
+                SRC,
+                &[("SW", kf.width), ("SH", kf.height), ("W", s.w), ("H", s.h), ("C", s.c), ("NPOINTS", npoints)],
+            )
         )
     };
     let keys = Tensor::empty(ctx, Shape::new(1, 2, s.h, s.w));
-    let buffers = [&kf.gray, &kf.points, &keys, output];
+    let buffers = [&kf.gray, &kf.points, &keys, &kf.fill, output];
     let pixels = [s.w.div_ceil(16), s.h.div_ceil(16), 1];
     let per_point = [npoints.div_ceil(64), 1, 1];
     for (entry, groups) in
@@ -104,29 +143,24 @@ pub fn record_network_input(
     Ok(())
 }
 
-/// Plain-Rust reference of [`record_network_input`]: `[4, height, width]` values.
-pub fn network_input_ref(
-    gray: &GrayImage,
+/// Output pixel of each point that wins its pixel (smallest depth, then lowest index), as
+/// `(pixel index, observation index)`, in pixel order: the splat rule of the kernel.
+fn splat_winners(
+    source_width: u32,
+    source_height: u32,
     observations: &[Observation],
     width: u32,
     height: u32,
-    avg_depth: f32,
-    reproj_avg_px: f32,
-) -> Result<Vec<f32>> {
-    let resized = crate::data::resize::resize_gray_area(gray, width, height)?;
-    let (w, h) = (width as usize, height as usize);
-    let mut out = vec![0.0f32; 4 * w * h];
-    out[..w * h].copy_from_slice(&resized.data);
-    // Winner per pixel: smallest depth, then lowest index.
-    let mut winner: Vec<Option<usize>> = vec![None; w * h];
+) -> Vec<(usize, usize)> {
+    let mut winner: Vec<Option<usize>> = vec![None; width as usize * height as usize];
     for (i, o) in observations.iter().enumerate() {
         // Same f32 arithmetic as the kernel, so that points on a pixel boundary land alike.
-        let x = ((o.u + 0.5) * width as f32 / gray.width as f32).floor();
-        let y = ((o.v + 0.5) * height as f32 / gray.height as f32).floor();
+        let x = ((o.u + 0.5) * width as f32 / source_width as f32).floor();
+        let y = ((o.v + 0.5) * height as f32 / source_height as f32).floor();
         if !(x >= 0.0 && x < width as f32 && y >= 0.0 && y < height as f32 && o.depth_z > 0.0 && o.depth_z.is_finite()) {
             continue;
         }
-        let p = y as usize * w + x as usize;
+        let p = y as usize * width as usize + x as usize;
         let better = match winner[p] {
             None => true,
             Some(j) => o.depth_z < observations[j].depth_z,
@@ -135,12 +169,59 @@ pub fn network_input_ref(
             winner[p] = Some(i);
         }
     }
-    for (p, win) in winner.iter().enumerate() {
-        if let Some(i) = *win {
-            let o = &observations[i];
-            out[w * h + p] = (avg_depth as f64 / (o.depth_z as f64 + avg_depth as f64)) as f32;
-            out[2 * w * h + p] = (reproj_avg_px as f64 / (o.reprojection_error_px.max(0.0) as f64 + reproj_avg_px as f64)) as f32;
-            out[3 * w * h + p] = 1.0;
+    winner.iter().enumerate().filter_map(|(p, w)| w.map(|i| (p, i))).collect()
+}
+
+/// The interpolation channel's depth (m, `width * height`): the splatted points at their pixel
+/// centres, filled piecewise-linearly in inverse depth over their Delaunay triangulation, nearest
+/// point outside the hull (the `interp` baseline's rule); all 0 when no point lands.
+pub fn interp_fill_depth(
+    source_width: u32,
+    source_height: u32,
+    observations: &[Observation],
+    width: u32,
+    height: u32,
+) -> Vec<f32> {
+    let points: Vec<SparsePoint> = splat_winners(source_width, source_height, observations, width, height)
+        .into_iter()
+        .map(|(p, i)| SparsePoint {
+            u: (p % width as usize) as f32,
+            v: (p / width as usize) as f32,
+            depth: observations[i].depth_z,
+        })
+        .collect();
+    linear_fill(&points, width, height, true)
+}
+
+/// Plain-Rust reference of [`record_network_input`]: `[channels, height, width]` values,
+/// `channels` = 4 or 5.
+pub fn network_input_ref(
+    gray: &GrayImage,
+    observations: &[Observation],
+    width: u32,
+    height: u32,
+    channels: u32,
+    avg_depth: f32,
+    reproj_avg_px: f32,
+) -> Result<Vec<f32>> {
+    if !(channels == 4 || channels == 5) {
+        return Err(Error::invalid("network input", format!("{channels} channels, expected 4 or 5")));
+    }
+    let resized = crate::data::resize::resize_gray_area(gray, width, height)?;
+    let (w, h) = (width as usize, height as usize);
+    let mut out = vec![0.0f32; channels as usize * w * h];
+    out[..w * h].copy_from_slice(&resized.data);
+    let proximity = |d: f32| (avg_depth as f64 / (d as f64 + avg_depth as f64)) as f32;
+    for (p, i) in splat_winners(gray.width, gray.height, observations, width, height) {
+        let o = &observations[i];
+        out[w * h + p] = proximity(o.depth_z);
+        out[2 * w * h + p] = (reproj_avg_px as f64 / (o.reprojection_error_px.max(0.0) as f64 + reproj_avg_px as f64)) as f32;
+        out[3 * w * h + p] = 1.0;
+    }
+    if channels == 5 {
+        let fill = interp_fill_depth(gray.width, gray.height, observations, width, height);
+        for (o, d) in out[4 * w * h..].iter_mut().zip(fill) {
+            *o = if d > 0.0 { proximity(d) } else { 0.0 };
         }
     }
     Ok(out)

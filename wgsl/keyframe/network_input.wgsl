@@ -2,18 +2,21 @@
 //   channel 0: gray, area-filtered from the source size SW x SH to W x H;
 //   channel 1: sparse proximity a / (d + a) of the points, 0 where none;
 //   channel 2: sparse reprojection-error proximity a_r / (r + a_r), 0 where none;
-//   channel 3: validity (1 where a point is).
+//   channel 3: validity (1 where a point is);
+//   channel 4 (when C == 5): interpolation proximity a / (f + a) of the host-made fill f (metres,
+//     0 = no point at all -> 0).
 // Points (u, v, depth_z, reprojection_error_px) are in source pixels; a point lands on the output
 // pixel nearest to ((u + 0.5) * W / SW - 0.5, (v + 0.5) * H / SH - 0.5). When several land on one
 // pixel the closest (smallest depth) wins, ties to the lowest index: deterministic, integer atomics
 // only. Entry points run in order: `gray_and_clear` (per output pixel), `closest_depth` and
 // `lowest_index` (per point), `write_sparse` (per output pixel).
-// Host-prepended constants: SW, SH, W, H, NPOINTS (>= 1), AVG_DEPTH, REPROJ_AVG (f32).
+// Host-prepended constants: SW, SH, W, H, C (4 or 5), NPOINTS (>= 1), AVG_DEPTH, REPROJ_AVG (f32).
 
 @group(0) @binding(0) var<storage, read> gray: array<f32>;
 @group(0) @binding(1) var<storage, read> points: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read_write> keys: array<atomic<u32>>;   // [2, H, W]: depth bits, index
-@group(0) @binding(3) var<storage, read_write> outp: array<f32>;           // [4, H, W]
+@group(0) @binding(3) var<storage, read> fill: array<f32>;                 // [H, W] metres
+@group(0) @binding(4) var<storage, read_write> outp: array<f32>;           // [C, H, W]
 
 const EMPTY: u32 = 0xffffffffu;
 
@@ -113,4 +116,8 @@ fn write_sparse(@builtin(global_invocation_id) gid: vec3<u32>) {
     outp[W * H + p] = prox;
     outp[2u * W * H + p] = err;
     outp[3u * W * H + p] = valid;
+    if (C == 5u) {
+        let f = fill[p];
+        outp[4u * W * H + p] = select(0.0, AVG_DEPTH / (f + AVG_DEPTH), f > 0.0);
+    }
 }

@@ -1,0 +1,207 @@
+//! TSDF fusion and mesh extraction: the GPU integration kernel against its Rust reference on random
+//! depth maps, poses and a random starting state (the volume accumulates, so a random start is
+//! what poisoning is for other kernels); analytic scenes (plane, sphere) give a mesh within a voxel
+//! of the true surface; replacing a keyframe's map equals fusing the new map alone; binary PLY.
+
+mod common;
+
+use codemapping::fusion::{extract_mesh, integrate_ref, ply::ply_bytes, Sign, TsdfConfig, TsdfGrid, TsdfVolume};
+use codemapping::gpu::{Shape, Tensor};
+use codemapping::keyframe::{Intrinsics, Pose};
+use common::*;
+use glam::{DQuat, DVec3};
+
+fn intrinsics() -> Intrinsics {
+    Intrinsics::new(60.0, 60.0, 31.5, 23.5, 64, 48).unwrap()
+}
+
+fn pose(rx: f64, ry: f64, t: [f64; 3]) -> Pose {
+    Pose::from_quat_translation(DQuat::from_rotation_x(rx) * DQuat::from_rotation_y(ry), DVec3::from_array(t)).unwrap()
+}
+
+/// Camera-z depth per pixel of the first hit along each ray (`hit(centre, ray) -> ray parameter`
+/// with the ray's camera z equal to 1, so that the parameter is the depth); 0 where none.
+fn render(k: &Intrinsics, t_wc: &Pose, hit: impl Fn(DVec3, DVec3) -> Option<f64>) -> Vec<f32> {
+    let c = t_wc.translation();
+    let r = t_wc.rotation_matrix();
+    let mut out = vec![0.0f32; (k.width * k.height) as usize];
+    for v in 0..k.height {
+        for u in 0..k.width {
+            let ray = r * k.backproject(u as f64, v as f64, 1.0);
+            out[(v * k.width + u) as usize] = hit(c, ray).filter(|t| *t > 0.0).unwrap_or(0.0) as f32;
+        }
+    }
+    out
+}
+
+fn plane_z(z0: f64) -> impl Fn(DVec3, DVec3) -> Option<f64> {
+    move |c: DVec3, r: DVec3| (r.z.abs() > 1e-9).then(|| (z0 - c.z) / r.z)
+}
+
+fn sphere(centre: DVec3, radius: f64) -> impl Fn(DVec3, DVec3) -> Option<f64> {
+    move |c: DVec3, r: DVec3| {
+        let oc = c - centre;
+        let (a, b, cc) = (r.dot(r), 2.0 * oc.dot(r), oc.dot(oc) - radius * radius);
+        let disc = b * b - 4.0 * a * cc;
+        (disc >= 0.0).then(|| (-b - disc.sqrt()) / (2.0 * a))
+    }
+}
+
+fn upload(data: &[f32], k: &Intrinsics) -> Tensor {
+    Tensor::upload(ctx(), Shape::new(1, 1, k.height, k.width), data).unwrap()
+}
+
+fn fuse(volume: &TsdfVolume, maps: &[(&[f32], Pose, Sign)]) {
+    let k = intrinsics();
+    let mut rec = ctx().recorder("fuse");
+    let uploads: Vec<Tensor> = maps.iter().map(|(d, _, _)| upload(d, &k)).collect();
+    for ((_, t_wc, sign), depth) in maps.iter().zip(&uploads) {
+        volume.record_integrate(ctx(), &mut rec, depth, None, &k, t_wc, *sign).unwrap();
+    }
+    rec.submit();
+}
+
+#[test]
+fn integration_matches_reference() {
+    let mut rng = Rng::fresh("integration_matches_reference");
+    let k = intrinsics();
+    let config = TsdfConfig { origin: [-0.9, -0.7, 0.4], dims: [37, 29, 23], voxel_size: 0.05, truncation: 0.6 };
+    let volume = TsdfVolume::new(ctx(), config).unwrap();
+    let mut grid = TsdfGrid::empty(config);
+    grid.sums = rng.vec(grid.sums.len(), -3.0, 3.0);
+    volume.voxels.write(ctx(), &grid.sums).unwrap();
+    let start = grid.sums.clone();
+    let n = (k.width * k.height) as usize;
+    let holes = |rng: &mut Rng, mut d: Vec<f32>| {
+        for v in d.iter_mut() {
+            if rng.uniform(0.0, 1.0) < 0.1 {
+                *v = 0.0;
+            }
+        }
+        d
+    };
+    let d1 = rng.vec(n, 0.5, 2.0);
+    let d1 = holes(&mut rng, d1);
+    let d2 = rng.vec(n, 0.5, 2.0);
+    let d2 = holes(&mut rng, d2);
+    let w1 = rng.vec(n, 0.0, 2.0);
+    let p1 = pose(rng.uniform(-0.2, 0.2) as f64, rng.uniform(-0.2, 0.2) as f64, [0.1, -0.05, 0.0]);
+    let p2 = pose(rng.uniform(-0.2, 0.2) as f64, rng.uniform(-0.2, 0.2) as f64, [-0.1, 0.05, -0.1]);
+    let (t1, t2, tw) = (upload(&d1, &k), upload(&d2, &k), upload(&w1, &k));
+    let mut rec = ctx().recorder("test");
+    volume.record_integrate(ctx(), &mut rec, &t1, Some(&tw), &k, &p1, Sign::Add).unwrap();
+    volume.record_integrate(ctx(), &mut rec, &t2, None, &k, &p2, Sign::Remove).unwrap();
+    rec.submit();
+    integrate_ref(&mut grid, &d1, Some(&w1), &k, &p1, Sign::Add);
+    integrate_ref(&mut grid, &d2, None, &k, &p2, Sign::Remove);
+    let got = volume.download(ctx()).unwrap().sums;
+    // Tolerance: 1e-5 per sum; a voxel whose projection lies within rounding of a pixel boundary
+    // may pick the neighbouring pixel (fused multiply-adds): at most 0.1% of voxels.
+    let untouched = got.iter().zip(&start).filter(|(g, s)| g == s).count();
+    let off: Vec<usize> = (0..got.len()).filter(|&i| !((got[i] - grid.sums[i]).abs() <= 1e-5)).collect();
+    assert!(off.len() * 1000 <= got.len(), "{} of {} sums differ from the reference, first at {:?}", off.len(), got.len(), off.first());
+    assert!(3 * untouched < 2 * got.len(), "only {} of {} sums changed: the test saw too little", got.len() - untouched, got.len());
+}
+
+#[test]
+fn a_fused_plane_meshes_within_a_voxel() {
+    let k = intrinsics();
+    let config = TsdfConfig::covering([-0.6, -0.45, 1.2], [0.6, 0.45, 1.8], 0.02, 4.0).unwrap();
+    let volume = TsdfVolume::new(ctx(), config).unwrap();
+    let views = [pose(0.0, 0.0, [0.0; 3]), pose(0.1, -0.1, [0.05, 0.0, -0.1]), pose(-0.08, 0.12, [-0.05, 0.03, 0.05])];
+    let maps: Vec<Vec<f32>> = views.iter().map(|p| render(&k, p, plane_z(1.5))).collect();
+    fuse(&volume, &maps.iter().zip(&views).map(|(d, p)| (d.as_slice(), *p, Sign::Add)).collect::<Vec<_>>());
+    let mesh = extract_mesh(&volume.download(ctx()).unwrap(), 0.5);
+    assert!(mesh.triangles.len() > 1000, "{} triangles", mesh.triangles.len());
+    let worst = mesh.positions.iter().map(|p| (p[2] - 1.5).abs()).fold(0.0f32, f32::max);
+    assert!(worst < config.voxel_size, "a vertex is {worst} m off the plane z = 1.5 (voxel {})", config.voxel_size);
+    let towards_camera = mesh.normals.iter().filter(|n| n[2] < -0.9).count();
+    assert!(towards_camera * 100 >= mesh.normals.len() * 95, "{towards_camera} of {} normals face the cameras", mesh.normals.len());
+    // Triangles are oriented like the normals.
+    for t in mesh.triangles.iter().step_by(97) {
+        let [a, b, c] = t.map(|i| glam::Vec3::from_array(mesh.positions[i as usize]));
+        let face = (b - a).cross(c - a);
+        assert!(face.z < 0.0, "triangle {t:?} faces away from the cameras");
+    }
+}
+
+#[test]
+fn a_fused_sphere_meshes_within_a_voxel() {
+    let k = intrinsics();
+    let (centre, radius) = (DVec3::new(0.0, 0.0, 2.0), 0.4);
+    let config = TsdfConfig::covering([-0.6, -0.6, 1.4], [0.6, 0.6, 2.6], 0.025, 4.0).unwrap();
+    let volume = TsdfVolume::new(ctx(), config).unwrap();
+    let views = [pose(0.0, 0.0, [0.0; 3]), pose(0.0, 0.15, [-0.3, 0.0, 0.05]), pose(-0.15, 0.0, [0.0, 0.3, 0.05])];
+    let maps: Vec<Vec<f32>> = views.iter().map(|p| render(&k, p, sphere(centre, radius))).collect();
+    fuse(&volume, &maps.iter().zip(&views).map(|(d, p)| (d.as_slice(), *p, Sign::Add)).collect::<Vec<_>>());
+    let mesh = extract_mesh(&volume.download(ctx()).unwrap(), 0.5);
+    assert!(mesh.triangles.len() > 500, "{} triangles", mesh.triangles.len());
+    let worst = mesh
+        .positions
+        .iter()
+        .map(|p| ((DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centre).length() - radius).abs())
+        .fold(0.0f64, f64::max);
+    assert!(worst < config.voxel_size as f64, "a vertex is {worst} m off the sphere (voxel {})", config.voxel_size);
+}
+
+#[test]
+fn replacing_a_keyframe_equals_fusing_the_new_map_alone() {
+    let k = intrinsics();
+    let config = TsdfConfig::covering([-0.6, -0.45, 1.2], [0.6, 0.45, 1.8], 0.03, 3.0).unwrap();
+    let (pa, pb) = (pose(0.05, 0.0, [0.0; 3]), pose(0.0, 0.1, [0.1, 0.0, 0.0]));
+    let wrong = render(&k, &pa, plane_z(1.42));
+    let right = render(&k, &pa, plane_z(1.5));
+    let other = render(&k, &pb, plane_z(1.5));
+    let replaced = TsdfVolume::new(ctx(), config).unwrap();
+    fuse(&replaced, &[(&wrong, pa, Sign::Add), (&other, pb, Sign::Add)]);
+    fuse(&replaced, &[(&wrong, pa, Sign::Remove), (&right, pa, Sign::Add)]);
+    let direct = TsdfVolume::new(ctx(), config).unwrap();
+    fuse(&direct, &[(&other, pb, Sign::Add), (&right, pa, Sign::Add)]);
+    let (got, want) = (replaced.download(ctx()).unwrap().sums, direct.download(ctx()).unwrap().sums);
+    let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0.0f32, f32::max);
+    assert!(worst <= 1e-5, "replaced volume differs by {worst} (absolute, sums of order 1)");
+    assert!(want.iter().any(|&v| v != 0.0));
+}
+
+#[test]
+fn ply_is_binary_little_endian_with_normals() {
+    let k = intrinsics();
+    let config = TsdfConfig::covering([-0.6, -0.45, 1.2], [0.6, 0.45, 1.8], 0.05, 3.0).unwrap();
+    let volume = TsdfVolume::new(ctx(), config).unwrap();
+    let p = Pose::IDENTITY;
+    let d = render(&k, &p, plane_z(1.5));
+    fuse(&volume, &[(&d, p, Sign::Add)]);
+    let mesh = extract_mesh(&volume.download(ctx()).unwrap(), 0.5);
+    assert!(!mesh.triangles.is_empty());
+    let bytes = ply_bytes(&mesh);
+    let end = bytes.windows(11).position(|w| w == b"end_header\n").expect("header end") + 11;
+    let header = std::str::from_utf8(&bytes[..end]).unwrap();
+    assert!(header.starts_with("ply\nformat binary_little_endian 1.0\n"));
+    assert!(header.contains(&format!("element vertex {}\n", mesh.positions.len())));
+    assert!(header.contains(&format!("element face {}\n", mesh.triangles.len())));
+    assert_eq!(bytes.len() - end, mesh.positions.len() * 24 + mesh.triangles.len() * 13);
+    let f = |o: usize| f32::from_le_bytes(bytes[end + o..end + o + 4].try_into().unwrap());
+    assert_eq!([f(0), f(4), f(8), f(12), f(16), f(20)], [mesh.positions[0], mesh.normals[0]].concat().as_slice());
+    let face = end + mesh.positions.len() * 24;
+    assert_eq!(bytes[face], 3);
+    let idx = |o: usize| i32::from_le_bytes(bytes[face + 1 + o..face + 5 + o].try_into().unwrap()) as u32;
+    assert_eq!([idx(0), idx(4), idx(8)], mesh.triangles[0]);
+}
+
+#[test]
+fn bad_fusion_inputs_are_errors() {
+    let k = intrinsics();
+    let config = TsdfConfig::covering([-0.5, -0.5, 1.0], [0.5, 0.5, 2.0], 0.05, 3.0).unwrap();
+    let volume = TsdfVolume::new(ctx(), config).unwrap();
+    let small = Tensor::upload(ctx(), Shape::new(1, 1, 10, 10), &[1.0; 100]).unwrap();
+    let mut rec = ctx().recorder("test");
+    let err = volume.record_integrate(ctx(), &mut rec, &small, None, &k, &Pose::IDENTITY, Sign::Add).unwrap_err().to_string();
+    assert!(err.contains("depth map"), "{err}");
+    let err = TsdfConfig::covering([0.0; 3], [1.0, 0.0, 1.0], 0.1, 3.0).unwrap_err().to_string();
+    assert!(err.contains("TSDF bounds"), "{err}");
+    let err = TsdfConfig::covering([0.0; 3], [1.0; 3], 0.1, 0.5).unwrap_err().to_string();
+    assert!(err.contains("truncation"), "{err}");
+    let huge = TsdfConfig::covering([0.0; 3], [100.0; 3], 0.01, 3.0).unwrap();
+    let err = TsdfVolume::new(ctx(), huge).err().expect("a 10^12-voxel volume was accepted").to_string();
+    assert!(err.contains("TSDF dimensions"), "{err}");
+}
