@@ -12,6 +12,7 @@ pub mod eval;
 pub mod fusion;
 pub mod gpu;
 pub mod keyframe;
+pub mod mapper;
 pub mod net;
 pub mod optim;
 

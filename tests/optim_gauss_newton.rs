@@ -174,3 +174,30 @@ fn reprojection_alone_recovers_the_depth_of_matched_keypoints() {
     let want = ((a / (2.4 + a) - 0.5) / 0.03) as f32;
     assert!((ci[0] - want).abs() < 0.01 * want.abs() && ci[1].abs() < 0.05, "c_i = {ci:?}, want [{want}, 0]");
 }
+
+/// The depth at a code (p0 + J c, to depth) against its reference, on random inputs, some pixels
+/// pushed outside (0, 1] (depth 0); output poisoned first. Tolerance 1e-5 relative.
+#[test]
+fn decoded_depth_matches_reference() {
+    use codemapping::optim::decode::{decode_depth_ref, record_decode_depth};
+    let ctx = ctx();
+    let mut rng = Rng::fresh("decoded_depth_matches_reference");
+    let (h, w, nc) = (37u32, 53u32, 32u32);
+    let n = (h * w) as usize;
+    let mut p0 = rng.vec(n, 0.2, 0.9);
+    for v in p0.iter_mut().step_by(17) {
+        *v = -0.1;
+    }
+    let jac = rng.vec(n * nc as usize, -0.01, 0.01);
+    let code = rng.vec(nc as usize, -1.0, 1.0);
+    let t_p0 = Tensor::upload(ctx, Shape::new(1, 1, h, w), &p0).unwrap();
+    let t_jac = Tensor::upload(ctx, Shape::new(nc, 1, h, w), &jac).unwrap();
+    let t_code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &code).unwrap();
+    let out = poisoned(Shape::new(1, 1, h, w));
+    let mut rec = ctx.recorder("test");
+    record_decode_depth(ctx, &mut rec, &t_p0, &t_jac, &t_code, 2.0, &out).unwrap();
+    rec.submit();
+    let want = decode_depth_ref(&p0, &jac, &code, 2.0);
+    assert!(want.iter().filter(|&&d| d == 0.0).count() >= n / 17);
+    assert_close("decoded depth", &out.download(ctx).unwrap(), &want, 1e-5);
+}

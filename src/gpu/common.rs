@@ -10,7 +10,7 @@ const DOWNSAMPLE_SRC: &str = include_str!("../../wgsl/common/downsample2x.wgsl")
 const PROXIMITY_SRC: &str = include_str!("../../wgsl/common/proximity.wgsl");
 
 /// 1-D element count spread over a 2-D grid of 256-wide workgroups (stays under 65535 per axis).
-fn flat_workgroups(len: u32) -> [u32; 3] {
+pub(crate) fn flat_workgroups(len: u32) -> [u32; 3] {
     let groups = len.div_ceil(256).max(1);
     let x = groups.min(4096);
     [x, groups.div_ceil(x), 1]

@@ -3,6 +3,7 @@
 //! photometric / reprojection / geometric factors and the Gauss-Newton loop come next (issue
 //! [optimisation]).
 
+pub mod decode;
 pub mod gauss_newton;
 pub mod geometric;
 pub mod normal_equations;

@@ -1,0 +1,541 @@
+//! The mapper: a dense-mapping thread beside a SLAM system (DEVELOPERS.md, "Mapper").
+//!
+//! The SLAM side calls [`Mapper::submit`] with a [`WindowSubmission`]: the keyframes it has not sent
+//! before and the window to refine (newest first, by id). `submit` validates and enqueues, and never
+//! waits for the GPU: when the bounded queue is full, the oldest pending window is dropped (counted
+//! in [`MapperStats::windows_coalesced`]) and its new keyframes move into the incoming submission,
+//! so no keyframe is lost. The worker thread owns the GPU. Per keyframe, once: the network's
+//! prediction, its image pyramid, and fusion of the zero-code depth into the TSDF volume. Per
+//! window: the multi-view code optimisation, then each member's depth is re-fused (its previous
+//! map removed, the refined one added). Results are read with [`Mapper::depth`] and announced
+//! on [`Mapper::events`]. [`Mapper::finish`] drains the queue and reports every keyframe.
+//!
+//! Keyframes are held at the network resolution: gray area-resized, intrinsics and observations
+//! scaled. Depth maps handed back are at that resolution, with those intrinsics.
+
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::mpsc::{channel, Receiver, Sender};
+use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
+
+use crate::data::resize::resize_gray_area;
+use crate::fusion::{extract_mesh, Mesh, Sign, TsdfConfig, TsdfVolume};
+use crate::gpu::{GpuContext, Shape, Tensor};
+use crate::keyframe::input::{record_network_input, KeyframeUpload};
+use crate::keyframe::{Intrinsics, Keyframe, Observation, Pose};
+use crate::net::{Network, Weights};
+use crate::optim::decode::record_decode_depth;
+use crate::optim::gauss_newton::GaussNewtonOptions;
+use crate::optim::reprojection::{matches_by_landmark, upload_matches};
+use crate::optim::window::{consecutive_pairs, record_optimise_window, KeyframeOnGpu};
+use crate::{Error, Result};
+
+/// Largest window accepted (the optimisation's normal equations grow with its square).
+pub const MAX_WINDOW: usize = 8;
+
+/// Settings of a [`Mapper`].
+#[derive(Clone, Debug)]
+pub struct MapperOptions {
+    /// The fusion volume.
+    pub tsdf: TsdfConfig,
+    /// Pending windows before the oldest is coalesced away (>= 1).
+    pub queue_capacity: usize,
+    /// Keyframes whose prediction (J, pyramids: ~9 MB each at 256x192) stays on the GPU; an evicted
+    /// keyframe that shows up in a later window is predicted again (counted).
+    pub gpu_keyframes: usize,
+    /// Gauss-Newton iterations per level, fine to coarse.
+    pub iterations: Vec<u32>,
+    pub gauss_newton: GaussNewtonOptions,
+    /// Depth beyond this (m) is not fused (far predictions are the least reliable).
+    pub max_fusion_depth: f32,
+    /// Voxels with at most this fusion weight are empty for mesh extraction.
+    pub mesh_min_weight: f32,
+}
+
+impl MapperOptions {
+    /// Defaults around a given volume.
+    pub fn new(tsdf: TsdfConfig) -> MapperOptions {
+        MapperOptions {
+            tsdf,
+            queue_capacity: 2,
+            gpu_keyframes: 16,
+            iterations: vec![4, 8, 15],
+            gauss_newton: GaussNewtonOptions { geometric_step: Some(8), prior: 1.0, ..Default::default() },
+            max_fusion_depth: 4.0,
+            mesh_min_weight: 0.5,
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        self.tsdf.validate()?;
+        if self.queue_capacity == 0 || self.gpu_keyframes < MAX_WINDOW {
+            return Err(Error::invalid(
+                "mapper options",
+                format!("queue capacity {} (>= 1), GPU keyframes {} (>= {MAX_WINDOW})", self.queue_capacity, self.gpu_keyframes),
+            ));
+        }
+        if !(self.max_fusion_depth > 0.0 && self.mesh_min_weight >= 0.0) {
+            return Err(Error::invalid("mapper options", "max fusion depth must be > 0 and mesh min weight >= 0"));
+        }
+        Ok(())
+    }
+}
+
+/// What the SLAM side hands over for one window.
+#[derive(Clone, Debug, Default)]
+pub struct WindowSubmission {
+    /// Keyframes not submitted before (full data; any image size, as long as it matches its
+    /// intrinsics).
+    pub new_keyframes: Vec<Keyframe>,
+    /// The window, newest first: ids submitted now or earlier. One id: prediction and fusion only.
+    pub window: Vec<u64>,
+}
+
+/// A keyframe's latest depth.
+#[derive(Clone, Debug)]
+pub struct KeyframeDepth {
+    pub id: u64,
+    /// 0 for the single-view prediction, +1 per refinement.
+    pub revision: u32,
+    /// Intrinsics of the maps (the network resolution).
+    pub intrinsics: Intrinsics,
+    pub pose: Pose,
+    /// Metres, row-major, 0 = invalid.
+    pub depth: Vec<f32>,
+    /// The network's Laplace scale b converted to metres (`b_p a / p^2`), per pixel.
+    pub uncertainty: Vec<f32>,
+}
+
+/// What the worker announces.
+#[derive(Clone, Debug, PartialEq)]
+pub enum MapperEvent {
+    /// New depth for a keyframe ([`Mapper::depth`] has it).
+    Depth { id: u64, revision: u32 },
+    /// A window failed; its keyframes that were never predicted are listed in the final report.
+    WindowFailed { newest: u64, message: String },
+}
+
+/// Counters, all since creation.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct MapperStats {
+    pub windows_submitted: u64,
+    pub windows_processed: u64,
+    pub windows_coalesced: u64,
+    pub windows_failed: u64,
+    pub keyframes_submitted: u64,
+    pub keyframes_predicted: u64,
+    /// Predictions made again for keyframes evicted from the GPU cache.
+    pub keyframes_repredicted: u64,
+    pub refinements: u64,
+}
+
+/// [`Mapper::finish`]'s account of every keyframe submitted.
+#[derive(Clone, Debug)]
+pub struct MapperReport {
+    pub stats: MapperStats,
+    /// Keyframes with depth, and their last revision.
+    pub done: Vec<(u64, u32)>,
+    /// Keyframes submitted whose window failed before they were predicted.
+    pub failed: Vec<u64>,
+    /// Every failed window: its newest keyframe and the error.
+    pub failures: Vec<(u64, String)>,
+}
+
+enum Request {
+    Mesh(Sender<Result<Mesh>>),
+}
+
+#[derive(Default)]
+struct Queue {
+    windows: VecDeque<WindowSubmission>,
+    requests: VecDeque<Request>,
+    shutdown: bool,
+}
+
+#[derive(Default)]
+struct Shared {
+    queue: Mutex<Queue>,
+    wake: Condvar,
+    latest: Mutex<HashMap<u64, Arc<KeyframeDepth>>>,
+    stats: Mutex<MapperStats>,
+    failed: Mutex<Vec<u64>>,
+    failures: Mutex<Vec<(u64, String)>>,
+}
+
+/// The mapper handle (the SLAM side).
+pub struct Mapper {
+    shared: Arc<Shared>,
+    worker: Option<JoinHandle<()>>,
+    events: Receiver<MapperEvent>,
+    /// Ids submitted so far (the submit side's own record, so validation takes no lock).
+    known: HashSet<u64>,
+    capacity: usize,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    // A panic inside the worker is caught per window, so poisoning only follows a bug elsewhere;
+    // the data behind the lock stays consistent (every update is a single assignment or push).
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Mapper {
+    /// Starts the worker thread: it creates the GPU context and the network from `weights`;
+    /// failures (no adapter, bad weights, a volume too large) are returned here.
+    pub fn new(weights: Weights, options: MapperOptions) -> Result<Mapper> {
+        options.validate()?;
+        let capacity = options.queue_capacity;
+        let shared = Arc::new(Shared::default());
+        let (events_tx, events) = channel();
+        let (ready_tx, ready_rx) = channel::<Result<()>>();
+        let worker_shared = shared.clone();
+        let worker = std::thread::Builder::new()
+            .name("codemapping-mapper".into())
+            .spawn(move || {
+                let state = catch_unwind(AssertUnwindSafe(|| Worker::new(&weights, options)))
+                    .unwrap_or_else(|_| Err(Error::Gpu("mapper start-up panicked".into())));
+                match state {
+                    Ok(mut w) => {
+                        let _ = ready_tx.send(Ok(()));
+                        w.run(&worker_shared, &events_tx);
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                    }
+                }
+            })
+            .map_err(|e| Error::Gpu(format!("cannot start the mapper thread: {e}")))?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => Ok(Mapper { shared, worker: Some(worker), events, known: HashSet::new(), capacity }),
+            Ok(Err(e)) => {
+                let _ = worker.join();
+                Err(e)
+            }
+            Err(_) => Err(Error::Gpu("the mapper thread stopped during start-up".into())),
+        }
+    }
+
+    /// Validates and enqueues a window; never waits for the worker. Returns how many pending
+    /// windows this call coalesced away (0 or 1).
+    pub fn submit(&mut self, submission: WindowSubmission) -> Result<usize> {
+        self.validate(&submission)?;
+        let new_ids: Vec<u64> = submission.new_keyframes.iter().map(|k| k.id).collect();
+        let mut queue = lock(&self.shared.queue);
+        if queue.shutdown {
+            return Err(Error::invalid("window", "the mapper is shutting down"));
+        }
+        let mut submission = submission;
+        let mut coalesced = 0;
+        while queue.windows.len() >= self.capacity {
+            // The dropped window's new keyframes move to the next window in line (the oldest one
+            // that may refer to them), ahead of that window's own.
+            let dropped = queue.windows.pop_front().expect("queue is not empty");
+            let next = queue.windows.front_mut().unwrap_or(&mut submission);
+            let own = std::mem::replace(&mut next.new_keyframes, dropped.new_keyframes);
+            next.new_keyframes.extend(own);
+            coalesced += 1;
+        }
+        queue.windows.push_back(submission);
+        drop(queue);
+        self.known.extend(new_ids.iter().copied());
+        {
+            let mut stats = lock(&self.shared.stats);
+            stats.windows_submitted += 1;
+            stats.windows_coalesced += coalesced as u64;
+            stats.keyframes_submitted += new_ids.len() as u64;
+        }
+        self.shared.wake.notify_one();
+        Ok(coalesced)
+    }
+
+    fn validate(&self, s: &WindowSubmission) -> Result<()> {
+        let mut fresh = HashSet::new();
+        for kf in &s.new_keyframes {
+            kf.validate()?;
+            if self.known.contains(&kf.id) || !fresh.insert(kf.id) {
+                return Err(Error::invalid(format!("keyframe {}", kf.id), "was submitted before (ids must be unique)"));
+            }
+        }
+        if s.window.is_empty() || s.window.len() > MAX_WINDOW {
+            return Err(Error::invalid("window", format!("{} keyframes, expected 1 to {MAX_WINDOW}", s.window.len())));
+        }
+        let mut seen = HashSet::new();
+        for id in &s.window {
+            if !seen.insert(*id) {
+                return Err(Error::invalid("window", format!("keyframe {id} is listed twice")));
+            }
+            if !self.known.contains(id) && !fresh.contains(id) {
+                return Err(Error::invalid("window", format!("keyframe {id} is unknown (never submitted)")));
+            }
+        }
+        Ok(())
+    }
+
+    /// The latest depth of a keyframe, once the worker has predicted it.
+    pub fn depth(&self, id: u64) -> Option<Arc<KeyframeDepth>> {
+        lock(&self.shared.latest).get(&id).cloned()
+    }
+
+    /// Announcements from the worker (new depth, failed windows).
+    pub fn events(&self) -> &Receiver<MapperEvent> {
+        &self.events
+    }
+
+    pub fn stats(&self) -> MapperStats {
+        lock(&self.shared.stats).clone()
+    }
+
+    /// The mesh of the volume as fused so far; waits for the window in progress.
+    pub fn extract_mesh(&self) -> Result<Mesh> {
+        let (tx, rx) = channel();
+        lock(&self.shared.queue).requests.push_back(Request::Mesh(tx));
+        self.shared.wake.notify_one();
+        rx.recv().map_err(|_| Error::Gpu("the mapper thread has stopped".into()))?
+    }
+
+    /// Processes every pending window, stops the worker and accounts for every keyframe.
+    pub fn finish(mut self) -> Result<MapperReport> {
+        self.stop()?;
+        let latest = lock(&self.shared.latest);
+        let mut done: Vec<(u64, u32)> = latest.values().map(|d| (d.id, d.revision)).collect();
+        done.sort_unstable();
+        let mut failed = lock(&self.shared.failed).clone();
+        failed.sort_unstable();
+        let failures = lock(&self.shared.failures).clone();
+        Ok(MapperReport { stats: lock(&self.shared.stats).clone(), done, failed, failures })
+    }
+
+    fn stop(&mut self) -> Result<()> {
+        lock(&self.shared.queue).shutdown = true;
+        self.shared.wake.notify_all();
+        match self.worker.take() {
+            Some(w) => w.join().map_err(|_| Error::Gpu("the mapper thread panicked".into())),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for Mapper {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
+}
+
+/// A keyframe as the worker holds it: at the network resolution.
+struct Record {
+    keyframe: Keyframe,
+    /// The depth map and pose currently fused (removed before its replacement is added).
+    fused: Option<Vec<f32>>,
+    revision: u32,
+}
+
+struct Worker {
+    ctx: GpuContext,
+    net: Network,
+    volume: TsdfVolume,
+    options: MapperOptions,
+    records: HashMap<u64, Record>,
+    /// GPU-resident predictions, least recently used first.
+    on_gpu: HashMap<u64, KeyframeOnGpu>,
+    lru: VecDeque<u64>,
+}
+
+enum Command {
+    Window(WindowSubmission),
+    Request(Request),
+}
+
+impl Worker {
+    fn new(weights: &Weights, options: MapperOptions) -> Result<Worker> {
+        let ctx = GpuContext::new()?;
+        let net = Network::new(&ctx, weights)?;
+        let volume = TsdfVolume::new(&ctx, options.tsdf)?;
+        Ok(Worker { ctx, net, volume, options, records: HashMap::new(), on_gpu: HashMap::new(), lru: VecDeque::new() })
+    }
+
+    fn run(&mut self, shared: &Shared, events: &Sender<MapperEvent>) {
+        loop {
+            let command = {
+                let mut queue = lock(&shared.queue);
+                loop {
+                    if let Some(r) = queue.requests.pop_front() {
+                        break Some(Command::Request(r));
+                    }
+                    if let Some(w) = queue.windows.pop_front() {
+                        break Some(Command::Window(w));
+                    }
+                    if queue.shutdown {
+                        break None;
+                    }
+                    queue = shared.wake.wait(queue).unwrap_or_else(|e| e.into_inner());
+                }
+            };
+            match command {
+                None => return,
+                Some(Command::Request(Request::Mesh(reply))) => {
+                    let mesh = catch_unwind(AssertUnwindSafe(|| self.mesh()))
+                        .unwrap_or_else(|_| Err(Error::Gpu("mesh extraction panicked".into())));
+                    let _ = reply.send(mesh);
+                }
+                Some(Command::Window(w)) => {
+                    let newest = w.window[0];
+                    let new_ids: Vec<u64> = w.new_keyframes.iter().map(|k| k.id).collect();
+                    let outcome = catch_unwind(AssertUnwindSafe(|| self.process(&w, shared, events)))
+                        .unwrap_or_else(|_| Err(Error::Gpu("window processing panicked".into())));
+                    let mut stats = lock(&shared.stats);
+                    match outcome {
+                        Ok(()) => stats.windows_processed += 1,
+                        Err(e) => {
+                            stats.windows_failed += 1;
+                            drop(stats);
+                            let mut failed = lock(&shared.failed);
+                            failed.extend(new_ids.iter().filter(|id| !self.records.get(id).is_some_and(|r| r.fused.is_some())));
+                            lock(&shared.failures).push((newest, e.to_string()));
+                            let _ = events.send(MapperEvent::WindowFailed { newest, message: e.to_string() });
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    fn mesh(&self) -> Result<Mesh> {
+        Ok(extract_mesh(&self.volume.download(&self.ctx)?, self.options.mesh_min_weight))
+    }
+
+    fn process(&mut self, w: &WindowSubmission, shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        let input = self.net.input_shape();
+        // New keyframes: held at the network resolution, predicted, fused at code 0.
+        for kf in &w.new_keyframes {
+            let record = Record { keyframe: at_resolution(kf, input.w, input.h)?, fused: None, revision: 0 };
+            self.records.insert(kf.id, record);
+            self.ensure_on_gpu(kf.id, &w.window, shared)?;
+            let depth = self.decode(&[kf.id])?.pop().expect("one map");
+            self.publish(kf.id, depth, shared, events)?;
+        }
+        if w.window.len() < 2 {
+            return Ok(());
+        }
+        for &id in &w.window {
+            self.ensure_on_gpu(id, &w.window, shared)?;
+        }
+        let members: Vec<&KeyframeOnGpu> = w.window.iter().map(|id| &self.on_gpu[id]).collect();
+        let pairs = consecutive_pairs(members.len());
+        let match_tensors: Vec<Option<Tensor>> = pairs
+            .iter()
+            .map(|&(i, j)| {
+                let m = matches_by_landmark(&self.records[&w.window[i]].keyframe.observations, &self.records[&w.window[j]].keyframe.observations);
+                if m.is_empty() { Ok(None) } else { upload_matches(&self.ctx, &m).map(Some) }
+            })
+            .collect::<Result<_>>()?;
+        let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
+        let gn = GaussNewtonOptions { avg_depth: self.net.avg_depth, ..self.options.gauss_newton };
+        let mut rec = self.ctx.recorder("mapper window");
+        record_optimise_window(&self.ctx, &mut rec, &members, &pairs, &matches, &self.options.iterations, &gn)?;
+        rec.submit();
+        let depths = self.decode(&w.window)?;
+        for (&id, depth) in w.window.iter().zip(depths) {
+            self.publish(id, depth, shared, events)?;
+        }
+        lock(&shared.stats).refinements += w.window.len() as u64;
+        Ok(())
+    }
+
+    /// Predicts `id` and builds its pyramid unless it is on the GPU; evicts the least recently
+    /// used keyframes outside `keep` beyond the cache size.
+    fn ensure_on_gpu(&mut self, id: u64, keep: &[u64], shared: &Shared) -> Result<()> {
+        self.lru.retain(|&k| k != id);
+        self.lru.push_back(id);
+        if self.on_gpu.contains_key(&id) {
+            return Ok(());
+        }
+        let kf = &self.records.get(&id).ok_or_else(|| Error::invalid("window", format!("keyframe {id} is unknown")))?.keyframe;
+        let input = Tensor::empty(&self.ctx, self.net.input_shape());
+        let upload = KeyframeUpload::new(&self.ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
+        let gray = Tensor::upload(&self.ctx, Shape::new(1, 1, kf.gray.height, kf.gray.width), &kf.gray.data)?;
+        let mut rec = self.ctx.recorder("mapper keyframe");
+        record_network_input(&self.ctx, &mut rec, &upload, self.net.avg_depth, self.net.reproj_avg_px, &input)?;
+        let prediction = self.net.record_predict(&self.ctx, &mut rec, &input)?;
+        let on_gpu = KeyframeOnGpu::record(&self.ctx, &mut rec, kf.pose, kf.intrinsics, &gray, prediction)?;
+        rec.submit();
+        let repredicted = self.records[&id].fused.is_some();
+        self.on_gpu.insert(id, on_gpu);
+        {
+            let mut stats = lock(&shared.stats);
+            stats.keyframes_predicted += !repredicted as u64;
+            stats.keyframes_repredicted += repredicted as u64;
+        }
+        while self.on_gpu.len() > self.options.gpu_keyframes {
+            let Some(pos) = self.lru.iter().position(|k| !keep.contains(k) && *k != id) else { break };
+            let evict = self.lru.remove(pos).expect("position is valid");
+            self.on_gpu.remove(&evict);
+        }
+        Ok(())
+    }
+
+    /// Level-0 depth and uncertainty (metres) of keyframes on the GPU at their current codes.
+    fn decode(&self, ids: &[u64]) -> Result<Vec<(Vec<f32>, Vec<f32>)>> {
+        let a = self.net.avg_depth;
+        let mut rec = self.ctx.recorder("mapper decode");
+        let mut maps = Vec::new();
+        for id in ids {
+            let k = &self.on_gpu[id];
+            let p0 = &k.prediction.prox0[0];
+            let depth = Tensor::empty(&self.ctx, p0.shape);
+            record_decode_depth(&self.ctx, &mut rec, p0, &k.prediction.jacobian[0], &k.code, a, &depth)?;
+            maps.push((depth, k.prediction.log_b[0].clone()));
+        }
+        rec.submit();
+        maps.iter()
+            .map(|(d, lb)| {
+                let depth = d.download(&self.ctx)?;
+                let log_b = lb.download(&self.ctx)?;
+                // p = a / (d + a), |dd/dp| = a / p^2 = (d + a)^2 / a.
+                let sigma = depth.iter().zip(&log_b).map(|(&d, &l)| if d > 0.0 { l.exp() * (d + a) * (d + a) / a } else { 0.0 }).collect();
+                Ok((depth, sigma))
+            })
+            .collect()
+    }
+
+    /// Replaces the keyframe's fused map with `depth` and publishes it.
+    fn publish(&mut self, id: u64, (depth, uncertainty): (Vec<f32>, Vec<f32>), shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        let max = self.options.max_fusion_depth;
+        let fused: Vec<f32> = depth.iter().map(|&d| if d > 0.0 && d <= max { d } else { 0.0 }).collect();
+        let record = self.records.get_mut(&id).expect("published keyframes are recorded");
+        let k = record.keyframe.intrinsics;
+        let pose = record.keyframe.pose;
+        let shape = Shape::new(1, 1, k.height, k.width);
+        let mut rec = self.ctx.recorder("mapper fusion");
+        let old = record.fused.as_ref().map(|d| Tensor::upload(&self.ctx, shape, d)).transpose()?;
+        if let Some(old) = &old {
+            self.volume.record_integrate(&self.ctx, &mut rec, old, None, &k, &pose, Sign::Remove)?;
+        }
+        let new = Tensor::upload(&self.ctx, shape, &fused)?;
+        self.volume.record_integrate(&self.ctx, &mut rec, &new, None, &k, &pose, Sign::Add)?;
+        rec.submit();
+        let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
+        record.fused = Some(fused);
+        record.revision = revision;
+        let result = KeyframeDepth { id, revision, intrinsics: k, pose, depth, uncertainty };
+        lock(&shared.latest).insert(id, Arc::new(result));
+        let _ = events.send(MapperEvent::Depth { id, revision });
+        Ok(())
+    }
+}
+
+/// The keyframe at the network resolution: gray area-resized, intrinsics scaled, observations
+/// mapped to the new pixel centres.
+fn at_resolution(kf: &Keyframe, width: u32, height: u32) -> Result<Keyframe> {
+    let (sx, sy) = (width as f32 / kf.gray.width as f32, height as f32 / kf.gray.height as f32);
+    let observations = kf
+        .observations
+        .iter()
+        .map(|o| Observation { u: (o.u + 0.5) * sx - 0.5, v: (o.v + 0.5) * sy - 0.5, ..*o })
+        .collect();
+    Ok(Keyframe {
+        gray: resize_gray_area(&kf.gray, width, height)?,
+        intrinsics: kf.intrinsics.scaled_to(width, height)?,
+        observations,
+        ..kf.clone()
+    })
+}

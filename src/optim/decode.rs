@@ -1,0 +1,61 @@
+//! Depth at a code: `d = a / (p0 + J c) - a` per pixel (`wgsl/optim/decode.wgsl`), exact because the
+//! decoder is affine in the code; it replaces a second forward pass after the optimisation.
+
+use crate::gpu::common::flat_workgroups;
+use crate::gpu::{with_constants, GpuContext, Recorder, Tensor};
+use crate::{Error, Result};
+
+const SRC: &str = include_str!("../../wgsl/optim/decode.wgsl");
+
+/// Records `depth = a / (p0 + J code) - a` (0 where the proximity leaves (0, 1]): `p0`, `depth`
+/// `[1, 1, H, W]`, `jacobian` `[NC, 1, H, W]`, `code` NC values.
+pub fn record_decode_depth(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    p0: &Tensor,
+    jacobian: &Tensor,
+    code: &Tensor,
+    avg_depth: f32,
+    depth: &Tensor,
+) -> Result<()> {
+    let s = p0.shape;
+    let nc = jacobian.shape.n;
+    let ok = s.n == 1
+        && s.c == 1
+        && depth.shape == s
+        && jacobian.shape.c == 1
+        && (jacobian.shape.h, jacobian.shape.w) == (s.h, s.w)
+        && code.shape.numel() == nc as usize
+        && [p0, jacobian, code, depth].iter().all(|t| t.is_contiguous());
+    if !ok {
+        return Err(Error::invalid(
+            "code decoding",
+            format!("p0 {s}, jacobian {}, code {}, depth {}: expected [1,1,H,W], [NC,1,H,W], NC, [1,1,H,W]", jacobian.shape, code.shape, depth.shape),
+        ));
+    }
+    if !(avg_depth.is_finite() && avg_depth > 0.0) {
+        return Err(Error::invalid("average depth", format!("{avg_depth} (must be finite and > 0)")));
+    }
+    let len = s.hw() as u32;
+    let key = format!("decode_depth_{len}_{nc}_{:08x}", avg_depth.to_bits());
+    let kernel = ctx.kernel(&key, || {
+        format!("const AVG_DEPTH: f32 = {avg_depth:?}f;\n{}", with_constants(SRC, &[("LEN", len), ("NC", nc)]))
+    })?;
+    rec.dispatch(&kernel, &[p0, jacobian, code, depth], flat_workgroups(len))
+}
+
+/// Plain-Rust reference of [`record_decode_depth`] (f64).
+pub fn decode_depth_ref(p0: &[f32], jacobian: &[f32], code: &[f32], avg_depth: f32) -> Vec<f32> {
+    let len = p0.len();
+    let a = avg_depth as f64;
+    (0..len)
+        .map(|i| {
+            let p = p0[i] as f64 + code.iter().enumerate().map(|(k, &c)| jacobian[k * len + i] as f64 * c as f64).sum::<f64>();
+            if p > 0.0 && p <= 1.0 {
+                (a / p - a) as f32
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}

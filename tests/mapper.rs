@@ -1,0 +1,120 @@
+//! The mapper thread: a producer thread submitting windows faster than the mapper sustains (the
+//! queue coalesces, nothing is lost, every keyframe gets depth), results and mesh on request, bad
+//! submissions rejected with the mapper still usable. Uses the 64x48 fixture network for speed.
+
+mod common;
+
+use std::path::Path;
+
+use codemapping::fusion::TsdfConfig;
+use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
+use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, WindowSubmission};
+use codemapping::net::Weights;
+use common::Rng;
+use glam::{DQuat, DVec3};
+
+fn weights() -> Weights {
+    Weights::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors")).unwrap()
+}
+
+fn options() -> MapperOptions {
+    MapperOptions::new(TsdfConfig::covering([-1.5, -1.2, 0.5], [1.5, 1.2, 3.5], 0.05, 3.0).unwrap())
+}
+
+/// Keyframe `i` of a camera sliding along x in front of a textured wall at z = 2 m, with sparse
+/// points on the wall (shared landmark ids, so that neighbouring keyframes match).
+fn keyframe(i: u64, rng: &mut Rng) -> Keyframe {
+    let (w, h) = (80u32, 60u32);
+    let k = Intrinsics::new(70.0, 70.0, 39.5, 29.5, w, h).unwrap();
+    let cx = 0.02 * i as f64;
+    let pose = Pose::from_quat_translation(DQuat::from_rotation_y(0.01 * i as f64), DVec3::new(cx, 0.0, 0.0)).unwrap();
+    let gray = GrayImage { width: w, height: h, data: (0..w * h).map(|p| 0.5 + 0.4 * (((p % w) as f32 + cx as f32 * 35.0) * 0.3).sin()).collect() };
+    let observations = (0..120u64)
+        .filter_map(|l| {
+            let world = DVec3::new(-1.0 + 0.05 * (l % 40) as f64, -0.6 + 0.4 * (l / 40) as f64, 2.0);
+            let pc = pose.inverse().transform_point(world);
+            let uv = k.project(pc)?;
+            k.contains(uv.x, uv.y).then(|| Observation {
+                u: uv.x as f32,
+                v: uv.y as f32,
+                depth_z: pc.z as f32,
+                reprojection_error_px: rng.uniform(0.2, 2.0),
+                landmark_id: l,
+            })
+        })
+        .collect();
+    let covisibility = (i.saturating_sub(3)..i).map(|j| (j, 100)).collect();
+    Keyframe { id: i, timestamp: i as f64 * 0.1, intrinsics: k, pose, gray, observations, covisibility }
+}
+
+#[test]
+fn a_fast_producer_loses_nothing() {
+    let mut rng = Rng::fresh("a_fast_producer_loses_nothing");
+    let keyframes: Vec<Keyframe> = (0..24).map(|i| keyframe(i, &mut rng)).collect();
+    let mapper = Mapper::new(weights(), options()).unwrap();
+    let producer = std::thread::spawn(move || {
+        let mut mapper = mapper;
+        for kf in keyframes {
+            let id = kf.id;
+            let window: Vec<u64> = (id.saturating_sub(3)..=id).rev().collect();
+            mapper.submit(WindowSubmission { new_keyframes: vec![kf], window }).unwrap();
+        }
+        mapper
+    });
+    let mapper = producer.join().unwrap();
+    let mesh = mapper.extract_mesh().unwrap();
+    let events: Vec<MapperEvent> = mapper.events().try_iter().collect();
+    let report = mapper.finish().unwrap();
+    let s = &report.stats;
+    assert_eq!(s.windows_submitted, 24);
+    assert_eq!(s.windows_processed + s.windows_coalesced + s.windows_failed, 24, "{s:?}");
+    assert_eq!(s.windows_failed, 0, "{s:?} {:?}", report.failures);
+    assert!(s.windows_coalesced > 0, "the producer never got ahead of the mapper: {s:?}");
+    assert_eq!(s.keyframes_submitted, 24);
+    assert_eq!(s.keyframes_predicted, 24, "{s:?}");
+    assert!(report.failed.is_empty());
+    let ids: Vec<u64> = report.done.iter().map(|d| d.0).collect();
+    assert_eq!(ids, (0..24).collect::<Vec<_>>(), "every keyframe has depth");
+    assert!(report.done.iter().any(|d| d.1 > 0), "some keyframe was refined");
+    assert!(s.refinements > 0);
+    assert!(events.iter().all(|e| matches!(e, MapperEvent::Depth { .. })), "{events:?}");
+    assert!(!mesh.triangles.is_empty() || mesh.positions.is_empty());
+    assert!(mesh.positions.iter().flatten().all(|v| v.is_finite()));
+}
+
+#[test]
+fn results_on_request_and_bad_submissions() {
+    let mut rng = Rng::fresh("results_on_request_and_bad_submissions");
+    let mut mapper = Mapper::new(weights(), options()).unwrap();
+    let (k0, k1) = (keyframe(0, &mut rng), keyframe(1, &mut rng));
+    mapper.submit(WindowSubmission { new_keyframes: vec![k0.clone()], window: vec![0] }).unwrap();
+    let bad = |m: &mut Mapper, s: WindowSubmission, want: &str| {
+        let err = m.submit(s).unwrap_err().to_string();
+        assert!(err.contains(want), "{err} (expected '{want}')");
+    };
+    bad(&mut mapper, WindowSubmission { new_keyframes: vec![k0.clone()], window: vec![0] }, "submitted before");
+    bad(&mut mapper, WindowSubmission { new_keyframes: vec![], window: vec![7, 0] }, "keyframe 7 is unknown");
+    bad(&mut mapper, WindowSubmission { new_keyframes: vec![], window: vec![] }, "1 to 8");
+    bad(&mut mapper, WindowSubmission { new_keyframes: vec![], window: vec![0, 0] }, "listed twice");
+    let mut broken = k1.clone();
+    broken.observations[0].depth_z = f32::NAN;
+    bad(&mut mapper, WindowSubmission { new_keyframes: vec![broken], window: vec![1, 0] }, "keyframe 1 observation 0");
+    // Still usable: the valid keyframe goes through and is refined with keyframe 0.
+    mapper.submit(WindowSubmission { new_keyframes: vec![k1], window: vec![1, 0] }).unwrap();
+    let report = {
+        let m = mapper;
+        let d = loop {
+            if let Some(d) = m.depth(1).filter(|d| d.revision >= 1) {
+                break d;
+            }
+            m.events().recv_timeout(std::time::Duration::from_secs(120)).expect("the mapper answers");
+        };
+        assert_eq!((d.intrinsics.width, d.intrinsics.height), (64, 48), "maps at the network resolution");
+        assert_eq!(d.depth.len(), 64 * 48);
+        assert!(d.depth.iter().all(|v| v.is_finite() && *v >= 0.0));
+        assert!(d.uncertainty.iter().zip(&d.depth).all(|(u, v)| u.is_finite() && (*v == 0.0 || *u > 0.0)));
+        m.finish().unwrap()
+    };
+    assert_eq!(report.done, vec![(0, 1), (1, 1)]);
+    assert_eq!(report.stats.windows_processed, 2);
+}
