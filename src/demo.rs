@@ -1,18 +1,29 @@
-//! `codemapping demo`: the bundled TUM sample end to end, as far as the pipeline goes today:
-//! simulated sparse SLAM points per frame, the GPU network input, the network's dense depth, the
-//! classical baseline beside it; depth PNGs, colour previews and metrics.json.
+//! `codemapping demo`: the bundled TUM sample end to end through the library's [`Mapper`]:
+//! simulated sparse SLAM keyframes (every `stride`-th frame), the network's prediction per keyframe,
+//! multi-view refinement of each new keyframe's window, TSDF fusion, mesh. Writes refined depth and
+//! uncertainty PNGs, colour previews, `mesh.ply`, `mesh.png` and `metrics.json`.
+//!
+//! The demo is offline: it waits for each window ([`Mapper::flush`]) so that every window is
+//! refined; a live SLAM system would not wait, and the mapper would coalesce instead.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use crate::data::image_io::save_depth_png;
-use crate::data::sparse_sim::camera_centres;
+use crate::data::resize::to_network_resolution;
+use crate::data::sparse_sim::{camera_centres, simulate_keyframes};
 use crate::data::{Dataset, DatasetKind, DatasetOptions, SimConfig};
+use crate::eval::baselines::SparsePoint;
 use crate::eval::network::predict_depth;
 use crate::eval::preview::save_depth_preview;
-use crate::eval::{prepare_frame, Baseline, MetricSums, INTERP_BASELINE};
+use crate::eval::{MetricSums, INTERP_BASELINE};
+use crate::fusion::render::save_mesh_png;
+use crate::fusion::{write_ply, TsdfConfig};
 use crate::gpu::GpuContext;
-use crate::keyframe::DepthImage;
-use crate::net::Network;
+use crate::keyframe::{DepthImage, Keyframe};
+use crate::mapper::{Mapper, MapperOptions, WindowSubmission};
+use crate::net::{Network, Weights};
+use crate::optim::window::{select_window, WINDOW_SIZE};
 use crate::{Error, Result};
 
 /// The bundled sample (TUM fr1/rpy excerpt, CC BY 4.0; see assets/tum_fr1_rpy/README.md).
@@ -20,61 +31,174 @@ pub fn bundled_sample() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/tum_fr1_rpy")
 }
 
+/// Settings of [`run_demo`].
+#[derive(Clone, Debug)]
+pub struct DemoOptions {
+    /// Frames of the sequence used (all when `None`).
+    pub frames: Option<usize>,
+    /// Every `stride`-th frame is a keyframe.
+    pub stride: usize,
+    /// Voxel size of the fusion volume (m).
+    pub voxel_size: f32,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        DemoOptions { frames: None, stride: 2, voxel_size: 0.02, progress: true }
+    }
+}
+
 pub struct DemoSummary {
-    pub frames: usize,
+    pub keyframes: usize,
     pub metrics: serde_json::Value,
 }
 
-/// Runs the demo on `dataset_path` (TUM layout), writing into `out`.
-pub fn run_demo(ctx: &GpuContext, net: &Network, weights_note: &str, dataset_path: &Path, out: &Path, frames: Option<usize>) -> Result<DemoSummary> {
-    let dataset = Dataset::open(DatasetKind::Tum, dataset_path, &DatasetOptions::default())?;
-    let n = frames.unwrap_or(dataset.len()).min(dataset.len());
-    if n == 0 {
-        return Err(Error::dataset(dataset_path, "has no frames"));
+/// The fusion volume around the SLAM map: the 2nd-98th percentile box of the sparse points in world
+/// coordinates plus a margin, with at most 16 M voxels (the voxel grows if needed).
+fn volume_around(keyframes: &[Keyframe], voxel_size: f32) -> Result<TsdfConfig> {
+    let mut axes: [Vec<f64>; 3] = Default::default();
+    for kf in keyframes {
+        for o in &kf.observations {
+            let p = kf.pose.transform_point(kf.intrinsics.backproject(o.u as f64, o.v as f64, o.depth_z as f64));
+            for (a, v) in axes.iter_mut().zip([p.x, p.y, p.z]) {
+                a.push(v);
+            }
+        }
     }
-    for dir in ["depth", "preview"] {
+    if axes[0].len() < 10 {
+        return Err(Error::invalid("sparse points", format!("{} in all keyframes: too few to bound the volume", axes[0].len())));
+    }
+    let (mut lo, mut hi) = ([0f32; 3], [0f32; 3]);
+    for (a, v) in axes.iter_mut().enumerate() {
+        v.sort_by(f64::total_cmp);
+        lo[a] = (v[v.len() * 2 / 100] - 0.3) as f32;
+        hi[a] = (v[v.len() * 98 / 100] + 0.3) as f32;
+    }
+    let volume: f32 = (0..3).map(|a| hi[a] - lo[a]).product();
+    let voxel = voxel_size.max((volume / 16.0e6).cbrt());
+    TsdfConfig::covering(lo, hi, voxel, 4.0)
+}
+
+/// Runs the demo on `dataset_path` (TUM layout), writing into `out`. `net` (on `ctx`) gives the
+/// single-view comparison; the mapper builds its own network from `weights` on its own thread.
+pub fn run_demo(
+    ctx: &GpuContext,
+    net: &Network,
+    weights: &Weights,
+    weights_note: &str,
+    dataset_path: &Path,
+    out: &Path,
+    options: &DemoOptions,
+) -> Result<DemoSummary> {
+    let dataset = Dataset::open(DatasetKind::Tum, dataset_path, &DatasetOptions::default())?;
+    let n = options.frames.unwrap_or(dataset.len()).min(dataset.len());
+    if n < 2 || options.stride == 0 {
+        return Err(Error::dataset(dataset_path, format!("{n} frames at stride {}: the demo needs 2 keyframes", options.stride)));
+    }
+    for dir in ["depth", "uncertainty", "preview"] {
         std::fs::create_dir_all(out.join(dir)).map_err(|e| Error::io(out.join(dir), e))?;
     }
+    let started = std::time::Instant::now();
+    let indices: Vec<usize> = (0..n).step_by(options.stride).collect();
+    let frames = indices.iter().map(|&i| dataset.frame(i).and_then(|f| to_network_resolution(&f))).collect::<Result<Vec<_>>>()?;
     let config = SimConfig::default();
-    let centres = camera_centres(&dataset.poses());
-    let (mut sparse, mut interp, mut single) = (MetricSums::default(), MetricSums::default(), MetricSums::default());
-    let mut points = 0usize;
-    for i in 0..n {
-        let input = prepare_frame(&dataset.frame(i)?, &centres, &config)?;
-        let gt = &input.frame.depth;
-        let (w, h) = (gt.width, gt.height);
-        points += input.points.len();
-        let sparse_pred = Baseline::Sparse.predict(&input.points, w, h);
-        let interp_pred = INTERP_BASELINE.predict(&input.points, w, h);
-        let net_pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
-        sparse.accumulate(&sparse_pred, &gt.data)?;
-        interp.accumulate(&interp_pred, &gt.data)?;
-        single.accumulate(&net_pred.depth, &gt.data)?;
+    let keyframes = simulate_keyframes(&frames, &camera_centres(&dataset.poses()), &config)?;
+    let tsdf = volume_around(&keyframes, options.voxel_size)?;
+    let mut mapper = Mapper::new(weights.clone(), MapperOptions::new(tsdf))?;
 
-        let stem = format!("{:06}", i);
-        let net_depth = DepthImage { width: w, height: h, data: net_pred.depth.clone() };
-        save_depth_png(&out.join("depth").join(format!("{stem}.png")), &net_depth, 5000.0)?;
-        let (lo, hi) = (0.3, 4.0);
-        save_depth_preview(&out.join("preview").join(format!("{stem}_network.png")), &net_pred.depth, w, h, lo, hi)?;
-        save_depth_preview(&out.join("preview").join(format!("{stem}_interp.png")), &interp_pred, w, h, lo, hi)?;
-        save_depth_preview(&out.join("preview").join(format!("{stem}_groundtruth.png")), &gt.data, w, h, lo, hi)?;
+    for (i, kf) in keyframes.iter().enumerate() {
+        let window = match select_window(kf, &keyframes[..i], WINDOW_SIZE) {
+            Ok(w) => w.iter().map(|k| k.id).collect(),
+            Err(_) => vec![kf.id],
+        };
+        mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window })?;
+        mapper.flush();
+        if options.progress {
+            progress(i + 1, keyframes.len(), started.elapsed().as_secs_f64());
+        }
     }
+    let mesh = mapper.extract_mesh()?;
+    let refined: Vec<_> = keyframes.iter().map(|k| mapper.depth(k.id)).collect();
+    let report = mapper.finish()?;
+    let mapping_s = started.elapsed().as_secs_f64();
+
+    let (mut interp, mut single, mut full) = (MetricSums::default(), MetricSums::default(), MetricSums::default());
+    for ((kf, frame), result) in keyframes.iter().zip(&frames).zip(&refined) {
+        let result = result.as_ref().ok_or_else(|| Error::Gpu(format!("keyframe {} has no depth: {:?}", kf.id, report.failures)))?;
+        let gt = &frame.depth;
+        let (w, h) = (gt.width, gt.height);
+        let points: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
+        let interp_pred = INTERP_BASELINE.predict(&points, w, h);
+        let single_pred = predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth;
+        interp.accumulate(&interp_pred, &gt.data)?;
+        single.accumulate(&single_pred, &gt.data)?;
+        full.accumulate(&result.depth, &gt.data)?;
+
+        let stem = format!("{:06}", kf.id);
+        save_depth_png(&out.join("depth").join(format!("{stem}.png")), &DepthImage { width: w, height: h, data: result.depth.clone() }, 5000.0)?;
+        let sigma = DepthImage { width: w, height: h, data: result.uncertainty.clone() };
+        save_depth_png(&out.join("uncertainty").join(format!("{stem}.png")), &sigma, 5000.0)?;
+        let (lo, hi) = (0.3, 4.0);
+        let preview = |name: &str, d: &[f32]| save_depth_preview(&out.join("preview").join(format!("{stem}_{name}.png")), d, w, h, lo, hi);
+        preview("refined", &result.depth)?;
+        preview("single_view", &single_pred)?;
+        preview("interp", &interp_pred)?;
+        preview("groundtruth", &gt.data)?;
+    }
+    write_ply(&mesh, &out.join("mesh.ply"))?;
+    // The mesh seen from the first keyframe, pulled back 0.5 m, at 640x480.
+    let first = &keyframes[0];
+    let view_k = first.intrinsics.scaled_to(640, 480)?;
+    let back = crate::keyframe::Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.0, 0.0, -0.5))?;
+    save_mesh_png(&out.join("mesh.png"), &mesh, &view_k, &first.pose.compose(&back))?;
+
+    let s = &report.stats;
     let metrics = serde_json::json!({
         "dataset": "tum",
         "sequence": dataset.name(),
         "frames": n,
+        "keyframes": keyframes.len(),
+        "stride": options.stride,
         "noise": config.noise.name(),
         "points": config.max_points,
-        "mean_points": points as f64 / n as f64,
         "weights": weights_note,
         "interp_method": INTERP_BASELINE.name(),
         "methods": {
-            "sparse": sparse.metrics().to_json(),
             "interp": interp.metrics().to_json(),
             "single_view": single.metrics().to_json(),
+            "full": full.metrics().to_json(),
+        },
+        "mapper": {
+            "windows_processed": s.windows_processed,
+            "windows_coalesced": s.windows_coalesced,
+            "windows_failed": s.windows_failed,
+            "keyframes_predicted": s.keyframes_predicted,
+            "refinements": s.refinements,
+            "seconds": mapping_s,
+        },
+        "mesh": {
+            "vertices": mesh.positions.len(),
+            "triangles": mesh.triangles.len(),
+            "voxel_size_m": tsdf.voxel_size,
+            "volume_dims": tsdf.dims,
         },
     });
     let text = serde_json::to_string_pretty(&metrics).expect("JSON");
     std::fs::write(out.join("metrics.json"), text).map_err(|e| Error::io(out.join("metrics.json"), e))?;
-    Ok(DemoSummary { frames: n, metrics })
+    Ok(DemoSummary { keyframes: keyframes.len(), metrics })
+}
+
+/// One-line progress bar on stderr.
+fn progress(done: usize, total: usize, seconds: f64) {
+    const WIDTH: usize = 30;
+    let filled = done * WIDTH / total.max(1);
+    let eta = if done > 0 { seconds / done as f64 * (total - done) as f64 } else { 0.0 };
+    let mut err = std::io::stderr();
+    let _ = write!(err, "\r[{}{}] {done}/{total} keyframes, {seconds:.0} s, ~{eta:.0} s left ", "#".repeat(filled), " ".repeat(WIDTH - filled));
+    if done == total {
+        let _ = writeln!(err);
+    }
+    let _ = err.flush();
 }

@@ -12,7 +12,7 @@ const USAGE: &str = "\
 codemapping: a GPU-first dense mapper for sparse visual SLAM
 
 USAGE:
-    codemapping demo [--out DIR] [--frames N] [--weights FILE]
+    codemapping demo [--out DIR] [--frames N] [--stride N] [--voxel M] [--quiet] [--weights FILE]
                                               the bundled TUM sample end to end: depth PNGs,
                                               previews, metrics.json
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
@@ -205,7 +205,13 @@ fn bench_cmd(mut args: Args) -> Result<()> {
 
 fn demo(mut args: Args) -> Result<()> {
     let out = PathBuf::from(args.value("--out")?.unwrap_or_else(|| "codemapping-demo".into()));
-    let frames: Option<usize> = args.number("--frames")?;
+    let defaults = demo_lib::DemoOptions::default();
+    let options = demo_lib::DemoOptions {
+        frames: args.number("--frames")?,
+        stride: args.number("--stride")?.unwrap_or(defaults.stride),
+        voxel_size: args.number("--voxel")?.unwrap_or(defaults.voxel_size),
+        progress: !args.flag("--quiet"),
+    };
     let weights_path = args.value("--weights")?;
     args.finish()?;
     let note = match &weights_path {
@@ -213,17 +219,20 @@ fn demo(mut args: Args) -> Result<()> {
         None => DEFAULT_WEIGHTS_NOTE.to_string(),
     };
     let ctx = GpuContext::new()?;
-    let net = Network::new(&ctx, &load_weights(weights_path)?)?;
+    let weights = load_weights(weights_path)?;
+    let net = Network::new(&ctx, &weights)?;
     let t0 = std::time::Instant::now();
-    let summary = demo_lib::run_demo(&ctx, &net, &note, &demo_lib::bundled_sample(), &out, frames)?;
-    println!("codemapping demo: {} frames of the bundled TUM fr1/rpy sample on {}", summary.frames, ctx.describe());
+    let summary = demo_lib::run_demo(&ctx, &net, &weights, &note, &demo_lib::bundled_sample(), &out, &options)?;
+    println!("codemapping demo: {} keyframes of the bundled TUM fr1/rpy sample on {}", summary.keyframes, ctx.describe());
     println!("weights: {note}");
     let m = &summary.metrics["methods"];
-    for name in ["sparse", "interp", "single_view"] {
+    for name in ["interp", "single_view", "full"] {
         let x = &m[name];
         println!("  {name:12} MAE {:.4} m  RMSE {:.4} m  delta1 {:.3}  coverage {:.3}", x["mae"].as_f64().unwrap_or(f64::NAN), x["rmse"].as_f64().unwrap_or(f64::NAN), x["delta1"].as_f64().unwrap_or(f64::NAN), x["coverage"].as_f64().unwrap_or(f64::NAN));
     }
-    println!("wrote {}/depth/*.png, {}/preview/*.png, {}/metrics.json in {:.1} s", out.display(), out.display(), out.display(), t0.elapsed().as_secs_f64());
+    let mesh = &summary.metrics["mesh"];
+    println!("  mesh: {} vertices, {} triangles ({} m voxels)", mesh["vertices"], mesh["triangles"], mesh["voxel_size_m"]);
+    println!("wrote {0}/depth, {0}/uncertainty, {0}/preview, {0}/mesh.ply, {0}/mesh.png, {0}/metrics.json in {1:.1} s", out.display(), t0.elapsed().as_secs_f64());
     Ok(())
 }
 

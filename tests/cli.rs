@@ -60,13 +60,19 @@ fn info_and_a_short_demo_run() {
     assert!(ok, "{err}");
     assert!(out.contains("adapter:") && out.contains("max_storage_buffer_binding_size"), "{out}");
     let dir = std::env::temp_dir().join(format!("codemapping-demo-test-{}", std::process::id()));
-    let (ok, out, err) = codemapping(&["demo", "--out", dir.to_str().unwrap(), "--frames", "2"], &[]);
+    let (ok, out, err) = codemapping(&["demo", "--out", dir.to_str().unwrap(), "--frames", "4", "--stride", "2", "--quiet"], &[]);
     assert!(ok, "{err}");
-    assert!(out.contains("interp") && out.contains("single_view"), "{out}");
+    assert!(out.contains("interp") && out.contains("single_view") && out.contains("full"), "{out}");
     let metrics: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
-    assert_eq!(metrics["frames"], 2);
-    assert!(metrics["methods"]["interp"]["mae"].as_f64().unwrap() > 0.0);
-    assert!(dir.join("depth/000001.png").exists() && dir.join("preview/000001_network.png").exists());
+    assert_eq!((metrics["frames"].as_u64(), metrics["keyframes"].as_u64()), (Some(4), Some(2)));
+    for m in ["interp", "single_view", "full"] {
+        assert!(metrics["methods"][m]["mae"].as_f64().unwrap() > 0.0, "{m}");
+    }
+    assert_eq!(metrics["mapper"]["windows_processed"], 2);
+    assert!(metrics["mesh"]["triangles"].as_u64().unwrap() > 1000, "{}", metrics["mesh"]);
+    for f in ["depth/000002.png", "uncertainty/000002.png", "preview/000002_refined.png", "preview/000002_groundtruth.png", "mesh.ply", "mesh.png"] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -56,7 +56,7 @@ fn a_fast_producer_loses_nothing() {
         let mut mapper = mapper;
         for kf in keyframes {
             let id = kf.id;
-            let window: Vec<u64> = (id.saturating_sub(3)..=id).rev().collect();
+            let window: Vec<u64> = (id.saturating_sub(3)..=id).collect();
             mapper.submit(WindowSubmission { new_keyframes: vec![kf], window }).unwrap();
         }
         mapper
@@ -98,9 +98,9 @@ fn results_on_request_and_bad_submissions() {
     bad(&mut mapper, WindowSubmission { new_keyframes: vec![], window: vec![0, 0] }, "listed twice");
     let mut broken = k1.clone();
     broken.observations[0].depth_z = f32::NAN;
-    bad(&mut mapper, WindowSubmission { new_keyframes: vec![broken], window: vec![1, 0] }, "keyframe 1 observation 0");
+    bad(&mut mapper, WindowSubmission { new_keyframes: vec![broken], window: vec![0, 1] }, "keyframe 1 observation 0");
     // Still usable: the valid keyframe goes through and is refined with keyframe 0.
-    mapper.submit(WindowSubmission { new_keyframes: vec![k1], window: vec![1, 0] }).unwrap();
+    mapper.submit(WindowSubmission { new_keyframes: vec![k1], window: vec![0, 1] }).unwrap();
     let report = {
         let m = mapper;
         let d = loop {

@@ -416,12 +416,14 @@ def init_weights(model: CodeVAE, bias_std: float = 0.0, generator: Optional[torc
             b.copy_(torch.randn(b.shape, generator=generator) * bias_std)
 
 
-def residual_init(model: CodeVAE, decoder_scale: float = 0.0):
-    """v2 training init on top of init_weights: base1/base2 = exact 2x2 means of the interpolation
-    channel (taps (1,1), (1,2), (2,1), (2,2) of a stride-2 3x3 conv cover pixels 2i, 2i+1), each prox
-    head passes its base through with weight 1 (other input channels 0) and sees the decoder
-    features h_l scaled by `decoder_scale`; biases 0. A fresh network then predicts the
-    interpolation at every level, and training learns the residual."""
+def residual_init(model: CodeVAE):
+    """v2 training init on top of init_weights. base1/base2 = exact 2x2 means of the interpolation
+    channel (taps (1,1), (1,2), (2,1), (2,2) of a stride-2 3x3 conv cover pixels 2i, 2i+1); each prox
+    head passes its base through with weight 1 (other input channels 0, bias 0); each lin{l} starts
+    with zero weights on the image features and zero bias, so that h_l is purely code-dependent and
+    vanishes at code 0. A fresh network then predicts the interpolation at code 0, exactly, while
+    the code keeps full authority over the depth (J != 0) from the first step, so the VAE encoder
+    gets a gradient at once. Training learns the residual."""
     with torch.no_grad():
         for name, channel in (("base1", FILL_CHANNEL), ("base2", 0)):
             w, b = model.get_parameter(f"{name}.weight"), model.get_parameter(f"{name}.bias")
@@ -430,10 +432,12 @@ def residual_init(model: CodeVAE, decoder_scale: float = 0.0):
             b.zero_()
         for l in range(LEVELS):
             w, b = model.get_parameter(f"prox{l}.weight"), model.get_parameter(f"prox{l}.bias")
-            w[:, :CODE_CHANNELS] *= decoder_scale
             w[:, CODE_CHANNELS:] = 0.0
             w[0, CODE_CHANNELS + (FILL_CHANNEL if l == 0 else 0)] = 1.0
             b.zero_()
+            lw, lb = model.get_parameter(f"lin{l}.weight"), model.get_parameter(f"lin{l}.bias")
+            lw[:, CODE_CHANNELS:] = 0.0
+            lb.zero_()
 
 
 def calibrate_code_path(model: CodeVAE, inp: torch.Tensor, target: Optional[float] = None) -> Dict[str, float]:

@@ -8,6 +8,7 @@
 
 pub mod mesh;
 pub mod ply;
+pub mod render;
 pub mod tsdf;
 
 pub use mesh::{extract_mesh, Mesh};

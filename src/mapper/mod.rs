@@ -1,7 +1,7 @@
 //! The mapper: a dense-mapping thread beside a SLAM system (DEVELOPERS.md, "Mapper").
 //!
 //! The SLAM side calls [`Mapper::submit`] with a [`WindowSubmission`]: the keyframes it has not sent
-//! before and the window to refine (newest first, by id). `submit` validates and enqueues, and never
+//! before and the window to refine (by id, in time order). `submit` validates and enqueues, and never
 //! waits for the GPU: when the bounded queue is full, the oldest pending window is dropped (counted
 //! in [`MapperStats::windows_coalesced`]) and its new keyframes move into the incoming submission,
 //! so no keyframe is lost. The worker thread owns the GPU. Per keyframe, once: the network's
@@ -88,7 +88,9 @@ pub struct WindowSubmission {
     /// Keyframes not submitted before (full data; any image size, as long as it matches its
     /// intrinsics).
     pub new_keyframes: Vec<Keyframe>,
-    /// The window, newest first: ids submitted now or earlier. One id: prediction and fusion only.
+    /// The window in time order, newest last: ids submitted now or earlier; consecutive entries
+    /// are paired by the factors (`optim::window::select_window` gives this order). One id:
+    /// prediction and fusion only.
     pub window: Vec<u64>,
 }
 
@@ -151,12 +153,16 @@ struct Queue {
     windows: VecDeque<WindowSubmission>,
     requests: VecDeque<Request>,
     shutdown: bool,
+    /// The worker is processing a command.
+    busy: bool,
 }
 
 #[derive(Default)]
 struct Shared {
     queue: Mutex<Queue>,
     wake: Condvar,
+    /// Signalled whenever the worker finishes a command.
+    idle: Condvar,
     latest: Mutex<HashMap<u64, Arc<KeyframeDepth>>>,
     stats: Mutex<MapperStats>,
     failed: Mutex<Vec<u64>>,
@@ -293,6 +299,15 @@ impl Mapper {
         rx.recv().map_err(|_| Error::Gpu("the mapper thread has stopped".into()))?
     }
 
+    /// Waits until every window submitted so far is processed (offline use, tests); real-time
+    /// callers never need it.
+    pub fn flush(&self) {
+        let mut queue = lock(&self.shared.queue);
+        while (!queue.windows.is_empty() || !queue.requests.is_empty() || queue.busy) && self.worker.as_ref().is_some_and(|w| !w.is_finished()) {
+            queue = self.shared.idle.wait(queue).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+
     /// Processes every pending window, stops the worker and accounts for every keyframe.
     pub fn finish(mut self) -> Result<MapperReport> {
         self.stop()?;
@@ -359,9 +374,11 @@ impl Worker {
                 let mut queue = lock(&shared.queue);
                 loop {
                     if let Some(r) = queue.requests.pop_front() {
+                        queue.busy = true;
                         break Some(Command::Request(r));
                     }
                     if let Some(w) = queue.windows.pop_front() {
+                        queue.busy = true;
                         break Some(Command::Window(w));
                     }
                     if queue.shutdown {
@@ -370,29 +387,36 @@ impl Worker {
                     queue = shared.wake.wait(queue).unwrap_or_else(|e| e.into_inner());
                 }
             };
-            match command {
-                None => return,
-                Some(Command::Request(Request::Mesh(reply))) => {
-                    let mesh = catch_unwind(AssertUnwindSafe(|| self.mesh()))
-                        .unwrap_or_else(|_| Err(Error::Gpu("mesh extraction panicked".into())));
-                    let _ = reply.send(mesh);
-                }
-                Some(Command::Window(w)) => {
-                    let newest = w.window[0];
-                    let new_ids: Vec<u64> = w.new_keyframes.iter().map(|k| k.id).collect();
-                    let outcome = catch_unwind(AssertUnwindSafe(|| self.process(&w, shared, events)))
-                        .unwrap_or_else(|_| Err(Error::Gpu("window processing panicked".into())));
-                    let mut stats = lock(&shared.stats);
-                    match outcome {
-                        Ok(()) => stats.windows_processed += 1,
-                        Err(e) => {
-                            stats.windows_failed += 1;
-                            drop(stats);
-                            let mut failed = lock(&shared.failed);
-                            failed.extend(new_ids.iter().filter(|id| !self.records.get(id).is_some_and(|r| r.fused.is_some())));
-                            lock(&shared.failures).push((newest, e.to_string()));
-                            let _ = events.send(MapperEvent::WindowFailed { newest, message: e.to_string() });
-                        }
+            let Some(command) = command else {
+                shared.idle.notify_all();
+                return;
+            };
+            self.execute(command, shared, events);
+            lock(&shared.queue).busy = false;
+            shared.idle.notify_all();
+        }
+    }
+
+    /// Runs one command; a failed window is counted and announced, never propagated.
+    fn execute(&mut self, command: Command, shared: &Shared, events: &Sender<MapperEvent>) {
+        match command {
+            Command::Request(Request::Mesh(reply)) => {
+                let mesh = catch_unwind(AssertUnwindSafe(|| self.mesh()))
+                    .unwrap_or_else(|_| Err(Error::Gpu("mesh extraction panicked".into())));
+                let _ = reply.send(mesh);
+            }
+            Command::Window(w) => {
+                let newest = *w.window.last().expect("windows are not empty");
+                let outcome = catch_unwind(AssertUnwindSafe(|| self.process(&w, shared, events)))
+                    .unwrap_or_else(|_| Err(Error::Gpu("window processing panicked".into())));
+                match outcome {
+                    Ok(()) => lock(&shared.stats).windows_processed += 1,
+                    Err(e) => {
+                        lock(&shared.stats).windows_failed += 1;
+                        let unpredicted = w.new_keyframes.iter().map(|k| k.id).filter(|id| !self.records.get(id).is_some_and(|r| r.fused.is_some()));
+                        lock(&shared.failed).extend(unpredicted);
+                        lock(&shared.failures).push((newest, e.to_string()));
+                        let _ = events.send(MapperEvent::WindowFailed { newest, message: e.to_string() });
                     }
                 }
             }
