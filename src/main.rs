@@ -39,9 +39,7 @@ ENVIRONMENT:
 
 /// Weights used when none are given: architecture v1 trained on 7-Scenes redkitchen and HoloLens
 /// office (weights_tools/MODEL_CARD.md), f16, 326 KB.
-const DEFAULT_WEIGHTS: &[u8] = include_bytes!("../assets/weights/codemapping_v1.safetensors");
-const DEFAULT_WEIGHTS_NOTE: &str =
-    "embedded v1 weights (first training run, weights_tools/MODEL_CARD.md; on TUM fr1/rpy its MAE is 1.57x the classical interp's)";
+use codemapping::net::EMBEDDED_WEIGHTS_NOTE as DEFAULT_WEIGHTS_NOTE;
 
 /// Minimal flag parser: `--name value` pairs and boolean `--name` switches.
 struct Args {
@@ -129,7 +127,7 @@ fn info(args: Args) -> Result<()> {
 fn load_weights(path: Option<String>) -> Result<Weights> {
     match path {
         Some(p) => Weights::load(&PathBuf::from(p)),
-        None => Weights::from_bytes(DEFAULT_WEIGHTS, "embedded weights"),
+        None => codemapping::net::embedded_weights(),
     }
 }
 

@@ -9,3 +9,15 @@ pub mod weights;
 pub use graph::Architecture;
 pub use network::{ForwardOutputs, Network, Prediction};
 pub use weights::Weights;
+
+/// The default weights, embedded in the library so that the CLI, the demo and the C ABI work with
+/// no file (weights_tools/MODEL_CARD.md describes them).
+pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../assets/weights/codemapping_v1.safetensors");
+/// One line saying what [`EMBEDDED_WEIGHTS`] are.
+pub const EMBEDDED_WEIGHTS_NOTE: &str =
+    "embedded v1 weights (first training run, weights_tools/MODEL_CARD.md; on TUM fr1/rpy its MAE is 1.57x the classical interp's)";
+
+/// [`EMBEDDED_WEIGHTS`], loaded.
+pub fn embedded_weights() -> crate::Result<Weights> {
+    Weights::from_bytes(EMBEDDED_WEIGHTS, "embedded weights")
+}
