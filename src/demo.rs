@@ -1,4 +1,5 @@
-//! `codemapping demo`: the bundled TUM sample end to end through the library's [`Mapper`]:
+//! `codemapping run` and `codemapping demo` (the bundled TUM sample): a sequence end to end through
+//! the library's [`Mapper`]:
 //! simulated sparse SLAM keyframes (every `stride`-th frame), the network's prediction per keyframe,
 //! multi-view refinement of each new keyframe's window, TSDF fusion, mesh. Writes refined depth and
 //! uncertainty PNGs, colour previews, `mesh.ply`, `mesh.png` and `metrics.json`.
@@ -20,7 +21,7 @@ use crate::eval::{MetricSums, INTERP_BASELINE};
 use crate::fusion::render::save_mesh_png;
 use crate::fusion::{write_ply, TsdfConfig};
 use crate::gpu::GpuContext;
-use crate::keyframe::{DepthImage, Keyframe};
+use crate::keyframe::{DepthImage, Keyframe, Observation};
 use crate::mapper::{Mapper, MapperOptions, WindowSubmission};
 use crate::net::{Network, Weights};
 use crate::optim::window::{select_window, WINDOW_SIZE};
@@ -42,11 +43,18 @@ pub struct DemoOptions {
     pub voxel_size: f32,
     /// Show a progress bar on stderr.
     pub progress: bool,
+    /// Monocular mode: the SLAM map has an unknown scale; align it as the paper does (scale =
+    /// median training depth / median SLAM depth of the first keyframe), map at that scale and
+    /// hand results back in SLAM units.
+    pub monocular: bool,
+    /// Emulates a monocular SLAM's arbitrary scale: the simulated sparse depths and the pose
+    /// translations are multiplied by this (1 = metric). Metrics divide it out again.
+    pub slam_scale: f64,
 }
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        DemoOptions { frames: None, stride: 2, voxel_size: 0.02, progress: true }
+        DemoOptions { frames: None, stride: 2, voxel_size: 0.02, progress: true, monocular: false, slam_scale: 1.0 }
     }
 }
 
@@ -81,18 +89,42 @@ fn volume_around(keyframes: &[Keyframe], voxel_size: f32) -> Result<TsdfConfig> 
     TsdfConfig::covering(lo, hi, voxel, 4.0)
 }
 
-/// Runs the demo on `dataset_path` (TUM layout), writing into `out`. `net` (on `ctx`) gives the
-/// single-view comparison; the mapper builds its own network from `weights` on its own thread.
-pub fn run_demo(
+/// The keyframe with its sparse depths and pose translation multiplied by `s` (a change of the
+/// map's scale; images, pixels and rotations are unchanged).
+pub fn scaled_keyframe(kf: &Keyframe, s: f64) -> Result<Keyframe> {
+    let pose = crate::keyframe::Pose::from_quat_translation(kf.pose.rotation(), kf.pose.translation() * s)?;
+    let observations = kf.observations.iter().map(|o| Observation { depth_z: (o.depth_z as f64 * s) as f32, ..*o }).collect();
+    Ok(Keyframe { pose, observations, ..kf.clone() })
+}
+
+/// The paper's monocular scale alignment: `training_depth / median(sparse depth of keyframe)`.
+pub fn monocular_scale(first: &Keyframe, training_depth: f64) -> Result<f64> {
+    let mut d: Vec<f64> = first.observations.iter().map(|o| o.depth_z as f64).collect();
+    if d.is_empty() {
+        return Err(Error::invalid(format!("keyframe {}", first.id), "has no sparse points: no monocular scale"));
+    }
+    d.sort_by(f64::total_cmp);
+    Ok(training_depth / d[d.len() / 2])
+}
+
+/// Runs a sequence (`kind` layout at `dataset_path`) end to end, writing into `out`. `net` (on
+/// `ctx`) gives the single-view comparison; the mapper builds its own network from `weights` on
+/// its own thread.
+#[allow(clippy::too_many_arguments)]
+pub fn run_sequence(
     ctx: &GpuContext,
     net: &Network,
     weights: &Weights,
     weights_note: &str,
+    kind: DatasetKind,
     dataset_path: &Path,
     out: &Path,
     options: &DemoOptions,
 ) -> Result<DemoSummary> {
-    let dataset = Dataset::open(DatasetKind::Tum, dataset_path, &DatasetOptions::default())?;
+    if !(options.slam_scale.is_finite() && options.slam_scale > 0.0) {
+        return Err(Error::invalid("SLAM scale", format!("{} must be finite and > 0", options.slam_scale)));
+    }
+    let dataset = Dataset::open(kind, dataset_path, &DatasetOptions::default())?;
     let n = options.frames.unwrap_or(dataset.len()).min(dataset.len());
     if n < 2 || options.stride == 0 {
         return Err(Error::dataset(dataset_path, format!("{n} frames at stride {}: the demo needs 2 keyframes", options.stride)));
@@ -104,7 +136,15 @@ pub fn run_demo(
     let indices: Vec<usize> = (0..n).step_by(options.stride).collect();
     let frames = indices.iter().map(|&i| dataset.frame(i).and_then(|f| to_network_resolution(&f))).collect::<Result<Vec<_>>>()?;
     let config = SimConfig::default();
-    let keyframes = simulate_keyframes(&frames, &camera_centres(&dataset.poses()), &config)?;
+    let slam_keyframes: Vec<Keyframe> = simulate_keyframes(&frames, &camera_centres(&dataset.poses()), &config)?
+        .iter()
+        .map(|k| scaled_keyframe(k, options.slam_scale))
+        .collect::<Result<_>>()?;
+    // The mapper works at metric-like scale: the SLAM's own (stereo/RGB-D), or aligned (monocular).
+    let align = if options.monocular { monocular_scale(&slam_keyframes[0], net.avg_depth as f64)? } else { 1.0 };
+    let keyframes: Vec<Keyframe> = slam_keyframes.iter().map(|k| scaled_keyframe(k, align)).collect::<Result<_>>()?;
+    // Mapper units -> metres, for metrics against the sensor depth.
+    let to_metres = 1.0 / (align * options.slam_scale);
     let tsdf = volume_around(&keyframes, options.voxel_size)?;
     let mut mapper = Mapper::new(weights.clone(), MapperOptions::new(tsdf))?;
 
@@ -129,35 +169,46 @@ pub fn run_demo(
         let result = result.as_ref().ok_or_else(|| Error::Gpu(format!("keyframe {} has no depth: {:?}", kf.id, report.failures)))?;
         let gt = &frame.depth;
         let (w, h) = (gt.width, gt.height);
+        let metres = |d: &[f32]| -> Vec<f32> { d.iter().map(|&v| (v as f64 * to_metres) as f32).collect() };
         let points: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
-        let interp_pred = INTERP_BASELINE.predict(&points, w, h);
-        let single_pred = predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth;
+        let interp_pred = metres(&INTERP_BASELINE.predict(&points, w, h));
+        let single_pred = metres(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth);
+        let refined = metres(&result.depth);
         interp.accumulate(&interp_pred, &gt.data)?;
         single.accumulate(&single_pred, &gt.data)?;
-        full.accumulate(&result.depth, &gt.data)?;
+        full.accumulate(&refined, &gt.data)?;
 
         let stem = format!("{:06}", kf.id);
-        save_depth_png(&out.join("depth").join(format!("{stem}.png")), &DepthImage { width: w, height: h, data: result.depth.clone() }, 5000.0)?;
-        let sigma = DepthImage { width: w, height: h, data: result.uncertainty.clone() };
+        save_depth_png(&out.join("depth").join(format!("{stem}.png")), &DepthImage { width: w, height: h, data: refined.clone() }, 5000.0)?;
+        let sigma = DepthImage { width: w, height: h, data: metres(&result.uncertainty) };
         save_depth_png(&out.join("uncertainty").join(format!("{stem}.png")), &sigma, 5000.0)?;
         let (lo, hi) = (0.3, 4.0);
         let preview = |name: &str, d: &[f32]| save_depth_preview(&out.join("preview").join(format!("{stem}_{name}.png")), d, w, h, lo, hi);
-        preview("refined", &result.depth)?;
+        preview("refined", &refined)?;
         preview("single_view", &single_pred)?;
         preview("interp", &interp_pred)?;
         preview("groundtruth", &gt.data)?;
     }
+    // The mesh in SLAM units (what a SLAM user overlays on its map).
+    let mut mesh = mesh;
+    let to_slam = 1.0 / align;
+    for p in mesh.positions.iter_mut() {
+        *p = p.map(|v| (v as f64 * to_slam) as f32);
+    }
     write_ply(&mesh, &out.join("mesh.ply"))?;
     // The mesh seen from the first keyframe, pulled back 0.5 m, at 640x480.
-    let first = &keyframes[0];
+    let first = &slam_keyframes[0];
     let view_k = first.intrinsics.scaled_to(640, 480)?;
     let back = crate::keyframe::Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.0, 0.0, -0.5))?;
     save_mesh_png(&out.join("mesh.png"), &mesh, &view_k, &first.pose.compose(&back))?;
 
     let s = &report.stats;
     let metrics = serde_json::json!({
-        "dataset": "tum",
+        "dataset": kind.name(),
         "sequence": dataset.name(),
+        "monocular": options.monocular,
+        "slam_scale": options.slam_scale,
+        "monocular_alignment": align,
         "frames": n,
         "keyframes": keyframes.len(),
         "stride": options.stride,
@@ -201,4 +252,9 @@ fn progress(done: usize, total: usize, seconds: f64) {
         let _ = writeln!(err);
     }
     let _ = err.flush();
+}
+
+/// [`run_sequence`] on the bundled TUM sample.
+pub fn run_demo(ctx: &GpuContext, net: &Network, weights: &Weights, weights_note: &str, out: &Path, options: &DemoOptions) -> Result<DemoSummary> {
+    run_sequence(ctx, net, weights, weights_note, DatasetKind::Tum, &bundled_sample(), out, options)
 }

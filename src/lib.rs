@@ -5,7 +5,7 @@
 //! (dataset readers, simulated sparse SLAM), `eval` (metrics, classical baselines).
 
 pub mod bench;
-pub mod capi;
+pub mod ffi;
 pub mod data;
 pub mod demo;
 pub mod error;

@@ -12,9 +12,16 @@ const USAGE: &str = "\
 codemapping: a GPU-first dense mapper for sparse visual SLAM
 
 USAGE:
-    codemapping demo [--out DIR] [--frames N] [--stride N] [--voxel M] [--quiet] [--weights FILE]
-                                              the bundled TUM sample end to end: depth PNGs,
-                                              previews, metrics.json
+    codemapping demo [--out DIR] [--frames N] [--stride K] [--voxel M] [--monocular]
+                     [--slam-scale S] [--quiet] [--weights FILE]
+                                              the bundled TUM sample end to end through the
+                                              mapper (simulated sparse SLAM on every K-th frame,
+                                              prediction, multi-view refinement, TSDF fusion):
+                                              depth + uncertainty PNGs, previews, mesh.ply,
+                                              mesh.png, metrics.json
+    codemapping run --dataset tum|7scenes --path DIR [the options of demo]
+                                              the same on a dataset; --monocular aligns an
+                                              unknown SLAM scale (emulated by --slam-scale)
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
                      [--multiview [--stride K] [--iterations I0,I1,I2]]
@@ -88,6 +95,7 @@ fn main() -> ExitCode {
     let result = match command.as_str() {
         "info" => info(args),
         "demo" => demo(args),
+        "run" => run(args),
         "eval" => eval(args),
         "make-training-data" => make_training_data(args),
         "bench" => bench_cmd(args),
@@ -201,14 +209,32 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     Ok(())
 }
 
-fn demo(mut args: Args) -> Result<()> {
-    let out = PathBuf::from(args.value("--out")?.unwrap_or_else(|| "codemapping-demo".into()));
+fn demo(args: Args) -> Result<()> {
+    run_cmd(args, true)
+}
+
+fn run(args: Args) -> Result<()> {
+    run_cmd(args, false)
+}
+
+/// `demo` (the bundled sample) and `run` (a dataset): the same pipeline.
+fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
+    let (kind, path) = if demo {
+        (DatasetKind::Tum, demo_lib::bundled_sample())
+    } else {
+        let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
+        (kind, PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?))
+    };
+    let default_out = if demo { "codemapping-demo" } else { "codemapping-run" };
+    let out = PathBuf::from(args.value("--out")?.unwrap_or_else(|| default_out.into()));
     let defaults = demo_lib::DemoOptions::default();
     let options = demo_lib::DemoOptions {
         frames: args.number("--frames")?,
         stride: args.number("--stride")?.unwrap_or(defaults.stride),
         voxel_size: args.number("--voxel")?.unwrap_or(defaults.voxel_size),
         progress: !args.flag("--quiet"),
+        monocular: args.flag("--monocular"),
+        slam_scale: args.number("--slam-scale")?.unwrap_or(defaults.slam_scale),
     };
     let weights_path = args.value("--weights")?;
     args.finish()?;
@@ -220,8 +246,9 @@ fn demo(mut args: Args) -> Result<()> {
     let weights = load_weights(weights_path)?;
     let net = Network::new(&ctx, &weights)?;
     let t0 = std::time::Instant::now();
-    let summary = demo_lib::run_demo(&ctx, &net, &weights, &note, &demo_lib::bundled_sample(), &out, &options)?;
-    println!("codemapping demo: {} keyframes of the bundled TUM fr1/rpy sample on {}", summary.keyframes, ctx.describe());
+    let summary = demo_lib::run_sequence(&ctx, &net, &weights, &note, kind, &path, &out, &options)?;
+    let what = if demo { "the bundled TUM fr1/rpy sample".to_string() } else { path.display().to_string() };
+    println!("codemapping {}: {} keyframes of {what} on {}", if demo { "demo" } else { "run" }, summary.keyframes, ctx.describe());
     println!("weights: {note}");
     let m = &summary.metrics["methods"];
     for name in ["interp", "single_view", "full"] {
@@ -229,7 +256,7 @@ fn demo(mut args: Args) -> Result<()> {
         println!("  {name:12} MAE {:.4} m  RMSE {:.4} m  delta1 {:.3}  coverage {:.3}", x["mae"].as_f64().unwrap_or(f64::NAN), x["rmse"].as_f64().unwrap_or(f64::NAN), x["delta1"].as_f64().unwrap_or(f64::NAN), x["coverage"].as_f64().unwrap_or(f64::NAN));
     }
     let mesh = &summary.metrics["mesh"];
-    println!("  mesh: {} vertices, {} triangles ({} m voxels)", mesh["vertices"], mesh["triangles"], mesh["voxel_size_m"]);
+    println!("  mesh: {} vertices, {} triangles ({:.3} m voxels)", mesh["vertices"], mesh["triangles"], mesh["voxel_size_m"].as_f64().unwrap_or(f64::NAN));
     println!("wrote {0}/depth, {0}/uncertainty, {0}/preview, {0}/mesh.ply, {0}/mesh.png, {0}/metrics.json in {1:.1} s", out.display(), t0.elapsed().as_secs_f64());
     Ok(())
 }

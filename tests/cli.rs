@@ -95,3 +95,25 @@ fn eval_json_with_the_network_and_multiview() {
     let mae = v["methods"]["single_view"]["mae"].as_f64().unwrap();
     assert!(mae > 0.0 && mae < 0.5, "single_view MAE {mae} m");
 }
+
+#[test]
+fn run_on_a_dataset_in_monocular_mode() {
+    let sample = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tum_fr1_rpy");
+    let (ok, _, err) = codemapping(&["run", "--path", sample], &[]);
+    assert!(!ok && err.contains("--dataset"), "{err}");
+    let dir = std::env::temp_dir().join(format!("codemapping-run-test-{}", std::process::id()));
+    let args = ["run", "--dataset", "tum", "--path", sample, "--out", dir.to_str().unwrap(), "--frames", "4", "--stride", "2", "--quiet", "--monocular", "--slam-scale", "0.3"];
+    let (ok, out, err) = codemapping(&args, &[]);
+    assert!(ok, "{err}");
+    assert!(out.contains("codemapping run"), "{out}");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!((m["monocular"].as_bool(), m["slam_scale"].as_f64()), (Some(true), Some(0.3)));
+    // The alignment undoes most of the emulated scale: a / median(depth * 0.3) with a = 2 m and
+    // indoor medians of 0.5-4 m.
+    let align = m["monocular_alignment"].as_f64().unwrap();
+    assert!((1.6..14.0).contains(&align), "alignment {align}");
+    // Back in metres, the refined depth is in the range of the classical baseline.
+    let (full, interp) = (m["methods"]["full"]["mae"].as_f64().unwrap(), m["methods"]["interp"]["mae"].as_f64().unwrap());
+    assert!(full > 0.0 && full < 5.0 * interp.max(0.05), "full {full} m, interp {interp} m");
+    std::fs::remove_dir_all(&dir).ok();
+}

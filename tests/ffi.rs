@@ -6,10 +6,10 @@ use std::ffi::CStr;
 use std::path::PathBuf;
 use std::process::Command;
 
-use codemapping::capi::*;
+use codemapping::ffi::*;
 
 fn library_dir() -> PathBuf {
-    // target/<profile>/deps/capi-<hash> -> target/<profile>
+    // target/<profile>/deps/ffi-<hash> -> target/<profile>
     std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().to_path_buf()
 }
 
