@@ -206,3 +206,20 @@ pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32]) -> Re
     }
     Ok(Some(sums))
 }
+
+/// The volume of [`time_tsdf_integrate`]: a 4 m x 3 m x 4 m room at 2 cm (200 x 150 x 200 = 6 M
+/// voxels), camera in the middle of one wall.
+pub const TSDF_BENCH_DIMS: [u32; 3] = [200, 150, 200];
+
+/// Median milliseconds of one TSDF integration of a 256x192 depth map (a slanted plane 1-3 m away)
+/// into the [`TSDF_BENCH_DIMS`] volume at 2 cm voxels, 8 cm truncation (record + submit + wait).
+pub fn time_tsdf_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Result<f64> {
+    use crate::fusion::{Sign, TsdfConfig, TsdfVolume};
+    use crate::keyframe::{Intrinsics, Pose};
+    let config = TsdfConfig { origin: [-2.0, -1.5, 0.0], dims: TSDF_BENCH_DIMS, voxel_size: 0.02, truncation: 0.08 };
+    let volume = TsdfVolume::new(ctx, config)?;
+    let k = Intrinsics::new(262.5, 262.5, 127.5, 95.5, 256, 192)?;
+    let depth: Vec<f32> = (0..256 * 192).map(|i| 1.0 + 2.0 * (i % 256) as f32 / 255.0).collect();
+    let depth = crate::gpu::Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, 192, 256), &depth)?;
+    median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, None, &k, &Pose::IDENTITY, Sign::Add))
+}

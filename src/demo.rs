@@ -12,7 +12,9 @@ use std::path::{Path, PathBuf};
 
 use crate::data::image_io::save_depth_png;
 use crate::data::resize::to_network_resolution;
+use crate::data::slam::read_slam_dump;
 use crate::data::sparse_sim::{camera_centres, simulate_keyframes};
+use crate::eval::slam::slam_keyframes;
 use crate::data::{Dataset, DatasetKind, DatasetOptions, SimConfig};
 use crate::eval::baselines::SparsePoint;
 use crate::eval::network::predict_depth;
@@ -50,11 +52,14 @@ pub struct DemoOptions {
     /// Emulates a monocular SLAM's arbitrary scale: the simulated sparse depths and the pose
     /// translations are multiplied by this (1 = metric). Metrics divide it out again.
     pub slam_scale: f64,
+    /// Real SLAM keyframes (a dump folder, `data::slam`) instead of simulated ones: their points,
+    /// poses and covisibility; `frames` then limits the keyframes and `stride` does not apply.
+    pub slam: Option<PathBuf>,
 }
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        DemoOptions { frames: None, stride: 2, voxel_size: 0.02, progress: true, monocular: false, slam_scale: 1.0 }
+        DemoOptions { frames: None, stride: 2, voxel_size: 0.02, progress: true, monocular: false, slam_scale: 1.0, slam: None }
     }
 }
 
@@ -125,21 +130,34 @@ pub fn run_sequence(
         return Err(Error::invalid("SLAM scale", format!("{} must be finite and > 0", options.slam_scale)));
     }
     let dataset = Dataset::open(kind, dataset_path, &DatasetOptions::default())?;
-    let n = options.frames.unwrap_or(dataset.len()).min(dataset.len());
-    if n < 2 || options.stride == 0 {
-        return Err(Error::dataset(dataset_path, format!("{n} frames at stride {}: the demo needs 2 keyframes", options.stride)));
+    let config = SimConfig::default();
+    // Keyframes at the network resolution with their ground truth: real SLAM ones, or simulated on
+    // every `stride`-th frame.
+    let (source_keyframes, depths, n) = match &options.slam {
+        Some(dir) => {
+            let (k, d) = slam_keyframes(&read_slam_dump(dir)?, &dataset, options.frames)?;
+            let n = k.len();
+            (k, d, n)
+        }
+        None => {
+            let n = options.frames.unwrap_or(dataset.len()).min(dataset.len());
+            if options.stride == 0 {
+                return Err(Error::invalid("--stride", "must be at least 1"));
+            }
+            let indices: Vec<usize> = (0..n).step_by(options.stride).collect();
+            let frames = indices.iter().map(|&i| dataset.frame(i).and_then(|f| to_network_resolution(&f))).collect::<Result<Vec<_>>>()?;
+            let k = simulate_keyframes(&frames, &camera_centres(&dataset.poses()), &config)?;
+            (k, frames.into_iter().map(|f| f.depth).collect(), n)
+        }
+    };
+    if source_keyframes.len() < 2 {
+        return Err(Error::dataset(dataset_path, format!("{} keyframes: the pipeline needs at least 2", source_keyframes.len())));
     }
     for dir in ["depth", "uncertainty", "preview"] {
         std::fs::create_dir_all(out.join(dir)).map_err(|e| Error::io(out.join(dir), e))?;
     }
     let started = std::time::Instant::now();
-    let indices: Vec<usize> = (0..n).step_by(options.stride).collect();
-    let frames = indices.iter().map(|&i| dataset.frame(i).and_then(|f| to_network_resolution(&f))).collect::<Result<Vec<_>>>()?;
-    let config = SimConfig::default();
-    let slam_keyframes: Vec<Keyframe> = simulate_keyframes(&frames, &camera_centres(&dataset.poses()), &config)?
-        .iter()
-        .map(|k| scaled_keyframe(k, options.slam_scale))
-        .collect::<Result<_>>()?;
+    let slam_keyframes: Vec<Keyframe> = source_keyframes.iter().map(|k| scaled_keyframe(k, options.slam_scale)).collect::<Result<_>>()?;
     // The mapper works at metric-like scale: the SLAM's own (stereo/RGB-D), or aligned (monocular).
     let align = if options.monocular { monocular_scale(&slam_keyframes[0], net.avg_depth as f64)? } else { 1.0 };
     let keyframes: Vec<Keyframe> = slam_keyframes.iter().map(|k| scaled_keyframe(k, align)).collect::<Result<_>>()?;
@@ -165,9 +183,8 @@ pub fn run_sequence(
     let mapping_s = started.elapsed().as_secs_f64();
 
     let (mut interp, mut single, mut full) = (MetricSums::default(), MetricSums::default(), MetricSums::default());
-    for ((kf, frame), result) in keyframes.iter().zip(&frames).zip(&refined) {
+    for ((kf, gt), result) in keyframes.iter().zip(&depths).zip(&refined) {
         let result = result.as_ref().ok_or_else(|| Error::Gpu(format!("keyframe {} has no depth: {:?}", kf.id, report.failures)))?;
-        let gt = &frame.depth;
         let (w, h) = (gt.width, gt.height);
         let metres = |d: &[f32]| -> Vec<f32> { d.iter().map(|&v| (v as f64 * to_metres) as f32).collect() };
         let points: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
@@ -212,7 +229,8 @@ pub fn run_sequence(
         "frames": n,
         "keyframes": keyframes.len(),
         "stride": options.stride,
-        "noise": config.noise.name(),
+        "points_source": if options.slam.is_some() { "slam" } else { "simulated" },
+        "noise": if options.slam.is_some() { "real" } else { config.noise.name() },
         "points": config.max_points,
         "weights": weights_note,
         "interp_method": INTERP_BASELINE.name(),

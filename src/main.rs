@@ -19,16 +19,21 @@ USAGE:
                                               prediction, multi-view refinement, TSDF fusion):
                                               depth + uncertainty PNGs, previews, mesh.ply,
                                               mesh.png, metrics.json
-    codemapping run --dataset tum|7scenes --path DIR [the options of demo]
-                                              the same on a dataset; --monocular aligns an
-                                              unknown SLAM scale (emulated by --slam-scale)
+    codemapping run --dataset tum|7scenes --path DIR [--slam DIR] [the options of demo]
+                                              the same on a dataset; --slam: real SLAM
+                                              keyframes (README.md) instead of simulated ones;
+                                              --monocular aligns an unknown SLAM scale
+                                              (emulated by --slam-scale)
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
-                     [--multiview [--stride K] [--iterations I0,I1,I2]]
+                     [--multiview [--stride K] [--iterations I0,I1,I2]] [--slam DIR]
                                               depth metrics of the classical baselines and of the
                                               network (embedded weights unless --weights); with
                                               --multiview also `full`: every K-th frame a
-                                              keyframe, windows optimised on the GPU
+                                              keyframe, windows optimised on the GPU; with
+                                              --slam the keyframes, points, poses and windows
+                                              of a SLAM dump (README.md) instead of simulated
+                                              ones (--frames then counts keyframes)
     codemapping make-training-data --dataset tum|7scenes --path DIR --out DIR
                      [--samples-per-frame 3] [--points-min 200] [--points-max 1000]
                      [--noise paper|none] [--seed S] [--frames N] [--stride K]
@@ -157,6 +162,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     let window_iterations = [4, 8, 15];
     let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, 1, runs.min(5))?;
     let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, 1, runs.min(5))?;
+    let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
     let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1])? } else { None };
     if json {
@@ -166,6 +172,8 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             "jacobian_ms": t.jacobian_ms,
             "optimise_ms": optimise_ms,
             "window_ms": window_ms,
+            "tsdf_integrate_ms": tsdf_ms,
+            "tsdf_voxels": bench::TSDF_BENCH_DIMS,
             "optimise_iterations": window_iterations,
             "runs": runs,
             "input": format!("{}x{}", net.arch.input_width, net.arch.input_height),
@@ -187,6 +195,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             runs.min(5)
         );
         println!("window:      {window_ms:.1} ms (median of {}; 4 predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
+        println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);
         match profile_rows {
             Some(rows) => {
                 println!("per-kernel GPU time of one forward + Jacobian (timestamp queries):");
@@ -235,6 +244,7 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
         progress: !args.flag("--quiet"),
         monocular: args.flag("--monocular"),
         slam_scale: args.number("--slam-scale")?.unwrap_or(defaults.slam_scale),
+        slam: args.value("--slam")?.map(PathBuf::from),
     };
     let weights_path = args.value("--weights")?;
     args.finish()?;
@@ -283,32 +293,43 @@ fn eval(mut args: Args) -> Result<()> {
                 .collect::<Result<_>>()?,
         ),
     };
+    let slam: Option<PathBuf> = args.value("--slam")?.map(PathBuf::from);
     args.finish()?;
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
     let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
-    let mut report = eval_lib::evaluate_baselines(&dataset, frames, points, noise, seed)?;
-    {
-        let ctx = GpuContext::new()?;
-        let net = Network::new(&ctx, &load_weights(weights_path.clone())?)?;
-        let m = eval_lib::network::evaluate_network(&ctx, &net, &dataset, frames, points, noise, seed)?;
-        report.set_method("single_view", m);
-        if multiview {
-            let d = eval_lib::multiview::MultiviewOptions::default();
-            let options = eval_lib::multiview::MultiviewOptions {
-                sim: codemapping::data::SimConfig { max_points: points, noise, seed, ..Default::default() },
-                stride: stride.unwrap_or(d.stride),
-                frames,
-                iterations: iterations.unwrap_or(d.iterations.clone()),
-                ..d
-            };
-            let (full, keyframes_single) = eval_lib::multiview::evaluate_multiview(&ctx, &net, &dataset, &options)?;
-            report.set_method("full", full);
-            // The zero-code prediction on the same keyframes, for a like-for-like comparison.
-            report.set_method("single_view_keyframes", keyframes_single);
+    let ctx = GpuContext::new()?;
+    let net = Network::new(&ctx, &load_weights(weights_path.clone())?)?;
+    let d = eval_lib::multiview::MultiviewOptions::default();
+    let mv = eval_lib::multiview::MultiviewOptions {
+        sim: codemapping::data::SimConfig { max_points: points, noise, seed, ..Default::default() },
+        stride: stride.unwrap_or(d.stride),
+        frames,
+        iterations: iterations.unwrap_or(d.iterations.clone()),
+        ..d
+    };
+    let report = match &slam {
+        Some(dir) => {
+            // Real SLAM keyframes: --frames limits the keyframes; --points, --noise, --seed and
+            // --stride do not apply.
+            let dump = codemapping::data::slam::read_slam_dump(dir)?;
+            eval_lib::slam::evaluate_slam(&ctx, &net, &dataset, &dump, frames, multiview.then_some(&mv))?
         }
-    }
+        None => {
+            let mut report = eval_lib::evaluate_baselines(&dataset, frames, points, noise, seed)?;
+            let (single, neutral) = eval_lib::network::evaluate_network(&ctx, &net, &dataset, frames, points, noise, seed)?;
+            report.set_method("single_view", single);
+            report.set_method("no_rep_error", neutral);
+            if multiview {
+                let (full, keyframes_single) = eval_lib::multiview::evaluate_multiview(&ctx, &net, &dataset, &mv)?;
+                report.set_method("full", full);
+                // The zero-code prediction on the same keyframes, for a like-for-like comparison.
+                report.set_method("single_view_keyframes", keyframes_single);
+            }
+            report
+        }
+    };
     let mut obj = report.to_json();
     obj["weights"] = serde_json::Value::String(weights_path.unwrap_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string()));
     if json {

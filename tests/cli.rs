@@ -117,3 +117,28 @@ fn run_on_a_dataset_in_monocular_mode() {
     assert!(full > 0.0 && full < 5.0 * interp.max(0.05), "full {full} m, interp {interp} m");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn eval_and_demo_on_real_orbslam3_keyframes() {
+    let sample = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tum_fr1_rpy");
+    let slam = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tum_fr1_rpy/orbslam3");
+    let args = ["eval", "--dataset", "tum", "--path", sample, "--slam", slam, "--frames", "4", "--multiview", "--iterations", "1,1,1", "--json"];
+    let (ok, out, err) = codemapping(&args, &[]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!((v["frames"].as_u64(), v["points_source"].as_str(), v["noise"].as_str()), (Some(4), Some("slam:orbslam3"), Some("real")));
+    for m in ["sparse", "interp", "single_view", "no_rep_error", "full", "single_view_keyframes"] {
+        let mae = v["methods"][m]["mae"].as_f64().unwrap_or(f64::NAN);
+        assert!(mae > 0.0 && mae < 1.0, "{m} MAE {mae}: {out}");
+    }
+    // ORB-SLAM3 gives ~200-300 points per keyframe here.
+    let points = v["mean_points"].as_f64().unwrap();
+    assert!((150.0..400.0).contains(&points), "{points} points per keyframe");
+
+    let dir = std::env::temp_dir().join(format!("codemapping-slam-demo-{}", std::process::id()));
+    let (ok, out, err) = codemapping(&["demo", "--slam", slam, "--frames", "3", "--quiet", "--out", dir.to_str().unwrap()], &[]);
+    assert!(ok, "{err}");
+    assert!(out.contains("3 keyframes"), "{out}");
+    assert!(dir.join("depth/000004.png").exists(), "keyframe ids name the files");
+    std::fs::remove_dir_all(&dir).ok();
+}

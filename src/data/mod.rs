@@ -8,6 +8,7 @@ pub mod resize;
 pub mod rng;
 pub mod seven_scenes;
 pub mod shards;
+pub mod slam;
 pub mod sparse_sim;
 pub mod tum;
 

@@ -21,6 +21,7 @@ pub mod metrics;
 pub mod multiview;
 pub mod network;
 pub mod preview;
+pub mod slam;
 
 use crate::data::resize::{to_network_resolution, NETWORK_HEIGHT, NETWORK_WIDTH};
 use crate::data::sparse_sim::{camera_centres, simulate_frame, NoiseMode, SimConfig};
@@ -40,6 +41,9 @@ pub struct EvalReport {
     pub sequence: String,
     /// Frames evaluated.
     pub frames: usize,
+    /// Where the sparse points come from: `"simulated"` (with `noise`) or `"slam:<format>"` (real
+    /// SLAM keyframes; `noise` does not apply).
+    pub points_source: String,
     pub noise: NoiseMode,
     /// Corners requested per frame.
     pub points: usize,
@@ -78,7 +82,8 @@ impl EvalReport {
             "dataset": self.dataset,
             "sequence": self.sequence,
             "frames": self.frames,
-            "noise": self.noise.name(),
+            "points_source": self.points_source,
+            "noise": if self.points_source == "simulated" { self.noise.name() } else { "real" },
             "points": self.points,
             "mean_points": self.mean_points,
             "seed": self.seed,
@@ -212,6 +217,7 @@ pub fn evaluate_baselines(
         dataset: dataset.kind().name().to_string(),
         sequence: dataset.name(),
         frames: n,
+        points_source: "simulated".to_string(),
         noise,
         points,
         mean_points: if n > 0 {

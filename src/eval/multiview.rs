@@ -12,7 +12,7 @@ use crate::data::{Dataset, SimConfig};
 use crate::gpu::common::{record_proximity, Proximity};
 use crate::gpu::{GpuContext, Shape, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
-use crate::keyframe::Keyframe;
+use crate::keyframe::{DepthImage, Keyframe};
 use crate::net::Network;
 use crate::optim::gauss_newton::GaussNewtonOptions;
 use crate::optim::reprojection::{matches_by_landmark, upload_matches};
@@ -63,6 +63,22 @@ pub fn evaluate_multiview(ctx: &GpuContext, net: &Network, dataset: &Dataset, op
     let frames = indices.iter().map(|&i| dataset.frame(i).and_then(|f| to_network_resolution(&f))).collect::<Result<Vec<_>>>()?;
     let centres = camera_centres(&dataset.poses());
     let keyframes: Vec<Keyframe> = simulate_keyframes(&frames, &centres, &options.sim)?;
+    let depths: Vec<&DepthImage> = frames.iter().map(|f| &f.depth).collect();
+    evaluate_multiview_keyframes(ctx, net, &keyframes, &depths, options)
+}
+
+/// [`evaluate_multiview`] on given keyframes (in time order, at the network resolution) with
+/// their ground-truth depth: each keyframe but the first is scored after its window's refinement.
+pub fn evaluate_multiview_keyframes(
+    ctx: &GpuContext,
+    net: &Network,
+    keyframes: &[Keyframe],
+    depths: &[&DepthImage],
+    options: &MultiviewOptions,
+) -> Result<(DepthMetrics, DepthMetrics)> {
+    if keyframes.len() != depths.len() || options.recent < 2 {
+        return Err(Error::invalid("multi-view evaluation", format!("{} keyframes, {} depth maps, recent {}", keyframes.len(), depths.len(), options.recent)));
+    }
     let gn = GaussNewtonOptions { avg_depth: net.avg_depth, ..options.gauss_newton };
 
     let (mut full, mut single) = (MetricSums::default(), MetricSums::default());
@@ -114,8 +130,8 @@ pub fn evaluate_multiview(ctx: &GpuContext, net: &Network, dataset: &Dataset, op
         let d_full = depth(&refined.prox[0], &mut rec)?;
         let d_single = depth(&newest.prediction.prox0[0], &mut rec)?;
         rec.submit();
-        full.accumulate(&d_full.download(ctx)?, &frames[idx].depth.data)?;
-        single.accumulate(&d_single.download(ctx)?, &frames[idx].depth.data)?;
+        full.accumulate(&d_full.download(ctx)?, &depths[idx].data)?;
+        single.accumulate(&d_single.download(ctx)?, &depths[idx].data)?;
     }
     Ok((full.metrics(), single.metrics()))
 }

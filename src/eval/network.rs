@@ -36,9 +36,11 @@ pub fn predict_depth(ctx: &GpuContext, net: &Network, gray: &GrayImage, obs: &[O
     })
 }
 
-/// `single_view` on a dataset: the first `frames` frames (all when `None`), each resized to
-/// 256x192 with `points` simulated sparse points (`noise`, `seed`: the same points the baselines
-/// of [`super::evaluate_baselines`] see), metrics of the zero-code prediction against sensor depth.
+/// `single_view` and `no_rep_error` on a dataset: the first `frames` frames (all when `None`), each
+/// resized to 256x192 with `points` simulated sparse points (`noise`, `seed`: the same points the
+/// baselines of [`super::evaluate_baselines`] see), metrics of the zero-code prediction against
+/// sensor depth; `no_rep_error` is the same network with every point's error set to
+/// [`super::slam::NEUTRAL_ERROR_PX`] (the error channel neutralised).
 pub fn evaluate_network(
     ctx: &GpuContext,
     net: &Network,
@@ -47,15 +49,18 @@ pub fn evaluate_network(
     points: usize,
     noise: crate::data::NoiseMode,
     seed: u64,
-) -> Result<super::DepthMetrics> {
+) -> Result<(super::DepthMetrics, super::DepthMetrics)> {
     let n = frames.unwrap_or(dataset.len()).min(dataset.len());
     let config = crate::data::SimConfig { max_points: points, noise, seed, ..Default::default() };
     let centres = crate::data::sparse_sim::camera_centres(&dataset.poses());
-    let mut sums = super::MetricSums::default();
+    let (mut sums, mut neutral) = (super::MetricSums::default(), super::MetricSums::default());
     for i in 0..n {
         let input = super::prepare_frame(&dataset.frame(i)?, &centres, &config)?;
         let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
         sums.accumulate(&pred.depth, &input.frame.depth.data)?;
+        let flat: Vec<Observation> =
+            input.observations.iter().map(|o| Observation { reprojection_error_px: super::slam::NEUTRAL_ERROR_PX, ..*o }).collect();
+        neutral.accumulate(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &input.frame.depth.data)?;
     }
-    Ok(sums.metrics())
+    Ok((sums.metrics(), neutral.metrics()))
 }

@@ -478,6 +478,23 @@ pub struct Keyframe {
 }
 
 impl Keyframe {
+    /// The keyframe at another image size: gray area-resized, intrinsics scaled, observations
+    /// mapped to the new pixel centres (`u' = (u + 0.5) s - 0.5`).
+    pub fn resized(&self, width: u32, height: u32) -> Result<Keyframe> {
+        let (sx, sy) = (width as f32 / self.gray.width as f32, height as f32 / self.gray.height as f32);
+        let observations = self
+            .observations
+            .iter()
+            .map(|o| Observation { u: (o.u + 0.5) * sx - 0.5, v: (o.v + 0.5) * sy - 0.5, ..*o })
+            .collect();
+        Ok(Keyframe {
+            gray: crate::data::resize::resize_gray_area(&self.gray, width, height)?,
+            intrinsics: self.intrinsics.scaled_to(width, height)?,
+            observations,
+            ..self.clone()
+        })
+    }
+
     /// Checks everything the GPU side relies on; the error names the keyframe and the fault.
     pub fn validate(&self) -> Result<()> {
         let ctx = |e: Error| match e {

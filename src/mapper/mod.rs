@@ -19,11 +19,10 @@ use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
-use crate::data::resize::resize_gray_area;
 use crate::fusion::{extract_mesh, Mesh, Sign, TsdfConfig, TsdfVolume};
 use crate::gpu::{GpuContext, Shape, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
-use crate::keyframe::{Intrinsics, Keyframe, Observation, Pose};
+use crate::keyframe::{Intrinsics, Keyframe, Pose};
 use crate::net::{Network, Weights};
 use crate::optim::decode::record_decode_depth;
 use crate::optim::gauss_newton::GaussNewtonOptions;
@@ -431,7 +430,7 @@ impl Worker {
         let input = self.net.input_shape();
         // New keyframes: held at the network resolution, predicted, fused at code 0.
         for kf in &w.new_keyframes {
-            let record = Record { keyframe: at_resolution(kf, input.w, input.h)?, fused: None, revision: 0 };
+            let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, revision: 0 };
             self.records.insert(kf.id, record);
             self.ensure_on_gpu(kf.id, &w.window, shared)?;
             let depth = self.decode(&[kf.id])?.pop().expect("one map");
@@ -545,21 +544,4 @@ impl Worker {
         let _ = events.send(MapperEvent::Depth { id, revision });
         Ok(())
     }
-}
-
-/// The keyframe at the network resolution: gray area-resized, intrinsics scaled, observations
-/// mapped to the new pixel centres.
-fn at_resolution(kf: &Keyframe, width: u32, height: u32) -> Result<Keyframe> {
-    let (sx, sy) = (width as f32 / kf.gray.width as f32, height as f32 / kf.gray.height as f32);
-    let observations = kf
-        .observations
-        .iter()
-        .map(|o| Observation { u: (o.u + 0.5) * sx - 0.5, v: (o.v + 0.5) * sy - 0.5, ..*o })
-        .collect();
-    Ok(Keyframe {
-        gray: resize_gray_area(&kf.gray, width, height)?,
-        intrinsics: kf.intrinsics.scaled_to(width, height)?,
-        observations,
-        ..kf.clone()
-    })
 }
