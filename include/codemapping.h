@@ -33,11 +33,13 @@ typedef enum cm_status {
 typedef struct cm_mapper cm_mapper;
 
 typedef struct cm_options {
-    float volume_min[3];      /* world-space box fused into the TSDF volume (m) */
+    float volume_min[3];      /* dense grid only: the world-space box fused (m) */
     float volume_max[3];
-    float voxel_size;         /* m; the dense grid must fit the GPU's largest binding */
+    float voxel_size;         /* m; a dense grid must fit the GPU's largest binding */
     float truncation_voxels;  /* TSDF truncation in voxels (>= 1), e.g. 4 */
     uint32_t queue_capacity;  /* pending windows before coalescing, >= 1 (0 = default 2) */
+    uint32_t max_blocks;      /* 0: dense grid over the box; > 0: voxel blocks (8^3 voxels, 4 KiB
+                                 each) allocated on demand, at most this many; the box is ignored */
 } cm_options;
 
 typedef struct cm_observation {

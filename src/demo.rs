@@ -21,7 +21,7 @@ use crate::eval::network::predict_depth;
 use crate::eval::preview::save_depth_preview;
 use crate::eval::{MetricSums, INTERP_BASELINE};
 use crate::fusion::render::save_mesh_png;
-use crate::fusion::{write_ply, TsdfConfig};
+use crate::fusion::{write_ply, BlockConfig, VolumeConfig};
 use crate::gpu::GpuContext;
 use crate::keyframe::{DepthImage, Keyframe, Observation};
 use crate::mapper::{Mapper, MapperOptions, WindowSubmission};
@@ -68,31 +68,9 @@ pub struct DemoSummary {
     pub metrics: serde_json::Value,
 }
 
-/// The fusion volume around the SLAM map: the 2nd-98th percentile box of the sparse points in world
-/// coordinates plus a margin, with at most 16 M voxels (the voxel grows if needed).
-fn volume_around(keyframes: &[Keyframe], voxel_size: f32) -> Result<TsdfConfig> {
-    let mut axes: [Vec<f64>; 3] = Default::default();
-    for kf in keyframes {
-        for o in &kf.observations {
-            let p = kf.pose.transform_point(kf.intrinsics.backproject(o.u as f64, o.v as f64, o.depth_z as f64));
-            for (a, v) in axes.iter_mut().zip([p.x, p.y, p.z]) {
-                a.push(v);
-            }
-        }
-    }
-    if axes[0].len() < 10 {
-        return Err(Error::invalid("sparse points", format!("{} in all keyframes: too few to bound the volume", axes[0].len())));
-    }
-    let (mut lo, mut hi) = ([0f32; 3], [0f32; 3]);
-    for (a, v) in axes.iter_mut().enumerate() {
-        v.sort_by(f64::total_cmp);
-        lo[a] = (v[v.len() * 2 / 100] - 0.3) as f32;
-        hi[a] = (v[v.len() * 98 / 100] + 0.3) as f32;
-    }
-    let volume: f32 = (0..3).map(|a| hi[a] - lo[a]).product();
-    let voxel = voxel_size.max((volume / 16.0e6).cbrt());
-    TsdfConfig::covering(lo, hi, voxel, 4.0)
-}
+/// Blocks in the demo's fusion pool: 32768 x 4 KiB = 128 MiB, the largest binding wgpu allows by
+/// default (at 2 cm voxels, 335 m^2 of surface seen through an 8 cm band).
+pub const DEMO_MAX_BLOCKS: u32 = 32768;
 
 /// The keyframe with its sparse depths and pose translation multiplied by `s` (a change of the
 /// map's scale; images, pixels and rotations are unchanged).
@@ -163,8 +141,8 @@ pub fn run_sequence(
     let keyframes: Vec<Keyframe> = slam_keyframes.iter().map(|k| scaled_keyframe(k, align)).collect::<Result<_>>()?;
     // Mapper units -> metres, for metrics against the sensor depth.
     let to_metres = 1.0 / (align * options.slam_scale);
-    let tsdf = volume_around(&keyframes, options.voxel_size)?;
-    let mut mapper = Mapper::new(weights.clone(), MapperOptions::new(tsdf))?;
+    let blocks = BlockConfig { voxel_size: options.voxel_size, truncation: 4.0 * options.voxel_size, max_blocks: DEMO_MAX_BLOCKS };
+    let mut mapper = Mapper::new(weights.clone(), MapperOptions::new(VolumeConfig::Blocks(blocks)))?;
 
     for (i, kf) in keyframes.iter().enumerate() {
         let window = match select_window(kf, &keyframes[..i], WINDOW_SIZE) {
@@ -250,8 +228,8 @@ pub fn run_sequence(
         "mesh": {
             "vertices": mesh.positions.len(),
             "triangles": mesh.triangles.len(),
-            "voxel_size_m": tsdf.voxel_size,
-            "volume_dims": tsdf.dims,
+            "voxel_size_m": blocks.voxel_size,
+            "truncation_m": blocks.truncation,
         },
     });
     let text = serde_json::to_string_pretty(&metrics).expect("JSON");

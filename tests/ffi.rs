@@ -42,7 +42,7 @@ fn last_error() -> String {
 
 #[test]
 fn errors_at_the_boundary() {
-    let opts = CmOptions { volume_min: [-1.0; 3], volume_max: [1.0; 3], voxel_size: 0.05, truncation_voxels: 4.0, queue_capacity: 0 };
+    let opts = CmOptions { volume_min: [-1.0; 3], volume_max: [1.0; 3], voxel_size: 0.05, truncation_voxels: 4.0, queue_capacity: 0, max_blocks: 0 };
     let mut m: *mut CmMapper = std::ptr::null_mut();
     unsafe {
         assert_eq!(cm_mapper_create(std::ptr::null(), std::ptr::null(), &mut m), CmStatus::ErrNull);

@@ -205,3 +205,93 @@ fn bad_fusion_inputs_are_errors() {
     let err = TsdfVolume::new(ctx(), huge).err().expect("a 10^12-voxel volume was accepted").to_string();
     assert!(err.contains("TSDF dimensions"), "{err}");
 }
+
+/// The voxel-block volume: every allocated voxel equals the dense reference of the same grid (the
+/// blocks' grid has its origin at 0), every voxel the reference puts in the truncation band
+/// (tsdf < 1) is allocated, removal undoes, and a plane meshes within a voxel.
+#[test]
+fn voxel_blocks_match_the_dense_reference() {
+    use codemapping::fusion::blocks::{BlockConfig, BlockVolume, BLOCK};
+    let mut rng = Rng::fresh("voxel_blocks_match_the_dense_reference");
+    let k = intrinsics();
+    let voxel = 0.04f32;
+    let config = BlockConfig { voxel_size: voxel, truncation: 0.12, max_blocks: 4096 };
+    let mut volume = BlockVolume::new(ctx(), config).unwrap();
+    let views = [pose(0.05, -0.1, [0.1, 0.0, 0.0]), pose(-0.1, 0.15, [-0.2, 0.1, 0.1])];
+    let maps: Vec<Vec<f32>> = views
+        .iter()
+        .map(|p| render(&k, p, plane_z(1.5)).iter().map(|d| if rng.uniform(0.0, 1.0) < 0.1 { 0.0 } else { d + rng.uniform(-0.05, 0.05) }).collect())
+        .collect();
+    let mut rec = ctx().recorder("test");
+    let uploads: Vec<Tensor> = maps.iter().map(|d| upload(d, &k)).collect();
+    for ((d, t), p) in maps.iter().zip(&uploads).zip(&views) {
+        volume.record_integrate(ctx(), &mut rec, t, d, None, &k, p, Sign::Add).unwrap();
+    }
+    rec.submit();
+    let grid = volume.download(ctx()).unwrap();
+    assert!(volume.allocated() > 20, "{} blocks", volume.allocated());
+
+    // The dense reference over the allocated blocks' bounding box (origin on the block grid).
+    let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
+    for b in grid.slots.keys() {
+        for a in 0..3 {
+            lo[a] = lo[a].min(b[a] - 1);
+            hi[a] = hi[a].max(b[a] + 1);
+        }
+    }
+    let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a] + 1) * BLOCK) as u32);
+    let origin = [0, 1, 2].map(|a| (lo[a] * BLOCK) as f32 * voxel);
+    let dense_config = TsdfConfig { origin, dims, voxel_size: voxel, truncation: config.truncation };
+    let mut dense = TsdfGrid::empty(dense_config);
+    for (d, p) in maps.iter().zip(&views) {
+        integrate_ref(&mut dense, d, None, &k, p, Sign::Add);
+    }
+    let (mut compared, mut band, mut off) = (0usize, 0usize, 0usize);
+    for z in 0..dims[2] {
+        for y in 0..dims[1] {
+            for x in 0..dims[0] {
+                let g = [x as i64 + lo[0] * BLOCK, y as i64 + lo[1] * BLOCK, z as i64 + lo[2] * BLOCK];
+                let i = dense.index(x, y, z);
+                let (sw, w) = (dense.sums[2 * i], dense.sums[2 * i + 1]);
+                match grid.sums_at(g) {
+                    Some((gsw, gw)) => {
+                        compared += 1;
+                        if (gsw - sw).abs() > 1e-5 || (gw - w).abs() > 1e-5 {
+                            off += 1;
+                        }
+                    }
+                    None => {
+                        if w > 0.0 && sw < w * 0.999 {
+                            band += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Rounding at pixel boundaries may move a voxel to the neighbouring pixel (as in the dense test).
+    assert!(off * 1000 <= compared, "{off} of {compared} allocated voxels differ from the reference");
+    assert_eq!(band, 0, "voxels in the truncation band without a block");
+
+    let mesh = extract_mesh(&grid, 0.5);
+    assert!(mesh.triangles.len() > 200, "{} triangles", mesh.triangles.len());
+    let worst = mesh.positions.iter().map(|p| (p[2] - 1.5).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 0.06 + voxel, "a vertex is {worst} m off the plane (noise 5 cm, voxel {voxel})");
+
+    // Removing both maps leaves every allocated voxel at zero weight.
+    let mut rec = ctx().recorder("test");
+    for ((d, t), p) in maps.iter().zip(&uploads).zip(&views) {
+        volume.record_integrate(ctx(), &mut rec, t, d, None, &k, p, Sign::Remove).unwrap();
+    }
+    rec.submit();
+    let after = volume.download(ctx()).unwrap();
+    let worst = after.sums.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "after removal a sum is {worst}");
+
+    // A pool too small is an error that changes nothing.
+    let mut tiny = BlockVolume::new(ctx(), BlockConfig { max_blocks: 3, ..config }).unwrap();
+    let mut rec = ctx().recorder("test");
+    let err = tiny.record_integrate(ctx(), &mut rec, &uploads[0], &maps[0], None, &k, &views[0], Sign::Add).unwrap_err().to_string();
+    assert!(err.contains("TSDF block pool") && err.contains("full"), "{err}");
+    assert_eq!(tiny.allocated(), 0);
+}

@@ -6,7 +6,7 @@ mod common;
 
 use std::path::Path;
 
-use codemapping::fusion::TsdfConfig;
+use codemapping::fusion::{BlockConfig, TsdfConfig, VolumeConfig};
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
 use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, WindowSubmission};
 use codemapping::net::Weights;
@@ -18,7 +18,7 @@ fn weights() -> Weights {
 }
 
 fn options() -> MapperOptions {
-    MapperOptions::new(TsdfConfig::covering([-1.5, -1.2, 0.5], [1.5, 1.2, 3.5], 0.05, 3.0).unwrap())
+    MapperOptions::new(VolumeConfig::Dense(TsdfConfig::covering([-1.5, -1.2, 0.5], [1.5, 1.2, 3.5], 0.05, 3.0).unwrap()))
 }
 
 /// Keyframe `i` of a camera sliding along x in front of a textured wall at z = 2 m, with sparse
@@ -85,7 +85,9 @@ fn a_fast_producer_loses_nothing() {
 #[test]
 fn results_on_request_and_bad_submissions() {
     let mut rng = Rng::fresh("results_on_request_and_bad_submissions");
-    let mut mapper = Mapper::new(weights(), options()).unwrap();
+    // This one fuses into voxel blocks (the other test into a dense grid).
+    let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
+    let mut mapper = Mapper::new(weights(), MapperOptions::new(VolumeConfig::Blocks(blocks))).unwrap();
     let (k0, k1) = (keyframe(0, &mut rng), keyframe(1, &mut rng));
     mapper.submit(WindowSubmission { new_keyframes: vec![k0.clone()], window: vec![0] }).unwrap();
     let bad = |m: &mut Mapper, s: WindowSubmission, want: &str| {
@@ -113,6 +115,8 @@ fn results_on_request_and_bad_submissions() {
         assert_eq!(d.depth.len(), 64 * 48);
         assert!(d.depth.iter().all(|v| v.is_finite() && *v >= 0.0));
         assert!(d.uncertainty.iter().zip(&d.depth).all(|(u, v)| u.is_finite() && (*v == 0.0 || *u > 0.0)));
+        let mesh = m.extract_mesh().unwrap();
+        assert!(mesh.triangles.len() > 100, "{} triangles from the block volume", mesh.triangles.len());
         m.finish().unwrap()
     };
     assert_eq!(report.done, vec![(0, 1), (1, 1)]);

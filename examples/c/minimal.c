@@ -51,7 +51,8 @@ static void make_keyframe(uint64_t i, float *gray, cm_observation *obs, size_t *
 }
 
 int main(void) {
-    cm_options opt = {{-1.5f, -1.0f, 1.0f}, {1.5f, 1.0f, 3.0f}, 0.04f, 4.0f, 0};
+    /* Voxel blocks on demand (max_blocks > 0): no bounds needed. */
+    cm_options opt = {{0, 0, 0}, {0, 0, 0}, 0.04f, 4.0f, 0, 4096};
     cm_mapper *m = NULL;
     cm_status s = cm_mapper_create(NULL, &opt, &m);
     if (s != CM_OK) return fail("cm_mapper_create", s);

@@ -7,7 +7,7 @@ use std::ffi::{c_char, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 
-use crate::fusion::{write_ply, Mesh, TsdfConfig};
+use crate::fusion::{write_ply, BlockConfig, Mesh, TsdfConfig, VolumeConfig};
 use crate::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
 use crate::mapper::{Mapper, MapperOptions, WindowSubmission};
 use crate::net::{embedded_weights, Weights};
@@ -35,6 +35,7 @@ pub struct CmOptions {
     pub voxel_size: f32,
     pub truncation_voxels: f32,
     pub queue_capacity: u32,
+    pub max_blocks: u32,
 }
 
 #[repr(C)]
@@ -202,8 +203,15 @@ pub unsafe extern "C" fn cm_mapper_create(weights_path: *const c_char, options: 
                 .map_err(|_| Fail(CmStatus::ErrInvalid, "invalid weights path: not UTF-8".into()))?;
             Weights::load(&PathBuf::from(path))?
         };
-        let tsdf = TsdfConfig::covering(o.volume_min, o.volume_max, o.voxel_size, o.truncation_voxels)?;
-        let mut mo = MapperOptions::new(tsdf);
+        let volume = if o.max_blocks > 0 {
+            if !(o.truncation_voxels >= 1.0) {
+                return Err(Fail(CmStatus::ErrInvalid, format!("invalid truncation: {} voxels (>= 1)", o.truncation_voxels)));
+            }
+            VolumeConfig::Blocks(BlockConfig { voxel_size: o.voxel_size, truncation: o.truncation_voxels * o.voxel_size, max_blocks: o.max_blocks })
+        } else {
+            VolumeConfig::Dense(TsdfConfig::covering(o.volume_min, o.volume_max, o.voxel_size, o.truncation_voxels)?)
+        };
+        let mut mo = MapperOptions::new(volume);
         if o.queue_capacity > 0 {
             mo.queue_capacity = o.queue_capacity as usize;
         }

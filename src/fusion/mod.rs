@@ -6,11 +6,74 @@
 //! is added. The volume stores sums (sum w * tsdf, sum w), so removal is exact up to rounding.
 //! For that reason there is no running-average weight cap: a cap would make removal inexact.
 
+pub mod blocks;
 pub mod mesh;
 pub mod ply;
 pub mod render;
 pub mod tsdf;
 
+pub use blocks::{BlockConfig, BlockVolume};
 pub use mesh::{extract_mesh, Mesh};
 pub use ply::write_ply;
 pub use tsdf::{integrate_ref, Sign, TsdfConfig, TsdfGrid, TsdfVolume};
+
+/// Which volume to fuse into.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum VolumeConfig {
+    /// A dense grid over a bounded box.
+    Dense(TsdfConfig),
+    /// Voxel blocks allocated on demand (any extent, memory grows with the observed surface).
+    Blocks(BlockConfig),
+}
+
+impl VolumeConfig {
+    pub fn validate(&self) -> crate::Result<()> {
+        match self {
+            VolumeConfig::Dense(c) => c.validate(),
+            VolumeConfig::Blocks(c) => c.validate(),
+        }
+    }
+}
+
+/// A volume of either kind, behind one interface.
+pub enum Volume {
+    Dense(TsdfVolume),
+    Blocks(BlockVolume),
+}
+
+impl Volume {
+    pub fn new(ctx: &crate::gpu::GpuContext, config: VolumeConfig) -> crate::Result<Volume> {
+        Ok(match config {
+            VolumeConfig::Dense(c) => Volume::Dense(TsdfVolume::new(ctx, c)?),
+            VolumeConfig::Blocks(c) => Volume::Blocks(BlockVolume::new(ctx, c)?),
+        })
+    }
+
+    /// Records an integration or removal; `depth_host` holds `depth`'s values (the block volume
+    /// allocates from them).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_integrate(
+        &mut self,
+        ctx: &crate::gpu::GpuContext,
+        rec: &mut crate::gpu::Recorder,
+        depth: &crate::gpu::Tensor,
+        depth_host: &[f32],
+        weight: Option<&crate::gpu::Tensor>,
+        k: &crate::keyframe::Intrinsics,
+        t_wc: &crate::keyframe::Pose,
+        sign: Sign,
+    ) -> crate::Result<()> {
+        match self {
+            Volume::Dense(v) => v.record_integrate(ctx, rec, depth, weight, k, t_wc, sign),
+            Volume::Blocks(v) => v.record_integrate(ctx, rec, depth, depth_host, weight, k, t_wc, sign),
+        }
+    }
+
+    /// Downloads the volume and extracts its mesh.
+    pub fn mesh(&self, ctx: &crate::gpu::GpuContext, min_weight: f32) -> crate::Result<Mesh> {
+        Ok(match self {
+            Volume::Dense(v) => extract_mesh(&v.download(ctx)?, min_weight),
+            Volume::Blocks(v) => extract_mesh(&v.download(ctx)?, min_weight),
+        })
+    }
+}

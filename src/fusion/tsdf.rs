@@ -5,7 +5,13 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
+const UPDATE_SRC: &str = include_str!("../../wgsl/fusion/tsdf_update.wgsl");
 const SRC: &str = include_str!("../../wgsl/fusion/tsdf.wgsl");
+
+/// A TSDF kernel's source: the shared voxel update, then the kernel, with its constants.
+pub(crate) fn tsdf_source(kernel: &str, constants: &[(&str, u32)]) -> String {
+    with_constants(&format!("{UPDATE_SRC}\n{kernel}"), constants)
+}
 
 /// A bounded, axis-aligned voxel grid in world coordinates.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -86,8 +92,8 @@ impl Sign {
     }
 }
 
-/// The 24 floats of the kernel's `Integration` uniform.
-fn integration_uniform(config: &TsdfConfig, k: &Intrinsics, t_wc: &Pose, sign: Sign) -> [f32; 24] {
+/// The 24 floats of the kernels' `Integration` uniform.
+pub(crate) fn integration_uniform(config: &TsdfConfig, k: &Intrinsics, t_wc: &Pose, sign: Sign) -> [f32; 24] {
     let t_cw = t_wc.inverse();
     let r = t_cw.rotation_matrix();
     let t = t_cw.translation();
@@ -160,7 +166,7 @@ impl TsdfVolume {
         let has_weight = weight.is_some() as u32;
         let key = format!("tsdf_{nx}x{ny}x{nz}_{}x{}_w{has_weight}", s.w, s.h);
         let kernel = ctx.kernel(&key, || {
-            with_constants(SRC, &[("NX", nx), ("NY", ny), ("NZ", nz), ("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)])
+            tsdf_source(SRC, &[("NX", nx), ("NY", ny), ("NZ", nz), ("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)])
         })?;
         let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &integration_uniform(&self.config, k, t_wc, sign))?;
         rec.dispatch(&kernel, &[depth, weight.unwrap_or(depth), &params, &self.voxels], [nx.div_ceil(8), ny.div_ceil(8), nz.div_ceil(4)])

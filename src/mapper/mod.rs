@@ -19,7 +19,7 @@ use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
-use crate::fusion::{extract_mesh, Mesh, Sign, TsdfConfig, TsdfVolume};
+use crate::fusion::{Mesh, Sign, Volume, VolumeConfig};
 use crate::gpu::{GpuContext, Shape, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
@@ -37,7 +37,7 @@ pub const MAX_WINDOW: usize = 8;
 #[derive(Clone, Debug)]
 pub struct MapperOptions {
     /// The fusion volume.
-    pub tsdf: TsdfConfig,
+    pub volume: VolumeConfig,
     /// Pending windows before the oldest is coalesced away (>= 1).
     pub queue_capacity: usize,
     /// Keyframes whose prediction (J, pyramids: ~9 MB each at 256x192) stays on the GPU; an evicted
@@ -54,9 +54,9 @@ pub struct MapperOptions {
 
 impl MapperOptions {
     /// Defaults around a given volume.
-    pub fn new(tsdf: TsdfConfig) -> MapperOptions {
+    pub fn new(volume: VolumeConfig) -> MapperOptions {
         MapperOptions {
-            tsdf,
+            volume,
             queue_capacity: 2,
             gpu_keyframes: 16,
             iterations: vec![4, 8, 15],
@@ -67,7 +67,7 @@ impl MapperOptions {
     }
 
     fn validate(&self) -> Result<()> {
-        self.tsdf.validate()?;
+        self.volume.validate()?;
         if self.queue_capacity == 0 || self.gpu_keyframes < MAX_WINDOW {
             return Err(Error::invalid(
                 "mapper options",
@@ -346,7 +346,7 @@ struct Record {
 struct Worker {
     ctx: GpuContext,
     net: Network,
-    volume: TsdfVolume,
+    volume: Volume,
     options: MapperOptions,
     records: HashMap<u64, Record>,
     /// GPU-resident predictions, least recently used first.
@@ -363,7 +363,7 @@ impl Worker {
     fn new(weights: &Weights, options: MapperOptions) -> Result<Worker> {
         let ctx = GpuContext::new()?;
         let net = Network::new(&ctx, weights)?;
-        let volume = TsdfVolume::new(&ctx, options.tsdf)?;
+        let volume = Volume::new(&ctx, options.volume)?;
         Ok(Worker { ctx, net, volume, options, records: HashMap::new(), on_gpu: HashMap::new(), lru: VecDeque::new() })
     }
 
@@ -423,7 +423,7 @@ impl Worker {
     }
 
     fn mesh(&self) -> Result<Mesh> {
-        Ok(extract_mesh(&self.volume.download(&self.ctx)?, self.options.mesh_min_weight))
+        self.volume.mesh(&self.ctx, self.options.mesh_min_weight)
     }
 
     fn process(&mut self, w: &WindowSubmission, shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
@@ -531,10 +531,11 @@ impl Worker {
         let mut rec = self.ctx.recorder("mapper fusion");
         let old = record.fused.as_ref().map(|d| Tensor::upload(&self.ctx, shape, d)).transpose()?;
         if let Some(old) = &old {
-            self.volume.record_integrate(&self.ctx, &mut rec, old, None, &k, &pose, Sign::Remove)?;
+            let old_host = record.fused.as_deref().expect("uploaded from it");
+            self.volume.record_integrate(&self.ctx, &mut rec, old, old_host, None, &k, &pose, Sign::Remove)?;
         }
         let new = Tensor::upload(&self.ctx, shape, &fused)?;
-        self.volume.record_integrate(&self.ctx, &mut rec, &new, None, &k, &pose, Sign::Add)?;
+        self.volume.record_integrate(&self.ctx, &mut rec, &new, &fused, None, &k, &pose, Sign::Add)?;
         rec.submit();
         let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
         record.fused = Some(fused);

@@ -1,0 +1,59 @@
+// The TSDF update of one voxel (DEVELOPERS.md, "Fusion"), shared by the dense grid (tsdf.wgsl) and
+// the voxel-block volume (tsdf_blocks.wgsl), which are appended to this file. For a voxel centre
+// (world): X = R_cw centre + t_cw; nothing when X_z <= 0; pixel = nearest to pi(X); nothing when
+// outside, when the depth there is not > 0 and finite, or when the weight is 0; sdf = d - X_z;
+// nothing when sdf < -truncation (occluded); tsdf = min(sdf / truncation, 1); the sums change by
+// sign * (w * tsdf, w), sign = +1 to integrate, -1 to remove the same map again.
+// Host-prepended constants: W, H, HAS_WEIGHT (0/1) and the kernel's own.
+
+struct Integration {
+    // World-to-camera rotation rows, translation in w.
+    r0: vec4<f32>,
+    r1: vec4<f32>,
+    r2: vec4<f32>,
+    // fx, fy, cx, cy of the depth map.
+    intrinsics: vec4<f32>,
+    // Grid origin (world, metres), voxel size.
+    origin_voxel: vec4<f32>,
+    // truncation (m), sign (+1 / -1), block count (tsdf_blocks.wgsl), unused.
+    params: vec4<f32>,
+}
+
+@group(0) @binding(0) var<storage, read> depth: array<f32>;     // [H, W] metres
+@group(0) @binding(1) var<storage, read> weight: array<f32>;    // [H, W] (read when HAS_WEIGHT == 1)
+@group(0) @binding(2) var<uniform> integ: Integration;
+
+// The change of voxel v's sums (v in voxel units from the origin), (0, 0) when it is not updated.
+fn voxel_update(v: vec3<f32>) -> vec2<f32> {
+    let centre = integ.origin_voxel.xyz + (v + vec3<f32>(0.5)) * integ.origin_voxel.w;
+    let pc = vec4<f32>(centre, 1.0);
+    let x = vec3<f32>(dot(integ.r0, pc), dot(integ.r1, pc), dot(integ.r2, pc));
+    if (x.z <= 0.0) {
+        return vec2<f32>(0.0);
+    }
+    let k = integ.intrinsics;
+    let u = round(k.x * x.x / x.z + k.z);
+    let vv = round(k.y * x.y / x.z + k.w);
+    if (!(u >= 0.0 && vv >= 0.0 && u < f32(W) && vv < f32(H))) {
+        return vec2<f32>(0.0);
+    }
+    let pix = u32(vv) * W + u32(u);
+    let d = depth[pix];
+    if (!(d > 0.0 && d < 3.0e38)) {
+        return vec2<f32>(0.0);
+    }
+    var w = 1.0;
+    if (HAS_WEIGHT == 1u) {
+        w = weight[pix];
+    }
+    if (!(w > 0.0 && w < 3.0e38)) {
+        return vec2<f32>(0.0);
+    }
+    let truncation = integ.params.x;
+    let sdf = d - x.z;
+    if (sdf < -truncation) {
+        return vec2<f32>(0.0);
+    }
+    let tsdf = min(sdf / truncation, 1.0);
+    return integ.params.y * vec2<f32>(w * tsdf, w);
+}
