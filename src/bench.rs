@@ -223,3 +223,16 @@ pub fn time_tsdf_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Resu
     let depth = crate::gpu::Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, 192, 256), &depth)?;
     median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, None, &k, &Pose::IDENTITY, Sign::Add))
 }
+
+/// Median milliseconds of one voxel-block integration of the [`time_tsdf_integrate`] depth map
+/// (2 cm voxels, 8 cm truncation) into a volume that already holds its blocks: the host's block
+/// search plus the kernel, record + submit + wait.
+pub fn time_tsdf_blocks_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Result<f64> {
+    use crate::fusion::{BlockConfig, BlockVolume, Sign};
+    use crate::keyframe::{Intrinsics, Pose};
+    let mut volume = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.02, truncation: 0.08, max_blocks: 32768 })?;
+    let k = Intrinsics::new(262.5, 262.5, 127.5, 95.5, 256, 192)?;
+    let host: Vec<f32> = (0..256 * 192).map(|i| 1.0 + 2.0 * (i % 256) as f32 / 255.0).collect();
+    let depth = crate::gpu::Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, 192, 256), &host)?;
+    median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, &host, None, &k, &Pose::IDENTITY, Sign::Add))
+}

@@ -163,6 +163,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, 1, runs.min(5))?;
     let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, 1, runs.min(5))?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
+    let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
     let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1])? } else { None };
     if json {
@@ -174,6 +175,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             "window_ms": window_ms,
             "tsdf_integrate_ms": tsdf_ms,
             "tsdf_voxels": bench::TSDF_BENCH_DIMS,
+            "tsdf_blocks_integrate_ms": tsdf_blocks_ms,
             "optimise_iterations": window_iterations,
             "runs": runs,
             "input": format!("{}x{}", net.arch.input_width, net.arch.input_height),
@@ -196,6 +198,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
         );
         println!("window:      {window_ms:.1} ms (median of {}; 4 predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
         println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);
+        println!("tsdf blocks: {tsdf_blocks_ms:.1} ms (median of {runs}; the same map into voxel blocks, host block search included)");
         match profile_rows {
             Some(rows) => {
                 println!("per-kernel GPU time of one forward + Jacobian (timestamp queries):");

@@ -122,3 +122,31 @@ fn results_on_request_and_bad_submissions() {
     assert_eq!(report.done, vec![(0, 1), (1, 1)]);
     assert_eq!(report.stats.windows_processed, 2);
 }
+
+/// The same windows, processed in the same order (flush after each), give byte-identical depth
+/// maps and meshes in two mappers (two devices): no float atomics, fixed reduction orders. Which
+/// windows a live mapper coalesces depends on timing, by design; this is the guarantee beneath it.
+#[test]
+fn the_same_input_gives_the_same_bytes() {
+    let mut rng = Rng::fresh("the_same_input_gives_the_same_bytes");
+    let keyframes: Vec<Keyframe> = (0..6).map(|i| keyframe(i, &mut rng)).collect();
+    let run = || {
+        let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
+        let mut mapper = Mapper::new(weights(), MapperOptions::new(VolumeConfig::Blocks(blocks))).unwrap();
+        for kf in &keyframes {
+            let window: Vec<u64> = (kf.id.saturating_sub(2)..=kf.id).collect();
+            mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window }).unwrap();
+            mapper.flush();
+        }
+        let depths: Vec<Vec<u32>> = (0..6).map(|id| mapper.depth(id).unwrap().depth.iter().map(|v| v.to_bits()).collect()).collect();
+        let mesh = codemapping::fusion::ply::ply_bytes(&mapper.extract_mesh().unwrap());
+        mapper.finish().unwrap();
+        (depths, mesh)
+    };
+    let (a, b) = (run(), run());
+    assert!(a.1.len() > 1000, "an empty mesh proves nothing");
+    for (id, (x, y)) in a.0.iter().zip(&b.0).enumerate() {
+        assert!(x == y, "keyframe {id}: depth bytes differ between runs");
+    }
+    assert!(a.1 == b.1, "mesh bytes differ between runs");
+}
