@@ -68,7 +68,7 @@ fn recovers_a_known_code() {
     let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, ..Default::default() };
     let before = ctx.transfers.snapshot();
     let mut rec = ctx.recorder("gauss-newton");
-    record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
+    let summary = record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
     rec.submit();
     ctx.wait().unwrap();
     let d = ctx.transfers.snapshot() - before;
@@ -87,6 +87,58 @@ fn recovers_a_known_code() {
     assert!(err < 0.1 * norm, "code error {err} of |c*| = {norm}");
     assert!(c1 < 0.05 * c0, "cost {c0} -> {c1}");
     assert_eq!(code_j.download(ctx).unwrap(), vec![0.0; nc], "keyframe j has no factor of its own: only the prior, at its minimum");
+
+    // Step control: 16 systems for 15 steps; the accepted cost is the cost of the codes left
+    // behind (the GPU's photometric cost plus the prior), and it fell from the first one.
+    let s = summary.download(ctx).unwrap();
+    let (accepted, first, systems, taken, undone) = (s[0] as f64, s[6] as f64, s[3], s[4], s[5]);
+    eprintln!("summary: cost {first:.4e} -> {accepted:.4e}, lambda {}, {taken} accepted, {undone} undone", s[1]);
+    assert_eq!(systems, 16.0);
+    assert_eq!(taken + undone, 16.0);
+    let prior: f64 = c.iter().map(|&v| options.prior as f64 * (v as f64).powi(2)).sum();
+    assert!((accepted - (c1 + prior)).abs() <= 1e-3 * accepted.max(1e-12), "accepted cost {accepted} vs the reference at the final codes {}", c1 + prior);
+    assert!((first - c0).abs() <= 1e-3 * first, "first cost {first} vs the reference at code 0 {c0}");
+}
+
+/// A step that raises the cost is undone: from a code far off, with no damping and a strong
+/// prior pulling back, the accepted cost never rises, whatever the steps do.
+#[test]
+fn step_control_never_leaves_a_worse_code() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("step_control_never_leaves_a_worse_code");
+    let (h, w, nc) = (48usize, 64usize, 8usize);
+    let k = Intrinsics::new(60.0, 60.0, 31.5, 23.5, w as u32, h as u32).unwrap();
+    let jac: Vec<f32> = rng.vec(nc * h * w, -0.05, 0.05);
+    let gray_i: Vec<f32> = (0..h * w).map(|p| texture((p % w) as f64, (p / w) as f64) as f32).collect();
+    let gray_j: Vec<f32> = (0..h * w).map(|p| texture((p % w) as f64 + 3.0, (p / w) as f64) as f32).collect();
+    let (level_i, level_j) = (image_level_ref(&gray_i, h, w), image_level_ref(&gray_j, h, w));
+    let s3 = Shape::new(1, 3, h as u32, w as u32);
+    let img_i = Tensor::upload(ctx, s3, &level_i).unwrap();
+    let img_j = Tensor::upload(ctx, s3, &level_j).unwrap();
+    let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &vec![0.5; h * w]).unwrap();
+    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+    let start: Vec<f32> = rng.vec(nc, -3.0, 3.0);
+    let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &start).unwrap();
+    let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let t_wj = Pose::from_quat_translation(DQuat::from_rotation_y(0.05), DVec3::new(0.2, 0.0, 0.0)).unwrap();
+    let window = [
+        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i },
+        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j },
+    ];
+    let options = GaussNewtonOptions { iterations: 10, prior: 0.5, lambda: 0.0, mu: 0.0, ..Default::default() };
+    let mut rec = ctx.recorder("gauss-newton");
+    let summary = record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
+    rec.submit();
+    let s = summary.download(ctx).unwrap();
+    eprintln!("summary: cost {:.4e} -> {:.4e}, {} accepted, {} undone", s[6], s[0], s[4], s[5]);
+    assert!(s[0].is_finite() && s[0] <= s[6], "accepted cost {} above the first {}", s[0], s[6]);
+    // The codes left behind are the accepted ones: a fresh evaluation there gives the accepted cost.
+    let mut rec = ctx.recorder("evaluate");
+    let check = record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &GaussNewtonOptions { iterations: 0, ..options }).unwrap();
+    rec.submit();
+    let c = check.download(ctx).unwrap();
+    assert!((c[6] - s[0]).abs() <= 1e-4 * s[0].abs().max(1e-12), "cost at the final codes {} vs accepted {}", c[6], s[0]);
 }
 
 #[test]

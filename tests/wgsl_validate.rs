@@ -7,6 +7,7 @@ use std::path::Path;
 
 use codemapping::gpu::common::{record_downsample2x, record_fill, record_proximity, Proximity};
 use codemapping::gpu::{Shape, Tensor};
+use codemapping::fusion::{BlockConfig, BlockVolume, Sign, TsdfConfig, TsdfVolume};
 use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
@@ -78,6 +79,15 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let matches = codemapping::optim::reprojection::upload_matches(ctx, &[[10.0, 10.0, 12.0, 11.0]]).unwrap();
     let pairs = [WindowPair { i: 0, j: 1, matches: Some(&matches) }];
     record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &pairs, &options).unwrap();
+    // The refined depth at a code, and fusion into both volume kinds.
+    let refined = Tensor::empty(ctx, p0.shape);
+    codemapping::optim::decode::record_decode_depth(ctx, &mut rec, p0, &pred.jacobian[0], &code, 2.0, &refined).unwrap();
+    let dense = TsdfVolume::new(ctx, TsdfConfig::covering([-1.0; 3], [1.0; 3], 0.1, 3.0).unwrap()).unwrap();
+    dense.record_integrate(ctx, &mut rec, &refined, None, &k, &pose, Sign::Add).unwrap();
+    let mut blocks = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.1, truncation: 0.3, max_blocks: 64 }).unwrap();
+    let ones = vec![1.0f32; (h * w) as usize];
+    let ones_t = Tensor::upload(ctx, Shape::new(1, 1, h, w), &ones).unwrap();
+    blocks.record_integrate(ctx, &mut rec, &ones_t, &ones, Some(&ones_t), &k, &pose, Sign::Add).unwrap();
     rec.submit();
     ctx.wait().unwrap();
 

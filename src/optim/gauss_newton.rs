@@ -23,6 +23,11 @@ use super::reprojection::record_reprojection;
 use super::FactorOutputs;
 
 const ACCUMULATE_SRC: &str = include_str!("../../wgsl/optim/accumulate.wgsl");
+const STEP_CONTROL_SRC: &str = include_str!("../../wgsl/optim/step_control.wgsl");
+
+/// Values in the summary [`record_gauss_newton`] returns: accepted cost, lambda, last step
+/// accepted (1/0), systems built, steps accepted, steps rejected, first cost, unused.
+pub const SUMMARY_LEN: u32 = 8;
 
 /// One keyframe of the window at one pyramid level, on the device.
 pub struct KeyframeLevel<'a> {
@@ -77,7 +82,8 @@ pub struct GaussNewtonOptions {
     pub huber_delta: f32,
     /// Weight of the zero-code prior `|c|^2 / 2`.
     pub prior: f32,
-    /// Levenberg-Marquardt damping: `lambda diag(H) + mu I`.
+    /// Levenberg-Marquardt damping `lambda diag(H) + mu I`: `lambda` is the initial value (divided by
+    /// 10 after an accepted step, multiplied by 10, to at least 1e-4, after a rejected one).
     pub lambda: f32,
     pub mu: f32,
     /// Proximity constant `a`.
@@ -127,16 +133,19 @@ fn accumulate_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, i0: u32, j0
     })
 }
 
-/// Records `options.iterations` Gauss-Newton iterations over the factors of `pairs`:
+/// Records `options.iterations` Levenberg-Marquardt iterations over the factors of `pairs`:
 /// photometric, sparse geometric when `options.geometric_step` is set, reprojection for pairs
-/// with matches.
+/// with matches, and the zero-code prior. Every step is checked: the system is rebuilt at the new
+/// codes and a step that raises the cost is undone, with more damping (`step_control.wgsl`), so
+/// the codes left behind never cost more than the ones given. Returns the summary tensor
+/// ([`SUMMARY_LEN`] values; nothing is read back unless the caller downloads it).
 pub fn record_gauss_newton(
     ctx: &GpuContext,
     rec: &mut Recorder,
     keyframes: &[KeyframeLevel],
     pairs: &[WindowPair],
     options: &GaussNewtonOptions,
-) -> Result<()> {
+) -> Result<Tensor> {
     let n = keyframes.len() as u32;
     if n == 0 || pairs.is_empty() {
         return Err(Error::invalid("window", format!("{n} keyframes and {} pairs: needs at least one of each", pairs.len())));
@@ -198,7 +207,25 @@ pub fn record_gauss_newton(
         rec.dispatch(&add, &[&total, &f.block, code], groups(count))
     };
 
-    for _ in 0..options.iterations {
+    // Levenberg-Marquardt step control (step_control.wgsl): the accepted system and codes, the
+    // damped copy that is solved, and the state (summary) the caller may read.
+    let len = k * k + k + 1;
+    let accepted = Tensor::empty(ctx, Shape::new(1, 1, 1, len));
+    let damped = Tensor::empty(ctx, Shape::new(1, 1, 1, len));
+    let summary = Tensor::empty(ctx, Shape::new(1, 1, 1, SUMMARY_LEN));
+    record_fill(ctx, rec, &summary, 0.0)?;
+    let code_acc: Vec<Tensor> = keyframes.iter().map(|_| Tensor::empty(ctx, Shape::new(1, nc, 1, 1))).collect();
+    let control = |entry: &str| -> Result<std::sync::Arc<crate::gpu::Kernel>> {
+        let key = format!("step_control_k{k}_kb{nc}_{:08x}", options.lambda.to_bits());
+        ctx.kernel_entry(&key, entry, || {
+            format!("const LAMBDA0: f32 = {:?}f;\n{}", options.lambda, with_constants(STEP_CONTROL_SRC, &[("K", k), ("KB", nc)]))
+        })
+    };
+    let (decide, keep_code, damp) = (control("decide")?, control("keep_code")?, control("damp")?);
+
+    // Each pass builds the system at the current codes and decides on the last step; all but the
+    // last pass then solve and step (so `iterations` steps, each checked).
+    for pass in 0..=options.iterations {
         record_fill(ctx, rec, &total, 0.0)?;
         for (p, params) in pairs.iter().zip(&photometric_params) {
             let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
@@ -223,11 +250,20 @@ pub fn record_gauss_newton(
             let prior = accumulate_kernel(ctx, "add_prior", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;
             rec.dispatch(&prior, &[&total, &step, kf.code], groups(nc))?;
         }
-        record_damped_solve(ctx, rec, &total, k, options.lambda, options.mu, &step)?;
+        let first = keyframes[0].code;
+        rec.dispatch(&decide, &[&total, &accepted, &summary, first, &code_acc[0], &damped], [1, 1, 1])?;
+        for (kf, acc) in keyframes.iter().zip(&code_acc) {
+            rec.dispatch(&keep_code, &[&total, &accepted, &summary, kf.code, acc, &damped], groups(nc))?;
+        }
+        if pass == options.iterations {
+            break;
+        }
+        rec.dispatch(&damp, &[&total, &accepted, &summary, first, &code_acc[0], &damped], groups(len))?;
+        record_damped_solve(ctx, rec, &damped, k, 0.0, options.mu, &step)?;
         for (i, kf) in keyframes.iter().enumerate() {
             let apply = accumulate_kernel(ctx, "apply_step", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;
             rec.dispatch(&apply, &[&total, &step, kf.code], groups(nc))?;
         }
     }
-    Ok(())
+    Ok(summary)
 }

@@ -6,7 +6,8 @@
 //               and total.cost += block.cost
 //   add_pair_block: a factor coupling two keyframes, block (2 KB x 2 KB, unknowns [c_i, c_j]):
 //               its rows/columns < KB go to I0.., the others to J0..; g likewise; cost added
-//   add_prior:  total.H[d, d] += PRIOR, total.g[d] += PRIOR * code[d - I0]  for d in [I0, I0 + KB)
+//   add_prior:  total.H[d, d] += PRIOR, total.g[d] += PRIOR * code[d - I0]  for d in [I0, I0 + KB),
+//               total.cost += PRIOR * |code|^2 (the prior's energy, so that step control sees it)
 //   apply_step: code[d] += delta[I0 + d] when the solve succeeded (status delta[K] == 1)
 // Each call is its own dispatch, in the order the host records them: the sums are deterministic.
 // dispatch (ceil(KB * KB / 64), 1, 1).
@@ -66,6 +67,13 @@ fn add_prior(@builtin(global_invocation_id) gid: vec3<u32>) {
     let t = (I0 + d) * K + I0 + d;
     total[t] = total[t] + PRIOR;
     total[K * K + I0 + d] = total[K * K + I0 + d] + PRIOR * code[d];
+    if (d == 0u) {
+        var sq = 0.0;
+        for (var i = 0u; i < KB; i++) {
+            sq += code[i] * code[i];
+        }
+        total[K * K + K] = total[K * K + K] + PRIOR * sq;
+    }
 }
 
 // Here `block` is the solver's output: delta (K values) then its status.
