@@ -150,3 +150,45 @@ fn the_same_input_gives_the_same_bytes() {
     }
     assert!(a.1 == b.1, "mesh bytes differ between runs");
 }
+
+/// A GPU fault in a window (injected after its new keyframe is fused, as a device loss would hit)
+/// is reported; the mapper recreates its device, re-fuses every keyframe from its host copies and
+/// goes on. Everything after is what a run without that window's refinement gives: the same depth
+/// bytes (codes survive on the host), and the same mesh up to summation order.
+#[test]
+fn a_device_fault_is_reported_and_survived() {
+    let mut rng = Rng::fresh("a_device_fault_is_reported_and_survived");
+    let keyframes: Vec<Keyframe> = (0..6).map(|i| keyframe(i, &mut rng)).collect();
+    let run = |fault: bool| {
+        let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
+        let mut mapper = Mapper::new(weights(), MapperOptions::new(VolumeConfig::Blocks(blocks))).unwrap();
+        for kf in &keyframes {
+            let mut window: Vec<u64> = (kf.id.saturating_sub(2)..=kf.id).collect();
+            if kf.id == 3 {
+                if fault {
+                    mapper.inject_gpu_fault();
+                } else {
+                    window = vec![3]; // the reference: keyframe 3 fused, its window not refined
+                }
+            }
+            mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window }).unwrap();
+            mapper.flush();
+        }
+        let depths: Vec<Vec<u32>> = (0..6).map(|id| mapper.depth(id).unwrap().depth.iter().map(|v| v.to_bits()).collect()).collect();
+        let mesh = mapper.extract_mesh().unwrap();
+        (depths, mesh, mapper.finish().unwrap())
+    };
+    let (faulty, reference) = (run(true), run(false));
+    let report = &faulty.2;
+    assert_eq!(report.stats.windows_failed, 1, "{:?}", report.failures);
+    let (newest, message) = &report.failures[0];
+    assert_eq!(*newest, 3);
+    assert!(message.contains("injected device fault") && message.contains("recreated") && message.contains("4 keyframes re-fused"), "{message}");
+    assert!(report.failed.is_empty(), "keyframe 3 was fused before the fault");
+    assert_eq!(report.done.len(), 6);
+    for (id, (a, b)) in faulty.0.iter().zip(&reference.0).enumerate() {
+        assert!(a == b, "keyframe {id}: depth differs from the fault-free reference");
+    }
+    let (ta, tb) = (faulty.1.triangles.len() as f64, reference.1.triangles.len() as f64);
+    assert!(tb > 100.0 && (ta - tb).abs() <= 0.02 * tb, "mesh {ta} vs {tb} triangles");
+}

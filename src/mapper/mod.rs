@@ -50,6 +50,9 @@ pub struct MapperOptions {
     pub max_fusion_depth: f32,
     /// Voxels with at most this fusion weight are empty for mesh extraction.
     pub mesh_min_weight: f32,
+    /// Weight each fused pixel by its predicted uncertainty sigma (m): `1 / (1 + (sigma / s0)^2)`
+    /// with `s0` this value; `None`: weight 1. (Not measured yet: off by default.)
+    pub uncertainty_weight: Option<f32>,
 }
 
 impl MapperOptions {
@@ -63,6 +66,7 @@ impl MapperOptions {
             gauss_newton: GaussNewtonOptions { geometric_step: Some(8), prior: 1.0, ..Default::default() },
             max_fusion_depth: 4.0,
             mesh_min_weight: 0.5,
+            uncertainty_weight: None,
         }
     }
 
@@ -76,6 +80,11 @@ impl MapperOptions {
         }
         if !(self.max_fusion_depth > 0.0 && self.mesh_min_weight >= 0.0) {
             return Err(Error::invalid("mapper options", "max fusion depth must be > 0 and mesh min weight >= 0"));
+        }
+        if let Some(s0) = self.uncertainty_weight {
+            if !(s0.is_finite() && s0 > 0.0) {
+                return Err(Error::invalid("mapper options", format!("uncertainty weight scale {s0} must be finite and > 0")));
+            }
         }
         Ok(())
     }
@@ -166,6 +175,8 @@ struct Shared {
     stats: Mutex<MapperStats>,
     failed: Mutex<Vec<u64>>,
     failures: Mutex<Vec<(u64, String)>>,
+    /// Test hook ([`Mapper::inject_gpu_fault`]).
+    inject_fault: std::sync::atomic::AtomicBool,
 }
 
 /// The mapper handle (the SLAM side).
@@ -276,6 +287,13 @@ impl Mapper {
         Ok(())
     }
 
+    /// Test hook: the next window processed fails with a GPU fault after its new keyframes are
+    /// fused, as a device loss would (the mapper then recreates its device).
+    #[doc(hidden)]
+    pub fn inject_gpu_fault(&self) {
+        self.shared.inject_fault.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
+
     /// The latest depth of a keyframe, once the worker has predicted it.
     pub fn depth(&self, id: u64) -> Option<Arc<KeyframeDepth>> {
         lock(&self.shared.latest).get(&id).cloned()
@@ -338,16 +356,29 @@ impl Drop for Mapper {
 /// A keyframe as the worker holds it: at the network resolution.
 struct Record {
     keyframe: Keyframe,
-    /// The depth map and pose currently fused (removed before its replacement is added).
-    fused: Option<Vec<f32>>,
+    /// The depth map currently fused and its per-pixel weights, if any (removed before its
+    /// replacement is added; the pose is the keyframe's).
+    fused: Option<FusedMap>,
     revision: u32,
+    /// The code as last refined (a host copy: a keyframe predicted again after an eviction or a
+    /// device rebuild continues from it, not from zero).
+    code: Option<Vec<f32>>,
+}
+
+struct FusedMap {
+    depth: Vec<f32>,
+    weight: Option<Vec<f32>>,
 }
 
 struct Worker {
     ctx: GpuContext,
     net: Network,
     volume: Volume,
+    /// Kept to rebuild the network on a new device after a GPU fault.
+    weights: Weights,
     options: MapperOptions,
+    /// Why the GPU is unusable (a fault the device could not be recreated after).
+    broken: Option<String>,
     records: HashMap<u64, Record>,
     /// GPU-resident predictions, least recently used first.
     on_gpu: HashMap<u64, KeyframeOnGpu>,
@@ -364,7 +395,43 @@ impl Worker {
         let ctx = GpuContext::new()?;
         let net = Network::new(&ctx, weights)?;
         let volume = Volume::new(&ctx, options.volume)?;
-        Ok(Worker { ctx, net, volume, options, records: HashMap::new(), on_gpu: HashMap::new(), lru: VecDeque::new() })
+        Ok(Worker {
+            ctx,
+            net,
+            volume,
+            weights: weights.clone(),
+            options,
+            broken: None,
+            records: HashMap::new(),
+            on_gpu: HashMap::new(),
+            lru: VecDeque::new(),
+        })
+    }
+
+    /// After a GPU fault: a new device, network and volume, and every keyframe's fused map
+    /// integrated again from the host's copy (in id order), so the map is what it was before the
+    /// faulty window. Cached predictions are dropped (keyframes are predicted again when needed).
+    fn rebuild(&mut self) -> Result<usize> {
+        let ctx = GpuContext::new()?;
+        let net = Network::new(&ctx, &self.weights)?;
+        let mut volume = Volume::new(&ctx, self.options.volume)?;
+        let mut ids: Vec<u64> = self.records.iter().filter(|(_, r)| r.fused.is_some()).map(|(id, _)| *id).collect();
+        ids.sort_unstable();
+        for id in &ids {
+            let r = &self.records[id];
+            let map = r.fused.as_ref().expect("filtered");
+            let k = r.keyframe.intrinsics;
+            let shape = Shape::new(1, 1, k.height, k.width);
+            let d = Tensor::upload(&ctx, shape, &map.depth)?;
+            let w = map.weight.as_ref().map(|w| Tensor::upload(&ctx, shape, w)).transpose()?;
+            let mut rec = ctx.recorder("mapper re-fusion");
+            volume.record_integrate(&ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &r.keyframe.pose, Sign::Add)?;
+            rec.submit();
+        }
+        self.on_gpu.clear();
+        self.lru.clear();
+        (self.ctx, self.net, self.volume) = (ctx, net, volume);
+        Ok(ids.len())
     }
 
     fn run(&mut self, shared: &Shared, events: &Sender<MapperEvent>) {
@@ -406,8 +473,33 @@ impl Worker {
             }
             Command::Window(w) => {
                 let newest = *w.window.last().expect("windows are not empty");
-                let outcome = catch_unwind(AssertUnwindSafe(|| self.process(&w, shared, events)))
-                    .unwrap_or_else(|_| Err(Error::Gpu("window processing panicked".into())));
+                let outcome = match &self.broken {
+                    Some(why) => Err(Error::Gpu(format!("the GPU is unusable since an earlier fault: {why}"))),
+                    None => catch_unwind(AssertUnwindSafe(|| {
+                        if shared.inject_fault.swap(false, std::sync::atomic::Ordering::SeqCst) {
+                            // Test hook: a fault after the window's new keyframes are fused.
+                            for kf in &w.new_keyframes {
+                                self.add_keyframe(kf, &w.window, shared, events)?;
+                            }
+                            return Err(Error::Gpu("injected device fault".into()));
+                        }
+                        self.process(&w, shared, events)
+                    }))
+                    .unwrap_or_else(|_| Err(Error::Gpu("window processing panicked".into()))),
+                };
+                // A GPU fault (device lost, out of memory, a panic inside wgpu) may leave the
+                // device and the volume in any state: start over on a new device from the host's
+                // copies. If that fails too, every later window is refused with the reason.
+                let outcome = match outcome {
+                    Err(Error::Gpu(why)) if self.broken.is_none() => match self.rebuild() {
+                        Ok(n) => Err(Error::Gpu(format!("{why}; the device was recreated and {n} keyframes re-fused"))),
+                        Err(e) => {
+                            self.broken = Some(e.to_string());
+                            Err(Error::Gpu(format!("{why}; recreating the device failed: {e}")))
+                        }
+                    },
+                    other => other,
+                };
                 match outcome {
                     Ok(()) => lock(&shared.stats).windows_processed += 1,
                     Err(e) => {
@@ -426,15 +518,19 @@ impl Worker {
         self.volume.mesh(&self.ctx, self.options.mesh_min_weight)
     }
 
-    fn process(&mut self, w: &WindowSubmission, shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+    /// A new keyframe: held at the network resolution, predicted, fused at code 0.
+    fn add_keyframe(&mut self, kf: &Keyframe, window: &[u64], shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
         let input = self.net.input_shape();
-        // New keyframes: held at the network resolution, predicted, fused at code 0.
+        let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, revision: 0, code: None };
+        self.records.insert(kf.id, record);
+        self.ensure_on_gpu(kf.id, window, shared)?;
+        let depth = self.decode(&[kf.id])?.pop().expect("one map");
+        self.publish(kf.id, depth, shared, events)
+    }
+
+    fn process(&mut self, w: &WindowSubmission, shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
         for kf in &w.new_keyframes {
-            let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, revision: 0 };
-            self.records.insert(kf.id, record);
-            self.ensure_on_gpu(kf.id, &w.window, shared)?;
-            let depth = self.decode(&[kf.id])?.pop().expect("one map");
-            self.publish(kf.id, depth, shared, events)?;
+            self.add_keyframe(kf, &w.window, shared, events)?;
         }
         if w.window.len() < 2 {
             return Ok(());
@@ -458,6 +554,8 @@ impl Worker {
         rec.submit();
         let depths = self.decode(&w.window)?;
         for (&id, depth) in w.window.iter().zip(depths) {
+            let code = self.on_gpu[&id].code.download(&self.ctx)?;
+            self.records.get_mut(&id).expect("window keyframes are recorded").code = Some(code);
             self.publish(id, depth, shared, events)?;
         }
         lock(&shared.stats).refinements += w.window.len() as u64;
@@ -481,6 +579,9 @@ impl Worker {
         let prediction = self.net.record_predict(&self.ctx, &mut rec, &input)?;
         let on_gpu = KeyframeOnGpu::record(&self.ctx, &mut rec, kf.pose, kf.intrinsics, &gray, prediction)?;
         rec.submit();
+        if let Some(code) = &self.records[&id].code {
+            on_gpu.code.write(&self.ctx, code)?;
+        }
         let repredicted = self.records[&id].fused.is_some();
         self.on_gpu.insert(id, on_gpu);
         {
@@ -523,22 +624,29 @@ impl Worker {
     /// Replaces the keyframe's fused map with `depth` and publishes it.
     fn publish(&mut self, id: u64, (depth, uncertainty): (Vec<f32>, Vec<f32>), shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
         let max = self.options.max_fusion_depth;
-        let fused: Vec<f32> = depth.iter().map(|&d| if d > 0.0 && d <= max { d } else { 0.0 }).collect();
+        let map = FusedMap {
+            depth: depth.iter().map(|&d| if d > 0.0 && d <= max { d } else { 0.0 }).collect(),
+            weight: self.options.uncertainty_weight.map(|s0| uncertainty.iter().map(|&s| 1.0 / (1.0 + (s / s0) * (s / s0))).collect()),
+        };
         let record = self.records.get_mut(&id).expect("published keyframes are recorded");
         let k = record.keyframe.intrinsics;
         let pose = record.keyframe.pose;
         let shape = Shape::new(1, 1, k.height, k.width);
+        let upload = |m: &FusedMap| -> Result<(Tensor, Option<Tensor>)> {
+            Ok((Tensor::upload(&self.ctx, shape, &m.depth)?, m.weight.as_ref().map(|w| Tensor::upload(&self.ctx, shape, w)).transpose()?))
+        };
+        // Removal and addition in one submit: either both land or (on an error before the
+        // submit) neither does, and the record keeps describing the volume.
         let mut rec = self.ctx.recorder("mapper fusion");
-        let old = record.fused.as_ref().map(|d| Tensor::upload(&self.ctx, shape, d)).transpose()?;
-        if let Some(old) = &old {
-            let old_host = record.fused.as_deref().expect("uploaded from it");
-            self.volume.record_integrate(&self.ctx, &mut rec, old, old_host, None, &k, &pose, Sign::Remove)?;
+        if let Some(old) = &record.fused {
+            let (d, w) = upload(old)?;
+            self.volume.record_integrate(&self.ctx, &mut rec, &d, &old.depth, w.as_ref(), &k, &pose, Sign::Remove)?;
         }
-        let new = Tensor::upload(&self.ctx, shape, &fused)?;
-        self.volume.record_integrate(&self.ctx, &mut rec, &new, &fused, None, &k, &pose, Sign::Add)?;
+        let (d, w) = upload(&map)?;
+        self.volume.record_integrate(&self.ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &pose, Sign::Add)?;
         rec.submit();
         let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
-        record.fused = Some(fused);
+        record.fused = Some(map);
         record.revision = revision;
         let result = KeyframeDepth { id, revision, intrinsics: k, pose, depth, uncertainty };
         lock(&shared.latest).insert(id, Arc::new(result));
