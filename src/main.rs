@@ -26,7 +26,8 @@ USAGE:
                                               (emulated by --slam-scale)
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
-                     [--multiview [--stride K] [--iterations I0,I1,I2]] [--slam DIR]
+                     [--multiview [--stride K] [--iterations I0,I1,I2]
+                     [--factors photometric,reprojection,geometric]] [--slam DIR]
                                               depth metrics of the classical baselines and of the
                                               network (embedded weights unless --weights); with
                                               --multiview also `full`: every K-th frame a
@@ -297,6 +298,7 @@ fn eval(mut args: Args) -> Result<()> {
         ),
     };
     let slam: Option<PathBuf> = args.value("--slam")?.map(PathBuf::from);
+    let factors: Option<String> = args.value("--factors")?;
     args.finish()?;
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
@@ -305,13 +307,30 @@ fn eval(mut args: Args) -> Result<()> {
     let ctx = GpuContext::new()?;
     let net = Network::new(&ctx, &load_weights(weights_path.clone())?)?;
     let d = eval_lib::multiview::MultiviewOptions::default();
-    let mv = eval_lib::multiview::MultiviewOptions {
+    let mut mv = eval_lib::multiview::MultiviewOptions {
         sim: codemapping::data::SimConfig { max_points: points, noise, seed, ..Default::default() },
         stride: stride.unwrap_or(d.stride),
         frames,
         iterations: iterations.unwrap_or(d.iterations.clone()),
         ..d
     };
+    if let Some(list) = &factors {
+        // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
+        let names: Vec<&str> = list.split(',').map(str::trim).collect();
+        if let Some(bad) = names.iter().find(|n| !["photometric", "reprojection", "geometric"].contains(n)) {
+            return Err(Error::invalid("--factors", format!("unknown factor '{bad}' (photometric, reprojection, geometric)")));
+        }
+        let gn = &mut mv.gauss_newton;
+        if !names.contains(&"photometric") {
+            gn.photometric_weight = 0.0;
+        }
+        if !names.contains(&"reprojection") {
+            gn.reprojection_weight = 0.0;
+        }
+        if !names.contains(&"geometric") {
+            gn.geometric_step = None;
+        }
+    }
     let report = match &slam {
         Some(dir) => {
             // Real SLAM keyframes: --frames limits the keyframes; --points, --noise, --seed and
@@ -335,6 +354,10 @@ fn eval(mut args: Args) -> Result<()> {
     };
     let mut obj = report.to_json();
     obj["weights"] = serde_json::Value::String(weights_path.unwrap_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string()));
+    if multiview {
+        obj["factors"] = serde_json::Value::String(factors.unwrap_or_else(|| "photometric,reprojection,geometric".into()));
+        obj["iterations"] = serde_json::json!(mv.iterations);
+    }
     if json {
         println!("{obj}");
     } else {

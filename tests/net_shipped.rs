@@ -1,4 +1,4 @@
-//! Parity of the WGSL network on the SHIPPED weights (assets/weights/codemapping_v1.safetensors) with
+//! Parity of the WGSL network on the SHIPPED weights (assets/weights/codemapping_v2.safetensors) with
 //! the PyTorch twin. The expected outputs (tests/fixtures/shipped_expected.safetensors, written by
 //! `weights_tools/train.py --ship`) were computed by the float64 twin from the trained float32 weights,
 //! on one real 256x192 network input (a tum_fr3_cabinet validation sample, stored exactly as F16).
@@ -19,7 +19,7 @@ fn repo(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 
-const WEIGHTS: &str = "assets/weights/codemapping_v1.safetensors";
+const WEIGHTS: &str = "assets/weights/codemapping_v2.safetensors";
 const EXPECTED: &str = "tests/fixtures/shipped_expected.safetensors";
 
 struct Expected {
@@ -57,7 +57,7 @@ fn shipped_weights_metadata() {
     let stored = format!("{:?}", w.tensors["enc0.weight"].stored_dtype);
     assert_eq!(stored, exp.dtype, "the fixture was made for {} weights, the shipped file holds {stored}", exp.dtype);
     let params: usize = w.tensors.values().map(|t| t.data.len()).sum();
-    assert_eq!(params, 157_886, "architecture v1 has 157,886 parameters");
+    assert_eq!(params, 158_093, "architecture v2 has 158,093 parameters");
 }
 
 #[test]

@@ -30,7 +30,7 @@ and schedule.
 Shipping (no training):
     weights_tools/.venv/bin/python weights_tools/train.py --ship /work/checkpoints/v1/best.pt \
         --val /work/shards/tum_fr3_cabinet
-writes assets/weights/codemapping_v1.safetensors (F16 when the f16 quantisation error of the twin is below
+writes assets/weights/codemapping_v2.safetensors (F16 when the f16 quantisation error of the twin is below
 0.9 x --f16-tol at every level, else F32) and tests/fixtures/shipped_expected.safetensors (the expected
 outputs of tests/net_shipped.rs); see ship().
 """
@@ -302,7 +302,7 @@ def main(argv=None):
     ap.add_argument("--init", default="", help="start from this checkpoint's weights (fresh optimiser and schedule)")
     ap.add_argument("--plot", default="", help="also write the loss plot here (e.g. weights_tools/plots/loss.png)")
     ap.add_argument("--ship", default="", help="checkpoint to export instead of training (see ship())")
-    ap.add_argument("--ship-out", default="assets/weights/codemapping_v1.safetensors")
+    ap.add_argument("--ship-out", default="assets/weights/codemapping_v2.safetensors")
     ap.add_argument("--ship-fixture", default="tests/fixtures/shipped_expected.safetensors")
     ap.add_argument("--ship-sample", type=int, default=0, help="index of the validation sample in the fixture")
     ap.add_argument("--f16-tol", type=float, default=1e-3)

@@ -12,10 +12,10 @@ pub use weights::Weights;
 
 /// The default weights, embedded in the library so that the CLI, the demo and the C ABI work with
 /// no file (weights_tools/MODEL_CARD.md describes them).
-pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../assets/weights/codemapping_v1.safetensors");
+pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../assets/weights/codemapping_v2.safetensors");
 /// One line saying what [`EMBEDDED_WEIGHTS`] are.
 pub const EMBEDDED_WEIGHTS_NOTE: &str =
-    "embedded v1 weights (first training run, weights_tools/MODEL_CARD.md; on TUM fr1/rpy its MAE is 1.57x the classical interp's)";
+    "embedded v2 weights (interpolation channel + residual heads, weights_tools/MODEL_CARD.md)";
 
 /// [`EMBEDDED_WEIGHTS`], loaded.
 pub fn embedded_weights() -> crate::Result<Weights> {
