@@ -9,7 +9,7 @@ use std::collections::{HashMap, HashSet};
 use glam::DVec3;
 
 use super::mesh::VoxelField;
-use super::tsdf::{integration_uniform, tsdf_source, Sign, TsdfConfig};
+use super::tsdf::{check_integration_inputs, integration_uniform, tsdf_source, Sign, TsdfConfig};
 use crate::gpu::common::record_fill;
 use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
@@ -98,19 +98,10 @@ impl BlockVolume {
         t_wc: &Pose,
         sign: Sign,
     ) -> Result<()> {
-        k.validate()?;
-        t_wc.validate()?;
+        check_integration_inputs(depth, weight, k, t_wc)?;
         let s = depth.shape;
-        if s.n != 1 || s.c != 1 || !depth.is_contiguous() || (s.w, s.h) != (k.width, k.height) || depth_host.len() != s.hw() {
-            return Err(Error::invalid(
-                "depth map",
-                format!("shape {s} with {} host values, expected [1, 1, {}, {}] matching the intrinsics", depth_host.len(), k.height, k.width),
-            ));
-        }
-        if let Some(w) = weight {
-            if w.shape != s || !w.is_contiguous() {
-                return Err(Error::invalid("fusion weights", format!("shape {}, expected {s} like the depth map", w.shape)));
-            }
+        if depth_host.len() != s.hw() {
+            return Err(Error::invalid("depth map", format!("{} host values for the {}x{} map on the device", depth_host.len(), s.w, s.h)));
         }
         let touched = touched_blocks(&self.config, depth_host, k, t_wc);
         let new: Vec<[i64; 3]> = touched.iter().filter(|b| !self.slots.contains_key(*b)).copied().collect();

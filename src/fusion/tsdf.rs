@@ -148,20 +148,8 @@ impl TsdfVolume {
         t_wc: &Pose,
         sign: Sign,
     ) -> Result<()> {
-        k.validate()?;
-        t_wc.validate()?;
+        check_integration_inputs(depth, weight, k, t_wc)?;
         let s = depth.shape;
-        if s.n != 1 || s.c != 1 || !depth.is_contiguous() || (s.w, s.h) != (k.width, k.height) {
-            return Err(Error::invalid(
-                "depth map",
-                format!("shape {s}, expected a contiguous [1, 1, {}, {}] matching the intrinsics", k.height, k.width),
-            ));
-        }
-        if let Some(w) = weight {
-            if w.shape != s || !w.is_contiguous() {
-                return Err(Error::invalid("fusion weights", format!("shape {}, expected {s} like the depth map", w.shape)));
-            }
-        }
         let [nx, ny, nz] = self.config.dims;
         let has_weight = weight.is_some() as u32;
         let key = format!("tsdf_{nx}x{ny}x{nz}_{}x{}_w{has_weight}", s.w, s.h);
@@ -181,6 +169,26 @@ impl TsdfVolume {
     pub fn clear(&self, ctx: &GpuContext) -> Result<()> {
         fill(ctx, &self.voxels)
     }
+}
+
+/// The checks both volumes make on an integration's inputs: a valid camera, a contiguous
+/// `[1, 1, H, W]` depth map of the intrinsics' size, weights of the same shape.
+pub(crate) fn check_integration_inputs(depth: &Tensor, weight: Option<&Tensor>, k: &Intrinsics, t_wc: &Pose) -> Result<()> {
+    k.validate()?;
+    t_wc.validate()?;
+    let s = depth.shape;
+    if s.n != 1 || s.c != 1 || !depth.is_contiguous() || (s.w, s.h) != (k.width, k.height) {
+        return Err(Error::invalid(
+            "depth map",
+            format!("shape {s}, expected a contiguous [1, 1, {}, {}] matching the intrinsics", k.height, k.width),
+        ));
+    }
+    if let Some(w) = weight {
+        if w.shape != s || !w.is_contiguous() {
+            return Err(Error::invalid("fusion weights", format!("shape {}, expected {s} like the depth map", w.shape)));
+        }
+    }
+    Ok(())
 }
 
 fn fill(ctx: &GpuContext, t: &Tensor) -> Result<()> {
