@@ -28,13 +28,17 @@ USAGE:
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
                      [--multiview [--stride K] [--iterations I0,I1,I2]
                      [--factors photometric,reprojection,geometric]] [--slam DIR]
+                     [--previews DIR]
                                               depth metrics of the classical baselines and of the
                                               network (embedded weights unless --weights); with
                                               --multiview also `full`: every K-th frame a
                                               keyframe, windows optimised on the GPU; with
                                               --slam the keyframes, points, poses and windows
                                               of a SLAM dump (README.md) instead of simulated
-                                              ones (--frames then counts keyframes)
+                                              ones (--frames then counts keyframes);
+                                              --previews: side-by-side PNGs of 4 frames (gray
+                                              + points, prediction, uncertainty, ground truth,
+                                              error, with colour bars)
     codemapping make-training-data --dataset tum|7scenes --path DIR --out DIR
                      [--samples-per-frame 3] [--points-min 200] [--points-max 1000]
                      [--noise paper|none] [--seed S] [--frames N] [--stride K]
@@ -299,6 +303,7 @@ fn eval(mut args: Args) -> Result<()> {
     };
     let slam: Option<PathBuf> = args.value("--slam")?.map(PathBuf::from);
     let factors: Option<String> = args.value("--factors")?;
+    let previews: Option<PathBuf> = args.value("--previews")?.map(PathBuf::from);
     args.finish()?;
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
@@ -330,6 +335,10 @@ fn eval(mut args: Args) -> Result<()> {
         if !names.contains(&"geometric") {
             gn.geometric_step = None;
         }
+    }
+    if let Some(dir) = &previews {
+        let written = eval_lib::network::write_previews(&ctx, &net, &dataset, frames, &mv.sim, dir, 4)?;
+        eprintln!("previews: {}", written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", "));
     }
     let report = match &slam {
         Some(dir) => {

@@ -80,9 +80,15 @@ fn info_and_a_short_demo_run() {
 fn eval_json_with_the_network_and_multiview() {
     // The bundled sample with the embedded weights: the methods appear with the DESIGN.md keys.
     let sample = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tum_fr1_rpy");
-    let args = ["eval", "--dataset", "tum", "--path", sample, "--frames", "6", "--multiview", "--stride", "3", "--iterations", "1,1,1", "--json"];
+    let previews = std::env::temp_dir().join(format!("codemapping-previews-{}", std::process::id()));
+    let args = ["eval", "--dataset", "tum", "--path", sample, "--frames", "6", "--multiview", "--stride", "3", "--iterations", "1,1,1", "--json", "--previews", previews.to_str().unwrap()];
     let (ok, out, err) = codemapping(&args, &[]);
     assert!(ok, "{err}");
+    let pngs = std::fs::read_dir(&previews).unwrap().count();
+    assert_eq!(pngs, 4, "4 side-by-side previews");
+    let img = image::open(previews.join("tum_fr1_rpy_000000.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (5 * 256 + 4 * 4, 192 + 4 + 10), "5 panels with colour bars");
+    std::fs::remove_dir_all(&previews).ok();
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["dataset"], "tum");
     assert_eq!(v["frames"], 6);

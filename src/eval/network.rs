@@ -64,3 +64,43 @@ pub fn evaluate_network(
     }
     Ok((sums.metrics(), neutral.metrics()))
 }
+
+/// `codemapping eval --previews DIR`: side-by-side PNGs ([`super::preview::save_comparison`]) of
+/// `count` frames spread over the first `frames` (all when `None`), with the simulated points of
+/// the evaluation (`config`): `DIR/<sequence>_<frame>.png`. Depth panels 0.3-4 m, uncertainty and
+/// error 0-0.5 m.
+pub fn write_previews(
+    ctx: &GpuContext,
+    net: &Network,
+    dataset: &crate::data::Dataset,
+    frames: Option<usize>,
+    config: &crate::data::SimConfig,
+    dir: &std::path::Path,
+    count: usize,
+) -> Result<Vec<std::path::PathBuf>> {
+    std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
+    let n = frames.unwrap_or(dataset.len()).min(dataset.len());
+    let centres = crate::data::sparse_sim::camera_centres(&dataset.poses());
+    let picks: Vec<usize> = (0..count.min(n)).map(|k| k * n / count.min(n).max(1)).collect();
+    let mut written = Vec::new();
+    for i in picks {
+        let input = super::prepare_frame(&dataset.frame(i)?, &centres, config)?;
+        let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
+        let a = net.avg_depth;
+        let sigma: Vec<f32> = pred.depth.iter().zip(&pred.log_b).map(|(&d, &l)| if d > 0.0 { l.exp() * (d + a) * (d + a) / a } else { 0.0 }).collect();
+        let points: Vec<(f32, f32, f32)> = input.points.iter().map(|p| (p.u, p.v, p.depth)).collect();
+        let c = super::preview::Comparison {
+            width: pred.width,
+            height: pred.height,
+            gray: &input.frame.gray.data,
+            points: &points,
+            prediction: &pred.depth,
+            uncertainty: &sigma,
+            ground_truth: &input.frame.depth.data,
+        };
+        let path = dir.join(format!("{}_{i:06}.png", dataset.name()));
+        super::preview::save_comparison(&path, &c, 0.3, 4.0, 0.5)?;
+        written.push(path);
+    }
+    Ok(written)
+}
