@@ -8,9 +8,12 @@ use std::process::Command;
 
 use codemapping::ffi::*;
 
+/// Where cargo left libcodemapping.so: `target/<profile>/deps` (what `cargo test` builds; the test
+/// binary lives there too), or `target/<profile>` (after `cargo build`).
 fn library_dir() -> PathBuf {
-    // target/<profile>/deps/ffi-<hash> -> target/<profile>
-    std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().to_path_buf()
+    let deps = std::env::current_exe().unwrap().parent().unwrap().to_path_buf();
+    let profile = deps.parent().unwrap().to_path_buf();
+    if deps.join("libcodemapping.so").exists() { deps } else { profile }
 }
 
 #[test]
