@@ -63,11 +63,11 @@ def main():
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     model, tensors, md = load_twin(a.weights)
-    h, w = model.height, model.width
+    h, w, c = model.height, model.width, model.arch["input"]["channels"]
     inp = tensors.get("fixture.input")
-    if inp is None or tuple(inp.shape) != (1, 4, h, w):
+    if inp is None or tuple(inp.shape) != (1, c, h, w):
         g = torch.Generator().manual_seed(0)
-        inp = torch.rand(1, 4, h, w, generator=g)
+        inp = torch.rand(1, c, h, w, generator=g)
     inp = inp.float().contiguous()
     code = torch.zeros(1, model.code_size)
 
@@ -87,7 +87,7 @@ def main():
         "jacobian_ms_tangents": round(tangents_ms, 3),
         "jacobian_ms_jacfwd": round(jacfwd_ms, 3),
         "jacobian_methods_max_abs_diff": agree,
-        "input": f"1x4x{h}x{w}",
+        "input": f"1x{c}x{h}x{w}",
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "weights": os.path.basename(a.weights),
