@@ -45,6 +45,10 @@ USAGE:
                      [--samples-per-shard 256] [--avg-depth 2.0] [--reproj-avg-px 1.0]
                      [--crop-probability 0.5] [--f32] [--overwrite]
                                               training shards for weights_tools/train.py
+    codemapping fuse --dataset tum|7scenes --path DIR --out MESH.ply [--frames N] [--voxel M]
+                     [--truncation M] [--max-depth M] [--dump DIR]
+                                              the dataset's own sensor depth (256x192) fused
+                                              into voxel blocks: timing (JSON) and mesh
     codemapping info                          adapter, backend, features and limits
     codemapping bench [--json] [--profile] [--weights FILE] [--runs N]
                                               network and window-optimisation timings (medians)
@@ -106,6 +110,7 @@ fn main() -> ExitCode {
         "info" => info(args),
         "demo" => demo(args),
         "run" => run(args),
+        "fuse" => fuse(args),
         "eval" => eval(args),
         "make-training-data" => make_training_data(args),
         "bench" => bench_cmd(args),
@@ -276,6 +281,65 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
     let mesh = &summary.metrics["mesh"];
     println!("  mesh: {} vertices, {} triangles ({:.3} m voxels)", mesh["vertices"], mesh["triangles"], mesh["voxel_size_m"].as_f64().unwrap_or(f64::NAN));
     println!("wrote {0}/depth, {0}/uncertainty, {0}/preview, {0}/mesh.ply, {0}/mesh.png, {0}/metrics.json in {1:.1} s", out.display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// `fuse`: the dataset's sensor depth (256x192, its poses) into voxel blocks: timing and mesh, the
+/// input of the Open3D comparison (benches/open3d_tsdf.py).
+fn fuse(mut args: Args) -> Result<()> {
+    use codemapping::data::resize::to_network_resolution;
+    use codemapping::fusion::{write_ply, BlockConfig, BlockVolume, Sign, extract_mesh};
+    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
+    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
+    let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required (a .ply path)"))?);
+    let frames: Option<usize> = args.number("--frames")?;
+    let voxel: f32 = args.number("--voxel")?.unwrap_or(0.02);
+    let trunc: f32 = args.number("--truncation")?.unwrap_or(4.0 * voxel);
+    let max_depth: f32 = args.number("--max-depth")?.unwrap_or(4.0);
+    let dump: Option<PathBuf> = args.value("--dump")?.map(PathBuf::from);
+    args.finish()?;
+    let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
+    let mut dumped = Vec::new();
+    if let Some(d) = &dump {
+        std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+    }
+    let n = frames.unwrap_or(dataset.len()).min(dataset.len());
+    let ctx = GpuContext::new()?;
+    let mut volume = BlockVolume::new(&ctx, BlockConfig { voxel_size: voxel, truncation: trunc, max_blocks: 32768 })?;
+    let mut ms = Vec::with_capacity(n);
+    for i in 0..n {
+        let f = to_network_resolution(&dataset.frame(i)?)?;
+        let depth: Vec<f32> = f.depth.data.iter().map(|&d| if d > 0.0 && d <= max_depth { d } else { 0.0 }).collect();
+        let t = codemapping::gpu::Tensor::upload(&ctx, codemapping::gpu::Shape::new(1, 1, f.depth.height, f.depth.width), &depth)?;
+        if let Some(d) = &dump {
+            // The exact input, for another fusion implementation (16-bit PNG, metres = value / 5000).
+            let file = d.join(format!("{i:06}.png"));
+            let img = codemapping::keyframe::DepthImage { width: f.depth.width, height: f.depth.height, data: depth.clone() };
+            codemapping::data::image_io::save_depth_png(&file, &img, 5000.0)?;
+            let k = f.intrinsics;
+            dumped.push(serde_json::json!({"depth": file, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "width": k.width, "height": k.height, "t_wc": f.pose.to_row_major()}));
+        }
+        ctx.wait()?;
+        let t0 = std::time::Instant::now();
+        let mut rec = ctx.recorder("fuse");
+        volume.record_integrate(&ctx, &mut rec, &t, &depth, None, &f.intrinsics, &f.pose, Sign::Add)?;
+        rec.submit();
+        ctx.wait()?;
+        ms.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    let t0 = std::time::Instant::now();
+    let mesh = extract_mesh(&volume.download(&ctx)?, 0.5);
+    let mesh_ms = t0.elapsed().as_secs_f64() * 1e3;
+    write_ply(&mesh, &out)?;
+    if let Some(d) = &dump {
+        let text = serde_json::to_string_pretty(&dumped).expect("JSON");
+        std::fs::write(d.join("frames.json"), text).map_err(|e| Error::io(d.join("frames.json"), e))?;
+    }
+    println!(
+        "{}",
+        serde_json::json!({"frames": n, "voxel_m": voxel, "truncation_m": trunc, "integrate_ms_median": bench::median(&ms),
+            "blocks": volume.allocated(), "mesh_ms": mesh_ms, "vertices": mesh.positions.len(), "triangles": mesh.triangles.len(), "mesh": out})
+    );
     Ok(())
 }
 
