@@ -313,7 +313,13 @@ impl Mapper {
         let (tx, rx) = channel();
         lock(&self.shared.queue).requests.push_back(Request::Mesh(tx));
         self.shared.wake.notify_one();
-        rx.recv().map_err(|_| Error::Gpu("the mapper thread has stopped".into()))?
+        loop {
+            match rx.recv_timeout(std::time::Duration::from_millis(200)) {
+                Ok(mesh) => return mesh,
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) if self.worker.as_ref().is_some_and(|w| !w.is_finished()) => continue,
+                Err(_) => return Err(Error::Gpu("the mapper thread has stopped".into())),
+            }
+        }
     }
 
     /// Waits until every window submitted so far is processed (offline use, tests); real-time
@@ -321,7 +327,8 @@ impl Mapper {
     pub fn flush(&self) {
         let mut queue = lock(&self.shared.queue);
         while (!queue.windows.is_empty() || !queue.requests.is_empty() || queue.busy) && self.worker.as_ref().is_some_and(|w| !w.is_finished()) {
-            queue = self.shared.idle.wait(queue).unwrap_or_else(|e| e.into_inner());
+            // A timeout, so that a worker that died without signalling cannot hang the caller.
+            queue = self.shared.idle.wait_timeout(queue, std::time::Duration::from_millis(200)).unwrap_or_else(|e| e.into_inner()).0;
         }
     }
 
