@@ -5,6 +5,7 @@
 //! a surface is not stored (as in voxel hashing); near surfaces the values equal the dense grid's.
 
 use std::collections::{HashMap, HashSet};
+use std::hash::{BuildHasherDefault, Hasher};
 
 use glam::DVec3;
 
@@ -153,7 +154,8 @@ pub fn touched_blocks(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc:
     let (voxel, trunc) = (config.voxel_size as f64, config.truncation as f64);
     let block = voxel * BLOCK as f64;
     let steps = (2.0 * trunc / voxel).ceil().max(1.0) as usize;
-    let mut set: HashSet<[i64; 3]> = HashSet::new();
+    let (rotation, centre) = (t_wc.rotation_matrix(), t_wc.translation());
+    let mut set: HashSet<[i64; 3], BuildHasherDefault<BlockHasher>> = HashSet::default();
     let mut last = [i64::MIN; 3];
     for v in 0..k.height {
         for u in 0..k.width {
@@ -161,9 +163,11 @@ pub fn touched_blocks(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc:
             if !(d > 0.0 && d.is_finite()) {
                 continue;
             }
+            // World ray of the pixel with unit camera z: a point at depth z is centre + z * ray.
+            let ray = rotation * k.backproject(u as f64, v as f64, 1.0);
             for i in 0..=steps {
                 let z = (d - trunc + 2.0 * trunc * i as f64 / steps as f64).max(1e-6);
-                let x: DVec3 = t_wc.transform_point(k.backproject(u as f64, v as f64, z));
+                let x: DVec3 = centre + z * ray;
                 let margin = 0.5 * voxel + 0.71 * z / k.fx.min(k.fy);
                 let lo = ((x - DVec3::splat(margin)) / block).floor();
                 let hi = ((x + DVec3::splat(margin)) / block).floor();
@@ -184,6 +188,28 @@ pub fn touched_blocks(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc:
     let mut out: Vec<[i64; 3]> = set.into_iter().collect();
     out.sort_unstable();
     out
+}
+
+/// A fast hash for block coordinates (the std SipHash dominated the block search): multiply-xor
+/// mixing of each coordinate, as FxHash does. Not DoS-resistant, which block keys need not be.
+#[derive(Default)]
+struct BlockHasher(u64);
+
+impl Hasher for BlockHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_i64(&mut self, v: i64) {
+        self.write_u64(v as u64);
+    }
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
 }
 
 /// The block volume on the host.
