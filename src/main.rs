@@ -147,6 +147,13 @@ fn info(args: Args) -> Result<()> {
     Ok(())
 }
 
+/// The required `--dataset tum|7scenes` and `--path DIR` of the dataset commands.
+fn dataset_args(args: &mut Args) -> Result<(DatasetKind, PathBuf)> {
+    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
+    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
+    Ok((kind, path))
+}
+
 fn load_weights(path: Option<String>) -> Result<Weights> {
     match path {
         Some(p) => Weights::load(&PathBuf::from(p)),
@@ -244,8 +251,7 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
     let (kind, path) = if demo {
         (DatasetKind::Tum, demo_lib::bundled_sample())
     } else {
-        let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
-        (kind, PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?))
+        dataset_args(&mut args)?
     };
     let default_out = if demo { "codemapping-demo" } else { "codemapping-run" };
     let out = PathBuf::from(args.value("--out")?.unwrap_or_else(|| default_out.into()));
@@ -289,8 +295,7 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
 fn fuse(mut args: Args) -> Result<()> {
     use codemapping::data::resize::to_network_resolution;
     use codemapping::fusion::{write_ply, BlockConfig, BlockVolume, Sign, extract_mesh};
-    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
-    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
+    let (kind, path) = dataset_args(&mut args)?;
     let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required (a .ply path)"))?);
     let frames: Option<usize> = args.number("--frames")?;
     let voxel: f32 = args.number("--voxel")?.unwrap_or(0.02);
@@ -344,8 +349,7 @@ fn fuse(mut args: Args) -> Result<()> {
 }
 
 fn eval(mut args: Args) -> Result<()> {
-    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
-    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
+    let (kind, path) = dataset_args(&mut args)?;
     let frames: Option<usize> = args.number("--frames")?;
     let points: usize = args.number("--points")?.unwrap_or(1000);
     let noise = match args.value("--noise")? {
@@ -441,8 +445,7 @@ fn eval(mut args: Args) -> Result<()> {
 
 fn make_training_data(mut args: Args) -> Result<()> {
     use codemapping::data::shards::{make_training_shards, ShardOptions};
-    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
-    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
+    let (kind, path) = dataset_args(&mut args)?;
     let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required"))?);
     let d = ShardOptions::default();
     let options = ShardOptions {

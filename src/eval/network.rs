@@ -58,8 +58,7 @@ pub fn evaluate_network(
         let input = super::prepare_frame(&dataset.frame(i)?, &centres, &config)?;
         let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
         sums.accumulate(&pred.depth, &input.frame.depth.data)?;
-        let flat: Vec<Observation> =
-            input.observations.iter().map(|o| Observation { reprojection_error_px: super::slam::NEUTRAL_ERROR_PX, ..*o }).collect();
+        let flat = super::slam::neutralised(&input.observations);
         neutral.accumulate(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &input.frame.depth.data)?;
     }
     Ok((sums.metrics(), neutral.metrics()))
@@ -86,8 +85,7 @@ pub fn write_previews(
     for i in picks {
         let input = super::prepare_frame(&dataset.frame(i)?, &centres, config)?;
         let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
-        let a = net.avg_depth;
-        let sigma: Vec<f32> = pred.depth.iter().zip(&pred.log_b).map(|(&d, &l)| if d > 0.0 { l.exp() * (d + a) * (d + a) / a } else { 0.0 }).collect();
+        let sigma = crate::gpu::common::uncertainty_in_metres(&pred.depth, &pred.log_b, net.avg_depth);
         let points: Vec<(f32, f32, f32)> = input.points.iter().map(|p| (p.u, p.v, p.depth)).collect();
         let c = super::preview::Comparison {
             width: pred.width,

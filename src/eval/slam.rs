@@ -20,6 +20,11 @@ use super::{EvalReport, MetricSums};
 /// channel neutralised): the mean of the paper's fitted error distribution, 0.44 + 4.31 x 0.20 px.
 pub const NEUTRAL_ERROR_PX: f32 = 1.302;
 
+/// The observations with every reprojection error set to [`NEUTRAL_ERROR_PX`] (`no_rep_error`).
+pub fn neutralised(observations: &[Observation]) -> Vec<Observation> {
+    observations.iter().map(|o| Observation { reprojection_error_px: NEUTRAL_ERROR_PX, ..*o }).collect()
+}
+
 /// The SLAM keyframes on the dataset's images at the network resolution, with their ground truth.
 pub fn slam_keyframes(dump: &SlamDump, dataset: &Dataset, max_keyframes: Option<usize>) -> Result<(Vec<Keyframe>, Vec<DepthImage>)> {
     let mut keyframes = Vec::new();
@@ -53,8 +58,7 @@ pub fn evaluate_slam(
             sums.accumulate(&b.predict(&sparse, gt.width, gt.height), &gt.data)?;
         }
         single.accumulate(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth, &gt.data)?;
-        let flat: Vec<Observation> = kf.observations.iter().map(|o| Observation { reprojection_error_px: NEUTRAL_ERROR_PX, ..*o }).collect();
-        neutral.accumulate(&predict_depth(ctx, net, &kf.gray, &flat)?.depth, &gt.data)?;
+        neutral.accumulate(&predict_depth(ctx, net, &kf.gray, &neutralised(&kf.observations))?.depth, &gt.data)?;
     }
     let of = |b: Baseline| baselines[Baseline::ALL.iter().position(|x| *x == b).expect("listed")].metrics();
     let mut methods = vec![("sparse".to_string(), of(Baseline::Sparse)), ("interp".to_string(), of(INTERP_BASELINE))];

@@ -102,6 +102,13 @@ pub fn record_proximity(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, di
     rec.dispatch(&kernel, &[input, output], flat_workgroups(len))
 }
 
+/// The network's Laplace scale `b` (given as log b in proximity units) in metres at each pixel of
+/// `depth`: `b a / p^2 = b (d + a)^2 / a`, since `|dd/dp| = a / p^2`; 0 where the depth is invalid.
+pub fn uncertainty_in_metres(depth: &[f32], log_b: &[f32], avg_depth: f32) -> Vec<f32> {
+    let a = avg_depth;
+    depth.iter().zip(log_b).map(|(&d, &l)| if d > 0.0 { l.exp() * (d + a) * (d + a) / a } else { 0.0 }).collect()
+}
+
 /// Plain-Rust reference of [`record_proximity`] (one value).
 pub fn proximity_ref(v: f32, dir: Proximity, a: f32) -> f32 {
     let (v, a) = (v as f64, a as f64);

@@ -20,6 +20,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
 use crate::fusion::{Mesh, Sign, Volume, VolumeConfig};
+use crate::gpu::common::uncertainty_in_metres;
 use crate::gpu::{GpuContext, Shape, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
@@ -621,8 +622,7 @@ impl Worker {
             .map(|(d, lb)| {
                 let depth = d.download(&self.ctx)?;
                 let log_b = lb.download(&self.ctx)?;
-                // p = a / (d + a), |dd/dp| = a / p^2 = (d + a)^2 / a.
-                let sigma = depth.iter().zip(&log_b).map(|(&d, &l)| if d > 0.0 { l.exp() * (d + a) * (d + a) / a } else { 0.0 }).collect();
+                let sigma = uncertainty_in_metres(&depth, &log_b, a);
                 Ok((depth, sigma))
             })
             .collect()
