@@ -2,7 +2,9 @@
 //!
 //! Stages, one module each (see DEVELOPERS.md): `gpu` (context, tensors, kernels), `net` (the
 //! conditional VAE and its Jacobian), `keyframe` (SLAM keyframe types, network input), `data`
-//! (dataset readers, simulated sparse SLAM), `eval` (metrics, classical baselines).
+//! (dataset readers, simulated sparse SLAM), `eval` (metrics, classical baselines), `optim`
+//! (multi-view code optimisation), `fusion` (TSDF, meshes), `mapper` (the threaded pipeline), `synth`
+//! (rendered training scenes), `ffi` (the C ABI).
 
 pub mod bench;
 pub mod ffi;
@@ -16,5 +18,6 @@ pub mod keyframe;
 pub mod mapper;
 pub mod net;
 pub mod optim;
+pub mod synth;
 
 pub use error::{Error, Result};

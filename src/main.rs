@@ -49,6 +49,15 @@ USAGE:
                      [--truncation M] [--max-depth M] [--dump DIR]
                                               the dataset's own sensor depth (256x192) fused
                                               into voxel blocks: timing (JSON) and mesh
+    codemapping synth --out DIR [--scenes 10] [--frames-per-scene 20] [--seed S]
+                     [--width 320] [--height 240] [--textures DIR]... [--kinect]
+                     [--contact-sheet FILE.png] [--overwrite]
+                                              procedurally furnished rooms ray-cast on the GPU
+                                              along hand-held paths: gray, exact 16-bit depth,
+                                              pose per frame (7-Scenes layout, one folder per
+                                              scene); --textures: crop surface textures from
+                                              real frames (never the evaluation sequence);
+                                              --kinect: Kinect-like holes, noise, quantisation
     codemapping info                          adapter, backend, features and limits
     codemapping bench [--json] [--profile] [--weights FILE] [--runs N]
                                               network and window-optimisation timings (medians)
@@ -114,6 +123,7 @@ fn main() -> ExitCode {
         "eval" => eval(args),
         "make-training-data" => make_training_data(args),
         "bench" => bench_cmd(args),
+        "synth" => synth(args),
         other => Err(Error::invalid("command", format!("unknown command '{other}'; run `codemapping --help`"))),
     };
     match result {
@@ -474,5 +484,44 @@ fn make_training_data(mut args: Args) -> Result<()> {
     let mut report = make_training_shards(&ctx, &dataset, &out, &options)?.to_json();
     report["seconds"] = t.elapsed().as_secs_f64().into();
     println!("{}", serde_json::to_string_pretty(&report).expect("JSON"));
+    Ok(())
+}
+
+fn synth(mut args: Args) -> Result<()> {
+    use codemapping::synth::{generate, write_contact_sheet, SynthOptions};
+    let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required"))?);
+    let d = SynthOptions::default();
+    let mut texture_folders = Vec::new();
+    while let Some(t) = args.value("--textures")? {
+        texture_folders.push(PathBuf::from(t));
+    }
+    let options = SynthOptions {
+        scenes: args.number("--scenes")?.unwrap_or(d.scenes),
+        frames_per_scene: args.number("--frames-per-scene")?.unwrap_or(d.frames_per_scene),
+        seed: args.number("--seed")?.unwrap_or(d.seed),
+        width: args.number("--width")?.unwrap_or(d.width),
+        height: args.number("--height")?.unwrap_or(d.height),
+        texture_folders,
+        kinect: args.flag("--kinect"),
+        overwrite: args.flag("--overwrite"),
+    };
+    let sheet: Option<PathBuf> = args.value("--contact-sheet")?.map(PathBuf::from);
+    let quiet = args.flag("--quiet");
+    args.finish()?;
+    options.validate()?;
+    let ctx = GpuContext::new()?;
+    let t0 = std::time::Instant::now();
+    let report = generate(&ctx, &out, &options, |done, total| {
+        if !quiet && (done % 10 == 0 || done == total) {
+            eprint!("\rsynth: {done}/{total} frames, {:.0} s ", t0.elapsed().as_secs_f64());
+            if done == total {
+                eprintln!();
+            }
+        }
+    })?;
+    if let Some(sheet) = sheet {
+        write_contact_sheet(&out, options.scenes, 4, 2, &sheet)?;
+    }
+    println!("{}", serde_json::to_string_pretty(&report.to_json()).expect("JSON"));
     Ok(())
 }

@@ -81,6 +81,24 @@ class MemoryShards:
     def __len__(self):
         return self.input.shape[0]
 
+    @classmethod
+    def tree(cls, folder: str, avg_depth: float, reproj_avg_px: float, max_samples: int = 0,
+             max_subfolders: int = 0):
+        """A shard folder, or a folder of shard folders (e.g. one per `codemapping synth` scene,
+        sorted by name, the first `max_subfolders` of them when > 0) read as one source."""
+        if any(f.startswith("shard-") for f in os.listdir(folder)):
+            return cls(folder, avg_depth, reproj_avg_px, max_samples)
+        subs = sorted(d for d in os.listdir(folder) if os.path.isdir(os.path.join(folder, d)))
+        if max_subfolders:
+            subs = subs[:max_subfolders]
+        if not subs:
+            raise SystemExit(f"{folder}: neither shards nor folders of shards")
+        parts = [cls(os.path.join(folder, d), avg_depth, reproj_avg_px, max_samples) for d in subs]
+        parts[0].input = np.concatenate([p.input for p in parts])
+        parts[0].depth = np.concatenate([p.depth for p in parts])
+        parts[0].folder = folder
+        return parts[0]
+
     def batch(self, idx):
         inp = torch.from_numpy(self.input[idx].astype(np.float32))
         depth = torch.from_numpy(self.depth[idx].astype(np.float32))
@@ -276,7 +294,8 @@ def ship(args):
 # --------------------------------------------------------------------------------------------------
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--train", action="append", help="FOLDER[:WEIGHT]")
+    ap.add_argument("--train", action="append",
+                    help="FOLDER[:WEIGHT[:MAX_SUBFOLDERS]]; FOLDER may hold shard folders (synth scenes)")
     ap.add_argument("--val", required=True, help="held-out shard folder (validation)")
     ap.add_argument("--out")
     ap.add_argument("--minutes", type=float, default=50.0, help="wall-time budget of the training loop")
@@ -322,8 +341,9 @@ def main(argv=None):
     t0 = time.time()
     sets, weights = [], []
     for spec in args.train:
-        folder, _, w = spec.partition(":")
-        sets.append(MemoryShards(folder, a, args.reproj_avg_px, args.max_train_samples))
+        folder, _, rest = spec.partition(":")
+        w, _, subs = rest.partition(":")
+        sets.append(MemoryShards.tree(folder, a, args.reproj_avg_px, args.max_train_samples, int(subs or 0)))
         weights.append(float(w) if w else 1.0)
     probs = np.array(weights) / sum(weights)
     val = MemoryShards(args.val, a, args.reproj_avg_px)

@@ -8,7 +8,7 @@ use image::{ImageBuffer, Rgb};
 use crate::{Error, Result};
 
 /// Colour ramp: dark red -> orange -> yellow -> green -> cyan -> blue -> dark blue (t in [0, 1]).
-fn ramp(t: f32) -> [u8; 3] {
+pub(crate) fn ramp(t: f32) -> [u8; 3] {
     const STOPS: [[f32; 3]; 7] = [
         [0.50, 0.00, 0.00],
         [1.00, 0.45, 0.00],

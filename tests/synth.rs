@@ -1,0 +1,442 @@
+//! The synthetic-scene generator: the ray-cast kernel against its reference, depth against analytic
+//! geometry, image/depth registration, multi-frame consistency through the dataset reader, seed
+//! reproducibility, the sensor models and bad input.
+
+mod common;
+
+use codemapping::data::rng::Rng as SimRng;
+use codemapping::data::{Dataset, DatasetKind, DatasetOptions};
+use codemapping::gpu::Shape;
+use codemapping::keyframe::{Intrinsics, Pose};
+use codemapping::synth::raycast::{record_raycast, RAYCAST_CHANNELS};
+use codemapping::synth::scene::{Light, Primitive, PrimitiveKind, Scene, Textures};
+use codemapping::synth::sensor::{develop, CameraResponse, KinectModel};
+use codemapping::synth::textures::texture_set;
+use codemapping::synth::{
+    generate, look_pose, random_scene, random_trajectory, raycast, raycast_ref, scene_folder, SceneOnGpu, SynthOptions,
+};
+use common::{ctx, poisoned, Rng};
+use glam::{DVec3, Mat3, Vec3};
+
+fn cast_poisoned(scene: &Scene, textures: &Textures, k: &Intrinsics, pose: &Pose) -> Vec<f32> {
+    let gpu = SceneOnGpu::upload(ctx(), scene, textures).unwrap();
+    let out = poisoned(Shape::new(1, RAYCAST_CHANNELS, k.height, k.width));
+    let mut rec = ctx().recorder("test raycast");
+    record_raycast(ctx(), &mut rec, &gpu, k, pose, &out).unwrap();
+    rec.submit();
+    out.download(ctx()).unwrap()
+}
+
+/// A flat (constant) texture set: texture i has value `values[i]`.
+fn flat_textures(values: &[f32]) -> Textures {
+    let size = 4;
+    Textures {
+        count: values.len() as u32,
+        size,
+        data: values.iter().flat_map(|&v| vec![v; 16]).collect(),
+    }
+}
+
+fn primitive(kind: PrimitiveKind, centre: Vec3, half_extents: Vec3, texture: u32) -> Primitive {
+    Primitive {
+        kind,
+        centre,
+        rotation: Mat3::IDENTITY,
+        half_extents,
+        texture,
+        texture_scale: 1.0,
+        albedo: 1.0,
+    }
+}
+
+fn room(half: Vec3) -> Primitive {
+    primitive(PrimitiveKind::Room, Vec3::new(0.0, half.y, 0.0), half, 0)
+}
+
+fn camera(w: u32, h: u32) -> Intrinsics {
+    Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, (w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0, w, h).unwrap()
+}
+
+#[test]
+fn raycast_kernel_matches_reference_on_random_scenes() {
+    let mut seeds = Rng::fresh("raycast_kernel_matches_reference_on_random_scenes");
+    for _ in 0..3 {
+        let mut rng = SimRng::new(seeds.next_u64());
+        let scene = random_scene(&mut rng, 16);
+        let textures = texture_set(&mut rng, &[], 16);
+        let (w, h) = (61, 47); // odd sizes: partial workgroups
+        let k = camera(w, h);
+        let pose = random_trajectory(&mut rng, &scene, 1).unwrap().remove(0);
+        let got = cast_poisoned(&scene, &textures, &k, &pose);
+        let want = raycast_ref(&scene, &textures, &k, &pose);
+        let plane = (w * h) as usize;
+        assert!(got.iter().all(|v| v.is_finite()), "unwritten (NaN) output");
+        // Where both hit the same primitive (ties at silhouettes may differ by rounding), depth and
+        // incidence agree to 1e-4 relative, radiance to 1e-3 relative except where the shadow test
+        // itself flips at a shadow boundary.
+        let (mut same, mut shade_ok) = (0usize, 0usize);
+        for i in 0..plane {
+            if got[3 * plane + i] != want[3 * plane + i] {
+                continue;
+            }
+            same += 1;
+            let d = want[i];
+            assert!((got[i] - d).abs() <= 1e-4 * d.max(1.0), "depth at {i}: {} vs {d}", got[i]);
+            assert!((got[2 * plane + i] - want[2 * plane + i]).abs() <= 1e-4, "incidence at {i}");
+            let r = want[plane + i];
+            if (got[plane + i] - r).abs() <= 1e-3 * r.max(1e-2) {
+                shade_ok += 1;
+            }
+        }
+        assert!(
+            same as f64 >= 0.995 * plane as f64,
+            "primitive ids agree at {same} of {plane} pixels"
+        );
+        assert!(
+            shade_ok as f64 >= 0.995 * same as f64,
+            "radiance agrees at {shade_ok} of {same} pixels"
+        );
+        assert!(want[..plane].iter().all(|&d| d > 0.0), "a closed room: every ray hits something");
+    }
+}
+
+/// Expected depth inside a room from first principles: the nearest of the six wall planes the ray
+/// crosses within the room's bounds.
+fn room_depth(half: Vec3, origin: DVec3, dir: DVec3) -> f64 {
+    let (lo, hi) = (
+        DVec3::new(-half.x as f64, 0.0, -half.z as f64),
+        DVec3::new(half.x as f64, 2.0 * half.y as f64, half.z as f64),
+    );
+    let mut best = f64::INFINITY;
+    for axis in 0..3 {
+        for bound in [lo[axis], hi[axis]] {
+            let t = (bound - origin[axis]) / dir[axis];
+            if t > 0.0 {
+                let p = origin + dir * t;
+                let inside = (0..3).all(|a| a == axis || (p[a] >= lo[a] - 1e-9 && p[a] <= hi[a] + 1e-9));
+                if inside {
+                    best = best.min(t);
+                }
+            }
+        }
+    }
+    best
+}
+
+#[test]
+fn room_depth_matches_analytic_planes() {
+    let half = Vec3::new(2.0, 1.5, 3.0);
+    let scene = Scene {
+        primitives: vec![room(half)],
+        lights: vec![],
+        ambient: 0.5,
+    };
+    let textures = flat_textures(&[0.5]);
+    let k = camera(64, 48);
+    // Square on to the far wall (z = 3 from z = -0.5: depth 3.5 everywhere on it), then yawed,
+    // pitched and rolled.
+    for (yaw, pitch, roll) in [(0.0, 0.0, 0.0), (0.35, -0.2, 0.1), (2.5, 0.3, -0.05)] {
+        let origin = Vec3::new(0.3, 1.2, -0.5);
+        let pose = look_pose(origin, yaw, pitch, roll).unwrap();
+        let out = cast_poisoned(&scene, &textures, &k, &pose);
+        let r = pose.rotation_matrix();
+        let mut worst = 0.0f64;
+        for y in 0..k.height {
+            for x in 0..k.width {
+                let dc = DVec3::new((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0);
+                let want = room_depth(half, origin.as_dvec3(), r * dc);
+                let got = out[(y * k.width + x) as usize] as f64;
+                worst = worst.max((got - want).abs() / want);
+            }
+        }
+        assert!(worst < 2e-6, "yaw {yaw}: worst relative depth error {worst:e}");
+        if yaw == 0.0 {
+            let centre = out[(24 * k.width + 32) as usize];
+            assert!((centre - 3.5).abs() < 1e-5, "far wall at {centre} m, expected 3.5");
+        }
+    }
+}
+
+/// A box 1 m in front of the far wall, seen square on: (scene, camera pose, front-face depth, half width).
+fn box_scene() -> (Scene, Pose, f32, f32) {
+    let half = Vec3::new(2.0, 1.5, 3.0);
+    let block = primitive(PrimitiveKind::Box, Vec3::new(0.0, 1.2, 1.0), Vec3::new(0.3, 0.3, 0.3), 1);
+    let scene = Scene {
+        primitives: vec![room(half), block],
+        lights: vec![Light {
+            position: Vec3::new(0.0, 2.5, -1.0),
+            intensity: 3.0,
+        }],
+        ambient: 0.2,
+    };
+    let pose = look_pose(Vec3::new(0.0, 1.2, -1.0), 0.0, 0.0, 0.0).unwrap();
+    (scene, pose, 1.7, 0.3)
+}
+
+#[test]
+fn box_silhouette_lies_where_projection_puts_it() {
+    let (scene, pose, front, half_width) = box_scene();
+    let k = camera(96, 72);
+    let out = cast_poisoned(&scene, &flat_textures(&[0.3, 0.9]), &k, &pose);
+    let row = 36u32;
+    let edge = k.fx as f32 * half_width / front; // pixels from cx to each vertical edge
+    for x in 0..k.width {
+        let d = out[(row * k.width + x) as usize];
+        let off = (x as f32 - k.cx as f32).abs();
+        if off < edge - 0.5 {
+            assert!(
+                (d - front).abs() < 1e-5,
+                "column {x} ({off} px from centre) should see the box at {front} m, got {d}"
+            );
+        } else if off > edge + 0.5 {
+            assert!(d > front + 1.0, "column {x} ({off} px from centre) should see the wall, got {d}");
+        }
+    }
+}
+
+#[test]
+fn image_and_depth_edges_coincide() {
+    let (scene, pose, _, _) = box_scene();
+    let k = camera(96, 72);
+    let raw = cast_poisoned(&scene, &flat_textures(&[0.3, 0.9]), &k, &pose);
+    let plane = (k.width * k.height) as usize;
+    let mut rng = SimRng::new(5);
+    let response = CameraResponse {
+        exposure: 1.0,
+        gamma: 2.2,
+        blur_sigma: 0.8,
+        read_noise: 0.004,
+        shot_noise: 0.01,
+    };
+    let gray = develop(&raw[plane..2 * plane], k.width as usize, k.height as usize, &response, &mut rng);
+    // Per row through the box: the strongest gray step and the depth step, left and right halves.
+    for row in [30u32, 36, 42] {
+        let at = |v: &[f32], x: u32| v[(row * k.width + x) as usize];
+        for (lo, hi) in [(1u32, k.width / 2), (k.width / 2, k.width - 1)] {
+            let step = |v: &[f32]| {
+                (lo..hi)
+                    .max_by(|&a, &b| (at(v, a) - at(v, a - 1)).abs().total_cmp(&(at(v, b) - at(v, b - 1)).abs()))
+                    .unwrap()
+            };
+            let (g, d) = (step(&gray), step(&raw[..plane]));
+            assert!(g.abs_diff(d) <= 1, "row {row}: gray edge at column {g}, depth edge at {d}");
+        }
+    }
+}
+
+#[test]
+fn frames_agree_with_each_other_through_the_reader() {
+    let dir = std::env::temp_dir().join(format!("codemapping_synth_consistency_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let options = SynthOptions {
+        scenes: 2,
+        frames_per_scene: 6,
+        seed: 11,
+        width: 96,
+        height: 72,
+        ..SynthOptions::default()
+    };
+    let report = generate(ctx(), &dir, &options, |_, _| {}).unwrap();
+    assert_eq!(report.frames, 12);
+    assert!(
+        report.depth_min_m >= 0.3,
+        "depth starts at the clearance, got {}",
+        report.depth_min_m
+    );
+    for s in 0..2 {
+        let ds = Dataset::open(DatasetKind::SevenScenes, &scene_folder(&dir, s), &DatasetOptions::default()).unwrap();
+        assert_eq!(ds.len(), 6);
+        let (mut consistent, mut occluded, mut inconsistent) = (0, 0, 0);
+        let (w, h) = (96usize, 72usize);
+        // Each frame against the next (0.1-0.4 m and a few degrees apart).
+        for f in 0..5 {
+            let (fi, fj) = (ds.frame(f).unwrap(), ds.frame(f + 1).unwrap());
+            let t_ji = Pose::relative(&fi.pose, &fj.pose); // frame i -> frame j
+            let k = fi.intrinsics;
+            let dj = |x: usize, y: usize| fj.depth.data[y * w + x] as f64;
+            for y in 0..h {
+                for x in 0..w {
+                    let d = fi.depth.data[y * w + x] as f64;
+                    let p = t_ji.transform_point(k.backproject(x as f64, y as f64, d));
+                    let Some(uv) = k.project(p) else { continue };
+                    let (x0, y0) = (uv.x.floor(), uv.y.floor());
+                    if x0 < 0.0 || y0 < 0.0 || x0 + 1.0 >= w as f64 || y0 + 1.0 >= h as f64 {
+                        continue;
+                    }
+                    let (x0, y0) = (x0 as usize, y0 as usize);
+                    let n = [dj(x0, y0), dj(x0 + 1, y0), dj(x0, y0 + 1), dj(x0 + 1, y0 + 1)];
+                    let (lo, hi) = n.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &v| (a.min(v), b.max(v)));
+                    if lo <= 0.0 || hi > lo * 1.02 {
+                        continue; // a depth edge in j: no single surface to compare with
+                    }
+                    let (ax, ay) = (uv.x - x0 as f64, uv.y - y0 as f64);
+                    let sampled = (n[0] * (1.0 - ax) + n[1] * ax) * (1.0 - ay) + (n[2] * (1.0 - ax) + n[3] * ax) * ay;
+                    let tol = 0.002 + 0.004 * p.z; // 1 mm PNG steps, bilinear sampling on slanted surfaces
+                    if (sampled - p.z).abs() <= tol {
+                        consistent += 1;
+                    } else if sampled < p.z {
+                        occluded += 1; // something in front of it in frame j
+                    } else {
+                        inconsistent += 1; // sees through a surface: only sub-pixel thin parts, between samples
+                    }
+                }
+            }
+        }
+        let tested = consistent + occluded + inconsistent;
+        eprintln!("scene {s}: {tested} reprojected pixels: {consistent} consistent, {occluded} occluded, {inconsistent} inconsistent");
+        assert!(
+            tested > 5 * w * h / 4,
+            "scene {s}: only {tested} pixels reproject into the next frames"
+        );
+        assert!(
+            consistent as f64 > 0.8 * tested as f64,
+            "scene {s}: {consistent} of {tested} consistent"
+        );
+        assert!(
+            inconsistent as f64 <= 0.005 * tested as f64,
+            "scene {s}: {inconsistent} of {tested} see through surfaces"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn files_of(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let mut files = Vec::new();
+    for s in std::fs::read_dir(dir).unwrap() {
+        let s = s.unwrap().path();
+        if s.is_dir() {
+            for f in std::fs::read_dir(&s).unwrap() {
+                let f = f.unwrap().path();
+                files.push((f.strip_prefix(dir).unwrap().display().to_string(), std::fs::read(&f).unwrap()));
+            }
+        }
+    }
+    files.sort();
+    files
+}
+
+#[test]
+fn the_seed_reproduces_the_bytes() {
+    let base = std::env::temp_dir().join(format!("codemapping_synth_seed_{}", std::process::id()));
+    let options = SynthOptions {
+        scenes: 2,
+        frames_per_scene: 2,
+        seed: 3,
+        width: 64,
+        height: 48,
+        ..SynthOptions::default()
+    };
+    let mut runs = Vec::new();
+    for (name, seed) in [("a", 3), ("b", 3), ("c", 4)] {
+        let dir = base.join(name);
+        let _ = std::fs::remove_dir_all(&dir);
+        generate(ctx(), &dir, &SynthOptions { seed, ..options.clone() }, |_, _| {}).unwrap();
+        runs.push(files_of(&dir));
+    }
+    assert_eq!(runs[0].len(), 2 * (1 + 3 * 2), "camera.txt + 3 files per frame, per scene");
+    assert!(runs[0] == runs[1], "same seed, different bytes");
+    let gray = |r: &Vec<(String, Vec<u8>)>| r.iter().find(|f| f.0.ends_with("frame-000000.gray.png")).unwrap().1.clone();
+    assert_ne!(gray(&runs[0]), gray(&runs[2]), "another seed gives the same image");
+    std::fs::remove_dir_all(&base).unwrap();
+}
+
+#[test]
+fn kinect_model_drops_grazing_and_far_returns_and_adds_distance_noise() {
+    let (w, h) = (200usize, 100usize);
+    let mut depth = vec![2.0f32; w * h];
+    depth[0] = 9.0; // beyond range
+    let mut cos = vec![1.0f32; w * h];
+    cos[1] = 0.01; // grazing
+    let model = KinectModel {
+        grazing_cos: 0.1,
+        edge_dropout: 1.0,
+        max_range_m: 8.0,
+    };
+    model.degrade(&mut depth, &cos, w, h, &mut SimRng::new(1));
+    assert_eq!(depth[0], 0.0, "beyond range");
+    assert_eq!(depth[1], 0.0, "grazing");
+    // The pixels beside the 9 m one are nearer: they stay; the rest is a 2 m plane.
+    let kept: Vec<f64> = depth[w..].iter().map(|&d| d as f64).collect();
+    let mean = kept.iter().sum::<f64>() / kept.len() as f64;
+    let sd = (kept.iter().map(|d| (d - mean).powi(2)).sum::<f64>() / kept.len() as f64).sqrt();
+    let expected = 0.0012 + 0.0019 * 1.6f64.powi(2); // Nguyen et al. at 2 m
+    assert!((mean - 2.0).abs() < 3e-3, "mean {mean}");
+    assert!(sd > 0.7 * expected && sd < 1.5 * expected, "noise sd {sd} vs model {expected}");
+}
+
+#[test]
+fn bad_scenes_and_options_are_refused_by_name() {
+    let textures = flat_textures(&[0.5]);
+    let mut bad_rotation = room(Vec3::ONE);
+    bad_rotation.rotation = Mat3::from_diagonal(Vec3::new(1.0, 2.0, 1.0));
+    let mut bad_texture = room(Vec3::ONE);
+    bad_texture.texture = 3;
+    let mut flat_box = primitive(PrimitiveKind::Box, Vec3::ZERO, Vec3::new(1.0, 0.0, 1.0), 0);
+    flat_box.albedo = 0.5;
+    for (prim, words) in [
+        (bad_rotation, "orthonormal"),
+        (bad_texture, "texture 3 of 1"),
+        (flat_box, "half extents"),
+    ] {
+        let scene = Scene {
+            primitives: vec![prim],
+            lights: vec![],
+            ambient: 0.1,
+        };
+        let e = SceneOnGpu::upload(ctx(), &scene, &textures).err().expect("refused").to_string();
+        assert!(e.contains("primitive 0") && e.contains(words), "{e}");
+    }
+    let empty = Scene {
+        primitives: vec![],
+        lights: vec![],
+        ambient: 0.1,
+    };
+    assert!(SceneOnGpu::upload(ctx(), &empty, &textures)
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("0 primitives"));
+    for (options, words) in [
+        (
+            SynthOptions {
+                scenes: 0,
+                ..SynthOptions::default()
+            },
+            "at least 1 scene",
+        ),
+        (
+            SynthOptions {
+                width: 8,
+                ..SynthOptions::default()
+            },
+            "image size",
+        ),
+    ] {
+        let e = generate(ctx(), &std::env::temp_dir().join("codemapping_synth_never"), &options, |_, _| {})
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains(words), "{e}");
+    }
+    let missing = SynthOptions {
+        texture_folders: vec!["/nonexistent/frames".into()],
+        ..SynthOptions::default()
+    };
+    let e = generate(ctx(), &std::env::temp_dir().join("codemapping_synth_never2"), &missing, |_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("/nonexistent/frames") && e.contains("not found"), "{e}");
+}
+
+#[test]
+fn raycast_convenience_matches_the_recorded_kernel() {
+    let (scene, pose, _, _) = box_scene();
+    let k = camera(32, 24);
+    let textures = flat_textures(&[0.3, 0.9]);
+    let gpu = SceneOnGpu::upload(ctx(), &scene, &textures).unwrap();
+    assert_eq!(
+        raycast(ctx(), &gpu, &k, &pose).unwrap(),
+        cast_poisoned(&scene, &textures, &k, &pose)
+    );
+}
