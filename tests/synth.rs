@@ -440,3 +440,31 @@ fn raycast_convenience_matches_the_recorded_kernel() {
         cast_poisoned(&scene, &textures, &k, &pose)
     );
 }
+
+#[test]
+fn cli_renders_a_scene_that_make_training_data_reads() {
+    let dir = std::env::temp_dir().join(format!("codemapping_synth_cli_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let bin = env!("CARGO_BIN_EXE_codemapping");
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(bin).args(args).env("XDG_RUNTIME_DIR", "/tmp").output().unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let out = dir.to_str().unwrap();
+    let sheet = dir.join("sheet.png");
+    let (ok, stdout, err) = run(&["synth", "--out", out, "--scenes", "2", "--frames-per-scene", "2", "--seed", "9", "--contact-sheet", sheet.to_str().unwrap(), "--quiet"]);
+    assert!(ok, "{err}");
+    let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(report["frames"], 4);
+    assert_eq!(codemapping::data::image_io::image_size(&sheet).unwrap(), (4 * 320, 2 * 2 * 240));
+    // Existing scenes are not overwritten silently.
+    let (ok, _, err) = run(&["synth", "--out", out, "--scenes", "1", "--frames-per-scene", "1"]);
+    assert!(!ok && err.contains("scene-0000") && err.contains("--overwrite"), "{err}");
+    let shards = dir.join("shards");
+    let scene = scene_folder(&dir, 1);
+    let (ok, stdout, err) = run(&["make-training-data", "--dataset", "7scenes", "--path", scene.to_str().unwrap(), "--out", shards.to_str().unwrap(), "--samples-per-frame", "1"]);
+    assert!(ok, "{err}");
+    let shard_report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(shard_report["samples"], 2, "{stdout}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
