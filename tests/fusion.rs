@@ -295,3 +295,20 @@ fn voxel_blocks_match_the_dense_reference() {
     assert!(err.contains("TSDF block pool") && err.contains("full"), "{err}");
     assert_eq!(tiny.allocated(), 0);
 }
+
+#[test]
+fn block_search_filter_changes_nothing() {
+    use codemapping::fusion::blocks::{touched_blocks, touched_blocks_ref, BlockConfig};
+    let mut rng = Rng::fresh("block_search_filter_changes_nothing");
+    let k = intrinsics();
+    for _ in 0..4 {
+        // Random depths with holes and jumps, from a random pose; voxel size and truncation varied.
+        let depth: Vec<f32> = (0..k.width * k.height).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { 0.0 } else { rng.uniform(0.3, 5.0) }).collect();
+        let t_wc = pose(rng.uniform(-0.5, 0.5) as f64, rng.uniform(-3.0, 3.0) as f64, [rng.uniform(-2.0, 2.0) as f64, 0.5, rng.uniform(-2.0, 2.0) as f64]);
+        let voxel = rng.uniform(0.01, 0.05);
+        let config = BlockConfig { voxel_size: voxel, truncation: voxel * rng.uniform(2.0, 6.0), max_blocks: 1 << 20 };
+        let (fast, reference) = (touched_blocks(&config, &depth, &k, &t_wc), touched_blocks_ref(&config, &depth, &k, &t_wc));
+        assert!(!reference.is_empty());
+        assert_eq!(fast, reference);
+    }
+}

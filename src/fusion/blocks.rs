@@ -149,14 +149,43 @@ impl BlockVolume {
 /// The blocks `depth` seen from `t_wc` touches within its truncation band, sorted: for every valid
 /// pixel, points along its ray from `d - truncation` to `d + truncation` at most one voxel apart,
 /// each widened by half a voxel plus the pixel's footprint, so that every voxel whose centre falls
-/// on that pixel within the band is covered.
+/// on that pixel within the band is covered. Neighbouring pixels and samples name the same few blocks
+/// over and over: a small direct-mapped table of recent keys skips those before the hash set (the
+/// result is [`touched_blocks_ref`]'s exactly).
 pub fn touched_blocks(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc: &Pose) -> Vec<[i64; 3]> {
+    const RECENT: usize = 4096;
+    let mut recent = vec![[i64::MIN; 3]; RECENT];
+    let mut set: HashSet<[i64; 3], BuildHasherDefault<BlockHasher>> = HashSet::default();
+    for_each_candidate_block(config, depth, k, t_wc, |b| {
+        let slot = (b[0].wrapping_mul(73_856_093) ^ b[1].wrapping_mul(19_349_663) ^ b[2].wrapping_mul(83_492_791)) as usize % RECENT;
+        if recent[slot] != b {
+            recent[slot] = b;
+            set.insert(b);
+        }
+    });
+    let mut out: Vec<[i64; 3]> = set.into_iter().collect();
+    out.sort_unstable();
+    out
+}
+
+/// Plain reference of [`touched_blocks`]: every candidate block into a standard hash set.
+pub fn touched_blocks_ref(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc: &Pose) -> Vec<[i64; 3]> {
+    let mut set = std::collections::HashSet::new();
+    for_each_candidate_block(config, depth, k, t_wc, |b| {
+        set.insert(b);
+    });
+    let mut out: Vec<[i64; 3]> = set.into_iter().collect();
+    out.sort_unstable();
+    out
+}
+
+/// Calls `visit` with every block the sampled truncation band of every valid pixel overlaps (with
+/// repeats).
+fn for_each_candidate_block(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc: &Pose, mut visit: impl FnMut([i64; 3])) {
     let (voxel, trunc) = (config.voxel_size as f64, config.truncation as f64);
     let block = voxel * BLOCK as f64;
     let steps = (2.0 * trunc / voxel).ceil().max(1.0) as usize;
     let (rotation, centre) = (t_wc.rotation_matrix(), t_wc.translation());
-    let mut set: HashSet<[i64; 3], BuildHasherDefault<BlockHasher>> = HashSet::default();
-    let mut last = [i64::MIN; 3];
     for v in 0..k.height {
         for u in 0..k.width {
             let d = depth[(v * k.width + u) as usize] as f64;
@@ -174,20 +203,13 @@ pub fn touched_blocks(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc:
                 for bz in lo.z as i64..=hi.z as i64 {
                     for by in lo.y as i64..=hi.y as i64 {
                         for bx in lo.x as i64..=hi.x as i64 {
-                            let b = [bx, by, bz];
-                            if b != last {
-                                set.insert(b);
-                                last = b;
-                            }
+                            visit([bx, by, bz]);
                         }
                     }
                 }
             }
         }
     }
-    let mut out: Vec<[i64; 3]> = set.into_iter().collect();
-    out.sort_unstable();
-    out
 }
 
 /// A fast hash for block coordinates (the std SipHash dominated the block search): multiply-xor
