@@ -38,7 +38,17 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, stride: u32) -> St
     }
     with_constants(
         &REDUCE_SRC.replace("///ACCUMULATORS", &acc).replace("///BODY", &body).replace("///STORE", &store),
-        &[("M", m), ("K", k), ("KA", ka), ("NB", ka / 8), ("ROWS", rows), ("PARTIALS", partials), ("STRIDE", stride)],
+        &[
+            ("M", m),
+            ("K", k),
+            ("KA", ka),
+            ("NB", ka / 8),
+            ("BLOCKS", upper_blocks(k)),
+            ("ROWS", rows),
+            ("PARTIALS", partials),
+            ("GROUPS_X", partial_sum_groups(k, partials)[0]),
+            ("STRIDE", stride),
+        ],
     )
 }
 
@@ -46,6 +56,19 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, stride: u32) -> St
 /// `out` ([`system_shape`]), whose first `k * k + k + 1` values end up as `H` (row-major), `g` and
 /// the cost `sum w e^2`. Sums run over tiles of `rows_per_partial` rows in row order, then pairwise
 /// over tiles: the same bytes on every run.
+/// 8 x 8 blocks on or above the diagonal of the augmented `(K + 1)`-square system.
+fn upper_blocks(k: u32) -> u32 {
+    let nb = (k + 1).div_ceil(8);
+    nb * (nb + 1) / 2
+}
+
+/// Workgroups of `partial_sums`: one invocation per (partial, block), 64 per workgroup.
+fn partial_sum_groups(k: u32, partials: u32) -> [u32; 3] {
+    let groups = (upper_blocks(k) * partials).div_ceil(64);
+    let x = groups.min(4096);
+    [x, groups.div_ceil(x), 1]
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn record_normal_equations(
     ctx: &GpuContext,
@@ -75,17 +98,13 @@ pub fn record_normal_equations(
     }
     let partials = m.div_ceil(rows_per_partial);
     let entries = k * k + k + 1;
-    let blocks = {
-        let nb = (k + 1).div_ceil(8);
-        nb * (nb + 1) / 2
-    };
     if out.shape != system_shape(m, k, rows_per_partial) || !out.is_contiguous() {
         return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
     }
     let constants = |stride: u32| reduction_source(m, k, rows_per_partial, partials, stride);
     let base = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
     let kernel = ctx.kernel_entry(&format!("{base}_s0"), "partial_sums", || constants(0))?;
-    rec.dispatch(&kernel, &[jac, res, wts, out], [blocks.div_ceil(64), partials, 1])?;
+    rec.dispatch(&kernel, &[jac, res, wts, out], partial_sum_groups(k, partials))?;
     let mut stride = 1;
     while stride < partials {
         let kernel = ctx.kernel_entry(&format!("{base}_s{stride}"), "tree_level", || constants(stride))?;

@@ -9,8 +9,8 @@
 //   `tree_level`:   partial i += partial i + STRIDE (for i a multiple of 2 STRIDE), run with
 //                   STRIDE = 1, 2, 4, ... as separate specialisations, so partial 0 ends up with the
 //                   sum in a fixed pairwise order.
-// Template: src/optim/normal_equations.rs prepends M, K, KA, NB (blocks per side of A), ROWS,
-// PARTIALS, STRIDE and expands the ///-markers into unrolled code (named accumulators).
+// Template: src/optim/normal_equations.rs prepends M, K, KA, NB (blocks per side of A), BLOCKS
+// (NB (NB + 1) / 2), ROWS, PARTIALS, GROUPS_X, STRIDE and expands the ///-markers into unrolled code (named accumulators).
 // Layouts: jac [M, K] row-major; res, wts [M]; partials [PARTIALS, K * K + K + 1] (H row-major,
 // g, cost).
 
@@ -42,15 +42,19 @@ fn store(t: u32, i: u32, j: u32, v: f32) {
     }
 }
 
-// One invocation per upper block (bi <= bj) of A: dispatch (ceil(NB (NB + 1) / 2 / 64), PARTIALS, 1).
+// One invocation per (partial, upper block bi <= bj of A), flattened so that every lane of a
+// workgroup has work (with K = 32 there are only 15 blocks: one workgroup per partial left 49 of 64
+// lanes idle). Consecutive lanes take the blocks of one partial, so they read the same rows.
+// Dispatch (GROUPS_X, ceil(BLOCKS PARTIALS / 64 / GROUPS_X), 1).
 @compute @workgroup_size(64, 1, 1)
 fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let t = gid.y;
-    // Block index -> (bi, bj) with bi <= bj, row by row of the upper triangle.
-    var b = gid.x;
-    if (b >= NB * (NB + 1u) / 2u) {
+    let flat = gid.y * GROUPS_X * 64u + gid.x;
+    if (flat >= BLOCKS * PARTIALS) {
         return;
     }
+    let t = flat / BLOCKS;
+    // Block index -> (bi, bj) with bi <= bj, row by row of the upper triangle.
+    var b = flat % BLOCKS;
     var bi = 0u;
     while (b >= NB - bi) {
         b -= NB - bi;
