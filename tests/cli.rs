@@ -1,5 +1,6 @@
 //! The command line: clear errors (exit status 1, a message naming the problem) for a missing GPU
-//! adapter, unknown commands and arguments, missing datasets; `info` and a short `demo` run.
+//! adapter or an unknown one (bad arguments and files: tests/bad_input.rs); `info`, short `demo`,
+//! `eval` and `run` runs.
 
 use std::process::Command;
 
@@ -30,28 +31,6 @@ fn unknown_adapter_name_lists_the_available_ones() {
     let (ok, _, err) = codemapping(&["info"], &[("CODEMAPPING_ADAPTER", "no-such-gpu-xyz")]);
     assert!(!ok);
     assert!(err.contains("no-such-gpu-xyz") && err.contains("available"), "{err}");
-}
-
-#[test]
-fn bad_command_lines_are_errors() {
-    let (ok, _, err) = codemapping(&["frobnicate"], &[]);
-    assert!(!ok && err.contains("unknown command 'frobnicate'"), "{err}");
-    let (ok, _, err) = codemapping(&["bench", "--runs"], &[]);
-    assert!(!ok && err.contains("--runs") && err.contains("needs a value"), "{err}");
-    let (ok, _, err) = codemapping(&["bench", "--runs", "many"], &[]);
-    assert!(!ok && err.contains("'many' is not a valid number"), "{err}");
-    let (ok, _, err) = codemapping(&["eval", "--dataset", "tum"], &[]);
-    assert!(!ok && err.contains("--path"), "{err}");
-    let (ok, _, err) = codemapping(&["eval", "--dataset", "kitti", "--path", "."], &[]);
-    assert!(!ok && err.contains("kitti"), "{err}");
-    let (ok, _, err) = codemapping(&["info", "--verbose"], &[]);
-    assert!(!ok && err.contains("unexpected argument '--verbose'"), "{err}");
-}
-
-#[test]
-fn missing_dataset_folder_is_named() {
-    let (ok, _, err) = codemapping(&["eval", "--dataset", "tum", "--path", "/nonexistent/tum_seq"], &[]);
-    assert!(!ok && err.contains("/nonexistent/tum_seq"), "{err}");
 }
 
 #[test]

@@ -26,7 +26,7 @@ pub mod slam;
 use crate::data::resize::{to_network_resolution, NETWORK_HEIGHT, NETWORK_WIDTH};
 use crate::data::sparse_sim::{camera_centres, simulate_frame, NoiseMode, SimConfig};
 use crate::data::{Dataset, Frame};
-use crate::Result;
+use crate::{Error, Result};
 
 pub use baselines::{Baseline, SparsePoint, INTERP_BASELINE};
 pub use metrics::{depth_metrics, DepthMetrics, MetricSums};
@@ -149,6 +149,10 @@ pub fn evaluate_baselines(
     seed: u64,
 ) -> Result<EvalReport> {
     let n = frames.unwrap_or(dataset.len()).min(dataset.len());
+    if n == 0 {
+        // Metrics over no frame are all NaN: a mistake of the caller, not a result.
+        return Err(Error::invalid("frames", format!("0 frames of {} selected: at least 1 is needed", dataset.root().display())));
+    }
     let config = SimConfig {
         max_points: points,
         noise,

@@ -1,6 +1,6 @@
 //! The headless GPU context: instance, adapter choice, device and queue.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use crate::{Error, Result};
 
@@ -23,6 +23,9 @@ pub struct GpuContext {
     pub pipelines: Arc<PipelineCache>,
     pub pool: Arc<BufferPool>,
     pub transfers: Arc<TransferCounter>,
+    /// GPU errors that no error scope caught (wgpu's default handler would panic on them), kept
+    /// until [`GpuContext::check_errors`] returns the first as an `Err`.
+    uncaptured: Arc<Mutex<Vec<String>>>,
 }
 
 impl GpuContext {
@@ -58,6 +61,13 @@ impl GpuContext {
             })
             .await
             .map_err(|e| Error::Gpu(format!("could not open device on '{}': {e}", adapter_info.name)))?;
+        // wgpu's default reaction to an error outside an error scope is a panic on whatever thread
+        // hit it; keep the message instead, for the next fallible call to return.
+        let uncaptured = Arc::new(Mutex::new(Vec::new()));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap_or_else(|p| p.into_inner()).push(describe(&e));
+        }));
         Ok(GpuContext {
             device,
             queue,
@@ -67,7 +77,48 @@ impl GpuContext {
             pipelines: Arc::new(PipelineCache::default()),
             pool: Arc::new(BufferPool::default()),
             transfers: Arc::new(TransferCounter::default()),
+            uncaptured,
         })
+    }
+
+    /// `Err` with the first GPU error reported since the last check (an error that no error scope
+    /// caught, e.g. in a submit); the rest are counted in the message and dropped.
+    pub fn check_errors(&self, what: &str) -> Result<()> {
+        let mut errors = self.uncaptured.lock().unwrap_or_else(|p| p.into_inner());
+        if errors.is_empty() {
+            return Ok(());
+        }
+        let more = match errors.len() {
+            1 => String::new(),
+            n => format!(" (and {} more)", n - 1),
+        };
+        let first = errors.remove(0);
+        errors.clear();
+        Err(Error::Gpu(format!("{what}: {first}{more}")))
+    }
+
+    /// Keeps a GPU error for the next [`GpuContext::check_errors`].
+    pub(crate) fn uncaptured_push(&self, message: String) {
+        self.uncaptured.lock().unwrap_or_else(|p| p.into_inner()).push(message);
+    }
+
+    /// Runs `f` inside validation, out-of-memory and internal error scopes: a wgpu error it causes
+    /// comes back as `Err` naming `what`, instead of going to the uncaptured-error handler.
+    pub fn scoped<T>(&self, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+        let scopes = [wgpu::ErrorFilter::Validation, wgpu::ErrorFilter::OutOfMemory, wgpu::ErrorFilter::Internal]
+            .map(|filter| self.device.push_error_scope(filter));
+        let value = f();
+        // Popped innermost first; native wgpu resolves the futures at once.
+        let mut first = None;
+        for scope in scopes.into_iter().rev() {
+            if let Some(e) = pollster::block_on(scope.pop()) {
+                first.get_or_insert(e);
+            }
+        }
+        match first {
+            None => Ok(value),
+            Some(e) => Err(Error::Gpu(format!("{what}: {}", describe(&e)))),
+        }
     }
 
     /// A one-line description: adapter name, backend and device type.
@@ -81,8 +132,19 @@ impl GpuContext {
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map(|_| ())
-            .map_err(|e| Error::Gpu(format!("waiting for the device failed: {e}")))
+            .map_err(|e| Error::Gpu(format!("waiting for the device failed: {e}")))?;
+        self.check_errors("GPU work")
     }
+}
+
+/// A wgpu error on one line, with its description (its `Display` is only "Validation Error").
+fn describe(e: &wgpu::Error) -> String {
+    let text = match e {
+        wgpu::Error::OutOfMemory { .. } => "out of GPU memory".to_string(),
+        wgpu::Error::Validation { description, .. } => format!("validation error: {description}"),
+        wgpu::Error::Internal { description, .. } => format!("internal error: {description}"),
+    };
+    text.split_whitespace().collect::<Vec<_>>().join(" ")
 }
 
 fn no_adapter_message() -> String {

@@ -83,24 +83,29 @@ impl GpuContext {
             return Err(Error::Gpu(format!("kernel {key}: bindings must be numbered 0..n")));
         }
         let bindings = entries.len() as u32;
-        let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(key), entries: &entries });
-        let pipeline_layout = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-            label: Some(key),
-            bind_group_layouts: &[Some(&layout)],
-            immediate_size: 0,
-        });
-        let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(key),
-            source: wgpu::ShaderSource::Wgsl(source.as_str().into()),
-        });
-        let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-            label: Some(&full_key),
-            layout: Some(&pipeline_layout),
-            module: &module,
-            entry_point: Some(entry),
-            compilation_options: Default::default(),
-            cache: None,
-        });
+        // naga accepts what the device may still refuse (a workgroup larger than its limits, too
+        // much workgroup memory): such a kernel is an error naming it, never a panic.
+        let (layout, pipeline) = self.scoped(&format!("kernel {full_key}: pipeline creation failed"), || {
+            let layout = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(key), entries: &entries });
+            let pipeline_layout = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(key),
+                bind_group_layouts: &[Some(&layout)],
+                immediate_size: 0,
+            });
+            let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(key),
+                source: wgpu::ShaderSource::Wgsl(source.as_str().into()),
+            });
+            let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(&full_key),
+                layout: Some(&pipeline_layout),
+                module: &module,
+                entry_point: Some(entry),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+            (layout, pipeline)
+        })?;
         let kernel = Arc::new(Kernel { key: full_key.clone(), pipeline, layout, bindings, source });
         self.pipelines.kernels.lock().unwrap().insert(full_key, kernel.clone());
         Ok(kernel)
@@ -206,11 +211,10 @@ impl<'a> Recorder<'a> {
                 },
             })
             .collect();
-        let bind_group = self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(&kernel.key),
-            layout: &kernel.layout,
-            entries: &entries,
-        });
+        // A binding the device refuses (too large for its limits, misaligned range) is an error.
+        let bind_group = self.ctx.scoped(&format!("kernel {}: binding its buffers failed", kernel.key), || {
+            self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&kernel.key), layout: &kernel.layout, entries: &entries })
+        })?;
         let timestamp_writes = self.profiler.as_mut().and_then(|p| p.next_pass(&kernel.key));
         let mut pass = self.encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some(&kernel.key),
@@ -228,11 +232,38 @@ impl<'a> Recorder<'a> {
         self.dispatches
     }
 
-    /// Submits everything recorded, as one submit.
-    pub fn submit(mut self) -> wgpu::SubmissionIndex {
+    /// Submits everything recorded, as one submit. A GPU error in it is kept by the context and
+    /// returned by the next fallible call (a download, `wait`, `check_errors`); use
+    /// [`Recorder::try_submit`] to get it here.
+    pub fn submit(self) -> wgpu::SubmissionIndex {
+        let ctx = self.ctx;
+        let (index, error) = self.submit_inner();
+        if let Some(e) = error {
+            ctx.uncaptured_push(e);
+        }
+        index
+    }
+
+    /// [`Recorder::submit`], returning a GPU error of the encoding or the submit as `Err`.
+    pub fn try_submit(self) -> Result<wgpu::SubmissionIndex> {
+        match self.submit_inner() {
+            (index, None) => Ok(index),
+            (_, Some(e)) => Err(Error::Gpu(e)),
+        }
+    }
+
+    fn submit_inner(mut self) -> (wgpu::SubmissionIndex, Option<String>) {
         if let Some(p) = self.profiler.as_mut() {
             p.resolve(&mut self.encoder);
         }
-        self.ctx.queue.submit([self.encoder.finish()])
+        let label = format!("submit of {} dispatches", self.dispatches);
+        let (ctx, encoder) = (self.ctx, self.encoder);
+        let mut index = None;
+        let result = ctx.scoped(&label, || index = Some(ctx.queue.submit([encoder.finish()])));
+        let message = result.err().map(|e| match e {
+            Error::Gpu(m) => m,
+            other => other.to_string(),
+        });
+        (index.expect("the closure ran"), message)
     }
 }

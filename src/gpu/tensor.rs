@@ -245,6 +245,8 @@ impl Tensor {
 
     /// Downloads the tensor (`NCHW`, W fastest). Blocks until the GPU is done. Counted as one download.
     pub fn download(&self, ctx: &GpuContext) -> Result<Vec<f32>> {
+        // What was recorded before may have failed; its output is not worth reading.
+        ctx.check_errors("GPU work before a download")?;
         let full_bytes = (self.shape.n as u64) * (self.channel_stride as u64) * (self.shape.hw() as u64) * 4;
         let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("download"),

@@ -269,6 +269,11 @@ impl Mapper {
         let mut fresh = HashSet::new();
         for kf in &s.new_keyframes {
             kf.validate()?;
+            // Without a single sparse point the prediction has no metric scale (its interpolation
+            // channel is empty) and would be fused as garbage.
+            if kf.observations.is_empty() {
+                return Err(Error::invalid(format!("keyframe {}", kf.id), "has no observations: at least one sparse point is needed"));
+            }
             if self.known.contains(&kf.id) || !fresh.insert(kf.id) {
                 return Err(Error::invalid(format!("keyframe {}", kf.id), "was submitted before (ids must be unique)"));
             }
@@ -434,7 +439,7 @@ impl Worker {
             let w = map.weight.as_ref().map(|w| Tensor::upload(&ctx, shape, w)).transpose()?;
             let mut rec = ctx.recorder("mapper re-fusion");
             volume.record_integrate(&ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &r.keyframe.pose, Sign::Add)?;
-            rec.submit();
+            rec.try_submit()?;
         }
         self.on_gpu.clear();
         self.lru.clear();
@@ -559,7 +564,7 @@ impl Worker {
         let gn = GaussNewtonOptions { avg_depth: self.net.avg_depth, ..self.options.gauss_newton };
         let mut rec = self.ctx.recorder("mapper window");
         record_optimise_window(&self.ctx, &mut rec, &members, &pairs, &matches, &self.options.iterations, &gn)?;
-        rec.submit();
+        rec.try_submit()?;
         let depths = self.decode(&w.window)?;
         for (&id, depth) in w.window.iter().zip(depths) {
             let code = self.on_gpu[&id].code.download(&self.ctx)?;
@@ -586,7 +591,7 @@ impl Worker {
         record_network_input(&self.ctx, &mut rec, &upload, self.net.avg_depth, self.net.reproj_avg_px, &input)?;
         let prediction = self.net.record_predict(&self.ctx, &mut rec, &input)?;
         let on_gpu = KeyframeOnGpu::record(&self.ctx, &mut rec, kf.pose, kf.intrinsics, &gray, prediction)?;
-        rec.submit();
+        rec.try_submit()?;
         if let Some(code) = &self.records[&id].code {
             on_gpu.code.write(&self.ctx, code)?;
         }
@@ -617,7 +622,7 @@ impl Worker {
             record_decode_depth(&self.ctx, &mut rec, p0, &k.prediction.jacobian[0], &k.code, a, &depth)?;
             maps.push((depth, k.prediction.log_b[0].clone()));
         }
-        rec.submit();
+        rec.try_submit()?;
         maps.iter()
             .map(|(d, lb)| {
                 let depth = d.download(&self.ctx)?;
@@ -651,7 +656,7 @@ impl Worker {
         }
         let (d, w) = upload(&map)?;
         self.volume.record_integrate(&self.ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &pose, Sign::Add)?;
-        rec.submit();
+        rec.try_submit()?;
         let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
         record.fused = Some(map);
         record.revision = revision;

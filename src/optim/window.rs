@@ -93,6 +93,12 @@ pub fn record_optimise_window(
     iterations: &[u32],
     options: &GaussNewtonOptions,
 ) -> Result<()> {
+    if window.len() < 2 {
+        return Err(Error::invalid("window", format!("{} keyframes: the optimisation needs at least 2", window.len())));
+    }
+    if let Some(&(i, j)) = pairs.iter().find(|&&(i, j)| i == j || i >= window.len() || j >= window.len()) {
+        return Err(Error::invalid("window pairs", format!("pair ({i}, {j}) is not two different keyframes of the {}", window.len())));
+    }
     let levels = window.first().map_or(0, |k| k.images.len());
     if iterations.len() != levels {
         return Err(Error::invalid("iterations per level", format!("{} values for {levels} levels", iterations.len())));
