@@ -65,14 +65,26 @@ impl std::ops::Sub for Transfers {
 
 /// Storage buffers recycled by exact size: a network runs the same shapes every keyframe, so after
 /// the first keyframe no buffer is allocated.
+///
+/// Only sizes that kernel outputs have asked for are kept, at most [`POOL_PER_SIZE`] free buffers
+/// of each: uploads (which never take a pooled buffer) come in sizes of their own (point and match
+/// lists vary per keyframe) and would otherwise pile up for ever, as would the surplus of uploaded
+/// depth maps over the outputs of that size. Dropping a buffer is safe while a recorded command
+/// still uses it (wgpu keeps it alive until that work is done).
 #[derive(Default)]
 pub struct BufferPool {
     free: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
+    /// Sizes requested by [`Tensor::empty`].
+    wanted: Mutex<std::collections::HashSet<u64>>,
     allocated: AtomicU64,
 }
 
+/// Free buffers kept per size (more than a network keeps alive at once of any one shape).
+pub const POOL_PER_SIZE: usize = 64;
+
 impl BufferPool {
     fn take(&self, device: &wgpu::Device, bytes: u64) -> wgpu::Buffer {
+        self.wanted.lock().unwrap().insert(bytes);
         if let Some(buf) = self.free.lock().unwrap().get_mut(&bytes).and_then(|v| v.pop()) {
             return buf;
         }
@@ -93,7 +105,19 @@ impl BufferPool {
         })
     }
     fn give_back(&self, buf: wgpu::Buffer) {
-        self.free.lock().unwrap().entry(buf.size()).or_default().push(buf);
+        if !self.wanted.lock().unwrap().contains(&buf.size()) {
+            return; // dropped: no kernel output of this size
+        }
+        let mut free = self.free.lock().unwrap();
+        let list = free.entry(buf.size()).or_default();
+        if list.len() < POOL_PER_SIZE {
+            list.push(buf);
+        }
+    }
+    /// Buffers and bytes held free in the pool now.
+    pub fn free(&self) -> (usize, u64) {
+        let free = self.free.lock().unwrap();
+        (free.values().map(Vec::len).sum(), free.iter().map(|(size, v)| size * v.len() as u64).sum())
     }
     /// How many buffers were ever created (not recycled).
     pub fn allocated(&self) -> u64 {

@@ -139,6 +139,14 @@ pub struct MapperStats {
     /// Predictions made again for keyframes evicted from the GPU cache.
     pub keyframes_repredicted: u64,
     pub refinements: u64,
+    /// Memory after the last command: GPU buffers created so far (the pool grows only while new
+    /// shapes appear), free buffers' bytes held by the pool, TSDF voxel blocks in use (0 for a
+    /// dense grid), and host bytes of the per-keyframe copies (gray, fused depth and weights,
+    /// code, and the latest depth + uncertainty handed out).
+    pub gpu_buffers_created: u64,
+    pub gpu_pool_free_bytes: u64,
+    pub tsdf_blocks: u64,
+    pub host_keyframe_bytes: u64,
 }
 
 /// [`Mapper::finish`]'s account of every keyframe submitted.
@@ -471,6 +479,7 @@ impl Worker {
                 return;
             };
             self.execute(command, shared, events);
+            self.record_memory(shared);
             lock(&shared.queue).busy = false;
             shared.idle.notify_all();
         }
@@ -525,6 +534,28 @@ impl Worker {
                 }
             }
         }
+    }
+
+    /// Updates the memory figures of [`MapperStats`].
+    fn record_memory(&self, shared: &Shared) {
+        let f = std::mem::size_of::<f32>() as u64;
+        let mut host = 0u64;
+        for r in self.records.values() {
+            host += r.keyframe.gray.data.len() as u64 * f + r.keyframe.observations.len() as u64 * std::mem::size_of::<crate::keyframe::Observation>() as u64;
+            if let Some(m) = &r.fused {
+                host += (m.depth.len() + m.weight.as_ref().map_or(0, Vec::len)) as u64 * f;
+            }
+            host += r.code.as_ref().map_or(0, Vec::len) as u64 * f;
+        }
+        host += lock(&shared.latest).values().map(|d| (d.depth.len() + d.uncertainty.len()) as u64 * f).sum::<u64>();
+        let mut stats = lock(&shared.stats);
+        stats.gpu_buffers_created = self.ctx.pool.allocated();
+        stats.gpu_pool_free_bytes = self.ctx.pool.free().1;
+        stats.tsdf_blocks = match &self.volume {
+            Volume::Blocks(b) => b.allocated() as u64,
+            Volume::Dense(_) => 0,
+        };
+        stats.host_keyframe_bytes = host;
     }
 
     fn mesh(&self) -> Result<Mesh> {
