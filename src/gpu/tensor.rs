@@ -77,6 +77,8 @@ pub struct BufferPool {
     /// Sizes requested by [`Tensor::empty`].
     wanted: Mutex<std::collections::HashSet<u64>>,
     allocated: AtomicU64,
+    /// Buffers created because no free one of the size was in the pool (uploads not counted).
+    grown: AtomicU64,
 }
 
 /// Free buffers kept per size (more than a network keeps alive at once of any one shape).
@@ -88,6 +90,7 @@ impl BufferPool {
         if let Some(buf) = self.free.lock().unwrap().get_mut(&bytes).and_then(|v| v.pop()) {
             return buf;
         }
+        self.grown.fetch_add(1, Ordering::Relaxed);
         self.new_buffer(device, bytes, false)
     }
 
@@ -113,6 +116,11 @@ impl BufferPool {
         if list.len() < POOL_PER_SIZE {
             list.push(buf);
         }
+    }
+    /// Buffers created for kernel outputs because the pool had none free of the size: flat once
+    /// every shape has been seen (uploads, which always make a buffer, are not counted).
+    pub fn grown(&self) -> u64 {
+        self.grown.load(Ordering::Relaxed)
     }
     /// Buffers and bytes held free in the pool now.
     pub fn free(&self) -> (usize, u64) {

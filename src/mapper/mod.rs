@@ -139,8 +139,8 @@ pub struct MapperStats {
     /// Predictions made again for keyframes evicted from the GPU cache.
     pub keyframes_repredicted: u64,
     pub refinements: u64,
-    /// Memory after the last command: GPU buffers created so far (the pool grows only while new
-    /// shapes appear), free buffers' bytes held by the pool, TSDF voxel blocks in use (0 for a
+    /// Memory after the last command: GPU buffers the pool had to create for kernel outputs (it
+    /// grows only while new shapes appear; uploads are not counted), free buffers' bytes held by the pool, TSDF voxel blocks in use (0 for a
     /// dense grid), and host bytes of the per-keyframe copies (gray, fused depth and weights,
     /// code, and the latest depth + uncertainty handed out).
     pub gpu_buffers_created: u64,
@@ -549,7 +549,7 @@ impl Worker {
         }
         host += lock(&shared.latest).values().map(|d| (d.depth.len() + d.uncertainty.len()) as u64 * f).sum::<u64>();
         let mut stats = lock(&shared.stats);
-        stats.gpu_buffers_created = self.ctx.pool.allocated();
+        stats.gpu_buffers_created = self.ctx.pool.grown();
         stats.gpu_pool_free_bytes = self.ctx.pool.free().1;
         stats.tsdf_blocks = match &self.volume {
             Volume::Blocks(b) => b.allocated() as u64,

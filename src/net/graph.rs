@@ -162,12 +162,13 @@ impl Architecture {
                 "reshape" => {
                     arity(1)?;
                     let dims = field(nv, "shape", &ctx)?.as_array().filter(|a| a.len() == 3).ok_or_else(|| err(&ctx, "'shape' must be [C, H, W]"))?;
-                    let d: Vec<u32> = dims.iter().map(|x| x.as_u64().unwrap_or(0) as u32).collect();
+                    // Each entry a u32 (no silent truncation), the product in u64 (no overflow).
+                    let d: Vec<u32> = dims.iter().map(|x| x.as_u64().filter(|&v| v <= u32::MAX as u64).unwrap_or(0) as u32).collect();
                     if d.contains(&0) {
-                        return Err(err(&ctx, "'shape' entries must be positive integers"));
+                        return Err(err(&ctx, "'shape' entries must be positive integers below 2^32"));
                     }
                     let s = shape_of(inputs[0]);
-                    if (d[0] * d[1] * d[2]) as usize != s.numel() {
+                    if d.iter().map(|&v| v as u64).product::<u64>() != s.numel() as u64 {
                         return Err(err(&ctx, format!("cannot reshape {} values to {:?}", s.numel(), d)));
                     }
                     (Op::Reshape { c: d[0], h: d[1], w: d[2] }, Shape::new(1, d[0], d[1], d[2]))
@@ -180,7 +181,8 @@ impl Architecture {
                         m => return Err(err(&ctx, format!("unknown upsampling mode '{m}'"))),
                     };
                     let s = shape_of(inputs[0]);
-                    (Op::Upsample2x(mode), Shape::new(1, s.c, 2 * s.h, 2 * s.w))
+                    let (h, w) = s.h.checked_mul(2).zip(s.w.checked_mul(2)).ok_or_else(|| err(&ctx, format!("upsampling {s} overflows")))?;
+                    (Op::Upsample2x(mode), Shape::new(1, s.c, h, w))
                 }
                 "concat" => {
                     if inputs.len() < 2 {
@@ -193,7 +195,7 @@ impl Architecture {
                         if (s.h, s.w) != (first.h, first.w) {
                             return Err(err(&ctx, format!("inputs differ in size: {} vs {}", first, s)));
                         }
-                        c += s.c;
+                        c = s.c.checked_add(c).ok_or_else(|| err(&ctx, "channel count overflows"))?;
                     }
                     (Op::Concat, Shape::new(1, c, first.h, first.w))
                 }
