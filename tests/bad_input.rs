@@ -517,6 +517,16 @@ static CASES: &[Case] = &[
     Case { name: "intrinsics fx = 0", layer: Api, expect: E(&["intrinsics", "focal lengths must be finite and > 0", "fx 0"]), run: |_| Intrinsics::new(0.0, 500.0, 320.0, 240.0, 640, 480).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "intrinsics fy < 0", layer: Api, expect: E(&["intrinsics", "fy -5"]), run: |_| Intrinsics::new(500.0, -5.0, 320.0, 240.0, 640, 480).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "intrinsics principal point NaN", layer: Api, expect: E(&["intrinsics", "principal point"]), run: |_| Intrinsics::new(500.0, 500.0, f64::NAN, 240.0, 640, 480).map(|_| String::new()).map_err(|e| e.to_string()) },
+    Case { name: "intrinsics finite but huge (found by fuzzing)", layer: Api, expect: E(&["intrinsics", "beyond 1e12 px"]), run: |_| Intrinsics::new(1e306, 500.0, 320.0, 240.0, 640, 480).map(|_| String::new()).map_err(|e| e.to_string()) },
+    Case { name: "weights reshape whose dims overflow (found by fuzzing)", layer: Api, expect: E(&["codemapping.arch", "cannot reshape"]), run: |_| weights_error(&rewrite_weights(|_, m| {
+        let arch = &m["codemapping.arch"];
+        let at = arch.find(r#""op": "reshape""#).expect("the fixture has a reshape");
+        let (head, tail) = arch.split_at(at);
+        let start = tail.find(r#""shape": ["#).unwrap() + r#""shape": ["#.len();
+        let end = start + tail[start..].find(']').unwrap();
+        let edited = format!("{head}{}65536, 65536, 1{}", &tail[..start], &tail[end..]);
+        m.insert("codemapping.arch".into(), edited);
+    })) },
     Case { name: "keyframe intrinsics fx < 0", layer: Api, expect: E(&["keyframe 1: intrinsics", "fx -30"]), run: |e| submit_edited(e, |k| k.intrinsics.fx = -30.0) },
     Case { name: "C: intrinsics fx = 0", layer: CAbi, expect: E(&["ErrInvalid", "keyframe 1: intrinsics", "fx 0"]), run: |e| c_submit_edited(e, |k| k.kf.intrinsics.fx = 0.0) },
     Case { name: "C: intrinsics fy NaN", layer: CAbi, expect: E(&["ErrInvalid", "keyframe 1: intrinsics", "fy NaN"]), run: |e| c_submit_edited(e, |k| k.kf.intrinsics.fy = f64::NAN) },

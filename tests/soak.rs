@@ -183,9 +183,10 @@ fn soak() {
     assert_eq!(s.keyframes_submitted, n);
     assert_eq!(s.windows_processed + s.windows_coalesced, n, "{s:?}");
 
-    // Memory, from the end of the first turn (all shapes seen, the room observed once) on.
-    let Some(warm) = samples.iter().find(|(k, ..)| *k >= TURN) else {
-        eprintln!("soak: fewer than {TURN} keyframes, no memory check");
+    // Memory, from a quarter turn after the first (all shapes seen, the room observed once, and
+    // the windows that straddle the two turns done) on.
+    let Some(warm) = samples.iter().find(|(k, ..)| *k >= TURN + TURN / 4) else {
+        eprintln!("soak: fewer than {} keyframes, no memory check", TURN + TURN / 4);
         return;
     };
     let last = samples.last().unwrap();

@@ -7,6 +7,11 @@ use glam::{DMat3, DMat4, DQuat, DVec2, DVec3, DVec4};
 
 use crate::{Error, Result};
 
+/// Largest magnitude of a focal length or principal point (px) that validation accepts. Found by
+/// fuzzing: a finite 1e306 passed validation, then resizing to the network resolution made it
+/// infinite, after the mapper had accepted the keyframe.
+pub const MAX_INTRINSIC: f64 = 1e12;
+
 /// Pinhole intrinsics of an image of `width` x `height` pixels (pixel centres at integers).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Intrinsics {
@@ -33,7 +38,8 @@ impl Intrinsics {
         Ok(k)
     }
 
-    /// Focal lengths finite and > 0, principal point finite, sizes > 0.
+    /// Focal lengths finite and > 0, principal point finite, sizes > 0, and every value within
+    /// [`MAX_INTRINSIC`] (so that rescaling to any image size stays finite).
     pub fn validate(&self) -> Result<()> {
         if !(self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0) {
             return Err(Error::invalid(
@@ -50,6 +56,15 @@ impl Intrinsics {
                 format!(
                     "principal point must be finite, got cx {} cy {}",
                     self.cx, self.cy
+                ),
+            ));
+        }
+        if [self.fx, self.fy, self.cx, self.cy].iter().any(|v| v.abs() > MAX_INTRINSIC) {
+            return Err(Error::invalid(
+                "intrinsics",
+                format!(
+                    "fx {} fy {} cx {} cy {}: values beyond {MAX_INTRINSIC:e} px are not a camera",
+                    self.fx, self.fy, self.cx, self.cy
                 ),
             ));
         }
