@@ -65,17 +65,32 @@ impl std::ops::Sub for Transfers {
 
 /// Storage buffers recycled by exact size: a network runs the same shapes every keyframe, so after
 /// the first keyframe no buffer is allocated.
+///
+/// Only sizes that kernel outputs have asked for are kept, at most [`POOL_PER_SIZE`] free buffers
+/// of each: uploads (which never take a pooled buffer) come in sizes of their own (point and match
+/// lists vary per keyframe) and would otherwise pile up for ever, as would the surplus of uploaded
+/// depth maps over the outputs of that size. Dropping a buffer is safe while a recorded command
+/// still uses it (wgpu keeps it alive until that work is done).
 #[derive(Default)]
 pub struct BufferPool {
     free: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
+    /// Sizes requested by [`Tensor::empty`].
+    wanted: Mutex<std::collections::HashSet<u64>>,
     allocated: AtomicU64,
+    /// Buffers created because no free one of the size was in the pool (uploads not counted).
+    grown: AtomicU64,
 }
+
+/// Free buffers kept per size (more than a network keeps alive at once of any one shape).
+pub const POOL_PER_SIZE: usize = 64;
 
 impl BufferPool {
     fn take(&self, device: &wgpu::Device, bytes: u64) -> wgpu::Buffer {
+        self.wanted.lock().unwrap().insert(bytes);
         if let Some(buf) = self.free.lock().unwrap().get_mut(&bytes).and_then(|v| v.pop()) {
             return buf;
         }
+        self.grown.fetch_add(1, Ordering::Relaxed);
         self.new_buffer(device, bytes, false)
     }
 
@@ -93,7 +108,24 @@ impl BufferPool {
         })
     }
     fn give_back(&self, buf: wgpu::Buffer) {
-        self.free.lock().unwrap().entry(buf.size()).or_default().push(buf);
+        if !self.wanted.lock().unwrap().contains(&buf.size()) {
+            return; // dropped: no kernel output of this size
+        }
+        let mut free = self.free.lock().unwrap();
+        let list = free.entry(buf.size()).or_default();
+        if list.len() < POOL_PER_SIZE {
+            list.push(buf);
+        }
+    }
+    /// Buffers created for kernel outputs because the pool had none free of the size: flat once
+    /// every shape has been seen (uploads, which always make a buffer, are not counted).
+    pub fn grown(&self) -> u64 {
+        self.grown.load(Ordering::Relaxed)
+    }
+    /// Buffers and bytes held free in the pool now.
+    pub fn free(&self) -> (usize, u64) {
+        let free = self.free.lock().unwrap();
+        (free.values().map(Vec::len).sum(), free.iter().map(|(size, v)| size * v.len() as u64).sum())
     }
     /// How many buffers were ever created (not recycled).
     pub fn allocated(&self) -> u64 {
@@ -245,6 +277,8 @@ impl Tensor {
 
     /// Downloads the tensor (`NCHW`, W fastest). Blocks until the GPU is done. Counted as one download.
     pub fn download(&self, ctx: &GpuContext) -> Result<Vec<f32>> {
+        // What was recorded before may have failed; its output is not worth reading.
+        ctx.check_errors("GPU work before a download")?;
         let full_bytes = (self.shape.n as u64) * (self.channel_stride as u64) * (self.shape.hw() as u64) * 4;
         let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("download"),

@@ -139,6 +139,14 @@ pub struct MapperStats {
     /// Predictions made again for keyframes evicted from the GPU cache.
     pub keyframes_repredicted: u64,
     pub refinements: u64,
+    /// Memory after the last command: GPU buffers the pool had to create for kernel outputs (it
+    /// grows only while new shapes appear; uploads are not counted), free buffers' bytes held by the pool, TSDF voxel blocks in use (0 for a
+    /// dense grid), and host bytes of the per-keyframe copies (gray, fused depth and weights,
+    /// code, and the latest depth + uncertainty handed out).
+    pub gpu_buffers_created: u64,
+    pub gpu_pool_free_bytes: u64,
+    pub tsdf_blocks: u64,
+    pub host_keyframe_bytes: u64,
 }
 
 /// [`Mapper::finish`]'s account of every keyframe submitted.
@@ -269,6 +277,11 @@ impl Mapper {
         let mut fresh = HashSet::new();
         for kf in &s.new_keyframes {
             kf.validate()?;
+            // Without a single sparse point the prediction has no metric scale (its interpolation
+            // channel is empty) and would be fused as garbage.
+            if kf.observations.is_empty() {
+                return Err(Error::invalid(format!("keyframe {}", kf.id), "has no observations: at least one sparse point is needed"));
+            }
             if self.known.contains(&kf.id) || !fresh.insert(kf.id) {
                 return Err(Error::invalid(format!("keyframe {}", kf.id), "was submitted before (ids must be unique)"));
             }
@@ -434,7 +447,7 @@ impl Worker {
             let w = map.weight.as_ref().map(|w| Tensor::upload(&ctx, shape, w)).transpose()?;
             let mut rec = ctx.recorder("mapper re-fusion");
             volume.record_integrate(&ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &r.keyframe.pose, Sign::Add)?;
-            rec.submit();
+            rec.try_submit()?;
         }
         self.on_gpu.clear();
         self.lru.clear();
@@ -466,6 +479,7 @@ impl Worker {
                 return;
             };
             self.execute(command, shared, events);
+            self.record_memory(shared);
             lock(&shared.queue).busy = false;
             shared.idle.notify_all();
         }
@@ -522,6 +536,28 @@ impl Worker {
         }
     }
 
+    /// Updates the memory figures of [`MapperStats`].
+    fn record_memory(&self, shared: &Shared) {
+        let f = std::mem::size_of::<f32>() as u64;
+        let mut host = 0u64;
+        for r in self.records.values() {
+            host += r.keyframe.gray.data.len() as u64 * f + r.keyframe.observations.len() as u64 * std::mem::size_of::<crate::keyframe::Observation>() as u64;
+            if let Some(m) = &r.fused {
+                host += (m.depth.len() + m.weight.as_ref().map_or(0, Vec::len)) as u64 * f;
+            }
+            host += r.code.as_ref().map_or(0, Vec::len) as u64 * f;
+        }
+        host += lock(&shared.latest).values().map(|d| (d.depth.len() + d.uncertainty.len()) as u64 * f).sum::<u64>();
+        let mut stats = lock(&shared.stats);
+        stats.gpu_buffers_created = self.ctx.pool.grown();
+        stats.gpu_pool_free_bytes = self.ctx.pool.free().1;
+        stats.tsdf_blocks = match &self.volume {
+            Volume::Blocks(b) => b.allocated() as u64,
+            Volume::Dense(_) => 0,
+        };
+        stats.host_keyframe_bytes = host;
+    }
+
     fn mesh(&self) -> Result<Mesh> {
         self.volume.mesh(&self.ctx, self.options.mesh_min_weight)
     }
@@ -559,7 +595,7 @@ impl Worker {
         let gn = GaussNewtonOptions { avg_depth: self.net.avg_depth, ..self.options.gauss_newton };
         let mut rec = self.ctx.recorder("mapper window");
         record_optimise_window(&self.ctx, &mut rec, &members, &pairs, &matches, &self.options.iterations, &gn)?;
-        rec.submit();
+        rec.try_submit()?;
         let depths = self.decode(&w.window)?;
         for (&id, depth) in w.window.iter().zip(depths) {
             let code = self.on_gpu[&id].code.download(&self.ctx)?;
@@ -586,7 +622,7 @@ impl Worker {
         record_network_input(&self.ctx, &mut rec, &upload, self.net.avg_depth, self.net.reproj_avg_px, &input)?;
         let prediction = self.net.record_predict(&self.ctx, &mut rec, &input)?;
         let on_gpu = KeyframeOnGpu::record(&self.ctx, &mut rec, kf.pose, kf.intrinsics, &gray, prediction)?;
-        rec.submit();
+        rec.try_submit()?;
         if let Some(code) = &self.records[&id].code {
             on_gpu.code.write(&self.ctx, code)?;
         }
@@ -617,7 +653,7 @@ impl Worker {
             record_decode_depth(&self.ctx, &mut rec, p0, &k.prediction.jacobian[0], &k.code, a, &depth)?;
             maps.push((depth, k.prediction.log_b[0].clone()));
         }
-        rec.submit();
+        rec.try_submit()?;
         maps.iter()
             .map(|(d, lb)| {
                 let depth = d.download(&self.ctx)?;
@@ -651,7 +687,7 @@ impl Worker {
         }
         let (d, w) = upload(&map)?;
         self.volume.record_integrate(&self.ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &pose, Sign::Add)?;
-        rec.submit();
+        rec.try_submit()?;
         let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
         record.fused = Some(map);
         record.revision = revision;
