@@ -788,6 +788,10 @@ static CASES: &[Case] = &[
     Case { name: "CLI: --path missing", layer: Cli, expect: E(&["--path", "is required"]), run: |_| cli(&["eval", "--dataset", "tum"]) },
     Case { name: "CLI: unexpected argument", layer: Cli, expect: E(&["unexpected argument '--verbose'"]), run: |_| cli(&["info", "--verbose"]) },
     Case { name: "CLI: unknown command", layer: Cli, expect: E(&["unknown command 'frobnicate'"]), run: |_| cli(&["frobnicate"]) },
+    Case { name: "CLI: synth without --out", layer: Cli, expect: E(&["--out", "is required"]), run: |_| cli(&["synth"]) },
+    Case { name: "CLI: synth with 0 scenes", layer: Cli, expect: E(&["synth", "at least 1 scene", "got 0"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--scenes", "0"]) },
+    Case { name: "CLI: synth image too small", layer: Cli, expect: E(&["synth image size", "8x240"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--width", "8"]) },
+    Case { name: "CLI: synth texture folder missing", layer: Cli, expect: E(&["/nonexistent/frames", "texture folder not found"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--textures", "/nonexistent/frames"]) },
     // GPU: what naga accepts and the device refuses must be an error, not a wgpu panic.
     Case { name: "kernel with a workgroup larger than the device allows", layer: Api, expect: E(&["kernel too_wide@main", "pipeline creation failed", "Workgroup size [1024, 1024, 1]"]), run: |e| {
         let src = "@group(0) @binding(0) var<storage, read_write> x: array<f32>;\n@compute @workgroup_size(1024, 1024, 1) fn main(@builtin(global_invocation_id) g: vec3<u32>) { x[g.x] = 1.0; }\n";
