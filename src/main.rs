@@ -67,8 +67,8 @@ ENVIRONMENT:
     WGPU_BACKEND          restrict backends (vulkan, metal, dx12, gl)
 ";
 
-/// Weights used when none are given: architecture v1 trained on 7-Scenes redkitchen and HoloLens
-/// office (weights_tools/MODEL_CARD.md), f16, 326 KB.
+/// Weights used when none are given: architecture v2 trained on 7-Scenes redkitchen, HoloLens office
+/// and 50 synthetic scenes (weights_tools/MODEL_CARD.md), f32, 643 KB.
 use codemapping::net::EMBEDDED_WEIGHTS_NOTE as DEFAULT_WEIGHTS_NOTE;
 
 /// Minimal flag parser: `--name value` pairs and boolean `--name` switches.
