@@ -51,7 +51,7 @@ USAGE:
                                               into voxel blocks: timing (JSON) and mesh
     codemapping synth --out DIR [--scenes 10] [--frames-per-scene 20] [--seed S]
                      [--width 320] [--height 240] [--textures DIR]... [--kinect]
-                     [--contact-sheet FILE.png] [--overwrite]
+                     [--contact-sheet FILE.png] [--overwrite] [--quiet]
                                               procedurally furnished rooms ray-cast on the GPU
                                               along hand-held paths: gray, exact 16-bit depth,
                                               pose per frame (7-Scenes layout, one folder per
