@@ -88,6 +88,13 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let ones = vec![1.0f32; (h * w) as usize];
     let ones_t = Tensor::upload(ctx, Shape::new(1, 1, h, w), &ones).unwrap();
     blocks.record_integrate(ctx, &mut rec, &ones_t, &ones, Some(&ones_t), &k, &pose, Sign::Add).unwrap();
+    // The synthetic-scene ray caster.
+    let scene = codemapping::synth::random_scene(&mut codemapping::data::rng::Rng::new(1), 2);
+    let textures = codemapping::synth::Textures { count: 2, size: 4, data: vec![0.5; 32] };
+    let gpu_scene = codemapping::synth::SceneOnGpu::upload(ctx, &scene, &textures).unwrap();
+    let small_k = codemapping::keyframe::Intrinsics::new(20.0, 20.0, 8.0, 6.0, 16, 12).unwrap();
+    let cast = Tensor::empty(ctx, Shape::new(1, codemapping::synth::raycast::RAYCAST_CHANNELS, 12, 16));
+    codemapping::synth::record_raycast(ctx, &mut rec, &gpu_scene, &small_k, &pose, &cast).unwrap();
     rec.submit();
     ctx.wait().unwrap();
 

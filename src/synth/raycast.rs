@@ -64,7 +64,7 @@ pub fn record_raycast(ctx: &GpuContext, rec: &mut Recorder, scene: &SceneOnGpu, 
         return Err(Error::invalid("ray-cast output", format!("{} (expected contiguous {want})", out.shape)));
     }
     let (w, h, s) = (k.width, k.height, scene.texture_size);
-    let kernel = ctx.kernel(&format!("synth_raycast_{w}x{h}_t{s}"), || {
+    let kernel = ctx.kernel(&format!("raycast_{w}x{h}_t{s}"), || {
         with_constants(RAYCAST_SRC, &[("W", w), ("H", h), ("TEX_SIZE", s)])
     })?;
     let frame = frame_buffer((scene.primitive_count, scene.light_count, scene.ambient), k, t_wc);
