@@ -198,11 +198,19 @@ pub struct SceneSpec {
 /// Scene `index` of a run seeded with `seed`, textured from `crops` (may be empty).
 pub fn scene_spec(seed: u64, index: u32, crops: &[Vec<f32>], options: &SynthOptions) -> Result<SceneSpec> {
     let mut rng = Rng::for_stream(seed, 1 + index as u64);
-    let scene = random_scene(&mut rng, TEXTURES_PER_SCENE);
-    let textures = textures::texture_set(&mut rng, crops, TEXTURES_PER_SCENE);
-    let intrinsics = random_intrinsics(&mut rng, options.width, options.height)?;
-    let poses = random_trajectory(&mut rng, &scene, options.frames_per_scene)?;
-    Ok(SceneSpec { scene, textures, intrinsics, poses })
+    // A room too cluttered for a collision-free path is replaced by the next one of the same stream
+    // (deterministic), so that one unlucky draw does not end a long run.
+    let mut last_error = None;
+    for _ in 0..8 {
+        let scene = random_scene(&mut rng, TEXTURES_PER_SCENE);
+        let textures = textures::texture_set(&mut rng, crops, TEXTURES_PER_SCENE);
+        let intrinsics = random_intrinsics(&mut rng, options.width, options.height)?;
+        match random_trajectory(&mut rng, &scene, options.frames_per_scene) {
+            Ok(poses) => return Ok(SceneSpec { scene, textures, intrinsics, poses }),
+            Err(e) => last_error = Some(e),
+        }
+    }
+    Err(last_error.expect("8 attempts"))
 }
 
 /// Gray image and depth of one ray-cast frame (`raw`: the kernel's 4 planes) after the camera and
