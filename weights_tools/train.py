@@ -5,8 +5,10 @@
         --train /work/shards/7scenes:1 --train /work/shards/hololens_office:1 \
         --val /work/shards/tum_fr3_cabinet --out /work/checkpoints/run1 --minutes 50
 
-Each `--train FOLDER[:WEIGHT]` is a shard folder written by `codemapping make-training-data`; a batch draws
-its samples from the folders with probability proportional to WEIGHT (default 1), uniformly within one.
+Each `--train FOLDER[:WEIGHT[:MAX]]` is a shard folder written by `codemapping make-training-data`, or a
+folder of such folders (one per `codemapping synth` scene; the first MAX by name when given) read as one
+source; a batch draws its samples from the sources with probability proportional to WEIGHT (default 1),
+uniformly within one.
 All shards are held in memory (as stored, F16), about 0.54 MB per sample.
 
 Per step: random horizontal flip, gray gain/bias jitter, depth-scale augmentation (GT depth and the
