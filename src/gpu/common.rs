@@ -11,7 +11,13 @@ const PROXIMITY_SRC: &str = include_str!("../../wgsl/common/proximity.wgsl");
 
 /// 1-D element count spread over a 2-D grid of 256-wide workgroups (stays under 65535 per axis).
 pub(crate) fn flat_workgroups(len: u32) -> [u32; 3] {
-    let groups = len.div_ceil(256).max(1);
+    flat_workgroups_of(len, 256)
+}
+
+/// [`flat_workgroups`] for workgroups of `size` invocations; the kernel's flat index is
+/// `gid.y * x * size + gid.x` with `x` the first value returned.
+pub(crate) fn flat_workgroups_of(len: u32, size: u32) -> [u32; 3] {
+    let groups = len.div_ceil(size).max(1);
     let x = groups.min(4096);
     [x, groups.div_ceil(x), 1]
 }

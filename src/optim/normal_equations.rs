@@ -4,6 +4,7 @@
 
 use std::fmt::Write;
 
+use crate::gpu::common::flat_workgroups_of;
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -64,9 +65,7 @@ fn upper_blocks(k: u32) -> u32 {
 
 /// Workgroups of `partial_sums`: one invocation per (partial, block), 64 per workgroup.
 fn partial_sum_groups(k: u32, partials: u32) -> [u32; 3] {
-    let groups = (upper_blocks(k) * partials).div_ceil(64);
-    let x = groups.min(4096);
-    [x, groups.div_ceil(x), 1]
+    flat_workgroups_of(upper_blocks(k) * partials, 64)
 }
 
 #[allow(clippy::too_many_arguments)]
