@@ -415,6 +415,15 @@ pub(crate) fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
 }
 
+/// Writes a `camera.txt` that [`read_camera_file`] reads, with a comment naming `producer`.
+pub fn write_camera_file(path: &Path, k: &Intrinsics, depth_scale: f64, producer: &str) -> Result<()> {
+    let text = format!(
+        "# fx fy cx cy width height depth_scale ({producer})\n{:.6} {:.6} {:.6} {:.6} {} {} {}\n",
+        k.fx, k.fy, k.cx, k.cy, k.width, k.height, depth_scale
+    );
+    std::fs::write(path, text).map_err(|e| Error::io(path, e))
+}
+
 /// A `camera.txt`: `fx fy cx cy width height [depth_scale]` (one line; `#` comments allowed).
 pub fn read_camera_file(path: &Path) -> Result<(Intrinsics, Option<f64>)> {
     let text = read_text(path)?;

@@ -140,3 +140,15 @@ pub fn read_pose_file(path: &Path) -> Result<Option<Pose>> {
         .map(Some)
         .map_err(|e| Error::dataset(path, e.to_string()))
 }
+
+/// Writes `pose` as [`read_pose_file`] reads it: 4 rows of 4 values, row-major, 9 decimals.
+pub fn write_pose_file(path: &Path, pose: &Pose) -> Result<()> {
+    let m = pose.to_row_major();
+    let mut text = String::new();
+    for r in 0..4 {
+        let row: Vec<String> = (0..4).map(|c| format!("{:.9}", m[4 * r + c])).collect();
+        text.push_str(&row.join(" "));
+        text.push('\n');
+    }
+    std::fs::write(path, text).map_err(|e| Error::io(path, e))
+}

@@ -14,7 +14,9 @@ use std::path::{Path, PathBuf};
 
 use glam::{DMat4, DVec3, Vec3};
 
+use crate::data::dataset::write_camera_file;
 use crate::data::image_io::{save_depth_png, save_gray_png};
+use crate::data::seven_scenes::write_pose_file;
 use crate::data::rng::Rng;
 use crate::gpu::GpuContext;
 use crate::keyframe::{DepthImage, GrayImage, Intrinsics, Pose};
@@ -168,25 +170,6 @@ pub fn random_trajectory(rng: &mut Rng, scene: &Scene, frames: u32) -> Result<Ve
     Err(Error::invalid("synth trajectory", "no collision-free path found in 500 attempts (room too cluttered)"))
 }
 
-fn write_pose(path: &Path, pose: &Pose) -> Result<()> {
-    let m = pose.to_row_major();
-    let mut text = String::new();
-    for r in 0..4 {
-        let row: Vec<String> = (0..4).map(|c| format!("{:.9}", m[4 * r + c])).collect();
-        text.push_str(&row.join(" "));
-        text.push('\n');
-    }
-    std::fs::write(path, text).map_err(|e| Error::io(path, e))
-}
-
-fn write_camera(path: &Path, k: &Intrinsics) -> Result<()> {
-    let text = format!(
-        "# fx fy cx cy width height depth_scale (codemapping synth)\n{:.6} {:.6} {:.6} {:.6} {} {} {}\n",
-        k.fx, k.fy, k.cx, k.cy, k.width, k.height, DEPTH_SCALE
-    );
-    std::fs::write(path, text).map_err(|e| Error::io(path, e))
-}
-
 /// One scene's content, drawn from its own random stream (so scene i does not depend on the others).
 pub struct SceneSpec {
     pub scene: Scene,
@@ -251,7 +234,7 @@ pub fn generate(ctx: &GpuContext, out: &Path, options: &SynthOptions, mut progre
         let spec = scene_spec(options.seed, s, &crops, options)?;
         let k = &spec.intrinsics;
         let gpu = SceneOnGpu::upload(ctx, &spec.scene, &spec.textures)?;
-        write_camera(&dir.join("camera.txt"), k)?;
+        write_camera_file(&dir.join("camera.txt"), k, DEPTH_SCALE, "codemapping synth")?;
         for (f, pose) in spec.poses.iter().enumerate() {
             let raw = raycast(ctx, &gpu, k, pose)?;
             let mut rng = Rng::for_stream(options.seed ^ 0x5EED_F4A3, ((s as u64) << 32) | f as u64);
@@ -262,7 +245,7 @@ pub fn generate(ctx: &GpuContext, out: &Path, options: &SynthOptions, mut progre
             let stem = dir.join(format!("frame-{f:06}"));
             save_gray_png(&stem.with_extension("gray.png"), &GrayImage::new(k.width, k.height, gray)?)?;
             save_depth_png(&stem.with_extension("depth.png"), &DepthImage::new(k.width, k.height, depth)?, DEPTH_SCALE)?;
-            write_pose(&stem.with_extension("pose.txt"), pose)?;
+            write_pose_file(&stem.with_extension("pose.txt"), pose)?;
             progress(s * options.frames_per_scene + f as u32 + 1, total);
         }
     }
