@@ -2,17 +2,9 @@
 //! adapter or an unknown one (bad arguments and files: tests/bad_input.rs); `info`, short `demo`,
 //! `eval` and `run` runs.
 
-use std::process::Command;
+mod common;
 
-fn codemapping(args: &[&str], env: &[(&str, &str)]) -> (bool, String, String) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_codemapping"));
-    cmd.args(args).env("XDG_RUNTIME_DIR", "/tmp");
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    let out = cmd.output().expect("run codemapping");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
-}
+use common::run_cli as codemapping;
 
 #[test]
 fn no_adapter_tells_what_to_install() {

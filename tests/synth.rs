@@ -445,11 +445,7 @@ fn raycast_convenience_matches_the_recorded_kernel() {
 fn cli_renders_a_scene_that_make_training_data_reads() {
     let dir = std::env::temp_dir().join(format!("codemapping_synth_cli_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let bin = env!("CARGO_BIN_EXE_codemapping");
-    let run = |args: &[&str]| {
-        let out = std::process::Command::new(bin).args(args).env("XDG_RUNTIME_DIR", "/tmp").output().unwrap();
-        (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
-    };
+    let run = |args: &[&str]| common::run_cli(args, &[]);
     let out = dir.to_str().unwrap();
     let sheet = dir.join("sheet.png");
     let (ok, stdout, err) = run(&["synth", "--out", out, "--scenes", "2", "--frames-per-scene", "2", "--seed", "9", "--contact-sheet", sheet.to_str().unwrap(), "--quiet"]);
