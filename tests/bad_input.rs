@@ -135,7 +135,7 @@ fn blocks() -> MapperOptions {
     MapperOptions::new(VolumeConfig::Blocks(BlockConfig { voxel_size: 0.05, truncation: 0.2, max_blocks: 1024 }))
 }
 fn c_options() -> CmOptions {
-    CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.05, truncation_voxels: 4.0, queue_capacity: 0, max_blocks: 1024 }
+    CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.05, truncation_voxels: 4.0, queue_capacity: 0, max_blocks: 1024, retained_keyframes: 0 }
 }
 
 /// A valid 32x24 keyframe facing a wall at 2 m, with 12 points on it.
@@ -732,6 +732,10 @@ static CASES: &[Case] = &[
         let o = MapperOptions { queue_capacity: 0, ..blocks() };
         Mapper::new(small_weights(), o).map(|_| String::new()).map_err(|e| e.to_string())
     } },
+    Case { name: "mapper retains fewer keyframes than a window", layer: Api, expect: E(&["mapper options", "retained keyframes 4 (>= 8)"]), run: |_| {
+        let o = MapperOptions { retained_keyframes: 4, ..blocks() };
+        Mapper::new(small_weights(), o).map(|_| String::new()).map_err(|e| e.to_string())
+    } },
     Case { name: "voxel size negative", layer: Api, expect: E(&["voxel size", "-0.1 must be finite and > 0"]), run: |_| {
         let o = MapperOptions::new(VolumeConfig::Blocks(BlockConfig { voxel_size: -0.1, truncation: 0.2, max_blocks: 16 }));
         Mapper::new(small_weights(), o).map(|_| String::new()).map_err(|e| e.to_string())
@@ -742,6 +746,7 @@ static CASES: &[Case] = &[
     Case { name: "C: truncation below one voxel", layer: CAbi, expect: E(&["ErrInvalid", "truncation", "0.5 voxels"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { truncation_voxels: 0.5, ..c_options() }) },
     Case { name: "C: truncation NaN", layer: CAbi, expect: E(&["ErrInvalid", "truncation", "NaN"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { truncation_voxels: f32::NAN, ..c_options() }) },
     Case { name: "C: voxel size 0", layer: CAbi, expect: E(&["ErrInvalid", "voxel size", "0 must be finite"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { voxel_size: 0.0, ..c_options() }) },
+    Case { name: "C: retained keyframes below a window", layer: CAbi, expect: E(&["ErrInvalid", "retained keyframes 3"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { retained_keyframes: 3, ..c_options() }) },
     Case { name: "C: dense volume with empty bounds", layer: CAbi, expect: E(&["ErrInvalid", "TSDF bounds"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { max_blocks: 0, ..c_options() }) },
     Case { name: "C: NULL mapper to every call", layer: CAbi, expect: E(&["ErrNull", "mapper is NULL"]), run: |_| unsafe {
         let (mut w, mut h, mut r, mut nv, mut nt) = (0u32, 0u32, 0u32, 0usize, 0usize);

@@ -312,3 +312,44 @@ fn block_search_filter_changes_nothing() {
         assert_eq!(fast, reference);
     }
 }
+
+/// A host snapshot restored into a new volume (as after a device fault) holds the same bytes, and
+/// both volumes go on identically: dense grid and voxel blocks. A snapshot of the other kind or
+/// configuration is refused.
+#[test]
+fn a_restored_snapshot_continues_like_the_original() {
+    use codemapping::fusion::{BlockConfig, Volume, VolumeConfig};
+    let mut rng = Rng::fresh("a_restored_snapshot_continues_like_the_original");
+    let k = intrinsics();
+    let views = [pose(0.05, -0.1, [0.1, 0.0, 0.0]), pose(-0.1, 0.15, [-0.2, 0.1, 0.1]), pose(0.0, 0.05, [0.05, -0.05, 0.0])];
+    let maps: Vec<Vec<f32>> = views.iter().map(|p| render(&k, p, plane_z(1.5)).iter().map(|d| d + rng.uniform(-0.03, 0.03)).collect()).collect();
+    let dense = VolumeConfig::Dense(TsdfConfig::covering([-1.0, -1.0, 1.0], [1.0, 1.0, 2.0], 0.05, 3.0).unwrap());
+    let blocks = VolumeConfig::Blocks(BlockConfig { voxel_size: 0.04, truncation: 0.12, max_blocks: 4096 });
+    let fuse_into = |volume: &mut Volume, i: usize| {
+        let mut rec = ctx().recorder("test");
+        let t = upload(&maps[i], &k);
+        volume.record_integrate(ctx(), &mut rec, &t, &maps[i], None, &k, &views[i], Sign::Add).unwrap();
+        rec.submit();
+    };
+    for config in [dense, blocks] {
+        let mut original = Volume::new(ctx(), config).unwrap();
+        fuse_into(&mut original, 0);
+        fuse_into(&mut original, 1);
+        let snapshot = original.snapshot(ctx()).unwrap();
+        assert!(snapshot.bytes() > 0);
+        let mut restored = Volume::restore(ctx(), config, &snapshot).unwrap();
+        assert!(restored.snapshot(ctx()).unwrap() == snapshot, "{config:?}: the restored volume holds other bytes");
+        fuse_into(&mut original, 2);
+        fuse_into(&mut restored, 2);
+        let (a, b) = (original.snapshot(ctx()).unwrap(), restored.snapshot(ctx()).unwrap());
+        assert!(a == b && a != snapshot, "{config:?}: the volumes diverge after the next map");
+    }
+    let dense_snapshot = Volume::new(ctx(), dense).unwrap().snapshot(ctx()).unwrap();
+    let err = Volume::restore(ctx(), blocks, &dense_snapshot).err().expect("a dense snapshot into blocks").to_string();
+    assert!(err.contains("TSDF snapshot"), "{err}");
+    let smaller = VolumeConfig::Blocks(BlockConfig { voxel_size: 0.05, truncation: 0.12, max_blocks: 4096 });
+    let mut volume = Volume::new(ctx(), blocks).unwrap();
+    fuse_into(&mut volume, 0);
+    let err = Volume::restore(ctx(), smaller, &volume.snapshot(ctx()).unwrap()).err().expect("other voxels").to_string();
+    assert!(err.contains("TSDF block snapshot"), "{err}");
+}

@@ -192,3 +192,98 @@ fn a_device_fault_is_reported_and_survived() {
     let (ta, tb) = (faulty.1.triangles.len() as f64, reference.1.triangles.len() as f64);
     assert!(tb > 100.0 && (ta - tb).abs() <= 0.02 * tb, "mesh {ta} vs {tb} triangles");
 }
+
+/// Beyond `retained_keyframes`, the keyframes least recently in a window are frozen: their host
+/// copies go (host memory stays bounded), their fused maps stay in the volume, the final report
+/// still lists them, and a window naming one goes on without it.
+#[test]
+fn old_keyframes_are_frozen_and_host_memory_stays_bounded() {
+    let mut rng = Rng::fresh("old_keyframes_are_frozen_and_host_memory_stays_bounded");
+    let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
+    let options = MapperOptions { retained_keyframes: 8, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
+    let mut mapper = Mapper::new(weights(), options).unwrap();
+    let mut one_keyframe_bytes = 0;
+    for i in 0..24u64 {
+        let window: Vec<u64> = (i.saturating_sub(3)..=i).collect();
+        mapper.submit(WindowSubmission { new_keyframes: vec![keyframe(i, &mut rng)], window }).unwrap();
+        mapper.flush();
+        let s = mapper.stats();
+        if i == 0 {
+            one_keyframe_bytes = s.host_keyframe_bytes;
+        }
+        assert!(s.keyframes_retained <= 8, "after keyframe {i}: {s:?}");
+        // At most 8 keyframes' copies, each with at most one extra map the snapshot holds.
+        assert!(s.host_keyframe_bytes as f64 <= 8.0 * 1.25 * one_keyframe_bytes as f64, "after keyframe {i}: {s:?}");
+        assert_eq!(s.keyframes_frozen + s.keyframes_retained, i + 1, "{s:?}");
+    }
+    let s = mapper.stats();
+    assert!(s.keyframes_frozen >= 16 && s.host_snapshot_bytes > 0, "{s:?}");
+    assert!(mapper.depth(0).is_none(), "a frozen keyframe's depth is no longer held");
+    assert!(mapper.depth(23).is_some());
+    let before = mapper.extract_mesh().unwrap();
+    // A window naming a frozen keyframe: refined without it.
+    let revision = mapper.depth(23).unwrap().revision;
+    mapper.submit(WindowSubmission { new_keyframes: vec![], window: vec![0, 22, 23] }).unwrap();
+    mapper.flush();
+    assert_eq!(mapper.depth(23).unwrap().revision, revision + 1, "keyframe 23 was refined once more");
+    let after = mapper.extract_mesh().unwrap();
+    // The frozen keyframes' maps are still fused: the left end of the wall, seen only by the
+    // first keyframes (the camera slides right 2 cm per keyframe), is still meshed.
+    let min_x = |m: &codemapping::fusion::Mesh| m.positions.iter().map(|p| p[0]).fold(f32::INFINITY, f32::min);
+    assert!(after.triangles.len() > 100 && (min_x(&after) - min_x(&before)).abs() < 0.04, "{} vs {}", min_x(&after), min_x(&before));
+    let report = mapper.finish().unwrap();
+    assert_eq!(report.stats.frozen_window_members, 1, "{:?}", report.stats);
+    assert_eq!(report.stats.windows_failed, 0, "{:?}", report.failures);
+    let ids: Vec<u64> = report.done.iter().map(|d| d.0).collect();
+    assert_eq!(ids, (0..24).collect::<Vec<_>>(), "every keyframe is accounted for, frozen ones too");
+    assert!(report.done.iter().take(16).all(|d| d.1 >= 1), "frozen keyframes keep their last revision: {:?}", report.done);
+}
+
+/// A device fault after keyframes were frozen: the new device's volume starts from the host
+/// snapshot (the frozen maps are gone from the host), the keyframes refined or added since are
+/// re-fused, and the result matches a fault-free run up to summation order.
+#[test]
+fn a_device_fault_after_freezing_restores_the_snapshot() {
+    let mut rng = Rng::fresh("a_device_fault_after_freezing_restores_the_snapshot");
+    let keyframes: Vec<Keyframe> = (0..16).map(|i| keyframe(i, &mut rng)).collect();
+    let run = |fault: bool| {
+        let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
+        let options = MapperOptions { retained_keyframes: 8, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
+        let mut mapper = Mapper::new(weights(), options).unwrap();
+        for kf in &keyframes {
+            let mut window: Vec<u64> = (kf.id.saturating_sub(2)..=kf.id).collect();
+            if kf.id == 13 {
+                if fault {
+                    mapper.inject_gpu_fault();
+                } else {
+                    window = vec![13];
+                }
+            }
+            mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window }).unwrap();
+            mapper.flush();
+        }
+        let depths: Vec<Option<Vec<u32>>> = (0..16).map(|id| mapper.depth(id).map(|d| d.depth.iter().map(|v| v.to_bits()).collect())).collect();
+        let mesh = mapper.extract_mesh().unwrap();
+        (depths, mesh, mapper.finish().unwrap())
+    };
+    let (faulty, reference) = (run(true), run(false));
+    let report = &faulty.2;
+    assert_eq!(report.stats.windows_failed, 1, "{:?}", report.failures);
+    let message = &report.failures[0].1;
+    // Frozen at keyframe 11 down to 6..=11; 10 and 11 refined since, 12 and 13 added since.
+    assert!(message.contains("restored from its snapshot and 4 keyframes re-fused"), "{message}");
+    assert!(report.stats.keyframes_frozen >= 6 && report.stats.keyframes_frozen == reference.2.stats.keyframes_frozen, "{:?}", report.stats);
+    assert_eq!(report.done.len(), 16);
+    assert!(faulty.0.iter().filter(|d| d.is_some()).count() >= 6);
+    for (id, (a, b)) in faulty.0.iter().zip(&reference.0).enumerate() {
+        assert!(a == b, "keyframe {id}: depth (or its being frozen) differs from the fault-free reference");
+    }
+    // Vertex by vertex: every vertex of one mesh has one of the other within 1 mm (summation
+    // order only); a rebuild that lost the frozen maps moves the wall's left end by >= 1 voxel.
+    let (a, b) = (&faulty.1, &reference.1);
+    assert!(b.triangles.len() > 100);
+    for (x, y) in [(a, b), (b, a)] {
+        let far = x.positions.iter().filter(|p| y.positions.iter().all(|q| (0..3).map(|i| (p[i] - q[i]).powi(2)).sum::<f32>() > 1e-6)).count();
+        assert!(far as f64 <= 0.005 * x.positions.len() as f64, "{far} of {} vertices have no counterpart within 1 mm", x.positions.len());
+    }
+}

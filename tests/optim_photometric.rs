@@ -8,6 +8,7 @@ mod common;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
 use codemapping::optim::photometric::*;
+use codemapping::optim::warp::warp_ref;
 use codemapping::optim::FactorOutputs;
 use common::*;
 use glam::{DQuat, DVec3};
@@ -116,6 +117,12 @@ fn reference_jacobian_matches_finite_differences() {
         for p in 0..h * w {
             let (x, y) = (p % w, p / w);
             if wts[p] == 0.0 || wp[p] == 0.0 || wm[p] == 0.0 || x < 3 || y < 3 || x + 4 > w || y + 4 > h {
+                continue;
+            }
+            // Sobel is exact on the ramp only away from j's border too (it clamps there).
+            let prox = p0[p] as f64 + (0..nc).map(|c| jac[c * h * w + p] as f64 * code[c] as f64).sum::<f64>();
+            let uv = warp_ref(&pair, x as f64, y as f64, prox).expect("a valid residual has a warp").uv;
+            if uv[0] < 2.0 || uv[1] < 2.0 || uv[0] > (w - 3) as f64 || uv[1] > (h - 3) as f64 {
                 continue;
             }
             let fd = (rp[p] as f64 - rm[p] as f64) / (2.0 * eps as f64);

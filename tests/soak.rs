@@ -6,13 +6,17 @@
 //! CODEMAPPING_SOAK_SECONDS=900 CODEMAPPING_SOAK_CSV=soak.csv cargo test --test soak -- --ignored --nocapture
 //! ```
 //!
+//! `CODEMAPPING_SOAK_RETAINED` (default 24) sets [`MapperOptions::retained_keyframes`] low, so that
+//! keyframes start being frozen within minutes on lavapipe.
+//!
 //! The camera circles inside a textured box room (one turn per [`TURN`] keyframes), so the
 //! observed volume stops growing after the first turn. The producer submits each keyframe with
 //! the window of its 3 predecessors as soon as the mapper has at most one window pending (the
 //! mapper's own rate). Checked at the end: every keyframe is accounted for, GPU buffers stop being
 //! created after the first turn, the pool's free bytes stay bounded, the TSDF block count grows
-//! only with the observed volume, and host memory grows by no more than the per-keyframe copies
-//! the mapper keeps (DEVELOPERS.md, "Mapper").
+//! only with the observed volume, and host memory is flat: the retained keyframes' copies stop
+//! growing once the retention limit is reached, and so does the process's RSS (DEVELOPERS.md,
+//! "Mapper").
 
 use std::io::Write;
 use std::time::{Duration, Instant};
@@ -123,11 +127,13 @@ fn soak() {
     let max_keyframes = env_number("CODEMAPPING_SOAK_KEYFRAMES", 10_000.0) as u64;
     let csv_path = std::env::var("CODEMAPPING_SOAK_CSV").unwrap_or_else(|_| std::env::temp_dir().join("codemapping-soak.csv").display().to_string());
     let mut csv = std::fs::File::create(&csv_path).unwrap();
-    writeln!(csv, "elapsed_s,keyframes,windows_processed,windows_coalesced,windows_failed,rss_mib,hwm_mib,gpu_buffers_created,gpu_pool_free_mib,tsdf_blocks,host_keyframe_mib").unwrap();
+    writeln!(csv, "elapsed_s,keyframes,windows_processed,windows_coalesced,windows_failed,rss_mib,hwm_mib,gpu_buffers_created,gpu_pool_free_mib,tsdf_blocks,host_keyframe_mib,keyframes_retained,keyframes_frozen,host_snapshot_mib").unwrap();
 
     let landmarks = landmarks();
     let volume = VolumeConfig::Blocks(BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 32768 });
-    let mut mapper = Mapper::new(codemapping::net::embedded_weights().unwrap(), MapperOptions::new(volume)).unwrap();
+    let retained = env_number("CODEMAPPING_SOAK_RETAINED", 24.0) as usize;
+    let options = MapperOptions { retained_keyframes: retained, ..MapperOptions::new(volume) };
+    let mut mapper = Mapper::new(codemapping::net::embedded_weights().unwrap(), options).unwrap();
     let start = Instant::now();
     let mut samples: Vec<(u64, f64, MapperStats)> = Vec::new();
     let mut sample = |n: u64, mapper: &Mapper, csv: &mut std::fs::File| {
@@ -136,7 +142,7 @@ fn soak() {
         let mib = |b: u64| b as f64 / (1 << 20) as f64;
         writeln!(
             csv,
-            "{:.1},{n},{},{},{},{rss:.1},{hwm:.1},{},{:.2},{},{:.2}",
+            "{:.1},{n},{},{},{},{rss:.1},{hwm:.1},{},{:.2},{},{:.2},{},{},{:.2}",
             start.elapsed().as_secs_f64(),
             s.windows_processed,
             s.windows_coalesced,
@@ -144,7 +150,10 @@ fn soak() {
             s.gpu_buffers_created,
             mib(s.gpu_pool_free_bytes),
             s.tsdf_blocks,
-            mib(s.host_keyframe_bytes)
+            mib(s.host_keyframe_bytes),
+            s.keyframes_retained,
+            s.keyframes_frozen,
+            mib(s.host_snapshot_bytes)
         )
         .unwrap();
         csv.flush().unwrap();
@@ -193,8 +202,23 @@ fn soak() {
     assert_eq!(last.2.gpu_buffers_created, warm.2.gpu_buffers_created, "GPU buffers created after warm-up");
     assert!(samples.iter().all(|(_, _, st)| st.gpu_pool_free_bytes <= 512 << 20), "the pool's free bytes stay bounded");
     assert!(last.2.tsdf_blocks as f64 <= warm.2.tsdf_blocks as f64 * 1.10 + 64.0, "TSDF blocks {} after the first turn, {} at the end", warm.2.tsdf_blocks, last.2.tsdf_blocks);
-    let host_growth = (last.2.host_keyframe_bytes - warm.2.host_keyframe_bytes) as f64 / (1 << 20) as f64;
-    let rss_growth = last.1 - warm.1;
-    eprintln!("soak: after warm-up RSS +{rss_growth:.1} MiB, host copies +{host_growth:.1} MiB over {} keyframes", n - warm.0);
-    assert!(rss_growth <= 2.0 * host_growth + 128.0, "RSS grew {rss_growth:.1} MiB, the keyframe copies {host_growth:.1} MiB");
+    // Host: the retention limit is reached before the warm-up ends (it must be below TURN), so the
+    // copies never exceed their peak before it, and RSS stays within allocator noise of it.
+    assert!(retained < TURN as usize, "CODEMAPPING_SOAK_RETAINED {retained} must be below {TURN}");
+    let peak = |range: &[(u64, f64, MapperStats)]| range.iter().map(|(_, _, st)| st.host_keyframe_bytes).max().unwrap_or(0);
+    let split = samples.iter().position(|(k, ..)| *k >= warm.0).expect("warm is a sample");
+    let (copies_before, copies_after) = (peak(&samples[..=split]), peak(&samples[split..]));
+    let rss_growth = samples[split..].iter().map(|(_, rss, _)| rss - warm.1).fold(f64::MIN, f64::max);
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    eprintln!(
+        "soak: after warm-up (keyframe {}), over {} keyframes: RSS at most +{rss_growth:.1} MiB; host copies peak {:.1} MiB before, {:.1} MiB after; {} frozen",
+        warm.0,
+        n - warm.0,
+        mib(copies_before),
+        mib(copies_after),
+        last.2.keyframes_frozen
+    );
+    assert!(last.2.keyframes_retained as usize <= retained && last.2.keyframes_frozen > 0, "{:?}", last.2);
+    assert!(copies_after as f64 <= 1.05 * copies_before as f64, "host copies grew after warm-up: {} -> {} bytes", copies_before, copies_after);
+    assert!(rss_growth <= 48.0, "RSS grew {rss_growth:.1} MiB after warm-up");
 }

@@ -36,6 +36,7 @@ pub struct CmOptions {
     pub truncation_voxels: f32,
     pub queue_capacity: u32,
     pub max_blocks: u32,
+    pub retained_keyframes: u32,
 }
 
 #[repr(C)]
@@ -215,6 +216,9 @@ pub unsafe extern "C" fn cm_mapper_create(weights_path: *const c_char, options: 
         if o.queue_capacity > 0 {
             mo.queue_capacity = o.queue_capacity as usize;
         }
+        if o.retained_keyframes > 0 {
+            mo.retained_keyframes = o.retained_keyframes as usize;
+        }
         let mapper = Mapper::new(weights, mo)?;
         let h = Box::new(CmMapper { mapper: Some(mapper), pending_mesh: None });
         // SAFETY: checked non-NULL.
@@ -285,7 +289,7 @@ pub unsafe extern "C" fn cm_get_depth(
             return Err(null("depth"));
         }
         let h = unsafe { handle(m)? };
-        let d = mapper(h)?.depth(id).ok_or_else(|| Fail(CmStatus::ErrNotFound, format!("keyframe {id} has no depth yet")))?;
+        let d = mapper(h)?.depth(id).ok_or_else(|| Fail(CmStatus::ErrNotFound, format!("keyframe {id} has no depth: not predicted yet, or frozen (retained_keyframes)")))?;
         // SAFETY: checked non-NULL.
         unsafe {
             *width = d.intrinsics.width;

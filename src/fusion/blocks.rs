@@ -138,11 +138,27 @@ impl BlockVolume {
         rec.dispatch(&kernel, &[depth, weight.unwrap_or(depth), &params, &self.pool, &table], [n.min(65535), n.div_ceil(65535), 1])
     }
 
-    /// Downloads the allocated blocks.
+    /// Downloads the allocated blocks (only the used part of the pool crosses the bus).
     pub fn download(&self, ctx: &GpuContext) -> Result<BlockGrid> {
-        let all = self.pool.download(ctx)?;
-        let used = self.slots.len() * BLOCK_VOXELS * 2;
-        Ok(BlockGrid { voxel_size: self.config.voxel_size, slots: self.slots.clone(), sums: all[..used].to_vec() })
+        let sums = self.pool.download_prefix(ctx, self.slots.len() * BLOCK_VOXELS * 2)?;
+        Ok(BlockGrid { voxel_size: self.config.voxel_size, slots: self.slots.clone(), sums })
+    }
+
+    /// A new volume holding `grid` (a [`BlockVolume::download`] of a volume with this
+    /// configuration's voxel size): its blocks keep their slots, the rest of the pool is empty.
+    pub fn restore(ctx: &GpuContext, config: BlockConfig, grid: &BlockGrid) -> Result<BlockVolume> {
+        let n = grid.slots.len();
+        let slots_dense = grid.slots.values().all(|&s| (s as usize) < n) && grid.slots.values().collect::<HashSet<_>>().len() == n;
+        if grid.voxel_size != config.voxel_size || n > config.max_blocks as usize || grid.sums.len() != n * BLOCK_VOXELS * 2 || !slots_dense {
+            return Err(Error::invalid(
+                "TSDF block snapshot",
+                format!("{n} blocks of {} m voxels ({} sums) do not fit a pool of {} blocks of {} m", grid.voxel_size, grid.sums.len(), config.max_blocks, config.voxel_size),
+            ));
+        }
+        let mut volume = BlockVolume::new(ctx, config)?;
+        volume.pool.write_prefix(ctx, &grid.sums)?;
+        volume.slots = grid.slots.clone();
+        Ok(volume)
     }
 }
 

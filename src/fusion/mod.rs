@@ -35,6 +35,24 @@ impl VolumeConfig {
     }
 }
 
+/// A volume's contents on the host.
+#[derive(Clone, Debug, PartialEq)]
+pub enum VolumeSnapshot {
+    Dense(TsdfGrid),
+    Blocks(blocks::BlockGrid),
+}
+
+impl VolumeSnapshot {
+    /// Host bytes held.
+    pub fn bytes(&self) -> u64 {
+        let sums = match self {
+            VolumeSnapshot::Dense(g) => g.sums.len(),
+            VolumeSnapshot::Blocks(g) => g.sums.len() + g.slots.len() * 8,
+        };
+        sums as u64 * 4
+    }
+}
+
 /// A volume of either kind, behind one interface.
 pub enum Volume {
     Dense(TsdfVolume),
@@ -67,6 +85,24 @@ impl Volume {
             Volume::Dense(v) => v.record_integrate(ctx, rec, depth, weight, k, t_wc, sign),
             Volume::Blocks(v) => v.record_integrate(ctx, rec, depth, depth_host, weight, k, t_wc, sign),
         }
+    }
+
+    /// A host copy of the volume ([`Volume::restore`] makes it a volume again, e.g. on a new
+    /// device after a fault).
+    pub fn snapshot(&self, ctx: &crate::gpu::GpuContext) -> crate::Result<VolumeSnapshot> {
+        Ok(match self {
+            Volume::Dense(v) => VolumeSnapshot::Dense(v.download(ctx)?),
+            Volume::Blocks(v) => VolumeSnapshot::Blocks(v.download(ctx)?),
+        })
+    }
+
+    /// A new volume of `config` holding `snapshot`, which must come from a volume of that kind.
+    pub fn restore(ctx: &crate::gpu::GpuContext, config: VolumeConfig, snapshot: &VolumeSnapshot) -> crate::Result<Volume> {
+        Ok(match (config, snapshot) {
+            (VolumeConfig::Dense(c), VolumeSnapshot::Dense(g)) if g.config == c => Volume::Dense(TsdfVolume::restore(ctx, g)?),
+            (VolumeConfig::Blocks(c), VolumeSnapshot::Blocks(g)) => Volume::Blocks(BlockVolume::restore(ctx, c, g)?),
+            _ => return Err(crate::Error::invalid("TSDF snapshot", "was taken from a volume of another configuration")),
+        })
     }
 
     /// Downloads the volume and extracts its mesh.

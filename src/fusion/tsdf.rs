@@ -165,6 +165,13 @@ impl TsdfVolume {
         Ok(TsdfGrid { config: self.config, sums: self.voxels.download(ctx)? })
     }
 
+    /// A new volume holding `grid` (a [`TsdfVolume::download`]).
+    pub fn restore(ctx: &GpuContext, grid: &TsdfGrid) -> Result<TsdfVolume> {
+        let volume = TsdfVolume::new(ctx, grid.config)?;
+        volume.voxels.write(ctx, &grid.sums)?;
+        Ok(volume)
+    }
+
     /// Resets every voxel to empty.
     pub fn clear(&self, ctx: &GpuContext) -> Result<()> {
         fill(ctx, &self.voxels)

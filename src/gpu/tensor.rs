@@ -275,11 +275,52 @@ impl Tensor {
         self.storage.buffer()
     }
 
+    /// Overwrites the first `data.len()` values of a contiguous tensor (e.g. the used part of a
+    /// pool); the rest is unchanged. Counted as one upload; ordering as [`Tensor::write`].
+    pub fn write_prefix(&self, ctx: &GpuContext, data: &[f32]) -> Result<()> {
+        if data.len() > self.shape.numel() || !self.is_contiguous() {
+            return Err(Error::invalid("tensor upload", format!("{} values into a tensor of shape {}", data.len(), self.shape)));
+        }
+        if !data.is_empty() {
+            ctx.queue.write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
+            ctx.transfers.count_upload((data.len() * 4) as u64);
+        }
+        Ok(())
+    }
+
+    /// Downloads the first `len` values of a contiguous tensor (only those cross the bus).
+    /// Blocks until the GPU is done. Counted as one download.
+    pub fn download_prefix(&self, ctx: &GpuContext, len: usize) -> Result<Vec<f32>> {
+        if len > self.shape.numel() || !self.is_contiguous() {
+            return Err(Error::invalid("tensor download", format!("{len} values from a tensor of shape {}", self.shape)));
+        }
+        let mut values = self.download_values(ctx, len as u64 * 4)?;
+        values.truncate(len);
+        Ok(values)
+    }
+
     /// Downloads the tensor (`NCHW`, W fastest). Blocks until the GPU is done. Counted as one download.
     pub fn download(&self, ctx: &GpuContext) -> Result<Vec<f32>> {
+        let full_bytes = (self.shape.n as u64) * (self.channel_stride as u64) * (self.shape.hw() as u64) * 4;
+        let all = self.download_values(ctx, full_bytes)?;
+        if self.is_contiguous() {
+            let mut all = all;
+            all.truncate(self.shape.numel());
+            return Ok(all);
+        }
+        let hw = self.shape.hw();
+        let mut out = Vec::with_capacity(self.shape.numel());
+        for n in 0..self.shape.n as usize {
+            let base = (n * self.channel_stride as usize + self.channel_offset as usize) * hw;
+            out.extend_from_slice(&all[base..base + self.shape.c as usize * hw]);
+        }
+        Ok(out)
+    }
+
+    /// The buffer's first `full_bytes` (a multiple of 4) as values; counts the download.
+    fn download_values(&self, ctx: &GpuContext, full_bytes: u64) -> Result<Vec<f32>> {
         // What was recorded before may have failed; its output is not worth reading.
         ctx.check_errors("GPU work before a download")?;
-        let full_bytes = (self.shape.n as u64) * (self.channel_stride as u64) * (self.shape.hw() as u64) * 4;
         let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("download"),
             size: full_bytes.max(4),
@@ -303,18 +344,7 @@ impl Tensor {
             bytemuck::cast_slice(&view).to_vec()
         };
         staging.unmap();
-        ctx.transfers.count_download(self.shape.numel() as u64 * 4);
-        if self.is_contiguous() {
-            let mut all = all;
-            all.truncate(self.shape.numel());
-            return Ok(all);
-        }
-        let hw = self.shape.hw();
-        let mut out = Vec::with_capacity(self.shape.numel());
-        for n in 0..self.shape.n as usize {
-            let base = (n * self.channel_stride as usize + self.channel_offset as usize) * hw;
-            out.extend_from_slice(&all[base..base + self.shape.c as usize * hw]);
-        }
-        Ok(out)
+        ctx.transfers.count_download(full_bytes);
+        Ok(all)
     }
 }

@@ -12,6 +12,12 @@
 //!
 //! Keyframes are held at the network resolution: gray area-resized, intrinsics and observations
 //! scaled. Depth maps handed back are at that resolution, with those intrinsics.
+//!
+//! Host memory is bounded by [`MapperOptions::retained_keyframes`]: beyond it, the keyframes
+//! least recently in a window are *frozen*. Their fused maps stay in the volume, but their host
+//! copies (image, fused map, code, latest depth) are dropped, so they are never refined again and
+//! [`Mapper::depth`] no longer has them. Before freezing, the worker takes a host snapshot of the
+//! volume, from which a device-fault rebuild starts (the frozen maps are not needed again).
 
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -19,9 +25,9 @@ use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
-use crate::fusion::{Mesh, Sign, Volume, VolumeConfig};
+use crate::fusion::{Mesh, Sign, Volume, VolumeConfig, VolumeSnapshot};
 use crate::gpu::common::uncertainty_in_metres;
-use crate::gpu::{GpuContext, Shape, Tensor};
+use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
 use crate::net::{Network, Weights};
@@ -54,6 +60,10 @@ pub struct MapperOptions {
     /// Weight each fused pixel by its predicted uncertainty sigma (m): `1 / (1 + (sigma / s0)^2)`
     /// with `s0` this value; `None`: weight 1. (Not measured yet: off by default.)
     pub uncertainty_weight: Option<f32>,
+    /// Keyframes whose host copies are kept (~0.8 MB each at 256x192) and so can still be refined
+    /// (>= [`MAX_WINDOW`]). Beyond it, the least recently windowed quarter of this number is frozen
+    /// at once (module docs); `usize::MAX`: never freeze.
+    pub retained_keyframes: usize,
 }
 
 impl MapperOptions {
@@ -68,15 +78,19 @@ impl MapperOptions {
             max_fusion_depth: 4.0,
             mesh_min_weight: 0.5,
             uncertainty_weight: None,
+            retained_keyframes: 128,
         }
     }
 
     fn validate(&self) -> Result<()> {
         self.volume.validate()?;
-        if self.queue_capacity == 0 || self.gpu_keyframes < MAX_WINDOW {
+        if self.queue_capacity == 0 || self.gpu_keyframes < MAX_WINDOW || self.retained_keyframes < MAX_WINDOW {
             return Err(Error::invalid(
                 "mapper options",
-                format!("queue capacity {} (>= 1), GPU keyframes {} (>= {MAX_WINDOW})", self.queue_capacity, self.gpu_keyframes),
+                format!(
+                    "queue capacity {} (>= 1), GPU keyframes {} (>= {MAX_WINDOW}), retained keyframes {} (>= {MAX_WINDOW})",
+                    self.queue_capacity, self.gpu_keyframes, self.retained_keyframes
+                ),
             ));
         }
         if !(self.max_fusion_depth > 0.0 && self.mesh_min_weight >= 0.0) {
@@ -139,21 +153,29 @@ pub struct MapperStats {
     /// Predictions made again for keyframes evicted from the GPU cache.
     pub keyframes_repredicted: u64,
     pub refinements: u64,
+    /// Keyframes frozen beyond [`MapperOptions::retained_keyframes`].
+    pub keyframes_frozen: u64,
+    /// Window entries left out because that keyframe was frozen.
+    pub frozen_window_members: u64,
     /// Memory after the last command: GPU buffers the pool had to create for kernel outputs (it
-    /// grows only while new shapes appear; uploads are not counted), free buffers' bytes held by the pool, TSDF voxel blocks in use (0 for a
-    /// dense grid), and host bytes of the per-keyframe copies (gray, fused depth and weights,
-    /// code, and the latest depth + uncertainty handed out).
+    /// grows only while new shapes appear; uploads are not counted), free buffers' bytes held by
+    /// the pool, TSDF voxel blocks in use (0 for a dense grid), keyframes retained on the host,
+    /// host bytes of their copies (gray, observations, fused depth and weights, the map the
+    /// snapshot holds where it differs, code, and the latest depth + uncertainty handed out), and
+    /// host bytes of the volume snapshot.
     pub gpu_buffers_created: u64,
     pub gpu_pool_free_bytes: u64,
     pub tsdf_blocks: u64,
+    pub keyframes_retained: u64,
     pub host_keyframe_bytes: u64,
+    pub host_snapshot_bytes: u64,
 }
 
 /// [`Mapper::finish`]'s account of every keyframe submitted.
 #[derive(Clone, Debug)]
 pub struct MapperReport {
     pub stats: MapperStats,
-    /// Keyframes with depth, and their last revision.
+    /// Keyframes with depth (frozen ones included), and their last revision.
     pub done: Vec<(u64, u32)>,
     /// Keyframes submitted whose window failed before they were predicted.
     pub failed: Vec<u64>,
@@ -181,6 +203,8 @@ struct Shared {
     /// Signalled whenever the worker finishes a command.
     idle: Condvar,
     latest: Mutex<HashMap<u64, Arc<KeyframeDepth>>>,
+    /// Frozen keyframes and their last revision (12 bytes each: what is kept of them).
+    frozen: Mutex<HashMap<u64, u32>>,
     stats: Mutex<MapperStats>,
     failed: Mutex<Vec<u64>>,
     failures: Mutex<Vec<(u64, String)>>,
@@ -308,7 +332,8 @@ impl Mapper {
         self.shared.inject_fault.store(true, std::sync::atomic::Ordering::SeqCst);
     }
 
-    /// The latest depth of a keyframe, once the worker has predicted it.
+    /// The latest depth of a keyframe, once the worker has predicted it, until it is frozen
+    /// ([`MapperOptions::retained_keyframes`]; keep the `Arc` to hold on to it).
     pub fn depth(&self, id: u64) -> Option<Arc<KeyframeDepth>> {
         lock(&self.shared.latest).get(&id).cloned()
     }
@@ -351,6 +376,7 @@ impl Mapper {
         self.stop()?;
         let latest = lock(&self.shared.latest);
         let mut done: Vec<(u64, u32)> = latest.values().map(|d| (d.id, d.revision)).collect();
+        done.extend(lock(&self.shared.frozen).iter().map(|(&id, &revision)| (id, revision)));
         done.sort_unstable();
         let mut failed = lock(&self.shared.failed).clone();
         failed.sort_unstable();
@@ -379,7 +405,12 @@ struct Record {
     keyframe: Keyframe,
     /// The depth map currently fused and its per-pixel weights, if any (removed before its
     /// replacement is added; the pose is the keyframe's).
-    fused: Option<FusedMap>,
+    fused: Option<Arc<FusedMap>>,
+    /// This keyframe's map as the volume snapshot holds it (the same `Arc` as `fused` until the
+    /// keyframe is refined after the snapshot).
+    in_snapshot: Option<Arc<FusedMap>>,
+    /// The last window it was in (counting windows processed); the oldest are frozen first.
+    last_window: u64,
     revision: u32,
     /// The code as last refined (a host copy: a keyframe predicted again after an eviction or a
     /// device rebuild continues from it, not from zero).
@@ -389,6 +420,31 @@ struct Record {
 struct FusedMap {
     depth: Vec<f32>,
     weight: Option<Vec<f32>>,
+}
+
+impl FusedMap {
+    /// Records the map's integration (or removal) as `kf` saw it; returns the uploaded tensors,
+    /// which must live until the submit.
+    fn record_fusion(&self, ctx: &GpuContext, volume: &mut Volume, rec: &mut Recorder, kf: &Keyframe, sign: Sign) -> Result<(Tensor, Option<Tensor>)> {
+        let k = kf.intrinsics;
+        let shape = Shape::new(1, 1, k.height, k.width);
+        let depth = Tensor::upload(ctx, shape, &self.depth)?;
+        let weight = self.weight.as_ref().map(|w| Tensor::upload(ctx, shape, w)).transpose()?;
+        volume.record_integrate(ctx, rec, &depth, &self.depth, weight.as_ref(), &k, &kf.pose, sign)?;
+        Ok((depth, weight))
+    }
+
+    fn bytes(&self) -> u64 {
+        (self.depth.len() + self.weight.as_ref().map_or(0, Vec::len)) as u64 * 4
+    }
+}
+
+fn same_map(a: &Option<Arc<FusedMap>>, b: &Option<Arc<FusedMap>>) -> bool {
+    match (a, b) {
+        (Some(a), Some(b)) => Arc::ptr_eq(a, b),
+        (None, None) => true,
+        _ => false,
+    }
 }
 
 struct Worker {
@@ -401,6 +457,10 @@ struct Worker {
     /// Why the GPU is unusable (a fault the device could not be recreated after).
     broken: Option<String>,
     records: HashMap<u64, Record>,
+    /// The volume as it was when keyframes were last frozen (None: nothing frozen yet).
+    snapshot: Option<VolumeSnapshot>,
+    /// Windows started so far (the clock of `Record::last_window`).
+    windows_started: u64,
     /// GPU-resident predictions, least recently used first.
     on_gpu: HashMap<u64, KeyframeOnGpu>,
     lru: VecDeque<u64>,
@@ -424,29 +484,37 @@ impl Worker {
             options,
             broken: None,
             records: HashMap::new(),
+            snapshot: None,
+            windows_started: 0,
             on_gpu: HashMap::new(),
             lru: VecDeque::new(),
         })
     }
 
-    /// After a GPU fault: a new device, network and volume, and every keyframe's fused map
-    /// integrated again from the host's copy (in id order), so the map is what it was before the
-    /// faulty window. Cached predictions are dropped (keyframes are predicted again when needed).
+    /// After a GPU fault: a new device, network and volume. The volume starts from the host
+    /// snapshot (if keyframes were frozen) and every retained keyframe whose fused map differs
+    /// from the snapshot's is re-fused from the host's copy (in id order), so the map is what it
+    /// was before the faulty window. Cached predictions are dropped (keyframes are predicted
+    /// again when needed). Returns how many keyframes were re-fused.
     fn rebuild(&mut self) -> Result<usize> {
         let ctx = GpuContext::new()?;
         let net = Network::new(&ctx, &self.weights)?;
-        let mut volume = Volume::new(&ctx, self.options.volume)?;
-        let mut ids: Vec<u64> = self.records.iter().filter(|(_, r)| r.fused.is_some()).map(|(id, _)| *id).collect();
+        let mut volume = match &self.snapshot {
+            Some(snapshot) => Volume::restore(&ctx, self.options.volume, snapshot)?,
+            None => Volume::new(&ctx, self.options.volume)?,
+        };
+        let mut ids: Vec<u64> = self.records.iter().filter(|(_, r)| !same_map(&r.fused, &r.in_snapshot)).map(|(id, _)| *id).collect();
         ids.sort_unstable();
         for id in &ids {
             let r = &self.records[id];
-            let map = r.fused.as_ref().expect("filtered");
-            let k = r.keyframe.intrinsics;
-            let shape = Shape::new(1, 1, k.height, k.width);
-            let d = Tensor::upload(&ctx, shape, &map.depth)?;
-            let w = map.weight.as_ref().map(|w| Tensor::upload(&ctx, shape, w)).transpose()?;
             let mut rec = ctx.recorder("mapper re-fusion");
-            volume.record_integrate(&ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &r.keyframe.pose, Sign::Add)?;
+            let mut uploads = Vec::new();
+            if let Some(old) = &r.in_snapshot {
+                uploads.push(old.record_fusion(&ctx, &mut volume, &mut rec, &r.keyframe, Sign::Remove)?);
+            }
+            if let Some(map) = &r.fused {
+                uploads.push(map.record_fusion(&ctx, &mut volume, &mut rec, &r.keyframe, Sign::Add)?);
+            }
             rec.try_submit()?;
         }
         self.on_gpu.clear();
@@ -494,6 +562,7 @@ impl Worker {
                 let _ = reply.send(mesh);
             }
             Command::Window(w) => {
+                self.windows_started += 1;
                 let newest = *w.window.last().expect("windows are not empty");
                 let outcome = match &self.broken {
                     Some(why) => Err(Error::Gpu(format!("the GPU is unusable since an earlier fault: {why}"))),
@@ -514,6 +583,7 @@ impl Worker {
                 // copies. If that fails too, every later window is refused with the reason.
                 let outcome = match outcome {
                     Err(Error::Gpu(why)) if self.broken.is_none() => match self.rebuild() {
+                        Ok(n) if self.snapshot.is_some() => Err(Error::Gpu(format!("{why}; the device was recreated, the volume restored from its snapshot and {n} keyframes re-fused"))),
                         Ok(n) => Err(Error::Gpu(format!("{why}; the device was recreated and {n} keyframes re-fused"))),
                         Err(e) => {
                             self.broken = Some(e.to_string());
@@ -542,8 +612,9 @@ impl Worker {
         let mut host = 0u64;
         for r in self.records.values() {
             host += r.keyframe.gray.data.len() as u64 * f + r.keyframe.observations.len() as u64 * std::mem::size_of::<crate::keyframe::Observation>() as u64;
-            if let Some(m) = &r.fused {
-                host += (m.depth.len() + m.weight.as_ref().map_or(0, Vec::len)) as u64 * f;
+            host += r.fused.as_ref().map_or(0, |m| m.bytes());
+            if !same_map(&r.fused, &r.in_snapshot) {
+                host += r.in_snapshot.as_ref().map_or(0, |m| m.bytes());
             }
             host += r.code.as_ref().map_or(0, Vec::len) as u64 * f;
         }
@@ -555,7 +626,9 @@ impl Worker {
             Volume::Blocks(b) => b.allocated() as u64,
             Volume::Dense(_) => 0,
         };
+        stats.keyframes_retained = self.records.len() as u64;
         stats.host_keyframe_bytes = host;
+        stats.host_snapshot_bytes = self.snapshot.as_ref().map_or(0, VolumeSnapshot::bytes);
     }
 
     fn mesh(&self) -> Result<Mesh> {
@@ -565,7 +638,7 @@ impl Worker {
     /// A new keyframe: held at the network resolution, predicted, fused at code 0.
     fn add_keyframe(&mut self, kf: &Keyframe, window: &[u64], shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
         let input = self.net.input_shape();
-        let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, revision: 0, code: None };
+        let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, in_snapshot: None, last_window: self.windows_started, revision: 0, code: None };
         self.records.insert(kf.id, record);
         self.ensure_on_gpu(kf.id, window, shared)?;
         let depth = self.decode(&[kf.id])?.pop().expect("one map");
@@ -576,18 +649,34 @@ impl Worker {
         for kf in &w.new_keyframes {
             self.add_keyframe(kf, &w.window, shared, events)?;
         }
-        if w.window.len() < 2 {
-            return Ok(());
+        // Frozen keyframes cannot be refined: the window goes on without them.
+        let window: Vec<u64> = {
+            let frozen = lock(&shared.frozen);
+            w.window.iter().copied().filter(|id| !frozen.contains_key(id)).collect()
+        };
+        lock(&shared.stats).frozen_window_members += (w.window.len() - window.len()) as u64;
+        for id in &window {
+            if let Some(r) = self.records.get_mut(id) {
+                r.last_window = self.windows_started;
+            }
         }
-        for &id in &w.window {
-            self.ensure_on_gpu(id, &w.window, shared)?;
+        if window.len() >= 2 {
+            self.refine(&window, shared, events)?;
         }
-        let members: Vec<&KeyframeOnGpu> = w.window.iter().map(|id| &self.on_gpu[id]).collect();
+        self.freeze_old_keyframes(&window, shared)
+    }
+
+    /// Optimises the codes of `window` (at least 2 retained keyframes) and re-fuses its maps.
+    fn refine(&mut self, window: &[u64], shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        for &id in window {
+            self.ensure_on_gpu(id, window, shared)?;
+        }
+        let members: Vec<&KeyframeOnGpu> = window.iter().map(|id| &self.on_gpu[id]).collect();
         let pairs = consecutive_pairs(members.len());
         let match_tensors: Vec<Option<Tensor>> = pairs
             .iter()
             .map(|&(i, j)| {
-                let m = matches_by_landmark(&self.records[&w.window[i]].keyframe.observations, &self.records[&w.window[j]].keyframe.observations);
+                let m = matches_by_landmark(&self.records[&window[i]].keyframe.observations, &self.records[&window[j]].keyframe.observations);
                 if m.is_empty() { Ok(None) } else { upload_matches(&self.ctx, &m).map(Some) }
             })
             .collect::<Result<_>>()?;
@@ -596,13 +685,48 @@ impl Worker {
         let mut rec = self.ctx.recorder("mapper window");
         record_optimise_window(&self.ctx, &mut rec, &members, &pairs, &matches, &self.options.iterations, &gn)?;
         rec.try_submit()?;
-        let depths = self.decode(&w.window)?;
-        for (&id, depth) in w.window.iter().zip(depths) {
+        let depths = self.decode(window)?;
+        for (&id, depth) in window.iter().zip(depths) {
             let code = self.on_gpu[&id].code.download(&self.ctx)?;
             self.records.get_mut(&id).expect("window keyframes are recorded").code = Some(code);
             self.publish(id, depth, shared, events)?;
         }
-        lock(&shared.stats).refinements += w.window.len() as u64;
+        lock(&shared.stats).refinements += window.len() as u64;
+        Ok(())
+    }
+
+    /// Beyond the retention limit, freezes the keyframes least recently in a window (never one
+    /// of `window`) down to three quarters of the limit, so that the snapshot (one download of
+    /// the volume) is taken once per quarter-limit keyframes. The snapshot comes first: if it
+    /// fails, nothing is dropped.
+    fn freeze_old_keyframes(&mut self, window: &[u64], shared: &Shared) -> Result<()> {
+        let limit = self.options.retained_keyframes;
+        if self.records.len() <= limit {
+            return Ok(());
+        }
+        let keep = limit - limit / 4;
+        let mut oldest: Vec<(u64, u64)> = self.records.iter().filter(|(id, _)| !window.contains(id)).map(|(id, r)| (r.last_window, *id)).collect();
+        oldest.sort_unstable();
+        oldest.truncate(self.records.len().saturating_sub(keep));
+        let snapshot = self.volume.snapshot(&self.ctx)?;
+        let mut frozen = lock(&shared.frozen);
+        let mut latest = lock(&shared.latest);
+        for &(_, id) in &oldest {
+            let record = self.records.remove(&id).expect("listed from the records");
+            self.on_gpu.remove(&id);
+            self.lru.retain(|&k| k != id);
+            latest.remove(&id);
+            // A keyframe whose prediction failed is already listed as failed.
+            if record.fused.is_some() {
+                frozen.insert(id, record.revision);
+            }
+        }
+        for r in self.records.values_mut() {
+            r.in_snapshot = r.fused.clone();
+        }
+        self.snapshot = Some(snapshot);
+        drop((frozen, latest));
+        lock(&shared.stats).keyframes_frozen += oldest.len() as u64;
         Ok(())
     }
 
@@ -667,27 +791,22 @@ impl Worker {
     /// Replaces the keyframe's fused map with `depth` and publishes it.
     fn publish(&mut self, id: u64, (depth, uncertainty): (Vec<f32>, Vec<f32>), shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
         let max = self.options.max_fusion_depth;
-        let map = FusedMap {
+        let map = Arc::new(FusedMap {
             depth: depth.iter().map(|&d| if d > 0.0 && d <= max { d } else { 0.0 }).collect(),
             weight: self.options.uncertainty_weight.map(|s0| uncertainty.iter().map(|&s| 1.0 / (1.0 + (s / s0) * (s / s0))).collect()),
-        };
+        });
         let record = self.records.get_mut(&id).expect("published keyframes are recorded");
-        let k = record.keyframe.intrinsics;
-        let pose = record.keyframe.pose;
-        let shape = Shape::new(1, 1, k.height, k.width);
-        let upload = |m: &FusedMap| -> Result<(Tensor, Option<Tensor>)> {
-            Ok((Tensor::upload(&self.ctx, shape, &m.depth)?, m.weight.as_ref().map(|w| Tensor::upload(&self.ctx, shape, w)).transpose()?))
-        };
+        let (k, pose) = (record.keyframe.intrinsics, record.keyframe.pose);
         // Removal and addition in one submit: either both land or (on an error before the
         // submit) neither does, and the record keeps describing the volume.
         let mut rec = self.ctx.recorder("mapper fusion");
+        let mut uploads = Vec::new();
         if let Some(old) = &record.fused {
-            let (d, w) = upload(old)?;
-            self.volume.record_integrate(&self.ctx, &mut rec, &d, &old.depth, w.as_ref(), &k, &pose, Sign::Remove)?;
+            uploads.push(old.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Remove)?);
         }
-        let (d, w) = upload(&map)?;
-        self.volume.record_integrate(&self.ctx, &mut rec, &d, &map.depth, w.as_ref(), &k, &pose, Sign::Add)?;
+        uploads.push(map.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Add)?);
         rec.try_submit()?;
+        drop(uploads);
         let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
         record.fused = Some(map);
         record.revision = revision;
