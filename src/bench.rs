@@ -103,7 +103,7 @@ pub fn profile_network(ctx: &GpuContext, net: &Network) -> Result<Option<Vec<(St
 }
 
 /// The benchmark window: 4 keyframes of the sample input, poses 3 cm apart along x, consecutive
-/// pairs both ways, photometric + geometric factors.
+/// pairs both ways, photometric (on level 0's grid of spacing `photometric_step`) + geometric factors.
 struct BenchWindow {
     input: Tensor,
     gray: Tensor,
@@ -113,7 +113,7 @@ struct BenchWindow {
 }
 
 impl BenchWindow {
-    fn new(ctx: &GpuContext, net: &Network) -> Result<BenchWindow> {
+    fn new(ctx: &GpuContext, net: &Network, photometric_step: u32) -> Result<BenchWindow> {
         let input_data = sample_input(net);
         let s = net.input_shape();
         let plane = (s.h * s.w) as usize;
@@ -122,7 +122,7 @@ impl BenchWindow {
             gray: Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, s.h, s.w), &input_data[..plane])?,
             intrinsics: crate::keyframe::Intrinsics::new(0.8 * s.w as f64, 0.8 * s.w as f64, s.w as f64 / 2.0, s.h as f64 / 2.0, s.w, s.h)?,
             pairs: crate::optim::window::consecutive_pairs(crate::optim::window::WINDOW_SIZE),
-            options: crate::optim::gauss_newton::GaussNewtonOptions { geometric_step: Some(8), avg_depth: net.avg_depth, ..Default::default() },
+            options: crate::optim::gauss_newton::GaussNewtonOptions { geometric_step: Some(8), photometric_step, avg_depth: net.avg_depth, ..Default::default() },
         })
     }
 
@@ -163,8 +163,8 @@ fn median_ms(ctx: &GpuContext, warmup: usize, runs: usize, mut f: impl FnMut(&mu
 /// Median milliseconds of one window optimisation ([`BenchWindow`]) with `iterations` per level
 /// (fine to coarse). The predictions are made once, outside the timing: this is the cost of the
 /// Gauss-Newton itself.
-pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
-    let bench = BenchWindow::new(ctx, net)?;
+pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {
+    let bench = BenchWindow::new(ctx, net, photometric_step)?;
     let mut rec = ctx.recorder("bench window setup");
     let window = bench.record_keyframes(ctx, &mut rec, net)?;
     rec.submit();
@@ -173,8 +173,8 @@ pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: 
 
 /// Median milliseconds of a whole window from scratch: 4 network predictions (forward +
 /// Jacobian) with their image pyramids, then the optimisation as in [`time_window`], in one submit.
-pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
-    let bench = BenchWindow::new(ctx, net)?;
+pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {
+    let bench = BenchWindow::new(ctx, net, photometric_step)?;
     median_ms(ctx, warmup, runs, |rec| {
         let window = bench.record_keyframes(ctx, rec, net)?;
         bench.record_optimise(ctx, rec, &window, iterations)
@@ -184,8 +184,8 @@ pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u
 /// GPU time per kernel family (the key up to its first `_`), summed over one window
 /// optimisation with `iterations` per level after a warm-up (keep them small: at most 2048
 /// dispatches are timed); `None` without timestamp queries.
-pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32]) -> Result<Option<Vec<(String, f64)>>> {
-    let bench = BenchWindow::new(ctx, net)?;
+pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32) -> Result<Option<Vec<(String, f64)>>> {
+    let bench = BenchWindow::new(ctx, net, photometric_step)?;
     let mut rec = ctx.recorder("bench window setup");
     let window = bench.record_keyframes(ctx, &mut rec, net)?;
     bench.record_optimise(ctx, &mut rec, &window, iterations)?;

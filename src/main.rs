@@ -26,7 +26,7 @@ USAGE:
                                               (emulated by --slam-scale)
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
-                     [--multiview [--stride K] [--iterations I0,I1,I2]
+                     [--multiview [--stride K] [--iterations I0,I1,I2] [--photometric-step N]
                      [--factors photometric,reprojection,geometric]] [--slam DIR]
                      [--previews DIR]
                                               depth metrics of the classical baselines and of the
@@ -59,7 +59,7 @@ USAGE:
                                               real frames (never the evaluation sequence);
                                               --kinect: Kinect-like holes, noise, quantisation
     codemapping info                          adapter, backend, features and limits
-    codemapping bench [--json] [--profile] [--weights FILE] [--runs N]
+    codemapping bench [--json] [--profile] [--weights FILE] [--runs N] [--photometric-step N]
                                               network and window-optimisation timings (medians)
 
 ENVIRONMENT:
@@ -176,9 +176,13 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     let profile = args.flag("--profile");
     let weights_path = args.value("--weights")?;
     let runs: usize = args.number("--runs")?.unwrap_or(20);
+    let photometric_step: u32 = args.number("--photometric-step")?.unwrap_or(1);
     args.finish()?;
     if runs == 0 {
         return Err(Error::invalid("--runs", "must be at least 1"));
+    }
+    if !(1..=16).contains(&photometric_step) {
+        return Err(Error::invalid("--photometric-step", format!("{photometric_step}: expected 1 (every level-0 pixel) to 16")));
     }
     let ctx = GpuContext::new()?;
     let weights = load_weights(weights_path)?;
@@ -187,12 +191,12 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     let profile_rows = if profile { bench::profile_network(&ctx, &net)? } else { None };
     // DeepFactors' iteration counts, 15/8/4 coarse to fine (here fine to coarse).
     let window_iterations = [4, 8, 15];
-    let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, 1, runs.min(5))?;
-    let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, 1, runs.min(5))?;
+    let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
+    let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
-    let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1])? } else { None };
+    let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1], photometric_step)? } else { None };
     if json {
         let mut obj = serde_json::json!({
             "adapter": t.adapter,
@@ -204,6 +208,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
             "tsdf_voxels": bench::TSDF_BENCH_DIMS,
             "tsdf_blocks_integrate_ms": tsdf_blocks_ms,
             "optimise_iterations": window_iterations,
+            "photometric_step": photometric_step,
             "runs": runs,
             "input": format!("{}x{}", net.arch.input_width, net.arch.input_height),
             "gflop_forward": net.arch.flops() as f64 / 1e9,
@@ -220,7 +225,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
         println!("forward:     {:.2} ms (median of {runs}; {:.2} GFLOP)", t.forward_ms, net.arch.flops() as f64 / 1e9);
         println!("jacobian:    {:.2} ms (median of {runs}; {} code tangents)", t.jacobian_ms, net.code_size());
         println!(
-            "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric + geometric, {window_iterations:?} iterations at levels 0/1/2)",
+            "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric (level-0 step {photometric_step}) + geometric, {window_iterations:?} iterations at levels 0/1/2)",
             runs.min(5)
         );
         println!("window:      {window_ms:.1} ms (median of {}; 4 predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
@@ -381,8 +386,12 @@ fn eval(mut args: Args) -> Result<()> {
     };
     let slam: Option<PathBuf> = args.value("--slam")?.map(PathBuf::from);
     let factors: Option<String> = args.value("--factors")?;
+    let photometric_step: Option<u32> = args.number("--photometric-step")?;
     let previews: Option<PathBuf> = args.value("--previews")?.map(PathBuf::from);
     args.finish()?;
+    if photometric_step.is_some_and(|s| !(1..=16).contains(&s)) {
+        return Err(Error::invalid("--photometric-step", format!("{}: expected 1 (every level-0 pixel) to 16", photometric_step.unwrap_or(0))));
+    }
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
@@ -397,6 +406,9 @@ fn eval(mut args: Args) -> Result<()> {
         iterations: iterations.unwrap_or(d.iterations.clone()),
         ..d
     };
+    if let Some(step) = photometric_step {
+        mv.gauss_newton.photometric_step = step;
+    }
     if let Some(list) = &factors {
         // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
         let names: Vec<&str> = list.split(',').map(str::trim).collect();
@@ -444,6 +456,7 @@ fn eval(mut args: Args) -> Result<()> {
     if multiview {
         obj["factors"] = serde_json::Value::String(factors.unwrap_or_else(|| "photometric,reprojection,geometric".into()));
         obj["iterations"] = serde_json::json!(mv.iterations);
+        obj["photometric_step"] = serde_json::json!(mv.gauss_newton.photometric_step);
     }
     if json {
         println!("{obj}");

@@ -79,7 +79,7 @@ fn recovers_a_known_code() {
     let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
     let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
     let cost = |code: &[f32]| {
-        let (_, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, code, &pair, h, w);
+        let (_, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, code, &pair, h, w, 1);
         res.iter().zip(&wts).map(|(e, w)| (w * e * e) as f64).sum::<f64>()
     };
     let (c0, c1) = (cost(&vec![0.0; nc]), cost(&c));

@@ -8,6 +8,7 @@ mod common;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
 use codemapping::optim::photometric::*;
+use codemapping::optim::geometric::sample_grid;
 use codemapping::optim::warp::warp_ref;
 use codemapping::optim::FactorOutputs;
 use common::*;
@@ -50,7 +51,8 @@ fn image_level_matches_reference() {
 fn photometric_factor_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("photometric_factor_matches_reference");
-    for &(h, w, nc) in &[(48usize, 64usize, 32usize), (24, 37, 8)] {
+    // Every pixel, and the level-0 subsampling grids (odd sizes leave partial rows and columns).
+    for &(h, w, nc, step) in &[(48usize, 64usize, 32usize, 1usize), (24, 37, 8, 1), (48, 64, 32, 2), (25, 37, 8, 3)] {
         let (img_i, img_j) = (smooth_image(&mut rng, h, w), smooth_image(&mut rng, h, w));
         let level_i = image_level_ref(&img_i, h, w);
         let level_j = image_level_ref(&img_j, h, w);
@@ -67,21 +69,31 @@ fn photometric_factor_matches_reference() {
         let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
         let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
         let pair_t = pair.upload(ctx).unwrap();
-        let rows = poisoned(Shape::new(1, 1, (h * w) as u32, nc as u32));
-        let res = poisoned(Shape::new(1, 1, 1, (h * w) as u32));
-        let wts = poisoned(Shape::new(1, 1, 1, (h * w) as u32));
+        let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+        let n = (sw * sh) as usize;
+        assert_eq!((sw as usize, sh as usize), ((w - step / 2).div_ceil(step), (h - step / 2).div_ceil(step)));
+        let rows = poisoned(Shape::new(1, 1, n as u32, nc as u32));
+        let res = poisoned(Shape::new(1, 1, 1, n as u32));
+        let wts = poisoned(Shape::new(1, 1, 1, n as u32));
         let mut rec = ctx.recorder("test");
         let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
-        record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, &out).unwrap();
+        record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, &out).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w);
+        let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w, step);
+        assert_eq!((r_res.len(), r_rows.len()), (n, n * nc));
+        if step > 1 {
+            // The grid's samples are the full factor's pixels at (step/2 + gx step, step/2 + gy step).
+            let (_, full_res, _) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w, 1);
+            let at = |s: usize| full_res[(step / 2 + (s / sw as usize) * step) * w + step / 2 + (s % sw as usize) * step];
+            assert!((0..n).all(|s| r_res[s] == at(s)), "step {step}: the reference samples other pixels");
+        }
 
         assert!(g_rows.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
-        let both: Vec<usize> = (0..h * w).filter(|&p| g_wts[p] > 0.0 && r_wts[p] > 0.0).collect();
-        let differ = (0..h * w).filter(|&p| (g_wts[p] > 0.0) != (r_wts[p] > 0.0)).count();
-        assert!(both.len() > h * w / 2, "only {} of {} pixels valid", both.len(), h * w);
-        assert!(differ <= (h * w) / 500 + 1, "{differ} pixels differ in validity");
+        let both: Vec<usize> = (0..n).filter(|&p| g_wts[p] > 0.0 && r_wts[p] > 0.0).collect();
+        let differ = (0..n).filter(|&p| (g_wts[p] > 0.0) != (r_wts[p] > 0.0)).count();
+        assert!(both.len() > n / 2, "only {} of {n} samples valid", both.len());
+        assert!(differ <= n / 500 + 1, "{differ} samples differ in validity");
         let pick = |v: &[f32], stride: usize| -> Vec<f32> { both.iter().flat_map(|&p| v[p * stride..(p + 1) * stride].to_vec()).collect() };
         assert_close("residuals", &pick(&g_res, 1), &pick(&r_res, 1), 1e-3);
         assert_close("weights", &pick(&g_wts, 1), &pick(&r_wts, 1), 1e-3);
@@ -104,7 +116,7 @@ fn reference_jacobian_matches_finite_differences() {
     let (t_wi, t_wj) = small_motion(&mut rng);
     let k = Intrinsics::new(45.0, 45.0, 27.5, 19.5, w as u32, h as u32).unwrap();
     let pair = PairParams::new(&t_wi, &t_wj, &k, 2.0, 10.0).unwrap();
-    let (rows, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w);
+    let (rows, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w, 1);
     let eps = 1e-2f32;
     let mut checked = 0;
     for kk in 0..nc {
@@ -112,8 +124,8 @@ fn reference_jacobian_matches_finite_differences() {
         plus[kk] += eps;
         let mut minus = code.clone();
         minus[kk] -= eps;
-        let (_, rp, wp) = photometric_ref(&level_i, &level_j, &p0, &jac, &plus, &pair, h, w);
-        let (_, rm, wm) = photometric_ref(&level_i, &level_j, &p0, &jac, &minus, &pair, h, w);
+        let (_, rp, wp) = photometric_ref(&level_i, &level_j, &p0, &jac, &plus, &pair, h, w, 1);
+        let (_, rm, wm) = photometric_ref(&level_i, &level_j, &p0, &jac, &minus, &pair, h, w, 1);
         for p in 0..h * w {
             let (x, y) = (p % w, p / w);
             if wts[p] == 0.0 || wp[p] == 0.0 || wm[p] == 0.0 || x < 3 || y < 3 || x + 4 > w || y + 4 > h {

@@ -95,13 +95,21 @@ fn coarse_to_fine_recovers_a_known_code() {
     let mut rec = ctx.recorder("window");
     let kf_i = KeyframeOnGpu::record(ctx, &mut rec, t_wi, k, &gray(&gray_i), prediction()).unwrap();
     let kf_j = KeyframeOnGpu::record(ctx, &mut rec, t_wj, k, &gray(&gray_j), prediction()).unwrap();
-    let options = GaussNewtonOptions { prior: 1e-4, ..Default::default() };
-    record_optimise_window(ctx, &mut rec, &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6, 6], &options).unwrap();
     rec.submit();
-    let c = kf_i.code.download(ctx).unwrap();
-    let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
-    let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
-    eprintln!("c = {c:?}, c* = {c_true:?}, error {err:.4} of {norm:.4}");
-    assert!(err < 0.1 * norm, "code error {err} of |c*| {norm}");
+    // Every level-0 pixel, and level 0 subsampled 2x2 (a quarter of its residuals).
+    for photometric_step in [1, 2] {
+        kf_i.code.write(ctx, &vec![0.0; nc]).unwrap();
+        kf_j.code.write(ctx, &vec![0.0; nc]).unwrap();
+        let options = GaussNewtonOptions { prior: 1e-4, photometric_step, ..Default::default() };
+        let mut rec = ctx.recorder("window");
+        record_optimise_window(ctx, &mut rec, &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6, 6], &options).unwrap();
+        rec.submit();
+        let c = kf_i.code.download(ctx).unwrap();
+        let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+        let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
+        eprintln!("step {photometric_step}: c = {c:?}, c* = {c_true:?}, error {err:.4} of {norm:.4}");
+        assert!(err < 0.1 * norm, "step {photometric_step}: code error {err} of |c*| {norm}");
+    }
+    let options = GaussNewtonOptions { prior: 1e-4, ..Default::default() };
     assert!(record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options).is_err());
 }

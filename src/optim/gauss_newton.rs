@@ -92,6 +92,10 @@ pub struct GaussNewtonOptions {
     pub rows_per_partial: u32,
     /// Weight of the photometric factor (1 / variance of the intensity residual).
     pub photometric_weight: f32,
+    /// Photometric residuals on a pixel grid of this spacing (1: every pixel). The window
+    /// optimisation ([`super::window::record_optimise_window`]) applies it at level 0 only, where
+    /// the factor and its reduction cost the most; coarser levels use every pixel.
+    pub photometric_step: u32,
     /// The sparse geometric factor: grid spacing in pixels (`None`: not used), weight (1 / variance
     /// of the proximity residual) and Huber threshold (proximity units).
     pub geometric_step: Option<u32>,
@@ -116,6 +120,7 @@ impl Default for GaussNewtonOptions {
             avg_depth: 2.0,
             rows_per_partial: 256,
             photometric_weight: 1.0,
+            photometric_step: 1,
             geometric_step: None,
             geometric_weight: 1.0,
             geometric_huber: 0.05,
@@ -172,7 +177,8 @@ pub fn record_gauss_newton(
             .upload(ctx)
     };
     let rows_per_partial = options.rows_per_partial;
-    let photometric = FactorBuffers::new(ctx, h * w, nc, rows_per_partial);
+    let (psw, psh) = sample_grid(h, w, options.photometric_step);
+    let photometric = FactorBuffers::new(ctx, psw * psh, nc, rows_per_partial);
     let photometric_params: Vec<Tensor> =
         pairs.iter().map(|p| params_for(p, options.huber_delta, options.photometric_weight)).collect::<Result<_>>()?;
     let geometric = match options.geometric_step {
@@ -229,7 +235,7 @@ pub fn record_gauss_newton(
         record_fill(ctx, rec, &total, 0.0)?;
         for (p, params) in pairs.iter().zip(&photometric_params) {
             let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
-            record_photometric(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, &photometric.outputs())?;
+            record_photometric(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, options.photometric_step, &photometric.outputs())?;
             reduce_and_add(rec, &photometric, p.i, p.i, a.code)?;
         }
         if let Some((grid_step, params, buffers)) = &geometric {

@@ -6,6 +6,7 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
+use super::geometric::sample_grid;
 use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
 use super::{check_factor_shapes, FactorOutputs};
 
@@ -111,7 +112,8 @@ pub fn image_level_ref(gray: &[f32], h: usize, w: usize) -> Vec<f32> {
 
 /// Records the photometric factor of keyframe i against j at one level: `img_i`, `img_j`
 /// `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i` `NC` values,
-/// `pair` from [`PairParams::upload`].
+/// `pair` from [`PairParams::upload`]; residuals on the pixel grid of spacing `step` (1: every
+/// pixel; [`super::geometric::sample_grid`] gives the outputs' size).
 #[allow(clippy::too_many_arguments)]
 pub fn record_photometric(
     ctx: &GpuContext,
@@ -122,11 +124,16 @@ pub fn record_photometric(
     jac_i: &Tensor,
     code_i: &Tensor,
     pair: &Tensor,
+    step: u32,
     out: &FactorOutputs,
 ) -> Result<()> {
     let (h, w) = (p0.shape.h, p0.shape.w);
     let nc = jac_i.shape.n;
-    let hw = (h * w) as usize;
+    if step == 0 || step > h.min(w) {
+        return Err(Error::invalid("photometric factor step", format!("{step} on a {w}x{h} level")));
+    }
+    let (sw, sh) = sample_grid(h, w, step);
+    let samples = (sw * sh) as usize;
     let checks = [
         ("image i", img_i.shape == Shape::new(1, 3, h, w)),
         ("image j", img_j.shape == Shape::new(1, 3, h, w)),
@@ -136,16 +143,18 @@ pub fn record_photometric(
     ];
     let expected = format!("a {w}x{h} level with {nc} code values");
     check_factor_shapes("photometric", &expected, &checks)?;
-    check_factor_shapes("photometric", &expected, &out.shape_checks(hw, nc as usize))?;
+    check_factor_shapes("photometric", &expected, &out.shape_checks(samples, nc as usize))?;
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
-    let kernel =
-        ctx.kernel(&format!("photometric_{h}x{w}_nc{nc}"), || factor_source(PHOTOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc)]))?;
-    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [w.div_ceil(16), h.div_ceil(16), 1])
+    let kernel = ctx.kernel(&format!("photometric_{h}x{w}_nc{nc}_s{step}"), || {
+        factor_source(PHOTOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)])
+    })?;
+    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 
-/// Plain-Rust reference of [`record_photometric`] (f64 arithmetic): `(rows, res, wts)`.
+/// Plain-Rust reference of [`record_photometric`] (f64 arithmetic): `(rows, res, wts)`, one entry
+/// per sample of the grid of spacing `step` (with `step` 1, per pixel).
 #[allow(clippy::too_many_arguments)]
 pub fn photometric_ref(
     img_i: &[f32],
@@ -156,10 +165,13 @@ pub fn photometric_ref(
     pair: &PairParams,
     h: usize,
     w: usize,
+    step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let nc = code_i.len();
     let hw = h * w;
-    let (mut rows, mut res, mut wts) = (vec![0.0f32; hw * nc], vec![0.0f32; hw], vec![0.0f32; hw]);
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let (sw, sh) = (sw as usize, sh as usize);
+    let (mut rows, mut res, mut wts) = (vec![0.0f32; sw * sh * nc], vec![0.0f32; sw * sh], vec![0.0f32; sw * sh]);
     let a = pair.avg_depth as f64;
     let bilinear = |c: usize, x: f64, y: f64| {
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
@@ -169,9 +181,10 @@ pub fn photometric_ref(
         let bot = at(y0 + 1, x0) * (1.0 - fxr) + at(y0 + 1, x0 + 1) * fxr;
         top * (1.0 - fyr) + bot * fyr
     };
-    for v in 0..h {
-        for u in 0..w {
-            let pix = v * w + u;
+    for gy in 0..sh {
+        for gx in 0..sw {
+            let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
+            let (pix, out) = (v * w + u, gy * sw + gx);
             let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
             let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
             let [u2, v2] = wp.uv;
@@ -179,10 +192,10 @@ pub fn photometric_ref(
             let (gu, gv) = (bilinear(1, u2, v2), bilinear(2, u2, v2));
             let s = (gu * wp.duv_dd[0] + gv * wp.duv_dd[1]) * a / (p * p);
             for k in 0..nc {
-                rows[pix * nc + k] = (s * jac_i[k * hw + pix] as f64) as f32;
+                rows[out * nc + k] = (s * jac_i[k * hw + pix] as f64) as f32;
             }
-            res[pix] = e as f32;
-            wts[pix] = robust_weight_ref(pair, e.abs());
+            res[out] = e as f32;
+            wts[out] = robust_weight_ref(pair, e.abs());
         }
     }
     (rows, res, wts)

@@ -121,7 +121,8 @@ pub fn record_optimise_window(
                 })
             })
             .collect::<Result<_>>()?;
-        let opts = GaussNewtonOptions { iterations: iterations[level], level: level as u32, ..*options };
+        let photometric_step = if level == 0 { options.photometric_step } else { 1 };
+        let opts = GaussNewtonOptions { iterations: iterations[level], level: level as u32, photometric_step, ..*options };
         record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)?;
     }
     Ok(())

@@ -1,13 +1,15 @@
 // Photometric factor between keyframes i and j at one pyramid level (DESIGN.md, "Multi-view
-// optimisation"), per pixel x of keyframe i:
+// optimisation"), per pixel x of keyframe i on a grid with spacing STEP starting at STEP / 2
+// (STEP = 1: every pixel):
 //   p = p0_i(x) + J_i(x) c_i,  d = a/p - a,  Y = R_ji d K^-1 (x, 1) + t_ji,  x' = pi(Y),
 //   e = I_i(x) - I_j(x')  (bilinear),  de/dc_i = -(grad I_j(x') . dpi/dY . R_ji K^-1 (x, 1)) (-a/p^2) J_i(x)
 // with weight w = factor weight x Huber min(1, delta / |e|). Pixels whose proximity is outside (0, 1], whose warp
 // lands behind the camera or outside the valid border of I_j (bilinear neighbours inside) get
-// e = 0, w = 0 and a zero row: the residual vector keeps one entry per pixel, in pixel order.
-// Host-prepended constants: H, W, NC (code size), and warp.wgsl (the uniform `pair`, the warp).
+// e = 0, w = 0 and a zero row: the residual vector keeps one entry per grid sample, in raster order.
+// Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), and
+// warp.wgsl (the uniform `pair`, the warp).
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0 [H, W]; jac_i [NC, H, W];
-// rows [H * W, NC]; res, wts [H * W]. dispatch (ceil(W / 16), ceil(H / 16), 1).
+// rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
 
 @group(0) @binding(0) var<storage, read> img_i: array<f32>;
@@ -34,15 +36,18 @@ fn bilinear(c: u32, x: f32, y: f32) -> f32 {
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= W || gid.y >= H) {
+    if (gid.x >= SW || gid.y >= SH) {
         return;
     }
-    let pix = gid.y * W + gid.x;
+    let s_out = gid.y * SW + gid.x;
+    let u = STEP / 2u + gid.x * STEP;
+    let v = STEP / 2u + gid.y * STEP;
+    let pix = v * W + u;
     var p = p0[pix];
     for (var k = 0u; k < NC; k++) {
         p = fma(jac_i[k * H * W + pix], code_i[k], p);
     }
-    let wp = warp(f32(gid.x), f32(gid.y), p);
+    let wp = warp(f32(u), f32(v), p);
     let valid = wp.ok && inside(wp.uv);
     var e = 0.0;
     var w = 0.0;
@@ -55,8 +60,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         w = robust_weight(abs(e));
     }
     for (var k = 0u; k < NC; k++) {
-        rows[pix * NC + k] = s * jac_i[k * H * W + pix];
+        rows[s_out * NC + k] = s * jac_i[k * H * W + pix];
     }
-    res[pix] = e;
-    wts[pix] = w;
+    res[s_out] = e;
+    wts[s_out] = w;
 }
