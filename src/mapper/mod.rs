@@ -709,8 +709,9 @@ impl Worker {
         oldest.sort_unstable();
         oldest.truncate(self.records.len().saturating_sub(keep));
         let snapshot = self.volume.snapshot(&self.ctx)?;
-        let mut frozen = lock(&shared.frozen);
+        // The same lock order as `Mapper::finish`: latest, then frozen.
         let mut latest = lock(&shared.latest);
+        let mut frozen = lock(&shared.frozen);
         for &(_, id) in &oldest {
             let record = self.records.remove(&id).expect("listed from the records");
             self.on_gpu.remove(&id);
@@ -725,7 +726,7 @@ impl Worker {
             r.in_snapshot = r.fused.clone();
         }
         self.snapshot = Some(snapshot);
-        drop((frozen, latest));
+        drop((latest, frozen));
         lock(&shared.stats).keyframes_frozen += oldest.len() as u64;
         Ok(())
     }
