@@ -6,8 +6,9 @@ gates, and its oracle (jacobian_rms.py: the code fitted to the ground truth) imp
 
     p(x) = p0(x) + sum_k c_k B_k(x),   B = conv(cat(feat0, input))   (32 basis maps, affine in c)
 
-with the code fitted per image in closed form, `c = argmin |B c - (p_gt - p0)|^2 + prior |c|^2` over
-valid pixels (the Gauss-Newton's zero-code prior is 1), and the loss the L1 proximity error after
+with the code fitted per image, `c = argmin sum Huber(B c - (p_gt - p0)) + prior |c|^2` over valid
+pixels by reweighted least squares (`--huber 0`: plain least squares; the Gauss-Newton's zero-code
+prior is 1), and the loss the L1 proximity error after
 the fit (`--fit dense`), or with `c` fitted to the sparse points only and the loss on all pixels
 (`--fit sparse`). Reported on the validation folder: level-0 depth MAE at code 0, at the dense
 oracle code and at the sparse-fit code. Every op of this head exists in the runtime (concat,
@@ -32,12 +33,12 @@ from export import load_checkpoint  # noqa: E402
 from shards import ShardSet, depth_to_proximity  # noqa: E402
 
 
-def gather(model, folders, limit, avg_depth):
+def gather(model, folders, limit, avg_depth, with_jacobian=False):
     """Frozen features of up to `limit` samples spread over `folders` (every shard's first rows):
     (feat [N, 21, H, W] f16 = feat0 + input, p0 [N, H, W], p_gt [N, H, W], mask [N, H, W],
     sparse target [N, H, W], sparse mask [N, H, W])."""
     per_folder = max(1, limit // len(folders))
-    feats, p0s, gts, masks, sps, smasks = [], [], [], [], [], []
+    feats, p0s, gts, masks, sps, smasks, jacs = [], [], [], [], [], [], []
     with torch.no_grad():
         for folder in folders:
             s = ShardSet(folder, avg_depth=avg_depth, width=256, height=192)
@@ -56,30 +57,45 @@ def gather(model, folders, limit, avg_depth):
                     p0 = model.decode(env, torch.zeros(inp[j:j + 8].shape[0], model.code_size))[0]
                     feats.append(torch.cat([env["feat0"], inp[j:j + 8]], 1).half())
                     p0s.append(p0[:, 0])
+                    if with_jacobian:
+                        for r in range(inp[j:j + 8].shape[0]):
+                            one = model.features(inp[j + r:j + r + 1])
+                            jacs.append(model.jacobian_tangents(one)[0].reshape(1, model.code_size, *inp.shape[2:]).half())
                 gts.append(torch.from_numpy(depth_to_proximity(depth, mask, avg_depth))[:, 0])
                 masks.append(torch.from_numpy(mask)[:, 0])
                 # input channels: gray, sparse proximity, error proximity, validity, interpolation
                 sps.append(inp[:, 1])
                 smasks.append(inp[:, 3])
                 taken += n
-    return [torch.cat(x) for x in (feats, p0s, gts, masks, sps, smasks)]
+    out = [torch.cat(x) for x in (feats, p0s, gts, masks, sps, smasks)]
+    return out + [torch.cat(jacs)] if with_jacobian else out
 
 
-def fit_code(basis, target, weight, prior):
-    """Per image: c = argmin sum_x weight (B(x) c - target)^2 + prior |c|^2. basis [N, K, H, W]."""
+def fit_code(basis, target, weight, prior, robust=0.0, rounds=3):
+    """Per image: c = argmin sum_x weight rho(B(x) c - target) + prior |c|^2, basis [N, K, H, W].
+    `robust` 0: least squares; > 0: Huber with that threshold (proximity units) by iteratively
+    reweighted least squares (`rounds` reweightings, weights not differentiated), as the
+    Gauss-Newton's Huber weights do; the ground truth's outliers (holes, unregistered edges) would
+    otherwise pull a least-squares code."""
     n, k = basis.shape[:2]
     b = basis.reshape(n, k, -1)
+    t = target.reshape(n, -1, 1)
     w = weight.reshape(n, 1, -1)
-    h = (b * w) @ b.transpose(1, 2) + prior * torch.eye(k, dtype=b.dtype)
-    g = (b * w) @ target.reshape(n, -1, 1)
-    return torch.linalg.solve(h, g)[..., 0]
+    c = None
+    for _ in range(1 + (rounds if robust > 0 else 0)):
+        if c is not None:
+            r = ((b.transpose(1, 2) @ c[..., None]) - t).abs().detach()[..., 0]
+            w = (weight.reshape(n, -1) * torch.clamp(robust / r.clamp_min(1e-12), max=1.0)).reshape(n, 1, -1)
+        h = (b * w) @ b.transpose(1, 2) + prior * torch.eye(k, dtype=b.dtype)
+        c = torch.linalg.solve(h, (b * w) @ t)[..., 0]
+    return c
 
 
 def depth_of(p, a):
     return a / p.clamp(1e-3, 1.0) - a
 
 
-def evaluate(head, data, prior, a):
+def evaluate(head, data, prior, a, robust):
     feat, p0, gt, mask, sp, smask = data
     sums = {f"{m}_{k}": 0.0 for m in ("mae", "prox_l1") for k in ("code0", "dense_oracle", "sparse_fit")}
     with torch.no_grad():
@@ -87,8 +103,8 @@ def evaluate(head, data, prior, a):
             f, q0, g, m, s, sm = (x[i:i + 8] for x in data)
             basis = head(f.float())
             d_gt = depth_of(g, a)
-            c_dense = fit_code(basis, (g - q0) * m, m, prior)
-            c_sparse = fit_code(basis, (s - q0) * sm, sm, prior)
+            c_dense = fit_code(basis, (g - q0) * m, m, prior, robust)
+            c_sparse = fit_code(basis, (s - q0) * sm, sm, prior, robust)
             for key, c in (("code0", None), ("dense_oracle", c_dense), ("sparse_fit", c_sparse)):
                 p = q0 if c is None else q0 + (basis * c[:, :, None, None]).sum(1)
                 per_image = lambda e: ((e.abs() * m).sum((1, 2)) / m.sum((1, 2)).clamp_min(1)).sum().item()  # noqa: E731
@@ -99,6 +115,15 @@ def evaluate(head, data, prior, a):
         out[f"{m}_dense_oracle_ratio"] = out[f"{m}_dense_oracle"] / out[f"{m}_code0"]
         out[f"{m}_sparse_fit_ratio"] = out[f"{m}_sparse_fit"] / out[f"{m}_code0"]
     return out
+
+
+def shipped_decoder_bounds(model, folder, limit, prior, a, robust):
+    """evaluate()'s numbers with B = the shipped decoder's J0 = dp0/dc on the same samples."""
+    data = gather(model, [folder], limit, a, with_jacobian=True)
+    jac = data.pop()
+    # evaluate() calls head(features): pass each sample's position and look its Jacobian up.
+    positions = torch.arange(jac.shape[0]).reshape(-1, 1, 1, 1).half()
+    return evaluate(lambda pos: jac[pos[:, 0, 0, 0].long()].float(), [positions] + data[1:], prior, a, robust)
 
 
 def main():
@@ -115,6 +140,7 @@ def main():
     ap.add_argument("--basis", type=int, default=32, help="code size (basis maps)")
     ap.add_argument("--prior", type=float, default=1.0)
     ap.add_argument("--fit", choices=["dense", "sparse"], default="dense")
+    ap.add_argument("--huber", type=float, default=0.002, help="robust fit threshold (proximity); 0: least squares")
     ap.add_argument("--avg-depth", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", help="JSON report")
@@ -125,10 +151,12 @@ def main():
     train = gather(model, args.train, args.train_samples, args.avg_depth)
     val = gather(model, [args.val], args.val_samples, args.avg_depth)
     print(f"features: {train[0].shape[0]} train, {val[0].shape[0]} val samples in {time.time() - t0:.0f} s", flush=True)
+    report_base = shipped_decoder_bounds(model, args.val, args.val_samples, args.prior, args.avg_depth, args.huber)
+    print("the shipped decoder's own J0, same fits:", json.dumps(report_base), flush=True)
     head = nn.Conv2d(train[0].shape[1], args.basis, args.kernel, padding=args.kernel // 2)
     nn.init.normal_(head.weight, std=0.01)
     nn.init.zeros_(head.bias)
-    report = {"args": vars(args), "before": evaluate(head, val, args.prior, args.avg_depth)}
+    report = {"args": vars(args), "shipped_decoder": report_base, "before": evaluate(head, val, args.prior, args.avg_depth, args.huber)}
     print("untrained head:", json.dumps(report["before"]), flush=True)
     opt = torch.optim.Adam(head.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
@@ -138,9 +166,9 @@ def main():
         f, q0, g, m, s, sm = (x[idx] for x in train)
         basis = head(f.float())
         if args.fit == "dense":
-            c = fit_code(basis, (g - q0) * m, m, args.prior)
+            c = fit_code(basis, (g - q0) * m, m, args.prior, args.huber)
         else:
-            c = fit_code(basis, (s - q0) * sm, sm, args.prior)
+            c = fit_code(basis, (s - q0) * sm, sm, args.prior, args.huber)
         p = q0 + (basis * c[:, :, None, None]).sum(1)
         loss = ((p - g).abs() * m).sum() / m.sum().clamp_min(1)
         opt.zero_grad()
@@ -149,8 +177,8 @@ def main():
         sched.step()
         if step % 100 == 0 or step == args.steps - 1:
             print(f"step {step}: loss {loss.item():.5f} ({time.time() - t0:.0f} s)", flush=True)
-    report["after"] = evaluate(head, val, args.prior, args.avg_depth)
-    report["train_after"] = evaluate(head, [x[:64] for x in train], args.prior, args.avg_depth)
+    report["after"] = evaluate(head, val, args.prior, args.avg_depth, args.huber)
+    report["train_after"] = evaluate(head, [x[:64] for x in train], args.prior, args.avg_depth, args.huber)
     report["seconds"] = time.time() - t0
     print("trained head, validation:", json.dumps(report["after"]), flush=True)
     print("trained head, training samples:", json.dumps(report["train_after"]), flush=True)

@@ -176,6 +176,12 @@ pub fn record_gauss_newton(
             .at_level(options.level)
             .upload(ctx)
     };
+    // Before the grids are sized: a spacing beyond the level would underflow them.
+    for (name, step) in [("photometric step", Some(options.photometric_step)), ("geometric step", options.geometric_step)] {
+        if let Some(step) = step.filter(|&s| s == 0 || s > h.min(w)) {
+            return Err(Error::invalid(name, format!("{step} on a {w}x{h} level (1 to {})", h.min(w))));
+        }
+    }
     let rows_per_partial = options.rows_per_partial;
     let (psw, psh) = sample_grid(h, w, options.photometric_step);
     let photometric = FactorBuffers::new(ctx, psw * psh, nc, rows_per_partial);
