@@ -143,6 +143,9 @@ def main():
     ap.add_argument("--huber", type=float, default=0.002, help="robust fit threshold (proximity); 0: least squares")
     ap.add_argument("--avg-depth", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--unfreeze", action="store_true",
+                    help="train the network with the head (lr --net-lr), loss = L1 after the fit + L1 at code 0")
+    ap.add_argument("--net-lr", type=float, default=1e-4)
     ap.add_argument("--out", help="JSON report")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
@@ -158,12 +161,23 @@ def main():
     nn.init.zeros_(head.bias)
     report = {"args": vars(args), "shipped_decoder": report_base, "before": evaluate(head, val, args.prior, args.avg_depth, args.huber)}
     print("untrained head:", json.dumps(report["before"]), flush=True)
-    opt = torch.optim.Adam(head.parameters(), lr=args.lr)
+    groups = [{"params": head.parameters(), "lr": args.lr}]
+    if args.unfreeze:
+        # The inputs again (the features change with the network): gray..interpolation channels
+        # are the last 5 of the stored features.
+        model.train()
+        groups.append({"params": model.parameters(), "lr": args.net_lr})
+    opt = torch.optim.Adam(groups)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
     n = train[0].shape[0]
     for step in range(args.steps):
         idx = torch.randint(0, n, (args.batch,))
         f, q0, g, m, s, sm = (x[idx] for x in train)
+        if args.unfreeze:
+            inp = f[:, -5:].float()
+            env = model.features(inp)
+            q0 = model.decode(env, torch.zeros(inp.shape[0], model.code_size))[0][:, 0]
+            f = torch.cat([env["feat0"], inp], 1)
         basis = head(f.float())
         if args.fit == "dense":
             c = fit_code(basis, (g - q0) * m, m, args.prior, args.huber)
@@ -171,12 +185,21 @@ def main():
             c = fit_code(basis, (s - q0) * sm, sm, args.prior, args.huber)
         p = q0 + (basis * c[:, :, None, None]).sum(1)
         loss = ((p - g).abs() * m).sum() / m.sum().clamp_min(1)
+        if args.unfreeze:
+            loss = loss + ((q0 - g).abs() * m).sum() / m.sum().clamp_min(1)
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         if step % 100 == 0 or step == args.steps - 1:
             print(f"step {step}: loss {loss.item():.5f} ({time.time() - t0:.0f} s)", flush=True)
+    if args.unfreeze:
+        # Features, p0 and so the code-0 MAE change with the network: gather them again.
+        model.eval()
+        val = gather(model, [args.val], args.val_samples, args.avg_depth)
+        train = gather(model, args.train, 64, args.avg_depth)
+        report["unfrozen_decoder"] = shipped_decoder_bounds(model, args.val, args.val_samples, args.prior, args.avg_depth, args.huber)
+        print("the trained network's own J0:", json.dumps(report["unfrozen_decoder"]), flush=True)
     report["after"] = evaluate(head, val, args.prior, args.avg_depth, args.huber)
     report["train_after"] = evaluate(head, [x[:64] for x in train], args.prior, args.avg_depth, args.huber)
     report["seconds"] = time.time() - t0
