@@ -147,6 +147,7 @@ def main():
                     help="train the network with the head (lr --net-lr), loss = L1 after the fit + L1 at code 0")
     ap.add_argument("--net-lr", type=float, default=1e-4)
     ap.add_argument("--out", help="JSON report")
+    ap.add_argument("--save", help="torch.save the trained head (and, with --unfreeze, the network) here")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     model = load_checkpoint(args.checkpoint, 192, 256).eval()
@@ -208,6 +209,8 @@ def main():
     if args.out:
         with open(args.out, "w") as fh:
             json.dump(report, fh, indent=1)
+    if args.save:
+        torch.save({"head": head.state_dict(), "model": model.state_dict() if args.unfreeze else None, "args": vars(args)}, args.save)
 
 
 if __name__ == "__main__":
