@@ -16,7 +16,7 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
-use super::geometric::{record_geometric, sample_grid, GeometricInputs};
+use super::geometric::{check_grid_step, record_geometric, sample_grid, GeometricInputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
 use super::photometric::{record_photometric, PairParams};
 use super::reprojection::record_reprojection;
@@ -177,10 +177,9 @@ pub fn record_gauss_newton(
             .upload(ctx)
     };
     // Before the grids are sized: a spacing beyond the level would underflow them.
-    for (name, step) in [("photometric step", Some(options.photometric_step)), ("geometric step", options.geometric_step)] {
-        if let Some(step) = step.filter(|&s| s == 0 || s > h.min(w)) {
-            return Err(Error::invalid(name, format!("{step} on a {w}x{h} level (1 to {})", h.min(w))));
-        }
+    check_grid_step("photometric factor step", options.photometric_step, h, w)?;
+    if let Some(step) = options.geometric_step {
+        check_grid_step("geometric factor step", step, h, w)?;
     }
     let rows_per_partial = options.rows_per_partial;
     let (psw, psh) = sample_grid(h, w, options.photometric_step);

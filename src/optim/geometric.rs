@@ -18,6 +18,15 @@ pub fn sample_grid(h: u32, w: u32, step: u32) -> (u32, u32) {
     ((w - step / 2).div_ceil(step), (h - step / 2).div_ceil(step))
 }
 
+/// The spacings [`sample_grid`] takes on an `h` x `w` level: 1 to the level's smaller side (beyond
+/// it the grid's size would underflow). `what` names the factor in the error.
+pub fn check_grid_step(what: &str, step: u32, h: u32, w: u32) -> Result<()> {
+    if step == 0 || step > h.min(w) {
+        return Err(Error::invalid(what, format!("{step} on a {w}x{h} level (1 to {})", h.min(w))));
+    }
+    Ok(())
+}
+
 
 /// The two keyframes' proximity, Jacobian and code at one level.
 pub struct GeometricInputs<'a> {
@@ -34,9 +43,7 @@ pub struct GeometricInputs<'a> {
 pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInputs, pair: &Tensor, step: u32, out: &FactorOutputs) -> Result<()> {
     let (h, w) = (inp.p0_i.shape.h, inp.p0_i.shape.w);
     let nc = inp.jac_i.shape.n;
-    if step == 0 || step > h.min(w) {
-        return Err(Error::invalid("geometric factor step", format!("{step} on a {w}x{h} level")));
-    }
+    check_grid_step("geometric factor step", step, h, w)?;
     let (sw, sh) = sample_grid(h, w, step);
     let samples = (sw * sh) as usize;
     let checks = [

@@ -6,7 +6,7 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
-use super::geometric::sample_grid;
+use super::geometric::{check_grid_step, sample_grid};
 use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
 use super::{check_factor_shapes, FactorOutputs};
 
@@ -129,9 +129,7 @@ pub fn record_photometric(
 ) -> Result<()> {
     let (h, w) = (p0.shape.h, p0.shape.w);
     let nc = jac_i.shape.n;
-    if step == 0 || step > h.min(w) {
-        return Err(Error::invalid("photometric factor step", format!("{step} on a {w}x{h} level")));
-    }
+    check_grid_step("photometric factor step", step, h, w)?;
     let (sw, sh) = sample_grid(h, w, step);
     let samples = (sw * sh) as usize;
     let checks = [
