@@ -171,18 +171,24 @@ fn load_weights(path: Option<String>) -> Result<Weights> {
     }
 }
 
+/// `--photometric-step N` of `bench` and `eval`: level-0 photometric residuals every N pixels.
+fn photometric_step_arg(args: &mut Args) -> Result<Option<u32>> {
+    let step: Option<u32> = args.number("--photometric-step")?;
+    if let Some(s) = step.filter(|s| !(1..=16).contains(s)) {
+        return Err(Error::invalid("--photometric-step", format!("{s}: expected 1 (every level-0 pixel) to 16")));
+    }
+    Ok(step)
+}
+
 fn bench_cmd(mut args: Args) -> Result<()> {
     let json = args.flag("--json");
     let profile = args.flag("--profile");
     let weights_path = args.value("--weights")?;
     let runs: usize = args.number("--runs")?.unwrap_or(20);
-    let photometric_step: u32 = args.number("--photometric-step")?.unwrap_or(1);
+    let photometric_step = photometric_step_arg(&mut args)?.unwrap_or(1);
     args.finish()?;
     if runs == 0 {
         return Err(Error::invalid("--runs", "must be at least 1"));
-    }
-    if !(1..=16).contains(&photometric_step) {
-        return Err(Error::invalid("--photometric-step", format!("{photometric_step}: expected 1 (every level-0 pixel) to 16")));
     }
     let ctx = GpuContext::new()?;
     let weights = load_weights(weights_path)?;
@@ -386,12 +392,9 @@ fn eval(mut args: Args) -> Result<()> {
     };
     let slam: Option<PathBuf> = args.value("--slam")?.map(PathBuf::from);
     let factors: Option<String> = args.value("--factors")?;
-    let photometric_step: Option<u32> = args.number("--photometric-step")?;
+    let photometric_step = photometric_step_arg(&mut args)?;
     let previews: Option<PathBuf> = args.value("--previews")?.map(PathBuf::from);
     args.finish()?;
-    if photometric_step.is_some_and(|s| !(1..=16).contains(&s)) {
-        return Err(Error::invalid("--photometric-step", format!("{}: expected 1 (every level-0 pixel) to 16", photometric_step.unwrap_or(0))));
-    }
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
