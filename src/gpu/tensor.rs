@@ -243,9 +243,7 @@ impl Tensor {
         if !self.is_contiguous() {
             return Err(Error::invalid("tensor upload", "cannot upload into a channel view"));
         }
-        ctx.queue.write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
-        ctx.transfers.count_upload((data.len() * 4) as u64);
-        Ok(())
+        self.write_prefix(ctx, data)
     }
 
     /// A view of channels `[first, first + count)` of this tensor.
@@ -281,10 +279,8 @@ impl Tensor {
         if data.len() > self.shape.numel() || !self.is_contiguous() {
             return Err(Error::invalid("tensor upload", format!("{} values into a tensor of shape {}", data.len(), self.shape)));
         }
-        if !data.is_empty() {
-            ctx.queue.write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
-            ctx.transfers.count_upload((data.len() * 4) as u64);
-        }
+        ctx.queue.write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
+        ctx.transfers.count_upload((data.len() * 4) as u64);
         Ok(())
     }
 
