@@ -8,7 +8,8 @@ use std::path::Path;
 
 use codemapping::fusion::{BlockConfig, TsdfConfig, VolumeConfig};
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
-use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, WindowSubmission};
+use codemapping::fusion::Mesh;
+use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, MapperReport, WindowSubmission};
 use codemapping::net::Weights;
 use common::Rng;
 use glam::{DQuat, DVec3};
@@ -151,6 +152,29 @@ fn the_same_input_gives_the_same_bytes() {
     assert!(a.1 == b.1, "mesh bytes differ between runs");
 }
 
+/// Submits `keyframes` one window each (the keyframe and its 2 predecessors), flushing after each.
+/// At keyframe `fault_at`, `fault`: a GPU fault is injected into that window; otherwise that
+/// window holds the keyframe alone (the fault-free reference: fused, not refined). Returns every
+/// keyframe's depth bits (None once frozen), the mesh and the report.
+fn run_with_fault(keyframes: &[Keyframe], options: MapperOptions, fault_at: u64, fault: bool) -> (Vec<Option<Vec<u32>>>, Mesh, MapperReport) {
+    let mut mapper = Mapper::new(weights(), options).unwrap();
+    for kf in keyframes {
+        let mut window: Vec<u64> = (kf.id.saturating_sub(2)..=kf.id).collect();
+        if kf.id == fault_at {
+            if fault {
+                mapper.inject_gpu_fault();
+            } else {
+                window = vec![fault_at];
+            }
+        }
+        mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window }).unwrap();
+        mapper.flush();
+    }
+    let depths = keyframes.iter().map(|kf| mapper.depth(kf.id).map(|d| d.depth.iter().map(|v| v.to_bits()).collect())).collect();
+    let mesh = mapper.extract_mesh().unwrap();
+    (depths, mesh, mapper.finish().unwrap())
+}
+
 /// A GPU fault in a window (injected after its new keyframe is fused, as a device loss would hit)
 /// is reported; the mapper recreates its device, re-fuses every keyframe from its host copies and
 /// goes on. Everything after is what a run without that window's refinement gives: the same depth
@@ -159,26 +183,10 @@ fn the_same_input_gives_the_same_bytes() {
 fn a_device_fault_is_reported_and_survived() {
     let mut rng = Rng::fresh("a_device_fault_is_reported_and_survived");
     let keyframes: Vec<Keyframe> = (0..6).map(|i| keyframe(i, &mut rng)).collect();
-    let run = |fault: bool| {
-        let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
-        let mut mapper = Mapper::new(weights(), MapperOptions::new(VolumeConfig::Blocks(blocks))).unwrap();
-        for kf in &keyframes {
-            let mut window: Vec<u64> = (kf.id.saturating_sub(2)..=kf.id).collect();
-            if kf.id == 3 {
-                if fault {
-                    mapper.inject_gpu_fault();
-                } else {
-                    window = vec![3]; // the reference: keyframe 3 fused, its window not refined
-                }
-            }
-            mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window }).unwrap();
-            mapper.flush();
-        }
-        let depths: Vec<Vec<u32>> = (0..6).map(|id| mapper.depth(id).unwrap().depth.iter().map(|v| v.to_bits()).collect()).collect();
-        let mesh = mapper.extract_mesh().unwrap();
-        (depths, mesh, mapper.finish().unwrap())
-    };
+    let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
+    let run = |fault: bool| run_with_fault(&keyframes, MapperOptions::new(VolumeConfig::Blocks(blocks)), 3, fault);
     let (faulty, reference) = (run(true), run(false));
+    assert!(faulty.0.iter().chain(&reference.0).all(Option::is_some), "every keyframe has depth (none is frozen)");
     let report = &faulty.2;
     assert_eq!(report.stats.windows_failed, 1, "{:?}", report.failures);
     let (newest, message) = &report.failures[0];
@@ -229,7 +237,7 @@ fn old_keyframes_are_frozen_and_host_memory_stays_bounded() {
     let after = mapper.extract_mesh().unwrap();
     // The frozen keyframes' maps are still fused: the left end of the wall, seen only by the
     // first keyframes (the camera slides right 2 cm per keyframe), is still meshed.
-    let min_x = |m: &codemapping::fusion::Mesh| m.positions.iter().map(|p| p[0]).fold(f32::INFINITY, f32::min);
+    let min_x = |m: &Mesh| m.positions.iter().map(|p| p[0]).fold(f32::INFINITY, f32::min);
     assert!(after.triangles.len() > 100 && (min_x(&after) - min_x(&before)).abs() < 0.04, "{} vs {}", min_x(&after), min_x(&before));
     let report = mapper.finish().unwrap();
     assert_eq!(report.stats.frozen_window_members, 1, "{:?}", report.stats);
@@ -246,26 +254,9 @@ fn old_keyframes_are_frozen_and_host_memory_stays_bounded() {
 fn a_device_fault_after_freezing_restores_the_snapshot() {
     let mut rng = Rng::fresh("a_device_fault_after_freezing_restores_the_snapshot");
     let keyframes: Vec<Keyframe> = (0..16).map(|i| keyframe(i, &mut rng)).collect();
-    let run = |fault: bool| {
-        let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
-        let options = MapperOptions { retained_keyframes: 8, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
-        let mut mapper = Mapper::new(weights(), options).unwrap();
-        for kf in &keyframes {
-            let mut window: Vec<u64> = (kf.id.saturating_sub(2)..=kf.id).collect();
-            if kf.id == 13 {
-                if fault {
-                    mapper.inject_gpu_fault();
-                } else {
-                    window = vec![13];
-                }
-            }
-            mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window }).unwrap();
-            mapper.flush();
-        }
-        let depths: Vec<Option<Vec<u32>>> = (0..16).map(|id| mapper.depth(id).map(|d| d.depth.iter().map(|v| v.to_bits()).collect())).collect();
-        let mesh = mapper.extract_mesh().unwrap();
-        (depths, mesh, mapper.finish().unwrap())
-    };
+    let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
+    let options = MapperOptions { retained_keyframes: 8, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
+    let run = |fault: bool| run_with_fault(&keyframes, options.clone(), 13, fault);
     let (faulty, reference) = (run(true), run(false));
     let report = &faulty.2;
     assert_eq!(report.stats.windows_failed, 1, "{:?}", report.failures);
