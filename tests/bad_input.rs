@@ -233,7 +233,21 @@ fn identity_row_major() -> [f64; 16] {
 /// The fixture weights rewritten: `edit` may change the tensors (name, dtype, shape, bytes) and
 /// the metadata.
 fn rewrite_weights(edit: impl FnOnce(&mut Vec<(String, Dtype, Vec<usize>, Vec<u8>)>, &mut std::collections::HashMap<String, String>)) -> Vec<u8> {
-    let bytes = std::fs::read(fixture("net_small.safetensors")).unwrap();
+    rewrite_weights_of("net_small.safetensors", edit)
+}
+
+/// The v3 fixture's architecture JSON with `from` replaced by `to` (the case fails loudly if the
+/// fixture's JSON no longer holds `from`).
+fn edit_v3_arch(from: &str, to: &str) -> Vec<u8> {
+    rewrite_weights_of("net_small_v3.safetensors", |_, m| {
+        let arch = m["codemapping.arch"].replace(from, to);
+        assert_ne!(arch, m["codemapping.arch"], "fixture arch JSON changed form; update this case");
+        m.insert("codemapping.arch".into(), arch);
+    })
+}
+
+fn rewrite_weights_of(name: &str, edit: impl FnOnce(&mut Vec<(String, Dtype, Vec<usize>, Vec<u8>)>, &mut std::collections::HashMap<String, String>)) -> Vec<u8> {
+    let bytes = std::fs::read(fixture(name)).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let (_, header) = SafeTensors::read_metadata(&bytes).unwrap();
     let mut meta = header.metadata().clone().unwrap();
@@ -594,6 +608,18 @@ static CASES: &[Case] = &[
         assert_ne!(arch, m["codemapping.arch"], "fixture arch JSON changed form; update this case");
         m.insert("codemapping.arch".into(), arch);
     })) },
+    Case { name: "weights code basis not given the code", layer: Api, expect: E(&["node 'y0'", "code_basis takes [basis, the code]"]), run: |_| weights_error(&edit_v3_arch(
+        r#""name": "y0", "op": "code_basis", "inputs": ["basis0", "code"]"#,
+        r#""name": "y0", "op": "code_basis", "inputs": ["basis0", "input"]"#,
+    )) },
+    Case { name: "weights code basis of the wrong width", layer: Api, expect: E(&["node 'y0'", "basis has 16 channels, the code 32 values"]), run: |_| weights_error(&edit_v3_arch(
+        r#""name": "basis0", "op": "conv2d", "inputs": ["bcat0"], "out_channels": 32"#,
+        r#""name": "basis0", "op": "conv2d", "inputs": ["bcat0"], "out_channels": 16"#,
+    )) },
+    Case { name: "weights code basis that depends on the code", layer: Api, expect: E(&["node 'y1'", "not affine"]), run: |_| weights_error(&edit_v3_arch(
+        r#""name": "y1", "op": "code_basis", "inputs": ["basis1", "code"]"#,
+        r#""name": "y1a", "op": "code_basis", "inputs": ["basis1", "code"]}, {"name": "y1b", "op": "upsample2x", "inputs": ["y1a"], "mode": "nearest"}, {"name": "y1c", "op": "concat", "inputs": ["y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b"]}, {"name": "y1", "op": "code_basis", "inputs": ["y1c", "code"]"#,
+    )) },
     Case { name: "weights file missing", layer: Api, expect: E(&["/nonexistent/w.safetensors", "No such file"]), run: |_| Weights::load(Path::new("/nonexistent/w.safetensors")).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "C: weights truncated", layer: CAbi, expect: E(&["ErrWeights", "truncated.safetensors", "truncated"]), run: |e| { let p = file_with(e, "c-truncated", "truncated.safetensors", &truncated_weights()); c_create(Some(&p), c_options()) } },
     Case { name: "C: weights of the wrong dtype", layer: CAbi, expect: E(&["ErrWeights", "enc0.bias", "dtype"]), run: |e| { let p = file_with(e, "c-dtype", "dtype.safetensors", &wrong_dtype_weights()); c_create(Some(&p), c_options()) } },

@@ -79,13 +79,18 @@ fn every_op_matches_pytorch() {
                 record_eltwise(ctx, &mut rec, Eltwise::Mul, &xt, Some(&x2t), &out).unwrap();
             }
             "act" => record_eltwise(ctx, &mut rec, Eltwise::Act(act(spec)), &xt, None, &out).unwrap(),
+            "code_basis" => {
+                let code = get("x2");
+                let code_t = Tensor::upload(ctx, shape4(&code.shape), &code.data).unwrap();
+                record_code_basis(ctx, &mut rec, &xt, &code_t, &out).unwrap();
+            }
             other => panic!("fixture has an op this test does not know: {other}"),
         }
         rec.submit();
         assert_close(&format!("op {case}"), &out.download(ctx).unwrap(), &y.data, TOL);
         checked += 1;
     }
-    assert!(checked >= 20, "only {checked} op cases in the fixture");
+    assert!(checked >= 32, "only {checked} op cases in the fixture");
 }
 
 struct Fixture {
@@ -138,25 +143,49 @@ fn forward_matches_pytorch_full_size() {
 }
 
 #[test]
-fn jacobian_matches_jacfwd() {
+fn forward_matches_pytorch_v3() {
+    check_forward("net_small_v3.safetensors");
+}
+
+fn check_jacobian(name: &str) {
     let ctx = ctx();
-    let f = load_net("net_small.safetensors");
+    let f = load_net(name);
     let pred = f.net.predict(ctx, &f.input).unwrap();
     for l in 0..f.net.levels() {
         let got = pred.jacobian[l].download(ctx).unwrap();
-        assert_close(&format!("J level {l}"), &got, &expected(&f, &format!("fixture.jac{l}")), TOL);
+        assert_close(&format!("{name} J level {l}"), &got, &expected(&f, &format!("fixture.jac{l}")), TOL);
     }
 }
 
 #[test]
+fn jacobian_matches_jacfwd() {
+    check_jacobian("net_small.safetensors");
+}
+
+#[test]
+fn jacobian_matches_jacfwd_v3() {
+    // v3's J is its per-pixel basis through the heads: no tangent batch through a decoder.
+    check_jacobian("net_small_v3.safetensors");
+}
+
+#[test]
 fn decoder_is_affine_in_the_code() {
+    check_affine("net_small.safetensors");
+}
+
+#[test]
+fn decoder_is_affine_in_the_code_v3() {
+    check_affine("net_small_v3.safetensors");
+}
+
+fn check_affine(name: &str) {
     // p(c) from the full decoder equals p0 + J c, for fresh random codes.
     let ctx = ctx();
-    let f = load_net("net_small.safetensors");
+    let f = load_net(name);
     let pred = f.net.predict(ctx, &f.input).unwrap();
     let p0: Vec<Vec<f32>> = pred.prox0.iter().map(|t| t.download(ctx).unwrap()).collect();
     let jac: Vec<Vec<f32>> = pred.jacobian.iter().map(|t| t.download(ctx).unwrap()).collect();
-    let mut rng = Rng::fresh("decoder_is_affine_in_the_code");
+    let mut rng = Rng::fresh(&format!("decoder_is_affine_in_the_code {name}"));
     let k = f.net.code_size() as usize;
     for trial in 0..3 {
         let code: Vec<f32> = if trial == 0 { f.code_host.clone() } else { rng.vec(k, -2.0, 2.0) };

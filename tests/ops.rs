@@ -175,6 +175,50 @@ fn concat_by_channel_offsets() {
 }
 
 #[test]
+fn code_basis_matches_reference() {
+    // Contiguous tensors at an odd plane (scalar kernel) and an even one (vec4), batch 1 and 2; then
+    // the basis and the output as channel views inside larger buffers (how v3's graph places them).
+    let ctx = ctx();
+    let mut rng = Rng::fresh("code_basis_matches_reference");
+    for (n, k, h, w) in [(1u32, 32u32, 7u32, 5u32), (2, 32, 12, 16), (2, 3, 4, 6)] {
+        let hw = (h * w) as usize;
+        let basis = rng.vec((n * k) as usize * hw, -2.0, 2.0);
+        let code = rng.vec((n * k) as usize, -1.5, 1.5);
+        let want = code_basis_ref(&basis, &code, n as usize, k as usize, hw);
+        let basis_t = Tensor::upload(ctx, Shape::new(n, k, h, w), &basis).unwrap();
+        let code_t = Tensor::upload(ctx, Shape::new(n, k, 1, 1), &code).unwrap();
+        let out = poisoned(Shape::new(n, 1, h, w));
+        let mut rec = ctx.recorder("test");
+        record_code_basis(ctx, &mut rec, &basis_t, &code_t, &out).unwrap();
+        rec.submit();
+        assert_close(&format!("code basis {n}x{k}x{h}x{w}"), &out.download(ctx).unwrap(), &want, TOL);
+
+        // Views: the basis at channels [2, 2 + k) of k + 3, the output at channel 1 of 3.
+        let mut big = rng.vec((n * (k + 3)) as usize * hw, -2.0, 2.0);
+        for b in 0..n as usize {
+            let dst = (b * (k as usize + 3) + 2) * hw;
+            big[dst..dst + k as usize * hw].copy_from_slice(&basis[b * k as usize * hw..(b + 1) * k as usize * hw]);
+        }
+        let big_t = Tensor::upload(ctx, Shape::new(n, k + 3, h, w), &big).unwrap();
+        let out_big = poisoned(Shape::new(n, 3, h, w));
+        let mut rec = ctx.recorder("test");
+        record_code_basis(ctx, &mut rec, &big_t.channels(2, k), &code_t, &out_big.channels(1, 1)).unwrap();
+        rec.submit();
+        let got = out_big.download(ctx).unwrap();
+        let got_view: Vec<f32> = (0..n as usize).flat_map(|b| got[(b * 3 + 1) * hw..(b * 3 + 2) * hw].to_vec()).collect();
+        assert_close(&format!("code basis views {n}x{k}x{h}x{w}"), &got_view, &want, TOL);
+        // The neighbouring channels of the output were not written: still NaN.
+        assert!(got[..hw].iter().all(|v| v.is_nan()), "code basis wrote outside its output view");
+    }
+    // A code of the wrong size is an error, not a read past the end.
+    let basis_t = Tensor::upload(ctx, Shape::new(1, 4, 2, 2), &[0.0; 16]).unwrap();
+    let code_t = Tensor::upload(ctx, Shape::new(1, 3, 1, 1), &[0.0; 3]).unwrap();
+    let mut rec = ctx.recorder("test");
+    let e = record_code_basis(ctx, &mut rec, &basis_t, &code_t, &poisoned(Shape::new(1, 1, 2, 2))).unwrap_err().to_string();
+    assert!(e.contains("code basis code"), "{e}");
+}
+
+#[test]
 fn downsample2x_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("downsample2x_matches_reference");

@@ -30,6 +30,7 @@ import torch.nn as nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from export import load_checkpoint  # noqa: E402
+from model import fit_code  # noqa: E402
 from shards import ShardSet, depth_to_proximity  # noqa: E402
 
 
@@ -69,26 +70,6 @@ def gather(model, folders, limit, avg_depth, with_jacobian=False):
                 taken += n
     out = [torch.cat(x) for x in (feats, p0s, gts, masks, sps, smasks)]
     return out + [torch.cat(jacs)] if with_jacobian else out
-
-
-def fit_code(basis, target, weight, prior, robust=0.0, rounds=3):
-    """Per image: c = argmin sum_x weight rho(B(x) c - target) + prior |c|^2, basis [N, K, H, W].
-    `robust` 0: least squares; > 0: Huber with that threshold (proximity units) by iteratively
-    reweighted least squares (`rounds` reweightings, weights not differentiated), as the
-    Gauss-Newton's Huber weights do; the ground truth's outliers (holes, unregistered edges) would
-    otherwise pull a least-squares code."""
-    n, k = basis.shape[:2]
-    b = basis.reshape(n, k, -1)
-    t = target.reshape(n, -1, 1)
-    w = weight.reshape(n, 1, -1)
-    c = None
-    for _ in range(1 + (rounds if robust > 0 else 0)):
-        if c is not None:
-            r = ((b.transpose(1, 2) @ c[..., None]) - t).abs().detach()[..., 0]
-            w = (weight.reshape(n, -1) * torch.clamp(robust / r.clamp_min(1e-12), max=1.0)).reshape(n, 1, -1)
-        h = (b * w) @ b.transpose(1, 2) + prior * torch.eye(k, dtype=b.dtype)
-        c = torch.linalg.solve(h, (b * w) @ t)[..., 0]
-    return c
 
 
 def depth_of(p, a):

@@ -5,6 +5,7 @@
                          fan-in init, code path rescaled by model.calibrate_code_path on fixture.input),
                          plus fixture.input/code/prox_code{l}/prox0_{l}/jac{l}/logb{l}
   net_full.safetensors   the same at 256x192 without fixture.jac*
+  net_small_v3.safetensors  the same as net_small for architecture v3 (per-pixel code basis)
   ops.safetensors        per-op cases op.<case>.{x,x2,w,b,y}; case descriptions in metadata key "ops"
 
 All references are computed in float64 from the float32 values that are stored, then stored as float32.
@@ -52,9 +53,9 @@ def fixture_input(height: int, width: int, density: float = 0.05) -> torch.Tenso
     return torch.cat([gray, prox * mask, err * mask, mask, fill], dim=1).contiguous()
 
 
-def make_net(height: int, width: int, with_jac: bool, report: bool):
+def make_net(height: int, width: int, with_jac: bool, report: bool, version: int = 2):
     torch.manual_seed(0)
-    model = CodeVAE(height, width, with_vae=False)
+    model = CodeVAE(height, width, with_vae=False, version=version)
     init_weights(model, bias_std=0.1)
     inp = fixture_input(height, width)
     code = torch.randn(1, model.code_size)
@@ -152,6 +153,13 @@ def _mul_case(g, n, c, h, w):
     return {"x": x, "x2": x2, "y": (x.double() * x2.double()).float()}, {"op": "mul"}
 
 
+def _code_basis_case(g, n, k, h, w):
+    x = torch.randn(n, k, h, w, generator=g)
+    x2 = torch.randn(n, k, generator=g)
+    y = (x.double() * x2.double()[:, :, None, None]).sum(1, keepdim=True)
+    return {"x": x, "x2": x2, "y": y.float()}, {"op": "code_basis"}
+
+
 def _act_case(g, n, c, h, w, act):
     x = torch.randn(n, c, h, w, generator=g)
     y = {"relu": F.relu, "sigmoid": torch.sigmoid, "none": lambda t: t}[act](x.double())
@@ -189,6 +197,11 @@ OP_CASES = [
     # v2 residual heads and bases
     ("conv3x3_s2_none_c5to1_12x16", _conv_case, (1, 5, 1, 12, 16, 3, 2, "none")),
     ("conv1x1_s1_none_c13to1_12x16", _conv_case, (1, 13, 1, 12, 16, 1, 1, "none")),
+    # v3 per-pixel code basis and its heads
+    ("code_basis_k32_7x5", _code_basis_case, (1, 32, 7, 5)),
+    ("code_basis_k32_12x16_n2", _code_basis_case, (2, 32, 12, 16)),
+    ("conv3x3_s1_none_c21to32_12x16", _conv_case, (1, 21, 32, 12, 16, 3, 1, "none")),
+    ("conv1x1_s1_none_c14to1_12x16", _conv_case, (1, 14, 1, 12, 16, 1, 1, "none")),
 ]
 
 
@@ -211,9 +224,10 @@ def main():
     torch.set_num_threads(1)  # fixed reduction order, so reruns give the same bytes
     os.makedirs(a.out, exist_ok=True)
 
-    for fname, (h, w), with_jac in (("net_small.safetensors", (48, 64), True),
-                                     ("net_full.safetensors", (192, 256), False)):
-        model, extra, d32 = make_net(h, w, with_jac, a.report)
+    for fname, (h, w), with_jac, version in (("net_small.safetensors", (48, 64), True, 2),
+                                              ("net_full.safetensors", (192, 256), False, 2),
+                                              ("net_small_v3.safetensors", (48, 64), True, 3)):
+        model, extra, d32 = make_net(h, w, with_jac, a.report, version)
         path = os.path.join(a.out, fname)
         export(model, path, avg_depth=AVG_DEPTH, height=h, width=w, extra_tensors=extra,
                dtype=torch.float32, reproj_avg_px=REPROJ_AVG_PX)
@@ -224,16 +238,18 @@ def main():
     save_safetensors(path, tensors, md)
     print(f"{path}: {os.path.getsize(path)} bytes, {len(OP_CASES)} cases")
 
-    self_check(a.out)
+    for name in ("net_small.safetensors", "net_small_v3.safetensors"):
+        self_check_net(os.path.join(a.out, name))
+    self_check_ops(a.out)
     total = sum(os.path.getsize(os.path.join(a.out, f)) for f in os.listdir(a.out))
     print(f"self-checks passed; total {total} bytes in {a.out}")
 
 
-def self_check(out: str):
-    """Re-reads the files through the reference safetensors reader and checks them."""
+def self_check_net(path: str):
+    """Re-reads a network fixture through the reference safetensors reader and checks it."""
     from safetensors import safe_open
 
-    with safe_open(os.path.join(out, "net_small.safetensors"), "pt") as f:
+    with safe_open(path, "pt") as f:
         md = f.metadata()
         t = {k: f.get_tensor(k) for k in f.keys()}
     arch = json.loads(md["codemapping.arch"])
@@ -261,7 +277,12 @@ def self_check(out: str):
             d = (t[name].double() - ref).abs().max().item()
             if d > 1e-6:
                 raise AssertionError(f"{name}: twin from metadata differs by {d:.3e}")
-    # ops: re-evaluate every case from the stored inputs
+
+
+def self_check_ops(out: str):
+    """Re-evaluates every op case from the stored inputs."""
+    from safetensors import safe_open
+
     with safe_open(os.path.join(out, "ops.safetensors"), "pt") as f:
         desc = json.loads(f.metadata()["ops"])
         ot = {k: f.get_tensor(k).double() for k in f.keys()}
@@ -279,6 +300,8 @@ def self_check(out: str):
             y = torch.cat([p("x"), p("x2")], 1)
         elif d["op"] == "mul":
             y = p("x") * p("x2")
+        elif d["op"] == "code_basis":
+            y = (p("x") * p("x2")[:, :, None, None]).sum(1, keepdim=True)
         else:
             y = {"relu": F.relu, "sigmoid": torch.sigmoid, "none": lambda t: t}[d["act"]](p("x"))
         if y.shape != p("y").shape or (y - p("y")).abs().max().item() > 1e-6:

@@ -29,20 +29,24 @@ INPUT_CHANNELS = 5  # gray, sparse proximity, error proximity, validity, interpo
 FILL_CHANNEL = 4
 LEVELS = 3
 ACTS = ("none", "relu", "sigmoid")
-OPS = ("conv2d", "linear", "reshape", "upsample2x", "concat", "mul", "act")
+OPS = ("conv2d", "linear", "reshape", "upsample2x", "concat", "mul", "act", "code_basis")
 
 
 # --------------------------------------------------------------------------------------------------
 # The architecture (v2) as metadata
 # --------------------------------------------------------------------------------------------------
-def arch_json(height: int = 192, width: int = 256) -> dict:
-    """The exact `codemapping.arch` dict of the v2 architecture for an input of `height` x `width`.
+def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
+    """The exact `codemapping.arch` dict of architecture `version` (2 or 3) for an input of
+    `height` x `width`. v3: see arch_v3_decoder.
+    The v2 architecture:
     v2 = v1 (U-Net + gated code decoder) with the interpolation channel in the input and residual
     heads: prox_l = conv1x1([h_l, base_l]) where base_0 is the input itself and base_1, base_2 are
     learned stride-2 downsamplings of it (initialised by residual_init to the 2x2 mean of the
     interpolation channel), so that a fresh network predicts the interpolation exactly."""
     if height % 16 or width % 16 or height <= 0 or width <= 0:
         raise ValueError(f"input size {width}x{height} must be divisible by 16")
+    if version not in (2, 3):
+        raise ValueError(f"architecture version {version} (2 or 3)")
     nodes: List[dict] = []
 
     def conv(name, inp, cout, k, s=1, act="relu"):
@@ -82,6 +86,15 @@ def arch_json(height: int = 192, width: int = 256) -> dict:
     conv("base1", "input", 1, 3, 2, "none")
     conv("base2", "base1", 1, 3, 2, "none")
 
+    if version == 3:
+        arch_v3_decoder(conv, up, cat, mul, nodes)
+        return {
+            "input": {"name": "input", "channels": INPUT_CHANNELS, "height": height, "width": width},
+            "code": {"name": "code", "size": CODE_SIZE},
+            "nodes": nodes,
+            "outputs": {"prox": [f"prox{l}" for l in range(LEVELS)],
+                        "log_b": [f"logb{l}" for l in range(LEVELS)]},
+        }
     # Code decoder, affine in the code
     h16, w16 = height // 16, width // 16
     nodes.append({"name": "code_fc", "op": "linear", "inputs": ["code"],
@@ -122,6 +135,37 @@ def arch_json(height: int = 192, width: int = 256) -> dict:
         "outputs": {"prox": [f"prox{l}" for l in range(LEVELS)],
                     "log_b": [f"logb{l}" for l in range(LEVELS)]},
     }
+
+
+def arch_v3_decoder(conv, up, cat, mul, nodes):
+    """v3's heads, appended to v2's U-Net and bases. The code enters once per level through a
+    per-pixel basis: y_l(x) = sum_k c_k B_l,k(x) (op code_basis), with B_l = conv3x3 of the level's
+    features (at level 0 also of the input), 32 maps. The rest of the head is v2's without the code
+    grid: h_l = lin_l(cat(up(h_{l+1}), feat_l)) * gate_l is code-independent now, and
+    prox_l = conv1x1 [h_l, base_l, y_l]. So J_l = w_l * B_l is computed by the forward pass itself,
+    and the Jacobian pass is one 1x1 conv per level. Why: v2's code reached the depth only through a
+    12x16 grid and two bilinear upsamplings, and the code fitted to the ground truth improved it by
+    0.0003% (MODEL_CARD.md, "Does the code have authority?")."""
+    conv("lin2", "feat2", CODE_CHANNELS, 3, 1, "none")
+    conv("gate2", "feat2", CODE_CHANNELS, 1, 1, "sigmoid")
+    mul("h2", "lin2", "gate2")
+    up("hup1", "h2", "bilinear")
+    cat("ccat1", ["hup1", "feat1"])
+    conv("lin1", "ccat1", CODE_CHANNELS, 3, 1, "none")
+    conv("gate1", "feat1", CODE_CHANNELS, 1, 1, "sigmoid")
+    mul("h1", "lin1", "gate1")
+    up("hup0", "h1", "bilinear")
+    cat("ccat0", ["hup0", "feat0"])
+    conv("lin0", "ccat0", CODE_CHANNELS, 1, 1, "none")
+    conv("gate0", "feat0", CODE_CHANNELS, 1, 1, "sigmoid")
+    mul("h0", "lin0", "gate0")
+    cat("bcat0", ["feat0", "input"])
+    for l, src in enumerate(("bcat0", "feat1", "feat2")):
+        conv(f"basis{l}", src, CODE_SIZE, 3, 1, "none")
+        nodes.append({"name": f"y{l}", "op": "code_basis", "inputs": [f"basis{l}", "code"]})
+    for l, base in ((2, "base2"), (1, "base1"), (0, "input")):
+        cat(f"res{l}", [f"h{l}", base, f"y{l}"])
+        conv(f"prox{l}", f"res{l}", 1, 1, 1, "none")
 
 
 def infer_shapes(arch: dict) -> Dict[str, tuple]:
@@ -165,6 +209,10 @@ def infer_shapes(arch: dict) -> Dict[str, tuple]:
             if len(xs) != 2 or xs[0] != xs[1]:
                 raise ValueError(f"node {name}: mul needs two same-shape inputs: {xs}")
             out = xs[0]
+        elif op == "code_basis":
+            if len(xs) != 2 or n["inputs"][1] != code["name"] or len(xs[0]) != 3 or xs[0][0] != code["size"]:
+                raise ValueError(f"node {name}: code_basis takes [basis with {code['size']} channels, the code]: {xs}")
+            out = (1, *xs[0][1:])
         else:  # act
             if n["act"] not in ACTS:
                 raise ValueError(f"node {name}: bad act")
@@ -190,7 +238,8 @@ def check_affinity(arch: dict) -> None:
         op = n["op"]
         ok = (op in ("conv2d", "linear") and n.get("act", "none") == "none") or \
              op in ("upsample2x", "reshape", "concat") or \
-             (op == "mul" and sum(i in dep for i in n["inputs"]) == 1)
+             (op == "mul" and sum(i in dep for i in n["inputs"]) == 1) or \
+             (op == "code_basis" and n["inputs"][0] not in dep)
         if not ok:
             raise ValueError(f"node {n['name']} ({op}) depends on the code but is not affine in it")
 
@@ -239,9 +288,9 @@ class CodeVAE(nn.Module):
     forward(inp [N,5,H,W], code [N,32]) -> (prox list fine-to-coarse, logb list), each [N,1,H_l,W_l]."""
 
     def __init__(self, height: int = 192, width: int = 256, arch: Optional[dict] = None,
-                 with_vae: bool = True, vae_feature: str = "feat0"):
+                 with_vae: bool = True, vae_feature: str = "feat0", version: int = 2):
         super().__init__()
-        self.arch = copy.deepcopy(arch) if arch is not None else arch_json(height, width)
+        self.arch = copy.deepcopy(arch) if arch is not None else arch_json(height, width, version)
         self.shapes = infer_shapes(self.arch)
         check_affinity(self.arch)
         self.height = self.arch["input"]["height"]
@@ -293,6 +342,8 @@ class CodeVAE(nn.Module):
             return xs[0] * xs[1]
         if op == "act":
             return _act(xs[0], n["act"])
+        if op == "code_basis":
+            return (xs[0] * xs[1][:, :, None, None]).sum(1, keepdim=True)
         raise ValueError(f"unknown op {op}")
 
     def features(self, inp: torch.Tensor) -> Dict[str, torch.Tensor]:
@@ -333,17 +384,30 @@ class CodeVAE(nn.Module):
     def jacobian_tangents(self, env: Dict[str, torch.Tensor]) -> List[torch.Tensor]:
         """The runtime's Jacobian pass: the 32 code tangents as a batch (N = 32), each code-dependent node
         replaced by its JVP (same op without bias, restricted to the code-dependent input channels for
-        concat, times the constant factor for mul). Returns J per level, [code_size, H_l, W_l]."""
+        concat, times the constant factor for mul, the basis itself for code_basis). Returns J per
+        level, [code_size, H_l, W_l]; for a batch of N samples, [N * code_size, H_l, W_l]."""
         t = self.tangents(env)
         return [t[k][0][:, 0].contiguous() for k in self.prox_names]
 
+    def batch_jacobian(self, env: Dict[str, torch.Tensor]) -> List[torch.Tensor]:
+        """J per level for every sample of the batch, [N, code_size, H_l, W_l] (differentiable)."""
+        n = env[self.input_name].shape[0]
+        return [j.reshape(n, self.code_size, *j.shape[1:]) for j in self.jacobian_tangents(env)]
+
     def tangents(self, env: Dict[str, torch.Tensor]) -> Dict[str, tuple]:
-        """Tangents of every code-dependent node: name -> (tensor [32, C', ...], channel index list into
-        the primal tensor's channels, None = all channels)."""
+        """Tangents of every code-dependent node: name -> (tensor [N * 32, C', ...], channel index list
+        into the primal tensor's channels, None = all channels). Row n * 32 + k is sample n's
+        tangent along code dimension k."""
         ref = env[self.input_name]
-        t = {self.code_name: (torch.eye(self.code_size, dtype=ref.dtype, device=ref.device), None)}
+        nb, kc = ref.shape[0], self.code_size
+        t = {self.code_name: (torch.eye(kc, dtype=ref.dtype, device=ref.device).repeat(nb, 1), None)}
         for n in self.decoder_nodes:
             op = n["op"]
+            if op == "code_basis":
+                # y = sum_k c_k B_k: along code dimension k the tangent is B_k itself.
+                basis = env[n["inputs"][0]]
+                t[n["name"]] = (basis.reshape(nb * kc, 1, *basis.shape[2:]), None)
+                continue
             dins = [i for i in n["inputs"] if i in t]
             x, idx = t[dins[0]]
             if op == "conv2d":
@@ -377,7 +441,7 @@ class CodeVAE(nn.Module):
                 t[n["name"]] = (torch.cat(parts, dim=1), None if full else cidx)
             elif op == "mul":
                 other = [i for i in n["inputs"] if i not in t][0]
-                f = env[other]
+                f = env[other].repeat_interleave(kc, 0)
                 if idx is not None:
                     f = f[:, idx]
                 t[n["name"]] = (x * f, idx)
@@ -438,6 +502,49 @@ def residual_init(model: CodeVAE):
             lw, lb = model.get_parameter(f"lin{l}.weight"), model.get_parameter(f"lin{l}.bias")
             lw[:, CODE_CHANNELS:] = 0.0
             lb.zero_()
+
+
+def upgrade_v2_to_v3(v2: CodeVAE, basis_std: float = 0.01, generator: Optional[torch.Generator] = None) -> CodeVAE:
+    """A v3 network (with_vae=False) initialised from trained v2 weights: the U-Net, bases, gates and
+    lin_l are copied (lin2 without its code-grid columns), each prox_l keeps its weights and gets
+    weight 1 on y_l, and the new basis convs start at N(0, basis_std^2) with zero bias. At code 0
+    the v3 head then equals v2's up to the code grid's bias, which v3 no longer has."""
+    v3 = CodeVAE(v2.height, v2.width, with_vae=False, version=3)
+    sd2 = v2.runtime_state_dict()
+    with torch.no_grad():
+        for name, p in v3.named_parameters():
+            if name.startswith("basis"):
+                p.copy_(torch.randn(p.shape, generator=generator) * basis_std if name.endswith("weight") else torch.zeros_like(p))
+            elif name == "lin2.weight":
+                p.copy_(sd2[name][:, CODE_CHANNELS:])
+            elif name.startswith("prox") and name.endswith("weight"):
+                p.zero_()
+                p[:, :-1] = sd2[name]
+                p[:, -1] = 1.0
+            else:
+                p.copy_(sd2[name])
+    return v3
+
+
+def fit_code(basis: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, prior: float,
+             robust: float = 0.0, rounds: int = 3) -> torch.Tensor:
+    """Per image: c = argmin sum_x weight rho(B(x) c - target) + prior |c|^2, basis [N, K, H, W],
+    target and weight [N, H, W]. `robust` 0: least squares; > 0: Huber with that threshold
+    (proximity units) by iteratively reweighted least squares (`rounds` reweightings, the weights
+    not differentiated), as the Gauss-Newton's Huber weights do; the ground truth's outliers (holes,
+    unregistered edges) would otherwise pull a least-squares code. Differentiable in the basis."""
+    n, k = basis.shape[:2]
+    b = basis.reshape(n, k, -1)
+    t = target.reshape(n, -1, 1)
+    w = weight.reshape(n, 1, -1)
+    c = None
+    for _ in range(1 + (rounds if robust > 0 else 0)):
+        if c is not None:
+            r = ((b.transpose(1, 2) @ c[..., None]) - t).abs().detach()[..., 0]
+            w = (weight.reshape(n, -1) * torch.clamp(robust / r.clamp_min(1e-12), max=1.0)).reshape(n, 1, -1)
+        h = (b * w) @ b.transpose(1, 2) + prior * torch.eye(k, dtype=b.dtype)
+        c = torch.linalg.solve(h, (b * w) @ t)[..., 0]
+    return c
 
 
 def calibrate_code_path(model: CodeVAE, inp: torch.Tensor, target: Optional[float] = None) -> Dict[str, float]:
@@ -531,8 +638,8 @@ def count_macs(arch: dict) -> Dict[str, int]:
     return macs
 
 
-def stats(height: int = 192, width: int = 256) -> dict:
-    model = CodeVAE(height, width)
+def stats(height: int = 192, width: int = 256, version: int = 2) -> dict:
+    model = CodeVAE(height, width, version=version)
     arch = model.arch
     dep = code_dependent(arch)
     shapes = infer_shapes(arch)
@@ -556,7 +663,7 @@ def stats(height: int = 192, width: int = 256) -> dict:
             cdep_ch[n["name"]] = shapes[n["name"]][0]
         else:
             di = [i for i in n["inputs"] if i in dep][0]
-            cdep_ch[n["name"]] = cdep_ch[di] if n["op"] != "reshape" else shapes[n["name"]][0]
+            cdep_ch[n["name"]] = cdep_ch[di] if n["op"] not in ("reshape", "code_basis") else shapes[n["name"]][0]
     return {
         "input": f"1x{INPUT_CHANNELS}x{height}x{width}",
         "params_runtime": runtime_params,
@@ -576,11 +683,12 @@ def main():
     ap.add_argument("--arch", action="store_true", help="print the codemapping.arch JSON")
     ap.add_argument("--height", type=int, default=192)
     ap.add_argument("--width", type=int, default=256)
+    ap.add_argument("--version", type=int, default=2, choices=[2, 3])
     a = ap.parse_args()
     if a.arch:
-        print(json.dumps(arch_json(a.height, a.width), indent=1))
+        print(json.dumps(arch_json(a.height, a.width, a.version), indent=1))
     if a.stats or not a.arch:
-        s = stats(a.height, a.width)
+        s = stats(a.height, a.width, a.version)
         per = s.pop("macs_per_node")
         print(json.dumps(s, indent=1))
         print("multiply-adds per node:", ", ".join(f"{k} {v/1e6:.2f}M" for k, v in per.items()))

@@ -50,7 +50,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from model import CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS, gt_pyramid, residual_init  # noqa: E402
+from model import (CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS, gt_pyramid, residual_init,  # noqa: E402
+                   fit_code, upgrade_v2_to_v3)
 from shards import ShardSet  # noqa: E402
 
 
@@ -143,10 +144,27 @@ def depth_of_prox(p, a):
 # --------------------------------------------------------------------------------------------------
 # Validation
 # --------------------------------------------------------------------------------------------------
+def has_code_basis(model: CodeVAE) -> bool:
+    return any(n["op"] == "code_basis" for n in model.nodes)
+
+
+def fitted_prox(model: CodeVAE, env, prox0, prox_gt, mask, prior: float, huber: float):
+    """v3's training objective: the code fitted per image to the ground truth at level 0 (robust, with
+    the zero-code prior; model.fit_code), and the proximity it gives at every level (fine to coarse)."""
+    jac = model.batch_jacobian(env)
+    g0, m0 = prox_gt[:, 0], mask[:, 0]
+    c = fit_code(jac[0], (g0 - prox0[0][:, 0]) * m0, m0, prior, huber)
+    return [p[:, 0] + (j * c[:, :, None, None]).sum(1) for p, j in zip(prox0, jac)], c
+
+
 @torch.no_grad()
-def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8) -> dict:
+def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_prior: float = 1.0,
+             fit_huber: float = 0.002) -> dict:
+    """Code-0 level-0 metrics on the validation folder; for v3 also `val_oracle_mae`, the MAE at the
+    code fitted to the ground truth (fitted_prox): what the code can reach at best."""
     model.eval()
-    abs_sum, sq_sum, rel_sum, cnt, nll_sum, interp_sum = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    oracle = has_code_basis(model)
+    abs_sum, sq_sum, rel_sum, cnt, nll_sum, interp_sum, oracle_sum = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for i in range(0, len(val), batch):
         idx = np.arange(i, min(i + batch, len(val)))
         inp, depth = val.batch(idx)
@@ -161,9 +179,16 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8) -> dic
         cnt += float(mask.sum())
         g = prox_of_depth(depth, mask, a)
         nll_sum += float(((torch.abs(prox[0] - g) * torch.exp(-logb[0]) + logb[0]) * mask).sum())
+        if oracle:
+            env = model.features(inp)
+            pf, _ = fitted_prox(model, env, prox, g, mask, fit_prior, fit_huber)
+            oracle_sum += float(((depth_of_prox(pf[0][:, None], a) - depth).abs() * mask).sum())
     model.train()
-    return {"val_mae": abs_sum / cnt, "val_interp_mae": interp_sum / cnt, "val_rmse": math.sqrt(sq_sum / cnt), "val_absrel": rel_sum / cnt,
-            "val_nll0_per_px": nll_sum / cnt}
+    out = {"val_mae": abs_sum / cnt, "val_interp_mae": interp_sum / cnt, "val_rmse": math.sqrt(sq_sum / cnt), "val_absrel": rel_sum / cnt,
+           "val_nll0_per_px": nll_sum / cnt}
+    if oracle:
+        out["val_oracle_mae"] = oracle_sum / cnt
+    return out
 
 
 def val_sparse_baseline(val: MemoryShards, a: float) -> dict:
@@ -327,6 +352,13 @@ def main(argv=None):
     ap.add_argument("--ship-fixture", default="tests/fixtures/shipped_expected.safetensors")
     ap.add_argument("--ship-sample", type=int, default=0, help="index of the validation sample in the fixture")
     ap.add_argument("--f16-tol", type=float, default=1e-3)
+    ap.add_argument("--arch-version", type=int, default=2, choices=[2, 3],
+                    help="3: the per-pixel code basis (ARCHITECTURE.md), trained by the fitted-code objective "
+                         "from a v2 checkpoint (--init); no VAE encoder")
+    ap.add_argument("--fit-prior", type=float, default=1.0, help="v3: zero-code prior of the per-image code fit")
+    ap.add_argument("--fit-huber", type=float, default=0.002, help="v3: Huber threshold of the fit (proximity)")
+    ap.add_argument("--fit-weight", type=float, default=1.0, help="v3: weight of the fitted-code term")
+    ap.add_argument("--basis-lr-mult", type=float, default=10.0, help="v3: learning-rate factor of the new basis convs")
     args = ap.parse_args(argv)
     if args.ship:
         torch.set_num_threads(args.threads)
@@ -353,16 +385,29 @@ def main(argv=None):
           f"{len(val)} validation, in {time.time() - t0:.1f} s", flush=True)
     base = val_sparse_baseline(val, a)
 
-    model = CodeVAE(192, 256, with_vae=True)
-    init_weights(model)
-    residual_init(model)  # a fresh network predicts the interpolation channel
-    with torch.no_grad():  # with a moderate b
-        for l in range(LEVELS):
-            model.get_parameter(f"logb{l}.bias").fill_(math.log(0.05))
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    v3 = args.arch_version == 3
+    if v3:
+        if not args.init:
+            ap.error("--arch-version 3 starts from a checkpoint (--init, v2 or v3)")
+        from export import load_checkpoint
+        start = load_checkpoint(args.init, 192, 256)
+        model = start if has_code_basis(start) else upgrade_v2_to_v3(start, generator=torch.Generator().manual_seed(args.seed))
+        model.vae = None
+        print(f"v3 from {args.init}", flush=True)
+        basis = [p for n, p in model.named_parameters() if n.startswith("basis")]
+        rest = [p for n, p in model.named_parameters() if not n.startswith("basis")]
+        opt = torch.optim.Adam([{"params": rest, "lr_mult": 1.0}, {"params": basis, "lr_mult": args.basis_lr_mult}], lr=args.lr)
+    else:
+        model = CodeVAE(192, 256, with_vae=True)
+        init_weights(model)
+        residual_init(model)  # a fresh network predicts the interpolation channel
+        with torch.no_grad():  # with a moderate b
+            for l in range(LEVELS):
+                model.get_parameter(f"logb{l}.bias").fill_(math.log(0.05))
+        opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     state = {"step": 0, "elapsed": 0.0, "best_val_mae": float("inf"), "best_step": -1, "samples": 0}
     last_path, best_path = os.path.join(args.out, "last.pt"), os.path.join(args.out, "best.pt")
-    if args.init:
+    if args.init and not v3:
         ck = torch.load(args.init, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
         print(f"initialised from {args.init} (step {ck['state']['step']})", flush=True)
@@ -386,23 +431,29 @@ def main(argv=None):
     trw = csv.writer(trf)
     if tr_new:
         trw.writerow(["step", "elapsed_s", "lr", "loss", "nll", "nll0", "nll1", "nll2", "kl", "nll0_zero",
-                      "nll_per_px", "nll0_zero_per_px", "samples_per_s"])
+                      "nll_per_px", "nll0_zero_per_px", "samples_per_s", "fit"])
     va_new = not (args.resume and os.path.exists(va_path))
     vaf = open(va_path, "w" if va_new else "a", newline="")
     vaw = csv.writer(vaf)
     if va_new:
         vaw.writerow(["step", "elapsed_s", "samples", "val_mae", "val_rmse", "val_absrel", "val_nll0_per_px",
-                      "sparse_mae", "interp_mae"])
+                      "sparse_mae", "interp_mae", "oracle_mae"])
 
     def do_val():
-        r = validate(model, val, a)
+        r = validate(model, val, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
+        oracle = r.get("val_oracle_mae", float("nan"))
         vaw.writerow([state["step"], f"{state['elapsed']:.1f}", state["samples"], f"{r['val_mae']:.5f}",
                       f"{r['val_rmse']:.5f}", f"{r['val_absrel']:.5f}", f"{r['val_nll0_per_px']:.5f}",
-                      f"{base['sparse_mae']:.5f}", f"{r['val_interp_mae']:.5f}"])
+                      f"{base['sparse_mae']:.5f}", f"{r['val_interp_mae']:.5f}", f"{oracle:.5f}"])
         vaf.flush()
-        if r["val_mae"] < state["best_val_mae"]:
-            state["best_val_mae"], state["best_step"] = r["val_mae"], state["step"]
+        # v3 is kept by the mean of the code-0 and the oracle MAE: single view needs the first,
+        # the window optimisation the second.
+        score = 0.5 * (r["val_mae"] + oracle) if v3 else r["val_mae"]
+        if score < state["best_val_mae"]:
+            state["best_val_mae"], state["best_step"] = score, state["step"]
             save_ckpt(best_path, model, None, state, args)
+        if v3:
+            print(f"[val] oracle MAE {oracle:.4f} m ({oracle / r['val_mae']:.3f} of code 0)", flush=True)
         print(f"[val] step {state['step']} elapsed {state['elapsed']:.0f}s MAE {r['val_mae']:.4f} m "
               f"(interp {r['val_interp_mae']:.4f}) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
               f"@ {state['best_step']})", flush=True)
@@ -420,7 +471,7 @@ def main(argv=None):
         if step < args.warmup:
             lr *= (step + 1) / args.warmup
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_mult", 1.0)
         # batch
         which = rng.choice(len(sets), size=args.batch, p=probs)
         inps, deps = [], []
@@ -433,15 +484,29 @@ def main(argv=None):
         inp, depth = torch.cat(inps), torch.cat(deps)
         inp, depth, mask = augment(inp, depth, a, rng, args)
         prox_gt = prox_of_depth(depth, mask, a)
-        # VAE pass: features once, decode at the sampled code and (optionally) at code 0
         env = model.features(inp)
-        mu, logvar = model.vae(prox_gt, mask, env[model.vae_feature])
-        code = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
-        prox = model.decode(env, code)
         logb = [env[k] for k in model.logb_names]
-        total, parts = vae_loss(prox, logb, prox_gt, mask, mu, logvar, kl_weight=args.kl_weight)
-        nz = torch.zeros(())
-        if args.zero_code_weight > 0:
+        nz = fit_term = torch.zeros(())
+        if v3:
+            # Fitted-code objective: NLL at code 0 (single view) + the error at the code fitted to
+            # the ground truth, in the same units (|p - p_gt| / b summed per image; b not trained by
+            # it), so the basis learns to span what the code-0 prediction misses.
+            zero = inp.new_zeros(inp.shape[0], model.code_size)
+            prox = model.decode(env, zero)
+            total, parts = vae_loss(prox, logb, prox_gt, mask, zero, zero)
+            nz = parts["nll0"]
+            gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
+            fitted, _ = fitted_prox(model, env, prox, prox_gt, mask, args.fit_prior, args.fit_huber)
+            for p, lb, g, m in zip(fitted, logb, gts, masks):
+                fit_term = fit_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / inp.shape[0]
+            total = args.zero_code_weight * total + args.fit_weight * fit_term
+        else:
+            # VAE pass: features once, decode at the sampled code and (optionally) at code 0
+            mu, logvar = model.vae(prox_gt, mask, env[model.vae_feature])
+            code = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+            prox = model.decode(env, code)
+            total, parts = vae_loss(prox, logb, prox_gt, mask, mu, logvar, kl_weight=args.kl_weight)
+        if args.zero_code_weight > 0 and not v3:
             prox_z = model.decode(env, torch.zeros_like(mu))
             _, pz = vae_loss(prox_z[:1], logb[:1], prox_gt, mask, mu.detach(), logvar.detach())
             nz = pz["nll0"]
@@ -461,12 +526,12 @@ def main(argv=None):
                       f"{float(parts['nll']):.2f}", f"{float(parts['nll0']):.2f}", f"{float(parts['nll1']):.2f}",
                       f"{float(parts['nll2']):.2f}", f"{float(parts['kl']):.3f}", f"{float(nz):.2f}",
                       f"{float(parts['nll']) / max(npx, 1):.4f}", f"{float(nz) / max(npx0, 1):.4f}",
-                      f"{args.batch / dt:.2f}"])
+                      f"{args.batch / dt:.2f}", f"{float(fit_term):.2f}"])
         if state["step"] % 10 == 0:
             trf.flush()
             print(f"step {state['step']} {state['elapsed']:.0f}s lr {lr:.2e} nll/px "
                   f"{float(parts['nll']) / max(npx, 1):.3f} zero-code nll0/px {float(nz) / max(npx0, 1):.3f} "
-                  f"kl {float(parts['kl']):.2f} {args.batch / dt:.2f} samples/s", flush=True)
+                  f"kl {float(parts['kl']):.2f} fit {float(fit_term):.1f} {args.batch / dt:.2f} samples/s", flush=True)
         now = time.time()
         if now - last_val >= args.val_every:
             do_val()

@@ -19,6 +19,8 @@ pub enum Op {
     Concat,
     Mul,
     Act(Activation),
+    /// `sum_k code_k basis_k`: inputs `[basis (code_size channels), code]`, one output channel.
+    CodeBasis,
 }
 
 /// A node: its op, the indices of its inputs (see [`Source`]) and its inferred output shape
@@ -211,6 +213,17 @@ impl Architecture {
                     arity(1)?;
                     (Op::Act(activation(nv, &ctx)?), shape_of(inputs[0]))
                 }
+                "code_basis" => {
+                    arity(2)?;
+                    let basis = shape_of(inputs[0]);
+                    if inputs[1] != Source::Code || inputs[0] == Source::Code {
+                        return Err(err(&ctx, "code_basis takes [basis, the code]"));
+                    }
+                    if basis.c != code_size {
+                        return Err(err(&ctx, format!("basis has {} channels, the code {code_size} values", basis.c)));
+                    }
+                    (Op::CodeBasis, Shape::new(1, 1, basis.h, basis.w))
+                }
                 other => return Err(err(&ctx, format!("unknown op '{other}'"))),
             };
             if matches!(op, Op::Conv2d { .. } | Op::Upsample2x(_) | Op::Concat | Op::Mul | Op::Act(_)) {
@@ -228,10 +241,11 @@ impl Architecture {
                     Op::Conv2d { act, .. } => *act == Activation::None,
                     Op::Act(act) => *act == Activation::None,
                     Op::Mul => dependent_inputs == 1,
+                    Op::CodeBasis => !depends(inputs[0]),
                     Op::Linear { .. } | Op::Reshape { .. } | Op::Upsample2x(_) | Op::Concat => true,
                 };
                 if !affine {
-                    return Err(err(&ctx, "depends on the code but is not affine in it (activation or product of two code-dependent tensors)"));
+                    return Err(err(&ctx, "depends on the code but is not affine in it (activation, product of two code-dependent tensors, or a code-dependent basis)"));
                 }
             }
             nodes.push(Node { name, op, inputs, shape, code_dependent });
@@ -298,6 +312,7 @@ impl Architecture {
                 Op::Linear { out_features, .. } => {
                     f += 2 * *out_features as u64 * self.shape_of(n.inputs[0]).numel() as u64;
                 }
+                Op::CodeBasis => f += 2 * self.shape_of(n.inputs[0]).numel() as u64,
                 _ => {}
             }
         }

@@ -9,7 +9,8 @@ use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
-    record_conv2d, record_eltwise, record_linear, record_upsample2x, Activation, ConvWeights, Eltwise, LinearWeights,
+    record_code_basis, record_conv2d, record_eltwise, record_linear, record_upsample2x, Activation, ConvWeights, Eltwise,
+    LinearWeights,
 };
 use super::weights::Weights;
 
@@ -241,6 +242,10 @@ impl Network {
                     record_eltwise(ctx, rec, Eltwise::Act(*act), &src(node.inputs[0]), None, &out)?;
                     out
                 }
+                (Op::CodeBasis, _) => {
+                    record_code_basis(ctx, rec, &src(node.inputs[0]), &src(node.inputs[1]), &out)?;
+                    out
+                }
                 _ => unreachable!("parameters are built per op in Network::new"),
             };
             values.push(value);
@@ -318,6 +323,23 @@ impl Network {
                     out
                 }
                 (Op::Act(_), _) => tan(node.inputs[0]), // affinity check: only "none" gets here
+                (Op::CodeBasis, _) => {
+                    // Along code dimension k the tangent is basis_k itself: the forward's basis
+                    // seen as `[code_size, 1, H, W]`, no work (a copy only for a channel view).
+                    let basis = match node.inputs[0] {
+                        Source::Node(j) => fwd.values[j].clone(),
+                        Source::Input => return Err(Error::invalid("network graph", format!("node '{}': the basis must be a node", node.name))),
+                        Source::Code => unreachable!("graph check: the basis is not the code"),
+                    };
+                    let basis = if basis.is_contiguous() {
+                        basis
+                    } else {
+                        let copy = Tensor::empty(ctx, basis.shape);
+                        record_eltwise(ctx, rec, Eltwise::Copy, &basis, None, &copy)?;
+                        copy
+                    };
+                    basis.reshaped(Shape::new(t, 1, node.shape.h, node.shape.w))?
+                }
                 _ => unreachable!("tangent parameters are built per op in Network::new"),
             };
             tangents.push(Some(value));

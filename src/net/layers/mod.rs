@@ -11,6 +11,7 @@ pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
 const LINEAR_SRC: &str = include_str!("../../../wgsl/net/linear.wgsl");
 const ELTWISE_SRC: &str = include_str!("../../../wgsl/net/eltwise.wgsl");
+const CODE_BASIS_SRC: &str = include_str!("../../../wgsl/net/code_basis.wgsl");
 
 /// Activation fused into a layer or applied alone.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -270,4 +271,51 @@ pub fn eltwise_ref(op: Eltwise, a: &[f32], b: Option<&[f32]>, nb: usize) -> Vec<
                 .collect()
         }
     }
+}
+
+/// Records `output[n] = sum_k code[n, k] * basis[n, k]` (one channel) for basis `[N, K, H, W]`
+/// (may be a channel view), code `[N, K, 1, 1]` (contiguous) and output `[N, 1, H, W]` (may be a
+/// channel view): architecture v3's per-pixel code basis.
+pub fn record_code_basis(ctx: &GpuContext, rec: &mut Recorder, basis: &Tensor, code: &Tensor, output: &Tensor) -> Result<()> {
+    let s = basis.shape;
+    if code.shape != Shape::new(s.n, s.c, 1, 1) || !code.is_contiguous() {
+        return Err(Error::invalid("code basis code", format!("shape {}, the basis {} needs [{}, {}, 1, 1]", code.shape, s, s.n, s.c)));
+    }
+    check_shape("code basis output", output.shape, Shape::new(s.n, 1, s.h, s.w))?;
+    let hw = s.h * s.w;
+    let lanes = if hw % 4 == 0 { 4 } else { 1 };
+    let hwv = hw / lanes;
+    let key = format!(
+        "code_basis_{}x{}x{}x{}_b{}of{}_out{}of{}_v{lanes}",
+        s.n, s.c, s.h, s.w, basis.channel_offset, basis.channel_stride, output.channel_offset, output.channel_stride
+    );
+    let kernel = ctx.kernel(&key, || {
+        let alias = if lanes == 4 { "alias V = vec4<f32>;\n" } else { "alias V = f32;\n" };
+        let body = with_constants(
+            CODE_BASIS_SRC,
+            &[
+                ("HWV", hwv),
+                ("K", s.c),
+                ("B_COFF", basis.channel_offset),
+                ("B_CSTRIDE", basis.channel_stride),
+                ("OUT_COFF", output.channel_offset),
+                ("OUT_CSTRIDE", output.channel_stride),
+            ],
+        );
+        format!("{alias}{body}")
+    })?;
+    rec.dispatch(&kernel, &[basis, code, output], [hwv.div_ceil(256), 1, s.n])
+}
+
+/// Plain-Rust reference of [`record_code_basis`] for basis `[n, k, h, w]` and code `[n, k]`
+/// (accumulated in f64).
+pub fn code_basis_ref(basis: &[f32], code: &[f32], n: usize, k: usize, hw: usize) -> Vec<f32> {
+    let mut y = vec![0.0f32; n * hw];
+    for b in 0..n {
+        for (i, out) in y[b * hw..(b + 1) * hw].iter_mut().enumerate() {
+            let acc: f64 = (0..k).map(|j| code[b * k + j] as f64 * basis[(b * k + j) * hw + i] as f64).sum();
+            *out = acc as f32;
+        }
+    }
+    y
 }
