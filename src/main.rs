@@ -26,7 +26,7 @@ USAGE:
                                               (emulated by --slam-scale)
     codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
                      [--noise paper|none] [--seed S] [--weights FILE] [--json]
-                     [--multiview [--stride K] [--iterations I0,I1,I2] [--photometric-step N]
+                     [--multiview [--stride K] [--iterations I0,I1,I2] [--photometric-step N] [--prior W]
                      [--factors photometric,reprojection,geometric]] [--slam DIR]
                      [--previews DIR]
                                               depth metrics of the classical baselines and of the
@@ -393,6 +393,10 @@ fn eval(mut args: Args) -> Result<()> {
     let slam: Option<PathBuf> = args.value("--slam")?.map(PathBuf::from);
     let factors: Option<String> = args.value("--factors")?;
     let photometric_step = photometric_step_arg(&mut args)?;
+    let prior: Option<f32> = args.number("--prior")?;
+    if let Some(p) = prior.filter(|p| !(p.is_finite() && *p > 0.0)) {
+        return Err(Error::invalid("--prior", format!("{p}: the zero-code prior's weight must be a positive number")));
+    }
     let previews: Option<PathBuf> = args.value("--previews")?.map(PathBuf::from);
     args.finish()?;
     if points == 0 {
@@ -411,6 +415,9 @@ fn eval(mut args: Args) -> Result<()> {
     };
     if let Some(step) = photometric_step {
         mv.gauss_newton.photometric_step = step;
+    }
+    if let Some(p) = prior {
+        mv.gauss_newton.prior = p;
     }
     if let Some(list) = &factors {
         // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
@@ -460,6 +467,7 @@ fn eval(mut args: Args) -> Result<()> {
         obj["factors"] = serde_json::Value::String(factors.unwrap_or_else(|| "photometric,reprojection,geometric".into()));
         obj["iterations"] = serde_json::json!(mv.iterations);
         obj["photometric_step"] = serde_json::json!(mv.gauss_newton.photometric_step);
+        obj["prior"] = serde_json::json!(mv.gauss_newton.prior);
     }
     if json {
         println!("{obj}");

@@ -821,6 +821,7 @@ static CASES: &[Case] = &[
     Case { name: "CLI: --dataset unknown", layer: Cli, expect: E(&["dataset kind", "'kitti'"]), run: |_| cli(&["eval", "--dataset", "kitti", "--path", "."]) },
     Case { name: "CLI: option without its value", layer: Cli, expect: E(&["--runs", "needs a value"]), run: |_| cli(&["bench", "--runs"]) },
     Case { name: "CLI: option value not a number", layer: Cli, expect: E(&["--runs", "'many' is not a valid number"]), run: |_| cli(&["bench", "--runs", "many"]) },
+    Case { name: "CLI: zero-code prior 0", layer: Cli, expect: E(&["--prior", "must be a positive number"]), run: |_| cli(&["eval", "--dataset", "tum", "--path", s(&sample()), "--multiview", "--prior", "0"]) },
     Case { name: "CLI: photometric step 0", layer: Cli, expect: E(&["--photometric-step", "0: expected 1"]), run: |_| cli(&["bench", "--photometric-step", "0"]) },
     Case { name: "CLI: --path missing", layer: Cli, expect: E(&["--path", "is required"]), run: |_| cli(&["eval", "--dataset", "tum"]) },
     Case { name: "CLI: unexpected argument", layer: Cli, expect: E(&["unexpected argument '--verbose'"]), run: |_| cli(&["info", "--verbose"]) },
