@@ -216,8 +216,8 @@ impl Architecture {
                 "code_basis" => {
                     arity(2)?;
                     let basis = shape_of(inputs[0]);
-                    if inputs[1] != Source::Code || inputs[0] == Source::Code {
-                        return Err(err(&ctx, "code_basis takes [basis, the code]"));
+                    if inputs[1] != Source::Code || !matches!(inputs[0], Source::Node(_)) {
+                        return Err(err(&ctx, "code_basis takes [basis, the code], the basis a node's output"));
                     }
                     if basis.c != code_size {
                         return Err(err(&ctx, format!("basis has {} channels, the code {code_size} values", basis.c)));

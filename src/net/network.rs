@@ -328,8 +328,7 @@ impl Network {
                     // seen as `[code_size, 1, H, W]`, no work (a copy only for a channel view).
                     let basis = match node.inputs[0] {
                         Source::Node(j) => fwd.values[j].clone(),
-                        Source::Input => return Err(Error::invalid("network graph", format!("node '{}': the basis must be a node", node.name))),
-                        Source::Code => unreachable!("graph check: the basis is not the code"),
+                        _ => unreachable!("graph check: the basis is a node's output"),
                     };
                     let basis = if basis.is_contiguous() {
                         basis
