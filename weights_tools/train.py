@@ -19,6 +19,13 @@ proximity channel is recomputed from d = a/p - a where the validity channel is s
 --zero-code-weight w > 0 the NLL of the decoder at code 0 (what `single_view` evaluates) is added with
 weight w.
 
+With --arch-version 3 (the per-pixel code basis, ARCHITECTURE.md) training starts from a checkpoint
+(--init: v2 weights are upgraded by model.upgrade_v2_to_v3) and has no VAE encoder: per image the code
+is fitted to the ground truth at level 0 (Huber IRLS with the zero-code prior, --fit-prior,
+--fit-huber), and the loss is the NLL at code 0 plus --fit-weight x the error at the fitted code at
+every level. Validation adds the MAE at that fitted code (the oracle), and best.pt keeps the lowest
+mean of the code-0 and oracle MAE.
+
 Adam; learning rate: linear warm-up over --warmup steps, then cosine decay from --lr to --lr-min over
 the wall-time budget (--minutes; the schedule follows elapsed training time, so a resumed run continues
 where it stopped). Validation every --val-every seconds: MAE in metres of the zero-code level-0 prediction
