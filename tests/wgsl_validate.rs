@@ -43,6 +43,9 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let mut rec = ctx.recorder("validate");
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input).unwrap();
     let pred = net.record_predict(ctx, &mut rec, &input).unwrap();
+    // ... architecture v3's ops (code_basis) ...
+    let v3 = Network::new(ctx, &Weights::load(&path.with_file_name("net_small_v3.safetensors")).unwrap()).unwrap();
+    v3.record_predict(ctx, &mut rec, &Tensor::empty(ctx, v3.input_shape())).unwrap();
     // ... and the shared kernels, as the later stages use them.
     let p0 = &pred.prox0[0];
     let small = Tensor::empty(ctx, Shape::new(1, 1, p0.shape.h / 2, p0.shape.w / 2));
