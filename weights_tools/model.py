@@ -37,7 +37,7 @@ OPS = ("conv2d", "linear", "reshape", "upsample2x", "concat", "mul", "act", "cod
 # --------------------------------------------------------------------------------------------------
 def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
     """The exact `codemapping.arch` dict of architecture `version` (2 or 3) for an input of
-    `height` x `width`. v3: see arch_v3_decoder.
+    `height` x `width` (v3: see ARCHITECTURE.md and the comment below).
     The v2 architecture:
     v2 = v1 (U-Net + gated code decoder) with the interpolation channel in the input and residual
     heads: prox_l = conv1x1([h_l, base_l]) where base_0 is the input itself and base_1, base_2 are
@@ -86,47 +86,58 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
     conv("base1", "input", 1, 3, 2, "none")
     conv("base2", "base1", 1, 3, 2, "none")
 
-    if version == 3:
-        arch_v3_decoder(conv, up, cat, mul, nodes)
-        return {
-            "input": {"name": "input", "channels": INPUT_CHANNELS, "height": height, "width": width},
-            "code": {"name": "code", "size": CODE_SIZE},
-            "nodes": nodes,
-            "outputs": {"prox": [f"prox{l}" for l in range(LEVELS)],
-                        "log_b": [f"logb{l}" for l in range(LEVELS)]},
-        }
-    # Code decoder, affine in the code
-    h16, w16 = height // 16, width // 16
-    nodes.append({"name": "code_fc", "op": "linear", "inputs": ["code"],
-                  "out_features": CODE_CHANNELS * h16 * w16,
-                  "weight": "code_fc.weight", "bias": "code_fc.bias"})
-    nodes.append({"name": "code_grid", "op": "reshape", "inputs": ["code_fc"],
-                  "shape": [CODE_CHANNELS, h16, w16]})
-    up("code_up16", "code_grid", "bilinear")
-    up("code_up8", "code_up16", "bilinear")
-    # level 2
-    cat("ccat2", ["code_up8", "feat2"])
-    conv("lin2", "ccat2", CODE_CHANNELS, 3, 1, "none")
-    conv("gate2", "feat2", CODE_CHANNELS, 1, 1, "sigmoid")
-    mul("h2", "lin2", "gate2")
-    cat("res2", ["h2", "base2"])
-    conv("prox2", "res2", 1, 1, 1, "none")
-    # level 1
-    up("hup1", "h2", "bilinear")
-    cat("ccat1", ["hup1", "feat1"])
-    conv("lin1", "ccat1", CODE_CHANNELS, 3, 1, "none")
-    conv("gate1", "feat1", CODE_CHANNELS, 1, 1, "sigmoid")
-    mul("h1", "lin1", "gate1")
-    cat("res1", ["h1", "base1"])
-    conv("prox1", "res1", 1, 1, 1, "none")
-    # level 0
-    up("hup0", "h1", "bilinear")
-    cat("ccat0", ["hup0", "feat0"])
-    conv("lin0", "ccat0", CODE_CHANNELS, 1, 1, "none")
-    conv("gate0", "feat0", CODE_CHANNELS, 1, 1, "sigmoid")
-    mul("h0", "lin0", "gate0")
-    cat("res0", ["h0", "input"])
-    conv("prox0", "res0", 1, 1, 1, "none")
+    def gated_head(l, lin_input, kernel):
+        # h_l = lin_l(...) * sigmoid gate of the level's features
+        conv(f"lin{l}", lin_input, CODE_CHANNELS, kernel, 1, "none")
+        conv(f"gate{l}", f"feat{l}", CODE_CHANNELS, 1, 1, "sigmoid")
+        mul(f"h{l}", f"lin{l}", f"gate{l}")
+
+    def from_coarser(l):
+        # the coarser level's h, upsampled, next to this level's features
+        up(f"hup{l}", f"h{l + 1}", "bilinear")
+        cat(f"ccat{l}", [f"hup{l}", f"feat{l}"])
+
+    def prox_head(l, inputs):
+        cat(f"res{l}", inputs)
+        conv(f"prox{l}", f"res{l}", 1, 1, 1, "none")
+
+    if version == 2:
+        # Code decoder, affine in the code
+        h16, w16 = height // 16, width // 16
+        nodes.append({"name": "code_fc", "op": "linear", "inputs": ["code"],
+                      "out_features": CODE_CHANNELS * h16 * w16,
+                      "weight": "code_fc.weight", "bias": "code_fc.bias"})
+        nodes.append({"name": "code_grid", "op": "reshape", "inputs": ["code_fc"],
+                      "shape": [CODE_CHANNELS, h16, w16]})
+        up("code_up16", "code_grid", "bilinear")
+        up("code_up8", "code_up16", "bilinear")
+        cat("ccat2", ["code_up8", "feat2"])
+        gated_head(2, "ccat2", 3)
+        prox_head(2, ["h2", "base2"])
+        from_coarser(1)
+        gated_head(1, "ccat1", 3)
+        prox_head(1, ["h1", "base1"])
+        from_coarser(0)
+        gated_head(0, "ccat0", 1)
+        prox_head(0, ["h0", "input"])
+    else:
+        # v3: the code enters once per level through a per-pixel basis, y_l(x) = sum_k c_k B_l,k(x)
+        # (op code_basis), B_l = conv3x3 of the level's features (at level 0 also of the input), 32
+        # maps. The gated heads are v2's without the code grid, so h_l is code-independent, and
+        # prox_l = conv1x1 [h_l, base_l, y_l]: J_l = w_l B_l comes out of the forward pass, and the
+        # Jacobian pass is one 1x1 conv per level. Why: v2's code reached the depth only through a
+        # 12x16 grid, and the code fitted to the ground truth improved it by 0.0003% (MODEL_CARD.md).
+        gated_head(2, "feat2", 3)
+        from_coarser(1)
+        gated_head(1, "ccat1", 3)
+        from_coarser(0)
+        gated_head(0, "ccat0", 1)
+        cat("bcat0", ["feat0", "input"])
+        for l, src in enumerate(("bcat0", "feat1", "feat2")):
+            conv(f"basis{l}", src, CODE_SIZE, 3, 1, "none")
+            nodes.append({"name": f"y{l}", "op": "code_basis", "inputs": [f"basis{l}", "code"]})
+        for l, base in ((2, "base2"), (1, "base1"), (0, "input")):
+            prox_head(l, [f"h{l}", base, f"y{l}"])
 
     return {
         "input": {"name": "input", "channels": INPUT_CHANNELS, "height": height, "width": width},
@@ -135,37 +146,6 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
         "outputs": {"prox": [f"prox{l}" for l in range(LEVELS)],
                     "log_b": [f"logb{l}" for l in range(LEVELS)]},
     }
-
-
-def arch_v3_decoder(conv, up, cat, mul, nodes):
-    """v3's heads, appended to v2's U-Net and bases. The code enters once per level through a
-    per-pixel basis: y_l(x) = sum_k c_k B_l,k(x) (op code_basis), with B_l = conv3x3 of the level's
-    features (at level 0 also of the input), 32 maps. The rest of the head is v2's without the code
-    grid: h_l = lin_l(cat(up(h_{l+1}), feat_l)) * gate_l is code-independent now, and
-    prox_l = conv1x1 [h_l, base_l, y_l]. So J_l = w_l * B_l is computed by the forward pass itself,
-    and the Jacobian pass is one 1x1 conv per level. Why: v2's code reached the depth only through a
-    12x16 grid and two bilinear upsamplings, and the code fitted to the ground truth improved it by
-    0.0003% (MODEL_CARD.md, "Does the code have authority?")."""
-    conv("lin2", "feat2", CODE_CHANNELS, 3, 1, "none")
-    conv("gate2", "feat2", CODE_CHANNELS, 1, 1, "sigmoid")
-    mul("h2", "lin2", "gate2")
-    up("hup1", "h2", "bilinear")
-    cat("ccat1", ["hup1", "feat1"])
-    conv("lin1", "ccat1", CODE_CHANNELS, 3, 1, "none")
-    conv("gate1", "feat1", CODE_CHANNELS, 1, 1, "sigmoid")
-    mul("h1", "lin1", "gate1")
-    up("hup0", "h1", "bilinear")
-    cat("ccat0", ["hup0", "feat0"])
-    conv("lin0", "ccat0", CODE_CHANNELS, 1, 1, "none")
-    conv("gate0", "feat0", CODE_CHANNELS, 1, 1, "sigmoid")
-    mul("h0", "lin0", "gate0")
-    cat("bcat0", ["feat0", "input"])
-    for l, src in enumerate(("bcat0", "feat1", "feat2")):
-        conv(f"basis{l}", src, CODE_SIZE, 3, 1, "none")
-        nodes.append({"name": f"y{l}", "op": "code_basis", "inputs": [f"basis{l}", "code"]})
-    for l, base in ((2, "base2"), (1, "base1"), (0, "input")):
-        cat(f"res{l}", [f"h{l}", base, f"y{l}"])
-        conv(f"prox{l}", f"res{l}", 1, 1, 1, "none")
 
 
 def infer_shapes(arch: dict) -> Dict[str, tuple]:

@@ -202,6 +202,17 @@ pub enum Eltwise {
     Mul,
 }
 
+/// Elements per invocation of the per-plane kernels (eltwise, code_basis) for `hw` pixels: whole
+/// vec4s when the plane allows (every network level), else scalars. `(lanes, hw / lanes, the WGSL
+/// alias of V)`.
+fn plane_vectors(hw: u32) -> (u32, u32, &'static str) {
+    if hw % 4 == 0 {
+        (4, hw / 4, "alias V = vec4<f32>;\n")
+    } else {
+        (1, hw, "alias V = f32;\n")
+    }
+}
+
 /// Records `output = op(a[, b])`. All three may be channel views.
 pub fn record_eltwise(ctx: &GpuContext, rec: &mut Recorder, op: Eltwise, a: &Tensor, b: Option<&Tensor>, output: &Tensor) -> Result<()> {
     let s = a.shape;
@@ -227,12 +238,8 @@ pub fn record_eltwise(ctx: &GpuContext, rec: &mut Recorder, op: Eltwise, a: &Ten
         s.n, s.c, s.h, s.w, a.channel_offset, a.channel_stride, b.channel_offset, b.channel_stride, b.shape.n,
         output.channel_offset, output.channel_stride
     );
-    let hw = s.h * s.w;
-    // Whole vec4s per plane (every network level): 4 elements per invocation.
-    let lanes = if hw % 4 == 0 { 4 } else { 1 };
-    let hwv = hw / lanes;
+    let (lanes, hwv, alias) = plane_vectors(s.h * s.w);
     let kernel = ctx.kernel(&format!("{key}_v{lanes}"), || {
-        let alias = if lanes == 4 { "alias V = vec4<f32>;\n" } else { "alias V = f32;\n" };
         let body = with_constants(
             ELTWISE_SRC,
             &[
@@ -282,15 +289,12 @@ pub fn record_code_basis(ctx: &GpuContext, rec: &mut Recorder, basis: &Tensor, c
         return Err(Error::invalid("code basis code", format!("shape {}, the basis {} needs [{}, {}, 1, 1]", code.shape, s, s.n, s.c)));
     }
     check_shape("code basis output", output.shape, Shape::new(s.n, 1, s.h, s.w))?;
-    let hw = s.h * s.w;
-    let lanes = if hw % 4 == 0 { 4 } else { 1 };
-    let hwv = hw / lanes;
+    let (lanes, hwv, alias) = plane_vectors(s.h * s.w);
     let key = format!(
         "code_basis_{}x{}x{}x{}_b{}of{}_out{}of{}_v{lanes}",
         s.n, s.c, s.h, s.w, basis.channel_offset, basis.channel_stride, output.channel_offset, output.channel_stride
     );
     let kernel = ctx.kernel(&key, || {
-        let alias = if lanes == 4 { "alias V = vec4<f32>;\n" } else { "alias V = f32;\n" };
         let body = with_constants(
             CODE_BASIS_SRC,
             &[
