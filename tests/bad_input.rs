@@ -236,10 +236,10 @@ fn rewrite_weights(edit: impl FnOnce(&mut Vec<(String, Dtype, Vec<usize>, Vec<u8
     rewrite_weights_of("net_small.safetensors", edit)
 }
 
-/// The v3 fixture's architecture JSON with `from` replaced by `to` (the case fails loudly if the
-/// fixture's JSON no longer holds `from`).
-fn edit_v3_arch(from: &str, to: &str) -> Vec<u8> {
-    rewrite_weights_of("net_small_v3.safetensors", |_, m| {
+/// Fixture `name` with `from` replaced by `to` in its architecture JSON (the case fails loudly if
+/// the fixture's JSON no longer holds `from`).
+fn edit_arch(name: &str, from: &str, to: &str) -> Vec<u8> {
+    rewrite_weights_of(name, |_, m| {
         let arch = m["codemapping.arch"].replace(from, to);
         assert_ne!(arch, m["codemapping.arch"], "fixture arch JSON changed form; update this case");
         m.insert("codemapping.arch".into(), arch);
@@ -600,23 +600,23 @@ static CASES: &[Case] = &[
     Case { name: "weights of another format version", layer: Api, expect: E(&["codemapping.version is '7'"]), run: |_| weights_error(&rewrite_weights(|_, m| { m.insert("codemapping.version".into(), "7".into()); })) },
     Case { name: "weights input size contradicting the architecture", layer: Api, expect: E(&["input 128x48", "architecture says"]), run: |_| weights_error(&rewrite_weights(|_, m| { m.insert("input_width".into(), "128".into()); })) },
     Case { name: "weights architecture not JSON", layer: Api, expect: E(&["codemapping.arch", "JSON"]), run: |_| weights_error(&rewrite_weights(|_, m| { m.insert("codemapping.arch".into(), "{not json".into()); })) },
-    Case { name: "weights graph not affine in the code", layer: Api, expect: E(&["lin2", "affine"]), run: |_| weights_error(&rewrite_weights(|_, m| {
-        let arch = m["codemapping.arch"].replace(
-            r#""name": "lin2", "op": "conv2d", "inputs": ["ccat2"], "out_channels": 8, "kernel": 3, "stride": 1, "act": "none""#,
-            r#""name": "lin2", "op": "conv2d", "inputs": ["ccat2"], "out_channels": 8, "kernel": 3, "stride": 1, "act": "relu""#,
-        );
-        assert_ne!(arch, m["codemapping.arch"], "fixture arch JSON changed form; update this case");
-        m.insert("codemapping.arch".into(), arch);
-    })) },
-    Case { name: "weights code basis not given the code", layer: Api, expect: E(&["node 'y0'", "code_basis takes [basis, the code]"]), run: |_| weights_error(&edit_v3_arch(
+    Case { name: "weights graph not affine in the code", layer: Api, expect: E(&["lin2", "affine"]), run: |_| weights_error(&edit_arch(
+        "net_small.safetensors",
+        r#""name": "lin2", "op": "conv2d", "inputs": ["ccat2"], "out_channels": 8, "kernel": 3, "stride": 1, "act": "none""#,
+        r#""name": "lin2", "op": "conv2d", "inputs": ["ccat2"], "out_channels": 8, "kernel": 3, "stride": 1, "act": "relu""#,
+    )) },
+    Case { name: "weights code basis not given the code", layer: Api, expect: E(&["node 'y0'", "code_basis takes [basis, the code]"]), run: |_| weights_error(&edit_arch(
+        "net_small_v3.safetensors",
         r#""name": "y0", "op": "code_basis", "inputs": ["basis0", "code"]"#,
         r#""name": "y0", "op": "code_basis", "inputs": ["basis0", "input"]"#,
     )) },
-    Case { name: "weights code basis of the wrong width", layer: Api, expect: E(&["node 'y0'", "basis has 16 channels, the code 32 values"]), run: |_| weights_error(&edit_v3_arch(
+    Case { name: "weights code basis of the wrong width", layer: Api, expect: E(&["node 'y0'", "basis has 16 channels, the code 32 values"]), run: |_| weights_error(&edit_arch(
+        "net_small_v3.safetensors",
         r#""name": "basis0", "op": "conv2d", "inputs": ["bcat0"], "out_channels": 32"#,
         r#""name": "basis0", "op": "conv2d", "inputs": ["bcat0"], "out_channels": 16"#,
     )) },
-    Case { name: "weights code basis that depends on the code", layer: Api, expect: E(&["node 'y1'", "not affine"]), run: |_| weights_error(&edit_v3_arch(
+    Case { name: "weights code basis that depends on the code", layer: Api, expect: E(&["node 'y1'", "not affine"]), run: |_| weights_error(&edit_arch(
+        "net_small_v3.safetensors",
         r#""name": "y1", "op": "code_basis", "inputs": ["basis1", "code"]"#,
         r#""name": "y1a", "op": "code_basis", "inputs": ["basis1", "code"]}, {"name": "y1b", "op": "upsample2x", "inputs": ["y1a"], "mode": "nearest"}, {"name": "y1c", "op": "concat", "inputs": ["y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b", "y1b"]}, {"name": "y1", "op": "code_basis", "inputs": ["y1c", "code"]"#,
     )) },
