@@ -176,7 +176,10 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
         idx = np.arange(i, min(i + batch, len(val)))
         inp, depth = val.batch(idx)
         mask = (depth > 0).to(torch.float32)
-        prox, logb = model(inp)
+        # Features once: the code-0 decode and (v3) the fitted code both use them.
+        env = model.features(inp)
+        prox = model.decode(env, inp.new_zeros(inp.shape[0], model.code_size))
+        logb = [env[k] for k in model.logb_names]
         d = depth_of_prox(prox[0], a)
         err = (d - depth).abs() * mask
         abs_sum += float(err.sum())
@@ -187,7 +190,6 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
         g = prox_of_depth(depth, mask, a)
         nll_sum += float(((torch.abs(prox[0] - g) * torch.exp(-logb[0]) + logb[0]) * mask).sum())
         if oracle:
-            env = model.features(inp)
             pf, _ = fitted_prox(model, env, prox, g, mask, fit_prior, fit_huber)
             oracle_sum += float(((depth_of_prox(pf[0][:, None], a) - depth).abs() * mask).sum())
     model.train()
