@@ -829,6 +829,11 @@ static CASES: &[Case] = &[
     Case { name: "CLI: synth without --out", layer: Cli, expect: E(&["--out", "is required"]), run: |_| cli(&["synth"]) },
     Case { name: "CLI: synth with 0 scenes", layer: Cli, expect: E(&["synth", "at least 1 scene", "got 0"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--scenes", "0"]) },
     Case { name: "CLI: synth image too small", layer: Cli, expect: E(&["synth image size", "8x240"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--width", "8"]) },
+    Case { name: "CLI: make-training-data on a folder with a malformed provenance file", layer: Cli, expect: E(&["provenance.json", "has no \"derived_from\" list"]), run: |e| {
+        let d = seven_scenes_with_pose(e, "cli-bad-provenance", "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n");
+        std::fs::write(d.join("provenance.json"), "{\"from\": []}").unwrap();
+        cli(&["make-training-data", "--dataset", "7scenes", "--path", s(&d), "--out", s(&e.folder("cli-bad-provenance-out"))])
+    } },
     Case { name: "CLI: synth texture folder missing", layer: Cli, expect: E(&["/nonexistent/frames", "texture folder not found"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--textures", "/nonexistent/frames"]) },
     // GPU: what naga accepts and the device refuses must be an error, not a wgpu panic.
     Case { name: "kernel with a workgroup larger than the device allows", layer: Api, expect: E(&["kernel too_wide@main", "pipeline creation failed", "Workgroup size [1024, 1024, 1]"]), run: |e| {

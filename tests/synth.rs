@@ -333,7 +333,7 @@ fn the_seed_reproduces_the_bytes() {
         generate(ctx(), &dir, &SynthOptions { seed, ..options.clone() }, |_, _| {}).unwrap();
         runs.push(files_of(&dir));
     }
-    assert_eq!(runs[0].len(), 2 * (1 + 3 * 2), "camera.txt + 3 files per frame, per scene");
+    assert_eq!(runs[0].len(), 2 * (2 + 3 * 2), "camera.txt, provenance.json + 3 files per frame, per scene");
     assert!(runs[0] == runs[1], "same seed, different bytes");
     let gray = |r: &Vec<(String, Vec<u8>)>| r.iter().find(|f| f.0.ends_with("frame-000000.gray.png")).unwrap().1.clone();
     assert_ne!(gray(&runs[0]), gray(&runs[2]), "another seed gives the same image");
@@ -462,5 +462,65 @@ fn cli_renders_a_scene_that_make_training_data_reads() {
     assert!(ok, "{err}");
     let shard_report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(shard_report["samples"], 2, "{stdout}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Provenance end to end: a synth scene records its texture folders, `make-training-data` copies them
+/// into the shard index, and `weights_tools/provenance.py` (what train.py runs) refuses training
+/// shards whose source or textures overlap the validation source or a held-out folder.
+#[test]
+fn provenance_reaches_the_shards_and_training_refuses_held_out_sources() {
+    let dir = std::env::temp_dir().join(format!("codemapping_synth_provenance_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    // A texture folder: a few real gray frames under 7-Scenes names.
+    let textures = dir.join("held_out").join("textures");
+    std::fs::create_dir_all(&textures).unwrap();
+    let gray = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/tum_fr1_rpy/gray");
+    let mut frames: Vec<_> = std::fs::read_dir(&gray).unwrap().map(|e| e.unwrap().path()).collect();
+    frames.sort();
+    for (i, f) in frames.iter().take(3).enumerate() {
+        std::fs::copy(f, textures.join(format!("frame-{i:06}.gray.png"))).unwrap();
+    }
+    let scenes = dir.join("scenes");
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let (ok, _, err) = common::run_cli(&["synth", "--out", &s(&scenes), "--scenes", "2", "--frames-per-scene", "2", "--seed", "5", "--width", "64", "--height", "48", "--textures", &s(&textures), "--quiet"], &[]);
+    assert!(ok, "{err}");
+    let canonical = |p: &std::path::Path| p.canonicalize().unwrap().display().to_string();
+    let scene_provenance: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(scene_folder(&scenes, 1).join("provenance.json")).unwrap()).unwrap();
+    assert_eq!(scene_provenance["derived_from"], serde_json::json!([canonical(&textures)]));
+
+    let shards = |scene: u32| {
+        let out = dir.join(format!("shards-{scene}"));
+        let (ok, _, err) = common::run_cli(&["make-training-data", "--dataset", "7scenes", "--path", &s(&scene_folder(&scenes, scene)), "--out", &s(&out), "--samples-per-frame", "1"], &[]);
+        assert!(ok, "{err}");
+        out
+    };
+    let (val, train) = (shards(0), shards(1));
+    let index: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(train.join("index.json")).unwrap()).unwrap();
+    assert_eq!(index["provenance"]["source"], serde_json::json!(canonical(&scene_folder(&scenes, 1))));
+    assert_eq!(index["provenance"]["derived_from"], serde_json::json!([canonical(&textures)]));
+
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("weights_tools/provenance.py");
+    let check = |extra: &[&str]| {
+        let out = std::process::Command::new("python3")
+            .arg(&script)
+            .args(["--train", &s(&train), "--val"])
+            .args(extra)
+            .output()
+            .expect("python3 (the CI installs it; weights_tools/provenance.py needs only its standard library)");
+        (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    // Two scenes of one run share textures but not sources: allowed.
+    assert_eq!(check(&[&s(&val)]).0, Some(0));
+    // The textures' folder, or a folder above it, held out: refused, naming it.
+    for held_out in [&textures, &dir.join("held_out")] {
+        let (code, err) = check(&[&s(&val), "--holdout", &s(held_out)]);
+        assert_eq!(code, Some(1), "{err}");
+        assert!(err.contains("derived from") && err.contains(&canonical(held_out)), "{err}");
+    }
+    // Validating on the training shards' own source: refused.
+    let (code, err) = check(&[&s(&train)]);
+    assert_eq!(code, Some(1), "{err}");
+    assert!(err.contains("made from") && err.contains(&canonical(&scene_folder(&scenes, 1))), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -9,7 +9,9 @@ Each `--train FOLDER[:WEIGHT[:MAX]]` is a shard folder written by `codemapping m
 folder of such folders (one per `codemapping synth` scene; the first MAX by name when given) read as one
 source; a batch draws its samples from the sources with probability proportional to WEIGHT (default 1),
 uniformly within one.
-All shards are held in memory (as stored, F16), about 0.54 MB per sample.
+All shards are held in memory (as stored, F16), about 0.54 MB per sample. Before loading, the shards'
+provenance is checked (provenance.py): no training shard may come from the validation set's source or a
+--holdout folder, directly or through the textures of a synthetic scene.
 
 Per step: random horizontal flip, gray gain/bias jitter, depth-scale augmentation (GT depth and the
 sparse depths multiplied by one s per sample, log-uniform in [--scale-min, --scale-max]; the sparse
@@ -60,6 +62,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from model import (CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS, gt_pyramid, residual_init,  # noqa: E402
                    fit_code, upgrade_v2_to_v3)
 from shards import ShardSet  # noqa: E402
+from provenance import check as check_provenance, LeakError, parse_train, shard_folders  # noqa: E402
 
 
 # --------------------------------------------------------------------------------------------------
@@ -96,14 +99,10 @@ class MemoryShards:
              max_subfolders: int = 0):
         """A shard folder, or a folder of shard folders (e.g. one per `codemapping synth` scene,
         sorted by name, the first `max_subfolders` of them when > 0) read as one source."""
-        if any(f.startswith("shard-") for f in os.listdir(folder)):
+        folders = shard_folders(folder, max_subfolders)
+        if folders == [folder]:
             return cls(folder, avg_depth, reproj_avg_px, max_samples)
-        subs = sorted(d for d in os.listdir(folder) if os.path.isdir(os.path.join(folder, d)))
-        if max_subfolders:
-            subs = subs[:max_subfolders]
-        if not subs:
-            raise SystemExit(f"{folder}: neither shards nor folders of shards")
-        parts = [cls(os.path.join(folder, d), avg_depth, reproj_avg_px, max_samples) for d in subs]
+        parts = [cls(f, avg_depth, reproj_avg_px, max_samples) for f in folders]
         parts[0].input = np.concatenate([p.input for p in parts])
         parts[0].depth = np.concatenate([p.depth for p in parts])
         parts[0].folder = folder
@@ -333,6 +332,9 @@ def main(argv=None):
     ap.add_argument("--train", action="append",
                     help="FOLDER[:WEIGHT[:MAX_SUBFOLDERS]]; FOLDER may hold shard folders (synth scenes)")
     ap.add_argument("--val", required=True, help="held-out shard folder (validation)")
+    ap.add_argument("--holdout", action="append", default=[],
+                    help="dataset folder no training shard may come from, directly or through synth textures "
+                         "(e.g. the evaluation sequence); the validation source is always held out")
     ap.add_argument("--out")
     ap.add_argument("--minutes", type=float, default=50.0, help="wall-time budget of the training loop")
     ap.add_argument("--max-steps", type=int, default=0)
@@ -380,6 +382,15 @@ def main(argv=None):
     a = args.avg_depth
     rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)
+
+    try:
+        leak = check_provenance([parse_train(t) for t in args.train], args.val, args.holdout)
+    except LeakError as e:
+        raise SystemExit(str(e))
+    if leak["unchecked"] or not leak["validation_provenance"]:
+        print(f"provenance: {len(leak['unchecked'])} training shard folders and "
+              f"{'not ' if not leak['validation_provenance'] else ''}the validation folder record none "
+              f"(made before it was recorded): not checked for overlap", flush=True)
 
     t0 = time.time()
     sets, weights = [], []

@@ -4,6 +4,7 @@
 pub mod corners;
 pub mod dataset;
 pub mod image_io;
+pub mod provenance;
 pub mod resize;
 pub mod rng;
 pub mod seven_scenes;

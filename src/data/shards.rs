@@ -26,7 +26,9 @@
 //! cx, cy at 256x192), `frame_index`, `sample_index`, `num_points` `[S]` I64, `view` `[S,4]` I64 (x0, y0,
 //! width, height of the source rectangle in frame pixels). Metadata: one key, [`METADATA_KEY`], a
 //! JSON object (see [`ShardOptions::metadata_json`]); one key only because the safetensors crate
-//! writes metadata keys in `HashMap` order, and the bytes must be the same on every run.
+//! writes metadata keys in `HashMap` order, and the bytes must be the same on every run. The index
+//! also carries `"provenance"` (the source folder and what it was derived from; `data::provenance`),
+//! which training checks against its validation set.
 
 use std::path::{Path, PathBuf};
 
@@ -594,6 +596,9 @@ pub fn make_training_shards(
     if frames.is_empty() {
         return Err(Error::dataset(dataset.root(), "no frames to make shards from"));
     }
+    // Read before any work, so that a bad provenance file fails fast. It goes in the index only:
+    // the shards' bytes stay independent of where the data lies.
+    let provenance = crate::data::provenance::provenance_json(dataset.root())?;
     prepare_out_dir(out_dir, options.overwrite)?;
     let metadata = options.metadata_json(dataset);
     let metadata_text = metadata.to_string();
@@ -682,6 +687,7 @@ pub fn make_training_shards(
     let index = serde_json::json!({
         "version": SHARDS_VERSION,
         "metadata": metadata,
+        "provenance": provenance,
         "frames": summary.frames,
         "samples": summary.samples,
         "shards": summary.shards.iter().map(|s| serde_json::json!({"file": s.file, "samples": s.samples})).collect::<Vec<_>>(),

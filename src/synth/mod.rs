@@ -16,6 +16,7 @@ use glam::{DMat4, DVec3, Vec3};
 
 use crate::data::dataset::write_camera_file;
 use crate::data::image_io::{save_depth_png, save_gray_png};
+use crate::data::provenance::write_provenance;
 use crate::data::seven_scenes::write_pose_file;
 use crate::data::rng::Rng;
 use crate::gpu::GpuContext;
@@ -235,6 +236,8 @@ pub fn generate(ctx: &GpuContext, out: &Path, options: &SynthOptions, mut progre
         let k = &spec.intrinsics;
         let gpu = SceneOnGpu::upload(ctx, &spec.scene, &spec.textures)?;
         write_camera_file(&dir.join("camera.txt"), k, DEPTH_SCALE, "codemapping synth")?;
+        // The scene shows crops of the texture images: training must know it came from them.
+        write_provenance(&dir, &options.texture_folders)?;
         for (f, pose) in spec.poses.iter().enumerate() {
             let raw = raycast(ctx, &gpu, k, pose)?;
             let mut rng = Rng::for_stream(options.seed ^ 0x5EED_F4A3, ((s as u64) << 32) | f as u64);
