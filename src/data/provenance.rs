@@ -1,5 +1,5 @@
 //! Where training data came from, so that training can refuse data that shares a source with its
-//! validation or evaluation set (DESIGN.md "Training data", "Provenance").
+//! validation or evaluation set (DEVELOPERS.md, "Synthetic scenes", "Provenance").
 //!
 //! A dataset folder may hold [`PROVENANCE_FILE`]: `{"derived_from": ["/abs/folder", ...]}`, the
 //! folders whose content went into it. `codemapping synth` writes one per scene (its texture
