@@ -542,6 +542,9 @@ def main(argv=None):
         gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
         npx = sum(float(m.sum()) for m in masks) / args.batch
         npx0 = float(masks[0].sum()) / args.batch
+        # Logging only: detached, so that float() does not warn about tensors that require grad.
+        parts = {k: v.detach() if torch.is_tensor(v) else v for k, v in parts.items()}
+        nz, fit_term = nz.detach(), fit_term.detach()
         trw.writerow([state["step"], f"{state['elapsed']:.2f}", f"{lr:.3e}", f"{float(total.detach()):.2f}",
                       f"{float(parts['nll']):.2f}", f"{float(parts['nll0']):.2f}", f"{float(parts['nll1']):.2f}",
                       f"{float(parts['nll2']):.2f}", f"{float(parts['kl']):.3f}", f"{float(nz):.2f}",
