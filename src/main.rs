@@ -68,7 +68,7 @@ ENVIRONMENT:
 ";
 
 /// Weights used when none are given: architecture v2 trained on 7-Scenes redkitchen, HoloLens office
-/// and 50 synthetic scenes (weights_tools/MODEL_CARD.md), f32, 643 KB.
+/// and 50 synthetic scenes (weights_tools/MODEL_CARD.md), f16, 327 KB.
 use codemapping::net::EMBEDDED_WEIGHTS_NOTE as DEFAULT_WEIGHTS_NOTE;
 
 /// Minimal flag parser: `--name value` pairs and boolean `--name` switches.
