@@ -387,10 +387,12 @@ def main(argv=None):
         leak = check_provenance([parse_train(t) for t in args.train], args.val, args.holdout)
     except LeakError as e:
         raise SystemExit(str(e))
-    if leak["unchecked"] or not leak["validation_provenance"]:
-        print(f"provenance: {len(leak['unchecked'])} training shard folders and "
-              f"{'not ' if not leak['validation_provenance'] else ''}the validation folder record none "
-              f"(made before it was recorded): not checked for overlap", flush=True)
+    if leak["unchecked"]:
+        print(f"provenance: {len(leak['unchecked'])} training shard folders record none (made before it was "
+              f"recorded, e.g. {leak['unchecked'][0]}): not checked for overlap", flush=True)
+    if not leak["validation_provenance"]:
+        print(f"provenance: the validation folder {args.val} records none: training checked against "
+              f"--holdout only", flush=True)
 
     t0 = time.time()
     sets, weights = [], []
