@@ -92,11 +92,11 @@ def check(train: List[Tuple[str, int]], val: str, holdouts: List[str] = ()) -> d
             "validation_provenance": val_prov is not None}
 
 
-def parse_train(spec: str) -> Tuple[str, int]:
-    """train.py's `DIR[:weight[:max_subfolders]]`."""
+def parse_train(spec: str) -> Tuple[str, float, int]:
+    """train.py's `DIR[:weight[:max_subfolders]]` as (folder, weight (default 1), max_subfolders (0: all))."""
     folder, _, rest = spec.partition(":")
-    _, _, subs = rest.partition(":")
-    return folder, int(subs or 0)
+    w, _, subs = rest.partition(":")
+    return folder, float(w) if w else 1.0, int(subs or 0)
 
 
 def main(argv=None) -> int:
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     ap.add_argument("--holdout", action="append", default=[], help="a dataset folder no training data may come from")
     args = ap.parse_args(argv)
     try:
-        summary = check([parse_train(t) for t in args.train], args.val, args.holdout)
+        summary = check([(folder, subs) for folder, _, subs in map(parse_train, args.train)], args.val, args.holdout)
     except LeakError as e:
         print(e, file=sys.stderr)
         return 1

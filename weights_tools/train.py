@@ -383,8 +383,9 @@ def main(argv=None):
     rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)
 
+    train_specs = [parse_train(t) for t in args.train]  # (folder, weight, max_subfolders)
     try:
-        leak = check_provenance([parse_train(t) for t in args.train], args.val, args.holdout)
+        leak = check_provenance([(folder, subs) for folder, _, subs in train_specs], args.val, args.holdout)
     except LeakError as e:
         raise SystemExit(str(e))
     if leak["unchecked"]:
@@ -396,11 +397,9 @@ def main(argv=None):
 
     t0 = time.time()
     sets, weights = [], []
-    for spec in args.train:
-        folder, _, rest = spec.partition(":")
-        w, _, subs = rest.partition(":")
-        sets.append(MemoryShards.tree(folder, a, args.reproj_avg_px, args.max_train_samples, int(subs or 0)))
-        weights.append(float(w) if w else 1.0)
+    for folder, w, subs in train_specs:
+        sets.append(MemoryShards.tree(folder, a, args.reproj_avg_px, args.max_train_samples, subs))
+        weights.append(w)
     probs = np.array(weights) / sum(weights)
     val = MemoryShards(args.val, a, args.reproj_avg_px)
     print(f"loaded {[len(s) for s in sets]} training samples (weights {probs.round(3).tolist()}), "
