@@ -43,6 +43,9 @@ typedef struct cm_options {
     uint32_t retained_keyframes; /* keyframes whose host copies are kept (~0.8 MB each), >= 8
                                     (0 = default 128); older ones are frozen: still in the volume,
                                     never refined again, no longer given by cm_get_depth */
+    uint32_t refinement;      /* 0: auto (refine windows when the weights' code has a per-pixel
+                                 basis; the embedded v2 weights have none, and refining them
+                                 changes nothing), 1: always, 2: never */
 } cm_options;
 
 typedef struct cm_observation {

@@ -19,12 +19,12 @@ use crate::data::{Dataset, DatasetKind, DatasetOptions, SimConfig};
 use crate::eval::baselines::SparsePoint;
 use crate::eval::network::predict_depth;
 use crate::eval::preview::save_depth_preview;
-use crate::eval::{MetricSums, INTERP_BASELINE};
+use crate::eval::{classify, MetricSums, INTERP_BASELINE};
 use crate::fusion::render::save_mesh_png;
 use crate::fusion::{write_ply, BlockConfig, VolumeConfig};
 use crate::gpu::GpuContext;
 use crate::keyframe::{DepthImage, Keyframe, Observation};
-use crate::mapper::{Mapper, MapperOptions, WindowSubmission};
+use crate::mapper::{Mapper, MapperOptions, Refinement, WindowSubmission};
 use crate::net::{Network, Weights};
 use crate::optim::window::{select_window, WINDOW_SIZE};
 use crate::{Error, Result};
@@ -55,11 +55,14 @@ pub struct DemoOptions {
     /// Real SLAM keyframes (a dump folder, `data::slam`) instead of simulated ones: their points,
     /// poses and covisibility; `frames` then limits the keyframes and `stride` does not apply.
     pub slam: Option<PathBuf>,
+    /// Whether windows refine their codes ([`Refinement`]; `Auto` skips it for weights whose code
+    /// has no per-pixel authority, such as the shipped v2).
+    pub refinement: Refinement,
 }
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        DemoOptions { frames: None, stride: 2, voxel_size: 0.02, progress: true, monocular: false, slam_scale: 1.0, slam: None }
+        DemoOptions { frames: None, stride: 2, voxel_size: 0.02, progress: true, monocular: false, slam_scale: 1.0, slam: None, refinement: Refinement::Auto }
     }
 }
 
@@ -142,7 +145,9 @@ pub fn run_sequence(
     // Mapper units -> metres, for metrics against the sensor depth.
     let to_metres = 1.0 / (align * options.slam_scale);
     let blocks = BlockConfig { voxel_size: options.voxel_size, truncation: 4.0 * options.voxel_size, max_blocks: DEMO_MAX_BLOCKS };
-    let mut mapper = Mapper::new(weights.clone(), MapperOptions::new(VolumeConfig::Blocks(blocks)))?;
+    let mapper_options = MapperOptions { refinement: options.refinement, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
+    let mut mapper = Mapper::new(weights.clone(), mapper_options)?;
+    let refinement_note = mapper.refinement_note();
 
     for (i, kf) in keyframes.iter().enumerate() {
         let window = match select_window(kf, &keyframes[..i], WINDOW_SIZE) {
@@ -169,9 +174,10 @@ pub fn run_sequence(
         let interp_pred = metres(&INTERP_BASELINE.predict(&points, w, h));
         let single_pred = metres(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth);
         let refined = metres(&result.depth);
-        interp.accumulate(&interp_pred, &gt.data)?;
-        single.accumulate(&single_pred, &gt.data)?;
-        full.accumulate(&refined, &gt.data)?;
+        let classes = classify(&gt.data, w, h, &points);
+        interp.accumulate_classified(&interp_pred, &gt.data, &classes)?;
+        single.accumulate_classified(&single_pred, &gt.data, &classes)?;
+        full.accumulate_classified(&refined, &gt.data, &classes)?;
 
         let stem = format!("{:06}", kf.id);
         save_depth_png(&out.join("depth").join(format!("{stem}.png")), &DepthImage { width: w, height: h, data: refined.clone() }, 5000.0)?;
@@ -223,6 +229,7 @@ pub fn run_sequence(
             "windows_failed": s.windows_failed,
             "keyframes_predicted": s.keyframes_predicted,
             "refinements": s.refinements,
+            "refinement": refinement_note,
             "seconds": mapping_s,
         },
         "mesh": {

@@ -13,12 +13,14 @@ codemapping: a GPU-first dense mapper for sparse visual SLAM
 
 USAGE:
     codemapping demo [--out DIR] [--frames N] [--stride K] [--voxel M] [--monocular]
-                     [--slam-scale S] [--quiet] [--weights FILE]
+                     [--slam-scale S] [--quiet] [--weights FILE] [--refine auto|on|off]
                                               the bundled TUM sample end to end through the
                                               mapper (simulated sparse SLAM on every K-th frame,
                                               prediction, multi-view refinement, TSDF fusion):
                                               depth + uncertainty PNGs, previews, mesh.ply,
-                                              mesh.png, metrics.json
+                                              mesh.png, metrics.json; --refine auto (default)
+                                              skips refinement for weights whose code has no
+                                              per-pixel basis (the embedded v2)
     codemapping run --dataset tum|7scenes --path DIR [--slam DIR] [the options of demo]
                                               the same on a dataset; --slam: real SLAM
                                               keyframes (README.md) instead of simulated ones;
@@ -143,6 +145,9 @@ fn info(args: Args) -> Result<()> {
     println!("backend:  {:?}", i.backend);
     println!("type:     {:?}", i.device_type);
     println!("driver:   {} {}", i.driver, i.driver_info);
+    if let Some(warning) = ctx.slow_driver_warning() {
+        println!("warning:  {warning}");
+    }
     println!("features: {:?}", ctx.features);
     let l = &ctx.limits;
     println!("limits:");
@@ -155,6 +160,16 @@ fn info(args: Args) -> Result<()> {
     println!("  max_compute_invocations_per_workgroup: {}", l.max_compute_invocations_per_workgroup);
     println!("  max_compute_workgroups_per_dimension: {}", l.max_compute_workgroups_per_dimension);
     Ok(())
+}
+
+/// The GPU context of every command but `info`, with a warning on stderr when the driver is a
+/// known slow one.
+fn gpu_context() -> Result<GpuContext> {
+    let ctx = GpuContext::new()?;
+    if let Some(warning) = ctx.slow_driver_warning() {
+        eprintln!("warning: {warning}");
+    }
+    Ok(ctx)
 }
 
 /// The required `--dataset tum|7scenes` and `--path DIR` of the dataset commands.
@@ -190,7 +205,7 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     if runs == 0 {
         return Err(Error::invalid("--runs", "must be at least 1"));
     }
-    let ctx = GpuContext::new()?;
+    let ctx = gpu_context()?;
     let weights = load_weights(weights_path)?;
     let net = Network::new(&ctx, &weights)?;
     let t = bench::time_network(&ctx, &net, 3, runs)?;
@@ -285,6 +300,10 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
         monocular: args.flag("--monocular"),
         slam_scale: args.number("--slam-scale")?.unwrap_or(defaults.slam_scale),
         slam: args.value("--slam")?.map(PathBuf::from),
+        refinement: match args.value("--refine")? {
+            Some(r) => codemapping::mapper::Refinement::parse(&r)?,
+            None => defaults.refinement,
+        },
     };
     let weights_path = args.value("--weights")?;
     args.finish()?;
@@ -292,7 +311,7 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
         Some(p) => format!("weights file {p}"),
         None => DEFAULT_WEIGHTS_NOTE.to_string(),
     };
-    let ctx = GpuContext::new()?;
+    let ctx = gpu_context()?;
     let weights = load_weights(weights_path)?;
     let net = Network::new(&ctx, &weights)?;
     let t0 = std::time::Instant::now();
@@ -300,6 +319,7 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
     let what = if demo { "the bundled TUM fr1/rpy sample".to_string() } else { path.display().to_string() };
     println!("codemapping {}: {} keyframes of {what} on {}", if demo { "demo" } else { "run" }, summary.keyframes, ctx.describe());
     println!("weights: {note}");
+    println!("refinement: {}", summary.metrics["mapper"]["refinement"].as_str().unwrap_or("?"));
     let m = &summary.metrics["methods"];
     for name in ["interp", "single_view", "full"] {
         let x = &m[name];
@@ -330,7 +350,7 @@ fn fuse(mut args: Args) -> Result<()> {
         std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
     }
     let n = frames.unwrap_or(dataset.len()).min(dataset.len());
-    let ctx = GpuContext::new()?;
+    let ctx = gpu_context()?;
     let mut volume = BlockVolume::new(&ctx, BlockConfig { voxel_size: voxel, truncation: trunc, max_blocks: 32768 })?;
     let mut ms = Vec::with_capacity(n);
     for i in 0..n {
@@ -403,7 +423,7 @@ fn eval(mut args: Args) -> Result<()> {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
     let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
-    let ctx = GpuContext::new()?;
+    let ctx = gpu_context()?;
     let net = Network::new(&ctx, &load_weights(weights_path.clone())?)?;
     let d = eval_lib::multiview::MultiviewOptions::default();
     let mut mv = eval_lib::multiview::MultiviewOptions {
@@ -472,9 +492,49 @@ fn eval(mut args: Args) -> Result<()> {
     if json {
         println!("{obj}");
     } else {
-        println!("{}", serde_json::to_string_pretty(&obj).expect("JSON"));
+        print!("{}", eval_table(&obj));
     }
     Ok(())
+}
+
+/// The text output of `eval`: one line per method, with the MAE of each pixel class
+/// (eval::classes) beside the overall metrics.
+fn eval_table(report: &serde_json::Value) -> String {
+    use codemapping::eval::PixelClass;
+    let num = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+    let mut out = format!(
+        "{} {}: {} frames, {} points ({}, {:.0} per frame), weights {}\n",
+        report["dataset"].as_str().unwrap_or("?"),
+        report["sequence"].as_str().unwrap_or("?"),
+        report["frames"],
+        report["points"],
+        report["noise"].as_str().unwrap_or("?"),
+        num(&report["mean_points"]),
+        report["weights"].as_str().unwrap_or("?"),
+    );
+    out += &format!("{:22} {:>8} {:>8} {:>7} {:>8}", "method", "MAE m", "RMSE m", "delta1", "coverage");
+    for class in PixelClass::ALL {
+        out += &format!(" {:>13}", class.name());
+    }
+    out += "\n";
+    let Some(methods) = report["methods"].as_object() else { return out };
+    let interp_mae = num(&report["methods"]["interp"]["mae"]);
+    for (name, m) in methods {
+        out += &format!("{name:22} {:8.4} {:8.4} {:7.3} {:8.3}", num(&m["mae"]), num(&m["rmse"]), num(&m["delta1"]), num(&m["coverage"]));
+        for class in PixelClass::ALL {
+            out += &format!(" {:13.4}", num(&m["classes"][class.name()]["mae"]));
+        }
+        out += &format!("  ({:.3}x interp)\n", num(&m["mae"]) / interp_mae);
+    }
+    if let Some(interp) = report["methods"]["interp"]["classes"].as_object() {
+        let total: f64 = interp.values().map(|c| num(&c["pixels"])).sum();
+        out += &format!("{:22} {:>8} {:>8} {:>7} {:>8}", "pixels (share)", "", "", "", "");
+        for class in PixelClass::ALL {
+            out += &format!(" {:>13}", format!("{:.1}%", 100.0 * num(&interp[class.name()]["pixels"]) / total));
+        }
+        out += "\n";
+    }
+    out
 }
 
 fn make_training_data(mut args: Args) -> Result<()> {
@@ -503,7 +563,7 @@ fn make_training_data(mut args: Args) -> Result<()> {
     };
     args.finish()?;
     let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
-    let ctx = GpuContext::new()?;
+    let ctx = gpu_context()?;
     let t = std::time::Instant::now();
     let mut report = make_training_shards(&ctx, &dataset, &out, &options)?.to_json();
     report["seconds"] = t.elapsed().as_secs_f64().into();
@@ -533,7 +593,7 @@ fn synth(mut args: Args) -> Result<()> {
     let quiet = args.flag("--quiet");
     args.finish()?;
     options.validate()?;
-    let ctx = GpuContext::new()?;
+    let ctx = gpu_context()?;
     let t0 = std::time::Instant::now();
     let report = generate(&ctx, &out, &options, |done, total| {
         if !quiet && (done % 10 == 0 || done == total) {

@@ -135,7 +135,7 @@ fn blocks() -> MapperOptions {
     MapperOptions::new(VolumeConfig::Blocks(BlockConfig { voxel_size: 0.05, truncation: 0.2, max_blocks: 1024 }))
 }
 fn c_options() -> CmOptions {
-    CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.05, truncation_voxels: 4.0, queue_capacity: 0, max_blocks: 1024, retained_keyframes: 0 }
+    CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.05, truncation_voxels: 4.0, queue_capacity: 0, max_blocks: 1024, retained_keyframes: 0, refinement: 0 }
 }
 
 /// A valid 32x24 keyframe facing a wall at 2 m, with 12 points on it.
@@ -774,6 +774,7 @@ static CASES: &[Case] = &[
     Case { name: "TSDF bounds empty", layer: Api, expect: E(&["TSDF bounds", "axis 0", "is empty"]), run: |_| TsdfConfig::covering([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1, 3.0).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "C: options NULL", layer: CAbi, expect: E(&["ErrNull", "options is NULL"]), run: |_| { let mut m = std::ptr::null_mut(); status(unsafe { cm_mapper_create(std::ptr::null(), std::ptr::null(), &mut m) }) } },
     Case { name: "C: out pointer NULL", layer: CAbi, expect: E(&["ErrNull", "out is NULL"]), run: |_| status(unsafe { cm_mapper_create(std::ptr::null(), &c_options(), std::ptr::null_mut()) }) },
+    Case { name: "C: refinement mode unknown", layer: CAbi, expect: E(&["ErrInvalid", "invalid refinement: 7"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { refinement: 7, ..c_options() }) },
     Case { name: "C: truncation below one voxel", layer: CAbi, expect: E(&["ErrInvalid", "truncation", "0.5 voxels"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { truncation_voxels: 0.5, ..c_options() }) },
     Case { name: "C: truncation NaN", layer: CAbi, expect: E(&["ErrInvalid", "truncation", "NaN"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { truncation_voxels: f32::NAN, ..c_options() }) },
     Case { name: "C: voxel size 0", layer: CAbi, expect: E(&["ErrInvalid", "voxel size", "0 must be finite"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { voxel_size: 0.0, ..c_options() }) },
@@ -811,6 +812,7 @@ static CASES: &[Case] = &[
     Case { name: "C: mesh PLY into a missing folder", layer: CAbi, expect: E(&["ErrIo", "/nonexistent/dir/mesh.ply"]), run: |e| status(unsafe { cm_write_mesh_ply(e.cm(), c"/nonexistent/dir/mesh.ply".as_ptr(), std::ptr::null_mut(), std::ptr::null_mut()) }) },
     Case { name: "CLI: --frames 0", layer: Cli, expect: E(&["frames", "0 frames", "at least 1"]), run: |_| cli(&["eval", "--dataset", "tum", "--path", s(&sample()), "--frames", "0"]) },
     Case { name: "CLI: --points 0", layer: Cli, expect: E(&["--points", "at least 1"]), run: |_| cli(&["eval", "--dataset", "tum", "--path", s(&sample()), "--points", "0"]) },
+    Case { name: "CLI: --refine not auto, on or off", layer: Cli, expect: E(&["--refine", "'sometimes' is not auto, on or off"]), run: |e| cli(&["demo", "--refine", "sometimes", "--quiet", "--out", s(&e.folder("cli-refine-out"))]) },
     Case { name: "CLI: --stride 0", layer: Cli, expect: E(&["--stride", "at least 1"]), run: |e| cli(&["demo", "--stride", "0", "--quiet", "--out", s(&e.folder("cli-stride-out"))]) },
     Case { name: "CLI: --voxel negative", layer: Cli, expect: E(&["voxel size", "-1"]), run: |e| cli(&["demo", "--voxel", "-1", "--frames", "4", "--quiet", "--out", s(&e.folder("cli-voxel-out"))]) },
     Case { name: "CLI: --truncation below a voxel", layer: Cli, expect: E(&["truncation", "at least one voxel"]), run: |_| cli(&["fuse", "--dataset", "tum", "--path", s(&sample()), "--out", "/tmp/never.ply", "--frames", "2", "--truncation", "0.001"]) },

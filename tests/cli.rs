@@ -67,6 +67,8 @@ fn eval_json_with_the_network_and_multiview() {
         for key in ["mae", "rmse", "absrel", "delta1", "coverage"] {
             assert!(v["methods"][m].get(key).is_some(), "{m}.{key} missing: {out}");
         }
+        let pixels: u64 = ["edge", "outside_hull", "far", "smooth"].iter().map(|c| v["methods"][m]["classes"][c]["pixels"].as_u64().unwrap()).sum();
+        assert_eq!(pixels, v["methods"][m]["valid_pixels"].as_u64().unwrap(), "{m}: the classes partition the pixels");
     }
     // The embedded network is a real one: on these frames it is in the range of the baselines.
     let mae = v["methods"]["single_view"]["mae"].as_f64().unwrap();

@@ -14,11 +14,11 @@ fn message(e: Error) -> String {
 
 #[test]
 fn intrinsics_validate_rejects_bad_values() {
-    assert!(Intrinsics::new(0.0, 1.0, 0.0, 0.0, 10, 10).is_err());
-    assert!(Intrinsics::new(-1.0, 1.0, 0.0, 0.0, 10, 10).is_err());
-    assert!(Intrinsics::new(f64::NAN, 1.0, 0.0, 0.0, 10, 10).is_err());
-    assert!(Intrinsics::new(1.0, f64::INFINITY, 0.0, 0.0, 10, 10).is_err());
-    assert!(Intrinsics::new(1.0, 1.0, f64::NAN, 0.0, 10, 10).is_err());
+    for (fx, fy) in [(0.0, 1.0), (-1.0, 1.0), (f64::NAN, 1.0), (1.0, f64::INFINITY)] {
+        let e = message(Intrinsics::new(fx, fy, 0.0, 0.0, 10, 10).unwrap_err());
+        assert!(e.contains("focal lengths must be finite and > 0"), "fx {fx} fy {fy}: {e}");
+    }
+    assert!(message(Intrinsics::new(1.0, 1.0, f64::NAN, 0.0, 10, 10).unwrap_err()).contains("principal point"));
     let e = Intrinsics::new(1.0, 1.0, 0.0, 0.0, 0, 10).unwrap_err();
     assert!(message(e).contains("size"));
 }
@@ -85,14 +85,14 @@ fn pose_rejects_non_rigid_matrices() {
     assert!(message(Pose::from_matrix(&reflection).unwrap_err()).contains("determinant"));
     let mut nan = DMat4::IDENTITY;
     nan.w_axis.x = f64::NAN;
-    assert!(Pose::from_matrix(&nan).is_err());
+    assert!(message(Pose::from_matrix(&nan).unwrap_err()).contains("NaN or infinite entries"));
     let mut projective = DMat4::IDENTITY;
     projective.x_axis.w = 0.5;
     assert!(message(Pose::from_matrix(&projective).unwrap_err()).contains("bottom row"));
-    assert!(
-        Pose::from_quat_translation(DQuat::from_xyzw(0.0, 0.0, 0.0, 0.0), DVec3::ZERO).is_err()
-    );
-    assert!(Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(f64::NAN, 0.0, 0.0)).is_err());
+    let zero = DQuat::from_xyzw(0.0, 0.0, 0.0, 0.0);
+    assert!(message(Pose::from_quat_translation(zero, DVec3::ZERO).unwrap_err()).contains("zero length"));
+    let nan_t = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(f64::NAN, 0.0, 0.0)).unwrap_err();
+    assert!(message(nan_t).contains("NaN or infinite values"));
     // Small numerical error is accepted.
     let mut almost = DMat4::IDENTITY;
     almost.x_axis.x = 1.0 + 1e-6;

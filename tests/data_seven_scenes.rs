@@ -93,14 +93,18 @@ fn color_images_and_preset_without_camera_file() {
     );
 }
 
+/// The shared data of the development machines (not in the repository, so ignored by default):
+/// `CODEMAPPING_SHARED_DATA=DIR cargo test --test data_seven_scenes -- --ignored`, with DIR the
+/// folder holding `7scenes_redkitchen/` (default: `../shared/data` beside the repository).
 #[test]
+#[ignore = "needs the shared 7-Scenes copy (CODEMAPPING_SHARED_DATA)"]
 fn shared_copies_parse() {
-    // The shared 7-Scenes copy, when this machine has it (skipped elsewhere).
-    let root = Path::new("/work/shared/data/7scenes_redkitchen");
-    if !root.is_dir() {
-        return;
-    }
-    let ds = open(root).unwrap();
+    let data = std::env::var("CODEMAPPING_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    let root = data.join("7scenes_redkitchen");
+    assert!(root.is_dir(), "{} not found: set CODEMAPPING_SHARED_DATA to the folder that holds it", root.display());
+    let ds = open(&root).unwrap();
     assert_eq!(ds.len(), 1000);
     assert_eq!((ds.intrinsics().width, ds.depth_scale()), (320, 1000.0));
     let f = ds.frame(0).unwrap();

@@ -395,7 +395,7 @@ fn views_and_plans() {
         (cw - v.intrinsics.cy) / v.intrinsics.fy,
     );
     assert!((ray_src.0 - ray_view.0).abs() < 1e-12 && (ray_src.1 - ray_view.1).abs() < 1e-12);
-    assert!(make_view(
+    let err = make_view(
         &frame,
         ViewRect {
             x0: 100,
@@ -404,7 +404,12 @@ fn views_and_plans() {
             height: 192
         }
     )
-    .is_err());
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("invalid view rectangle") && err.contains("does not lie inside the 320x240 frame"),
+        "{err}"
+    );
 
     // Plans: deterministic, about half crops, inside the frame, points in range, scale in range.
     let options = ShardOptions::default();

@@ -86,7 +86,8 @@ fn sample_parses() {
         assert!(ds.timestamp(i) > ds.timestamp(i - 1));
         assert!(ds.pose(i).translation_distance(&ds.pose(i - 1)) < 0.1);
     }
-    assert!(ds.frame(40).is_err());
+    let e = ds.frame(40).unwrap_err().to_string();
+    assert!(e.contains("frame index") && e.contains("40 is out of range"), "{e}");
 }
 
 #[test]
@@ -210,9 +211,11 @@ fn keyframe_selection() {
         ds.select_keyframes(&KeyframeSelection::All).unwrap().len(),
         40
     );
-    assert!(ds
+    let e = ds
         .select_keyframes(&KeyframeSelection::EveryKth(0))
-        .is_err());
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("every k-th frame needs k >= 1"), "{e}");
     let m = ds
         .select_keyframes(&KeyframeSelection::Motion {
             translation_m: 0.05,

@@ -254,6 +254,17 @@ fn evaluates_the_sample() {
     assert!(interp.mae <= nearest.mae);
     assert!(interp.delta1 > 0.8);
 
+    // The error anatomy: the classes partition the pixels, no point lies outside its own hull,
+    // and interpolation errs most at depth edges and least on smooth near surfaces.
+    use codemapping::eval::PixelClass;
+    for (name, m) in &report.methods {
+        let classes = m.classes.unwrap_or_else(|| panic!("{name} has no classes"));
+        assert_eq!(classes.iter().map(|c| c.pixels).sum::<u64>(), m.valid_pixels, "{name}");
+    }
+    assert_eq!(sparse.class(PixelClass::OutsideHull).unwrap().covered_pixels, 0);
+    let class_mae = |c| interp.class(c).unwrap().mae.unwrap();
+    assert!(class_mae(PixelClass::Edge) > 2.0 * class_mae(PixelClass::Smooth), "{:?}", interp.classes);
+
     let j = report.to_json();
     assert_eq!(j["dataset"], "tum");
     assert_eq!(j["frames"], 12);
@@ -262,6 +273,9 @@ fn evaluates_the_sample() {
     for name in ["sparse", "interp"] {
         for key in ["mae", "rmse", "absrel", "delta1", "coverage"] {
             assert!(j["methods"][name][key].is_number(), "{name}.{key}");
+        }
+        for class in ["edge", "outside_hull", "far", "smooth"] {
+            assert!(j["methods"][name]["classes"][class]["pixels"].is_u64(), "{name}.classes.{class}");
         }
     }
 

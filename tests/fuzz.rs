@@ -431,7 +431,7 @@ fn c_mapper() -> &'static std::sync::Mutex<Handle> {
     M.get_or_init(|| {
         std::env::set_var("XDG_RUNTIME_DIR", "/tmp");
         let path = CString::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors").to_str().unwrap()).unwrap();
-        let opts = CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.1, truncation_voxels: 3.0, queue_capacity: 1, max_blocks: 256, retained_keyframes: 0 };
+        let opts = CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.1, truncation_voxels: 3.0, queue_capacity: 1, max_blocks: 256, retained_keyframes: 0, refinement: 0 };
         let mut m = std::ptr::null_mut();
         assert_eq!(unsafe { cm_mapper_create(path.as_ptr(), &opts, &mut m) }, CmStatus::Ok);
         std::sync::Mutex::new(Handle(m))

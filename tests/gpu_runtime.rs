@@ -79,3 +79,19 @@ fn an_upload_never_overwrites_data_a_pending_dispatch_reads() {
     rec.submit();
     assert_eq!(out.download(ctx).unwrap(), vec![1.0; 32]);
 }
+
+#[test]
+fn the_mesa_release_is_read_from_lavapipes_driver_string() {
+    use codemapping::gpu::context::{mesa_version, slow_driver_warning};
+    assert_eq!(mesa_version("Mesa 25.0.7-2~bpo12+1 (LLVM 19.1.7)"), Some((25, 0)));
+    assert_eq!(mesa_version("Mesa 22.3.6 (LLVM 15.0.6)"), Some((22, 3)));
+    assert_eq!(mesa_version("NVIDIA 550.54"), None);
+    let (m22, m25) = ("Mesa 22.3.6 (LLVM 15.0.6)", "Mesa 25.0.7-2~bpo12+1 (LLVM 19.1.7)");
+    let old = slow_driver_warning("llvmpipe (LLVM 15.0.6, 256 bits)", m22, false);
+    assert!(old.as_deref().is_some_and(|w| w.contains("Mesa 22.3") && w.contains("bookworm-backports")), "{old:?}");
+    assert_eq!(slow_driver_warning("llvmpipe (LLVM 19.1.7, 256 bits)", m25, false), None);
+    // With AVX-512, Mesa 22 is about as fast (benches/RESULTS.md): no warning.
+    assert_eq!(slow_driver_warning("llvmpipe (LLVM 15.0.6, 512 bits)", m22, true), None);
+    // Another vendor's driver is never called slow, whatever its version string says.
+    assert_eq!(slow_driver_warning("AMD Radeon (RADV)", "Mesa 22.3.6", false), None);
+}

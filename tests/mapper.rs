@@ -9,7 +9,7 @@ use std::path::Path;
 use codemapping::fusion::{BlockConfig, TsdfConfig, VolumeConfig};
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
 use codemapping::fusion::Mesh;
-use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, MapperReport, WindowSubmission};
+use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, MapperReport, Refinement, WindowSubmission};
 use codemapping::net::Weights;
 use common::Rng;
 use glam::{DQuat, DVec3};
@@ -18,8 +18,14 @@ fn weights() -> Weights {
     Weights::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors")).unwrap()
 }
 
+/// Defaults with refinement forced on: the fixture network's code has no per-pixel basis, so
+/// `Auto` would skip it, and these tests are about the refining mapper.
+fn refining(volume: VolumeConfig) -> MapperOptions {
+    MapperOptions { refinement: Refinement::Always, ..MapperOptions::new(volume) }
+}
+
 fn options() -> MapperOptions {
-    MapperOptions::new(VolumeConfig::Dense(TsdfConfig::covering([-1.5, -1.2, 0.5], [1.5, 1.2, 3.5], 0.05, 3.0).unwrap()))
+    refining(VolumeConfig::Dense(TsdfConfig::covering([-1.5, -1.2, 0.5], [1.5, 1.2, 3.5], 0.05, 3.0).unwrap()))
 }
 
 /// Keyframe `i` of a camera sliding along x in front of a textured wall at z = 2 m, with sparse
@@ -64,6 +70,8 @@ fn a_fast_producer_loses_nothing() {
     });
     let mapper = producer.join().unwrap();
     let mesh = mapper.extract_mesh().unwrap();
+    mapper.flush();
+    let final_mesh = mapper.extract_mesh().unwrap();
     let events: Vec<MapperEvent> = mapper.events().try_iter().collect();
     let report = mapper.finish().unwrap();
     let s = &report.stats;
@@ -79,8 +87,12 @@ fn a_fast_producer_loses_nothing() {
     assert!(report.done.iter().any(|d| d.1 > 0), "some keyframe was refined");
     assert!(s.refinements > 0);
     assert!(events.iter().all(|e| matches!(e, MapperEvent::Depth { .. })), "{events:?}");
-    assert!(!mesh.triangles.is_empty() || mesh.positions.is_empty());
     assert!(mesh.positions.iter().flatten().all(|v| v.is_finite()));
+    // After the queue is drained the mesh has a surface, inside the volume. (The fixture network has
+    // random weights, so where in the volume its surface lies says nothing about the wall.)
+    assert!(!final_mesh.triangles.is_empty(), "nothing was fused into a mesh");
+    let inside = |p: &[f32; 3]| (-1.55..1.55).contains(&p[0]) && (-1.25..1.25).contains(&p[1]) && (0.45..3.55).contains(&p[2]);
+    assert!(final_mesh.positions.iter().all(inside), "a vertex outside the volume");
 }
 
 #[test]
@@ -88,7 +100,7 @@ fn results_on_request_and_bad_submissions() {
     let mut rng = Rng::fresh("results_on_request_and_bad_submissions");
     // This one fuses into voxel blocks (the other test into a dense grid).
     let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
-    let mut mapper = Mapper::new(weights(), MapperOptions::new(VolumeConfig::Blocks(blocks))).unwrap();
+    let mut mapper = Mapper::new(weights(), refining(VolumeConfig::Blocks(blocks))).unwrap();
     let (k0, k1) = (keyframe(0, &mut rng), keyframe(1, &mut rng));
     mapper.submit(WindowSubmission { new_keyframes: vec![k0.clone()], window: vec![0] }).unwrap();
     let bad = |m: &mut Mapper, s: WindowSubmission, want: &str| {
@@ -133,7 +145,7 @@ fn the_same_input_gives_the_same_bytes() {
     let keyframes: Vec<Keyframe> = (0..6).map(|i| keyframe(i, &mut rng)).collect();
     let run = || {
         let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
-        let mut mapper = Mapper::new(weights(), MapperOptions::new(VolumeConfig::Blocks(blocks))).unwrap();
+        let mut mapper = Mapper::new(weights(), refining(VolumeConfig::Blocks(blocks))).unwrap();
         for kf in &keyframes {
             let window: Vec<u64> = (kf.id.saturating_sub(2)..=kf.id).collect();
             mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window }).unwrap();
@@ -184,7 +196,7 @@ fn a_device_fault_is_reported_and_survived() {
     let mut rng = Rng::fresh("a_device_fault_is_reported_and_survived");
     let keyframes: Vec<Keyframe> = (0..6).map(|i| keyframe(i, &mut rng)).collect();
     let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
-    let run = |fault: bool| run_with_fault(&keyframes, MapperOptions::new(VolumeConfig::Blocks(blocks)), 3, fault);
+    let run = |fault: bool| run_with_fault(&keyframes, refining(VolumeConfig::Blocks(blocks)), 3, fault);
     let (faulty, reference) = (run(true), run(false));
     assert!(faulty.0.iter().chain(&reference.0).all(Option::is_some), "every keyframe has depth (none is frozen)");
     let report = &faulty.2;
@@ -208,7 +220,7 @@ fn a_device_fault_is_reported_and_survived() {
 fn old_keyframes_are_frozen_and_host_memory_stays_bounded() {
     let mut rng = Rng::fresh("old_keyframes_are_frozen_and_host_memory_stays_bounded");
     let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
-    let options = MapperOptions { retained_keyframes: 8, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
+    let options = MapperOptions { retained_keyframes: 8, ..refining(VolumeConfig::Blocks(blocks)) };
     let mut mapper = Mapper::new(weights(), options).unwrap();
     let mut one_keyframe_bytes = 0;
     for i in 0..24u64 {
@@ -255,7 +267,7 @@ fn a_device_fault_after_freezing_restores_the_snapshot() {
     let mut rng = Rng::fresh("a_device_fault_after_freezing_restores_the_snapshot");
     let keyframes: Vec<Keyframe> = (0..16).map(|i| keyframe(i, &mut rng)).collect();
     let blocks = BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 2048 };
-    let options = MapperOptions { retained_keyframes: 8, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
+    let options = MapperOptions { retained_keyframes: 8, ..refining(VolumeConfig::Blocks(blocks)) };
     let run = |fault: bool| run_with_fault(&keyframes, options.clone(), 13, fault);
     let (faulty, reference) = (run(true), run(false));
     let report = &faulty.2;
@@ -276,5 +288,32 @@ fn a_device_fault_after_freezing_restores_the_snapshot() {
     for (x, y) in [(a, b), (b, a)] {
         let far = x.positions.iter().filter(|p| y.positions.iter().all(|q| (0..3).map(|i| (p[i] - q[i]).powi(2)).sum::<f32>() > 1e-6)).count();
         assert!(far as f64 <= 0.005 * x.positions.len() as f64, "{far} of {} vertices have no counterpart within 1 mm", x.positions.len());
+    }
+}
+
+#[test]
+fn refinement_is_skipped_for_a_code_without_authority_unless_asked_for() {
+    let fixture = |name: &str| Weights::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap();
+    // (weights, mode, refines): v2-like fixture (no per-pixel basis), v3 fixture (code_basis).
+    let cases = [
+        ("net_small.safetensors", Refinement::Auto, false),
+        ("net_small.safetensors", Refinement::Always, true),
+        ("net_small_v3.safetensors", Refinement::Auto, true),
+        ("net_small_v3.safetensors", Refinement::Never, false),
+    ];
+    for (name, mode, refines) in cases {
+        let mut mapper = Mapper::new(fixture(name), MapperOptions { refinement: mode, ..options() }).unwrap();
+        assert_eq!(mapper.refines(), refines, "{name} {mode:?}: {}", mapper.refinement_note());
+        let auto_off = mode == Refinement::Auto && !refines;
+        assert_eq!(mapper.refinement_note().contains("no per-pixel basis"), auto_off, "{}", mapper.refinement_note());
+        let mut rng = Rng::fresh("refinement_is_skipped");
+        for i in 0..3 {
+            mapper.submit(WindowSubmission { new_keyframes: vec![keyframe(i, &mut rng)], window: (0..=i).collect() }).unwrap();
+            mapper.flush();
+        }
+        let report = mapper.finish().unwrap();
+        assert_eq!(report.stats.windows_processed, 3, "{name} {mode:?}: {:?}", report.failures);
+        assert_eq!(report.stats.refinements > 0, refines, "{name} {mode:?}: {:?}", report.stats);
+        assert_eq!(report.done.len(), 3, "every keyframe has depth either way");
     }
 }

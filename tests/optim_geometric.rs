@@ -120,6 +120,8 @@ fn bad_step_is_an_error() {
     let inp = GeometricInputs { p0_i: &t, jac_i: &t, code_i: &t, p0_j: &t, jac_j: &t, code_j: &t };
     let out = FactorOutputs { rows: &t, res: &t, wts: &t };
     let mut rec = ctx.recorder("test");
-    assert!(record_geometric(ctx, &mut rec, &inp, &t, 0, &out).is_err());
-    assert!(record_geometric(ctx, &mut rec, &inp, &t, 9, &out).is_err());
+    let e = record_geometric(ctx, &mut rec, &inp, &t, 0, &out).unwrap_err().to_string();
+    assert!(e.contains("geometric factor step") && e.contains("0 on a 8x8 level (1 to 8)"), "{e}");
+    let e = record_geometric(ctx, &mut rec, &inp, &t, 9, &out).unwrap_err().to_string();
+    assert!(e.contains("geometric factor step") && e.contains("9 on a 8x8 level (1 to 8)"), "{e}");
 }

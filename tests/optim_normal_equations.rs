@@ -102,11 +102,19 @@ fn bad_sizes_are_errors() {
     let t = Tensor::upload(ctx, Shape::new(1, 1, 1, 6), &[0.0; 6]).unwrap();
     let out = Tensor::empty(ctx, system_shape(6, 2, 4));
     let mut rec = ctx.recorder("test");
-    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 0, 4, &out).is_err());
-    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 300, 4, &out).is_err());
-    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 2, 4, &out).is_err(), "6 residuals need 12 jacobian values");
-    assert!(record_normal_equations(ctx, &mut rec, &t, &t, &t, 1, 4, &t).is_err(), "output of the wrong shape");
+    let e = record_normal_equations(ctx, &mut rec, &t, &t, &t, 0, 4, &out).unwrap_err().to_string();
+    assert!(e.contains("normal equations") && e.contains("0 unknowns (1..=256)"), "{e}");
+    let e = record_normal_equations(ctx, &mut rec, &t, &t, &t, 300, 4, &out).unwrap_err().to_string();
+    assert!(e.contains("normal equations") && e.contains("300 unknowns (1..=256)"), "{e}");
+    let e = record_normal_equations(ctx, &mut rec, &t, &t, &t, 2, 4, &out).unwrap_err().to_string();
+    assert!(e.contains("do not match 6 residuals x 2 unknowns"), "6 residuals need 12 jacobian values: {e}");
+    let e = record_normal_equations(ctx, &mut rec, &t, &t, &t, 1, 4, &t).unwrap_err().to_string();
+    assert!(e.contains("invalid normal equations output") && e.contains("expected"), "output of the wrong shape: {e}");
     let solved = Tensor::empty(ctx, Shape::new(1, 1, 1, 5));
-    assert!(record_damped_solve(ctx, &mut rec, &t, 4, 0.0, 0.0, &solved).is_err(), "6 values cannot hold a 4x4 system");
-    assert!(record_damped_solve(ctx, &mut rec, &t, 1, f32::NAN, 0.0, &Tensor::empty(ctx, Shape::new(1, 1, 1, 2))).is_err());
+    let e = record_damped_solve(ctx, &mut rec, &t, 4, 0.0, 0.0, &solved).unwrap_err().to_string();
+    assert!(e.contains("damped solve") && e.contains("holds fewer than 4x4 + 4 + 1 values"), "6 values cannot hold a 4x4 system: {e}");
+    let e = record_damped_solve(ctx, &mut rec, &t, 1, f32::NAN, 0.0, &Tensor::empty(ctx, Shape::new(1, 1, 1, 2)))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("damping lambda") && e.contains("NaN must be finite and >= 0"), "{e}");
 }

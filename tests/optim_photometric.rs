@@ -151,6 +151,8 @@ fn reference_jacobian_matches_finite_differences() {
 fn bad_pair_parameters_are_errors() {
     let k = Intrinsics::new(50.0, 50.0, 32.0, 24.0, 64, 48).unwrap();
     let p = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
-    assert!(PairParams::new(&p, &p, &k, 0.0, 0.1).is_err());
-    assert!(PairParams::new(&p, &p, &k, 2.0, f32::NAN).is_err());
+    let e = PairParams::new(&p, &p, &k, 0.0, 0.1).unwrap_err().to_string();
+    assert!(e.contains("invalid average depth") && e.contains("0 must be finite and > 0"), "{e}");
+    let e = PairParams::new(&p, &p, &k, 2.0, f32::NAN).unwrap_err().to_string();
+    assert!(e.contains("invalid Huber delta") && e.contains("NaN must be finite and > 0"), "{e}");
 }

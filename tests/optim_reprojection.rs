@@ -95,5 +95,6 @@ fn matches_pair_observations_by_landmark() {
     let obs_j = [o(20.0, 13), o(21.0, 10), o(22.0, 14), o(23.0, 11), o(24.0, 11)];
     // 10 matches; 11 is twice in j and 12 twice in i (ambiguous); 13 matches; 14 is only in j.
     assert_eq!(matches_by_landmark(&obs_i, &obs_j), vec![[1.0, 1.0, 21.0, 1.0], [5.0, 1.0, 20.0, 1.0]]);
-    assert!(upload_matches(ctx(), &[[f32::NAN, 0.0, 0.0, 0.0]]).is_err());
+    let e = upload_matches(ctx(), &[[f32::NAN, 0.0, 0.0, 0.0]]).err().expect("a NaN match accepted").to_string();
+    assert!(e.contains("invalid match 0") && e.contains("is not finite"), "{e}");
 }

@@ -38,7 +38,11 @@ fn window_is_the_newest_and_its_most_covisible_in_time_order() {
         Err(e) => e.to_string(),
     };
     assert!(err.contains("keyframe 10"), "{err}");
-    assert!(select_window(&newest, &others, 1).is_err());
+    let err = match select_window(&newest, &others, 1) {
+        Ok(_) => panic!("a window of 1 keyframe"),
+        Err(e) => e.to_string(),
+    };
+    assert!(err.contains("window size") && err.contains("a window needs at least 2 keyframes"), "{err}");
     assert_eq!(consecutive_pairs(3), vec![(0, 1), (1, 0), (1, 2), (2, 1)]);
 }
 
@@ -111,5 +115,8 @@ fn coarse_to_fine_recovers_a_known_code() {
         assert!(err < 0.1 * norm, "step {photometric_step}: code error {err} of |c*| {norm}");
     }
     let options = GaussNewtonOptions { prior: 1e-4, ..Default::default() };
-    assert!(record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options).is_err());
+    let err = record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("iterations per level") && err.contains("2 values for 3 levels"), "{err}");
 }

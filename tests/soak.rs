@@ -132,7 +132,8 @@ fn soak() {
     let landmarks = landmarks();
     let volume = VolumeConfig::Blocks(BlockConfig { voxel_size: 0.04, truncation: 0.16, max_blocks: 32768 });
     let retained = env_number("CODEMAPPING_SOAK_RETAINED", 24.0) as usize;
-    let options = MapperOptions { retained_keyframes: retained, ..MapperOptions::new(volume) };
+    // Refinement on: the soak is about the refining mapper (the fixture's code has no per-pixel basis).
+    let options = MapperOptions { retained_keyframes: retained, refinement: codemapping::mapper::Refinement::Always, ..MapperOptions::new(volume) };
     let mut mapper = Mapper::new(codemapping::net::embedded_weights().unwrap(), options).unwrap();
     let start = Instant::now();
     let mut samples: Vec<(u64, f64, MapperStats)> = Vec::new();

@@ -15,8 +15,8 @@ oracle code and at the sparse-fit code. Every op of this head exists in the runt
 conv2d, linear + reshape + nearest upsampling to broadcast the code, mul, conv1x1), so a head that
 helps can become architecture v3 without a new kernel; nothing here is wired into the runtime yet.
 
-    weights_tools/.venv/bin/python weights_tools/basis_probe.py /work/checkpoints/ft_synth50/best.pt \
-        --train /work/shards2/7scenes /work/shards2/hololens_office --val /work/shards2/tum_fr3_cabinet
+    weights_tools/.venv/bin/python weights_tools/basis_probe.py WORK/checkpoints/ft_synth50/best.pt \
+        --train WORK/shards2/7scenes WORK/shards2/hololens_office --val WORK/shards2/tum_fr3_cabinet
 """
 import argparse
 import json

@@ -5,7 +5,7 @@ the ground truth (least squares on p0 + J c - p_gt over valid pixels, with the z
 Session 2 found J0 rms 2.3e-5 for v2: the code cannot move full-resolution depth.
 
     weights_tools/.venv/bin/python weights_tools/jacobian_rms.py CKPT.pt [CKPT2.pt ...] \
-        --val /work/shards2/tum_fr3_cabinet --samples 8
+        --val WORK/shards2/tum_fr3_cabinet --samples 8
 """
 import argparse
 import json

@@ -52,7 +52,9 @@ static void make_keyframe(uint64_t i, float *gray, cm_observation *obs, size_t *
 
 int main(void) {
     /* Voxel blocks on demand (max_blocks > 0): no bounds needed. */
-    cm_options opt = {{0, 0, 0}, {0, 0, 0}, 0.04f, 4.0f, 0, 4096, 0};
+    /* refinement 1 (always): auto (0) skips it for the embedded weights, whose code has no per-pixel
+     * basis; this example shows a refined window. */
+    cm_options opt = {{0, 0, 0}, {0, 0, 0}, 0.04f, 4.0f, 0, 4096, 0, 1};
     cm_mapper *m = NULL;
     cm_status s = cm_mapper_create(NULL, &opt, &m);
     if (s != CM_OK) return fail("cm_mapper_create", s);

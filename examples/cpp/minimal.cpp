@@ -64,6 +64,7 @@ int main() {
         opt.voxel_size = 0.04f;
         opt.truncation_voxels = 4.0f;
         opt.max_blocks = 4096;  // voxel blocks on demand
+        opt.refinement = 1;     // always: auto (0) skips it for the embedded weights (no per-pixel code basis)
         cm_mapper* raw = nullptr;
         check(cm_mapper_create(nullptr, &opt, &raw), "cm_mapper_create");
         Mapper mapper(raw);

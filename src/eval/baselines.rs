@@ -59,7 +59,7 @@ impl Baseline {
 /// The method reported as `interp`: the best classical one on TUM fr1/rpy (see [`crate::eval`]).
 pub const INTERP_BASELINE: Baseline = Baseline::LinearInverseDepth;
 
-fn usable(points: &[SparsePoint], width: u32, height: u32) -> Vec<SparsePoint> {
+pub(crate) fn usable(points: &[SparsePoint], width: u32, height: u32) -> Vec<SparsePoint> {
     points
         .iter()
         .copied()

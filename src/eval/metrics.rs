@@ -1,6 +1,7 @@
 //! Depth metrics over pixels with valid ground truth: MAE, RMSE, AbsRel, delta < 1.25 and coverage.
 //! A prediction of 0, negative or non-finite is "not covered": it counts against coverage only.
 
+use super::classes::PixelClass;
 use crate::{Error, Result};
 
 /// Running sums, so that metrics over many frames are pixel-weighted (sum first, divide once).
@@ -15,6 +16,19 @@ pub struct MetricSums {
     pub sum_abs_rel: f64,
     /// Covered pixels with `max(pred/gt, gt/pred) < 1.25`.
     pub delta1: u64,
+    /// Per [`PixelClass`] (in [`PixelClass::ALL`] order), over the classified images.
+    pub classes: [ClassSums; 4],
+    /// Images accumulated, and how many of them came with pixel classes.
+    pub images: u64,
+    pub classified_images: u64,
+}
+
+/// The running sums of one pixel class.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ClassSums {
+    pub valid_gt: u64,
+    pub covered: u64,
+    pub sum_abs: f64,
 }
 
 /// Whether a depth value is a measurement / prediction.
@@ -25,6 +39,22 @@ pub fn is_valid_depth(d: f32) -> bool {
 impl MetricSums {
     /// Adds one image's pixels (`prediction` and `ground_truth` of equal length, metres).
     pub fn accumulate(&mut self, prediction: &[f32], ground_truth: &[f32]) -> Result<()> {
+        self.accumulate_image(prediction, ground_truth, None)
+    }
+
+    /// [`MetricSums::accumulate`] with each pixel's class ([`super::classes::classify`]), so that
+    /// the metrics carry the per-class MAE.
+    pub fn accumulate_classified(&mut self, prediction: &[f32], ground_truth: &[f32], classes: &[PixelClass]) -> Result<()> {
+        if classes.len() != ground_truth.len() {
+            return Err(Error::invalid(
+                "metrics",
+                format!("{} pixel classes for a ground truth of {} pixels", classes.len(), ground_truth.len()),
+            ));
+        }
+        self.accumulate_image(prediction, ground_truth, Some(classes))
+    }
+
+    fn accumulate_image(&mut self, prediction: &[f32], ground_truth: &[f32], classes: Option<&[PixelClass]>) -> Result<()> {
         if prediction.len() != ground_truth.len() {
             return Err(Error::invalid(
                 "metrics",
@@ -35,16 +65,29 @@ impl MetricSums {
                 ),
             ));
         }
-        for (p, g) in prediction.iter().zip(ground_truth) {
+        self.images += 1;
+        if classes.is_some() {
+            self.classified_images += 1;
+        }
+        for (i, (p, g)) in prediction.iter().zip(ground_truth).enumerate() {
             if !is_valid_depth(*g) {
                 continue;
             }
+            let class = classes.map(|c| &mut self.classes[c[i].index()]);
             self.valid_gt += 1;
-            if !is_valid_depth(*p) {
+            let covered = is_valid_depth(*p);
+            let e = (*p as f64 - *g as f64).abs();
+            if let Some(class) = class {
+                class.valid_gt += 1;
+                if covered {
+                    class.covered += 1;
+                    class.sum_abs += e;
+                }
+            }
+            if !covered {
                 continue;
             }
             let (p, g) = (*p as f64, *g as f64);
-            let e = (p - g).abs();
             self.covered += 1;
             self.sum_abs += e;
             self.sum_sq += e * e;
@@ -64,6 +107,13 @@ impl MetricSums {
         self.sum_sq += other.sum_sq;
         self.sum_abs_rel += other.sum_abs_rel;
         self.delta1 += other.delta1;
+        for (c, o) in self.classes.iter_mut().zip(&other.classes) {
+            c.valid_gt += o.valid_gt;
+            c.covered += o.covered;
+            c.sum_abs += o.sum_abs;
+        }
+        self.images += other.images;
+        self.classified_images += other.classified_images;
     }
 
     /// The metrics; error metrics are NaN where nothing is covered.
@@ -82,6 +132,14 @@ impl MetricSums {
             },
             covered_pixels: self.covered,
             valid_pixels: self.valid_gt,
+            // Only when every image was classified: classes over a subset would mislead.
+            classes: (self.images > 0 && self.classified_images == self.images).then(|| {
+                self.classes.map(|c| ClassMetrics {
+                    mae: (c.covered > 0).then(|| c.sum_abs / c.covered as f64),
+                    pixels: c.valid_gt,
+                    covered_pixels: c.covered,
+                })
+            }),
         }
     }
 }
@@ -101,9 +159,26 @@ pub struct DepthMetrics {
     pub coverage: f64,
     pub covered_pixels: u64,
     pub valid_pixels: u64,
+    /// MAE per [`PixelClass`] (in [`PixelClass::ALL`] order), when every image came with classes.
+    pub classes: Option<[ClassMetrics; 4]>,
+}
+
+/// The metrics of one pixel class.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClassMetrics {
+    /// Mean |pred - gt| over the class's covered pixels (m); `None` when none is covered.
+    pub mae: Option<f64>,
+    /// The class's pixels with valid ground truth.
+    pub pixels: u64,
+    pub covered_pixels: u64,
 }
 
 impl DepthMetrics {
+    /// The metrics of one class, when classified.
+    pub fn class(&self, class: PixelClass) -> Option<&ClassMetrics> {
+        self.classes.as_ref().map(|c| &c[class.index()])
+    }
+
     /// The JSON object of DESIGN.md (`mae`, `rmse`, `absrel`, `delta1`, `coverage`; NaN as null) plus
     /// the pixel counts.
     pub fn to_json(&self) -> serde_json::Value {
@@ -114,7 +189,7 @@ impl DepthMetrics {
                 serde_json::Value::Null
             }
         };
-        serde_json::json!({
+        let mut json = serde_json::json!({
             "mae": num(self.mae),
             "rmse": num(self.rmse),
             "absrel": num(self.absrel),
@@ -122,7 +197,15 @@ impl DepthMetrics {
             "coverage": num(self.coverage),
             "covered_pixels": self.covered_pixels,
             "valid_pixels": self.valid_pixels,
-        })
+        });
+        if let Some(classes) = &self.classes {
+            let mut by_name = serde_json::Map::new();
+            for (class, m) in PixelClass::ALL.iter().zip(classes) {
+                by_name.insert(class.name().into(), serde_json::json!({"mae": m.mae, "pixels": m.pixels, "covered_pixels": m.covered_pixels}));
+            }
+            json["classes"] = serde_json::Value::Object(by_name);
+        }
+        json
     }
 }
 

@@ -16,6 +16,7 @@
 //! interpolation (exact on planes) is the strongest classical fill here and is reported as `interp`.
 
 pub mod baselines;
+pub mod classes;
 pub mod delaunay;
 pub mod metrics;
 pub mod multiview;
@@ -29,7 +30,8 @@ use crate::data::{Dataset, Frame};
 use crate::{Error, Result};
 
 pub use baselines::{Baseline, SparsePoint, INTERP_BASELINE};
-pub use metrics::{depth_metrics, DepthMetrics, MetricSums};
+pub use classes::{classify, PixelClass};
+pub use metrics::{depth_metrics, ClassMetrics, DepthMetrics, MetricSums};
 
 /// Per-method metrics of one evaluation run, aggregated over frames pixel-weighted (all valid
 /// ground-truth pixels of all frames count equally).
@@ -104,6 +106,14 @@ pub struct EvalInput {
     pub observations: Vec<crate::keyframe::Observation>,
 }
 
+impl EvalInput {
+    /// The pixel classes of the error anatomy ([`classify`]) of this frame with its points.
+    pub fn classes(&self) -> Vec<PixelClass> {
+        let gt = &self.frame.depth;
+        classify(&gt.data, gt.width, gt.height, &self.points)
+    }
+}
+
 /// Resizes a frame to 256x192 and simulates its sparse points there.
 pub fn prepare_frame(frame: &Frame, centres: &[glam::DVec3], config: &SimConfig) -> Result<EvalInput> {
     let small = to_network_resolution(frame)?;
@@ -127,12 +137,13 @@ pub fn prepare_frame(frame: &Frame, centres: &[glam::DVec3], config: &SimConfig)
 /// Metric sums of every [`Baseline`] on one prepared frame, in [`Baseline::ALL`] order.
 pub fn evaluate_frame_baselines(input: &EvalInput) -> Result<Vec<MetricSums>> {
     let gt = &input.frame.depth;
+    let classes = input.classes();
     Baseline::ALL
         .iter()
         .map(|b| {
             let pred = b.predict(&input.points, gt.width, gt.height);
             let mut s = MetricSums::default();
-            s.accumulate(&pred, &gt.data)?;
+            s.accumulate_classified(&pred, &gt.data, &classes)?;
             Ok(s)
         })
         .collect()

@@ -19,7 +19,7 @@ use crate::optim::reprojection::{matches_by_landmark, upload_matches};
 use crate::optim::window::{consecutive_pairs, record_optimise_window, select_window, KeyframeOnGpu, WINDOW_SIZE};
 use crate::{Error, Result};
 
-use super::{DepthMetrics, MetricSums};
+use super::{classify, DepthMetrics, MetricSums, SparsePoint};
 
 /// Settings of [`evaluate_multiview`].
 #[derive(Clone, Debug)]
@@ -130,8 +130,11 @@ pub fn evaluate_multiview_keyframes(
         let d_full = depth(&refined.prox[0], &mut rec)?;
         let d_single = depth(&newest.prediction.prox0[0], &mut rec)?;
         rec.submit();
-        full.accumulate(&d_full.download(ctx)?, &depths[idx].data)?;
-        single.accumulate(&d_single.download(ctx)?, &depths[idx].data)?;
+        let gt = depths[idx];
+        let points: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
+        let classes = classify(&gt.data, gt.width, gt.height, &points);
+        full.accumulate_classified(&d_full.download(ctx)?, &gt.data, &classes)?;
+        single.accumulate_classified(&d_single.download(ctx)?, &gt.data, &classes)?;
     }
     Ok((full.metrics(), single.metrics()))
 }

@@ -56,10 +56,11 @@ pub fn evaluate_network(
     let (mut sums, mut neutral) = (super::MetricSums::default(), super::MetricSums::default());
     for i in 0..n {
         let input = super::prepare_frame(&dataset.frame(i)?, &centres, &config)?;
+        let classes = input.classes();
         let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
-        sums.accumulate(&pred.depth, &input.frame.depth.data)?;
+        sums.accumulate_classified(&pred.depth, &input.frame.depth.data, &classes)?;
         let flat = super::slam::neutralised(&input.observations);
-        neutral.accumulate(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &input.frame.depth.data)?;
+        neutral.accumulate_classified(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &input.frame.depth.data, &classes)?;
     }
     Ok((sums.metrics(), neutral.metrics()))
 }

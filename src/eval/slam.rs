@@ -14,7 +14,7 @@ use crate::Result;
 use super::baselines::{Baseline, SparsePoint, INTERP_BASELINE};
 use super::multiview::{evaluate_multiview_keyframes, MultiviewOptions};
 use super::network::predict_depth;
-use super::{EvalReport, MetricSums};
+use super::{classify, EvalReport, MetricSums};
 
 /// The reprojection error every point gets for `no_rep_error` (the same weights with the error
 /// channel neutralised): the mean of the paper's fitted error distribution, 0.44 + 4.31 x 0.20 px.
@@ -54,11 +54,12 @@ pub fn evaluate_slam(
     for (kf, gt) in keyframes.iter().zip(&depths) {
         let sparse: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
         points += sparse.len();
+        let classes = classify(&gt.data, gt.width, gt.height, &sparse);
         for (b, sums) in Baseline::ALL.iter().zip(baselines.iter_mut()) {
-            sums.accumulate(&b.predict(&sparse, gt.width, gt.height), &gt.data)?;
+            sums.accumulate_classified(&b.predict(&sparse, gt.width, gt.height), &gt.data, &classes)?;
         }
-        single.accumulate(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth, &gt.data)?;
-        neutral.accumulate(&predict_depth(ctx, net, &kf.gray, &neutralised(&kf.observations))?.depth, &gt.data)?;
+        single.accumulate_classified(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth, &gt.data, &classes)?;
+        neutral.accumulate_classified(&predict_depth(ctx, net, &kf.gray, &neutralised(&kf.observations))?.depth, &gt.data, &classes)?;
     }
     let of = |b: Baseline| baselines[Baseline::ALL.iter().position(|x| *x == b).expect("listed")].metrics();
     let mut methods = vec![("sparse".to_string(), of(Baseline::Sparse)), ("interp".to_string(), of(INTERP_BASELINE))];

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use crate::fusion::{write_ply, BlockConfig, Mesh, TsdfConfig, VolumeConfig};
 use crate::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
-use crate::mapper::{Mapper, MapperOptions, WindowSubmission};
+use crate::mapper::{Mapper, MapperOptions, Refinement, WindowSubmission};
 use crate::net::{embedded_weights, Weights};
 use crate::Error;
 
@@ -37,6 +37,7 @@ pub struct CmOptions {
     pub queue_capacity: u32,
     pub max_blocks: u32,
     pub retained_keyframes: u32,
+    pub refinement: u32,
 }
 
 #[repr(C)]
@@ -219,6 +220,12 @@ pub unsafe extern "C" fn cm_mapper_create(weights_path: *const c_char, options: 
         if o.retained_keyframes > 0 {
             mo.retained_keyframes = o.retained_keyframes as usize;
         }
+        mo.refinement = match o.refinement {
+            0 => Refinement::Auto,
+            1 => Refinement::Always,
+            2 => Refinement::Never,
+            r => return Err(Fail(CmStatus::ErrInvalid, format!("invalid refinement: {r} (0 auto, 1 always, 2 never)"))),
+        };
         let mapper = Mapper::new(weights, mo)?;
         let h = Box::new(CmMapper { mapper: Some(mapper), pending_mesh: None });
         // SAFETY: checked non-NULL.

@@ -127,6 +127,12 @@ impl GpuContext {
         format!("{} ({:?}, {:?}, driver {} {})", i.name, i.backend, i.device_type, i.driver, i.driver_info)
     }
 
+    /// A warning when the adapter is a lavapipe older than Mesa 24 on a CPU without AVX-512, where
+    /// it ran our kernels 2-3x slower than Mesa 25 (benches/RESULTS.md); `None` otherwise.
+    pub fn slow_driver_warning(&self) -> Option<String> {
+        slow_driver_warning(&self.adapter_info.name, &self.adapter_info.driver_info, cpu_has_avx512())
+    }
+
     /// Blocks until all submitted work is done.
     pub fn wait(&self) -> Result<()> {
         self.device
@@ -198,4 +204,45 @@ fn choose_adapter(adapters: Vec<wgpu::Adapter>, wanted: Option<&str>) -> Result<
         })
         .expect("adapters is not empty");
     Ok(best)
+}
+
+/// The Mesa release of a lavapipe adapter, from its driver string (e.g. "Mesa 25.0.7-2~bpo12+1
+/// (LLVM 19.1.7)" gives `Some((25, 0))`).
+pub fn mesa_version(driver_info: &str) -> Option<(u32, u32)> {
+    let rest = &driver_info[driver_info.find("Mesa ")? + "Mesa ".len()..];
+    let mut parts = rest.split(|c: char| !c.is_ascii_digit());
+    let major = parts.next()?.parse().ok()?;
+    let minor = parts.next()?.parse().ok()?;
+    Some((major, minor))
+}
+
+/// Lavapipe releases before this one are the slow ones (on CPUs without AVX-512).
+const FAST_LAVAPIPE_MESA: u32 = 24;
+
+/// Whether this CPU has AVX-512F, with which Mesa 22's lavapipe is about as fast as Mesa 25's
+/// (benches/RESULTS.md, 2026-12-16).
+pub fn cpu_has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// See [`GpuContext::slow_driver_warning`]; the adapter's name and driver string, and whether the
+/// CPU has AVX-512.
+pub fn slow_driver_warning(adapter_name: &str, driver_info: &str, cpu_has_avx512: bool) -> Option<String> {
+    if !adapter_name.contains("llvmpipe") || cpu_has_avx512 {
+        return None;
+    }
+    let (major, minor) = mesa_version(driver_info)?;
+    (major < FAST_LAVAPIPE_MESA).then(|| {
+        format!(
+            "lavapipe from Mesa {major}.{minor} on a CPU without AVX-512 ran codemapping's network 2-3x slower than \
+             Mesa 25 (benches/RESULTS.md); on Debian 12, .ci/setup installs Mesa 25 from bookworm-backports"
+        )
+    })
 }

@@ -64,6 +64,54 @@ pub struct MapperOptions {
     /// (>= [`MAX_WINDOW`]). Beyond it, the least recently windowed quarter of this number is frozen
     /// at once (module docs); `usize::MAX`: never freeze.
     pub retained_keyframes: usize,
+    /// Whether windows refine their codes; see [`Refinement`].
+    pub refinement: Refinement,
+}
+
+/// Whether the mapper refines each window's codes, or only predicts and fuses (a window of one
+/// keyframe is never refined).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Refinement {
+    /// Refine when the weights' code has per-pixel authority over depth ([`code_has_authority`]).
+    /// The shipped v2 weights have not: their code reaches full resolution through a 16x12 grid,
+    /// and refinement changes their depth by 0.0% at ~2 s a window (weights_tools/MODEL_CARD.md).
+    #[default]
+    Auto,
+    Always,
+    Never,
+}
+
+impl Refinement {
+    /// Parses `auto`, `on` or `off` (the CLI's `--refine`).
+    pub fn parse(s: &str) -> Result<Refinement> {
+        match s {
+            "auto" => Ok(Refinement::Auto),
+            "on" => Ok(Refinement::Always),
+            "off" => Ok(Refinement::Never),
+            other => Err(Error::invalid("--refine", format!("'{other}' is not auto, on or off"))),
+        }
+    }
+
+    /// Whether windows are refined with these weights, and why, in words.
+    pub fn decide(self, arch: &crate::net::Architecture) -> (bool, &'static str) {
+        match self {
+            Refinement::Always => (true, "on (asked for)"),
+            Refinement::Never => (false, "off (asked for)"),
+            Refinement::Auto if code_has_authority(arch) => (true, "on (auto: the code has a per-pixel basis)"),
+            Refinement::Auto => (
+                false,
+                "off (auto: these weights' code has no per-pixel basis, and refining it changed depth by 0.0% \
+                 in weights_tools/MODEL_CARD.md; --refine on forces it)",
+            ),
+        }
+    }
+}
+
+/// Whether the code reaches every pixel of the depth directly: the architecture has a per-pixel
+/// code basis (`code_basis`), as v3 does. v2's code goes through a linear layer to a 16x12 grid
+/// and is upsampled, so one code moves full-resolution depth only smoothly and very little.
+pub fn code_has_authority(arch: &crate::net::Architecture) -> bool {
+    arch.nodes.iter().any(|n| matches!(n.op, crate::net::graph::Op::CodeBasis))
 }
 
 impl MapperOptions {
@@ -79,6 +127,7 @@ impl MapperOptions {
             mesh_min_weight: 0.5,
             uncertainty_weight: None,
             retained_keyframes: 128,
+            refinement: Refinement::Auto,
         }
     }
 
@@ -223,6 +272,8 @@ pub struct Mapper {
     /// Ids submitted so far (the submit side's own record, so validation takes no lock).
     known: HashSet<u64>,
     capacity: usize,
+    /// Whether windows are refined, and why ([`Refinement::decide`]).
+    refinement: (bool, &'static str),
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -237,6 +288,7 @@ impl Mapper {
     pub fn new(weights: Weights, options: MapperOptions) -> Result<Mapper> {
         options.validate()?;
         let capacity = options.queue_capacity;
+        let refinement = options.refinement.decide(&weights.arch);
         let shared = Arc::new(Shared::default());
         let (events_tx, events) = channel();
         let (ready_tx, ready_rx) = channel::<Result<()>>();
@@ -258,13 +310,23 @@ impl Mapper {
             })
             .map_err(|e| Error::Gpu(format!("cannot start the mapper thread: {e}")))?;
         match ready_rx.recv() {
-            Ok(Ok(())) => Ok(Mapper { shared, worker: Some(worker), events, known: HashSet::new(), capacity }),
+            Ok(Ok(())) => Ok(Mapper { shared, worker: Some(worker), events, known: HashSet::new(), capacity, refinement }),
             Ok(Err(e)) => {
                 let _ = worker.join();
                 Err(e)
             }
             Err(_) => Err(Error::Gpu("the mapper thread stopped during start-up".into())),
         }
+    }
+
+    /// Whether windows of two or more keyframes refine their codes ([`MapperOptions::refinement`]).
+    pub fn refines(&self) -> bool {
+        self.refinement.0
+    }
+
+    /// [`Mapper::refines`] in words, with the reason (for a log or the demo's summary).
+    pub fn refinement_note(&self) -> &'static str {
+        self.refinement.1
     }
 
     /// Validates and enqueues a window; never waits for the worker. Returns how many pending
@@ -467,6 +529,8 @@ struct Worker {
     /// GPU-resident predictions, least recently used first.
     on_gpu: HashMap<u64, KeyframeOnGpu>,
     lru: VecDeque<u64>,
+    /// Whether windows are refined ([`Refinement::decide`]).
+    refines: bool,
 }
 
 enum Command {
@@ -479,7 +543,9 @@ impl Worker {
         let ctx = GpuContext::new()?;
         let net = Network::new(&ctx, weights)?;
         let volume = Volume::new(&ctx, options.volume)?;
+        let refines = options.refinement.decide(&weights.arch).0;
         Ok(Worker {
+            refines,
             ctx,
             net,
             volume,
@@ -663,7 +729,7 @@ impl Worker {
                 r.last_window = self.windows_started;
             }
         }
-        if window.len() >= 2 {
+        if window.len() >= 2 && self.refines {
             self.refine(&window, shared, events)?;
         }
         self.freeze_old_keyframes(&window, shared)
