@@ -2,8 +2,8 @@
 """Train the codemapping CodeVAE (architecture v1, 256x192) on training-shard folders.
 
     weights_tools/.venv/bin/python weights_tools/train.py \
-        --train /work/shards/7scenes:1 --train /work/shards/hololens_office:1 \
-        --val /work/shards/tum_fr3_cabinet --out /work/checkpoints/run1 --minutes 50
+        --train WORK/shards/7scenes:1 --train WORK/shards/hololens_office:1 \
+        --val WORK/shards/tum_fr3_cabinet --out WORK/checkpoints/run1 --minutes 50
 
 Each `--train FOLDER[:WEIGHT[:MAX]]` is a shard folder written by `codemapping make-training-data`, or a
 folder of such folders (one per `codemapping synth` scene; the first MAX by name when given) read as one
@@ -19,7 +19,8 @@ proximity channel is recomputed from d = a/p - a where the validity channel is s
 (encoder -> mu, logvar -> sampled code -> decoder) and the loss of DESIGN.md: Laplace NLL
 |p - p_gt| / b + log b summed over valid pixels at every level, plus KL of the code. With
 --zero-code-weight w > 0 the NLL of the decoder at code 0 (what `single_view` evaluates) is added with
-weight w.
+weight w; with --l1-weight w > 0, w x the scale-normalised L1 in depth at code 0 (the error `codemapping
+eval` measures), weighted 1 + --edge-weight within 2 px of ground-truth depth jumps (eval's edge class).
 
 With --arch-version 3 (the per-pixel code basis, ARCHITECTURE.md) training starts from a checkpoint
 (--init: v2 weights are upgraded by model.upgrade_v2_to_v3) and has no VAE encoder: per image the code
@@ -39,8 +40,8 @@ best.pt, train.csv (per step), val.csv (per validation), loss.png (if matplotlib
 and schedule.
 
 Shipping (no training):
-    weights_tools/.venv/bin/python weights_tools/train.py --ship /work/checkpoints/v1/best.pt \
-        --val /work/shards/tum_fr3_cabinet
+    weights_tools/.venv/bin/python weights_tools/train.py --ship WORK/checkpoints/v1/best.pt \
+        --val WORK/shards/tum_fr3_cabinet
 writes assets/weights/codemapping_v2.safetensors (F16 when the f16 quantisation error of the twin is below
 0.9 x --f16-tol at every level, else F32) and tests/fixtures/shipped_expected.safetensors (the expected
 outputs of tests/net_shipped.rs); see ship().
@@ -63,6 +64,10 @@ from model import (CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS
                    fit_code, upgrade_v2_to_v3)
 from shards import ShardSet  # noqa: E402
 from provenance import check as check_provenance, LeakError, parse_train, shard_folders  # noqa: E402
+
+
+# Where the network trains (--device); shards stay in host memory and batches move there.
+DEVICE = torch.device("cpu")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -138,6 +143,32 @@ def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Gen
     return inp, depth, mask
 
 
+def depth_edge_weights(depth: torch.Tensor, mask: torch.Tensor, edge_weight: float, jump: float = 0.10,
+                       radius: int = 2) -> torch.Tensor:
+    """Per-pixel weights [N,1,H,W]: 1 + edge_weight within `radius` px (a (2r+1)^2 window) of a ground-truth
+    depth jump of more than `jump` of the nearer depth between valid 4-neighbours: the `edge` class of
+    `codemapping eval` (src/eval/classes.rs), where interpolation errs most."""
+    d, v = depth[:, 0], mask[:, 0] > 0
+    near = torch.zeros_like(v)
+    for dim in (1, 2):
+        a, b = d.narrow(dim, 1, d.shape[dim] - 1), d.narrow(dim, 0, d.shape[dim] - 1)
+        both = v.narrow(dim, 1, d.shape[dim] - 1) & v.narrow(dim, 0, d.shape[dim] - 1)
+        j = both & ((a - b).abs() > jump * torch.minimum(a, b))
+        near.narrow(dim, 1, d.shape[dim] - 1).logical_or_(j)
+        near.narrow(dim, 0, d.shape[dim] - 1).logical_or_(j)
+    k = 2 * radius + 1
+    near = torch.nn.functional.max_pool2d(near[:, None].float(), k, stride=1, padding=radius)
+    return 1.0 + edge_weight * near
+
+
+def l1_depth_term(prox0: torch.Tensor, depth: torch.Tensor, mask: torch.Tensor, weights: torch.Tensor, a: float):
+    """Scale-normalised L1 in depth at code 0: sum over valid pixels of w |d - d_gt| / mean(d_gt), mean over
+    the batch (the MAE that `codemapping eval` measures, made independent of the scene's scale)."""
+    scale = (depth * mask).sum(dim=(1, 2, 3)) / mask.sum(dim=(1, 2, 3)).clamp_min(1.0)
+    err = (depth_of_prox(prox0, a) - depth).abs() * weights * mask
+    return (err.sum(dim=(1, 2, 3)) / scale.clamp_min(1e-3)).mean()
+
+
 def prox_of_depth(depth, mask, a):
     return torch.where(mask > 0, a / (depth + a), torch.zeros_like(depth))
 
@@ -173,7 +204,7 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
     abs_sum, sq_sum, rel_sum, cnt, nll_sum, interp_sum, oracle_sum = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     for i in range(0, len(val), batch):
         idx = np.arange(i, min(i + batch, len(val)))
-        inp, depth = val.batch(idx)
+        inp, depth = (t.to(DEVICE) for t in val.batch(idx))
         mask = (depth > 0).to(torch.float32)
         # Features once: the code-0 decode and (v3) the fitted code both use them.
         env = model.features(inp)
@@ -214,6 +245,23 @@ def val_sparse_baseline(val: MemoryShards, a: float) -> dict:
 # --------------------------------------------------------------------------------------------------
 # Checkpoints, plot
 # --------------------------------------------------------------------------------------------------
+def load_runtime_weights(model: CodeVAE, path: str):
+    """Loads a runtime weights file (e.g. the committed assets/weights/codemapping_v2.safetensors) into the
+    twin: every non-encoder tensor must be there with its shape and the architecture must be the model's;
+    the VAE encoder (not in runtime files) keeps its fresh initialisation. Checkpoints do not survive a
+    machine; the committed weights do."""
+    from safetensors import safe_open
+    with safe_open(path, framework="pt") as f:
+        arch = json.loads(f.metadata()["codemapping.arch"])
+        tensors = {k: f.get_tensor(k).to(torch.float32) for k in f.keys()}
+    if arch != model.arch:
+        raise SystemExit(f"{path}: its codemapping.arch is not this model's architecture")
+    missing, unexpected = model.load_state_dict(tensors, strict=False)
+    missing = [k for k in missing if not k.startswith("vae.")]
+    if missing or unexpected:
+        raise SystemExit(f"{path}: does not fit the model: missing {missing}, unexpected {unexpected}")
+
+
 def save_ckpt(path, model, opt, state, args):
     tmp = path + ".tmp"
     torch.save({"model": model.state_dict(), "arch": model.arch, "opt": opt.state_dict() if opt else None,
@@ -344,6 +392,10 @@ def main(argv=None):
     ap.add_argument("--warmup", type=int, default=50)
     ap.add_argument("--kl-weight", type=float, default=1.0)
     ap.add_argument("--zero-code-weight", type=float, default=1.0)
+    ap.add_argument("--l1-weight", type=float, default=0.0,
+                    help="weight of the scale-normalised L1 in depth at code 0 (l1_depth_term), beside the NLL")
+    ap.add_argument("--edge-weight", type=float, default=0.0,
+                    help="extra L1 weight within 2 px of ground-truth depth jumps > 10%% (depth_edge_weights)")
     ap.add_argument("--gain-jitter", type=float, default=0.2)
     ap.add_argument("--bias-jitter", type=float, default=0.1)
     ap.add_argument("--scale-min", type=float, default=0.5)
@@ -351,12 +403,14 @@ def main(argv=None):
     ap.add_argument("--avg-depth", type=float, default=2.0)
     ap.add_argument("--reproj-avg-px", type=float, default=1.0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="where the network trains: cpu, cuda, cuda:1, ...")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--val-every", type=float, default=240.0, help="seconds between validations")
     ap.add_argument("--ckpt-every", type=float, default=300.0, help="seconds between last.pt saves")
     ap.add_argument("--max-train-samples", type=int, default=0, help="per folder (0 = all; for smoke tests)")
     ap.add_argument("--resume", action="store_true")
-    ap.add_argument("--init", default="", help="start from this checkpoint's weights (fresh optimiser and schedule)")
+    ap.add_argument("--init", default="", help="start from this checkpoint's weights (fresh optimiser and schedule); "
+                    "a .safetensors runtime file (the committed weights) gives all but the VAE encoder")
     ap.add_argument("--plot", default="", help="also write the loss plot here (e.g. weights_tools/plots/loss.png)")
     ap.add_argument("--ship", default="", help="checkpoint to export instead of training (see ship())")
     ap.add_argument("--ship-out", default="assets/weights/codemapping_v2.safetensors")
@@ -378,6 +432,8 @@ def main(argv=None):
         ap.error("--train and --out are required for training")
 
     torch.set_num_threads(args.threads)
+    global DEVICE
+    DEVICE = torch.device(args.device)
     os.makedirs(args.out, exist_ok=True)
     a = args.avg_depth
     rng = np.random.default_rng(args.seed)
@@ -428,10 +484,14 @@ def main(argv=None):
         opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     state = {"step": 0, "elapsed": 0.0, "best_val_mae": float("inf"), "best_step": -1, "samples": 0}
     last_path, best_path = os.path.join(args.out, "last.pt"), os.path.join(args.out, "best.pt")
-    if args.init and not v3:
+    if args.init and not v3 and args.init.endswith(".safetensors"):
+        load_runtime_weights(model, args.init)
+        print(f"initialised from {args.init} (runtime weights; fresh VAE encoder)", flush=True)
+    elif args.init and not v3:
         ck = torch.load(args.init, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
         print(f"initialised from {args.init} (step {ck['state']['step']})", flush=True)
+    model.to(DEVICE)  # in place: the optimiser's parameters are the moved ones
     if args.resume and os.path.exists(last_path):
         ck = torch.load(last_path, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
@@ -452,7 +512,7 @@ def main(argv=None):
     trw = csv.writer(trf)
     if tr_new:
         trw.writerow(["step", "elapsed_s", "lr", "loss", "nll", "nll0", "nll1", "nll2", "kl", "nll0_zero",
-                      "nll_per_px", "nll0_zero_per_px", "samples_per_s", "fit"])
+                      "nll_per_px", "nll0_zero_per_px", "samples_per_s", "fit", "l1"])
     va_new = not (args.resume and os.path.exists(va_path))
     vaf = open(va_path, "w" if va_new else "a", newline="")
     vaw = csv.writer(vaf)
@@ -503,7 +563,7 @@ def main(argv=None):
                 inps.append(i)
                 deps.append(d)
         inp, depth = torch.cat(inps), torch.cat(deps)
-        inp, depth, mask = augment(inp, depth, a, rng, args)
+        inp, depth, mask = (t.to(DEVICE) for t in augment(inp, depth, a, rng, args))
         prox_gt = prox_of_depth(depth, mask, a)
         env = model.features(inp)
         logb = [env[k] for k in model.logb_names]
@@ -527,11 +587,16 @@ def main(argv=None):
             code = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
             prox = model.decode(env, code)
             total, parts = vae_loss(prox, logb, prox_gt, mask, mu, logvar, kl_weight=args.kl_weight)
-        if args.zero_code_weight > 0 and not v3:
+        l1 = torch.zeros(())
+        if (args.zero_code_weight > 0 or args.l1_weight > 0) and not v3:
             prox_z = model.decode(env, torch.zeros_like(mu))
             _, pz = vae_loss(prox_z[:1], logb[:1], prox_gt, mask, mu.detach(), logvar.detach())
             nz = pz["nll0"]
             total = total + args.zero_code_weight * nz
+            if args.l1_weight > 0:
+                w = depth_edge_weights(depth, mask, args.edge_weight)
+                l1 = l1_depth_term(prox_z[0], depth, mask, w, a)
+                total = total + args.l1_weight * l1
         opt.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=1e5)
@@ -545,17 +610,17 @@ def main(argv=None):
         npx0 = float(masks[0].sum()) / args.batch
         # Logging only: detached, so that float() does not warn about tensors that require grad.
         parts = {k: v.detach() if torch.is_tensor(v) else v for k, v in parts.items()}
-        nz, fit_term = nz.detach(), fit_term.detach()
+        nz, fit_term, l1 = nz.detach(), fit_term.detach(), l1.detach()
         trw.writerow([state["step"], f"{state['elapsed']:.2f}", f"{lr:.3e}", f"{float(total.detach()):.2f}",
                       f"{float(parts['nll']):.2f}", f"{float(parts['nll0']):.2f}", f"{float(parts['nll1']):.2f}",
                       f"{float(parts['nll2']):.2f}", f"{float(parts['kl']):.3f}", f"{float(nz):.2f}",
                       f"{float(parts['nll']) / max(npx, 1):.4f}", f"{float(nz) / max(npx0, 1):.4f}",
-                      f"{args.batch / dt:.2f}", f"{float(fit_term):.2f}"])
+                      f"{args.batch / dt:.2f}", f"{float(fit_term):.2f}", f"{float(l1):.2f}"])
         if state["step"] % 10 == 0:
             trf.flush()
             print(f"step {state['step']} {state['elapsed']:.0f}s lr {lr:.2e} nll/px "
                   f"{float(parts['nll']) / max(npx, 1):.3f} zero-code nll0/px {float(nz) / max(npx0, 1):.3f} "
-                  f"kl {float(parts['kl']):.2f} fit {float(fit_term):.1f} {args.batch / dt:.2f} samples/s", flush=True)
+                  f"kl {float(parts['kl']):.2f} fit {float(fit_term):.1f} l1 {float(l1):.1f} {args.batch / dt:.2f} samples/s", flush=True)
         now = time.time()
         if now - last_val >= args.val_every:
             do_val()
