@@ -194,14 +194,6 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Opens a dataset of the given layout.
-    pub fn open(kind: DatasetKind, root: &Path, options: &DatasetOptions) -> Result<Dataset> {
-        match kind {
-            DatasetKind::Tum => crate::data::tum::open(root, options),
-            DatasetKind::SevenScenes => crate::data::seven_scenes::open(root, options),
-        }
-    }
-
     /// Builds a dataset from an explicit frame list (all images of one size, described by `intrinsics`).
     pub fn from_frames(
         kind: DatasetKind,

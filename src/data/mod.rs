@@ -4,6 +4,7 @@
 pub mod corners;
 pub mod dataset;
 pub mod image_io;
+mod open;
 pub mod provenance;
 pub mod resize;
 pub mod rng;

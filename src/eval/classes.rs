@@ -6,7 +6,7 @@
 //! - `smooth`: the rest.
 
 use super::baselines::{usable, SparsePoint};
-use super::metrics::is_valid_depth;
+use crate::keyframe::is_valid_depth;
 
 /// One pixel's class.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

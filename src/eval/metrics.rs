@@ -31,10 +31,7 @@ pub struct ClassSums {
     pub sum_abs: f64,
 }
 
-/// Whether a depth value is a measurement / prediction.
-pub fn is_valid_depth(d: f32) -> bool {
-    d.is_finite() && d > 0.0
-}
+pub use crate::keyframe::is_valid_depth;
 
 impl MetricSums {
     /// Adds one image's pixels (`prediction` and `ground_truth` of equal length, metres).

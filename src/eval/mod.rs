@@ -17,7 +17,8 @@
 
 pub mod baselines;
 pub mod classes;
-pub mod delaunay;
+/// The triangulation behind the linear fills (it lives beneath the runtime, in `keyframe`).
+pub use crate::keyframe::delaunay;
 pub mod metrics;
 pub mod multiview;
 pub mod network;

@@ -36,11 +36,20 @@ pub fn predict_depth(ctx: &GpuContext, net: &Network, gray: &GrayImage, obs: &[O
     })
 }
 
+/// The reprojection error every point gets for `no_rep_error` (the same weights with the error
+/// channel neutralised): the mean of the paper's fitted error distribution, 0.44 + 4.31 x 0.20 px.
+pub const NEUTRAL_ERROR_PX: f32 = 1.302;
+
+/// The observations with every reprojection error set to [`NEUTRAL_ERROR_PX`] (`no_rep_error`).
+pub fn neutralised(observations: &[Observation]) -> Vec<Observation> {
+    observations.iter().map(|o| Observation { reprojection_error_px: NEUTRAL_ERROR_PX, ..*o }).collect()
+}
+
 /// `single_view` and `no_rep_error` on a dataset: the first `frames` frames (all when `None`), each
 /// resized to 256x192 with `points` simulated sparse points (`noise`, `seed`: the same points the
 /// baselines of [`super::evaluate_baselines`] see), metrics of the zero-code prediction against
 /// sensor depth; `no_rep_error` is the same network with every point's error set to
-/// [`super::slam::NEUTRAL_ERROR_PX`] (the error channel neutralised).
+/// [`NEUTRAL_ERROR_PX`] (the error channel neutralised).
 pub fn evaluate_network(
     ctx: &GpuContext,
     net: &Network,
@@ -59,7 +68,7 @@ pub fn evaluate_network(
         let classes = input.classes();
         let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
         sums.accumulate_classified(&pred.depth, &input.frame.depth.data, &classes)?;
-        let flat = super::slam::neutralised(&input.observations);
+        let flat = neutralised(&input.observations);
         neutral.accumulate_classified(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &input.frame.depth.data, &classes)?;
     }
     Ok((sums.metrics(), neutral.metrics()))

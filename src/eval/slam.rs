@@ -7,23 +7,14 @@ use crate::data::resize::{to_network_resolution, NETWORK_HEIGHT, NETWORK_WIDTH};
 use crate::data::slam::{keyframes_on_dataset, SlamDump};
 use crate::data::{Dataset, NoiseMode};
 use crate::gpu::GpuContext;
-use crate::keyframe::{DepthImage, Keyframe, Observation};
+use crate::keyframe::{DepthImage, Keyframe};
 use crate::net::Network;
 use crate::Result;
 
 use super::baselines::{Baseline, SparsePoint, INTERP_BASELINE};
 use super::multiview::{evaluate_multiview_keyframes, MultiviewOptions};
-use super::network::predict_depth;
+use super::network::{neutralised, predict_depth};
 use super::{classify, EvalReport, MetricSums};
-
-/// The reprojection error every point gets for `no_rep_error` (the same weights with the error
-/// channel neutralised): the mean of the paper's fitted error distribution, 0.44 + 4.31 x 0.20 px.
-pub const NEUTRAL_ERROR_PX: f32 = 1.302;
-
-/// The observations with every reprojection error set to [`NEUTRAL_ERROR_PX`] (`no_rep_error`).
-pub fn neutralised(observations: &[Observation]) -> Vec<Observation> {
-    observations.iter().map(|o| Observation { reprojection_error_px: NEUTRAL_ERROR_PX, ..*o }).collect()
-}
 
 /// The SLAM keyframes on the dataset's images at the network resolution, with their ground truth.
 pub fn slam_keyframes(dump: &SlamDump, dataset: &Dataset, max_keyframes: Option<usize>) -> Result<(Vec<Keyframe>, Vec<DepthImage>)> {

@@ -9,7 +9,7 @@
 //! are few (~1000), the triangulation is O(n^2) Bowyer-Watson with exact predicates, and the
 //! rasterised fill is uploaded with the image ([`interp_fill_depth`], ~1 ms per keyframe).
 
-use crate::eval::baselines::{linear_fill, SparsePoint};
+use super::fill::{linear_fill, SparsePoint};
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -207,7 +207,7 @@ pub fn network_input_ref(
     if !(channels == 4 || channels == 5) {
         return Err(Error::invalid("network input", format!("{channels} channels, expected 4 or 5")));
     }
-    let resized = crate::data::resize::resize_gray_area(gray, width, height)?;
+    let resized = super::resize::resize_gray_area(gray, width, height)?;
     let (w, h) = (width as usize, height as usize);
     let mut out = vec![0.0f32; channels as usize * w * h];
     out[..w * h].copy_from_slice(&resized.data);

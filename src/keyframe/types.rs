@@ -401,6 +401,11 @@ impl GrayImage {
     }
 }
 
+/// Whether a depth value is a measurement or a prediction (finite and > 0; 0 marks none).
+pub fn is_valid_depth(d: f32) -> bool {
+    d.is_finite() && d > 0.0
+}
+
 /// A depth image, row-major, metres (camera z); 0 marks no measurement.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DepthImage {
@@ -503,7 +508,7 @@ impl Keyframe {
             .map(|o| Observation { u: (o.u + 0.5) * sx - 0.5, v: (o.v + 0.5) * sy - 0.5, ..*o })
             .collect();
         Ok(Keyframe {
-            gray: crate::data::resize::resize_gray_area(&self.gray, width, height)?,
+            gray: super::resize::resize_gray_area(&self.gray, width, height)?,
             intrinsics: self.intrinsics.scaled_to(width, height)?,
             observations,
             ..self.clone()

@@ -16,9 +16,10 @@ use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
-use super::geometric::{check_grid_step, record_geometric, sample_grid, GeometricInputs};
+use super::geometric::{record_geometric, GeometricInputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
-use super::photometric::{record_photometric, PairParams};
+use super::photometric::record_photometric;
+use super::warp::{check_grid_step, sample_grid, PairParams};
 use super::reprojection::record_reprojection;
 use super::FactorOutputs;
 
@@ -93,7 +94,7 @@ pub struct GaussNewtonOptions {
     /// Weight of the photometric factor (1 / variance of the intensity residual).
     pub photometric_weight: f32,
     /// Photometric residuals on a pixel grid of this spacing (1: every pixel). The window
-    /// optimisation ([`super::window::record_optimise_window`]) applies it at level 0 only, where
+    /// optimisation (`window::record_optimise_window`) applies it at level 0 only, where
     /// the factor and its reduction cost the most; coarser levels use every pixel.
     pub photometric_step: u32,
     /// The sparse geometric factor: grid spacing in pixels (`None`: not used), weight (1 / variance

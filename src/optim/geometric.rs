@@ -4,29 +4,13 @@
 //! plain-Rust reference.
 
 use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
-use crate::{Error, Result};
+use crate::Result;
 
-use super::photometric::PairParams;
-use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
+pub use super::warp::{check_grid_step, sample_grid};
+use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref, PairParams};
 use super::{check_factor_shapes, FactorOutputs};
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
-
-/// Samples per row and column of the grid with spacing `step` on a `w x h` level.
-pub fn sample_grid(h: u32, w: u32, step: u32) -> (u32, u32) {
-    let step = step.max(1);
-    ((w - step / 2).div_ceil(step), (h - step / 2).div_ceil(step))
-}
-
-/// The spacings [`sample_grid`] takes on an `h` x `w` level: 1 to the level's smaller side (beyond
-/// it the grid's size would underflow). `what` names the factor in the error.
-pub fn check_grid_step(what: &str, step: u32, h: u32, w: u32) -> Result<()> {
-    if step == 0 || step > h.min(w) {
-        return Err(Error::invalid(what, format!("{step} on a {w}x{h} level (1 to {})", h.min(w))));
-    }
-    Ok(())
-}
-
 
 /// The two keyframes' proximity, Jacobian and code at one level.
 pub struct GeometricInputs<'a> {

@@ -3,84 +3,14 @@
 //! the image level it samples (`wgsl/optim/sobel.wgsl`), and their plain-Rust references.
 
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
-use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
-use super::geometric::{check_grid_step, sample_grid};
-use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
+pub use super::warp::PairParams;
+use super::warp::{check_grid_step, factor_source, inside_ref, robust_weight_ref, sample_grid, warp_ref};
 use super::{check_factor_shapes, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
 const PHOTOMETRIC_SRC: &str = include_str!("../../wgsl/optim/photometric.wgsl");
-
-/// The per-pair constants of the photometric kernel (its uniform `Pair`), built on the host in f64.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PairParams {
-    /// `T_ji`: rotation rows with the translation in the 4th column.
-    pub rt: [[f32; 4]; 3],
-    /// fx, fy, cx, cy at the level.
-    pub intrinsics: [f32; 4],
-    pub avg_depth: f32,
-    pub huber_delta: f32,
-    /// The factor's weight (inverse variance of its residual), multiplied into the Huber weight.
-    pub weight: f32,
-    /// Pixel scale from level 0 to this level (`1 / 2^level`), for inputs given in level-0 pixels
-    /// (the reprojection factor's keypoints).
-    pub level_scale: f32,
-}
-
-impl PairParams {
-    /// `t_wi`, `t_wj`: camera-to-world poses of the reference keyframe i and the other keyframe j;
-    /// `k`: intrinsics at the level.
-    pub fn new(t_wi: &Pose, t_wj: &Pose, k: &Intrinsics, avg_depth: f32, huber_delta: f32) -> Result<PairParams> {
-        k.validate()?;
-        for (name, v) in [("average depth", avg_depth), ("Huber delta", huber_delta)] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(Error::invalid(name, format!("{v} must be finite and > 0")));
-            }
-        }
-        let t_ji = Pose::relative(t_wi, t_wj);
-        let r = t_ji.rotation_matrix();
-        let t = t_ji.translation();
-        let mut rt = [[0.0f32; 4]; 3];
-        for (row, out) in rt.iter_mut().enumerate() {
-            let rr = r.row(row);
-            *out = [rr.x as f32, rr.y as f32, rr.z as f32, t[row] as f32];
-        }
-        Ok(PairParams { rt, intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], avg_depth, huber_delta, weight: 1.0, level_scale: 1.0 })
-    }
-
-    /// The same with another factor weight.
-    pub fn with_weight(self, weight: f32) -> Result<PairParams> {
-        if !(weight.is_finite() && weight >= 0.0) {
-            return Err(Error::invalid("factor weight", format!("{weight} must be finite and >= 0")));
-        }
-        Ok(PairParams { weight, ..self })
-    }
-
-    /// The same at pyramid level `level` (keypoint coordinates scaled by `1 / 2^level`).
-    pub fn at_level(self, level: u32) -> PairParams {
-        PairParams { level_scale: 0.5f32.powi(level as i32), ..self }
-    }
-
-    /// The uniform's 20 floats: three (R row, t) vec4s, intrinsics, (a, delta, weight, level scale).
-    pub fn to_uniform(&self) -> [f32; 20] {
-        let mut u = [0.0f32; 20];
-        for r in 0..3 {
-            u[4 * r..4 * r + 4].copy_from_slice(&self.rt[r]);
-        }
-        u[12..16].copy_from_slice(&self.intrinsics);
-        u[16] = self.avg_depth;
-        u[17] = self.huber_delta;
-        u[18] = self.weight;
-        u[19] = self.level_scale;
-        u
-    }
-
-    pub fn upload(&self, ctx: &GpuContext) -> Result<Tensor> {
-        Tensor::upload(ctx, Shape::new(1, 1, 1, 20), &self.to_uniform())
-    }
-}
 
 /// Records the image level `[1, 3, H, W]` = (I, dI/du, dI/dv) of a gray image `[1, 1, H, W]`.
 pub fn record_image_level(ctx: &GpuContext, rec: &mut Recorder, gray: &Tensor, out: &Tensor) -> Result<()> {

@@ -7,8 +7,7 @@ use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::Observation;
 use crate::{Error, Result};
 
-use super::photometric::PairParams;
-use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref};
+use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref, PairParams};
 use super::{check_factor_shapes, FactorOutputs};
 
 const REPROJECTION_SRC: &str = include_str!("../../wgsl/optim/reprojection.wgsl");

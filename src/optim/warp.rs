@@ -1,14 +1,101 @@
 //! What the factor kernels share (`wgsl/optim/warp.wgsl`, prepended to each): the warp of a pixel
 //! of keyframe i into keyframe j at a proximity, its derivative w.r.t. depth, the bilinear-interior
-//! test and the robust weight; and the same in plain Rust (f64) for the references.
+//! test and the robust weight; and the same in plain Rust (f64) for the references. Also what every
+//! factor's host side shares: the per-pair constants ([`PairParams`]) and the sample grid.
 
-use super::photometric::PairParams;
+use crate::gpu::{GpuContext, Shape, Tensor};
+use crate::keyframe::{Intrinsics, Pose};
+use crate::{Error, Result};
 
 pub(crate) const WARP_SRC: &str = include_str!("../../wgsl/optim/warp.wgsl");
 
 /// A factor kernel's source: the shared warp code, then the kernel, with its constants.
 pub(crate) fn factor_source(kernel: &str, constants: &[(&str, u32)]) -> String {
     crate::gpu::with_constants(&format!("{WARP_SRC}\n{kernel}"), constants)
+}
+
+/// The per-pair constants of the photometric kernel (its uniform `Pair`), built on the host in f64.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PairParams {
+    /// `T_ji`: rotation rows with the translation in the 4th column.
+    pub rt: [[f32; 4]; 3],
+    /// fx, fy, cx, cy at the level.
+    pub intrinsics: [f32; 4],
+    pub avg_depth: f32,
+    pub huber_delta: f32,
+    /// The factor's weight (inverse variance of its residual), multiplied into the Huber weight.
+    pub weight: f32,
+    /// Pixel scale from level 0 to this level (`1 / 2^level`), for inputs given in level-0 pixels
+    /// (the reprojection factor's keypoints).
+    pub level_scale: f32,
+}
+
+impl PairParams {
+    /// `t_wi`, `t_wj`: camera-to-world poses of the reference keyframe i and the other keyframe j;
+    /// `k`: intrinsics at the level.
+    pub fn new(t_wi: &Pose, t_wj: &Pose, k: &Intrinsics, avg_depth: f32, huber_delta: f32) -> Result<PairParams> {
+        k.validate()?;
+        for (name, v) in [("average depth", avg_depth), ("Huber delta", huber_delta)] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(Error::invalid(name, format!("{v} must be finite and > 0")));
+            }
+        }
+        let t_ji = Pose::relative(t_wi, t_wj);
+        let r = t_ji.rotation_matrix();
+        let t = t_ji.translation();
+        let mut rt = [[0.0f32; 4]; 3];
+        for (row, out) in rt.iter_mut().enumerate() {
+            let rr = r.row(row);
+            *out = [rr.x as f32, rr.y as f32, rr.z as f32, t[row] as f32];
+        }
+        Ok(PairParams { rt, intrinsics: [k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], avg_depth, huber_delta, weight: 1.0, level_scale: 1.0 })
+    }
+
+    /// The same with another factor weight.
+    pub fn with_weight(self, weight: f32) -> Result<PairParams> {
+        if !(weight.is_finite() && weight >= 0.0) {
+            return Err(Error::invalid("factor weight", format!("{weight} must be finite and >= 0")));
+        }
+        Ok(PairParams { weight, ..self })
+    }
+
+    /// The same at pyramid level `level` (keypoint coordinates scaled by `1 / 2^level`).
+    pub fn at_level(self, level: u32) -> PairParams {
+        PairParams { level_scale: 0.5f32.powi(level as i32), ..self }
+    }
+
+    /// The uniform's 20 floats: three (R row, t) vec4s, intrinsics, (a, delta, weight, level scale).
+    pub fn to_uniform(&self) -> [f32; 20] {
+        let mut u = [0.0f32; 20];
+        for r in 0..3 {
+            u[4 * r..4 * r + 4].copy_from_slice(&self.rt[r]);
+        }
+        u[12..16].copy_from_slice(&self.intrinsics);
+        u[16] = self.avg_depth;
+        u[17] = self.huber_delta;
+        u[18] = self.weight;
+        u[19] = self.level_scale;
+        u
+    }
+
+    pub fn upload(&self, ctx: &GpuContext) -> Result<Tensor> {
+        Tensor::upload(ctx, Shape::new(1, 1, 1, 20), &self.to_uniform())
+    }
+}
+
+/// Samples per row and column of the grid with spacing `step` on a `w x h` level.
+pub fn sample_grid(h: u32, w: u32, step: u32) -> (u32, u32) {
+    let step = step.max(1);
+    ((w - step / 2).div_ceil(step), (h - step / 2).div_ceil(step))
+}
+
+/// The spacings [`sample_grid`] takes on an `h` x `w` level: 1 to the level's smaller side (beyond
+/// it the grid's size would underflow). `what` names the factor in the error.
+pub fn check_grid_step(what: &str, step: u32, h: u32, w: u32) -> Result<()> {
+    if step == 0 || step > h.min(w) {
+        return Err(Error::invalid(what, format!("{step} on a {w}x{h} level (1 to {})", h.min(w))));
+    }
+    Ok(())
 }
 
 /// [`warp_ref`]'s result.
