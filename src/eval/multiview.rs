@@ -10,7 +10,7 @@ use crate::data::resize::to_network_resolution;
 use crate::data::sparse_sim::{camera_centres, simulate_keyframes};
 use crate::data::{Dataset, SimConfig};
 use crate::gpu::common::{record_proximity, Proximity};
-use crate::gpu::{GpuContext, Shape, Tensor};
+use crate::gpu::{GpuContext, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{DepthImage, Keyframe};
 use crate::net::Network;
@@ -88,11 +88,10 @@ pub fn evaluate_multiview_keyframes(
         // Prediction and image pyramid, once per keyframe.
         let input = Tensor::empty(ctx, net.input_shape());
         let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
-        let gray = Tensor::upload(ctx, Shape::new(1, 1, kf.gray.height, kf.gray.width), &kf.gray.data)?;
         let mut rec = ctx.recorder("keyframe");
         record_network_input(ctx, &mut rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
         let prediction = net.record_predict(ctx, &mut rec, &input)?;
-        let on_gpu = KeyframeOnGpu::record(ctx, &mut rec, kf.pose, kf.intrinsics, &gray, prediction)?;
+        let on_gpu = KeyframeOnGpu::record(ctx, &mut rec, kf.pose, kf.intrinsics, &upload.gray, prediction)?;
         rec.submit();
         recent.push_back((idx, on_gpu));
         if recent.len() > options.recent {

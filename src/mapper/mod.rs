@@ -811,11 +811,11 @@ impl Worker {
         let kf = &self.records.get(&id).ok_or_else(|| Error::invalid("window", format!("keyframe {id} is unknown")))?.keyframe;
         let input = Tensor::empty(&self.ctx, self.net.input_shape());
         let upload = KeyframeUpload::new(&self.ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
-        let gray = Tensor::upload(&self.ctx, Shape::new(1, 1, kf.gray.height, kf.gray.width), &kf.gray.data)?;
         let mut rec = self.ctx.recorder("mapper keyframe");
         record_network_input(&self.ctx, &mut rec, &upload, self.net.avg_depth, self.net.reproj_avg_px, &input)?;
         let prediction = self.net.record_predict(&self.ctx, &mut rec, &input)?;
-        let on_gpu = KeyframeOnGpu::record(&self.ctx, &mut rec, kf.pose, kf.intrinsics, &gray, prediction)?;
+        // The pyramid is built from the gray image the input kernel was given: one upload of it.
+        let on_gpu = KeyframeOnGpu::record(&self.ctx, &mut rec, kf.pose, kf.intrinsics, &upload.gray, prediction)?;
         rec.try_submit()?;
         if let Some(code) = &self.records[&id].code {
             on_gpu.code.write(&self.ctx, code)?;
