@@ -45,8 +45,11 @@ USAGE:
                      [--samples-per-frame 3] [--points-min 200] [--points-max 1000]
                      [--noise paper|none] [--seed S] [--frames N] [--stride K]
                      [--samples-per-shard 256] [--avg-depth 2.0] [--reproj-avg-px 1.0]
-                     [--crop-probability 0.5] [--f32] [--overwrite]
-                                              training shards for weights_tools/train.py
+                     [--crop-probability 0.5] [--outliers F] [--f32] [--overwrite]
+                                              training shards for weights_tools/train.py;
+                                              --outliers: that share of the points gets a
+                                              4-20 px reprojection error and the depth error
+                                              it implies (gross outliers, as real SLAM has)
     codemapping fuse --dataset tum|7scenes --path DIR --out MESH.ply [--frames N] [--voxel M]
                      [--truncation M] [--max-depth M] [--dump DIR]
                                               the dataset's own sensor depth (256x192) fused
@@ -557,6 +560,7 @@ fn make_training_data(mut args: Args) -> Result<()> {
         avg_depth: args.number("--avg-depth")?.unwrap_or(d.avg_depth),
         reproj_avg_px: args.number("--reproj-avg-px")?.unwrap_or(d.reproj_avg_px),
         crop_probability: args.number("--crop-probability")?.unwrap_or(d.crop_probability),
+        outlier_fraction: args.number("--outliers")?.unwrap_or(d.outlier_fraction),
         f16: !args.flag("--f32"),
         overwrite: args.flag("--overwrite"),
         ..d

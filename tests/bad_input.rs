@@ -836,6 +836,9 @@ static CASES: &[Case] = &[
         std::fs::write(d.join("provenance.json"), "{\"from\": []}").unwrap();
         cli(&["make-training-data", "--dataset", "7scenes", "--path", s(&d), "--out", s(&e.folder("cli-bad-provenance-out"))])
     } },
+    Case { name: "CLI: make-training-data outlier share above 1", layer: Cli, expect: E(&["shard option outliers", "2 is not a fraction in [0, 1]"]), run: |e| {
+        cli(&["make-training-data", "--dataset", "tum", "--path", s(&sample()), "--out", s(&e.folder("cli-outliers-out")), "--outliers", "2"])
+    } },
     Case { name: "CLI: synth texture folder missing", layer: Cli, expect: E(&["/nonexistent/frames", "texture folder not found"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--textures", "/nonexistent/frames"]) },
     // GPU: what naga accepts and the device refuses must be an error, not a wgpu panic.
     Case { name: "kernel with a workgroup larger than the device allows", layer: Api, expect: E(&["kernel too_wide@main", "pipeline creation failed", "Workgroup size [1024, 1024, 1]"]), run: |e| {

@@ -381,3 +381,29 @@ fn inconsistent_frame_is_an_error_not_a_panic() {
         .to_string();
     assert!(e.contains("inconsistent sizes"), "{e}");
 }
+
+#[test]
+fn outliers_have_large_errors_and_the_depth_errors_they_imply() {
+    use codemapping::data::sparse_sim::{SimulatedPoint, OUTLIER_ERROR_PX};
+    let ds = sample();
+    let f = small_frame(&ds, 0);
+    let centres = camera_centres(&ds.poses());
+    let plain = SimConfig { seed: 11, ..SimConfig::default() };
+    // Outlier fraction 0 is the simulator as it was: the same random stream, the same points.
+    let zero = simulate_frame(&f, &centres, &SimConfig { outlier_fraction: 0.0, ..plain.clone() }).unwrap();
+    assert_eq!(zero.points, simulate_frame(&f, &centres, &plain).unwrap().points);
+
+    let sim = simulate_frame(&f, &centres, &SimConfig { outlier_fraction: 0.3, ..plain.clone() }).unwrap();
+    let (outliers, inliers): (Vec<&SimulatedPoint>, Vec<&SimulatedPoint>) = sim.points.iter().partition(|p| p.error_px as f64 >= OUTLIER_ERROR_PX.0);
+    let share = outliers.len() as f64 / sim.points.len() as f64;
+    // 30% drawn, plus the paper distribution's own tail above 4 px (under 2%).
+    assert!((0.26..0.36).contains(&share), "outlier share {share}");
+    assert!(outliers.iter().all(|p| p.error_px as f64 <= OUTLIER_ERROR_PX.1));
+    let mean_depth_error = |ps: &[&SimulatedPoint]| {
+        ps.iter().map(|p| (p.depth - p.sensor_depth).abs() as f64).sum::<f64>() / ps.len() as f64
+    };
+    let (out_err, in_err) = (mean_depth_error(&outliers), mean_depth_error(&inliers));
+    assert!(out_err > 4.0 * in_err, "outliers' depth error {out_err} m, inliers' {in_err} m");
+    let bad = simulate_frame(&f, &centres, &SimConfig { outlier_fraction: 1.5, ..plain }).unwrap_err().to_string();
+    assert!(bad.contains("simulator settings"), "{bad}");
+}

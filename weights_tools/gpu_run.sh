@@ -42,11 +42,13 @@ stamp "rendering $scenes scenes"
     --textures "$data/7scenes_redkitchen" --textures "$data/hololens_office"
 
 stamp "shards: synthetic scenes ($jobs at a time), then the real sequences"
-export bin work
+# Gross outliers in the training points (not in validation), so the reprojection-error channel means something.
+outliers="${CODEMAPPING_GPU_OUTLIERS:-0.05}"
+export bin work outliers
 ls -d "$work"/synth/scene-* | xargs -P "$jobs" -I{} sh -c \
-    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_synth/$(basename "$1")" --samples-per-frame 1 --seed 101 > /dev/null' _ {}
-"$bin" make-training-data --dataset 7scenes --path "$data/hololens_office" --out "$work/shards_real/hololens_office" --samples-per-frame 6 --seed 3 > /dev/null
-"$bin" make-training-data --dataset 7scenes --path "$data/7scenes_redkitchen" --out "$work/shards_real/7scenes" --samples-per-frame 3 > /dev/null
+    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_synth/$(basename "$1")" --samples-per-frame 1 --seed 101 --outliers "$outliers" > /dev/null' _ {}
+"$bin" make-training-data --dataset 7scenes --path "$data/hololens_office" --out "$work/shards_real/hololens_office" --samples-per-frame 6 --seed 3 --outliers "$outliers" > /dev/null
+"$bin" make-training-data --dataset 7scenes --path "$data/7scenes_redkitchen" --out "$work/shards_real/7scenes" --samples-per-frame 3 --outliers "$outliers" > /dev/null
 "$bin" make-training-data --dataset 7scenes --path "$data/tum_fr3_cabinet" --out "$work/shards_val" --samples-per-frame 3 --seed 7 --crop-probability 0.0 > /dev/null
 
 # CODEMAPPING_GPU_INIT: a .safetensors or .pt to start from (default: the committed weights), or "scratch".

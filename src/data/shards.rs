@@ -83,6 +83,8 @@ pub struct ShardOptions {
     pub crop_scale: (f64, f64),
     /// Replace shards and the index already in the output folder (else that is an error).
     pub overwrite: bool,
+    /// Share of each sample's points made gross outliers ([`SimConfig::outlier_fraction`]).
+    pub outlier_fraction: f64,
 }
 
 impl Default for ShardOptions {
@@ -102,6 +104,7 @@ impl Default for ShardOptions {
             crop_probability: 0.5,
             crop_scale: (0.8, 1.25),
             overwrite: false,
+            outlier_fraction: 0.0,
         }
     }
 }
@@ -112,6 +115,9 @@ impl ShardOptions {
         let bad = |what: &str, problem: String| Err(Error::invalid(format!("shard option {what}"), problem));
         if self.samples_per_frame == 0 {
             return bad("samples per frame", "must be >= 1, got 0".into());
+        }
+        if !(0.0..=1.0).contains(&self.outlier_fraction) {
+            return bad("outliers", format!("{} is not a fraction in [0, 1]", self.outlier_fraction));
         }
         if self.samples_per_shard == 0 {
             return bad("samples per shard", "must be >= 1, got 0".into());
@@ -157,9 +163,10 @@ impl ShardOptions {
 
     /// The metadata JSON every shard and the index carry: `version`, `dataset`, `sequence`, `noise`,
     /// `points_min`, `points_max`, `avg_depth`, `reproj_avg_px`, `seed`, `width`, `height`, and the
-    /// remaining options (`samples_per_frame`, `stride`, `crop_probability`, `crop_scale`, `dtype`).
+    /// remaining options (`samples_per_frame`, `stride`, `crop_probability`, `crop_scale`, `dtype`, and
+    /// `outlier_fraction` when it is not 0).
     pub fn metadata_json(&self, dataset: &Dataset) -> serde_json::Value {
-        serde_json::json!({
+        let mut json = serde_json::json!({
             "version": SHARDS_VERSION,
             "dataset": dataset.kind().name(),
             "sequence": dataset.name(),
@@ -176,7 +183,12 @@ impl ShardOptions {
             "crop_probability": self.crop_probability,
             "crop_scale": [self.crop_scale.0, self.crop_scale.1],
             "dtype": if self.f16 { "F16" } else { "F32" },
-        })
+        });
+        // Only when used, so that shards made without outliers keep their bytes.
+        if self.outlier_fraction > 0.0 {
+            json["outlier_fraction"] = serde_json::json!(self.outlier_fraction);
+        }
+        json
     }
 }
 
@@ -384,6 +396,7 @@ pub fn prepare_sample(
         max_points: plan.points,
         noise: options.noise,
         seed: plan.sim_seed,
+        outlier_fraction: options.outlier_fraction,
         ..SimConfig::default()
     };
     let sim = simulate_frame(&view, centres, &config)?;

@@ -94,7 +94,16 @@ pub struct SimConfig {
     pub association_window: usize,
     /// Error given to points seen in one keyframe only.
     pub unmatched_error_px: f32,
+    /// Share of points made gross outliers (`--noise paper` only): their reprojection error is drawn
+    /// uniformly from [`OUTLIER_ERROR_PX`] instead of the paper's distribution, and the point moves
+    /// along the line to the virtual keyframe by that much, as real SLAM outliers do. 0: none (the
+    /// default; the random stream is then what it was without outliers).
+    pub outlier_fraction: f64,
 }
+
+/// The range (px) of an outlier's reprojection error ([`SimConfig::outlier_fraction`]); the paper's
+/// distribution puts under 2% of points above its lower end.
+pub const OUTLIER_ERROR_PX: (f64, f64) = (4.0, 20.0);
 
 impl Default for SimConfig {
     fn default() -> Self {
@@ -109,6 +118,7 @@ impl Default for SimConfig {
             association_depth_tolerance: 0.05,
             association_window: 30,
             unmatched_error_px: UNMATCHED_ERROR_PX,
+            outlier_fraction: 0.0,
         }
     }
 }
@@ -122,7 +132,8 @@ impl SimConfig {
             && self.association_depth_tolerance >= 0.0
             && self.unmatched_error_px.is_finite()
             && self.unmatched_error_px >= 0.0
-            && self.fast_threshold.is_finite();
+            && self.fast_threshold.is_finite()
+            && (0.0..=1.0).contains(&self.outlier_fraction);
         if !ok {
             return Err(Error::invalid("simulator settings", format!("{self:?}")));
         }
@@ -330,7 +341,8 @@ pub fn simulate_frame(
     let mut points = Vec::with_capacity(corners.len());
     let mut fallbacks = 0;
     for &(x, y, score, d) in &corners {
-        let r = sample_reprojection_error(&mut rng);
+        let outlier = config.outlier_fraction > 0.0 && rng.uniform() < config.outlier_fraction;
+        let r = if outlier { rng.uniform_range(OUTLIER_ERROR_PX.0, OUTLIER_ERROR_PX.1) } else { sample_reprojection_error(&mut rng) };
         let towards = rng.coin();
         let p = k.backproject(x as f64, y as f64, d as f64);
         let try_centre = |c: DVec3, bounded: bool| {
