@@ -45,6 +45,9 @@ impl GpuContext {
         let wanted = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
         let adapter = choose_adapter(adapters, wanted.as_deref())?;
         let adapter_info = adapter.get_info();
+        if let Some(warning) = slow_driver_warning(&adapter_info.name, &adapter_info.driver_info, cpu_has_avx512()) {
+            log::warn!("codemapping: {warning}");
+        }
 
         // Optional features we use when present; nothing here is required.
         let optional = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16;

@@ -289,6 +289,7 @@ impl Mapper {
         options.validate()?;
         let capacity = options.queue_capacity;
         let refinement = options.refinement.decide(&weights.arch);
+        log::info!("codemapping mapper: refinement {}", refinement.1);
         let shared = Arc::new(Shared::default());
         let (events_tx, events) = channel();
         let (ready_tx, ready_rx) = channel::<Result<()>>();
@@ -357,6 +358,9 @@ impl Mapper {
             stats.windows_submitted += 1;
             stats.windows_coalesced += coalesced as u64;
             stats.keyframes_submitted += new_ids.len() as u64;
+        }
+        if coalesced > 0 {
+            log::debug!("codemapping mapper: behind; {coalesced} pending window coalesced into the newest");
         }
         self.shared.wake.notify_one();
         Ok(coalesced)
@@ -651,7 +655,7 @@ impl Worker {
                 // device and the volume in any state: start over on a new device from the host's
                 // copies. If that fails too, every later window is refused with the reason.
                 let outcome = match outcome {
-                    Err(Error::Gpu(why)) if self.broken.is_none() => match self.rebuild() {
+                    Err(Error::Gpu(why)) if self.broken.is_none() => match self.rebuild().inspect(|n| log::warn!("codemapping mapper: GPU fault ({why}); device recreated, {n} keyframes re-fused")) {
                         Ok(n) if self.snapshot.is_some() => Err(Error::Gpu(format!("{why}; the device was recreated, the volume restored from its snapshot and {n} keyframes re-fused"))),
                         Ok(n) => Err(Error::Gpu(format!("{why}; the device was recreated and {n} keyframes re-fused"))),
                         Err(e) => {
