@@ -100,8 +100,8 @@ impl Refinement {
             Refinement::Auto if code_has_authority(arch) => (true, "on (auto: the code has a per-pixel basis)"),
             Refinement::Auto => (
                 false,
-                "off (auto: these weights' code has no per-pixel basis, and refining it changed depth by 0.0% \
-                 in weights_tools/MODEL_CARD.md; --refine on forces it)",
+                "off (auto: these weights' code has no per-pixel basis; for the shipped v2 weights refining \
+                 changed depth by 0.0%, weights_tools/MODEL_CARD.md; --refine on forces it)",
             ),
         }
     }
