@@ -170,7 +170,7 @@ pub fn run_sequence(
         let result = result.as_ref().ok_or_else(|| Error::Gpu(format!("keyframe {} has no depth: {:?}", kf.id, report.failures)))?;
         let (w, h) = (gt.width, gt.height);
         let metres = |d: &[f32]| -> Vec<f32> { d.iter().map(|&v| (v as f64 * to_metres) as f32).collect() };
-        let points: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
+        let points = SparsePoint::of_observations(&kf.observations);
         let interp_pred = metres(&INTERP_BASELINE.predict(&points, w, h));
         let single_pred = metres(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth);
         let refined = metres(&result.depth);

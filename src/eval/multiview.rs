@@ -130,7 +130,7 @@ pub fn evaluate_multiview_keyframes(
         let d_single = depth(&newest.prediction.prox0[0], &mut rec)?;
         rec.submit();
         let gt = depths[idx];
-        let points: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
+        let points = SparsePoint::of_observations(&kf.observations);
         let classes = classify(&gt.data, gt.width, gt.height, &points);
         full.accumulate_classified(&d_full.download(ctx)?, &gt.data, &classes)?;
         single.accumulate_classified(&d_single.download(ctx)?, &gt.data, &classes)?;

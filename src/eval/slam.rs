@@ -43,7 +43,7 @@ pub fn evaluate_slam(
     let (mut single, mut neutral) = (MetricSums::default(), MetricSums::default());
     let mut points = 0usize;
     for (kf, gt) in keyframes.iter().zip(&depths) {
-        let sparse: Vec<SparsePoint> = kf.observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect();
+        let sparse = SparsePoint::of_observations(&kf.observations);
         points += sparse.len();
         let classes = classify(&gt.data, gt.width, gt.height, &sparse);
         for (b, sums) in Baseline::ALL.iter().zip(baselines.iter_mut()) {

@@ -45,9 +45,6 @@ impl GpuContext {
         let wanted = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
         let adapter = choose_adapter(adapters, wanted.as_deref())?;
         let adapter_info = adapter.get_info();
-        if let Some(warning) = slow_driver_warning(&adapter_info.name, &adapter_info.driver_info, cpu_has_avx512()) {
-            log::warn!("codemapping: {warning}");
-        }
 
         // Optional features we use when present; nothing here is required.
         let optional = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::SHADER_F16;
@@ -71,7 +68,7 @@ impl GpuContext {
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
             sink.lock().unwrap_or_else(|p| p.into_inner()).push(describe(&e));
         }));
-        Ok(GpuContext {
+        let ctx = GpuContext {
             device,
             queue,
             adapter_info,
@@ -81,7 +78,11 @@ impl GpuContext {
             pool: Arc::new(BufferPool::default()),
             transfers: Arc::new(TransferCounter::default()),
             uncaptured,
-        })
+        };
+        if let Some(warning) = ctx.slow_driver_warning() {
+            log::warn!("codemapping: {warning}");
+        }
+        Ok(ctx)
     }
 
     /// `Err` with the first GPU error reported since the last check (an error that no error scope

@@ -5,6 +5,7 @@
 //! Each returns a dense depth map (row-major, metres, 0 = no prediction).
 
 use super::delaunay::triangulate;
+use super::Observation;
 
 /// A sparse point at pixel `(u, v)` with depth (m).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -12,6 +13,13 @@ pub struct SparsePoint {
     pub u: f32,
     pub v: f32,
     pub depth: f32,
+}
+
+impl SparsePoint {
+    /// The points of a SLAM system's observations (pixel and camera-z depth).
+    pub fn of_observations(observations: &[Observation]) -> Vec<SparsePoint> {
+        observations.iter().map(|o| SparsePoint { u: o.u, v: o.v, depth: o.depth_z }).collect()
+    }
 }
 
 pub(crate) fn usable(points: &[SparsePoint], width: u32, height: u32) -> Vec<SparsePoint> {

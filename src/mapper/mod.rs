@@ -297,7 +297,7 @@ impl Mapper {
         let worker = std::thread::Builder::new()
             .name("codemapping-mapper".into())
             .spawn(move || {
-                let state = catch_unwind(AssertUnwindSafe(|| Worker::new(&weights, options)))
+                let state = catch_unwind(AssertUnwindSafe(|| Worker::new(&weights, options, refinement.0)))
                     .unwrap_or_else(|_| Err(Error::Gpu("mapper start-up panicked".into())));
                 match state {
                     Ok(mut w) => {
@@ -543,11 +543,11 @@ enum Command {
 }
 
 impl Worker {
-    fn new(weights: &Weights, options: MapperOptions) -> Result<Worker> {
+    /// `refines`: the mapper's [`Refinement::decide`] for these weights.
+    fn new(weights: &Weights, options: MapperOptions, refines: bool) -> Result<Worker> {
         let ctx = GpuContext::new()?;
         let net = Network::new(&ctx, weights)?;
         let volume = Volume::new(&ctx, options.volume)?;
-        let refines = options.refinement.decide(&weights.arch).0;
         Ok(Worker {
             refines,
             ctx,
