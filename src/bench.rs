@@ -4,7 +4,10 @@
 use std::time::Instant;
 
 use crate::gpu::{GpuContext, Profiler, Recorder, Tensor};
+use crate::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
 use crate::net::Network;
+use crate::optim::gauss_newton::GaussNewtonOptions;
+use crate::optim::window::{consecutive_pairs, record_optimise_window, KeyframeOnGpu, WINDOW_SIZE};
 use crate::Result;
 
 /// Timings of the network stages (milliseconds, medians).
@@ -52,6 +55,35 @@ pub fn sample_input(net: &Network) -> Vec<f32> {
         }
     }
     x
+}
+
+/// Keyframe `index` of the benchmark window: [`sample_input`]'s gray image and sparse points
+/// (landmark ids unique to the keyframe), 3 cm along x per index.
+fn sample_keyframe(net: &Network, index: usize) -> Result<Keyframe> {
+    let x = sample_input(net);
+    let s = net.input_shape();
+    let (w, h) = (s.w as usize, s.h as usize);
+    let plane = w * h;
+    let a = net.avg_depth;
+    let observations = (0..plane)
+        .filter(|&i| s.c >= 4 && x[3 * plane + i] > 0.0)
+        .map(|i| Observation {
+            u: (i % w) as f32,
+            v: (i / w) as f32,
+            depth_z: a / x[plane + i] - a,
+            reprojection_error_px: 1.0,
+            landmark_id: (index * plane + i) as u64,
+        })
+        .collect();
+    Ok(Keyframe {
+        id: index as u64,
+        timestamp: index as f64,
+        intrinsics: Intrinsics::new(0.8 * s.w as f64, 0.8 * s.w as f64, s.w as f64 / 2.0, s.h as f64 / 2.0, s.w, s.h)?,
+        pose: Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.03 * index as f64, 0.0, 0.0))?,
+        gray: GrayImage::new(s.w, s.h, x[..plane].to_vec())?,
+        observations,
+        covisibility: Vec::new(),
+    })
 }
 
 /// Times the forward pass (zero code) and the Jacobian: `warmup` unmeasured runs, then `runs`.
@@ -104,43 +136,32 @@ pub fn profile_network(ctx: &GpuContext, net: &Network) -> Result<Option<Vec<(St
 
 /// The benchmark window: 4 keyframes of the sample input, poses 3 cm apart along x, consecutive
 /// pairs both ways, photometric (on level 0's grid of spacing `photometric_step`) + geometric factors.
+/// The keyframes share no landmark, so there are no reprojection factors.
 struct BenchWindow {
-    input: Tensor,
-    gray: Tensor,
-    intrinsics: crate::keyframe::Intrinsics,
+    keyframes: Vec<Keyframe>,
     pairs: Vec<(usize, usize)>,
-    options: crate::optim::gauss_newton::GaussNewtonOptions,
+    options: GaussNewtonOptions,
 }
 
 impl BenchWindow {
-    fn new(ctx: &GpuContext, net: &Network, photometric_step: u32) -> Result<BenchWindow> {
-        let input_data = sample_input(net);
-        let s = net.input_shape();
-        let plane = (s.h * s.w) as usize;
+    fn new(net: &Network, photometric_step: u32) -> Result<BenchWindow> {
+        let keyframes = (0..WINDOW_SIZE).map(|i| sample_keyframe(net, i)).collect::<Result<_>>()?;
         Ok(BenchWindow {
-            input: Tensor::upload(ctx, s, &input_data)?,
-            gray: Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, s.h, s.w), &input_data[..plane])?,
-            intrinsics: crate::keyframe::Intrinsics::new(0.8 * s.w as f64, 0.8 * s.w as f64, s.w as f64 / 2.0, s.h as f64 / 2.0, s.w, s.h)?,
-            pairs: crate::optim::window::consecutive_pairs(crate::optim::window::WINDOW_SIZE),
-            options: crate::optim::gauss_newton::GaussNewtonOptions { geometric_step: Some(8), photometric_step, avg_depth: net.avg_depth, ..Default::default() },
+            keyframes,
+            pairs: consecutive_pairs(WINDOW_SIZE),
+            options: GaussNewtonOptions { geometric_step: Some(8), photometric_step, avg_depth: net.avg_depth, ..Default::default() },
         })
     }
 
-    /// Records the 4 predictions and image pyramids.
-    fn record_keyframes(&self, ctx: &GpuContext, rec: &mut Recorder, net: &Network) -> Result<Vec<crate::optim::window::KeyframeOnGpu>> {
-        (0..crate::optim::window::WINDOW_SIZE)
-            .map(|i| {
-                let pose = crate::keyframe::Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::new(0.03 * i as f64, 0.0, 0.0))?;
-                let pred = net.record_predict(ctx, rec, &self.input)?;
-                crate::optim::window::KeyframeOnGpu::record(ctx, rec, pose, self.intrinsics, &self.gray, pred)
-            })
-            .collect()
+    /// Records the 4 keyframes' inputs, predictions and image pyramids (the mapper's path).
+    fn record_keyframes(&self, ctx: &GpuContext, rec: &mut Recorder, net: &Network) -> Result<Vec<KeyframeOnGpu>> {
+        self.keyframes.iter().map(|kf| KeyframeOnGpu::prepare(ctx, rec, net, kf)).collect()
     }
 
-    fn record_optimise(&self, ctx: &GpuContext, rec: &mut Recorder, window: &[crate::optim::window::KeyframeOnGpu], iterations: &[u32]) -> Result<()> {
-        let refs: Vec<&crate::optim::window::KeyframeOnGpu> = window.iter().collect();
+    fn record_optimise(&self, ctx: &GpuContext, rec: &mut Recorder, window: &[KeyframeOnGpu], iterations: &[u32]) -> Result<()> {
+        let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
         let matches = vec![None; self.pairs.len()];
-        crate::optim::window::record_optimise_window(ctx, rec, &refs, &self.pairs, &matches, iterations, &self.options)
+        record_optimise_window(ctx, rec, &refs, &self.pairs, &matches, iterations, &self.options)
     }
 }
 
@@ -164,7 +185,7 @@ fn median_ms(ctx: &GpuContext, warmup: usize, runs: usize, mut f: impl FnMut(&mu
 /// (fine to coarse). The predictions are made once, outside the timing: this is the cost of the
 /// Gauss-Newton itself.
 pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {
-    let bench = BenchWindow::new(ctx, net, photometric_step)?;
+    let bench = BenchWindow::new(net, photometric_step)?;
     let mut rec = ctx.recorder("bench window setup");
     let window = bench.record_keyframes(ctx, &mut rec, net)?;
     rec.submit();
@@ -174,7 +195,7 @@ pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photomet
 /// Median milliseconds of a whole window from scratch: 4 network predictions (forward +
 /// Jacobian) with their image pyramids, then the optimisation as in [`time_window`], in one submit.
 pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {
-    let bench = BenchWindow::new(ctx, net, photometric_step)?;
+    let bench = BenchWindow::new(net, photometric_step)?;
     median_ms(ctx, warmup, runs, |rec| {
         let window = bench.record_keyframes(ctx, rec, net)?;
         bench.record_optimise(ctx, rec, &window, iterations)
@@ -185,7 +206,7 @@ pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u
 /// optimisation with `iterations` per level after a warm-up (keep them small: at most 2048
 /// dispatches are timed); `None` without timestamp queries.
 pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32) -> Result<Option<Vec<(String, f64)>>> {
-    let bench = BenchWindow::new(ctx, net, photometric_step)?;
+    let bench = BenchWindow::new(net, photometric_step)?;
     let mut rec = ctx.recorder("bench window setup");
     let window = bench.record_keyframes(ctx, &mut rec, net)?;
     bench.record_optimise(ctx, &mut rec, &window, iterations)?;
@@ -215,7 +236,6 @@ pub const TSDF_BENCH_DIMS: [u32; 3] = [200, 150, 200];
 /// into the [`TSDF_BENCH_DIMS`] volume at 2 cm voxels, 8 cm truncation (record + submit + wait).
 pub fn time_tsdf_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Result<f64> {
     use crate::fusion::{Sign, TsdfConfig, TsdfVolume};
-    use crate::keyframe::{Intrinsics, Pose};
     let config = TsdfConfig { origin: [-2.0, -1.5, 0.0], dims: TSDF_BENCH_DIMS, voxel_size: 0.02, truncation: 0.08 };
     let volume = TsdfVolume::new(ctx, config)?;
     let k = Intrinsics::new(262.5, 262.5, 127.5, 95.5, 256, 192)?;
@@ -229,7 +249,6 @@ pub fn time_tsdf_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Resu
 /// search plus the kernel, record + submit + wait.
 pub fn time_tsdf_blocks_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Result<f64> {
     use crate::fusion::{BlockConfig, BlockVolume, Sign};
-    use crate::keyframe::{Intrinsics, Pose};
     let mut volume = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.02, truncation: 0.08, max_blocks: 32768 })?;
     let k = Intrinsics::new(262.5, 262.5, 127.5, 95.5, 256, 192)?;
     let host: Vec<f32> = (0..256 * 192).map(|i| 1.0 + 2.0 * (i % 256) as f32 / 255.0).collect();

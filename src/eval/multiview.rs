@@ -11,12 +11,10 @@ use crate::data::sparse_sim::{camera_centres, simulate_keyframes};
 use crate::data::{Dataset, SimConfig};
 use crate::gpu::common::{record_proximity, Proximity};
 use crate::gpu::{GpuContext, Tensor};
-use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{DepthImage, Keyframe};
 use crate::net::Network;
 use crate::optim::gauss_newton::GaussNewtonOptions;
-use crate::optim::reprojection::{matches_by_landmark, upload_matches};
-use crate::optim::window::{consecutive_pairs, record_optimise_window, select_window, KeyframeOnGpu, WINDOW_SIZE};
+use crate::optim::window::{refine_window, select_window, KeyframeOnGpu, WINDOW_SIZE};
 use crate::{Error, Result};
 
 use super::{classify, DepthMetrics, MetricSums, SparsePoint};
@@ -86,13 +84,9 @@ pub fn evaluate_multiview_keyframes(
     let mut recent: VecDeque<(usize, KeyframeOnGpu)> = VecDeque::new();
     for (idx, kf) in keyframes.iter().enumerate() {
         // Prediction and image pyramid, once per keyframe.
-        let input = Tensor::empty(ctx, net.input_shape());
-        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
         let mut rec = ctx.recorder("keyframe");
-        record_network_input(ctx, &mut rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
-        let prediction = net.record_predict(ctx, &mut rec, &input)?;
-        let on_gpu = KeyframeOnGpu::record(ctx, &mut rec, kf.pose, kf.intrinsics, &upload.gray, prediction)?;
-        rec.submit();
+        let on_gpu = KeyframeOnGpu::prepare(ctx, &mut rec, net, kf)?;
+        rec.try_submit()?;
         recent.push_back((idx, on_gpu));
         if recent.len() > options.recent {
             recent.pop_front();
@@ -107,28 +101,14 @@ pub fn evaluate_multiview_keyframes(
             .iter()
             .map(|w| &recent.iter().find(|(i, _)| keyframes[*i].id == w.id).expect("window keyframe is recent").1)
             .collect();
-        let pairs = consecutive_pairs(members.len());
-        let match_tensors: Vec<Option<Tensor>> = pairs
-            .iter()
-            .map(|&(i, j)| {
-                let m = matches_by_landmark(&window[i].observations, &window[j].observations);
-                if m.is_empty() { Ok(None) } else { upload_matches(ctx, &m).map(Some) }
-            })
-            .collect::<Result<_>>()?;
-        let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
-        let mut rec = ctx.recorder("window");
-        record_optimise_window(ctx, &mut rec, &members, &pairs, &matches, &options.iterations, &gn)?;
+        refine_window(ctx, &members, &window, &options.iterations, &gn)?;
         // Refined and zero-code depth of the new keyframe.
         let newest = &recent.back().expect("just pushed").1;
-        let refined = net.record_forward(ctx, &mut rec, &input, &newest.code)?;
-        let depth = |p: &Tensor, rec: &mut crate::gpu::Recorder| -> Result<Tensor> {
-            let d = Tensor::empty(ctx, p.shape);
-            record_proximity(ctx, rec, p, Proximity::ToDepth, net.avg_depth, &d)?;
-            Ok(d)
-        };
-        let d_full = depth(&refined.prox[0], &mut rec)?;
-        let d_single = depth(&newest.prediction.prox0[0], &mut rec)?;
-        rec.submit();
+        let mut rec = ctx.recorder("window depth");
+        let d_full = newest.record_depth(ctx, &mut rec, net.avg_depth)?;
+        let d_single = Tensor::empty(ctx, newest.prediction.prox0[0].shape);
+        record_proximity(ctx, &mut rec, &newest.prediction.prox0[0], Proximity::ToDepth, net.avg_depth, &d_single)?;
+        rec.try_submit()?;
         let gt = depths[idx];
         let points = SparsePoint::of_observations(&kf.observations);
         let classes = classify(&gt.data, gt.width, gt.height, &points);

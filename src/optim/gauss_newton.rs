@@ -7,9 +7,9 @@
 //!
 //! Matched keypoints add the reprojection factor (32 x 32 block).
 //!
-//! Not yet here (issue [optimisation]): step
-//! acceptance by cost, coarse-to-fine over the pyramid with per-level iteration counts (the caller
-//! runs levels in turn), window selection by covisibility.
+//! Levenberg-Marquardt step control keeps only steps that lower the window's cost. The caller
+//! ([`super::window::record_optimise_window`]) runs the pyramid's levels in turn and chooses the
+//! window ([`super::window::select_window`]).
 
 use crate::gpu::common::record_fill;
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};

@@ -1,7 +1,7 @@
-//! Multi-view code optimisation (DESIGN.md, "Multi-view optimisation"). So far: the deterministic
-//! normal-equation reduction and the damped Cholesky solve, on the GPU. Window selection, the
-//! photometric / reprojection / geometric factors and the Gauss-Newton loop come next (issue
-//! [optimisation]).
+//! Multi-view code optimisation (DESIGN.md, "Multi-view optimisation"): the photometric,
+//! reprojection and sparse-geometric factors between window keyframes, the deterministic
+//! normal-equation reduction, the damped Cholesky solve and the Gauss-Newton loop with its step
+//! control, all on the GPU; `window` builds a keyframe's GPU data once and refines a window.
 
 pub mod decode;
 pub mod gauss_newton;

@@ -4,12 +4,15 @@
 
 use crate::gpu::common::record_downsample2x;
 use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
-use crate::net::Prediction;
+use crate::net::{Network, Prediction};
 use crate::{Error, Result};
 
+use super::decode::record_decode_depth;
 use super::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
 use super::photometric::record_image_level;
+use super::reprojection::{matches_by_landmark, upload_matches};
 
 /// Keyframes per window: the newest and its 3 most covisible.
 pub const WINDOW_SIZE: usize = 4;
@@ -53,6 +56,25 @@ pub struct KeyframeOnGpu {
 }
 
 impl KeyframeOnGpu {
+    /// Puts `kf` (at the network resolution) on the device: its network input, the prediction
+    /// and the image pyramid. The gray image is uploaded once, and the pyramid is built from the
+    /// input kernel's copy. The mapper, `eval --multiview` and the benchmark all start here.
+    pub fn prepare(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
+        let input = Tensor::empty(ctx, net.input_shape());
+        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
+        record_network_input(ctx, rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
+        let prediction = net.record_predict(ctx, rec, &input)?;
+        KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &upload.gray, prediction)
+    }
+
+    /// Records level-0 depth (metres) at the current code, `a / (p0 + J c) - a`.
+    pub fn record_depth(&self, ctx: &GpuContext, rec: &mut Recorder, avg_depth: f32) -> Result<Tensor> {
+        let p0 = &self.prediction.prox0[0];
+        let depth = Tensor::empty(ctx, p0.shape);
+        record_decode_depth(ctx, rec, p0, &self.prediction.jacobian[0], &self.code, avg_depth, &depth)?;
+        Ok(depth)
+    }
+
     /// Records the image pyramid of `gray` (`[1, 1, H, W]` at the network resolution, on the
     /// device) and takes the network's prediction for this keyframe; the code starts at zero.
     pub fn record(ctx: &GpuContext, rec: &mut Recorder, pose: Pose, intrinsics: Intrinsics, gray: &Tensor, prediction: Prediction) -> Result<KeyframeOnGpu> {
@@ -78,6 +100,38 @@ impl KeyframeOnGpu {
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
         Ok(KeyframeOnGpu { pose, intrinsics, images, prediction, code })
     }
+}
+
+/// The landmark matches of each pair of `keyframes`, uploaded (None where a pair shares none).
+pub fn upload_pair_matches(ctx: &GpuContext, keyframes: &[&Keyframe], pairs: &[(usize, usize)]) -> Result<Vec<Option<Tensor>>> {
+    pairs
+        .iter()
+        .map(|&(i, j)| {
+            let m = matches_by_landmark(&keyframes[i].observations, &keyframes[j].observations);
+            if m.is_empty() { Ok(None) } else { upload_matches(ctx, &m).map(Some) }
+        })
+        .collect()
+}
+
+/// Refines the codes of `members` (the GPU data of `keyframes`, same order) over consecutive
+/// pairs both ways, and submits: the window step shared by the mapper and `eval --multiview`.
+pub fn refine_window(
+    ctx: &GpuContext,
+    members: &[&KeyframeOnGpu],
+    keyframes: &[&Keyframe],
+    iterations: &[u32],
+    options: &GaussNewtonOptions,
+) -> Result<()> {
+    if members.len() != keyframes.len() {
+        return Err(Error::invalid("window", format!("{} keyframes on the GPU for {} keyframes", members.len(), keyframes.len())));
+    }
+    let pairs = consecutive_pairs(members.len());
+    let match_tensors = upload_pair_matches(ctx, keyframes, &pairs)?;
+    let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
+    let mut rec = ctx.recorder("window");
+    record_optimise_window(ctx, &mut rec, members, &pairs, &matches, iterations, options)?;
+    rec.try_submit()?;
+    Ok(())
 }
 
 /// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton

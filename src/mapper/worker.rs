@@ -1,0 +1,278 @@
+//! The mapper's worker thread: it owns the GPU, runs one command at a time (a window or a
+//! request), and turns a failed window into an event instead of an error.
+
+use std::collections::{HashMap, VecDeque};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::mpsc::Sender;
+use std::sync::Arc;
+
+use crate::fusion::{Mesh, Sign, Volume, VolumeSnapshot};
+use crate::gpu::common::uncertainty_in_metres;
+use crate::gpu::GpuContext;
+use crate::keyframe::Keyframe;
+use crate::net::{Network, Weights};
+use crate::optim::gauss_newton::GaussNewtonOptions;
+use crate::optim::window::{refine_window, KeyframeOnGpu};
+use crate::{Error, Result};
+
+use super::retention::{same_map, FusedMap, Record};
+use super::{lock, KeyframeDepth, MapperEvent, MapperOptions, Request, Shared, WindowSubmission};
+
+pub(super) struct Worker {
+    pub(super) ctx: GpuContext,
+    pub(super) net: Network,
+    pub(super) volume: Volume,
+    /// Kept to rebuild the network on a new device after a GPU fault.
+    pub(super) weights: Weights,
+    pub(super) options: MapperOptions,
+    /// Why the GPU is unusable (a fault the device could not be recreated after).
+    pub(super) broken: Option<String>,
+    pub(super) records: HashMap<u64, Record>,
+    /// The volume as it was when keyframes were last frozen (None: nothing frozen yet).
+    pub(super) snapshot: Option<VolumeSnapshot>,
+    /// Windows started so far (the clock of `Record::last_window`).
+    pub(super) windows_started: u64,
+    /// GPU-resident predictions, least recently used first.
+    pub(super) on_gpu: HashMap<u64, KeyframeOnGpu>,
+    pub(super) lru: VecDeque<u64>,
+    /// Whether windows are refined ([`super::Refinement::decide`]).
+    pub(super) refines: bool,
+}
+
+enum Command {
+    Window(WindowSubmission),
+    Request(Request),
+}
+
+impl Worker {
+    /// `refines`: the mapper's [`Refinement::decide`] for these weights.
+    pub(super) fn new(weights: &Weights, options: MapperOptions, refines: bool) -> Result<Worker> {
+        let ctx = GpuContext::new()?;
+        let net = Network::new(&ctx, weights)?;
+        let volume = Volume::new(&ctx, options.volume)?;
+        Ok(Worker {
+            refines,
+            ctx,
+            net,
+            volume,
+            weights: weights.clone(),
+            options,
+            broken: None,
+            records: HashMap::new(),
+            snapshot: None,
+            windows_started: 0,
+            on_gpu: HashMap::new(),
+            lru: VecDeque::new(),
+        })
+    }
+
+    pub(super) fn run(&mut self, shared: &Shared, events: &Sender<MapperEvent>) {
+        loop {
+            let command = {
+                let mut queue = lock(&shared.queue);
+                loop {
+                    if let Some(r) = queue.requests.pop_front() {
+                        queue.busy = true;
+                        break Some(Command::Request(r));
+                    }
+                    if let Some(w) = queue.windows.pop_front() {
+                        queue.busy = true;
+                        break Some(Command::Window(w));
+                    }
+                    if queue.shutdown {
+                        break None;
+                    }
+                    queue = shared.wake.wait(queue).unwrap_or_else(|e| e.into_inner());
+                }
+            };
+            let Some(command) = command else {
+                shared.idle.notify_all();
+                return;
+            };
+            self.execute(command, shared, events);
+            self.record_memory(shared);
+            lock(&shared.queue).busy = false;
+            shared.idle.notify_all();
+        }
+    }
+
+    /// Runs one command; a failed window is counted and announced, never propagated.
+    fn execute(&mut self, command: Command, shared: &Shared, events: &Sender<MapperEvent>) {
+        match command {
+            Command::Request(Request::Mesh(reply)) => {
+                let mesh = catch_unwind(AssertUnwindSafe(|| self.mesh()))
+                    .unwrap_or_else(|_| Err(Error::Gpu("mesh extraction panicked".into())));
+                let _ = reply.send(mesh);
+            }
+            Command::Window(w) => {
+                self.windows_started += 1;
+                let newest = *w.window.last().expect("windows are not empty");
+                let outcome = match &self.broken {
+                    Some(why) => Err(Error::Gpu(format!("the GPU is unusable since an earlier fault: {why}"))),
+                    None => catch_unwind(AssertUnwindSafe(|| {
+                        if shared.inject_fault.swap(false, std::sync::atomic::Ordering::SeqCst) {
+                            // Test hook: a fault after the window's new keyframes are fused.
+                            for kf in &w.new_keyframes {
+                                self.add_keyframe(kf, &w.window, shared, events)?;
+                            }
+                            return Err(Error::Gpu("injected device fault".into()));
+                        }
+                        self.process(&w, shared, events)
+                    }))
+                    .unwrap_or_else(|_| Err(Error::Gpu("window processing panicked".into()))),
+                };
+                // A GPU fault (device lost, out of memory, a panic inside wgpu) may leave the
+                // device and the volume in any state: start over on a new device from the host's
+                // copies. If that fails too, every later window is refused with the reason.
+                let outcome = match outcome {
+                    Err(Error::Gpu(why)) if self.broken.is_none() => match self.rebuild().inspect(|n| log::warn!("codemapping mapper: GPU fault ({why}); device recreated, {n} keyframes re-fused")) {
+                        Ok(n) if self.snapshot.is_some() => Err(Error::Gpu(format!("{why}; the device was recreated, the volume restored from its snapshot and {n} keyframes re-fused"))),
+                        Ok(n) => Err(Error::Gpu(format!("{why}; the device was recreated and {n} keyframes re-fused"))),
+                        Err(e) => {
+                            self.broken = Some(e.to_string());
+                            Err(Error::Gpu(format!("{why}; recreating the device failed: {e}")))
+                        }
+                    },
+                    other => other,
+                };
+                match outcome {
+                    Ok(()) => lock(&shared.stats).windows_processed += 1,
+                    Err(e) => {
+                        lock(&shared.stats).windows_failed += 1;
+                        let unpredicted = w.new_keyframes.iter().map(|k| k.id).filter(|id| !self.records.get(id).is_some_and(|r| r.fused.is_some()));
+                        lock(&shared.failed).extend(unpredicted);
+                        lock(&shared.failures).push((newest, e.to_string()));
+                        let _ = events.send(MapperEvent::WindowFailed { newest, message: e.to_string() });
+                    }
+                }
+            }
+        }
+    }
+
+    /// Updates the memory figures of [`MapperStats`].
+    fn record_memory(&self, shared: &Shared) {
+        let f = std::mem::size_of::<f32>() as u64;
+        let mut host = 0u64;
+        for r in self.records.values() {
+            host += r.keyframe.gray.data.len() as u64 * f + r.keyframe.observations.len() as u64 * std::mem::size_of::<crate::keyframe::Observation>() as u64;
+            host += r.fused.as_ref().map_or(0, |m| m.bytes());
+            if !same_map(&r.fused, &r.in_snapshot) {
+                host += r.in_snapshot.as_ref().map_or(0, |m| m.bytes());
+            }
+            host += r.code.as_ref().map_or(0, Vec::len) as u64 * f;
+        }
+        host += lock(&shared.latest).values().map(|d| (d.depth.len() + d.uncertainty.len()) as u64 * f).sum::<u64>();
+        let mut stats = lock(&shared.stats);
+        stats.gpu_buffers_created = self.ctx.pool.grown();
+        stats.gpu_pool_free_bytes = self.ctx.pool.free().1;
+        stats.tsdf_blocks = match &self.volume {
+            Volume::Blocks(b) => b.allocated() as u64,
+            Volume::Dense(_) => 0,
+        };
+        stats.keyframes_retained = self.records.len() as u64;
+        stats.host_keyframe_bytes = host;
+        stats.host_snapshot_bytes = self.snapshot.as_ref().map_or(0, VolumeSnapshot::bytes);
+    }
+
+    fn mesh(&self) -> Result<Mesh> {
+        self.volume.mesh(&self.ctx, self.options.mesh_min_weight)
+    }
+
+    /// A new keyframe: held at the network resolution, predicted, fused at code 0.
+    fn add_keyframe(&mut self, kf: &Keyframe, window: &[u64], shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        let input = self.net.input_shape();
+        let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, in_snapshot: None, last_window: self.windows_started, revision: 0, code: None };
+        self.records.insert(kf.id, record);
+        self.ensure_on_gpu(kf.id, window, shared)?;
+        let depth = self.decode(&[kf.id])?.pop().expect("one map");
+        self.publish(kf.id, depth, shared, events)
+    }
+
+    fn process(&mut self, w: &WindowSubmission, shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        for kf in &w.new_keyframes {
+            self.add_keyframe(kf, &w.window, shared, events)?;
+        }
+        // Frozen keyframes cannot be refined: the window goes on without them.
+        let window: Vec<u64> = {
+            let frozen = lock(&shared.frozen);
+            w.window.iter().copied().filter(|id| !frozen.contains_key(id)).collect()
+        };
+        lock(&shared.stats).frozen_window_members += (w.window.len() - window.len()) as u64;
+        for id in &window {
+            if let Some(r) = self.records.get_mut(id) {
+                r.last_window = self.windows_started;
+            }
+        }
+        if window.len() >= 2 && self.refines {
+            self.refine(&window, shared, events)?;
+        }
+        self.freeze_old_keyframes(&window, shared)
+    }
+
+    /// Optimises the codes of `window` (at least 2 retained keyframes) and re-fuses its maps.
+    fn refine(&mut self, window: &[u64], shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        for &id in window {
+            self.ensure_on_gpu(id, window, shared)?;
+        }
+        let members: Vec<&KeyframeOnGpu> = window.iter().map(|id| &self.on_gpu[id]).collect();
+        let keyframes: Vec<&Keyframe> = window.iter().map(|id| &self.records[id].keyframe).collect();
+        let gn = GaussNewtonOptions { avg_depth: self.net.avg_depth, ..self.options.gauss_newton };
+        refine_window(&self.ctx, &members, &keyframes, &self.options.iterations, &gn)?;
+        let depths = self.decode(window)?;
+        for (&id, depth) in window.iter().zip(depths) {
+            let code = self.on_gpu[&id].code.download(&self.ctx)?;
+            self.records.get_mut(&id).expect("window keyframes are recorded").code = Some(code);
+            self.publish(id, depth, shared, events)?;
+        }
+        lock(&shared.stats).refinements += window.len() as u64;
+        Ok(())
+    }
+
+    /// Level-0 depth and uncertainty (metres) of keyframes on the GPU at their current codes.
+    fn decode(&self, ids: &[u64]) -> Result<Vec<(Vec<f32>, Vec<f32>)>> {
+        let a = self.net.avg_depth;
+        let mut rec = self.ctx.recorder("mapper decode");
+        let mut maps = Vec::new();
+        for id in ids {
+            let k = &self.on_gpu[id];
+            maps.push((k.record_depth(&self.ctx, &mut rec, a)?, k.prediction.log_b[0].clone()));
+        }
+        rec.try_submit()?;
+        maps.iter()
+            .map(|(d, lb)| {
+                let depth = d.download(&self.ctx)?;
+                let log_b = lb.download(&self.ctx)?;
+                let sigma = uncertainty_in_metres(&depth, &log_b, a);
+                Ok((depth, sigma))
+            })
+            .collect()
+    }
+
+    /// Replaces the keyframe's fused map with `depth` and publishes it.
+    fn publish(&mut self, id: u64, (depth, uncertainty): (Vec<f32>, Vec<f32>), shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        let max = self.options.max_fusion_depth;
+        let map = Arc::new(FusedMap {
+            depth: depth.iter().map(|&d| if d > 0.0 && d <= max { d } else { 0.0 }).collect(),
+            weight: self.options.uncertainty_weight.map(|s0| uncertainty.iter().map(|&s| 1.0 / (1.0 + (s / s0) * (s / s0))).collect()),
+        });
+        let record = self.records.get_mut(&id).expect("published keyframes are recorded");
+        let (k, pose) = (record.keyframe.intrinsics, record.keyframe.pose);
+        // Removal and addition in one submit: either both land or (on an error before the
+        // submit) neither does, and the record keeps describing the volume.
+        let mut rec = self.ctx.recorder("mapper fusion");
+        let mut uploads = Vec::new();
+        if let Some(old) = &record.fused {
+            uploads.push(old.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Remove)?);
+        }
+        uploads.push(map.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Add)?);
+        rec.try_submit()?;
+        drop(uploads);
+        let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
+        record.fused = Some(map);
+        record.revision = revision;
+        let result = KeyframeDepth { id, revision, intrinsics: k, pose, depth, uncertainty };
+        lock(&shared.latest).insert(id, Arc::new(result));
+        let _ = events.send(MapperEvent::Depth { id, revision });
+        Ok(())
+    }
+}
