@@ -1,135 +1,45 @@
-//! The `codemapping` command line: parses arguments, calls the library, prints. See README.md.
+//! The `codemapping` command line: parses arguments (clap), calls the library, prints. See README.md.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use clap::{Parser, ValueEnum};
+
+mod cli;
+
+use cli::{BenchArgs, Cli, Command, DatasetArgs, EvalArgs, Factor, FuseArgs, MapperRunArgs, ShardArgs, SynthArgs};
+
+use codemapping::data::shards::ShardOptions;
+use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
 use codemapping::gpu::GpuContext;
 use codemapping::net::{Network, Weights};
-use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
+use codemapping::synth::SynthOptions;
 use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
-
-const USAGE: &str = "\
-codemapping: a GPU-first dense mapper for sparse visual SLAM
-
-USAGE:
-    codemapping demo [--out DIR] [--frames N] [--stride K] [--voxel M] [--monocular]
-                     [--slam-scale S] [--quiet] [--weights FILE] [--refine auto|on|off]
-                                              the bundled TUM sample end to end through the
-                                              mapper (simulated sparse SLAM on every K-th frame,
-                                              prediction, multi-view refinement, TSDF fusion):
-                                              depth + uncertainty PNGs, previews, mesh.ply,
-                                              mesh.png, metrics.json; --refine auto (default)
-                                              skips refinement for weights whose code has no
-                                              per-pixel basis (the embedded v2)
-    codemapping run --dataset tum|7scenes --path DIR [--slam DIR] [the options of demo]
-                                              the same on a dataset; --slam: real SLAM
-                                              keyframes (README.md) instead of simulated ones;
-                                              --monocular aligns an unknown SLAM scale
-                                              (emulated by --slam-scale)
-    codemapping eval --dataset tum|7scenes --path DIR [--frames N] [--points N]
-                     [--noise paper|none] [--seed S] [--weights FILE] [--json]
-                     [--multiview [--stride K] [--iterations I0,I1,I2] [--photometric-step N] [--prior W]
-                     [--factors photometric,reprojection,geometric]] [--slam DIR]
-                     [--previews DIR]
-                                              depth metrics of the classical baselines and of the
-                                              network (embedded weights unless --weights); with
-                                              --multiview also `full`: every K-th frame a
-                                              keyframe, windows optimised on the GPU; with
-                                              --slam the keyframes, points, poses and windows
-                                              of a SLAM dump (README.md) instead of simulated
-                                              ones (--frames then counts keyframes);
-                                              --previews: side-by-side PNGs of 4 frames (gray
-                                              + points, prediction, uncertainty, ground truth,
-                                              error, with colour bars)
-    codemapping make-training-data --dataset tum|7scenes --path DIR --out DIR
-                     [--samples-per-frame 3] [--points-min 200] [--points-max 1000]
-                     [--noise paper|none] [--seed S] [--frames N] [--stride K]
-                     [--samples-per-shard 256] [--avg-depth 2.0] [--reproj-avg-px 1.0]
-                     [--crop-probability 0.5] [--outliers F] [--f32] [--overwrite]
-                                              training shards for weights_tools/train.py;
-                                              --outliers: that share of the points gets a
-                                              4-20 px reprojection error and the depth error
-                                              it implies (gross outliers, as real SLAM has)
-    codemapping fuse --dataset tum|7scenes --path DIR --out MESH.ply [--frames N] [--voxel M]
-                     [--truncation M] [--max-depth M] [--dump DIR]
-                                              the dataset's own sensor depth (256x192) fused
-                                              into voxel blocks: timing (JSON) and mesh
-    codemapping synth --out DIR [--scenes 10] [--frames-per-scene 20] [--seed S]
-                     [--width 320] [--height 240] [--textures DIR]... [--kinect]
-                     [--contact-sheet FILE.png] [--overwrite] [--quiet]
-                                              procedurally furnished rooms ray-cast on the GPU
-                                              along hand-held paths: gray, exact 16-bit depth,
-                                              pose per frame (7-Scenes layout, one folder per
-                                              scene); --textures: crop surface textures from
-                                              real frames (never the evaluation sequence);
-                                              --kinect: Kinect-like holes, noise, quantisation
-    codemapping info                          adapter, backend, features and limits
-    codemapping bench [--json] [--profile] [--weights FILE] [--runs N] [--photometric-step N]
-                                              network and window-optimisation timings (medians)
-
-ENVIRONMENT:
-    CODEMAPPING_ADAPTER   substring of the adapter name to use (e.g. llvmpipe)
-    WGPU_BACKEND          restrict backends (vulkan, metal, dx12, gl)
-";
 
 /// Weights used when none are given: architecture v2 trained on 7-Scenes redkitchen, HoloLens office
 /// and 50 synthetic scenes (weights_tools/MODEL_CARD.md), f16, 327 KB.
 use codemapping::net::EMBEDDED_WEIGHTS_NOTE as DEFAULT_WEIGHTS_NOTE;
 
-/// Minimal flag parser: `--name value` pairs and boolean `--name` switches.
-struct Args {
-    rest: Vec<String>,
-}
-
-impl Args {
-    fn flag(&mut self, name: &str) -> bool {
-        if let Some(i) = self.rest.iter().position(|a| a == name) {
-            self.rest.remove(i);
-            return true;
-        }
-        false
-    }
-    fn value(&mut self, name: &str) -> Result<Option<String>> {
-        let Some(i) = self.rest.iter().position(|a| a == name) else { return Ok(None) };
-        if i + 1 >= self.rest.len() {
-            return Err(Error::invalid(name, "needs a value"));
-        }
-        let v = self.rest.remove(i + 1);
-        self.rest.remove(i);
-        Ok(Some(v))
-    }
-    fn number<T: std::str::FromStr>(&mut self, name: &str) -> Result<Option<T>> {
-        match self.value(name)? {
-            None => Ok(None),
-            Some(v) => v.parse().map(Some).map_err(|_| Error::invalid(name, format!("'{v}' is not a valid number"))),
-        }
-    }
-    fn finish(self) -> Result<()> {
-        if let Some(a) = self.rest.first() {
-            return Err(Error::invalid("command line", format!("unexpected argument '{a}'")));
-        }
-        Ok(())
-    }
-}
-
 fn main() -> ExitCode {
-    let mut argv: Vec<String> = std::env::args().skip(1).collect();
-    if argv.is_empty() || argv[0] == "--help" || argv[0] == "-h" || argv[0] == "help" {
-        print!("{USAGE}");
-        return ExitCode::SUCCESS;
-    }
-    let command = argv.remove(0);
-    let args = Args { rest: argv };
-    let result = match command.as_str() {
-        "info" => info(args),
-        "demo" => demo(args),
-        "run" => run(args),
-        "fuse" => fuse(args),
-        "eval" => eval(args),
-        "make-training-data" => make_training_data(args),
-        "bench" => bench_cmd(args),
-        "synth" => synth(args),
-        other => Err(Error::invalid("command", format!("unknown command '{other}'; run `codemapping --help`"))),
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            // Help and version go to stdout with success; usage errors exit 1 like every other error.
+            let shown = matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand);
+            let _ = e.print();
+            return if shown { ExitCode::SUCCESS } else { ExitCode::FAILURE };
+        }
+    };
+    let result = match cli.command {
+        Command::Info => info(),
+        Command::Demo(options) => run_cmd(None, options),
+        Command::Run { dataset, options } => run_cmd(Some(dataset), options),
+        Command::Fuse(args) => fuse(args),
+        Command::Eval(args) => eval(args),
+        Command::MakeTrainingData(args) => make_training_data(args),
+        Command::Bench(args) => bench_cmd(args),
+        Command::Synth(args) => synth(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -140,8 +50,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn info(args: Args) -> Result<()> {
-    args.finish()?;
+fn info() -> Result<()> {
     let ctx = GpuContext::new()?;
     let i = &ctx.adapter_info;
     println!("adapter:  {}", i.name);
@@ -175,41 +84,29 @@ fn gpu_context() -> Result<GpuContext> {
     Ok(ctx)
 }
 
-/// The required `--dataset tum|7scenes` and `--path DIR` of the dataset commands.
-fn dataset_args(args: &mut Args) -> Result<(DatasetKind, PathBuf)> {
-    let kind = DatasetKind::parse(&args.value("--dataset")?.ok_or_else(|| Error::invalid("--dataset", "is required (tum or 7scenes)"))?)?;
-    let path = PathBuf::from(args.value("--path")?.ok_or_else(|| Error::invalid("--path", "is required"))?);
-    Ok((kind, path))
-}
-
-fn load_weights(path: Option<String>) -> Result<Weights> {
+fn load_weights(path: Option<&PathBuf>) -> Result<Weights> {
     match path {
-        Some(p) => Weights::load(&PathBuf::from(p)),
+        Some(p) => Weights::load(p),
         None => codemapping::net::embedded_weights(),
     }
 }
 
 /// `--photometric-step N` of `bench` and `eval`: level-0 photometric residuals every N pixels.
-fn photometric_step_arg(args: &mut Args) -> Result<Option<u32>> {
-    let step: Option<u32> = args.number("--photometric-step")?;
-    if let Some(s) = step.filter(|s| !(1..=16).contains(s)) {
-        return Err(Error::invalid("--photometric-step", format!("{s}: expected 1 (every level-0 pixel) to 16")));
+fn check_photometric_step(step: u32) -> Result<u32> {
+    if !(1..=16).contains(&step) {
+        return Err(Error::invalid("--photometric-step", format!("{step}: expected 1 (every level-0 pixel) to 16")));
     }
     Ok(step)
 }
 
-fn bench_cmd(mut args: Args) -> Result<()> {
-    let json = args.flag("--json");
-    let profile = args.flag("--profile");
-    let weights_path = args.value("--weights")?;
-    let runs: usize = args.number("--runs")?.unwrap_or(20);
-    let photometric_step = photometric_step_arg(&mut args)?.unwrap_or(1);
-    args.finish()?;
+fn bench_cmd(args: BenchArgs) -> Result<()> {
+    let BenchArgs { json, profile, weights: weights_path, runs, photometric_step } = args;
+    let photometric_step = check_photometric_step(photometric_step)?;
     if runs == 0 {
         return Err(Error::invalid("--runs", "must be at least 1"));
     }
     let ctx = gpu_context()?;
-    let weights = load_weights(weights_path)?;
+    let weights = load_weights(weights_path.as_ref())?;
     let net = Network::new(&ctx, &weights)?;
     let t = bench::time_network(&ctx, &net, 3, runs)?;
     let profile_rows = if profile { bench::profile_network(&ctx, &net)? } else { None };
@@ -277,45 +174,31 @@ fn bench_cmd(mut args: Args) -> Result<()> {
     Ok(())
 }
 
-fn demo(args: Args) -> Result<()> {
-    run_cmd(args, true)
-}
-
-fn run(args: Args) -> Result<()> {
-    run_cmd(args, false)
-}
-
 /// `demo` (the bundled sample) and `run` (a dataset): the same pipeline.
-fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
-    let (kind, path) = if demo {
-        (DatasetKind::Tum, demo_lib::bundled_sample())
-    } else {
-        dataset_args(&mut args)?
+fn run_cmd(dataset: Option<DatasetArgs>, args: MapperRunArgs) -> Result<()> {
+    let demo = dataset.is_none();
+    let (kind, path) = match &dataset {
+        None => (DatasetKind::Tum, demo_lib::bundled_sample()),
+        Some(d) => (d.kind(), d.path.clone()),
     };
-    let default_out = if demo { "codemapping-demo" } else { "codemapping-run" };
-    let out = PathBuf::from(args.value("--out")?.unwrap_or_else(|| default_out.into()));
-    let defaults = demo_lib::DemoOptions::default();
+    let out = args.out.unwrap_or_else(|| PathBuf::from(if demo { "codemapping-demo" } else { "codemapping-run" }));
     let options = demo_lib::DemoOptions {
-        frames: args.number("--frames")?,
-        stride: args.number("--stride")?.unwrap_or(defaults.stride),
-        voxel_size: args.number("--voxel")?.unwrap_or(defaults.voxel_size),
-        progress: !args.flag("--quiet"),
-        monocular: args.flag("--monocular"),
-        slam_scale: args.number("--slam-scale")?.unwrap_or(defaults.slam_scale),
-        slam: args.value("--slam")?.map(PathBuf::from),
-        refinement: match args.value("--refine")? {
-            Some(r) => codemapping::mapper::Refinement::parse(&r)?,
-            None => defaults.refinement,
-        },
+        frames: args.frames,
+        stride: args.stride,
+        voxel_size: args.voxel,
+        progress: !args.quiet,
+        monocular: args.monocular,
+        slam_scale: args.slam_scale,
+        slam: args.slam,
+        refinement: args.refine.into(),
     };
-    let weights_path = args.value("--weights")?;
-    args.finish()?;
+    let weights_path = args.weights;
     let note = match &weights_path {
-        Some(p) => format!("weights file {p}"),
+        Some(p) => format!("weights file {}", p.display()),
         None => DEFAULT_WEIGHTS_NOTE.to_string(),
     };
     let ctx = gpu_context()?;
-    let weights = load_weights(weights_path)?;
+    let weights = load_weights(weights_path.as_ref())?;
     let net = Network::new(&ctx, &weights)?;
     let t0 = std::time::Instant::now();
     let summary = demo_lib::run_sequence(&ctx, &net, &weights, &note, kind, &path, &out, &options)?;
@@ -336,18 +219,12 @@ fn run_cmd(mut args: Args, demo: bool) -> Result<()> {
 
 /// `fuse`: the dataset's sensor depth (256x192, its poses) into voxel blocks: timing and mesh, the
 /// input of the Open3D comparison (benches/open3d_tsdf.py).
-fn fuse(mut args: Args) -> Result<()> {
+fn fuse(args: FuseArgs) -> Result<()> {
     use codemapping::data::resize::to_network_resolution;
     use codemapping::fusion::{write_ply, BlockConfig, BlockVolume, Sign, extract_mesh};
-    let (kind, path) = dataset_args(&mut args)?;
-    let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required (a .ply path)"))?);
-    let frames: Option<usize> = args.number("--frames")?;
-    let voxel: f32 = args.number("--voxel")?.unwrap_or(0.02);
-    let trunc: f32 = args.number("--truncation")?.unwrap_or(4.0 * voxel);
-    let max_depth: f32 = args.number("--max-depth")?.unwrap_or(4.0);
-    let dump: Option<PathBuf> = args.value("--dump")?.map(PathBuf::from);
-    args.finish()?;
-    let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
+    let FuseArgs { dataset, out, frames, voxel, truncation, max_depth, dump } = args;
+    let trunc = truncation.unwrap_or(4.0 * voxel);
+    let dataset = Dataset::open(dataset.kind(), &dataset.path, &DatasetOptions::default())?;
     let mut dumped = Vec::new();
     if let Some(d) = &dump {
         std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
@@ -392,42 +269,19 @@ fn fuse(mut args: Args) -> Result<()> {
     Ok(())
 }
 
-fn eval(mut args: Args) -> Result<()> {
-    let (kind, path) = dataset_args(&mut args)?;
-    let frames: Option<usize> = args.number("--frames")?;
-    let points: usize = args.number("--points")?.unwrap_or(1000);
-    let noise = match args.value("--noise")? {
-        Some(n) => NoiseMode::parse(&n)?,
-        None => NoiseMode::Paper,
-    };
-    let seed: u64 = args.number("--seed")?.unwrap_or(0);
-    let weights_path = args.value("--weights")?;
-    let json = args.flag("--json");
-    let multiview = args.flag("--multiview");
-    let stride: Option<usize> = args.number("--stride")?;
-    let iterations: Option<Vec<u32>> = match args.value("--iterations")? {
-        None => None,
-        Some(list) => Some(
-            list.split(',')
-                .map(|v| v.trim().parse::<u32>().map_err(|_| Error::invalid("--iterations", format!("'{list}' is not a comma-separated list of counts"))))
-                .collect::<Result<_>>()?,
-        ),
-    };
-    let slam: Option<PathBuf> = args.value("--slam")?.map(PathBuf::from);
-    let factors: Option<String> = args.value("--factors")?;
-    let photometric_step = photometric_step_arg(&mut args)?;
-    let prior: Option<f32> = args.number("--prior")?;
+fn eval(args: EvalArgs) -> Result<()> {
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, factors, slam, previews } = args;
+    let noise = NoiseMode::from(noise);
+    let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if let Some(p) = prior.filter(|p| !(p.is_finite() && *p > 0.0)) {
         return Err(Error::invalid("--prior", format!("{p}: the zero-code prior's weight must be a positive number")));
     }
-    let previews: Option<PathBuf> = args.value("--previews")?.map(PathBuf::from);
-    args.finish()?;
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
-    let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
+    let dataset = Dataset::open(dataset.kind(), &dataset.path, &DatasetOptions::default())?;
     let ctx = gpu_context()?;
-    let net = Network::new(&ctx, &load_weights(weights_path.clone())?)?;
+    let net = Network::new(&ctx, &load_weights(weights_path.as_ref())?)?;
     let d = eval_lib::multiview::MultiviewOptions::default();
     let mut mv = eval_lib::multiview::MultiviewOptions {
         sim: codemapping::data::SimConfig { max_points: points, noise, seed, ..Default::default() },
@@ -444,18 +298,14 @@ fn eval(mut args: Args) -> Result<()> {
     }
     if let Some(list) = &factors {
         // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
-        let names: Vec<&str> = list.split(',').map(str::trim).collect();
-        if let Some(bad) = names.iter().find(|n| !["photometric", "reprojection", "geometric"].contains(n)) {
-            return Err(Error::invalid("--factors", format!("unknown factor '{bad}' (photometric, reprojection, geometric)")));
-        }
         let gn = &mut mv.gauss_newton;
-        if !names.contains(&"photometric") {
+        if !list.contains(&Factor::Photometric) {
             gn.photometric_weight = 0.0;
         }
-        if !names.contains(&"reprojection") {
+        if !list.contains(&Factor::Reprojection) {
             gn.reprojection_weight = 0.0;
         }
-        if !names.contains(&"geometric") {
+        if !list.contains(&Factor::Geometric) {
             gn.geometric_step = None;
         }
     }
@@ -485,9 +335,11 @@ fn eval(mut args: Args) -> Result<()> {
         }
     };
     let mut obj = report.to_json();
-    obj["weights"] = serde_json::Value::String(weights_path.unwrap_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string()));
+    obj["weights"] = serde_json::Value::String(weights_path.map_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string(), |p| p.display().to_string()));
     if multiview {
-        obj["factors"] = serde_json::Value::String(factors.unwrap_or_else(|| "photometric,reprojection,geometric".into()));
+        let factors = factors.unwrap_or_else(|| vec![Factor::Photometric, Factor::Reprojection, Factor::Geometric]);
+        let names: Vec<String> = factors.iter().map(|f| f.to_possible_value().expect("no skipped variants").get_name().to_string()).collect();
+        obj["factors"] = serde_json::Value::String(names.join(","));
         obj["iterations"] = serde_json::json!(mv.iterations);
         obj["photometric_step"] = serde_json::json!(mv.gauss_newton.photometric_step);
         obj["prior"] = serde_json::json!(mv.gauss_newton.prior);
@@ -540,33 +392,26 @@ fn eval_table(report: &serde_json::Value) -> String {
     out
 }
 
-fn make_training_data(mut args: Args) -> Result<()> {
-    use codemapping::data::shards::{make_training_shards, ShardOptions};
-    let (kind, path) = dataset_args(&mut args)?;
-    let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required"))?);
-    let d = ShardOptions::default();
+fn make_training_data(args: ShardArgs) -> Result<()> {
+    use codemapping::data::shards::make_training_shards;
     let options = ShardOptions {
-        samples_per_frame: args.number("--samples-per-frame")?.unwrap_or(d.samples_per_frame),
-        points_min: args.number("--points-min")?.unwrap_or(d.points_min),
-        points_max: args.number("--points-max")?.unwrap_or(d.points_max),
-        noise: match args.value("--noise")? {
-            Some(n) => NoiseMode::parse(&n)?,
-            None => d.noise,
-        },
-        seed: args.number("--seed")?.unwrap_or(d.seed),
-        frames: args.number("--frames")?,
-        stride: args.number("--stride")?.unwrap_or(d.stride),
-        samples_per_shard: args.number("--samples-per-shard")?.unwrap_or(d.samples_per_shard),
-        avg_depth: args.number("--avg-depth")?.unwrap_or(d.avg_depth),
-        reproj_avg_px: args.number("--reproj-avg-px")?.unwrap_or(d.reproj_avg_px),
-        crop_probability: args.number("--crop-probability")?.unwrap_or(d.crop_probability),
-        outlier_fraction: args.number("--outliers")?.unwrap_or(d.outlier_fraction),
-        f16: !args.flag("--f32"),
-        overwrite: args.flag("--overwrite"),
-        ..d
+        samples_per_frame: args.samples_per_frame,
+        points_min: args.points_min,
+        points_max: args.points_max,
+        noise: args.noise.into(),
+        seed: args.seed,
+        frames: args.frames,
+        stride: args.stride,
+        samples_per_shard: args.samples_per_shard,
+        avg_depth: args.avg_depth,
+        reproj_avg_px: args.reproj_avg_px,
+        crop_probability: args.crop_probability,
+        outlier_fraction: args.outliers,
+        f16: !args.f32,
+        overwrite: args.overwrite,
+        ..ShardOptions::default()
     };
-    args.finish()?;
-    let dataset = Dataset::open(kind, &path, &DatasetOptions::default())?;
+    let (dataset, out) = (Dataset::open(args.dataset.kind(), &args.dataset.path, &DatasetOptions::default())?, args.out);
     let ctx = gpu_context()?;
     let t = std::time::Instant::now();
     let mut report = make_training_shards(&ctx, &dataset, &out, &options)?.to_json();
@@ -575,27 +420,19 @@ fn make_training_data(mut args: Args) -> Result<()> {
     Ok(())
 }
 
-fn synth(mut args: Args) -> Result<()> {
-    use codemapping::synth::{generate, write_contact_sheet, SynthOptions};
-    let out = PathBuf::from(args.value("--out")?.ok_or_else(|| Error::invalid("--out", "is required"))?);
-    let d = SynthOptions::default();
-    let mut texture_folders = Vec::new();
-    while let Some(t) = args.value("--textures")? {
-        texture_folders.push(PathBuf::from(t));
-    }
+fn synth(args: SynthArgs) -> Result<()> {
+    use codemapping::synth::{generate, write_contact_sheet};
     let options = SynthOptions {
-        scenes: args.number("--scenes")?.unwrap_or(d.scenes),
-        frames_per_scene: args.number("--frames-per-scene")?.unwrap_or(d.frames_per_scene),
-        seed: args.number("--seed")?.unwrap_or(d.seed),
-        width: args.number("--width")?.unwrap_or(d.width),
-        height: args.number("--height")?.unwrap_or(d.height),
-        texture_folders,
-        kinect: args.flag("--kinect"),
-        overwrite: args.flag("--overwrite"),
+        scenes: args.scenes,
+        frames_per_scene: args.frames_per_scene,
+        seed: args.seed,
+        width: args.width,
+        height: args.height,
+        texture_folders: args.textures,
+        kinect: args.kinect,
+        overwrite: args.overwrite,
     };
-    let sheet: Option<PathBuf> = args.value("--contact-sheet")?.map(PathBuf::from);
-    let quiet = args.flag("--quiet");
-    args.finish()?;
+    let (out, sheet, quiet) = (args.out, args.contact_sheet, args.quiet);
     options.validate()?;
     let ctx = gpu_context()?;
     let t0 = std::time::Instant::now();

@@ -85,16 +85,6 @@ pub enum Refinement {
 }
 
 impl Refinement {
-    /// Parses `auto`, `on` or `off` (the CLI's `--refine`).
-    pub fn parse(s: &str) -> Result<Refinement> {
-        match s {
-            "auto" => Ok(Refinement::Auto),
-            "on" => Ok(Refinement::Always),
-            "off" => Ok(Refinement::Never),
-            other => Err(Error::invalid("--refine", format!("'{other}' is not auto, on or off"))),
-        }
-    }
-
     /// Whether windows are refined with these weights, and why, in words.
     pub fn decide(self, arch: &crate::net::Architecture) -> (bool, &'static str) {
         match self {
