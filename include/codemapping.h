@@ -105,6 +105,13 @@ cm_status cm_write_mesh_ply(cm_mapper *m, const char *path, size_t *num_vertices
 /* Drains the queue, stops the worker and frees the mapper (NULL is a no-op). */
 void cm_mapper_destroy(cm_mapper *m);
 
+/* Hands the library's log messages (its refinement choice, coalesced windows, device rebuilds, a
+ * slow driver) to `callback`, from any thread, up to `max_level` (1 error, 2 warning, 3 info,
+ * 4 debug, 5 trace); `message` is valid during the call only. NULL removes the callback.
+ * CM_ERR_INVALID for another level, or when the process already has another (Rust) logger. */
+typedef void (*cm_log_callback)(int level, const char *message, void *user_data);
+cm_status cm_set_log_callback(cm_log_callback callback, int max_level, void *user_data);
+
 #ifdef __cplusplus
 }
 #endif

@@ -7,7 +7,6 @@
 //! The demo is offline: it waits for each window ([`Mapper::flush`]) so that every window is
 //! refined; a live SLAM system would not wait, and the mapper would coalesce instead.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use crate::data::image_io::save_depth_png;
@@ -149,6 +148,7 @@ pub fn run_sequence(
     let mut mapper = Mapper::new(weights.clone(), mapper_options)?;
     let refinement_note = mapper.refinement_note();
 
+    let bar = options.progress.then(|| progress_bar(keyframes.len() as u64, "keyframes"));
     for (i, kf) in keyframes.iter().enumerate() {
         let window = match select_window(kf, &keyframes[..i], WINDOW_SIZE) {
             Ok(w) => w.iter().map(|k| k.id).collect(),
@@ -156,9 +156,12 @@ pub fn run_sequence(
         };
         mapper.submit(WindowSubmission { new_keyframes: vec![kf.clone()], window })?;
         mapper.flush();
-        if options.progress {
-            progress(i + 1, keyframes.len(), started.elapsed().as_secs_f64());
+        if let Some(bar) = &bar {
+            bar.inc(1);
         }
+    }
+    if let Some(bar) = bar {
+        bar.finish();
     }
     let mesh = mapper.extract_mesh()?;
     let refined: Vec<_> = keyframes.iter().map(|k| mapper.depth(k.id)).collect();
@@ -244,17 +247,12 @@ pub fn run_sequence(
     Ok(DemoSummary { keyframes: keyframes.len(), metrics })
 }
 
-/// One-line progress bar on stderr.
-fn progress(done: usize, total: usize, seconds: f64) {
-    const WIDTH: usize = 30;
-    let filled = done * WIDTH / total.max(1);
-    let eta = if done > 0 { seconds / done as f64 * (total - done) as f64 } else { 0.0 };
-    let mut err = std::io::stderr();
-    let _ = write!(err, "\r[{}{}] {done}/{total} keyframes, {seconds:.0} s, ~{eta:.0} s left ", "#".repeat(filled), " ".repeat(WIDTH - filled));
-    if done == total {
-        let _ = writeln!(err);
-    }
-    let _ = err.flush();
+/// A progress bar on stderr counting `what` (drawn only when stderr is a terminal).
+pub fn progress_bar(total: u64, what: &str) -> indicatif::ProgressBar {
+    let style = indicatif::ProgressStyle::with_template(&format!("[{{bar:30}}] {{pos}}/{{len}} {what}, {{elapsed}}, ~{{eta}} left"))
+        .expect("a valid template")
+        .progress_chars("#> ");
+    indicatif::ProgressBar::new(total).with_style(style)
 }
 
 /// [`run_sequence`] on the bundled TUM sample.

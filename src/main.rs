@@ -435,15 +435,15 @@ fn synth(args: SynthArgs) -> Result<()> {
     let (out, sheet, quiet) = (args.out, args.contact_sheet, args.quiet);
     options.validate()?;
     let ctx = gpu_context()?;
-    let t0 = std::time::Instant::now();
-    let report = generate(&ctx, &out, &options, |done, total| {
-        if !quiet && (done % 10 == 0 || done == total) {
-            eprint!("\rsynth: {done}/{total} frames, {:.0} s ", t0.elapsed().as_secs_f64());
-            if done == total {
-                eprintln!();
-            }
+    let bar = (!quiet).then(|| demo_lib::progress_bar(u64::from(options.scenes) * u64::from(options.frames_per_scene), "frames"));
+    let report = generate(&ctx, &out, &options, |done, _| {
+        if let Some(bar) = &bar {
+            bar.set_position(u64::from(done));
         }
     })?;
+    if let Some(bar) = bar {
+        bar.finish();
+    }
     if let Some(sheet) = sheet {
         write_contact_sheet(&out, options.scenes, 4, 2, &sheet)?;
     }

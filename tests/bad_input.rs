@@ -218,6 +218,8 @@ fn c_submit_edited(env: &mut Env, edit: fn(&mut CKeyframe)) -> Outcome {
     status(unsafe { cm_submit_window(m, &k.raw(), 1, [0u64, 1].as_ptr(), 2, std::ptr::null_mut()) })
 }
 
+unsafe extern "C" fn ignore_log(_level: std::ffi::c_int, _message: *const std::ffi::c_char, _user_data: *mut std::ffi::c_void) {}
+
 fn c_create(path: Option<&Path>, options: CmOptions) -> Outcome {
     let path = path.map(|p| CString::new(p.to_str().unwrap()).unwrap());
     let mut m = std::ptr::null_mut();
@@ -774,6 +776,7 @@ static CASES: &[Case] = &[
     Case { name: "TSDF bounds empty", layer: Api, expect: E(&["TSDF bounds", "axis 0", "is empty"]), run: |_| TsdfConfig::covering([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1, 3.0).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "C: options NULL", layer: CAbi, expect: E(&["ErrNull", "options is NULL"]), run: |_| { let mut m = std::ptr::null_mut(); status(unsafe { cm_mapper_create(std::ptr::null(), std::ptr::null(), &mut m) }) } },
     Case { name: "C: out pointer NULL", layer: CAbi, expect: E(&["ErrNull", "out is NULL"]), run: |_| status(unsafe { cm_mapper_create(std::ptr::null(), &c_options(), std::ptr::null_mut()) }) },
+    Case { name: "C: log level unknown", layer: CAbi, expect: E(&["ErrInvalid", "invalid log level: 9"]), run: |_| status(unsafe { cm_set_log_callback(Some(ignore_log), 9, std::ptr::null_mut()) }) },
     Case { name: "C: refinement mode unknown", layer: CAbi, expect: E(&["ErrInvalid", "invalid refinement: 7"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { refinement: 7, ..c_options() }) },
     Case { name: "C: truncation below one voxel", layer: CAbi, expect: E(&["ErrInvalid", "truncation", "0.5 voxels"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { truncation_voxels: 0.5, ..c_options() }) },
     Case { name: "C: truncation NaN", layer: CAbi, expect: E(&["ErrInvalid", "truncation", "NaN"]), run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { truncation_voxels: f32::NAN, ..c_options() }) },
@@ -827,7 +830,7 @@ static CASES: &[Case] = &[
     Case { name: "CLI: photometric step 0", layer: Cli, expect: E(&["--photometric-step", "0: expected 1"]), run: |_| cli(&["bench", "--photometric-step", "0"]) },
     Case { name: "CLI: --path missing", layer: Cli, expect: E(&["required arguments were not provided", "--path <DIR>"]), run: |_| cli(&["eval", "--dataset", "tum"]) },
     Case { name: "CLI: unexpected argument", layer: Cli, expect: E(&["unexpected argument '--verbose'"]), run: |_| cli(&["info", "--verbose"]) },
-    Case { name: "CLI: unknown command", layer: Cli, expect: E(&["unknown command 'frobnicate'"]), run: |_| cli(&["frobnicate"]) },
+    Case { name: "CLI: unknown command", layer: Cli, expect: E(&["unrecognized subcommand 'frobnicate'"]), run: |_| cli(&["frobnicate"]) },
     Case { name: "CLI: synth without --out", layer: Cli, expect: E(&["required arguments were not provided", "--out <DIR>"]), run: |_| cli(&["synth"]) },
     Case { name: "CLI: synth with 0 scenes", layer: Cli, expect: E(&["synth", "at least 1 scene", "got 0"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--scenes", "0"]) },
     Case { name: "CLI: synth image too small", layer: Cli, expect: E(&["synth image size", "8x240"]), run: |_| cli(&["synth", "--out", "/nonexistent/synth_out", "--width", "8"]) },

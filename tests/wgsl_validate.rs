@@ -113,11 +113,12 @@ fn every_used_variant_validates_and_every_source_is_used() {
     wgsl_files(&Path::new(env!("CARGO_MANIFEST_DIR")).join("wgsl"), &mut files);
     // Kernel keys start with their source file's name (conv2d_..., upsample2x_scalar_...): map each
     // key to the longest file name it starts with; every file needs at least one key, or, for a
-    // snippet prepended to other kernels (warp.wgsl), its text inside a compiled source.
+    // snippet prepended to other kernels (warp.wgsl), its text inside a compiled source (for
+    // decode_sum.wgsl, with its keyframe role `_KF` named `_i`).
     for (f, text) in &files {
         let used = sources.iter().any(|(k, src)| {
             let owner = files.iter().filter(|(g, _)| k.starts_with(&format!("{g}_"))).max_by_key(|(g, _)| g.len());
-            owner.map(|(g, _)| g) == Some(f) || src.contains(text.as_str())
+            owner.map(|(g, _)| g) == Some(f) || src.contains(text.as_str()) || src.contains(&text.replace("_KF", "_i"))
         });
         assert!(used, "wgsl/{f}.wgsl is compiled in no variant");
     }

@@ -50,14 +50,30 @@ static void make_keyframe(uint64_t i, float *gray, cm_observation *obs, size_t *
     kf->num_observations = n;
 }
 
+/* The library's log messages, counted here (a host would pass them to its own log). */
+static int refinement_notes = 0;
+static void on_log(int level, const char *message, void *user_data) {
+    (void)user_data;
+    if (level <= 3 && strstr(message, "refinement") != NULL) refinement_notes++;
+}
+
 int main(void) {
+    cm_status s = cm_set_log_callback(on_log, 3, NULL);
+    if (s != CM_OK) return fail("cm_set_log_callback", s);
     /* Voxel blocks on demand (max_blocks > 0): no bounds needed. */
     /* refinement 1 (always): auto (0) skips it for the embedded weights, whose code has no per-pixel
      * basis; this example shows a refined window. */
     cm_options opt = {{0, 0, 0}, {0, 0, 0}, 0.04f, 4.0f, 0, 4096, 0, 1};
     cm_mapper *m = NULL;
-    cm_status s = cm_mapper_create(NULL, &opt, &m);
+    s = cm_mapper_create(NULL, &opt, &m);
     if (s != CM_OK) return fail("cm_mapper_create", s);
+    if (refinement_notes != 1) {
+        fprintf(stderr, "expected 1 logged refinement note, got %d\n", refinement_notes);
+        return 1;
+    }
+    if ((s = cm_set_log_callback(on_log, 7, NULL)) != CM_ERR_INVALID || strstr(cm_last_error(), "log level: 7") == NULL)
+        return fail("log level 7 (expected CM_ERR_INVALID)", s);
+    if ((s = cm_set_log_callback(NULL, 3, NULL)) != CM_OK) return fail("removing the log callback", s);
 
     static float gray[3][W * H];
     static cm_observation obs[3][200];

@@ -142,7 +142,8 @@ impl MetricSums {
 }
 
 /// Depth metrics (metres; delta1 and coverage as fractions in [0, 1]).
-#[derive(Clone, Copy, Debug, PartialEq)]
+// Serialised by serde_json, which writes NaN (no covered pixel) as null.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct DepthMetrics {
     /// Mean |pred - gt| over covered pixels.
     pub mae: f64,
@@ -157,11 +158,12 @@ pub struct DepthMetrics {
     pub covered_pixels: u64,
     pub valid_pixels: u64,
     /// MAE per [`PixelClass`] (in [`PixelClass::ALL`] order), when every image came with classes.
+    #[serde(skip_serializing_if = "Option::is_none", serialize_with = "classes_by_name")]
     pub classes: Option<[ClassMetrics; 4]>,
 }
 
 /// The metrics of one pixel class.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct ClassMetrics {
     /// Mean |pred - gt| over the class's covered pixels (m); `None` when none is covered.
     pub mae: Option<f64>,
@@ -177,33 +179,16 @@ impl DepthMetrics {
     }
 
     /// The JSON object of DESIGN.md (`mae`, `rmse`, `absrel`, `delta1`, `coverage`; NaN as null) plus
-    /// the pixel counts.
+    /// the pixel counts and, when classified, `classes` by name.
     pub fn to_json(&self) -> serde_json::Value {
-        let num = |x: f64| {
-            if x.is_finite() {
-                serde_json::json!(x)
-            } else {
-                serde_json::Value::Null
-            }
-        };
-        let mut json = serde_json::json!({
-            "mae": num(self.mae),
-            "rmse": num(self.rmse),
-            "absrel": num(self.absrel),
-            "delta1": num(self.delta1),
-            "coverage": num(self.coverage),
-            "covered_pixels": self.covered_pixels,
-            "valid_pixels": self.valid_pixels,
-        });
-        if let Some(classes) = &self.classes {
-            let mut by_name = serde_json::Map::new();
-            for (class, m) in PixelClass::ALL.iter().zip(classes) {
-                by_name.insert(class.name().into(), serde_json::json!({"mae": m.mae, "pixels": m.pixels, "covered_pixels": m.covered_pixels}));
-            }
-            json["classes"] = serde_json::Value::Object(by_name);
-        }
-        json
+        serde_json::to_value(self).expect("metrics serialise")
     }
+}
+
+/// `classes` as an object keyed by [`PixelClass::name`].
+fn classes_by_name<S: serde::Serializer>(classes: &Option<[ClassMetrics; 4]>, s: S) -> std::result::Result<S::Ok, S::Error> {
+    let classes = classes.as_ref().expect("skipped when None");
+    s.collect_map(PixelClass::ALL.iter().map(|c| c.name()).zip(classes))
 }
 
 /// Metrics of one prediction against one ground truth.

@@ -77,23 +77,45 @@ impl EvalReport {
     /// The JSON of DESIGN.md: `{"dataset", "frames", "noise", "points", "methods": {NAME: {"mae",
     /// "rmse", "absrel", "delta1", "coverage", ...}}, ...}`.
     pub fn to_json(&self) -> serde_json::Value {
-        let mut methods = serde_json::Map::new();
-        for (name, m) in &self.methods {
-            methods.insert(name.clone(), m.to_json());
-        }
-        serde_json::json!({
-            "dataset": self.dataset,
-            "sequence": self.sequence,
-            "frames": self.frames,
-            "points_source": self.points_source,
-            "noise": if self.points_source == "simulated" { self.noise.name() } else { "real" },
-            "points": self.points,
-            "mean_points": self.mean_points,
-            "seed": self.seed,
-            "resolution": [self.width, self.height],
-            "interp_method": INTERP_BASELINE.name(),
-            "methods": serde_json::Value::Object(methods),
-        })
+        let json = EvalReportJson {
+            dataset: &self.dataset,
+            sequence: &self.sequence,
+            frames: self.frames,
+            points_source: &self.points_source,
+            noise: if self.points_source == "simulated" { self.noise.name() } else { "real" },
+            points: self.points,
+            mean_points: self.mean_points,
+            seed: self.seed,
+            resolution: [self.width, self.height],
+            interp_method: INTERP_BASELINE.name(),
+            methods: Methods(&self.methods),
+        };
+        serde_json::to_value(json).expect("a report serialises")
+    }
+}
+
+/// [`EvalReport`] as DESIGN.md writes it.
+#[derive(serde::Serialize)]
+struct EvalReportJson<'a> {
+    dataset: &'a str,
+    sequence: &'a str,
+    frames: usize,
+    points_source: &'a str,
+    noise: &'static str,
+    points: usize,
+    mean_points: f64,
+    seed: u64,
+    resolution: [u32; 2],
+    interp_method: &'static str,
+    methods: Methods<'a>,
+}
+
+/// The methods as an object keyed by name.
+struct Methods<'a>(&'a [(String, DepthMetrics)]);
+
+impl serde::Serialize for Methods<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_map(self.0.iter().map(|(name, m)| (name, m)))
     }
 }
 

@@ -13,6 +13,10 @@ use crate::mapper::{Mapper, MapperOptions, Refinement, WindowSubmission};
 use crate::net::{embedded_weights, Weights};
 use crate::Error;
 
+mod log;
+
+pub use self::log::{cm_set_log_callback, CmLogCallback};
+
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CmStatus {

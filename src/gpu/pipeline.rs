@@ -132,6 +132,16 @@ pub fn with_constants(template: &str, constants: &[(&str, u32)]) -> String {
     src
 }
 
+/// A kernel's cache key derived from its constants (`name_H192_W256_NC32`), so that two variants
+/// differ in their key exactly when they differ in a constant.
+pub fn constants_key(name: &str, constants: &[(&str, u32)]) -> String {
+    let mut key = name.to_string();
+    for (c, v) in constants {
+        write!(key, "_{c}{v}").unwrap();
+    }
+    key
+}
+
 /// Parses and validates WGSL with naga (the same front end wgpu uses).
 pub fn validate_wgsl(name: &str, source: &str) -> Result<naga::Module> {
     let module = naga::front::wgsl::parse_str(source)

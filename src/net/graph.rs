@@ -2,7 +2,7 @@
 //! weights_tools/ARCHITECTURE.md): parsing, shape inference, code dependence and the affinity check
 //! that makes `p(c) = p0 + J c` exact.
 
-use serde_json::Value;
+use serde::Deserialize;
 
 use crate::gpu::Shape;
 use crate::{Error, Result};
@@ -63,58 +63,96 @@ fn err(what: impl Into<String>, problem: impl Into<String>) -> Error {
     Error::weights(format!("codemapping.arch {}", what.into()), problem)
 }
 
-fn field<'a>(v: &'a Value, key: &str, ctx: &str) -> Result<&'a Value> {
-    v.get(key).ok_or_else(|| err(ctx, format!("field '{key}' is missing")))
+/// The graph as ARCHITECTURE.md writes it, before its meaning is checked.
+#[derive(Deserialize)]
+struct ArchJson {
+    input: InputJson,
+    code: CodeJson,
+    nodes: Vec<NodeJson>,
+    outputs: OutputsJson,
 }
 
-fn uint(v: &Value, key: &str, ctx: &str) -> Result<u32> {
-    field(v, key, ctx)?
-        .as_u64()
-        .filter(|&x| x > 0 && x <= u32::MAX as u64)
-        .map(|x| x as u32)
-        .ok_or_else(|| err(ctx, format!("field '{key}' must be a positive integer")))
+#[derive(Deserialize)]
+struct InputJson {
+    name: String,
+    channels: u32,
+    height: u32,
+    width: u32,
 }
 
-fn string(v: &Value, key: &str, ctx: &str) -> Result<String> {
-    field(v, key, ctx)?.as_str().map(str::to_string).ok_or_else(|| err(ctx, format!("field '{key}' must be a string")))
+#[derive(Deserialize)]
+struct CodeJson {
+    name: String,
+    size: u32,
 }
 
-fn activation(v: &Value, ctx: &str) -> Result<Activation> {
-    let s = string(v, "act", ctx)?;
+/// One node: the fields every op has, and those of some ops (checked per op).
+#[derive(Deserialize)]
+struct NodeJson {
+    name: String,
+    op: String,
+    inputs: Vec<String>,
+    out_channels: Option<u32>,
+    out_features: Option<u32>,
+    kernel: Option<u32>,
+    stride: Option<u32>,
+    act: Option<String>,
+    mode: Option<String>,
+    shape: Option<Vec<u64>>,
+    weight: Option<String>,
+    bias: Option<String>,
+}
+
+#[derive(Deserialize)]
+struct OutputsJson {
+    prox: Vec<String>,
+    log_b: Vec<String>,
+}
+
+/// A field that `ctx`'s op needs.
+fn required<T: Clone>(v: &Option<T>, key: &str, ctx: &str) -> Result<T> {
+    v.clone().ok_or_else(|| err(ctx, format!("field '{key}' is missing")))
+}
+
+fn positive(v: &Option<u32>, key: &str, ctx: &str) -> Result<u32> {
+    let x = required(v, key, ctx)?;
+    if x == 0 {
+        return Err(err(ctx, format!("field '{key}' must be a positive integer")));
+    }
+    Ok(x)
+}
+
+fn activation(n: &NodeJson, ctx: &str) -> Result<Activation> {
+    let s = required(&n.act, "act", ctx)?;
     Activation::parse(&s).ok_or_else(|| err(ctx, format!("unknown activation '{s}' (none, relu, sigmoid)")))
 }
 
 impl Architecture {
     pub fn parse(json: &str) -> Result<Architecture> {
-        let v: Value = serde_json::from_str(json).map_err(|e| err("", format!("is not valid JSON: {e}")))?;
-        let input = field(&v, "input", "")?;
-        let input_name = string(input, "name", "input")?;
+        let v: ArchJson = serde_json::from_str(json).map_err(|e| err("", format!("is not valid JSON of the architecture graph: {e}")))?;
+        let input_name = v.input.name;
         let (input_channels, input_height, input_width) =
-            (uint(input, "channels", "input")?, uint(input, "height", "input")?, uint(input, "width", "input")?);
-        let code = field(&v, "code", "")?;
-        let code_name = string(code, "name", "code")?;
-        let code_size = uint(code, "size", "code")?;
+            (positive(&Some(v.input.channels), "channels", "input")?, positive(&Some(v.input.height), "height", "input")?, positive(&Some(v.input.width), "width", "input")?);
+        let code_name = v.code.name;
+        let code_size = positive(&Some(v.code.size), "size", "code")?;
 
-        let node_values = field(&v, "nodes", "")?.as_array().ok_or_else(|| err("nodes", "must be a list"))?;
-        let mut nodes: Vec<Node> = Vec::with_capacity(node_values.len());
+        let mut nodes: Vec<Node> = Vec::with_capacity(v.nodes.len());
         let input_shape = Shape::new(1, input_channels, input_height, input_width);
         let code_shape = Shape::new(1, code_size, 1, 1);
-        for nv in node_values {
-            let name = string(nv, "name", "node")?;
+        for nv in &v.nodes {
+            let name = nv.name.clone();
             let ctx = format!("node '{name}'");
             if name == input_name || name == code_name || nodes.iter().any(|n| n.name == name) {
                 return Err(err(&ctx, "name is used twice"));
             }
-            let input_names = field(nv, "inputs", &ctx)?.as_array().ok_or_else(|| err(&ctx, "'inputs' must be a list"))?;
             let mut inputs = Vec::new();
-            for iv in input_names {
-                let s = iv.as_str().ok_or_else(|| err(&ctx, "inputs must be names"))?;
-                let src = if s == input_name {
+            for s in &nv.inputs {
+                let src = if *s == input_name {
                     Source::Input
-                } else if s == code_name {
+                } else if *s == code_name {
                     Source::Code
                 } else {
-                    let i = nodes.iter().position(|n| n.name == s).ok_or_else(|| {
+                    let i = nodes.iter().position(|n| n.name == *s).ok_or_else(|| {
                         err(&ctx, format!("input '{s}' is not an earlier node (nodes must be in execution order)"))
                     })?;
                     Source::Node(i)
@@ -137,35 +175,37 @@ impl Architecture {
                 }
                 Ok(())
             };
-            let op_name = string(nv, "op", &ctx)?;
-            let bias = nv.get("bias").and_then(|b| b.as_str()).map(str::to_string);
-            let (op, shape) = match op_name.as_str() {
+            let bias = nv.bias.clone();
+            let (op, shape) = match nv.op.as_str() {
                 "conv2d" => {
                     arity(1)?;
-                    let kernel = uint(nv, "kernel", &ctx)?;
-                    let stride = uint(nv, "stride", &ctx)?;
+                    let kernel = positive(&nv.kernel, "kernel", &ctx)?;
+                    let stride = positive(&nv.stride, "stride", &ctx)?;
                     if kernel != 1 && kernel != 3 {
                         return Err(err(&ctx, format!("kernel {kernel} is not supported (1 or 3)")));
                     }
                     if stride != 1 && stride != 2 {
                         return Err(err(&ctx, format!("stride {stride} is not supported (1 or 2)")));
                     }
-                    let out_channels = uint(nv, "out_channels", &ctx)?;
+                    let out_channels = positive(&nv.out_channels, "out_channels", &ctx)?;
                     let s = shape_of(inputs[0]);
                     let (h, w) = super::layers::conv2d::out_size(s.h, s.w, kernel, stride);
-                    let op = Op::Conv2d { out_channels, kernel, stride, act: activation(nv, &ctx)?, weight: string(nv, "weight", &ctx)?, bias };
+                    let op = Op::Conv2d { out_channels, kernel, stride, act: activation(nv, &ctx)?, weight: required(&nv.weight, "weight", &ctx)?, bias };
                     (op, Shape::new(1, out_channels, h, w))
                 }
                 "linear" => {
                     arity(1)?;
-                    let out_features = uint(nv, "out_features", &ctx)?;
-                    (Op::Linear { out_features, weight: string(nv, "weight", &ctx)?, bias }, Shape::new(1, out_features, 1, 1))
+                    let out_features = positive(&nv.out_features, "out_features", &ctx)?;
+                    (Op::Linear { out_features, weight: required(&nv.weight, "weight", &ctx)?, bias }, Shape::new(1, out_features, 1, 1))
                 }
                 "reshape" => {
                     arity(1)?;
-                    let dims = field(nv, "shape", &ctx)?.as_array().filter(|a| a.len() == 3).ok_or_else(|| err(&ctx, "'shape' must be [C, H, W]"))?;
+                    let dims = required(&nv.shape, "shape", &ctx)?;
+                    if dims.len() != 3 {
+                        return Err(err(&ctx, "'shape' must be [C, H, W]"));
+                    }
                     // Each entry a u32 (no silent truncation), the product in u64 (no overflow).
-                    let d: Vec<u32> = dims.iter().map(|x| x.as_u64().filter(|&v| v <= u32::MAX as u64).unwrap_or(0) as u32).collect();
+                    let d: Vec<u32> = dims.iter().map(|&x| if x <= u32::MAX as u64 { x as u32 } else { 0 }).collect();
                     if d.contains(&0) {
                         return Err(err(&ctx, "'shape' entries must be positive integers below 2^32"));
                     }
@@ -177,7 +217,7 @@ impl Architecture {
                 }
                 "upsample2x" => {
                     arity(1)?;
-                    let mode = match string(nv, "mode", &ctx)?.as_str() {
+                    let mode = match required(&nv.mode, "mode", &ctx)?.as_str() {
                         "nearest" => Upsample::Nearest,
                         "bilinear" => Upsample::Bilinear,
                         m => return Err(err(&ctx, format!("unknown upsampling mode '{m}'"))),
@@ -251,19 +291,11 @@ impl Architecture {
             nodes.push(Node { name, op, inputs, shape, code_dependent });
         }
 
-        let outputs = field(&v, "outputs", "")?;
-        let list = |key: &str| -> Result<Vec<usize>> {
-            let names = field(outputs, key, "outputs")?.as_array().ok_or_else(|| err("outputs", format!("'{key}' must be a list")))?;
-            names
-                .iter()
-                .map(|n| {
-                    let s = n.as_str().unwrap_or("");
-                    nodes.iter().position(|x| x.name == s).ok_or_else(|| err("outputs", format!("'{s}' is not a node")))
-                })
-                .collect()
+        let list = |names: &[String]| -> Result<Vec<usize>> {
+            names.iter().map(|s| nodes.iter().position(|x| x.name == *s).ok_or_else(|| err("outputs", format!("'{s}' is not a node")))).collect()
         };
-        let prox = list("prox")?;
-        let log_b = list("log_b")?;
+        let prox = list(&v.outputs.prox)?;
+        let log_b = list(&v.outputs.log_b)?;
         if prox.is_empty() || prox.len() != log_b.len() {
             return Err(err("outputs", "needs one or more levels, as many 'prox' as 'log_b'"));
         }

@@ -2,7 +2,9 @@
 //! decoder is affine in the code; it replaces a second forward pass after the optimisation.
 
 use crate::gpu::common::flat_workgroups;
-use crate::gpu::{with_constants, GpuContext, Recorder, Tensor};
+use crate::gpu::{constants_key, GpuContext, Recorder, Tensor};
+
+use super::warp::{assemble, Snippets};
 use crate::{Error, Result};
 
 const SRC: &str = include_str!("../../wgsl/optim/decode.wgsl");
@@ -36,12 +38,11 @@ pub fn record_decode_depth(
     if !(avg_depth.is_finite() && avg_depth > 0.0) {
         return Err(Error::invalid("average depth", format!("{avg_depth} (must be finite and > 0)")));
     }
-    let len = s.hw() as u32;
-    let key = format!("decode_depth_{len}_{nc}_{:08x}", avg_depth.to_bits());
-    let kernel = ctx.kernel(&key, || {
-        format!("const AVG_DEPTH: f32 = {avg_depth:?}f;\n{}", with_constants(SRC, &[("LEN", len), ("NC", nc)]))
-    })?;
-    rec.dispatch(&kernel, &[p0, jacobian, code, depth], flat_workgroups(len))
+    let constants = [("H", s.h), ("W", s.w), ("NC", nc)];
+    let key = format!("{}_a{:08x}", constants_key("decode", &constants), avg_depth.to_bits());
+    let snippets = Snippets { decoded: &["i"], ..Snippets::default() };
+    let kernel = ctx.kernel(&key, || format!("const AVG_DEPTH: f32 = {avg_depth:?}f;\n{}", assemble(SRC, snippets, &constants)))?;
+    rec.dispatch(&kernel, &[p0, jacobian, code, depth], flat_workgroups(s.hw() as u32))
 }
 
 /// Plain-Rust reference of [`record_decode_depth`] (f64).

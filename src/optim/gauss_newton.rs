@@ -7,9 +7,8 @@
 //!
 //! Matched keypoints add the reprojection factor (32 x 32 block).
 //!
-//! Levenberg-Marquardt step control keeps only steps that lower the window's cost. The caller
-//! ([`super::window::record_optimise_window`]) runs the pyramid's levels in turn and chooses the
-//! window ([`super::window::select_window`]).
+//! Levenberg-Marquardt step control keeps only steps that lower the window's cost. The window
+//! stage above this file chooses the keyframes and runs the pyramid's levels in turn.
 
 use crate::gpu::common::record_fill;
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};

@@ -2,11 +2,11 @@
 //! weights and Jacobian rows w.r.t. the reference keyframe's code (`wgsl/optim/photometric.wgsl`),
 //! the image level it samples (`wgsl/optim/sobel.wgsl`), and their plain-Rust references.
 
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{constants_key, with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use super::warp::PairParams;
-use super::warp::{check_grid_step, factor_source, inside_ref, robust_weight_ref, sample_grid, warp_ref};
+use super::warp::{assemble, check_grid_step, inside_ref, robust_weight_ref, sample_grid, warp_ref, Snippets};
 use super::{check_factor_shapes, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
@@ -75,9 +75,9 @@ pub fn record_photometric(
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
-    let kernel = ctx.kernel(&format!("photometric_{h}x{w}_nc{nc}_s{step}"), || {
-        factor_source(PHOTOMETRIC_SRC, &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)])
-    })?;
+    let constants = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)];
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
+    let kernel = ctx.kernel(&constants_key("photometric", &constants), || assemble(PHOTOMETRIC_SRC, snippets, &constants))?;
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 

@@ -3,11 +3,11 @@
 //! keypoint warped into j against the keypoint in j; two residuals per match, a Jacobian w.r.t.
 //! code i. With its plain-Rust reference.
 
-use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{constants_key, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::Observation;
 use crate::{Error, Result};
 
-use super::warp::{factor_source, inside_ref, robust_weight_ref, warp_ref, PairParams};
+use super::warp::{assemble, inside_ref, robust_weight_ref, warp_ref, PairParams, Snippets};
 use super::{check_factor_shapes, FactorOutputs};
 
 const REPROJECTION_SRC: &str = include_str!("../../wgsl/optim/reprojection.wgsl");
@@ -76,9 +76,9 @@ pub fn record_reprojection(
     let expected = format!("{nm} matches on a {w}x{h} level, {nc} code values");
     check_factor_shapes("reprojection", &expected, &checks)?;
     check_factor_shapes("reprojection", &expected, &out.shape_checks(n, nc as usize))?;
-    let kernel = ctx.kernel(&format!("reprojection_{h}x{w}_nc{nc}_m{nm}"), || {
-        factor_source(REPROJECTION_SRC, &[("H", h), ("W", w), ("NC", nc), ("NM", nm)])
-    })?;
+    let constants = [("H", h), ("W", w), ("NC", nc), ("NM", nm)];
+    let snippets = Snippets { warp: true, grid: false, decoded: &["i"] };
+    let kernel = ctx.kernel(&constants_key("reprojection", &constants), || assemble(REPROJECTION_SRC, snippets, &constants))?;
     rec.dispatch(&kernel, &[p0_i, jac_i, code_i, matches, pair, out.rows, out.res, out.wts], [nm.div_ceil(64), 1, 1])
 }
 

@@ -1,4 +1,5 @@
-//! What the factor kernels share (`wgsl/optim/warp.wgsl`, prepended to each): the warp of a pixel
+//! What the factor kernels share: the WGSL snippets they are assembled from ([`assemble`]: the
+//! decode sum, the sample grid and `wgsl/optim/warp.wgsl`), and from the last the warp of a pixel
 //! of keyframe i into keyframe j at a proximity, its derivative w.r.t. depth, the bilinear-interior
 //! test and the robust weight; and the same in plain Rust (f64) for the references. Also what every
 //! factor's host side shares: the per-pair constants ([`PairParams`]) and the sample grid.
@@ -7,11 +8,38 @@ use crate::gpu::{GpuContext, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
-pub(crate) const WARP_SRC: &str = include_str!("../../wgsl/optim/warp.wgsl");
+const WARP_SRC: &str = include_str!("../../wgsl/optim/warp.wgsl");
+const DECODE_SUM_SRC: &str = include_str!("../../wgsl/optim/decode_sum.wgsl");
+const SAMPLE_GRID_SRC: &str = include_str!("../../wgsl/optim/sample_grid.wgsl");
 
-/// A factor kernel's source: the shared warp code, then the kernel, with its constants.
-pub(crate) fn factor_source(kernel: &str, constants: &[(&str, u32)]) -> String {
-    crate::gpu::with_constants(&format!("{WARP_SRC}\n{kernel}"), constants)
+/// The WGSL snippets a kernel is assembled from, prepended in this order.
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct Snippets {
+    /// The pair uniform, the warp and the robust weight (`warp.wgsl`).
+    pub warp: bool,
+    /// The sample grid (`sample_grid.wgsl`).
+    pub grid: bool,
+    /// The decode sum `prox_<role>(pix)` for each keyframe role, "i" or "j" (`decode_sum.wgsl`).
+    pub decoded: &'static [&'static str],
+}
+
+/// A kernel's source: its constants, the snippets it uses, then the kernel.
+pub(crate) fn assemble(kernel: &str, snippets: Snippets, constants: &[(&str, u32)]) -> String {
+    let mut src = String::new();
+    if snippets.warp {
+        src += WARP_SRC;
+        src += "\n";
+    }
+    if snippets.grid {
+        src += SAMPLE_GRID_SRC;
+        src += "\n";
+    }
+    for role in snippets.decoded {
+        src += &DECODE_SUM_SRC.replace("_KF", &format!("_{role}"));
+        src += "\n";
+    }
+    src += kernel;
+    crate::gpu::with_constants(&src, constants)
 }
 
 /// The per-pair constants of the photometric kernel (its uniform `Pair`), built on the host in f64.

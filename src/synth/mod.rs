@@ -70,7 +70,7 @@ impl SynthOptions {
 }
 
 /// Per-run summary (also written as `synth.json`).
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct SynthReport {
     pub scenes: u32,
     pub frames: u32,
@@ -84,11 +84,7 @@ pub struct SynthReport {
 
 impl SynthReport {
     pub fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({
-            "scenes": self.scenes, "frames": self.frames, "texture_images": self.texture_images,
-            "valid_fraction": self.valid_fraction, "depth_min_m": self.depth_min_m,
-            "depth_median_m": self.depth_median_m, "depth_max_m": self.depth_max_m, "seconds": self.seconds,
-        })
+        serde_json::to_value(self).expect("a report of numbers serialises")
     }
 }
 

@@ -1,24 +1,21 @@
 // Depth at a code (the decoder is affine in it): p = p0 + sum_k J_k c_k, d = a / p - a, and 0 where
 // p is outside (0, 1] (as proximity.wgsl's ToDepth). The code's depth without a second forward pass.
-// Host-prepended constants: LEN (pixels), NC (code size), AVG_DEPTH (f32).
-// Layouts: p0 [LEN]; jac [NC, LEN]; code [NC]; depth [LEN]. dispatch (ceil(LEN / 256), 1, 1) folded
-// into 2-D as fill.wgsl does.
+// Host-prepended constants: H, W, NC (code size), AVG_DEPTH (f32), and decode_sum.wgsl.
+// Layouts: p0_i [H, W]; jac_i [NC, H, W]; code_i [NC]; depth [H, W]. dispatch (ceil(H W / 256), 1, 1)
+// folded into 2-D as fill.wgsl does.
 
-@group(0) @binding(0) var<storage, read> p0: array<f32>;
-@group(0) @binding(1) var<storage, read> jac: array<f32>;
-@group(0) @binding(2) var<storage, read> code: array<f32>;
+@group(0) @binding(0) var<storage, read> p0_i: array<f32>;
+@group(0) @binding(1) var<storage, read> jac_i: array<f32>;
+@group(0) @binding(2) var<storage, read> code_i: array<f32>;
 @group(0) @binding(3) var<storage, read_write> depth: array<f32>;
 
 @compute @workgroup_size(256, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = gid.y * nwg.x * 256u + gid.x;
-    if (i >= LEN) {
+    if (i >= H * W) {
         return;
     }
-    var p = p0[i];
-    for (var k = 0u; k < NC; k++) {
-        p += jac[k * LEN + i] * code[k];
-    }
+    let p = prox_i(i);
     var d = 0.0;
     if (p > 0.0 && p <= 1.0) {
         d = AVG_DEPTH / p - AVG_DEPTH;

@@ -6,7 +6,8 @@
 // It couples both codes: row = [dr/dc_i, dr/dc_j] (2 NC values), weight = factor weight x Huber min(1, delta/|r|).
 // Invalid samples (proximity outside (0, 1], behind the camera, outside the valid border) get
 // r = 0, w = 0, a zero row. Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row /
-// column), and warp.wgsl (the uniform `pair`, the warp).
+// column), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for
+// keyframes i and j.
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
 
@@ -21,27 +22,17 @@
 @group(0) @binding(8) var<storage, read_write> res: array<f32>;
 @group(0) @binding(9) var<storage, read_write> wts: array<f32>;
 
-fn prox_j(pix: u32) -> f32 {
-    var p = p0_j[pix];
-    for (var k = 0u; k < NC; k++) {
-        p = fma(jac_j[k * H * W + pix], code_j[k], p);
-    }
-    return p;
-}
-
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= SW || gid.y >= SH) {
         return;
     }
     let s = gid.y * SW + gid.x;
-    let u = STEP / 2u + gid.x * STEP;
-    let v = STEP / 2u + gid.y * STEP;
+    let uv = grid_pixel(gid.xy);
+    let u = uv.x;
+    let v = uv.y;
     let pix = v * W + u;
-    var p = p0_i[pix];
-    for (var k = 0u; k < NC; k++) {
-        p = fma(jac_i[k * H * W + pix], code_i[k], p);
-    }
+    let p = prox_i(pix);
     let wp = warp(f32(u), f32(v), p);
     var valid = wp.ok && inside(wp.uv);
     var r = 0.0;
@@ -66,7 +57,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         let dpj = vec2<f32>(mix(q01 - q00, q11 - q10, fv), mix(q10 - q00, q11 - q01, fu));
         valid = pj > 0.0 && pj <= 1.0;
         if (valid) {
-            let a = pair.params.x;
+            let a = pair.avg_depth;
             r = a / (wp.y.z + a) - pj;
             let dr_dd = -a / ((wp.y.z + a) * (wp.y.z + a)) * wp.r_ray.z - dot(dpj, wp.duv_dd);
             si = dr_dd * (-a / (p * p));

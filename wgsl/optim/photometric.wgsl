@@ -7,14 +7,14 @@
 // lands behind the camera or outside the valid border of I_j (bilinear neighbours inside) get
 // e = 0, w = 0 and a zero row: the residual vector keeps one entry per grid sample, in raster order.
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), and
-// warp.wgsl (the uniform `pair`, the warp).
-// Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0 [H, W]; jac_i [NC, H, W];
+// warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for keyframe i.
+// Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i [H, W]; jac_i [NC, H, W];
 // rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
 
 @group(0) @binding(0) var<storage, read> img_i: array<f32>;
 @group(0) @binding(1) var<storage, read> img_j: array<f32>;
-@group(0) @binding(2) var<storage, read> p0: array<f32>;
+@group(0) @binding(2) var<storage, read> p0_i: array<f32>;
 @group(0) @binding(3) var<storage, read> jac_i: array<f32>;
 @group(0) @binding(4) var<storage, read> code_i: array<f32>;
 @group(0) @binding(5) var<uniform> pair: Pair;
@@ -40,13 +40,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     let s_out = gid.y * SW + gid.x;
-    let u = STEP / 2u + gid.x * STEP;
-    let v = STEP / 2u + gid.y * STEP;
+    let uv = grid_pixel(gid.xy);
+    let u = uv.x;
+    let v = uv.y;
     let pix = v * W + u;
-    var p = p0[pix];
-    for (var k = 0u; k < NC; k++) {
-        p = fma(jac_i[k * H * W + pix], code_i[k], p);
-    }
+    let p = prox_i(pix);
     let wp = warp(f32(u), f32(v), p);
     let valid = wp.ok && inside(wp.uv);
     var e = 0.0;
@@ -56,7 +54,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         e = img_i[pix] - bilinear(0u, wp.uv.x, wp.uv.y);
         let grad = vec2<f32>(bilinear(1u, wp.uv.x, wp.uv.y), bilinear(2u, wp.uv.x, wp.uv.y));
         // de/dp = -(grad . dx'/dd) . dd/dp, dd/dp = -a / p^2
-        s = dot(grad, wp.duv_dd) * pair.params.x / (p * p);
+        s = dot(grad, wp.duv_dd) * pair.avg_depth / (p * p);
         w = robust_weight(abs(e));
     }
     for (var k = 0u; k < NC; k++) {

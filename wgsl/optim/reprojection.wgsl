@@ -6,9 +6,10 @@
 //   dr/dc_i = dpi/dY . R_ji K^-1 (x_i, 1) . (-a/p^2) . bilinear(J_i) at x_i,
 // one Huber weight min(1, delta / |r|) (on the 2-D error) x factor weight for both residuals.
 // Matches are given in level-0 pixels (u_i, v_i, u_j, v_j) and scaled to this level by
-// u_l = (u + 0.5) s - 0.5 with s = pair.params.w. Matches whose keypoint in i is outside the
+// u_l = (u + 0.5) s - 0.5 with s = pair.level_scale. Matches whose keypoint in i is outside the
 // bilinear interior, whose proximity is invalid or whose warp lands behind the camera get zero
-// rows, residuals and weights. Host-prepended constants: H, W, NC, NM (matches), and warp.wgsl.
+// rows, residuals and weights. Host-prepended constants: H, W, NC, NM (matches), warp.wgsl and
+// decode_sum.wgsl for keyframe i.
 // Layouts: matches [NM, 4]; rows [2 NM, NC]; res, wts [2 NM]. dispatch (ceil(NM / 64), 1, 1).
 
 
@@ -21,21 +22,13 @@
 @group(0) @binding(6) var<storage, read_write> res: array<f32>;
 @group(0) @binding(7) var<storage, read_write> wts: array<f32>;
 
-fn prox_i(pix: u32) -> f32 {
-    var p = p0_i[pix];
-    for (var k = 0u; k < NC; k++) {
-        p = fma(jac_i[k * H * W + pix], code_i[k], p);
-    }
-    return p;
-}
-
 @compute @workgroup_size(64, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let m = gid.x;
     if (m >= NM) {
         return;
     }
-    let sc = pair.params.w;
+    let sc = pair.level_scale;
     let mt = matches[m];
     let ui = (mt.x + 0.5) * sc - 0.5;
     let vi = (mt.y + 0.5) * sc - 0.5;
@@ -58,7 +51,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         valid = wp.ok;
         if (valid) {
             r = wp.uv - uvj;
-            s = wp.duv_dd * (-pair.params.x / (p * p));
+            s = wp.duv_dd * (-pair.avg_depth / (p * p));
             w = robust_weight(length(r));
         }
     }

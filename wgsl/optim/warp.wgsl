@@ -9,8 +9,13 @@ struct Pair {
     r2: vec4<f32>,
     // fx, fy, cx, cy at this level.
     intrinsics: vec4<f32>,
-    // avg_depth a, Huber delta, factor weight (multiplies the Huber weight), level scale.
-    params: vec4<f32>,
+    // The proximity constant a.
+    avg_depth: f32,
+    huber_delta: f32,
+    // The factor's weight (multiplies the Huber weight).
+    weight: f32,
+    // Pixel scale from level 0 to this level (the reprojection factor's keypoints).
+    level_scale: f32,
 }
 
 struct Warp {
@@ -27,7 +32,7 @@ struct Warp {
 
 // Warps pixel (u, v) of i, at proximity p, into j: d = a/p - a, y = R_ji d K^-1 (u, v, 1) + t_ji.
 fn warp(u: f32, v: f32, p: f32) -> Warp {
-    let a = pair.params.x;
+    let a = pair.avg_depth;
     let fx = pair.intrinsics.x;
     let fy = pair.intrinsics.y;
     let cx = pair.intrinsics.z;
@@ -55,6 +60,6 @@ fn inside(uv: vec2<f32>) -> bool {
 
 // Huber weight of a residual of magnitude n, times the factor weight.
 fn robust_weight(n: f32) -> f32 {
-    let delta = pair.params.y;
-    return select(delta / n, 1.0, n <= delta) * pair.params.z;
+    let delta = pair.huber_delta;
+    return select(delta / n, 1.0, n <= delta) * pair.weight;
 }

@@ -226,7 +226,7 @@ pub struct PreparedSample {
 }
 
 /// One written shard.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct ShardInfo {
     pub file: String,
     pub samples: usize,
@@ -234,8 +234,9 @@ pub struct ShardInfo {
 }
 
 /// What [`make_training_shards`] wrote.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct ShardSummary {
+    #[serde(serialize_with = "path_as_text")]
     pub out_dir: PathBuf,
     pub shards: Vec<ShardInfo>,
     pub frames: usize,
@@ -251,20 +252,15 @@ pub struct ShardSummary {
     pub metadata: serde_json::Value,
 }
 
+/// A path as the text a user reads (lossy for non-UTF-8 names, never an error).
+fn path_as_text<S: serde::Serializer>(path: &std::path::Path, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(&path.display().to_string())
+}
+
 impl ShardSummary {
     /// A JSON report (for the command line).
     pub fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({
-            "out_dir": self.out_dir.display().to_string(),
-            "frames": self.frames,
-            "samples": self.samples,
-            "cropped": self.cropped,
-            "mean_points": self.mean_points,
-            "min_points": self.min_points,
-            "bytes": self.bytes,
-            "shards": self.shards.iter().map(|s| serde_json::json!({"file": s.file, "samples": s.samples, "bytes": s.bytes})).collect::<Vec<_>>(),
-            "metadata": self.metadata,
-        })
+        serde_json::to_value(self).expect("a summary of numbers and names serialises")
     }
 }
 
