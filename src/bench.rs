@@ -221,7 +221,8 @@ pub fn time_tsdf_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Resu
     let k = Intrinsics::new(262.5, 262.5, 127.5, 95.5, 256, 192)?;
     let depth: Vec<f32> = (0..256 * 192).map(|i| 1.0 + 2.0 * (i % 256) as f32 / 255.0).collect();
     let depth = crate::gpu::Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, 192, 256), &depth)?;
-    median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, None, &k, &Pose::IDENTITY, Sign::Add))
+    let gray = crate::gpu::Tensor::upload(ctx, depth.shape, &vec![0.5; 256 * 192])?;
+    median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, None, &gray, &k, &Pose::IDENTITY, Sign::Add))
 }
 
 /// Median milliseconds of one voxel-block integration of the [`time_tsdf_integrate`] depth map
@@ -234,5 +235,6 @@ pub fn time_tsdf_blocks_integrate(ctx: &GpuContext, warmup: usize, runs: usize) 
     let k = Intrinsics::new(262.5, 262.5, 127.5, 95.5, 256, 192)?;
     let host: Vec<f32> = (0..256 * 192).map(|i| 1.0 + 2.0 * (i % 256) as f32 / 255.0).collect();
     let depth = crate::gpu::Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, 192, 256), &host)?;
-    median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, &host, None, &k, &Pose::IDENTITY, Sign::Add))
+    let gray = crate::gpu::Tensor::upload(ctx, depth.shape, &vec![0.5; 256 * 192])?;
+    median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, &host, None, &gray, &k, &Pose::IDENTITY, Sign::Add))
 }

@@ -359,7 +359,8 @@ fn fuse(mut args: Args) -> Result<()> {
     for i in 0..n {
         let f = to_network_resolution(&dataset.frame(i)?)?;
         let depth: Vec<f32> = f.depth.data.iter().map(|&d| if d > 0.0 && d <= max_depth { d } else { 0.0 }).collect();
-        let t = codemapping::gpu::Tensor::upload(&ctx, codemapping::gpu::Shape::new(1, 1, f.depth.height, f.depth.width), &depth)?;
+        let shape = codemapping::gpu::Shape::new(1, 1, f.depth.height, f.depth.width);
+        let (t, gray) = (codemapping::gpu::Tensor::upload(&ctx, shape, &depth)?, codemapping::gpu::Tensor::upload(&ctx, shape, &f.gray.data)?);
         if let Some(d) = &dump {
             // The exact input, for another fusion implementation (16-bit PNG, metres = value / 5000).
             let file = d.join(format!("{i:06}.png"));
@@ -371,7 +372,7 @@ fn fuse(mut args: Args) -> Result<()> {
         ctx.wait()?;
         let t0 = std::time::Instant::now();
         let mut rec = ctx.recorder("fuse");
-        volume.record_integrate(&ctx, &mut rec, &t, &depth, None, &f.intrinsics, &f.pose, Sign::Add)?;
+        volume.record_integrate(&ctx, &mut rec, &t, &depth, None, &gray, &f.intrinsics, &f.pose, Sign::Add)?;
         rec.submit();
         ctx.wait()?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);

@@ -1,7 +1,9 @@
 //! TSDF fusion and mesh extraction: the GPU integration kernel against its Rust reference on random
 //! depth maps, poses and a random starting state (the volume accumulates, so a random start is
-//! what poisoning is for other kernels); analytic scenes (plane, sphere) give a mesh within a voxel
-//! of the true surface; replacing a keyframe's map equals fusing the new map alone; binary PLY.
+//! what poisoning is for other kernels), the fused intensity included; analytic scenes (plane,
+//! sphere) give a mesh within a voxel of the true surface, with the texture's intensity; marching
+//! cubes gives closed, consistently oriented meshes on random fields; replacing a keyframe's map
+//! equals fusing the new map alone; binary PLY with vertex colours.
 
 mod common;
 
@@ -51,14 +53,50 @@ fn upload(data: &[f32], k: &Intrinsics) -> Tensor {
     Tensor::upload(ctx(), Shape::new(1, 1, k.height, k.width), data).unwrap()
 }
 
+/// The test scenes' texture: gray rising linearly with world x from 0.2 (x = -0.6) to 0.8 (x = 0.6).
+fn texture(x: DVec3) -> f32 {
+    (0.2 + 0.6 * ((x.x + 0.6) / 1.2)).clamp(0.0, 1.0) as f32
+}
+
+/// The gray image of `depth` seen from `t_wc`: the texture at each pixel's surface point (0 where
+/// the depth is 0).
+fn gray_of(k: &Intrinsics, t_wc: &Pose, depth: &[f32]) -> Vec<f32> {
+    let (c, r) = (t_wc.translation(), t_wc.rotation_matrix());
+    (0..k.width * k.height)
+        .map(|i| {
+            let d = depth[i as usize] as f64;
+            let ray = r * k.backproject((i % k.width) as f64, (i / k.width) as f64, 1.0);
+            if d > 0.0 { texture(c + d * ray) } else { 0.0 }
+        })
+        .collect()
+}
+
 fn fuse(volume: &TsdfVolume, maps: &[(&[f32], Pose, Sign)]) {
     let k = intrinsics();
     let mut rec = ctx().recorder("fuse");
-    let uploads: Vec<Tensor> = maps.iter().map(|(d, _, _)| upload(d, &k)).collect();
-    for ((_, t_wc, sign), depth) in maps.iter().zip(&uploads) {
-        volume.record_integrate(ctx(), &mut rec, depth, None, &k, t_wc, *sign).unwrap();
+    let uploads: Vec<(Tensor, Tensor)> = maps.iter().map(|(d, p, _)| (upload(d, &k), upload(&gray_of(&k, p, d), &k))).collect();
+    for ((_, t_wc, sign), (depth, gray)) in maps.iter().zip(&uploads) {
+        volume.record_integrate(ctx(), &mut rec, depth, None, gray, &k, t_wc, *sign).unwrap();
     }
     rec.submit();
+}
+
+/// Every directed edge of the mesh's triangles appears once at most, and (when `closed`) its
+/// reverse exactly once: a consistently oriented (closed) manifold with shared vertices.
+fn check_oriented_manifold(mesh: &codemapping::fusion::Mesh, closed: bool) {
+    let mut directed = std::collections::HashMap::new();
+    for t in &mesh.triangles {
+        assert!(t[0] != t[1] && t[1] != t[2] && t[0] != t[2], "degenerate triangle {t:?}");
+        for e in [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])] {
+            *directed.entry(e).or_insert(0u32) += 1;
+        }
+    }
+    for (&(a, b), &n) in &directed {
+        assert_eq!(n, 1, "edge {a}-{b} is used {n} times in one direction");
+        if closed {
+            assert!(directed.contains_key(&(b, a)), "edge {a}-{b} has no opposite: the mesh is open");
+        }
+    }
 }
 
 #[test]
@@ -69,8 +107,10 @@ fn integration_matches_reference() {
     let volume = TsdfVolume::new(ctx(), config).unwrap();
     let mut grid = TsdfGrid::empty(config);
     grid.sums = rng.vec(grid.sums.len(), -3.0, 3.0);
+    grid.colour = rng.vec(grid.colour.len(), -3.0, 3.0);
     volume.voxels.write(ctx(), &grid.sums).unwrap();
-    let start = grid.sums.clone();
+    volume.colour.write(ctx(), &grid.colour).unwrap();
+    let (start, start_colour) = (grid.sums.clone(), grid.colour.clone());
     let n = (k.width * k.height) as usize;
     let holes = |rng: &mut Rng, mut d: Vec<f32>| {
         for v in d.iter_mut() {
@@ -85,22 +125,30 @@ fn integration_matches_reference() {
     let d2 = rng.vec(n, 0.5, 2.0);
     let d2 = holes(&mut rng, d2);
     let w1 = rng.vec(n, 0.0, 2.0);
+    let (g1, g2) = (rng.vec(n, 0.0, 1.0), rng.vec(n, 0.0, 1.0));
     let p1 = pose(rng.uniform(-0.2, 0.2) as f64, rng.uniform(-0.2, 0.2) as f64, [0.1, -0.05, 0.0]);
     let p2 = pose(rng.uniform(-0.2, 0.2) as f64, rng.uniform(-0.2, 0.2) as f64, [-0.1, 0.05, -0.1]);
     let (t1, t2, tw) = (upload(&d1, &k), upload(&d2, &k), upload(&w1, &k));
+    let (tg1, tg2) = (upload(&g1, &k), upload(&g2, &k));
     let mut rec = ctx().recorder("test");
-    volume.record_integrate(ctx(), &mut rec, &t1, Some(&tw), &k, &p1, Sign::Add).unwrap();
-    volume.record_integrate(ctx(), &mut rec, &t2, None, &k, &p2, Sign::Remove).unwrap();
+    volume.record_integrate(ctx(), &mut rec, &t1, Some(&tw), &tg1, &k, &p1, Sign::Add).unwrap();
+    volume.record_integrate(ctx(), &mut rec, &t2, None, &tg2, &k, &p2, Sign::Remove).unwrap();
     rec.submit();
-    integrate_ref(&mut grid, &d1, Some(&w1), &k, &p1, Sign::Add);
-    integrate_ref(&mut grid, &d2, None, &k, &p2, Sign::Remove);
-    let got = volume.download(ctx()).unwrap().sums;
+    integrate_ref(&mut grid, &d1, Some(&w1), &g1, &k, &p1, Sign::Add);
+    integrate_ref(&mut grid, &d2, None, &g2, &k, &p2, Sign::Remove);
+    let downloaded = volume.download(ctx()).unwrap();
+    let (got, got_colour) = (downloaded.sums, downloaded.colour);
     // Tolerance: 1e-5 per sum; a voxel whose projection lies within rounding of a pixel boundary
     // may pick the neighbouring pixel (fused multiply-adds): at most 0.1% of voxels.
     let untouched = got.iter().zip(&start).filter(|(g, s)| g == s).count();
     let off: Vec<usize> = (0..got.len()).filter(|&i| !((got[i] - grid.sums[i]).abs() <= 1e-5)).collect();
     assert!(off.len() * 1000 <= got.len(), "{} of {} sums differ from the reference, first at {:?}", off.len(), got.len(), off.first());
     assert!(3 * untouched < 2 * got.len(), "only {} of {} sums changed: the test saw too little", got.len() - untouched, got.len());
+    // The intensity sums, same tolerance; they change exactly where the weights do.
+    let off: Vec<usize> = (0..got_colour.len()).filter(|&i| !((got_colour[i] - grid.colour[i]).abs() <= 1e-5)).collect();
+    assert!(off.len() * 1000 <= got_colour.len(), "{} of {} intensity sums differ from the reference, first at {:?}", off.len(), got_colour.len(), off.first());
+    let changed = got_colour.iter().zip(&start_colour).filter(|(g, s)| g != s).count();
+    assert!(3 * changed > got_colour.len(), "only {changed} of {} intensity sums changed", got_colour.len());
 }
 
 #[test]
@@ -117,6 +165,11 @@ fn a_fused_plane_meshes_within_a_voxel() {
     assert!(worst < config.voxel_size, "a vertex is {worst} m off the plane z = 1.5 (voxel {})", config.voxel_size);
     let towards_camera = mesh.normals.iter().filter(|n| n[2] < -0.9).count();
     assert!(towards_camera * 100 >= mesh.normals.len() * 95, "{towards_camera} of {} normals face the cameras", mesh.normals.len());
+    // The fused intensity is the texture's at the vertex: within 0.03 (nearest pixel, 2.5 cm of
+    // footprint here, and voxels up to a truncation off the surface seeing neighbouring pixels).
+    let worst = mesh.positions.iter().zip(&mesh.intensity).map(|(p, i)| (i - texture(DVec3::new(p[0] as f64, 0.0, 0.0))).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 0.03, "a vertex's intensity is {worst} off the texture");
+    check_oriented_manifold(&mesh, false);
     // Triangles are oriented like the normals.
     for t in mesh.triangles.iter().step_by(97) {
         let [a, b, c] = t.map(|i| glam::Vec3::from_array(mesh.positions[i as usize]));
@@ -142,6 +195,68 @@ fn a_fused_sphere_meshes_within_a_voxel() {
         .map(|p| ((DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centre).length() - radius).abs())
         .fold(0.0f64, f64::max);
     assert!(worst < config.voxel_size as f64, "a vertex is {worst} m off the sphere (voxel {})", config.voxel_size);
+    check_oriented_manifold(&mesh, false);
+}
+
+/// Marching cubes on random fields (every one of the 256 cases, ambiguous faces included) inside a
+/// positive shell: the surface is closed, consistently oriented, with one vertex per crossed edge,
+/// and its triangles face the positive side.
+#[test]
+fn marching_cubes_meshes_are_closed_and_oriented() {
+    let mut rng = Rng::fresh("marching_cubes_meshes_are_closed_and_oriented");
+    let config = TsdfConfig { origin: [0.0; 3], dims: [9, 8, 7], voxel_size: 0.1, truncation: 0.3 };
+    let mut seen = std::collections::HashSet::new();
+    for _ in 0..40 {
+        let mut grid = TsdfGrid::empty(config);
+        for z in 0..7 {
+            for y in 0..8 {
+                for x in 0..9 {
+                    let shell = x == 0 || y == 0 || z == 0 || x == 8 || y == 7 || z == 6;
+                    let i = grid.index(x, y, z);
+                    grid.sums[2 * i] = if shell { 1.0 } else { rng.uniform(-1.0, 1.0) };
+                    grid.sums[2 * i + 1] = 1.0;
+                    grid.colour[i] = 0.5;
+                }
+            }
+        }
+        // The cases of the cubes clear of the shell.
+        for (x, y, z) in (1..7).flat_map(|x| (1..6).flat_map(move |y| (1..5).map(move |z| (x, y, z)))) {
+            let corner = |c: u32| grid.sums[2 * grid.index(x + (c & 1), y + ((c >> 1) & 1), z + (c >> 2))] < 0.0;
+            seen.insert((0..8).fold(0u32, |m, c| m | (corner(c) as u32) << c));
+        }
+        let mesh = extract_mesh(&grid, 0.5);
+        assert!(!mesh.triangles.is_empty());
+        check_oriented_manifold(&mesh, true);
+        assert!(mesh.intensity.iter().all(|&i| (i - 0.5).abs() < 1e-6));
+        // Facing the positive side: the field a little along the normal is above the field a
+        // little against it (trilinear interpolation of the grid).
+        let sample = |p: glam::Vec3| -> f32 {
+            let g = p / 0.1 - glam::Vec3::splat(0.5);
+            let (f, i) = (g - g.floor(), g.floor().as_ivec3());
+            let mut v = 0.0;
+            for c in 0..8 {
+                let o = glam::IVec3::new(c & 1, (c >> 1) & 1, (c >> 2) & 1);
+                let q = (i + o).clamp(glam::IVec3::ZERO, glam::IVec3::new(8, 7, 6));
+                let w = [0, 1, 2].map(|a| if o[a] == 1 { f[a] } else { 1.0 - f[a] });
+                v += w[0] * w[1] * w[2] * grid.sums[2 * grid.index(q.x as u32, q.y as u32, q.z as u32)];
+            }
+            v
+        };
+        let (mut agree, mut total) = (0, 0);
+        for t in &mesh.triangles {
+            let [a, b, c] = t.map(|i| glam::Vec3::from_array(mesh.positions[i as usize]));
+            let n = (b - a).cross(c - a);
+            if n.length() < 1e-6 {
+                continue;
+            }
+            let m = (a + b + c) / 3.0;
+            let step = n.normalize() * 0.01;
+            total += 1;
+            agree += (sample(m + step) > sample(m - step)) as usize;
+        }
+        assert!(agree * 100 >= total * 95, "{agree} of {total} triangles face the positive side");
+    }
+    assert_eq!(seen.len(), 256, "the random fields missed some of the 256 cases");
 }
 
 #[test]
@@ -157,14 +272,16 @@ fn replacing_a_keyframe_equals_fusing_the_new_map_alone() {
     fuse(&replaced, &[(&wrong, pa, Sign::Remove), (&right, pa, Sign::Add)]);
     let direct = TsdfVolume::new(ctx(), config).unwrap();
     fuse(&direct, &[(&other, pb, Sign::Add), (&right, pa, Sign::Add)]);
-    let (got, want) = (replaced.download(ctx()).unwrap().sums, direct.download(ctx()).unwrap().sums);
-    let worst = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0.0f32, f32::max);
-    assert!(worst <= 1e-5, "replaced volume differs by {worst} (absolute, sums of order 1)");
-    assert!(want.iter().any(|&v| v != 0.0));
+    let (got, want) = (replaced.download(ctx()).unwrap(), direct.download(ctx()).unwrap());
+    for (what, got, want) in [("sums", &got.sums, &want.sums), ("intensity sums", &got.colour, &want.colour)] {
+        let worst = got.iter().zip(want).map(|(g, w)| (g - w).abs()).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "replaced volume's {what} differ by {worst} (absolute, sums of order 1)");
+        assert!(want.iter().any(|&v| v != 0.0));
+    }
 }
 
 #[test]
-fn ply_is_binary_little_endian_with_normals() {
+fn ply_is_binary_little_endian_with_normals_and_colours() {
     let k = intrinsics();
     let config = TsdfConfig::covering([-0.6, -0.45, 1.2], [0.6, 0.45, 1.8], 0.05, 3.0).unwrap();
     let volume = TsdfVolume::new(ctx(), config).unwrap();
@@ -179,10 +296,14 @@ fn ply_is_binary_little_endian_with_normals() {
     assert!(header.starts_with("ply\nformat binary_little_endian 1.0\n"));
     assert!(header.contains(&format!("element vertex {}\n", mesh.positions.len())));
     assert!(header.contains(&format!("element face {}\n", mesh.triangles.len())));
-    assert_eq!(bytes.len() - end, mesh.positions.len() * 24 + mesh.triangles.len() * 13);
+    assert!(header.contains("property uchar red\nproperty uchar green\nproperty uchar blue\n"));
+    assert_eq!(bytes.len() - end, mesh.positions.len() * 27 + mesh.triangles.len() * 13);
     let f = |o: usize| f32::from_le_bytes(bytes[end + o..end + o + 4].try_into().unwrap());
     assert_eq!([f(0), f(4), f(8), f(12), f(16), f(20)], [mesh.positions[0], mesh.normals[0]].concat().as_slice());
-    let face = end + mesh.positions.len() * 24;
+    let gray = (mesh.intensity[0] * 255.0).round() as u8;
+    assert!(gray > 0, "the texture is at least 0.2");
+    assert_eq!(bytes[end + 24..end + 27], [gray; 3]);
+    let face = end + mesh.positions.len() * 27;
     assert_eq!(bytes[face], 3);
     let idx = |o: usize| i32::from_le_bytes(bytes[face + 1 + o..face + 5 + o].try_into().unwrap()) as u32;
     assert_eq!([idx(0), idx(4), idx(8)], mesh.triangles[0]);
@@ -194,9 +315,12 @@ fn bad_fusion_inputs_are_errors() {
     let config = TsdfConfig::covering([-0.5, -0.5, 1.0], [0.5, 0.5, 2.0], 0.05, 3.0).unwrap();
     let volume = TsdfVolume::new(ctx(), config).unwrap();
     let small = Tensor::upload(ctx(), Shape::new(1, 1, 10, 10), &[1.0; 100]).unwrap();
+    let full = upload(&vec![1.0; (k.width * k.height) as usize], &k);
     let mut rec = ctx().recorder("test");
-    let err = volume.record_integrate(ctx(), &mut rec, &small, None, &k, &Pose::IDENTITY, Sign::Add).unwrap_err().to_string();
+    let err = volume.record_integrate(ctx(), &mut rec, &small, None, &full, &k, &Pose::IDENTITY, Sign::Add).unwrap_err().to_string();
     assert!(err.contains("depth map"), "{err}");
+    let err = volume.record_integrate(ctx(), &mut rec, &full, None, &small, &k, &Pose::IDENTITY, Sign::Add).unwrap_err().to_string();
+    assert!(err.contains("fusion gray image"), "{err}");
     let err = TsdfConfig::covering([0.0; 3], [1.0, 0.0, 1.0], 0.1, 3.0).unwrap_err().to_string();
     assert!(err.contains("TSDF bounds"), "{err}");
     let err = TsdfConfig::covering([0.0; 3], [1.0; 3], 0.1, 0.5).unwrap_err().to_string();
@@ -222,10 +346,12 @@ fn voxel_blocks_match_the_dense_reference() {
         .iter()
         .map(|p| render(&k, p, plane_z(1.5)).iter().map(|d| if rng.uniform(0.0, 1.0) < 0.1 { 0.0 } else { d + rng.uniform(-0.05, 0.05) }).collect())
         .collect();
+    let grays: Vec<Vec<f32>> = maps.iter().map(|d| d.iter().map(|_| rng.uniform(0.0, 1.0)).collect()).collect();
     let mut rec = ctx().recorder("test");
     let uploads: Vec<Tensor> = maps.iter().map(|d| upload(d, &k)).collect();
-    for ((d, t), p) in maps.iter().zip(&uploads).zip(&views) {
-        volume.record_integrate(ctx(), &mut rec, t, d, None, &k, p, Sign::Add).unwrap();
+    let gray_uploads: Vec<Tensor> = grays.iter().map(|g| upload(g, &k)).collect();
+    for (((d, t), g), p) in maps.iter().zip(&uploads).zip(&gray_uploads).zip(&views) {
+        volume.record_integrate(ctx(), &mut rec, t, d, None, g, &k, p, Sign::Add).unwrap();
     }
     rec.submit();
     let grid = volume.download(ctx()).unwrap();
@@ -243,8 +369,8 @@ fn voxel_blocks_match_the_dense_reference() {
     let origin = [0, 1, 2].map(|a| (lo[a] * BLOCK) as f32 * voxel);
     let dense_config = TsdfConfig { origin, dims, voxel_size: voxel, truncation: config.truncation };
     let mut dense = TsdfGrid::empty(dense_config);
-    for (d, p) in maps.iter().zip(&views) {
-        integrate_ref(&mut dense, d, None, &k, p, Sign::Add);
+    for ((d, g), p) in maps.iter().zip(&grays).zip(&views) {
+        integrate_ref(&mut dense, d, None, g, &k, p, Sign::Add);
     }
     let (mut compared, mut band, mut off) = (0usize, 0usize, 0usize);
     for z in 0..dims[2] {
@@ -252,11 +378,11 @@ fn voxel_blocks_match_the_dense_reference() {
             for x in 0..dims[0] {
                 let g = [x as i64 + lo[0] * BLOCK, y as i64 + lo[1] * BLOCK, z as i64 + lo[2] * BLOCK];
                 let i = dense.index(x, y, z);
-                let (sw, w) = (dense.sums[2 * i], dense.sums[2 * i + 1]);
-                match grid.sums_at(g) {
-                    Some((gsw, gw)) => {
+                let (sw, w, c) = (dense.sums[2 * i], dense.sums[2 * i + 1], dense.colour[i]);
+                match grid.sums_at(g).zip(grid.colour_at(g)) {
+                    Some(((gsw, gw), gc)) => {
                         compared += 1;
-                        if (gsw - sw).abs() > 1e-5 || (gw - w).abs() > 1e-5 {
+                        if (gsw - sw).abs() > 1e-5 || (gw - w).abs() > 1e-5 || (gc - c).abs() > 1e-5 {
                             off += 1;
                         }
                     }
@@ -280,18 +406,18 @@ fn voxel_blocks_match_the_dense_reference() {
 
     // Removing both maps leaves every allocated voxel at zero weight.
     let mut rec = ctx().recorder("test");
-    for ((d, t), p) in maps.iter().zip(&uploads).zip(&views) {
-        volume.record_integrate(ctx(), &mut rec, t, d, None, &k, p, Sign::Remove).unwrap();
+    for (((d, t), g), p) in maps.iter().zip(&uploads).zip(&gray_uploads).zip(&views) {
+        volume.record_integrate(ctx(), &mut rec, t, d, None, g, &k, p, Sign::Remove).unwrap();
     }
     rec.submit();
     let after = volume.download(ctx()).unwrap();
-    let worst = after.sums.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
+    let worst = after.sums.iter().chain(&after.colour).map(|v| v.abs()).fold(0.0f32, f32::max);
     assert!(worst < 1e-5, "after removal a sum is {worst}");
 
     // A pool too small is an error that changes nothing.
     let mut tiny = BlockVolume::new(ctx(), BlockConfig { max_blocks: 3, ..config }).unwrap();
     let mut rec = ctx().recorder("test");
-    let err = tiny.record_integrate(ctx(), &mut rec, &uploads[0], &maps[0], None, &k, &views[0], Sign::Add).unwrap_err().to_string();
+    let err = tiny.record_integrate(ctx(), &mut rec, &uploads[0], &maps[0], None, &gray_uploads[0], &k, &views[0], Sign::Add).unwrap_err().to_string();
     assert!(err.contains("TSDF block pool") && err.contains("full"), "{err}");
     assert_eq!(tiny.allocated(), 0);
 }
@@ -327,8 +453,8 @@ fn a_restored_snapshot_continues_like_the_original() {
     let blocks = VolumeConfig::Blocks(BlockConfig { voxel_size: 0.04, truncation: 0.12, max_blocks: 4096 });
     let fuse_into = |volume: &mut Volume, i: usize| {
         let mut rec = ctx().recorder("test");
-        let t = upload(&maps[i], &k);
-        volume.record_integrate(ctx(), &mut rec, &t, &maps[i], None, &k, &views[i], Sign::Add).unwrap();
+        let (t, g) = (upload(&maps[i], &k), upload(&gray_of(&k, &views[i], &maps[i]), &k));
+        volume.record_integrate(ctx(), &mut rec, &t, &maps[i], None, &g, &k, &views[i], Sign::Add).unwrap();
         rec.submit();
     };
     for config in [dense, blocks] {

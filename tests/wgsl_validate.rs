@@ -86,11 +86,11 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let refined = Tensor::empty(ctx, p0.shape);
     codemapping::optim::decode::record_decode_depth(ctx, &mut rec, p0, &pred.jacobian[0], &code, 2.0, &refined).unwrap();
     let dense = TsdfVolume::new(ctx, TsdfConfig::covering([-1.0; 3], [1.0; 3], 0.1, 3.0).unwrap()).unwrap();
-    dense.record_integrate(ctx, &mut rec, &refined, None, &k, &pose, Sign::Add).unwrap();
-    let mut blocks = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.1, truncation: 0.3, max_blocks: 64 }).unwrap();
     let ones = vec![1.0f32; (h * w) as usize];
     let ones_t = Tensor::upload(ctx, Shape::new(1, 1, h, w), &ones).unwrap();
-    blocks.record_integrate(ctx, &mut rec, &ones_t, &ones, Some(&ones_t), &k, &pose, Sign::Add).unwrap();
+    dense.record_integrate(ctx, &mut rec, &refined, None, &ones_t, &k, &pose, Sign::Add).unwrap();
+    let mut blocks = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.1, truncation: 0.3, max_blocks: 64 }).unwrap();
+    blocks.record_integrate(ctx, &mut rec, &ones_t, &ones, Some(&ones_t), &ones_t, &k, &pose, Sign::Add).unwrap();
     // The synthetic-scene ray caster.
     let scene = codemapping::synth::random_scene(&mut codemapping::data::rng::Rng::new(1), 2);
     let textures = codemapping::synth::Textures { count: 2, size: 4, data: vec![0.5; 32] };

@@ -57,6 +57,8 @@ pub struct BlockVolume {
     pub config: BlockConfig,
     /// `[max_blocks * 512]` (sum w * tsdf, sum w) pairs.
     pub pool: Tensor,
+    /// `[max_blocks * 512]` sums w * intensity, voxel for voxel beside `pool`.
+    pub colour: Tensor,
     slots: HashMap<[i64; 3], u32>,
 }
 
@@ -72,10 +74,12 @@ impl BlockVolume {
             ));
         }
         let pool = Tensor::empty(ctx, Shape::new(1, 1, config.max_blocks, 2 * BLOCK_VOXELS as u32));
+        let colour = Tensor::empty(ctx, Shape::new(1, 1, config.max_blocks, BLOCK_VOXELS as u32));
         let mut rec = ctx.recorder("tsdf blocks clear");
         record_fill(ctx, &mut rec, &pool, 0.0)?;
+        record_fill(ctx, &mut rec, &colour, 0.0)?;
         rec.submit();
-        Ok(BlockVolume { config, pool, slots: HashMap::new() })
+        Ok(BlockVolume { config, pool, colour, slots: HashMap::new() })
     }
 
     /// Blocks allocated so far.
@@ -85,8 +89,8 @@ impl BlockVolume {
 
     /// Records the integration (or removal) of `depth` (`[1, 1, H, W]` on the GPU, and the same
     /// values on the host, from which the touched blocks are found) seen with intrinsics `k` from
-    /// `t_wc`, optional per-pixel weights. New blocks are allocated when adding; a full pool is an
-    /// error that changes nothing.
+    /// `t_wc`, optional per-pixel weights, and the gray image fused beside the distance. New blocks
+    /// are allocated when adding; a full pool is an error that changes nothing.
     #[allow(clippy::too_many_arguments)]
     pub fn record_integrate(
         &mut self,
@@ -95,11 +99,12 @@ impl BlockVolume {
         depth: &Tensor,
         depth_host: &[f32],
         weight: Option<&Tensor>,
+        gray: &Tensor,
         k: &Intrinsics,
         t_wc: &Pose,
         sign: Sign,
     ) -> Result<()> {
-        check_integration_inputs(depth, weight, k, t_wc)?;
+        check_integration_inputs(depth, weight, gray, k, t_wc)?;
         let s = depth.shape;
         if depth_host.len() != s.hw() {
             return Err(Error::invalid("depth map", format!("{} host values for the {}x{} map on the device", depth_host.len(), s.w, s.h)));
@@ -135,13 +140,15 @@ impl BlockVolume {
         let mut uniform = integration_uniform(&self.config.as_dense(), k, t_wc, sign);
         uniform[22] = n as f32; // exact: pools hold far fewer than 2^24 blocks
         let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &uniform)?;
-        rec.dispatch(&kernel, &[depth, weight.unwrap_or(depth), &params, &self.pool, &table], [n.min(65535), n.div_ceil(65535), 1])
+        let buffers = [depth, weight.unwrap_or(depth), &params, gray, &self.pool, &self.colour, &table];
+        rec.dispatch(&kernel, &buffers, [n.min(65535), n.div_ceil(65535), 1])
     }
 
     /// Downloads the allocated blocks (only the used part of the pool crosses the bus).
     pub fn download(&self, ctx: &GpuContext) -> Result<BlockGrid> {
         let sums = self.pool.download_prefix(ctx, self.slots.len() * BLOCK_VOXELS * 2)?;
-        Ok(BlockGrid { voxel_size: self.config.voxel_size, slots: self.slots.clone(), sums })
+        let colour = self.colour.download_prefix(ctx, self.slots.len() * BLOCK_VOXELS)?;
+        Ok(BlockGrid { voxel_size: self.config.voxel_size, slots: self.slots.clone(), sums, colour })
     }
 
     /// A new volume holding `grid` (a [`BlockVolume::download`] of a volume with this
@@ -149,7 +156,8 @@ impl BlockVolume {
     pub fn restore(ctx: &GpuContext, config: BlockConfig, grid: &BlockGrid) -> Result<BlockVolume> {
         let n = grid.slots.len();
         let slots_dense = grid.slots.values().all(|&s| (s as usize) < n) && grid.slots.values().collect::<HashSet<_>>().len() == n;
-        if grid.voxel_size != config.voxel_size || n > config.max_blocks as usize || grid.sums.len() != n * BLOCK_VOXELS * 2 || !slots_dense {
+        let sizes_match = grid.sums.len() == n * BLOCK_VOXELS * 2 && grid.colour.len() == n * BLOCK_VOXELS;
+        if grid.voxel_size != config.voxel_size || n > config.max_blocks as usize || !sizes_match || !slots_dense {
             return Err(Error::invalid(
                 "TSDF block snapshot",
                 format!("{n} blocks of {} m voxels ({} sums) do not fit a pool of {} blocks of {} m", grid.voxel_size, grid.sums.len(), config.max_blocks, config.voxel_size),
@@ -157,6 +165,7 @@ impl BlockVolume {
         }
         let mut volume = BlockVolume::new(ctx, config)?;
         volume.pool.write_prefix(ctx, &grid.sums)?;
+        volume.colour.write_prefix(ctx, &grid.colour)?;
         volume.slots = grid.slots.clone();
         Ok(volume)
     }
@@ -257,16 +266,28 @@ pub struct BlockGrid {
     pub slots: HashMap<[i64; 3], u32>,
     /// `sums[2 (512 slot + local)]`, `+ 1`: (sum w * tsdf, sum w).
     pub sums: Vec<f32>,
+    /// `colour[512 slot + local]`: sum w * intensity.
+    pub colour: Vec<f32>,
 }
 
 impl BlockGrid {
-    /// (sum w * tsdf, sum w) of global voxel `p`, when its block is allocated.
-    pub fn sums_at(&self, p: [i64; 3]) -> Option<(f32, f32)> {
+    /// Index of global voxel `p` in the pool, when its block is allocated.
+    fn voxel_index(&self, p: [i64; 3]) -> Option<usize> {
         let b = p.map(|c| c.div_euclid(BLOCK));
         let l = p.map(|c| c.rem_euclid(BLOCK) as usize);
         let slot = *self.slots.get(&b)? as usize;
-        let i = slot * BLOCK_VOXELS + (l[2] * 8 + l[1]) * 8 + l[0];
+        Some(slot * BLOCK_VOXELS + (l[2] * 8 + l[1]) * 8 + l[0])
+    }
+
+    /// (sum w * tsdf, sum w) of global voxel `p`, when its block is allocated.
+    pub fn sums_at(&self, p: [i64; 3]) -> Option<(f32, f32)> {
+        let i = self.voxel_index(p)?;
         Some((self.sums[2 * i], self.sums[2 * i + 1]))
+    }
+
+    /// Sum w * intensity of global voxel `p`, when its block is allocated.
+    pub fn colour_at(&self, p: [i64; 3]) -> Option<f32> {
+        Some(self.colour[self.voxel_index(p)?])
     }
 }
 
@@ -278,6 +299,13 @@ impl VoxelField for BlockGrid {
     fn tsdf(&self, p: [i64; 3], min_weight: f32) -> Option<f32> {
         let (sw, w) = self.sums_at(p)?;
         (w > min_weight).then(|| sw / w)
+    }
+
+    fn intensity(&self, p: [i64; 3]) -> f32 {
+        match (self.sums_at(p), self.colour_at(p)) {
+            (Some((_, w)), Some(c)) if w > 0.0 => c / w,
+            _ => 0.0,
+        }
     }
 
     fn centre(&self, p: [i64; 3]) -> [f32; 3] {

@@ -1,12 +1,14 @@
-//! Mesh extraction from a downloaded TSDF grid by marching tetrahedra: each cube of 8 neighbouring
-//! voxel centres is split into the 6 tetrahedra of its Kuhn triangulation (all share the diagonal
-//! (0,0,0)-(1,1,1)), which is consistent across neighbouring cubes, so the surface is closed where
-//! it is observed, and needs no 256-case table. Vertices lie on grid edges where the TSDF changes
-//! sign (linear interpolation) and are shared between triangles; normals are the normalised TSDF
-//! gradient (central differences), pointing from behind the surface towards free space.
+//! Mesh extraction from a downloaded TSDF grid by marching cubes over the cubes of 8 neighbouring
+//! voxel centres (`marching.rs` holds the 256 cases), with Open3D's rule for what is observed: a
+//! cube is skipped when any corner is unobserved (weight not above `min_weight`; Open3D: weight 0).
+//! Vertices lie on grid edges where the TSDF changes sign (linear interpolation) and are shared by
+//! every triangle on that edge (one vertex per edge, an indexed mesh); normals are the normalised
+//! TSDF gradient (central differences), pointing from behind the surface towards free space; the
+//! intensity is interpolated along the edge like the position.
 
 use std::collections::HashMap;
 
+use super::marching::{triangles, CORNERS, EDGES};
 use super::tsdf::TsdfGrid;
 
 /// An indexed triangle mesh in world coordinates (metres).
@@ -14,13 +16,11 @@ use super::tsdf::TsdfGrid;
 pub struct Mesh {
     pub positions: Vec<[f32; 3]>,
     pub normals: Vec<[f32; 3]>,
+    /// Per vertex: the fused gray intensity, in [0, 1] for images in [0, 1].
+    pub intensity: Vec<f32>,
     /// Counter-clockwise seen from the side the normals point to.
     pub triangles: Vec<[u32; 3]>,
 }
-
-/// Cube corner offsets, and the 6 Kuhn tetrahedra as corner indices (monotone paths 0 -> 6).
-const CORNERS: [[i64; 3]; 8] = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 1, 1]];
-const TETRAHEDRA: [[usize; 4]; 6] = [[0, 1, 2, 6], [0, 1, 5, 6], [0, 3, 2, 6], [0, 3, 7, 6], [0, 4, 7, 6], [0, 4, 5, 6]];
 
 /// A TSDF sampled at integer voxel coordinates: what mesh extraction needs from a volume (the dense
 /// grid and the voxel-block volume both provide it).
@@ -28,6 +28,8 @@ pub trait VoxelField {
     fn voxel_size(&self) -> f32;
     /// The TSDF at voxel `p` when it is observed (weight above `min_weight`).
     fn tsdf(&self, p: [i64; 3], min_weight: f32) -> Option<f32>;
+    /// The fused intensity at voxel `p` (sum w * intensity / sum w; 0 where unobserved).
+    fn intensity(&self, p: [i64; 3]) -> f32;
     /// World position of voxel `p`'s centre.
     fn centre(&self, p: [i64; 3]) -> [f32; 3];
     /// The voxels that may be the first corner of a surface cube, in a fixed order.
@@ -46,6 +48,20 @@ impl VoxelField for TsdfGrid {
         }
         let (t, w) = self.value(p[0] as u32, p[1] as u32, p[2] as u32, min_weight);
         (w > min_weight).then_some(t)
+    }
+
+    fn intensity(&self, p: [i64; 3]) -> f32 {
+        let d = self.config.dims;
+        if (0..3).any(|a| p[a] < 0 || p[a] >= d[a] as i64) {
+            return 0.0;
+        }
+        let i = self.index(p[0] as u32, p[1] as u32, p[2] as u32);
+        let w = self.sums[2 * i + 1];
+        if w > 0.0 {
+            self.colour[i] / w
+        } else {
+            0.0
+        }
     }
 
     fn centre(&self, p: [i64; 3]) -> [f32; 3] {
@@ -77,84 +93,48 @@ pub fn extract_mesh(field: &impl VoxelField, min_weight: f32) -> Mesh {
         })
     };
     let mut mesh = Mesh::default();
-    let mut vertex_of_edge: HashMap<([i64; 3], [i64; 3]), u32> = HashMap::new();
+    // A vertex per crossed grid edge, keyed by the edge's lower voxel and its axis.
+    let mut vertex_of_edge: HashMap<([i64; 3], usize), u32> = HashMap::new();
     for origin in field.cube_origins() {
-        let mut corner = [([0i64; 3], 0.0f32); 8];
+        let corner = |k: usize| std::array::from_fn::<i64, 3, _>(|a| origin[a] + CORNERS[k][a]);
+        let mut tsdf = [0.0f32; 8];
+        let mut mask = 0u8;
         let mut observed = true;
-        for (k, off) in CORNERS.iter().enumerate() {
-            let p = [origin[0] + off[0], origin[1] + off[1], origin[2] + off[2]];
-            match value(p) {
-                Some(t) => corner[k] = (p, t),
+        for (k, t) in tsdf.iter_mut().enumerate() {
+            match value(corner(k)) {
+                Some(v) => {
+                    *t = v;
+                    mask |= ((v < 0.0) as u8) << k;
+                }
                 None => {
                     observed = false;
                     break;
                 }
             }
         }
-        if !observed || !(corner.iter().any(|c| c.1 < 0.0) && corner.iter().any(|c| c.1 >= 0.0)) {
+        if !observed || mask == 0 || mask == 255 {
             continue;
         }
-        for tet in TETRAHEDRA {
-            let v = tet.map(|k| corner[k]);
-            let inside: Vec<usize> = (0..4).filter(|&i| v[i].1 < 0.0).collect();
-            let outside: Vec<usize> = (0..4).filter(|&i| v[i].1 >= 0.0).collect();
-            if inside.is_empty() || outside.is_empty() {
-                continue;
-            }
-            let mut edge_vertex = |a: usize, b: usize| -> u32 {
-                let (pa, pb) = (v[a].0, v[b].0);
-                let key = if pa < pb { (pa, pb) } else { (pb, pa) };
-                *vertex_of_edge.entry(key).or_insert_with(|| {
-                    let (ta, tb) = (v[a].1, v[b].1);
+        for tri in triangles(mask) {
+            let ids = tri.map(|e| {
+                let [a, b] = EDGES[e as usize];
+                let (pa, pb) = (corner(a), corner(b));
+                let axis = (0..3).find(|&i| pa[i] != pb[i]).expect("an edge spans one axis");
+                *vertex_of_edge.entry((pa, axis)).or_insert_with(|| {
+                    let (ta, tb) = (tsdf[a], tsdf[b]);
                     let s = ta / (ta - tb);
                     let (ca, cb) = (field.centre(pa), field.centre(pb));
                     let (ga, gb) = (gradient(pa), gradient(pb));
-                    let pos = std::array::from_fn(|i| ca[i] + s * (cb[i] - ca[i]));
                     let g: [f32; 3] = std::array::from_fn(|i| ga[i] + s * (gb[i] - ga[i]));
                     let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
-                    mesh.positions.push(pos);
+                    let (ia, ib) = (field.intensity(pa), field.intensity(pb));
+                    mesh.positions.push(std::array::from_fn(|i| ca[i] + s * (cb[i] - ca[i])));
                     mesh.normals.push(if n > 0.0 { g.map(|x| x / n) } else { [0.0; 3] });
+                    mesh.intensity.push(ia + s * (ib - ia));
                     (mesh.positions.len() - 1) as u32
                 })
-            };
-            let tris: Vec<[u32; 3]> = match (inside.len(), outside.len()) {
-                (1, 3) => vec![[0, 1, 2].map(|k| edge_vertex(inside[0], outside[k]))],
-                (3, 1) => vec![[0, 1, 2].map(|k| edge_vertex(inside[k], outside[0]))],
-                _ => {
-                    // Two in, two out: the quad (i0 o0) (i0 o1) (i1 o1) (i1 o0).
-                    let q = [
-                        edge_vertex(inside[0], outside[0]),
-                        edge_vertex(inside[0], outside[1]),
-                        edge_vertex(inside[1], outside[1]),
-                        edge_vertex(inside[1], outside[0]),
-                    ];
-                    vec![[q[0], q[1], q[2]], [q[0], q[2], q[3]]]
-                }
-            };
-            // Orient each triangle so that its normal points from inside to outside.
-            let centroid = |ids: &[usize]| -> [f32; 3] {
-                let mut m = [0.0f32; 3];
-                for &i in ids {
-                    let p = field.centre(v[i].0);
-                    for a in 0..3 {
-                        m[a] += p[a] / ids.len() as f32;
-                    }
-                }
-                m
-            };
-            let (ci, co) = (centroid(&inside), centroid(&outside));
-            let outward = [co[0] - ci[0], co[1] - ci[1], co[2] - ci[2]];
-            for t in tris {
-                if t[0] == t[1] || t[1] == t[2] || t[0] == t[2] {
-                    continue;
-                }
-                let [a, b, cc] = t.map(|i| mesh.positions[i as usize]);
-                let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-                let e2 = [cc[0] - a[0], cc[1] - a[1], cc[2] - a[2]];
-                let n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]];
-                let d = n[0] * outward[0] + n[1] * outward[1] + n[2] * outward[2];
-                mesh.triangles.push(if d >= 0.0 { t } else { [t[0], t[2], t[1]] });
-            }
+            });
+            mesh.triangles.push(ids);
         }
     }
     mesh

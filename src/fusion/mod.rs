@@ -1,12 +1,14 @@
-//! Fusion: refined depth maps into a global TSDF volume on the GPU (`wgsl/fusion/tsdf.wgsl`), mesh
-//! extraction on the host (marching tetrahedra), binary PLY export.
+//! Fusion: refined depth maps (and their gray images' intensity) into a global TSDF volume on the
+//! GPU (`wgsl/fusion/tsdf.wgsl`), mesh extraction on the host (marching cubes), binary PLY export.
 //!
 //! A keyframe that is refined again is *replaced*: its earlier map is removed by integrating it
 //! with sign -1 (the caller keeps the depth map and pose it fused, GPU-resident) and the new map
-//! is added. The volume stores sums (sum w * tsdf, sum w), so removal is exact up to rounding.
+//! is added. The volume stores sums (sum w * tsdf, sum w, sum w * intensity), so removal is exact
+//! up to rounding.
 //! For that reason there is no running-average weight cap: a cap would make removal inexact.
 
 pub mod blocks;
+pub mod marching;
 pub mod mesh;
 pub mod ply;
 pub mod render;
@@ -46,8 +48,8 @@ impl VolumeSnapshot {
     /// Host bytes held.
     pub fn bytes(&self) -> u64 {
         let sums = match self {
-            VolumeSnapshot::Dense(g) => g.sums.len(),
-            VolumeSnapshot::Blocks(g) => g.sums.len() + g.slots.len() * 8,
+            VolumeSnapshot::Dense(g) => g.sums.len() + g.colour.len(),
+            VolumeSnapshot::Blocks(g) => g.sums.len() + g.colour.len() + g.slots.len() * 8,
         };
         sums as u64 * 4
     }
@@ -68,7 +70,7 @@ impl Volume {
     }
 
     /// Records an integration or removal; `depth_host` holds `depth`'s values (the block volume
-    /// allocates from them).
+    /// allocates from them); `gray` is the image whose intensity is fused (same shape as `depth`).
     #[allow(clippy::too_many_arguments)]
     pub fn record_integrate(
         &mut self,
@@ -77,13 +79,14 @@ impl Volume {
         depth: &crate::gpu::Tensor,
         depth_host: &[f32],
         weight: Option<&crate::gpu::Tensor>,
+        gray: &crate::gpu::Tensor,
         k: &crate::keyframe::Intrinsics,
         t_wc: &crate::keyframe::Pose,
         sign: Sign,
     ) -> crate::Result<()> {
         match self {
-            Volume::Dense(v) => v.record_integrate(ctx, rec, depth, weight, k, t_wc, sign),
-            Volume::Blocks(v) => v.record_integrate(ctx, rec, depth, depth_host, weight, k, t_wc, sign),
+            Volume::Dense(v) => v.record_integrate(ctx, rec, depth, weight, gray, k, t_wc, sign),
+            Volume::Blocks(v) => v.record_integrate(ctx, rec, depth, depth_host, weight, gray, k, t_wc, sign),
         }
     }
 

@@ -110,10 +110,12 @@ pub(crate) fn integration_uniform(config: &TsdfConfig, k: &Intrinsics, t_wc: &Po
     u
 }
 
-/// The volume on the GPU: `[NZ, NY, NX]` voxels of (sum w * tsdf, sum w), x fastest.
+/// The volume on the GPU: `[NZ, NY, NX]` voxels of (sum w * tsdf, sum w), x fastest, and beside
+/// them sum w * intensity (its own buffer, so that each binding stays within the device's limit).
 pub struct TsdfVolume {
     pub config: TsdfConfig,
     pub voxels: Tensor,
+    pub colour: Tensor,
 }
 
 impl TsdfVolume {
@@ -131,24 +133,28 @@ impl TsdfVolume {
         }
         let [nx, ny, nz] = config.dims;
         let voxels = Tensor::empty(ctx, Shape::new(1, nz, ny, 2 * nx));
-        fill(ctx, &voxels)?;
-        Ok(TsdfVolume { config, voxels })
+        let colour = Tensor::empty(ctx, Shape::new(1, nz, ny, nx));
+        fill(ctx, &[&voxels, &colour])?;
+        Ok(TsdfVolume { config, voxels, colour })
     }
 
     /// Records the integration (or removal) of `depth` `[1, 1, H, W]` (metres, 0 = invalid) seen with
     /// intrinsics `k` from camera-to-world pose `t_wc`, with optional per-pixel weights
-    /// `[1, 1, H, W]` (>= 0; e.g. from the predicted uncertainty), else weight 1.
+    /// `[1, 1, H, W]` (>= 0; e.g. from the predicted uncertainty), else weight 1, and the gray image
+    /// `[1, 1, H, W]` (in [0, 1]) whose intensity is fused beside the distance.
+    #[allow(clippy::too_many_arguments)]
     pub fn record_integrate(
         &self,
         ctx: &GpuContext,
         rec: &mut Recorder,
         depth: &Tensor,
         weight: Option<&Tensor>,
+        gray: &Tensor,
         k: &Intrinsics,
         t_wc: &Pose,
         sign: Sign,
     ) -> Result<()> {
-        check_integration_inputs(depth, weight, k, t_wc)?;
+        check_integration_inputs(depth, weight, gray, k, t_wc)?;
         let s = depth.shape;
         let [nx, ny, nz] = self.config.dims;
         let has_weight = weight.is_some() as u32;
@@ -157,30 +163,32 @@ impl TsdfVolume {
             tsdf_source(SRC, &[("NX", nx), ("NY", ny), ("NZ", nz), ("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)])
         })?;
         let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &integration_uniform(&self.config, k, t_wc, sign))?;
-        rec.dispatch(&kernel, &[depth, weight.unwrap_or(depth), &params, &self.voxels], [nx.div_ceil(8), ny.div_ceil(8), nz.div_ceil(4)])
+        let buffers = [depth, weight.unwrap_or(depth), &params, gray, &self.voxels, &self.colour];
+        rec.dispatch(&kernel, &buffers, [nx.div_ceil(8), ny.div_ceil(8), nz.div_ceil(4)])
     }
 
     /// Downloads the sums.
     pub fn download(&self, ctx: &GpuContext) -> Result<TsdfGrid> {
-        Ok(TsdfGrid { config: self.config, sums: self.voxels.download(ctx)? })
+        Ok(TsdfGrid { config: self.config, sums: self.voxels.download(ctx)?, colour: self.colour.download(ctx)? })
     }
 
     /// A new volume holding `grid` (a [`TsdfVolume::download`]).
     pub fn restore(ctx: &GpuContext, grid: &TsdfGrid) -> Result<TsdfVolume> {
         let volume = TsdfVolume::new(ctx, grid.config)?;
         volume.voxels.write(ctx, &grid.sums)?;
+        volume.colour.write(ctx, &grid.colour)?;
         Ok(volume)
     }
 
     /// Resets every voxel to empty.
     pub fn clear(&self, ctx: &GpuContext) -> Result<()> {
-        fill(ctx, &self.voxels)
+        fill(ctx, &[&self.voxels, &self.colour])
     }
 }
 
 /// The checks both volumes make on an integration's inputs: a valid camera, a contiguous
-/// `[1, 1, H, W]` depth map of the intrinsics' size, weights of the same shape.
-pub(crate) fn check_integration_inputs(depth: &Tensor, weight: Option<&Tensor>, k: &Intrinsics, t_wc: &Pose) -> Result<()> {
+/// `[1, 1, H, W]` depth map of the intrinsics' size, weights and gray image of the same shape.
+pub(crate) fn check_integration_inputs(depth: &Tensor, weight: Option<&Tensor>, gray: &Tensor, k: &Intrinsics, t_wc: &Pose) -> Result<()> {
     k.validate()?;
     t_wc.validate()?;
     let s = depth.shape;
@@ -195,27 +203,34 @@ pub(crate) fn check_integration_inputs(depth: &Tensor, weight: Option<&Tensor>, 
             return Err(Error::invalid("fusion weights", format!("shape {}, expected {s} like the depth map", w.shape)));
         }
     }
+    if gray.shape != s || !gray.is_contiguous() {
+        return Err(Error::invalid("fusion gray image", format!("shape {}, expected {s} like the depth map", gray.shape)));
+    }
     Ok(())
 }
 
-fn fill(ctx: &GpuContext, t: &Tensor) -> Result<()> {
+fn fill(ctx: &GpuContext, tensors: &[&Tensor]) -> Result<()> {
     let mut rec = ctx.recorder("tsdf clear");
-    record_fill(ctx, &mut rec, t, 0.0)?;
+    for t in tensors {
+        record_fill(ctx, &mut rec, t, 0.0)?;
+    }
     rec.submit();
     Ok(())
 }
 
-/// The volume on the host: `sums[2 i]` = sum w * tsdf, `sums[2 i + 1]` = sum w, voxel
-/// `i = (z * NY + y) * NX + x`.
+/// The volume on the host: `sums[2 i]` = sum w * tsdf, `sums[2 i + 1]` = sum w,
+/// `colour[i]` = sum w * intensity, voxel `i = (z * NY + y) * NX + x`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TsdfGrid {
     pub config: TsdfConfig,
     pub sums: Vec<f32>,
+    pub colour: Vec<f32>,
 }
 
 impl TsdfGrid {
     pub fn empty(config: TsdfConfig) -> TsdfGrid {
-        TsdfGrid { config, sums: vec![0.0; 2 * config.num_voxels() as usize] }
+        let n = config.num_voxels() as usize;
+        TsdfGrid { config, sums: vec![0.0; 2 * n], colour: vec![0.0; n] }
     }
 
     pub fn index(&self, x: u32, y: u32, z: u32) -> usize {
@@ -237,8 +252,8 @@ impl TsdfGrid {
 
 /// Plain-Rust reference of [`TsdfVolume::record_integrate`]: the kernel's rules and f32
 /// arithmetic on the same uniform values (so that voxels projecting onto a pixel boundary round
-/// alike); `depth`, `weight` are `k.width * k.height` values.
-pub fn integrate_ref(grid: &mut TsdfGrid, depth: &[f32], weight: Option<&[f32]>, k: &Intrinsics, t_wc: &Pose, sign: Sign) {
+/// alike); `depth`, `weight`, `gray` are `k.width * k.height` values.
+pub fn integrate_ref(grid: &mut TsdfGrid, depth: &[f32], weight: Option<&[f32]>, gray: &[f32], k: &Intrinsics, t_wc: &Pose, sign: Sign) {
     let c = grid.config;
     let u = integration_uniform(&c, k, t_wc, sign);
     let row = |r: usize, p: [f32; 3]| u[4 * r] * p[0] + u[4 * r + 1] * p[1] + u[4 * r + 2] * p[2] + u[4 * r + 3];
@@ -271,9 +286,11 @@ pub fn integrate_ref(grid: &mut TsdfGrid, depth: &[f32], weight: Option<&[f32]>,
                     continue;
                 }
                 let tsdf = (sdf / c.truncation).min(1.0);
+                let intensity = if gray[pix].is_finite() { gray[pix] } else { 0.0 };
                 let i = grid.index(x, y, z);
                 grid.sums[2 * i] += sign.value() * wt * tsdf;
                 grid.sums[2 * i + 1] += sign.value() * wt;
+                grid.colour[i] += sign.value() * wt * intensity;
             }
         }
     }

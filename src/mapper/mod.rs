@@ -494,13 +494,15 @@ struct FusedMap {
 impl FusedMap {
     /// Records the map's integration (or removal) as `kf` saw it; returns the uploaded tensors,
     /// which must live until the submit.
-    fn record_fusion(&self, ctx: &GpuContext, volume: &mut Volume, rec: &mut Recorder, kf: &Keyframe, sign: Sign) -> Result<(Tensor, Option<Tensor>)> {
+    fn record_fusion(&self, ctx: &GpuContext, volume: &mut Volume, rec: &mut Recorder, kf: &Keyframe, sign: Sign) -> Result<(Tensor, Option<Tensor>, Tensor)> {
         let k = kf.intrinsics;
         let shape = Shape::new(1, 1, k.height, k.width);
         let depth = Tensor::upload(ctx, shape, &self.depth)?;
         let weight = self.weight.as_ref().map(|w| Tensor::upload(ctx, shape, w)).transpose()?;
-        volume.record_integrate(ctx, rec, &depth, &self.depth, weight.as_ref(), &k, &kf.pose, sign)?;
-        Ok((depth, weight))
+        // The keyframe's own gray image (network resolution, as the map): its intensity is fused too.
+        let gray = Tensor::upload(ctx, shape, &kf.gray.data)?;
+        volume.record_integrate(ctx, rec, &depth, &self.depth, weight.as_ref(), &gray, &k, &kf.pose, sign)?;
+        Ok((depth, weight, gray))
     }
 
     fn bytes(&self) -> u64 {
