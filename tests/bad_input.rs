@@ -771,6 +771,15 @@ static CASES: &[Case] = &[
         let o = MapperOptions::new(VolumeConfig::Blocks(BlockConfig { voxel_size: -0.1, truncation: 0.2, max_blocks: 16 }));
         Mapper::new(small_weights(), o).map(|_| String::new()).map_err(|e| e.to_string())
     } },
+    Case { name: "fusion gray image of another size than the depth map", layer: Api, expect: E(&["fusion gray image", "shape [1, 1, 4, 6]", "like the depth map"]), run: |e| {
+        let ctx = e.ctx().clone();
+        let k = Intrinsics::new(8.0, 8.0, 3.5, 2.5, 8, 6).map_err(|e| e.to_string())?;
+        let mut volume = codemapping::fusion::Volume::new(&ctx, VolumeConfig::Blocks(BlockConfig { voxel_size: 0.1, truncation: 0.3, max_blocks: 16 })).map_err(|e| e.to_string())?;
+        let depth = Tensor::upload(&ctx, Shape::new(1, 1, 6, 8), &[1.0; 48]).map_err(|e| e.to_string())?;
+        let gray = Tensor::upload(&ctx, Shape::new(1, 1, 4, 6), &[0.5; 24]).map_err(|e| e.to_string())?;
+        let mut rec = ctx.recorder("bad input");
+        volume.record_integrate(&ctx, &mut rec, &depth, &[1.0; 48], None, &gray, &k, &Pose::IDENTITY, codemapping::fusion::Sign::Add).map(|_| String::new()).map_err(|e| e.to_string())
+    } },
     Case { name: "TSDF bounds empty", layer: Api, expect: E(&["TSDF bounds", "axis 0", "is empty"]), run: |_| TsdfConfig::covering([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1, 3.0).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "C: options NULL", layer: CAbi, expect: E(&["ErrNull", "options is NULL"]), run: |_| { let mut m = std::ptr::null_mut(); status(unsafe { cm_mapper_create(std::ptr::null(), std::ptr::null(), &mut m) }) } },
     Case { name: "C: out pointer NULL", layer: CAbi, expect: E(&["ErrNull", "out is NULL"]), run: |_| status(unsafe { cm_mapper_create(std::ptr::null(), &c_options(), std::ptr::null_mut()) }) },
