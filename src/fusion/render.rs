@@ -38,7 +38,7 @@ pub fn render_mesh(mesh: &Mesh, k: &Intrinsics, t_wc: &Pose) -> Vec<u8> {
             let nc = r * glam::DVec3::from_array(n.map(|x| x as f64));
             let lambert = (-nc.dot(view)).clamp(0.0, 1.0) as f32;
             let intensity = mesh.intensity.get(i).copied().unwrap_or(0.5).clamp(0.0, 1.0);
-            (0.25 + 0.75 * lambert) * intensity
+            (0.4 + 0.6 * lambert) * intensity
         })
         .collect();
     for t in &mesh.triangles {
