@@ -99,7 +99,8 @@ cm_status cm_extract_mesh(cm_mapper *m, float *positions, float *normals, size_t
                           uint32_t *triangles, size_t triangle_capacity, size_t *num_vertices,
                           size_t *num_triangles);
 
-/* Extracts the mesh and writes it as binary PLY. */
+/* Extracts the mesh and writes it as binary PLY: positions, normals and gray vertex colours (the
+ * keyframes' fused intensity; cm_extract_mesh does not return them). */
 cm_status cm_write_mesh_ply(cm_mapper *m, const char *path, size_t *num_vertices, size_t *num_triangles);
 
 /* Drains the queue, stops the worker and frees the mapper (NULL is a no-op). */
