@@ -12,7 +12,7 @@ use glam::DVec3;
 use super::mesh::VoxelField;
 use super::tsdf::{check_integration_inputs, integration_uniform, tsdf_source, Sign, TsdfConfig};
 use crate::gpu::common::record_fill;
-use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -135,8 +135,8 @@ impl BlockVolume {
         let table = Tensor::upload(ctx, Shape::new(1, 1, listed.len() as u32, 4), bytemuck::cast_slice(&table))?;
         let n = listed.len() as u32;
         let has_weight = weight.is_some() as u32;
-        let key = format!("tsdf_blocks_{}x{}_w{has_weight}", s.w, s.h);
-        let kernel = ctx.kernel(&key, || tsdf_source(SRC, &[("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)]))?;
+        let constants = Constants { values: &[("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)], typed: &[] };
+        let kernel = ctx.specialised_kernel("tsdf_blocks", "main", constants, || tsdf_source(SRC))?;
         let mut uniform = integration_uniform(&self.config.as_dense(), k, t_wc, sign);
         uniform[22] = n as f32; // exact: pools hold far fewer than 2^24 blocks
         let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &uniform)?;

@@ -1,16 +1,16 @@
 //! The dense TSDF volume: GPU integration kernel and its plain-Rust reference.
 
 use crate::gpu::common::record_fill;
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
 const UPDATE_SRC: &str = include_str!("../../wgsl/fusion/tsdf_update.wgsl");
 const SRC: &str = include_str!("../../wgsl/fusion/tsdf.wgsl");
 
-/// A TSDF kernel's source: the shared voxel update, then the kernel, with its constants.
-pub(crate) fn tsdf_source(kernel: &str, constants: &[(&str, u32)]) -> String {
-    with_constants(&format!("{UPDATE_SRC}\n{kernel}"), constants)
+/// A TSDF kernel's template: the shared voxel update, then the kernel.
+pub(crate) fn tsdf_source(kernel: &str) -> String {
+    format!("{UPDATE_SRC}\n{kernel}")
 }
 
 /// A bounded, axis-aligned voxel grid in world coordinates.
@@ -158,10 +158,8 @@ impl TsdfVolume {
         let s = depth.shape;
         let [nx, ny, nz] = self.config.dims;
         let has_weight = weight.is_some() as u32;
-        let key = format!("tsdf_{nx}x{ny}x{nz}_{}x{}_w{has_weight}", s.w, s.h);
-        let kernel = ctx.kernel(&key, || {
-            tsdf_source(SRC, &[("NX", nx), ("NY", ny), ("NZ", nz), ("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)])
-        })?;
+        let constants = Constants { values: &[("NX", nx), ("NY", ny), ("NZ", nz), ("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)], typed: &[] };
+        let kernel = ctx.specialised_kernel("tsdf", "main", constants, || tsdf_source(SRC))?;
         let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &integration_uniform(&self.config, k, t_wc, sign))?;
         let buffers = [depth, weight.unwrap_or(depth), &params, gray, &self.voxels, &self.colour];
         rec.dispatch(&kernel, &buffers, [nx.div_ceil(8), ny.div_ceil(8), nz.div_ceil(4)])

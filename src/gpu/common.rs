@@ -3,7 +3,7 @@
 
 use crate::{Error, Result};
 
-use super::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use super::{Constants, GpuContext, Recorder, Shape, Tensor};
 
 const FILL_SRC: &str = include_str!("../../wgsl/common/fill.wgsl");
 const DOWNSAMPLE_SRC: &str = include_str!("../../wgsl/common/downsample2x.wgsl");
@@ -26,9 +26,8 @@ pub(crate) fn flat_workgroups_of(len: u32, size: u32) -> [u32; 3] {
 pub fn record_fill(ctx: &GpuContext, rec: &mut Recorder, t: &Tensor, value: f32) -> Result<()> {
     let len = (t.buffer().size() / 4) as u32;
     let bits = value.to_bits();
-    let kernel = ctx.kernel(&format!("fill_{len}_{bits:08x}"), || {
-        with_constants(FILL_SRC, &[("LEN", len), ("VALUE_BITS", bits)])
-    })?;
+    let constants = Constants { values: &[("LEN", len), ("VALUE_BITS", bits)], typed: &[] };
+    let kernel = ctx.specialised_kernel("fill", "main", constants, || FILL_SRC.to_string())?;
     rec.dispatch(&kernel, &[t], flat_workgroups(len))
 }
 
@@ -50,10 +49,9 @@ pub fn record_downsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor,
         return Err(Error::invalid("downsample2x", format!("{} -> {}, expected contiguous {want}", s, output.shape)));
     }
     let nc = s.n * s.c;
-    let key = format!("downsample2x_{nc}x{}x{}_{masked}", s.h, s.w);
-    let kernel = ctx.kernel(&key, || {
-        format!("const MASKED: bool = {masked};\n{}", with_constants(DOWNSAMPLE_SRC, &[("NC", nc), ("H", s.h), ("W", s.w)]))
-    })?;
+    let masked = masked.to_string();
+    let constants = Constants { values: &[("NC", nc), ("H", s.h), ("W", s.w)], typed: &[("MASKED", "bool", &masked)] };
+    let kernel = ctx.specialised_kernel("downsample2x", "main", constants, || DOWNSAMPLE_SRC.to_string())?;
     rec.dispatch(&kernel, &[input, output], [want.w.div_ceil(16), want.h.div_ceil(16), nc])
 }
 
@@ -98,13 +96,9 @@ pub fn record_proximity(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, di
     }
     let len = input.shape.numel() as u32;
     let to = dir == Proximity::FromDepth;
-    let key = format!("proximity_{len}_{to}_{:08x}", avg_depth.to_bits());
-    let kernel = ctx.kernel(&key, || {
-        format!(
-            "const TO_PROXIMITY: bool = {to};\nconst AVG_DEPTH: f32 = {avg_depth:?}f;\n{}",
-            with_constants(PROXIMITY_SRC, &[("LEN", len)])
-        )
-    })?;
+    let (to, a) = (to.to_string(), format!("{avg_depth:?}f"));
+    let constants = Constants { values: &[("LEN", len)], typed: &[("TO_PROXIMITY", "bool", &to), ("AVG_DEPTH", "f32", &a)] };
+    let kernel = ctx.specialised_kernel("proximity", "main", constants, || PROXIMITY_SRC.to_string())?;
     rec.dispatch(&kernel, &[input, output], flat_workgroups(len))
 }
 

@@ -41,7 +41,43 @@ impl PipelineCache {
     }
 }
 
+/// The constants a kernel is specialised by, prepended to its template as `const` declarations:
+/// `values` (u32) and `typed` (`(name, type, value)`, e.g. `("PRIOR", "f32", "1.0f")`). The
+/// pipeline's cache key is derived from them, so two variants share a pipeline exactly when their
+/// constants agree.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Constants<'a> {
+    pub values: &'a [(&'a str, u32)],
+    pub typed: &'a [(&'a str, &'a str, &'a str)],
+}
+
+impl Constants<'_> {
+    /// `name` followed by every constant (`sobel_H192_W256`, `proximity_LEN49152_TO_PROXIMITY=true`).
+    pub fn key(&self, name: &str) -> String {
+        let mut key = constants_key(name, self.values);
+        for (c, _, v) in self.typed {
+            write!(key, "_{c}={v}").unwrap();
+        }
+        key
+    }
+
+    /// The declarations followed by `template`.
+    pub fn source(&self, template: &str) -> String {
+        let mut src = String::new();
+        for (c, ty, v) in self.typed {
+            writeln!(src, "const {c}: {ty} = {v};").unwrap();
+        }
+        src + &with_constants(template, self.values)
+    }
+}
+
 impl GpuContext {
+    /// The kernel `name` specialised by `constants` (entry point `entry`); `template()` is the
+    /// kernel's WGSL (with any snippets), asked for only the first time these constants are seen.
+    pub fn specialised_kernel(&self, name: &str, entry: &str, constants: Constants, template: impl FnOnce() -> String) -> Result<Arc<Kernel>> {
+        self.kernel_entry(&constants.key(name), entry, || constants.source(&template()))
+    }
+
     /// The kernel for `key` (entry point `main`), compiling `source()` the first time the key is seen.
     pub fn kernel(&self, key: &str, source: impl FnOnce() -> String) -> Result<Arc<Kernel>> {
         self.kernel_entry(key, "main", source)

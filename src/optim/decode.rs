@@ -2,7 +2,7 @@
 //! decoder is affine in the code; it replaces a second forward pass after the optimisation.
 
 use crate::gpu::common::flat_workgroups;
-use crate::gpu::{constants_key, GpuContext, Recorder, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Tensor};
 
 use super::warp::{assemble, Snippets};
 use crate::{Error, Result};
@@ -38,10 +38,10 @@ pub fn record_decode_depth(
     if !(avg_depth.is_finite() && avg_depth > 0.0) {
         return Err(Error::invalid("average depth", format!("{avg_depth} (must be finite and > 0)")));
     }
-    let constants = [("H", s.h), ("W", s.w), ("NC", nc)];
-    let key = format!("{}_a{:08x}", constants_key("decode", &constants), avg_depth.to_bits());
+    let a = format!("{avg_depth:?}f");
+    let constants = Constants { values: &[("H", s.h), ("W", s.w), ("NC", nc)], typed: &[("AVG_DEPTH", "f32", &a)] };
     let snippets = Snippets { decoded: &["i"], ..Snippets::default() };
-    let kernel = ctx.kernel(&key, || format!("const AVG_DEPTH: f32 = {avg_depth:?}f;\n{}", assemble(SRC, snippets, &constants)))?;
+    let kernel = ctx.specialised_kernel("decode", "main", constants, || assemble(SRC, snippets))?;
     rec.dispatch(&kernel, &[p0, jacobian, code, depth], flat_workgroups(s.hw() as u32))
 }
 

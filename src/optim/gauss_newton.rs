@@ -11,7 +11,7 @@
 //! stage above this file chooses the keyframes and runs the pyramid's levels in turn.
 
 use crate::gpu::common::record_fill;
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -132,10 +132,9 @@ impl Default for GaussNewtonOptions {
 }
 
 fn accumulate_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, i0: u32, j0: u32, prior: f32) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
-    let key = format!("accumulate_k{k}_kb{kb}_i{i0}_j{j0}_{:08x}", prior.to_bits());
-    ctx.kernel_entry(&key, entry, || {
-        format!("const PRIOR: f32 = {prior:?}f;\n{}", with_constants(ACCUMULATE_SRC, &[("K", k), ("KB", kb), ("I0", i0), ("J0", j0)]))
-    })
+    let p = format!("{prior:?}f");
+    let constants = Constants { values: &[("K", k), ("KB", kb), ("I0", i0), ("J0", j0)], typed: &[("PRIOR", "f32", &p)] };
+    ctx.specialised_kernel("accumulate", entry, constants, || ACCUMULATE_SRC.to_string())
 }
 
 /// Records `options.iterations` Levenberg-Marquardt iterations over the factors of `pairs`:
@@ -227,10 +226,9 @@ pub fn record_gauss_newton(
     record_fill(ctx, rec, &summary, 0.0)?;
     let code_acc: Vec<Tensor> = keyframes.iter().map(|_| Tensor::empty(ctx, Shape::new(1, nc, 1, 1))).collect();
     let control = |entry: &str| -> Result<std::sync::Arc<crate::gpu::Kernel>> {
-        let key = format!("step_control_k{k}_kb{nc}_{:08x}", options.lambda.to_bits());
-        ctx.kernel_entry(&key, entry, || {
-            format!("const LAMBDA0: f32 = {:?}f;\n{}", options.lambda, with_constants(STEP_CONTROL_SRC, &[("K", k), ("KB", nc)]))
-        })
+        let l = format!("{:?}f", options.lambda);
+        let constants = Constants { values: &[("K", k), ("KB", nc)], typed: &[("LAMBDA0", "f32", &l)] };
+        ctx.specialised_kernel("step_control", entry, constants, || STEP_CONTROL_SRC.to_string())
     };
     let (decide, keep_code, damp) = (control("decide")?, control("keep_code")?, control("damp")?);
 

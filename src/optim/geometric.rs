@@ -3,7 +3,7 @@
 //! proximity where it lands; residual, Huber weight and a Jacobian row over both codes. With its
 //! plain-Rust reference.
 
-use crate::gpu::{constants_key, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::Result;
 
 pub use super::warp::{check_grid_step, sample_grid};
@@ -40,9 +40,9 @@ pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInp
     let expected = format!("a {w}x{h} level, {nc} code values, {samples} samples");
     check_factor_shapes("geometric", &expected, &checks)?;
     check_factor_shapes("geometric", &expected, &out.shape_checks(samples, 2 * nc as usize))?;
-    let constants = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)];
+    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[] };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"] };
-    let kernel = ctx.kernel(&constants_key("geometric", &constants), || assemble(GEOMETRIC_SRC, snippets, &constants))?;
+    let kernel = ctx.specialised_kernel("geometric", "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
     let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])
 }

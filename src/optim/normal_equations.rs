@@ -5,7 +5,7 @@
 use std::fmt::Write;
 
 use crate::gpu::common::flat_workgroups_of;
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{with_constants, Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 const REDUCE_SRC: &str = include_str!("../../wgsl/optim/normal_equations.wgsl");
@@ -132,10 +132,9 @@ pub fn record_damped_solve(ctx: &GpuContext, rec: &mut Recorder, system: &Tensor
         return Err(Error::invalid("damped solve output", format!("shape {}, expected {} values", out.shape, k + 1)));
     }
     let work = Tensor::empty(ctx, Shape::new(1, 1, k, k));
-    let key = format!("cholesky_k{k}_{:08x}_{:08x}", lambda.to_bits(), mu.to_bits());
-    let kernel = ctx.kernel(&key, || {
-        format!("const LAMBDA: f32 = {lambda:?}f;\nconst MU: f32 = {mu:?}f;\n{}", with_constants(CHOLESKY_SRC, &[("K", k)]))
-    })?;
+    let (l, m) = (format!("{lambda:?}f"), format!("{mu:?}f"));
+    let constants = Constants { values: &[("K", k)], typed: &[("LAMBDA", "f32", &l), ("MU", "f32", &m)] };
+    let kernel = ctx.specialised_kernel("cholesky", "main", constants, || CHOLESKY_SRC.to_string())?;
     rec.dispatch(&kernel, &[system, &work, out], [1, 1, 1])
 }
 

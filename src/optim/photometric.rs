@@ -2,7 +2,7 @@
 //! weights and Jacobian rows w.r.t. the reference keyframe's code (`wgsl/optim/photometric.wgsl`),
 //! the image level it samples (`wgsl/optim/sobel.wgsl`), and their plain-Rust references.
 
-use crate::gpu::{constants_key, with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use super::warp::PairParams;
@@ -18,7 +18,8 @@ pub fn record_image_level(ctx: &GpuContext, rec: &mut Recorder, gray: &Tensor, o
     if s.n != 1 || s.c != 1 || !gray.is_contiguous() || out.shape != Shape::new(1, 3, s.h, s.w) || !out.is_contiguous() {
         return Err(Error::invalid("image level", format!("{} -> {}, expected [1, 1, H, W] -> [1, 3, H, W]", s, out.shape)));
     }
-    let kernel = ctx.kernel(&format!("sobel_{}x{}", s.h, s.w), || with_constants(SOBEL_SRC, &[("H", s.h), ("W", s.w)]))?;
+    let constants = Constants { values: &[("H", s.h), ("W", s.w)], typed: &[] };
+    let kernel = ctx.specialised_kernel("sobel", "main", constants, || SOBEL_SRC.to_string())?;
     rec.dispatch(&kernel, &[gray, out], [s.w.div_ceil(16), s.h.div_ceil(16), 1])
 }
 
@@ -75,9 +76,9 @@ pub fn record_photometric(
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
-    let constants = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)];
+    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[] };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
-    let kernel = ctx.kernel(&constants_key("photometric", &constants), || assemble(PHOTOMETRIC_SRC, snippets, &constants))?;
+    let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 

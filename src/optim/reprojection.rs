@@ -3,7 +3,7 @@
 //! keypoint warped into j against the keypoint in j; two residuals per match, a Jacobian w.r.t.
 //! code i. With its plain-Rust reference.
 
-use crate::gpu::{constants_key, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::Observation;
 use crate::{Error, Result};
 
@@ -76,9 +76,9 @@ pub fn record_reprojection(
     let expected = format!("{nm} matches on a {w}x{h} level, {nc} code values");
     check_factor_shapes("reprojection", &expected, &checks)?;
     check_factor_shapes("reprojection", &expected, &out.shape_checks(n, nc as usize))?;
-    let constants = [("H", h), ("W", w), ("NC", nc), ("NM", nm)];
+    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("NM", nm)], typed: &[] };
     let snippets = Snippets { warp: true, grid: false, decoded: &["i"] };
-    let kernel = ctx.kernel(&constants_key("reprojection", &constants), || assemble(REPROJECTION_SRC, snippets, &constants))?;
+    let kernel = ctx.specialised_kernel("reprojection", "main", constants, || assemble(REPROJECTION_SRC, snippets))?;
     rec.dispatch(&kernel, &[p0_i, jac_i, code_i, matches, pair, out.rows, out.res, out.wts], [nm.div_ceil(64), 1, 1])
 }
 

@@ -23,8 +23,9 @@ pub(crate) struct Snippets {
     pub decoded: &'static [&'static str],
 }
 
-/// A kernel's source: its constants, the snippets it uses, then the kernel.
-pub(crate) fn assemble(kernel: &str, snippets: Snippets, constants: &[(&str, u32)]) -> String {
+/// A kernel's template: the snippets it uses, then the kernel (its constants come first, from
+/// [`crate::gpu::Constants`]).
+pub(crate) fn assemble(kernel: &str, snippets: Snippets) -> String {
     let mut src = String::new();
     if snippets.warp {
         src += WARP_SRC;
@@ -39,7 +40,7 @@ pub(crate) fn assemble(kernel: &str, snippets: Snippets, constants: &[(&str, u32
         src += "\n";
     }
     src += kernel;
-    crate::gpu::with_constants(&src, constants)
+    src
 }
 
 /// The per-pair constants of the photometric kernel (its uniform `Pair`), built on the host in f64.

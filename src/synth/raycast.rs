@@ -5,7 +5,7 @@
 
 use glam::Vec3;
 
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -64,9 +64,8 @@ pub fn record_raycast(ctx: &GpuContext, rec: &mut Recorder, scene: &SceneOnGpu, 
         return Err(Error::invalid("ray-cast output", format!("{} (expected contiguous {want})", out.shape)));
     }
     let (w, h, s) = (k.width, k.height, scene.texture_size);
-    let kernel = ctx.kernel(&format!("raycast_{w}x{h}_t{s}"), || {
-        with_constants(RAYCAST_SRC, &[("W", w), ("H", h), ("TEX_SIZE", s)])
-    })?;
+    let constants = Constants { values: &[("W", w), ("H", h), ("TEX_SIZE", s)], typed: &[] };
+    let kernel = ctx.specialised_kernel("raycast", "main", constants, || RAYCAST_SRC.to_string())?;
     let frame = frame_buffer((scene.primitive_count, scene.light_count, scene.ambient), k, t_wc);
     let frame = Tensor::upload(ctx, Shape::new(1, 1, 1, frame.len() as u32), &frame)?;
     rec.dispatch(&kernel, &[&scene.primitives, &scene.lights, &scene.textures, &frame, out], [w.div_ceil(8), h.div_ceil(8), 1])

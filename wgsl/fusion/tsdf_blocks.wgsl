@@ -5,16 +5,16 @@
 // are global: block * 8 + local, centre at (v + 0.5) * voxel (origin 0). One workgroup per listed
 // block (dispatch folded into 2-D, 65535 per row), one invocation per (x, y) column of 8 voxels.
 // Blocks are listed once, so updates are race-free and deterministic. The block count is the
-// uniform's params.z (not a constant, so that one pipeline serves every count).
+// uniform's block_count (not a constant, so that one pipeline serves every count).
 
 @group(0) @binding(4) var<storage, read_write> voxels: array<vec2<f32>>; // [slots, 512]
 @group(0) @binding(5) var<storage, read_write> colour: array<f32>;       // [slots, 512]
-@group(0) @binding(6) var<storage, read> blocks: array<vec4<i32>>;       // [params.z]
+@group(0) @binding(6) var<storage, read> blocks: array<vec4<i32>>;       // [block_count]
 
 @compute @workgroup_size(8, 8, 1)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
     let b = wg.y * 65535u + wg.x;
-    if (b >= u32(integ.params.z)) {
+    if (b >= u32(integ.block_count)) {
         return;
     }
     let block = blocks[b];

@@ -17,8 +17,13 @@ struct Integration {
     intrinsics: vec4<f32>,
     // Grid origin (world, metres), voxel size.
     origin_voxel: vec4<f32>,
-    // truncation (m), sign (+1 / -1), block count (tsdf_blocks.wgsl), unused.
-    params: vec4<f32>,
+    // Metres.
+    truncation: f32,
+    // +1 integrates, -1 removes the same map again.
+    sign: f32,
+    // Blocks to update (tsdf_blocks.wgsl; a float so that the uniform is all f32).
+    block_count: f32,
+    unused: f32,
 }
 
 @group(0) @binding(0) var<storage, read> depth: array<f32>;     // [H, W] metres
@@ -53,7 +58,7 @@ fn voxel_update(v: vec3<f32>) -> vec3<f32> {
     if (!(w > 0.0 && w < 3.0e38)) {
         return vec3<f32>(0.0);
     }
-    let truncation = integ.params.x;
+    let truncation = integ.truncation;
     let sdf = d - x.z;
     if (sdf < -truncation) {
         return vec3<f32>(0.0);
@@ -63,5 +68,5 @@ fn voxel_update(v: vec3<f32>) -> vec3<f32> {
     if (!(abs(intensity) < 3.0e38)) {
         intensity = 0.0;
     }
-    return integ.params.y * vec3<f32>(w * tsdf, w, w * intensity);
+    return integ.sign * vec3<f32>(w * tsdf, w, w * intensity);
 }

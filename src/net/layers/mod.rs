@@ -3,7 +3,7 @@
 
 pub mod conv2d;
 
-use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
@@ -61,42 +61,29 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
     let bilinear = mode == Upsample::Bilinear;
     // Even input width: output rows are whole vec4s, written 4 pixels per invocation.
     let wide = s.w % 2 == 0;
-    let key = format!(
-        "{}_{}_{}x{}x{}x{}_in{}of{}_out{}of{}",
-        if wide { "upsample2x_vec4" } else { "upsample2x_scalar" },
-        if bilinear { "bilinear" } else { "nearest" },
-        s.n,
-        s.c,
-        s.h,
-        s.w,
-        input.channel_offset,
-        input.channel_stride,
-        output.channel_offset,
-        output.channel_stride
-    );
     let lanes = if wide { 4 } else { 1 };
-    let kernel = ctx.kernel(&key, || {
+    let values = [
+        ("N", s.n),
+        ("C", s.c),
+        ("H", s.h),
+        ("W", s.w),
+        ("LANES", lanes),
+        ("IN_COFF", input.channel_offset),
+        ("IN_CSTRIDE", input.channel_stride),
+        ("OUT_COFF", output.channel_offset),
+        ("OUT_CSTRIDE", output.channel_stride),
+    ];
+    let bilinear = bilinear.to_string();
+    let constants = Constants { values: &values, typed: &[("BILINEAR", "bool", &bilinear)] };
+    // LANES decides the store and the vector type, so the key (from the constants) covers them.
+    let kernel = ctx.specialised_kernel("upsample2x", "main", constants, || {
         let store = if wide {
             "    outp[(ob + y * 2u * W + x) / 4u] = vec4<f32>(sample(ib, x, y), sample(ib, x + 1u, y), sample(ib, x + 2u, y), sample(ib, x + 3u, y));"
         } else {
             "    outp[ob + y * 2u * W + x] = sample(ib, x, y);"
         };
-        let src = with_constants(
-            &UPSAMPLE_SRC.replace("///STORE", store),
-            &[
-                ("N", s.n),
-                ("C", s.c),
-                ("H", s.h),
-                ("W", s.w),
-                ("LANES", lanes),
-                ("IN_COFF", input.channel_offset),
-                ("IN_CSTRIDE", input.channel_stride),
-                ("OUT_COFF", output.channel_offset),
-                ("OUT_CSTRIDE", output.channel_stride),
-            ],
-        );
         let alias = if wide { "vec4<f32>" } else { "f32" };
-        format!("const BILINEAR: bool = {bilinear};\nalias V = {alias};\n{src}")
+        format!("alias V = {alias};\n{}", UPSAMPLE_SRC.replace("///STORE", store))
     })?;
     rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16 * lanes), (2 * s.h).div_ceil(16), s.n * s.c])
 }
@@ -171,10 +158,8 @@ pub fn record_linear(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, weigh
     if output.shape.numel() != (n * weights.out_features) as usize || output.shape.n != n {
         return Err(Error::invalid("linear output", format!("shape {}, expected {n} rows of {}", output.shape, weights.out_features)));
     }
-    let key = format!("linear_n{n}_in{}_out{}", weights.in_features, weights.out_features);
-    let kernel = ctx.kernel(&key, || {
-        with_constants(LINEAR_SRC, &[("N", n), ("IN", weights.in_features), ("OUT", weights.out_features)])
-    })?;
+    let constants = Constants { values: &[("N", n), ("IN", weights.in_features), ("OUT", weights.out_features)], typed: &[] };
+    let kernel = ctx.specialised_kernel("linear", "main", constants, || LINEAR_SRC.to_string())?;
     rec.dispatch(&kernel, &[input, &weights.weight, &weights.bias, output], [weights.out_features.div_ceil(64), n, 1])
 }
 
@@ -233,31 +218,23 @@ pub fn record_eltwise(ctx: &GpuContext, rec: &mut Recorder, op: Eltwise, a: &Ten
         (Eltwise::Mul, None) => return Err(Error::invalid("mul", "needs a second operand")),
         (_, _) => a,
     };
-    let key = format!(
-        "eltwise_op{op_code}_{}x{}x{}x{}_a{}of{}_b{}of{}n{}_out{}of{}",
-        s.n, s.c, s.h, s.w, a.channel_offset, a.channel_stride, b.channel_offset, b.channel_stride, b.shape.n,
-        output.channel_offset, output.channel_stride
-    );
     let (lanes, hwv, alias) = plane_vectors(s.h * s.w);
-    let kernel = ctx.kernel(&format!("{key}_v{lanes}"), || {
-        let body = with_constants(
-            ELTWISE_SRC,
-            &[
-                ("OP", op_code),
-                ("N", s.n),
-                ("C", s.c),
-                ("HWV", hwv),
-                ("NB", b.shape.n),
-                ("A_COFF", a.channel_offset),
-                ("A_CSTRIDE", a.channel_stride),
-                ("B_COFF", b.channel_offset),
-                ("B_CSTRIDE", b.channel_stride),
-                ("OUT_COFF", output.channel_offset),
-                ("OUT_CSTRIDE", output.channel_stride),
-            ],
-        );
-        format!("{alias}{body}")
-    })?;
+    let values = [
+        ("OP", op_code),
+        ("N", s.n),
+        ("C", s.c),
+        ("HWV", hwv),
+        ("LANES", lanes),
+        ("NB", b.shape.n),
+        ("A_COFF", a.channel_offset),
+        ("A_CSTRIDE", a.channel_stride),
+        ("B_COFF", b.channel_offset),
+        ("B_CSTRIDE", b.channel_stride),
+        ("OUT_COFF", output.channel_offset),
+        ("OUT_CSTRIDE", output.channel_stride),
+    ];
+    let constants = Constants { values: &values, typed: &[] };
+    let kernel = ctx.specialised_kernel("eltwise", "main", constants, || format!("{alias}{ELTWISE_SRC}"))?;
     rec.dispatch(&kernel, &[a, b, output], [hwv.div_ceil(256), s.c, s.n])
 }
 
@@ -290,24 +267,17 @@ pub fn record_code_basis(ctx: &GpuContext, rec: &mut Recorder, basis: &Tensor, c
     }
     check_shape("code basis output", output.shape, Shape::new(s.n, 1, s.h, s.w))?;
     let (lanes, hwv, alias) = plane_vectors(s.h * s.w);
-    let key = format!(
-        "code_basis_{}x{}x{}x{}_b{}of{}_out{}of{}_v{lanes}",
-        s.n, s.c, s.h, s.w, basis.channel_offset, basis.channel_stride, output.channel_offset, output.channel_stride
-    );
-    let kernel = ctx.kernel(&key, || {
-        let body = with_constants(
-            CODE_BASIS_SRC,
-            &[
-                ("HWV", hwv),
-                ("K", s.c),
-                ("B_COFF", basis.channel_offset),
-                ("B_CSTRIDE", basis.channel_stride),
-                ("OUT_COFF", output.channel_offset),
-                ("OUT_CSTRIDE", output.channel_stride),
-            ],
-        );
-        format!("{alias}{body}")
-    })?;
+    let values = [
+        ("HWV", hwv),
+        ("LANES", lanes),
+        ("K", s.c),
+        ("B_COFF", basis.channel_offset),
+        ("B_CSTRIDE", basis.channel_stride),
+        ("OUT_COFF", output.channel_offset),
+        ("OUT_CSTRIDE", output.channel_stride),
+    ];
+    let constants = Constants { values: &values, typed: &[] };
+    let kernel = ctx.specialised_kernel("code_basis", "main", constants, || format!("{alias}{CODE_BASIS_SRC}"))?;
     rec.dispatch(&kernel, &[basis, code, output], [hwv.div_ceil(256), 1, s.n])
 }
 
