@@ -114,12 +114,16 @@ fn required<T: Clone>(v: &Option<T>, key: &str, ctx: &str) -> Result<T> {
     v.clone().ok_or_else(|| err(ctx, format!("field '{key}' is missing")))
 }
 
-fn positive(v: &Option<u32>, key: &str, ctx: &str) -> Result<u32> {
-    let x = required(v, key, ctx)?;
+fn nonzero(x: u32, key: &str, ctx: &str) -> Result<u32> {
     if x == 0 {
         return Err(err(ctx, format!("field '{key}' must be a positive integer")));
     }
     Ok(x)
+}
+
+/// A positive integer that `ctx`'s op needs.
+fn positive(v: &Option<u32>, key: &str, ctx: &str) -> Result<u32> {
+    nonzero(required(v, key, ctx)?, key, ctx)
 }
 
 fn activation(n: &NodeJson, ctx: &str) -> Result<Activation> {
@@ -132,9 +136,9 @@ impl Architecture {
         let v: ArchJson = serde_json::from_str(json).map_err(|e| err("", format!("is not valid JSON of the architecture graph: {e}")))?;
         let input_name = v.input.name;
         let (input_channels, input_height, input_width) =
-            (positive(&Some(v.input.channels), "channels", "input")?, positive(&Some(v.input.height), "height", "input")?, positive(&Some(v.input.width), "width", "input")?);
+            (nonzero(v.input.channels, "channels", "input")?, nonzero(v.input.height, "height", "input")?, nonzero(v.input.width, "width", "input")?);
         let code_name = v.code.name;
-        let code_size = positive(&Some(v.code.size), "size", "code")?;
+        let code_size = nonzero(v.code.size, "size", "code")?;
 
         let mut nodes: Vec<Node> = Vec::with_capacity(v.nodes.len());
         let input_shape = Shape::new(1, input_channels, input_height, input_width);
