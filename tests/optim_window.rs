@@ -120,3 +120,53 @@ fn coarse_to_fine_recovers_a_known_code() {
         .to_string();
     assert!(err.contains("iterations per level") && err.contains("2 values for 3 levels"), "{err}");
 }
+
+/// The window step the mapper runs (`refine_window`) on 4 keyframes put on the GPU by
+/// `KeyframeOnGpu::prepare`, with shared landmarks so that every pair has matches: nothing is read
+/// back, and the only uploads are each pair's matches and, once per level, the constants of each of
+/// its three factors (photometric, geometric, reprojection).
+#[test]
+fn a_window_reads_nothing_back() {
+    // Its own context: the transfer counter must see this test's transfers only.
+    let ctx = codemapping::gpu::GpuContext::new().unwrap();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
+    let net = codemapping::net::Network::new(&ctx, &codemapping::net::Weights::load(&path).unwrap()).unwrap();
+    let s = net.input_shape();
+    let (w, h) = (s.w, s.h);
+    let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0, h as f64 / 2.0, w, h).unwrap();
+    let mut rng = Rng::fresh("a_window_reads_nothing_back");
+    let keyframes: Vec<Keyframe> = (0..4u64)
+        .map(|i| Keyframe {
+            id: i,
+            timestamp: i as f64,
+            intrinsics: k,
+            pose: Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(0.02 * i as f64, 0.0, 0.0)).unwrap(),
+            gray: GrayImage { width: w, height: h, data: (0..w * h).map(|p| texture((p % w) as f64, (p / w) as f64) as f32).collect() },
+            observations: (0..40u64)
+                .map(|id| codemapping::keyframe::Observation {
+                    u: rng.uniform(2.0, w as f32 - 3.0),
+                    v: rng.uniform(2.0, h as f32 - 3.0),
+                    depth_z: rng.uniform(1.0, 3.0),
+                    reprojection_error_px: 0.5,
+                    landmark_id: id,
+                })
+                .collect(),
+            covisibility: Vec::new(),
+        })
+        .collect();
+    let mut rec = ctx.recorder("prepare");
+    let on_gpu: Vec<KeyframeOnGpu> = keyframes.iter().map(|kf| KeyframeOnGpu::prepare(&ctx, &mut rec, &net, kf).unwrap()).collect();
+    rec.submit();
+    ctx.wait().unwrap();
+    let members: Vec<&KeyframeOnGpu> = on_gpu.iter().collect();
+    let refs: Vec<&Keyframe> = keyframes.iter().collect();
+    let options = GaussNewtonOptions { avg_depth: net.avg_depth, geometric_step: Some(4), ..Default::default() };
+    let before = ctx.transfers.snapshot();
+    refine_window(&ctx, &members, &refs, &[2, 2, 2], &options).unwrap();
+    ctx.wait().unwrap();
+    let d = ctx.transfers.snapshot() - before;
+    let pairs = consecutive_pairs(4).len() as u64;
+    assert_eq!(d.downloads, 0, "a window reads nothing back");
+    let (levels, factors) = (3, 3);
+    assert_eq!(d.uploads, pairs + pairs * factors * levels, "uploads: each pair's matches, and its factors' constants once per level");
+}
