@@ -7,7 +7,7 @@ use crate::gpu::{GpuContext, Profiler, Recorder, Tensor};
 use crate::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
 use crate::net::Network;
 use crate::optim::gauss_newton::GaussNewtonOptions;
-use crate::optim::window::{consecutive_pairs, record_optimise_window, KeyframeOnGpu, WINDOW_SIZE};
+use crate::optim::window::{consecutive_pairs, record_optimise_level, record_optimise_window, KeyframeOnGpu, WINDOW_SIZE};
 use crate::Result;
 
 /// Timings of the network stages (milliseconds, medians).
@@ -190,6 +190,40 @@ pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photomet
     let window = bench.record_keyframes(ctx, &mut rec, net)?;
     rec.submit();
     median_ms(ctx, warmup, runs, |rec| bench.record_optimise(ctx, rec, &window, iterations))
+}
+
+/// One pyramid level of the window optimisation, timed alone ([`time_window_levels`]).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct LevelTiming {
+    pub level: usize,
+    pub iterations: u32,
+    /// Median milliseconds of the level's iterations (record + submit + wait).
+    pub ms: f64,
+    /// Dispatches recorded for them.
+    pub dispatches: usize,
+}
+
+/// [`time_window`] level by level: each level's `iterations[level]` iterations alone, from the
+/// same predictions (coarse levels first, as the optimisation runs them).
+pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<Vec<LevelTiming>> {
+    let bench = BenchWindow::new(net, photometric_step)?;
+    let mut rec = ctx.recorder("bench window setup");
+    let window = bench.record_keyframes(ctx, &mut rec, net)?;
+    rec.submit();
+    let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
+    let matches = vec![None; bench.pairs.len()];
+    (0..iterations.len())
+        .rev()
+        .map(|level| {
+            let mut dispatches = 0;
+            let ms = median_ms(ctx, warmup, runs, |rec| {
+                record_optimise_level(ctx, rec, &refs, &bench.pairs, &matches, level, iterations[level], &bench.options)?;
+                dispatches = rec.dispatches();
+                Ok(())
+            })?;
+            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches })
+        })
+        .collect()
 }
 
 /// Median milliseconds of a whole window from scratch: 4 network predictions (forward +

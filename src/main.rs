@@ -114,6 +114,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let window_iterations = [4, 8, 15];
     let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
     let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
+    let levels = bench::time_window_levels(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
@@ -129,6 +130,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             "tsdf_voxels": bench::TSDF_BENCH_DIMS,
             "tsdf_blocks_integrate_ms": tsdf_blocks_ms,
             "optimise_iterations": window_iterations,
+            "optimise_levels": serde_json::to_value(&levels).expect("numbers serialise"),
             "photometric_step": photometric_step,
             "runs": runs,
             "input": format!("{}x{}", net.arch.input_width, net.arch.input_height),
@@ -149,7 +151,10 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric (level-0 step {photometric_step}) + geometric, {window_iterations:?} iterations at levels 0/1/2)",
             runs.min(5)
         );
-        println!("window:      {window_ms:.1} ms (median of {}; 4 predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
+        for l in &levels {
+            println!("  level {}:   {:.1} ms for {} iterations, {} dispatches", l.level, l.ms, l.iterations, l.dispatches);
+        }
+        println!("window:      {window_ms:.1} ms (median of {}; 4 inputs, predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
         println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);
         println!("tsdf blocks: {tsdf_blocks_ms:.1} ms (median of {runs}; the same map into voxel blocks, host block search included)");
         match profile_rows {

@@ -121,3 +121,28 @@ fn eval_and_demo_on_real_orbslam3_keyframes() {
     assert!(dir.join("depth/000004.png").exists(), "keyframe ids name the files");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `bench --json` on the small fixture network: every figure is there, and the optimisation is
+/// reported level by level (coarse first, as it runs), each with the dispatches it records.
+#[test]
+fn bench_reports_the_window_level_by_level() {
+    let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/net_small.safetensors");
+    let (ok, out, err) = codemapping(&["bench", "--json", "--runs", "1", "--weights", weights], &[]);
+    assert!(ok, "{err}");
+    let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
+    for key in ["forward_ms", "jacobian_ms", "optimise_ms", "window_ms", "tsdf_integrate_ms", "tsdf_blocks_integrate_ms"] {
+        assert!(report[key].as_f64().is_some_and(|ms| ms > 0.0), "{key}: {report}");
+    }
+    let levels = report["optimise_levels"].as_array().unwrap_or_else(|| panic!("no optimise_levels: {report}"));
+    let iterations = report["optimise_iterations"].as_array().unwrap();
+    assert_eq!(levels.len(), iterations.len());
+    for (k, l) in levels.iter().enumerate() {
+        let level = iterations.len() - 1 - k;
+        assert_eq!(l["level"].as_u64(), Some(level as u64), "{l}");
+        assert_eq!(l["iterations"], iterations[level], "{l}");
+        assert!(l["ms"].as_f64().is_some_and(|ms| ms > 0.0) && l["dispatches"].as_u64().is_some_and(|d| d > 0), "{l}");
+    }
+    // More iterations, more dispatches: the levels run 15, 8 and 4 (coarse to fine).
+    let d: Vec<u64> = levels.iter().map(|l| l["dispatches"].as_u64().unwrap()).collect();
+    assert!(d[0] > d[1] && d[1] > d[2], "{d:?}");
+}

@@ -134,6 +134,43 @@ pub fn refine_window(
     Ok(())
 }
 
+/// Records `iterations` Gauss-Newton iterations of the window's codes at pyramid `level` alone
+/// (one step of [`record_optimise_window`]; the benchmark times the levels with it).
+#[allow(clippy::too_many_arguments)]
+pub fn record_optimise_level(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    window: &[&KeyframeOnGpu],
+    pairs: &[(usize, usize)],
+    matches: &[Option<&Tensor>],
+    level: usize,
+    iterations: u32,
+    options: &GaussNewtonOptions,
+) -> Result<()> {
+    if matches.len() != pairs.len() {
+        return Err(Error::invalid("matches", format!("{} lists for {} pairs", matches.len(), pairs.len())));
+    }
+    let window_pairs: Vec<WindowPair> = pairs.iter().zip(matches).map(|(&(i, j), m)| WindowPair { i, j, matches: *m }).collect();
+    let kfs: Vec<KeyframeLevel> = window
+        .iter()
+        .map(|k| -> Result<KeyframeLevel> {
+            let image = k.images.get(level).ok_or_else(|| Error::invalid("pyramid level", format!("{level} of {} levels", k.images.len())))?;
+            Ok(KeyframeLevel {
+                pose: k.pose,
+                intrinsics: k.intrinsics.pyramid_level(level as u32)?,
+                image,
+                prox0: &k.prediction.prox0[level],
+                jacobian: &k.prediction.jacobian[level],
+                code: &k.code,
+            })
+        })
+        .collect::<Result<_>>()?;
+    let photometric_step = if level == 0 { options.photometric_step } else { 1 };
+    let opts = GaussNewtonOptions { iterations, level: level as u32, photometric_step, ..*options };
+    record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)?;
+    Ok(())
+}
+
 /// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton
 /// iterations at level l, run from the coarsest level to level 0 (DeepFactors used 15/8/4, coarse
 /// to fine: `iterations = [4, 8, 15]` for levels 0, 1, 2). `matches[p]`: keypoint matches of pair p
@@ -160,24 +197,8 @@ pub fn record_optimise_window(
     if matches.len() != pairs.len() {
         return Err(Error::invalid("matches", format!("{} lists for {} pairs", matches.len(), pairs.len())));
     }
-    let window_pairs: Vec<WindowPair> = pairs.iter().zip(matches).map(|(&(i, j), m)| WindowPair { i, j, matches: *m }).collect();
     for level in (0..levels).rev() {
-        let kfs: Vec<KeyframeLevel> = window
-            .iter()
-            .map(|k| -> Result<KeyframeLevel> {
-                Ok(KeyframeLevel {
-                    pose: k.pose,
-                    intrinsics: k.intrinsics.pyramid_level(level as u32)?,
-                    image: &k.images[level],
-                    prox0: &k.prediction.prox0[level],
-                    jacobian: &k.prediction.jacobian[level],
-                    code: &k.code,
-                })
-            })
-            .collect::<Result<_>>()?;
-        let photometric_step = if level == 0 { options.photometric_step } else { 1 };
-        let opts = GaussNewtonOptions { iterations: iterations[level], level: level as u32, photometric_step, ..*options };
-        record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)?;
+        record_optimise_level(ctx, rec, window, pairs, matches, level, iterations[level], options)?;
     }
     Ok(())
 }
