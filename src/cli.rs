@@ -202,6 +202,10 @@ pub struct EvalArgs {
     /// Side-by-side PNGs of 4 frames (gray + points, prediction, uncertainty, ground truth, error).
     #[arg(long, value_name = "DIR")]
     pub previews: Option<PathBuf>,
+    /// Uncertainty gates: a method `gated_G` per value, the network where its uncertainty is at
+    /// most G x its depth and the interpolation elsewhere (simulated points only).
+    #[arg(long, value_name = "G,G,...", value_delimiter = ',', allow_negative_numbers = true)]
+    pub gate: Vec<f32>,
 }
 
 #[derive(clap::Args)]

@@ -276,9 +276,12 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, factors, slam, previews } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
+    if slam.is_some() && !gates.is_empty() {
+        return Err(Error::invalid("--gate", "applies to simulated points only, not with --slam"));
+    }
     if let Some(p) = prior.filter(|p| !(p.is_finite() && *p > 0.0)) {
         return Err(Error::invalid("--prior", format!("{p}: the zero-code prior's weight must be a positive number")));
     }
@@ -328,9 +331,12 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
         None => {
             let mut report = eval_lib::evaluate_baselines(&dataset, frames, points, noise, seed)?;
-            let (single, neutral) = eval_lib::network::evaluate_network(&ctx, &net, &dataset, frames, points, noise, seed)?;
-            report.set_method("single_view", single);
-            report.set_method("no_rep_error", neutral);
+            let network = eval_lib::network::evaluate_network(&ctx, &net, &dataset, frames, points, noise, seed, &gates)?;
+            report.set_method("single_view", network.single_view);
+            report.set_method("no_rep_error", network.no_rep_error);
+            for (g, m) in network.gated {
+                report.set_method(&format!("gated_{g}"), m);
+            }
             if multiview {
                 let (full, keyframes_single) = eval_lib::multiview::evaluate_multiview(&ctx, &net, &dataset, &mv)?;
                 report.set_method("full", full);

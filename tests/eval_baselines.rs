@@ -286,3 +286,16 @@ fn evaluates_the_sample() {
     assert_eq!(none.method("sparse").unwrap().mae, 0.0);
     assert_eq!(none.to_json()["noise"], "none");
 }
+
+/// The uncertainty gate keeps the network where its uncertainty is at most the given share of its
+/// depth (the boundary included) and takes the fill elsewhere, also where the network has no depth.
+#[test]
+fn the_uncertainty_gate_falls_back_to_the_fill_where_the_network_is_unsure() {
+    use codemapping::eval::network::uncertainty_gate;
+    let depth = [2.0, 2.0, 2.0, 0.0];
+    let sigma = [0.1, 0.2, 0.5, 0.0];
+    let fill = [1.0, 1.5, 3.0, 4.0];
+    assert_eq!(uncertainty_gate(&depth, &sigma, &fill, 0.1), vec![2.0, 2.0, 3.0, 4.0]);
+    assert_eq!(uncertainty_gate(&depth, &sigma, &fill, 0.01), vec![1.0, 1.5, 3.0, 4.0]);
+    assert_eq!(uncertainty_gate(&depth, &sigma, &fill, 1.0), vec![2.0, 2.0, 2.0, 4.0]);
+}

@@ -50,6 +50,7 @@ pub fn neutralised(observations: &[Observation]) -> Vec<Observation> {
 /// baselines of [`super::evaluate_baselines`] see), metrics of the zero-code prediction against
 /// sensor depth; `no_rep_error` is the same network with every point's error set to
 /// [`NEUTRAL_ERROR_PX`] (the error channel neutralised).
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate_network(
     ctx: &GpuContext,
     net: &Network,
@@ -58,20 +59,58 @@ pub fn evaluate_network(
     points: usize,
     noise: crate::data::NoiseMode,
     seed: u64,
-) -> Result<(super::DepthMetrics, super::DepthMetrics)> {
+    gates: &[f32],
+) -> Result<NetworkMetrics> {
+    if let Some(g) = gates.iter().find(|g| !(g.is_finite() && **g > 0.0)) {
+        return Err(crate::Error::invalid("uncertainty gate", format!("{g}: the largest relative uncertainty kept must be a positive number")));
+    }
     let n = frames.unwrap_or(dataset.len()).min(dataset.len());
     let config = crate::data::SimConfig { max_points: points, noise, seed, ..Default::default() };
     let centres = crate::data::sparse_sim::camera_centres(&dataset.poses());
     let (mut sums, mut neutral) = (super::MetricSums::default(), super::MetricSums::default());
+    let mut gated = vec![super::MetricSums::default(); gates.len()];
     for i in 0..n {
         let input = super::prepare_frame(&dataset.frame(i)?, &centres, &config)?;
         let classes = input.classes();
+        let gt = &input.frame.depth;
         let pred = predict_depth(ctx, net, &input.frame.gray, &input.observations)?;
-        sums.accumulate_classified(&pred.depth, &input.frame.depth.data, &classes)?;
+        sums.accumulate_classified(&pred.depth, &gt.data, &classes)?;
         let flat = neutralised(&input.observations);
-        neutral.accumulate_classified(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &input.frame.depth.data, &classes)?;
+        neutral.accumulate_classified(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &gt.data, &classes)?;
+        if !gates.is_empty() {
+            let sigma = crate::gpu::common::uncertainty_in_metres(&pred.depth, &pred.log_b, net.avg_depth);
+            let fill = super::INTERP_BASELINE.predict(&input.points, gt.width, gt.height);
+            for (g, s) in gates.iter().zip(&mut gated) {
+                s.accumulate_classified(&uncertainty_gate(&pred.depth, &sigma, &fill, *g), &gt.data, &classes)?;
+            }
+        }
     }
-    Ok((sums.metrics(), neutral.metrics()))
+    Ok(NetworkMetrics {
+        single_view: sums.metrics(),
+        no_rep_error: neutral.metrics(),
+        gated: gates.iter().zip(gated).map(|(g, s)| (*g, s.metrics())).collect(),
+    })
+}
+
+/// What [`evaluate_network`] measured.
+pub struct NetworkMetrics {
+    pub single_view: super::DepthMetrics,
+    /// The same weights with the error channel neutralised.
+    pub no_rep_error: super::DepthMetrics,
+    /// Per gate: [`uncertainty_gate`] of the single-view prediction with the interpolation.
+    pub gated: Vec<(f32, super::DepthMetrics)>,
+}
+
+/// The uncertainty gate: the network's depth where its uncertainty (Laplace scale, metres) is at
+/// most `max_relative` of that depth, the interpolation `fill` elsewhere (and where the network
+/// gives no depth).
+pub fn uncertainty_gate(depth: &[f32], sigma: &[f32], fill: &[f32], max_relative: f32) -> Vec<f32> {
+    depth
+        .iter()
+        .zip(sigma)
+        .zip(fill)
+        .map(|((&d, &s), &f)| if d > 0.0 && s <= max_relative * d { d } else { f })
+        .collect()
 }
 
 /// `codemapping eval --previews DIR`: side-by-side PNGs ([`super::preview::save_comparison`]) of
