@@ -59,18 +59,23 @@ pub unsafe extern "C" fn cm_set_log_callback(callback: CmLogCallback, max_level:
             5 => log::LevelFilter::Trace,
             other => return Err(Fail(CmStatus::ErrInvalid, format!("invalid log level: {other} (1 error, 2 warning, 3 info, 4 debug, 5 trace)"))),
         };
+        let ours = || std::ptr::eq(log::logger() as *const dyn log::Log as *const (), &FORWARD as *const ForwardToHost as *const ());
         let Some(callback) = callback else {
             *SINK.write().unwrap_or_else(|e| e.into_inner()) = None;
+            if ours() {
+                log::set_max_level(log::LevelFilter::Off);
+            }
             return Ok(());
         };
         // The first callback installs the forwarding logger; a host that already set its own
         // logger (a Rust host) keeps it, and is told so.
-        if log::set_logger(&FORWARD).is_ok() {
-            log::set_max_level(log::LevelFilter::Trace);
-        } else if !std::ptr::eq(log::logger() as *const dyn log::Log as *const (), &FORWARD as *const ForwardToHost as *const ()) {
+        if log::set_logger(&FORWARD).is_err() && !ours() {
             return Err(Fail(CmStatus::ErrInvalid, "log callback: the host process already installed another logger".into()));
         }
         *SINK.write().unwrap_or_else(|e| e.into_inner()) = Some(Sink { callback, user_data: user_data as usize, max_level: level });
+        // The global level is the callback's, so that records above it (wgpu's many debug and
+        // trace ones) are never built.
+        log::set_max_level(level);
         Ok(())
     })
 }
