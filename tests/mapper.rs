@@ -314,6 +314,9 @@ fn refinement_is_skipped_for_a_code_without_authority_unless_asked_for() {
         let report = mapper.finish().unwrap();
         assert_eq!(report.stats.windows_processed, 3, "{name} {mode:?}: {:?}", report.failures);
         assert_eq!(report.stats.refinements > 0, refines, "{name} {mode:?}: {:?}", report.stats);
+        // Windows [0, 1] and [0, 1, 2]: pairs (0,1), (1,0), then (1,2), (2,1) are new; the first
+        // two are not uploaded again.
+        assert_eq!(report.stats.pair_matches_uploaded, if refines { 4 } else { 0 }, "{name} {mode:?}: {:?}", report.stats);
         assert_eq!(report.done.len(), 3, "every keyframe has depth either way");
     }
 }

@@ -161,12 +161,15 @@ fn a_window_reads_nothing_back() {
     let members: Vec<&KeyframeOnGpu> = on_gpu.iter().collect();
     let refs: Vec<&Keyframe> = keyframes.iter().collect();
     let options = GaussNewtonOptions { avg_depth: net.avg_depth, geometric_step: Some(4), ..Default::default() };
+    let pairs = consecutive_pairs(4);
+    let match_tensors = upload_pair_matches(&ctx, &refs, &pairs).unwrap();
+    assert!(match_tensors.iter().all(Option::is_some), "every pair shares landmarks");
+    let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
     let before = ctx.transfers.snapshot();
-    refine_window(&ctx, &members, &refs, &[2, 2, 2], &options).unwrap();
+    refine_window(&ctx, &members, &matches, &[2, 2, 2], &options).unwrap();
     ctx.wait().unwrap();
     let d = ctx.transfers.snapshot() - before;
-    let pairs = consecutive_pairs(4).len() as u64;
     assert_eq!(d.downloads, 0, "a window reads nothing back");
     let (levels, factors) = (3, 3);
-    assert_eq!(d.uploads, pairs + pairs * factors * levels, "uploads: each pair's matches, and its factors' constants once per level");
+    assert_eq!(d.uploads, pairs.len() as u64 * factors * levels, "uploads: each pair's factors' constants, once per level");
 }

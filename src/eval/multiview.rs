@@ -14,7 +14,7 @@ use crate::gpu::{GpuContext, Tensor};
 use crate::keyframe::{DepthImage, Keyframe};
 use crate::net::Network;
 use crate::optim::gauss_newton::GaussNewtonOptions;
-use crate::optim::window::{refine_window, select_window, KeyframeOnGpu, WINDOW_SIZE};
+use crate::optim::window::{consecutive_pairs, refine_window, select_window, upload_pair_matches, KeyframeOnGpu, WINDOW_SIZE};
 use crate::{Error, Result};
 
 use super::{classify, DepthMetrics, MetricSums, SparsePoint};
@@ -101,7 +101,9 @@ pub fn evaluate_multiview_keyframes(
             .iter()
             .map(|w| &recent.iter().find(|(i, _)| keyframes[*i].id == w.id).expect("window keyframe is recent").1)
             .collect();
-        refine_window(ctx, &members, &window, &options.iterations, &gn)?;
+        let match_tensors = upload_pair_matches(ctx, &window, &consecutive_pairs(window.len()))?;
+        let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
+        refine_window(ctx, &members, &matches, &options.iterations, &gn)?;
         // Refined and zero-code depth of the new keyframe.
         let newest = &recent.back().expect("just pushed").1;
         let mut rec = ctx.recorder("window depth");

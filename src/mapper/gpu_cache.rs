@@ -1,7 +1,10 @@
 //! The worker's GPU cache: each keyframe's network input, prediction and pyramid, built once and
-//! kept for up to `MapperOptions::gpu_keyframes` keyframes, least recently used evicted first.
+//! kept for up to `MapperOptions::gpu_keyframes` keyframes, least recently used evicted first; and
+//! the landmark matches of pairs of them, uploaded once.
 
-use crate::optim::window::KeyframeOnGpu;
+use crate::gpu::Tensor;
+use crate::optim::reprojection::{matches_by_landmark, upload_matches};
+use crate::optim::window::{consecutive_pairs, KeyframeOnGpu};
 use crate::{Error, Result};
 
 use super::{lock, Shared, Worker};
@@ -31,9 +34,35 @@ impl Worker {
         }
         while self.on_gpu.len() > self.options.gpu_keyframes {
             let Some(pos) = self.lru.iter().position(|k| !keep.contains(k) && *k != id) else { break };
-            let evict = self.lru.remove(pos).expect("position is valid");
-            self.on_gpu.remove(&evict);
+            let evict = self.lru[pos];
+            self.drop_from_gpu(evict);
         }
         Ok(())
+    }
+
+    /// Drops a keyframe's GPU data and the matches of its pairs.
+    pub(super) fn drop_from_gpu(&mut self, id: u64) {
+        self.on_gpu.remove(&id);
+        self.lru.retain(|&k| k != id);
+        self.matches.retain(|&(i, j), _| i != id && j != id);
+    }
+
+    /// The landmark matches of the window's consecutive pairs, each uploaded the first time the
+    /// pair is in a window while both keyframes are on the GPU.
+    pub(super) fn pair_matches(&mut self, window: &[u64], shared: &Shared) -> Result<Vec<Option<Tensor>>> {
+        consecutive_pairs(window.len())
+            .into_iter()
+            .map(|(i, j)| {
+                let key = (window[i], window[j]);
+                if let Some(m) = self.matches.get(&key) {
+                    return Ok(m.clone());
+                }
+                let m = matches_by_landmark(&self.records[&key.0].keyframe.observations, &self.records[&key.1].keyframe.observations);
+                let tensor = if m.is_empty() { None } else { Some(upload_matches(&self.ctx, &m)?) };
+                lock(&shared.stats).pair_matches_uploaded += tensor.is_some() as u64;
+                self.matches.insert(key, tensor.clone());
+                Ok(tensor)
+            })
+            .collect()
     }
 }

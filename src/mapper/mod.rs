@@ -198,6 +198,9 @@ pub struct MapperStats {
     /// Predictions made again for keyframes evicted from the GPU cache.
     pub keyframes_repredicted: u64,
     pub refinements: u64,
+    /// Landmark match lists uploaded for the reprojection factor: once per keyframe pair while
+    /// both keyframes stay on the GPU, however many windows share the pair.
+    pub pair_matches_uploaded: u64,
     /// Keyframes frozen beyond [`MapperOptions::retained_keyframes`].
     pub keyframes_frozen: u64,
     /// Window entries left out because that keyframe was frozen.

@@ -89,6 +89,7 @@ impl Worker {
             rec.try_submit()?;
         }
         self.on_gpu.clear();
+        self.matches.clear();
         self.lru.clear();
         (self.ctx, self.net, self.volume) = (ctx, net, volume);
         Ok(ids.len())
@@ -113,8 +114,7 @@ impl Worker {
         let mut frozen = lock(&shared.frozen);
         for &(_, id) in &oldest {
             let record = self.records.remove(&id).expect("listed from the records");
-            self.on_gpu.remove(&id);
-            self.lru.retain(|&k| k != id);
+            self.drop_from_gpu(id);
             latest.remove(&id);
             // A keyframe whose prediction failed is already listed as failed.
             if record.fused.is_some() {

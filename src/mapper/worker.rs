@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use crate::fusion::{Mesh, Sign, Volume, VolumeSnapshot};
 use crate::gpu::common::uncertainty_in_metres;
-use crate::gpu::GpuContext;
+use crate::gpu::{GpuContext, Tensor};
 use crate::keyframe::Keyframe;
 use crate::net::{Network, Weights};
 use crate::optim::gauss_newton::GaussNewtonOptions;
@@ -34,6 +34,8 @@ pub(super) struct Worker {
     pub(super) windows_started: u64,
     /// GPU-resident predictions, least recently used first.
     pub(super) on_gpu: HashMap<u64, KeyframeOnGpu>,
+    /// The landmark matches of keyframe pairs (i, j) both on the GPU, uploaded once (None: none).
+    pub(super) matches: HashMap<(u64, u64), Option<Tensor>>,
     pub(super) lru: VecDeque<u64>,
     /// Whether windows are refined ([`super::Refinement::decide`]).
     pub(super) refines: bool,
@@ -62,6 +64,7 @@ impl Worker {
             snapshot: None,
             windows_started: 0,
             on_gpu: HashMap::new(),
+            matches: HashMap::new(),
             lru: VecDeque::new(),
         })
     }
@@ -214,10 +217,11 @@ impl Worker {
         for &id in window {
             self.ensure_on_gpu(id, window, shared)?;
         }
+        let match_tensors = self.pair_matches(window, shared)?;
+        let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
         let members: Vec<&KeyframeOnGpu> = window.iter().map(|id| &self.on_gpu[id]).collect();
-        let keyframes: Vec<&Keyframe> = window.iter().map(|id| &self.records[id].keyframe).collect();
         let gn = GaussNewtonOptions { avg_depth: self.net.avg_depth, ..self.options.gauss_newton };
-        refine_window(&self.ctx, &members, &keyframes, &self.options.iterations, &gn)?;
+        refine_window(&self.ctx, &members, &matches, &self.options.iterations, &gn)?;
         let depths = self.decode(window)?;
         for (&id, depth) in window.iter().zip(depths) {
             let code = self.on_gpu[&id].code.download(&self.ctx)?;

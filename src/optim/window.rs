@@ -113,23 +113,19 @@ pub fn upload_pair_matches(ctx: &GpuContext, keyframes: &[&Keyframe], pairs: &[(
         .collect()
 }
 
-/// Refines the codes of `members` (the GPU data of `keyframes`, same order) over consecutive
-/// pairs both ways, and submits: the window step shared by the mapper and `eval --multiview`.
+/// Refines the codes of `members` over consecutive pairs both ways ([`consecutive_pairs`]), with
+/// `matches` per pair ([`upload_pair_matches`]), and submits: the window step shared by the mapper
+/// and `eval --multiview`. Nothing is read back.
 pub fn refine_window(
     ctx: &GpuContext,
     members: &[&KeyframeOnGpu],
-    keyframes: &[&Keyframe],
+    matches: &[Option<&Tensor>],
     iterations: &[u32],
     options: &GaussNewtonOptions,
 ) -> Result<()> {
-    if members.len() != keyframes.len() {
-        return Err(Error::invalid("window", format!("{} keyframes on the GPU for {} keyframes", members.len(), keyframes.len())));
-    }
     let pairs = consecutive_pairs(members.len());
-    let match_tensors = upload_pair_matches(ctx, keyframes, &pairs)?;
-    let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
     let mut rec = ctx.recorder("window");
-    record_optimise_window(ctx, &mut rec, members, &pairs, &matches, iterations, options)?;
+    record_optimise_window(ctx, &mut rec, members, &pairs, matches, iterations, options)?;
     rec.try_submit()?;
     Ok(())
 }
