@@ -169,6 +169,18 @@ pub struct FrameSimulation {
     pub synthetic_fallbacks: usize,
 }
 
+impl FrameSimulation {
+    /// The points as a SLAM system hands them over: depth, reprojection error, and the point's
+    /// index as its landmark id.
+    pub fn observations(&self) -> Vec<Observation> {
+        self.points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| Observation { u: p.u, v: p.v, depth_z: p.depth, reprojection_error_px: p.error_px, landmark_id: i as u64 })
+            .collect()
+    }
+}
+
 /// One draw of scipy's `exponnorm(K, loc, scale)` (may be negative).
 pub fn sample_exponnorm(rng: &mut Rng) -> f64 {
     rng.exponnorm(EXPONNORM_K, EXPONNORM_LOC, EXPONNORM_SCALE)

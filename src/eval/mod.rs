@@ -142,18 +142,7 @@ pub fn prepare_frame(frame: &Frame, centres: &[glam::DVec3], config: &SimConfig)
     let small = to_network_resolution(frame)?;
     let sim = simulate_frame(&small, centres, config)?;
     let points = sim.points.iter().map(|p| SparsePoint { u: p.u, v: p.v, depth: p.depth }).collect();
-    let observations = sim
-        .points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| crate::keyframe::Observation {
-            u: p.u,
-            v: p.v,
-            depth_z: p.depth,
-            reprojection_error_px: p.error_px,
-            landmark_id: i as u64,
-        })
-        .collect();
+    let observations = sim.observations();
     Ok(EvalInput { frame: small, points, observations })
 }
 

@@ -398,18 +398,7 @@ pub fn prepare_sample(
         ..SimConfig::default()
     };
     let sim = simulate_frame(&view, centres, &config)?;
-    let observations = sim
-        .points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| Observation {
-            u: p.u,
-            v: p.v,
-            depth_z: p.depth,
-            reprojection_error_px: p.error_px,
-            landmark_id: i as u64,
-        })
-        .collect();
+    let observations = sim.observations();
     Ok(PreparedSample {
         plan: *plan,
         view,
