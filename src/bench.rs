@@ -181,7 +181,7 @@ fn median_ms(ctx: &GpuContext, warmup: usize, runs: usize, mut f: impl FnMut(&mu
     Ok(median(&samples))
 }
 
-/// Median milliseconds of one window optimisation ([`BenchWindow`]) with `iterations` per level
+/// Median milliseconds of one window optimisation (the benchmark window: 4 keyframes, 6 pairs) with `iterations` per level
 /// (fine to coarse). The predictions are made once, outside the timing: this is the cost of the
 /// Gauss-Newton itself.
 pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {

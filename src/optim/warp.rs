@@ -1,4 +1,4 @@
-//! What the factor kernels share: the WGSL snippets they are assembled from ([`assemble`]: the
+//! What the factor kernels share: the WGSL snippets they are assembled from (`assemble`: the
 //! decode sum, the sample grid and `wgsl/optim/warp.wgsl`), and from the last the warp of a pixel
 //! of keyframe i into keyframe j at a proximity, its derivative w.r.t. depth, the bilinear-interior
 //! test and the robust weight; and the same in plain Rust (f64) for the references. Also what every
