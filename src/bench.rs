@@ -153,6 +153,15 @@ impl BenchWindow {
         })
     }
 
+    /// The window and its 4 keyframes on the GPU, submitted: the setup the timings start from.
+    fn prepared(ctx: &GpuContext, net: &Network, photometric_step: u32) -> Result<(BenchWindow, Vec<KeyframeOnGpu>)> {
+        let bench = BenchWindow::new(net, photometric_step)?;
+        let mut rec = ctx.recorder("bench window setup");
+        let window = bench.record_keyframes(ctx, &mut rec, net)?;
+        rec.submit();
+        Ok((bench, window))
+    }
+
     /// Records the 4 keyframes' inputs, predictions and image pyramids (the mapper's path).
     fn record_keyframes(&self, ctx: &GpuContext, rec: &mut Recorder, net: &Network) -> Result<Vec<KeyframeOnGpu>> {
         self.keyframes.iter().map(|kf| KeyframeOnGpu::prepare(ctx, rec, net, kf)).collect()
@@ -185,10 +194,7 @@ fn median_ms(ctx: &GpuContext, warmup: usize, runs: usize, mut f: impl FnMut(&mu
 /// (fine to coarse). The predictions are made once, outside the timing: this is the cost of the
 /// Gauss-Newton itself.
 pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {
-    let bench = BenchWindow::new(net, photometric_step)?;
-    let mut rec = ctx.recorder("bench window setup");
-    let window = bench.record_keyframes(ctx, &mut rec, net)?;
-    rec.submit();
+    let (bench, window) = BenchWindow::prepared(ctx, net, photometric_step)?;
     median_ms(ctx, warmup, runs, |rec| bench.record_optimise(ctx, rec, &window, iterations))
 }
 
@@ -206,10 +212,7 @@ pub struct LevelTiming {
 /// [`time_window`] level by level: each level's `iterations[level]` iterations alone, from the
 /// same predictions (coarse levels first, as the optimisation runs them).
 pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<Vec<LevelTiming>> {
-    let bench = BenchWindow::new(net, photometric_step)?;
-    let mut rec = ctx.recorder("bench window setup");
-    let window = bench.record_keyframes(ctx, &mut rec, net)?;
-    rec.submit();
+    let (bench, window) = BenchWindow::prepared(ctx, net, photometric_step)?;
     let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
     let matches = vec![None; bench.pairs.len()];
     (0..iterations.len())
@@ -240,9 +243,8 @@ pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u
 /// optimisation with `iterations` per level after a warm-up (keep them small: at most 2048
 /// dispatches are timed); `None` without timestamp queries.
 pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32) -> Result<Option<Vec<(String, f64)>>> {
-    let bench = BenchWindow::new(net, photometric_step)?;
-    let mut rec = ctx.recorder("bench window setup");
-    let window = bench.record_keyframes(ctx, &mut rec, net)?;
+    let (bench, window) = BenchWindow::prepared(ctx, net, photometric_step)?;
+    let mut rec = ctx.recorder("bench window warm-up");
     bench.record_optimise(ctx, &mut rec, &window, iterations)?;
     rec.submit();
     ctx.wait()?;

@@ -3,8 +3,7 @@
 //! the landmark matches of pairs of them, uploaded once.
 
 use crate::gpu::Tensor;
-use crate::optim::reprojection::{matches_by_landmark, upload_matches};
-use crate::optim::window::{consecutive_pairs, KeyframeOnGpu};
+use crate::optim::window::{consecutive_pairs, upload_matches_of, KeyframeOnGpu};
 use crate::{Error, Result};
 
 use super::{lock, Shared, Worker};
@@ -57,8 +56,7 @@ impl Worker {
                 if let Some(m) = self.matches.get(&key) {
                     return Ok(m.clone());
                 }
-                let m = matches_by_landmark(&self.records[&key.0].keyframe.observations, &self.records[&key.1].keyframe.observations);
-                let tensor = if m.is_empty() { None } else { Some(upload_matches(&self.ctx, &m)?) };
+                let tensor = upload_matches_of(&self.ctx, &self.records[&key.0].keyframe, &self.records[&key.1].keyframe)?;
                 lock(&shared.stats).pair_matches_uploaded += tensor.is_some() as u64;
                 self.matches.insert(key, tensor.clone());
                 Ok(tensor)

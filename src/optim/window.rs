@@ -102,15 +102,15 @@ impl KeyframeOnGpu {
     }
 }
 
-/// The landmark matches of each pair of `keyframes`, uploaded (None where a pair shares none).
+/// The landmark matches of keyframes `i` and `j`, uploaded (None where they share none).
+pub fn upload_matches_of(ctx: &GpuContext, i: &Keyframe, j: &Keyframe) -> Result<Option<Tensor>> {
+    let m = matches_by_landmark(&i.observations, &j.observations);
+    if m.is_empty() { Ok(None) } else { upload_matches(ctx, &m).map(Some) }
+}
+
+/// [`upload_matches_of`] for each pair of `keyframes`.
 pub fn upload_pair_matches(ctx: &GpuContext, keyframes: &[&Keyframe], pairs: &[(usize, usize)]) -> Result<Vec<Option<Tensor>>> {
-    pairs
-        .iter()
-        .map(|&(i, j)| {
-            let m = matches_by_landmark(&keyframes[i].observations, &keyframes[j].observations);
-            if m.is_empty() { Ok(None) } else { upload_matches(ctx, &m).map(Some) }
-        })
-        .collect()
+    pairs.iter().map(|&(i, j)| upload_matches_of(ctx, keyframes[i], keyframes[j])).collect()
 }
 
 /// Refines the codes of `members` over consecutive pairs both ways ([`consecutive_pairs`]), with
@@ -189,9 +189,6 @@ pub fn record_optimise_window(
     let levels = window.first().map_or(0, |k| k.images.len());
     if iterations.len() != levels {
         return Err(Error::invalid("iterations per level", format!("{} values for {levels} levels", iterations.len())));
-    }
-    if matches.len() != pairs.len() {
-        return Err(Error::invalid("matches", format!("{} lists for {} pairs", matches.len(), pairs.len())));
     }
     for level in (0..levels).rev() {
         record_optimise_level(ctx, rec, window, pairs, matches, level, iterations[level], options)?;
