@@ -9,6 +9,6 @@ pub mod profile;
 pub mod tensor;
 
 pub use context::{GpuContext, ADAPTER_ENV};
-pub use pipeline::{constants_key, validate_wgsl, Constants, with_constants, Binding, Kernel, PipelineCache, Recorder};
+pub use pipeline::{validate_wgsl, Constants, with_constants, Binding, Kernel, PipelineCache, Recorder};
 pub use profile::Profiler;
 pub use tensor::{Shape, Tensor, TransferCounter, Transfers};

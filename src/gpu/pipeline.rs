@@ -54,7 +54,10 @@ pub struct Constants<'a> {
 impl Constants<'_> {
     /// `name` followed by every constant (`sobel_H192_W256`, `proximity_LEN49152_TO_PROXIMITY=true`).
     pub fn key(&self, name: &str) -> String {
-        let mut key = constants_key(name, self.values);
+        let mut key = name.to_string();
+        for (c, v) in self.values {
+            write!(key, "_{c}{v}").unwrap();
+        }
         for (c, _, v) in self.typed {
             write!(key, "_{c}={v}").unwrap();
         }
@@ -166,16 +169,6 @@ pub fn with_constants(template: &str, constants: &[(&str, u32)]) -> String {
     }
     src.push_str(template);
     src
-}
-
-/// A kernel's cache key derived from its constants (`name_H192_W256_NC32`), so that two variants
-/// differ in their key exactly when they differ in a constant.
-pub fn constants_key(name: &str, constants: &[(&str, u32)]) -> String {
-    let mut key = name.to_string();
-    for (c, v) in constants {
-        write!(key, "_{c}{v}").unwrap();
-    }
-    key
 }
 
 /// Parses and validates WGSL with naga (the same front end wgpu uses).
