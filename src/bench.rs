@@ -144,18 +144,19 @@ struct BenchWindow {
 }
 
 impl BenchWindow {
-    fn new(net: &Network, photometric_step: u32) -> Result<BenchWindow> {
+    fn new(net: &Network, setting: WindowSetting) -> Result<BenchWindow> {
         let keyframes = (0..WINDOW_SIZE).map(|i| sample_keyframe(net, i)).collect::<Result<_>>()?;
+        let WindowSetting { photometric_step, stop_tolerance } = setting;
         Ok(BenchWindow {
             keyframes,
             pairs: consecutive_pairs(WINDOW_SIZE),
-            options: GaussNewtonOptions { geometric_step: Some(8), photometric_step, avg_depth: net.avg_depth, ..Default::default() },
+            options: GaussNewtonOptions { geometric_step: Some(8), photometric_step, avg_depth: net.avg_depth, stop_tolerance, ..Default::default() },
         })
     }
 
     /// The window and its 4 keyframes on the GPU, submitted: the setup the timings start from.
-    fn prepared(ctx: &GpuContext, net: &Network, photometric_step: u32) -> Result<(BenchWindow, Vec<KeyframeOnGpu>)> {
-        let bench = BenchWindow::new(net, photometric_step)?;
+    fn prepared(ctx: &GpuContext, net: &Network, setting: WindowSetting) -> Result<(BenchWindow, Vec<KeyframeOnGpu>)> {
+        let bench = BenchWindow::new(net, setting)?;
         let mut rec = ctx.recorder("bench window setup");
         let window = bench.record_keyframes(ctx, &mut rec, net)?;
         rec.submit();
@@ -172,6 +173,14 @@ impl BenchWindow {
         let matches = vec![None; self.pairs.len()];
         record_optimise_window(ctx, rec, &refs, &self.pairs, &matches, iterations, &self.options)
     }
+}
+
+/// How the benchmark window is optimised: the level-0 photometric grid spacing, and the
+/// Gauss-Newton's stop tolerance (`None`: every iteration runs).
+#[derive(Clone, Copy, Debug)]
+pub struct WindowSetting {
+    pub photometric_step: u32,
+    pub stop_tolerance: Option<f32>,
 }
 
 /// Median of `runs` timings of `f` (record + submit + wait inside) after `warmup` untimed ones.
@@ -193,8 +202,8 @@ fn median_ms(ctx: &GpuContext, warmup: usize, runs: usize, mut f: impl FnMut(&mu
 /// Median milliseconds of one window optimisation (the benchmark window: 4 keyframes, 6 pairs) with `iterations` per level
 /// (fine to coarse). The predictions are made once, outside the timing: this is the cost of the
 /// Gauss-Newton itself.
-pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {
-    let (bench, window) = BenchWindow::prepared(ctx, net, photometric_step)?;
+pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting, warmup: usize, runs: usize) -> Result<f64> {
+    let (bench, window) = BenchWindow::prepared(ctx, net, setting)?;
     median_ms(ctx, warmup, runs, |rec| bench.record_optimise(ctx, rec, &window, iterations))
 }
 
@@ -205,34 +214,42 @@ pub struct LevelTiming {
     pub iterations: u32,
     /// Median milliseconds of the level's iterations (record + submit + wait).
     pub ms: f64,
-    /// Dispatches recorded for them.
+    /// Dispatches recorded for them (gated ones included: a stopped level records them all).
     pub dispatches: usize,
+    /// Systems built (normal equations evaluated): `iterations + 1` unless the level stopped.
+    pub systems: u32,
 }
 
 /// [`time_window`] level by level: each level's `iterations[level]` iterations alone, from the
 /// same predictions (coarse levels first, as the optimisation runs them).
-pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<Vec<LevelTiming>> {
-    let (bench, window) = BenchWindow::prepared(ctx, net, photometric_step)?;
+pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting, warmup: usize, runs: usize) -> Result<Vec<LevelTiming>> {
+    let (bench, window) = BenchWindow::prepared(ctx, net, setting)?;
     let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
     let matches = vec![None; bench.pairs.len()];
     (0..iterations.len())
         .rev()
         .map(|level| {
             let mut dispatches = 0;
+            let mut summary = None;
             let ms = median_ms(ctx, warmup, runs, |rec| {
-                record_optimise_level(ctx, rec, &refs, &bench.pairs, &matches, level, iterations[level], &bench.options)?;
+                summary = Some(record_optimise_level(ctx, rec, &refs, &bench.pairs, &matches, level, iterations[level], &bench.options)?);
                 dispatches = rec.dispatches();
                 Ok(())
             })?;
-            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches })
+            // The last run's summary, read after the timing.
+            let systems = match summary {
+                Some(s) => s.download(ctx)?[3] as u32,
+                None => 0,
+            };
+            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches, systems })
         })
         .collect()
 }
 
 /// Median milliseconds of a whole window from scratch: 4 network predictions (forward +
 /// Jacobian) with their image pyramids, then the optimisation as in [`time_window`], in one submit.
-pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32, warmup: usize, runs: usize) -> Result<f64> {
-    let bench = BenchWindow::new(net, photometric_step)?;
+pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting, warmup: usize, runs: usize) -> Result<f64> {
+    let bench = BenchWindow::new(net, setting)?;
     median_ms(ctx, warmup, runs, |rec| {
         let window = bench.record_keyframes(ctx, rec, net)?;
         bench.record_optimise(ctx, rec, &window, iterations)
@@ -242,8 +259,8 @@ pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u
 /// GPU time per kernel family (the key up to its first `_`), summed over one window
 /// optimisation with `iterations` per level after a warm-up (keep them small: at most 2048
 /// dispatches are timed); `None` without timestamp queries.
-pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32], photometric_step: u32) -> Result<Option<Vec<(String, f64)>>> {
-    let (bench, window) = BenchWindow::prepared(ctx, net, photometric_step)?;
+pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting) -> Result<Option<Vec<(String, f64)>>> {
+    let (bench, window) = BenchWindow::prepared(ctx, net, setting)?;
     let mut rec = ctx.recorder("bench window warm-up");
     bench.record_optimise(ctx, &mut rec, &window, iterations)?;
     rec.submit();

@@ -13,6 +13,7 @@ use codemapping::data::shards::ShardOptions;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
 use codemapping::gpu::GpuContext;
 use codemapping::net::{Network, Weights};
+use codemapping::optim::gauss_newton::DEFAULT_STOP_TOLERANCE;
 use codemapping::synth::SynthOptions;
 use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
 
@@ -112,19 +113,24 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let profile_rows = if profile { bench::profile_network(&ctx, &net)? } else { None };
     // DeepFactors' iteration counts, 15/8/4 coarse to fine (here fine to coarse).
     let window_iterations = [4, 8, 15];
-    let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
-    let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
-    let levels = bench::time_window_levels(&ctx, &net, &window_iterations, photometric_step, 1, runs.min(5))?;
+    let setting = bench::WindowSetting { photometric_step, stop_tolerance: Some(DEFAULT_STOP_TOLERANCE) };
+    let every_iteration = bench::WindowSetting { stop_tolerance: None, ..setting };
+    let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
+    let optimise_all_ms = bench::time_window(&ctx, &net, &window_iterations, every_iteration, 1, runs.min(5))?;
+    let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
+    let levels = bench::time_window_levels(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
-    let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1], photometric_step)? } else { None };
+    let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1], every_iteration)? } else { None };
     if json {
         let mut obj = serde_json::json!({
             "adapter": t.adapter,
             "forward_ms": t.forward_ms,
             "jacobian_ms": t.jacobian_ms,
             "optimise_ms": optimise_ms,
+            "optimise_every_iteration_ms": optimise_all_ms,
+            "stop_tolerance": DEFAULT_STOP_TOLERANCE,
             "window_ms": window_ms,
             "tsdf_integrate_ms": tsdf_ms,
             "tsdf_voxels": bench::TSDF_BENCH_DIMS,
@@ -148,11 +154,12 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         println!("forward:     {:.2} ms (median of {runs}; {:.2} GFLOP)", t.forward_ms, net.arch.flops() as f64 / 1e9);
         println!("jacobian:    {:.2} ms (median of {runs}; {} code tangents)", t.jacobian_ms, net.code_size());
         println!(
-            "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric (level-0 step {photometric_step}) + geometric, {window_iterations:?} iterations at levels 0/1/2)",
+            "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric (level-0 step {photometric_step}) + geometric, at most {window_iterations:?} iterations at levels 0/1/2, stopping below a {DEFAULT_STOP_TOLERANCE:e} relative cost change)",
             runs.min(5)
         );
+        println!("  every iteration: {optimise_all_ms:.1} ms (no stop rule)");
         for l in &levels {
-            println!("  level {}:   {:.1} ms for {} iterations, {} dispatches", l.level, l.ms, l.iterations, l.dispatches);
+            println!("  level {}:   {:.1} ms, {} of {} systems built, {} dispatches recorded", l.level, l.ms, l.systems, l.iterations + 1, l.dispatches);
         }
         println!("window:      {window_ms:.1} ms (median of {}; 4 inputs, predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
         println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);

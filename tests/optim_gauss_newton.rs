@@ -7,7 +7,9 @@ mod common;
 
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
-use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
+use codemapping::optim::gauss_newton::{
+    record_gauss_newton, record_step_decision, step_decision_ref, GaussNewtonOptions, KeyframeLevel, WindowPair, SUMMARY_LEN,
+};
 use codemapping::optim::photometric::{image_level_ref, photometric_ref, PairParams};
 use common::*;
 use glam::{DQuat, DVec3};
@@ -16,12 +18,23 @@ fn texture(u: f64, v: f64) -> f64 {
     0.5 + 0.2 * (0.21 * u + 0.4).sin() * (0.17 * v).cos() + 0.1 * (0.05 * u + 0.08 * v).sin()
 }
 
-#[test]
-fn recovers_a_known_code() {
-    // Its own context: the transfer counter below must see this test's transfers only.
-    let own = codemapping::gpu::GpuContext::new().unwrap();
-    let ctx = &own;
-    let mut rng = Rng::fresh("recovers_a_known_code");
+/// The known-code scene: keyframe j's texture, keyframe i's image rendered through p0 + J c*.
+struct KnownCode {
+    h: usize,
+    w: usize,
+    nc: usize,
+    k: Intrinsics,
+    t_wi: Pose,
+    t_wj: Pose,
+    pair: PairParams,
+    jac: Vec<f32>,
+    p0: Vec<f32>,
+    c_true: Vec<f32>,
+    level_i: Vec<f32>,
+    level_j: Vec<f32>,
+}
+
+fn known_code_scene(rng: &mut Rng) -> KnownCode {
     let (h, w, nc) = (48usize, 64usize, 8usize);
     let a = 2.0f64;
     let k = Intrinsics::new(60.0, 60.0, 31.5, 23.5, w as u32, h as u32).unwrap();
@@ -53,6 +66,16 @@ fn recovers_a_known_code() {
         })
         .collect();
     let (level_i, level_j) = (image_level_ref(&gray_i, h, w), image_level_ref(&gray_j, h, w));
+    KnownCode { h, w, nc, k, t_wi, t_wj, pair, jac, p0, c_true, level_i, level_j }
+}
+
+#[test]
+fn recovers_a_known_code() {
+    // Its own context: the transfer counter below must see this test's transfers only.
+    let own = codemapping::gpu::GpuContext::new().unwrap();
+    let ctx = &own;
+    let mut rng = Rng::fresh("recovers_a_known_code");
+    let KnownCode { h, w, nc, k, t_wi, t_wj, pair, jac, p0, c_true, level_i, level_j } = known_code_scene(&mut rng);
 
     let s3 = Shape::new(1, 3, h as u32, w as u32);
     let img_i = Tensor::upload(ctx, s3, &level_i).unwrap();
@@ -73,7 +96,7 @@ fn recovers_a_known_code() {
     ctx.wait().unwrap();
     let d = ctx.transfers.snapshot() - before;
     assert_eq!(d.downloads, 0, "the optimisation reads nothing back");
-    assert_eq!(d.uploads, 1, "one upload: the pair's constants, once for all iterations");
+    assert_eq!(d.uploads, 2, "two uploads: the pair's constants, once for all iterations, and the stop gate's counts");
 
     let c = code_i.download(ctx).unwrap();
     let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
@@ -88,16 +111,101 @@ fn recovers_a_known_code() {
     assert!(c1 < 0.05 * c0, "cost {c0} -> {c1}");
     assert_eq!(code_j.download(ctx).unwrap(), vec![0.0; nc], "keyframe j has no factor of its own: only the prior, at its minimum");
 
-    // Step control: 16 systems for 15 steps; the accepted cost is the cost of the codes left
-    // behind (the GPU's photometric cost plus the prior), and it fell from the first one.
+    // Step control: at most 16 systems for 15 steps, fewer only when the stop rule fired; the
+    // accepted cost is the cost of the codes left behind (the GPU's photometric cost plus the
+    // prior), and it fell from the first one.
     let s = summary.download(ctx).unwrap();
     let (accepted, first, systems, taken, undone) = (s[0] as f64, s[6] as f64, s[3], s[4], s[5]);
-    eprintln!("summary: cost {first:.4e} -> {accepted:.4e}, lambda {}, {taken} accepted, {undone} undone", s[1]);
-    assert_eq!(systems, 16.0);
-    assert_eq!(taken + undone, 16.0);
+    eprintln!("summary: cost {first:.4e} -> {accepted:.4e}, lambda {}, {taken} accepted, {undone} undone, {systems} systems, stopped {}", s[1], s[7]);
+    assert!(systems >= 2.0 && systems <= 16.0, "{systems} systems");
+    assert!(systems == 16.0 || s[7] == 1.0, "fewer than 16 systems ({systems}) without the stop flag");
+    assert_eq!(taken + undone, systems);
     let prior: f64 = c.iter().map(|&v| options.prior as f64 * (v as f64).powi(2)).sum();
     assert!((accepted - (c1 + prior)).abs() <= 1e-3 * accepted.max(1e-12), "accepted cost {accepted} vs the reference at the final codes {}", c1 + prior);
     assert!((first - c0).abs() <= 1e-3 * first, "first cost {first} vs the reference at code 0 {c0}");
+}
+
+/// The stop rule ends the iterations where they no longer pay: on the known-code scene the codes
+/// it leaves are as good as those of all 15 iterations, from fewer systems.
+#[test]
+fn stopping_early_leaves_the_codes_all_iterations_reach() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("stopping_early_leaves_the_codes_all_iterations_reach");
+    let KnownCode { h, w, nc, k, t_wi, t_wj, pair, jac, p0, c_true, level_i, level_j } = known_code_scene(&mut rng);
+    let s3 = Shape::new(1, 3, h as u32, w as u32);
+    let img_i = Tensor::upload(ctx, s3, &level_i).unwrap();
+    let img_j = Tensor::upload(ctx, s3, &level_j).unwrap();
+    let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
+    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+    let run = |stop_tolerance: Option<f32>| {
+        let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
+        let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
+        let window = [
+            KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i },
+            KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j },
+        ];
+        let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, stop_tolerance, ..Default::default() };
+        let mut rec = ctx.recorder("gauss-newton");
+        let summary = record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
+        rec.submit();
+        (code_i.download(ctx).unwrap(), summary.download(ctx).unwrap())
+    };
+    let (c_all, s_all) = run(None);
+    let (c_stop, s_stop) = run(Some(1e-4));
+    let cost = |code: &[f32]| {
+        let (_, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, code, &pair, h, w, 1);
+        res.iter().zip(&wts).map(|(e, w)| (w * e * e) as f64).sum::<f64>()
+    };
+    let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
+    let gap: f64 = c_all.iter().zip(&c_stop).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+    eprintln!("systems {} (all) vs {} (stopped); cost {:.4e} vs {:.4e}; code gap {gap:.2e} of {norm:.3}", s_all[3], s_stop[3], cost(&c_all), cost(&c_stop));
+    assert_eq!((s_all[3], s_all[7]), (16.0, 0.0), "without a tolerance every iteration runs and none stops");
+    assert_eq!(s_stop[7], 1.0, "the stop rule fired");
+    assert!(s_stop[3] < 16.0, "it saved systems: {}", s_stop[3]);
+    assert!(gap <= 0.02 * norm, "codes differ by {gap} (|c*| = {norm})");
+    assert!(cost(&c_stop) <= 1.5 * cost(&c_all), "cost {} after stopping vs {} after all iterations", cost(&c_stop), cost(&c_all));
+}
+
+/// `decide` (step_control.wgsl) against its reference on random systems and states: first
+/// systems, accepted, rejected and non-finite costs, and both stop rules.
+#[test]
+fn the_step_decision_matches_its_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("the_step_decision_matches_its_reference");
+    let k = 3u32;
+    let len = (k * k + k + 1) as usize;
+    for case in 0..24 {
+        let mut total = rng.vec(len, -2.0, 2.0);
+        let accepted_cost = rng.uniform(1.0, 10.0);
+        let cost = match case % 6 {
+            0 => accepted_cost * rng.uniform(0.2, 0.99),        // lower: accepted
+            1 => accepted_cost * rng.uniform(1.01, 3.0),        // higher: rejected
+            2 => accepted_cost * (1.0 - rng.uniform(0.0, 5e-5)), // lower by less than the tolerance
+            3 => accepted_cost * (1.0 + rng.uniform(0.0, 5e-5)), // higher by less than it
+            4 => f32::NAN,
+            _ => f32::INFINITY,
+        };
+        total[len - 1] = cost;
+        let first = case % 4 == 0 && case >= 12;
+        let lambda = if case % 5 == 0 { rng.uniform(2e9, 5e9) } else { rng.uniform(0.0, 10.0) };
+        let mut state = vec![accepted_cost, lambda, 0.0, if first { 0.0 } else { rng.uniform(1.0, 9.0).floor() }, 1.0, 2.0, 7.0, 0.0];
+        let tol = if case % 3 == 2 { None } else { Some(1e-4) };
+        let lambda0 = rng.uniform(0.0, 1.0);
+        let (total_t, state_t) = (Tensor::upload(ctx, Shape::new(1, 1, 1, len as u32), &total).unwrap(), Tensor::upload(ctx, Shape::new(1, 1, 1, SUMMARY_LEN), &state).unwrap());
+        let old_accepted = rng.vec(len, -1.0, 1.0);
+        let accepted_t = Tensor::upload(ctx, Shape::new(1, 1, 1, len as u32), &old_accepted).unwrap();
+        let mut rec = ctx.recorder("decide");
+        record_step_decision(ctx, &mut rec, &total_t, &accepted_t, &state_t, k, lambda0, tol).unwrap();
+        rec.submit();
+        let mut accepted = old_accepted.clone();
+        step_decision_ref(&mut state, &mut accepted, &total, lambda0, tol);
+        let (got_state, got_accepted) = (state_t.download(ctx).unwrap(), accepted_t.download(ctx).unwrap());
+        assert_eq!(got_state.len(), state.len());
+        for (i, (g, w)) in got_state.iter().zip(&state).enumerate() {
+            assert!((g - w).abs() <= 1e-6 * w.abs().max(1.0) || (g.is_nan() && w.is_nan()), "case {case}: state[{i}] {g} vs reference {w} (cost {cost}, tol {tol:?})");
+        }
+        assert_eq!(got_accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "case {case}: accepted system");
+    }
 }
 
 /// A step that raises the cost is undone: from a code far off, with no damping and a strong

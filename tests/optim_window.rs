@@ -124,7 +124,7 @@ fn coarse_to_fine_recovers_a_known_code() {
 /// The window step the mapper runs (`refine_window`) on 4 keyframes put on the GPU by
 /// `KeyframeOnGpu::prepare`, with shared landmarks so that every pair has matches: nothing is read
 /// back, and the only uploads are each pair's matches and, once per level, the constants of each of
-/// its three factors (photometric, geometric, reprojection).
+/// its three factors (photometric, geometric, reprojection) and the stop gate's workgroup counts.
 #[test]
 fn a_window_reads_nothing_back() {
     // Its own context: the transfer counter must see this test's transfers only.
@@ -171,5 +171,5 @@ fn a_window_reads_nothing_back() {
     let d = ctx.transfers.snapshot() - before;
     assert_eq!(d.downloads, 0, "a window reads nothing back");
     let (levels, factors) = (3, 3);
-    assert_eq!(d.uploads, pairs.len() as u64 * factors * levels, "uploads: each pair's factors' constants, once per level");
+    assert_eq!(d.uploads, (pairs.len() as u64 * factors + 1) * levels, "uploads: each pair's factors' constants and the stop gate, once per level");
 }

@@ -157,6 +157,7 @@ impl GpuContext {
             encoder: self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) }),
             dispatches: 0,
             profiler: None,
+            gate: None,
         }
     }
 }
@@ -203,6 +204,8 @@ pub struct Recorder<'a> {
     encoder: wgpu::CommandEncoder,
     dispatches: usize,
     profiler: Option<&'a mut super::profile::Profiler>,
+    /// The open dispatch gate, if any (`gpu::gate`).
+    gate: Option<super::gate::DispatchGate>,
 }
 
 impl<'a> Recorder<'a> {
@@ -212,14 +215,48 @@ impl<'a> Recorder<'a> {
         self
     }
 
+    /// Opens `gate`: the dispatches recorded from here until [`Recorder::close_gate`] (or the
+    /// submit) are gated, as many as it has slots for; later ones are recorded ungated.
+    pub fn open_gate(&mut self, gate: super::gate::DispatchGate) -> Result<()> {
+        if self.gate.is_some() {
+            return Err(Error::invalid("dispatch gate", "a gate is already open on this recorder"));
+        }
+        self.gate = Some(gate);
+        Ok(())
+    }
+
+    /// Closes the open gate (if any): writes its slots' nominal counts, which land before this
+    /// recorder's commands run (one upload). Later dispatches are not gated.
+    pub fn close_gate(&mut self) -> Result<()> {
+        match self.gate.take() {
+            Some(gate) => gate.slots.write_bytes(self.ctx, bytemuck::cast_slice(&gate.initial_words())),
+            None => Ok(()),
+        }
+    }
+
+    /// The open gate's buffer (for the gate check kernel).
+    pub fn gate_slots(&self) -> Option<Tensor> {
+        self.gate.as_ref().map(|g| g.slots.clone())
+    }
+
     /// Records one dispatch of `kernel` over `workgroups`, binding `buffers` (whole) at 0..n.
     pub fn dispatch(&mut self, kernel: &Kernel, buffers: &[&Tensor], workgroups: [u32; 3]) -> Result<()> {
         let bindings: Vec<Binding> = buffers.iter().map(|t| Binding::whole(t)).collect();
         self.dispatch_bindings(kernel, &bindings, workgroups)
     }
 
+    /// [`Recorder::dispatch`], never gated (the gate check itself).
+    pub fn dispatch_ungated(&mut self, kernel: &Kernel, buffers: &[&Tensor], workgroups: [u32; 3]) -> Result<()> {
+        let bindings: Vec<Binding> = buffers.iter().map(|t| Binding::whole(t)).collect();
+        self.dispatch_with(kernel, &bindings, workgroups, false)
+    }
+
     /// [`Recorder::dispatch`] with buffer ranges.
     pub fn dispatch_bindings(&mut self, kernel: &Kernel, buffers: &[Binding], workgroups: [u32; 3]) -> Result<()> {
+        self.dispatch_with(kernel, buffers, workgroups, true)
+    }
+
+    fn dispatch_with(&mut self, kernel: &Kernel, buffers: &[Binding], workgroups: [u32; 3], gated: bool) -> Result<()> {
         if buffers.len() as u32 != kernel.bindings {
             return Err(Error::Gpu(format!(
                 "kernel {} takes {} buffers, {} given",
@@ -261,7 +298,13 @@ impl<'a> Recorder<'a> {
         });
         pass.set_pipeline(&kernel.pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
-        pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]);
+        match self.gate.as_mut().filter(|g| gated && (g.nominal.len() as u32) < g.capacity) {
+            Some(gate) => {
+                pass.dispatch_workgroups_indirect(gate.slots.buffer(), 12 * gate.nominal.len() as u64);
+                gate.nominal.push(workgroups);
+            }
+            None => pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]),
+        }
         drop(pass);
         self.dispatches += 1;
         Ok(())
@@ -292,6 +335,7 @@ impl<'a> Recorder<'a> {
     }
 
     fn submit_inner(mut self) -> (wgpu::SubmissionIndex, Option<String>) {
+        let gate_error = self.close_gate().err().map(|e| e.to_string());
         if let Some(p) = self.profiler.as_mut() {
             p.resolve(&mut self.encoder);
         }
@@ -303,6 +347,6 @@ impl<'a> Recorder<'a> {
             Error::Gpu(m) => m,
             other => other.to_string(),
         });
-        (index.expect("the closure ran"), message)
+        (index.expect("the closure ran"), gate_error.or(message))
     }
 }

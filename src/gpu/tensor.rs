@@ -99,9 +99,11 @@ impl BufferPool {
         device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("tensor"),
             size: bytes,
-            // UNIFORM too: conv weights are read through uniform bindings.
+            // UNIFORM too: conv weights are read through uniform bindings; INDIRECT: dispatch
+            // gates (`gpu::gate`) hold workgroup counts.
             usage: wgpu::BufferUsages::STORAGE
                 | wgpu::BufferUsages::UNIFORM
+                | wgpu::BufferUsages::INDIRECT
                 | wgpu::BufferUsages::COPY_SRC
                 | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: mapped,
@@ -205,6 +207,20 @@ impl Tensor {
         }
     }
 
+    /// A new tensor (undefined contents) in a buffer made for it, never one from the pool: for a
+    /// buffer the queue writes after dispatches that read it are recorded (a pooled buffer may
+    /// still serve recorded dispatches as something else).
+    pub(crate) fn fresh(ctx: &GpuContext, shape: Shape) -> Tensor {
+        let bytes = (shape.numel().max(1) * 4) as u64;
+        let buffer = ctx.pool.new_buffer(&ctx.device, bytes, false);
+        Tensor {
+            storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }),
+            shape,
+            channel_offset: 0,
+            channel_stride: shape.c,
+        }
+    }
+
     /// Uploads host data (`NCHW`, W fastest) into a new buffer. Counted as one upload.
     ///
     /// The buffer is created holding the data, never taken from the pool: a pooled buffer may
@@ -279,8 +295,16 @@ impl Tensor {
         if data.len() > self.shape.numel() || !self.is_contiguous() {
             return Err(Error::invalid("tensor upload", format!("{} values into a tensor of shape {}", data.len(), self.shape)));
         }
-        ctx.queue.write_buffer(self.buffer(), 0, bytemuck::cast_slice(data));
-        ctx.transfers.count_upload((data.len() * 4) as u64);
+        self.write_bytes(ctx, bytemuck::cast_slice(data))
+    }
+
+    /// [`Tensor::write_prefix`] of raw 32-bit words (integer buffers such as dispatch gates).
+    pub(crate) fn write_bytes(&self, ctx: &GpuContext, bytes: &[u8]) -> Result<()> {
+        if bytes.len() as u64 > self.buffer().size() || !self.is_contiguous() || bytes.len() % 4 != 0 {
+            return Err(Error::invalid("tensor upload", format!("{} bytes into a tensor of shape {}", bytes.len(), self.shape)));
+        }
+        ctx.queue.write_buffer(self.buffer(), 0, bytes);
+        ctx.transfers.count_upload(bytes.len() as u64);
         Ok(())
     }
 

@@ -138,6 +138,9 @@ impl MapperOptions {
         if self.gauss_newton.photometric_step == 0 || self.gauss_newton.geometric_step == Some(0) {
             return Err(Error::invalid("mapper options", "photometric and geometric steps must be at least 1 pixel"));
         }
+        if let Some(t) = self.gauss_newton.stop_tolerance.filter(|t| !(t.is_finite() && *t >= 0.0)) {
+            return Err(Error::invalid("mapper options", format!("stop tolerance {t} must be finite and >= 0")));
+        }
         if !(self.max_fusion_depth > 0.0 && self.mesh_min_weight >= 0.0) {
             return Err(Error::invalid("mapper options", "max fusion depth must be > 0 and mesh min weight >= 0"));
         }

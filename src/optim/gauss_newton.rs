@@ -7,11 +7,13 @@
 //!
 //! Matched keypoints add the reprojection factor (32 x 32 block).
 //!
-//! Levenberg-Marquardt step control keeps only steps that lower the window's cost. The window
-//! stage above this file chooses the keyframes and runs the pyramid's levels in turn.
+//! Levenberg-Marquardt step control keeps only steps that lower the window's cost, and stops the
+//! iterations once a step no longer changes it (a dispatch gate, `gpu::gate`, so still nothing
+//! is read back). The window stage above this file chooses the keyframes and runs the pyramid's
+//! levels in turn.
 
 use crate::gpu::common::record_fill;
-use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
+use crate::gpu::{record_gate_check, Constants, DispatchGate, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -26,8 +28,13 @@ const ACCUMULATE_SRC: &str = include_str!("../../wgsl/optim/accumulate.wgsl");
 const STEP_CONTROL_SRC: &str = include_str!("../../wgsl/optim/step_control.wgsl");
 
 /// Values in the summary [`record_gauss_newton`] returns: accepted cost, lambda, last step
-/// accepted (1/0), systems built, steps accepted, steps rejected, first cost, unused.
+/// accepted (1/0), systems built, steps accepted, steps rejected, first cost, stopped (1/0).
 pub const SUMMARY_LEN: u32 = 8;
+/// Index of the summary's stop flag.
+pub const SUMMARY_STOPPED: u32 = 7;
+
+/// The default [`GaussNewtonOptions::stop_tolerance`].
+pub const DEFAULT_STOP_TOLERANCE: f32 = 1e-4;
 
 /// One keyframe of the window at one pyramid level, on the device.
 pub struct KeyframeLevel<'a> {
@@ -107,6 +114,9 @@ pub struct GaussNewtonOptions {
     pub reprojection_huber: f32,
     /// The pyramid level the keyframes are at (keypoints are scaled from level 0).
     pub level: u32,
+    /// Stop the iterations once a step changes the cost by at most this fraction of it (the rest
+    /// are recorded but run no workgroup); `None`: run every iteration.
+    pub stop_tolerance: Option<f32>,
 }
 
 impl Default for GaussNewtonOptions {
@@ -127,6 +137,7 @@ impl Default for GaussNewtonOptions {
             reprojection_weight: 1.0,
             reprojection_huber: 2.0,
             level: 0,
+            stop_tolerance: Some(DEFAULT_STOP_TOLERANCE),
         }
     }
 }
@@ -135,6 +146,68 @@ fn accumulate_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, i0: u32, j0
     let p = format!("{prior:?}f");
     let constants = Constants { values: &[("K", k), ("KB", kb), ("I0", i0), ("J0", j0)], typed: &[("PRIOR", "f32", &p)] };
     ctx.specialised_kernel("accumulate", entry, constants, || ACCUMULATE_SRC.to_string())
+}
+
+/// Plain-Rust reference of `step_control.wgsl`'s `decide`: updates `state` ([`SUMMARY_LEN`]
+/// values) and `accepted` from the system `total` (`k * k + k + 1` values, its cost last).
+pub fn step_decision_ref(state: &mut [f32], accepted: &mut [f32], total: &[f32], lambda0: f32, stop_tolerance: Option<f32>) {
+    let cost = total[total.len() - 1];
+    let first = state[3] == 0.0;
+    let previous = state[0];
+    let ok = first || (cost <= previous && cost.is_finite() && cost.abs() < 3.0e38);
+    let mut lambda = if first { lambda0 } else { state[1] };
+    if ok {
+        state[0] = cost;
+        lambda *= 0.1;
+        state[4] += 1.0;
+        accepted.copy_from_slice(total);
+    } else {
+        lambda = (lambda * 10.0).max(1e-4);
+        state[5] += 1.0;
+    }
+    if first {
+        state[6] = cost;
+    }
+    if let Some(tol) = stop_tolerance.filter(|_| !first) {
+        if (!cost.is_nan() && (cost - previous).abs() <= tol * previous.abs()) || lambda > 1e10 {
+            state[SUMMARY_STOPPED as usize] = 1.0;
+        }
+    }
+    state[1] = lambda;
+    state[2] = if ok { 1.0 } else { 0.0 };
+    state[3] += 1.0;
+}
+
+/// The step-control kernel `entry` for `k` window unknowns of `kb` per keyframe.
+fn step_control_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, lambda0: f32, stop_tolerance: Option<f32>) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
+    if let Some(t) = stop_tolerance.filter(|t| !(t.is_finite() && *t >= 0.0)) {
+        return Err(Error::invalid("stop tolerance", format!("{t} must be finite and >= 0")));
+    }
+    let (l, t) = (format!("{lambda0:?}f"), format!("{:?}f", stop_tolerance.unwrap_or(-1.0)));
+    let constants = Constants { values: &[("K", k), ("KB", kb)], typed: &[("LAMBDA0", "f32", &l), ("TOL", "f32", &t)] };
+    ctx.specialised_kernel("step_control", entry, constants, || STEP_CONTROL_SRC.to_string())
+}
+
+/// Records `decide` alone on `total` (a window of `k` unknowns), updating `state` and `accepted`
+/// as [`step_decision_ref`] does; for tests of the kernel.
+pub fn record_step_decision(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    total: &Tensor,
+    accepted: &Tensor,
+    state: &Tensor,
+    k: u32,
+    lambda0: f32,
+    stop_tolerance: Option<f32>,
+) -> Result<()> {
+    let len = (k * k + k + 1) as usize;
+    if total.shape.numel() != len || accepted.shape.numel() != len || state.shape.numel() != SUMMARY_LEN as usize {
+        return Err(Error::invalid("step decision", format!("{k} unknowns need systems of {len} values and a state of {SUMMARY_LEN}")));
+    }
+    let decide = step_control_kernel(ctx, "decide", k, k, lambda0, stop_tolerance)?;
+    // decide reads only the systems and the state; the codes are bound for the shared layout.
+    let unused = Tensor::empty(ctx, Shape::new(1, 1, 1, k));
+    rec.dispatch(&decide, &[total, accepted, state, &unused, &unused, &unused], [1, 1, 1])
 }
 
 /// Records `options.iterations` Levenberg-Marquardt iterations over the factors of `pairs`:
@@ -225,16 +298,19 @@ pub fn record_gauss_newton(
     let summary = Tensor::empty(ctx, Shape::new(1, 1, 1, SUMMARY_LEN));
     record_fill(ctx, rec, &summary, 0.0)?;
     let code_acc: Vec<Tensor> = keyframes.iter().map(|_| Tensor::empty(ctx, Shape::new(1, nc, 1, 1))).collect();
-    let control = |entry: &str| -> Result<std::sync::Arc<crate::gpu::Kernel>> {
-        let l = format!("{:?}f", options.lambda);
-        let constants = Constants { values: &[("K", k), ("KB", nc)], typed: &[("LAMBDA0", "f32", &l)] };
-        ctx.specialised_kernel("step_control", entry, constants, || STEP_CONTROL_SRC.to_string())
-    };
+    let control = |entry: &str| step_control_kernel(ctx, entry, k, nc, options.lambda, options.stop_tolerance);
     let (decide, keep_code, damp) = (control("decide")?, control("keep_code")?, control("damp")?);
 
     // Each pass builds the system at the current codes and decides on the last step; all but the
-    // last pass then solve and step (so `iterations` steps, each checked).
+    // last pass then solve and step (so `iterations` steps, each checked). With a stop tolerance,
+    // the passes after the first are gated: once decide sets the stop flag, the gate check closes
+    // every dispatch that follows, and the codes stay the accepted ones.
+    let mut pass_dispatches = 0;
     for pass in 0..=options.iterations {
+        if pass == 1 && options.stop_tolerance.is_some() {
+            rec.open_gate(DispatchGate::new(ctx, pass_dispatches * options.iterations)?)?;
+        }
+        let pass_start = rec.dispatches();
         record_fill(ctx, rec, &total, 0.0)?;
         for (p, params) in pairs.iter().zip(&photometric_params) {
             let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
@@ -264,6 +340,9 @@ pub fn record_gauss_newton(
         for (kf, acc) in keyframes.iter().zip(&code_acc) {
             rec.dispatch(&keep_code, &[&total, &accepted, &summary, kf.code, acc, &damped], groups(nc))?;
         }
+        if pass >= 1 && options.stop_tolerance.is_some() {
+            record_gate_check(ctx, rec, &summary, SUMMARY_STOPPED)?;
+        }
         if pass == options.iterations {
             break;
         }
@@ -273,6 +352,10 @@ pub fn record_gauss_newton(
             let apply = accumulate_kernel(ctx, "apply_step", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;
             rec.dispatch(&apply, &[&total, &step, kf.code], groups(nc))?;
         }
+        if pass == 0 {
+            pass_dispatches = (rec.dispatches() - pass_start) as u32;
+        }
     }
+    rec.close_gate()?;
     Ok(summary)
 }

@@ -131,7 +131,8 @@ pub fn refine_window(
 }
 
 /// Records `iterations` Gauss-Newton iterations of the window's codes at pyramid `level` alone
-/// (one step of [`record_optimise_window`]; the benchmark times the levels with it).
+/// (one step of [`record_optimise_window`]; the benchmark times the levels with it). Returns the
+/// level's step-control summary (`gauss_newton::SUMMARY_LEN` values, not read back).
 #[allow(clippy::too_many_arguments)]
 pub fn record_optimise_level(
     ctx: &GpuContext,
@@ -142,7 +143,7 @@ pub fn record_optimise_level(
     level: usize,
     iterations: u32,
     options: &GaussNewtonOptions,
-) -> Result<()> {
+) -> Result<Tensor> {
     if matches.len() != pairs.len() {
         return Err(Error::invalid("matches", format!("{} lists for {} pairs", matches.len(), pairs.len())));
     }
@@ -163,8 +164,7 @@ pub fn record_optimise_level(
         .collect::<Result<_>>()?;
     let photometric_step = if level == 0 { options.photometric_step } else { 1 };
     let opts = GaussNewtonOptions { iterations, level: level as u32, photometric_step, ..*options };
-    record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)?;
-    Ok(())
+    record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)
 }
 
 /// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton

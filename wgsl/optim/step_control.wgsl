@@ -4,12 +4,15 @@
 //   decide:    accept when this is the first system or its cost is not above the accepted one:
 //              accepted <- total, lambda <- lambda / 10; else reject: lambda <- max(10 lambda, 1e-4)
 //              (the codes go back to the accepted ones, and the accepted system is solved again with
-//              more damping). One workgroup.
+//              more damping). Then the stop rule: once a step has changed the cost by at most
+//              TOL of the accepted cost (kept or undone), or the damping has grown past 1e10 so
+//              that steps vanish, state[7] <- 1, and the gate check (gate.wgsl) closes the level's
+//              remaining dispatches. TOL < 0: never stop. One workgroup.
 //   keep_code: per keyframe: accepted: code_acc <- code; rejected: code <- code_acc.
 //   damp:      damped <- accepted with H's diagonal times (1 + lambda), for cholesky.wgsl.
 // State: [0] accepted cost, [1] lambda, [2] 1 if this iteration accepted, [3] systems seen,
-// [4] accepted, [5] rejected, [6] first cost. Host-prepended constants: K (window unknowns),
-// KB (one keyframe's), LAMBDA0 (f32, initial lambda).
+// [4] accepted, [5] rejected, [6] first cost, [7] 1 once stopped. Host-prepended constants: K
+// (window unknowns), KB (one keyframe's), LAMBDA0 and TOL (f32: initial lambda, stop tolerance).
 
 @group(0) @binding(0) var<storage, read> total: array<f32>;
 @group(0) @binding(1) var<storage, read_write> accepted: array<f32>;
@@ -26,6 +29,7 @@ fn decide(@builtin(local_invocation_index) lid: u32) {
     if (lid == 0u) {
         let cost = total[len - 1u];
         let first = state[3] == 0.0;
+        let previous = state[0];
         var ok = first || cost <= state[0];
         // A non-finite cost is never accepted (unless nothing else exists yet).
         if (!(cost == cost && abs(cost) < 3.0e38) && !first) {
@@ -42,6 +46,9 @@ fn decide(@builtin(local_invocation_index) lid: u32) {
         }
         if (first) {
             state[6] = cost;
+        }
+        if (!first && TOL >= 0.0 && ((cost == cost && abs(cost - previous) <= TOL * abs(previous)) || lambda > 1.0e10)) {
+            state[7] = 1.0;
         }
         state[1] = lambda;
         state[2] = select(0.0, 1.0, ok);
