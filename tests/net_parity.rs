@@ -159,12 +159,16 @@ fn check_jacobian(name: &str) {
 
 #[test]
 fn jacobian_matches_jacfwd() {
+    // v2's level-0 head runs fused (upsampling, 1x1 conv, gate and head in one kernel): this
+    // parity covers that path too.
+    assert_eq!(load_net("net_small.safetensors").net.fused_jacobian_heads(), vec!["prox0"]);
     check_jacobian("net_small.safetensors");
 }
 
 #[test]
 fn jacobian_matches_jacfwd_v3() {
     // v3's J is its per-pixel basis through the heads: no tangent batch through a decoder.
+    assert!(load_net("net_small_v3.safetensors").net.fused_jacobian_heads().is_empty());
     check_jacobian("net_small_v3.safetensors");
 }
 

@@ -102,6 +102,53 @@ fn upsample2x_matches_reference() {
     }
 }
 
+/// The fused JVP of a gated head against its reference, and against the unfused ops it replaces
+/// (upsampling, then gate, then the head's weighted sum) at full resolution; the gate also as a
+/// channel view.
+#[test]
+fn gated_head_jvp_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("gated_head_jvp_matches_reference");
+    for (n, c, h, w) in [(1u32, 1u32, 1u32, 1u32), (3, 8, 5, 7), (32, 8, 6, 8), (2, 3, 4, 9)] {
+        let (plane, out_plane) = ((h * w) as usize, (4 * h * w) as usize);
+        let u = rng.vec(n as usize * c as usize * plane, -1.0, 1.0);
+        let gate = rng.vec(c as usize * out_plane, 0.0, 1.0);
+        let weight = rng.vec(c as usize, -2.0, 2.0);
+        let want = gated_head_jvp_ref(&u, &gate, &weight, n as usize, c as usize, h as usize, w as usize);
+        // The unfused composition, from the existing references.
+        let up = upsample2x_ref(&u, n as usize, c as usize, h as usize, w as usize, Upsample::Bilinear);
+        let unfused: Vec<f32> = (0..n as usize * out_plane)
+            .map(|i| {
+                let (b, p) = (i / out_plane, i % out_plane);
+                (0..c as usize).map(|k| weight[k] as f64 * gate[k * out_plane + p] as f64 * up[(b * c as usize + k) * out_plane + p] as f64).sum::<f64>() as f32
+            })
+            .collect();
+        assert_close("gated head reference vs the unfused ops", &want, &unfused, 1e-6);
+        // The gate at channels [1, 1 + c) of c + 2.
+        let mut big = rng.vec((c as usize + 2) * out_plane, 0.0, 1.0);
+        big[out_plane..(1 + c as usize) * out_plane].copy_from_slice(&gate);
+        let (u_t, gate_t, big_t) = (
+            Tensor::upload(ctx, Shape::new(n, c, h, w), &u).unwrap(),
+            Tensor::upload(ctx, Shape::new(1, c, 2 * h, 2 * w), &gate).unwrap(),
+            Tensor::upload(ctx, Shape::new(1, c + 2, 2 * h, 2 * w), &big).unwrap(),
+        );
+        let weight_t = Tensor::upload(ctx, Shape::new(1, c, 1, 1), &weight).unwrap();
+        for (what, g) in [("contiguous gate", gate_t.clone()), ("gate view", big_t.channels(1, c))] {
+            let out = poisoned(Shape::new(n, 1, 2 * h, 2 * w));
+            let mut rec = ctx.recorder("test");
+            record_gated_head_jvp(ctx, &mut rec, &u_t, &g, &weight_t, &out).unwrap();
+            rec.submit();
+            assert_close(&format!("gated head {what} {n}x{c}x{h}x{w}"), &out.download(ctx).unwrap(), &want, TOL);
+        }
+    }
+    let u_t = Tensor::upload(ctx, Shape::new(1, 2, 2, 2), &[0.0; 8]).unwrap();
+    let gate_t = Tensor::upload(ctx, Shape::new(1, 2, 2, 2), &[0.0; 8]).unwrap();
+    let weight_t = Tensor::upload(ctx, Shape::new(1, 2, 1, 1), &[0.0; 2]).unwrap();
+    let mut rec = ctx.recorder("test");
+    let e = record_gated_head_jvp(ctx, &mut rec, &u_t, &gate_t, &weight_t, &poisoned(Shape::new(1, 1, 4, 4))).unwrap_err().to_string();
+    assert!(e.contains("gated head gate") && e.contains("need [1, 2, 4, 4]"), "{e}");
+}
+
 #[test]
 fn linear_matches_reference() {
     let ctx = ctx();

@@ -9,8 +9,8 @@ use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
-    record_code_basis, record_conv2d, record_eltwise, record_linear, record_upsample2x, Activation, ConvWeights, Eltwise,
-    LinearWeights,
+    record_code_basis, record_conv2d, record_eltwise, record_gated_head_jvp, record_linear, record_upsample2x, Activation,
+    ConvWeights, Eltwise, LinearWeights, Upsample,
 };
 use super::weights::Weights;
 
@@ -34,9 +34,26 @@ pub struct Network {
     tangent_params: Vec<Params>,
     /// Per node: the concat node whose buffer it writes into, and at which channel.
     placement: Vec<Option<(usize, u32)>>,
+    /// Per node: the fused JVP of a gated head ending at it ([`find_gated_head`]), if any.
+    gated_heads: Vec<Option<GatedHead>>,
+    /// Nodes whose tangents a fused head makes unnecessary.
+    fused_away: Vec<bool>,
     zero_code: Tensor,
     /// The code tangents: the identity, `[code_size, code_size]`.
     code_tangents: Tensor,
+}
+
+/// A 1x1 head whose JVP runs fused ([`record_gated_head_jvp`]): `head(lin(up(source)) * gate)`,
+/// through concats that carry one code-dependent input.
+struct GatedHead {
+    /// The low-resolution tangent the upsampling reads.
+    source: Source,
+    /// The inner 1x1 conv (its tangent weights are applied before the upsampling).
+    lin: usize,
+    /// The code-independent gate node.
+    gate: usize,
+    /// The head's weights on the gated channels, `[C]`.
+    head_weights: Tensor,
 }
 
 /// Outputs of a forward pass, fine to coarse: proximity and log b, each `[1, 1, H_l, W_l]`.
@@ -77,17 +94,8 @@ impl Network {
                     };
                     let p = Params::Conv(ConvWeights::upload(ctx, &w.data, b, co, ci, k)?);
                     let t = if node.code_dependent {
-                        // JVP: keep only the weight columns of code-dependent input channels.
-                        let chans = code_channels(&arch, node.inputs[0]);
-                        let kk = (k * k) as usize;
-                        let mut wt = Vec::with_capacity(co as usize * chans.len() * kk);
-                        for o in 0..co as usize {
-                            for &c in &chans {
-                                let base = (o * ci as usize + c as usize) * kk;
-                                wt.extend_from_slice(&w.data[base..base + kk]);
-                            }
-                        }
-                        Params::Conv(ConvWeights::upload(ctx, &wt, None, co, chans.len() as u32, k)?)
+                        let (wt, chans) = tangent_conv_weights(&arch, node, &w.data);
+                        Params::Conv(ConvWeights::upload(ctx, &wt, None, co, chans, k)?)
                     } else {
                         Params::None
                     };
@@ -143,6 +151,22 @@ impl Network {
             }
         }
 
+        let mut gated_heads: Vec<Option<GatedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
+        let mut fused_away = vec![false; arch.nodes.len()];
+        for &p in &arch.prox {
+            let Some((chain, source, lin, gate)) = find_gated_head(&arch, p) else { continue };
+            let head = &arch.nodes[p];
+            let Op::Conv2d { weight, .. } = &head.op else { unreachable!("find_gated_head checks the head") };
+            let ci = arch.shape_of(head.inputs[0]).c as usize;
+            let w = weights.tensor(weight, &[1, ci, 1, 1])?;
+            let (wt, chans) = tangent_conv_weights(&arch, head, &w.data);
+            let head_weights = Tensor::upload(ctx, Shape::new(1, chans, 1, 1), &wt)?;
+            for i in chain {
+                fused_away[i] = true;
+            }
+            gated_heads[p] = Some(GatedHead { source, lin, gate, head_weights });
+        }
+
         let n = arch.code_size as usize;
         let mut identity = vec![0.0f32; n * n];
         for i in 0..n {
@@ -157,11 +181,18 @@ impl Network {
             params,
             tangent_params,
             placement,
+            gated_heads,
+            fused_away,
         })
     }
 
     pub fn code_size(&self) -> u32 {
         self.arch.code_size
+    }
+
+    /// Names of the output heads whose Jacobian runs fused ([`record_gated_head_jvp`]).
+    pub fn fused_jacobian_heads(&self) -> Vec<&str> {
+        self.gated_heads.iter().zip(&self.arch.nodes).filter(|(h, _)| h.is_some()).map(|(_, n)| n.name.as_str()).collect()
     }
 
     /// `[1, channels, height, width]` of the network input.
@@ -264,7 +295,7 @@ impl Network {
         let t = self.arch.code_size;
         let mut tangents: Vec<Option<Tensor>> = Vec::with_capacity(self.arch.nodes.len());
         for (i, node) in self.arch.nodes.iter().enumerate() {
-            if !node.code_dependent {
+            if !node.code_dependent || self.fused_away[i] {
                 tangents.push(None);
                 continue;
             }
@@ -276,6 +307,17 @@ impl Network {
                 }
             };
             let batched = |s: Shape| Shape { n: t, ..s };
+            if let Some(head) = &self.gated_heads[i] {
+                let source = tan(head.source);
+                let Params::Conv(lin) = &self.tangent_params[head.lin] else { unreachable!("the inner conv has tangent weights") };
+                let lin_shape = self.arch.nodes[head.lin].shape;
+                let u = Tensor::empty(ctx, Shape::new(t, lin_shape.c, source.shape.h, source.shape.w));
+                record_conv2d(ctx, rec, &source, lin, 1, Activation::None, &u)?;
+                let out = Tensor::empty(ctx, batched(node.shape));
+                record_gated_head_jvp(ctx, rec, &u, &fwd.values[head.gate], &head.head_weights, &out)?;
+                tangents.push(Some(out));
+                continue;
+            }
             let value = match (&node.op, &self.tangent_params[i]) {
                 (Op::Conv2d { stride, .. }, Params::Conv(w)) => {
                     let out = Tensor::empty(ctx, batched(node.shape));
@@ -368,6 +410,87 @@ impl Network {
         rec.submit();
         Ok(p)
     }
+}
+
+/// The JVP weights of a code-dependent conv: only the weight columns of its code-dependent input
+/// channels (`[co, chans, k, k]`), and how many channels those are.
+fn tangent_conv_weights(arch: &Architecture, node: &super::graph::Node, w: &[f32]) -> (Vec<f32>, u32) {
+    let Op::Conv2d { out_channels: co, kernel: k, .. } = &node.op else { unreachable!("a conv node") };
+    let ci = arch.shape_of(node.inputs[0]).c as usize;
+    let chans = code_channels(arch, node.inputs[0]);
+    let kk = (k * k) as usize;
+    let mut wt = Vec::with_capacity(*co as usize * chans.len() * kk);
+    for o in 0..*co as usize {
+        for &c in &chans {
+            let base = (o * ci + c as usize) * kk;
+            wt.extend_from_slice(&w[base..base + kk]);
+        }
+    }
+    (wt, chans.len() as u32)
+}
+
+/// The chain of a gated head ending at prox node `p`, if its JVP can run fused: `p` a 1x1 conv
+/// to one channel (no activation) of `mul(lin, gate)`, `lin` a 1x1 stride-1 conv (no activation)
+/// of a bilinear x2 upsampling of a code-dependent source, each link possibly through concats
+/// with one code-dependent input. Every node between the source and `p` must feed only the next
+/// one and be no output, since its tangent is never formed. Returns those nodes, the source, `lin`
+/// and the gate.
+fn find_gated_head(arch: &Architecture, p: usize) -> Option<(Vec<usize>, Source, usize, usize)> {
+    let mut consumers = vec![0usize; arch.nodes.len()];
+    for node in &arch.nodes {
+        for s in &node.inputs {
+            if let Source::Node(i) = s {
+                consumers[*i] += 1;
+            }
+        }
+    }
+    let is_1x1 = |i: usize, channels: Option<u32>| {
+        matches!(&arch.nodes[i].op, Op::Conv2d { kernel: 1, stride: 1, act: Activation::None, out_channels, .. }
+            if channels.is_none_or(|c| c == *out_channels))
+    };
+    let mut chain = Vec::new();
+    // Follows `s` through concats with one code-dependent input; each node passed is in the chain.
+    let through = |s: Source, chain: &mut Vec<usize>| -> Option<usize> {
+        let mut s = s;
+        loop {
+            let Source::Node(i) = s else { return None };
+            if consumers[i] != 1 || arch.prox.contains(&i) || !arch.nodes[i].code_dependent {
+                return None;
+            }
+            chain.push(i);
+            if arch.nodes[i].op != Op::Concat {
+                return Some(i);
+            }
+            let mut dependent = arch.nodes[i].inputs.iter().copied().filter(|&x| arch.depends_on_code(x));
+            s = dependent.next()?;
+            if dependent.next().is_some() {
+                return None;
+            }
+        }
+    };
+    if !is_1x1(p, Some(1)) || !arch.nodes[p].code_dependent {
+        return None;
+    }
+    let mul = through(arch.nodes[p].inputs[0], &mut chain)?;
+    if arch.nodes[mul].op != Op::Mul {
+        return None;
+    }
+    let (a, b) = (arch.nodes[mul].inputs[0], arch.nodes[mul].inputs[1]);
+    let (varying, gate) = if arch.depends_on_code(a) { (a, b) } else { (b, a) };
+    let Source::Node(gate) = gate else { return None };
+    if arch.depends_on_code(Source::Node(gate)) {
+        return None;
+    }
+    let lin = through(varying, &mut chain)?;
+    if !is_1x1(lin, None) {
+        return None;
+    }
+    let up = through(arch.nodes[lin].inputs[0], &mut chain)?;
+    if arch.nodes[up].op != Op::Upsample2x(Upsample::Bilinear) {
+        return None;
+    }
+    let source = arch.nodes[up].inputs[0];
+    arch.depends_on_code(source).then_some((chain, source, lin, gate))
 }
 
 /// Channels of `s` that depend on the code, in the order the JVP's tangent of `s` holds them.
