@@ -246,6 +246,19 @@ pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], s
         .collect()
 }
 
+/// Median milliseconds of one keyframe as the mapper prepares it, from the host keyframe to its
+/// level-0 depth on the GPU: network input, prediction, and (`for_refinement`) the Jacobian and
+/// the image pyramid, or (otherwise) the zero-code prediction alone, as a mapper that does not
+/// refine does.
+pub fn time_keyframe(ctx: &GpuContext, net: &Network, for_refinement: bool, warmup: usize, runs: usize) -> Result<f64> {
+    let kf = sample_keyframe(net, 0)?;
+    median_ms(ctx, warmup, runs, |rec| {
+        let on_gpu = if for_refinement { KeyframeOnGpu::prepare(ctx, rec, net, &kf)? } else { KeyframeOnGpu::prepare_for_fusion(ctx, rec, net, &kf)? };
+        on_gpu.record_depth(ctx, rec, net.avg_depth)?;
+        Ok(())
+    })
+}
+
 /// Median milliseconds of a whole window from scratch: 4 network predictions (forward +
 /// Jacobian) with their image pyramids, then the optimisation as in [`time_window`], in one submit.
 pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting, warmup: usize, runs: usize) -> Result<f64> {

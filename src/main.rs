@@ -119,6 +119,8 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let optimise_all_ms = bench::time_window(&ctx, &net, &window_iterations, every_iteration, 1, runs.min(5))?;
     let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
     let levels = bench::time_window_levels(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
+    let keyframe_ms = bench::time_keyframe(&ctx, &net, true, 2, runs)?;
+    let keyframe_fusion_ms = bench::time_keyframe(&ctx, &net, false, 2, runs)?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
@@ -132,6 +134,8 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             "optimise_every_iteration_ms": optimise_all_ms,
             "stop_tolerance": DEFAULT_STOP_TOLERANCE,
             "window_ms": window_ms,
+            "keyframe_ms": keyframe_ms,
+            "keyframe_fusion_only_ms": keyframe_fusion_ms,
             "tsdf_integrate_ms": tsdf_ms,
             "tsdf_voxels": bench::TSDF_BENCH_DIMS,
             "tsdf_blocks_integrate_ms": tsdf_blocks_ms,
@@ -162,6 +166,8 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             println!("  level {}:   {:.1} ms, {} of {} systems built, {} dispatches recorded", l.level, l.ms, l.systems, l.iterations + 1, l.dispatches);
         }
         println!("window:      {window_ms:.1} ms (median of {}; 4 inputs, predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
+        println!("keyframe:    {keyframe_ms:.1} ms (median of {runs}; input, prediction, Jacobian, pyramid and depth: a refining mapper's keyframe)");
+        println!("  no refinement: {keyframe_fusion_ms:.1} ms (input, zero-code prediction and depth: what the mapper does when it does not refine)");
         println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);
         println!("tsdf blocks: {tsdf_blocks_ms:.1} ms (median of {runs}; the same map into voxel blocks, host block search included)");
         match profile_rows {

@@ -130,7 +130,17 @@ fn bench_reports_the_window_level_by_level() {
     let (ok, out, err) = codemapping(&["bench", "--json", "--runs", "1", "--weights", weights], &[]);
     assert!(ok, "{err}");
     let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
-    for key in ["forward_ms", "jacobian_ms", "optimise_ms", "window_ms", "tsdf_integrate_ms", "tsdf_blocks_integrate_ms"] {
+    for key in [
+        "forward_ms",
+        "jacobian_ms",
+        "optimise_ms",
+        "optimise_every_iteration_ms",
+        "window_ms",
+        "keyframe_ms",
+        "keyframe_fusion_only_ms",
+        "tsdf_integrate_ms",
+        "tsdf_blocks_integrate_ms",
+    ] {
         assert!(report[key].as_f64().is_some_and(|ms| ms > 0.0), "{key}: {report}");
     }
     let levels = report["optimise_levels"].as_array().unwrap_or_else(|| panic!("no optimise_levels: {report}"));
@@ -141,6 +151,9 @@ fn bench_reports_the_window_level_by_level() {
         assert_eq!(l["level"].as_u64(), Some(level as u64), "{l}");
         assert_eq!(l["iterations"], iterations[level], "{l}");
         assert!(l["ms"].as_f64().is_some_and(|ms| ms > 0.0) && l["dispatches"].as_u64().is_some_and(|d| d > 0), "{l}");
+        // At least the first system and the first step's; at most one per iteration and one more.
+        let systems = l["systems"].as_u64().unwrap_or_else(|| panic!("no systems: {l}"));
+        assert!((2..=iterations[level].as_u64().unwrap() + 1).contains(&systems), "{l}");
     }
     // More iterations, more dispatches: the levels run 15, 8 and 4 (coarse to fine).
     let d: Vec<u64> = levels.iter().map(|l| l["dispatches"].as_u64().unwrap()).collect();

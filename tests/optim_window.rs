@@ -173,3 +173,44 @@ fn a_window_reads_nothing_back() {
     let (levels, factors) = (3, 3);
     assert_eq!(d.uploads, (pairs.len() as u64 * factors + 1) * levels, "uploads: each pair's factors' constants and the stop gate, once per level");
 }
+
+/// A keyframe prepared for fusion only (no Jacobian, no pyramid) gives the same depth bytes as one
+/// prepared for the optimisation, at code 0, and cannot join a window.
+#[test]
+fn a_keyframe_prepared_for_fusion_gives_the_same_depth() {
+    let ctx = ctx();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
+    let net = codemapping::net::Network::new(ctx, &codemapping::net::Weights::load(&path).unwrap()).unwrap();
+    let s = net.input_shape();
+    let (w, h) = (s.w, s.h);
+    let mut rng = Rng::fresh("a_keyframe_prepared_for_fusion_gives_the_same_depth");
+    let kf = Keyframe {
+        id: 0,
+        timestamp: 0.0,
+        intrinsics: Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0, h as f64 / 2.0, w, h).unwrap(),
+        pose: Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap(),
+        gray: GrayImage { width: w, height: h, data: rng.vec((w * h) as usize, 0.0, 1.0) },
+        observations: (0..30u64)
+            .map(|id| codemapping::keyframe::Observation {
+                u: rng.uniform(1.0, w as f32 - 2.0),
+                v: rng.uniform(1.0, h as f32 - 2.0),
+                depth_z: rng.uniform(0.5, 4.0),
+                reprojection_error_px: rng.uniform(0.0, 2.0),
+                landmark_id: id,
+            })
+            .collect(),
+        covisibility: Vec::new(),
+    };
+    let mut rec = ctx.recorder("prepare");
+    let full = KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf).unwrap();
+    let fusion = KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf).unwrap();
+    let (d_full, d_fusion) = (full.record_depth(ctx, &mut rec, net.avg_depth).unwrap(), fusion.record_depth(ctx, &mut rec, net.avg_depth).unwrap());
+    rec.submit();
+    assert!(fusion.prediction.jacobian.is_empty() && fusion.images.is_empty(), "no Jacobian, no pyramid");
+    let bits = |t: &Tensor| t.download(ctx).unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let got = bits(&d_fusion);
+    assert!(got.iter().any(|&b| f32::from_bits(b) > 0.0), "some valid depth");
+    assert_eq!(got, bits(&d_full), "the same depth bytes as the optimisation's keyframe at code 0");
+    let err = refine_window(ctx, &[&full, &fusion], &[None, None], &[1, 1, 1], &GaussNewtonOptions::default()).unwrap_err().to_string();
+    assert!(err.contains("pyramid level") && err.contains("of 0 levels"), "{err}");
+}

@@ -1,4 +1,5 @@
-//! The worker's GPU cache: each keyframe's network input, prediction and pyramid, built once and
+//! The worker's GPU cache: each keyframe's network input, prediction and pyramid (only the
+//! zero-code prediction when the mapper does not refine), built once and
 //! kept for up to `MapperOptions::gpu_keyframes` keyframes, least recently used evicted first; and
 //! the landmark matches of pairs of them, uploaded once.
 
@@ -19,7 +20,12 @@ impl Worker {
         }
         let kf = &self.records.get(&id).ok_or_else(|| Error::invalid("window", format!("keyframe {id} is unknown")))?.keyframe;
         let mut rec = self.ctx.recorder("mapper keyframe");
-        let on_gpu = KeyframeOnGpu::prepare(&self.ctx, &mut rec, &self.net, kf)?;
+        // A mapper that does not refine needs no Jacobian and no pyramid: half the GPU time.
+        let on_gpu = if self.refines {
+            KeyframeOnGpu::prepare(&self.ctx, &mut rec, &self.net, kf)?
+        } else {
+            KeyframeOnGpu::prepare_for_fusion(&self.ctx, &mut rec, &self.net, kf)?
+        };
         rec.try_submit()?;
         if let Some(code) = &self.records[&id].code {
             on_gpu.code.write(&self.ctx, code)?;

@@ -66,7 +66,8 @@ pub struct ForwardOutputs {
 
 /// What a keyframe needs from the network, fine to coarse: zero-code proximity `p0`
 /// `[1, 1, H_l, W_l]`, log b `[1, 1, H_l, W_l]`, and `J = dp/dc` `[code_size, 1, H_l, W_l]`
-/// (one planar image per code dimension). `p(c) = p0 + J c`.
+/// (one planar image per code dimension; empty for a zero-code-only prediction, see
+/// [`Network::record_zero_code_prediction`]). `p(c) = p0 + J c`.
 pub struct Prediction {
     pub prox0: Vec<Tensor>,
     pub log_b: Vec<Tensor>,
@@ -401,6 +402,13 @@ impl Network {
         let fwd = self.record_forward(ctx, rec, input, &self.zero_code)?;
         let jacobian = self.record_jacobian(ctx, rec, &fwd)?;
         Ok(Prediction { prox0: fwd.prox, log_b: fwd.log_b, jacobian })
+    }
+
+    /// Records the zero-code forward alone (`jacobian` left empty): all a keyframe needs when its
+    /// code is never refined, at about half the cost of [`Network::record_predict`].
+    pub fn record_zero_code_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor) -> Result<Prediction> {
+        let fwd = self.record_forward(ctx, rec, input, &self.zero_code)?;
+        Ok(Prediction { prox0: fwd.prox, log_b: fwd.log_b, jacobian: Vec::new() })
     }
 
     /// [`Network::record_predict`] in one submit.

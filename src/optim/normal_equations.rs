@@ -21,7 +21,7 @@ pub fn system_shape(m: u32, k: u32, rows_per_partial: u32) -> Shape {
 }
 
 /// The reduction kernel's source: the template with its 8 x 8 block of accumulators unrolled.
-fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, stride: u32) -> String {
+fn reduction_source(m: u32, k: u32, rows: u32, partials: u32) -> String {
     let ka = (k + 1).div_ceil(8) * 8;
     let mut acc = String::new();
     let mut body = String::new();
@@ -48,15 +48,10 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, stride: u32) -> St
             ("ROWS", rows),
             ("PARTIALS", partials),
             ("GROUPS_X", partial_sum_groups(k, partials)[0]),
-            ("STRIDE", stride),
         ],
     )
 }
 
-/// Records the reduction of `m` residuals (`jac` `[m, k]` row-major, `res` and `wts` `[m]`) into
-/// `out` ([`system_shape`]), whose first `k * k + k + 1` values end up as `H` (row-major), `g` and
-/// the cost `sum w e^2`. Sums run over tiles of `rows_per_partial` rows in row order, then pairwise
-/// over tiles: the same bytes on every run.
 /// 8 x 8 blocks on or above the diagonal of the augmented `(K + 1)`-square system.
 fn upper_blocks(k: u32) -> u32 {
     let nb = (k + 1).div_ceil(8);
@@ -68,6 +63,10 @@ fn partial_sum_groups(k: u32, partials: u32) -> [u32; 3] {
     flat_workgroups_of(upper_blocks(k) * partials, 64)
 }
 
+/// Records the reduction of `m` residuals (`jac` `[m, k]` row-major, `res` and `wts` `[m]`) into
+/// `out` ([`system_shape`]), whose first `k * k + k + 1` values end up as `H` (row-major), `g` and
+/// the cost `sum w e^2`. Sums run over tiles of `rows_per_partial` rows in row order, then pairwise
+/// over tiles (one dispatch each): the same bytes on every run.
 #[allow(clippy::too_many_arguments)]
 pub fn record_normal_equations(
     ctx: &GpuContext,
@@ -100,15 +99,13 @@ pub fn record_normal_equations(
     if out.shape != system_shape(m, k, rows_per_partial) || !out.is_contiguous() {
         return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
     }
-    let constants = |stride: u32| reduction_source(m, k, rows_per_partial, partials, stride);
-    let base = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
-    let kernel = ctx.kernel_entry(&format!("{base}_s0"), "partial_sums", || constants(0))?;
+    let key = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
+    let source = || reduction_source(m, k, rows_per_partial, partials);
+    let kernel = ctx.kernel_entry(&key, "partial_sums", source)?;
     rec.dispatch(&kernel, &[jac, res, wts, out], partial_sum_groups(k, partials))?;
-    let mut stride = 1;
-    while stride < partials {
-        let kernel = ctx.kernel_entry(&format!("{base}_s{stride}"), "tree_level", || constants(stride))?;
-        rec.dispatch(&kernel, &[jac, res, wts, out], [entries.div_ceil(64), partials.div_ceil(2 * stride), 1])?;
-        stride *= 2;
+    if partials > 1 {
+        let kernel = ctx.kernel_entry(&key, "tree", source)?;
+        rec.dispatch(&kernel, &[jac, res, wts, out], [entries.div_ceil(64), 1, 1])?;
     }
     Ok(())
 }

@@ -2,7 +2,7 @@
 //! between consecutive keyframes in both directions, and the coarse-to-fine Gauss-Newton over the
 //! pyramid. Each keyframe's GPU data (image levels, p0, J, code) is built once and stays resident.
 
-use crate::gpu::common::record_downsample2x;
+use crate::gpu::common::{record_downsample2x, record_proximity, Proximity};
 use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
@@ -48,7 +48,8 @@ pub struct KeyframeOnGpu {
     pub pose: Pose,
     /// Intrinsics at level 0 (the network resolution).
     pub intrinsics: Intrinsics,
-    /// Per level: `[1, 3, H, W]` = (I, dI/du, dI/dv).
+    /// Per level: `[1, 3, H, W]` = (I, dI/du, dI/dv); empty for a keyframe prepared for fusion
+    /// only ([`KeyframeOnGpu::prepare_for_fusion`]).
     pub images: Vec<Tensor>,
     pub prediction: Prediction,
     /// The code, `[1, NC]`, refined in place.
@@ -67,11 +68,28 @@ impl KeyframeOnGpu {
         KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &upload.gray, prediction)
     }
 
-    /// Records level-0 depth (metres) at the current code, `a / (p0 + J c) - a`.
+    /// What a mapper that never refines needs: the network input and the zero-code prediction,
+    /// without the Jacobian and the image pyramid (which only the optimisation reads). Such a
+    /// keyframe cannot join a window (the optimisation reports its missing levels).
+    pub fn prepare_for_fusion(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
+        let input = Tensor::empty(ctx, net.input_shape());
+        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
+        record_network_input(ctx, rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
+        let prediction = net.record_zero_code_prediction(ctx, rec, &input)?;
+        let nc = net.code_size();
+        let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
+        Ok(KeyframeOnGpu { pose: kf.pose, intrinsics: kf.intrinsics, images: Vec::new(), prediction, code })
+    }
+
+    /// Records level-0 depth (metres) at the current code, `a / (p0 + J c) - a` (at code 0, and
+    /// for a keyframe prepared for fusion only, `a / p0 - a`: the same values).
     pub fn record_depth(&self, ctx: &GpuContext, rec: &mut Recorder, avg_depth: f32) -> Result<Tensor> {
         let p0 = &self.prediction.prox0[0];
         let depth = Tensor::empty(ctx, p0.shape);
-        record_decode_depth(ctx, rec, p0, &self.prediction.jacobian[0], &self.code, avg_depth, &depth)?;
+        match self.prediction.jacobian.first() {
+            Some(jacobian) => record_decode_depth(ctx, rec, p0, jacobian, &self.code, avg_depth, &depth)?,
+            None => record_proximity(ctx, rec, p0, Proximity::ToDepth, avg_depth, &depth)?,
+        }
         Ok(depth)
     }
 

@@ -6,11 +6,11 @@
 // values; each invocation owns one 8 x 8 block of A on or above the diagonal.
 // Entry points, run in order:
 //   `partial_sums`: workgroup column t sums rows [t ROWS, (t+1) ROWS) in row order into partial t;
-//   `tree_level`:   partial i += partial i + STRIDE (for i a multiple of 2 STRIDE), run with
-//                   STRIDE = 1, 2, 4, ... as separate specialisations, so partial 0 ends up with the
-//                   sum in a fixed pairwise order.
+//   `tree`:         one invocation per entry sums its column of partials pairwise, in place:
+//                   partial i += partial i + s for s = 1, 2, 4, ... (i a multiple of 2 s), so
+//                   partial 0 ends up with the sum in a fixed pairwise order, in one dispatch.
 // Template: src/optim/normal_equations.rs prepends M, K, KA, NB (blocks per side of A), BLOCKS
-// (NB (NB + 1) / 2), ROWS, PARTIALS, GROUPS_X, STRIDE and expands the ///-markers into unrolled code (named accumulators).
+// (NB (NB + 1) / 2), ROWS, PARTIALS, GROUPS_X and expands the ///-markers into unrolled code (named accumulators).
 // Layouts: jac [M, K] row-major; res, wts [M]; partials [PARTIALS, K * K + K + 1] (H row-major,
 // g, cost).
 
@@ -73,13 +73,16 @@ fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
 ///STORE
 }
 
-// dispatch (ceil(ENTRIES / 64), ceil(PARTIALS / (2 STRIDE)), 1).
+// dispatch (ceil(ENTRIES / 64), 1, 1).
 @compute @workgroup_size(64, 1, 1)
-fn tree_level(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn tree(@builtin(global_invocation_id) gid: vec3<u32>) {
     let e = gid.x;
-    let i = gid.y * 2u * STRIDE;
-    if (e >= ENTRIES || i + STRIDE >= PARTIALS) {
+    if (e >= ENTRIES) {
         return;
     }
-    partials[i * ENTRIES + e] = partials[i * ENTRIES + e] + partials[(i + STRIDE) * ENTRIES + e];
+    for (var s = 1u; s < PARTIALS; s *= 2u) {
+        for (var i = 0u; i + s < PARTIALS; i += 2u * s) {
+            partials[i * ENTRIES + e] = partials[i * ENTRIES + e] + partials[(i + s) * ENTRIES + e];
+        }
+    }
 }
