@@ -218,6 +218,9 @@ pub struct LevelTiming {
     pub dispatches: usize,
     /// Systems built (normal equations evaluated): `iterations + 1` unless the level stopped.
     pub systems: u32,
+    /// The window's cost (factors and prior) at the level's start and at its accepted codes.
+    pub cost_first: f32,
+    pub cost_final: f32,
 }
 
 /// [`time_window`] level by level: each level's `iterations[level]` iterations alone, from the
@@ -237,11 +240,11 @@ pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], s
                 Ok(())
             })?;
             // The last run's summary, read after the timing.
-            let systems = match summary {
-                Some(s) => s.download(ctx)?[3] as u32,
-                None => 0,
+            let s = match summary {
+                Some(s) => s.download(ctx)?,
+                None => vec![0.0; crate::optim::gauss_newton::SUMMARY_LEN as usize],
             };
-            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches, systems })
+            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches, systems: s[3] as u32, cost_first: s[6], cost_final: s[0] })
         })
         .collect()
 }

@@ -163,7 +163,16 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         );
         println!("  every iteration: {optimise_all_ms:.1} ms (no stop rule)");
         for l in &levels {
-            println!("  level {}:   {:.1} ms, {} of {} systems built, {} dispatches recorded", l.level, l.ms, l.systems, l.iterations + 1, l.dispatches);
+            println!(
+                "  level {}:   {:.1} ms, {} of {} systems built, {} dispatches recorded; cost {:.6e} -> {:.6e}",
+                l.level,
+                l.ms,
+                l.systems,
+                l.iterations + 1,
+                l.dispatches,
+                l.cost_first,
+                l.cost_final
+            );
         }
         println!("window:      {window_ms:.1} ms (median of {}; 4 inputs, predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
         println!("keyframe:    {keyframe_ms:.1} ms (median of {runs}; input, prediction, Jacobian, pyramid and depth: a refining mapper's keyframe)");
