@@ -51,6 +51,32 @@ fn reduction_matches_reference_and_is_deterministic() {
     }
 }
 
+/// The gram flavour (rows read from a planar basis at the samples of a grid, a per-row cost
+/// addend) against its reference, for every grid spacing kind and odd sizes.
+#[test]
+fn gram_reduction_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("gram_reduction_matches_reference");
+    for &(k, h, w, step, rows) in &[(32usize, 24usize, 32usize, 1usize, 64u32), (8, 13, 17, 3, 16), (5, 6, 7, 2, 1), (33, 9, 11, 1, 256)] {
+        let (sw, sh) = codemapping::optim::warp::sample_grid(h as u32, w as u32, step as u32);
+        let m = (sw * sh) as usize;
+        let basis = rng.vec(k * h * w, -1.0, 1.0);
+        let (res, wts, extra) = (rng.vec(m, -1.0, 1.0), rng.vec(m, 0.0, 2.0), rng.vec(m + 3, 0.0, 0.5));
+        let t = |v: &[f32], shape| Tensor::upload(ctx, shape, v).unwrap();
+        let basis_t = t(&basis, Shape::new(k as u32, 1, h as u32, w as u32));
+        let (res_t, wts_t, extra_t) = (t(&res, Shape::new(1, 1, 1, m as u32)), t(&wts, Shape::new(1, 1, 1, m as u32)), t(&extra, Shape::new(1, 1, 1, m as u32 + 3)));
+        let out = poisoned(system_shape(m as u32, k as u32, rows));
+        let mut rec = ctx.recorder("test");
+        record_normal_equations_gram(ctx, &mut rec, &basis_t, &res_t, &wts_t, &extra_t, step as u32, rows, &out).unwrap();
+        rec.submit();
+        let got = out.download_prefix(ctx, k * k + k + 1).unwrap();
+        let (hh, g, cost) = normal_equations_gram_ref(&basis, &res, &wts, &extra, k, h, w, step);
+        let want: Vec<f32> = hh.iter().chain(&g).map(|&v| v as f32).collect();
+        assert_close(&format!("gram H, g k={k} {w}x{h} step {step}"), &got[..k * k + k], &want, 1e-5);
+        assert_close(&format!("gram cost k={k}"), &got[k * k + k..], &[cost as f32], 1e-5);
+    }
+}
+
 #[test]
 fn damped_solve_matches_reference() {
     let ctx = ctx();

@@ -101,6 +101,115 @@ fn photometric_factor_matches_reference() {
     }
 }
 
+/// The merged photometric factor of a keyframe with two neighbours (both pairs summed per sample)
+/// against its reference; then its gram reduction against the sum of the two pairs' own systems
+/// (rows reduced separately), on the GPU and in the references: one reduction serves both pairs.
+#[test]
+fn merged_pairs_match_the_sum_of_their_systems() {
+    use codemapping::optim::normal_equations::{normal_equations_gram_ref, normal_equations_ref, record_normal_equations, record_normal_equations_gram, system_shape};
+    let ctx = ctx();
+    let mut rng = Rng::fresh("merged_pairs_match_the_sum_of_their_systems");
+    for &(h, w, nc, step) in &[(48usize, 64usize, 32usize, 1usize), (25, 37, 8, 3)] {
+        let img_i = smooth_image(&mut rng, h, w);
+        let level_i = image_level_ref(&img_i, h, w);
+        let levels_j: Vec<Vec<f32>> = (0..2).map(|_| image_level_ref(&smooth_image(&mut rng, h, w), h, w)).collect();
+        let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
+        let jac = rng.vec(nc * h * w, -0.01, 0.01);
+        let code = rng.vec(nc, -1.0, 1.0);
+        let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0 - 0.3, h as f64 / 2.0 + 0.2, w as u32, h as u32).unwrap();
+        let pairs: Vec<PairParams> = (0..2)
+            .map(|_| {
+                let (t_wi, t_wj) = small_motion(&mut rng);
+                PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap()
+            })
+            .collect();
+        let s3 = Shape::new(1, 3, h as u32, w as u32);
+        let li = Tensor::upload(ctx, s3, &level_i).unwrap();
+        let ljs: Vec<Tensor> = levels_j.iter().map(|l| Tensor::upload(ctx, s3, l).unwrap()).collect();
+        let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
+        let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+        let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
+        let pair_ts: Vec<Tensor> = pairs.iter().map(|p| p.upload(ctx).unwrap()).collect();
+        let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+        let n = (sw * sh) as usize;
+        let rows = poisoned(Shape::new(1, 1, n as u32, nc as u32));
+        let res = poisoned(Shape::new(1, 1, 1, n as u32));
+        let wts = poisoned(Shape::new(1, 1, 1, n as u32));
+        let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
+        let rpp = 64;
+        let merged = poisoned(system_shape(n as u32, nc as u32, rpp));
+        let mut rec = ctx.recorder("test");
+        for p in 0..2 {
+            let stage = MergeStage { first: p == 0, last: p == 1 };
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, &out).unwrap();
+        }
+        record_normal_equations_gram(ctx, &mut rec, &jac_t, &res, &wts, &rows, step as u32, rpp, &merged).unwrap();
+        rec.submit();
+        let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+        let pair_refs: Vec<(&[f32], &PairParams)> = levels_j.iter().map(|l| &l[..]).zip(&pairs).collect();
+        let (r_d, r_res, r_wts) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, h, w, step);
+        assert!(g_d.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
+        // Samples whose validity agrees in both pairs (a warp within rounding of the border may not).
+        let valid_ref: Vec<[bool; 2]> = (0..n)
+            .map(|s| {
+                let mut v = [false; 2];
+                for p in 0..2 {
+                    v[p] = photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step).2[s] > 0.0;
+                }
+                v
+            })
+            .collect();
+        let both: Vec<usize> = (0..n).filter(|&s| valid_ref[s] == [true, true] && g_wts[s] > 0.0).collect();
+        assert!(both.len() > n / 3, "only {} of {n} samples valid in both pairs", both.len());
+        let pick = |v: &[f32]| -> Vec<f32> { both.iter().map(|&s| v[s]).collect() };
+        assert_close("merged weights W", &pick(&g_wts), &pick(&r_wts), 1e-3);
+        assert_close("merged residuals G / W", &pick(&g_res), &pick(&r_res), 1e-3);
+        // D = C - G^2 / W: a difference of similar numbers; held against the cost it completes.
+        let c_ref: Vec<f32> = both.iter().map(|&s| r_d[s] + r_res[s] * r_res[s] * r_wts[s]).collect();
+        let d_err = both.iter().map(|&s| (g_d[s] - r_d[s]).abs() as f64).fold(0.0, f64::max);
+        let c_max = c_ref.iter().map(|&v| v.abs() as f64).fold(1e-30, f64::max);
+        assert!(d_err <= 1e-3 * c_max, "D differs by {d_err} (cost per sample up to {c_max})");
+
+        // The gram reference equals the sum of the two pairs' systems (exact algebra, f64).
+        let (gh, gg, gc) = normal_equations_gram_ref(&jac, &r_res, &r_wts, &r_d, nc, h, w, step);
+        let (mut sh_, mut sg, mut scost) = (vec![0.0f64; nc * nc], vec![0.0f64; nc], 0.0f64);
+        let mut pair_systems = Vec::new();
+        for p in 0..2 {
+            let (rr, re, rw) = photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step);
+            let (hh, g, c) = normal_equations_ref(&rr, &re, &rw, nc);
+            sh_.iter_mut().zip(&hh).for_each(|(a, b)| *a += b);
+            sg.iter_mut().zip(&g).for_each(|(a, b)| *a += b);
+            scost += c;
+            pair_systems.push((rr, re, rw));
+        }
+        let rel = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max) / b.iter().map(|v| v.abs()).fold(1e-30, f64::max);
+        assert!(rel(&gh, &sh_) < 1e-4 && rel(&gg, &sg) < 1e-4 && (gc - scost).abs() < 1e-4 * scost, "gram reference vs the pairs' sum");
+
+        // The GPU's merged system against the GPU's two separate systems, summed.
+        let mut rec = ctx.recorder("test");
+        let separate: Vec<Tensor> = pair_systems
+            .iter()
+            .map(|(rr, re, rw)| {
+                let t = |v: &[f32], shape| Tensor::upload(ctx, shape, v).unwrap();
+                let out = poisoned(system_shape(n as u32, nc as u32, rpp));
+                let (rows_t, res_t, wts_t) = (t(rr, Shape::new(1, 1, n as u32, nc as u32)), t(re, Shape::new(1, 1, 1, n as u32)), t(rw, Shape::new(1, 1, 1, n as u32)));
+                record_normal_equations(ctx, &mut rec, &rows_t, &res_t, &wts_t, nc as u32, rpp, &out).unwrap();
+                out
+            })
+            .collect();
+        rec.submit();
+        let len = nc * nc + nc + 1;
+        let got = merged.download_prefix(ctx, len).unwrap();
+        let sum: Vec<f32> = {
+            let (a, b) = (separate[0].download_prefix(ctx, len).unwrap(), separate[1].download_prefix(ctx, len).unwrap());
+            a.iter().zip(&b).map(|(x, y)| x + y).collect()
+        };
+        assert_close("merged H", &got[..nc * nc], &sum[..nc * nc], 2e-3);
+        assert_close("merged g", &got[nc * nc..nc * nc + nc], &sum[nc * nc..nc * nc + nc], 2e-3);
+        assert_close("merged cost", &got[len - 1..], &sum[len - 1..], 2e-3);
+    }
+}
+
 #[test]
 fn reference_jacobian_matches_finite_differences() {
     // On a linear intensity ramp, Sobel/8 is the exact gradient and bilinear sampling is exact, so

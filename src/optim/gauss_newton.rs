@@ -1,6 +1,6 @@
 //! Gauss-Newton on the codes of a keyframe window with poses fixed, entirely on the GPU: per
-//! iteration, each pair's photometric factor is evaluated, reduced to its 32 x 32 block and added
-//! into the window's system, and its sparse geometric factor (coupling both codes) to its 64 x 64
+//! iteration, each keyframe's photometric factors (its pairs, summed per pixel since they share
+//! its Jacobian) are evaluated, reduced to its 32 x 32 block and added into the window's system, and its sparse geometric factor (coupling both codes) to its 64 x 64
 //! block; the zero-code prior is added; the damped system is solved and the step applied
 //! to the codes. Nothing is read back. Kernels: `wgsl/optim/accumulate.wgsl` plus the factor,
 //! reduction and solve kernels of this stage.
@@ -18,8 +18,8 @@ use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
 use super::geometric::{record_geometric, GeometricInputs};
-use super::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
-use super::photometric::record_photometric;
+use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
+use super::photometric::{record_photometric_merged, MergeStage};
 use super::warp::{check_grid_step, sample_grid, PairParams};
 use super::reprojection::record_reprojection;
 use super::FactorOutputs;
@@ -255,9 +255,15 @@ pub fn record_gauss_newton(
     }
     let rows_per_partial = options.rows_per_partial;
     let (psw, psh) = sample_grid(h, w, options.photometric_step);
-    let photometric = FactorBuffers::new(ctx, psw * psh, nc, rows_per_partial);
+    // Merged per keyframe: the rows hold the 4 per-sample planes D, W, G, C, not Jacobian rows.
+    let photometric = FactorBuffers { rows: Tensor::empty(ctx, Shape::new(1, 1, psw * psh, 4)), ..FactorBuffers::new(ctx, psw * psh, nc, rows_per_partial) };
     let photometric_params: Vec<Tensor> =
         pairs.iter().map(|p| params_for(p, options.huber_delta, options.photometric_weight)).collect::<Result<_>>()?;
+    // Each keyframe's photometric pairs, in pair order: summed per sample, reduced once.
+    let photometric_groups: Vec<(usize, Vec<usize>)> = (0..keyframes.len())
+        .map(|i| (i, (0..pairs.len()).filter(|&p| pairs[p].i == i).collect::<Vec<_>>()))
+        .filter(|(_, ps)| !ps.is_empty())
+        .collect();
     let geometric = match options.geometric_step {
         Some(step) => {
             let (sw, sh) = sample_grid(h, w, step);
@@ -312,10 +318,18 @@ pub fn record_gauss_newton(
         }
         let pass_start = rec.dispatches();
         record_fill(ctx, rec, &total, 0.0)?;
-        for (p, params) in pairs.iter().zip(&photometric_params) {
-            let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
-            record_photometric(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, options.photometric_step, &photometric.outputs())?;
-            reduce_and_add(rec, &photometric, p.i, p.i, a.code)?;
+        for (i, group) in &photometric_groups {
+            let a = &keyframes[*i];
+            for (n, &p) in group.iter().enumerate() {
+                let stage = MergeStage { first: n == 0, last: n + 1 == group.len() };
+                let b = &keyframes[pairs[p].j];
+                let (step, params) = (options.photometric_step, &photometric_params[p]);
+                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, &photometric.outputs())?;
+            }
+            let f = &photometric;
+            record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;
+            let add = accumulate_kernel(ctx, "add_block", k, nc, *i as u32 * nc, *i as u32 * nc, options.prior)?;
+            rec.dispatch(&add, &[&total, &f.block, a.code], groups(nc * nc))?;
         }
         if let Some((grid_step, params, buffers)) = &geometric {
             for (p, params) in pairs.iter().zip(params) {

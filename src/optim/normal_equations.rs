@@ -20,8 +20,18 @@ pub fn system_shape(m: u32, k: u32, rows_per_partial: u32) -> Shape {
     Shape::new(1, 1, m.div_ceil(rows_per_partial.max(1)), k * k + k + 1)
 }
 
+/// The gram flavour's grid: samples of a level of width `level_w` and `plane` pixels on the
+/// grid of spacing `step`, `sw` samples per row (`photometric::record_photometric_merged`).
+#[derive(Clone, Copy)]
+struct GramGrid {
+    level_w: u32,
+    plane: u32,
+    step: u32,
+    sw: u32,
+}
+
 /// The reduction kernel's source: the template with its 8 x 8 block of accumulators unrolled.
-fn reduction_source(m: u32, k: u32, rows: u32, partials: u32) -> String {
+fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramGrid>) -> String {
     let ka = (k + 1).div_ceil(8) * 8;
     let mut acc = String::new();
     let mut body = String::new();
@@ -37,8 +47,29 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32) -> String {
             writeln!(store, "    store(t, i0 + {a}u, j0 + {b}u, a{a}_{b});").unwrap();
         }
     }
+    let (mut decl, mut jac_index) = (String::new(), "r * K + c".to_string());
+    if let Some(g) = gram {
+        // The cost entry (K, K) is accumulator (K % 8, K % 8) of the block starting at 8 (K / 8).
+        let (kc, k8) = (k / 8 * 8, k % 8);
+        writeln!(acc, "    let cost_block = i0 == {kc}u && j0 == {kc}u;").unwrap();
+        writeln!(body, "        if (cost_block) {{ a{k8}_{k8} = a{k8}_{k8} + extra[r]; }}").unwrap();
+        decl = format!(
+            "@group(0) @binding(4) var<storage, read> extra: array<f32>;\nconst LEVEL_W: u32 = {}u;\nconst PLANE: u32 = {}u;\nconst STEP: u32 = {}u;\nconst SW: u32 = {}u;\n{}\nfn sample_pixel(r: u32) -> u32 {{\n    let p = grid_pixel(vec2<u32>(r % SW, r / SW));\n    return p.y * LEVEL_W + p.x;\n}}\n",
+            g.level_w,
+            g.plane,
+            g.step,
+            g.sw,
+            super::warp::SAMPLE_GRID_SRC
+        );
+        jac_index = "c * PLANE + sample_pixel(r)".to_string();
+    }
     with_constants(
-        &REDUCE_SRC.replace("///ACCUMULATORS", &acc).replace("///BODY", &body).replace("///STORE", &store),
+        &REDUCE_SRC
+            .replace("///GRAM_DECL", &decl)
+            .replace("///JAC_INDEX", &jac_index)
+            .replace("///ACCUMULATORS", &acc)
+            .replace("///BODY", &body)
+            .replace("///STORE", &store),
         &[
             ("M", m),
             ("K", k),
@@ -100,7 +131,7 @@ pub fn record_normal_equations(
         return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
     }
     let key = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
-    let source = || reduction_source(m, k, rows_per_partial, partials);
+    let source = || reduction_source(m, k, rows_per_partial, partials, None);
     let kernel = ctx.kernel_entry(&key, "partial_sums", source)?;
     rec.dispatch(&kernel, &[jac, res, wts, out], partial_sum_groups(k, partials))?;
     if partials > 1 {
@@ -108,6 +139,67 @@ pub fn record_normal_equations(
         rec.dispatch(&kernel, &[jac, res, wts, out], [entries.div_ceil(64), 1, 1])?;
     }
     Ok(())
+}
+
+/// [`record_normal_equations`]'s gram flavour, for the photometric pairs of one keyframe summed
+/// per sample (`photometric::record_photometric_merged`): the rows are the keyframe's Jacobian
+/// `basis` `[K, 1, H, W]` at the samples of the grid of spacing `step` (`m` = `res.len()` of
+/// them), weighted by `wts` (W), with `res` = G / W and the cost's addend `extra` (D, the first
+/// `m` values of the buffer): `H = sum W J J^T`, `g = sum G J`, cost `= sum (G^2 / W + D)`.
+#[allow(clippy::too_many_arguments)]
+pub fn record_normal_equations_gram(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    basis: &Tensor,
+    res: &Tensor,
+    wts: &Tensor,
+    extra: &Tensor,
+    step: u32,
+    rows_per_partial: u32,
+    out: &Tensor,
+) -> Result<()> {
+    let (k, h, w) = (basis.shape.n, basis.shape.h, basis.shape.w);
+    if k == 0 || k > MAX_UNKNOWNS || basis.shape.c != 1 || !basis.is_contiguous() {
+        return Err(Error::invalid("normal equations basis", format!("shape {}: expected [K, 1, H, W] with K in 1..={MAX_UNKNOWNS}", basis.shape)));
+    }
+    super::warp::check_grid_step("normal equations grid step", step, h, w)?;
+    let (sw, sh) = super::warp::sample_grid(h, w, step);
+    let m = sw * sh;
+    if res.shape.numel() != m as usize || wts.shape.numel() != m as usize || extra.shape.numel() < m as usize {
+        return Err(Error::invalid("normal equations", format!("residuals {} / weights {} / cost addends {} for {m} samples", res.shape, wts.shape, extra.shape)));
+    }
+    if rows_per_partial == 0 {
+        return Err(Error::invalid("normal equations", "rows per partial sum must be > 0"));
+    }
+    let partials = m.div_ceil(rows_per_partial);
+    if out.shape != system_shape(m, k, rows_per_partial) || !out.is_contiguous() {
+        return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
+    }
+    let grid = GramGrid { level_w: w, plane: h * w, step, sw };
+    let key = format!("normal_equations_gram_m{m}_k{k}_r{rows_per_partial}_{w}x{h}_s{step}");
+    let source = || reduction_source(m, k, rows_per_partial, partials, Some(grid));
+    let kernel = ctx.kernel_entry(&key, "partial_sums", source)?;
+    rec.dispatch(&kernel, &[basis, res, wts, out, extra], partial_sum_groups(k, partials))?;
+    if partials > 1 {
+        let kernel = ctx.kernel_entry(&key, "tree", source)?;
+        rec.dispatch(&kernel, &[basis, res, wts, out, extra], [(k * k + k + 1).div_ceil(64), 1, 1])?;
+    }
+    Ok(())
+}
+
+/// Plain-Rust reference of [`record_normal_equations_gram`] (f64): `(H row-major, g, cost)` for
+/// `basis` `[k, h, w]` and per-sample `res`, `wts`, `extra` on the grid of spacing `step`.
+#[allow(clippy::too_many_arguments)]
+pub fn normal_equations_gram_ref(basis: &[f32], res: &[f32], wts: &[f32], extra: &[f32], k: usize, h: usize, w: usize, step: usize) -> (Vec<f64>, Vec<f64>, f64) {
+    let (sw, _) = super::warp::sample_grid(h as u32, w as u32, step as u32);
+    let rows: Vec<f32> = (0..res.len())
+        .flat_map(|r| {
+            let (u, v) = (step / 2 + (r % sw as usize) * step, step / 2 + (r / sw as usize) * step);
+            (0..k).map(move |c| basis[c * h * w + v * w + u])
+        })
+        .collect();
+    let (h_mat, g, cost) = normal_equations_ref(&rows, res, wts, k);
+    (h_mat, g, cost + extra[..res.len()].iter().map(|&d| d as f64).sum::<f64>())
 }
 
 /// Records the damped solve of the system in `system` (as [`record_normal_equations`] leaves it)

@@ -58,6 +58,42 @@ pub fn record_photometric(
     step: u32,
     out: &FactorOutputs,
 ) -> Result<()> {
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, out)
+}
+
+/// Where a pair stands among the pairs of its keyframe that [`record_photometric_merged`] sums.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MergeStage {
+    /// The keyframe's first pair (writes the sums) or a later one (adds to them).
+    pub first: bool,
+    /// Its last pair: also writes the reduction's inputs.
+    pub last: bool,
+}
+
+/// [`record_photometric`] for one of the pairs of keyframe i, summed per sample with the others
+/// (`photometric.wgsl`'s MERGE; `out.rows` holds at least 4 planes of the samples, whatever the
+/// code size): after the `last` one, `out.res` = G / W, `out.wts` = W and the
+/// first plane of `out.rows` D = C - G^2 / W, which
+/// `normal_equations::record_normal_equations_gram` reduces to the sum of the pairs' systems.
+#[allow(clippy::too_many_arguments)]
+pub fn record_photometric_merged(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    img_i: &Tensor,
+    img_j: &Tensor,
+    p0: &Tensor,
+    jac_i: &Tensor,
+    code_i: &Tensor,
+    pair: &Tensor,
+    step: u32,
+    stage: MergeStage,
+    out: &FactorOutputs,
+) -> Result<()> {
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), out)
+}
+
+fn record_photometric_as(ctx: &GpuContext, rec: &mut Recorder, inputs: [&Tensor; 6], step: u32, merge: Option<MergeStage>, out: &FactorOutputs) -> Result<()> {
+    let [img_i, img_j, p0, jac_i, code_i, pair] = inputs;
     let (h, w) = (p0.shape.h, p0.shape.w);
     let nc = jac_i.shape.n;
     check_grid_step("photometric factor step", step, h, w)?;
@@ -72,11 +108,18 @@ pub fn record_photometric(
     ];
     let expected = format!("a {w}x{h} level with {nc} code values");
     check_factor_shapes("photometric", &expected, &checks)?;
-    check_factor_shapes("photometric", &expected, &out.shape_checks(samples, nc as usize))?;
+    match merge {
+        None => check_factor_shapes("photometric", &expected, &out.shape_checks(samples, nc as usize))?,
+        // Merged, the rows hold the 4 planes D, W, G, C.
+        Some(_) => check_factor_shapes("photometric", &expected, &out.shape_checks(samples, 4).map(|(what, ok)| (what, ok || what == "rows" && out.rows.shape.numel() >= 4 * samples)))?,
+    }
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
-    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[] };
+    let stage = merge.unwrap_or(MergeStage { first: true, last: true });
+    let flags = [merge.is_some(), stage.first, stage.last].map(|b| b.to_string());
+    let typed = [("MERGE", "bool", flags[0].as_str()), ("FIRST", "bool", flags[1].as_str()), ("FINAL", "bool", flags[2].as_str())];
+    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [sw.div_ceil(16), sh.div_ceil(16), 1])
@@ -97,10 +140,79 @@ pub fn photometric_ref(
     step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let nc = code_i.len();
+    let samples = photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, h, w, step);
+    let (mut rows, mut res, mut wts) = (vec![0.0f32; samples.len() * nc], vec![0.0f32; samples.len()], vec![0.0f32; samples.len()]);
+    for (out, sample) in samples.iter().enumerate() {
+        let Some(PhotometricSample { pix, s, e, w: wt }) = *sample else { continue };
+        for k in 0..nc {
+            rows[out * nc + k] = (s * jac_i[k * h * w + pix] as f64) as f32;
+        }
+        res[out] = e as f32;
+        wts[out] = wt;
+    }
+    (rows, res, wts)
+}
+
+/// One valid sample of the photometric reference: its level pixel, de/dp, the residual and its weight.
+#[derive(Clone, Copy, Debug)]
+struct PhotometricSample {
+    pix: usize,
+    s: f64,
+    e: f64,
+    w: f32,
+}
+
+/// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i (`img_j`
+/// and `pair` per pair): `(d, res, wts)` per sample, as the last pair leaves them.
+#[allow(clippy::too_many_arguments)]
+pub fn photometric_merged_ref(
+    img_i: &[f32],
+    pairs: &[(&[f32], &PairParams)],
+    p0: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    h: usize,
+    w: usize,
+    step: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let m = (sw * sh) as usize;
+    let (mut sum_w, mut sum_g, mut sum_c) = (vec![0.0f64; m], vec![0.0f64; m], vec![0.0f64; m]);
+    for (img_j, pair) in pairs {
+        for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, h, w, step).iter().enumerate() {
+            let Some(PhotometricSample { s, e, w: wt, .. }) = *sample else { continue };
+            let wt = wt as f64;
+            sum_w[r] += wt * s * s;
+            sum_g[r] += wt * s * e;
+            sum_c[r] += wt * e * e;
+        }
+    }
+    let (mut d, mut res) = (vec![0.0f32; m], vec![0.0f32; m]);
+    for r in 0..m {
+        let g_over_w = if sum_w[r] > 0.0 { sum_g[r] / sum_w[r] } else { 0.0 };
+        res[r] = g_over_w as f32;
+        d[r] = (sum_c[r] - sum_g[r] * g_over_w) as f32;
+    }
+    (d, res, sum_w.iter().map(|&v| v as f32).collect())
+}
+
+/// The samples of the photometric reference, in raster order of the grid (`None`: not valid).
+#[allow(clippy::too_many_arguments)]
+fn photometric_samples_ref(
+    img_i: &[f32],
+    img_j: &[f32],
+    p0: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    pair: &PairParams,
+    h: usize,
+    w: usize,
+    step: usize,
+) -> Vec<Option<PhotometricSample>> {
+    let nc = code_i.len();
     let hw = h * w;
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     let (sw, sh) = (sw as usize, sh as usize);
-    let (mut rows, mut res, mut wts) = (vec![0.0f32; sw * sh * nc], vec![0.0f32; sw * sh], vec![0.0f32; sw * sh]);
     let a = pair.avg_depth as f64;
     let bilinear = |c: usize, x: f64, y: f64| {
         let (x0, y0) = (x.floor() as usize, y.floor() as usize);
@@ -110,6 +222,7 @@ pub fn photometric_ref(
         let bot = at(y0 + 1, x0) * (1.0 - fxr) + at(y0 + 1, x0 + 1) * fxr;
         top * (1.0 - fyr) + bot * fyr
     };
+    let mut samples = vec![None; sw * sh];
     for gy in 0..sh {
         for gx in 0..sw {
             let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
@@ -120,12 +233,8 @@ pub fn photometric_ref(
             let e = img_i[pix] as f64 - bilinear(0, u2, v2);
             let (gu, gv) = (bilinear(1, u2, v2), bilinear(2, u2, v2));
             let s = (gu * wp.duv_dd[0] + gv * wp.duv_dd[1]) * a / (p * p);
-            for k in 0..nc {
-                rows[out * nc + k] = (s * jac_i[k * hw + pix] as f64) as f32;
-            }
-            res[out] = e as f32;
-            wts[out] = robust_weight_ref(pair, e.abs());
+            samples[out] = Some(PhotometricSample { pix, s, e, w: robust_weight_ref(pair, e.abs()) });
         }
     }
-    (rows, res, wts)
+    samples
 }

@@ -10,7 +10,7 @@ use crate::{Error, Result};
 
 const WARP_SRC: &str = include_str!("../../wgsl/optim/warp.wgsl");
 const DECODE_SUM_SRC: &str = include_str!("../../wgsl/optim/decode_sum.wgsl");
-const SAMPLE_GRID_SRC: &str = include_str!("../../wgsl/optim/sample_grid.wgsl");
+pub(crate) const SAMPLE_GRID_SRC: &str = include_str!("../../wgsl/optim/sample_grid.wgsl");
 
 /// The WGSL snippets a kernel is assembled from, prepended in this order.
 #[derive(Clone, Copy, Debug, Default)]

@@ -13,18 +13,24 @@
 // (NB (NB + 1) / 2), ROWS, PARTIALS, GROUPS_X and expands the ///-markers into unrolled code (named accumulators).
 // Layouts: jac [M, K] row-major; res, wts [M]; partials [PARTIALS, K * K + K + 1] (H row-major,
 // g, cost).
+// Gram flavour (the photometric pairs of one keyframe, photometric.wgsl's MERGE): the rows are the
+// keyframe's Jacobian itself, read planar (jac [K, PLANE] at the level pixel of sample r on the
+// grid of sample_grid.wgsl, SW samples per row, level width LEVEL_W), res = G / W, wts = W, and
+// the cost gains extra[r] = C - G^2 / W per row, so that H = sum W J J^T, g = sum G J and cost =
+// sum C.
 
 @group(0) @binding(0) var<storage, read> jac: array<f32>;
 @group(0) @binding(1) var<storage, read> res: array<f32>;
 @group(0) @binding(2) var<storage, read> wts: array<f32>;
 @group(0) @binding(3) var<storage, read_write> partials: array<f32>;
+///GRAM_DECL
 
 const ENTRIES: u32 = K * K + K + 1u;
 
 // Value c of the augmented row r: J_r[c], then e_r, then zeros.
 fn aug(r: u32, c: u32) -> f32 {
     if (c < K) {
-        return jac[r * K + c];
+        return jac[///JAC_INDEX];
     }
     return select(0.0, res[r], c == K);
 }

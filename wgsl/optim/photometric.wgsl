@@ -6,8 +6,15 @@
 // with weight w = factor weight x Huber min(1, delta / |e|). Pixels whose proximity is outside (0, 1], whose warp
 // lands behind the camera or outside the valid border of I_j (bilinear neighbours inside) get
 // e = 0, w = 0 and a zero row: the residual vector keeps one entry per grid sample, in raster order.
-// Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), and
-// warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for keyframe i.
+// MERGE (the pairs of one keyframe i, which share its Jacobian, summed per sample so that one
+// reduction serves them all): rows then holds the planes [D | W | G | C] of the SW SH samples, with
+// W = sum w s^2, G = sum w s e, C = sum w e^2 over the pairs (s = de/dp, so the rows would be s J_i):
+// the FIRST pair writes W, G, C, later ones add to them, and the FINAL one writes res = G / W
+// (0 where W = 0), wts = W and D = C - G^2 / W (C where W = 0): the inputs of
+// normal_equations.wgsl's gram flavour, whose system is the sum of the pairs' systems.
+// Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
+// FIRST, FINAL (bool), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
+// decode_sum.wgsl for keyframe i.
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i [H, W]; jac_i [NC, H, W];
 // rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
@@ -56,6 +63,33 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         // de/dp = -(grad . dx'/dd) . dd/dp, dd/dp = -a / p^2
         s = dot(grad, wp.duv_dd) * pair.avg_depth / (p * p);
         w = robust_weight(abs(e));
+    }
+    if (MERGE) {
+        let m = SW * SH;
+        var sum_w = w * s * s;
+        var sum_g = w * s * e;
+        var sum_c = w * e * e;
+        if (!FIRST) {
+            sum_w += rows[m + s_out];
+            sum_g += rows[2u * m + s_out];
+            sum_c += rows[3u * m + s_out];
+        }
+        if (FINAL) {
+            var r = 0.0;
+            var d = sum_c;
+            if (sum_w > 0.0) {
+                r = sum_g / sum_w;
+                d = sum_c - sum_g * r;
+            }
+            rows[s_out] = d;
+            res[s_out] = r;
+            wts[s_out] = sum_w;
+        } else {
+            rows[m + s_out] = sum_w;
+            rows[2u * m + s_out] = sum_g;
+            rows[3u * m + s_out] = sum_c;
+        }
+        return;
     }
     for (var k = 0u; k < NC; k++) {
         rows[s_out * NC + k] = s * jac_i[k * H * W + pix];
