@@ -117,7 +117,7 @@ fn recovers_a_known_code() {
     let s = summary.download(ctx).unwrap();
     let (accepted, first, systems, taken, undone) = (s[0] as f64, s[6] as f64, s[3], s[4], s[5]);
     eprintln!("summary: cost {first:.4e} -> {accepted:.4e}, lambda {}, {taken} accepted, {undone} undone, {systems} systems, stopped {}", s[1], s[7]);
-    assert!(systems >= 2.0 && systems <= 16.0, "{systems} systems");
+    assert!((2.0..=16.0).contains(&systems), "{systems} systems");
     assert!(systems == 16.0 || s[7] == 1.0, "fewer than 16 systems ({systems}) without the stop flag");
     assert_eq!(taken + undone, systems);
     let prior: f64 = c.iter().map(|&v| options.prior as f64 * (v as f64).powi(2)).sum();

@@ -454,7 +454,7 @@ fn find_gated_head(arch: &Architecture, p: usize) -> Option<(Vec<usize>, Source,
     }
     let is_1x1 = |i: usize, channels: Option<u32>| {
         matches!(&arch.nodes[i].op, Op::Conv2d { kernel: 1, stride: 1, act: Activation::None, out_channels, .. }
-            if channels.is_none_or(|c| c == *out_channels))
+            if channels.map_or(true, |c| c == *out_channels))
     };
     let mut chain = Vec::new();
     // Follows `s` through concats with one code-dependent input; each node passed is in the chain.

@@ -190,6 +190,7 @@ fn step_control_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, lambda0: 
 
 /// Records `decide` alone on `total` (a window of `k` unknowns), updating `state` and `accepted`
 /// as [`step_decision_ref`] does; for tests of the kernel.
+#[allow(clippy::too_many_arguments)]
 pub fn record_step_decision(
     ctx: &GpuContext,
     rec: &mut Recorder,
