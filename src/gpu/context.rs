@@ -36,7 +36,15 @@ impl GpuContext {
     }
 
     async fn new_async() -> Result<Self> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let mut descriptor = wgpu::InstanceDescriptor::new_without_display_handle();
+        // The only indirect dispatches are the dispatch gates' (`gpu::gate`), whose workgroup
+        // counts are host-checked values or zero, so wgpu's validation of indirect arguments (one
+        // extra dispatch per indirect one) buys nothing. Kept on Windows, where D3D12 needs it for
+        // `num_workgroups`; WGPU_VALIDATION_INDIRECT_CALL=1 turns it on anywhere.
+        if !cfg!(windows) {
+            descriptor.flags.remove(wgpu::InstanceFlags::VALIDATION_INDIRECT_CALL);
+        }
+        let instance = wgpu::Instance::new(descriptor.with_env());
         let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
         let adapters = instance.enumerate_adapters(backends).await;
         if adapters.is_empty() {
