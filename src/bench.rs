@@ -218,6 +218,9 @@ pub struct LevelTiming {
     pub dispatches: usize,
     /// Systems built (normal equations evaluated): `iterations + 1` unless the level stopped.
     pub systems: u32,
+    /// Steps kept and undone by the step control.
+    pub accepted: u32,
+    pub rejected: u32,
     /// The window's cost (factors and prior) at the level's start and at its accepted codes.
     pub cost_first: f32,
     pub cost_final: f32,
@@ -244,7 +247,7 @@ pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], s
                 Some(s) => s.download(ctx)?,
                 None => vec![0.0; crate::optim::gauss_newton::SUMMARY_LEN as usize],
             };
-            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches, systems: s[3] as u32, cost_first: s[6], cost_final: s[0] })
+            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches, systems: s[3] as u32, accepted: s[4] as u32, rejected: s[5] as u32, cost_first: s[6], cost_final: s[0] })
         })
         .collect()
 }

@@ -164,11 +164,13 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         println!("  every iteration: {optimise_all_ms:.1} ms (no stop rule)");
         for l in &levels {
             println!(
-                "  level {}:   {:.1} ms, {} of {} systems built, {} dispatches recorded; cost {:.6e} -> {:.6e}",
+                "  level {}:   {:.1} ms, {} of {} systems built ({} steps kept, {} undone), {} dispatches recorded; cost {:.6e} -> {:.6e}",
                 l.level,
                 l.ms,
                 l.systems,
                 l.iterations + 1,
+                l.accepted.saturating_sub(1),
+                l.rejected,
                 l.dispatches,
                 l.cost_first,
                 l.cost_final
