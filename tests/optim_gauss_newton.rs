@@ -88,7 +88,9 @@ fn recovers_a_known_code() {
         KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i },
         KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j },
     ];
-    let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, ..Default::default() };
+    // Without DSO's rule, so that the accepted cost is the cost at the final codes alone (with it,
+    // samples that left the image since the start keep their energy in it).
+    let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, keep_out_of_bounds_energy: false, ..Default::default() };
     let before = ctx.transfers.snapshot();
     let mut rec = ctx.recorder("gauss-newton");
     let summary = record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
@@ -163,6 +165,9 @@ fn stopping_early_leaves_the_codes_all_iterations_reach() {
     assert_eq!(s_stop[7], 1.0, "the stop rule fired");
     assert!(s_stop[3] < 16.0, "it saved systems: {}", s_stop[3]);
     assert!(gap <= 0.02 * norm, "codes differ by {gap} (|c*| = {norm})");
+    // With the defaults (DSO's rule included), the known code is recovered.
+    let err: f64 = c_stop.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+    assert!(err < 0.1 * norm, "code error {err} of |c*| = {norm} with the default options");
     assert!(cost(&c_stop) <= 1.5 * cost(&c_all), "cost {} after stopping vs {} after all iterations", cost(&c_stop), cost(&c_all));
 }
 
@@ -234,7 +239,8 @@ fn step_control_never_leaves_a_worse_code() {
         KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i },
         KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j },
     ];
-    let options = GaussNewtonOptions { iterations: 10, prior: 0.5, lambda: 0.0, mu: 0.0, ..Default::default() };
+    // Without DSO's rule: the fresh evaluation below has no energies of samples that left.
+    let options = GaussNewtonOptions { iterations: 10, prior: 0.5, lambda: 0.0, mu: 0.0, keep_out_of_bounds_energy: false, ..Default::default() };
     let mut rec = ctx.recorder("gauss-newton");
     let summary = record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
     rec.submit();

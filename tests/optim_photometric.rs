@@ -141,13 +141,13 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         let mut rec = ctx.recorder("test");
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, &out).unwrap();
         }
         record_normal_equations_gram(ctx, &mut rec, &jac_t, &res, &wts, &rows, step as u32, rpp, &merged).unwrap();
         rec.submit();
         let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let pair_refs: Vec<(&[f32], &PairParams)> = levels_j.iter().map(|l| &l[..]).zip(&pairs).collect();
-        let (r_d, r_res, r_wts) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, h, w, step);
+        let pair_refs: Vec<(&[f32], &PairParams, Option<Option<&[f32]>>)> = levels_j.iter().map(|l| &l[..]).zip(&pairs).map(|(l, p)| (l, p, None)).collect();
+        let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, h, w, step);
         assert!(g_d.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
         // Samples whose validity agrees in both pairs (a warp within rounding of the border may not).
         let valid_ref: Vec<[bool; 2]> = (0..n)
@@ -207,6 +207,69 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         assert_close("merged H", &got[..nc * nc], &sum[..nc * nc], 2e-3);
         assert_close("merged g", &got[nc * nc..nc * nc + nc], &sum[nc * nc..nc * nc + nc], 2e-3);
         assert_close("merged cost", &got[len - 1..], &sum[len - 1..], 2e-3);
+    }
+}
+
+/// DSO's rule in the merged factor: the level's samples are those valid at its first system;
+/// those that are not valid now count their energy at the accepted codes; every sample's energy
+/// is written for the next step; a kept step's energies become the accepted ones first. Against
+/// the reference, with the last step kept and undone and at a first system, on a motion large
+/// enough that many samples leave the image.
+#[test]
+fn out_of_bounds_samples_keep_their_energy() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("out_of_bounds_samples_keep_their_energy");
+    let (h, w, nc, step) = (40usize, 56usize, 8usize, 1usize);
+    let level_i = image_level_ref(&smooth_image(&mut rng, h, w), h, w);
+    let levels_j: Vec<Vec<f32>> = (0..2).map(|_| image_level_ref(&smooth_image(&mut rng, h, w), h, w)).collect();
+    let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
+    let jac = rng.vec(nc * h * w, -0.01, 0.01);
+    let code = rng.vec(nc, -1.0, 1.0);
+    let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0, h as f64 / 2.0, w as u32, h as u32).unwrap();
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let pairs: Vec<PairParams> = [0.4, -0.3]
+        .iter()
+        .map(|&x| PairParams::new(&t_wi, &Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(x, 0.05, 0.0)).unwrap(), &k, 2.0, 0.05).unwrap())
+        .collect();
+    let m = h * w;
+    let t = |v: &[f32], shape| Tensor::upload(ctx, shape, v).unwrap();
+    let s3 = Shape::new(1, 3, h as u32, w as u32);
+    let (li, p0_t) = (t(&level_i, s3), t(&p0, Shape::new(1, 1, h as u32, w as u32)));
+    let ljs: Vec<Tensor> = levels_j.iter().map(|l| t(l, s3)).collect();
+    let (jac_t, code_t) = (t(&jac, Shape::new(nc as u32, 1, h as u32, w as u32)), t(&code, Shape::new(1, nc as u32, 1, 1)));
+    let pair_ts: Vec<Tensor> = pairs.iter().map(|p| p.upload(ctx).unwrap()).collect();
+    // (the last step kept, the level's first system); a tenth of the samples outside the set (-1).
+    for (kept, first) in [(false, false), (true, false), (false, true)] {
+        let plane = Shape::new(1, 1, 1, m as u32);
+        let mut energies = |rng: &mut Rng| -> Vec<f32> { (0..m).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { -1.0 } else { rng.uniform(0.0, 0.01) }).collect() };
+        let e_lin: Vec<Vec<f32>> = (0..2).map(|_| energies(&mut rng)).collect();
+        let trial_prev: Vec<Vec<f32>> = (0..2).map(|_| energies(&mut rng)).collect();
+        let e_lin_t: Vec<Tensor> = e_lin.iter().map(|v| t(v, plane)).collect();
+        let trial_t: Vec<Tensor> = trial_prev.iter().map(|v| t(v, plane)).collect();
+        let state_t = t(&[0.0, 0.0, if kept { 1.0 } else { 0.0 }, if first { 0.0 } else { 3.0 }, 0.0, 0.0, 0.0, 0.0], Shape::new(1, 1, 1, 8));
+        let (rows, res, wts) = (poisoned(Shape::new(1, 1, m as u32, 4)), poisoned(plane), poisoned(plane));
+        let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
+        let mut rec = ctx.recorder("test");
+        for p in 0..2 {
+            let stage = MergeStage { first: p == 0, last: p == 1 };
+            let energy = Energies { e_lin: &e_lin_t[p], trial: &trial_t[p], state: &state_t };
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), &out).unwrap();
+        }
+        rec.submit();
+        // The accepted energies the kernel should use: the kept step's, or the old ones.
+        let lin: Vec<&[f32]> = (0..2).map(|p| if kept { &trial_prev[p][..] } else { &e_lin[p][..] }).collect();
+        let refs: Vec<(&[f32], &PairParams, Option<Option<&[f32]>>)> = (0..2).map(|p| (&levels_j[p][..], &pairs[p], Some(if first { None } else { Some(lin[p]) }))).collect();
+        let (r_d, r_res, r_wts, r_trials) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, h, w, step);
+        let invalid = (0..2).map(|p| photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step).2.iter().filter(|&&v| v == 0.0).count()).collect::<Vec<_>>();
+        assert!(invalid.iter().all(|&n| n > m / 10), "the motion leaves too few samples out: {invalid:?} of {m}");
+        for p in 0..2 {
+            assert_close(&format!("accepted energies after the step (kept {kept}), pair {p}"), &e_lin_t[p].download(ctx).unwrap(), lin[p], 0.0);
+            assert_close(&format!("energies now (kept {kept}, first {first}), pair {p}"), &trial_t[p].download(ctx).unwrap(), &r_trials[p], 1e-3);
+        }
+        // The cost per sample, C = D + G^2 / W, with the kept energies of the samples that left.
+        let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, m).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+        let cost = |d: &[f32], r: &[f32], wt: &[f32]| -> Vec<f32> { (0..m).map(|s| d[s] + r[s] * r[s] * wt[s]).collect() };
+        assert_close(&format!("cost per sample (kept {kept})"), &cost(&g_d, &g_res, &g_wts), &cost(&r_d, &r_res, &r_wts), 1e-3);
     }
 }
 

@@ -19,7 +19,7 @@ use crate::{Error, Result};
 
 use super::geometric::{record_geometric, GeometricInputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
-use super::photometric::{record_photometric_merged, MergeStage};
+use super::photometric::{record_photometric_merged, Energies, MergeStage};
 use super::warp::{check_grid_step, sample_grid, PairParams};
 use super::reprojection::record_reprojection;
 use super::FactorOutputs;
@@ -117,6 +117,10 @@ pub struct GaussNewtonOptions {
     /// Stop the iterations once a step changes the cost by at most this fraction of it (the rest
     /// are recorded but run no workgroup); `None`: run every iteration.
     pub stop_tolerance: Option<f32>,
+    /// DSO's rule for the photometric factor: a sample that leaves the image or the valid
+    /// proximity range keeps its energy at the accepted codes, so that no step lowers the cost by
+    /// dropping samples (`false`: such a sample costs nothing).
+    pub keep_out_of_bounds_energy: bool,
 }
 
 impl Default for GaussNewtonOptions {
@@ -138,6 +142,7 @@ impl Default for GaussNewtonOptions {
             reprojection_huber: 2.0,
             level: 0,
             stop_tolerance: Some(DEFAULT_STOP_TOLERANCE),
+            keep_out_of_bounds_energy: true,
         }
     }
 }
@@ -304,6 +309,19 @@ pub fn record_gauss_newton(
     let damped = Tensor::empty(ctx, Shape::new(1, 1, 1, len));
     let summary = Tensor::empty(ctx, Shape::new(1, 1, 1, SUMMARY_LEN));
     record_fill(ctx, rec, &summary, 0.0)?;
+    // DSO's rule: per pair, each sample's energy at the accepted codes and at the current ones.
+    let energies: Vec<(Tensor, Tensor)> = if options.keep_out_of_bounds_energy {
+        pairs
+            .iter()
+            .map(|_| -> Result<(Tensor, Tensor)> {
+                let (e_lin, trial) = (Tensor::empty(ctx, Shape::new(1, 1, 1, psw * psh)), Tensor::empty(ctx, Shape::new(1, 1, 1, psw * psh)));
+                record_fill(ctx, rec, &e_lin, 0.0)?;
+                Ok((e_lin, trial))
+            })
+            .collect::<Result<_>>()?
+    } else {
+        Vec::new()
+    };
     let code_acc: Vec<Tensor> = keyframes.iter().map(|_| Tensor::empty(ctx, Shape::new(1, nc, 1, 1))).collect();
     let control = |entry: &str| step_control_kernel(ctx, entry, k, nc, options.lambda, options.stop_tolerance);
     let (decide, keep_code, damp) = (control("decide")?, control("keep_code")?, control("damp")?);
@@ -325,7 +343,8 @@ pub fn record_gauss_newton(
                 let stage = MergeStage { first: n == 0, last: n + 1 == group.len() };
                 let b = &keyframes[pairs[p].j];
                 let (step, params) = (options.photometric_step, &photometric_params[p]);
-                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, &photometric.outputs())?;
+                let energy = energies.get(p).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
+                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, &photometric.outputs())?;
             }
             let f = &photometric;
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;

@@ -58,7 +58,17 @@ pub fn record_photometric(
     step: u32,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, out)
+}
+
+/// The buffers of DSO's rule for one pair ([`record_photometric_merged`]): `e_lin` and `trial`,
+/// one value per sample (`e_lin` zero before the first system), and the step-control state whose
+/// value 2 says whether the last step was kept.
+#[derive(Clone, Copy)]
+pub struct Energies<'a> {
+    pub e_lin: &'a Tensor,
+    pub trial: &'a Tensor,
+    pub state: &'a Tensor,
 }
 
 /// Where a pair stands among the pairs of its keyframe that [`record_photometric_merged`] sums.
@@ -75,6 +85,8 @@ pub struct MergeStage {
 /// code size): after the `last` one, `out.res` = G / W, `out.wts` = W and the
 /// first plane of `out.rows` D = C - G^2 / W, which
 /// `normal_equations::record_normal_equations_gram` reduces to the sum of the pairs' systems.
+/// With `energy` ([`Energies`]), DSO's rule: a sample not valid now counts its energy at the
+/// accepted codes instead of nothing (see `photometric.wgsl`).
 #[allow(clippy::too_many_arguments)]
 pub fn record_photometric_merged(
     ctx: &GpuContext,
@@ -87,12 +99,22 @@ pub fn record_photometric_merged(
     pair: &Tensor,
     step: u32,
     stage: MergeStage,
+    energy: Option<Energies>,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), energy, out)
 }
 
-fn record_photometric_as(ctx: &GpuContext, rec: &mut Recorder, inputs: [&Tensor; 6], step: u32, merge: Option<MergeStage>, out: &FactorOutputs) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn record_photometric_as(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    inputs: [&Tensor; 6],
+    step: u32,
+    merge: Option<MergeStage>,
+    energy: Option<Energies>,
+    out: &FactorOutputs,
+) -> Result<()> {
     let [img_i, img_j, p0, jac_i, code_i, pair] = inputs;
     let (h, w) = (p0.shape.h, p0.shape.w);
     let nc = jac_i.shape.n;
@@ -116,13 +138,38 @@ fn record_photometric_as(ctx: &GpuContext, rec: &mut Recorder, inputs: [&Tensor;
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
+    if let Some(Energies { e_lin, trial, state }) = energy {
+        if e_lin.shape.numel() != samples || trial.shape.numel() != samples || state.shape.numel() < 3 {
+            return Err(Error::invalid(
+                "photometric factor energies",
+                format!("{} and {} values for {samples} samples, a state of {}", e_lin.shape.numel(), trial.shape.numel(), state.shape.numel()),
+            ));
+        }
+        if merge.is_none() {
+            return Err(Error::invalid("photometric factor energies", "the energy rule needs merged pairs"));
+        }
+    }
+    // Without the energy rule its three bindings are unread: one-value stand-ins.
+    let stand_ins;
+    let Energies { e_lin, trial, state } = match energy {
+        Some(e) => e,
+        None => {
+            stand_ins = [0, 1, 2].map(|_| Tensor::empty(ctx, Shape::new(1, 1, 1, 1)));
+            Energies { e_lin: &stand_ins[0], trial: &stand_ins[1], state: &stand_ins[2] }
+        }
+    };
     let stage = merge.unwrap_or(MergeStage { first: true, last: true });
-    let flags = [merge.is_some(), stage.first, stage.last].map(|b| b.to_string());
-    let typed = [("MERGE", "bool", flags[0].as_str()), ("FIRST", "bool", flags[1].as_str()), ("FINAL", "bool", flags[2].as_str())];
+    let flags = [merge.is_some(), stage.first, stage.last, energy.is_some()].map(|b| b.to_string());
+    let typed = [
+        ("MERGE", "bool", flags[0].as_str()),
+        ("FIRST", "bool", flags[1].as_str()),
+        ("FINAL", "bool", flags[2].as_str()),
+        ("KEEP_ENERGY", "bool", flags[3].as_str()),
+    ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
-    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts], [sw.div_ceil(16), sh.div_ceil(16), 1])
+    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 
 /// Plain-Rust reference of [`record_photometric`] (f64 arithmetic): `(rows, res, wts)`, one entry
@@ -162,30 +209,54 @@ struct PhotometricSample {
     w: f32,
 }
 
-/// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i (`img_j`
-/// and `pair` per pair): `(d, res, wts)` per sample, as the last pair leaves them.
-#[allow(clippy::too_many_arguments)]
+/// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i (`img_j`,
+/// `pair` and, for the energy rule, `e_lin` per pair: the accepted energies the kernel uses, -1
+/// outside the level's set, or `None` for the level's first system): `(d, res, wts)` per sample,
+/// as the last pair leaves them, and each pair's `trial` energies (empty without the rule).
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
 pub fn photometric_merged_ref(
     img_i: &[f32],
-    pairs: &[(&[f32], &PairParams)],
+    pairs: &[(&[f32], &PairParams, Option<Option<&[f32]>>)],
     p0: &[f32],
     jac_i: &[f32],
     code_i: &[f32],
     h: usize,
     w: usize,
     step: usize,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<Vec<f32>>) {
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     let m = (sw * sh) as usize;
     let (mut sum_w, mut sum_g, mut sum_c) = (vec![0.0f64; m], vec![0.0f64; m], vec![0.0f64; m]);
-    for (img_j, pair) in pairs {
+    let mut trials = Vec::new();
+    for (img_j, pair, e_lin) in pairs {
+        let mut trial = vec![0.0f32; if e_lin.is_some() { m } else { 0 }];
         for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, h, w, step).iter().enumerate() {
-            let Some(PhotometricSample { s, e, w: wt, .. }) = *sample else { continue };
+            // The energy rule's set: valid at the first system, or with an accepted energy >= 0.
+            let in_set = match e_lin {
+                None => true,
+                Some(None) => sample.is_some(),
+                Some(Some(lin)) => lin[r] >= 0.0,
+            };
+            if !in_set {
+                trial[r] = -1.0;
+                continue;
+            }
+            let Some(PhotometricSample { s, e, w: wt, .. }) = *sample else {
+                if let Some(Some(lin)) = e_lin {
+                    sum_c[r] += lin[r] as f64;
+                    trial[r] = lin[r];
+                }
+                continue;
+            };
             let wt = wt as f64;
             sum_w[r] += wt * s * s;
             sum_g[r] += wt * s * e;
             sum_c[r] += wt * e * e;
+            if !trial.is_empty() {
+                trial[r] = (wt * e * e) as f32;
+            }
         }
+        trials.push(trial);
     }
     let (mut d, mut res) = (vec![0.0f32; m], vec![0.0f32; m]);
     for r in 0..m {
@@ -193,7 +264,7 @@ pub fn photometric_merged_ref(
         res[r] = g_over_w as f32;
         d[r] = (sum_c[r] - sum_g[r] * g_over_w) as f32;
     }
-    (d, res, sum_w.iter().map(|&v| v as f32).collect())
+    (d, res, sum_w.iter().map(|&v| v as f32).collect(), trials)
 }
 
 /// The samples of the photometric reference, in raster order of the grid (`None`: not valid).

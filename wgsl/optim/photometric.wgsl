@@ -12,8 +12,15 @@
 // the FIRST pair writes W, G, C, later ones add to them, and the FINAL one writes res = G / W
 // (0 where W = 0), wts = W and D = C - G^2 / W (C where W = 0): the inputs of
 // normal_equations.wgsl's gram flavour, whose system is the sum of the pairs' systems.
+// KEEP_ENERGY (MERGE only; DSO's rule): the samples are those valid at the level's first system
+// (state[3] == 0, step_control.wgsl), fixed for the level, so that the cost compares like with
+// like. One of them that is not valid now keeps the energy it had at the accepted codes, e_lin, as
+// a constant in C (no row): no step lowers the cost by pushing samples out of the image or the
+// proximity range. Every sample writes its energy now (w e^2, or e_lin; -1 for a sample outside
+// the set) to `trial`; when step control kept the last step (state[2] == 1) the energies of that
+// step, still in `trial`, first become e_lin.
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
-// FIRST, FINAL (bool), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
+// FIRST, FINAL, KEEP_ENERGY (bool), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
 // decode_sum.wgsl for keyframe i.
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i [H, W]; jac_i [NC, H, W];
 // rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
@@ -28,6 +35,9 @@
 @group(0) @binding(6) var<storage, read_write> rows: array<f32>;
 @group(0) @binding(7) var<storage, read_write> res: array<f32>;
 @group(0) @binding(8) var<storage, read_write> wts: array<f32>;
+@group(0) @binding(9) var<storage, read_write> e_lin: array<f32>;
+@group(0) @binding(10) var<storage, read_write> trial: array<f32>;
+@group(0) @binding(11) var<storage, read> state: array<f32>;
 
 // Bilinear sample of channel `c` of img_j at (x, y), which lies inside [0, W-1) x [0, H-1).
 fn bilinear(c: u32, x: f32, y: f32) -> f32 {
@@ -69,6 +79,26 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         var sum_w = w * s * s;
         var sum_g = w * s * e;
         var sum_c = w * e * e;
+        if (KEEP_ENERGY) {
+            var lin = e_lin[s_out];
+            if (state[2] == 1.0) {
+                lin = trial[s_out];
+                e_lin[s_out] = lin;
+            }
+            let first = state[3] == 0.0;
+            if ((first && !valid) || (!first && lin < 0.0)) {
+                // Outside the level's set: no row, no energy.
+                sum_w = 0.0;
+                sum_g = 0.0;
+                sum_c = 0.0;
+                trial[s_out] = -1.0;
+            } else {
+                if (!valid) {
+                    sum_c = lin;
+                }
+                trial[s_out] = sum_c;
+            }
+        }
         if (!FIRST) {
             sum_w += rows[m + s_out];
             sum_g += rows[2u * m + s_out];
