@@ -1,6 +1,7 @@
 //! Gauss-Newton on the codes of a keyframe window with poses fixed, entirely on the GPU: per
 //! iteration, each keyframe's photometric factors (its pairs, summed per pixel since they share
-//! its Jacobian) are evaluated, reduced to its 32 x 32 block and added into the window's system, and its sparse geometric factor (coupling both codes) to its 64 x 64
+//! its Jacobian) are evaluated, reduced to its 32 x 32 block and added into the window's system,
+//! and each pair's sparse geometric factor (coupling both codes) to its 64 x 64
 //! block; the zero-code prior is added; the damped system is solved and the step applied
 //! to the codes. Nothing is read back. Kernels: `wgsl/optim/accumulate.wgsl` plus the factor,
 //! reduction and solve kernels of this stage.
