@@ -163,7 +163,9 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         assert!(both.len() > n / 3, "only {} of {n} samples valid in both pairs", both.len());
         let pick = |v: &[f32]| -> Vec<f32> { both.iter().map(|&s| v[s]).collect() };
         assert_close("merged weights W", &pick(&g_wts), &pick(&r_wts), 1e-3);
-        assert_close("merged residuals G / W", &pick(&g_res), &pick(&r_res), 1e-3);
+        // G / W is ill-conditioned where W is small (a flat image gradient): compare G = (G / W) W.
+        let g_of = |r: &[f32], wt: &[f32]| -> Vec<f32> { both.iter().map(|&s| r[s] * wt[s]).collect() };
+        assert_close("merged gradient sums G", &g_of(&g_res, &g_wts), &g_of(&r_res, &r_wts), 1e-3);
         // D = C - G^2 / W: a difference of similar numbers; held against the cost it completes.
         let c_ref: Vec<f32> = both.iter().map(|&s| r_d[s] + r_res[s] * r_res[s] * r_wts[s]).collect();
         let d_err = both.iter().map(|&s| (g_d[s] - r_d[s]).abs() as f64).fold(0.0, f64::max);
