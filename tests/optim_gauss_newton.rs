@@ -34,6 +34,25 @@ struct KnownCode {
     level_j: Vec<f32>,
 }
 
+impl KnownCode {
+    /// The scene's image levels, p0 and J on the device: `[img_i, img_j, p0, jac]`.
+    fn upload(&self, ctx: &codemapping::gpu::GpuContext) -> [Tensor; 4] {
+        let (h, w, nc) = (self.h as u32, self.w as u32, self.nc as u32);
+        [
+            Tensor::upload(ctx, Shape::new(1, 3, h, w), &self.level_i).unwrap(),
+            Tensor::upload(ctx, Shape::new(1, 3, h, w), &self.level_j).unwrap(),
+            Tensor::upload(ctx, Shape::new(1, 1, h, w), &self.p0).unwrap(),
+            Tensor::upload(ctx, Shape::new(nc, 1, h, w), &self.jac).unwrap(),
+        ]
+    }
+
+    /// The reference's photometric cost at `code` (keyframe i's).
+    fn cost(&self, code: &[f32]) -> f64 {
+        let (_, res, wts) = photometric_ref(&self.level_i, &self.level_j, &self.p0, &self.jac, code, &self.pair, self.h, self.w, 1);
+        res.iter().zip(&wts).map(|(e, w)| (w * e * e) as f64).sum::<f64>()
+    }
+}
+
 fn known_code_scene(rng: &mut Rng) -> KnownCode {
     let (h, w, nc) = (48usize, 64usize, 8usize);
     let a = 2.0f64;
@@ -75,13 +94,9 @@ fn recovers_a_known_code() {
     let own = codemapping::gpu::GpuContext::new().unwrap();
     let ctx = &own;
     let mut rng = Rng::fresh("recovers_a_known_code");
-    let KnownCode { h, w, nc, k, t_wi, t_wj, pair, jac, p0, c_true, level_i, level_j } = known_code_scene(&mut rng);
-
-    let s3 = Shape::new(1, 3, h as u32, w as u32);
-    let img_i = Tensor::upload(ctx, s3, &level_i).unwrap();
-    let img_j = Tensor::upload(ctx, s3, &level_j).unwrap();
-    let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
-    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+    let scene = known_code_scene(&mut rng);
+    let [img_i, img_j, p0_t, jac_t] = scene.upload(ctx);
+    let (nc, k, t_wi, t_wj, c_true) = (scene.nc, scene.k, scene.t_wi, scene.t_wj, &scene.c_true);
     let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let window = [
@@ -101,13 +116,9 @@ fn recovers_a_known_code() {
     assert_eq!(d.uploads, 2, "two uploads: the pair's constants, once for all iterations, and the stop gate's counts");
 
     let c = code_i.download(ctx).unwrap();
-    let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+    let err: f64 = c.iter().zip(c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
     let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
-    let cost = |code: &[f32]| {
-        let (_, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, code, &pair, h, w, 1);
-        res.iter().zip(&wts).map(|(e, w)| (w * e * e) as f64).sum::<f64>()
-    };
-    let (c0, c1) = (cost(&vec![0.0; nc]), cost(&c));
+    let (c0, c1) = (scene.cost(&vec![0.0; nc]), scene.cost(&c));
     eprintln!("code error {err:.4} of {norm:.4}; cost {c0:.4e} -> {c1:.4e}; c = {c:?}, c* = {c_true:?}");
     assert!(err < 0.1 * norm, "code error {err} of |c*| = {norm}");
     assert!(c1 < 0.05 * c0, "cost {c0} -> {c1}");
@@ -133,12 +144,9 @@ fn recovers_a_known_code() {
 fn stopping_early_leaves_the_codes_all_iterations_reach() {
     let ctx = ctx();
     let mut rng = Rng::fresh("stopping_early_leaves_the_codes_all_iterations_reach");
-    let KnownCode { h, w, nc, k, t_wi, t_wj, pair, jac, p0, c_true, level_i, level_j } = known_code_scene(&mut rng);
-    let s3 = Shape::new(1, 3, h as u32, w as u32);
-    let img_i = Tensor::upload(ctx, s3, &level_i).unwrap();
-    let img_j = Tensor::upload(ctx, s3, &level_j).unwrap();
-    let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
-    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+    let scene = known_code_scene(&mut rng);
+    let [img_i, img_j, p0_t, jac_t] = scene.upload(ctx);
+    let (nc, k, t_wi, t_wj, c_true) = (scene.nc, scene.k, scene.t_wi, scene.t_wj, &scene.c_true);
     let run = |stop_tolerance: Option<f32>| {
         let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
         let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
@@ -154,10 +162,7 @@ fn stopping_early_leaves_the_codes_all_iterations_reach() {
     };
     let (c_all, s_all) = run(None);
     let (c_stop, s_stop) = run(Some(1e-4));
-    let cost = |code: &[f32]| {
-        let (_, res, wts) = photometric_ref(&level_i, &level_j, &p0, &jac, code, &pair, h, w, 1);
-        res.iter().zip(&wts).map(|(e, w)| (w * e * e) as f64).sum::<f64>()
-    };
+    let cost = |code: &[f32]| scene.cost(code);
     let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
     let gap: f64 = c_all.iter().zip(&c_stop).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
     eprintln!("systems {} (all) vs {} (stopped); cost {:.4e} vs {:.4e}; code gap {gap:.2e} of {norm:.3}", s_all[3], s_stop[3], cost(&c_all), cost(&c_stop));
@@ -166,7 +171,7 @@ fn stopping_early_leaves_the_codes_all_iterations_reach() {
     assert!(s_stop[3] < 16.0, "it saved systems: {}", s_stop[3]);
     assert!(gap <= 0.02 * norm, "codes differ by {gap} (|c*| = {norm})");
     // With the defaults (DSO's rule included), the known code is recovered.
-    let err: f64 = c_stop.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
+    let err: f64 = c_stop.iter().zip(c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
     assert!(err < 0.1 * norm, "code error {err} of |c*| = {norm} with the default options");
     assert!(cost(&c_stop) <= 1.5 * cost(&c_all), "cost {} after stopping vs {} after all iterations", cost(&c_stop), cost(&c_all));
 }

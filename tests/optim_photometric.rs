@@ -146,7 +146,7 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         record_normal_equations_gram(ctx, &mut rec, &jac_t, &res, &wts, &rows, step as u32, rpp, &merged).unwrap();
         rec.submit();
         let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let pair_refs: Vec<(&[f32], &PairParams, Option<Option<&[f32]>>)> = levels_j.iter().map(|l| &l[..]).zip(&pairs).map(|(l, p)| (l, p, None)).collect();
+        let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off }).collect();
         let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, h, w, step);
         assert!(g_d.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
         // Samples whose validity agrees in both pairs (a warp within rounding of the border may not).
@@ -243,7 +243,7 @@ fn out_of_bounds_samples_keep_their_energy() {
     // (the last step kept, the level's first system); a tenth of the samples outside the set (-1).
     for (kept, first) in [(false, false), (true, false), (false, true)] {
         let plane = Shape::new(1, 1, 1, m as u32);
-        let mut energies = |rng: &mut Rng| -> Vec<f32> { (0..m).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { -1.0 } else { rng.uniform(0.0, 0.01) }).collect() };
+        let energies = |rng: &mut Rng| -> Vec<f32> { (0..m).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { -1.0 } else { rng.uniform(0.0, 0.01) }).collect() };
         let e_lin: Vec<Vec<f32>> = (0..2).map(|_| energies(&mut rng)).collect();
         let trial_prev: Vec<Vec<f32>> = (0..2).map(|_| energies(&mut rng)).collect();
         let e_lin_t: Vec<Tensor> = e_lin.iter().map(|v| t(v, plane)).collect();
@@ -260,7 +260,9 @@ fn out_of_bounds_samples_keep_their_energy() {
         rec.submit();
         // The accepted energies the kernel should use: the kept step's, or the old ones.
         let lin: Vec<&[f32]> = (0..2).map(|p| if kept { &trial_prev[p][..] } else { &e_lin[p][..] }).collect();
-        let refs: Vec<(&[f32], &PairParams, Option<Option<&[f32]>>)> = (0..2).map(|p| (&levels_j[p][..], &pairs[p], Some(if first { None } else { Some(lin[p]) }))).collect();
+        let refs: Vec<MergedPairRef> = (0..2)
+            .map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin[p]) } })
+            .collect();
         let (r_d, r_res, r_wts, r_trials) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, h, w, step);
         let invalid = (0..2).map(|p| photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step).2.iter().filter(|&&v| v == 0.0).count()).collect::<Vec<_>>();
         assert!(invalid.iter().all(|&n| n > m / 10), "the motion leaves too few samples out: {invalid:?} of {m}");

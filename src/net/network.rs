@@ -154,8 +154,14 @@ impl Network {
 
         let mut gated_heads: Vec<Option<GatedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
         let mut fused_away = vec![false; arch.nodes.len()];
+        let mut consumers = vec![0usize; arch.nodes.len()];
+        for s in arch.nodes.iter().flat_map(|n| &n.inputs) {
+            if let Source::Node(i) = s {
+                consumers[*i] += 1;
+            }
+        }
         for &p in &arch.prox {
-            let Some((chain, source, lin, gate)) = find_gated_head(&arch, p) else { continue };
+            let Some((chain, source, lin, gate)) = find_gated_head(&arch, &consumers, p) else { continue };
             let head = &arch.nodes[p];
             let Op::Conv2d { weight, .. } = &head.op else { unreachable!("find_gated_head checks the head") };
             let ci = arch.shape_of(head.inputs[0]).c as usize;
@@ -442,16 +448,8 @@ fn tangent_conv_weights(arch: &Architecture, node: &super::graph::Node, w: &[f32
 /// of a bilinear x2 upsampling of a code-dependent source, each link possibly through concats
 /// with one code-dependent input. Every node between the source and `p` must feed only the next
 /// one and be no output, since its tangent is never formed. Returns those nodes, the source, `lin`
-/// and the gate.
-fn find_gated_head(arch: &Architecture, p: usize) -> Option<(Vec<usize>, Source, usize, usize)> {
-    let mut consumers = vec![0usize; arch.nodes.len()];
-    for node in &arch.nodes {
-        for s in &node.inputs {
-            if let Source::Node(i) = s {
-                consumers[*i] += 1;
-            }
-        }
-    }
+/// and the gate. `consumers[i]`: how many node inputs read node i.
+fn find_gated_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option<(Vec<usize>, Source, usize, usize)> {
     let is_1x1 = |i: usize, channels: Option<u32>| {
         matches!(&arch.nodes[i].op, Op::Conv2d { kernel: 1, stride: 1, act: Activation::None, out_channels, .. }
             if channels.map_or(true, |c| c == *out_channels))

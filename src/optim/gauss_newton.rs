@@ -70,8 +70,12 @@ struct FactorBuffers {
 
 impl FactorBuffers {
     fn new(ctx: &GpuContext, residuals: u32, unknowns: u32, rows_per_partial: u32) -> FactorBuffers {
+        FactorBuffers::with_row_width(ctx, residuals, unknowns, unknowns, rows_per_partial)
+    }
+    /// Rows of `row_width` values, for a system of `unknowns`.
+    fn with_row_width(ctx: &GpuContext, residuals: u32, row_width: u32, unknowns: u32, rows_per_partial: u32) -> FactorBuffers {
         FactorBuffers {
-            rows: Tensor::empty(ctx, Shape::new(1, 1, residuals, unknowns)),
+            rows: Tensor::empty(ctx, Shape::new(1, 1, residuals, row_width)),
             res: Tensor::empty(ctx, Shape::new(1, 1, 1, residuals)),
             wts: Tensor::empty(ctx, Shape::new(1, 1, 1, residuals)),
             block: Tensor::empty(ctx, system_shape(residuals, unknowns, rows_per_partial)),
@@ -263,7 +267,7 @@ pub fn record_gauss_newton(
     let rows_per_partial = options.rows_per_partial;
     let (psw, psh) = sample_grid(h, w, options.photometric_step);
     // Merged per keyframe: the rows hold the 4 per-sample planes D, W, G, C, not Jacobian rows.
-    let photometric = FactorBuffers { rows: Tensor::empty(ctx, Shape::new(1, 1, psw * psh, 4)), ..FactorBuffers::new(ctx, psw * psh, nc, rows_per_partial) };
+    let photometric = FactorBuffers::with_row_width(ctx, psw * psh, 4, nc, rows_per_partial);
     let photometric_params: Vec<Tensor> =
         pairs.iter().map(|p| params_for(p, options.huber_delta, options.photometric_weight)).collect::<Result<_>>()?;
     // Each keyframe's photometric pairs, in pair order: summed per sample, reduced once.
@@ -295,12 +299,16 @@ pub fn record_gauss_newton(
     let step = Tensor::empty(ctx, Shape::new(1, 1, 1, k + 1));
     let groups = |count: u32| [count.div_ceil(64), 1, 1];
     // Reduces a factor's buffers and adds the block at keyframes (i, j) (i == j: one code).
-    let reduce_and_add = |rec: &mut Recorder, f: &FactorBuffers, i: usize, j: usize, code: &Tensor| -> Result<()> {
-        let unknowns = if i == j { nc } else { 2 * nc };
-        record_normal_equations(ctx, rec, &f.rows, &f.res, &f.wts, unknowns, rows_per_partial, &f.block)?;
+    // Adds a reduced block at keyframes (i, j) (i == j: one code) into the window's system.
+    let add_block = |rec: &mut Recorder, f: &FactorBuffers, i: usize, j: usize, code: &Tensor| -> Result<()> {
         let (entry, count) = if i == j { ("add_block", nc * nc) } else { ("add_pair_block", 4 * nc * nc) };
         let add = accumulate_kernel(ctx, entry, k, nc, i as u32 * nc, j as u32 * nc, options.prior)?;
         rec.dispatch(&add, &[&total, &f.block, code], groups(count))
+    };
+    let reduce_and_add = |rec: &mut Recorder, f: &FactorBuffers, i: usize, j: usize, code: &Tensor| -> Result<()> {
+        let unknowns = if i == j { nc } else { 2 * nc };
+        record_normal_equations(ctx, rec, &f.rows, &f.res, &f.wts, unknowns, rows_per_partial, &f.block)?;
+        add_block(rec, f, i, j, code)
     };
 
     // Levenberg-Marquardt step control (step_control.wgsl): the accepted system and codes, the
@@ -349,8 +357,7 @@ pub fn record_gauss_newton(
             }
             let f = &photometric;
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;
-            let add = accumulate_kernel(ctx, "add_block", k, nc, *i as u32 * nc, *i as u32 * nc, options.prior)?;
-            rec.dispatch(&add, &[&total, &f.block, a.code], groups(nc * nc))?;
+            add_block(rec, f, *i, *i, a.code)?;
         }
         if let Some((grid_step, params, buffers)) = &geometric {
             for (p, params) in pairs.iter().zip(params) {

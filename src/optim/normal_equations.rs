@@ -122,21 +122,29 @@ pub fn record_normal_equations(
             format!("jacobian {} / weights {} do not match {m} residuals x {k} unknowns", jac.shape, wts.shape),
         ));
     }
+    let key = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
+    record_reduction(ctx, rec, &key, m, k, rows_per_partial, None, &[jac, res, wts, out])
+}
+
+/// Checks the tiling and the output (`buffers`' 4th) of a reduction of `m` rows of `k` unknowns,
+/// then records its partial sums and, when there is more than one partial, their pairwise sum:
+/// both flavours of the normal equations.
+#[allow(clippy::too_many_arguments)]
+fn record_reduction(ctx: &GpuContext, rec: &mut Recorder, key: &str, m: u32, k: u32, rows_per_partial: u32, gram: Option<GramGrid>, buffers: &[&Tensor]) -> Result<()> {
     if rows_per_partial == 0 {
         return Err(Error::invalid("normal equations", "rows per partial sum must be > 0"));
     }
-    let partials = m.div_ceil(rows_per_partial);
-    let entries = k * k + k + 1;
+    let out = buffers[3];
     if out.shape != system_shape(m, k, rows_per_partial) || !out.is_contiguous() {
         return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
     }
-    let key = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
-    let source = || reduction_source(m, k, rows_per_partial, partials, None);
-    let kernel = ctx.kernel_entry(&key, "partial_sums", source)?;
-    rec.dispatch(&kernel, &[jac, res, wts, out], partial_sum_groups(k, partials))?;
+    let partials = m.div_ceil(rows_per_partial);
+    let source = || reduction_source(m, k, rows_per_partial, partials, gram);
+    let kernel = ctx.kernel_entry(key, "partial_sums", source)?;
+    rec.dispatch(&kernel, buffers, partial_sum_groups(k, partials))?;
     if partials > 1 {
-        let kernel = ctx.kernel_entry(&key, "tree", source)?;
-        rec.dispatch(&kernel, &[jac, res, wts, out], [entries.div_ceil(64), 1, 1])?;
+        let kernel = ctx.kernel_entry(key, "tree", source)?;
+        rec.dispatch(&kernel, buffers, [(k * k + k + 1).div_ceil(64), 1, 1])?;
     }
     Ok(())
 }
@@ -168,23 +176,9 @@ pub fn record_normal_equations_gram(
     if res.shape.numel() != m as usize || wts.shape.numel() != m as usize || extra.shape.numel() < m as usize {
         return Err(Error::invalid("normal equations", format!("residuals {} / weights {} / cost addends {} for {m} samples", res.shape, wts.shape, extra.shape)));
     }
-    if rows_per_partial == 0 {
-        return Err(Error::invalid("normal equations", "rows per partial sum must be > 0"));
-    }
-    let partials = m.div_ceil(rows_per_partial);
-    if out.shape != system_shape(m, k, rows_per_partial) || !out.is_contiguous() {
-        return Err(Error::invalid("normal equations output", format!("shape {}, expected {}", out.shape, system_shape(m, k, rows_per_partial))));
-    }
     let grid = GramGrid { level_w: w, plane: h * w, step, sw };
     let key = format!("normal_equations_gram_m{m}_k{k}_r{rows_per_partial}_{w}x{h}_s{step}");
-    let source = || reduction_source(m, k, rows_per_partial, partials, Some(grid));
-    let kernel = ctx.kernel_entry(&key, "partial_sums", source)?;
-    rec.dispatch(&kernel, &[basis, res, wts, out, extra], partial_sum_groups(k, partials))?;
-    if partials > 1 {
-        let kernel = ctx.kernel_entry(&key, "tree", source)?;
-        rec.dispatch(&kernel, &[basis, res, wts, out, extra], [(k * k + k + 1).div_ceil(64), 1, 1])?;
-    }
-    Ok(())
+    record_reduction(ctx, rec, &key, m, k, rows_per_partial, Some(grid), &[basis, res, wts, out, extra])
 }
 
 /// Plain-Rust reference of [`record_normal_equations_gram`] (f64): `(H row-major, g, cost)` for

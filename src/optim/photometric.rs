@@ -133,7 +133,15 @@ fn record_photometric_as(
     match merge {
         None => check_factor_shapes("photometric", &expected, &out.shape_checks(samples, nc as usize))?,
         // Merged, the rows hold the 4 planes D, W, G, C.
-        Some(_) => check_factor_shapes("photometric", &expected, &out.shape_checks(samples, 4).map(|(what, ok)| (what, ok || what == "rows" && out.rows.shape.numel() >= 4 * samples)))?,
+        Some(_) => check_factor_shapes(
+            "photometric",
+            &expected,
+            &[
+                ("rows", out.rows.shape.numel() >= 4 * samples),
+                ("residuals", out.res.shape.numel() == samples),
+                ("weights", out.wts.shape.numel() == samples),
+            ],
+        )?,
     }
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
@@ -209,14 +217,33 @@ struct PhotometricSample {
     w: f32,
 }
 
-/// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i (`img_j`,
-/// `pair` and, for the energy rule, `e_lin` per pair: the accepted energies the kernel uses, -1
-/// outside the level's set, or `None` for the level's first system): `(d, res, wts)` per sample,
-/// as the last pair leaves them, and each pair's `trial` energies (empty without the rule).
-#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+/// The energy rule's state for one pair of [`photometric_merged_ref`].
+#[derive(Clone, Copy, Debug)]
+pub enum EnergyRef<'a> {
+    /// The rule is off.
+    Off,
+    /// The level's first system: the set is the samples valid now.
+    FirstSystem,
+    /// The accepted energies the kernel uses (-1 outside the level's set).
+    Accepted(&'a [f32]),
+}
+
+/// One pair of keyframe i for [`photometric_merged_ref`]: keyframe j's image level, the pair's
+/// constants and the energy rule's state.
+#[derive(Clone, Copy, Debug)]
+pub struct MergedPairRef<'a> {
+    pub img_j: &'a [f32],
+    pub pair: &'a PairParams,
+    pub energy: EnergyRef<'a>,
+}
+
+/// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i:
+/// `(d, res, wts)` per sample, as the last pair leaves them, and each pair's `trial` energies
+/// (empty where the rule is off).
+#[allow(clippy::too_many_arguments)]
 pub fn photometric_merged_ref(
     img_i: &[f32],
-    pairs: &[(&[f32], &PairParams, Option<Option<&[f32]>>)],
+    pairs: &[MergedPairRef],
     p0: &[f32],
     jac_i: &[f32],
     code_i: &[f32],
@@ -228,21 +255,21 @@ pub fn photometric_merged_ref(
     let m = (sw * sh) as usize;
     let (mut sum_w, mut sum_g, mut sum_c) = (vec![0.0f64; m], vec![0.0f64; m], vec![0.0f64; m]);
     let mut trials = Vec::new();
-    for (img_j, pair, e_lin) in pairs {
-        let mut trial = vec![0.0f32; if e_lin.is_some() { m } else { 0 }];
+    for MergedPairRef { img_j, pair, energy } in pairs {
+        let mut trial = vec![0.0f32; if matches!(energy, EnergyRef::Off) { 0 } else { m }];
         for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, h, w, step).iter().enumerate() {
             // The energy rule's set: valid at the first system, or with an accepted energy >= 0.
-            let in_set = match e_lin {
-                None => true,
-                Some(None) => sample.is_some(),
-                Some(Some(lin)) => lin[r] >= 0.0,
+            let in_set = match energy {
+                EnergyRef::Off => true,
+                EnergyRef::FirstSystem => sample.is_some(),
+                EnergyRef::Accepted(lin) => lin[r] >= 0.0,
             };
             if !in_set {
                 trial[r] = -1.0;
                 continue;
             }
             let Some(PhotometricSample { s, e, w: wt, .. }) = *sample else {
-                if let Some(Some(lin)) = e_lin {
+                if let EnergyRef::Accepted(lin) = energy {
                     sum_c[r] += lin[r] as f64;
                     trial[r] = lin[r];
                 }

@@ -61,9 +61,7 @@ impl KeyframeOnGpu {
     /// and the image pyramid. The gray image is uploaded once, and the pyramid is built from the
     /// input kernel's copy. The mapper, `eval --multiview` and the benchmark all start here.
     pub fn prepare(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
-        let input = Tensor::empty(ctx, net.input_shape());
-        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
-        record_network_input(ctx, rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
+        let (input, upload) = record_input(ctx, rec, net, kf)?;
         let prediction = net.record_predict(ctx, rec, &input)?;
         KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &upload.gray, prediction)
     }
@@ -72,9 +70,7 @@ impl KeyframeOnGpu {
     /// without the Jacobian and the image pyramid (which only the optimisation reads). Such a
     /// keyframe cannot join a window (the optimisation reports its missing levels).
     pub fn prepare_for_fusion(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
-        let input = Tensor::empty(ctx, net.input_shape());
-        let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
-        record_network_input(ctx, rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
+        let (input, _) = record_input(ctx, rec, net, kf)?;
         let prediction = net.record_zero_code_prediction(ctx, rec, &input)?;
         let nc = net.code_size();
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
@@ -118,6 +114,14 @@ impl KeyframeOnGpu {
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
         Ok(KeyframeOnGpu { pose, intrinsics, images, prediction, code })
     }
+}
+
+/// Uploads `kf`'s gray image and points and records its network input (both prepare paths).
+fn record_input(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<(Tensor, KeyframeUpload)> {
+    let input = Tensor::empty(ctx, net.input_shape());
+    let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
+    record_network_input(ctx, rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
+    Ok((input, upload))
 }
 
 /// The landmark matches of keyframes `i` and `j`, uploaded (None where they share none).

@@ -3,25 +3,17 @@
 // invocation: 4 when the input width is even, so that output rows are whole vec4s and each
 // invocation writes one vec4 -- lavapipe stores lane by lane, wide stores are cheaper -- else 1),
 // `alias V` (vec4<f32> or f32), the channel views IN_COFF/IN_CSTRIDE, OUT_COFF/OUT_CSTRIDE; and
-// the ///STORE line. dispatch (ceil(2W / LANES / 16), ceil(2H / 16), N * C).
+// the ///STORE line, and bilinear2x.wgsl. dispatch (ceil(2W / LANES / 16), ceil(2H / 16), N * C).
 
 @group(0) @binding(0) var<storage, read> inp: array<f32>;
 @group(0) @binding(1) var<storage, read_write> outp: array<V>;
 
 fn sample(ib: u32, x: u32, y: u32) -> f32 {
     if (BILINEAR) {
-        // Source coordinate (x + 0.5) / 2 - 0.5, clamped at 0 as PyTorch does.
-        let sx = max(f32(x) * 0.5 - 0.25, 0.0);
-        let sy = max(f32(y) * 0.5 - 0.25, 0.0);
-        let x0 = u32(sx);
-        let y0 = u32(sy);
-        let x1 = min(x0 + 1u, W - 1u);
-        let y1 = min(y0 + 1u, H - 1u);
-        let fx = sx - f32(x0);
-        let fy = sy - f32(y0);
-        let top = mix(inp[ib + y0 * W + x0], inp[ib + y0 * W + x1], fx);
-        let bot = mix(inp[ib + y1 * W + x0], inp[ib + y1 * W + x1], fx);
-        return mix(top, bot, fy);
+        let t = bilinear2x_taps(x, y);
+        let top = mix(inp[ib + t.y0 * W + t.x0], inp[ib + t.y0 * W + t.x1], t.fx);
+        let bot = mix(inp[ib + t.y1 * W + t.x0], inp[ib + t.y1 * W + t.x1], t.fx);
+        return mix(top, bot, t.fy);
     }
     return inp[ib + (y / 2u) * W + x / 2u];
 }

@@ -11,6 +11,8 @@ pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
 pub use gated_head::{gated_head_jvp_ref, record_gated_head_jvp};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
+/// The bilinear x2 source taps, shared by the upsampling and the fused gated head's JVP.
+pub(crate) const BILINEAR2X_SRC: &str = include_str!("../../../wgsl/net/bilinear2x.wgsl");
 const LINEAR_SRC: &str = include_str!("../../../wgsl/net/linear.wgsl");
 const ELTWISE_SRC: &str = include_str!("../../../wgsl/net/eltwise.wgsl");
 const CODE_BASIS_SRC: &str = include_str!("../../../wgsl/net/code_basis.wgsl");
@@ -85,7 +87,7 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
             "    outp[ob + y * 2u * W + x] = sample(ib, x, y);"
         };
         let alias = if wide { "vec4<f32>" } else { "f32" };
-        format!("alias V = {alias};\n{}", UPSAMPLE_SRC.replace("///STORE", store))
+        format!("alias V = {alias};\n{BILINEAR2X_SRC}\n{}", UPSAMPLE_SRC.replace("///STORE", store))
     })?;
     rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16 * lanes), (2 * s.h).div_ceil(16), s.n * s.c])
 }
