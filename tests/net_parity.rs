@@ -182,6 +182,49 @@ fn decoder_is_affine_in_the_code_v3() {
     check_affine("net_small_v3.safetensors");
 }
 
+#[test]
+fn forward_matches_pytorch_v4() {
+    check_forward("net_small_v4.safetensors");
+}
+
+#[test]
+fn jacobian_matches_jacfwd_v4() {
+    check_jacobian("net_small_v4.safetensors");
+}
+
+#[test]
+fn decoder_is_affine_in_the_code_v4() {
+    check_affine("net_small_v4.safetensors");
+}
+
+#[test]
+fn v4_coarse_jacobians_are_the_pooled_basis() {
+    // One code means one depth change at every level: J_{l+1} is the 2x2 mean of J_l, as the
+    // runtime computes it (not only as the fixture stores it).
+    let ctx = ctx();
+    let f = load_net("net_small_v4.safetensors");
+    let pred = f.net.predict(ctx, &f.input).unwrap();
+    let k = f.net.code_size() as usize;
+    for l in 0..f.net.levels() - 1 {
+        let fine = pred.jacobian[l].download(ctx).unwrap();
+        let coarse = pred.jacobian[l + 1].download(ctx).unwrap();
+        let (w, h) = (pred.jacobian[l].shape.w as usize, pred.jacobian[l].shape.h as usize);
+        let (wc, hc) = (w / 2, h / 2);
+        assert_eq!(coarse.len(), k * wc * hc);
+        let mut want = vec![0f32; coarse.len()];
+        for j in 0..k {
+            for y in 0..hc {
+                for x in 0..wc {
+                    let at = |yy: usize, xx: usize| fine[j * w * h + yy * w + xx] as f64;
+                    want[j * wc * hc + y * wc + x] =
+                        (0.25 * (at(2 * y, 2 * x) + at(2 * y, 2 * x + 1) + at(2 * y + 1, 2 * x) + at(2 * y + 1, 2 * x + 1))) as f32;
+                }
+            }
+        }
+        assert_close(&format!("J level {} vs pooled J level {l}", l + 1), &coarse, &want, TOL);
+    }
+}
+
 fn check_affine(name: &str) {
     // p(c) from the full decoder equals p0 + J c, for fresh random codes.
     let ctx = ctx();

@@ -6,6 +6,7 @@
                          plus fixture.input/code/prox_code{l}/prox0_{l}/jac{l}/logb{l}
   net_full.safetensors   the same at 256x192 without fixture.jac*
   net_small_v3.safetensors  the same as net_small for architecture v3 (per-pixel code basis)
+  net_small_v4.safetensors  the same for architecture v4 (one per-pixel basis, pooled to the coarser levels)
   ops.safetensors        per-op cases op.<case>.{x,x2,w,b,y}; case descriptions in metadata key "ops"
 
 All references are computed in float64 from the float32 values that are stored, then stored as float32.
@@ -26,7 +27,7 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from export import export, save_safetensors  # noqa: E402
-from model import CodeVAE, calibrate_code_path, init_weights  # noqa: E402
+from model import CodeVAE, calibrate_code_path, init_weights, v4_fix_code_path  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_OUT = os.path.join(os.path.dirname(HERE), "tests", "fixtures")
@@ -60,6 +61,8 @@ def make_net(height: int, width: int, with_jac: bool, report: bool, version: int
     inp = fixture_input(height, width)
     code = torch.randn(1, model.code_size)
     scales = calibrate_code_path(model, inp)
+    if version == 4:
+        v4_fix_code_path(model)  # the pooling and unit weights are fixed, not calibrated
 
     m64 = copy.deepcopy(model).double()
     x64, c64 = inp.double(), code.double()
@@ -226,7 +229,8 @@ def main():
 
     for fname, (h, w), with_jac, version in (("net_small.safetensors", (48, 64), True, 2),
                                               ("net_full.safetensors", (192, 256), False, 2),
-                                              ("net_small_v3.safetensors", (48, 64), True, 3)):
+                                              ("net_small_v3.safetensors", (48, 64), True, 3),
+                                              ("net_small_v4.safetensors", (48, 64), True, 4)):
         model, extra, d32 = make_net(h, w, with_jac, a.report, version)
         path = os.path.join(a.out, fname)
         export(model, path, avg_depth=AVG_DEPTH, height=h, width=w, extra_tensors=extra,
@@ -238,7 +242,7 @@ def main():
     save_safetensors(path, tensors, md)
     print(f"{path}: {os.path.getsize(path)} bytes, {len(OP_CASES)} cases")
 
-    for name in ("net_small.safetensors", "net_small_v3.safetensors"):
+    for name in ("net_small.safetensors", "net_small_v3.safetensors", "net_small_v4.safetensors"):
         self_check_net(os.path.join(a.out, name))
     self_check_ops(a.out)
     total = sum(os.path.getsize(os.path.join(a.out, f)) for f in os.listdir(a.out))

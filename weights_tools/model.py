@@ -45,8 +45,8 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
     interpolation channel), so that a fresh network predicts the interpolation exactly."""
     if height % 16 or width % 16 or height <= 0 or width <= 0:
         raise ValueError(f"input size {width}x{height} must be divisible by 16")
-    if version not in (2, 3):
-        raise ValueError(f"architecture version {version} (2 or 3)")
+    if version not in (2, 3, 4):
+        raise ValueError(f"architecture version {version} (2, 3 or 4)")
     nodes: List[dict] = []
 
     def conv(name, inp, cout, k, s=1, act="relu"):
@@ -120,6 +120,24 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
         from_coarser(0)
         gated_head(0, "ccat0", 1)
         prox_head(0, ["h0", "input"])
+    elif version == 4:
+        # v4: one per-pixel basis B_0 (32 maps from the level-0 features and the input), and the
+        # code's level-0 term y_0 = sum_k c_k B_0,k pooled 2x2 to the coarser levels (y_l = mean of
+        # y_{l-1}, a fixed stride-2 conv), each prox_l = conv1x1 [h_l, base_l, y_l] with weight 1 on
+        # y_l. So J_1, J_2 are the 2x2 means of J_0 (the pooled basis): one code means one depth
+        # change at every level of the coarse-to-fine schedule (v3's levels each had their own).
+        gated_head(2, "feat2", 3)
+        from_coarser(1)
+        gated_head(1, "ccat1", 3)
+        from_coarser(0)
+        gated_head(0, "ccat0", 1)
+        cat("bcat0", ["feat0", "input"])
+        conv("basis0", "bcat0", CODE_SIZE, 3, 1, "none")
+        nodes.append({"name": "y0", "op": "code_basis", "inputs": ["basis0", "code"]})
+        conv("y1", "y0", 1, 3, 2, "none")
+        conv("y2", "y1", 1, 3, 2, "none")
+        for l, base in ((2, "base2"), (1, "base1"), (0, "input")):
+            prox_head(l, [f"h{l}", base, f"y{l}"])
     else:
         # v3: the code enters once per level through a per-pixel basis, y_l(x) = sum_k c_k B_l,k(x)
         # (op code_basis), B_l = conv3x3 of the level's features (at level 0 also of the input), 32
@@ -504,6 +522,48 @@ def upgrade_v2_to_v3(v2: CodeVAE, basis_std: float = 0.01, generator: Optional[t
             else:
                 p.copy_(sd2[name])
     return v3
+
+
+V4_FIXED = ("y1.weight", "y1.bias", "y2.weight", "y2.bias")
+
+
+def v4_fix_code_path(model: CodeVAE) -> None:
+    """v4's fixed weights (re-applied after every optimiser step): y1, y2 are exact 2x2 means (taps
+    (1,1), (1,2), (2,1), (2,2) of the stride-2 3x3 conv), and each prox_l sees y_l with weight 1."""
+    with torch.no_grad():
+        for name in ("y1", "y2"):
+            w, b = model.get_parameter(f"{name}.weight"), model.get_parameter(f"{name}.bias")
+            w.zero_()
+            w[0, 0, 1:3, 1:3] = 0.25
+            b.zero_()
+        for l in range(LEVELS):
+            model.get_parameter(f"prox{l}.weight")[:, -1] = 1.0
+
+
+def upgrade_v2_to_v4(v2: CodeVAE, basis_std: float = 0.01, with_vae: bool = True,
+                     generator: Optional[torch.Generator] = None) -> CodeVAE:
+    """A v4 network initialised from trained v2 weights: the U-Net, bases, gates and lin_l copied (lin2
+    without its code-grid columns), prox_l's weights kept, the basis N(0, basis_std^2) with zero bias,
+    the pooling and the unit weights on y_l set (v4_fix_code_path); a fresh VAE encoder when with_vae."""
+    v4 = CodeVAE(v2.height, v2.width, with_vae=with_vae, version=4)
+    sd2 = v2.runtime_state_dict()
+    with torch.no_grad():
+        for name, p in v4.named_parameters():
+            if name.startswith("vae."):
+                continue
+            if name.startswith("basis"):
+                p.copy_(torch.randn(p.shape, generator=generator) * basis_std if name.endswith("weight") else torch.zeros_like(p))
+            elif name in V4_FIXED:
+                continue
+            elif name == "lin2.weight":
+                p.copy_(sd2[name][:, CODE_CHANNELS:])
+            elif name.startswith("prox") and name.endswith("weight"):
+                p.zero_()
+                p[:, :-1] = sd2[name]
+            else:
+                p.copy_(sd2[name])
+    v4_fix_code_path(v4)
+    return v4
 
 
 def fit_code(basis: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, prior: float,

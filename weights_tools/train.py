@@ -22,6 +22,16 @@ proximity channel is recomputed from d = a/p - a where the validity channel is s
 weight w; with --l1-weight w > 0, w x the scale-normalised L1 in depth at code 0 (the error `codemapping
 eval` measures), weighted 1 + --edge-weight within 2 px of ground-truth depth jumps (eval's edge class).
 
+With --code0-only (v2) there is no VAE encoder at all: the loss is the NLL of the code-0 prediction at every
+level plus the L1 term. Single view is the code-0 prediction, and a fine-tune from runtime weights otherwise
+starts with a fresh encoder whose random codes pull the decoder (the first 20-40 minutes of sessions 7-9's
+runs made validation worse).
+
+Validation: --val, and each --val-extra folder (e.g. rendered scenes of a seed no training used), report
+the MAE of the code-0 prediction, of the interpolation, and both within 2 px of a ground-truth depth jump
+(eval's `edge` rule). With --val-extra, best.pt keeps the lowest mean over the validation sets of
+network MAE / interp MAE, so that one Kinect scene does not choose the weights alone.
+
 With --arch-version 3 (the per-pixel code basis, ARCHITECTURE.md) training starts from a checkpoint
 (--init: v2 weights are upgraded by model.upgrade_v2_to_v3) and has no VAE encoder: per image the code
 is fitted to the ground truth at level 0 (Huber IRLS with the zero-code prior, --fit-prior,
@@ -61,7 +71,7 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from model import (CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS, gt_pyramid, residual_init,  # noqa: E402
-                   fit_code, upgrade_v2_to_v3)
+                   fit_code, upgrade_v2_to_v3, upgrade_v2_to_v4, v4_fix_code_path)
 from shards import ShardSet  # noqa: E402
 from provenance import check as check_provenance, LeakError, parse_train, shard_folders  # noqa: E402
 
@@ -185,6 +195,17 @@ def has_code_basis(model: CodeVAE) -> bool:
     return any(n["op"] == "code_basis" for n in model.nodes)
 
 
+def extra_val_sources(folders) -> list:
+    """The sources of extra validation folders (folders of scene folders too), held out from training."""
+    from provenance import read_provenance
+    out = []
+    for folder in folders:
+        for f in shard_folders(folder, 0):
+            prov = read_provenance(f)
+            out.append(prov["source"] if prov else f)
+    return out
+
+
 def fitted_prox(model: CodeVAE, env, prox0, prox_gt, mask, prior: float, huber: float):
     """v3's training objective: the code fitted per image to the ground truth at level 0 (robust, with
     the zero-code prior; model.fit_code), and the proximity it gives at every level (fine to coarse)."""
@@ -202,6 +223,8 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
     model.eval()
     oracle = has_code_basis(model)
     abs_sum, sq_sum, rel_sum, cnt, nll_sum, interp_sum, oracle_sum = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    edge_sum, edge_interp_sum, edge_cnt = 0.0, 0.0, 0.0
+    code_sq, code_n = 0.0, 0
     for i in range(0, len(val), batch):
         idx = np.arange(i, min(i + batch, len(val)))
         inp, depth = (t.to(DEVICE) for t in val.batch(idx))
@@ -213,20 +236,31 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
         d = depth_of_prox(prox[0], a)
         err = (d - depth).abs() * mask
         abs_sum += float(err.sum())
-        interp_sum += float(((depth_of_prox(inp[:, FILL_CHANNEL:FILL_CHANNEL + 1], a) - depth).abs() * mask).sum())
+        interp_err = (depth_of_prox(inp[:, FILL_CHANNEL:FILL_CHANNEL + 1], a) - depth).abs() * mask
+        interp_sum += float(interp_err.sum())
+        edge = (depth_edge_weights(depth, mask, 1.0) > 1.0).to(torch.float32) * mask
+        edge_sum += float((err * edge).sum())
+        edge_interp_sum += float((interp_err * edge).sum())
+        edge_cnt += float(edge.sum())
         sq_sum += float((err ** 2).sum())
         rel_sum += float((err / depth.clamp_min(1e-6) * mask).sum())
         cnt += float(mask.sum())
         g = prox_of_depth(depth, mask, a)
         nll_sum += float(((torch.abs(prox[0] - g) * torch.exp(-logb[0]) + logb[0]) * mask).sum())
         if oracle:
-            pf, _ = fitted_prox(model, env, prox, g, mask, fit_prior, fit_huber)
+            pf, c = fitted_prox(model, env, prox, g, mask, fit_prior, fit_huber)
             oracle_sum += float(((depth_of_prox(pf[0][:, None], a) - depth).abs() * mask).sum())
+            code_sq += float(c.pow(2).sum())
+            code_n += c.numel()
     model.train()
     out = {"val_mae": abs_sum / cnt, "val_interp_mae": interp_sum / cnt, "val_rmse": math.sqrt(sq_sum / cnt), "val_absrel": rel_sum / cnt,
-           "val_nll0_per_px": nll_sum / cnt}
+           "val_nll0_per_px": nll_sum / cnt,
+           "val_edge_mae": edge_sum / max(edge_cnt, 1.0), "val_edge_interp_mae": edge_interp_sum / max(edge_cnt, 1.0)}
     if oracle:
         out["val_oracle_mae"] = oracle_sum / cnt
+        # rms per dimension of the codes fitted to the ground truth: ~1 when the runtime's unit prior
+        # means what it says
+        out["val_code_rms"] = math.sqrt(code_sq / max(code_n, 1))
     return out
 
 
@@ -380,6 +414,12 @@ def main(argv=None):
     ap.add_argument("--train", action="append",
                     help="FOLDER[:WEIGHT[:MAX_SUBFOLDERS]]; FOLDER may hold shard folders (synth scenes)")
     ap.add_argument("--val", required=True, help="held-out shard folder (validation)")
+    ap.add_argument("--val-extra", action="append", default=[],
+                    help="a further held-out shard folder (or folder of scene folders); with any, best.pt keeps "
+                         "the lowest mean over all validation sets of network MAE / interp MAE")
+    ap.add_argument("--code0-only", action="store_true",
+                    help="v2 without the VAE encoder: the loss is the NLL of the code-0 prediction at every level "
+                         "(+ the L1 term); what single view uses, without a fresh encoder's random codes")
     ap.add_argument("--holdout", action="append", default=[],
                     help="dataset folder no training shard may come from, directly or through synth textures "
                          "(e.g. the evaluation sequence); the validation source is always held out")
@@ -417,7 +457,9 @@ def main(argv=None):
     ap.add_argument("--ship-fixture", default="tests/fixtures/shipped_expected.safetensors")
     ap.add_argument("--ship-sample", type=int, default=0, help="index of the validation sample in the fixture")
     ap.add_argument("--f16-tol", type=float, default=1e-3)
-    ap.add_argument("--arch-version", type=int, default=2, choices=[2, 3],
+    ap.add_argument("--free-bits", type=float, default=0.0,
+                    help="v4: KL per code dimension below this many nats (batch mean) is not penalised")
+    ap.add_argument("--arch-version", type=int, default=2, choices=[2, 3, 4],
                     help="3: the per-pixel code basis (ARCHITECTURE.md), trained by the fitted-code objective "
                          "from a v2 checkpoint (--init); no VAE encoder")
     ap.add_argument("--fit-prior", type=float, default=1.0, help="v3: zero-code prior of the per-image code fit")
@@ -441,7 +483,8 @@ def main(argv=None):
 
     train_specs = [parse_train(t) for t in args.train]  # (folder, weight, max_subfolders)
     try:
-        leak = check_provenance([(folder, subs) for folder, _, subs in train_specs], args.val, args.holdout)
+        leak = check_provenance([(folder, subs) for folder, _, subs in train_specs], args.val,
+                                args.holdout + extra_val_sources(args.val_extra))
     except LeakError as e:
         raise SystemExit(str(e))
     if leak["unchecked"]:
@@ -458,12 +501,31 @@ def main(argv=None):
         weights.append(w)
     probs = np.array(weights) / sum(weights)
     val = MemoryShards(args.val, a, args.reproj_avg_px)
+    extra_vals = [MemoryShards.tree(f, a, args.reproj_avg_px) for f in args.val_extra]
     print(f"loaded {[len(s) for s in sets]} training samples (weights {probs.round(3).tolist()}), "
-          f"{len(val)} validation, in {time.time() - t0:.1f} s", flush=True)
+          f"{len(val)} validation (+ {[len(v) for v in extra_vals]}), in {time.time() - t0:.1f} s", flush=True)
     base = val_sparse_baseline(val, a)
 
     v3 = args.arch_version == 3
-    if v3:
+    v4 = args.arch_version == 4
+    if v4:
+        if not args.init:
+            ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
+        from export import load_checkpoint
+        start = load_checkpoint(args.init, 192, 256) if not args.init.endswith(".safetensors") else None
+        if start is not None and any(n["name"] == "y1" for n in start.nodes):
+            model = CodeVAE(192, 256, with_vae=True, version=4)
+            model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"], strict=False)
+        else:
+            if start is None:
+                start = CodeVAE(192, 256, with_vae=False)
+                load_runtime_weights(start, args.init)
+            model = upgrade_v2_to_v4(start, basis_std=1e-3, generator=torch.Generator().manual_seed(args.seed))
+        print(f"v4 from {args.init}", flush=True)
+        basis = [p for n, p in model.named_parameters() if n.startswith("basis") or n.startswith("vae.")]
+        rest = [p for n, p in model.named_parameters() if not (n.startswith("basis") or n.startswith("vae."))]
+        opt = torch.optim.Adam([{"params": rest, "lr_mult": 1.0}, {"params": basis, "lr_mult": args.basis_lr_mult}], lr=args.lr)
+    elif v3:
         if not args.init:
             ap.error("--arch-version 3 starts from a checkpoint (--init, v2 or v3)")
         from export import load_checkpoint
@@ -475,7 +537,7 @@ def main(argv=None):
         rest = [p for n, p in model.named_parameters() if not n.startswith("basis")]
         opt = torch.optim.Adam([{"params": rest, "lr_mult": 1.0}, {"params": basis, "lr_mult": args.basis_lr_mult}], lr=args.lr)
     else:
-        model = CodeVAE(192, 256, with_vae=True)
+        model = CodeVAE(192, 256, with_vae=not args.code0_only)
         init_weights(model)
         residual_init(model)  # a fresh network predicts the interpolation channel
         with torch.no_grad():  # with a moderate b
@@ -484,12 +546,17 @@ def main(argv=None):
         opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     state = {"step": 0, "elapsed": 0.0, "best_val_mae": float("inf"), "best_step": -1, "samples": 0}
     last_path, best_path = os.path.join(args.out, "last.pt"), os.path.join(args.out, "best.pt")
-    if args.init and not v3 and args.init.endswith(".safetensors"):
+    if args.init and (v3 or v4):
+        pass
+    elif args.init and args.init.endswith(".safetensors"):
         load_runtime_weights(model, args.init)
         print(f"initialised from {args.init} (runtime weights; fresh VAE encoder)", flush=True)
-    elif args.init and not v3:
+    elif args.init:
         ck = torch.load(args.init, map_location="cpu", weights_only=False)
-        model.load_state_dict(ck["model"])
+        weights = ck["model"]
+        if args.code0_only:
+            weights = {k: v for k, v in weights.items() if not k.startswith("vae.")}
+        model.load_state_dict(weights)
         print(f"initialised from {args.init} (step {ck['state']['step']})", flush=True)
     model.to(DEVICE)  # in place: the optimiser's parameters are the moved ones
     if args.resume and os.path.exists(last_path):
@@ -518,25 +585,46 @@ def main(argv=None):
     vaw = csv.writer(vaf)
     if va_new:
         vaw.writerow(["step", "elapsed_s", "samples", "val_mae", "val_rmse", "val_absrel", "val_nll0_per_px",
-                      "sparse_mae", "interp_mae", "oracle_mae"])
+                      "sparse_mae", "interp_mae", "oracle_mae", "edge_mae", "edge_interp_mae"])
+    ve_path = os.path.join(args.out, "val_extra.csv")
+    vef = open(ve_path, "w" if not (args.resume and os.path.exists(ve_path)) else "a", newline="")
+    vew = csv.writer(vef)
+    if vef.tell() == 0:
+        vew.writerow(["step", "folder", "val_mae", "interp_mae", "edge_mae", "edge_interp_mae"])
 
     def do_val():
         r = validate(model, val, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
         oracle = r.get("val_oracle_mae", float("nan"))
         vaw.writerow([state["step"], f"{state['elapsed']:.1f}", state["samples"], f"{r['val_mae']:.5f}",
                       f"{r['val_rmse']:.5f}", f"{r['val_absrel']:.5f}", f"{r['val_nll0_per_px']:.5f}",
-                      f"{base['sparse_mae']:.5f}", f"{r['val_interp_mae']:.5f}", f"{oracle:.5f}"])
+                      f"{base['sparse_mae']:.5f}", f"{r['val_interp_mae']:.5f}", f"{oracle:.5f}",
+                      f"{r['val_edge_mae']:.5f}", f"{r['val_edge_interp_mae']:.5f}"])
         vaf.flush()
+        ratios = [r["val_mae"] / r["val_interp_mae"]]
+        for folder, v in zip(args.val_extra, extra_vals):
+            e = validate(model, v, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
+            ratios.append(e["val_mae"] / e["val_interp_mae"])
+            vew.writerow([state["step"], folder, f"{e['val_mae']:.5f}", f"{e['val_interp_mae']:.5f}",
+                          f"{e['val_edge_mae']:.5f}", f"{e['val_edge_interp_mae']:.5f}"])
+            print(f"[val] {folder}: MAE {e['val_mae']:.4f} m / interp {e['val_interp_mae']:.4f} = "
+                  f"{ratios[-1]:.4f}; edge {e['val_edge_mae'] / e['val_edge_interp_mae']:.4f} x interp", flush=True)
+        vef.flush()
         # v3 is kept by the mean of the code-0 and the oracle MAE: single view needs the first,
         # the window optimisation the second.
-        score = 0.5 * (r["val_mae"] + oracle) if v3 else r["val_mae"]
+        if v3 or v4:
+            score = 0.5 * (r["val_mae"] + oracle)
+        elif extra_vals:
+            score = float(np.mean(ratios))
+        else:
+            score = r["val_mae"]
         if score < state["best_val_mae"]:
             state["best_val_mae"], state["best_step"] = score, state["step"]
             save_ckpt(best_path, model, None, state, args)
-        if v3:
-            print(f"[val] oracle MAE {oracle:.4f} m ({oracle / r['val_mae']:.3f} of code 0)", flush=True)
+        if v3 or v4:
+            print(f"[val] oracle MAE {oracle:.4f} m ({oracle / r['val_mae']:.3f} of code 0), fitted codes' rms "
+                  f"{r['val_code_rms']:.3f}", flush=True)
         print(f"[val] step {state['step']} elapsed {state['elapsed']:.0f}s MAE {r['val_mae']:.4f} m "
-              f"(interp {r['val_interp_mae']:.4f}) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
+              f"(interp {r['val_interp_mae']:.4f}; edge {r['val_edge_mae'] / r['val_edge_interp_mae']:.4f} x interp's) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
               f"@ {state['best_step']})", flush=True)
 
     budget = args.minutes * 60.0
@@ -567,7 +655,7 @@ def main(argv=None):
         prox_gt = prox_of_depth(depth, mask, a)
         env = model.features(inp)
         logb = [env[k] for k in model.logb_names]
-        nz = fit_term = torch.zeros(())
+        nz = fit_term = l1 = torch.zeros(())
         if v3:
             # Fitted-code objective: NLL at code 0 (single view) + the error at the code fitted to
             # the ground truth, in the same units (|p - p_gt| / b summed per image; b not trained by
@@ -581,14 +669,25 @@ def main(argv=None):
             for p, lb, g, m in zip(fitted, logb, gts, masks):
                 fit_term = fit_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / inp.shape[0]
             total = args.zero_code_weight * total + args.fit_weight * fit_term
+        elif args.code0_only:
+            zero = inp.new_zeros(inp.shape[0], model.code_size)
+            prox = model.decode(env, zero)
+            total, parts = vae_loss(prox, logb, prox_gt, mask, zero, zero)
+            nz = parts["nll0"]
+            if args.l1_weight > 0:
+                w = depth_edge_weights(depth, mask, args.edge_weight)
+                l1 = l1_depth_term(prox[0], depth, mask, w, a)
+                total = total + args.l1_weight * l1
         else:
             # VAE pass: features once, decode at the sampled code and (optionally) at code 0
             mu, logvar = model.vae(prox_gt, mask, env[model.vae_feature])
             code = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
             prox = model.decode(env, code)
             total, parts = vae_loss(prox, logb, prox_gt, mask, mu, logvar, kl_weight=args.kl_weight)
-        l1 = torch.zeros(())
-        if (args.zero_code_weight > 0 or args.l1_weight > 0) and not v3:
+            if args.free_bits > 0:
+                kl_dim = (-0.5 * (1.0 + logvar - mu.pow(2) - logvar.exp())).mean(dim=0)
+                total = total - args.kl_weight * parts["kl"] + args.kl_weight * kl_dim.clamp_min(args.free_bits).sum()
+        if (args.zero_code_weight > 0 or args.l1_weight > 0) and not v3 and not args.code0_only:
             prox_z = model.decode(env, torch.zeros_like(mu))
             _, pz = vae_loss(prox_z[:1], logb[:1], prox_gt, mask, mu.detach(), logvar.detach())
             nz = pz["nll0"]
@@ -601,6 +700,8 @@ def main(argv=None):
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=1e5)
         opt.step()
+        if v4:
+            v4_fix_code_path(model)
         dt = time.time() - ts
         state["elapsed"] += dt
         state["step"] += 1
