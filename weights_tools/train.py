@@ -457,6 +457,9 @@ def main(argv=None):
     ap.add_argument("--ship-fixture", default="tests/fixtures/shipped_expected.safetensors")
     ap.add_argument("--ship-sample", type=int, default=0, help="index of the validation sample in the fixture")
     ap.add_argument("--f16-tol", type=float, default=1e-3)
+    ap.add_argument("--v4-objective", choices=["fit", "vae"], default="fit",
+                    help="v4: 'fit' = v3's fitted-code objective (the code fitted to the ground truth per image), "
+                         "'vae' = a conditional VAE (encoder, sampled code, KL)")
     ap.add_argument("--free-bits", type=float, default=0.0,
                     help="v4: KL per code dimension below this many nats (batch mean) is not penalised")
     ap.add_argument("--arch-version", type=int, default=2, choices=[2, 3, 4],
@@ -508,19 +511,21 @@ def main(argv=None):
 
     v3 = args.arch_version == 3
     v4 = args.arch_version == 4
+    fitted_objective = v3 or (v4 and args.v4_objective == "fit")
     if v4:
         if not args.init:
             ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
         from export import load_checkpoint
         start = load_checkpoint(args.init, 192, 256) if not args.init.endswith(".safetensors") else None
         if start is not None and any(n["name"] == "y1" for n in start.nodes):
-            model = CodeVAE(192, 256, with_vae=True, version=4)
+            model = CodeVAE(192, 256, with_vae=args.v4_objective == "vae", version=4)
             model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"], strict=False)
         else:
             if start is None:
                 start = CodeVAE(192, 256, with_vae=False)
                 load_runtime_weights(start, args.init)
-            model = upgrade_v2_to_v4(start, basis_std=1e-3, generator=torch.Generator().manual_seed(args.seed))
+            model = upgrade_v2_to_v4(start, basis_std=1e-3, with_vae=args.v4_objective == "vae",
+                                     generator=torch.Generator().manual_seed(args.seed))
         print(f"v4 from {args.init}", flush=True)
         basis = [p for n, p in model.named_parameters() if n.startswith("basis") or n.startswith("vae.")]
         rest = [p for n, p in model.named_parameters() if not (n.startswith("basis") or n.startswith("vae."))]
@@ -656,7 +661,7 @@ def main(argv=None):
         env = model.features(inp)
         logb = [env[k] for k in model.logb_names]
         nz = fit_term = l1 = torch.zeros(())
-        if v3:
+        if fitted_objective:
             # Fitted-code objective: NLL at code 0 (single view) + the error at the code fitted to
             # the ground truth, in the same units (|p - p_gt| / b summed per image; b not trained by
             # it), so the basis learns to span what the code-0 prediction misses.
@@ -669,6 +674,10 @@ def main(argv=None):
             for p, lb, g, m in zip(fitted, logb, gts, masks):
                 fit_term = fit_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / inp.shape[0]
             total = args.zero_code_weight * total + args.fit_weight * fit_term
+            if v4 and args.l1_weight > 0:
+                w = depth_edge_weights(depth, mask, args.edge_weight)
+                l1 = l1_depth_term(prox[0], depth, mask, w, a)
+                total = total + args.l1_weight * l1
         elif args.code0_only:
             zero = inp.new_zeros(inp.shape[0], model.code_size)
             prox = model.decode(env, zero)
@@ -687,7 +696,7 @@ def main(argv=None):
             if args.free_bits > 0:
                 kl_dim = (-0.5 * (1.0 + logvar - mu.pow(2) - logvar.exp())).mean(dim=0)
                 total = total - args.kl_weight * parts["kl"] + args.kl_weight * kl_dim.clamp_min(args.free_bits).sum()
-        if (args.zero_code_weight > 0 or args.l1_weight > 0) and not v3 and not args.code0_only:
+        if (args.zero_code_weight > 0 or args.l1_weight > 0) and not fitted_objective and not args.code0_only:
             prox_z = model.decode(env, torch.zeros_like(mu))
             _, pz = vae_loss(prox_z[:1], logb[:1], prox_gt, mask, mu.detach(), logvar.detach())
             nz = pz["nll0"]
