@@ -387,8 +387,26 @@ class CodeVAE(nn.Module):
         t = self.tangents(env)
         return [t[k][0][:, 0].contiguous() for k in self.prox_names]
 
+    def pooled_basis(self) -> bool:
+        """v4 with its fixed weights in place: J_0 = basis0 and J_l = its 2x2 means (v4_fix_code_path)."""
+        if "basis0" not in env_names(self) or "y1" not in env_names(self):
+            return False
+        pool = torch.zeros(1, 1, 3, 3)
+        pool[0, 0, 1:3, 1:3] = 0.25
+        with torch.no_grad():
+            return all(torch.equal(self.get_parameter(f"y{l}.weight").detach().cpu().float(), pool)
+                       and float(self.get_parameter(f"y{l}.bias").detach().abs().max()) == 0.0 for l in (1, 2)) and \
+                all(float(self.get_parameter(f"prox{l}.weight")[0, -1]) == 1.0 for l in range(LEVELS))
+
     def batch_jacobian(self, env: Dict[str, torch.Tensor]) -> List[torch.Tensor]:
-        """J per level for every sample of the batch, [N, code_size, H_l, W_l] (differentiable)."""
+        """J per level for every sample of the batch, [N, code_size, H_l, W_l] (differentiable). For v4
+        it is the basis and its 2x2 means, without the tangent pass (the same values, much cheaper to
+        differentiate in training)."""
+        if self.pooled_basis():
+            jac = [env["basis0"]]
+            for _ in range(1, LEVELS):
+                jac.append(F.avg_pool2d(jac[-1], 2))
+            return jac
         n = env[self.input_name].shape[0]
         return [j.reshape(n, self.code_size, *j.shape[1:]) for j in self.jacobian_tangents(env)]
 
@@ -459,6 +477,10 @@ class CodeVAE(nn.Module):
 
     def runtime_state_dict(self) -> Dict[str, torch.Tensor]:
         return {k: v for k, v in self.state_dict().items() if not k.startswith("vae.")}
+
+
+def env_names(model: "CodeVAE") -> set:
+    return {n["name"] for n in model.nodes}
 
 
 def init_weights(model: CodeVAE, bias_std: float = 0.0, generator: Optional[torch.Generator] = None):

@@ -555,7 +555,7 @@ def main(argv=None):
         pass
     elif args.init and args.init.endswith(".safetensors"):
         load_runtime_weights(model, args.init)
-        print(f"initialised from {args.init} (runtime weights; fresh VAE encoder)", flush=True)
+        print(f"initialised from {args.init} (runtime weights{'' if args.code0_only else '; fresh VAE encoder'})", flush=True)
     elif args.init:
         ck = torch.load(args.init, map_location="cpu", weights_only=False)
         weights = ck["model"]
