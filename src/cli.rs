@@ -289,6 +289,10 @@ pub struct SynthArgs {
     /// Kinect-like holes, noise and quantisation.
     #[arg(long)]
     pub kinect: bool,
+    /// One camera response and exposure per scene (frames agree photometrically; for multi-view
+    /// evaluation).
+    #[arg(long)]
+    pub steady_camera: bool,
     #[arg(long, value_name = "FILE.png")]
     pub contact_sheet: Option<PathBuf>,
     #[arg(long)]

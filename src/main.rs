@@ -466,6 +466,7 @@ fn synth(args: SynthArgs) -> Result<()> {
         height: args.height,
         texture_folders: args.textures,
         kinect: args.kinect,
+        steady_camera: args.steady_camera,
         overwrite: args.overwrite,
     };
     let (out, sheet, quiet) = (args.out, args.contact_sheet, args.quiet);

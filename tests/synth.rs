@@ -316,6 +316,41 @@ fn files_of(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
 }
 
 #[test]
+fn a_steady_camera_changes_the_exposure_spread_and_nothing_else() {
+    // With one camera response per scene the frames' brightness follows the scene's light, not a new
+    // exposure and gamma per frame: the spread of the frames' mean gray shrinks, and the depth (the
+    // geometry) is byte for byte the same.
+    let base = std::env::temp_dir().join(format!("codemapping_synth_steady_{}", std::process::id()));
+    let options = SynthOptions { scenes: 1, frames_per_scene: 8, seed: 5, width: 64, height: 48, ..SynthOptions::default() };
+    let mut runs = Vec::new();
+    for (name, steady) in [("varying", false), ("steady", true)] {
+        let dir = base.join(name);
+        let _ = std::fs::remove_dir_all(&dir);
+        generate(ctx(), &dir, &SynthOptions { steady_camera: steady, ..options.clone() }, |_, _| {}).unwrap();
+        runs.push(files_of(&dir));
+    }
+    let depth = |r: &Vec<(String, Vec<u8>)>| r.iter().filter(|f| f.0.ends_with(".depth.png")).map(|f| f.1.clone()).collect::<Vec<_>>();
+    assert_eq!(depth(&runs[0]), depth(&runs[1]), "the steady camera changed the depth");
+    let log_mean_spread = |r: &Vec<(String, Vec<u8>)>| {
+        let logs: Vec<f64> = r
+            .iter()
+            .filter(|f| f.0.ends_with(".gray.png"))
+            .map(|f| {
+                let img = image::load_from_memory(&f.1).unwrap().to_luma8();
+                (img.pixels().map(|p| p.0[0] as f64).sum::<f64>() / img.pixels().len() as f64).ln()
+            })
+            .collect();
+        let m = logs.iter().sum::<f64>() / logs.len() as f64;
+        (logs.iter().map(|l| (l - m) * (l - m)).sum::<f64>() / logs.len() as f64).sqrt()
+    };
+    let (varying, steady) = (log_mean_spread(&runs[0]), log_mean_spread(&runs[1]));
+    // The view's content still moves the mean (seed 5: 0.104 against 0.162 per frame); an option
+    // that changed nothing would give equal spreads.
+    assert!(steady < 0.8 * varying, "spread of log mean gray: steady {steady:.4}, per-frame {varying:.4}");
+    std::fs::remove_dir_all(&base).unwrap();
+}
+
+#[test]
 fn the_seed_reproduces_the_bytes() {
     let base = std::env::temp_dir().join(format!("codemapping_synth_seed_{}", std::process::id()));
     let options = SynthOptions {

@@ -47,13 +47,16 @@ pub struct SynthOptions {
     pub texture_folders: Vec<PathBuf>,
     /// Kinect-like holes, noise and quantisation in the depth (default: exact depth).
     pub kinect: bool,
+    /// One camera response and exposure per scene instead of per frame, so that frames agree
+    /// photometrically (for multi-view evaluation; training data keeps the per-frame variety).
+    pub steady_camera: bool,
     /// Replace existing scene folders.
     pub overwrite: bool,
 }
 
 impl Default for SynthOptions {
     fn default() -> Self {
-        SynthOptions { scenes: 10, frames_per_scene: 20, seed: 0, width: 320, height: 240, texture_folders: Vec::new(), kinect: false, overwrite: false }
+        SynthOptions { scenes: 10, frames_per_scene: 20, seed: 0, width: 320, height: 240, texture_folders: Vec::new(), kinect: false, steady_camera: false, overwrite: false }
     }
 }
 
@@ -194,12 +197,16 @@ pub fn scene_spec(seed: u64, index: u32, crops: &[Vec<f32>], options: &SynthOpti
 }
 
 /// Gray image and depth of one ray-cast frame (`raw`: the kernel's 4 planes) after the camera and
-/// sensor models; `rng` is the frame's own stream.
-pub fn develop_frame(raw: &[f32], k: &Intrinsics, kinect: bool, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+/// sensor models; `rng` is the frame's own stream. `steady`: the scene's camera response and gain
+/// (else the frame draws its own and auto-exposes).
+pub fn develop_frame(raw: &[f32], k: &Intrinsics, kinect: bool, steady: Option<(&sensor::CameraResponse, f32)>, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
     let (w, h) = (k.width as usize, k.height as usize);
     let plane = w * h;
     let response = sensor::CameraResponse::random(rng);
-    let gray = sensor::develop(&raw[plane..2 * plane], w, h, &response, rng);
+    let gray = match steady {
+        Some((scene_response, gain)) => sensor::develop_at_gain(&raw[plane..2 * plane], w, h, scene_response, gain, rng),
+        None => sensor::develop(&raw[plane..2 * plane], w, h, &response, rng),
+    };
     let mut depth = raw[..plane].to_vec();
     if kinect {
         let model = sensor::KinectModel::random(rng);
@@ -234,10 +241,17 @@ pub fn generate(ctx: &GpuContext, out: &Path, options: &SynthOptions, mut progre
         write_camera_file(&dir.join("camera.txt"), k, DEPTH_SCALE, "codemapping synth")?;
         // The scene shows crops of the texture images: training must know it came from them.
         write_provenance(&dir, &options.texture_folders)?;
+        let mut steady = None;
         for (f, pose) in spec.poses.iter().enumerate() {
             let raw = raycast(ctx, &gpu, k, pose)?;
             let mut rng = Rng::for_stream(options.seed ^ 0x5EED_F4A3, ((s as u64) << 32) | f as u64);
-            let (gray, depth) = develop_frame(&raw, k, options.kinect, &mut rng);
+            if options.steady_camera && steady.is_none() {
+                // The scene's camera, exposed once for its first frame.
+                let response = sensor::CameraResponse::random(&mut Rng::for_stream(options.seed ^ 0xCA3E_5EED, s as u64));
+                let plane = (k.width * k.height) as usize;
+                steady = Some((response, sensor::auto_exposure_gain(&raw[plane..2 * plane], &response)));
+            }
+            let (gray, depth) = develop_frame(&raw, k, options.kinect, steady.as_ref().map(|(r, g)| (r, *g)), &mut rng);
             valid += depth.iter().filter(|&&d| d > 0.0).count();
             pixels += depth.len();
             depths_sample.extend(depth.iter().step_by(97).copied().filter(|&d| d > 0.0));
@@ -263,7 +277,7 @@ pub fn generate(ctx: &GpuContext, out: &Path, options: &SynthOptions, mut progre
     let mut json = report.to_json();
     json["options"] = serde_json::json!({
         "scenes": options.scenes, "frames_per_scene": options.frames_per_scene, "seed": options.seed,
-        "width": options.width, "height": options.height, "kinect": options.kinect,
+        "width": options.width, "height": options.height, "kinect": options.kinect, "steady_camera": options.steady_camera,
         "texture_folders": options.texture_folders.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
     });
     let path = out.join("synth.json");

@@ -54,12 +54,21 @@ pub fn gaussian_blur(v: &[f32], w: usize, h: usize, sigma: f32) -> Vec<f32> {
     pass(&pass(v, true), false)
 }
 
-/// Gray image in [0, 1] (8-bit steps) from linear radiance.
+/// Gray image in [0, 1] (8-bit steps) from linear radiance, auto-exposed ([`auto_exposure_gain`]).
 pub fn develop(radiance: &[f32], w: usize, h: usize, response: &CameraResponse, rng: &mut Rng) -> Vec<f32> {
+    develop_at_gain(radiance, w, h, response, auto_exposure_gain(radiance, response), rng)
+}
+
+/// The gain that maps the 95th radiance percentile to 0.85, times the response's exposure.
+pub fn auto_exposure_gain(radiance: &[f32], response: &CameraResponse) -> f32 {
     let mut sorted: Vec<f32> = radiance.iter().copied().filter(|v| v.is_finite()).collect();
     sorted.sort_by(f32::total_cmp);
     let p95 = sorted.get(sorted.len() * 95 / 100).copied().unwrap_or(1.0).max(1e-6);
-    let gain = 0.85 / p95 * response.exposure;
+    0.85 / p95 * response.exposure
+}
+
+/// [`develop`] at a given gain (a camera whose exposure is held, as for a steady-camera scene).
+pub fn develop_at_gain(radiance: &[f32], w: usize, h: usize, response: &CameraResponse, gain: f32, rng: &mut Rng) -> Vec<f32> {
     let toned: Vec<f32> = radiance.iter().map(|&r| (r * gain).clamp(0.0, 1.0).powf(1.0 / response.gamma)).collect();
     let blurred = gaussian_blur(&toned, w, h, response.blur_sigma);
     blurred
