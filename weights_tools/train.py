@@ -296,6 +296,12 @@ def load_runtime_weights(model: CodeVAE, path: str):
         raise SystemExit(f"{path}: does not fit the model: missing {missing}, unexpected {unexpected}")
 
 
+def safe_metadata(path: str) -> dict:
+    from safetensors import safe_open
+    with safe_open(path, "pt") as f:
+        return f.metadata() or {}
+
+
 def save_ckpt(path, model, opt, state, args):
     tmp = path + ".tmp"
     torch.save({"model": model.state_dict(), "arch": model.arch, "opt": opt.state_dict() if opt else None,
@@ -517,7 +523,11 @@ def main(argv=None):
             ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
         from export import load_checkpoint
         start = load_checkpoint(args.init, 192, 256) if not args.init.endswith(".safetensors") else None
-        if start is not None and any(n["name"] == "y1" for n in start.nodes):
+        if args.init.endswith(".safetensors") and '"y1"' in safe_metadata(args.init).get("codemapping.arch", ""):
+            # v4 runtime weights (e.g. weights_tools/candidates/): a fresh optimiser, no encoder
+            model = CodeVAE(192, 256, with_vae=args.v4_objective == "vae", version=4)
+            load_runtime_weights(model, args.init)
+        elif start is not None and any(n["name"] == "y1" for n in start.nodes):
             model = CodeVAE(192, 256, with_vae=args.v4_objective == "vae", version=4)
             model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"], strict=False)
         else:
