@@ -622,7 +622,7 @@ def main(argv=None):
             vew.writerow([state["step"], folder, f"{e['val_mae']:.5f}", f"{e['val_interp_mae']:.5f}",
                           f"{e['val_edge_mae']:.5f}", f"{e['val_edge_interp_mae']:.5f}"])
             print(f"[val] {folder}: MAE {e['val_mae']:.4f} m / interp {e['val_interp_mae']:.4f} = "
-                  f"{ratios[-1]:.4f}; edge {e['val_edge_mae'] / e['val_edge_interp_mae']:.4f} x interp", flush=True)
+                  f"{ratios[-1]:.4f}; edge {e['val_edge_mae'] / max(e['val_edge_interp_mae'], 1e-12):.4f} x interp", flush=True)
         vef.flush()
         # v3 is kept by the mean of the code-0 and the oracle MAE: single view needs the first,
         # the window optimisation the second.
@@ -639,7 +639,7 @@ def main(argv=None):
             print(f"[val] oracle MAE {oracle:.4f} m ({oracle / r['val_mae']:.3f} of code 0), fitted codes' rms "
                   f"{r['val_code_rms']:.3f}", flush=True)
         print(f"[val] step {state['step']} elapsed {state['elapsed']:.0f}s MAE {r['val_mae']:.4f} m "
-              f"(interp {r['val_interp_mae']:.4f}; edge {r['val_edge_mae'] / r['val_edge_interp_mae']:.4f} x interp's) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
+              f"(interp {r['val_interp_mae']:.4f}; edge {r['val_edge_mae'] / max(r['val_edge_interp_mae'], 1e-12):.4f} x interp's) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
               f"@ {state['best_step']})", flush=True)
 
     budget = args.minutes * 60.0

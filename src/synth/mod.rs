@@ -202,6 +202,7 @@ pub fn scene_spec(seed: u64, index: u32, crops: &[Vec<f32>], options: &SynthOpti
 pub fn develop_frame(raw: &[f32], k: &Intrinsics, kinect: bool, steady: Option<(&sensor::CameraResponse, f32)>, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
     let (w, h) = (k.width as usize, k.height as usize);
     let plane = w * h;
+    // Drawn even for a steady camera, so that the frame's later draws (noise, Kinect model) do not move.
     let response = sensor::CameraResponse::random(rng);
     let gray = match steady {
         Some((scene_response, gain)) => sensor::develop_at_gain(&raw[plane..2 * plane], w, h, scene_response, gain, rng),
