@@ -370,7 +370,13 @@ def ship(args):
     fixture.prox_code{1,2} (at the code). So the Rust test on the f16 file checks quantisation and
     runtime together."""
     from export import export, save_safetensors, load_checkpoint
-    model = load_checkpoint(args.ship, 192, 256).eval()
+    if args.ship.endswith(".safetensors"):
+        # runtime weights (e.g. weights_tools/candidates/): the twin is built from their own metadata
+        model = CodeVAE(arch=json.loads(safe_metadata(args.ship)["codemapping.arch"]), with_vae=False)
+        load_runtime_weights(model, args.ship)
+        model.eval()
+    else:
+        model = load_checkpoint(args.ship, 192, 256).eval()
     val = MemoryShards(args.val, args.avg_depth, args.reproj_avg_px)
     inp16 = torch.from_numpy(val.input[args.ship_sample:args.ship_sample + 1].astype(np.float16))
     inp = inp16.double()
