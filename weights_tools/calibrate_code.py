@@ -36,7 +36,7 @@ from train import MemoryShards, prox_of_depth  # noqa: E402
 
 
 @torch.no_grad()
-def fitted_codes(model, sets, per_set: int, prior: float, huber: float, batch: int = 4, seed: int = 0) -> torch.Tensor:
+def fitted_codes(model, sets, per_set: int, prior: float, huber: float, batch: int = 4) -> torch.Tensor:
     """Codes fitted to the ground truth of `per_set` samples of each shard set (evenly spaced), [S, K]."""
     out = []
     for s in sets:

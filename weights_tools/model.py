@@ -120,40 +120,33 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
         from_coarser(0)
         gated_head(0, "ccat0", 1)
         prox_head(0, ["h0", "input"])
-    elif version == 4:
-        # v4: one per-pixel basis B_0 (32 maps from the level-0 features and the input), and the
-        # code's level-0 term y_0 = sum_k c_k B_0,k pooled 2x2 to the coarser levels (y_l = mean of
-        # y_{l-1}, a fixed stride-2 conv), each prox_l = conv1x1 [h_l, base_l, y_l] with weight 1 on
-        # y_l. So J_1, J_2 are the 2x2 means of J_0 (the pooled basis): one code means one depth
-        # change at every level of the coarse-to-fine schedule (v3's levels each had their own).
-        gated_head(2, "feat2", 3)
-        from_coarser(1)
-        gated_head(1, "ccat1", 3)
-        from_coarser(0)
-        gated_head(0, "ccat0", 1)
-        cat("bcat0", ["feat0", "input"])
-        conv("basis0", "bcat0", CODE_SIZE, 3, 1, "none")
-        nodes.append({"name": "y0", "op": "code_basis", "inputs": ["basis0", "code"]})
-        conv("y1", "y0", 1, 3, 2, "none")
-        conv("y2", "y1", 1, 3, 2, "none")
-        for l, base in ((2, "base2"), (1, "base1"), (0, "input")):
-            prox_head(l, [f"h{l}", base, f"y{l}"])
     else:
-        # v3: the code enters once per level through a per-pixel basis, y_l(x) = sum_k c_k B_l,k(x)
-        # (op code_basis), B_l = conv3x3 of the level's features (at level 0 also of the input), 32
-        # maps. The gated heads are v2's without the code grid, so h_l is code-independent, and
-        # prox_l = conv1x1 [h_l, base_l, y_l]: J_l = w_l B_l comes out of the forward pass, and the
-        # Jacobian pass is one 1x1 conv per level. Why: v2's code reached the depth only through a
-        # 12x16 grid, and the code fitted to the ground truth improved it by 0.0003% (MODEL_CARD.md).
+        # v3 and v4: the gated heads are v2's without the code grid, so h_l is code-independent, and
+        # the code enters through a per-pixel basis, y(x) = sum_k c_k B_k(x) (op code_basis), B =
+        # conv3x3 of the features (at level 0 also of the input), 32 maps; prox_l = conv1x1
+        # [h_l, base_l, y_l]. Why: v2's code reached the depth only through a 12x16 grid, and the
+        # code fitted to the ground truth improved it by 0.0003% (MODEL_CARD.md).
         gated_head(2, "feat2", 3)
         from_coarser(1)
         gated_head(1, "ccat1", 3)
         from_coarser(0)
         gated_head(0, "ccat0", 1)
         cat("bcat0", ["feat0", "input"])
-        for l, src in enumerate(("bcat0", "feat1", "feat2")):
-            conv(f"basis{l}", src, CODE_SIZE, 3, 1, "none")
-            nodes.append({"name": f"y{l}", "op": "code_basis", "inputs": [f"basis{l}", "code"]})
+        if version == 3:
+            # One basis per level: J_l = w_l B_l comes out of the forward pass, and the Jacobian
+            # pass is one 1x1 conv per level.
+            for l, src in enumerate(("bcat0", "feat1", "feat2")):
+                conv(f"basis{l}", src, CODE_SIZE, 3, 1, "none")
+                nodes.append({"name": f"y{l}", "op": "code_basis", "inputs": [f"basis{l}", "code"]})
+        else:
+            # v4: one basis B_0, whose code term y_0 is pooled 2x2 to the coarser levels (y_l = mean
+            # of y_{l-1}, a fixed stride-2 conv; weight 1 on y_l in the heads). So J_1, J_2 are the
+            # 2x2 means of J_0: one code means one depth change at every level of the
+            # coarse-to-fine schedule (v3's levels each had their own).
+            conv("basis0", "bcat0", CODE_SIZE, 3, 1, "none")
+            nodes.append({"name": "y0", "op": "code_basis", "inputs": ["basis0", "code"]})
+            conv("y1", "y0", 1, 3, 2, "none")
+            conv("y2", "y1", 1, 3, 2, "none")
         for l, base in ((2, "base2"), (1, "base1"), (0, "input")):
             prox_head(l, [f"h{l}", base, f"y{l}"])
 
@@ -389,7 +382,7 @@ class CodeVAE(nn.Module):
 
     def pooled_basis(self) -> bool:
         """v4 with its fixed weights in place: J_0 = basis0 and J_l = its 2x2 means (v4_fix_code_path)."""
-        if "basis0" not in env_names(self) or "y1" not in env_names(self):
+        if "basis0" not in self.shapes or "y1" not in self.shapes:
             return False
         pool = torch.zeros(1, 1, 3, 3)
         pool[0, 0, 1:3, 1:3] = 0.25
@@ -477,10 +470,6 @@ class CodeVAE(nn.Module):
 
     def runtime_state_dict(self) -> Dict[str, torch.Tensor]:
         return {k: v for k, v in self.state_dict().items() if not k.startswith("vae.")}
-
-
-def env_names(model: "CodeVAE") -> set:
-    return {n["name"] for n in model.nodes}
 
 
 def init_weights(model: CodeVAE, bias_std: float = 0.0, generator: Optional[torch.Generator] = None):

@@ -296,6 +296,10 @@ def load_runtime_weights(model: CodeVAE, path: str):
         raise SystemExit(f"{path}: does not fit the model: missing {missing}, unexpected {unexpected}")
 
 
+def arch_node_names(arch: dict) -> set:
+    return {n.get("name") for n in arch.get("nodes", [])}
+
+
 def safe_metadata(path: str) -> dict:
     from safetensors import safe_open
     with safe_open(path, "pt") as f:
@@ -528,18 +532,17 @@ def main(argv=None):
         if not args.init:
             ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
         from export import load_checkpoint
-        start = load_checkpoint(args.init, 192, 256) if not args.init.endswith(".safetensors") else None
-        if args.init.endswith(".safetensors") and '"y1"' in safe_metadata(args.init).get("codemapping.arch", ""):
-            # v4 runtime weights (e.g. weights_tools/candidates/): a fresh optimiser, no encoder
-            model = CodeVAE(192, 256, with_vae=args.v4_objective == "vae", version=4)
-            load_runtime_weights(model, args.init)
-        elif start is not None and any(n["name"] == "y1" for n in start.nodes):
-            model = CodeVAE(192, 256, with_vae=args.v4_objective == "vae", version=4)
-            model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"], strict=False)
+        if args.init.endswith(".safetensors"):
+            arch = json.loads(safe_metadata(args.init).get("codemapping.arch", "{}"))
+            # v4 runtime weights (e.g. weights_tools/candidates/) as they are; anything else must be v2
+            start = CodeVAE(192, 256, with_vae=False, version=4 if "y1" in arch_node_names(arch) else 2)
+            load_runtime_weights(start, args.init)
         else:
-            if start is None:
-                start = CodeVAE(192, 256, with_vae=False)
-                load_runtime_weights(start, args.init)
+            start = load_checkpoint(args.init, 192, 256)
+        if "y1" in start.shapes:
+            model = CodeVAE(192, 256, with_vae=args.v4_objective == "vae", version=4)
+            model.load_state_dict(start.state_dict(), strict=False)
+        else:
             model = upgrade_v2_to_v4(start, basis_std=1e-3, with_vae=args.v4_objective == "vae",
                                      generator=torch.Generator().manual_seed(args.seed))
         print(f"v4 from {args.init}", flush=True)
@@ -567,18 +570,17 @@ def main(argv=None):
         opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     state = {"step": 0, "elapsed": 0.0, "best_val_mae": float("inf"), "best_step": -1, "samples": 0}
     last_path, best_path = os.path.join(args.out, "last.pt"), os.path.join(args.out, "best.pt")
-    if args.init and (v3 or v4):
-        pass
-    elif args.init and args.init.endswith(".safetensors"):
-        load_runtime_weights(model, args.init)
-        print(f"initialised from {args.init} (runtime weights{'' if args.code0_only else '; fresh VAE encoder'})", flush=True)
-    elif args.init:
-        ck = torch.load(args.init, map_location="cpu", weights_only=False)
-        weights = ck["model"]
-        if args.code0_only:
-            weights = {k: v for k, v in weights.items() if not k.startswith("vae.")}
-        model.load_state_dict(weights)
-        print(f"initialised from {args.init} (step {ck['state']['step']})", flush=True)
+    if args.init and not (v3 or v4):  # v3 and v4 were built from --init above
+        if args.init.endswith(".safetensors"):
+            load_runtime_weights(model, args.init)
+            print(f"initialised from {args.init} (runtime weights{'' if args.code0_only else '; fresh VAE encoder'})", flush=True)
+        else:
+            ck = torch.load(args.init, map_location="cpu", weights_only=False)
+            weights = ck["model"]
+            if args.code0_only:
+                weights = {k: v for k, v in weights.items() if not k.startswith("vae.")}
+            model.load_state_dict(weights)
+            print(f"initialised from {args.init} (step {ck['state']['step']})", flush=True)
     model.to(DEVICE)  # in place: the optimiser's parameters are the moved ones
     if args.resume and os.path.exists(last_path):
         ck = torch.load(last_path, map_location="cpu", weights_only=False)
@@ -677,32 +679,23 @@ def main(argv=None):
         env = model.features(inp)
         logb = [env[k] for k in model.logb_names]
         nz = fit_term = l1 = torch.zeros(())
-        if fitted_objective:
-            # Fitted-code objective: NLL at code 0 (single view) + the error at the code fitted to
-            # the ground truth, in the same units (|p - p_gt| / b summed per image; b not trained by
-            # it), so the basis learns to span what the code-0 prediction misses.
+        zero0 = None  # the level-0 prediction at code 0, for the L1 term (v3 has none)
+        if fitted_objective or args.code0_only:
             zero = inp.new_zeros(inp.shape[0], model.code_size)
             prox = model.decode(env, zero)
             total, parts = vae_loss(prox, logb, prox_gt, mask, zero, zero)
             nz = parts["nll0"]
-            gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
-            fitted, _ = fitted_prox(model, env, prox, prox_gt, mask, args.fit_prior, args.fit_huber)
-            for p, lb, g, m in zip(fitted, logb, gts, masks):
-                fit_term = fit_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / inp.shape[0]
-            total = args.zero_code_weight * total + args.fit_weight * fit_term
-            if v4 and args.l1_weight > 0:
-                w = depth_edge_weights(depth, mask, args.edge_weight)
-                l1 = l1_depth_term(prox[0], depth, mask, w, a)
-                total = total + args.l1_weight * l1
-        elif args.code0_only:
-            zero = inp.new_zeros(inp.shape[0], model.code_size)
-            prox = model.decode(env, zero)
-            total, parts = vae_loss(prox, logb, prox_gt, mask, zero, zero)
-            nz = parts["nll0"]
-            if args.l1_weight > 0:
-                w = depth_edge_weights(depth, mask, args.edge_weight)
-                l1 = l1_depth_term(prox[0], depth, mask, w, a)
-                total = total + args.l1_weight * l1
+            if fitted_objective:
+                # Fitted-code objective: NLL at code 0 (single view) + the error at the code fitted
+                # to the ground truth, in the same units (|p - p_gt| / b summed per image; b not
+                # trained by it), so the basis learns to span what the code-0 prediction misses.
+                gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
+                fitted, _ = fitted_prox(model, env, prox, prox_gt, mask, args.fit_prior, args.fit_huber)
+                for p, lb, g, m in zip(fitted, logb, gts, masks):
+                    fit_term = fit_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / inp.shape[0]
+                total = args.zero_code_weight * total + args.fit_weight * fit_term
+            if not v3:
+                zero0 = prox[0]
         else:
             # VAE pass: features once, decode at the sampled code and (optionally) at code 0
             mu, logvar = model.vae(prox_gt, mask, env[model.vae_feature])
@@ -712,15 +705,15 @@ def main(argv=None):
             if args.free_bits > 0:
                 kl_dim = (-0.5 * (1.0 + logvar - mu.pow(2) - logvar.exp())).mean(dim=0)
                 total = total - args.kl_weight * parts["kl"] + args.kl_weight * kl_dim.clamp_min(args.free_bits).sum()
-        if (args.zero_code_weight > 0 or args.l1_weight > 0) and not fitted_objective and not args.code0_only:
-            prox_z = model.decode(env, torch.zeros_like(mu))
-            _, pz = vae_loss(prox_z[:1], logb[:1], prox_gt, mask, mu.detach(), logvar.detach())
-            nz = pz["nll0"]
-            total = total + args.zero_code_weight * nz
-            if args.l1_weight > 0:
-                w = depth_edge_weights(depth, mask, args.edge_weight)
-                l1 = l1_depth_term(prox_z[0], depth, mask, w, a)
-                total = total + args.l1_weight * l1
+            if args.zero_code_weight > 0 or args.l1_weight > 0:
+                prox_z = model.decode(env, torch.zeros_like(mu))
+                _, pz = vae_loss(prox_z[:1], logb[:1], prox_gt, mask, mu.detach(), logvar.detach())
+                nz = pz["nll0"]
+                total = total + args.zero_code_weight * nz
+                zero0 = prox_z[0]
+        if args.l1_weight > 0 and zero0 is not None:
+            l1 = l1_depth_term(zero0, depth, mask, depth_edge_weights(depth, mask, args.edge_weight), a)
+            total = total + args.l1_weight * l1
         opt.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=1e5)
