@@ -18,7 +18,8 @@ use codemapping::synth::SynthOptions;
 use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
 
 /// Weights used when none are given: architecture v2 trained on 7-Scenes redkitchen, HoloLens office
-/// and 50 synthetic scenes (weights_tools/MODEL_CARD.md), f16, 327 KB.
+/// and 50 synthetic scenes, then fine-tuned at code 0 on HoloLens office and 400 more
+/// (weights_tools/MODEL_CARD.md), f16, 327 KB.
 use codemapping::net::EMBEDDED_WEIGHTS_NOTE as DEFAULT_WEIGHTS_NOTE;
 
 fn main() -> ExitCode {
