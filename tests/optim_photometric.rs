@@ -332,3 +332,59 @@ fn bad_pair_parameters_are_errors() {
     let e = PairParams::new(&p, &p, &k, 2.0, f32::NAN).unwrap_err().to_string();
     assert!(e.contains("invalid Huber delta") && e.contains("NaN must be finite and > 0"), "{e}");
 }
+
+/// The training twin's photometric factor (weights_tools/factors.py, which fits codes in training
+/// with it) against the kernel and its reference: the image levels, residuals, weights and rows of
+/// tests/fixtures/photometric_twin.safetensors (`python weights_tools/factors.py --fixture ...`).
+#[test]
+fn the_training_twin_matches_the_kernel() {
+    use codemapping::net::weights::read_tensor_f32;
+    let ctx = ctx();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/photometric_twin.safetensors");
+    let bytes = std::fs::read(&path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let get = |name: &str| read_tensor_f32(&st, "photometric_twin", name).unwrap();
+    let (gray_i, jac) = (get("gray_i"), get("jac"));
+    let (h, w, nc) = (gray_i.shape[0], gray_i.shape[1], jac.shape[0]);
+    let (level_i, level_j) = (get("level_i").data, get("level_j").data);
+    assert_close("twin image level i", &image_level_ref(&gray_i.data, h, w), &level_i, 1e-5);
+    assert_close("twin image level j", &image_level_ref(&get("gray_j").data, h, w), &level_j, 1e-5);
+    let (rt, k, params) = (get("rt").data, get("intrinsics").data, get("params").data);
+    let pair = PairParams {
+        rt: [[rt[0], rt[1], rt[2], rt[3]], [rt[4], rt[5], rt[6], rt[7]], [rt[8], rt[9], rt[10], rt[11]]],
+        intrinsics: [k[0], k[1], k[2], k[3]],
+        avg_depth: params[0],
+        huber_delta: params[1],
+        weight: params[2],
+        level_scale: 1.0,
+    };
+    let step = params[3] as usize;
+    let (p0, code) = (get("p0").data, get("code").data);
+    let (t_res, t_wts, t_rows) = (get("res").data, get("wts").data, get("rows").data);
+
+    let s3 = Shape::new(1, 3, h as u32, w as u32);
+    let (li, lj) = (Tensor::upload(ctx, s3, &level_i).unwrap(), Tensor::upload(ctx, s3, &level_j).unwrap());
+    let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
+    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac.data).unwrap();
+    let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
+    let pair_t = pair.upload(ctx).unwrap();
+    let n = t_res.len();
+    let rows = poisoned(Shape::new(1, 1, n as u32, nc as u32));
+    let res = poisoned(Shape::new(1, 1, 1, n as u32));
+    let wts = poisoned(Shape::new(1, 1, 1, n as u32));
+    let mut rec = ctx.recorder("test");
+    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    rec.submit();
+    let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, h, w, step);
+    let gpu = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+    let valid = t_wts.iter().filter(|&&v| v > 0.0).count();
+    assert!(valid > n * 3 / 4, "only {valid} of {n} twin samples valid");
+    for (who, (g_rows, g_res, g_wts)) in [("reference", (r_rows, r_res, r_wts)), ("kernel", gpu)] {
+        assert_eq!((g_res.len(), g_rows.len()), (n, n * nc), "{who}: sample count");
+        let same_validity = (0..n).all(|s| (g_wts[s] > 0.0) == (t_wts[s] > 0.0));
+        assert!(same_validity, "{who}: the twin's valid samples differ");
+        assert_close(&format!("{who} residuals"), &g_res, &t_res, 1e-3);
+        assert_close(&format!("{who} weights"), &g_wts, &t_wts, 1e-3);
+        assert_close(&format!("{who} rows"), &g_rows, &t_rows, 1e-3);
+    }
+}

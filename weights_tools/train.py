@@ -73,6 +73,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from model import (CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS, gt_pyramid, residual_init,  # noqa: E402
                    fit_code, upgrade_v2_to_v3, upgrade_v2_to_v4, v4_fix_code_path)
 from shards import ShardSet  # noqa: E402
+from factors import ViewPairs, fit_code_photometric  # noqa: E402
 from provenance import check as check_provenance, LeakError, parse_train, shard_folders  # noqa: E402
 
 
@@ -129,17 +130,21 @@ class MemoryShards:
         return inp, depth
 
 
-def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Generator, args):
-    """In place on float32 batch tensors; returns (inp, depth, mask)."""
+def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Generator, args, pair=None):
+    """In place on float32 batch tensors; returns (inp, depth, mask). With `pair` (a ViewPairs batch),
+    view j's gray gets view i's brightness change and the translation its depth scale, and nothing is
+    flipped, so that the two views stay consistent."""
     n = inp.shape[0]
     flip = rng.random(n) < 0.5
-    if flip.any():
+    if pair is None and flip.any():
         fi = torch.from_numpy(np.nonzero(flip)[0])
         inp[fi] = inp[fi].flip(-1)
         depth[fi] = depth[fi].flip(-1)
     gain = torch.from_numpy(rng.uniform(1 - args.gain_jitter, 1 + args.gain_jitter, n).astype(np.float32))
     bias = torch.from_numpy(rng.uniform(-args.bias_jitter, args.bias_jitter, n).astype(np.float32))
     inp[:, 0] = (inp[:, 0] * gain[:, None, None] + bias[:, None, None]).clamp(0.0, 1.0)
+    if pair is not None:
+        pair["gray_j"] = (pair["gray_j"] * gain[:, None, None] + bias[:, None, None]).clamp(0.0, 1.0)
     if args.scale_max > args.scale_min:
         s = np.exp(rng.uniform(math.log(args.scale_min), math.log(args.scale_max), n)).astype(np.float32)
         s = torch.from_numpy(s)[:, None, None]
@@ -149,6 +154,8 @@ def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Gen
             p = inp[:, ch]
             inp[:, ch] = torch.where(valid, p / (s * (1 - p) + p).clamp_min(1e-12), torch.zeros_like(p))
         depth.mul_(s[:, None])
+        if pair is not None:
+            pair["trans"] = pair["trans"] * s[:, :, 0]
     mask = (depth > 0).to(torch.float32)
     return inp, depth, mask
 
@@ -213,6 +220,40 @@ def fitted_prox(model: CodeVAE, env, prox0, prox_gt, mask, prior: float, huber: 
     g0, m0 = prox_gt[:, 0], mask[:, 0]
     c = fit_code(jac[0], (g0 - prox0[0][:, 0]) * m0, m0, prior, huber)
     return [p[:, 0] + (j * c[:, :, None, None]).sum(1) for p, j in zip(prox0, jac)], c
+
+
+def pair_fitted_prox(model: CodeVAE, env, prox0, pair, a: float, args):
+    """[code-authority] item 2: view i's code fitted by the runtime's photometric factor against view j
+    (factors.fit_code_photometric: Gauss-Newton from code 0 with the window's prior and weights),
+    and the proximity it gives at every level."""
+    jac = model.batch_jacobian(env)
+    c = fit_code_photometric(prox0[0][:, 0], jac[0], env[model.input_name][:, 0], pair["gray_j"], pair["rot"],
+                             pair["trans"], pair["intrinsics"], a, prior=args.pair_prior, step=args.pair_step,
+                             iterations=args.pair_iterations, huber=args.pair_huber)
+    return [p[:, 0] + (j * c[:, :, None, None]).sum(1) for p, j in zip(prox0, jac)], c
+
+
+@torch.no_grad()
+def validate_pairs(model: CodeVAE, pairs: ViewPairs, a: float, args, count: int = 48, batch: int = 8) -> dict:
+    """Level-0 depth MAE of view i at code 0 and at the code its photometric factor against view j
+    chooses (pair_fitted_prox), on `count` fixed pairs: what one pair of the window gains."""
+    model.eval()
+    idx_all = np.random.default_rng(0).choice(len(pairs), size=min(count, len(pairs)), replace=False)
+    zero_sum = fit_sum = cnt = code_sq = 0.0
+    for i in range(0, len(idx_all), batch):
+        b = {k: v.to(DEVICE) for k, v in pairs.batch(idx_all[i:i + batch]).items()}
+        inp, depth = b["input"], b["depth"]
+        mask = (depth > 0).to(torch.float32)
+        env = model.features(inp)
+        prox = model.decode(env, inp.new_zeros(inp.shape[0], model.code_size))
+        pf, c = pair_fitted_prox(model, env, prox, b, a, args)
+        zero_sum += float(((depth_of_prox(prox[0], a) - depth).abs() * mask).sum())
+        fit_sum += float(((depth_of_prox(pf[0][:, None], a) - depth).abs() * mask).sum())
+        cnt += float(mask.sum())
+        code_sq += float(c.pow(2).sum())
+    model.train()
+    return {"pair_zero_mae": zero_sum / cnt, "pair_fit_mae": fit_sum / cnt,
+            "pair_code_rms": math.sqrt(code_sq / (len(idx_all) * model.code_size))}
 
 
 @torch.no_grad()
@@ -485,6 +526,17 @@ def main(argv=None):
     ap.add_argument("--fit-huber", type=float, default=0.002, help="v3: Huber threshold of the fit (proximity)")
     ap.add_argument("--fit-weight", type=float, default=1.0, help="v3: weight of the fitted-code term")
     ap.add_argument("--basis-lr-mult", type=float, default=10.0, help="v3: learning-rate factor of the new basis convs")
+    ap.add_argument("--pairs", default="", help="v3/v4: shard folders of rendered scenes (crop probability 0) whose "
+                    "view pairs add the photometric objective: the code fitted by the runtime's photometric factor "
+                    "(weights_tools/factors.py), and the error at it (ARCHITECTURE.md)")
+    ap.add_argument("--val-pairs", default="", help="held-out pair folder: validation reports the depth MAE at code 0 "
+                    "and at the photometrically fitted code, and best.pt keeps the lowest of the latter")
+    ap.add_argument("--pair-batch", type=int, default=4)
+    ap.add_argument("--pair-weight", type=float, default=1.0)
+    ap.add_argument("--pair-prior", type=float, default=1.0, help="the zero-code prior of the pair fit (the window's)")
+    ap.add_argument("--pair-huber", type=float, default=0.1, help="its photometric Huber threshold (the window's)")
+    ap.add_argument("--pair-step", type=int, default=2, help="its grid spacing at level 0")
+    ap.add_argument("--pair-iterations", type=int, default=3)
     args = ap.parse_args(argv)
     if args.ship:
         torch.set_num_threads(args.threads)
@@ -502,8 +554,9 @@ def main(argv=None):
 
     train_specs = [parse_train(t) for t in args.train]  # (folder, weight, max_subfolders)
     try:
-        leak = check_provenance([(folder, subs) for folder, _, subs in train_specs], args.val,
-                                args.holdout + extra_val_sources(args.val_extra))
+        checked = [(folder, subs) for folder, _, subs in train_specs] + ([(args.pairs, 0)] if args.pairs else [])
+        leak = check_provenance(checked, args.val,
+                                args.holdout + extra_val_sources(args.val_extra + ([args.val_pairs] if args.val_pairs else [])))
     except LeakError as e:
         raise SystemExit(str(e))
     if leak["unchecked"]:
@@ -524,6 +577,12 @@ def main(argv=None):
     print(f"loaded {[len(s) for s in sets]} training samples (weights {probs.round(3).tolist()}), "
           f"{len(val)} validation (+ {[len(v) for v in extra_vals]}), in {time.time() - t0:.1f} s", flush=True)
     base = val_sparse_baseline(val, a)
+    if (args.pairs or args.val_pairs) and args.arch_version not in (3, 4):
+        ap.error("--pairs and --val-pairs need a code basis (--arch-version 3 or 4)")
+    pairs = ViewPairs(args.pairs, a, args.reproj_avg_px) if args.pairs else None
+    val_pairs = ViewPairs(args.val_pairs, a, args.reproj_avg_px) if args.val_pairs else None
+    if pairs or val_pairs:
+        print(f"pairs: {len(pairs) if pairs else 0} for training, {len(val_pairs) if val_pairs else 0} held out", flush=True)
 
     v3 = args.arch_version == 3
     v4 = args.arch_version == 4
@@ -602,13 +661,14 @@ def main(argv=None):
     trw = csv.writer(trf)
     if tr_new:
         trw.writerow(["step", "elapsed_s", "lr", "loss", "nll", "nll0", "nll1", "nll2", "kl", "nll0_zero",
-                      "nll_per_px", "nll0_zero_per_px", "samples_per_s", "fit", "l1"])
+                      "nll_per_px", "nll0_zero_per_px", "samples_per_s", "fit", "l1", "pair"])
     va_new = not (args.resume and os.path.exists(va_path))
     vaf = open(va_path, "w" if va_new else "a", newline="")
     vaw = csv.writer(vaf)
     if va_new:
         vaw.writerow(["step", "elapsed_s", "samples", "val_mae", "val_rmse", "val_absrel", "val_nll0_per_px",
-                      "sparse_mae", "interp_mae", "oracle_mae", "edge_mae", "edge_interp_mae"])
+                      "sparse_mae", "interp_mae", "oracle_mae", "edge_mae", "edge_interp_mae", "pair_zero_mae",
+                      "pair_fit_mae", "pair_code_rms"])
     ve_path = os.path.join(args.out, "val_extra.csv")
     vef = open(ve_path, "w" if not (args.resume and os.path.exists(ve_path)) else "a", newline="")
     vew = csv.writer(vef)
@@ -617,11 +677,14 @@ def main(argv=None):
 
     def do_val():
         r = validate(model, val, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
+        if val_pairs is not None:
+            r.update(validate_pairs(model, val_pairs, a, args))
         oracle = r.get("val_oracle_mae", float("nan"))
         vaw.writerow([state["step"], f"{state['elapsed']:.1f}", state["samples"], f"{r['val_mae']:.5f}",
                       f"{r['val_rmse']:.5f}", f"{r['val_absrel']:.5f}", f"{r['val_nll0_per_px']:.5f}",
                       f"{base['sparse_mae']:.5f}", f"{r['val_interp_mae']:.5f}", f"{oracle:.5f}",
-                      f"{r['val_edge_mae']:.5f}", f"{r['val_edge_interp_mae']:.5f}"])
+                      f"{r['val_edge_mae']:.5f}", f"{r['val_edge_interp_mae']:.5f}",
+                      *(f"{r.get(k, float('nan')):.5f}" for k in ("pair_zero_mae", "pair_fit_mae", "pair_code_rms"))])
         vaf.flush()
         ratios = [r["val_mae"] / r["val_interp_mae"]]
         for folder, v in zip(args.val_extra, extra_vals):
@@ -634,7 +697,10 @@ def main(argv=None):
         vef.flush()
         # v3 is kept by the mean of the code-0 and the oracle MAE: single view needs the first,
         # the window optimisation the second.
-        if v3 or v4:
+        if val_pairs is not None:
+            # What the window does with the code: the held-out pairs' error at the fitted code.
+            score = r["pair_fit_mae"]
+        elif v3 or v4:
             score = 0.5 * (r["val_mae"] + oracle)
         elif extra_vals:
             score = float(np.mean(ratios))
@@ -643,6 +709,9 @@ def main(argv=None):
         if score < state["best_val_mae"]:
             state["best_val_mae"], state["best_step"] = score, state["step"]
             save_ckpt(best_path, model, None, state, args)
+        if val_pairs is not None:
+            print(f"[val] pairs: MAE at code 0 {r['pair_zero_mae']:.4f} m, at the photometric fit {r['pair_fit_mae']:.4f} "
+                  f"({r['pair_fit_mae'] / r['pair_zero_mae']:.4f}x), its codes' rms {r['pair_code_rms']:.3f}", flush=True)
         if v3 or v4:
             print(f"[val] oracle MAE {oracle:.4f} m ({oracle / r['val_mae']:.3f} of code 0), fitted codes' rms "
                   f"{r['val_code_rms']:.3f}", flush=True)
@@ -714,6 +783,21 @@ def main(argv=None):
         if args.l1_weight > 0 and zero0 is not None:
             l1 = l1_depth_term(zero0, depth, mask, depth_edge_weights(depth, mask, args.edge_weight), a)
             total = total + args.l1_weight * l1
+        pair_term = torch.zeros(())
+        if pairs is not None:
+            # The photometric objective: view i's error at the code its photometric factor against
+            # view j chooses, in the fitted-code term's units.
+            pb = pairs.batch(rng.integers(0, len(pairs), args.pair_batch))
+            pinp, pdepth, pmask = augment(pb["input"], pb["depth"], a, rng, args, pair=pb)
+            pb = {k: v.to(DEVICE) for k, v in pb.items()}
+            pinp, pdepth, pmask = pinp.to(DEVICE), pdepth.to(DEVICE), pmask.to(DEVICE)
+            penv = model.features(pinp)
+            pprox = model.decode(penv, pinp.new_zeros(pinp.shape[0], model.code_size))
+            pfit, _ = pair_fitted_prox(model, penv, pprox, pb, a, args)
+            pgts, pmasks = gt_pyramid(prox_of_depth(pdepth, pmask, a), pmask, LEVELS)
+            for p, lb, g, m in zip(pfit, [penv[k] for k in model.logb_names], pgts, pmasks):
+                pair_term = pair_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / pinp.shape[0]
+            total = total + args.pair_weight * pair_term
         opt.zero_grad(set_to_none=True)
         total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=1e5)
@@ -729,17 +813,18 @@ def main(argv=None):
         npx0 = float(masks[0].sum()) / args.batch
         # Logging only: detached, so that float() does not warn about tensors that require grad.
         parts = {k: v.detach() if torch.is_tensor(v) else v for k, v in parts.items()}
-        nz, fit_term, l1 = nz.detach(), fit_term.detach(), l1.detach()
+        nz, fit_term, l1, pair_term = nz.detach(), fit_term.detach(), l1.detach(), pair_term.detach()
         trw.writerow([state["step"], f"{state['elapsed']:.2f}", f"{lr:.3e}", f"{float(total.detach()):.2f}",
                       f"{float(parts['nll']):.2f}", f"{float(parts['nll0']):.2f}", f"{float(parts['nll1']):.2f}",
                       f"{float(parts['nll2']):.2f}", f"{float(parts['kl']):.3f}", f"{float(nz):.2f}",
                       f"{float(parts['nll']) / max(npx, 1):.4f}", f"{float(nz) / max(npx0, 1):.4f}",
-                      f"{args.batch / dt:.2f}", f"{float(fit_term):.2f}", f"{float(l1):.2f}"])
+                      f"{args.batch / dt:.2f}", f"{float(fit_term):.2f}", f"{float(l1):.2f}", f"{float(pair_term):.2f}"])
         if state["step"] % 10 == 0:
             trf.flush()
             print(f"step {state['step']} {state['elapsed']:.0f}s lr {lr:.2e} nll/px "
                   f"{float(parts['nll']) / max(npx, 1):.3f} zero-code nll0/px {float(nz) / max(npx0, 1):.3f} "
-                  f"kl {float(parts['kl']):.2f} fit {float(fit_term):.1f} l1 {float(l1):.1f} {args.batch / dt:.2f} samples/s", flush=True)
+                  f"kl {float(parts['kl']):.2f} fit {float(fit_term):.1f} l1 {float(l1):.1f} pair {float(pair_term):.1f} "
+                  f"{args.batch / dt:.2f} samples/s", flush=True)
         now = time.time()
         if now - last_val >= args.val_every:
             do_val()

@@ -1,0 +1,248 @@
+#!/usr/bin/env python3
+"""The runtime's photometric factor in PyTorch, and the code fit that uses it in training.
+
+[code-authority] item 2: train the code basis for what the window optimiser sees. Between two views
+of a rendered scene with exact poses, the code of view i is fitted by a few Gauss-Newton steps on
+the runtime's own photometric factor (wgsl/optim/photometric.wgsl with wgsl/optim/warp.wgsl), and
+training takes the depth loss at that code. The formulas are the kernel's, term for term:
+
+    p = p0(x) + B(x) c,  d = a/p - a,  Y = R_ji d K^-1 (x, 1) + t_ji,  x' = pi(Y),
+    e = I_i(x) - I_j(x')  (bilinear),  s = de/dp = (grad I_j(x') . dx'/dd) a / p^2,
+    w = weight x Huber min(1, delta / |e|),  row = s B(x),
+
+on the grid of spacing `step` starting at step / 2. A sample whose proximity is outside (0, 1],
+whose warp lands behind the camera or outside the bilinear interior of I_j has w = 0. The image
+level (I, dI/du, dI/dv) is sobel.wgsl's: clamped borders, gradients / 8.
+
+`tests/fixtures/photometric_twin.safetensors` (make_fixtures.py) holds this module's residuals,
+rows and weights on random inputs; tests/photometric_twin.rs holds the WGSL kernel and its Rust
+reference to them.
+"""
+from __future__ import annotations
+
+import glob
+import os
+from typing import Dict, List, Sequence, Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def image_level(gray: torch.Tensor) -> torch.Tensor:
+    """[N, H, W] -> [N, 3, H, W] = (I, dI/du, dI/dv), sobel.wgsl's 3x3 Sobel / 8 with clamped borders."""
+    g = F.pad(gray[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
+    gx = (g[:, :-2, 2:] + 2 * g[:, 1:-1, 2:] + g[:, 2:, 2:]) - (g[:, :-2, :-2] + 2 * g[:, 1:-1, :-2] + g[:, 2:, :-2])
+    gy = (g[:, 2:, :-2] + 2 * g[:, 2:, 1:-1] + g[:, 2:, 2:]) - (g[:, :-2, :-2] + 2 * g[:, :-2, 1:-1] + g[:, :-2, 2:])
+    return torch.stack([gray, gx / 8.0, gy / 8.0], dim=1)
+
+
+def bilinear(img: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """img [N, C, H, W] sampled at uv [N, S, 2] (pixels) as photometric.wgsl's `bilinear`: [N, C, S].
+    uv is clamped into the interior first, so that samples outside read something finite (their
+    weight is 0)."""
+    n, c, h, w = img.shape
+    x = uv[..., 0].clamp(0.0, w - 1.001)
+    y = uv[..., 1].clamp(0.0, h - 1.001)
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    i = (y0 * w + x0).long()[:, None].expand(n, c, -1)
+    flat = img.reshape(n, c, h * w)
+    at = lambda k: flat.gather(2, i + k)
+    top = at(0) + (at(1) - at(0)) * fx
+    bot = at(w) + (at(w + 1) - at(w)) * fx
+    return top + (bot - top) * fy
+
+
+def sample_grid(h: int, w: int, step: int, device=None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """sample_grid.wgsl's pixels: (u, v) = (step / 2 + k step) in raster order, as flat [S] tensors."""
+    us = torch.arange(step // 2, w, step, device=device, dtype=torch.float32)
+    vs = torch.arange(step // 2, h, step, device=device, dtype=torch.float32)
+    v, u = torch.meshgrid(vs, us, indexing="ij")
+    return u.reshape(-1), v.reshape(-1)
+
+
+def warp(u: torch.Tensor, v: torch.Tensor, p: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor,
+         intrinsics: torch.Tensor, a: float) -> Dict[str, torch.Tensor]:
+    """warp.wgsl's `warp` for pixels (u, v) [S] at proximities p [N, S]; rot [N, 3, 3] = R_ji,
+    trans [N, 3] = t_ji, intrinsics [N, 4] = (fx, fy, cx, cy). Returns uv [N, S, 2], duv_dd
+    [N, S, 2] and ok [N, S]."""
+    fx, fy, cx, cy = (intrinsics[:, k:k + 1] for k in range(4))
+    ray = torch.stack([(u[None] - cx) / fx, (v[None] - cy) / fy, torch.ones_like(p)], dim=-1)  # [N, S, 3]
+    r_ray = ray @ rot.transpose(1, 2)
+    d = a / p - a
+    y = d[..., None] * r_ray + trans[:, None]
+    ok = (p > 0) & (p <= 1) & (y[..., 2] > 1e-6)
+    iz = 1.0 / torch.where(ok, y[..., 2], torch.ones_like(p))
+    uv = torch.stack([fx * y[..., 0] * iz + cx, fy * y[..., 1] * iz + cy], dim=-1)
+    duv_dd = torch.stack([fx * iz * (r_ray[..., 0] - y[..., 0] * iz * r_ray[..., 2]),
+                          fy * iz * (r_ray[..., 1] - y[..., 1] * iz * r_ray[..., 2])], dim=-1)
+    return {"uv": uv, "duv_dd": duv_dd, "ok": ok}
+
+
+def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor, u: torch.Tensor,
+                v: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
+                huber: float, weight: float) -> Dict[str, torch.Tensor]:
+    """The photometric factor at the grid pixels (u, v) [S]: level_i, level_j [N, 3, H, W] image levels,
+    prox [N, S] keyframe i's proximity at those pixels. Returns e, s = de/dp and w [N, S] (0 where not
+    valid; w not differentiable, as the Gauss-Newton's Huber weights) and valid [N, S]."""
+    h, w_img = level_i.shape[2:]
+    wp = warp(u, v, prox, rot, trans, intrinsics, a)
+    uv = wp["uv"]
+    valid = wp["ok"] & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & (uv[..., 0] < w_img - 1) & (uv[..., 1] < h - 1)
+    pix = (v * w_img + u).long()
+    i_i = level_i[:, 0].reshape(level_i.shape[0], -1)[:, pix]
+    s_j = bilinear(level_j, uv)
+    zero = torch.zeros_like(prox)
+    e = torch.where(valid, i_i - s_j[:, 0], zero)
+    grad_dot = s_j[:, 1] * wp["duv_dd"][..., 0] + s_j[:, 2] * wp["duv_dd"][..., 1]
+    safe_p = torch.where(valid, prox, torch.ones_like(prox))
+    s = torch.where(valid, grad_dot * a / (safe_p * safe_p), zero)
+    n = e.detach().abs()
+    w = torch.where(valid, torch.where(n <= huber, torch.ones_like(n), huber / n.clamp_min(1e-30)) * weight, zero)
+    return {"e": e, "s": s, "w": w, "valid": valid}
+
+
+def fit_code_photometric(prox0: torch.Tensor, basis: torch.Tensor, gray_i: torch.Tensor, gray_j: torch.Tensor,
+                         rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
+                         prior: float = 1.0, mu: float = 1e-3, step: int = 2, iterations: int = 3,
+                         huber: float = 0.1, weight: float = 1.0) -> torch.Tensor:
+    """Keyframe i's code after `iterations` Gauss-Newton steps from 0 on the photometric factor
+    against j and the zero-code prior prior |c|^2 / 2, damped by mu I, as the window optimiser does
+    (GaussNewtonOptions' defaults; no step control). prox0 [N, H, W], basis [N, K, H, W], gray [N, H, W].
+    As DSO's rule fixes them, the samples are those valid at code 0. Differentiable in prox0 and the
+    basis (the Huber weights are not)."""
+    n, k, h, w_img = basis.shape
+    u, v = sample_grid(h, w_img, step, prox0.device)
+    pix = (v * w_img + u).long()
+    p0 = prox0.reshape(n, -1)[:, pix]
+    b = basis.reshape(n, k, -1)[:, :, pix]  # [N, K, S]
+    level_i, level_j = image_level(gray_i), image_level(gray_j)
+    c = prox0.new_zeros(n, k)
+    keep = None
+    eye = torch.eye(k, dtype=prox0.dtype, device=prox0.device)
+    for _ in range(iterations):
+        p = p0 + (b * c[:, :, None]).sum(1)
+        f = photometric(level_i, level_j, p, u, v, rot, trans, intrinsics, a, huber, weight)
+        keep = f["valid"] if keep is None else keep
+        wk = f["w"] * (keep & f["valid"])
+        rows = b * f["s"][:, None]  # [N, K, S]
+        hess = (rows * wk[:, None]) @ rows.transpose(1, 2) + (prior + mu) * eye
+        grad = (rows * (wk * f["e"])[:, None]).sum(2) + prior * c
+        c = c - torch.linalg.solve(hess, grad[..., None])[..., 0]
+    return c
+
+
+class ViewPairs:
+    """Pairs of views of one scene for the photometric code fit: every shard folder under `folder`
+    (one per `codemapping synth` scene, made with `--crop-probability 0`, so that both views have the
+    scene's intrinsics, as the runtime's pair has) with the poses of its provenance source
+    (7-Scenes layout, camera-to-world). Pairs are the samples whose frames are `gaps` apart, both
+    ways round: `eval --multiview --stride 2` puts a window's neighbours 2-6 frames apart."""
+
+    def __init__(self, folder: str, avg_depth: float, reproj_avg_px: float, gaps: Sequence[int] = (2, 4, 6)):
+        from provenance import read_provenance, shard_folders
+        from shards import ShardSet
+
+        inputs, depths, intr, poses = [], [], [], []
+        self.pairs: List[Tuple[int, int]] = []
+        base = 0
+        for f in shard_folders(folder):
+            s = ShardSet(f, avg_depth=avg_depth, reproj_avg_px=reproj_avg_px, width=256, height=192)
+            if float(s.metadata.get("crop_probability", 1.0)) != 0.0:
+                raise SystemExit(f"{f}: pair shards need --crop-probability 0 (a pair shares its intrinsics)")
+            prov = read_provenance(f)
+            if not prov:
+                raise SystemExit(f"{f}: no provenance source, so no poses for the pairs")
+            files = sorted(glob.glob(os.path.join(prov["source"], "frame-*.pose.txt")))
+            arrays = [s.read(i) for i in range(len(s.files))]
+            frames = np.concatenate([a["frame_index"] for a in arrays]).astype(np.int64)
+            inputs += [a["input"] for a in arrays]
+            depths += [a["depth"] for a in arrays]
+            intr += [a["intrinsics"].astype(np.float32) for a in arrays]
+            for fi in frames:
+                poses.append(np.loadtxt(files[fi]).reshape(4, 4))
+            for x in range(len(frames)):
+                for y in range(len(frames)):
+                    if abs(int(frames[x]) - int(frames[y])) in gaps:
+                        self.pairs.append((base + x, base + y))
+            base += len(frames)
+        if not self.pairs:
+            raise SystemExit(f"{folder}: no pairs of frames {list(gaps)} apart")
+        self.input = np.concatenate(inputs)
+        d = np.concatenate(depths).astype(np.float32)
+        self.depth = np.where(np.isfinite(d) & (d > 0) & (d < 60.0), d, 0).astype(np.float32)
+        self.intrinsics = np.concatenate(intr)
+        self.poses = np.stack(poses)
+        self.folder = folder
+
+    def __len__(self):
+        return len(self.pairs)
+
+    def batch(self, idx) -> Dict[str, torch.Tensor]:
+        """Pairs `idx`: view i's input [N, 5, H, W] and depth [N, 1, H, W], view j's gray [N, H, W],
+        T_ji as rot [N, 3, 3] and trans [N, 3], and the intrinsics [N, 4]."""
+        i = np.array([self.pairs[k][0] for k in idx])
+        j = np.array([self.pairs[k][1] for k in idx])
+        t_ji = np.linalg.inv(self.poses[j]) @ self.poses[i]
+        return {
+            "input": torch.from_numpy(self.input[i].astype(np.float32)),
+            "depth": torch.from_numpy(self.depth[i]),
+            "gray_j": torch.from_numpy(self.input[j][:, 0].astype(np.float32)),
+            "rot": torch.from_numpy(t_ji[:, :3, :3].astype(np.float32)),
+            "trans": torch.from_numpy(t_ji[:, :3, 3].astype(np.float32)),
+            "intrinsics": torch.from_numpy(self.intrinsics[i]),
+        }
+
+
+def write_fixture(path: str, seed: int = 11) -> None:
+    """tests/fixtures/photometric_twin.safetensors: this module's image levels, residuals, rows and
+    weights (float64, stored f32) on random smooth images, proximities, basis, code and pose."""
+    import math
+
+    from safetensors.torch import save_file
+
+    g = torch.Generator().manual_seed(seed)
+    rnd = lambda *shape: torch.rand(*shape, generator=g, dtype=torch.float64)
+    h, w, nc, step = 24, 37, 8, 2
+    y, x = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+
+    def smooth():
+        a, b, c, d = (0.02 + 0.18 * rnd(2)).tolist() + (6 * rnd(2)).tolist()
+        return 0.5 + 0.25 * torch.sin(a * x + c) * torch.cos(b * y + d) + 0.1 * torch.sin(0.37 * x + 0.11 * y) + 0.02 * rnd(h, w)
+
+    gray_i, gray_j = smooth(), smooth()
+    p0 = 0.3 + 0.4 * rnd(h, w)
+    jac = 0.02 * rnd(nc, h, w) - 0.01
+    code = 2 * rnd(nc) - 1
+    axis = 2 * rnd(3) - 1
+    axis = axis / axis.norm()
+    angle = 0.01 + 0.04 * float(rnd(1))
+    kx = torch.tensor([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]], dtype=torch.float64)
+    rot = torch.eye(3, dtype=torch.float64) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
+    trans = 0.1 * rnd(3) - 0.05
+    intrinsics = torch.tensor([0.8 * w, 0.8 * w, w / 2 - 0.3, h / 2 + 0.2], dtype=torch.float64)
+    a, huber, weight = 2.0, 0.05, 1.5
+    li, lj = image_level(gray_i[None]), image_level(gray_j[None])
+    u, v = sample_grid(h, w, step)
+    u, v = u.double(), v.double()
+    pix = (v * w + u).long()
+    p = (p0.reshape(-1) + (jac.reshape(nc, -1) * code[:, None]).sum(0))[pix]
+    f = photometric(li, lj, p[None], u, v, rot[None], trans[None], intrinsics[None], a, huber, weight)
+    rows = (f["s"][0][:, None] * jac.reshape(nc, -1)[:, pix].T)
+    t = lambda z: z.float().contiguous()
+    save_file({
+        "gray_i": t(gray_i), "gray_j": t(gray_j), "p0": t(p0), "jac": t(jac), "code": t(code),
+        "rt": t(torch.cat([rot, trans[:, None]], dim=1)), "intrinsics": t(intrinsics),
+        "params": t(torch.tensor([a, huber, weight, step], dtype=torch.float64)),
+        "level_i": t(li[0]), "level_j": t(lj[0]), "res": t(f["e"][0]), "wts": t(f["w"][0]), "rows": t(rows),
+    }, path, metadata={"generator": "weights_tools/factors.py --fixture", "seed": str(seed)})
+    print(f"wrote {path}: {int(f['valid'].sum())} of {pix.numel()} samples valid")
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--fixture", required=True, help="write the parity fixture here")
+    write_fixture(ap.parse_args().fixture)
