@@ -193,6 +193,9 @@ pub struct EvalArgs {
     /// Weight of the zero-code prior.
     #[arg(long, value_name = "W", allow_negative_numbers = true)]
     pub prior: Option<f32>,
+    /// Huber threshold of the photometric residual (intensity in [0, 1]).
+    #[arg(long, value_name = "DELTA", allow_negative_numbers = true)]
+    pub photometric_huber: Option<f32>,
     /// The factors used (the per-factor ablation) [default: all three]
     #[arg(long, value_enum, value_delimiter = ',')]
     pub factors: Option<Vec<Factor>>,

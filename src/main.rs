@@ -301,7 +301,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -309,6 +309,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     if let Some(p) = prior.filter(|p| !(p.is_finite() && *p > 0.0)) {
         return Err(Error::invalid("--prior", format!("{p}: the zero-code prior's weight must be a positive number")));
+    }
+    if let Some(h) = photometric_huber.filter(|h| !(h.is_finite() && *h > 0.0)) {
+        return Err(Error::invalid("--photometric-huber", format!("{h}: the Huber threshold must be a positive number")));
     }
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
@@ -329,6 +332,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     if let Some(p) = prior {
         mv.gauss_newton.prior = p;
+    }
+    if let Some(h) = photometric_huber {
+        mv.gauss_newton.huber_delta = h;
     }
     if let Some(list) = &factors {
         // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
@@ -380,6 +386,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         obj["iterations"] = serde_json::json!(mv.iterations);
         obj["photometric_step"] = serde_json::json!(mv.gauss_newton.photometric_step);
         obj["prior"] = serde_json::json!(mv.gauss_newton.prior);
+        obj["photometric_huber"] = serde_json::json!(mv.gauss_newton.huber_delta);
     }
     if json {
         println!("{obj}");
