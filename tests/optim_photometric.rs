@@ -381,10 +381,13 @@ fn the_training_twin_matches_the_kernel() {
     assert!(valid > n * 3 / 4, "only {valid} of {n} twin samples valid");
     for (who, (g_rows, g_res, g_wts)) in [("reference", (r_rows, r_res, r_wts)), ("kernel", gpu)] {
         assert_eq!((g_res.len(), g_rows.len()), (n, n * nc), "{who}: sample count");
-        let same_validity = (0..n).all(|s| (g_wts[s] > 0.0) == (t_wts[s] > 0.0));
-        assert!(same_validity, "{who}: the twin's valid samples differ");
-        assert_close(&format!("{who} residuals"), &g_res, &t_res, 1e-3);
-        assert_close(&format!("{who} weights"), &g_wts, &t_wts, 1e-3);
-        assert_close(&format!("{who} rows"), &g_rows, &t_rows, 1e-3);
+        // f32 against f64 warps: validity may differ only for a sample within rounding of the border.
+        let differ = (0..n).filter(|&s| (g_wts[s] > 0.0) != (t_wts[s] > 0.0)).count();
+        assert!(differ <= 1, "{who}: {differ} samples differ in validity from the twin's");
+        let both: Vec<usize> = (0..n).filter(|&s| g_wts[s] > 0.0 && t_wts[s] > 0.0).collect();
+        let pick = |v: &[f32], stride: usize| -> Vec<f32> { both.iter().flat_map(|&s| v[s * stride..(s + 1) * stride].to_vec()).collect() };
+        assert_close(&format!("{who} residuals"), &pick(&g_res, 1), &pick(&t_res, 1), 1e-3);
+        assert_close(&format!("{who} weights"), &pick(&g_wts, 1), &pick(&t_wts, 1), 1e-3);
+        assert_close(&format!("{who} rows"), &pick(&g_rows, nc), &pick(&t_rows, nc), 1e-3);
     }
 }

@@ -15,7 +15,7 @@ whose warp lands behind the camera or outside the bilinear interior of I_j has w
 level (I, dI/du, dI/dv) is sobel.wgsl's: clamped borders, gradients / 8.
 
 `tests/fixtures/photometric_twin.safetensors` (make_fixtures.py) holds this module's residuals,
-rows and weights on random inputs; tests/photometric_twin.rs holds the WGSL kernel and its Rust
+rows and weights on random inputs; tests/optim_photometric.rs holds the WGSL kernel and its Rust
 reference to them.
 """
 from __future__ import annotations

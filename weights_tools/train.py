@@ -39,6 +39,14 @@ is fitted to the ground truth at level 0 (Huber IRLS with the zero-code prior, -
 every level. Validation adds the MAE at that fitted code (the oracle), and best.pt keeps the lowest
 mean of the code-0 and oracle MAE.
 
+With --pairs (v3/v4; [code-authority] item 2) each step also draws --pair-batch view pairs of rendered
+scenes (factors.ViewPairs: frames 2, 4 or 6 apart, exact poses, no flips, the same brightness and
+scale change for both views), fits view i's code by the runtime's photometric factor against view j
+(factors.fit_code_photometric: --pair-iterations Gauss-Newton steps from code 0 at level 0, every
+--pair-step pixels, --pair-prior, --pair-huber) and adds --pair-weight x the error at that code at every
+level. With --val-pairs, validation reports the held-out pairs' MAE at code 0 and at that code, and
+best.pt keeps the lowest of the latter.
+
 Adam; learning rate: linear warm-up over --warmup steps, then cosine decay from --lr to --lr-min over
 the wall-time budget (--minutes; the schedule follows elapsed training time, so a resumed run continues
 where it stopped). Validation every --val-every seconds: MAE in metres of the zero-code level-0 prediction
@@ -528,7 +536,7 @@ def main(argv=None):
     ap.add_argument("--basis-lr-mult", type=float, default=10.0, help="v3: learning-rate factor of the new basis convs")
     ap.add_argument("--pairs", default="", help="v3/v4: shard folders of rendered scenes (crop probability 0) whose "
                     "view pairs add the photometric objective: the code fitted by the runtime's photometric factor "
-                    "(weights_tools/factors.py), and the error at it (ARCHITECTURE.md)")
+                    "(weights_tools/factors.py), and the error at it (MODEL_CARD.md, session 11)")
     ap.add_argument("--val-pairs", default="", help="held-out pair folder: validation reports the depth MAE at code 0 "
                     "and at the photometrically fitted code, and best.pt keeps the lowest of the latter")
     ap.add_argument("--pair-batch", type=int, default=4)
