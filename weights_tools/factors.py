@@ -14,7 +14,7 @@ on the grid of spacing `step` starting at step / 2. A sample whose proximity is 
 whose warp lands behind the camera or outside the bilinear interior of I_j has w = 0. The image
 level (I, dI/du, dI/dv) is sobel.wgsl's: clamped borders, gradients / 8.
 
-`tests/fixtures/photometric_twin.safetensors` (make_fixtures.py) holds this module's residuals,
+`tests/fixtures/photometric_twin.safetensors` (`factors.py --fixture`) holds this module's residuals,
 rows and weights on random inputs; tests/optim_photometric.rs holds the WGSL kernel and its Rust
 reference to them.
 """
