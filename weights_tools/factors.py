@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import glob
 import os
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, Iterator, List, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -103,15 +103,15 @@ def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor
     return {"e": e, "s": s, "w": w, "valid": valid}
 
 
-def fit_code_photometric(prox0: torch.Tensor, basis: torch.Tensor, gray_i: torch.Tensor, gray_j: torch.Tensor,
-                         rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
-                         prior: float = 1.0, mu: float = 1e-3, step: int = 2, iterations: int = 3,
-                         huber: float = 0.1, weight: float = 1.0) -> torch.Tensor:
-    """Keyframe i's code after `iterations` Gauss-Newton steps from 0 on the photometric factor
-    against j and the zero-code prior prior |c|^2 / 2, damped by mu I, as the window optimiser does
-    (GaussNewtonOptions' defaults; no step control). prox0 [N, H, W], basis [N, K, H, W], gray [N, H, W].
-    As DSO's rule fixes them, the samples are those valid at code 0. Differentiable in prox0 and the
-    basis (the Huber weights are not)."""
+def photometric_gauss_newton(prox0: torch.Tensor, basis: torch.Tensor, gray_i: torch.Tensor, gray_j: torch.Tensor,
+                             rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
+                             prior: float = 1.0, mu: float = 1e-3, step: int = 2, iterations: int = 3,
+                             huber: float = 0.1, weight: float = 1.0) -> Iterator[torch.Tensor]:
+    """Keyframe i's code after each of `iterations` Gauss-Newton steps from 0 on the photometric
+    factor against j and the zero-code prior prior |c|^2 / 2, damped by mu I, as the window optimiser
+    does (GaussNewtonOptions' defaults; no step control). prox0 [N, H, W], basis [N, K, H, W], gray
+    [N, H, W]. As DSO's rule fixes them, the samples are those valid at code 0. Differentiable in
+    prox0 and the basis (the Huber weights are not)."""
     n, k, h, w_img = basis.shape
     u, v = sample_grid(h, w_img, step, prox0.device)
     pix = (v * w_img + u).long()
@@ -130,8 +130,15 @@ def fit_code_photometric(prox0: torch.Tensor, basis: torch.Tensor, gray_i: torch
         hess = (rows * wk[:, None]) @ rows.transpose(1, 2) + (prior + mu) * eye
         grad = (rows * (wk * f["e"])[:, None]).sum(2) + prior * c
         c = c - torch.linalg.solve(hess, grad[..., None])[..., 0]
-    return c
+        yield c
 
+
+def fit_code_photometric(prox0: torch.Tensor, basis: torch.Tensor, *args, **kwargs) -> torch.Tensor:
+    """The code after the last step of photometric_gauss_newton (same arguments; code 0 for no step)."""
+    c = prox0.new_zeros(prox0.shape[0], basis.shape[1])
+    for c in photometric_gauss_newton(prox0, basis, *args, **kwargs):
+        pass
+    return c
 
 class ViewPairs:
     """Pairs of views of one scene for the photometric code fit: every shard folder under `folder`

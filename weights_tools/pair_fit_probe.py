@@ -3,9 +3,10 @@
 
 For `--count` fixed pairs of a ViewPairs folder (shards of rendered scenes, crop probability 0) and a
 v3/v4 runtime weights file: the photometric cost at the code fitted to the ground truth against code
-0's, then per Gauss-Newton step from code 0 (the window's prior and damping, the samples valid at code
-0 kept) the cost, the level-0 depth MAE against code 0's (mean of the pairs' ratios and pooled), and
-the code's norm; last, the cosine between the photometric code and the ground-truth one.
+0's, then per Gauss-Newton step from code 0 (factors.photometric_gauss_newton: the window's prior and
+damping, the samples valid at code 0 kept) the cost, the level-0 depth MAE against code 0's (mean of
+the pairs' ratios and pooled), and the code's norm; last, the cosine between the photometric code
+and the ground-truth one.
 
     python weights_tools/pair_fit_probe.py --weights FILE --pairs DIR [--huber 0.02] [--prior 1] [--gaps 2,4,6]
 """
@@ -15,7 +16,7 @@ import sys
 import numpy as np
 import torch
 
-from factors import ViewPairs, image_level, photometric, sample_grid
+from factors import ViewPairs, image_level, photometric, photometric_gauss_newton, sample_grid
 from model import CodeVAE, fit_code
 from train import depth_of_prox, load_runtime_weights, prox_of_depth
 
@@ -44,7 +45,6 @@ def main(argv=None):
         env = model.features(b["input"])
         p0 = model.decode(env, torch.zeros(n, model.code_size))[0][:, 0]
         basis = model.batch_jacobian(env)[0]
-        k = basis.shape[1]
         depth = b["depth"]
         mask = (depth > 0).float()
         u, v = sample_grid(192, 256, 2)
@@ -65,20 +65,16 @@ def main(argv=None):
             p = p0 + (basis * c[:, :, None, None]).sum(1)
             return ((depth_of_prox(p[:, None], a) - depth).abs() * mask).sum((1, 2, 3)) / mask.sum((1, 2, 3))
 
-        zero = torch.zeros(n, k)
+        zero = torch.zeros(n, basis.shape[1])
         keep = factor(zero)["valid"]
         c_gt = fit_code(basis, (prox_of_depth(depth, mask, a)[:, 0] - p0) * mask[:, 0], mask[:, 0], args.prior, 0.002)
         e0, m0 = cost(zero, keep), mae(zero)
         print("photometric cost at the ground-truth code / at code 0, per pair:", (cost(c_gt, keep) / e0).numpy().round(3))
         print(f"MAE at the ground-truth code / code 0: pooled {float(mae(c_gt).sum() / m0.sum()):.4f}")
-        c, eye = zero.clone(), torch.eye(k)
-        for step in range(args.steps):
-            f = factor(c)
-            w = f["w"] * (keep & f["valid"])
-            rows = basis.reshape(n, k, -1)[:, :, pix] * f["s"][:, None]
-            hess = (rows * w[:, None]) @ rows.transpose(1, 2) + (args.prior + 1e-3) * eye
-            grad = (rows * (w * f["e"])[:, None]).sum(2) + args.prior * c
-            c = c - torch.linalg.solve(hess, grad[..., None])[..., 0]
+        c = zero
+        steps = photometric_gauss_newton(p0, basis, b["input"][:, 0], b["gray_j"], b["rot"], b["trans"], b["intrinsics"],
+                                         a, prior=args.prior, iterations=args.steps, huber=args.huber)
+        for step, c in enumerate(steps):
             m = mae(c)
             print(f"step {step}: cost / cost at code 0 {float((cost(c, keep) / e0).mean()):.3f}, MAE / code 0's: mean "
                   f"{float((m / m0).mean()):.4f}, pooled {float(m.sum() / m0.sum()):.4f}; |c| {float(c.norm(dim=1).mean()):.3f}")

@@ -221,13 +221,27 @@ def extra_val_sources(folders) -> list:
     return out
 
 
+def prox_at_code(prox0, jac, c):
+    """The proximity at code c at every level, p_l = p0_l + J_l c (the decoder is affine in the code)."""
+    return [p[:, 0] + (j * c[:, :, None, None]).sum(1) for p, j in zip(prox0, jac)]
+
+
+def fitted_code_error(fitted, logb, gts, masks):
+    """The error at a fitted code, in the NLL's units: |p - p_gt| / b summed over every level's pixels,
+    per image (b not trained by it)."""
+    total = torch.zeros(())
+    for p, lb, g, m in zip(fitted, logb, gts, masks):
+        total = total + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / p.shape[0]
+    return total
+
+
 def fitted_prox(model: CodeVAE, env, prox0, prox_gt, mask, prior: float, huber: float):
     """v3's training objective: the code fitted per image to the ground truth at level 0 (robust, with
     the zero-code prior; model.fit_code), and the proximity it gives at every level (fine to coarse)."""
     jac = model.batch_jacobian(env)
     g0, m0 = prox_gt[:, 0], mask[:, 0]
     c = fit_code(jac[0], (g0 - prox0[0][:, 0]) * m0, m0, prior, huber)
-    return [p[:, 0] + (j * c[:, :, None, None]).sum(1) for p, j in zip(prox0, jac)], c
+    return prox_at_code(prox0, jac, c), c
 
 
 def pair_fitted_prox(model: CodeVAE, env, prox0, pair, a: float, args):
@@ -238,7 +252,7 @@ def pair_fitted_prox(model: CodeVAE, env, prox0, pair, a: float, args):
     c = fit_code_photometric(prox0[0][:, 0], jac[0], env[model.input_name][:, 0], pair["gray_j"], pair["rot"],
                              pair["trans"], pair["intrinsics"], a, prior=args.pair_prior, step=args.pair_step,
                              iterations=args.pair_iterations, huber=args.pair_huber)
-    return [p[:, 0] + (j * c[:, :, None, None]).sum(1) for p, j in zip(prox0, jac)], c
+    return prox_at_code(prox0, jac, c), c
 
 
 @torch.no_grad()
@@ -753,6 +767,7 @@ def main(argv=None):
         inp, depth = torch.cat(inps), torch.cat(deps)
         inp, depth, mask = (t.to(DEVICE) for t in augment(inp, depth, a, rng, args))
         prox_gt = prox_of_depth(depth, mask, a)
+        gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
         env = model.features(inp)
         logb = [env[k] for k in model.logb_names]
         nz = fit_term = l1 = torch.zeros(())
@@ -766,10 +781,8 @@ def main(argv=None):
                 # Fitted-code objective: NLL at code 0 (single view) + the error at the code fitted
                 # to the ground truth, in the same units (|p - p_gt| / b summed per image; b not
                 # trained by it), so the basis learns to span what the code-0 prediction misses.
-                gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
                 fitted, _ = fitted_prox(model, env, prox, prox_gt, mask, args.fit_prior, args.fit_huber)
-                for p, lb, g, m in zip(fitted, logb, gts, masks):
-                    fit_term = fit_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / inp.shape[0]
+                fit_term = fitted_code_error(fitted, logb, gts, masks)
                 total = args.zero_code_weight * total + args.fit_weight * fit_term
             if not v3:
                 zero0 = prox[0]
@@ -796,15 +809,14 @@ def main(argv=None):
             # The photometric objective: view i's error at the code its photometric factor against
             # view j chooses, in the fitted-code term's units.
             pb = pairs.batch(rng.integers(0, len(pairs), args.pair_batch))
-            pinp, pdepth, pmask = augment(pb["input"], pb["depth"], a, rng, args, pair=pb)
+            _, _, pmask = augment(pb["input"], pb["depth"], a, rng, args, pair=pb)  # in place
             pb = {k: v.to(DEVICE) for k, v in pb.items()}
-            pinp, pdepth, pmask = pinp.to(DEVICE), pdepth.to(DEVICE), pmask.to(DEVICE)
-            penv = model.features(pinp)
-            pprox = model.decode(penv, pinp.new_zeros(pinp.shape[0], model.code_size))
+            pmask = pmask.to(DEVICE)
+            penv = model.features(pb["input"])
+            pprox = model.decode(penv, pb["input"].new_zeros(args.pair_batch, model.code_size))
             pfit, _ = pair_fitted_prox(model, penv, pprox, pb, a, args)
-            pgts, pmasks = gt_pyramid(prox_of_depth(pdepth, pmask, a), pmask, LEVELS)
-            for p, lb, g, m in zip(pfit, [penv[k] for k in model.logb_names], pgts, pmasks):
-                pair_term = pair_term + ((p[:, None] - g).abs() * torch.exp(-lb.detach()) * m).sum() / pinp.shape[0]
+            pgts, pmasks = gt_pyramid(prox_of_depth(pb["depth"], pmask, a), pmask, LEVELS)
+            pair_term = fitted_code_error(pfit, [penv[k] for k in model.logb_names], pgts, pmasks)
             total = total + args.pair_weight * pair_term
         opt.zero_grad(set_to_none=True)
         total.backward()
@@ -816,7 +828,6 @@ def main(argv=None):
         state["elapsed"] += dt
         state["step"] += 1
         state["samples"] += args.batch
-        gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
         npx = sum(float(m.sum()) for m in masks) / args.batch
         npx0 = float(masks[0].sum()) / args.batch
         # Logging only: detached, so that float() does not warn about tensors that require grad.
