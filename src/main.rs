@@ -101,6 +101,14 @@ fn check_photometric_step(step: u32) -> Result<u32> {
     Ok(step)
 }
 
+/// An optional option that must be a finite number > 0 (`what` names it in the error).
+fn check_positive(flag: &str, value: Option<f32>, what: &str) -> Result<()> {
+    match value {
+        Some(v) if !(v.is_finite() && v > 0.0) => Err(Error::invalid(flag, format!("{v}: {what} must be a positive number"))),
+        _ => Ok(()),
+    }
+}
+
 fn bench_cmd(args: BenchArgs) -> Result<()> {
     let BenchArgs { json, profile, weights: weights_path, runs, photometric_step } = args;
     let photometric_step = check_photometric_step(photometric_step)?;
@@ -307,12 +315,8 @@ fn eval(args: EvalArgs) -> Result<()> {
     if slam.is_some() && !gates.is_empty() {
         return Err(Error::invalid("--gate", "applies to simulated points only, not with --slam"));
     }
-    if let Some(p) = prior.filter(|p| !(p.is_finite() && *p > 0.0)) {
-        return Err(Error::invalid("--prior", format!("{p}: the zero-code prior's weight must be a positive number")));
-    }
-    if let Some(h) = photometric_huber.filter(|h| !(h.is_finite() && *h > 0.0)) {
-        return Err(Error::invalid("--photometric-huber", format!("{h}: the Huber threshold must be a positive number")));
-    }
+    check_positive("--prior", prior, "the zero-code prior's weight")?;
+    check_positive("--photometric-huber", photometric_huber, "the Huber threshold")?;
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }

@@ -24,6 +24,11 @@ fn smooth_image(rng: &mut Rng, h: usize, w: usize) -> Vec<f32> {
         .collect()
 }
 
+/// The values of samples `at` of a per-sample buffer with `stride` values per sample.
+fn at_samples(v: &[f32], at: &[usize], stride: usize) -> Vec<f32> {
+    at.iter().flat_map(|&s| v[s * stride..(s + 1) * stride].to_vec()).collect()
+}
+
 fn small_motion(rng: &mut Rng) -> (Pose, Pose) {
     let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
     let axis = DVec3::new(rng.uniform(-1.0, 1.0) as f64, rng.uniform(-1.0, 1.0) as f64, rng.uniform(-1.0, 1.0) as f64).normalize();
@@ -94,7 +99,7 @@ fn photometric_factor_matches_reference() {
         let differ = (0..n).filter(|&p| (g_wts[p] > 0.0) != (r_wts[p] > 0.0)).count();
         assert!(both.len() > n / 2, "only {} of {n} samples valid", both.len());
         assert!(differ <= n / 500 + 1, "{differ} samples differ in validity");
-        let pick = |v: &[f32], stride: usize| -> Vec<f32> { both.iter().flat_map(|&p| v[p * stride..(p + 1) * stride].to_vec()).collect() };
+        let pick = |v: &[f32], stride: usize| at_samples(v, &both, stride);
         assert_close("residuals", &pick(&g_res, 1), &pick(&r_res, 1), 1e-3);
         assert_close("weights", &pick(&g_wts, 1), &pick(&r_wts, 1), 1e-3);
         assert_close("jacobian rows", &pick(&g_rows, nc), &pick(&r_rows, nc), 1e-3);
@@ -161,7 +166,7 @@ fn merged_pairs_match_the_sum_of_their_systems() {
             .collect();
         let both: Vec<usize> = (0..n).filter(|&s| valid_ref[s] == [true, true] && g_wts[s] > 0.0).collect();
         assert!(both.len() > n / 3, "only {} of {n} samples valid in both pairs", both.len());
-        let pick = |v: &[f32]| -> Vec<f32> { both.iter().map(|&s| v[s]).collect() };
+        let pick = |v: &[f32]| at_samples(v, &both, 1);
         assert_close("merged weights W", &pick(&g_wts), &pick(&r_wts), 1e-3);
         // G / W is ill-conditioned where W is small (a flat image gradient): compare G = (G / W) W.
         let g_of = |r: &[f32], wt: &[f32]| -> Vec<f32> { both.iter().map(|&s| r[s] * wt[s]).collect() };
@@ -385,7 +390,7 @@ fn the_training_twin_matches_the_kernel() {
         let differ = (0..n).filter(|&s| (g_wts[s] > 0.0) != (t_wts[s] > 0.0)).count();
         assert!(differ <= 1, "{who}: {differ} samples differ in validity from the twin's");
         let both: Vec<usize> = (0..n).filter(|&s| g_wts[s] > 0.0 && t_wts[s] > 0.0).collect();
-        let pick = |v: &[f32], stride: usize| -> Vec<f32> { both.iter().flat_map(|&s| v[s * stride..(s + 1) * stride].to_vec()).collect() };
+        let pick = |v: &[f32], stride: usize| at_samples(v, &both, stride);
         assert_close(&format!("{who} residuals"), &pick(&g_res, 1), &pick(&t_res, 1), 1e-3);
         assert_close(&format!("{who} weights"), &pick(&g_wts, 1), &pick(&t_wts, 1), 1e-3);
         assert_close(&format!("{who} rows"), &pick(&g_rows, nc), &pick(&t_rows, nc), 1e-3);
