@@ -318,8 +318,8 @@ pub fn time_tsdf_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Resu
 }
 
 /// Median milliseconds of one voxel-block integration of the [`time_tsdf_integrate`] depth map
-/// (2 cm voxels, 8 cm truncation) into a volume that already holds its blocks: the host's block
-/// search plus the kernel, record + submit + wait.
+/// (2 cm voxels, 8 cm truncation) into a volume that already holds its blocks: finding the blocks
+/// and updating them, record + submit + wait.
 pub fn time_tsdf_blocks_integrate(ctx: &GpuContext, warmup: usize, runs: usize) -> Result<f64> {
     use crate::fusion::{BlockConfig, BlockVolume, Sign};
     let mut volume = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.02, truncation: 0.08, max_blocks: 32768 })?;
@@ -327,5 +327,7 @@ pub fn time_tsdf_blocks_integrate(ctx: &GpuContext, warmup: usize, runs: usize) 
     let host: Vec<f32> = (0..256 * 192).map(|i| 1.0 + 2.0 * (i % 256) as f32 / 255.0).collect();
     let depth = crate::gpu::Tensor::upload(ctx, crate::gpu::Shape::new(1, 1, 192, 256), &host)?;
     let gray = crate::gpu::Tensor::upload(ctx, depth.shape, &vec![0.5; 256 * 192])?;
-    median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, &host, None, &gray, &k, &Pose::IDENTITY, Sign::Add))
+    let ms = median_ms(ctx, warmup, runs, |rec| volume.record_integrate(ctx, rec, &depth, None, &gray, &k, &Pose::IDENTITY, Sign::Add))?;
+    volume.check(ctx)?;
+    Ok(ms)
 }

@@ -189,7 +189,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         println!("keyframe:    {keyframe_ms:.1} ms (median of {runs}; input, prediction, Jacobian, pyramid and depth: a refining mapper's keyframe)");
         println!("  no refinement: {keyframe_fusion_ms:.1} ms (input, zero-code prediction and depth: what the mapper does when it does not refine)");
         println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);
-        println!("tsdf blocks: {tsdf_blocks_ms:.1} ms (median of {runs}; the same map into voxel blocks, host block search included)");
+        println!("tsdf blocks: {tsdf_blocks_ms:.1} ms (median of {runs}; the same map into voxel blocks, blocks found on the GPU)");
         match profile_rows {
             Some(rows) => {
                 println!("per-kernel GPU time of one forward + Jacobian (timestamp queries):");
@@ -287,10 +287,11 @@ fn fuse(args: FuseArgs) -> Result<()> {
         ctx.wait()?;
         let t0 = std::time::Instant::now();
         let mut rec = ctx.recorder("fuse");
-        volume.record_integrate(&ctx, &mut rec, &t, &depth, None, &gray, &f.intrinsics, &f.pose, Sign::Add)?;
+        volume.record_integrate(&ctx, &mut rec, &t, None, &gray, &f.intrinsics, &f.pose, Sign::Add)?;
         rec.submit();
         ctx.wait()?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        volume.check(&ctx).map_err(|e| Error::invalid(format!("frame {i}"), e.to_string()))?;
     }
     let t0 = std::time::Instant::now();
     let mesh = extract_mesh(&volume.download(&ctx)?, 0.5);

@@ -785,7 +785,7 @@ static CASES: &[Case] = &[
         let depth = Tensor::upload(&ctx, Shape::new(1, 1, 6, 8), &[1.0; 48]).map_err(|e| e.to_string())?;
         let gray = Tensor::upload(&ctx, Shape::new(1, 1, 4, 6), &[0.5; 24]).map_err(|e| e.to_string())?;
         let mut rec = ctx.recorder("bad input");
-        volume.record_integrate(&ctx, &mut rec, &depth, &[1.0; 48], None, &gray, &k, &Pose::IDENTITY, codemapping::fusion::Sign::Add).map(|_| String::new()).map_err(|e| e.to_string())
+        volume.record_integrate(&ctx, &mut rec, &depth, None, &gray, &k, &Pose::IDENTITY, codemapping::fusion::Sign::Add).map(|_| String::new()).map_err(|e| e.to_string())
     } },
     Case { name: "TSDF bounds empty", layer: Api, expect: E(&["TSDF bounds", "axis 0", "is empty"]), run: |_| TsdfConfig::covering([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1, 3.0).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "C: options NULL", layer: CAbi, expect: E(&["ErrNull", "options is NULL"]), run: |_| { let mut m = std::ptr::null_mut(); status(unsafe { cm_mapper_create(std::ptr::null(), std::ptr::null(), &mut m) }) } },

@@ -350,12 +350,14 @@ fn voxel_blocks_match_the_dense_reference() {
     let mut rec = ctx().recorder("test");
     let uploads: Vec<Tensor> = maps.iter().map(|d| upload(d, &k)).collect();
     let gray_uploads: Vec<Tensor> = grays.iter().map(|g| upload(g, &k)).collect();
-    for (((d, t), g), p) in maps.iter().zip(&uploads).zip(&gray_uploads).zip(&views) {
-        volume.record_integrate(ctx(), &mut rec, t, d, None, g, &k, p, Sign::Add).unwrap();
+    for ((t, g), p) in uploads.iter().zip(&gray_uploads).zip(&views) {
+        volume.record_integrate(ctx(), &mut rec, t, None, g, &k, p, Sign::Add).unwrap();
     }
     rec.submit();
+    volume.check(ctx()).unwrap();
     let grid = volume.download(ctx()).unwrap();
     assert!(volume.allocated() > 20, "{} blocks", volume.allocated());
+    assert_eq!(grid.slots.len(), volume.allocated());
 
     // The dense reference over the allocated blocks' bounding box (origin on the block grid).
     let (mut lo, mut hi) = ([i64::MAX; 3], [i64::MIN; 3]);
@@ -406,36 +408,95 @@ fn voxel_blocks_match_the_dense_reference() {
 
     // Removing both maps leaves every allocated voxel at zero weight.
     let mut rec = ctx().recorder("test");
-    for (((d, t), g), p) in maps.iter().zip(&uploads).zip(&gray_uploads).zip(&views) {
-        volume.record_integrate(ctx(), &mut rec, t, d, None, g, &k, p, Sign::Remove).unwrap();
+    for ((t, g), p) in uploads.iter().zip(&gray_uploads).zip(&views) {
+        volume.record_integrate(ctx(), &mut rec, t, None, g, &k, p, Sign::Remove).unwrap();
     }
     rec.submit();
+    volume.check(ctx()).unwrap();
     let after = volume.download(ctx()).unwrap();
     let worst = after.sums.iter().chain(&after.colour).map(|v| v.abs()).fold(0.0f32, f32::max);
     assert!(worst < 1e-5, "after removal a sum is {worst}");
-
-    // A pool too small is an error that changes nothing.
-    let mut tiny = BlockVolume::new(ctx(), BlockConfig { max_blocks: 3, ..config }).unwrap();
-    let mut rec = ctx().recorder("test");
-    let err = tiny.record_integrate(ctx(), &mut rec, &uploads[0], &maps[0], None, &gray_uploads[0], &k, &views[0], Sign::Add).unwrap_err().to_string();
-    assert!(err.contains("TSDF block pool") && err.contains("full"), "{err}");
-    assert_eq!(tiny.allocated(), 0);
 }
 
+/// A pool too small refuses the map with an error naming it, and no voxel changes; the refusal is
+/// reported once. A map beyond the table's range is refused too.
 #[test]
-fn block_search_filter_changes_nothing() {
-    use codemapping::fusion::blocks::{touched_blocks, touched_blocks_ref, BlockConfig};
-    let mut rng = Rng::fresh("block_search_filter_changes_nothing");
+fn a_full_block_pool_refuses_the_map_and_changes_nothing() {
+    use codemapping::fusion::blocks::{touched_blocks_ref, BlockConfig, BlockVolume};
     let k = intrinsics();
-    for _ in 0..4 {
-        // Random depths with holes and jumps, from a random pose; voxel size and truncation varied.
-        let depth: Vec<f32> = (0..k.width * k.height).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { 0.0 } else { rng.uniform(0.3, 5.0) }).collect();
-        let t_wc = pose(rng.uniform(-0.5, 0.5) as f64, rng.uniform(-3.0, 3.0) as f64, [rng.uniform(-2.0, 2.0) as f64, 0.5, rng.uniform(-2.0, 2.0) as f64]);
-        let voxel = rng.uniform(0.01, 0.05);
-        let config = BlockConfig { voxel_size: voxel, truncation: voxel * rng.uniform(2.0, 6.0), max_blocks: 1 << 20 };
-        let (fast, reference) = (touched_blocks(&config, &depth, &k, &t_wc), touched_blocks_ref(&config, &depth, &k, &t_wc));
-        assert!(!reference.is_empty());
-        assert_eq!(fast, reference);
+    let wall = render(&k, &Pose::IDENTITY, plane_z(1.5));
+    let gray = upload(&vec![0.5; wall.len()], &k);
+    let mut one = vec![0.0f32; wall.len()];
+    let centre = (k.height / 2 * k.width + k.width / 2) as usize;
+    one[centre] = wall[centre];
+    // A pool with room for the one-pixel map's blocks only.
+    let base = BlockConfig { voxel_size: 0.04, truncation: 0.12, max_blocks: 1 };
+    let needed = touched_blocks_ref(&base, &one, &k, &Pose::IDENTITY).unwrap().len();
+    let mut tiny = BlockVolume::new(ctx(), BlockConfig { max_blocks: needed as u32, ..base }).unwrap();
+    let fuse = |volume: &mut BlockVolume, depth: &[f32]| {
+        let mut rec = ctx().recorder("test");
+        volume.record_integrate(ctx(), &mut rec, &upload(depth, &k), None, &gray, &k, &Pose::IDENTITY, Sign::Add).unwrap();
+        rec.submit();
+        volume.check(ctx())
+    };
+    fuse(&mut tiny, &one).unwrap();
+    let before = tiny.download(ctx()).unwrap();
+    assert!(before.sums.iter().skip(1).step_by(2).any(|&w| w > 0.0), "the one-pixel map was not fused");
+    let err = fuse(&mut tiny, &wall).unwrap_err().to_string();
+    assert!(err.contains("TSDF block pool") && err.contains("full") && err.contains("1 depth map(s)"), "{err}");
+    assert!(tiny.download(ctx()).unwrap() == before, "a refused map changed voxels");
+    assert_eq!(tiny.allocated(), needed);
+    tiny.check(ctx()).unwrap();
+
+    // 512 blocks of 8 voxels of 4 cm: 200 m from the origin is outside the table's range.
+    let mut volume = BlockVolume::new(ctx(), BlockConfig { max_blocks: 64, ..base }).unwrap();
+    let err = fuse(&mut volume, &vec![200.0f32; wall.len()]).unwrap_err().to_string();
+    assert!(err.contains("beyond the 512 blocks"), "{err}");
+    assert!(volume.download(ctx()).unwrap().sums.iter().all(|&v| v == 0.0));
+}
+
+/// The mark kernel finds exactly the reference's blocks: random depths with holes and jumps, from
+/// random poses, voxel size and truncation varied, after poisoning the list it writes. Every block is
+/// listed once per map, and the table holds each listed block with a distinct slot.
+#[test]
+fn the_gpu_block_search_matches_the_reference() {
+    use codemapping::fusion::blocks::{block_key, touched_blocks_ref, BlockConfig, BlockVolume};
+    use codemapping::gpu::common::record_fill;
+    use std::collections::{HashMap, HashSet};
+    let mut rng = Rng::fresh("the_gpu_block_search_matches_the_reference");
+    let k = intrinsics();
+    for round in 0..4 {
+        // Every pixel a depth jump: coarse voxels keep the blocks within the pool.
+        let voxel = rng.uniform(0.03, 0.06);
+        let config = BlockConfig { voxel_size: voxel, truncation: voxel * rng.uniform(2.0, 6.0), max_blocks: 1 << 14 };
+        let mut volume = BlockVolume::new(ctx(), config).unwrap();
+        let mut expected = HashSet::new();
+        for frame in 0..2 {
+            let depth: Vec<f32> = (0..k.width * k.height).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { 0.0 } else { rng.uniform(0.3, 5.0) }).collect();
+            let t_wc = pose(rng.uniform(-0.5, 0.5) as f64, rng.uniform(-3.0, 3.0) as f64, [rng.uniform(-2.0, 2.0) as f64, 0.5, rng.uniform(-2.0, 2.0) as f64]);
+            let reference = touched_blocks_ref(&config, &depth, &k, &t_wc).unwrap();
+            assert!(!reference.is_empty());
+            let gray = upload(&vec![0.5; depth.len()], &k);
+            let mut rec = ctx().recorder("test");
+            record_fill(ctx(), &mut rec, &volume.touched, f32::from_bits(0xdead_beef)).unwrap();
+            volume.record_integrate(ctx(), &mut rec, &upload(&depth, &k), None, &gray, &k, &t_wc, Sign::Add).unwrap();
+            rec.submit();
+            volume.check(ctx()).unwrap();
+            // This map's list, through the table's keys.
+            let keys: Vec<u32> = volume.keys.download(ctx()).unwrap().iter().map(|v| v.to_bits()).collect();
+            let touched: Vec<u32> = volume.touched.download(ctx()).unwrap().iter().map(|v| v.to_bits()).collect();
+            let by_key: HashMap<u32, [i64; 3]> = reference.iter().map(|b| (block_key(*b), *b)).collect();
+            let listed: Vec<u32> = touched.iter().take(reference.len() + 1).map(|&h| keys.get(h as usize).copied().unwrap_or(0)).collect();
+            let found: HashSet<u32> = listed.iter().take(reference.len()).copied().collect();
+            assert_eq!(found.len(), reference.len(), "round {round} map {frame}: {} distinct listed, {} expected", found.len(), reference.len());
+            assert!(found.iter().all(|key| by_key.contains_key(key)), "round {round} map {frame}: a listed block the reference does not touch");
+            expected.extend(reference);
+        }
+        let grid = volume.download(ctx()).unwrap();
+        let allocated: HashSet<[i64; 3]> = grid.slots.keys().copied().collect();
+        assert_eq!(allocated, expected, "round {round}: the table's blocks");
+        assert_eq!(grid.slots.values().collect::<HashSet<_>>().len(), expected.len(), "round {round}: slots are not distinct");
+        assert_eq!(volume.allocated(), expected.len());
     }
 }
 
@@ -454,7 +515,7 @@ fn a_restored_snapshot_continues_like_the_original() {
     let fuse_into = |volume: &mut Volume, i: usize| {
         let mut rec = ctx().recorder("test");
         let (t, g) = (upload(&maps[i], &k), upload(&gray_of(&k, &views[i], &maps[i]), &k));
-        volume.record_integrate(ctx(), &mut rec, &t, &maps[i], None, &g, &k, &views[i], Sign::Add).unwrap();
+        volume.record_integrate(ctx(), &mut rec, &t, None, &g, &k, &views[i], Sign::Add).unwrap();
         rec.submit();
     };
     for config in [dense, blocks] {

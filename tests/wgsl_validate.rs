@@ -90,7 +90,7 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let ones_t = Tensor::upload(ctx, Shape::new(1, 1, h, w), &ones).unwrap();
     dense.record_integrate(ctx, &mut rec, &refined, None, &ones_t, &k, &pose, Sign::Add).unwrap();
     let mut blocks = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.1, truncation: 0.3, max_blocks: 64 }).unwrap();
-    blocks.record_integrate(ctx, &mut rec, &ones_t, &ones, Some(&ones_t), &ones_t, &k, &pose, Sign::Add).unwrap();
+    blocks.record_integrate(ctx, &mut rec, &ones_t, Some(&ones_t), &ones_t, &k, &pose, Sign::Add).unwrap();
     // The synthetic-scene ray caster.
     let scene = codemapping::synth::random_scene(&mut codemapping::data::rng::Rng::new(1), 2);
     let textures = codemapping::synth::Textures { count: 2, size: 4, data: vec![0.5; 32] };

@@ -1,13 +1,15 @@
 //! The voxel-block TSDF volume (`wgsl/fusion/tsdf_blocks.wgsl`): blocks of 8^3 voxels allocated on
-//! demand, for scenes larger than a dense grid allows. The host finds the blocks a depth map's
-//! truncation band touches and gives them slots in one GPU pool; the kernel updates exactly those
-//! blocks with the dense kernel's per-voxel rule (`tsdf_update.wgsl`). Free space far in front of
-//! a surface is not stored (as in voxel hashing); near surfaces the values equal the dense grid's.
+//! demand, for scenes larger than a dense grid allows. The GPU finds the blocks a depth map's
+//! truncation band touches, gives new ones slots in one pool through a hash table, and updates
+//! exactly those blocks with the dense kernel's per-voxel rule (`tsdf_update.wgsl`): an integration
+//! is one recording with no host search and no readback. Free space far in front of a surface is not
+//! stored (as in voxel hashing); near surfaces the values equal the dense grid's.
+//!
+//! A depth map the volume cannot take (its pool is full, or it reaches beyond the ±512 blocks the
+//! table addresses around the origin) changes no voxel; [`BlockVolume::check`] reads that back after
+//! the submit and returns it as an error naming how many maps were refused and why.
 
 use std::collections::{HashMap, HashSet};
-use std::hash::{BuildHasherDefault, Hasher};
-
-use glam::DVec3;
 
 use super::mesh::VoxelField;
 use super::tsdf::{check_integration_inputs, integration_uniform, tsdf_source, Sign, TsdfConfig};
@@ -21,6 +23,16 @@ const SRC: &str = include_str!("../../wgsl/fusion/tsdf_blocks.wgsl");
 /// Voxels per block edge.
 pub const BLOCK: i64 = 8;
 const BLOCK_VOXELS: usize = 512;
+/// Block coordinates the table addresses, per axis: [-RANGE, RANGE).
+pub const RANGE: i64 = 512;
+const OCCUPIED: u32 = 0x4000_0000;
+/// Workgroups of the validate and update loops over the listed blocks.
+const GROUPS: u32 = 512;
+/// Words of the kernels' `state` (tsdf_blocks.wgsl).
+const STATE_WORDS: usize = 8;
+const POOL_FULL: u32 = 1;
+const OUT_OF_RANGE: u32 = 2;
+const TABLE_FULL: u32 = 4;
 
 /// Settings of a [`BlockVolume`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -40,8 +52,8 @@ impl BlockConfig {
         if !(self.truncation.is_finite() && self.truncation >= self.voxel_size) {
             return Err(Error::invalid("truncation", format!("{} m must be finite and at least one voxel ({} m)", self.truncation, self.voxel_size)));
         }
-        if self.max_blocks == 0 {
-            return Err(Error::invalid("TSDF block pool", "max_blocks must be at least 1"));
+        if self.max_blocks == 0 || self.max_blocks > 1 << 24 {
+            return Err(Error::invalid("TSDF block pool", format!("max_blocks {} must be in [1, 2^24]", self.max_blocks)));
         }
         Ok(())
     }
@@ -50,16 +62,35 @@ impl BlockConfig {
     fn as_dense(&self) -> TsdfConfig {
         TsdfConfig { origin: [0.0; 3], dims: [1, 1, 1], voxel_size: self.voxel_size, truncation: self.truncation }
     }
+
+    /// Entries of the hash table: a power of two with room for twice the pool, so probes stay short.
+    pub fn table_size(&self) -> u32 {
+        (2 * self.max_blocks).next_power_of_two().max(1024)
+    }
+
 }
 
-/// The block volume on the GPU, with its block table on the host.
+/// The block volume on the GPU: the pool and the hash table that maps block coordinates to its slots.
 pub struct BlockVolume {
     pub config: BlockConfig,
     /// `[max_blocks * 512]` (sum w * tsdf, sum w) pairs.
     pub pool: Tensor,
     /// `[max_blocks * 512]` sums w * intensity, voxel for voxel beside `pool`.
     pub colour: Tensor,
-    slots: HashMap<[i64; 3], u32>,
+    /// `[table]` packed block coordinates ([`block_key`]), 0 for an empty entry.
+    pub keys: Tensor,
+    /// `[table]` the entry's pool slot + 1, 0 for none.
+    pub slots: Tensor,
+    /// `[table]` the number of the last integration that listed the entry.
+    stamps: Tensor,
+    /// `[table]` the entries the latest integration listed (scratch).
+    pub touched: Tensor,
+    /// `[8]` the kernels' counters and flags (tsdf_blocks.wgsl).
+    state: Tensor,
+    /// Integrations recorded, the stamp of the next one.
+    frame: u32,
+    /// Blocks allocated, as of the last [`BlockVolume::check`] or download.
+    allocated: usize,
 }
 
 impl BlockVolume {
@@ -73,31 +104,43 @@ impl BlockVolume {
                 format!("{} blocks need {} MiB, over this adapter's {} MiB binding limit", config.max_blocks, bytes >> 20, limit >> 20),
             ));
         }
-        let pool = Tensor::empty(ctx, Shape::new(1, 1, config.max_blocks, 2 * BLOCK_VOXELS as u32));
-        let colour = Tensor::empty(ctx, Shape::new(1, 1, config.max_blocks, BLOCK_VOXELS as u32));
+        let table = config.table_size();
+        let vector = |n: u32| Tensor::empty(ctx, Shape::new(1, 1, 1, n));
+        let volume = BlockVolume {
+            config,
+            pool: Tensor::empty(ctx, Shape::new(1, 1, config.max_blocks, 2 * BLOCK_VOXELS as u32)),
+            colour: Tensor::empty(ctx, Shape::new(1, 1, config.max_blocks, BLOCK_VOXELS as u32)),
+            keys: vector(table),
+            slots: vector(table),
+            stamps: vector(table),
+            touched: vector(table),
+            state: vector(STATE_WORDS as u32),
+            frame: 0,
+            allocated: 0,
+        };
         let mut rec = ctx.recorder("tsdf blocks clear");
-        record_fill(ctx, &mut rec, &pool, 0.0)?;
-        record_fill(ctx, &mut rec, &colour, 0.0)?;
+        for t in [&volume.pool, &volume.colour, &volume.keys, &volume.slots, &volume.stamps, &volume.state] {
+            record_fill(ctx, &mut rec, t, 0.0)?;
+        }
         rec.submit();
-        Ok(BlockVolume { config, pool, colour, slots: HashMap::new() })
+        Ok(volume)
     }
 
-    /// Blocks allocated so far.
+    /// Blocks allocated, as of the last [`BlockVolume::check`].
     pub fn allocated(&self) -> usize {
-        self.slots.len()
+        self.allocated
     }
 
-    /// Records the integration (or removal) of `depth` (`[1, 1, H, W]` on the GPU, and the same
-    /// values on the host, from which the touched blocks are found) seen with intrinsics `k` from
-    /// `t_wc`, optional per-pixel weights, and the gray image fused beside the distance. New blocks
-    /// are allocated when adding; a full pool is an error that changes nothing.
+    /// Records the integration (or removal) of `depth` (`[1, 1, H, W]`) seen with intrinsics `k`
+    /// from `t_wc`, optional per-pixel weights, and the gray image fused beside the distance. The
+    /// blocks the map touches are found and, when adding, allocated on the GPU. A map the volume
+    /// cannot take changes nothing; [`BlockVolume::check`] reports it after the submit.
     #[allow(clippy::too_many_arguments)]
     pub fn record_integrate(
         &mut self,
         ctx: &GpuContext,
         rec: &mut Recorder,
         depth: &Tensor,
-        depth_host: &[f32],
         weight: Option<&Tensor>,
         gray: &Tensor,
         k: &Intrinsics,
@@ -106,49 +149,64 @@ impl BlockVolume {
     ) -> Result<()> {
         check_integration_inputs(depth, weight, gray, k, t_wc)?;
         let s = depth.shape;
-        if depth_host.len() != s.hw() {
-            return Err(Error::invalid("depth map", format!("{} host values for the {}x{} map on the device", depth_host.len(), s.w, s.h)));
-        }
-        let touched = touched_blocks(&self.config, depth_host, k, t_wc);
-        let new: Vec<[i64; 3]> = touched.iter().filter(|b| !self.slots.contains_key(*b)).copied().collect();
-        let listed: Vec<[i64; 3]> = match sign {
-            Sign::Add => {
-                if self.slots.len() + new.len() > self.config.max_blocks as usize {
-                    return Err(Error::invalid(
-                        "TSDF block pool",
-                        format!("full: {} blocks allocated, {} more needed, {} available; raise max_blocks or the voxel size", self.slots.len(), new.len(), self.config.max_blocks),
-                    ));
-                }
-                for b in &new {
-                    let slot = self.slots.len() as u32;
-                    self.slots.insert(*b, slot);
-                }
-                touched
-            }
-            // A map removed again touches the blocks it was added to; unallocated ones hold nothing.
-            Sign::Remove => touched.into_iter().filter(|b| self.slots.contains_key(b)).collect(),
+        let c = self.config;
+        let constants = Constants {
+            values: &[("W", s.w), ("H", s.h), ("HAS_WEIGHT", weight.is_some() as u32), ("MAX_BLOCKS", c.max_blocks), ("TABLE", c.table_size()), ("GROUPS", GROUPS)],
+            typed: &[],
         };
-        if listed.is_empty() {
+        let kernel = |entry: &str| ctx.specialised_kernel("tsdf_blocks", entry, constants, || tsdf_source(SRC));
+        // Stamps hold the frame that listed an entry; 0 is the table's initial value.
+        self.frame = self.frame.checked_add(1).unwrap_or(1);
+        let mut uniform = integration_uniform(&c.as_dense(), k, t_wc, sign);
+        uniform[22] = f32::from_bits(self.frame);
+        let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &uniform)?;
+        let buffers = [depth, weight.unwrap_or(depth), &params, gray, &self.pool, &self.colour, &self.keys, &self.slots, &self.stamps, &self.touched, &self.state];
+        for (entry, workgroups) in [("begin", [1, 1, 1]), ("mark", [s.w.div_ceil(16), s.h.div_ceil(16), 1]), ("validate", [GROUPS, 1, 1]), ("update", [GROUPS, 1, 1])] {
+            let kernel = kernel(entry)?;
+            rec.dispatch(&kernel, &buffers, workgroups)?;
+        }
+        Ok(())
+    }
+
+    /// Reads the volume's counters back (waiting for the work submitted so far): updates
+    /// [`BlockVolume::allocated`], and returns an error when depth maps integrated since the last
+    /// check were refused. A refused map changed no voxel (it may have reserved empty blocks).
+    pub fn check(&mut self, ctx: &GpuContext) -> Result<()> {
+        let state: Vec<u32> = self.state.download(ctx)?.iter().map(|v| v.to_bits()).collect();
+        let max = self.config.max_blocks as usize;
+        self.allocated = (state[0] as usize).min(max);
+        let (refused, why) = (state[2], state[4]);
+        if refused == 0 {
             return Ok(());
         }
-        let table: Vec<i32> = listed.iter().flat_map(|b| [b[0] as i32, b[1] as i32, b[2] as i32, self.slots[b] as i32]).collect();
-        let table = Tensor::upload(ctx, Shape::new(1, 1, listed.len() as u32, 4), bytemuck::cast_slice(&table))?;
-        let n = listed.len() as u32;
-        let has_weight = weight.is_some() as u32;
-        let constants = Constants { values: &[("W", s.w), ("H", s.h), ("HAS_WEIGHT", has_weight)], typed: &[] };
-        let kernel = ctx.specialised_kernel("tsdf_blocks", "main", constants, || tsdf_source(SRC))?;
-        let mut uniform = integration_uniform(&self.config.as_dense(), k, t_wc, sign);
-        uniform[22] = n as f32; // exact: pools hold far fewer than 2^24 blocks
-        let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &uniform)?;
-        let buffers = [depth, weight.unwrap_or(depth), &params, gray, &self.pool, &self.colour, &table];
-        rec.dispatch(&kernel, &buffers, [n.min(65535), n.div_ceil(65535), 1])
+        let mut cleared = state.clone();
+        cleared[2] = 0;
+        cleared[4] = 0;
+        self.state.write(ctx, bytemuck::cast_slice(&cleared))?;
+        let mut reasons = Vec::new();
+        if why & POOL_FULL != 0 {
+            let wanted = (state[0] as usize).saturating_sub(max);
+            reasons.push(format!("full: all {max} blocks are allocated and at least {wanted} more were needed; raise max_blocks or the voxel size"));
+        }
+        if why & OUT_OF_RANGE != 0 {
+            let extent = RANGE as f32 * BLOCK as f32 * self.config.voxel_size;
+            reasons.push(format!("a depth map reaches beyond the {RANGE} blocks ({extent} m) the volume addresses from the origin along each axis; raise the voxel size or cut far depth"));
+        }
+        if why & TABLE_FULL != 0 {
+            reasons.push(format!("full: its table of {} entries holds no more blocks", self.config.table_size()));
+        }
+        Err(Error::invalid("TSDF block pool", format!("{refused} depth map(s) since the last check were not fused (no voxel changed): {}", reasons.join("; "))))
     }
 
     /// Downloads the allocated blocks (only the used part of the pool crosses the bus).
     pub fn download(&self, ctx: &GpuContext) -> Result<BlockGrid> {
-        let sums = self.pool.download_prefix(ctx, self.slots.len() * BLOCK_VOXELS * 2)?;
-        let colour = self.colour.download_prefix(ctx, self.slots.len() * BLOCK_VOXELS)?;
-        Ok(BlockGrid { voxel_size: self.config.voxel_size, slots: self.slots.clone(), sums, colour })
+        let bits = |t: &Tensor| -> Result<Vec<u32>> { Ok(t.download(ctx)?.iter().map(|v| v.to_bits()).collect()) };
+        let (keys, slot_plus_one) = (bits(&self.keys)?, bits(&self.slots)?);
+        let slots: HashMap<[i64; 3], u32> = keys.iter().zip(&slot_plus_one).filter(|(&k, &s)| k != 0 && s != 0).map(|(&k, &s)| (block_of_key(k), s - 1)).collect();
+        let n = slots.len();
+        let sums = self.pool.download_prefix(ctx, n * BLOCK_VOXELS * 2)?;
+        let colour = self.colour.download_prefix(ctx, n * BLOCK_VOXELS)?;
+        Ok(BlockGrid { voxel_size: self.config.voxel_size, slots, sums, colour })
     }
 
     /// A new volume holding `grid` (a [`BlockVolume::download`] of a volume with this
@@ -157,110 +215,137 @@ impl BlockVolume {
         let n = grid.slots.len();
         let slots_dense = grid.slots.values().all(|&s| (s as usize) < n) && grid.slots.values().collect::<HashSet<_>>().len() == n;
         let sizes_match = grid.sums.len() == n * BLOCK_VOXELS * 2 && grid.colour.len() == n * BLOCK_VOXELS;
-        if grid.voxel_size != config.voxel_size || n > config.max_blocks as usize || !sizes_match || !slots_dense {
+        let in_range = grid.slots.keys().all(|b| b.iter().all(|c| (-RANGE..RANGE).contains(c)));
+        if grid.voxel_size != config.voxel_size || n > config.max_blocks as usize || !sizes_match || !slots_dense || !in_range {
             return Err(Error::invalid(
                 "TSDF block snapshot",
                 format!("{n} blocks of {} m voxels ({} sums) do not fit a pool of {} blocks of {} m", grid.voxel_size, grid.sums.len(), config.max_blocks, config.voxel_size),
             ));
         }
         let mut volume = BlockVolume::new(ctx, config)?;
+        let table = config.table_size() as usize;
+        let (mut keys, mut slots) = (vec![0u32; table], vec![0u32; table]);
+        for (b, &slot) in &grid.slots {
+            let key = block_key(*b);
+            let mut h = (table_hash(key) as usize) & (table - 1);
+            while keys[h] != 0 {
+                h = (h + 1) & (table - 1);
+            }
+            keys[h] = key;
+            slots[h] = slot + 1;
+        }
+        volume.keys.write(ctx, bytemuck::cast_slice(&keys))?;
+        volume.slots.write(ctx, bytemuck::cast_slice(&slots))?;
+        let mut state = [0u32; STATE_WORDS];
+        state[0] = n as u32;
+        volume.state.write(ctx, bytemuck::cast_slice(&state))?;
         volume.pool.write_prefix(ctx, &grid.sums)?;
         volume.colour.write_prefix(ctx, &grid.colour)?;
-        volume.slots = grid.slots.clone();
+        volume.allocated = n;
         Ok(volume)
     }
 }
 
-/// The blocks `depth` seen from `t_wc` touches within its truncation band, sorted: for every valid
-/// pixel, points along its ray from `d - truncation` to `d + truncation` at most one voxel apart,
-/// each widened by half a voxel plus the pixel's footprint, so that every voxel whose centre falls
-/// on that pixel within the band is covered. Neighbouring pixels and samples name the same few blocks
-/// over and over: a small direct-mapped table of recent keys skips those before the hash set (the
-/// result is [`touched_blocks_ref`]'s exactly).
-pub fn touched_blocks(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc: &Pose) -> Vec<[i64; 3]> {
-    const RECENT: usize = 4096;
-    let mut recent = vec![[i64::MIN; 3]; RECENT];
-    let mut set: HashSet<[i64; 3], BuildHasherDefault<BlockHasher>> = HashSet::default();
-    for_each_candidate_block(config, depth, k, t_wc, |b| {
-        let slot = (b[0].wrapping_mul(73_856_093) ^ b[1].wrapping_mul(19_349_663) ^ b[2].wrapping_mul(83_492_791)) as usize % RECENT;
-        if recent[slot] != b {
-            recent[slot] = b;
-            set.insert(b);
-        }
-    });
-    let mut out: Vec<[i64; 3]> = set.into_iter().collect();
-    out.sort_unstable();
-    out
+/// The table key of block `b` (each coordinate in [-RANGE, RANGE)): 10 bits per axis and the
+/// occupied bit, as the kernel packs it.
+pub fn block_key(b: [i64; 3]) -> u32 {
+    let e = b.map(|c| (c + RANGE) as u32);
+    OCCUPIED | (e[2] << 20) | (e[1] << 10) | e[0]
 }
 
-/// Plain reference of [`touched_blocks`]: every candidate block into a standard hash set.
-pub fn touched_blocks_ref(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc: &Pose) -> Vec<[i64; 3]> {
-    let mut set = std::collections::HashSet::new();
-    for_each_candidate_block(config, depth, k, t_wc, |b| {
-        set.insert(b);
-    });
-    let mut out: Vec<[i64; 3]> = set.into_iter().collect();
-    out.sort_unstable();
-    out
+fn block_of_key(key: u32) -> [i64; 3] {
+    [0, 10, 20].map(|shift| ((key >> shift) & 1023) as i64 - RANGE)
 }
 
-/// Calls `visit` with every block the sampled truncation band of every valid pixel overlaps (with
-/// repeats).
-fn for_each_candidate_block(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc: &Pose, mut visit: impl FnMut([i64; 3])) {
-    let (voxel, trunc) = (config.voxel_size as f64, config.truncation as f64);
-    let block = voxel * BLOCK as f64;
-    let steps = (2.0 * trunc / voxel).ceil().max(1.0) as usize;
-    let (rotation, centre) = (t_wc.rotation_matrix(), t_wc.translation());
+/// The kernel's table hash (lowbias32).
+fn table_hash(key: u32) -> u32 {
+    let mut x = key;
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb_352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846c_a68b);
+    x ^= x >> 16;
+    x
+}
+
+/// Plain reference of the mark kernel: the blocks `depth` seen from `t_wc` touches within its
+/// truncation band, sorted, in the kernel's f32 arithmetic on the same uniform values. For every
+/// valid pixel, the segment of its ray from depth `max(d - truncation, 1e-6)` to `d + truncation`,
+/// widened by half a voxel plus the pixel's footprint at the far end, so that every voxel whose
+/// centre falls on that pixel within the band is covered. `Err` holds the blocks found when some
+/// pixel's band lies outside the addressable range (the kernel refuses such a map).
+pub fn touched_blocks_ref(config: &BlockConfig, depth: &[f32], k: &Intrinsics, t_wc: &Pose) -> std::result::Result<Vec<[i64; 3]>, Vec<[i64; 3]>> {
+    let u = integration_uniform(&config.as_dense(), k, t_wc, Sign::Add);
+    let row = |r: usize| [u[4 * r], u[4 * r + 1], u[4 * r + 2]];
+    let (r0, r1, r2) = (row(0), row(1), row(2));
+    let (t0, t1, t2) = (u[3], u[7], u[11]);
+    let [fx, fy, cx, cy] = [u[12], u[13], u[14], u[15]];
+    let (voxel, trunc) = (u[19], u[20]);
+    let block = 8.0 * voxel;
+    let centre: [f32; 3] = std::array::from_fn(|a| -(t0 * r0[a] + t1 * r1[a] + t2 * r2[a]));
+    let mut set = HashSet::new();
+    let mut outside = false;
     for v in 0..k.height {
-        for u in 0..k.width {
-            let d = depth[(v * k.width + u) as usize] as f64;
-            if !(d > 0.0 && d.is_finite()) {
+        for x_pix in 0..k.width {
+            let d = depth[(v * k.width + x_pix) as usize];
+            if !(d > 0.0 && d < 3.0e38) {
                 continue;
             }
-            // World ray of the pixel with unit camera z: a point at depth z is centre + z * ray.
-            let ray = rotation * k.backproject(u as f64, v as f64, 1.0);
-            for i in 0..=steps {
-                let z = (d - trunc + 2.0 * trunc * i as f64 / steps as f64).max(1e-6);
-                let x: DVec3 = centre + z * ray;
-                let margin = 0.5 * voxel + 0.71 * z / k.fx.min(k.fy);
-                let lo = ((x - DVec3::splat(margin)) / block).floor();
-                let hi = ((x + DVec3::splat(margin)) / block).floor();
-                for bz in lo.z as i64..=hi.z as i64 {
-                    for by in lo.y as i64..=hi.y as i64 {
-                        for bx in lo.x as i64..=hi.x as i64 {
-                            visit([bx, by, bz]);
+            let dir = [(x_pix as f32 - cx) / fx, (v as f32 - cy) / fy, 1.0f32];
+            let ray: [f32; 3] = std::array::from_fn(|a| dir[0] * r0[a] + dir[1] * r1[a] + dir[2] * r2[a]);
+            let (z0, z1) = ((d - trunc).max(1e-6), d + trunc);
+            let p0: [f32; 3] = std::array::from_fn(|a| centre[a] + z0 * ray[a]);
+            let p1: [f32; 3] = std::array::from_fn(|a| centre[a] + z1 * ray[a]);
+            let m = 0.5 * voxel + 0.71 / fx.min(fy) * z1;
+            let lo: [f32; 3] = std::array::from_fn(|a| ((p0[a].min(p1[a]) - m) / block).floor());
+            let hi: [f32; 3] = std::array::from_fn(|a| ((p0[a].max(p1[a]) + m) / block).floor());
+            if lo.iter().any(|&c| c < -(RANGE as f32)) || hi.iter().any(|&c| c >= RANGE as f32) {
+                outside = true;
+                continue;
+            }
+            let step: [f32; 3] = std::array::from_fn(|a| p1[a] - p0[a]);
+            for bz in lo[2] as i64..=hi[2] as i64 {
+                for by in lo[1] as i64..=hi[1] as i64 {
+                    for bx in lo[0] as i64..=hi[0] as i64 {
+                        let b = [bx, by, bz];
+                        let box_lo = b.map(|c| c as f32 * block - m);
+                        let box_hi = b.map(|c| (c + 1) as f32 * block + m);
+                        if segment_meets_box(p0, step, box_lo, box_hi) {
+                            set.insert(b);
                         }
                     }
                 }
             }
         }
     }
+    let mut out: Vec<[i64; 3]> = set.into_iter().collect();
+    out.sort_unstable();
+    if outside {
+        Err(out)
+    } else {
+        Ok(out)
+    }
 }
 
-/// A fast hash for block coordinates (the std SipHash dominated the block search): multiply-xor
-/// mixing of each coordinate, as FxHash does. Not DoS-resistant, which block keys need not be.
-#[derive(Default)]
-struct BlockHasher(u64);
-
-impl Hasher for BlockHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-    fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.write_u64(b as u64);
+/// Whether `p0 + t step`, t in [0, 1], meets the box [lo, hi] (the kernel's slab test).
+fn segment_meets_box(p0: [f32; 3], step: [f32; 3], lo: [f32; 3], hi: [f32; 3]) -> bool {
+    let (mut t_in, mut t_out) = (0.0f32, 1.0f32);
+    for a in 0..3 {
+        if step[a] == 0.0 {
+            if p0[a] < lo[a] || p0[a] > hi[a] {
+                return false;
+            }
+        } else {
+            let (ta, tb) = ((lo[a] - p0[a]) / step[a], (hi[a] - p0[a]) / step[a]);
+            t_in = t_in.max(ta.min(tb));
+            t_out = t_out.min(ta.max(tb));
         }
     }
-    fn write_i64(&mut self, v: i64) {
-        self.write_u64(v as u64);
-    }
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
-    }
+    t_in <= t_out
 }
 
 /// The block volume on the host.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug)]
 pub struct BlockGrid {
     pub voxel_size: f32,
     pub slots: HashMap<[i64; 3], u32>,
@@ -268,6 +353,20 @@ pub struct BlockGrid {
     pub sums: Vec<f32>,
     /// `colour[512 slot + local]`: sum w * intensity.
     pub colour: Vec<f32>,
+}
+
+/// Equal when the same blocks hold the same sums, whichever slots they have (the GPU hands slots out
+/// in the order its invocations arrive).
+impl PartialEq for BlockGrid {
+    fn eq(&self, other: &BlockGrid) -> bool {
+        fn block(g: &BlockGrid, slot: u32) -> (&[f32], &[f32]) {
+            let s = slot as usize;
+            (&g.sums[2 * BLOCK_VOXELS * s..2 * BLOCK_VOXELS * (s + 1)], &g.colour[BLOCK_VOXELS * s..BLOCK_VOXELS * (s + 1)])
+        }
+        self.voxel_size == other.voxel_size
+            && self.slots.len() == other.slots.len()
+            && self.slots.iter().all(|(b, &s)| other.slots.get(b).is_some_and(|&t| block(self, s) == block(other, t)))
+    }
 }
 
 impl BlockGrid {

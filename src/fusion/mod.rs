@@ -69,15 +69,15 @@ impl Volume {
         })
     }
 
-    /// Records an integration or removal; `depth_host` holds `depth`'s values (the block volume
-    /// allocates from them); `gray` is the image whose intensity is fused (same shape as `depth`).
+    /// Records an integration or removal; `gray` is the image whose intensity is fused (same shape
+    /// as `depth`). Call [`Volume::check`] after the submit: a block volume reports there a map it
+    /// could not take.
     #[allow(clippy::too_many_arguments)]
     pub fn record_integrate(
         &mut self,
         ctx: &crate::gpu::GpuContext,
         rec: &mut crate::gpu::Recorder,
         depth: &crate::gpu::Tensor,
-        depth_host: &[f32],
         weight: Option<&crate::gpu::Tensor>,
         gray: &crate::gpu::Tensor,
         k: &crate::keyframe::Intrinsics,
@@ -86,7 +86,16 @@ impl Volume {
     ) -> crate::Result<()> {
         match self {
             Volume::Dense(v) => v.record_integrate(ctx, rec, depth, weight, gray, k, t_wc, sign),
-            Volume::Blocks(v) => v.record_integrate(ctx, rec, depth, depth_host, weight, gray, k, t_wc, sign),
+            Volume::Blocks(v) => v.record_integrate(ctx, rec, depth, weight, gray, k, t_wc, sign),
+        }
+    }
+
+    /// After a submit of integrations: an error when the volume refused some of them (a full block
+    /// pool; they changed no voxel). Waits for the GPU. A dense volume takes every map.
+    pub fn check(&mut self, ctx: &crate::gpu::GpuContext) -> crate::Result<()> {
+        match self {
+            Volume::Dense(_) => Ok(()),
+            Volume::Blocks(v) => v.check(ctx),
         }
     }
 

@@ -44,7 +44,7 @@ impl FusedMap {
         let weight = self.weight.as_ref().map(|w| Tensor::upload(ctx, shape, w)).transpose()?;
         // The keyframe's own gray image (network resolution, as the map): its intensity is fused too.
         let gray = Tensor::upload(ctx, shape, &kf.gray.data)?;
-        volume.record_integrate(ctx, rec, &depth, &self.depth, weight.as_ref(), &gray, &k, &kf.pose, sign)?;
+        volume.record_integrate(ctx, rec, &depth, weight.as_ref(), &gray, &k, &kf.pose, sign)?;
         Ok((depth, weight, gray))
     }
 
@@ -87,6 +87,7 @@ impl Worker {
                 uploads.push(map.record_fusion(&ctx, &mut volume, &mut rec, &r.keyframe, Sign::Add)?);
             }
             rec.try_submit()?;
+            volume.check(&ctx)?;
         }
         self.on_gpu.clear();
         self.matches.clear();

@@ -261,8 +261,8 @@ impl Worker {
         });
         let record = self.records.get_mut(&id).expect("published keyframes are recorded");
         let (k, pose) = (record.keyframe.intrinsics, record.keyframe.pose);
-        // Removal and addition in one submit: either both land or (on an error before the
-        // submit) neither does, and the record keeps describing the volume.
+        // Removal and addition in one submit: on an error before the submit neither lands, and
+        // the record keeps describing the volume.
         let mut rec = self.ctx.recorder("mapper fusion");
         let mut uploads = Vec::new();
         if let Some(old) = &record.fused {
@@ -271,6 +271,20 @@ impl Worker {
         uploads.push(map.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Add)?);
         rec.try_submit()?;
         drop(uploads);
+        if let Err(refused) = self.volume.check(&self.ctx) {
+            // The new map changed nothing but the old one was removed: it goes back (its blocks
+            // exist, so the volume takes it), and the record still describes the volume.
+            if let Some(old) = &record.fused {
+                let mut rec = self.ctx.recorder("mapper fusion, old map back");
+                let upload = old.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Add)?;
+                rec.try_submit()?;
+                drop(upload);
+                if self.volume.check(&self.ctx).is_err() {
+                    record.fused = None;
+                }
+            }
+            return Err(refused);
+        }
         let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
         record.fused = Some(map);
         record.revision = revision;

@@ -21,8 +21,8 @@ struct Integration {
     truncation: f32,
     // +1 integrates, -1 removes the same map again.
     sign: f32,
-    // Blocks to update (tsdf_blocks.wgsl; a float so that the uniform is all f32).
-    block_count: f32,
+    // The integration's number (tsdf_blocks.wgsl's stamps; never 0).
+    frame: u32,
     unused: f32,
 }
 
