@@ -787,6 +787,17 @@ static CASES: &[Case] = &[
         let mut rec = ctx.recorder("bad input");
         volume.record_integrate(&ctx, &mut rec, &depth, None, &gray, &k, &Pose::IDENTITY, codemapping::fusion::Sign::Add).map(|_| String::new()).map_err(|e| e.to_string())
     } },
+    Case { name: "TSDF block pool full", layer: Api, expect: E(&["TSDF block pool", "1 depth map(s)", "not fused", "all 1 blocks are allocated", "raise max_blocks"]), run: |e| {
+        let ctx = e.ctx().clone();
+        let k = Intrinsics::new(8.0, 8.0, 3.5, 2.5, 8, 6).map_err(|e| e.to_string())?;
+        let mut volume = codemapping::fusion::Volume::new(&ctx, VolumeConfig::Blocks(BlockConfig { voxel_size: 0.01, truncation: 0.03, max_blocks: 1 })).map_err(|e| e.to_string())?;
+        let depth = Tensor::upload(&ctx, Shape::new(1, 1, 6, 8), &[1.0; 48]).map_err(|e| e.to_string())?;
+        let gray = Tensor::upload(&ctx, Shape::new(1, 1, 6, 8), &[0.5; 48]).map_err(|e| e.to_string())?;
+        let mut rec = ctx.recorder("bad input");
+        volume.record_integrate(&ctx, &mut rec, &depth, None, &gray, &k, &Pose::IDENTITY, codemapping::fusion::Sign::Add).map_err(|e| e.to_string())?;
+        rec.submit();
+        volume.check(&ctx).map(|_| String::new()).map_err(|e| e.to_string())
+    } },
     Case { name: "TSDF bounds empty", layer: Api, expect: E(&["TSDF bounds", "axis 0", "is empty"]), run: |_| TsdfConfig::covering([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], 0.1, 3.0).map(|_| String::new()).map_err(|e| e.to_string()) },
     Case { name: "C: options NULL", layer: CAbi, expect: E(&["ErrNull", "options is NULL"]), run: |_| { let mut m = std::ptr::null_mut(); status(unsafe { cm_mapper_create(std::ptr::null(), std::ptr::null(), &mut m) }) } },
     Case { name: "C: out pointer NULL", layer: CAbi, expect: E(&["ErrNull", "out is NULL"]), run: |_| status(unsafe { cm_mapper_create(std::ptr::null(), &c_options(), std::ptr::null_mut()) }) },
