@@ -196,6 +196,10 @@ pub struct EvalArgs {
     /// Huber threshold of the photometric residual (intensity in [0, 1]).
     #[arg(long, value_name = "DELTA", allow_negative_numbers = true)]
     pub photometric_huber: Option<f32>,
+    /// Weigh each photometric residual by its variance under the network's depth uncertainty,
+    /// against image noise SIGMA (intensity in [0, 1]; off when absent).
+    #[arg(long, value_name = "SIGMA", allow_negative_numbers = true)]
+    pub photometric_uncertainty: Option<f32>,
     /// The factors used (the per-factor ablation) [default: all three]
     #[arg(long, value_enum, value_delimiter = ',')]
     pub factors: Option<Vec<Factor>>,

@@ -310,7 +310,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -318,6 +318,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     check_positive("--prior", prior, "the zero-code prior's weight")?;
     check_positive("--photometric-huber", photometric_huber, "the Huber threshold")?;
+    check_positive("--photometric-uncertainty", photometric_uncertainty, "the image noise")?;
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
@@ -340,6 +341,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     if let Some(h) = photometric_huber {
         mv.gauss_newton.huber_delta = h;
+    }
+    if photometric_uncertainty.is_some() {
+        mv.gauss_newton.photometric_uncertainty = photometric_uncertainty;
     }
     if let Some(list) = &factors {
         // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
@@ -392,6 +396,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         obj["photometric_step"] = serde_json::json!(mv.gauss_newton.photometric_step);
         obj["prior"] = serde_json::json!(mv.gauss_newton.prior);
         obj["photometric_huber"] = serde_json::json!(mv.gauss_newton.huber_delta);
+        obj["photometric_uncertainty"] = serde_json::json!(mv.gauss_newton.photometric_uncertainty);
     }
     if json {
         println!("{obj}");

@@ -853,6 +853,7 @@ static CASES: &[Case] = &[
     Case { name: "CLI: option value not a number", layer: Cli, expect: E(&["--runs", "invalid value 'many'"]), run: |_| cli(&["bench", "--runs", "many"]) },
     Case { name: "CLI: zero-code prior 0", layer: Cli, expect: E(&["--prior", "must be a positive number"]), run: |_| cli(&["eval", "--dataset", "tum", "--path", s(&sample()), "--multiview", "--prior", "0"]) },
     Case { name: "CLI: photometric Huber threshold -1", layer: Cli, expect: E(&["--photometric-huber", "must be a positive number"]), run: |_| cli(&["eval", "--dataset", "tum", "--path", s(&sample()), "--multiview", "--photometric-huber", "-1"]) },
+    Case { name: "CLI: photometric uncertainty sigma 0", layer: Cli, expect: E(&["--photometric-uncertainty", "must be a positive number"]), run: |_| cli(&["eval", "--dataset", "tum", "--path", s(&sample()), "--multiview", "--photometric-uncertainty", "0"]) },
     Case { name: "CLI: uncertainty gate not positive", layer: Cli, expect: E(&["uncertainty gate", "-1", "positive number"]), run: |_| cli(&["eval", "--dataset", "tum", "--path", s(&sample()), "--frames", "1", "--gate", "0.2,-1"]) },
     Case { name: "CLI: photometric step 0", layer: Cli, expect: E(&["--photometric-step", "0: expected 1"]), run: |_| cli(&["bench", "--photometric-step", "0"]) },
     Case { name: "CLI: --path missing", layer: Cli, expect: E(&["required arguments were not provided", "--path <DIR>"]), run: |_| cli(&["eval", "--dataset", "tum"]) },

@@ -146,13 +146,13 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         let mut rec = ctx.recorder("test");
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, None, &out).unwrap();
         }
         record_normal_equations_gram(ctx, &mut rec, &jac_t, &res, &wts, &rows, step as u32, rpp, &merged).unwrap();
         rec.submit();
         let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
         let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off }).collect();
-        let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, h, w, step);
+        let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
         assert!(g_d.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
         // Samples whose validity agrees in both pairs (a warp within rounding of the border may not).
         let valid_ref: Vec<[bool; 2]> = (0..n)
@@ -260,7 +260,7 @@ fn out_of_bounds_samples_keep_their_energy() {
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
             let energy = Energies { e_lin: &e_lin_t[p], trial: &trial_t[p], state: &state_t };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), None, &out).unwrap();
         }
         rec.submit();
         // The accepted energies the kernel should use: the kept step's, or the old ones.
@@ -268,7 +268,7 @@ fn out_of_bounds_samples_keep_their_energy() {
         let refs: Vec<MergedPairRef> = (0..2)
             .map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin[p]) } })
             .collect();
-        let (r_d, r_res, r_wts, r_trials) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, h, w, step);
+        let (r_d, r_res, r_wts, r_trials) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, None, h, w, step);
         let invalid = (0..2).map(|p| photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step).2.iter().filter(|&&v| v == 0.0).count()).collect::<Vec<_>>();
         assert!(invalid.iter().all(|&n| n > m / 10), "the motion leaves too few samples out: {invalid:?} of {m}");
         for p in 0..2 {
@@ -280,6 +280,82 @@ fn out_of_bounds_samples_keep_their_energy() {
         let cost = |d: &[f32], r: &[f32], wt: &[f32]| -> Vec<f32> { (0..m).map(|s| d[s] + r[s] * r[s] * wt[s]).collect() };
         assert_close(&format!("cost per sample (kept {kept})"), &cost(&g_d, &g_res, &g_wts), &cost(&r_d, &r_res, &r_wts), 1e-3);
     }
+}
+
+/// The uncertainty term of the merged factor against its reference (random log b, two pairs,
+/// outputs poisoned): the merged weights W and sums G within 1e-3; the term only lowers weights,
+/// lowers them most where |s| b is large, and with a sigma far above every |s| b changes nothing.
+#[test]
+fn the_uncertainty_weight_matches_its_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("the_uncertainty_weight_matches_its_reference");
+    let (h, w, nc, step) = (40usize, 56usize, 8usize, 2usize);
+    let img_i = smooth_image(&mut rng, h, w);
+    let level_i = image_level_ref(&img_i, h, w);
+    let levels_j: Vec<Vec<f32>> = (0..2).map(|_| image_level_ref(&smooth_image(&mut rng, h, w), h, w)).collect();
+    let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
+    let jac = rng.vec(nc * h * w, -0.01, 0.01);
+    let code = rng.vec(nc, -1.0, 1.0);
+    let log_b = rng.vec(h * w, -6.0, -2.0);
+    let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0 - 0.3, h as f64 / 2.0 + 0.2, w as u32, h as u32).unwrap();
+    let pairs: Vec<PairParams> = (0..2)
+        .map(|_| {
+            let (t_wi, t_wj) = small_motion(&mut rng);
+            PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap()
+        })
+        .collect();
+    let s3 = Shape::new(1, 3, h as u32, w as u32);
+    let s1 = Shape::new(1, 1, h as u32, w as u32);
+    let li = Tensor::upload(ctx, s3, &level_i).unwrap();
+    let ljs: Vec<Tensor> = levels_j.iter().map(|l| Tensor::upload(ctx, s3, l).unwrap()).collect();
+    let (p0_t, log_b_t) = (Tensor::upload(ctx, s1, &p0).unwrap(), Tensor::upload(ctx, s1, &log_b).unwrap());
+    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+    let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
+    let pair_ts: Vec<Tensor> = pairs.iter().map(|p| p.upload(ctx).unwrap()).collect();
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let n = (sw * sh) as usize;
+    let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off }).collect();
+    let (_, plain_res, plain_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
+    // |s| b per sample is about 1e-4 to 1e-1 here: sigma 0.01 weighs them very differently.
+    for sigma in [0.01f32, 1e3] {
+        let rows = poisoned(Shape::new(1, 1, n as u32, 4));
+        let (res, wts) = (poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
+        let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
+        let mut rec = ctx.recorder("test");
+        for p in 0..2 {
+            let stage = MergeStage { first: p == 0, last: p == 1 };
+            let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma });
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, &out).unwrap();
+        }
+        rec.submit();
+        let (g_res, g_wts) = (res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+        let (_, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, Some((&log_b, sigma)), h, w, step);
+        assert!(g_res.iter().chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
+        let both: Vec<usize> = (0..n).filter(|&s| r_wts[s] > 0.0 && g_wts[s] > 0.0 && plain_wts[s] > 0.0).collect();
+        assert!(both.len() > n / 3, "only {} of {n} samples valid", both.len());
+        let pick = |v: &[f32]| at_samples(v, &both, 1);
+        assert_close("weights W", &pick(&g_wts), &pick(&r_wts), 1e-3);
+        let g_of = |r: &[f32], wt: &[f32]| -> Vec<f32> { both.iter().map(|&s| r[s] * wt[s]).collect() };
+        assert_close("gradient sums G", &g_of(&g_res, &g_wts), &g_of(&r_res, &r_wts), 1e-3);
+        let ratio: Vec<f32> = both.iter().map(|&s| r_wts[s] / plain_wts[s]).collect();
+        assert!(ratio.iter().all(|&q| q <= 1.0 + 1e-6), "the term raised a weight");
+        let lowest = ratio.iter().cloned().fold(f32::INFINITY, f32::min);
+        if sigma < 1.0 {
+            assert!(lowest < 0.5, "sigma {sigma}: the lowest weight ratio is {lowest}");
+        } else {
+            assert!(lowest > 0.999, "sigma {sigma}: a weight changed ({lowest})");
+            assert_close("weights at a large sigma", &pick(&g_wts), &pick(&plain_wts), 1e-3);
+        }
+    }
+    // A log b of another size than the level is an error naming it.
+    let rows = poisoned(Shape::new(1, 1, n as u32, 4));
+    let (res, wts) = (poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
+    let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
+    let small = Tensor::upload(ctx, Shape::new(1, 1, 2, 2), &[0.0; 4]).unwrap();
+    let mut rec = ctx.recorder("test");
+    let stage = MergeStage { first: true, last: true };
+    let err = record_photometric_merged(ctx, &mut rec, &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, Some(Uncertainty { log_b: &small, sigma: 0.02 }), &out).unwrap_err().to_string();
+    assert!(err.contains("photometric factor uncertainty") && err.contains("log b"), "{err}");
 }
 
 #[test]

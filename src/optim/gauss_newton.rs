@@ -20,7 +20,7 @@ use crate::{Error, Result};
 
 use super::geometric::{record_geometric, GeometricInputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
-use super::photometric::{record_photometric_merged, Energies, MergeStage};
+use super::photometric::{record_photometric_merged, Energies, MergeStage, Uncertainty};
 use super::warp::{check_grid_step, sample_grid, PairParams};
 use super::reprojection::record_reprojection;
 use super::FactorOutputs;
@@ -49,6 +49,9 @@ pub struct KeyframeLevel<'a> {
     pub jacobian: &'a Tensor,
     /// The keyframe's code (`NC` values), updated in place.
     pub code: &'a Tensor,
+    /// `[1, 1, H, W]` the log Laplace scale of `prox0` (the network's uncertainty), needed by
+    /// [`GaussNewtonOptions::photometric_uncertainty`].
+    pub log_b: Option<&'a Tensor>,
 }
 
 /// A factor pair of the window: keyframe i's pixels (and keypoints) against keyframe j.
@@ -126,6 +129,10 @@ pub struct GaussNewtonOptions {
     /// proximity range keeps its energy at the accepted codes, so that no step lowers the cost by
     /// dropping samples (`false`: such a sample costs nothing).
     pub keep_out_of_bounds_energy: bool,
+    /// The photometric weight's uncertainty term: the image noise (intensity) against which each
+    /// pixel's residual variance under the network's depth uncertainty is weighed
+    /// (`photometric.wgsl`'s UNCERTAINTY; the keyframes need `log_b`). `None`: off.
+    pub photometric_uncertainty: Option<f32>,
 }
 
 impl Default for GaussNewtonOptions {
@@ -148,6 +155,7 @@ impl Default for GaussNewtonOptions {
             level: 0,
             stop_tolerance: Some(DEFAULT_STOP_TOLERANCE),
             keep_out_of_bounds_energy: true,
+            photometric_uncertainty: None,
         }
     }
 }
@@ -353,7 +361,12 @@ pub fn record_gauss_newton(
                 let b = &keyframes[pairs[p].j];
                 let (step, params) = (options.photometric_step, &photometric_params[p]);
                 let energy = energies.get(p).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
-                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, &photometric.outputs())?;
+                let uncertainty = match (options.photometric_uncertainty, a.log_b) {
+                    (Some(sigma), Some(log_b)) => Some(Uncertainty { log_b, sigma }),
+                    (Some(_), None) => return Err(Error::invalid("photometric uncertainty", format!("keyframe {i} has no log b"))),
+                    (None, _) => None,
+                };
+                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, uncertainty, &photometric.outputs())?;
             }
             let f = &photometric;
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;

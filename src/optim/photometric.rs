@@ -58,7 +58,16 @@ pub fn record_photometric(
     step: u32,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, None, out)
+}
+
+/// The photometric weight's uncertainty term (`photometric.wgsl`'s UNCERTAINTY): keyframe i's
+/// `[1, 1, H, W]` log Laplace scale of its proximity at this level, and the image noise `sigma`
+/// (intensity) it is weighed against.
+#[derive(Clone, Copy)]
+pub struct Uncertainty<'a> {
+    pub log_b: &'a Tensor,
+    pub sigma: f32,
 }
 
 /// The buffers of DSO's rule for one pair ([`record_photometric_merged`]): `e_lin` and `trial`,
@@ -86,7 +95,8 @@ pub struct MergeStage {
 /// first plane of `out.rows` D = C - G^2 / W, which
 /// `normal_equations::record_normal_equations_gram` reduces to the sum of the pairs' systems.
 /// With `energy` ([`Energies`]), DSO's rule: a sample not valid now counts its energy at the
-/// accepted codes instead of nothing (see `photometric.wgsl`).
+/// accepted codes instead of nothing (see `photometric.wgsl`). With `uncertainty`, the weights
+/// also divide by the residual's variance under keyframe i's depth uncertainty.
 #[allow(clippy::too_many_arguments)]
 pub fn record_photometric_merged(
     ctx: &GpuContext,
@@ -100,9 +110,10 @@ pub fn record_photometric_merged(
     step: u32,
     stage: MergeStage,
     energy: Option<Energies>,
+    uncertainty: Option<Uncertainty>,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), energy, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), energy, uncertainty, out)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -113,6 +124,7 @@ fn record_photometric_as(
     step: u32,
     merge: Option<MergeStage>,
     energy: Option<Energies>,
+    uncertainty: Option<Uncertainty>,
     out: &FactorOutputs,
 ) -> Result<()> {
     let [img_i, img_j, p0, jac_i, code_i, pair] = inputs;
@@ -157,7 +169,17 @@ fn record_photometric_as(
             return Err(Error::invalid("photometric factor energies", "the energy rule needs merged pairs"));
         }
     }
-    // Without the energy rule its three bindings are unread: one-value stand-ins.
+    if let Some(Uncertainty { log_b, sigma }) = uncertainty {
+        if log_b.shape.numel() != (h * w) as usize {
+            return Err(Error::invalid("photometric factor uncertainty", format!("log b has shape {}, expected [1, 1, {h}, {w}] like the level", log_b.shape)));
+        }
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(Error::invalid("photometric uncertainty sigma", format!("{sigma} must be finite and > 0")));
+        }
+    }
+    // Without the energy rule or the uncertainty term their bindings are unread: one-value stand-ins.
+    let no_log_b = Tensor::empty(ctx, Shape::new(1, 1, 1, 1));
+    let log_b = uncertainty.map_or(&no_log_b, |u| u.log_b);
     let stand_ins;
     let Energies { e_lin, trial, state } = match energy {
         Some(e) => e,
@@ -167,17 +189,20 @@ fn record_photometric_as(
         }
     };
     let stage = merge.unwrap_or(MergeStage { first: true, last: true });
-    let flags = [merge.is_some(), stage.first, stage.last, energy.is_some()].map(|b| b.to_string());
+    let flags = [merge.is_some(), stage.first, stage.last, energy.is_some(), uncertainty.is_some()].map(|b| b.to_string());
+    let sigma2 = format!("{:?}f", uncertainty.map_or(1.0, |u| u.sigma * u.sigma));
     let typed = [
         ("MERGE", "bool", flags[0].as_str()),
         ("FIRST", "bool", flags[1].as_str()),
         ("FINAL", "bool", flags[2].as_str()),
         ("KEEP_ENERGY", "bool", flags[3].as_str()),
+        ("UNCERTAINTY", "bool", flags[4].as_str()),
+        ("SIGMA2", "f32", sigma2.as_str()),
     ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
-    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state], [sw.div_ceil(16), sh.div_ceil(16), 1])
+    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 
 /// Plain-Rust reference of [`record_photometric`] (f64 arithmetic): `(rows, res, wts)`, one entry
@@ -195,7 +220,7 @@ pub fn photometric_ref(
     step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let nc = code_i.len();
-    let samples = photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, h, w, step);
+    let samples = photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, None, h, w, step);
     let (mut rows, mut res, mut wts) = (vec![0.0f32; samples.len() * nc], vec![0.0f32; samples.len()], vec![0.0f32; samples.len()]);
     for (out, sample) in samples.iter().enumerate() {
         let Some(PhotometricSample { pix, s, e, w: wt }) = *sample else { continue };
@@ -239,7 +264,8 @@ pub struct MergedPairRef<'a> {
 
 /// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i:
 /// `(d, res, wts)` per sample, as the last pair leaves them, and each pair's `trial` energies
-/// (empty where the rule is off).
+/// (empty where the rule is off). `uncertainty`: keyframe i's log b per pixel and the sigma of
+/// [`Uncertainty`].
 #[allow(clippy::too_many_arguments)]
 pub fn photometric_merged_ref(
     img_i: &[f32],
@@ -247,6 +273,7 @@ pub fn photometric_merged_ref(
     p0: &[f32],
     jac_i: &[f32],
     code_i: &[f32],
+    uncertainty: Option<(&[f32], f32)>,
     h: usize,
     w: usize,
     step: usize,
@@ -257,7 +284,7 @@ pub fn photometric_merged_ref(
     let mut trials = Vec::new();
     for MergedPairRef { img_j, pair, energy } in pairs {
         let mut trial = vec![0.0f32; if matches!(energy, EnergyRef::Off) { 0 } else { m }];
-        for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, h, w, step).iter().enumerate() {
+        for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, uncertainty, h, w, step).iter().enumerate() {
             // The energy rule's set: valid at the first system, or with an accepted energy >= 0.
             let in_set = match energy {
                 EnergyRef::Off => true,
@@ -303,6 +330,7 @@ fn photometric_samples_ref(
     jac_i: &[f32],
     code_i: &[f32],
     pair: &PairParams,
+    uncertainty: Option<(&[f32], f32)>,
     h: usize,
     w: usize,
     step: usize,
@@ -331,7 +359,12 @@ fn photometric_samples_ref(
             let e = img_i[pix] as f64 - bilinear(0, u2, v2);
             let (gu, gv) = (bilinear(1, u2, v2), bilinear(2, u2, v2));
             let s = (gu * wp.duv_dd[0] + gv * wp.duv_dd[1]) * a / (p * p);
-            samples[out] = Some(PhotometricSample { pix, s, e, w: robust_weight_ref(pair, e.abs()) });
+            let mut wt = robust_weight_ref(pair, e.abs());
+            if let Some((log_b, sigma)) = uncertainty {
+                let (sb, sigma2) = (s * (log_b[pix] as f64).exp(), sigma as f64 * sigma as f64);
+                wt = (wt as f64 * sigma2 / (sigma2 + 2.0 * sb * sb)) as f32;
+            }
+            samples[out] = Some(PhotometricSample { pix, s, e, w: wt });
         }
     }
     samples

@@ -181,6 +181,7 @@ pub fn record_optimise_level(
                 prox0: &k.prediction.prox0[level],
                 jacobian: &k.prediction.jacobian[level],
                 code: &k.code,
+                log_b: k.prediction.log_b.get(level),
             })
         })
         .collect::<Result<_>>()?;

@@ -19,11 +19,16 @@
 // proximity range. Every sample writes its energy now (w e^2, or e_lin; -1 for a sample outside
 // the set) to `trial`; when step control kept the last step (state[2] == 1) the energies of that
 // step, still in `trial`, first become e_lin.
+// UNCERTAINTY: the weight also divides by the residual's variance under the network's depth
+// uncertainty, relative to the image noise SIGMA2: w *= SIGMA2 / (SIGMA2 + 2 (s b)^2), b = exp(logb_i)
+// the Laplace scale of keyframe i's proximity (variance 2 b^2). The code cannot explain each pixel's
+// own depth error, so that error is noise to the code's estimate: a pixel's information w s^2 is
+// then at most SIGMA2 / (2 b^2), and no few steep-gradient pixels of uncertain depth steer the code.
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
-// FIRST, FINAL, KEEP_ENERGY (bool), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
+// FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY (bool), SIGMA2 (f32), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
 // decode_sum.wgsl for keyframe i.
-// Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i [H, W]; jac_i [NC, H, W];
-// rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
+// Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i, logb_i [H, W]; jac_i
+// [NC, H, W]; rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
 
 @group(0) @binding(0) var<storage, read> img_i: array<f32>;
@@ -38,6 +43,7 @@
 @group(0) @binding(9) var<storage, read_write> e_lin: array<f32>;
 @group(0) @binding(10) var<storage, read_write> trial: array<f32>;
 @group(0) @binding(11) var<storage, read> state: array<f32>;
+@group(0) @binding(12) var<storage, read> logb_i: array<f32>;
 
 // Bilinear sample of channel `c` of img_j at (x, y), which lies inside [0, W-1) x [0, H-1).
 fn bilinear(c: u32, x: f32, y: f32) -> f32 {
@@ -73,6 +79,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         // de/dp = -(grad . dx'/dd) . dd/dp, dd/dp = -a / p^2
         s = dot(grad, wp.duv_dd) * pair.avg_depth / (p * p);
         w = robust_weight(abs(e));
+        if (UNCERTAINTY) {
+            let sb = s * exp(logb_i[pix]);
+            w *= SIGMA2 / (SIGMA2 + 2.0 * sb * sb);
+        }
     }
     if (MERGE) {
         let m = SW * SH;
