@@ -70,7 +70,8 @@ fn known_code_scene(rng: &mut Rng) -> KnownCode {
     let c_true: Vec<f32> = rng.vec(nc, -1.0, 1.0);
     let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
     let t_wj = Pose::from_quat_translation(DQuat::from_rotation_y(0.02), DVec3::new(0.15, 0.02, 0.03)).unwrap();
-    let pair = PairParams::new(&t_wi, &t_wj, &k, a as f32, 0.1).unwrap();
+    // The optimiser's own Huber threshold, so that `cost` is the cost it minimises.
+    let pair = PairParams::new(&t_wi, &t_wj, &k, a as f32, GaussNewtonOptions::default().huber_delta).unwrap();
 
     // Keyframe j: the texture on its pixel grid. Keyframe i: the texture seen through the true depth.
     let gray_j: Vec<f32> = (0..h * w).map(|p| texture((p % w) as f64, (p / w) as f64) as f32).collect();

@@ -82,7 +82,7 @@ fn photometric_factor_matches_reference() {
         let wts = poisoned(Shape::new(1, 1, 1, n as u32));
         let mut rec = ctx.recorder("test");
         let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
-        record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, &out).unwrap();
+        record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, &out).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
         let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w, step);
@@ -454,7 +454,7 @@ fn the_training_twin_matches_the_kernel() {
     let res = poisoned(Shape::new(1, 1, 1, n as u32));
     let wts = poisoned(Shape::new(1, 1, 1, n as u32));
     let mut rec = ctx.recorder("test");
-    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
     rec.submit();
     let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, h, w, step);
     let gpu = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
@@ -470,5 +470,21 @@ fn the_training_twin_matches_the_kernel() {
         assert_close(&format!("{who} residuals"), &pick(&g_res, 1), &pick(&t_res, 1), 1e-3);
         assert_close(&format!("{who} weights"), &pick(&g_wts, 1), &pick(&t_wts, 1), 1e-3);
         assert_close(&format!("{who} rows"), &pick(&g_rows, nc), &pick(&t_rows, nc), 1e-3);
+    }
+
+    // The uncertainty term's weights.
+    let (log_b, sigma, t_unc) = (get("log_b").data, get("sigma").data[0], get("wts_uncertain").data);
+    let log_b_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &log_b).unwrap();
+    let wts = poisoned(Shape::new(1, 1, 1, n as u32));
+    let mut rec = ctx.recorder("test");
+    let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma });
+    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, uncertainty, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    rec.submit();
+    let (_, _, r_unc) = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, Some((&log_b, sigma)), h, w, step);
+    assert!(t_unc.iter().zip(&t_wts).any(|(u, w)| *u < 0.5 * w), "the fixture's uncertainty term lowers no weight much");
+    for (who, g_unc) in [("reference", r_unc), ("kernel", wts.download(ctx).unwrap())] {
+        let both: Vec<usize> = (0..n).filter(|&s| g_unc[s] > 0.0 && t_unc[s] > 0.0).collect();
+        assert!(both.len() + 1 >= valid, "{who}: {} samples valid with the uncertainty term, {valid} without", both.len());
+        assert_close(&format!("{who} weights with uncertainty"), &at_samples(&g_unc, &both, 1), &at_samples(&t_unc, &both, 1), 1e-3);
     }
 }

@@ -74,7 +74,7 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let (rows, res, wts) = (Tensor::empty(ctx, Shape::new(1, 1, h * w, 32)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)));
     let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
     let code = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
-    record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, 1, &out).unwrap();
+    record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, 1, None, &out).unwrap();
     // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).
     let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c, log_b: None };

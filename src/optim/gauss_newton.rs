@@ -139,7 +139,7 @@ impl Default for GaussNewtonOptions {
     fn default() -> Self {
         GaussNewtonOptions {
             iterations: 10,
-            huber_delta: 0.1,
+            huber_delta: 0.02,
             prior: 1.0,
             lambda: 0.0,
             mu: 1e-3,

@@ -44,7 +44,8 @@ pub fn image_level_ref(gray: &[f32], h: usize, w: usize) -> Vec<f32> {
 /// Records the photometric factor of keyframe i against j at one level: `img_i`, `img_j`
 /// `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i` `NC` values,
 /// `pair` from [`PairParams::upload`]; residuals on the pixel grid of spacing `step` (1: every
-/// pixel; [`super::geometric::sample_grid`] gives the outputs' size).
+/// pixel; [`super::geometric::sample_grid`] gives the outputs' size), with the weights'
+/// uncertainty term when `uncertainty` is given.
 #[allow(clippy::too_many_arguments)]
 pub fn record_photometric(
     ctx: &GpuContext,
@@ -56,9 +57,10 @@ pub fn record_photometric(
     code_i: &Tensor,
     pair: &Tensor,
     step: u32,
+    uncertainty: Option<Uncertainty>,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, None, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, uncertainty, out)
 }
 
 /// The photometric weight's uncertainty term (`photometric.wgsl`'s UNCERTAINTY): keyframe i's
@@ -205,8 +207,8 @@ fn record_photometric_as(
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 
-/// Plain-Rust reference of [`record_photometric`] (f64 arithmetic): `(rows, res, wts)`, one entry
-/// per sample of the grid of spacing `step` (with `step` 1, per pixel).
+/// Plain-Rust reference of [`record_photometric`] without the uncertainty term (f64 arithmetic):
+/// `(rows, res, wts)`, one entry per sample of the grid of spacing `step` (with `step` 1, per pixel).
 #[allow(clippy::too_many_arguments)]
 pub fn photometric_ref(
     img_i: &[f32],
@@ -219,8 +221,26 @@ pub fn photometric_ref(
     w: usize,
     step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    photometric_uncertain_ref(img_i, img_j, p0, jac_i, code_i, pair, None, h, w, step)
+}
+
+/// [`photometric_ref`] with the uncertainty term: keyframe i's log b per pixel and the sigma of
+/// [`Uncertainty`].
+#[allow(clippy::too_many_arguments)]
+pub fn photometric_uncertain_ref(
+    img_i: &[f32],
+    img_j: &[f32],
+    p0: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    pair: &PairParams,
+    uncertainty: Option<(&[f32], f32)>,
+    h: usize,
+    w: usize,
+    step: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let nc = code_i.len();
-    let samples = photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, None, h, w, step);
+    let samples = photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, uncertainty, h, w, step);
     let (mut rows, mut res, mut wts) = (vec![0.0f32; samples.len() * nc], vec![0.0f32; samples.len()], vec![0.0f32; samples.len()]);
     for (out, sample) in samples.iter().enumerate() {
         let Some(PhotometricSample { pix, s, e, w: wt }) = *sample else { continue };
