@@ -63,15 +63,6 @@ impl KeyframeOnGpu {
     pub fn prepare(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
         let (input, upload) = record_input(ctx, rec, net, kf)?;
         let prediction = net.record_predict(ctx, rec, &input)?;
-        if std::env::var("CM_NORMALISE").is_ok() {
-            let g = &kf.gray.data;
-            let n = g.len() as f64;
-            let mean = g.iter().map(|&v| v as f64).sum::<f64>() / n;
-            let sd = (g.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt().max(1e-6);
-            let norm: Vec<f32> = g.iter().map(|&v| (0.5 + 0.2 * (v as f64 - mean) / sd) as f32).collect();
-            let t = Tensor::upload(ctx, upload.gray.shape, &norm)?;
-            return KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &t, prediction);
-        }
         KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &upload.gray, prediction)
     }
 
