@@ -37,6 +37,49 @@ fn small_motion(rng: &mut Rng) -> (Pose, Pose) {
     (t_wi, Pose::from_quat_translation(rot, t).unwrap())
 }
 
+/// Keyframe i and two neighbours j: random smooth images, proximity, basis and code, small random
+/// motions; on the host and uploaded (the merged factor's inputs).
+struct TwoPairs {
+    level_i: Vec<f32>,
+    levels_j: Vec<Vec<f32>>,
+    p0: Vec<f32>,
+    jac: Vec<f32>,
+    code: Vec<f32>,
+    pairs: Vec<PairParams>,
+    li: Tensor,
+    ljs: Vec<Tensor>,
+    p0_t: Tensor,
+    jac_t: Tensor,
+    code_t: Tensor,
+    pair_ts: Vec<Tensor>,
+}
+
+impl TwoPairs {
+    fn new(rng: &mut Rng, h: usize, w: usize, nc: usize) -> TwoPairs {
+        let ctx = ctx();
+        let level_i = image_level_ref(&smooth_image(rng, h, w), h, w);
+        let levels_j: Vec<Vec<f32>> = (0..2).map(|_| image_level_ref(&smooth_image(rng, h, w), h, w)).collect();
+        let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
+        let jac = rng.vec(nc * h * w, -0.01, 0.01);
+        let code = rng.vec(nc, -1.0, 1.0);
+        let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0 - 0.3, h as f64 / 2.0 + 0.2, w as u32, h as u32).unwrap();
+        let pairs: Vec<PairParams> = (0..2)
+            .map(|_| {
+                let (t_wi, t_wj) = small_motion(rng);
+                PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap()
+            })
+            .collect();
+        let s3 = Shape::new(1, 3, h as u32, w as u32);
+        let li = Tensor::upload(ctx, s3, &level_i).unwrap();
+        let ljs: Vec<Tensor> = levels_j.iter().map(|l| Tensor::upload(ctx, s3, l).unwrap()).collect();
+        let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
+        let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
+        let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
+        let pair_ts: Vec<Tensor> = pairs.iter().map(|p| p.upload(ctx).unwrap()).collect();
+        TwoPairs { level_i, levels_j, p0, jac, code, pairs, li, ljs, p0_t, jac_t, code_t, pair_ts }
+    }
+}
+
 #[test]
 fn image_level_matches_reference() {
     let ctx = ctx();
@@ -115,26 +158,7 @@ fn merged_pairs_match_the_sum_of_their_systems() {
     let ctx = ctx();
     let mut rng = Rng::fresh("merged_pairs_match_the_sum_of_their_systems");
     for &(h, w, nc, step) in &[(48usize, 64usize, 32usize, 1usize), (25, 37, 8, 3)] {
-        let img_i = smooth_image(&mut rng, h, w);
-        let level_i = image_level_ref(&img_i, h, w);
-        let levels_j: Vec<Vec<f32>> = (0..2).map(|_| image_level_ref(&smooth_image(&mut rng, h, w), h, w)).collect();
-        let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
-        let jac = rng.vec(nc * h * w, -0.01, 0.01);
-        let code = rng.vec(nc, -1.0, 1.0);
-        let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0 - 0.3, h as f64 / 2.0 + 0.2, w as u32, h as u32).unwrap();
-        let pairs: Vec<PairParams> = (0..2)
-            .map(|_| {
-                let (t_wi, t_wj) = small_motion(&mut rng);
-                PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap()
-            })
-            .collect();
-        let s3 = Shape::new(1, 3, h as u32, w as u32);
-        let li = Tensor::upload(ctx, s3, &level_i).unwrap();
-        let ljs: Vec<Tensor> = levels_j.iter().map(|l| Tensor::upload(ctx, s3, l).unwrap()).collect();
-        let p0_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &p0).unwrap();
-        let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
-        let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
-        let pair_ts: Vec<Tensor> = pairs.iter().map(|p| p.upload(ctx).unwrap()).collect();
+        let TwoPairs { level_i, levels_j, p0, jac, code, pairs, li, ljs, p0_t, jac_t, code_t, pair_ts } = TwoPairs::new(&mut rng, h, w, nc);
         let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
         let n = (sw * sh) as usize;
         let rows = poisoned(Shape::new(1, 1, n as u32, nc as u32));
@@ -290,32 +314,13 @@ fn the_uncertainty_weight_matches_its_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("the_uncertainty_weight_matches_its_reference");
     let (h, w, nc, step) = (40usize, 56usize, 8usize, 2usize);
-    let img_i = smooth_image(&mut rng, h, w);
-    let level_i = image_level_ref(&img_i, h, w);
-    let levels_j: Vec<Vec<f32>> = (0..2).map(|_| image_level_ref(&smooth_image(&mut rng, h, w), h, w)).collect();
-    let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
-    let jac = rng.vec(nc * h * w, -0.01, 0.01);
-    let code = rng.vec(nc, -1.0, 1.0);
+    let TwoPairs { level_i, levels_j, p0, jac, code, pairs, li, ljs, p0_t, jac_t, code_t, pair_ts } = TwoPairs::new(&mut rng, h, w, nc);
     let log_b = rng.vec(h * w, -6.0, -2.0);
-    let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0 - 0.3, h as f64 / 2.0 + 0.2, w as u32, h as u32).unwrap();
-    let pairs: Vec<PairParams> = (0..2)
-        .map(|_| {
-            let (t_wi, t_wj) = small_motion(&mut rng);
-            PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap()
-        })
-        .collect();
-    let s3 = Shape::new(1, 3, h as u32, w as u32);
-    let s1 = Shape::new(1, 1, h as u32, w as u32);
-    let li = Tensor::upload(ctx, s3, &level_i).unwrap();
-    let ljs: Vec<Tensor> = levels_j.iter().map(|l| Tensor::upload(ctx, s3, l).unwrap()).collect();
-    let (p0_t, log_b_t) = (Tensor::upload(ctx, s1, &p0).unwrap(), Tensor::upload(ctx, s1, &log_b).unwrap());
-    let jac_t = Tensor::upload(ctx, Shape::new(nc as u32, 1, h as u32, w as u32), &jac).unwrap();
-    let code_t = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &code).unwrap();
-    let pair_ts: Vec<Tensor> = pairs.iter().map(|p| p.upload(ctx).unwrap()).collect();
+    let log_b_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &log_b).unwrap();
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     let n = (sw * sh) as usize;
     let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off }).collect();
-    let (_, plain_res, plain_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
+    let (_, _, plain_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
     // |s| b per sample is about 1e-4 to 1e-1 here: sigma 0.01 weighs them very differently.
     for sigma in [0.01f32, 1e3] {
         let rows = poisoned(Shape::new(1, 1, n as u32, 4));
