@@ -200,6 +200,10 @@ pub struct EvalArgs {
     /// against image noise SIGMA (intensity in [0, 1]; off when absent).
     #[arg(long, value_name = "SIGMA", allow_negative_numbers = true)]
     pub photometric_uncertainty: Option<f32>,
+    /// With --photometric-uncertainty: the misregistration of the fixed poses (level-0 pixels),
+    /// weighed through the image gradient [default: 0].
+    #[arg(long, value_name = "PIXELS", allow_negative_numbers = true)]
+    pub photometric_misregistration: Option<f32>,
     /// The factors used (the per-factor ablation) [default: all three]
     #[arg(long, value_enum, value_delimiter = ',')]
     pub factors: Option<Vec<Factor>>,

@@ -310,7 +310,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -344,6 +344,12 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     if photometric_uncertainty.is_some() {
         mv.gauss_newton.photometric_uncertainty = photometric_uncertainty;
+    }
+    if let Some(px) = photometric_misregistration {
+        if !(px.is_finite() && px >= 0.0) {
+            return Err(Error::invalid("--photometric-misregistration", format!("{px}: the misregistration must be a number of pixels >= 0")));
+        }
+        mv.gauss_newton.photometric_misregistration = px;
     }
     if let Some(list) = &factors {
         // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
@@ -397,6 +403,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         obj["prior"] = serde_json::json!(mv.gauss_newton.prior);
         obj["photometric_huber"] = serde_json::json!(mv.gauss_newton.huber_delta);
         obj["photometric_uncertainty"] = serde_json::json!(mv.gauss_newton.photometric_uncertainty);
+        obj["photometric_misregistration"] = serde_json::json!(mv.gauss_newton.photometric_misregistration);
     }
     if json {
         println!("{obj}");

@@ -307,8 +307,8 @@ fn out_of_bounds_samples_keep_their_energy() {
 }
 
 /// The uncertainty term of the merged factor against its reference (random log b, two pairs,
-/// outputs poisoned): the merged weights W and sums G within 1e-3; the term only lowers weights,
-/// lowers them most where |s| b is large, and with a sigma far above every |s| b changes nothing.
+/// outputs poisoned), without and with a misregistration: the merged weights W and sums G within
+/// 1e-3; the term only lowers weights, and with a sigma far above every |s| b changes nothing.
 #[test]
 fn the_uncertainty_weight_matches_its_reference() {
     let ctx = ctx();
@@ -322,19 +322,19 @@ fn the_uncertainty_weight_matches_its_reference() {
     let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off }).collect();
     let (_, _, plain_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
     // |s| b per sample is about 1e-4 to 1e-1 here: sigma 0.01 weighs them very differently.
-    for sigma in [0.01f32, 1e3] {
+    for (sigma, pixels) in [(0.01f32, 0.0f32), (0.01, 0.7), (1e3, 0.0)] {
         let rows = poisoned(Shape::new(1, 1, n as u32, 4));
         let (res, wts) = (poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
         let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
         let mut rec = ctx.recorder("test");
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
-            let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma });
+            let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
             record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, &out).unwrap();
         }
         rec.submit();
         let (g_res, g_wts) = (res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let (_, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, Some((&log_b, sigma)), h, w, step);
+        let (_, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
         assert!(g_res.iter().chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
         let both: Vec<usize> = (0..n).filter(|&s| r_wts[s] > 0.0 && g_wts[s] > 0.0 && plain_wts[s] > 0.0).collect();
         assert!(both.len() > n / 3, "only {} of {n} samples valid", both.len());
@@ -359,7 +359,7 @@ fn the_uncertainty_weight_matches_its_reference() {
     let small = Tensor::upload(ctx, Shape::new(1, 1, 2, 2), &[0.0; 4]).unwrap();
     let mut rec = ctx.recorder("test");
     let stage = MergeStage { first: true, last: true };
-    let err = record_photometric_merged(ctx, &mut rec, &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, Some(Uncertainty { log_b: &small, sigma: 0.02 }), &out).unwrap_err().to_string();
+    let err = record_photometric_merged(ctx, &mut rec, &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, Some(Uncertainty { log_b: &small, sigma: 0.02, pixels: 0.0 }), &out).unwrap_err().to_string();
     assert!(err.contains("photometric factor uncertainty") && err.contains("log b"), "{err}");
 }
 
@@ -478,14 +478,15 @@ fn the_training_twin_matches_the_kernel() {
     }
 
     // The uncertainty term's weights.
-    let (log_b, sigma, t_unc) = (get("log_b").data, get("sigma").data[0], get("wts_uncertain").data);
+    let (log_b, noise, t_unc) = (get("log_b").data, get("noise").data, get("wts_uncertain").data);
+    let (sigma, pixels) = (noise[0], noise[1]);
     let log_b_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &log_b).unwrap();
     let wts = poisoned(Shape::new(1, 1, 1, n as u32));
     let mut rec = ctx.recorder("test");
-    let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma });
+    let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
     record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, uncertainty, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
     rec.submit();
-    let (_, _, r_unc) = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, Some((&log_b, sigma)), h, w, step);
+    let (_, _, r_unc) = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
     assert!(t_unc.iter().zip(&t_wts).any(|(u, w)| *u < 0.5 * w), "the fixture's uncertainty term lowers no weight much");
     for (who, g_unc) in [("reference", r_unc), ("kernel", wts.download(ctx).unwrap())] {
         let both: Vec<usize> = (0..n).filter(|&s| g_unc[s] > 0.0 && t_unc[s] > 0.0).collect();

@@ -9,8 +9,9 @@ training takes the depth loss at that code. The formulas are the kernel's, term 
     p = p0(x) + B(x) c,  d = a/p - a,  Y = R_ji d K^-1 (x, 1) + t_ji,  x' = pi(Y),
     e = I_i(x) - I_j(x')  (bilinear),  s = de/dp = (grad I_j(x') . dx'/dd) a / p^2,
     w = weight x Huber min(1, delta / |e|),  row = s B(x),
-    with the uncertainty term (GaussNewtonOptions::photometric_uncertainty = sigma):
-    w *= sigma^2 / (sigma^2 + 2 (s b)^2),  b = exp(log b) of keyframe i's proximity,
+    with the uncertainty term (GaussNewtonOptions::photometric_uncertainty = sigma, misregistration m
+    pixels at this level): w *= sigma^2 / (sigma^2 + 2 (s b)^2 + m^2 |grad I_j(x')|^2), b = exp(log b)
+    of keyframe i's proximity,
 
 on the grid of spacing `step` starting at step / 2. A sample whose proximity is outside (0, 1],
 whose warp lands behind the camera or outside the bilinear interior of I_j has w = 0. The image
@@ -85,7 +86,7 @@ def warp(u: torch.Tensor, v: torch.Tensor, p: torch.Tensor, rot: torch.Tensor, t
 def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor, u: torch.Tensor,
                 v: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
                 huber: float, weight: float, log_b: torch.Tensor | None = None,
-                sigma: float | None = None) -> Dict[str, torch.Tensor]:
+                sigma: float | None = None, pixels: float = 0.0) -> Dict[str, torch.Tensor]:
     """The photometric factor at the grid pixels (u, v) [S]: level_i, level_j [N, 3, H, W] image levels,
     prox [N, S] keyframe i's proximity at those pixels. Returns e, s = de/dp and w [N, S] (0 where not
     valid; w not differentiable, as the Gauss-Newton's Huber weights) and valid [N, S]. With sigma,
@@ -106,7 +107,8 @@ def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor
     w = torch.where(valid, torch.where(n <= huber, torch.ones_like(n), huber / n.clamp_min(1e-30)) * weight, zero)
     if sigma is not None:
         sb = s.detach() * torch.exp(log_b.detach())
-        w = w * sigma * sigma / (sigma * sigma + 2 * sb * sb)
+        grad2 = (s_j[:, 1] ** 2 + s_j[:, 2] ** 2).detach()
+        w = w * sigma * sigma / (sigma * sigma + 2 * sb * sb + pixels * pixels * grad2)
     return {"e": e, "s": s, "w": w, "valid": valid}
 
 
@@ -114,7 +116,7 @@ def photometric_gauss_newton(prox0: torch.Tensor, basis: torch.Tensor, gray_i: t
                              rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
                              prior: float = 1.0, mu: float = 1e-3, step: int = 2, iterations: int = 3,
                              huber: float = 0.1, weight: float = 1.0, log_b: torch.Tensor | None = None,
-                             sigma: float | None = None) -> Iterator[torch.Tensor]:
+                             sigma: float | None = None, pixels: float = 0.0) -> Iterator[torch.Tensor]:
     """Keyframe i's code after each of `iterations` Gauss-Newton steps from 0 on the photometric
     factor against j and the zero-code prior prior |c|^2 / 2, damped by mu I, as the window optimiser
     does (GaussNewtonOptions' defaults; no step control). prox0 [N, H, W], basis [N, K, H, W], gray
@@ -133,7 +135,7 @@ def photometric_gauss_newton(prox0: torch.Tensor, basis: torch.Tensor, gray_i: t
     eye = torch.eye(k, dtype=prox0.dtype, device=prox0.device)
     for _ in range(iterations):
         p = p0 + (b * c[:, :, None]).sum(1)
-        f = photometric(level_i, level_j, p, u, v, rot, trans, intrinsics, a, huber, weight, lb, sigma)
+        f = photometric(level_i, level_j, p, u, v, rot, trans, intrinsics, a, huber, weight, lb, sigma, pixels)
         keep = f["valid"] if keep is None else keep
         wk = f["w"] * (keep & f["valid"])
         rows = b * f["s"][:, None]  # [N, K, S]
@@ -247,18 +249,18 @@ def write_fixture(path: str, seed: int = 11) -> None:
     p = (p0.reshape(-1) + (jac.reshape(nc, -1) * code[:, None]).sum(0))[pix]
     f = photometric(li, lj, p[None], u, v, rot[None], trans[None], intrinsics[None], a, huber, weight)
     rows = (f["s"][0][:, None] * jac.reshape(nc, -1)[:, pix].T)
-    # The uncertainty term's weights at sigma 0.002 on a random log b (drawn after the rest, so the
-    # other tensors are those of the fixture without it).
-    log_b, sigma = -6 + 4 * rnd(h, w), 0.002
+    # The uncertainty term's weights at sigma 0.002 and a misregistration of 0.3 pixels on a random
+    # log b (drawn after the rest, so the other tensors are those of the fixture without it).
+    log_b, sigma, pixels = -6 + 4 * rnd(h, w), 0.002, 0.3
     f_unc = photometric(li, lj, p[None], u, v, rot[None], trans[None], intrinsics[None], a, huber, weight,
-                        log_b.reshape(-1)[pix][None], sigma)
+                        log_b.reshape(-1)[pix][None], sigma, pixels)
     t = lambda z: z.float().contiguous()
     save_file({
         "gray_i": t(gray_i), "gray_j": t(gray_j), "p0": t(p0), "jac": t(jac), "code": t(code),
         "rt": t(torch.cat([rot, trans[:, None]], dim=1)), "intrinsics": t(intrinsics),
         "params": t(torch.tensor([a, huber, weight, step], dtype=torch.float64)),
         "level_i": t(li[0]), "level_j": t(lj[0]), "res": t(f["e"][0]), "wts": t(f["w"][0]), "rows": t(rows),
-        "log_b": t(log_b), "sigma": t(torch.tensor([sigma], dtype=torch.float64)), "wts_uncertain": t(f_unc["w"][0]),
+        "log_b": t(log_b), "noise": t(torch.tensor([sigma, pixels], dtype=torch.float64)), "wts_uncertain": t(f_unc["w"][0]),
     }, path, metadata={"generator": "weights_tools/factors.py --fixture", "seed": str(seed)})
     print(f"wrote {path}: {int(f['valid'].sum())} of {pix.numel()} samples valid")
 

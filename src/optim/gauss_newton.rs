@@ -133,6 +133,9 @@ pub struct GaussNewtonOptions {
     /// pixel's residual variance under the network's depth uncertainty is weighed
     /// (`photometric.wgsl`'s UNCERTAINTY; the keyframes need `log_b`). `None`: off.
     pub photometric_uncertainty: Option<f32>,
+    /// With the uncertainty term: the misregistration (level-0 pixels) the fixed poses' error
+    /// causes, weighed through the image gradient.
+    pub photometric_misregistration: f32,
 }
 
 impl Default for GaussNewtonOptions {
@@ -156,6 +159,7 @@ impl Default for GaussNewtonOptions {
             stop_tolerance: Some(DEFAULT_STOP_TOLERANCE),
             keep_out_of_bounds_energy: true,
             photometric_uncertainty: None,
+            photometric_misregistration: 0.0,
         }
     }
 }
@@ -362,7 +366,10 @@ pub fn record_gauss_newton(
                 let (step, params) = (options.photometric_step, &photometric_params[p]);
                 let energy = energies.get(p).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
                 let uncertainty = match (options.photometric_uncertainty, a.log_b) {
-                    (Some(sigma), Some(log_b)) => Some(Uncertainty { log_b, sigma }),
+                    (Some(sigma), Some(log_b)) => {
+                        let pixels = options.photometric_misregistration / (1u32 << options.level) as f32;
+                        Some(Uncertainty { log_b, sigma, pixels })
+                    }
                     (Some(_), None) => return Err(Error::invalid("photometric uncertainty", format!("keyframe {i} has no log b"))),
                     (None, _) => None,
                 };

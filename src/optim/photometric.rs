@@ -64,12 +64,21 @@ pub fn record_photometric(
 }
 
 /// The photometric weight's uncertainty term (`photometric.wgsl`'s UNCERTAINTY): keyframe i's
-/// `[1, 1, H, W]` log Laplace scale of its proximity at this level, and the image noise `sigma`
-/// (intensity) it is weighed against.
+/// `[1, 1, H, W]` log Laplace scale of its proximity at this level, the image noise `sigma`
+/// (intensity) it is weighed against, and the misregistration `pixels` (pose error, at this level).
 #[derive(Clone, Copy)]
 pub struct Uncertainty<'a> {
     pub log_b: &'a Tensor,
     pub sigma: f32,
+    pub pixels: f32,
+}
+
+/// [`Uncertainty`] for the references: log b per pixel on the host.
+#[derive(Clone, Copy, Debug)]
+pub struct UncertaintyRef<'a> {
+    pub log_b: &'a [f32],
+    pub sigma: f32,
+    pub pixels: f32,
 }
 
 /// The buffers of DSO's rule for one pair ([`record_photometric_merged`]): `e_lin` and `trial`,
@@ -171,12 +180,15 @@ fn record_photometric_as(
             return Err(Error::invalid("photometric factor energies", "the energy rule needs merged pairs"));
         }
     }
-    if let Some(Uncertainty { log_b, sigma }) = uncertainty {
+    if let Some(Uncertainty { log_b, sigma, pixels }) = uncertainty {
         if log_b.shape.numel() != (h * w) as usize {
             return Err(Error::invalid("photometric factor uncertainty", format!("log b has shape {}, expected [1, 1, {h}, {w}] like the level", log_b.shape)));
         }
         if !(sigma.is_finite() && sigma > 0.0) {
             return Err(Error::invalid("photometric uncertainty sigma", format!("{sigma} must be finite and > 0")));
+        }
+        if !(pixels.is_finite() && pixels >= 0.0) {
+            return Err(Error::invalid("photometric misregistration", format!("{pixels} pixels must be finite and >= 0")));
         }
     }
     // Without the energy rule or the uncertainty term their bindings are unread: one-value stand-ins.
@@ -193,6 +205,7 @@ fn record_photometric_as(
     let stage = merge.unwrap_or(MergeStage { first: true, last: true });
     let flags = [merge.is_some(), stage.first, stage.last, energy.is_some(), uncertainty.is_some()].map(|b| b.to_string());
     let sigma2 = format!("{:?}f", uncertainty.map_or(1.0, |u| u.sigma * u.sigma));
+    let pixel2 = format!("{:?}f", uncertainty.map_or(0.0, |u| u.pixels * u.pixels));
     let typed = [
         ("MERGE", "bool", flags[0].as_str()),
         ("FIRST", "bool", flags[1].as_str()),
@@ -200,6 +213,7 @@ fn record_photometric_as(
         ("KEEP_ENERGY", "bool", flags[3].as_str()),
         ("UNCERTAINTY", "bool", flags[4].as_str()),
         ("SIGMA2", "f32", sigma2.as_str()),
+        ("PIXEL2", "f32", pixel2.as_str()),
     ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
@@ -224,8 +238,7 @@ pub fn photometric_ref(
     photometric_uncertain_ref(img_i, img_j, p0, jac_i, code_i, pair, None, h, w, step)
 }
 
-/// [`photometric_ref`] with the uncertainty term: keyframe i's log b per pixel and the sigma of
-/// [`Uncertainty`].
+/// [`photometric_ref`] with the uncertainty term.
 #[allow(clippy::too_many_arguments)]
 pub fn photometric_uncertain_ref(
     img_i: &[f32],
@@ -234,7 +247,7 @@ pub fn photometric_uncertain_ref(
     jac_i: &[f32],
     code_i: &[f32],
     pair: &PairParams,
-    uncertainty: Option<(&[f32], f32)>,
+    uncertainty: Option<UncertaintyRef>,
     h: usize,
     w: usize,
     step: usize,
@@ -284,8 +297,7 @@ pub struct MergedPairRef<'a> {
 
 /// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i:
 /// `(d, res, wts)` per sample, as the last pair leaves them, and each pair's `trial` energies
-/// (empty where the rule is off). `uncertainty`: keyframe i's log b per pixel and the sigma of
-/// [`Uncertainty`].
+/// (empty where the rule is off), with the uncertainty term when given.
 #[allow(clippy::too_many_arguments)]
 pub fn photometric_merged_ref(
     img_i: &[f32],
@@ -293,7 +305,7 @@ pub fn photometric_merged_ref(
     p0: &[f32],
     jac_i: &[f32],
     code_i: &[f32],
-    uncertainty: Option<(&[f32], f32)>,
+    uncertainty: Option<UncertaintyRef>,
     h: usize,
     w: usize,
     step: usize,
@@ -350,7 +362,7 @@ fn photometric_samples_ref(
     jac_i: &[f32],
     code_i: &[f32],
     pair: &PairParams,
-    uncertainty: Option<(&[f32], f32)>,
+    uncertainty: Option<UncertaintyRef>,
     h: usize,
     w: usize,
     step: usize,
@@ -380,9 +392,9 @@ fn photometric_samples_ref(
             let (gu, gv) = (bilinear(1, u2, v2), bilinear(2, u2, v2));
             let s = (gu * wp.duv_dd[0] + gv * wp.duv_dd[1]) * a / (p * p);
             let mut wt = robust_weight_ref(pair, e.abs());
-            if let Some((log_b, sigma)) = uncertainty {
-                let (sb, sigma2) = (s * (log_b[pix] as f64).exp(), sigma as f64 * sigma as f64);
-                wt = (wt as f64 * sigma2 / (sigma2 + 2.0 * sb * sb)) as f32;
+            if let Some(UncertaintyRef { log_b, sigma, pixels }) = uncertainty {
+                let (sb, sigma2, pixel2) = (s * (log_b[pix] as f64).exp(), sigma as f64 * sigma as f64, pixels as f64 * pixels as f64);
+                wt = (wt as f64 * sigma2 / (sigma2 + 2.0 * sb * sb + pixel2 * (gu * gu + gv * gv))) as f32;
             }
             samples[out] = Some(PhotometricSample { pix, s, e, w: wt });
         }

@@ -19,13 +19,15 @@
 // proximity range. Every sample writes its energy now (w e^2, or e_lin; -1 for a sample outside
 // the set) to `trial`; when step control kept the last step (state[2] == 1) the energies of that
 // step, still in `trial`, first become e_lin.
-// UNCERTAINTY: the weight also divides by the residual's variance under the network's depth
-// uncertainty, relative to the image noise SIGMA2: w *= SIGMA2 / (SIGMA2 + 2 (s b)^2), b = exp(logb_i)
-// the Laplace scale of keyframe i's proximity (variance 2 b^2). The code cannot explain each pixel's
-// own depth error, so that error is noise to the code's estimate: a pixel's information w s^2 is
-// then at most SIGMA2 / (2 b^2), and no few steep-gradient pixels of uncertain depth steer the code.
+// UNCERTAINTY: the weight also divides by the residual's variance relative to the image noise
+// SIGMA2: w *= SIGMA2 / (SIGMA2 + 2 (s b)^2 + PIXEL2 |grad I_j(x')|^2), with b = exp(logb_i) the
+// Laplace scale of keyframe i's proximity (variance 2 b^2) and PIXEL2 the variance of a
+// misregistration in pixels (pose error). The code cannot explain each pixel's own depth error, nor
+// the fixed poses' error, so both are noise to the code's estimate: a pixel's information w s^2 is
+// then at most SIGMA2 / (2 b^2), and no few steep-gradient pixels steer the code (with PIXEL2 it is
+// DSO's gradient-dependent weight).
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
-// FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY (bool), SIGMA2 (f32), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
+// FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY (bool), SIGMA2, PIXEL2 (f32), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
 // decode_sum.wgsl for keyframe i.
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i, logb_i [H, W]; jac_i
 // [NC, H, W]; rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
@@ -81,7 +83,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         w = robust_weight(abs(e));
         if (UNCERTAINTY) {
             let sb = s * exp(logb_i[pix]);
-            w *= SIGMA2 / (SIGMA2 + 2.0 * sb * sb);
+            w *= SIGMA2 / (SIGMA2 + 2.0 * sb * sb + PIXEL2 * dot(grad, grad));
         }
     }
     if (MERGE) {
