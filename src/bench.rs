@@ -150,7 +150,7 @@ impl BenchWindow {
         Ok(BenchWindow {
             keyframes,
             pairs: consecutive_pairs(WINDOW_SIZE),
-            options: GaussNewtonOptions { geometric_step: Some(8), photometric_step, avg_depth: net.avg_depth, stop_tolerance, ..Default::default() },
+            options: GaussNewtonOptions { photometric_step, avg_depth: net.avg_depth, stop_tolerance, ..GaussNewtonOptions::window() },
         })
     }
 

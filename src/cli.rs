@@ -196,14 +196,16 @@ pub struct EvalArgs {
     /// Huber threshold of the photometric residual (intensity in [0, 1]).
     #[arg(long, value_name = "DELTA", allow_negative_numbers = true)]
     pub photometric_huber: Option<f32>,
-    /// Weigh each photometric residual by its variance under the network's depth uncertainty,
-    /// against image noise SIGMA (intensity in [0, 1]; off when absent).
-    #[arg(long, value_name = "SIGMA", allow_negative_numbers = true)]
+    /// Weigh each photometric residual by its variance under the network's depth uncertainty and
+    /// the poses' misregistration, against image noise SIGMA (intensity in [0, 1]) [default: 0.02].
+    #[arg(long, value_name = "SIGMA", allow_negative_numbers = true, conflicts_with = "no_photometric_uncertainty")]
     pub photometric_uncertainty: Option<f32>,
-    /// With --photometric-uncertainty: the misregistration of the fixed poses (level-0 pixels),
-    /// weighed through the image gradient [default: 0].
+    /// The misregistration of the fixed poses (level-0 pixels) in the uncertainty term [default: 1].
     #[arg(long, value_name = "PIXELS", allow_negative_numbers = true)]
     pub photometric_misregistration: Option<f32>,
+    /// Photometric weights without the uncertainty term (Huber and factor weight only).
+    #[arg(long)]
+    pub no_photometric_uncertainty: bool,
     /// The factors used (the per-factor ablation) [default: all three]
     #[arg(long, value_enum, value_delimiter = ',')]
     pub factors: Option<Vec<Factor>>,

@@ -310,7 +310,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -344,6 +344,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     if photometric_uncertainty.is_some() {
         mv.gauss_newton.photometric_uncertainty = photometric_uncertainty;
+    }
+    if no_photometric_uncertainty {
+        mv.gauss_newton.photometric_uncertainty = None;
     }
     if let Some(px) = photometric_misregistration {
         if !(px.is_finite() && px >= 0.0) {

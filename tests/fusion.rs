@@ -331,11 +331,12 @@ fn bad_fusion_inputs_are_errors() {
 }
 
 /// The voxel-block volume: every allocated voxel equals the dense reference of the same grid (the
-/// blocks' grid has its origin at 0), every voxel the reference puts in the truncation band
-/// (tsdf < 1) is allocated, removal undoes, and a plane meshes within a voxel.
+/// blocks' grid has its origin at 0) with each view counted in the blocks it lists, every voxel the
+/// reference puts in the truncation band (tsdf < 1) is allocated, removal undoes, and a plane meshes
+/// within a voxel.
 #[test]
 fn voxel_blocks_match_the_dense_reference() {
-    use codemapping::fusion::blocks::{BlockConfig, BlockVolume, BLOCK};
+    use codemapping::fusion::blocks::{touched_blocks_ref, BlockConfig, BlockVolume, BLOCK};
     let mut rng = Rng::fresh("voxel_blocks_match_the_dense_reference");
     let k = intrinsics();
     let voxel = 0.04f32;
@@ -370,9 +371,28 @@ fn voxel_blocks_match_the_dense_reference() {
     let dims = [0, 1, 2].map(|a| ((hi[a] - lo[a] + 1) * BLOCK) as u32);
     let origin = [0, 1, 2].map(|a| (lo[a] * BLOCK) as f32 * voxel);
     let dense_config = TsdfConfig { origin, dims, voxel_size: voxel, truncation: config.truncation };
+    // `dense`: every view everywhere; `listed`: each view only in the blocks it lists (what the block
+    // volume stores: a view updates nothing outside its blocks, e.g. free space far in front).
     let mut dense = TsdfGrid::empty(dense_config);
+    let mut listed = TsdfGrid::empty(dense_config);
     for ((d, g), p) in maps.iter().zip(&grays).zip(&views) {
         integrate_ref(&mut dense, d, None, g, &k, p, Sign::Add);
+        let mut view = TsdfGrid::empty(dense_config);
+        integrate_ref(&mut view, d, None, g, &k, p, Sign::Add);
+        let blocks: std::collections::HashSet<[i64; 3]> = touched_blocks_ref(&config, d, &k, p).unwrap().into_iter().collect();
+        for z in 0..dims[2] {
+            for y in 0..dims[1] {
+                for x in 0..dims[0] {
+                    let b = [x as i64 / BLOCK + lo[0], y as i64 / BLOCK + lo[1], z as i64 / BLOCK + lo[2]];
+                    if blocks.contains(&b) {
+                        let i = view.index(x, y, z);
+                        listed.sums[2 * i] += view.sums[2 * i];
+                        listed.sums[2 * i + 1] += view.sums[2 * i + 1];
+                        listed.colour[i] += view.colour[i];
+                    }
+                }
+            }
+        }
     }
     let (mut compared, mut band, mut off) = (0usize, 0usize, 0usize);
     for z in 0..dims[2] {
@@ -380,11 +400,12 @@ fn voxel_blocks_match_the_dense_reference() {
             for x in 0..dims[0] {
                 let g = [x as i64 + lo[0] * BLOCK, y as i64 + lo[1] * BLOCK, z as i64 + lo[2] * BLOCK];
                 let i = dense.index(x, y, z);
-                let (sw, w, c) = (dense.sums[2 * i], dense.sums[2 * i + 1], dense.colour[i]);
+                let (sw, w) = (dense.sums[2 * i], dense.sums[2 * i + 1]);
                 match grid.sums_at(g).zip(grid.colour_at(g)) {
                     Some(((gsw, gw), gc)) => {
                         compared += 1;
-                        if (gsw - sw).abs() > 1e-5 || (gw - w).abs() > 1e-5 || (gc - c).abs() > 1e-5 {
+                        let (lsw, lw, lc) = (listed.sums[2 * i], listed.sums[2 * i + 1], listed.colour[i]);
+                        if (gsw - lsw).abs() > 1e-5 || (gw - lw).abs() > 1e-5 || (gc - lc).abs() > 1e-5 {
                             off += 1;
                         }
                     }

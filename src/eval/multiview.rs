@@ -42,7 +42,7 @@ impl Default for MultiviewOptions {
             frames: None,
             recent: 8,
             iterations: vec![4, 8, 15],
-            gauss_newton: GaussNewtonOptions { geometric_step: Some(8), prior: 1.0, ..Default::default() },
+            gauss_newton: GaussNewtonOptions::window(),
         }
     }
 }

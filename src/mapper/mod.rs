@@ -115,7 +115,7 @@ impl MapperOptions {
             queue_capacity: 2,
             gpu_keyframes: 16,
             iterations: vec![4, 8, 15],
-            gauss_newton: GaussNewtonOptions { geometric_step: Some(8), prior: 1.0, ..Default::default() },
+            gauss_newton: GaussNewtonOptions::window(),
             max_fusion_depth: 4.0,
             mesh_min_weight: 0.5,
             uncertainty_weight: None,

@@ -138,6 +138,26 @@ pub struct GaussNewtonOptions {
     pub photometric_misregistration: f32,
 }
 
+/// The window's photometric noise model by default ([`GaussNewtonOptions::window`]): image noise
+/// (intensity) and the fixed poses' misregistration (level-0 pixels). Measured in
+/// weights_tools/MODEL_CARD.md, "Session 12".
+pub const WINDOW_PHOTOMETRIC_NOISE: f32 = 0.02;
+pub const WINDOW_MISREGISTRATION: f32 = 1.0;
+
+impl GaussNewtonOptions {
+    /// What the mapper, `eval --multiview` and the benchmark window run: the sparse geometric
+    /// factor on every 8th pixel, a unit prior, and the photometric uncertainty term.
+    pub fn window() -> GaussNewtonOptions {
+        GaussNewtonOptions {
+            geometric_step: Some(8),
+            prior: 1.0,
+            photometric_uncertainty: Some(WINDOW_PHOTOMETRIC_NOISE),
+            photometric_misregistration: WINDOW_MISREGISTRATION,
+            ..Default::default()
+        }
+    }
+}
+
 impl Default for GaussNewtonOptions {
     fn default() -> Self {
         GaussNewtonOptions {
