@@ -774,6 +774,11 @@ static CASES: &[Case] = &[
         o.gauss_newton.stop_tolerance = Some(f32::NAN);
         Mapper::new(small_weights(), o).map(|_| String::new()).map_err(|e| e.to_string())
     } },
+    Case { name: "mapper photometric uncertainty negative", layer: Api, expect: E(&["mapper options", "photometric uncertainty Some(-0.02) must be finite and > 0"]), run: |_| {
+        let mut o = MapperOptions::new(VolumeConfig::Blocks(BlockConfig { voxel_size: 0.05, truncation: 0.2, max_blocks: 16 }));
+        o.gauss_newton.photometric_uncertainty = Some(-0.02);
+        Mapper::new(small_weights(), o).map(|_| String::new()).map_err(|e| e.to_string())
+    } },
     Case { name: "voxel size negative", layer: Api, expect: E(&["voxel size", "-0.1 must be finite and > 0"]), run: |_| {
         let o = MapperOptions::new(VolumeConfig::Blocks(BlockConfig { voxel_size: -0.1, truncation: 0.2, max_blocks: 16 }));
         Mapper::new(small_weights(), o).map(|_| String::new()).map_err(|e| e.to_string())

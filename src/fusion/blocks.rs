@@ -67,7 +67,6 @@ impl BlockConfig {
     pub fn table_size(&self) -> u32 {
         (2 * self.max_blocks).next_power_of_two().max(1024)
     }
-
 }
 
 /// The block volume on the GPU: the pool and the hash table that maps block coordinates to its slots.
