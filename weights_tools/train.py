@@ -249,9 +249,12 @@ def pair_fitted_prox(model: CodeVAE, env, prox0, pair, a: float, args):
     (factors.fit_code_photometric: Gauss-Newton from code 0 with the window's prior and weights),
     and the proximity it gives at every level."""
     jac = model.batch_jacobian(env)
+    sigma = args.pair_uncertainty if args.pair_uncertainty > 0 else None
+    log_b = env[model.logb_names[0]][:, 0]
     c = fit_code_photometric(prox0[0][:, 0], jac[0], env[model.input_name][:, 0], pair["gray_j"], pair["rot"],
                              pair["trans"], pair["intrinsics"], a, prior=args.pair_prior, step=args.pair_step,
-                             iterations=args.pair_iterations, huber=args.pair_huber)
+                             iterations=args.pair_iterations, huber=args.pair_huber, log_b=log_b, sigma=sigma,
+                             pixels=args.pair_misregistration)
     return prox_at_code(prox0, jac, c), c
 
 
@@ -556,7 +559,12 @@ def main(argv=None):
     ap.add_argument("--pair-batch", type=int, default=4)
     ap.add_argument("--pair-weight", type=float, default=1.0)
     ap.add_argument("--pair-prior", type=float, default=1.0, help="the zero-code prior of the pair fit (the window's)")
-    ap.add_argument("--pair-huber", type=float, default=0.1, help="its photometric Huber threshold (the window's)")
+    ap.add_argument("--pair-huber", type=float, default=0.1, help="its photometric Huber threshold (the window's "
+                    "is 0.02 since session 12)")
+    ap.add_argument("--pair-uncertainty", type=float, default=0.0, help="its photometric uncertainty term's image noise "
+                    "(0: off; the window's default is 0.02, GaussNewtonOptions::window)")
+    ap.add_argument("--pair-misregistration", type=float, default=0.0, help="the term's misregistration in level-0 "
+                    "pixels (the window's default is 1)")
     ap.add_argument("--pair-step", type=int, default=2, help="its grid spacing at level 0")
     ap.add_argument("--pair-iterations", type=int, default=3)
     args = ap.parse_args(argv)
