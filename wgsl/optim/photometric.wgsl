@@ -27,8 +27,8 @@
 // then at most SIGMA2 / (2 b^2), and no few steep-gradient pixels steer the code (with PIXEL2 it is
 // DSO's gradient-dependent weight).
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
-// FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY (bool), SIGMA2, PIXEL2 (f32), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and
-// decode_sum.wgsl for keyframe i.
+// FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY (bool), SIGMA2, PIXEL2 (f32), and warp.wgsl (the uniform
+// `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for keyframe i.
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i, logb_i [H, W]; jac_i
 // [NC, H, W]; rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
