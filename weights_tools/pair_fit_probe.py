@@ -9,6 +9,10 @@ the pairs' ratios and pooled), and the code's norm; last, the cosine between the
 and the ground-truth one.
 
     python weights_tools/pair_fit_probe.py --weights FILE --pairs DIR [--huber 0.02] [--prior 1] [--gaps 2,4,6]
+        [--sigma 0.02 [--misregistration 1]]
+
+--sigma adds the runtime's photometric uncertainty term (GaussNewtonOptions::photometric_uncertainty,
+with the network's level-0 log b); the last line then also gives the worst pair.
 """
 import argparse
 import sys
@@ -32,6 +36,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--avg-depth", type=float, default=2.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sigma", type=float, default=0.0, help="the uncertainty term's image noise (0: off)")
+    ap.add_argument("--misregistration", type=float, default=0.0, help="the term's misregistration (pixels)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     a = args.avg_depth
@@ -72,12 +78,16 @@ def main(argv=None):
         print("photometric cost at the ground-truth code / at code 0, per pair:", (cost(c_gt, keep) / e0).numpy().round(3))
         print(f"MAE at the ground-truth code / code 0: pooled {float(mae(c_gt).sum() / m0.sum()):.4f}")
         c = zero
+        log_b = [env[k] for k in model.logb_names][0][:, 0]
+        sigma = args.sigma if args.sigma > 0 else None
         steps = photometric_gauss_newton(p0, basis, b["input"][:, 0], b["gray_j"], b["rot"], b["trans"], b["intrinsics"],
-                                         a, prior=args.prior, iterations=args.steps, huber=args.huber)
+                                         a, prior=args.prior, iterations=args.steps, huber=args.huber, log_b=log_b,
+                                         sigma=sigma, pixels=args.misregistration)
         for step, c in enumerate(steps):
             m = mae(c)
             print(f"step {step}: cost / cost at code 0 {float((cost(c, keep) / e0).mean()):.3f}, MAE / code 0's: mean "
                   f"{float((m / m0).mean()):.4f}, pooled {float(m.sum() / m0.sum()):.4f}; |c| {float(c.norm(dim=1).mean()):.3f}")
+        print(f"worst pair: MAE / code 0's {float((m / m0).max()):.3f}")
         cos = (c * c_gt).sum(1) / (c.norm(dim=1) * c_gt.norm(dim=1)).clamp_min(1e-12)
         print("cosine(photometric code, ground-truth code):", cos.numpy().round(2))
 
