@@ -39,7 +39,8 @@ typedef struct cm_options {
     float truncation_voxels;  /* TSDF truncation in voxels (>= 1), e.g. 4 */
     uint32_t queue_capacity;  /* pending windows before coalescing, >= 1 (0 = default 2) */
     uint32_t max_blocks;      /* 0: dense grid over the box; > 0: voxel blocks (8^3 voxels, 4 KiB
-                                 each) allocated on demand, at most this many; the box is ignored */
+                                 each) allocated on demand, at most this many, within 512 blocks
+                                 of the origin along each axis; the box is ignored */
     uint32_t retained_keyframes; /* keyframes whose host copies are kept (~0.8 MB each), >= 8
                                     (0 = default 128); older ones are frozen: still in the volume,
                                     never refined again, no longer given by cm_get_depth */
