@@ -307,6 +307,16 @@ pub fn record_gauss_newton(
         .map(|i| (i, (0..pairs.len()).filter(|&p| pairs[p].i == i).collect::<Vec<_>>()))
         .filter(|(_, ps)| !ps.is_empty())
         .collect();
+    // Each keyframe's uncertainty term, the same in every pass (misregistration in this level's pixels).
+    let uncertainties: Vec<Option<Uncertainty>> = keyframes
+        .iter()
+        .enumerate()
+        .map(|(i, kf)| match (options.photometric_uncertainty, kf.log_b) {
+            (Some(sigma), Some(log_b)) => Ok(Some(Uncertainty { log_b, sigma, pixels: options.photometric_misregistration / (1u32 << options.level) as f32 })),
+            (Some(_), None) => Err(Error::invalid("photometric uncertainty", format!("keyframe {i} has no log b"))),
+            (None, _) => Ok(None),
+        })
+        .collect::<Result<_>>()?;
     let geometric = match options.geometric_step {
         Some(step) => {
             let (sw, sh) = sample_grid(h, w, step);
@@ -385,15 +395,7 @@ pub fn record_gauss_newton(
                 let b = &keyframes[pairs[p].j];
                 let (step, params) = (options.photometric_step, &photometric_params[p]);
                 let energy = energies.get(p).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
-                let uncertainty = match (options.photometric_uncertainty, a.log_b) {
-                    (Some(sigma), Some(log_b)) => {
-                        let pixels = options.photometric_misregistration / (1u32 << options.level) as f32;
-                        Some(Uncertainty { log_b, sigma, pixels })
-                    }
-                    (Some(_), None) => return Err(Error::invalid("photometric uncertainty", format!("keyframe {i} has no log b"))),
-                    (None, _) => None,
-                };
-                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, uncertainty, &photometric.outputs())?;
+                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, uncertainties[*i], &photometric.outputs())?;
             }
             let f = &photometric;
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;

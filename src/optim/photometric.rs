@@ -192,8 +192,14 @@ fn record_photometric_as(
         }
     }
     // Without the energy rule or the uncertainty term their bindings are unread: one-value stand-ins.
-    let no_log_b = Tensor::empty(ctx, Shape::new(1, 1, 1, 1));
-    let log_b = uncertainty.map_or(&no_log_b, |u| u.log_b);
+    let no_log_b;
+    let log_b = match uncertainty {
+        Some(u) => u.log_b,
+        None => {
+            no_log_b = Tensor::empty(ctx, Shape::new(1, 1, 1, 1));
+            &no_log_b
+        }
+    };
     let stand_ins;
     let Energies { e_lin, trial, state } = match energy {
         Some(e) => e,
