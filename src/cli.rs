@@ -206,6 +206,9 @@ pub struct EvalArgs {
     /// Photometric weights without the uncertainty term (Huber and factor weight only).
     #[arg(long)]
     pub no_photometric_uncertainty: bool,
+    /// The photometric factor without its affine brightness per pair (fitted by default).
+    #[arg(long)]
+    pub no_photometric_brightness: bool,
     /// The factors used (the per-factor ablation) [default: all three]
     #[arg(long, value_enum, value_delimiter = ',')]
     pub factors: Option<Vec<Factor>>,

@@ -310,7 +310,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, no_photometric_brightness, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -347,6 +347,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     if no_photometric_uncertainty {
         mv.gauss_newton.photometric_uncertainty = None;
+    }
+    if no_photometric_brightness {
+        mv.gauss_newton.photometric_brightness = false;
     }
     if let Some(px) = photometric_misregistration {
         if !(px.is_finite() && px >= 0.0) {
@@ -407,6 +410,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         obj["photometric_huber"] = serde_json::json!(mv.gauss_newton.huber_delta);
         obj["photometric_uncertainty"] = serde_json::json!(mv.gauss_newton.photometric_uncertainty);
         obj["photometric_misregistration"] = serde_json::json!(mv.gauss_newton.photometric_misregistration);
+        obj["photometric_brightness"] = serde_json::json!(mv.gauss_newton.photometric_brightness);
     }
     if json {
         println!("{obj}");

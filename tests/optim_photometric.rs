@@ -125,7 +125,7 @@ fn photometric_factor_matches_reference() {
         let wts = poisoned(Shape::new(1, 1, 1, n as u32));
         let mut rec = ctx.recorder("test");
         let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
-        record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, &out).unwrap();
+        record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, None, &out).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
         let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w, step);
@@ -170,12 +170,12 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         let mut rec = ctx.recorder("test");
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, None, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, None, None, &out).unwrap();
         }
         record_normal_equations_gram(ctx, &mut rec, &jac_t, &res, &wts, &rows, step as u32, rpp, &merged).unwrap();
         rec.submit();
         let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off }).collect();
+        let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off, brightness: None }).collect();
         let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
         assert!(g_d.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
         // Samples whose validity agrees in both pairs (a warp within rounding of the border may not).
@@ -284,13 +284,13 @@ fn out_of_bounds_samples_keep_their_energy() {
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
             let energy = Energies { e_lin: &e_lin_t[p], trial: &trial_t[p], state: &state_t };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), None, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), None, None, &out).unwrap();
         }
         rec.submit();
         // The accepted energies the kernel should use: the kept step's, or the old ones.
         let lin: Vec<&[f32]> = (0..2).map(|p| if kept { &trial_prev[p][..] } else { &e_lin[p][..] }).collect();
         let refs: Vec<MergedPairRef> = (0..2)
-            .map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin[p]) } })
+            .map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin[p]) }, brightness: None })
             .collect();
         let (r_d, r_res, r_wts, r_trials) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, None, h, w, step);
         let invalid = (0..2).map(|p| photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step).2.iter().filter(|&&v| v == 0.0).count()).collect::<Vec<_>>();
@@ -319,7 +319,7 @@ fn the_uncertainty_weight_matches_its_reference() {
     let log_b_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &log_b).unwrap();
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     let n = (sw * sh) as usize;
-    let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off }).collect();
+    let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off, brightness: None }).collect();
     let (_, _, plain_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
     // |s| b per sample is about 1e-4 to 1e-1 here: sigma 0.01 weighs them very differently.
     for (sigma, pixels) in [(0.01f32, 0.0f32), (0.01, 0.7), (1e3, 0.0)] {
@@ -330,7 +330,7 @@ fn the_uncertainty_weight_matches_its_reference() {
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
             let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, None, &out).unwrap();
         }
         rec.submit();
         let (g_res, g_wts) = (res.download(ctx).unwrap(), wts.download(ctx).unwrap());
@@ -359,7 +359,7 @@ fn the_uncertainty_weight_matches_its_reference() {
     let small = Tensor::upload(ctx, Shape::new(1, 1, 2, 2), &[0.0; 4]).unwrap();
     let mut rec = ctx.recorder("test");
     let stage = MergeStage { first: true, last: true };
-    let err = record_photometric_merged(ctx, &mut rec, &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, Some(Uncertainty { log_b: &small, sigma: 0.02, pixels: 0.0 }), &out).unwrap_err().to_string();
+    let err = record_photometric_merged(ctx, &mut rec, &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, Some(Uncertainty { log_b: &small, sigma: 0.02, pixels: 0.0 }), None, &out).unwrap_err().to_string();
     assert!(err.contains("photometric factor uncertainty") && err.contains("log b"), "{err}");
 }
 
@@ -421,7 +421,8 @@ fn bad_pair_parameters_are_errors() {
 
 /// The training twin's photometric factor (weights_tools/factors.py, which fits codes in training
 /// with it) against the kernel and its reference: the image levels, residuals, weights and rows of
-/// tests/fixtures/photometric_twin.safetensors (`python weights_tools/factors.py --fixture ...`).
+/// tests/fixtures/photometric_twin.safetensors (`python weights_tools/factors.py --fixture ...`),
+/// with the uncertainty term, with an affine brightness, and the twin's brightness fit.
 #[test]
 fn the_training_twin_matches_the_kernel() {
     use codemapping::net::weights::read_tensor_f32;
@@ -459,7 +460,7 @@ fn the_training_twin_matches_the_kernel() {
     let res = poisoned(Shape::new(1, 1, 1, n as u32));
     let wts = poisoned(Shape::new(1, 1, 1, n as u32));
     let mut rec = ctx.recorder("test");
-    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
     rec.submit();
     let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, h, w, step);
     let gpu = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
@@ -484,13 +485,175 @@ fn the_training_twin_matches_the_kernel() {
     let wts = poisoned(Shape::new(1, 1, 1, n as u32));
     let mut rec = ctx.recorder("test");
     let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
-    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, uncertainty, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, uncertainty, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
     rec.submit();
-    let (_, _, r_unc) = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
+    let (_, _, r_unc) = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), None, h, w, step);
     assert!(t_unc.iter().zip(&t_wts).any(|(u, w)| *u < 0.5 * w), "the fixture's uncertainty term lowers no weight much");
     for (who, g_unc) in [("reference", r_unc), ("kernel", wts.download(ctx).unwrap())] {
         let both: Vec<usize> = (0..n).filter(|&s| g_unc[s] > 0.0 && t_unc[s] > 0.0).collect();
         assert!(both.len() + 1 >= valid, "{who}: {} samples valid with the uncertainty term, {valid} without", both.len());
         assert_close(&format!("{who} weights with uncertainty"), &at_samples(&g_unc, &both, 1), &at_samples(&t_unc, &both, 1), 1e-3);
     }
+
+    // The factor with an affine brightness.
+    let brightness = get("brightness").data;
+    let (t_res, t_wts, t_rows) = (get("res_bright").data, get("wts_bright").data, get("rows_bright").data);
+    let brightness_t = Tensor::upload(ctx, Shape::new(1, 1, 1, 2), &brightness).unwrap();
+    let (rows, res, wts) = (poisoned(Shape::new(1, 1, n as u32, nc as u32)), poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
+    let mut rec = ctx.recorder("test");
+    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, Some(&brightness_t), &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    rec.submit();
+    let r = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, None, Some([brightness[0], brightness[1]]), h, w, step);
+    for (who, (g_rows, g_res, g_wts)) in [("reference", r), ("kernel", (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap()))] {
+        let both: Vec<usize> = (0..n).filter(|&s| g_wts[s] > 0.0 && t_wts[s] > 0.0).collect();
+        assert!(both.len() + 1 >= valid, "{who}: {} samples valid with the brightness, {valid} without", both.len());
+        let pick = |v: &[f32], stride: usize| at_samples(v, &both, stride);
+        assert_close(&format!("{who} residuals with brightness"), &pick(&g_res, 1), &pick(&t_res, 1), 1e-3);
+        assert_close(&format!("{who} weights with brightness"), &pick(&g_wts, 1), &pick(&t_wts, 1), 1e-3);
+        assert_close(&format!("{who} rows with brightness"), &pick(&g_rows, nc), &pick(&t_rows, nc), 1e-3);
+    }
+
+    // The brightness fit of j against itself through an exposure change.
+    use codemapping::optim::brightness::{brightness_fit_ref, record_brightness_fit};
+    let (rt_fit, t_fit) = (get("rt_fit").data, get("fit").data);
+    let level_exposed = image_level_ref(&get("gray_exposed").data, h, w);
+    let fit_pair = PairParams { rt: [[rt_fit[0], rt_fit[1], rt_fit[2], rt_fit[3]], [rt_fit[4], rt_fit[5], rt_fit[6], rt_fit[7]], [rt_fit[8], rt_fit[9], rt_fit[10], rt_fit[11]]], ..pair };
+    let out = poisoned(Shape::new(1, 1, 1, 2));
+    let exposed_t = Tensor::upload(ctx, s3, &level_exposed).unwrap();
+    let mut rec = ctx.recorder("test");
+    record_brightness_fit(ctx, &mut rec, &lj, &exposed_t, &p0_t, &jac_t, &code_t, &fit_pair.upload(ctx).unwrap(), step as u32, &out).unwrap();
+    rec.submit();
+    assert!((t_fit[0] - 1.25).abs() < 0.02, "the twin's fit {t_fit:?} is far from the exposure's inverse (1.25, -0.0625)");
+    let r_fit = brightness_fit_ref(&level_j, &level_exposed, &p0, &jac.data, &code, &fit_pair, h, w, step);
+    for (who, fit) in [("reference", r_fit.to_vec()), ("kernel", out.download(ctx).unwrap())] {
+        assert_close(&format!("{who} brightness fit"), &fit, &t_fit, 1e-4);
+    }
+}
+
+/// Keyframe i's image level, and j's as i's image seen through another exposure: `gain` and
+/// `offset` applied to a copy of it, with `spots` of its pixels
+/// replaced by random values (occlusions); i = (j - offset) / gain off the spots.
+fn exposure_pair(rng: &mut Rng, h: usize, w: usize, gain: f32, offset: f32, spots: f32) -> (Vec<f32>, Vec<f32>) {
+    let gray_i = smooth_image(rng, h, w);
+    let gray_j: Vec<f32> = gray_i.iter().map(|&g| if rng.uniform(0.0, 1.0) < spots { rng.uniform(0.0, 1.0) } else { gain * g + offset }).collect();
+    (image_level_ref(&gray_i, h, w), image_level_ref(&gray_j, h, w))
+}
+
+/// The brightness fit against its reference on fresh random inputs (output poisoned), on small
+/// random motions, grids of spacing 1 and 2, a level too small to fit (alpha 1, beta 0); and on
+/// an exposure change with 5% occluded pixels, which both recover (the Huber passes).
+#[test]
+fn the_brightness_fit_matches_its_reference() {
+    use codemapping::optim::brightness::{brightness_fit_ref, record_brightness_fit};
+    let ctx = ctx();
+    let mut rng = Rng::fresh("the_brightness_fit_matches_its_reference");
+    let identity = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    // A hundredth of a pixel or so: no warp lands within rounding of a pixel or the border.
+    let nudged = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(0.003, 0.002, 0.0)).unwrap();
+    for &(h, w, nc, step, exposure) in &[(48usize, 64usize, 8usize, 1usize, false), (25, 37, 8, 2, false), (6, 7, 4, 1, false), (48, 64, 8, 1, true), (48, 64, 8, 2, true)] {
+        let (gain, offset) = (rng.uniform(0.7, 1.4), rng.uniform(-0.1, 0.1));
+        let (level_i, level_j) = if exposure {
+            exposure_pair(&mut rng, h, w, gain, offset, 0.05)
+        } else {
+            let l = |rng: &mut Rng| image_level_ref(&smooth_image(rng, h, w), h, w);
+            (l(&mut rng), l(&mut rng))
+        };
+        let p0: Vec<f32> = rng.vec(h * w, 0.3, 0.7);
+        let jac = rng.vec(nc * h * w, -0.01, 0.01);
+        let code = rng.vec(nc, -1.0, 1.0);
+        let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0 - 0.3, h as f64 / 2.0 + 0.2, w as u32, h as u32).unwrap();
+        let (t_wi, t_wj) = if exposure { (identity, nudged) } else { small_motion(&mut rng) };
+        // Unrelated images leave residuals far above 0.02: a larger threshold keeps their weight.
+        let pair = PairParams::new(&t_wi, &t_wj, &k, 2.0, if exposure { 0.02 } else { 0.2 }).unwrap();
+        let t = |v: &[f32], shape| Tensor::upload(ctx, shape, v).unwrap();
+        let s3 = Shape::new(1, 3, h as u32, w as u32);
+        let (li, lj) = (t(&level_i, s3), t(&level_j, s3));
+        let (p0_t, jac_t) = (t(&p0, Shape::new(1, 1, h as u32, w as u32)), t(&jac, Shape::new(nc as u32, 1, h as u32, w as u32)));
+        let code_t = t(&code, Shape::new(1, nc as u32, 1, 1));
+        let out = poisoned(Shape::new(1, 1, 1, 2));
+        let mut rec = ctx.recorder("test");
+        record_brightness_fit(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair.upload(ctx).unwrap(), step as u32, &out).unwrap();
+        rec.submit();
+        let got = out.download(ctx).unwrap();
+        let want = brightness_fit_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w, step);
+        let case = format!("{w}x{h}, step {step}, exposure {exposure}");
+        assert!((got[0] - want[0]).abs() < 1e-4 && (got[1] - want[1]).abs() < 1e-4, "{case}: kernel {got:?}, reference {want:?}");
+        if h * w < 64 {
+            // Fewer samples than the fit's minimum weight.
+            assert_eq!(got, vec![1.0, 0.0], "{case}: too few samples to fit");
+        } else if exposure {
+            // i = (j - offset) / gain, so I_i ~ alpha I_j + beta with alpha = 1 / gain, beta = -offset / gain.
+            let (alpha, beta) = (1.0 / gain, -offset / gain);
+            assert!((want[0] - alpha).abs() < 0.01 * alpha && (want[1] - beta).abs() < 0.01, "{case}: fit {want:?}, true ({alpha}, {beta})");
+        } else {
+            assert!(got != vec![1.0, 0.0], "{case}: nothing fitted ({got:?})");
+        }
+    }
+}
+
+/// The factor with a pair's brightness: on j's image through an exposure change, the residuals,
+/// weights and rows with the inverse brightness are the ones without the change (the affine map
+/// undoes it exactly, gradients included); and the merged kernel with a brightness per pair, with
+/// the uncertainty term, against its reference.
+#[test]
+fn the_brightness_maps_j_as_its_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("the_brightness_maps_j_as_its_reference");
+    let (h, w, nc, step) = (40usize, 56usize, 8usize, 2usize);
+    let TwoPairs { level_i, levels_j, p0, jac, code, pairs, li, ljs, p0_t, jac_t, code_t, pair_ts } = TwoPairs::new(&mut rng, h, w, nc);
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let n = (sw * sh) as usize;
+    let (gain, offset) = (1.3f32, -0.08f32);
+    let exposed: Vec<f32> = levels_j[0].iter().enumerate().map(|(i, &v)| if i < h * w { gain * v + offset } else { gain * v }).collect();
+    let inverse = [1.0 / gain, -offset / gain];
+    let (_, plain_res, plain_wts) = photometric_ref(&level_i, &levels_j[0], &p0, &jac, &code, &pairs[0], h, w, step);
+    let (r_rows, r_res, r_wts) = photometric_uncertain_ref(&level_i, &exposed, &p0, &jac, &code, &pairs[0], None, Some(inverse), h, w, step);
+    assert_close("reference residuals through the exposure and back", &r_res, &plain_res, 1e-5);
+    assert_close("reference weights through the exposure and back", &r_wts, &plain_wts, 1e-5);
+    let (rows, res, wts) = (poisoned(Shape::new(1, 1, n as u32, nc as u32)), poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
+    let exposed_t = Tensor::upload(ctx, Shape::new(1, 3, h as u32, w as u32), &exposed).unwrap();
+    let inverse_t = Tensor::upload(ctx, Shape::new(1, 1, 1, 2), &inverse).unwrap();
+    let mut rec = ctx.recorder("test");
+    record_photometric(ctx, &mut rec, &li, &exposed_t, &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, None, Some(&inverse_t), &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    rec.submit();
+    let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+    let both: Vec<usize> = (0..n).filter(|&s| g_wts[s] > 0.0 && r_wts[s] > 0.0).collect();
+    assert!(both.len() > n / 2, "only {} of {n} samples valid", both.len());
+    assert_close("kernel residuals with the brightness", &at_samples(&g_res, &both, 1), &at_samples(&r_res, &both, 1), 1e-3);
+    assert_close("kernel rows with the brightness", &at_samples(&g_rows, &both, nc), &at_samples(&r_rows, &both, nc), 1e-3);
+
+    // Merged, a brightness per pair, with the uncertainty term.
+    let log_b = rng.vec(h * w, -6.0, -2.0);
+    let log_b_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &log_b).unwrap();
+    let fits = [[1.2f32, -0.05], [0.85, 0.06]];
+    let fit_ts: Vec<Tensor> = fits.iter().map(|f| Tensor::upload(ctx, Shape::new(1, 1, 1, 2), f).unwrap()).collect();
+    let rows = poisoned(Shape::new(1, 1, n as u32, 4));
+    let (res, wts) = (poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
+    let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
+    let (sigma, pixels) = (0.02, 0.5);
+    let mut rec = ctx.recorder("test");
+    for p in 0..2 {
+        let stage = MergeStage { first: p == 0, last: p == 1 };
+        let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
+        record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, Some(&fit_ts[p]), &out).unwrap();
+    }
+    rec.submit();
+    let refs: Vec<MergedPairRef> = (0..2).map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: EnergyRef::Off, brightness: Some(fits[p]) }).collect();
+    let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
+    let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
+    let both: Vec<usize> = (0..n).filter(|&s| g_wts[s] > 0.0 && r_wts[s] > 0.0).collect();
+    assert!(both.len() > n / 3, "only {} of {n} samples valid", both.len());
+    assert_close("merged weights W with brightness", &at_samples(&g_wts, &both, 1), &at_samples(&r_wts, &both, 1), 1e-3);
+    let g_of = |r: &[f32], wt: &[f32]| -> Vec<f32> { both.iter().map(|&s| r[s] * wt[s]).collect() };
+    assert_close("merged sums G with brightness", &g_of(&g_res, &g_wts), &g_of(&r_res, &r_wts), 1e-3);
+    let cost = |d: &[f32], r: &[f32], wt: &[f32]| -> Vec<f32> { both.iter().map(|&s| d[s] + r[s] * r[s] * wt[s]).collect() };
+    assert_close("merged cost with brightness", &cost(&g_d, &g_res, &g_wts), &cost(&r_d, &r_res, &r_wts), 1e-3);
+    let (_, _, plain_merged, _) = photometric_merged_ref(&level_i, &refs.iter().map(|r| MergedPairRef { brightness: None, ..*r }).collect::<Vec<_>>(), &p0, &jac, &code, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
+    assert!(both.iter().any(|&s| (plain_merged[s] - r_wts[s]).abs() > 1e-3 * r_wts[s].abs()), "the brightness changed no weight");
+
+    // A brightness of another size is an error naming it.
+    let three = Tensor::upload(ctx, Shape::new(1, 1, 1, 3), &[1.0, 0.0, 0.0]).unwrap();
+    let stage = MergeStage { first: true, last: true };
+    let err = record_photometric_merged(ctx, &mut ctx.recorder("test"), &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, None, Some(&three), &out).unwrap_err().to_string();
+    assert!(err.contains("photometric factor brightness") && err.contains("expected 2"), "{err}");
 }

@@ -96,24 +96,36 @@ fn coarse_to_fine_recovers_a_known_code() {
         Prediction { prox0, log_b, jacobian }
     };
     let gray = |g: &[f32]| Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), g).unwrap();
+    // Keyframe j also through another exposure (gain 0.8, offset 0.07).
+    let exposed_j: Vec<f32> = gray_j.iter().map(|&g| 0.8 * g + 0.07).collect();
     let mut rec = ctx.recorder("window");
     let kf_i = KeyframeOnGpu::record(ctx, &mut rec, t_wi, k, &gray(&gray_i), prediction()).unwrap();
     let kf_j = KeyframeOnGpu::record(ctx, &mut rec, t_wj, k, &gray(&gray_j), prediction()).unwrap();
+    let kf_exposed = KeyframeOnGpu::record(ctx, &mut rec, t_wj, k, &gray(&exposed_j), prediction()).unwrap();
     rec.submit();
-    // Every level-0 pixel, and level 0 subsampled 2x2 (a quarter of its residuals).
-    for photometric_step in [1, 2] {
+    let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
+    let code_error = |j: &KeyframeOnGpu, photometric_step: u32, photometric_brightness: bool| -> f64 {
         kf_i.code.write(ctx, &vec![0.0; nc]).unwrap();
-        kf_j.code.write(ctx, &vec![0.0; nc]).unwrap();
-        let options = GaussNewtonOptions { prior: 1e-4, photometric_step, ..Default::default() };
+        j.code.write(ctx, &vec![0.0; nc]).unwrap();
+        let options = GaussNewtonOptions { prior: 1e-4, photometric_step, photometric_brightness, ..Default::default() };
         let mut rec = ctx.recorder("window");
-        record_optimise_window(ctx, &mut rec, &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6, 6], &options).unwrap();
+        record_optimise_window(ctx, &mut rec, &[&kf_i, j], &[(0, 1)], &[None], &[6, 6, 6], &options).unwrap();
         rec.submit();
         let c = kf_i.code.download(ctx).unwrap();
         let err: f64 = c.iter().zip(&c_true).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>().sqrt();
-        let norm: f64 = c_true.iter().map(|&b| (b as f64).powi(2)).sum::<f64>().sqrt();
-        eprintln!("step {photometric_step}: c = {c:?}, c* = {c_true:?}, error {err:.4} of {norm:.4}");
-        assert!(err < 0.1 * norm, "step {photometric_step}: code error {err} of |c*| {norm}");
+        eprintln!("step {photometric_step}, brightness {photometric_brightness}: c = {c:?}, c* = {c_true:?}, error {err:.4} of {norm:.4}");
+        err
+    };
+    // Every level-0 pixel, and level 0 subsampled 2x2 (a quarter of its residuals); with the
+    // pair's brightness fitted too, which must find no change to undo.
+    for (photometric_step, brightness) in [(1, false), (2, false), (1, true)] {
+        let err = code_error(&kf_j, photometric_step, brightness);
+        assert!(err < 0.1 * norm, "step {photometric_step}, brightness {brightness}: code error {err} of |c*| {norm}");
     }
+    // Through the exposure change the fitted brightness recovers the code; without it, it does not.
+    let (with, without) = (code_error(&kf_exposed, 1, true), code_error(&kf_exposed, 1, false));
+    assert!(with < 0.1 * norm, "exposure change, brightness fitted: code error {with} of |c*| {norm}");
+    assert!(without > 2.0 * with, "exposure change: code error {without} without the brightness, {with} with it");
     let options = GaussNewtonOptions { prior: 1e-4, ..Default::default() };
     let err = record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options)
         .unwrap_err()

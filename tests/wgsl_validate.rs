@@ -74,11 +74,11 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let (rows, res, wts) = (Tensor::empty(ctx, Shape::new(1, 1, h * w, 32)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)));
     let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
     let code = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
-    record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, 1, None, &out).unwrap();
+    record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, 1, None, None, &out).unwrap();
     // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).
     let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c, log_b: None };
-    let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), ..Default::default() };
+    let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), photometric_brightness: true, ..Default::default() };
     let matches = codemapping::optim::reprojection::upload_matches(ctx, &[[10.0, 10.0, 12.0, 11.0]]).unwrap();
     let pairs = [WindowPair { i: 0, j: 1, matches: Some(&matches) }];
     record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &pairs, &options).unwrap();

@@ -11,14 +11,16 @@ training takes the depth loss at that code. The formulas are the kernel's, term 
     w = weight x Huber min(1, delta / |e|),  row = s B(x),
     with the uncertainty term (GaussNewtonOptions::photometric_uncertainty = sigma, misregistration m
     pixels at this level): w *= sigma^2 / (sigma^2 + 2 (s b)^2 + m^2 |grad I_j(x')|^2), b = exp(log b)
-    of keyframe i's proximity,
+    of keyframe i's proximity, and with the pair's affine brightness (alpha, beta)
+    (GaussNewtonOptions::photometric_brightness; wgsl/optim/brightness.wgsl fits it, fit_brightness
+    here): I_j is replaced by alpha I_j + beta and its gradient by alpha grad I_j,
 
 on the grid of spacing `step` starting at step / 2. A sample whose proximity is outside (0, 1],
 whose warp lands behind the camera or outside the bilinear interior of I_j has w = 0. The image
 level (I, dI/du, dI/dv) is sobel.wgsl's: clamped borders, gradients / 8.
 
 `tests/fixtures/photometric_twin.safetensors` (`factors.py --fixture`) holds this module's residuals,
-rows and weights on random inputs; tests/optim_photometric.rs holds the WGSL kernel and its Rust
+rows and weights on random inputs, and a brightness fit; tests/optim_photometric.rs holds the WGSL kernel and its Rust
 reference to them.
 """
 from __future__ import annotations
@@ -86,11 +88,13 @@ def warp(u: torch.Tensor, v: torch.Tensor, p: torch.Tensor, rot: torch.Tensor, t
 def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor, u: torch.Tensor,
                 v: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
                 huber: float, weight: float, log_b: torch.Tensor | None = None,
-                sigma: float | None = None, pixels: float = 0.0) -> Dict[str, torch.Tensor]:
+                sigma: float | None = None, pixels: float = 0.0,
+                brightness: torch.Tensor | None = None) -> Dict[str, torch.Tensor]:
     """The photometric factor at the grid pixels (u, v) [S]: level_i, level_j [N, 3, H, W] image levels,
     prox [N, S] keyframe i's proximity at those pixels. Returns e, s = de/dp and w [N, S] (0 where not
     valid; w not differentiable, as the Gauss-Newton's Huber weights) and valid [N, S]. With sigma,
-    the uncertainty term on log_b [N, S] (keyframe i's log Laplace scale at those pixels)."""
+    the uncertainty term on log_b [N, S] (keyframe i's log Laplace scale at those pixels); with
+    brightness [N, 2], (alpha, beta) per pair maps j's intensity."""
     h, w_img = level_i.shape[2:]
     wp = warp(u, v, prox, rot, trans, intrinsics, a)
     uv = wp["uv"]
@@ -98,6 +102,9 @@ def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor
     pix = (v * w_img + u).long()
     i_i = level_i[:, 0].reshape(level_i.shape[0], -1)[:, pix]
     s_j = bilinear(level_j, uv)
+    if brightness is not None:
+        alpha, beta = brightness[:, 0, None, None], brightness[:, 1, None]
+        s_j = s_j * alpha + torch.stack([beta, torch.zeros_like(beta), torch.zeros_like(beta)], dim=1)
     zero = torch.zeros_like(prox)
     e = torch.where(valid, i_i - s_j[:, 0], zero)
     grad_dot = s_j[:, 1] * wp["duv_dd"][..., 0] + s_j[:, 2] * wp["duv_dd"][..., 1]
@@ -110,6 +117,40 @@ def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor
         grad2 = (s_j[:, 1] ** 2 + s_j[:, 2] ** 2).detach()
         w = w * sigma * sigma / (sigma * sigma + 2 * sb * sb + pixels * pixels * grad2)
     return {"e": e, "s": s, "w": w, "valid": valid}
+
+
+BRIGHTNESS_PASSES, BRIGHTNESS_PRIOR, BRIGHTNESS_MIN_WEIGHT, BRIGHTNESS_ALPHA_RANGE = 4, 1e-4, 64.0, (0.5, 2.0)
+
+
+def fit_brightness(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor, u: torch.Tensor,
+                   v: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
+                   delta: float) -> torch.Tensor:
+    """wgsl/optim/brightness.wgsl: the pair's affine brightness (alpha, beta) [N, 2] with
+    I_i ~ alpha I_j(x') + beta on the valid samples (arguments as photometric's): a least-squares fit,
+    then fits re-weighted by Cauchy weights 1 / (1 + (r / delta)^2), each minimising
+    sum w r^2 + PRIOR N (alpha - 1)^2; alpha clamped; alpha 1, beta 0 below the minimum weight."""
+    h, w_img = level_i.shape[2:]
+    wp = warp(u, v, prox, rot, trans, intrinsics, a)
+    uv = wp["uv"]
+    valid = wp["ok"] & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & (uv[..., 0] < w_img - 1) & (uv[..., 1] < h - 1)
+    pix = (v * w_img + u).long()
+    y = level_i[:, 0].reshape(level_i.shape[0], -1)[:, pix]
+    x = bilinear(level_j, uv)[:, 0]
+    ones = torch.ones_like(prox)
+    alpha, beta = ones[:, 0], torch.zeros_like(ones[:, 0])
+    for p in range(BRIGHTNESS_PASSES):
+        wt = ones if p == 0 else 1 / (1 + ((y - alpha[:, None] * x - beta[:, None]) / delta) ** 2)
+        wt = torch.where(valid, wt, torch.zeros_like(wt))
+        n = wt.sum(1)
+        safe_n = n.clamp_min(1e-30)
+        mx, my = (wt * x).sum(1) / safe_n, (wt * y).sum(1) / safe_n
+        var_x = ((wt * x * x).sum(1) / safe_n - mx * mx).clamp_min(0)
+        cov = (wt * x * y).sum(1) / safe_n - mx * my
+        fit_alpha = ((cov + BRIGHTNESS_PRIOR) / (var_x + BRIGHTNESS_PRIOR)).clamp(*BRIGHTNESS_ALPHA_RANGE)
+        enough = n >= BRIGHTNESS_MIN_WEIGHT
+        alpha = torch.where(enough, fit_alpha, torch.ones_like(fit_alpha))
+        beta = torch.where(enough, my - fit_alpha * mx, torch.zeros_like(my))
+    return torch.stack([alpha, beta], dim=1)
 
 
 def photometric_gauss_newton(prox0: torch.Tensor, basis: torch.Tensor, gray_i: torch.Tensor, gray_j: torch.Tensor,
@@ -254,8 +295,22 @@ def write_fixture(path: str, seed: int = 11) -> None:
     log_b, sigma, pixels = -6 + 4 * rnd(h, w), 0.002, 0.3
     f_unc = photometric(li, lj, p[None], u, v, rot[None], trans[None], intrinsics[None], a, huber, weight,
                         log_b.reshape(-1)[pix][None], sigma, pixels)
+    # The factor with an affine brightness, and the brightness fit of j against itself through an
+    # exposure change (gain 0.8, offset 0.05, 5% of the pixels replaced: occlusions) over a small
+    # motion, both drawn after the rest.
+    brightness = torch.tensor([[1.2, -0.05]], dtype=torch.float64)
+    f_bright = photometric(li, lj, p[None], u, v, rot[None], trans[None], intrinsics[None], a, huber, weight,
+                           brightness=brightness)
+    rows_bright = (f_bright["s"][0][:, None] * jac.reshape(nc, -1)[:, pix].T)
+    spots = rnd(h, w) < 0.05
+    gray_exposed = torch.where(spots, rnd(h, w), 0.8 * gray_j + 0.05)
+    rt_fit = torch.cat([torch.eye(3, dtype=torch.float64), torch.tensor([[0.003], [0.002], [0.0]], dtype=torch.float64)], dim=1)
+    fit = fit_brightness(lj, image_level(gray_exposed[None]), p[None], u, v, rt_fit[None, :, :3], rt_fit[None, :, 3],
+                         intrinsics[None], a, huber)
     t = lambda z: z.float().contiguous()
     save_file({
+        "brightness": t(brightness[0]), "res_bright": t(f_bright["e"][0]), "wts_bright": t(f_bright["w"][0]),
+        "rows_bright": t(rows_bright), "gray_exposed": t(gray_exposed), "rt_fit": t(rt_fit), "fit": t(fit[0]),
         "gray_i": t(gray_i), "gray_j": t(gray_j), "p0": t(p0), "jac": t(jac), "code": t(code),
         "rt": t(torch.cat([rot, trans[:, None]], dim=1)), "intrinsics": t(intrinsics),
         "params": t(torch.tensor([a, huber, weight, step], dtype=torch.float64)),

@@ -18,6 +18,7 @@ use crate::gpu::{record_gate_check, Constants, DispatchGate, GpuContext, Recorde
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
+use super::brightness::record_brightness_fit;
 use super::geometric::{record_geometric, GeometricInputs};
 use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
 use super::photometric::{record_photometric_merged, Energies, MergeStage, Uncertainty};
@@ -136,6 +137,10 @@ pub struct GaussNewtonOptions {
     /// With the uncertainty term: the misregistration (level-0 pixels) the fixed poses' error
     /// causes, weighed through the image gradient.
     pub photometric_misregistration: f32,
+    /// An affine brightness per photometric pair (`I_i ~ alpha I_j + beta`), fitted on the pair's
+    /// shared samples at the codes given, before the first system, and held for these
+    /// iterations (`brightness.wgsl`): exposure changes between keyframes are not read as depth.
+    pub photometric_brightness: bool,
 }
 
 /// The window's photometric noise model by default ([`GaussNewtonOptions::window`]): image noise
@@ -153,6 +158,7 @@ impl GaussNewtonOptions {
             prior: 1.0,
             photometric_uncertainty: Some(WINDOW_PHOTOMETRIC_NOISE),
             photometric_misregistration: WINDOW_MISREGISTRATION,
+            photometric_brightness: true,
             ..Default::default()
         }
     }
@@ -180,6 +186,7 @@ impl Default for GaussNewtonOptions {
             keep_out_of_bounds_energy: true,
             photometric_uncertainty: None,
             photometric_misregistration: 0.0,
+            photometric_brightness: false,
         }
     }
 }
@@ -373,6 +380,22 @@ pub fn record_gauss_newton(
     } else {
         Vec::new()
     };
+    // Each photometric pair's brightness, fitted once at the codes given: held for the level, so
+    // that every system's cost is the same function of the codes.
+    let brightness: Vec<Tensor> = if options.photometric_brightness {
+        pairs
+            .iter()
+            .zip(&photometric_params)
+            .map(|(p, params)| -> Result<Tensor> {
+                let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
+                let out = Tensor::empty(ctx, Shape::new(1, 1, 1, 2));
+                record_brightness_fit(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, options.photometric_step, &out)?;
+                Ok(out)
+            })
+            .collect::<Result<_>>()?
+    } else {
+        Vec::new()
+    };
     let code_acc: Vec<Tensor> = keyframes.iter().map(|_| Tensor::empty(ctx, Shape::new(1, nc, 1, 1))).collect();
     let control = |entry: &str| step_control_kernel(ctx, entry, k, nc, options.lambda, options.stop_tolerance);
     let (decide, keep_code, damp) = (control("decide")?, control("keep_code")?, control("damp")?);
@@ -395,7 +418,8 @@ pub fn record_gauss_newton(
                 let b = &keyframes[pairs[p].j];
                 let (step, params) = (options.photometric_step, &photometric_params[p]);
                 let energy = energies.get(p).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
-                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, uncertainties[*i], &photometric.outputs())?;
+                let bright = brightness.get(p);
+                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, uncertainties[*i], bright, &photometric.outputs())?;
             }
             let f = &photometric;
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;

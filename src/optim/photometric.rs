@@ -45,7 +45,8 @@ pub fn image_level_ref(gray: &[f32], h: usize, w: usize) -> Vec<f32> {
 /// `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i` `NC` values,
 /// `pair` from [`PairParams::upload`]; residuals on the pixel grid of spacing `step` (1: every
 /// pixel; [`super::geometric::sample_grid`] gives the outputs' size), with the weights'
-/// uncertainty term when `uncertainty` is given.
+/// uncertainty term when `uncertainty` is given, and j's intensity mapped by the affine
+/// `brightness` (2 values, alpha and beta, from `brightness::record_brightness_fit`) when given.
 #[allow(clippy::too_many_arguments)]
 pub fn record_photometric(
     ctx: &GpuContext,
@@ -58,9 +59,10 @@ pub fn record_photometric(
     pair: &Tensor,
     step: u32,
     uncertainty: Option<Uncertainty>,
+    brightness: Option<&Tensor>,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, uncertainty, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, uncertainty, brightness, out)
 }
 
 /// The photometric weight's uncertainty term (`photometric.wgsl`'s UNCERTAINTY): keyframe i's
@@ -107,7 +109,8 @@ pub struct MergeStage {
 /// `normal_equations::record_normal_equations_gram` reduces to the sum of the pairs' systems.
 /// With `energy` ([`Energies`]), DSO's rule: a sample not valid now counts its energy at the
 /// accepted codes instead of nothing (see `photometric.wgsl`). With `uncertainty`, the weights
-/// also divide by the residual's variance under keyframe i's depth uncertainty.
+/// also divide by the residual's variance under keyframe i's depth uncertainty; with
+/// `brightness`, the pair's affine brightness maps j's intensity.
 #[allow(clippy::too_many_arguments)]
 pub fn record_photometric_merged(
     ctx: &GpuContext,
@@ -122,9 +125,10 @@ pub fn record_photometric_merged(
     stage: MergeStage,
     energy: Option<Energies>,
     uncertainty: Option<Uncertainty>,
+    brightness: Option<&Tensor>,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), energy, uncertainty, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), energy, uncertainty, brightness, out)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -136,6 +140,7 @@ fn record_photometric_as(
     merge: Option<MergeStage>,
     energy: Option<Energies>,
     uncertainty: Option<Uncertainty>,
+    brightness: Option<&Tensor>,
     out: &FactorOutputs,
 ) -> Result<()> {
     let [img_i, img_j, p0, jac_i, code_i, pair] = inputs;
@@ -191,7 +196,19 @@ fn record_photometric_as(
             return Err(Error::invalid("photometric misregistration", format!("{pixels} pixels must be finite and >= 0")));
         }
     }
-    // Without the energy rule or the uncertainty term their bindings are unread: one-value stand-ins.
+    if brightness.is_some_and(|b| b.shape.numel() != 2) {
+        return Err(Error::invalid("photometric factor brightness", format!("{} values, expected 2 (alpha, beta)", brightness.map_or(0, |b| b.shape.numel()))));
+    }
+    // Without the energy rule, the uncertainty term or the brightness their bindings are unread:
+    // one-value stand-ins.
+    let no_brightness;
+    let brightness_t = match brightness {
+        Some(b) => b,
+        None => {
+            no_brightness = Tensor::empty(ctx, Shape::new(1, 1, 1, 1));
+            &no_brightness
+        }
+    };
     let no_log_b;
     let log_b = match uncertainty {
         Some(u) => u.log_b,
@@ -209,7 +226,7 @@ fn record_photometric_as(
         }
     };
     let stage = merge.unwrap_or(MergeStage { first: true, last: true });
-    let flags = [merge.is_some(), stage.first, stage.last, energy.is_some(), uncertainty.is_some()].map(|b| b.to_string());
+    let flags = [merge.is_some(), stage.first, stage.last, energy.is_some(), uncertainty.is_some(), brightness.is_some()].map(|b| b.to_string());
     let sigma2 = format!("{:?}f", uncertainty.map_or(1.0, |u| u.sigma * u.sigma));
     let pixel2 = format!("{:?}f", uncertainty.map_or(0.0, |u| u.pixels * u.pixels));
     let typed = [
@@ -218,13 +235,14 @@ fn record_photometric_as(
         ("FINAL", "bool", flags[2].as_str()),
         ("KEEP_ENERGY", "bool", flags[3].as_str()),
         ("UNCERTAINTY", "bool", flags[4].as_str()),
+        ("BRIGHTNESS", "bool", flags[5].as_str()),
         ("SIGMA2", "f32", sigma2.as_str()),
         ("PIXEL2", "f32", pixel2.as_str()),
     ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
-    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b], [sw.div_ceil(16), sh.div_ceil(16), 1])
+    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 
 /// Plain-Rust reference of [`record_photometric`] without the uncertainty term (f64 arithmetic):
@@ -241,10 +259,10 @@ pub fn photometric_ref(
     w: usize,
     step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    photometric_uncertain_ref(img_i, img_j, p0, jac_i, code_i, pair, None, h, w, step)
+    photometric_uncertain_ref(img_i, img_j, p0, jac_i, code_i, pair, None, None, h, w, step)
 }
 
-/// [`photometric_ref`] with the uncertainty term.
+/// [`photometric_ref`] with the uncertainty term and the affine brightness `[alpha, beta]`.
 #[allow(clippy::too_many_arguments)]
 pub fn photometric_uncertain_ref(
     img_i: &[f32],
@@ -254,12 +272,13 @@ pub fn photometric_uncertain_ref(
     code_i: &[f32],
     pair: &PairParams,
     uncertainty: Option<UncertaintyRef>,
+    brightness: Option<[f32; 2]>,
     h: usize,
     w: usize,
     step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let nc = code_i.len();
-    let samples = photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, uncertainty, h, w, step);
+    let samples = photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, uncertainty, brightness, h, w, step);
     let (mut rows, mut res, mut wts) = (vec![0.0f32; samples.len() * nc], vec![0.0f32; samples.len()], vec![0.0f32; samples.len()]);
     for (out, sample) in samples.iter().enumerate() {
         let Some(PhotometricSample { pix, s, e, w: wt }) = *sample else { continue };
@@ -293,12 +312,13 @@ pub enum EnergyRef<'a> {
 }
 
 /// One pair of keyframe i for [`photometric_merged_ref`]: keyframe j's image level, the pair's
-/// constants and the energy rule's state.
+/// constants, the energy rule's state and the pair's affine brightness `[alpha, beta]`, if any.
 #[derive(Clone, Copy, Debug)]
 pub struct MergedPairRef<'a> {
     pub img_j: &'a [f32],
     pub pair: &'a PairParams,
     pub energy: EnergyRef<'a>,
+    pub brightness: Option<[f32; 2]>,
 }
 
 /// Plain-Rust reference of [`record_photometric_merged`] over all the pairs of keyframe i:
@@ -320,9 +340,9 @@ pub fn photometric_merged_ref(
     let m = (sw * sh) as usize;
     let (mut sum_w, mut sum_g, mut sum_c) = (vec![0.0f64; m], vec![0.0f64; m], vec![0.0f64; m]);
     let mut trials = Vec::new();
-    for MergedPairRef { img_j, pair, energy } in pairs {
+    for MergedPairRef { img_j, pair, energy, brightness } in pairs {
         let mut trial = vec![0.0f32; if matches!(energy, EnergyRef::Off) { 0 } else { m }];
-        for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, uncertainty, h, w, step).iter().enumerate() {
+        for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, uncertainty, *brightness, h, w, step).iter().enumerate() {
             // The energy rule's set: valid at the first system, or with an accepted energy >= 0.
             let in_set = match energy {
                 EnergyRef::Off => true,
@@ -369,10 +389,12 @@ fn photometric_samples_ref(
     code_i: &[f32],
     pair: &PairParams,
     uncertainty: Option<UncertaintyRef>,
+    brightness: Option<[f32; 2]>,
     h: usize,
     w: usize,
     step: usize,
 ) -> Vec<Option<PhotometricSample>> {
+    let [alpha, beta] = brightness.unwrap_or([1.0, 0.0]).map(|v| v as f64);
     let nc = code_i.len();
     let hw = h * w;
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
@@ -394,8 +416,8 @@ fn photometric_samples_ref(
             let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
             let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
             let [u2, v2] = wp.uv;
-            let e = img_i[pix] as f64 - bilinear(0, u2, v2);
-            let (gu, gv) = (bilinear(1, u2, v2), bilinear(2, u2, v2));
+            let e = img_i[pix] as f64 - (alpha * bilinear(0, u2, v2) + beta);
+            let (gu, gv) = (alpha * bilinear(1, u2, v2), alpha * bilinear(2, u2, v2));
             let s = (gu * wp.duv_dd[0] + gv * wp.duv_dd[1]) * a / (p * p);
             let mut wt = robust_weight_ref(pair, e.abs());
             if let Some(UncertaintyRef { log_b, sigma, pixels }) = uncertainty {

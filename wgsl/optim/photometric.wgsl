@@ -26,11 +26,15 @@
 // the fixed poses' error, so both are noise to the code's estimate: a pixel's information w s^2 is
 // then at most SIGMA2 / (2 b^2), and no few steep-gradient pixels steer the code (with PIXEL2 it is
 // DSO's gradient-dependent weight).
+// BRIGHTNESS: j's intensity is modelled as alpha I_j + beta (brightness.wgsl fits them per pair),
+// so e = I_i(x) - (alpha I_j(x') + beta), and the gradient in de/dc_i and in the misregistration
+// term is the modelled image's, alpha grad I_j.
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
-// FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY (bool), SIGMA2, PIXEL2 (f32), and warp.wgsl (the uniform
-// `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for keyframe i.
+// FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY, BRIGHTNESS (bool), SIGMA2, PIXEL2 (f32), and warp.wgsl
+// (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for keyframe i.
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i, logb_i [H, W]; jac_i
-// [NC, H, W]; rows [SH * SW, NC]; res, wts [SH * SW]. dispatch (ceil(SW / 16), ceil(SH / 16), 1).
+// [NC, H, W]; rows [SH * SW, NC]; res, wts [SH * SW]; brightness [2] = (alpha, beta).
+// dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
 
 @group(0) @binding(0) var<storage, read> img_i: array<f32>;
@@ -46,6 +50,7 @@
 @group(0) @binding(10) var<storage, read_write> trial: array<f32>;
 @group(0) @binding(11) var<storage, read> state: array<f32>;
 @group(0) @binding(12) var<storage, read> logb_i: array<f32>;
+@group(0) @binding(13) var<storage, read> brightness: array<f32>;
 
 // Bilinear sample of channel `c` of img_j at (x, y), which lies inside [0, W-1) x [0, H-1).
 fn bilinear(c: u32, x: f32, y: f32) -> f32 {
@@ -76,8 +81,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     var w = 0.0;
     var s = 0.0;
     if (valid) {
-        e = img_i[pix] - bilinear(0u, wp.uv.x, wp.uv.y);
-        let grad = vec2<f32>(bilinear(1u, wp.uv.x, wp.uv.y), bilinear(2u, wp.uv.x, wp.uv.y));
+        var alpha = 1.0;
+        var beta = 0.0;
+        if (BRIGHTNESS) {
+            alpha = brightness[0];
+            beta = brightness[1];
+        }
+        e = img_i[pix] - (alpha * bilinear(0u, wp.uv.x, wp.uv.y) + beta);
+        let grad = alpha * vec2<f32>(bilinear(1u, wp.uv.x, wp.uv.y), bilinear(2u, wp.uv.x, wp.uv.y));
         // de/dp = -(grad . dx'/dd) . dd/dp, dd/dp = -a / p^2
         s = dot(grad, wp.duv_dd) * pair.avg_depth / (p * p);
         w = robust_weight(abs(e));
