@@ -541,16 +541,19 @@ fn exposure_pair(rng: &mut Rng, h: usize, w: usize, gain: f32, offset: f32, spot
 
 /// The brightness fit against its reference on fresh random inputs (output poisoned), on small
 /// random motions, grids of spacing 1 and 2, a level too small to fit (alpha 1, beta 0); and on
-/// an exposure change with 5% occluded pixels, which both recover (the Huber passes).
+/// an exposure change with 5% occluded pixels, which both recover (the reweighted passes), also
+/// on a level large enough for the fit to take a coarser grid than the factor's.
 #[test]
 fn the_brightness_fit_matches_its_reference() {
-    use codemapping::optim::brightness::{brightness_fit_ref, record_brightness_fit};
+    use codemapping::optim::brightness::{brightness_fit_ref, brightness_fit_step, record_brightness_fit, BRIGHTNESS_MAX_SAMPLES};
     let ctx = ctx();
+    assert_eq!((brightness_fit_step(1, 48, 64), brightness_fit_step(1, 128, 160), brightness_fit_step(3, 128, 160)), (1, 2, 3));
+    assert_eq!(brightness_fit_step(1, 192, 256), 2, "the runtime's level 0: {BRIGHTNESS_MAX_SAMPLES} samples at most");
     let mut rng = Rng::fresh("the_brightness_fit_matches_its_reference");
     let identity = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
     // A hundredth of a pixel or so: no warp lands within rounding of a pixel or the border.
     let nudged = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(0.003, 0.002, 0.0)).unwrap();
-    for &(h, w, nc, step, exposure) in &[(48usize, 64usize, 8usize, 1usize, false), (25, 37, 8, 2, false), (6, 7, 4, 1, false), (48, 64, 8, 1, true), (48, 64, 8, 2, true)] {
+    for &(h, w, nc, step, exposure) in &[(48usize, 64usize, 8usize, 1usize, false), (25, 37, 8, 2, false), (6, 7, 4, 1, false), (48, 64, 8, 1, true), (48, 64, 8, 2, true), (128, 160, 4, 1, true)] {
         let (gain, offset) = (rng.uniform(0.7, 1.4), rng.uniform(-0.1, 0.1));
         let (level_i, level_j) = if exposure {
             exposure_pair(&mut rng, h, w, gain, offset, 0.05)

@@ -120,13 +120,24 @@ def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor
 
 
 BRIGHTNESS_PASSES, BRIGHTNESS_PRIOR, BRIGHTNESS_MIN_WEIGHT, BRIGHTNESS_ALPHA_RANGE = 4, 1e-4, 64.0, (0.5, 2.0)
+BRIGHTNESS_MAX_SAMPLES = 16384
+
+
+def brightness_fit_step(step: int, h: int, w: int) -> int:
+    """src/optim/brightness.rs: the fit's grid spacing, the factor's or the next coarser one with at
+    most BRIGHTNESS_MAX_SAMPLES samples (pass that grid's pixels to fit_brightness)."""
+    s = max(step, 1)
+    while s < min(h, w) and len(sample_grid(h, w, s)[0]) > BRIGHTNESS_MAX_SAMPLES:
+        s += 1
+    return s
 
 
 def fit_brightness(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor, u: torch.Tensor,
                    v: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
                    delta: float) -> torch.Tensor:
     """wgsl/optim/brightness.wgsl: the pair's affine brightness (alpha, beta) [N, 2] with
-    I_i ~ alpha I_j(x') + beta on the valid samples (arguments as photometric's): a least-squares fit,
+    I_i ~ alpha I_j(x') + beta on the valid samples (arguments as photometric's, on the grid of
+    brightness_fit_step): a least-squares fit,
     then fits re-weighted by Cauchy weights 1 / (1 + (r / delta)^2), each minimising
     sum w r^2 + PRIOR N (alpha - 1)^2; alpha clamped; alpha 1, beta 0 below the minimum weight."""
     h, w_img = level_i.shape[2:]

@@ -22,11 +22,27 @@ pub const BRIGHTNESS_PRIOR: f32 = 1e-4;
 pub const BRIGHTNESS_MIN_WEIGHT: f32 = 64.0;
 /// The gain alpha is clamped to this range.
 pub const BRIGHTNESS_ALPHA_RANGE: (f32, f32) = (0.5, 2.0);
+/// The fit's grid is the factor's, or the next coarser spacing with at most this many samples: two
+/// unknowns need far fewer than the factor's, and the fit's passes run in one workgroup.
+pub const BRIGHTNESS_MAX_SAMPLES: u32 = 16384;
+
+/// The spacing of the fit's sample grid on an `h` x `w` level whose factor grid has spacing `step`.
+pub fn brightness_fit_step(step: u32, h: u32, w: u32) -> u32 {
+    let mut s = step.max(1);
+    while s < h.min(w) && {
+        let (sw, sh) = sample_grid(h, w, s);
+        sw * sh > BRIGHTNESS_MAX_SAMPLES
+    } {
+        s += 1;
+    }
+    s
+}
 
 /// Records the brightness fit of keyframe i against j at one level into `out` (2 values: alpha,
 /// beta): `img_i`, `img_j` `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i`
 /// `[NC, 1, H, W]`, `code_i`, the photometric `pair` uniform (its Huber threshold weighs the
-/// fit), on the photometric factor's sample grid of spacing `step`.
+/// fit), for the photometric factor's sample grid of spacing `step` (the fit's is
+/// [`brightness_fit_step`]).
 #[allow(clippy::too_many_arguments)]
 pub fn record_brightness_fit(
     ctx: &GpuContext,
@@ -55,6 +71,7 @@ pub fn record_brightness_fit(
     if h < 2 || w < 2 {
         return Err(Error::invalid("brightness fit", format!("level {w}x{h} is too small")));
     }
+    let step = brightness_fit_step(step, h, w);
     let (sw, sh) = sample_grid(h, w, step);
     let f = |v: f32| format!("{v:?}f");
     let (min_weight, prior, lo, hi) = (f(BRIGHTNESS_MIN_WEIGHT), f(BRIGHTNESS_PRIOR), f(BRIGHTNESS_ALPHA_RANGE.0), f(BRIGHTNESS_ALPHA_RANGE.1));
@@ -62,8 +79,12 @@ pub fn record_brightness_fit(
     let values = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh), ("PASSES", BRIGHTNESS_PASSES)];
     let constants = Constants { values: &values, typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
-    let kernel = ctx.specialised_kernel("brightness", "main", constants, || assemble(BRIGHTNESS_SRC, snippets))?;
-    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out], [1, 1, 1])
+    let kernel = |entry| ctx.specialised_kernel("brightness", entry, constants, || assemble(BRIGHTNESS_SRC, snippets));
+    let samples_j = Tensor::empty(ctx, Shape::new(1, 1, sh, sw));
+    let buffers = [img_i, img_j, p0, jac_i, code_i, pair, out, &samples_j];
+    let (sample, fit) = (kernel("sample")?, kernel("fit")?);
+    rec.dispatch(&sample, &buffers, [sw.div_ceil(16), sh.div_ceil(16), 1])?;
+    rec.dispatch(&fit, &buffers, [1, 1, 1])
 }
 
 /// Plain-Rust reference of [`record_brightness_fit`] (f64): `[alpha, beta]`.
@@ -71,6 +92,7 @@ pub fn record_brightness_fit(
 pub fn brightness_fit_ref(img_i: &[f32], img_j: &[f32], p0: &[f32], jac_i: &[f32], code_i: &[f32], pair: &PairParams, h: usize, w: usize, step: usize) -> [f32; 2] {
     let nc = code_i.len();
     let hw = h * w;
+    let step = brightness_fit_step(step as u32, h as u32, w as u32) as usize;
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     // (x, y) = (I_j at the warp, I_i) of every valid sample.
     let mut shared = Vec::new();
