@@ -168,13 +168,15 @@ def photometric_gauss_newton(prox0: torch.Tensor, basis: torch.Tensor, gray_i: t
                              rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
                              prior: float = 1.0, mu: float = 1e-3, step: int = 2, iterations: int = 3,
                              huber: float = 0.1, weight: float = 1.0, log_b: torch.Tensor | None = None,
-                             sigma: float | None = None, pixels: float = 0.0) -> Iterator[torch.Tensor]:
+                             sigma: float | None = None, pixels: float = 0.0,
+                             brightness: bool = False) -> Iterator[torch.Tensor]:
     """Keyframe i's code after each of `iterations` Gauss-Newton steps from 0 on the photometric
     factor against j and the zero-code prior prior |c|^2 / 2, damped by mu I, as the window optimiser
     does (GaussNewtonOptions' defaults; no step control). prox0 [N, H, W], basis [N, K, H, W], gray
     [N, H, W]. As DSO's rule fixes them, the samples are those valid at code 0. Differentiable in
     prox0 and the basis (the Huber weights are not). With sigma, the uncertainty term on log_b
-    [N, H, W]."""
+    [N, H, W]; with brightness, each pair's affine brightness fitted at code 0 (fit_brightness, as
+    the window fits it at a level's start) and held."""
     n, k, h, w_img = basis.shape
     u, v = sample_grid(h, w_img, step, prox0.device)
     pix = (v * w_img + u).long()
@@ -183,11 +185,16 @@ def photometric_gauss_newton(prox0: torch.Tensor, basis: torch.Tensor, gray_i: t
     level_i, level_j = image_level(gray_i), image_level(gray_j)
     lb = None if sigma is None else log_b.reshape(n, -1)[:, pix]
     c = prox0.new_zeros(n, k)
+    bright = None
+    if brightness:
+        fu, fv = sample_grid(h, w_img, brightness_fit_step(step, h, w_img), prox0.device)
+        fp = prox0.reshape(n, -1)[:, (fv * w_img + fu).long()].detach()
+        bright = fit_brightness(level_i, level_j, fp, fu, fv, rot, trans, intrinsics, a, huber).detach()
     keep = None
     eye = torch.eye(k, dtype=prox0.dtype, device=prox0.device)
     for _ in range(iterations):
         p = p0 + (b * c[:, :, None]).sum(1)
-        f = photometric(level_i, level_j, p, u, v, rot, trans, intrinsics, a, huber, weight, lb, sigma, pixels)
+        f = photometric(level_i, level_j, p, u, v, rot, trans, intrinsics, a, huber, weight, lb, sigma, pixels, bright)
         keep = f["valid"] if keep is None else keep
         wk = f["w"] * (keep & f["valid"])
         rows = b * f["s"][:, None]  # [N, K, S]

@@ -9,7 +9,7 @@ the pairs' ratios and pooled), and the code's norm; last, the cosine between the
 and the ground-truth one.
 
     python weights_tools/pair_fit_probe.py --weights FILE --pairs DIR [--huber 0.02] [--prior 1] [--gaps 2,4,6]
-        [--sigma 0.02 [--misregistration 1]]
+        [--sigma 0.02 [--misregistration 1]] [--brightness]
 
 --sigma adds the runtime's photometric uncertainty term (GaussNewtonOptions::photometric_uncertainty,
 with the network's level-0 log b); the last line then also gives the worst pair.
@@ -38,6 +38,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--sigma", type=float, default=0.0, help="the uncertainty term's image noise (0: off)")
     ap.add_argument("--misregistration", type=float, default=0.0, help="the term's misregistration (pixels)")
+    ap.add_argument("--brightness", action="store_true", help="fit each pair's affine brightness (the window's default)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     a = args.avg_depth
@@ -82,7 +83,7 @@ def main(argv=None):
         sigma = args.sigma if args.sigma > 0 else None
         steps = photometric_gauss_newton(p0, basis, b["input"][:, 0], b["gray_j"], b["rot"], b["trans"], b["intrinsics"],
                                          a, prior=args.prior, iterations=args.steps, huber=args.huber, log_b=log_b,
-                                         sigma=sigma, pixels=args.misregistration)
+                                         sigma=sigma, pixels=args.misregistration, brightness=args.brightness)
         for step, c in enumerate(steps):
             m = mae(c)
             print(f"step {step}: cost / cost at code 0 {float((cost(c, keep) / e0).mean()):.3f}, MAE / code 0's: mean "

@@ -254,7 +254,7 @@ def pair_fitted_prox(model: CodeVAE, env, prox0, pair, a: float, args):
     c = fit_code_photometric(prox0[0][:, 0], jac[0], env[model.input_name][:, 0], pair["gray_j"], pair["rot"],
                              pair["trans"], pair["intrinsics"], a, prior=args.pair_prior, step=args.pair_step,
                              iterations=args.pair_iterations, huber=args.pair_huber, log_b=log_b, sigma=sigma,
-                             pixels=args.pair_misregistration)
+                             pixels=args.pair_misregistration, brightness=args.pair_brightness)
     return prox_at_code(prox0, jac, c), c
 
 
@@ -565,6 +565,8 @@ def main(argv=None):
                     "(0: off; the window's default is 0.02, GaussNewtonOptions::window)")
     ap.add_argument("--pair-misregistration", type=float, default=0.0, help="the term's misregistration in level-0 "
                     "pixels (the window's default is 1)")
+    ap.add_argument("--pair-brightness", action="store_true", help="fit each pair's affine brightness at code 0 "
+                    "(factors.fit_brightness; the window's default since session 13)")
     ap.add_argument("--pair-step", type=int, default=2, help="its grid spacing at level 0")
     ap.add_argument("--pair-iterations", type=int, default=3)
     args = ap.parse_args(argv)
