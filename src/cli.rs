@@ -209,7 +209,7 @@ pub struct EvalArgs {
     /// The photometric factor without its affine brightness per pair (fitted by default).
     #[arg(long)]
     pub no_photometric_brightness: bool,
-    /// The factors used (the per-factor ablation) [default: all three]
+    /// The factors used (the per-factor ablation) [default: photometric,geometric]
     #[arg(long, value_enum, value_delimiter = ',')]
     pub factors: Option<Vec<Factor>>,
     /// The keyframes, points, poses and windows of a SLAM dump (README.md) instead of simulated ones.

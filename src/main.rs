@@ -13,7 +13,7 @@ use codemapping::data::shards::ShardOptions;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
 use codemapping::gpu::GpuContext;
 use codemapping::net::{Network, Weights};
-use codemapping::optim::gauss_newton::DEFAULT_STOP_TOLERANCE;
+use codemapping::optim::gauss_newton::{GaussNewtonOptions, DEFAULT_STOP_TOLERANCE};
 use codemapping::synth::SynthOptions;
 use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
 
@@ -363,9 +363,8 @@ fn eval(args: EvalArgs) -> Result<()> {
         if !list.contains(&Factor::Photometric) {
             gn.photometric_weight = 0.0;
         }
-        if !list.contains(&Factor::Reprojection) {
-            gn.reprojection_weight = 0.0;
-        }
+        // Reprojection is off in the window's defaults: listed, it gets the optimiser's default weight.
+        gn.reprojection_weight = if list.contains(&Factor::Reprojection) { GaussNewtonOptions::default().reprojection_weight } else { 0.0 };
         if !list.contains(&Factor::Geometric) {
             gn.geometric_step = None;
         }
@@ -401,7 +400,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     let mut obj = report.to_json();
     obj["weights"] = serde_json::Value::String(weights_path.map_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string(), |p| p.display().to_string()));
     if multiview {
-        let factors = factors.unwrap_or_else(|| vec![Factor::Photometric, Factor::Reprojection, Factor::Geometric]);
+        let gn = &mv.gauss_newton;
+        let used = [(Factor::Photometric, gn.photometric_weight > 0.0), (Factor::Reprojection, gn.reprojection_weight > 0.0), (Factor::Geometric, gn.geometric_step.is_some())];
+        let factors: Vec<Factor> = used.iter().filter(|(_, on)| *on).map(|(f, _)| *f).collect();
         let names: Vec<String> = factors.iter().map(|f| f.to_possible_value().expect("no skipped variants").get_name().to_string()).collect();
         obj["factors"] = serde_json::Value::String(names.join(","));
         obj["iterations"] = serde_json::json!(mv.iterations);

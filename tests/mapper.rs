@@ -11,6 +11,7 @@ use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
 use codemapping::fusion::Mesh;
 use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, MapperReport, Refinement, WindowSubmission};
 use codemapping::net::Weights;
+use codemapping::optim::gauss_newton::GaussNewtonOptions;
 use common::Rng;
 use glam::{DQuat, DVec3};
 
@@ -301,8 +302,10 @@ fn refinement_is_skipped_for_a_code_without_authority_unless_asked_for() {
         ("net_small_v3.safetensors", Refinement::Auto, true),
         ("net_small_v3.safetensors", Refinement::Never, false),
     ];
+    // The reprojection factor on (the window's defaults leave it off), so that matches are uploaded.
+    let reprojection = GaussNewtonOptions { reprojection_weight: 1.0, ..GaussNewtonOptions::window() };
     for (name, mode, refines) in cases {
-        let mut mapper = Mapper::new(fixture(name), MapperOptions { refinement: mode, ..options() }).unwrap();
+        let mut mapper = Mapper::new(fixture(name), MapperOptions { refinement: mode, gauss_newton: reprojection, ..options() }).unwrap();
         assert_eq!(mapper.refines(), refines, "{name} {mode:?}: {}", mapper.refinement_note());
         let auto_off = mode == Refinement::Auto && !refines;
         assert_eq!(mapper.refinement_note().contains("no per-pixel basis"), auto_off, "{}", mapper.refinement_note());
@@ -319,4 +322,13 @@ fn refinement_is_skipped_for_a_code_without_authority_unless_asked_for() {
         assert_eq!(report.stats.pair_matches_uploaded, if refines { 4 } else { 0 }, "{name} {mode:?}: {:?}", report.stats);
         assert_eq!(report.done.len(), 3, "every keyframe has depth either way");
     }
+    // With the window's defaults (no reprojection factor) it refines and uploads no matches.
+    let mut mapper = Mapper::new(fixture("net_small_v3.safetensors"), options()).unwrap();
+    let mut rng = Rng::fresh("refinement_is_skipped, defaults");
+    for i in 0..3 {
+        mapper.submit(WindowSubmission { new_keyframes: vec![keyframe(i, &mut rng)], window: (0..=i).collect() }).unwrap();
+        mapper.flush();
+    }
+    let report = mapper.finish().unwrap();
+    assert!(report.stats.refinements > 0 && report.stats.pair_matches_uploaded == 0, "{:?}", report.stats);
 }

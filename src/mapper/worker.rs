@@ -12,7 +12,7 @@ use crate::gpu::{GpuContext, Tensor};
 use crate::keyframe::Keyframe;
 use crate::net::{Network, Weights};
 use crate::optim::gauss_newton::GaussNewtonOptions;
-use crate::optim::window::{refine_window, KeyframeOnGpu};
+use crate::optim::window::{consecutive_pairs, refine_window, KeyframeOnGpu};
 use crate::{Error, Result};
 
 use super::retention::{same_map, FusedMap, Record};
@@ -217,7 +217,12 @@ impl Worker {
         for &id in window {
             self.ensure_on_gpu(id, window, shared)?;
         }
-        let match_tensors = self.pair_matches(window, shared)?;
+        // Matches only feed the reprojection factor (off in the window's defaults).
+        let match_tensors = if self.options.gauss_newton.reprojection_weight > 0.0 {
+            self.pair_matches(window, shared)?
+        } else {
+            vec![None; consecutive_pairs(window.len()).len()]
+        };
         let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
         let members: Vec<&KeyframeOnGpu> = window.iter().map(|id| &self.on_gpu[id]).collect();
         let gn = GaussNewtonOptions { avg_depth: self.net.avg_depth, ..self.options.gauss_newton };

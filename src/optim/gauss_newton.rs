@@ -117,8 +117,8 @@ pub struct GaussNewtonOptions {
     pub geometric_step: Option<u32>,
     pub geometric_weight: f32,
     pub geometric_huber: f32,
-    /// The reprojection factor (pairs with matches): weight (1 / variance in pixels^2) and Huber
-    /// threshold (pixels of this level).
+    /// The reprojection factor (pairs with matches): weight (1 / variance in pixels^2; 0: not
+    /// used, nothing recorded) and Huber threshold (pixels of this level).
     pub reprojection_weight: f32,
     pub reprojection_huber: f32,
     /// The pyramid level the keyframes are at (keypoints are scaled from level 0).
@@ -150,12 +150,16 @@ pub const WINDOW_PHOTOMETRIC_NOISE: f32 = 0.02;
 pub const WINDOW_MISREGISTRATION: f32 = 1.0;
 
 impl GaussNewtonOptions {
-    /// What the mapper, `eval --multiview` and the benchmark window run: the sparse geometric
-    /// factor on every 8th pixel, a unit prior, and the photometric uncertainty term.
+    /// What the mapper, `eval --multiview` and the benchmark window run: the photometric factor
+    /// with its uncertainty term and brightness, the sparse geometric factor on every 8th pixel, a
+    /// unit prior, and no reprojection factor: on real ORB-SLAM3 keyframes and rendered scenes it
+    /// made depth worse wherever it was measured (weights_tools/MODEL_CARD.md, "Session 13"; a
+    /// weight of 0 skips its kernels).
     pub fn window() -> GaussNewtonOptions {
         GaussNewtonOptions {
             geometric_step: Some(8),
             prior: 1.0,
+            reprojection_weight: 0.0,
             photometric_uncertainty: Some(WINDOW_PHOTOMETRIC_NOISE),
             photometric_misregistration: WINDOW_MISREGISTRATION,
             photometric_brightness: true,
@@ -337,7 +341,7 @@ pub fn record_gauss_newton(
     let reprojection: Vec<Option<(Tensor, FactorBuffers)>> = pairs
         .iter()
         .map(|p| -> Result<_> {
-            let Some(m) = p.matches else { return Ok(None) };
+            let Some(m) = p.matches.filter(|_| options.reprojection_weight > 0.0) else { return Ok(None) };
             let residuals = 2 * (m.shape.numel() / 4) as u32;
             let params = params_for(p, options.reprojection_huber, options.reprojection_weight)?;
             Ok(Some((params, FactorBuffers::new(ctx, residuals, nc, rows_per_partial))))
