@@ -8,7 +8,7 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 use super::check_factor_shapes;
-use super::warp::{assemble, check_grid_step, inside_ref, sample_grid, warp_ref, PairParams, Snippets};
+use super::warp::{assemble, bilinear_ref, check_grid_step, inside_ref, sample_grid, warp_ref, PairParams, Snippets};
 
 const BRIGHTNESS_SRC: &str = include_str!("../../wgsl/optim/brightness.wgsl");
 
@@ -78,7 +78,7 @@ pub fn record_brightness_fit(
     let typed = [("MIN_WEIGHT", "f32", min_weight.as_str()), ("PRIOR", "f32", prior.as_str()), ("ALPHA_MIN", "f32", lo.as_str()), ("ALPHA_MAX", "f32", hi.as_str())];
     let values = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh), ("PASSES", BRIGHTNESS_PASSES)];
     let constants = Constants { values: &values, typed: &typed };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true };
     let kernel = |entry| ctx.specialised_kernel("brightness", entry, constants, || assemble(BRIGHTNESS_SRC, snippets));
     let samples_j = Tensor::empty(ctx, Shape::new(1, 1, sh, sw));
     let buffers = [img_i, img_j, p0, jac_i, code_i, pair, out, &samples_j];
@@ -102,13 +102,7 @@ pub fn brightness_fit_ref(img_i: &[f32], img_j: &[f32], p0: &[f32], jac_i: &[f32
             let pix = v * w + u;
             let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
             let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
-            let [x, y] = wp.uv;
-            let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-            let (fx, fy) = (x - x0 as f64, y - y0 as f64);
-            let at = |yy: usize, xx: usize| img_j[yy * w + xx] as f64;
-            let top = at(y0, x0) * (1.0 - fx) + at(y0, x0 + 1) * fx;
-            let bot = at(y0 + 1, x0) * (1.0 - fx) + at(y0 + 1, x0 + 1) * fx;
-            shared.push((top * (1.0 - fy) + bot * fy, img_i[pix] as f64));
+            shared.push((bilinear_ref(img_j, 0, h, w, wp.uv[0], wp.uv[1]), img_i[pix] as f64));
         }
     }
     let delta = pair.huber_delta as f64;

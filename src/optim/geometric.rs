@@ -41,7 +41,7 @@ pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInp
     check_factor_shapes("geometric", &expected, &checks)?;
     check_factor_shapes("geometric", &expected, &out.shape_checks(samples, 2 * nc as usize))?;
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[] };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"] };
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], image_j: false };
     let kernel = ctx.specialised_kernel("geometric", "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
     let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])

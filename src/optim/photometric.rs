@@ -6,7 +6,7 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use super::warp::PairParams;
-use super::warp::{assemble, check_grid_step, inside_ref, robust_weight_ref, sample_grid, warp_ref, Snippets};
+use super::warp::{assemble, bilinear_ref, check_grid_step, inside_ref, robust_weight_ref, sample_grid, warp_ref, Snippets};
 use super::{check_factor_shapes, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
@@ -240,7 +240,7 @@ fn record_photometric_as(
         ("PIXEL2", "f32", pixel2.as_str()),
     ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i"] };
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
@@ -400,14 +400,7 @@ fn photometric_samples_ref(
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     let (sw, sh) = (sw as usize, sh as usize);
     let a = pair.avg_depth as f64;
-    let bilinear = |c: usize, x: f64, y: f64| {
-        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-        let (fxr, fyr) = (x - x0 as f64, y - y0 as f64);
-        let at = |yy: usize, xx: usize| img_j[c * hw + yy * w + xx] as f64;
-        let top = at(y0, x0) * (1.0 - fxr) + at(y0, x0 + 1) * fxr;
-        let bot = at(y0 + 1, x0) * (1.0 - fxr) + at(y0 + 1, x0 + 1) * fxr;
-        top * (1.0 - fyr) + bot * fyr
-    };
+    let bilinear = |c: usize, x: f64, y: f64| bilinear_ref(img_j, c, h, w, x, y);
     let mut samples = vec![None; sw * sh];
     for gy in 0..sh {
         for gx in 0..sw {

@@ -10,6 +10,7 @@ use crate::{Error, Result};
 
 const WARP_SRC: &str = include_str!("../../wgsl/optim/warp.wgsl");
 const DECODE_SUM_SRC: &str = include_str!("../../wgsl/optim/decode_sum.wgsl");
+const IMAGE_J_SRC: &str = include_str!("../../wgsl/optim/image_j.wgsl");
 pub(crate) const SAMPLE_GRID_SRC: &str = include_str!("../../wgsl/optim/sample_grid.wgsl");
 
 /// The WGSL snippets a kernel is assembled from, prepended in this order.
@@ -21,6 +22,8 @@ pub(crate) struct Snippets {
     pub grid: bool,
     /// The decode sum `prox_<role>(pix)` for each keyframe role, "i" or "j" (`decode_sum.wgsl`).
     pub decoded: &'static [&'static str],
+    /// The bilinear sample of keyframe j's image level `img_j` (`image_j.wgsl`).
+    pub image_j: bool,
 }
 
 /// A kernel's template: the snippets it uses, then the kernel (its constants come first, from
@@ -37,6 +40,10 @@ pub(crate) fn assemble(kernel: &str, snippets: Snippets) -> String {
     }
     for role in snippets.decoded {
         src += &DECODE_SUM_SRC.replace("_KF", &format!("_{role}"));
+        src += "\n";
+    }
+    if snippets.image_j {
+        src += IMAGE_J_SRC;
         src += "\n";
     }
     src += kernel;
@@ -161,6 +168,17 @@ pub fn warp_ref(pair: &PairParams, u: f64, v: f64, p: f64) -> Option<WarpRef> {
         duv_dd: [fx * iz * (r_ray[0] - y[0] * iz * r_ray[2]), fy * iz * (r_ray[1] - y[1] * iz * r_ray[2])],
         r_ray,
     })
+}
+
+/// `image_j.wgsl`'s bilinear sample of channel `c` of an `h` x `w` image level at (x, y), which
+/// lies inside the bilinear interior.
+pub fn bilinear_ref(img: &[f32], c: usize, h: usize, w: usize, x: f64, y: f64) -> f64 {
+    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    let (fx, fy) = (x - x0 as f64, y - y0 as f64);
+    let at = |yy: usize, xx: usize| img[c * h * w + yy * w + xx] as f64;
+    let top = at(y0, x0) * (1.0 - fx) + at(y0, x0 + 1) * fx;
+    let bot = at(y0 + 1, x0) * (1.0 - fx) + at(y0 + 1, x0 + 1) * fx;
+    top * (1.0 - fy) + bot * fy
 }
 
 /// Whether a pixel lies inside the bilinear interior `[0, w-1) x [0, h-1)`.

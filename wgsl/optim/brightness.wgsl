@@ -17,7 +17,7 @@
 //   then clamped to [ALPHA_MIN, ALPHA_MAX]. Less than MIN_WEIGHT of weight: alpha 1, beta 0. The
 //   sums are reduced in workgroup memory.
 // Host-prepended constants: H, W, NC, STEP, SW, SH, PASSES, MIN_WEIGHT, PRIOR, ALPHA_MIN,
-// ALPHA_MAX, and warp.wgsl, sample_grid.wgsl, decode_sum.wgsl for keyframe i.
+// ALPHA_MAX, and warp.wgsl, sample_grid.wgsl, decode_sum.wgsl for keyframe i, image_j.wgsl.
 // Layouts: img_i, img_j [3, H, W] (channel 0: intensity); p0_i [H, W]; jac_i [NC, H, W];
 // out [2] = (alpha, beta); samples_j [SH * SW]. dispatch: `sample` (ceil(SW / 16), ceil(SH / 16), 1),
 // `fit` (1, 1, 1).
@@ -36,17 +36,6 @@ const WG: u32 = 256u;
 var<workgroup> sums: array<array<f32, 5>, WG>;
 var<workgroup> fit_now: vec2<f32>;
 
-fn intensity_j(x: f32, y: f32) -> f32 {
-    let x0 = u32(floor(x));
-    let y0 = u32(floor(y));
-    let fx = x - f32(x0);
-    let fy = y - f32(y0);
-    let i = y0 * W + x0;
-    let top = mix(img_j[i], img_j[i + 1u], fx);
-    let bot = mix(img_j[i + W], img_j[i + W + 1u], fx);
-    return mix(top, bot, fy);
-}
-
 @compute @workgroup_size(16, 16, 1)
 fn sample(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (gid.x >= SW || gid.y >= SH) {
@@ -56,7 +45,7 @@ fn sample(@builtin(global_invocation_id) gid: vec3<u32>) {
     let wp = warp(f32(uv.x), f32(uv.y), prox_i(uv.y * W + uv.x));
     var x = -1.0;
     if (wp.ok && inside(wp.uv)) {
-        x = intensity_j(wp.uv.x, wp.uv.y);
+        x = bilinear(0u, wp.uv.x, wp.uv.y);
     }
     samples_j[gid.y * SW + gid.x] = x;
 }

@@ -31,7 +31,8 @@
 // term is the modelled image's, alpha grad I_j.
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
 // FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY, BRIGHTNESS (bool), SIGMA2, PIXEL2 (f32), and warp.wgsl
-// (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for keyframe i.
+// (the uniform `pair`, the warp), sample_grid.wgsl, decode_sum.wgsl for keyframe i and image_j.wgsl
+// (`bilinear`).
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i, logb_i [H, W]; jac_i
 // [NC, H, W]; rows [SH * SW, NC]; res, wts [SH * SW]; brightness [2] = (alpha, beta).
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
@@ -51,18 +52,6 @@
 @group(0) @binding(11) var<storage, read> state: array<f32>;
 @group(0) @binding(12) var<storage, read> logb_i: array<f32>;
 @group(0) @binding(13) var<storage, read> brightness: array<f32>;
-
-// Bilinear sample of channel `c` of img_j at (x, y), which lies inside [0, W-1) x [0, H-1).
-fn bilinear(c: u32, x: f32, y: f32) -> f32 {
-    let x0 = u32(floor(x));
-    let y0 = u32(floor(y));
-    let fx = x - f32(x0);
-    let fy = y - f32(y0);
-    let i = c * H * W + y0 * W + x0;
-    let top = mix(img_j[i], img_j[i + 1u], fx);
-    let bot = mix(img_j[i + W], img_j[i + W + 1u], fx);
-    return mix(top, bot, fy);
-}
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
