@@ -95,14 +95,14 @@ pub fn brightness_fit_ref(img_i: &[f32], img_j: &[f32], p0: &[f32], jac_i: &[f32
     let step = brightness_fit_step(step as u32, h as u32, w as u32) as usize;
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     // (x, y) = (I_j at the warp, I_i) of every valid sample.
-    let mut shared = Vec::new();
+    let mut samples = Vec::new();
     for gy in 0..sh as usize {
         for gx in 0..sw as usize {
             let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
             let pix = v * w + u;
             let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
             let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
-            shared.push((bilinear_ref(img_j, 0, h, w, wp.uv[0], wp.uv[1]), img_i[pix] as f64));
+            samples.push((bilinear_ref(img_j, 0, h, w, wp.uv[0], wp.uv[1]), img_i[pix] as f64));
         }
     }
     let delta = pair.huber_delta as f64;
@@ -111,7 +111,7 @@ pub fn brightness_fit_ref(img_i: &[f32], img_j: &[f32], p0: &[f32], jac_i: &[f32
     let (mut alpha, mut beta) = (1.0f64, 0.0f64);
     for pass in 0..BRIGHTNESS_PASSES {
         let mut t = [0.0f64; 5];
-        for &(x, y) in &shared {
+        for &(x, y) in &samples {
             let r = (y - alpha * x - beta) / delta;
             let wt = if pass == 0 { 1.0 } else { 1.0 / (1.0 + r * r) };
             for (sum, v) in t.iter_mut().zip([1.0, x, y, x * x, x * y]) {
