@@ -85,6 +85,20 @@ def warp(u: torch.Tensor, v: torch.Tensor, p: torch.Tensor, rot: torch.Tensor, t
     return {"uv": uv, "duv_dd": duv_dd, "ok": ok}
 
 
+def warped_samples(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor, u: torch.Tensor,
+                   v: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float):
+    """What the photometric factor and the brightness fit share at the grid pixels (u, v): the warp
+    into j, its validity (in front of j, inside its bilinear interior), I_i there [N, S] and j's image
+    level at the warp [N, 3, S]."""
+    h, w_img = level_i.shape[2:]
+    wp = warp(u, v, prox, rot, trans, intrinsics, a)
+    uv = wp["uv"]
+    valid = wp["ok"] & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & (uv[..., 0] < w_img - 1) & (uv[..., 1] < h - 1)
+    pix = (v * w_img + u).long()
+    i_i = level_i[:, 0].reshape(level_i.shape[0], -1)[:, pix]
+    return wp, valid, i_i, bilinear(level_j, uv)
+
+
 def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor, u: torch.Tensor,
                 v: torch.Tensor, rot: torch.Tensor, trans: torch.Tensor, intrinsics: torch.Tensor, a: float,
                 huber: float, weight: float, log_b: torch.Tensor | None = None,
@@ -95,13 +109,7 @@ def photometric(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Tensor
     valid; w not differentiable, as the Gauss-Newton's Huber weights) and valid [N, S]. With sigma,
     the uncertainty term on log_b [N, S] (keyframe i's log Laplace scale at those pixels); with
     brightness [N, 2], (alpha, beta) per pair maps j's intensity."""
-    h, w_img = level_i.shape[2:]
-    wp = warp(u, v, prox, rot, trans, intrinsics, a)
-    uv = wp["uv"]
-    valid = wp["ok"] & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & (uv[..., 0] < w_img - 1) & (uv[..., 1] < h - 1)
-    pix = (v * w_img + u).long()
-    i_i = level_i[:, 0].reshape(level_i.shape[0], -1)[:, pix]
-    s_j = bilinear(level_j, uv)
+    wp, valid, i_i, s_j = warped_samples(level_i, level_j, prox, u, v, rot, trans, intrinsics, a)
     if brightness is not None:
         alpha, beta = brightness[:, 0, None, None], brightness[:, 1, None]
         s_j = s_j * alpha + torch.stack([beta, torch.zeros_like(beta), torch.zeros_like(beta)], dim=1)
@@ -137,16 +145,11 @@ def fit_brightness(level_i: torch.Tensor, level_j: torch.Tensor, prox: torch.Ten
                    delta: float) -> torch.Tensor:
     """wgsl/optim/brightness.wgsl: the pair's affine brightness (alpha, beta) [N, 2] with
     I_i ~ alpha I_j(x') + beta on the valid samples (arguments as photometric's, on the grid of
-    brightness_fit_step): a least-squares fit,
-    then fits re-weighted by Cauchy weights 1 / (1 + (r / delta)^2), each minimising
-    sum w r^2 + PRIOR N (alpha - 1)^2; alpha clamped; alpha 1, beta 0 below the minimum weight."""
-    h, w_img = level_i.shape[2:]
-    wp = warp(u, v, prox, rot, trans, intrinsics, a)
-    uv = wp["uv"]
-    valid = wp["ok"] & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & (uv[..., 0] < w_img - 1) & (uv[..., 1] < h - 1)
-    pix = (v * w_img + u).long()
-    y = level_i[:, 0].reshape(level_i.shape[0], -1)[:, pix]
-    x = bilinear(level_j, uv)[:, 0]
+    brightness_fit_step): a least-squares fit, then fits re-weighted by Cauchy weights
+    1 / (1 + (r / delta)^2), each minimising sum w r^2 + PRIOR N (alpha - 1)^2; alpha clamped;
+    alpha 1, beta 0 below the minimum weight."""
+    _, valid, y, s_j = warped_samples(level_i, level_j, prox, u, v, rot, trans, intrinsics, a)
+    x = s_j[:, 0]
     ones = torch.ones_like(prox)
     alpha, beta = ones[:, 0], torch.zeros_like(ones[:, 0])
     for p in range(BRIGHTNESS_PASSES):

@@ -8,7 +8,8 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 use super::check_factor_shapes;
-use super::warp::{assemble, bilinear_ref, check_grid_step, inside_ref, sample_grid, warp_ref, PairParams, Snippets};
+use super::photometric::pair_input_checks;
+use super::warp::{assemble, bilinear_ref, check_grid_step, sample_grid, warped_grid_ref, PairParams, Snippets};
 
 const BRIGHTNESS_SRC: &str = include_str!("../../wgsl/optim/brightness.wgsl");
 
@@ -59,15 +60,9 @@ pub fn record_brightness_fit(
     let (h, w) = (p0.shape.h, p0.shape.w);
     let nc = jac_i.shape.n;
     check_grid_step("brightness fit step", step, h, w)?;
-    let checks = [
-        ("image i", img_i.shape == Shape::new(1, 3, h, w)),
-        ("image j", img_j.shape == Shape::new(1, 3, h, w)),
-        ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
-        ("code", code_i.shape.numel() == nc as usize),
-        ("pair parameters", pair.shape.numel() == 20),
-        ("output", out.shape.numel() == 2),
-    ];
-    check_factor_shapes("brightness", &format!("a {w}x{h} level with {nc} code values, 2 outputs"), &checks)?;
+    let expected = format!("a {w}x{h} level with {nc} code values, 2 outputs");
+    check_factor_shapes("brightness", &expected, &pair_input_checks([img_i, img_j, p0, jac_i, code_i, pair]))?;
+    check_factor_shapes("brightness", &expected, &[("output", out.shape.numel() == 2)])?;
     if h < 2 || w < 2 {
         return Err(Error::invalid("brightness fit", format!("level {w}x{h} is too small")));
     }
@@ -90,21 +85,13 @@ pub fn record_brightness_fit(
 /// Plain-Rust reference of [`record_brightness_fit`] (f64): `[alpha, beta]`.
 #[allow(clippy::too_many_arguments)]
 pub fn brightness_fit_ref(img_i: &[f32], img_j: &[f32], p0: &[f32], jac_i: &[f32], code_i: &[f32], pair: &PairParams, h: usize, w: usize, step: usize) -> [f32; 2] {
-    let nc = code_i.len();
-    let hw = h * w;
     let step = brightness_fit_step(step as u32, h as u32, w as u32) as usize;
-    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     // (x, y) = (I_j at the warp, I_i) of every valid sample.
-    let mut samples = Vec::new();
-    for gy in 0..sh as usize {
-        for gx in 0..sw as usize {
-            let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
-            let pix = v * w + u;
-            let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
-            let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
-            samples.push((bilinear_ref(img_j, 0, h, w, wp.uv[0], wp.uv[1]), img_i[pix] as f64));
-        }
-    }
+    let samples: Vec<(f64, f64)> = warped_grid_ref(p0, jac_i, code_i, pair, h, w, step)
+        .into_iter()
+        .flatten()
+        .map(|g| (bilinear_ref(img_j, 0, h, w, g.warp.uv[0], g.warp.uv[1]), img_i[g.pix] as f64))
+        .collect();
     let delta = pair.huber_delta as f64;
     let prior = BRIGHTNESS_PRIOR as f64;
     let (lo, hi) = (BRIGHTNESS_ALPHA_RANGE.0 as f64, BRIGHTNESS_ALPHA_RANGE.1 as f64);

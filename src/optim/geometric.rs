@@ -7,7 +7,7 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::Result;
 
 pub use super::warp::{check_grid_step, sample_grid};
-use super::warp::{assemble, inside_ref, robust_weight_ref, warp_ref, PairParams, Snippets};
+use super::warp::{assemble, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
 use super::{check_factor_shapes, FactorOutputs};
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
@@ -70,38 +70,32 @@ pub fn geometric_ref(
     let prox = |p0: &[f32], jac: &[f32], code: &[f32], pix: usize| {
         p0[pix] as f64 + (0..nc).map(|k| jac[k * hw + pix] as f64 * code[k] as f64).sum::<f64>()
     };
-    for gy in 0..sh {
-        for gx in 0..sw {
-            let s = gy * sw + gx;
-            let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
-            let pix = v * w + u;
-            let p = prox(p0_i, jac_i, code_i, pix);
-            let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
-            let [u2, v2] = wp.uv;
-            let (x0, y0) = (u2.floor() as usize, v2.floor() as usize);
-            let (fu, fv) = (u2 - x0 as f64, v2 - y0 as f64);
-            let i00 = y0 * w + x0;
-            let q = [i00, i00 + 1, i00 + w, i00 + w + 1].map(|i| prox(p0_j, jac_j, code_j, i));
-            let pj = (q[0] * (1.0 - fu) + q[1] * fu) * (1.0 - fv) + (q[2] * (1.0 - fu) + q[3] * fu) * fv;
-            if !(pj > 0.0 && pj <= 1.0) {
-                continue;
-            }
-            let dpj_du = (q[1] - q[0]) * (1.0 - fv) + (q[3] - q[2]) * fv;
-            let dpj_dv = (q[2] - q[0]) * (1.0 - fu) + (q[3] - q[1]) * fu;
-            let yz = wp.y[2];
-            let r = a / (yz + a) - pj;
-            let dr_dd = -a / ((yz + a) * (yz + a)) * wp.r_ray[2] - (dpj_du * wp.duv_dd[0] + dpj_dv * wp.duv_dd[1]);
-            let si = dr_dd * (-a / (p * p));
-            for k in 0..nc {
-                rows[s * 2 * nc + k] = (si * jac_i[k * hw + pix] as f64) as f32;
-                let b = k * hw + i00;
-                let jj = (jac_j[b] as f64 * (1.0 - fu) + jac_j[b + 1] as f64 * fu) * (1.0 - fv)
-                    + (jac_j[b + w] as f64 * (1.0 - fu) + jac_j[b + w + 1] as f64 * fu) * fv;
-                rows[s * 2 * nc + nc + k] = -jj as f32;
-            }
-            res[s] = r as f32;
-            wts[s] = robust_weight_ref(pair, r.abs());
+    for (s, sample) in warped_grid_ref(p0_i, jac_i, code_i, pair, h, w, step).into_iter().enumerate() {
+        let Some(WarpedSample { pix, p, warp: wp }) = sample else { continue };
+        let [u2, v2] = wp.uv;
+        let (x0, y0) = (u2.floor() as usize, v2.floor() as usize);
+        let (fu, fv) = (u2 - x0 as f64, v2 - y0 as f64);
+        let i00 = y0 * w + x0;
+        let q = [i00, i00 + 1, i00 + w, i00 + w + 1].map(|i| prox(p0_j, jac_j, code_j, i));
+        let pj = (q[0] * (1.0 - fu) + q[1] * fu) * (1.0 - fv) + (q[2] * (1.0 - fu) + q[3] * fu) * fv;
+        if !(pj > 0.0 && pj <= 1.0) {
+            continue;
         }
+        let dpj_du = (q[1] - q[0]) * (1.0 - fv) + (q[3] - q[2]) * fv;
+        let dpj_dv = (q[2] - q[0]) * (1.0 - fu) + (q[3] - q[1]) * fu;
+        let yz = wp.y[2];
+        let r = a / (yz + a) - pj;
+        let dr_dd = -a / ((yz + a) * (yz + a)) * wp.r_ray[2] - (dpj_du * wp.duv_dd[0] + dpj_dv * wp.duv_dd[1]);
+        let si = dr_dd * (-a / (p * p));
+        for k in 0..nc {
+            rows[s * 2 * nc + k] = (si * jac_i[k * hw + pix] as f64) as f32;
+            let b = k * hw + i00;
+            let jj = (jac_j[b] as f64 * (1.0 - fu) + jac_j[b + 1] as f64 * fu) * (1.0 - fv)
+                + (jac_j[b + w] as f64 * (1.0 - fu) + jac_j[b + w + 1] as f64 * fu) * fv;
+            rows[s * 2 * nc + nc + k] = -jj as f32;
+        }
+        res[s] = r as f32;
+        wts[s] = robust_weight_ref(pair, r.abs());
     }
     (rows, res, wts)
 }

@@ -6,7 +6,7 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use super::warp::PairParams;
-use super::warp::{assemble, bilinear_ref, check_grid_step, inside_ref, robust_weight_ref, sample_grid, warp_ref, Snippets};
+use super::warp::{assemble, bilinear_ref, check_grid_step, robust_weight_ref, sample_grid, warped_grid_ref, Snippets, WarpedSample};
 use super::{check_factor_shapes, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
@@ -149,15 +149,8 @@ fn record_photometric_as(
     check_grid_step("photometric factor step", step, h, w)?;
     let (sw, sh) = sample_grid(h, w, step);
     let samples = (sw * sh) as usize;
-    let checks = [
-        ("image i", img_i.shape == Shape::new(1, 3, h, w)),
-        ("image j", img_j.shape == Shape::new(1, 3, h, w)),
-        ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
-        ("code", code_i.shape.numel() == nc as usize),
-        ("pair parameters", pair.shape.numel() == 20),
-    ];
     let expected = format!("a {w}x{h} level with {nc} code values");
-    check_factor_shapes("photometric", &expected, &checks)?;
+    check_factor_shapes("photometric", &expected, &pair_input_checks([img_i, img_j, p0, jac_i, code_i, pair]))?;
     match merge {
         None => check_factor_shapes("photometric", &expected, &out.shape_checks(samples, nc as usize))?,
         // Merged, the rows hold the 4 planes D, W, G, C.
@@ -243,6 +236,19 @@ fn record_photometric_as(
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t], [sw.div_ceil(16), sh.div_ceil(16), 1])
+}
+
+/// The shape checks of a photometric pair's inputs at one level (img_i, img_j, p0, jac_i, code_i,
+/// pair), shared by the factor and the brightness fit: p0 gives the level's size, jac_i the code's.
+pub(super) fn pair_input_checks([img_i, img_j, p0, jac_i, code_i, pair]: [&Tensor; 6]) -> [(&'static str, bool); 5] {
+    let (h, w, nc) = (p0.shape.h, p0.shape.w, jac_i.shape.n);
+    [
+        ("image i", img_i.shape == Shape::new(1, 3, h, w)),
+        ("image j", img_j.shape == Shape::new(1, 3, h, w)),
+        ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
+        ("code", code_i.shape.numel() == nc as usize),
+        ("pair parameters", pair.shape.numel() == 20),
+    ]
 }
 
 /// Plain-Rust reference of [`record_photometric`] without the uncertainty term (f64 arithmetic):
@@ -395,30 +401,19 @@ fn photometric_samples_ref(
     step: usize,
 ) -> Vec<Option<PhotometricSample>> {
     let [alpha, beta] = brightness.unwrap_or([1.0, 0.0]).map(|v| v as f64);
-    let nc = code_i.len();
-    let hw = h * w;
-    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
-    let (sw, sh) = (sw as usize, sh as usize);
     let a = pair.avg_depth as f64;
     let bilinear = |c: usize, x: f64, y: f64| bilinear_ref(img_j, c, h, w, x, y);
-    let mut samples = vec![None; sw * sh];
-    for gy in 0..sh {
-        for gx in 0..sw {
-            let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
-            let (pix, out) = (v * w + u, gy * sw + gx);
-            let p = p0[pix] as f64 + (0..nc).map(|k| jac_i[k * hw + pix] as f64 * code_i[k] as f64).sum::<f64>();
-            let Some(wp) = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w)) else { continue };
-            let [u2, v2] = wp.uv;
-            let e = img_i[pix] as f64 - (alpha * bilinear(0, u2, v2) + beta);
-            let (gu, gv) = (alpha * bilinear(1, u2, v2), alpha * bilinear(2, u2, v2));
-            let s = (gu * wp.duv_dd[0] + gv * wp.duv_dd[1]) * a / (p * p);
-            let mut wt = robust_weight_ref(pair, e.abs());
-            if let Some(UncertaintyRef { log_b, sigma, pixels }) = uncertainty {
-                let (sb, sigma2, pixel2) = (s * (log_b[pix] as f64).exp(), sigma as f64 * sigma as f64, pixels as f64 * pixels as f64);
-                wt = (wt as f64 * sigma2 / (sigma2 + 2.0 * sb * sb + pixel2 * (gu * gu + gv * gv))) as f32;
-            }
-            samples[out] = Some(PhotometricSample { pix, s, e, w: wt });
+    let sample = |&WarpedSample { pix, p, ref warp }: &WarpedSample| {
+        let [u2, v2] = warp.uv;
+        let e = img_i[pix] as f64 - (alpha * bilinear(0, u2, v2) + beta);
+        let (gu, gv) = (alpha * bilinear(1, u2, v2), alpha * bilinear(2, u2, v2));
+        let s = (gu * warp.duv_dd[0] + gv * warp.duv_dd[1]) * a / (p * p);
+        let mut wt = robust_weight_ref(pair, e.abs());
+        if let Some(UncertaintyRef { log_b, sigma, pixels }) = uncertainty {
+            let (sb, sigma2, pixel2) = (s * (log_b[pix] as f64).exp(), sigma as f64 * sigma as f64, pixels as f64 * pixels as f64);
+            wt = (wt as f64 * sigma2 / (sigma2 + 2.0 * sb * sb + pixel2 * (gu * gu + gv * gv))) as f32;
         }
-    }
-    samples
+        PhotometricSample { pix, s, e, w: wt }
+    };
+    warped_grid_ref(p0, jac_i, code_i, pair, h, w, step).iter().map(|g| g.as_ref().map(sample)).collect()
 }

@@ -170,6 +170,35 @@ pub fn warp_ref(pair: &PairParams, u: f64, v: f64, p: f64) -> Option<WarpRef> {
     })
 }
 
+/// A sample of the factors' grid whose warp is valid ([`warped_grid_ref`]).
+pub struct WarpedSample {
+    /// Its level pixel in keyframe i, its proximity there and its warp into j.
+    pub pix: usize,
+    pub p: f64,
+    pub warp: WarpRef,
+}
+
+/// The factor kernels' samples in plain Rust (f64), in raster order of the grid of spacing `step`
+/// on an `h` x `w` level: keyframe i's proximity `p0 + J c` at each grid pixel, warped into j, and
+/// `None` where the warp is not valid (proximity outside (0, 1], behind j, or outside j's bilinear
+/// interior).
+pub fn warped_grid_ref(p0: &[f32], jac: &[f32], code: &[f32], pair: &PairParams, h: usize, w: usize, step: usize) -> Vec<Option<WarpedSample>> {
+    let (nc, hw) = (code.len(), h * w);
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let (sw, sh) = (sw as usize, sh as usize);
+    let mut samples = Vec::with_capacity(sw * sh);
+    for gy in 0..sh {
+        for gx in 0..sw {
+            let (u, v) = (step / 2 + gx * step, step / 2 + gy * step);
+            let pix = v * w + u;
+            let p = p0[pix] as f64 + (0..nc).map(|k| jac[k * hw + pix] as f64 * code[k] as f64).sum::<f64>();
+            let warp = warp_ref(pair, u as f64, v as f64, p).filter(|wp| inside_ref(wp.uv, h, w));
+            samples.push(warp.map(|warp| WarpedSample { pix, p, warp }));
+        }
+    }
+    samples
+}
+
 /// `image_j.wgsl`'s bilinear sample of channel `c` of an `h` x `w` image level at (x, y), which
 /// lies inside the bilinear interior.
 pub fn bilinear_ref(img: &[f32], c: usize, h: usize, w: usize, x: f64, y: f64) -> f64 {
