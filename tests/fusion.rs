@@ -3,7 +3,8 @@
 //! what poisoning is for other kernels), the fused intensity included; analytic scenes (plane,
 //! sphere) give a mesh within a voxel of the true surface, with the texture's intensity; marching
 //! cubes gives closed, consistently oriented meshes on random fields; replacing a keyframe's map
-//! equals fusing the new map alone; binary PLY with vertex colours.
+//! equals fusing the new map alone; binary PLY with vertex colours; a decoded map's uncertainty,
+//! fusion range and weight against their reference.
 
 mod common;
 
@@ -560,4 +561,51 @@ fn a_restored_snapshot_continues_like_the_original() {
     fuse_into(&mut volume, 0);
     let err = Volume::restore(ctx(), smaller, &volume.snapshot(ctx()).unwrap()).err().expect("other voxels").to_string();
     assert!(err.contains("TSDF block snapshot"), "{err}");
+}
+
+/// The mapper's depth-to-fusion step against its reference, with invalid, negative, NaN, far and
+/// infinite depths among random ones, weighted and not, with a finite and an infinite range.
+#[test]
+fn the_depth_weights_match_their_reference() {
+    use codemapping::fusion::{depth_weights_ref, record_depth_weights, DepthWeights};
+    let ctx = ctx();
+    let mut rng = Rng::fresh("the_depth_weights_match_their_reference");
+    let shape = Shape::new(1, 1, 37, 53);
+    let mut depth = rng.vec(shape.numel(), 0.1, 8.0);
+    depth[..6].copy_from_slice(&[0.0, -1.0, f32::NAN, f32::INFINITY, 4.0, 4.0f32.next_up()]);
+    let log_b = rng.vec(shape.numel(), -6.0, 1.0);
+    let (d_t, l_t) = (Tensor::upload(ctx, shape, &depth).unwrap(), Tensor::upload(ctx, shape, &log_b).unwrap());
+    let a = rng.uniform(0.5, 3.0);
+    for (max, sigma0) in [(4.0, Some(rng.uniform(0.02, 0.5))), (4.0, None), (f32::INFINITY, Some(0.1))] {
+        let out = DepthWeights { uncertainty: poisoned(shape), fused_depth: poisoned(shape), weight: poisoned(shape) };
+        let mut rec = ctx.recorder("depth weights");
+        record_depth_weights(ctx, &mut rec, &d_t, &l_t, a, max, sigma0, &out).unwrap();
+        rec.submit();
+        let (sigma, fused, weight) = depth_weights_ref(&depth, &log_b, a, max, sigma0);
+        let what = format!("max {max}, sigma0 {sigma0:?}");
+        // Infinite depth has infinite uncertainty (compared on its own: assert_close takes finite values).
+        let got_sigma = out.uncertainty.download(ctx).unwrap();
+        assert!(got_sigma[3] == f32::INFINITY && sigma[3] == f32::INFINITY, "{what}: {} {}", got_sigma[3], sigma[3]);
+        assert_close(&format!("uncertainty, {what}"), &got_sigma[4..], &sigma[4..], 2e-6);
+        assert_eq!(&got_sigma[..3], &sigma[..3], "{what}");
+        assert_eq!(out.fused_depth.download(ctx).unwrap(), fused, "fused depth, {what}: a cut, bit for bit");
+        assert_close(&format!("weight, {what}"), &out.weight.download(ctx).unwrap(), &weight, 2e-6);
+        // Invalid depth has no uncertainty and is not fused; 4 m is inside a 4 m range, the next float is not.
+        assert_eq!(&fused[..6], &[0.0, 0.0, 0.0, 0.0, 4.0, if max == 4.0 { 0.0 } else { 4.0f32.next_up() }], "{what}");
+        assert_eq!(&sigma[..3], &[0.0; 3], "{what}");
+        assert!(sigma0.is_some() || weight.iter().all(|&w| w == 1.0), "{what}");
+    }
+    let out = DepthWeights::empty(ctx, &d_t);
+    let mut rec = ctx.recorder("depth weights, bad input");
+    let small = Tensor::empty(ctx, Shape::new(1, 1, 37, 52));
+    let errors = [
+        record_depth_weights(ctx, &mut rec, &d_t, &small, a, 4.0, None, &out).err().map(|e| e.to_string()),
+        record_depth_weights(ctx, &mut rec, &d_t, &l_t, 0.0, 4.0, None, &out).err().map(|e| e.to_string()),
+        record_depth_weights(ctx, &mut rec, &d_t, &l_t, a, f32::NAN, None, &out).err().map(|e| e.to_string()),
+        record_depth_weights(ctx, &mut rec, &d_t, &l_t, a, 4.0, Some(-1.0), &out).err().map(|e| e.to_string()),
+    ];
+    let expected = ["[1, 1, 37, 52]", "average depth", "max fusion depth", "uncertainty weight scale"];
+    for (err, want) in errors.iter().zip(expected) {
+        assert!(err.as_deref().is_some_and(|e| e.contains(want)), "{err:?} should name {want}");
+    }
 }

@@ -38,6 +38,23 @@ fn transfers_are_counted_and_a_prediction_makes_none() {
 }
 
 #[test]
+fn several_tensors_come_back_in_one_download() {
+    let ctx = &own_ctx();
+    let (a, b, c) = ((0..24).map(|v| v as f32).collect::<Vec<_>>(), vec![-1.5f32; 7], vec![3.0f32]);
+    let ta = Tensor::upload(ctx, Shape::new(1, 2, 3, 4), &a).unwrap();
+    let tb = Tensor::upload(ctx, Shape::new(1, 1, 1, 7), &b).unwrap();
+    let tc = Tensor::upload(ctx, Shape::new(1, 1, 1, 1), &c).unwrap();
+    let before = ctx.transfers.snapshot();
+    let got = Tensor::download_all(ctx, &[&tb, &ta, &tc, &tb]).unwrap();
+    assert_eq!(got, vec![b.clone(), a.clone(), c, b]);
+    let d = ctx.transfers.snapshot() - before;
+    assert_eq!((d.uploads, d.downloads, d.download_bytes), (0, 1, (7 + 24 + 1 + 7) * 4), "one download of the bytes asked for");
+    assert_eq!(Tensor::download_all(ctx, &[]).unwrap(), Vec::<Vec<f32>>::new());
+    let err = Tensor::download_all(ctx, &[&ta.channels(1, 1)]).err().expect("a channel view was downloaded").to_string();
+    assert!(err.contains("channel view") && err.contains("[1, 1, 3, 4]"), "{err}");
+}
+
+#[test]
 fn buffers_and_pipelines_are_reused_across_keyframes() {
     let ctx = &own_ctx();
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");

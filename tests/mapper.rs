@@ -332,3 +332,43 @@ fn refinement_is_skipped_for_a_code_without_authority_unless_asked_for() {
     let report = mapper.finish().unwrap();
     assert!(report.stats.refinements > 0 && report.stats.pair_matches_uploaded == 0, "{:?}", report.stats);
 }
+
+/// Once its keyframes are on the GPU, a window uploads none of their data: only the optimisation's
+/// constants (per level: each pair's photometric and geometric factor, and the stop gate) and the
+/// TSDF's per-integration uniforms (one to remove a keyframe's map, one to add the new one). It
+/// reads back the window's maps and codes in one download, and the block volume's state once per map.
+#[test]
+fn a_window_of_cached_keyframes_uploads_nothing_and_reads_back_once() {
+    let volume = VolumeConfig::Blocks(BlockConfig { voxel_size: 0.05, truncation: 0.15, max_blocks: 4096 });
+    let mut mapper = Mapper::new(weights(), refining(volume)).unwrap();
+    let mut rng = Rng::fresh("a_window_of_cached_keyframes");
+    let levels = 3;
+    let window_constants = |members: u64| ((members - 1) * 2 * 2 + 1) * levels;
+    let mut deltas = Vec::new();
+    for i in 0..5u64 {
+        let before = mapper.stats().transfers;
+        mapper.submit(WindowSubmission { new_keyframes: vec![keyframe(i, &mut rng)], window: (i.saturating_sub(3)..=i).collect() }).unwrap();
+        mapper.flush();
+        deltas.push(mapper.stats().transfers - before);
+    }
+    // Window 0 holds one keyframe and is not refined: its input goes up, it is fused once, and
+    // its map and code come back, then the volume's state.
+    assert_eq!(deltas[0].downloads, 2, "{deltas:?}");
+    let new_keyframe_uploads = deltas[0].uploads - 1;
+    for (i, d) in deltas.iter().enumerate().skip(1) {
+        let members = i.min(3) as u64 + 1;
+        // The new keyframe: input and first fusion. Then the window: constants, every member's
+        // map removed and added again; its new map, then the whole window's, read back.
+        let uploads = new_keyframe_uploads + 1 + window_constants(members) + 2 * members;
+        assert_eq!((d.uploads, d.downloads), (uploads, 2 + 1 + members), "window {i}: {deltas:?}");
+    }
+    // The last window again, all four keyframes cached: nothing of theirs crosses.
+    let before = mapper.stats().transfers;
+    mapper.submit(WindowSubmission { new_keyframes: vec![], window: (1..=4).collect() }).unwrap();
+    mapper.flush();
+    let d = mapper.stats().transfers - before;
+    assert_eq!((d.uploads, d.downloads), (window_constants(4) + 2 * 4, 1 + 4), "{d:?}");
+    let report = mapper.finish().unwrap();
+    assert_eq!(report.stats.windows_processed, 6, "{:?}", report.failures);
+    assert_eq!(report.stats.refinements, 2 + 3 + 4 + 4 + 4, "{:?}", report.stats);
+}

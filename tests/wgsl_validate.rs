@@ -82,13 +82,15 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let matches = codemapping::optim::reprojection::upload_matches(ctx, &[[10.0, 10.0, 12.0, 11.0]]).unwrap();
     let pairs = [WindowPair { i: 0, j: 1, matches: Some(&matches) }];
     record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &pairs, &options).unwrap();
-    // The refined depth at a code, and fusion into both volume kinds.
+    // The refined depth at a code, made ready for fusion, and fusion into both volume kinds.
     let refined = Tensor::empty(ctx, p0.shape);
     codemapping::optim::decode::record_decode_depth(ctx, &mut rec, p0, &pred.jacobian[0], &code, 2.0, &refined).unwrap();
     let dense = TsdfVolume::new(ctx, TsdfConfig::covering([-1.0; 3], [1.0; 3], 0.1, 3.0).unwrap()).unwrap();
     let ones = vec![1.0f32; (h * w) as usize];
     let ones_t = Tensor::upload(ctx, Shape::new(1, 1, h, w), &ones).unwrap();
     dense.record_integrate(ctx, &mut rec, &refined, None, &ones_t, &k, &pose, Sign::Add).unwrap();
+    let fusion = codemapping::fusion::DepthWeights::empty(ctx, &refined);
+    codemapping::fusion::record_depth_weights(ctx, &mut rec, &refined, &pred.log_b[0], 2.0, 4.0, Some(0.1), &fusion).unwrap();
     let mut blocks = BlockVolume::new(ctx, BlockConfig { voxel_size: 0.1, truncation: 0.3, max_blocks: 64 }).unwrap();
     blocks.record_integrate(ctx, &mut rec, &ones_t, Some(&ones_t), &ones_t, &k, &pose, Sign::Add).unwrap();
     // The synthetic-scene ray caster.

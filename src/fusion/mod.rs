@@ -8,6 +8,7 @@
 //! For that reason there is no running-average weight cap: a cap would make removal inexact.
 
 pub mod blocks;
+pub mod depth_weights;
 pub mod marching;
 pub mod mesh;
 pub mod ply;
@@ -15,6 +16,7 @@ pub mod render;
 pub mod tsdf;
 
 pub use blocks::{BlockConfig, BlockVolume};
+pub use depth_weights::{depth_weights_ref, record_depth_weights, DepthWeights};
 pub use mesh::{extract_mesh, Mesh};
 pub use ply::write_ply;
 pub use tsdf::{integrate_ref, Sign, TsdfConfig, TsdfGrid, TsdfVolume};

@@ -51,6 +51,18 @@ impl TransferCounter {
     }
 }
 
+impl std::ops::Add for Transfers {
+    type Output = Transfers;
+    fn add(self, o: Transfers) -> Transfers {
+        Transfers {
+            uploads: self.uploads + o.uploads,
+            upload_bytes: self.upload_bytes + o.upload_bytes,
+            downloads: self.downloads + o.downloads,
+            download_bytes: self.download_bytes + o.download_bytes,
+        }
+    }
+}
+
 impl std::ops::Sub for Transfers {
     type Output = Transfers;
     fn sub(self, o: Transfers) -> Transfers {
@@ -337,34 +349,64 @@ impl Tensor {
         Ok(out)
     }
 
+    /// Downloads several contiguous tensors with one copy, one submit and one wait: counted as
+    /// one download (their bytes summed). What a mapper reads back of a window.
+    pub fn download_all(ctx: &GpuContext, tensors: &[&Tensor]) -> Result<Vec<Vec<f32>>> {
+        if let Some(t) = tensors.iter().find(|t| !t.is_contiguous()) {
+            return Err(Error::invalid("tensor download", format!("a channel view of shape {} (download_all takes contiguous tensors)", t.shape)));
+        }
+        let sizes: Vec<u64> = tensors.iter().map(|t| t.shape.numel() as u64 * 4).collect();
+        let all = download_ranges(ctx, &tensors.iter().zip(&sizes).map(|(t, &b)| (t.buffer(), b)).collect::<Vec<_>>())?;
+        let mut out = Vec::with_capacity(tensors.len());
+        let mut at = 0;
+        for &bytes in &sizes {
+            let n = (bytes / 4) as usize;
+            out.push(all[at..at + n].to_vec());
+            at += n;
+        }
+        Ok(out)
+    }
+
     /// The buffer's first `full_bytes` (a multiple of 4) as values; counts the download.
     fn download_values(&self, ctx: &GpuContext, full_bytes: u64) -> Result<Vec<f32>> {
-        // What was recorded before may have failed; its output is not worth reading.
-        ctx.check_errors("GPU work before a download")?;
-        let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("download"),
-            size: full_bytes.max(4),
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("download") });
-        enc.copy_buffer_to_buffer(self.buffer(), 0, &staging, 0, full_bytes.max(4));
-        ctx.queue.submit([enc.finish()]);
-        let slice = staging.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        ctx.wait()?;
-        rx.recv()
-            .map_err(|_| Error::Gpu("download: map callback never ran".into()))?
-            .map_err(|e| Error::Gpu(format!("download: mapping failed: {e}")))?;
-        let all: Vec<f32> = {
-            let view = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("download: {e}")))?;
-            bytemuck::cast_slice(&view).to_vec()
-        };
-        staging.unmap();
-        ctx.transfers.count_download(full_bytes);
-        Ok(all)
+        download_ranges(ctx, &[(self.buffer(), full_bytes)])
     }
+}
+
+/// The first `bytes` (a multiple of 4) of each buffer, concatenated, through one staging buffer
+/// and one wait; counts one download.
+fn download_ranges(ctx: &GpuContext, ranges: &[(&wgpu::Buffer, u64)]) -> Result<Vec<f32>> {
+    // What was recorded before may have failed; its output is not worth reading.
+    ctx.check_errors("GPU work before a download")?;
+    let full_bytes: u64 = ranges.iter().map(|r| r.1).sum();
+    let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("download"),
+        size: full_bytes.max(4),
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
+    let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("download") });
+    let mut at = 0;
+    for &(buffer, bytes) in ranges.iter().filter(|r| r.1 > 0) {
+        enc.copy_buffer_to_buffer(buffer, 0, &staging, at, bytes);
+        at += bytes;
+    }
+    ctx.queue.submit([enc.finish()]);
+    let slice = staging.slice(..);
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    ctx.wait()?;
+    rx.recv()
+        .map_err(|_| Error::Gpu("download: map callback never ran".into()))?
+        .map_err(|e| Error::Gpu(format!("download: mapping failed: {e}")))?;
+    let mut all: Vec<f32> = {
+        let view = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("download: {e}")))?;
+        bytemuck::cast_slice(&view).to_vec()
+    };
+    staging.unmap();
+    all.truncate((full_bytes / 4) as usize);
+    ctx.transfers.count_download(full_bytes);
+    Ok(all)
 }

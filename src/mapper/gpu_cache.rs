@@ -1,7 +1,7 @@
-//! The worker's GPU cache: each keyframe's network input, prediction and pyramid (only the
-//! zero-code prediction when the mapper does not refine), built once and
-//! kept for up to `MapperOptions::gpu_keyframes` keyframes, least recently used evicted first; and
-//! the landmark matches of pairs of them, uploaded once.
+//! The worker's GPU cache, for up to `MapperOptions::gpu_keyframes` keyframes (least recently
+//! used evicted first): each one's network input, prediction and pyramid (only the zero-code
+//! prediction when the mapper does not refine), built once, and the map it last fused; and the
+//! landmark matches of pairs of them, uploaded once.
 
 use crate::gpu::Tensor;
 use crate::optim::window::{consecutive_pairs, upload_matches_of, KeyframeOnGpu};
@@ -45,9 +45,10 @@ impl Worker {
         Ok(())
     }
 
-    /// Drops a keyframe's GPU data and the matches of its pairs.
+    /// Drops a keyframe's GPU data, its fused map's device copy and the matches of its pairs.
     pub(super) fn drop_from_gpu(&mut self, id: u64) {
         self.on_gpu.remove(&id);
+        self.fused_on_gpu.remove(&id);
         self.lru.retain(|&k| k != id);
         self.matches.retain(|&(i, j), _| i != id && j != id);
     }

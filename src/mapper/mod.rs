@@ -29,6 +29,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
 use crate::fusion::{Mesh, VolumeConfig};
+use crate::gpu::Transfers;
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
 use crate::net::Weights;
 use crate::optim::gauss_newton::GaussNewtonOptions;
@@ -227,6 +228,10 @@ pub struct MapperStats {
     pub keyframes_retained: u64,
     pub host_keyframe_bytes: u64,
     pub host_snapshot_bytes: u64,
+    /// Host<->device transfers of the worker (over every device it used). Once a keyframe is on
+    /// the GPU, a window uploads nothing of it; it downloads the window's maps and codes once, and
+    /// the block volume's state once per map fused.
+    pub transfers: Transfers,
 }
 
 /// [`Mapper::finish`]'s account of every keyframe submitted.
@@ -307,6 +312,8 @@ impl Mapper {
                     .unwrap_or_else(|_| Err(Error::Gpu("mapper start-up panicked".into())));
                 match state {
                     Ok(mut w) => {
+                        // The figures of an idle mapper, from the start (the network is uploaded).
+                        w.record_memory(&worker_shared);
                         let _ = ready_tx.send(Ok(()));
                         w.run(&worker_shared, &events_tx);
                     }

@@ -34,18 +34,29 @@ pub(super) struct FusedMap {
     pub(super) weight: Option<Vec<f32>>,
 }
 
+/// A fused map on the device, as the volume was given it: fusing it again with sign -1 removes it.
+#[derive(Clone)]
+pub(super) struct GpuMap {
+    pub(super) depth: Tensor,
+    pub(super) weight: Option<Tensor>,
+}
+
+impl GpuMap {
+    /// Records the map's integration (or removal) as `kf` saw it, with `gray` (`kf`'s image on the
+    /// device) for the volume's intensity.
+    pub(super) fn record_fusion(&self, ctx: &GpuContext, volume: &mut Volume, rec: &mut Recorder, gray: &Tensor, kf: &Keyframe, sign: Sign) -> Result<()> {
+        volume.record_integrate(ctx, rec, &self.depth, self.weight.as_ref(), gray, &kf.intrinsics, &kf.pose, sign)
+    }
+}
+
 impl FusedMap {
-    /// Records the map's integration (or removal) as `kf` saw it; returns the uploaded tensors,
-    /// which must live until the submit.
-    pub(super) fn record_fusion(&self, ctx: &GpuContext, volume: &mut Volume, rec: &mut Recorder, kf: &Keyframe, sign: Sign) -> Result<(Tensor, Option<Tensor>, Tensor)> {
+    /// The host copy back on the device (after an eviction from the GPU cache or a device rebuild).
+    pub(super) fn upload(&self, ctx: &GpuContext, kf: &Keyframe) -> Result<GpuMap> {
         let k = kf.intrinsics;
         let shape = Shape::new(1, 1, k.height, k.width);
         let depth = Tensor::upload(ctx, shape, &self.depth)?;
         let weight = self.weight.as_ref().map(|w| Tensor::upload(ctx, shape, w)).transpose()?;
-        // The keyframe's own gray image (network resolution, as the map): its intensity is fused too.
-        let gray = Tensor::upload(ctx, shape, &kf.gray.data)?;
-        volume.record_integrate(ctx, rec, &depth, weight.as_ref(), &gray, &k, &kf.pose, sign)?;
-        Ok((depth, weight, gray))
+        Ok(GpuMap { depth, weight })
     }
 
     pub(super) fn bytes(&self) -> u64 {
@@ -79,19 +90,24 @@ impl Worker {
         for id in &ids {
             let r = &self.records[id];
             let mut rec = ctx.recorder("mapper re-fusion");
+            let k = r.keyframe.intrinsics;
+            let gray = Tensor::upload(&ctx, Shape::new(1, 1, k.height, k.width), &r.keyframe.gray.data)?;
             let mut uploads = Vec::new();
-            if let Some(old) = &r.in_snapshot {
-                uploads.push(old.record_fusion(&ctx, &mut volume, &mut rec, &r.keyframe, Sign::Remove)?);
-            }
-            if let Some(map) = &r.fused {
-                uploads.push(map.record_fusion(&ctx, &mut volume, &mut rec, &r.keyframe, Sign::Add)?);
+            for (map, sign) in [(&r.in_snapshot, Sign::Remove), (&r.fused, Sign::Add)] {
+                if let Some(map) = map {
+                    let on_gpu = map.upload(&ctx, &r.keyframe)?;
+                    on_gpu.record_fusion(&ctx, &mut volume, &mut rec, &gray, &r.keyframe, sign)?;
+                    uploads.push(on_gpu);
+                }
             }
             rec.try_submit()?;
             volume.check(&ctx)?;
         }
         self.on_gpu.clear();
+        self.fused_on_gpu.clear();
         self.matches.clear();
         self.lru.clear();
+        self.earlier_transfers = self.earlier_transfers + self.ctx.transfers.snapshot();
         (self.ctx, self.net, self.volume) = (ctx, net, volume);
         Ok(ids.len())
     }

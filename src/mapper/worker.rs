@@ -6,16 +6,15 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::mpsc::Sender;
 use std::sync::Arc;
 
-use crate::fusion::{Mesh, Sign, Volume, VolumeSnapshot};
-use crate::gpu::common::uncertainty_in_metres;
-use crate::gpu::{GpuContext, Tensor};
+use crate::fusion::{record_depth_weights, DepthWeights, Mesh, Sign, Volume, VolumeSnapshot};
+use crate::gpu::{GpuContext, Tensor, Transfers};
 use crate::keyframe::Keyframe;
 use crate::net::{Network, Weights};
 use crate::optim::gauss_newton::GaussNewtonOptions;
 use crate::optim::window::{consecutive_pairs, refine_window, KeyframeOnGpu};
 use crate::{Error, Result};
 
-use super::retention::{same_map, FusedMap, Record};
+use super::retention::{same_map, FusedMap, GpuMap, Record};
 use super::{lock, KeyframeDepth, MapperEvent, MapperOptions, Request, Shared, WindowSubmission};
 
 pub(super) struct Worker {
@@ -34,11 +33,16 @@ pub(super) struct Worker {
     pub(super) windows_started: u64,
     /// GPU-resident predictions, least recently used first.
     pub(super) on_gpu: HashMap<u64, KeyframeOnGpu>,
+    /// The device copy of the map each keyframe in `on_gpu` last fused (its `Record::fused`), so
+    /// that replacing it uploads nothing. Missing after an eviction: the host copy is uploaded.
+    pub(super) fused_on_gpu: HashMap<u64, GpuMap>,
     /// The landmark matches of keyframe pairs (i, j) both on the GPU, uploaded once (None: none).
     pub(super) matches: HashMap<(u64, u64), Option<Tensor>>,
     pub(super) lru: VecDeque<u64>,
     /// Whether windows are refined ([`super::Refinement::decide`]).
     pub(super) refines: bool,
+    /// Transfers of the devices replaced after faults (`ctx` counts its own).
+    pub(super) earlier_transfers: Transfers,
 }
 
 enum Command {
@@ -64,8 +68,10 @@ impl Worker {
             snapshot: None,
             windows_started: 0,
             on_gpu: HashMap::new(),
+            fused_on_gpu: HashMap::new(),
             matches: HashMap::new(),
             lru: VecDeque::new(),
+            earlier_transfers: Transfers::default(),
         })
     }
 
@@ -153,7 +159,7 @@ impl Worker {
     }
 
     /// Updates the memory figures of [`MapperStats`].
-    fn record_memory(&self, shared: &Shared) {
+    pub(super) fn record_memory(&self, shared: &Shared) {
         let f = std::mem::size_of::<f32>() as u64;
         let mut host = 0u64;
         for r in self.records.values() {
@@ -175,6 +181,7 @@ impl Worker {
         stats.keyframes_retained = self.records.len() as u64;
         stats.host_keyframe_bytes = host;
         stats.host_snapshot_bytes = self.snapshot.as_ref().map_or(0, VolumeSnapshot::bytes);
+        stats.transfers = self.earlier_transfers + self.ctx.transfers.snapshot();
     }
 
     fn mesh(&self) -> Result<Mesh> {
@@ -187,8 +194,8 @@ impl Worker {
         let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, in_snapshot: None, last_window: self.windows_started, revision: 0, code: None };
         self.records.insert(kf.id, record);
         self.ensure_on_gpu(kf.id, window, shared)?;
-        let depth = self.decode(&[kf.id])?.pop().expect("one map");
-        self.publish(kf.id, depth, shared, events)
+        let map = self.decode(&[kf.id])?.pop().expect("one map");
+        self.publish(kf.id, map, shared, events)
     }
 
     fn process(&mut self, w: &WindowSubmission, shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
@@ -227,75 +234,107 @@ impl Worker {
         let members: Vec<&KeyframeOnGpu> = window.iter().map(|id| &self.on_gpu[id]).collect();
         let gn = GaussNewtonOptions { avg_depth: self.net.avg_depth, ..self.options.gauss_newton };
         refine_window(&self.ctx, &members, &matches, &self.options.iterations, &gn)?;
-        let depths = self.decode(window)?;
-        for (&id, depth) in window.iter().zip(depths) {
-            let code = self.on_gpu[&id].code.download(&self.ctx)?;
-            self.records.get_mut(&id).expect("window keyframes are recorded").code = Some(code);
-            self.publish(id, depth, shared, events)?;
+        let maps = self.decode(window)?;
+        for (&id, mut map) in window.iter().zip(maps) {
+            self.records.get_mut(&id).expect("window keyframes are recorded").code = Some(std::mem::take(&mut map.code));
+            self.publish(id, map, shared, events)?;
         }
         lock(&shared.stats).refinements += window.len() as u64;
         Ok(())
     }
 
-    /// Level-0 depth and uncertainty (metres) of keyframes on the GPU at their current codes.
-    fn decode(&self, ids: &[u64]) -> Result<Vec<(Vec<f32>, Vec<f32>)>> {
+    /// Keyframes on the GPU decoded at their current codes and made ready for fusion there; their
+    /// maps and codes come back to the host in one download.
+    fn decode(&self, ids: &[u64]) -> Result<Vec<DecodedMap>> {
         let a = self.net.avg_depth;
+        let weighted = self.options.uncertainty_weight.is_some();
         let mut rec = self.ctx.recorder("mapper decode");
         let mut maps = Vec::new();
         for id in ids {
             let k = &self.on_gpu[id];
-            maps.push((k.record_depth(&self.ctx, &mut rec, a)?, k.prediction.log_b[0].clone()));
+            let depth = k.record_depth(&self.ctx, &mut rec, a)?;
+            let fusion = DepthWeights::empty(&self.ctx, &depth);
+            record_depth_weights(&self.ctx, &mut rec, &depth, &k.prediction.log_b[0], a, self.options.max_fusion_depth, self.options.uncertainty_weight, &fusion)?;
+            maps.push((depth, fusion, k.code.clone()));
         }
         rec.try_submit()?;
-        maps.iter()
-            .map(|(d, lb)| {
-                let depth = d.download(&self.ctx)?;
-                let log_b = lb.download(&self.ctx)?;
-                let sigma = uncertainty_in_metres(&depth, &log_b, a);
-                Ok((depth, sigma))
+        // The weights cross only when they are not all 1 (without an uncertainty weight).
+        let tensors: Vec<&Tensor> = maps
+            .iter()
+            .flat_map(|(depth, f, code)| [Some(depth), Some(&f.uncertainty), Some(&f.fused_depth), weighted.then_some(&f.weight), Some(code)])
+            .flatten()
+            .collect();
+        let mut host = Tensor::download_all(&self.ctx, &tensors)?.into_iter();
+        let mut next = || host.next().expect("one host copy per tensor");
+        Ok(maps
+            .into_iter()
+            .map(|(_, f, _)| {
+                let (depth, uncertainty, fused_depth) = (next(), next(), next());
+                let weight = weighted.then(&mut next);
+                DecodedMap {
+                    depth,
+                    uncertainty,
+                    fused: FusedMap { depth: fused_depth, weight },
+                    on_gpu: GpuMap { depth: f.fused_depth, weight: weighted.then_some(f.weight) },
+                    code: next(),
+                }
             })
-            .collect()
+            .collect())
     }
 
-    /// Replaces the keyframe's fused map with `depth` and publishes it.
-    fn publish(&mut self, id: u64, (depth, uncertainty): (Vec<f32>, Vec<f32>), shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
-        let max = self.options.max_fusion_depth;
-        let map = Arc::new(FusedMap {
-            depth: depth.iter().map(|&d| if d > 0.0 && d <= max { d } else { 0.0 }).collect(),
-            weight: self.options.uncertainty_weight.map(|s0| uncertainty.iter().map(|&s| 1.0 / (1.0 + (s / s0) * (s / s0))).collect()),
-        });
+    /// Replaces the keyframe's fused map with `map` and publishes it. The keyframe is on the GPU.
+    fn publish(&mut self, id: u64, map: DecodedMap, shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
+        let DecodedMap { depth, uncertainty, fused, on_gpu, .. } = map;
+        let fused = Arc::new(fused);
         let record = self.records.get_mut(&id).expect("published keyframes are recorded");
         let (k, pose) = (record.keyframe.intrinsics, record.keyframe.pose);
+        let gray = &self.on_gpu[&id].gray;
+        let old = match (self.fused_on_gpu.get(&id), &record.fused) {
+            (Some(old), _) => Some(old.clone()),
+            (None, Some(old)) => Some(old.upload(&self.ctx, &record.keyframe)?),
+            (None, None) => None,
+        };
         // Removal and addition in one submit: on an error before the submit neither lands, and
         // the record keeps describing the volume.
         let mut rec = self.ctx.recorder("mapper fusion");
-        let mut uploads = Vec::new();
-        if let Some(old) = &record.fused {
-            uploads.push(old.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Remove)?);
+        if let Some(old) = &old {
+            old.record_fusion(&self.ctx, &mut self.volume, &mut rec, gray, &record.keyframe, Sign::Remove)?;
         }
-        uploads.push(map.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Add)?);
+        on_gpu.record_fusion(&self.ctx, &mut self.volume, &mut rec, gray, &record.keyframe, Sign::Add)?;
         rec.try_submit()?;
-        drop(uploads);
         if let Err(refused) = self.volume.check(&self.ctx) {
             // The new map changed nothing but the old one was removed: it goes back (its blocks
             // exist, so the volume takes it), and the record still describes the volume.
-            if let Some(old) = &record.fused {
+            if let Some(old) = &old {
                 let mut rec = self.ctx.recorder("mapper fusion, old map back");
-                let upload = old.record_fusion(&self.ctx, &mut self.volume, &mut rec, &record.keyframe, Sign::Add)?;
+                old.record_fusion(&self.ctx, &mut self.volume, &mut rec, gray, &record.keyframe, Sign::Add)?;
                 rec.try_submit()?;
-                drop(upload);
                 if self.volume.check(&self.ctx).is_err() {
                     record.fused = None;
+                    self.fused_on_gpu.remove(&id);
+                    return Err(refused);
                 }
+                self.fused_on_gpu.insert(id, old.clone());
             }
             return Err(refused);
         }
         let revision = if record.fused.is_some() { record.revision + 1 } else { 0 };
-        record.fused = Some(map);
+        record.fused = Some(fused);
         record.revision = revision;
+        self.fused_on_gpu.insert(id, on_gpu);
         let result = KeyframeDepth { id, revision, intrinsics: k, pose, depth, uncertainty };
         lock(&shared.latest).insert(id, Arc::new(result));
         let _ = events.send(MapperEvent::Depth { id, revision });
         Ok(())
     }
+}
+
+/// A keyframe's depth at its current code: what is published (depth and uncertainty in metres),
+/// the map fused (host and device copies of the same values) and the code.
+struct DecodedMap {
+    depth: Vec<f32>,
+    uncertainty: Vec<f32>,
+    fused: FusedMap,
+    on_gpu: GpuMap,
+    code: Vec<f32>,
 }

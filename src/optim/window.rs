@@ -51,6 +51,8 @@ pub struct KeyframeOnGpu {
     /// Per level: `[1, 3, H, W]` = (I, dI/du, dI/dv); empty for a keyframe prepared for fusion
     /// only ([`KeyframeOnGpu::prepare_for_fusion`]).
     pub images: Vec<Tensor>,
+    /// `[1, 1, H, W]`: the gray image as uploaded, which fusion reads for the volume's intensity.
+    pub gray: Tensor,
     pub prediction: Prediction,
     /// The code, `[1, NC]`, refined in place.
     pub code: Tensor,
@@ -70,11 +72,15 @@ impl KeyframeOnGpu {
     /// without the Jacobian and the image pyramid (which only the optimisation reads). Such a
     /// keyframe cannot join a window (the optimisation reports its missing levels).
     pub fn prepare_for_fusion(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
-        let (input, _) = record_input(ctx, rec, net, kf)?;
+        let (input, upload) = record_input(ctx, rec, net, kf)?;
         let prediction = net.record_zero_code_prediction(ctx, rec, &input)?;
+        let want = prediction.prox0[0].shape;
+        if (upload.gray.shape.h, upload.gray.shape.w) != (want.h, want.w) {
+            return Err(Error::invalid("keyframe image", format!("{} is not at the network resolution {want}", upload.gray.shape)));
+        }
         let nc = net.code_size();
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
-        Ok(KeyframeOnGpu { pose: kf.pose, intrinsics: kf.intrinsics, images: Vec::new(), prediction, code })
+        Ok(KeyframeOnGpu { pose: kf.pose, intrinsics: kf.intrinsics, images: Vec::new(), gray: upload.gray, prediction, code })
     }
 
     /// Records level-0 depth (metres) at the current code, `a / (p0 + J c) - a` (at code 0, and
@@ -112,7 +118,7 @@ impl KeyframeOnGpu {
         }
         let nc = prediction.jacobian[0].shape.n;
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
-        Ok(KeyframeOnGpu { pose, intrinsics, images, prediction, code })
+        Ok(KeyframeOnGpu { pose, intrinsics, images, gray: gray.clone(), prediction, code })
     }
 }
 
