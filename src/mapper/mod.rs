@@ -7,8 +7,10 @@
 //! so no keyframe is lost. The worker thread owns the GPU. Per keyframe, once: the network's
 //! prediction, its image pyramid, and fusion of the zero-code depth into the TSDF volume. Per
 //! window: the multi-view code optimisation, then each member's depth is re-fused (its previous
-//! map removed, the refined one added). Results are read with [`Mapper::depth`] and announced
-//! on [`Mapper::events`]. [`Mapper::finish`] drains the queue and reports every keyframe.
+//! map removed, the refined one added). Depth stays on the GPU from the prediction to the volume;
+//! what comes back to the host is the result, once per window ([`MapperStats::transfers`]).
+//! Results are read with [`Mapper::depth`] and announced on [`Mapper::events`].
+//! [`Mapper::finish`] drains the queue and reports every keyframe.
 //!
 //! Keyframes are held at the network resolution: gray area-resized, intrinsics and observations
 //! scaled. Depth maps handed back are at that resolution, with those intrinsics.
@@ -51,7 +53,7 @@ pub struct MapperOptions {
     pub volume: VolumeConfig,
     /// Pending windows before the oldest is coalesced away (>= 1).
     pub queue_capacity: usize,
-    /// Keyframes whose prediction (J, pyramids: ~9 MB each at 256x192) stays on the GPU; an evicted
+    /// Keyframes whose prediction (J, pyramids, fused map: ~9 MB each at 256x192) stays on the GPU; an evicted
     /// keyframe that shows up in a later window is predicted again (counted).
     pub gpu_keyframes: usize,
     /// Gauss-Newton iterations per level, fine to coarse.
