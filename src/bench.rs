@@ -171,7 +171,7 @@ impl BenchWindow {
     fn record_optimise(&self, ctx: &GpuContext, rec: &mut Recorder, window: &[KeyframeOnGpu], iterations: &[u32]) -> Result<()> {
         let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
         let matches = vec![None; self.pairs.len()];
-        record_optimise_window(ctx, rec, &refs, &self.pairs, &matches, iterations, &self.options)
+        record_optimise_window(ctx, rec, &refs, &self.pairs, &matches, iterations, &self.options).map(drop)
     }
 }
 

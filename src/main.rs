@@ -389,10 +389,11 @@ fn eval(args: EvalArgs) -> Result<()> {
                 report.set_method(&format!("gated_{g}"), m);
             }
             if multiview {
-                let (full, keyframes_single) = eval_lib::multiview::evaluate_multiview(&ctx, &net, &dataset, &mv)?;
-                report.set_method("full", full);
+                let result = eval_lib::multiview::evaluate_multiview(&ctx, &net, &dataset, &mv)?;
+                report.set_method("full", result.full);
                 // The zero-code prediction on the same keyframes, for a like-for-like comparison.
-                report.set_method("single_view_keyframes", keyframes_single);
+                report.set_method("single_view_keyframes", result.single_view_keyframes);
+                report.window_steps = result.steps;
             }
             report
         }
@@ -412,6 +413,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         obj["photometric_uncertainty"] = serde_json::json!(mv.gauss_newton.photometric_uncertainty);
         obj["photometric_misregistration"] = serde_json::json!(mv.gauss_newton.photometric_misregistration);
         obj["photometric_brightness"] = serde_json::json!(mv.gauss_newton.photometric_brightness);
+        obj["window_steps"] = serde_json::json!(report.window_steps);
     }
     if json {
         println!("{obj}");
@@ -457,6 +459,11 @@ fn eval_table(report: &serde_json::Value) -> String {
             out += &format!(" {:>13}", format!("{:.1}%", 100.0 * num(&interp[class.name()]["pixels"]) / total));
         }
         out += "\n";
+    }
+    if let Some(levels) = report["window_steps"].as_array().filter(|l| !l.is_empty()) {
+        let level = |l: &serde_json::Value| format!("{}/{}/{}/{}", l["systems"], l["accepted"], l["undone"], l["stopped"]);
+        let all: Vec<String> = levels.iter().enumerate().map(|(i, l)| format!("level {i} {}", level(l))).collect();
+        out += &format!("window steps over {} windows (systems/accepted/undone/stopped): {}\n", levels[0]["windows"], all.join(", "));
     }
     out
 }

@@ -70,6 +70,14 @@ fn eval_json_with_the_network_and_multiview() {
         let pixels: u64 = ["edge", "outside_hull", "far", "smooth"].iter().map(|c| v["methods"][m]["classes"][c]["pixels"].as_u64().unwrap()).sum();
         assert_eq!(pixels, v["methods"][m]["valid_pixels"].as_u64().unwrap(), "{m}: the classes partition the pixels");
     }
+    // 6 frames at stride 3: 2 keyframes, one window; at most 1 step per level, each checked.
+    let steps = v["window_steps"].as_array().unwrap_or_else(|| panic!("window_steps missing: {out}"));
+    assert_eq!(steps.len(), 3, "one entry per level: {out}");
+    for s in steps {
+        let n = |k: &str| s[k].as_u64().unwrap_or_else(|| panic!("window_steps.{k}: {s}"));
+        assert_eq!(n("windows"), 1, "{s}");
+        assert!((1..=2).contains(&n("systems")) && n("accepted") >= 1 && n("accepted") + n("undone") == n("systems") && n("stopped") <= 1, "{s}");
+    }
     // The embedded network is a real one: on these frames it is in the range of the baselines.
     let mae = v["methods"]["single_view"]["mae"].as_f64().unwrap();
     assert!(mae > 0.0 && mae < 0.5, "single_view MAE {mae} m");

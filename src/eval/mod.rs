@@ -58,6 +58,8 @@ pub struct EvalReport {
     pub height: u32,
     /// `(name, metrics)`: `sparse`, `interp` (= [`INTERP_BASELINE`]), then every baseline by name.
     pub methods: Vec<(String, DepthMetrics)>,
+    /// With `full`: what the windows' step control did, per level, level 0 first (empty otherwise).
+    pub window_steps: Vec<multiview::LevelSteps>,
 }
 
 impl EvalReport {
@@ -256,5 +258,6 @@ pub fn evaluate_baselines(
         width: NETWORK_WIDTH,
         height: NETWORK_HEIGHT,
         methods,
+        window_steps: Vec::new(),
     })
 }

@@ -47,9 +47,39 @@ impl Default for MultiviewOptions {
     }
 }
 
-/// Metrics of the refined depth of every keyframe but the first (which has no window), and of
-/// the same keyframes' zero-code prediction, `(full, single_view)`.
-pub fn evaluate_multiview(ctx: &GpuContext, net: &Network, dataset: &Dataset, options: &MultiviewOptions) -> Result<(DepthMetrics, DepthMetrics)> {
+/// What the windows' Levenberg-Marquardt step control did at one pyramid level, summed over the
+/// windows (`gauss_newton::SUMMARY_LEN`'s counts): systems built, of which the first of each
+/// window and every kept step were accepted and the rest undone, and windows whose stop rule fired.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct LevelSteps {
+    pub windows: u64,
+    pub systems: u64,
+    pub accepted: u64,
+    pub undone: u64,
+    pub stopped: u64,
+}
+
+impl LevelSteps {
+    fn add(&mut self, summary: &[f32]) {
+        self.windows += 1;
+        self.systems += summary[3] as u64;
+        self.accepted += summary[4] as u64;
+        self.undone += summary[5] as u64;
+        self.stopped += (summary[crate::optim::gauss_newton::SUMMARY_STOPPED as usize] == 1.0) as u64;
+    }
+}
+
+/// [`evaluate_multiview`]'s result: the metrics of the refined depth of every keyframe but the
+/// first (which has no window), of the same keyframes' zero-code prediction, and the step control's
+/// counts per level (level 0 first).
+pub struct MultiviewResult {
+    pub full: DepthMetrics,
+    pub single_view_keyframes: DepthMetrics,
+    pub steps: Vec<LevelSteps>,
+}
+
+/// The multi-view evaluation of a dataset's frames with simulated SLAM points.
+pub fn evaluate_multiview(ctx: &GpuContext, net: &Network, dataset: &Dataset, options: &MultiviewOptions) -> Result<MultiviewResult> {
     if options.stride == 0 || options.recent < 2 {
         return Err(Error::invalid("multi-view evaluation", format!("stride {} (>= 1), recent {} (>= 2)", options.stride, options.recent)));
     }
@@ -73,13 +103,14 @@ pub fn evaluate_multiview_keyframes(
     keyframes: &[Keyframe],
     depths: &[&DepthImage],
     options: &MultiviewOptions,
-) -> Result<(DepthMetrics, DepthMetrics)> {
+) -> Result<MultiviewResult> {
     if keyframes.len() != depths.len() || options.recent < 2 {
         return Err(Error::invalid("multi-view evaluation", format!("{} keyframes, {} depth maps, recent {}", keyframes.len(), depths.len(), options.recent)));
     }
     let gn = GaussNewtonOptions { avg_depth: net.avg_depth, ..options.gauss_newton };
 
     let (mut full, mut single) = (MetricSums::default(), MetricSums::default());
+    let mut steps: Vec<LevelSteps> = Vec::new();
     // (index into `keyframes`, its GPU data), newest last.
     let mut recent: VecDeque<(usize, KeyframeOnGpu)> = VecDeque::new();
     for (idx, kf) in keyframes.iter().enumerate() {
@@ -103,7 +134,15 @@ pub fn evaluate_multiview_keyframes(
             .collect();
         let match_tensors = upload_pair_matches(ctx, &window, &consecutive_pairs(window.len()))?;
         let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
-        refine_window(ctx, &members, &matches, &options.iterations, &gn)?;
+        let summaries = refine_window(ctx, &members, &matches, &options.iterations, &gn)?;
+        let summaries = Tensor::download_all(ctx, &summaries.iter().collect::<Vec<_>>())?;
+        // Coarse to fine as run; steps are listed finest first.
+        for (level, summary) in summaries.iter().rev().enumerate() {
+            if steps.len() <= level {
+                steps.push(LevelSteps::default());
+            }
+            steps[level].add(summary);
+        }
         // Refined and zero-code depth of the new keyframe.
         let newest = &recent.back().expect("just pushed").1;
         let mut rec = ctx.recorder("window depth");
@@ -117,5 +156,5 @@ pub fn evaluate_multiview_keyframes(
         full.accumulate_classified(&d_full.download(ctx)?, &gt.data, &classes)?;
         single.accumulate_classified(&d_single.download(ctx)?, &gt.data, &classes)?;
     }
-    Ok((full.metrics(), single.metrics()))
+    Ok(MultiviewResult { full: full.metrics(), single_view_keyframes: single.metrics(), steps })
 }

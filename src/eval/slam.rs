@@ -59,11 +59,13 @@ pub fn evaluate_slam(
     }
     methods.push(("single_view".to_string(), single.metrics()));
     methods.push(("no_rep_error".to_string(), neutral.metrics()));
+    let mut window_steps = Vec::new();
     if let Some(options) = multiview {
         let gts: Vec<&DepthImage> = depths.iter().collect();
-        let (full, single_kf) = evaluate_multiview_keyframes(ctx, net, &keyframes, &gts, options)?;
-        methods.push(("full".to_string(), full));
-        methods.push(("single_view_keyframes".to_string(), single_kf));
+        let result = evaluate_multiview_keyframes(ctx, net, &keyframes, &gts, options)?;
+        methods.push(("full".to_string(), result.full));
+        methods.push(("single_view_keyframes".to_string(), result.single_view_keyframes));
+        window_steps = result.steps;
     }
     let n = keyframes.len();
     Ok(EvalReport {
@@ -78,5 +80,6 @@ pub fn evaluate_slam(
         width: NETWORK_WIDTH,
         height: NETWORK_HEIGHT,
         methods,
+        window_steps,
     })
 }

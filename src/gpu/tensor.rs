@@ -205,6 +205,16 @@ pub struct Tensor {
     pub channel_stride: u32,
 }
 
+impl std::fmt::Debug for Tensor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Tensor {}", self.shape)?;
+        if !self.is_contiguous() {
+            write!(f, " (channels {}.. of {})", self.channel_offset, self.channel_stride)?;
+        }
+        Ok(())
+    }
+}
+
 impl Tensor {
     /// A new tensor with undefined contents, from the pool.
     pub fn empty(ctx: &GpuContext, shape: Shape) -> Tensor {

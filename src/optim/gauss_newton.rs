@@ -99,7 +99,8 @@ pub struct GaussNewtonOptions {
     /// Weight of the zero-code prior `|c|^2 / 2`.
     pub prior: f32,
     /// Levenberg-Marquardt damping `lambda diag(H) + mu I`: `lambda` is the initial value (divided by
-    /// 10 after an accepted step, multiplied by 10, to at least 1e-4, after a rejected one).
+    /// 10 after an accepted step, multiplied by 10, to at least 1, after a rejected one: a smaller
+    /// lambda barely changes the step, so retrying with it only repeats the rejected one).
     pub lambda: f32,
     pub mu: f32,
     /// Proximity constant `a`.
@@ -215,7 +216,7 @@ pub fn step_decision_ref(state: &mut [f32], accepted: &mut [f32], total: &[f32],
         state[4] += 1.0;
         accepted.copy_from_slice(total);
     } else {
-        lambda = (lambda * 10.0).max(1e-4);
+        lambda = (lambda * 10.0).max(1.0);
         state[5] += 1.0;
     }
     if first {

@@ -143,19 +143,20 @@ pub fn upload_pair_matches(ctx: &GpuContext, keyframes: &[&Keyframe], pairs: &[(
 
 /// Refines the codes of `members` over consecutive pairs both ways ([`consecutive_pairs`]), with
 /// `matches` per pair ([`upload_pair_matches`]), and submits: the window step shared by the mapper
-/// and `eval --multiview`. Nothing is read back.
+/// and `eval --multiview`. Nothing is read back; returns each level's step-control summary, coarse
+/// to fine (`gauss_newton::SUMMARY_LEN` values each), for callers that want to read it.
 pub fn refine_window(
     ctx: &GpuContext,
     members: &[&KeyframeOnGpu],
     matches: &[Option<&Tensor>],
     iterations: &[u32],
     options: &GaussNewtonOptions,
-) -> Result<()> {
+) -> Result<Vec<Tensor>> {
     let pairs = consecutive_pairs(members.len());
     let mut rec = ctx.recorder("window");
-    record_optimise_window(ctx, &mut rec, members, &pairs, matches, iterations, options)?;
+    let s = record_optimise_window(ctx, &mut rec, members, &pairs, matches, iterations, options)?;
     rec.try_submit()?;
-    Ok(())
+    Ok(s)
 }
 
 /// Records `iterations` Gauss-Newton iterations of the window's codes at pyramid `level` alone
@@ -199,7 +200,7 @@ pub fn record_optimise_level(
 /// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton
 /// iterations at level l, run from the coarsest level to level 0 (DeepFactors used 15/8/4, coarse
 /// to fine: `iterations = [4, 8, 15]` for levels 0, 1, 2). `matches[p]`: keypoint matches of pair p
-/// of `pairs` (level-0 pixels), if any.
+/// of `pairs` (level-0 pixels), if any. Returns the levels' step-control summaries, coarse to fine.
 pub fn record_optimise_window(
     ctx: &GpuContext,
     rec: &mut Recorder,
@@ -208,7 +209,7 @@ pub fn record_optimise_window(
     matches: &[Option<&Tensor>],
     iterations: &[u32],
     options: &GaussNewtonOptions,
-) -> Result<()> {
+) -> Result<Vec<Tensor>> {
     if window.len() < 2 {
         return Err(Error::invalid("window", format!("{} keyframes: the optimisation needs at least 2", window.len())));
     }
@@ -219,8 +220,9 @@ pub fn record_optimise_window(
     if iterations.len() != levels {
         return Err(Error::invalid("iterations per level", format!("{} values for {levels} levels", iterations.len())));
     }
+    let mut s = Vec::new();
     for level in (0..levels).rev() {
-        record_optimise_level(ctx, rec, window, pairs, matches, level, iterations[level], options)?;
+        s.push(record_optimise_level(ctx, rec, window, pairs, matches, level, iterations[level], options)?);
     }
-    Ok(())
+    Ok(s)
 }

@@ -2,9 +2,10 @@
 // Per iteration, after the system at the current codes is in `total` (H, g, cost, as
 // accumulate.wgsl leaves it, the prior's cost included):
 //   decide:    accept when this is the first system or its cost is not above the accepted one:
-//              accepted <- total, lambda <- lambda / 10; else reject: lambda <- max(10 lambda, 1e-4)
+//              accepted <- total, lambda <- lambda / 10; else reject: lambda <- max(10 lambda, 1)
 //              (the codes go back to the accepted ones, and the accepted system is solved again with
-//              more damping). Then the stop rule: once a step has changed the cost by at most
+//              more damping: at least H's diagonal doubled, as a smaller lambda would nearly repeat
+//              the rejected step). Then the stop rule: once a step has changed the cost by at most
 //              TOL of the accepted cost (kept or undone), or the damping has grown past 1e10 so
 //              that steps vanish, state[7] <- 1, and the gate check (gate.wgsl) closes the level's
 //              remaining dispatches. TOL < 0: never stop. One workgroup.
@@ -41,7 +42,7 @@ fn decide(@builtin(local_invocation_index) lid: u32) {
             lambda = lambda * 0.1;
             state[4] = state[4] + 1.0;
         } else {
-            lambda = max(lambda * 10.0, 1.0e-4);
+            lambda = max(lambda * 10.0, 1.0);
             state[5] = state[5] + 1.0;
         }
         if (first) {
