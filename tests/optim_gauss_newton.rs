@@ -178,13 +178,15 @@ fn stopping_early_leaves_the_codes_all_iterations_reach() {
 }
 
 /// `decide` (step_control.wgsl) against its reference on random systems and states: first
-/// systems, accepted, rejected and non-finite costs, and both stop rules.
+/// systems, accepted, rejected and non-finite costs, and the stop rules (a small change, vanishing
+/// steps, steps undone in a row).
 #[test]
 fn the_step_decision_matches_its_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("the_step_decision_matches_its_reference");
     let k = 3u32;
     let len = (k * k + k + 1) as usize;
+    let mut stopped_by_undone = 0;
     for case in 0..24 {
         let mut total = rng.vec(len, -2.0, 2.0);
         let accepted_cost = rng.uniform(1.0, 10.0);
@@ -199,7 +201,9 @@ fn the_step_decision_matches_its_reference() {
         total[len - 1] = cost;
         let first = case % 4 == 0 && case >= 12;
         let lambda = if case % 5 == 0 { rng.uniform(2e9, 5e9) } else { rng.uniform(0.0, 10.0) };
-        let mut state = vec![accepted_cost, lambda, 0.0, if first { 0.0 } else { rng.uniform(1.0, 9.0).floor() }, 1.0, 2.0, 7.0, 0.0];
+        // Steps undone in a row so far: 2 turns a rejection into the third, which stops the level.
+        let undone = (case % 4) as f32;
+        let mut state = vec![accepted_cost, lambda, 0.0, if first { 0.0 } else { rng.uniform(1.0, 9.0).floor() }, 1.0, 2.0, 7.0, 0.0, undone];
         let tol = if case % 3 == 2 { None } else { Some(1e-4) };
         let lambda0 = rng.uniform(0.0, 1.0);
         let (total_t, state_t) = (Tensor::upload(ctx, Shape::new(1, 1, 1, len as u32), &total).unwrap(), Tensor::upload(ctx, Shape::new(1, 1, 1, SUMMARY_LEN), &state).unwrap());
@@ -216,7 +220,13 @@ fn the_step_decision_matches_its_reference() {
             assert!((g - w).abs() <= 1e-6 * w.abs().max(1.0) || (g.is_nan() && w.is_nan()), "case {case}: state[{i}] {g} vs reference {w} (cost {cost}, tol {tol:?})");
         }
         assert_eq!(got_accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "case {case}: accepted system");
+        // Rejected with an ordinary damping and a large change: only the undone-in-a-row rule stops it.
+        if state[7] == 1.0 && state[2] == 0.0 && state[1] < 1e10 && !(cost - accepted_cost).abs().le(&(1e-4 * accepted_cost)) {
+            assert!(state[8] >= codemapping::optim::gauss_newton::STOP_AFTER_UNDONE as f32, "case {case}: {state:?}");
+            stopped_by_undone += 1;
+        }
     }
+    assert!(stopped_by_undone > 0, "no case exercised the undone-in-a-row rule");
 }
 
 /// A step that raises the cost is undone: from a code far off, with no damping and a strong

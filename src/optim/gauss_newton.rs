@@ -30,13 +30,20 @@ const ACCUMULATE_SRC: &str = include_str!("../../wgsl/optim/accumulate.wgsl");
 const STEP_CONTROL_SRC: &str = include_str!("../../wgsl/optim/step_control.wgsl");
 
 /// Values in the summary [`record_gauss_newton`] returns: accepted cost, lambda, last step
-/// accepted (1/0), systems built, steps accepted, steps rejected, first cost, stopped (1/0).
-pub const SUMMARY_LEN: u32 = 8;
+/// accepted (1/0), systems built, steps accepted, steps rejected, first cost, stopped (1/0),
+/// steps rejected since the last accepted one.
+pub const SUMMARY_LEN: u32 = 9;
 /// Index of the summary's stop flag.
 pub const SUMMARY_STOPPED: u32 = 7;
 
 /// The default [`GaussNewtonOptions::stop_tolerance`].
 pub const DEFAULT_STOP_TOLERANCE: f32 = 1e-4;
+
+/// With a stop tolerance, a level also stops after this many steps undone in a row (damping 1,
+/// 10, 100, ...): the linearised cost has stopped predicting the real one, and more damping only
+/// shrinks the step that fails.
+pub const STOP_AFTER_UNDONE: u32 = 2;
+
 
 /// One keyframe of the window at one pyramid level, on the device.
 pub struct KeyframeLevel<'a> {
@@ -222,8 +229,10 @@ pub fn step_decision_ref(state: &mut [f32], accepted: &mut [f32], total: &[f32],
     if first {
         state[6] = cost;
     }
+    state[8] = if ok { 0.0 } else { state[8] + 1.0 };
     if let Some(tol) = stop_tolerance.filter(|_| !first) {
-        if (!cost.is_nan() && (cost - previous).abs() <= tol * previous.abs()) || lambda > 1e10 {
+        let undone_in_a_row = state[8] >= STOP_AFTER_UNDONE as f32;
+        if (!cost.is_nan() && (cost - previous).abs() <= tol * previous.abs()) || lambda > 1e10 || undone_in_a_row {
             state[SUMMARY_STOPPED as usize] = 1.0;
         }
     }
@@ -238,7 +247,7 @@ fn step_control_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, lambda0: 
         return Err(Error::invalid("stop tolerance", format!("{t} must be finite and >= 0")));
     }
     let (l, t) = (format!("{lambda0:?}f"), format!("{:?}f", stop_tolerance.unwrap_or(-1.0)));
-    let constants = Constants { values: &[("K", k), ("KB", kb)], typed: &[("LAMBDA0", "f32", &l), ("TOL", "f32", &t)] };
+    let constants = Constants { values: &[("K", k), ("KB", kb), ("STOP_AFTER_UNDONE", STOP_AFTER_UNDONE)], typed: &[("LAMBDA0", "f32", &l), ("TOL", "f32", &t)] };
     ctx.specialised_kernel("step_control", entry, constants, || STEP_CONTROL_SRC.to_string())
 }
 

@@ -7,13 +7,15 @@
 //              more damping: at least H's diagonal doubled, as a smaller lambda would nearly repeat
 //              the rejected step). Then the stop rule: once a step has changed the cost by at most
 //              TOL of the accepted cost (kept or undone), or the damping has grown past 1e10 so
-//              that steps vanish, state[7] <- 1, and the gate check (gate.wgsl) closes the level's
-//              remaining dispatches. TOL < 0: never stop. One workgroup.
+//              that steps vanish, or STOP_AFTER_UNDONE steps in a row were undone, state[7] <- 1,
+//              and the gate check (gate.wgsl) closes the level's remaining dispatches. TOL < 0:
+//              never stop. One workgroup.
 //   keep_code: per keyframe: accepted: code_acc <- code; rejected: code <- code_acc.
 //   damp:      damped <- accepted with H's diagonal times (1 + lambda), for cholesky.wgsl.
 // State: [0] accepted cost, [1] lambda, [2] 1 if this iteration accepted, [3] systems seen,
-// [4] accepted, [5] rejected, [6] first cost, [7] 1 once stopped. Host-prepended constants: K
-// (window unknowns), KB (one keyframe's), LAMBDA0 and TOL (f32: initial lambda, stop tolerance).
+// [4] accepted, [5] rejected, [6] first cost, [7] 1 once stopped, [8] rejected since the last
+// accepted. Host-prepended constants: K (window unknowns), KB (one keyframe's), STOP_AFTER_UNDONE,
+// LAMBDA0 and TOL (f32: initial lambda, stop tolerance).
 
 @group(0) @binding(0) var<storage, read> total: array<f32>;
 @group(0) @binding(1) var<storage, read_write> accepted: array<f32>;
@@ -48,7 +50,9 @@ fn decide(@builtin(local_invocation_index) lid: u32) {
         if (first) {
             state[6] = cost;
         }
-        if (!first && TOL >= 0.0 && ((cost == cost && abs(cost - previous) <= TOL * abs(previous)) || lambda > 1.0e10)) {
+        state[8] = select(state[8] + 1.0, 0.0, ok);
+        let undone_in_a_row = state[8] >= f32(STOP_AFTER_UNDONE);
+        if (!first && TOL >= 0.0 && ((cost == cost && abs(cost - previous) <= TOL * abs(previous)) || lambda > 1.0e10 || undone_in_a_row)) {
             state[7] = 1.0;
         }
         state[1] = lambda;
