@@ -37,8 +37,8 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
     let mut body = String::new();
     let mut store = String::new();
     for a in 0..8 {
-        writeln!(body, "        let x{a} = w * aug(r, p, i0 + {a}u);").unwrap();
-        writeln!(body, "        let y{a} = aug(r, p, j0 + {a}u);").unwrap();
+        writeln!(body, "        let x{a} = w * aug(r, i0 + {a}u);").unwrap();
+        writeln!(body, "        let y{a} = aug(r, j0 + {a}u);").unwrap();
     }
     for a in 0..8 {
         for b in 0..8 {
@@ -47,9 +47,7 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
             writeln!(store, "    store(t, i0 + {a}u, j0 + {b}u, a{a}_{b});").unwrap();
         }
     }
-    let (mut decl, mut jac_index, mut row_start) = (String::new(), "p + c".to_string(), "r * K".to_string());
-    let mut partial_and_block = "    let t = flat / BLOCKS;\n    var b = flat % BLOCKS;".to_string();
-    let mut rows_of_partial = "var r = t * ROWS; r < min(t * ROWS + ROWS, M); r++".to_string();
+    let (mut decl, mut jac_index) = (String::new(), "r * K + c".to_string());
     if let Some(g) = gram {
         // The cost entry (K, K) is accumulator (K % 8, K % 8) of the block starting at 8 (K / 8).
         let (kc, k8) = (k / 8 * 8, k % 8);
@@ -63,19 +61,12 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
             g.sw,
             super::warp::SAMPLE_GRID_SRC
         );
-        jac_index = "c * PLANE + p".to_string();
-        // On the every-pixel grid the sample is the pixel: no division per row.
-        row_start = if g.step == 1 && g.sw == g.level_w { "r".to_string() } else { "sample_pixel(r)".to_string() };
-        partial_and_block = "    let t = flat % PARTIALS;\n    var b = flat / PARTIALS;".to_string();
-        rows_of_partial = "var r = t; r < M; r += PARTIALS".to_string();
+        jac_index = "c * PLANE + sample_pixel(r)".to_string();
     }
     with_constants(
         &REDUCE_SRC
             .replace("///GRAM_DECL", &decl)
             .replace("///JAC_INDEX", &jac_index)
-            .replace("///ROW_START", &row_start)
-            .replace("///PARTIAL_AND_BLOCK", &partial_and_block)
-            .replace("///ROWS_OF_PARTIAL", &rows_of_partial)
             .replace("///ACCUMULATORS", &acc)
             .replace("///BODY", &body)
             .replace("///STORE", &store),

@@ -5,7 +5,7 @@
 // A = sum_r w_r a_r^T a_r with the augmented row a_r = [J_r, e_r, 0...] of KA (a multiple of 8)
 // values; each invocation owns one 8 x 8 block of A on or above the diagonal.
 // Entry points, run in order:
-//   `partial_sums`: partial t sums its rows in row order (below);
+//   `partial_sums`: workgroup column t sums rows [t ROWS, (t+1) ROWS) in row order into partial t;
 //   `tree`:         one invocation per entry sums its column of partials pairwise, in place:
 //                   partial i += partial i + s for s = 1, 2, 4, ... (i a multiple of 2 s), so
 //                   partial 0 ends up with the sum in a fixed pairwise order, in one dispatch.
@@ -27,9 +27,8 @@
 
 const ENTRIES: u32 = K * K + K + 1u;
 
-// Value c of the augmented row r: J_r[c], then e_r, then zeros. `p`: where row r's values start
-// (the row itself, or in the gram flavour the sample's pixel), computed once per row.
-fn aug(r: u32, p: u32, c: u32) -> f32 {
+// Value c of the augmented row r: J_r[c], then e_r, then zeros.
+fn aug(r: u32, c: u32) -> f32 {
     if (c < K) {
         return jac[///JAC_INDEX];
     }
@@ -51,10 +50,7 @@ fn store(t: u32, i: u32, j: u32, v: f32) {
 
 // One invocation per (partial, upper block bi <= bj of A), flattened so that every lane of a
 // workgroup has work (with K = 32 there are only 15 blocks: one workgroup per partial left 49 of 64
-// lanes idle). Row-major rows: partial t sums rows [t ROWS, (t+1) ROWS), and consecutive lanes take
-// the blocks of one partial, so they read the same rows. Planar rows (the gram flavour): partial t
-// sums rows t, t + PARTIALS, ..., and consecutive lanes take consecutive partials of one block, so
-// that a CPU's SIMD lanes read consecutive pixels of a plane in one load (not 8 planes' gathers).
+// lanes idle). Consecutive lanes take the blocks of one partial, so they read the same rows.
 // Dispatch (GROUPS_X, ceil(BLOCKS PARTIALS / 64 / GROUPS_X), 1).
 @compute @workgroup_size(64, 1, 1)
 fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -62,8 +58,9 @@ fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (flat >= BLOCKS * PARTIALS) {
         return;
     }
-///PARTIAL_AND_BLOCK
+    let t = flat / BLOCKS;
     // Block index -> (bi, bj) with bi <= bj, row by row of the upper triangle.
+    var b = flat % BLOCKS;
     var bi = 0u;
     while (b >= NB - bi) {
         b -= NB - bi;
@@ -72,10 +69,11 @@ fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
     let bj = bi + b;
     let i0 = bi * 8u;
     let j0 = bj * 8u;
+    let first = t * ROWS;
+    let last = min(first + ROWS, M);
 ///ACCUMULATORS
-    for (///ROWS_OF_PARTIAL) {
+    for (var r = first; r < last; r++) {
         let w = wts[r];
-        let p = ///ROW_START;
 ///BODY
     }
 ///STORE
