@@ -44,7 +44,6 @@ pub const DEFAULT_STOP_TOLERANCE: f32 = 1e-4;
 /// shrinks the step that fails.
 pub const STOP_AFTER_UNDONE: u32 = 2;
 
-
 /// One keyframe of the window at one pyramid level, on the device.
 pub struct KeyframeLevel<'a> {
     pub pose: Pose,
@@ -131,8 +130,9 @@ pub struct GaussNewtonOptions {
     pub reprojection_huber: f32,
     /// The pyramid level the keyframes are at (keypoints are scaled from level 0).
     pub level: u32,
-    /// Stop the iterations once a step changes the cost by at most this fraction of it (the rest
-    /// are recorded but run no workgroup); `None`: run every iteration.
+    /// Stop the iterations once a step changes the cost by at most this fraction of it, or after
+    /// [`STOP_AFTER_UNDONE`] steps undone in a row (the rest are recorded but run no workgroup);
+    /// `None`: run every iteration.
     pub stop_tolerance: Option<f32>,
     /// DSO's rule for the photometric factor: a sample that leaves the image or the valid
     /// proximity range keeps its energy at the accepted codes, so that no step lowers the cost by
