@@ -153,6 +153,39 @@ impl GpuContext {
             .map_err(|e| Error::Gpu(format!("waiting for the device failed: {e}")))?;
         self.check_errors("GPU work")
     }
+
+    /// The first `bytes` (a multiple of 4) of each buffer, concatenated, through one staging buffer,
+    /// one submit and one wait. Not counted as a transfer: `Tensor`'s downloads count themselves,
+    /// and the profiler's timestamps are not keyframe data. `what` names the reader in errors.
+    pub(crate) fn read_back(&self, what: &str, ranges: &[(&wgpu::Buffer, u64)]) -> Result<Vec<u8>> {
+        let total: u64 = ranges.iter().map(|r| r.1).sum();
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(what),
+            size: total.max(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(what) });
+        let mut at = 0;
+        for &(buffer, bytes) in ranges.iter().filter(|r| r.1 > 0) {
+            enc.copy_buffer_to_buffer(buffer, 0, &staging, at, bytes);
+            at += bytes;
+        }
+        self.queue.submit([enc.finish()]);
+        let slice = staging.slice(..);
+        let (tx, rx) = std::sync::mpsc::channel();
+        slice.map_async(wgpu::MapMode::Read, move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait()?;
+        rx.recv()
+            .map_err(|_| Error::Gpu(format!("{what}: map callback never ran")))?
+            .map_err(|e| Error::Gpu(format!("{what}: mapping failed: {e}")))?;
+        let mut bytes = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("{what}: {e}")))?.to_vec();
+        staging.unmap();
+        bytes.truncate(total as usize);
+        Ok(bytes)
+    }
 }
 
 /// A wgpu error on one line, with its description (its `Display` is only "Validation Error").

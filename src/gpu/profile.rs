@@ -1,6 +1,6 @@
 //! Per-kernel GPU timings from timestamp queries (used by `codemapping bench --profile`).
 
-use crate::{Error, Result};
+use crate::Result;
 
 use super::GpuContext;
 
@@ -62,29 +62,7 @@ impl Profiler {
         if n == 0 {
             return Ok(Vec::new());
         }
-        let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("profiler staging"),
-            size: n * 8,
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        enc.copy_buffer_to_buffer(&self.resolve, 0, &staging, 0, n * 8);
-        ctx.queue.submit([enc.finish()]);
-        let slice = staging.slice(..);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        ctx.wait()?;
-        rx.recv()
-            .map_err(|_| Error::Gpu("profiler: map callback never ran".into()))?
-            .map_err(|e| Error::Gpu(format!("profiler: mapping failed: {e}")))?;
-        let ticks: Vec<u64> = {
-            let view = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("profiler: {e}")))?;
-            bytemuck::cast_slice(&view).to_vec()
-        };
-        staging.unmap();
+        let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(&ctx.read_back("profiler", &[(&self.resolve, n * 8)])?);
         let out = self
             .labels
             .drain(..)

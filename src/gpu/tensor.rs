@@ -383,40 +383,12 @@ impl Tensor {
     }
 }
 
-/// The first `bytes` (a multiple of 4) of each buffer, concatenated, through one staging buffer
-/// and one wait; counts one download.
+/// The first `bytes` (a multiple of 4) of each buffer as values, concatenated, in one wait;
+/// counts one download.
 fn download_ranges(ctx: &GpuContext, ranges: &[(&wgpu::Buffer, u64)]) -> Result<Vec<f32>> {
     // What was recorded before may have failed; its output is not worth reading.
     ctx.check_errors("GPU work before a download")?;
-    let full_bytes: u64 = ranges.iter().map(|r| r.1).sum();
-    let staging = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("download"),
-        size: full_bytes.max(4),
-        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-        mapped_at_creation: false,
-    });
-    let mut enc = ctx.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("download") });
-    let mut at = 0;
-    for &(buffer, bytes) in ranges.iter().filter(|r| r.1 > 0) {
-        enc.copy_buffer_to_buffer(buffer, 0, &staging, at, bytes);
-        at += bytes;
-    }
-    ctx.queue.submit([enc.finish()]);
-    let slice = staging.slice(..);
-    let (tx, rx) = std::sync::mpsc::channel();
-    slice.map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    ctx.wait()?;
-    rx.recv()
-        .map_err(|_| Error::Gpu("download: map callback never ran".into()))?
-        .map_err(|e| Error::Gpu(format!("download: mapping failed: {e}")))?;
-    let mut all: Vec<f32> = {
-        let view = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("download: {e}")))?;
-        bytemuck::cast_slice(&view).to_vec()
-    };
-    staging.unmap();
-    all.truncate((full_bytes / 4) as usize);
-    ctx.transfers.count_download(full_bytes);
-    Ok(all)
+    let bytes = ctx.read_back("download", ranges)?;
+    ctx.transfers.count_download(bytes.len() as u64);
+    Ok(bytemuck::pod_collect_to_vec(&bytes))
 }
