@@ -51,6 +51,8 @@ impl GpuMap {
 
 impl FusedMap {
     /// The host copy back on the device (after an eviction from the GPU cache or a device rebuild).
+    /// Keep it until the submit of the fusion that reads it: a dropped upload goes back to the
+    /// buffer pool, and a later output of the same size could take and overwrite it first.
     pub(super) fn upload(&self, ctx: &GpuContext, kf: &Keyframe) -> Result<GpuMap> {
         let k = kf.intrinsics;
         let shape = Shape::new(1, 1, k.height, k.width);
@@ -92,6 +94,7 @@ impl Worker {
             let mut rec = ctx.recorder("mapper re-fusion");
             let k = r.keyframe.intrinsics;
             let gray = Tensor::upload(&ctx, Shape::new(1, 1, k.height, k.width), &r.keyframe.gray.data)?;
+            // Held until the submit (`FusedMap::upload`).
             let mut uploads = Vec::new();
             for (map, sign) in [(&r.in_snapshot, Sign::Remove), (&r.fused, Sign::Add)] {
                 if let Some(map) = map {
