@@ -1,13 +1,14 @@
 //! The sparse geometric factor's kernel against its f64 reference on fresh random inputs (outputs
-//! poisoned first), and the reference's two-code Jacobian against central finite differences.
-//! Tolerance 1e-3 relative over samples valid in both (f32 warps).
+//! poisoned first), with and without DSO's energy rule, and the reference's two-code Jacobian
+//! against central finite differences. Tolerance 1e-3 relative over samples valid in both (f32
+//! warps).
 
 mod common;
 
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
 use codemapping::optim::geometric::*;
-use codemapping::optim::FactorOutputs;
+use codemapping::optim::{Energies, EnergyRef, FactorOutputs};
 use codemapping::optim::photometric::PairParams;
 use common::*;
 use glam::{DQuat, DVec3};
@@ -62,7 +63,7 @@ fn geometric_factor_matches_reference() {
         let wts = poisoned(Shape::new(1, 1, 1, samples as u32));
         let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j };
         let mut rec = ctx.recorder("test");
-        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
         let (r_rows, r_res, r_wts) = geometric_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step);
@@ -75,6 +76,70 @@ fn geometric_factor_matches_reference() {
         assert_close("residuals", &pick(&g_res, 1), &pick(&r_res, 1), 1e-3);
         assert_close("weights", &pick(&g_wts, 1), &pick(&r_wts, 1), 1e-3);
         assert_close("rows", &pick(&g_rows, 2 * nc), &pick(&r_rows, 2 * nc), 1e-3);
+    }
+}
+
+/// DSO's rule in the geometric factor: the level's samples are those valid at its first system;
+/// one not valid now keeps its accepted energy (r = sqrt(e_lin), w = 1, a zero row), one outside
+/// the set is zero even where valid; every sample's energy is written for the next step, and a
+/// kept step's energies become the accepted ones first. Against the reference, with the last step
+/// kept and undone and at a first system, on a motion that takes many samples out of the image.
+#[test]
+fn out_of_bounds_samples_keep_their_geometric_energy() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("out_of_bounds_samples_keep_their_geometric_energy");
+    let (h, w, nc, step) = (48usize, 64usize, 6usize, 2usize);
+    let mut c = case(&mut rng, h, w, nc);
+    let k = Intrinsics::new(0.9 * w as f64, 0.9 * w as f64, w as f64 / 2.0, h as f64 / 2.0, w as u32, h as u32).unwrap();
+    let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let t_wj = Pose::from_quat_translation(DQuat::from_rotation_y(0.05), DVec3::new(0.6, -0.1, 0.05)).unwrap();
+    c.pair = PairParams::new(&t_wi, &t_wj, &k, 2.0, 0.05).unwrap().with_weight(2.5).unwrap();
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let m = (sw * sh) as usize;
+    let (.., wts_now) = geometric_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step);
+    let invalid = wts_now.iter().filter(|&&v| v == 0.0).count();
+    assert!(invalid > m / 5 && invalid < m * 4 / 5, "the motion leaves {invalid} of {m} samples out");
+    let lvl = Shape::new(1, 1, h as u32, w as u32);
+    let jac = Shape::new(nc as u32, 1, h as u32, w as u32);
+    let code = Shape::new(1, nc as u32, 1, 1);
+    let plane = Shape::new(1, 1, 1, m as u32);
+    let up = |s: Shape, v: &[f32]| Tensor::upload(ctx, s, v).unwrap();
+    let (p0_i, jac_i, code_i) = (up(lvl, &c.p0_i), up(jac, &c.jac_i), up(code, &c.code_i));
+    let (p0_j, jac_j, code_j) = (up(lvl, &c.p0_j), up(jac, &c.jac_j), up(code, &c.code_j));
+    let pair = c.pair.upload(ctx).unwrap();
+    let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j };
+    // (the last step kept, the level's first system); a tenth of the samples outside the set (-1).
+    for (kept, first) in [(false, false), (true, false), (false, true)] {
+        let energies = |rng: &mut Rng| -> Vec<f32> { (0..m).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { -1.0 } else { rng.uniform(0.0, 0.01) }).collect() };
+        let (e_lin, trial_prev) = (energies(&mut rng), energies(&mut rng));
+        let (e_lin_t, trial_t) = (up(plane, &e_lin), up(plane, &trial_prev));
+        let state_t = up(Shape::new(1, 1, 1, 9), &[0.0, 0.0, if kept { 1.0 } else { 0.0 }, if first { 0.0 } else { 3.0 }, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let (rows, res, wts) = (poisoned(Shape::new(1, 1, m as u32, 2 * nc as u32)), poisoned(plane), poisoned(plane));
+        let mut rec = ctx.recorder("test");
+        let energy = Energies { e_lin: &e_lin_t, trial: &trial_t, state: &state_t };
+        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, Some(energy), &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        rec.submit();
+        let lin = if kept { &trial_prev } else { &e_lin };
+        let state = if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin) };
+        let (r_rows, r_res, r_wts, r_trial) = geometric_kept_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step, state);
+        assert_close(&format!("accepted energies after the step (kept {kept})"), &e_lin_t.download(ctx).unwrap(), lin, 0.0);
+        let (g_rows, g_res, g_wts, g_trial) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap(), trial_t.download(ctx).unwrap());
+        assert!(g_rows.iter().chain(&g_res).chain(&g_wts).chain(&g_trial).all(|v| v.is_finite()), "every output written");
+        // Samples whose f32 warp lands on the other side of a border than the f64 one differ in
+        // validity, and so in everything: allow a few, hold the rest to the reference.
+        let close = |a: f32, b: f32| (a - b).abs() <= 1e-3 * a.abs().max(b.abs()) + 1e-7;
+        let agree = |s: usize| {
+            close(g_res[s], r_res[s]) && close(g_wts[s], r_wts[s]) && close(g_trial[s], r_trial[s]) && (0..2 * nc).all(|q| close(g_rows[s * 2 * nc + q], r_rows[s * 2 * nc + q]))
+        };
+        let differ = (0..m).filter(|&s| !agree(s)).count();
+        assert!(differ <= m / 200 + 1, "{differ} of {m} samples differ from the reference (kept {kept}, first {first})");
+        let kept_energy = (0..m).filter(|&s| r_wts[s] == 1.0 && r_rows[s * 2 * nc..(s + 1) * 2 * nc].iter().all(|&v| v == 0.0) && r_trial[s] >= 0.0).count();
+        let outside = r_trial.iter().filter(|&&v| v == -1.0).count();
+        if first {
+            assert_eq!(outside, invalid, "at a first system the set is the valid samples");
+        } else {
+            assert!(kept_energy > m / 10 && outside >= m / 20, "{kept_energy} samples keep their energy, {outside} are outside the set, of {m}");
+        }
     }
 }
 
@@ -120,8 +185,8 @@ fn bad_step_is_an_error() {
     let inp = GeometricInputs { p0_i: &t, jac_i: &t, code_i: &t, p0_j: &t, jac_j: &t, code_j: &t };
     let out = FactorOutputs { rows: &t, res: &t, wts: &t };
     let mut rec = ctx.recorder("test");
-    let e = record_geometric(ctx, &mut rec, &inp, &t, 0, &out).unwrap_err().to_string();
+    let e = record_geometric(ctx, &mut rec, &inp, &t, 0, None, &out).unwrap_err().to_string();
     assert!(e.contains("geometric factor step") && e.contains("0 on a 8x8 level (1 to 8)"), "{e}");
-    let e = record_geometric(ctx, &mut rec, &inp, &t, 9, &out).unwrap_err().to_string();
+    let e = record_geometric(ctx, &mut rec, &inp, &t, 9, None, &out).unwrap_err().to_string();
     assert!(e.contains("geometric factor step") && e.contains("9 on a 8x8 level (1 to 8)"), "{e}");
 }

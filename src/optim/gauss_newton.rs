@@ -134,9 +134,9 @@ pub struct GaussNewtonOptions {
     /// [`STOP_AFTER_UNDONE`] steps undone in a row (the rest are recorded but run no workgroup);
     /// `None`: run every iteration.
     pub stop_tolerance: Option<f32>,
-    /// DSO's rule for the photometric factor: a sample that leaves the image or the valid
-    /// proximity range keeps its energy at the accepted codes, so that no step lowers the cost by
-    /// dropping samples (`false`: such a sample costs nothing).
+    /// DSO's rule for the photometric and geometric factors: a sample that leaves the image or the
+    /// valid proximity range keeps its energy at the accepted codes, so that no step lowers the
+    /// cost by dropping samples (`false`: such a sample costs nothing).
     pub keep_out_of_bounds_energy: bool,
     /// The photometric weight's uncertainty term: the image noise (intensity) against which each
     /// pixel's residual variance under the network's depth uncertainty is weighed
@@ -201,6 +201,13 @@ impl Default for GaussNewtonOptions {
             photometric_brightness: false,
         }
     }
+}
+
+/// DSO's rule's buffers for one pair of `samples`: the accepted energies (zero) and the trial ones.
+fn energy_buffers(ctx: &GpuContext, rec: &mut Recorder, samples: u32) -> Result<(Tensor, Tensor)> {
+    let (e_lin, trial) = (Tensor::empty(ctx, Shape::new(1, 1, 1, samples)), Tensor::empty(ctx, Shape::new(1, 1, 1, samples)));
+    record_fill(ctx, rec, &e_lin, 0.0)?;
+    Ok((e_lin, trial))
 }
 
 fn accumulate_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, i0: u32, j0: u32, prior: f32) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
@@ -343,7 +350,13 @@ pub fn record_gauss_newton(
             let (sw, sh) = sample_grid(h, w, step);
             let params: Vec<Tensor> =
                 pairs.iter().map(|p| params_for(p, options.geometric_huber, options.geometric_weight)).collect::<Result<_>>()?;
-            Some((step, params, FactorBuffers::new(ctx, sw * sh, 2 * nc, rows_per_partial)))
+            // DSO's rule: per pair, each sample's energy at the accepted codes and at the current ones.
+            let energies: Vec<(Tensor, Tensor)> = if options.keep_out_of_bounds_energy {
+                pairs.iter().map(|_| energy_buffers(ctx, rec, sw * sh)).collect::<Result<_>>()?
+            } else {
+                Vec::new()
+            };
+            Some((step, params, energies, FactorBuffers::new(ctx, sw * sh, 2 * nc, rows_per_partial)))
         }
         None => None,
     };
@@ -383,14 +396,7 @@ pub fn record_gauss_newton(
     record_fill(ctx, rec, &summary, 0.0)?;
     // DSO's rule: per pair, each sample's energy at the accepted codes and at the current ones.
     let energies: Vec<(Tensor, Tensor)> = if options.keep_out_of_bounds_energy {
-        pairs
-            .iter()
-            .map(|_| -> Result<(Tensor, Tensor)> {
-                let (e_lin, trial) = (Tensor::empty(ctx, Shape::new(1, 1, 1, psw * psh)), Tensor::empty(ctx, Shape::new(1, 1, 1, psw * psh)));
-                record_fill(ctx, rec, &e_lin, 0.0)?;
-                Ok((e_lin, trial))
-            })
-            .collect::<Result<_>>()?
+        pairs.iter().map(|_| energy_buffers(ctx, rec, psw * psh)).collect::<Result<_>>()?
     } else {
         Vec::new()
     };
@@ -439,11 +445,12 @@ pub fn record_gauss_newton(
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;
             add_block(rec, f, *i, *i, a.code)?;
         }
-        if let Some((grid_step, params, buffers)) = &geometric {
-            for (p, params) in pairs.iter().zip(params) {
+        if let Some((grid_step, params, energies, buffers)) = &geometric {
+            for (n, (p, params)) in pairs.iter().zip(params).enumerate() {
                 let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
                 let inp = GeometricInputs { p0_i: a.prox0, jac_i: a.jacobian, code_i: a.code, p0_j: b.prox0, jac_j: b.jacobian, code_j: b.code };
-                record_geometric(ctx, rec, &inp, params, *grid_step, &buffers.outputs())?;
+                let energy = energies.get(n).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
+                record_geometric(ctx, rec, &inp, params, *grid_step, energy, &buffers.outputs())?;
                 reduce_and_add(rec, buffers, p.i, p.j, a.code)?;
             }
         }

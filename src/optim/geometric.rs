@@ -1,14 +1,14 @@
 //! The sparse geometric factor between two keyframes at one level (`wgsl/optim/geometric.wgsl`):
 //! on a fixed grid of pixels of keyframe i, the proximity of the warped point against keyframe j's
-//! proximity where it lands; residual, Huber weight and a Jacobian row over both codes. With its
-//! plain-Rust reference.
+//! proximity where it lands; residual, Huber weight and a Jacobian row over both codes, with DSO's
+//! energy rule optional. With its plain-Rust references.
 
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::Result;
 
 pub use super::warp::{check_grid_step, sample_grid};
 use super::warp::{assemble, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
-use super::{check_factor_shapes, FactorOutputs};
+use super::{check_factor_shapes, Energies, EnergyRef, FactorOutputs};
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
 
@@ -23,8 +23,18 @@ pub struct GeometricInputs<'a> {
 }
 
 /// Records the geometric factor of the pair (`pair` from [`PairParams::upload`], T_ji and keyframe
-/// i's intrinsics; both keyframes share the level size) on a grid with spacing `step`.
-pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInputs, pair: &Tensor, step: u32, out: &FactorOutputs) -> Result<()> {
+/// i's intrinsics; both keyframes share the level size) on a grid with spacing `step`. With
+/// `energy` ([`Energies`]), DSO's rule: a sample of the level's set that is not valid now keeps its
+/// energy at the accepted codes (see `geometric.wgsl`).
+pub fn record_geometric(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    inp: &GeometricInputs,
+    pair: &Tensor,
+    step: u32,
+    energy: Option<Energies>,
+    out: &FactorOutputs,
+) -> Result<()> {
     let (h, w) = (inp.p0_i.shape.h, inp.p0_i.shape.w);
     let nc = inp.jac_i.shape.n;
     check_grid_step("geometric factor step", step, h, w)?;
@@ -40,14 +50,28 @@ pub fn record_geometric(ctx: &GpuContext, rec: &mut Recorder, inp: &GeometricInp
     let expected = format!("a {w}x{h} level, {nc} code values, {samples} samples");
     check_factor_shapes("geometric", &expected, &checks)?;
     check_factor_shapes("geometric", &expected, &out.shape_checks(samples, 2 * nc as usize))?;
-    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[] };
+    if let Some(energy) = energy {
+        energy.check("geometric", samples)?;
+    }
+    // Without the energy rule its bindings are unread: one-value stand-ins.
+    let stand_ins;
+    let Energies { e_lin, trial, state } = match energy {
+        Some(e) => e,
+        None => {
+            stand_ins = [0, 1, 2].map(|_| Tensor::empty(ctx, Shape::new(1, 1, 1, 1)));
+            Energies { e_lin: &stand_ins[0], trial: &stand_ins[1], state: &stand_ins[2] }
+        }
+    };
+    let keep = energy.is_some().to_string();
+    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[("KEEP_ENERGY", "bool", &keep)] };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], image_j: false };
     let kernel = ctx.specialised_kernel("geometric", "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
-    let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts];
+    let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts, e_lin, trial, state];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 
-/// Plain-Rust reference of [`record_geometric`] (f64 arithmetic): `(rows, res, wts)`.
+/// Plain-Rust reference of [`record_geometric`] without the energy rule (f64 arithmetic):
+/// `(rows, res, wts)`.
 #[allow(clippy::too_many_arguments)]
 pub fn geometric_ref(
     p0_i: &[f32],
@@ -61,6 +85,26 @@ pub fn geometric_ref(
     w: usize,
     step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (rows, res, wts, _) = geometric_kept_ref(p0_i, jac_i, code_i, p0_j, jac_j, code_j, pair, h, w, step, EnergyRef::Off);
+    (rows, res, wts)
+}
+
+/// Plain-Rust reference of [`record_geometric`] with the energy rule in state `energy`:
+/// `(rows, res, wts, trial)`, `trial` empty where the rule is off.
+#[allow(clippy::too_many_arguments)]
+pub fn geometric_kept_ref(
+    p0_i: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    p0_j: &[f32],
+    jac_j: &[f32],
+    code_j: &[f32],
+    pair: &PairParams,
+    h: usize,
+    w: usize,
+    step: usize,
+    energy: EnergyRef,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
     let nc = code_i.len();
     let hw = h * w;
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
@@ -70,17 +114,37 @@ pub fn geometric_ref(
     let prox = |p0: &[f32], jac: &[f32], code: &[f32], pix: usize| {
         p0[pix] as f64 + (0..nc).map(|k| jac[k * hw + pix] as f64 * code[k] as f64).sum::<f64>()
     };
-    for (s, sample) in warped_grid_ref(p0_i, jac_i, code_i, pair, h, w, step).into_iter().enumerate() {
-        let Some(WarpedSample { pix, p, warp: wp }) = sample else { continue };
-        let [u2, v2] = wp.uv;
-        let (x0, y0) = (u2.floor() as usize, v2.floor() as usize);
-        let (fu, fv) = (u2 - x0 as f64, v2 - y0 as f64);
-        let i00 = y0 * w + x0;
-        let q = [i00, i00 + 1, i00 + w, i00 + w + 1].map(|i| prox(p0_j, jac_j, code_j, i));
-        let pj = (q[0] * (1.0 - fu) + q[1] * fu) * (1.0 - fv) + (q[2] * (1.0 - fu) + q[3] * fu) * fv;
-        if !(pj > 0.0 && pj <= 1.0) {
+    let samples = warped_grid_ref(p0_i, jac_i, code_i, pair, h, w, step);
+    let mut trial = vec![0.0f32; if matches!(energy, EnergyRef::Off) { 0 } else { samples.len() }];
+    for (s, sample) in samples.into_iter().enumerate() {
+        let valid = sample.and_then(|WarpedSample { pix, p, warp: wp }| {
+            let [u2, v2] = wp.uv;
+            let (x0, y0) = (u2.floor() as usize, v2.floor() as usize);
+            let (fu, fv) = (u2 - x0 as f64, v2 - y0 as f64);
+            let i00 = y0 * w + x0;
+            let q = [i00, i00 + 1, i00 + w, i00 + w + 1].map(|i| prox(p0_j, jac_j, code_j, i));
+            let pj = (q[0] * (1.0 - fu) + q[1] * fu) * (1.0 - fv) + (q[2] * (1.0 - fu) + q[3] * fu) * fv;
+            (pj > 0.0 && pj <= 1.0).then_some((pix, p, wp, i00, fu, fv, q, pj))
+        });
+        // The energy rule's set: valid at the first system, or with an accepted energy >= 0.
+        let in_set = match energy {
+            EnergyRef::Off => true,
+            EnergyRef::FirstSystem => valid.is_some(),
+            EnergyRef::Accepted(lin) => lin[s] >= 0.0,
+        };
+        if !in_set {
+            trial[s] = -1.0;
             continue;
         }
+        let Some((pix, p, wp, i00, fu, fv, q, pj)) = valid else {
+            // In the set but not valid now: the accepted energy as a constant, w r^2 = e_lin.
+            if let EnergyRef::Accepted(lin) = energy {
+                res[s] = lin[s].sqrt();
+                wts[s] = 1.0;
+                trial[s] = lin[s];
+            }
+            continue;
+        };
         let dpj_du = (q[1] - q[0]) * (1.0 - fv) + (q[3] - q[2]) * fv;
         let dpj_dv = (q[2] - q[0]) * (1.0 - fu) + (q[3] - q[1]) * fu;
         let yz = wp.y[2];
@@ -96,6 +160,9 @@ pub fn geometric_ref(
         }
         res[s] = r as f32;
         wts[s] = robust_weight_ref(pair, r.abs());
+        if !trial.is_empty() {
+            trial[s] = (wts[s] as f64 * r * r) as f32;
+        }
     }
-    (rows, res, wts)
+    (rows, res, wts, trial)
 }

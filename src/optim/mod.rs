@@ -38,6 +38,40 @@ impl FactorOutputs<'_> {
     }
 }
 
+/// The buffers of DSO's rule for one pair of a factor (`photometric::record_photometric_merged`,
+/// `geometric::record_geometric`): `e_lin` and `trial`, one value per sample (`e_lin` zero before
+/// the first system), and the step-control state, whose value 2 says whether the last step was
+/// kept and value 3 counts the level's systems.
+#[derive(Clone, Copy)]
+pub struct Energies<'a> {
+    pub e_lin: &'a Tensor,
+    pub trial: &'a Tensor,
+    pub state: &'a Tensor,
+}
+
+impl Energies<'_> {
+    /// The error naming `factor` when the buffers do not hold one value per sample of `samples`.
+    pub(crate) fn check(&self, factor: &str, samples: usize) -> Result<()> {
+        let (lin, trial, state) = (self.e_lin.shape.numel(), self.trial.shape.numel(), self.state.shape.numel());
+        if lin != samples || trial != samples || state < 4 {
+            return Err(Error::invalid(format!("{factor} factor energies"), format!("{lin} and {trial} values for {samples} samples, a state of {state}")));
+        }
+        Ok(())
+    }
+}
+
+/// The energy rule's state for one pair in the factors' references (`photometric_merged_ref`,
+/// `geometric_kept_ref`).
+#[derive(Clone, Copy, Debug)]
+pub enum EnergyRef<'a> {
+    /// The rule is off.
+    Off,
+    /// The level's first system: the set is the samples valid now.
+    FirstSystem,
+    /// The accepted energies the kernel uses (-1 outside the level's set).
+    Accepted(&'a [f32]),
+}
+
 /// The error for the first failed `(input, ok)` check of factor `factor`, naming the input and the
 /// sizes it should match (`expected`).
 pub(crate) fn check_factor_shapes(factor: &str, expected: &str, checks: &[(&str, bool)]) -> Result<()> {

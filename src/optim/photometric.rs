@@ -7,6 +7,7 @@ use crate::{Error, Result};
 
 pub use super::warp::PairParams;
 use super::warp::{assemble, bilinear_ref, check_grid_step, robust_weight_ref, sample_grid, warped_grid_ref, Snippets, WarpedSample};
+pub use super::{Energies, EnergyRef};
 use super::{check_factor_shapes, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
@@ -83,16 +84,6 @@ pub struct UncertaintyRef<'a> {
     pub pixels: f32,
 }
 
-/// The buffers of DSO's rule for one pair ([`record_photometric_merged`]): `e_lin` and `trial`,
-/// one value per sample (`e_lin` zero before the first system), and the step-control state whose
-/// value 2 says whether the last step was kept.
-#[derive(Clone, Copy)]
-pub struct Energies<'a> {
-    pub e_lin: &'a Tensor,
-    pub trial: &'a Tensor,
-    pub state: &'a Tensor,
-}
-
 /// Where a pair stands among the pairs of its keyframe that [`record_photometric_merged`] sums.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MergeStage {
@@ -167,13 +158,8 @@ fn record_photometric_as(
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
-    if let Some(Energies { e_lin, trial, state }) = energy {
-        if e_lin.shape.numel() != samples || trial.shape.numel() != samples || state.shape.numel() < 3 {
-            return Err(Error::invalid(
-                "photometric factor energies",
-                format!("{} and {} values for {samples} samples, a state of {}", e_lin.shape.numel(), trial.shape.numel(), state.shape.numel()),
-            ));
-        }
+    if let Some(energy) = energy {
+        energy.check("photometric", samples)?;
         if merge.is_none() {
             return Err(Error::invalid("photometric factor energies", "the energy rule needs merged pairs"));
         }
@@ -304,17 +290,6 @@ struct PhotometricSample {
     s: f64,
     e: f64,
     w: f32,
-}
-
-/// The energy rule's state for one pair of [`photometric_merged_ref`].
-#[derive(Clone, Copy, Debug)]
-pub enum EnergyRef<'a> {
-    /// The rule is off.
-    Off,
-    /// The level's first system: the set is the samples valid now.
-    FirstSystem,
-    /// The accepted energies the kernel uses (-1 outside the level's set).
-    Accepted(&'a [f32]),
 }
 
 /// One pair of keyframe i for [`photometric_merged_ref`]: keyframe j's image level, the pair's

@@ -5,8 +5,16 @@
 //   r = a / (Y_z + a) - p_j(x'),  p_j = p0_j + J_j c_j sampled bilinearly at x'.
 // It couples both codes: row = [dr/dc_i, dr/dc_j] (2 NC values), weight = factor weight x Huber min(1, delta/|r|).
 // Invalid samples (proximity outside (0, 1], behind the camera, outside the valid border) get
-// r = 0, w = 0, a zero row. Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row /
-// column), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for
+// r = 0, w = 0, a zero row.
+// KEEP_ENERGY (DSO's rule, as photometric.wgsl's): the samples are those valid at the level's
+// first system (state[3] == 0, step_control.wgsl). One of them that is not valid now keeps its
+// energy at the accepted codes, e_lin, as a constant (r = sqrt(e_lin), w = 1, a zero row), so that
+// no step lowers the cost by moving samples out of the image or the proximity range; one outside
+// the set gets r = 0, w = 0 even where it is valid now. Every sample writes its energy now (w r^2,
+// or e_lin; -1 outside the set) to `trial`; when step control kept the last step (state[2] == 1)
+// the energies of that step, still in `trial`, first become e_lin.
+// Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row / column), KEEP_ENERGY (bool),
+// and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for
 // keyframes i and j.
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
@@ -21,6 +29,9 @@
 @group(0) @binding(7) var<storage, read_write> rows: array<f32>;
 @group(0) @binding(8) var<storage, read_write> res: array<f32>;
 @group(0) @binding(9) var<storage, read_write> wts: array<f32>;
+@group(0) @binding(10) var<storage, read_write> e_lin: array<f32>;
+@group(0) @binding(11) var<storage, read_write> trial: array<f32>;
+@group(0) @binding(12) var<storage, read> state: array<f32>;
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -63,6 +74,28 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             si = dr_dd * (-a / (p * p));
             sj = -1.0;
             w = robust_weight(abs(r));
+        }
+    }
+    if (KEEP_ENERGY) {
+        var lin = e_lin[s];
+        if (state[2] == 1.0) {
+            lin = trial[s];
+            e_lin[s] = lin;
+        }
+        let first = state[3] == 0.0;
+        if ((first && !valid) || (!first && lin < 0.0)) {
+            // Outside the level's set: no row, no energy.
+            valid = false;
+            si = 0.0;
+            r = 0.0;
+            w = 0.0;
+            trial[s] = -1.0;
+        } else if (!valid) {
+            r = sqrt(lin);
+            w = 1.0;
+            trial[s] = lin;
+        } else {
+            trial[s] = w * r * r;
         }
     }
     for (var k = 0u; k < NC; k++) {
