@@ -121,6 +121,8 @@ pub enum Factor {
     Photometric,
     Reprojection,
     Geometric,
+    /// Each keyframe's depth at its SLAM keypoints, held to the single-view prediction.
+    Points,
 }
 
 /// The options of `demo` and `run`.
@@ -209,7 +211,14 @@ pub struct EvalArgs {
     /// The photometric factor without its affine brightness per pair (fitted by default).
     #[arg(long)]
     pub no_photometric_brightness: bool,
-    /// The factors used (the per-factor ablation) [default: photometric,geometric]
+    /// Weight of the point factor (each keyframe's depth at its SLAM keypoints held to the
+    /// single-view prediction) [default: 100].
+    #[arg(long, value_name = "W", allow_negative_numbers = true)]
+    pub point_weight: Option<f32>,
+    /// Huber threshold of the point factor (proximity units) [default: 0.01].
+    #[arg(long, value_name = "DELTA", allow_negative_numbers = true)]
+    pub point_huber: Option<f32>,
+    /// The factors used (the per-factor ablation) [default: photometric,geometric,points]
     #[arg(long, value_enum, value_delimiter = ',')]
     pub factors: Option<Vec<Factor>>,
     /// The keyframes, points, poses and windows of a SLAM dump (README.md) instead of simulated ones.

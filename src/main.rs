@@ -13,7 +13,7 @@ use codemapping::data::shards::ShardOptions;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
 use codemapping::gpu::GpuContext;
 use codemapping::net::{Network, Weights};
-use codemapping::optim::gauss_newton::{GaussNewtonOptions, DEFAULT_STOP_TOLERANCE};
+use codemapping::optim::gauss_newton::{GaussNewtonOptions, DEFAULT_STOP_TOLERANCE, WINDOW_POINT_WEIGHT};
 use codemapping::synth::SynthOptions;
 use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
 
@@ -310,7 +310,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, no_photometric_brightness, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, no_photometric_brightness, point_weight, point_huber, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -319,6 +319,8 @@ fn eval(args: EvalArgs) -> Result<()> {
     check_positive("--prior", prior, "the zero-code prior's weight")?;
     check_positive("--photometric-huber", photometric_huber, "the Huber threshold")?;
     check_positive("--photometric-uncertainty", photometric_uncertainty, "the image noise")?;
+    check_positive("--point-weight", point_weight, "the point factor's weight")?;
+    check_positive("--point-huber", point_huber, "the Huber threshold")?;
     if points == 0 {
         return Err(Error::invalid("--points", "must be at least 1"));
     }
@@ -357,6 +359,12 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
         mv.gauss_newton.photometric_misregistration = px;
     }
+    if let Some(w) = point_weight {
+        mv.gauss_newton.point_weight = w;
+    }
+    if let Some(h) = point_huber {
+        mv.gauss_newton.point_huber = h;
+    }
     if let Some(list) = &factors {
         // The per-factor ablation: the factors not listed get weight 0 (geometric: not built).
         let gn = &mut mv.gauss_newton;
@@ -367,6 +375,11 @@ fn eval(args: EvalArgs) -> Result<()> {
         gn.reprojection_weight = if list.contains(&Factor::Reprojection) { GaussNewtonOptions::default().reprojection_weight } else { 0.0 };
         if !list.contains(&Factor::Geometric) {
             gn.geometric_step = None;
+        }
+        if !list.contains(&Factor::Points) {
+            gn.point_weight = 0.0;
+        } else if gn.point_weight == 0.0 {
+            gn.point_weight = WINDOW_POINT_WEIGHT;
         }
     }
     if let Some(dir) = &previews {
@@ -402,7 +415,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     obj["weights"] = serde_json::Value::String(weights_path.map_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string(), |p| p.display().to_string()));
     if multiview {
         let gn = &mv.gauss_newton;
-        let used = [(Factor::Photometric, gn.photometric_weight > 0.0), (Factor::Reprojection, gn.reprojection_weight > 0.0), (Factor::Geometric, gn.geometric_step.is_some())];
+        let used = [(Factor::Photometric, gn.photometric_weight > 0.0), (Factor::Reprojection, gn.reprojection_weight > 0.0), (Factor::Geometric, gn.geometric_step.is_some()), (Factor::Points, gn.point_weight > 0.0)];
         let factors: Vec<Factor> = used.iter().filter(|(_, on)| *on).map(|(f, _)| *f).collect();
         let names: Vec<String> = factors.iter().map(|f| f.to_possible_value().expect("no skipped variants").get_name().to_string()).collect();
         obj["factors"] = serde_json::Value::String(names.join(","));
@@ -413,6 +426,8 @@ fn eval(args: EvalArgs) -> Result<()> {
         obj["photometric_uncertainty"] = serde_json::json!(mv.gauss_newton.photometric_uncertainty);
         obj["photometric_misregistration"] = serde_json::json!(mv.gauss_newton.photometric_misregistration);
         obj["photometric_brightness"] = serde_json::json!(mv.gauss_newton.photometric_brightness);
+        obj["point_weight"] = serde_json::json!(mv.gauss_newton.point_weight);
+        obj["point_huber"] = serde_json::json!(mv.gauss_newton.point_huber);
         obj["window_steps"] = serde_json::json!(report.window_steps);
     }
     if json {

@@ -343,7 +343,9 @@ fn a_window_of_cached_keyframes_uploads_nothing_and_reads_back_once() {
     let mut mapper = Mapper::new(weights(), refining(volume)).unwrap();
     let mut rng = Rng::fresh("a_window_of_cached_keyframes");
     let levels = 3;
-    let window_constants = |members: u64| ((members - 1) * 2 * 2 + 1) * levels;
+    // Per level: each pair's photometric and geometric constants, the gate, and each member's
+    // point-factor constants (every keyframe here has points).
+    let window_constants = |members: u64| ((members - 1) * 2 * 2 + 1 + members) * levels;
     let mut deltas = Vec::new();
     for i in 0..5u64 {
         let before = mapper.stats().transfers;

@@ -101,8 +101,8 @@ fn recovers_a_known_code() {
     let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let window = [
-        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None },
-        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None },
+        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None, keypoints: None },
+        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None, keypoints: None },
     ];
     // Without DSO's rule, so that the accepted cost is the cost at the final codes alone (with it,
     // samples that left the image since the start keep their energy in it).
@@ -152,8 +152,8 @@ fn stopping_early_leaves_the_codes_all_iterations_reach() {
         let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
         let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
         let window = [
-            KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None },
-            KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None },
+            KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None, keypoints: None },
+            KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None, keypoints: None },
         ];
         let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, stop_tolerance, ..Default::default() };
         let mut rec = ctx.recorder("gauss-newton");
@@ -252,8 +252,8 @@ fn step_control_never_leaves_a_worse_code() {
     let t_wi = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
     let t_wj = Pose::from_quat_translation(DQuat::from_rotation_y(0.05), DVec3::new(0.2, 0.0, 0.0)).unwrap();
     let window = [
-        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None },
-        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None },
+        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None, keypoints: None },
+        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None, keypoints: None },
     ];
     // Without DSO's rule: the fresh evaluation below has no energies of samples that left.
     let options = GaussNewtonOptions { iterations: 10, prior: 0.5, lambda: 0.0, mu: 0.0, keep_out_of_bounds_energy: false, ..Default::default() };
@@ -303,8 +303,8 @@ fn geometric_factor_carries_depth_to_the_second_keyframe() {
     let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let window = [
-        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None },
-        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None },
+        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img_i, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None, keypoints: None },
+        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img_j, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None, keypoints: None },
     ];
     let options = GaussNewtonOptions { iterations: 15, prior: 1e-4, geometric_step: Some(4), geometric_weight: 100.0, ..Default::default() };
     let mut rec = ctx.recorder("gauss-newton");
@@ -345,8 +345,8 @@ fn reprojection_alone_recovers_the_depth_of_matched_keypoints() {
     let code_i = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let code_j = Tensor::upload(ctx, Shape::new(1, nc as u32, 1, 1), &vec![0.0; nc]).unwrap();
     let window = [
-        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None },
-        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None },
+        KeyframeLevel { pose: t_wi, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None, keypoints: None },
+        KeyframeLevel { pose: t_wj, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None, keypoints: None },
     ];
     let options = GaussNewtonOptions { iterations: 10, prior: 1e-4, photometric_weight: 0.0, ..Default::default() };
     let mut rec = ctx.recorder("gauss-newton");

@@ -77,8 +77,9 @@ fn every_used_variant_validates_and_every_source_is_used() {
     record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, 1, None, None, &out).unwrap();
     // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).
     let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
-    let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c, log_b: None };
-    let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), photometric_brightness: true, ..Default::default() };
+    let keypoints = codemapping::optim::points::upload_keypoints(ctx, &[[10.0, 10.0]]).unwrap();
+    let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c, log_b: None, keypoints: keypoints.as_ref() };
+    let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), photometric_brightness: true, point_weight: 1.0, ..Default::default() };
     let matches = codemapping::optim::reprojection::upload_matches(ctx, &[[10.0, 10.0, 12.0, 11.0]]).unwrap();
     let pairs = [WindowPair { i: 0, j: 1, matches: Some(&matches) }];
     record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &pairs, &options).unwrap();

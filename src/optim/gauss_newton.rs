@@ -20,6 +20,7 @@ use crate::{Error, Result};
 
 use super::brightness::record_brightness_fit;
 use super::geometric::{record_geometric, GeometricInputs};
+use super::points::record_points;
 use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
 use super::photometric::{record_photometric_merged, Energies, MergeStage, Uncertainty};
 use super::warp::{check_grid_step, sample_grid, PairParams};
@@ -59,6 +60,9 @@ pub struct KeyframeLevel<'a> {
     /// `[1, 1, H, W]` the log Laplace scale of `prox0` (the network's uncertainty), needed by
     /// [`GaussNewtonOptions::photometric_uncertainty`].
     pub log_b: Option<&'a Tensor>,
+    /// The keypoints of the keyframe's SLAM points for the point factor
+    /// (`points::upload_keypoints`), if any.
+    pub keypoints: Option<&'a Tensor>,
 }
 
 /// A factor pair of the window: keyframe i's pixels (and keypoints) against keyframe j.
@@ -128,6 +132,11 @@ pub struct GaussNewtonOptions {
     /// used, nothing recorded) and Huber threshold (pixels of this level).
     pub reprojection_weight: f32,
     pub reprojection_huber: f32,
+    /// The point factor (keyframes with keypoints: the depth at the SLAM points stays at the
+    /// single-view prediction): weight (0: not used, nothing recorded) and Huber threshold
+    /// (proximity units).
+    pub point_weight: f32,
+    pub point_huber: f32,
     /// The pyramid level the keyframes are at (keypoints are scaled from level 0).
     pub level: u32,
     /// Stop the iterations once a step changes the cost by at most this fraction of it, or after
@@ -157,12 +166,17 @@ pub struct GaussNewtonOptions {
 pub const WINDOW_PHOTOMETRIC_NOISE: f32 = 0.02;
 pub const WINDOW_MISREGISTRATION: f32 = 1.0;
 
+/// The window's point factor by default ([`GaussNewtonOptions::window`]): weight and Huber
+/// threshold (proximity). Measured in weights_tools/MODEL_CARD.md, "Session 15".
+pub const WINDOW_POINT_WEIGHT: f32 = 100.0;
+pub const WINDOW_POINT_HUBER: f32 = 0.01;
+
 impl GaussNewtonOptions {
     /// What the mapper, `eval --multiview` and the benchmark window run: the photometric factor
-    /// with its uncertainty term and brightness, the sparse geometric factor on every 8th pixel, a
-    /// unit prior, and no reprojection factor: on real ORB-SLAM3 keyframes and rendered scenes it
-    /// made depth worse wherever it was measured (weights_tools/MODEL_CARD.md, "Session 13"; a
-    /// weight of 0 skips its kernels).
+    /// with its uncertainty term and brightness, the sparse geometric factor on every 8th pixel,
+    /// the point factor at the keyframes' SLAM points, a unit prior, and no reprojection factor: on
+    /// real ORB-SLAM3 keyframes and rendered scenes it made depth worse wherever it was measured
+    /// (weights_tools/MODEL_CARD.md, "Session 13"; a weight of 0 skips its kernels).
     pub fn window() -> GaussNewtonOptions {
         GaussNewtonOptions {
             geometric_step: Some(8),
@@ -171,6 +185,8 @@ impl GaussNewtonOptions {
             photometric_uncertainty: Some(WINDOW_PHOTOMETRIC_NOISE),
             photometric_misregistration: WINDOW_MISREGISTRATION,
             photometric_brightness: true,
+            point_weight: WINDOW_POINT_WEIGHT,
+            point_huber: WINDOW_POINT_HUBER,
             ..Default::default()
         }
     }
@@ -193,6 +209,8 @@ impl Default for GaussNewtonOptions {
             geometric_huber: 0.05,
             reprojection_weight: 1.0,
             reprojection_huber: 2.0,
+            point_weight: 0.0,
+            point_huber: WINDOW_POINT_HUBER,
             level: 0,
             stop_tolerance: Some(DEFAULT_STOP_TOLERANCE),
             keep_out_of_bounds_energy: true,
@@ -370,6 +388,18 @@ pub fn record_gauss_newton(
             Ok(Some((params, FactorBuffers::new(ctx, residuals, nc, rows_per_partial))))
         })
         .collect::<Result<_>>()?;
+    // The point factor: per keyframe with keypoints.
+    let point_factors: Vec<Option<(Tensor, FactorBuffers)>> = keyframes
+        .iter()
+        .map(|kf| -> Result<_> {
+            let Some(keypoints) = kf.keypoints.filter(|_| options.point_weight > 0.0) else { return Ok(None) };
+            let params = PairParams::new(&kf.pose, &kf.pose, &kf.intrinsics, options.avg_depth, options.point_huber)?
+                .with_weight(options.point_weight)?
+                .at_level(options.level)
+                .upload(ctx)?;
+            Ok(Some((params, FactorBuffers::new(ctx, (keypoints.shape.numel() / 2) as u32, nc, rows_per_partial))))
+        })
+        .collect::<Result<_>>()?;
     // H, g and the cost of the whole window.
     let total = Tensor::empty(ctx, Shape::new(1, 1, 1, k * k + k + 1));
     let step = Tensor::empty(ctx, Shape::new(1, 1, 1, k + 1));
@@ -459,6 +489,11 @@ pub fn record_gauss_newton(
             let a = &keyframes[p.i];
             record_reprojection(ctx, rec, a.prox0, a.jacobian, a.code, matches, params, &buffers.outputs())?;
             reduce_and_add(rec, buffers, p.i, p.i, a.code)?;
+        }
+        for (i, (kf, f)) in keyframes.iter().zip(&point_factors).enumerate() {
+            let (Some(keypoints), Some((params, buffers))) = (kf.keypoints, f) else { continue };
+            record_points(ctx, rec, kf.jacobian, kf.code, keypoints, params, &buffers.outputs())?;
+            reduce_and_add(rec, buffers, i, i, kf.code)?;
         }
         for (i, kf) in keyframes.iter().enumerate() {
             let prior = accumulate_kernel(ctx, "add_prior", k, nc, i as u32 * nc, i as u32 * nc, options.prior)?;

@@ -10,6 +10,7 @@ pub mod gauss_newton;
 pub mod geometric;
 pub mod normal_equations;
 pub mod photometric;
+pub mod points;
 pub mod reprojection;
 pub mod warp;
 pub mod window;

@@ -12,6 +12,7 @@ use crate::{Error, Result};
 use super::decode::record_decode_depth;
 use super::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
 use super::photometric::record_image_level;
+use super::points::{factor_keypoints, upload_keypoints};
 use super::reprojection::{matches_by_landmark, upload_matches};
 
 /// Keyframes per window: the newest and its 3 most covisible.
@@ -56,6 +57,9 @@ pub struct KeyframeOnGpu {
     pub prediction: Prediction,
     /// The code, `[1, NC]`, refined in place.
     pub code: Tensor,
+    /// The keypoints of the SLAM points observed in the keyframe, for the point factor
+    /// (`optim::points`): uploaded by [`KeyframeOnGpu::prepare`]; `None` without points.
+    pub keypoints: Option<Tensor>,
 }
 
 impl KeyframeOnGpu {
@@ -65,7 +69,9 @@ impl KeyframeOnGpu {
     pub fn prepare(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
         let (input, upload) = record_input(ctx, rec, net, kf)?;
         let prediction = net.record_predict(ctx, rec, &input)?;
-        KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &upload.gray, prediction)
+        let mut on_gpu = KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &upload.gray, prediction)?;
+        on_gpu.keypoints = upload_keypoints(ctx, &factor_keypoints(&kf.observations))?;
+        Ok(on_gpu)
     }
 
     /// What a mapper that never refines needs: the network input and the zero-code prediction,
@@ -80,7 +86,7 @@ impl KeyframeOnGpu {
         }
         let nc = net.code_size();
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
-        Ok(KeyframeOnGpu { pose: kf.pose, intrinsics: kf.intrinsics, images: Vec::new(), gray: upload.gray, prediction, code })
+        Ok(KeyframeOnGpu { pose: kf.pose, intrinsics: kf.intrinsics, images: Vec::new(), gray: upload.gray, prediction, code, keypoints: None })
     }
 
     /// Records level-0 depth (metres) at the current code, `a / (p0 + J c) - a` (at code 0, and
@@ -118,7 +124,7 @@ impl KeyframeOnGpu {
         }
         let nc = prediction.jacobian[0].shape.n;
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
-        Ok(KeyframeOnGpu { pose, intrinsics, images, gray: gray.clone(), prediction, code })
+        Ok(KeyframeOnGpu { pose, intrinsics, images, gray: gray.clone(), prediction, code, keypoints: None })
     }
 }
 
@@ -189,6 +195,7 @@ pub fn record_optimise_level(
                 jacobian: &k.prediction.jacobian[level],
                 code: &k.code,
                 log_b: k.prediction.log_b.get(level),
+                keypoints: k.keypoints.as_ref(),
             })
         })
         .collect::<Result<_>>()?;
