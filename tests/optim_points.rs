@@ -44,7 +44,7 @@ fn point_factor_matches_reference() {
         let valid = r_wts.iter().filter(|&&v| v > 0.0).count();
         assert!(valid > np / 2 && valid < np, "{valid} of {np} keypoints valid: the test needs both kinds");
         // Large residuals are down-weighted by Huber, small ones not: the test needs both too.
-        assert!(r_wts.iter().any(|&v| v > 0.0 && v < 3.0) && r_wts.iter().any(|&v| v == 3.0), "Huber weights not exercised");
+        assert!(r_wts.iter().any(|&v| v > 0.0 && v < 3.0) && r_wts.contains(&3.0), "Huber weights not exercised");
         assert!(g_wts[np..].iter().chain(&g_res[np..]).chain(&g_rows[np * nc..]).all(|&v| v == 0.0), "the padding is zero");
         assert_close("residuals", &g_res[..np], &r_res, 1e-3);
         assert_close("weights", &g_wts[..np], &r_wts, 1e-3);
