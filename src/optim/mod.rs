@@ -1,8 +1,9 @@
 //! Multi-view code optimisation (DESIGN.md, "Multi-view optimisation"): the photometric,
-//! reprojection and sparse-geometric factors between window keyframes, the photometric factor's
-//! affine brightness per pair, the deterministic normal-equation reduction, the damped Cholesky
-//! solve and the Gauss-Newton loop with its step control, all on the GPU; `window` builds a
-//! keyframe's GPU data once and refines a window.
+//! reprojection and sparse-geometric factors between window keyframes, the point factor at each
+//! keyframe's SLAM keypoints, the photometric factor's affine brightness per pair, the
+//! deterministic normal-equation reduction, the damped Cholesky solve and the Gauss-Newton loop
+//! with its step control, all on the GPU; `window` builds a keyframe's GPU data once and refines
+//! a window.
 
 pub mod brightness;
 pub mod decode;
