@@ -126,13 +126,7 @@ pub fn geometric_kept_ref(
             let pj = (q[0] * (1.0 - fu) + q[1] * fu) * (1.0 - fv) + (q[2] * (1.0 - fu) + q[3] * fu) * fv;
             (pj > 0.0 && pj <= 1.0).then_some((pix, p, wp, i00, fu, fv, q, pj))
         });
-        // The energy rule's set: valid at the first system, or with an accepted energy >= 0.
-        let in_set = match energy {
-            EnergyRef::Off => true,
-            EnergyRef::FirstSystem => valid.is_some(),
-            EnergyRef::Accepted(lin) => lin[s] >= 0.0,
-        };
-        if !in_set {
+        if !energy.in_set(s, valid.is_some()) {
             trial[s] = -1.0;
             continue;
         }

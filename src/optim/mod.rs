@@ -74,6 +74,18 @@ pub enum EnergyRef<'a> {
     Accepted(&'a [f32]),
 }
 
+impl EnergyRef<'_> {
+    /// Whether sample `s` is in the level's set: every sample with the rule off, those valid now
+    /// at the first system, those with an accepted energy >= 0 after it.
+    pub fn in_set(&self, s: usize, valid_now: bool) -> bool {
+        match self {
+            EnergyRef::Off => true,
+            EnergyRef::FirstSystem => valid_now,
+            EnergyRef::Accepted(lin) => lin[s] >= 0.0,
+        }
+    }
+}
+
 /// The error for the first failed `(input, ok)` check of factor `factor`, naming the input and the
 /// sizes it should match (`expected`).
 pub(crate) fn check_factor_shapes(factor: &str, expected: &str, checks: &[(&str, bool)]) -> Result<()> {

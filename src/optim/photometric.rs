@@ -324,13 +324,7 @@ pub fn photometric_merged_ref(
     for MergedPairRef { img_j, pair, energy, brightness } in pairs {
         let mut trial = vec![0.0f32; if matches!(energy, EnergyRef::Off) { 0 } else { m }];
         for (r, sample) in photometric_samples_ref(img_i, img_j, p0, jac_i, code_i, pair, uncertainty, *brightness, h, w, step).iter().enumerate() {
-            // The energy rule's set: valid at the first system, or with an accepted energy >= 0.
-            let in_set = match energy {
-                EnergyRef::Off => true,
-                EnergyRef::FirstSystem => sample.is_some(),
-                EnergyRef::Accepted(lin) => lin[r] >= 0.0,
-            };
-            if !in_set {
+            if !energy.in_set(r, sample.is_some()) {
                 trial[r] = -1.0;
                 continue;
             }
