@@ -73,7 +73,7 @@ pub fn record_brightness_fit(
     let typed = [("MIN_WEIGHT", "f32", min_weight.as_str()), ("PRIOR", "f32", prior.as_str()), ("ALPHA_MIN", "f32", lo.as_str()), ("ALPHA_MAX", "f32", hi.as_str())];
     let values = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh), ("PASSES", BRIGHTNESS_PASSES)];
     let constants = Constants { values: &values, typed: &typed };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true };
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true, energy: false };
     let kernel = |entry| ctx.specialised_kernel("brightness", entry, constants, || assemble(BRIGHTNESS_SRC, snippets));
     let samples_j = Tensor::empty(ctx, Shape::new(1, 1, sh, sw));
     let buffers = [img_i, img_j, p0, jac_i, code_i, pair, out, &samples_j];

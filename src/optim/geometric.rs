@@ -8,7 +8,7 @@ use crate::Result;
 
 pub use super::warp::{check_grid_step, sample_grid};
 use super::warp::{assemble, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
-use super::{check_factor_shapes, Energies, EnergyRef, FactorOutputs};
+use super::{check_factor_shapes, Energies, EnergyBindings, EnergyRef, FactorOutputs};
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
 
@@ -50,21 +50,11 @@ pub fn record_geometric(
     let expected = format!("a {w}x{h} level, {nc} code values, {samples} samples");
     check_factor_shapes("geometric", &expected, &checks)?;
     check_factor_shapes("geometric", &expected, &out.shape_checks(samples, 2 * nc as usize))?;
-    if let Some(energy) = energy {
-        energy.check("geometric", samples)?;
-    }
-    // Without the energy rule its bindings are unread: one-value stand-ins.
-    let stand_ins;
-    let Energies { e_lin, trial, state } = match energy {
-        Some(e) => e,
-        None => {
-            stand_ins = [0, 1, 2].map(|_| Tensor::empty(ctx, Shape::new(1, 1, 1, 1)));
-            Energies { e_lin: &stand_ins[0], trial: &stand_ins[1], state: &stand_ins[2] }
-        }
-    };
+    let energy_bindings = EnergyBindings::new(ctx, "geometric", samples, energy)?;
+    let [e_lin, trial, state] = energy_bindings.tensors();
     let keep = energy.is_some().to_string();
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[("KEEP_ENERGY", "bool", &keep)] };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], image_j: false };
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], image_j: false, energy: true };
     let kernel = ctx.specialised_kernel("geometric", "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
     let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts, e_lin, trial, state];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])

@@ -16,7 +16,7 @@ pub mod reprojection;
 pub mod warp;
 pub mod window;
 
-use crate::gpu::Tensor;
+use crate::gpu::{GpuContext, Shape, Tensor};
 use crate::{Error, Result};
 
 /// A factor kernel's outputs, one entry per residual in a fixed order: the Jacobian rows
@@ -59,6 +59,34 @@ impl Energies<'_> {
             return Err(Error::invalid(format!("{factor} factor energies"), format!("{lin} and {trial} values for {samples} samples, a state of {state}")));
         }
         Ok(())
+    }
+}
+
+/// What a factor kernel binds for DSO's rule (`energy.wgsl`): the rule's buffers, or, with the rule
+/// off, one-value stand-ins that the kernel does not read.
+pub(crate) enum EnergyBindings<'a> {
+    Rule(Energies<'a>),
+    Off([Tensor; 3]),
+}
+
+impl<'a> EnergyBindings<'a> {
+    /// The bindings of `energy` for `factor`'s `samples`, checked (see [`Energies::check`]).
+    pub(crate) fn new(ctx: &GpuContext, factor: &str, samples: usize, energy: Option<Energies<'a>>) -> Result<EnergyBindings<'a>> {
+        match energy {
+            Some(e) => {
+                e.check(factor, samples)?;
+                Ok(EnergyBindings::Rule(e))
+            }
+            None => Ok(EnergyBindings::Off([0, 1, 2].map(|_| Tensor::empty(ctx, Shape::new(1, 1, 1, 1))))),
+        }
+    }
+
+    /// `[e_lin, trial, state]`, in the kernels' binding order.
+    pub(crate) fn tensors(&self) -> [&Tensor; 3] {
+        match self {
+            EnergyBindings::Rule(e) => [e.e_lin, e.trial, e.state],
+            EnergyBindings::Off(t) => [&t[0], &t[1], &t[2]],
+        }
     }
 }
 

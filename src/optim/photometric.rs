@@ -8,7 +8,7 @@ use crate::{Error, Result};
 pub use super::warp::PairParams;
 use super::warp::{assemble, bilinear_ref, check_grid_step, robust_weight_ref, sample_grid, warped_grid_ref, Snippets, WarpedSample};
 pub use super::{Energies, EnergyRef};
-use super::{check_factor_shapes, FactorOutputs};
+use super::{check_factor_shapes, EnergyBindings, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
 const PHOTOMETRIC_SRC: &str = include_str!("../../wgsl/optim/photometric.wgsl");
@@ -158,12 +158,10 @@ fn record_photometric_as(
     if h < 2 || w < 2 {
         return Err(Error::invalid("photometric factor", format!("level {w}x{h} is too small")));
     }
-    if let Some(energy) = energy {
-        energy.check("photometric", samples)?;
-        if merge.is_none() {
-            return Err(Error::invalid("photometric factor energies", "the energy rule needs merged pairs"));
-        }
+    if energy.is_some() && merge.is_none() {
+        return Err(Error::invalid("photometric factor energies", "the energy rule needs merged pairs"));
     }
+    let energy_bindings = EnergyBindings::new(ctx, "photometric", samples, energy)?;
     if let Some(Uncertainty { log_b, sigma, pixels }) = uncertainty {
         if log_b.shape.numel() != (h * w) as usize {
             return Err(Error::invalid("photometric factor uncertainty", format!("log b has shape {}, expected [1, 1, {h}, {w}] like the level", log_b.shape)));
@@ -196,14 +194,7 @@ fn record_photometric_as(
             &no_log_b
         }
     };
-    let stand_ins;
-    let Energies { e_lin, trial, state } = match energy {
-        Some(e) => e,
-        None => {
-            stand_ins = [0, 1, 2].map(|_| Tensor::empty(ctx, Shape::new(1, 1, 1, 1)));
-            Energies { e_lin: &stand_ins[0], trial: &stand_ins[1], state: &stand_ins[2] }
-        }
-    };
+    let [e_lin, trial, state] = energy_bindings.tensors();
     let stage = merge.unwrap_or(MergeStage { first: true, last: true });
     let flags = [merge.is_some(), stage.first, stage.last, energy.is_some(), uncertainty.is_some(), brightness.is_some()].map(|b| b.to_string());
     let sigma2 = format!("{:?}f", uncertainty.map_or(1.0, |u| u.sigma * u.sigma));
@@ -219,7 +210,7 @@ fn record_photometric_as(
         ("PIXEL2", "f32", pixel2.as_str()),
     ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true };
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true, energy: true };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
     rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t], [sw.div_ceil(16), sh.div_ceil(16), 1])
 }

@@ -77,7 +77,7 @@ pub fn record_reprojection(
     check_factor_shapes("reprojection", &expected, &checks)?;
     check_factor_shapes("reprojection", &expected, &out.shape_checks(n, nc as usize))?;
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("NM", nm)], typed: &[] };
-    let snippets = Snippets { warp: true, grid: false, decoded: &["i"], image_j: false };
+    let snippets = Snippets { warp: true, decoded: &["i"], ..Default::default() };
     let kernel = ctx.specialised_kernel("reprojection", "main", constants, || assemble(REPROJECTION_SRC, snippets))?;
     rec.dispatch(&kernel, &[p0_i, jac_i, code_i, matches, pair, out.rows, out.res, out.wts], [nm.div_ceil(64), 1, 1])
 }

@@ -1,8 +1,9 @@
-//! What the factor kernels share: the WGSL snippets they are assembled from (`assemble`: the
-//! decode sum, the sample grid and `wgsl/optim/warp.wgsl`), and from the last the warp of a pixel
-//! of keyframe i into keyframe j at a proximity, its derivative w.r.t. depth, the bilinear-interior
-//! test and the robust weight; and the same in plain Rust (f64) for the references. Also what every
-//! factor's host side shares: the per-pair constants ([`PairParams`]) and the sample grid.
+//! What the factor kernels share: the WGSL snippets they are assembled from (`assemble`: the decode
+//! sum, the sample grid, the energy rule and `wgsl/optim/warp.wgsl`), and from the last the warp of
+//! a pixel of keyframe i into keyframe j at a proximity, its derivative w.r.t. depth, the bilinear-
+//! interior test and the robust weight; and the same in plain Rust (f64) for the references. Also
+//! what every factor's host side shares: the per-pair constants ([`PairParams`]) and the sample
+//! grid.
 
 use crate::gpu::{GpuContext, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
@@ -11,6 +12,7 @@ use crate::{Error, Result};
 const WARP_SRC: &str = include_str!("../../wgsl/optim/warp.wgsl");
 const DECODE_SUM_SRC: &str = include_str!("../../wgsl/optim/decode_sum.wgsl");
 const IMAGE_J_SRC: &str = include_str!("../../wgsl/optim/image_j.wgsl");
+const ENERGY_SRC: &str = include_str!("../../wgsl/optim/energy.wgsl");
 pub(crate) const SAMPLE_GRID_SRC: &str = include_str!("../../wgsl/optim/sample_grid.wgsl");
 
 /// The WGSL snippets a kernel is assembled from, prepended in this order.
@@ -24,6 +26,8 @@ pub(crate) struct Snippets {
     pub decoded: &'static [&'static str],
     /// The bilinear sample of keyframe j's image level `img_j` (`image_j.wgsl`).
     pub image_j: bool,
+    /// DSO's energy rule, `accepted_energy` (`energy.wgsl`).
+    pub energy: bool,
 }
 
 /// A kernel's template: the snippets it uses, then the kernel (its constants come first, from
@@ -44,6 +48,10 @@ pub(crate) fn assemble(kernel: &str, snippets: Snippets) -> String {
     }
     if snippets.image_j {
         src += IMAGE_J_SRC;
+        src += "\n";
+    }
+    if snippets.energy {
+        src += ENERGY_SRC;
         src += "\n";
     }
     src += kernel;

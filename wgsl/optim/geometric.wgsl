@@ -14,8 +14,8 @@
 // or e_lin; -1 outside the set) to `trial`; when step control kept the last step (state[2] == 1)
 // the energies of that step, still in `trial`, first become e_lin.
 // Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row / column), KEEP_ENERGY (bool),
-// and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl and decode_sum.wgsl for
-// keyframes i and j.
+// and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl, decode_sum.wgsl for keyframes i
+// and j, and energy.wgsl (`accepted_energy`).
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
 
@@ -77,13 +77,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
     }
     if (KEEP_ENERGY) {
-        var lin = e_lin[s];
-        if (state[2] == 1.0) {
-            lin = trial[s];
-            e_lin[s] = lin;
-        }
-        let first = state[3] == 0.0;
-        if ((first && !valid) || (!first && lin < 0.0)) {
+        let lin = accepted_energy(s, valid);
+        if (lin < 0.0) {
             // Outside the level's set: no row, no energy.
             valid = false;
             si = 0.0;

@@ -31,8 +31,8 @@
 // term is the modelled image's, alpha grad I_j.
 // Host-prepended constants: H, W, NC (code size), STEP, SW, SH (samples per row / column), MERGE,
 // FIRST, FINAL, KEEP_ENERGY, UNCERTAINTY, BRIGHTNESS (bool), SIGMA2, PIXEL2 (f32), and warp.wgsl
-// (the uniform `pair`, the warp), sample_grid.wgsl, decode_sum.wgsl for keyframe i and image_j.wgsl
-// (`bilinear`).
+// (the uniform `pair`, the warp), sample_grid.wgsl, decode_sum.wgsl for keyframe i, image_j.wgsl
+// (`bilinear`) and energy.wgsl (`accepted_energy`).
 // Layouts: img_i, img_j [3, H, W] = (I, dI/du, dI/dv) from sobel.wgsl; p0_i, logb_i [H, W]; jac_i
 // [NC, H, W]; rows [SH * SW, NC]; res, wts [SH * SW]; brightness [2] = (alpha, beta).
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
@@ -92,13 +92,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         var sum_g = w * s * e;
         var sum_c = w * e * e;
         if (KEEP_ENERGY) {
-            var lin = e_lin[s_out];
-            if (state[2] == 1.0) {
-                lin = trial[s_out];
-                e_lin[s_out] = lin;
-            }
-            let first = state[3] == 0.0;
-            if ((first && !valid) || (!first && lin < 0.0)) {
+            let lin = accepted_energy(s_out, valid);
+            if (lin < 0.0) {
                 // Outside the level's set: no row, no energy.
                 sum_w = 0.0;
                 sum_g = 0.0;
