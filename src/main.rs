@@ -13,7 +13,7 @@ use codemapping::data::shards::ShardOptions;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
 use codemapping::gpu::GpuContext;
 use codemapping::net::{Network, Weights};
-use codemapping::optim::gauss_newton::{GaussNewtonOptions, DEFAULT_STOP_TOLERANCE, WINDOW_POINT_WEIGHT};
+use codemapping::optim::gauss_newton::{GaussNewtonOptions, DEFAULT_STOP_TOLERANCE};
 use codemapping::synth::SynthOptions;
 use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
 
@@ -378,8 +378,6 @@ fn eval(args: EvalArgs) -> Result<()> {
         }
         if !list.contains(&Factor::Points) {
             gn.point_weight = 0.0;
-        } else if gn.point_weight == 0.0 {
-            gn.point_weight = WINDOW_POINT_WEIGHT;
         }
     }
     if let Some(dir) = &previews {
