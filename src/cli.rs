@@ -186,7 +186,7 @@ pub struct EvalArgs {
     /// Keyframe stride of --multiview.
     #[arg(long, value_name = "K")]
     pub stride: Option<usize>,
-    /// Gauss-Newton iterations per level, fine to coarse.
+    /// Gauss-Newton iterations per level, fine to coarse (default 4,8,4).
     #[arg(long, value_name = "I0,I1,I2", value_delimiter = ',')]
     pub iterations: Option<Vec<u32>>,
     /// Level-0 photometric residuals every N pixels (1 to 16).
@@ -208,6 +208,10 @@ pub struct EvalArgs {
     /// Photometric weights without the uncertainty term (Huber and factor weight only).
     #[arg(long)]
     pub no_photometric_uncertainty: bool,
+    /// Weigh each geometric residual by its variance under both keyframes' depth uncertainty,
+    /// against proximity noise SIGMA [default: off].
+    #[arg(long, value_name = "SIGMA", allow_negative_numbers = true)]
+    pub geometric_uncertainty: Option<f32>,
     /// The photometric factor without its affine brightness per pair (fitted by default).
     #[arg(long)]
     pub no_photometric_brightness: bool,
@@ -342,4 +346,7 @@ pub struct BenchArgs {
     /// Level-0 photometric residuals every N pixels (1 to 16).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub photometric_step: u32,
+    /// The window's Gauss-Newton iterations per level, fine to coarse (default 4,8,4).
+    #[arg(long, value_name = "I0,I1,I2", value_delimiter = ',')]
+    pub iterations: Option<Vec<u32>>,
 }

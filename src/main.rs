@@ -110,7 +110,7 @@ fn check_positive(flag: &str, value: Option<f32>, what: &str) -> Result<()> {
 }
 
 fn bench_cmd(args: BenchArgs) -> Result<()> {
-    let BenchArgs { json, profile, weights: weights_path, runs, photometric_step } = args;
+    let BenchArgs { json, profile, weights: weights_path, runs, photometric_step, iterations } = args;
     let photometric_step = check_photometric_step(photometric_step)?;
     if runs == 0 {
         return Err(Error::invalid("--runs", "must be at least 1"));
@@ -120,8 +120,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let net = Network::new(&ctx, &weights)?;
     let t = bench::time_network(&ctx, &net, 3, runs)?;
     let profile_rows = if profile { bench::profile_network(&ctx, &net)? } else { None };
-    // DeepFactors' iteration counts, 15/8/4 coarse to fine (here fine to coarse).
-    let window_iterations = [4, 8, 15];
+    let window_iterations = iterations.unwrap_or(codemapping::optim::window::WINDOW_ITERATIONS.to_vec());
     let setting = bench::WindowSetting { photometric_step, stop_tolerance: Some(DEFAULT_STOP_TOLERANCE) };
     let every_iteration = bench::WindowSetting { stop_tolerance: None, ..setting };
     let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
@@ -310,7 +309,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, no_photometric_brightness, point_weight, point_huber, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, geometric_uncertainty, no_photometric_brightness, point_weight, point_huber, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -352,6 +351,9 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     if no_photometric_brightness {
         mv.gauss_newton.photometric_brightness = false;
+    }
+    if geometric_uncertainty.is_some() {
+        mv.gauss_newton.geometric_uncertainty = geometric_uncertainty;
     }
     if let Some(px) = photometric_misregistration {
         if !(px.is_finite() && px >= 0.0) {
@@ -424,6 +426,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         obj["photometric_uncertainty"] = serde_json::json!(mv.gauss_newton.photometric_uncertainty);
         obj["photometric_misregistration"] = serde_json::json!(mv.gauss_newton.photometric_misregistration);
         obj["photometric_brightness"] = serde_json::json!(mv.gauss_newton.photometric_brightness);
+        obj["geometric_uncertainty"] = serde_json::json!(mv.gauss_newton.geometric_uncertainty);
         obj["point_weight"] = serde_json::json!(mv.gauss_newton.point_weight);
         obj["point_huber"] = serde_json::json!(mv.gauss_newton.point_huber);
         obj["window_steps"] = serde_json::json!(report.window_steps);

@@ -130,12 +130,12 @@ fn eval_and_demo_on_real_orbslam3_keyframes() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// `bench --json` on the small fixture network: every figure is there, and the optimisation is
+/// `bench --json --iterations` on the small fixture network: every figure is there, and the optimisation is
 /// reported level by level (coarse first, as it runs), each with the dispatches it records.
 #[test]
 fn bench_reports_the_window_level_by_level() {
     let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/net_small.safetensors");
-    let (ok, out, err) = codemapping(&["bench", "--json", "--runs", "1", "--weights", weights], &[]);
+    let (ok, out, err) = codemapping(&["bench", "--json", "--runs", "1", "--weights", weights, "--iterations", "2,5,3"], &[]);
     assert!(ok, "{err}");
     let report: serde_json::Value = serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"));
     for key in [
@@ -153,6 +153,7 @@ fn bench_reports_the_window_level_by_level() {
     }
     let levels = report["optimise_levels"].as_array().unwrap_or_else(|| panic!("no optimise_levels: {report}"));
     let iterations = report["optimise_iterations"].as_array().unwrap();
+    assert_eq!(report["optimise_iterations"], serde_json::json!([2, 5, 3]), "--iterations not used");
     assert_eq!(levels.len(), iterations.len());
     for (k, l) in levels.iter().enumerate() {
         let level = iterations.len() - 1 - k;
@@ -163,7 +164,7 @@ fn bench_reports_the_window_level_by_level() {
         let systems = l["systems"].as_u64().unwrap_or_else(|| panic!("no systems: {l}"));
         assert!((2..=iterations[level].as_u64().unwrap() + 1).contains(&systems), "{l}");
     }
-    // More iterations, more dispatches: the levels run 15, 8 and 4 (coarse to fine).
+    // More iterations, more dispatches: the levels run 3, 5 and 2 (coarse to fine).
     let d: Vec<u64> = levels.iter().map(|l| l["dispatches"].as_u64().unwrap()).collect();
-    assert!(d[0] > d[1] && d[1] > d[2], "{d:?}");
+    assert!(d[1] > d[0] && d[0] > d[2], "{d:?}");
 }

@@ -1,5 +1,5 @@
 //! The sparse geometric factor's kernel against its f64 reference on fresh random inputs (outputs
-//! poisoned first), with and without DSO's energy rule, and the reference's two-code Jacobian
+//! poisoned first), with and without DSO's energy rule and the uncertainty term, and the reference's two-code Jacobian
 //! against central finite differences. Tolerance 1e-3 relative over samples valid in both (f32
 //! warps).
 
@@ -43,12 +43,16 @@ fn case(rng: &mut Rng, h: usize, w: usize, nc: usize) -> Case {
     }
 }
 
+/// With and without the uncertainty term (random log b of both keyframes, so that its weights
+/// range from near 1 to near 0).
 #[test]
 fn geometric_factor_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("geometric_factor_matches_reference");
-    for &(h, w, nc, step) in &[(48usize, 64usize, 32usize, 4usize), (23, 41, 5, 3)] {
+    for &(h, w, nc, step, with_uncertainty) in &[(48usize, 64usize, 32usize, 4usize, false), (23, 41, 5, 3, false), (48, 64, 32, 4, true), (23, 41, 5, 3, true)] {
         let c = case(&mut rng, h, w, nc);
+        let (log_b_i, log_b_j) = (rng.vec(h * w, -8.0, -2.0), rng.vec(h * w, -8.0, -2.0));
+        let sigma = 0.03;
         let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
         let samples = (sw * sh) as usize;
         let lvl = Shape::new(1, 1, h as u32, w as u32);
@@ -62,11 +66,21 @@ fn geometric_factor_matches_reference() {
         let res = poisoned(Shape::new(1, 1, 1, samples as u32));
         let wts = poisoned(Shape::new(1, 1, 1, samples as u32));
         let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j };
+        let (log_b_i_t, log_b_j_t) = (up(lvl, &log_b_i), up(lvl, &log_b_j));
+        let uncertainty = with_uncertainty.then_some(GeometricUncertainty { log_b_i: &log_b_i_t, log_b_j: &log_b_j_t, sigma });
         let mut rec = ctx.recorder("test");
-        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, None, uncertainty, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let (r_rows, r_res, r_wts) = geometric_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step);
+        let uncertainty_ref = with_uncertainty.then_some(GeometricUncertaintyRef { log_b_i: &log_b_i, log_b_j: &log_b_j, sigma });
+        let (r_rows, r_res, r_wts, _) = geometric_kept_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step, EnergyRef::Off, uncertainty_ref);
+        if with_uncertainty {
+            // The term must matter: weights well below the Huber weights without it, and not all alike.
+            let (_, _, plain) = geometric_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step);
+            let ratios: Vec<f32> = (0..samples).filter(|&s| plain[s] > 0.0).map(|s| r_wts[s] / plain[s]).collect();
+            let (lo, hi) = ratios.iter().fold((f32::MAX, 0.0f32), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+            assert!(lo < 0.2 && hi > 0.5, "uncertainty factors span {lo}..{hi}: the test needs both kinds");
+        }
         assert!(g_rows.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written");
         let both: Vec<usize> = (0..samples).filter(|&s| g_wts[s] > 0.0 && r_wts[s] > 0.0).collect();
         let differ = (0..samples).filter(|&s| (g_wts[s] > 0.0) != (r_wts[s] > 0.0)).count();
@@ -117,11 +131,11 @@ fn out_of_bounds_samples_keep_their_geometric_energy() {
         let (rows, res, wts) = (poisoned(Shape::new(1, 1, m as u32, 2 * nc as u32)), poisoned(plane), poisoned(plane));
         let mut rec = ctx.recorder("test");
         let energy = Energies { e_lin: &e_lin_t, trial: &trial_t, state: &state_t };
-        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, Some(energy), &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, Some(energy), None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
         rec.submit();
         let lin = if kept { &trial_prev } else { &e_lin };
         let state = if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin) };
-        let (r_rows, r_res, r_wts, r_trial) = geometric_kept_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step, state);
+        let (r_rows, r_res, r_wts, r_trial) = geometric_kept_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step, state, None);
         assert_close(&format!("accepted energies after the step (kept {kept})"), &e_lin_t.download(ctx).unwrap(), lin, 0.0);
         let (g_rows, g_res, g_wts, g_trial) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap(), trial_t.download(ctx).unwrap());
         assert!(g_rows.iter().chain(&g_res).chain(&g_wts).chain(&g_trial).all(|v| v.is_finite()), "every output written");
@@ -185,8 +199,19 @@ fn bad_step_is_an_error() {
     let inp = GeometricInputs { p0_i: &t, jac_i: &t, code_i: &t, p0_j: &t, jac_j: &t, code_j: &t };
     let out = FactorOutputs { rows: &t, res: &t, wts: &t };
     let mut rec = ctx.recorder("test");
-    let e = record_geometric(ctx, &mut rec, &inp, &t, 0, None, &out).unwrap_err().to_string();
+    let e = record_geometric(ctx, &mut rec, &inp, &t, 0, None, None, &out).unwrap_err().to_string();
     assert!(e.contains("geometric factor step") && e.contains("0 on a 8x8 level (1 to 8)"), "{e}");
-    let e = record_geometric(ctx, &mut rec, &inp, &t, 9, None, &out).unwrap_err().to_string();
+    let e = record_geometric(ctx, &mut rec, &inp, &t, 9, None, None, &out).unwrap_err().to_string();
     assert!(e.contains("geometric factor step") && e.contains("9 on a 8x8 level (1 to 8)"), "{e}");
+    // The uncertainty term's inputs.
+    let (jac, code) = (Tensor::empty(ctx, Shape::new(2, 1, 8, 8)), Tensor::empty(ctx, Shape::new(1, 2, 1, 1)));
+    let pair = Tensor::empty(ctx, Shape::new(1, 1, 1, 20));
+    let inp = GeometricInputs { p0_i: &t, jac_i: &jac, code_i: &code, p0_j: &t, jac_j: &jac, code_j: &code };
+    let (rows, plane) = (Tensor::empty(ctx, Shape::new(1, 1, 16, 4)), Tensor::empty(ctx, Shape::new(1, 1, 1, 16)));
+    let out = FactorOutputs { rows: &rows, res: &plane, wts: &plane };
+    let small = Tensor::empty(ctx, Shape::new(1, 1, 4, 4));
+    let e = record_geometric(ctx, &mut rec, &inp, &pair, 2, None, Some(GeometricUncertainty { log_b_i: &t, log_b_j: &small, sigma: 0.01 }), &out).unwrap_err().to_string();
+    assert!(e.contains("geometric factor uncertainty") && e.contains("log b of j"), "{e}");
+    let e = record_geometric(ctx, &mut rec, &inp, &pair, 2, None, Some(GeometricUncertainty { log_b_i: &t, log_b_j: &t, sigma: 0.0 }), &out).unwrap_err().to_string();
+    assert!(e.contains("geometric uncertainty sigma") && e.contains("must be finite and > 0"), "{e}");
 }

@@ -41,7 +41,7 @@ impl Default for MultiviewOptions {
             stride: 5,
             frames: None,
             recent: 8,
-            iterations: vec![4, 8, 15],
+            iterations: crate::optim::window::WINDOW_ITERATIONS.to_vec(),
             gauss_newton: GaussNewtonOptions::window(),
         }
     }

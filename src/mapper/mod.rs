@@ -117,7 +117,7 @@ impl MapperOptions {
             volume,
             queue_capacity: 2,
             gpu_keyframes: 16,
-            iterations: vec![4, 8, 15],
+            iterations: crate::optim::window::WINDOW_ITERATIONS.to_vec(),
             gauss_newton: GaussNewtonOptions::window(),
             max_fusion_depth: 4.0,
             mesh_min_weight: 0.5,

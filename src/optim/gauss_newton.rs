@@ -19,7 +19,7 @@ use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
 use super::brightness::record_brightness_fit;
-use super::geometric::{record_geometric, GeometricInputs};
+use super::geometric::{record_geometric, GeometricInputs, GeometricUncertainty};
 use super::points::record_points;
 use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
 use super::photometric::{record_photometric_merged, Energies, MergeStage, Uncertainty};
@@ -128,6 +128,10 @@ pub struct GaussNewtonOptions {
     pub geometric_step: Option<u32>,
     pub geometric_weight: f32,
     pub geometric_huber: f32,
+    /// The geometric weight's uncertainty term: the proximity noise against which each sample's
+    /// residual variance under both keyframes' depth uncertainty is weighed (`geometric.wgsl`'s
+    /// UNCERTAINTY; the keyframes need `log_b`). `None`: off.
+    pub geometric_uncertainty: Option<f32>,
     /// The reprojection factor (pairs with matches): weight (1 / variance in pixels^2; 0: not
     /// used, nothing recorded) and Huber threshold (pixels of this level).
     pub reprojection_weight: f32,
@@ -207,6 +211,7 @@ impl Default for GaussNewtonOptions {
             geometric_step: None,
             geometric_weight: 1.0,
             geometric_huber: 0.05,
+            geometric_uncertainty: None,
             reprojection_weight: 1.0,
             reprojection_huber: 2.0,
             point_weight: 0.0,
@@ -480,7 +485,12 @@ pub fn record_gauss_newton(
                 let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
                 let inp = GeometricInputs { p0_i: a.prox0, jac_i: a.jacobian, code_i: a.code, p0_j: b.prox0, jac_j: b.jacobian, code_j: b.code };
                 let energy = energies.get(n).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
-                record_geometric(ctx, rec, &inp, params, *grid_step, energy, &buffers.outputs())?;
+                let uncertainty = match (options.geometric_uncertainty, a.log_b, b.log_b) {
+                    (Some(sigma), Some(log_b_i), Some(log_b_j)) => Some(GeometricUncertainty { log_b_i, log_b_j, sigma }),
+                    (Some(_), _, _) => return Err(Error::invalid("geometric uncertainty", format!("pair ({}, {}) has a keyframe without log b", p.i, p.j))),
+                    (None, _, _) => None,
+                };
+                record_geometric(ctx, rec, &inp, params, *grid_step, energy, uncertainty, &buffers.outputs())?;
                 reduce_and_add(rec, buffers, p.i, p.j, a.code)?;
             }
         }

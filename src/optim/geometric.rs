@@ -4,7 +4,7 @@
 //! energy rule optional. With its plain-Rust references.
 
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
-use crate::Result;
+use crate::{Error, Result};
 
 pub use super::warp::{check_grid_step, sample_grid};
 use super::warp::{assemble, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
@@ -22,10 +22,30 @@ pub struct GeometricInputs<'a> {
     pub code_j: &'a Tensor,
 }
 
+/// The geometric weight's uncertainty term (`geometric.wgsl`'s UNCERTAINTY): both keyframes'
+/// `[1, 1, H, W]` log Laplace scales of their proximity at this level, and the proximity noise
+/// `sigma` they are weighed against.
+#[derive(Clone, Copy)]
+pub struct GeometricUncertainty<'a> {
+    pub log_b_i: &'a Tensor,
+    pub log_b_j: &'a Tensor,
+    pub sigma: f32,
+}
+
+/// [`GeometricUncertainty`] for the references: log b per pixel on the host.
+#[derive(Clone, Copy, Debug)]
+pub struct GeometricUncertaintyRef<'a> {
+    pub log_b_i: &'a [f32],
+    pub log_b_j: &'a [f32],
+    pub sigma: f32,
+}
+
 /// Records the geometric factor of the pair (`pair` from [`PairParams::upload`], T_ji and keyframe
 /// i's intrinsics; both keyframes share the level size) on a grid with spacing `step`. With
 /// `energy` ([`Energies`]), DSO's rule: a sample of the level's set that is not valid now keeps its
-/// energy at the accepted codes (see `geometric.wgsl`).
+/// energy at the accepted codes (see `geometric.wgsl`). With `uncertainty`, the weights also divide
+/// by the residual's variance under both keyframes' depth uncertainty.
+#[allow(clippy::too_many_arguments)]
 pub fn record_geometric(
     ctx: &GpuContext,
     rec: &mut Recorder,
@@ -33,6 +53,7 @@ pub fn record_geometric(
     pair: &Tensor,
     step: u32,
     energy: Option<Energies>,
+    uncertainty: Option<GeometricUncertainty>,
     out: &FactorOutputs,
 ) -> Result<()> {
     let (h, w) = (inp.p0_i.shape.h, inp.p0_i.shape.w);
@@ -50,13 +71,26 @@ pub fn record_geometric(
     let expected = format!("a {w}x{h} level, {nc} code values, {samples} samples");
     check_factor_shapes("geometric", &expected, &checks)?;
     check_factor_shapes("geometric", &expected, &out.shape_checks(samples, 2 * nc as usize))?;
+    if let Some(GeometricUncertainty { log_b_i, log_b_j, sigma }) = uncertainty {
+        if let Some((which, t)) = [("i", log_b_i), ("j", log_b_j)].into_iter().find(|(_, t)| t.shape.numel() != (h * w) as usize) {
+            return Err(Error::invalid("geometric factor uncertainty", format!("log b of {which} has shape {}, expected [1, 1, {h}, {w}] like the level", t.shape)));
+        }
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(Error::invalid("geometric uncertainty sigma", format!("{sigma} must be finite and > 0")));
+        }
+    }
     let energy_bindings = EnergyBindings::new(ctx, "geometric", samples, energy)?;
     let [e_lin, trial, state] = energy_bindings.tensors();
-    let keep = energy.is_some().to_string();
-    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &[("KEEP_ENERGY", "bool", &keep)] };
+    // Without the uncertainty term its bindings are unread: a one-value stand-in.
+    let no_log_b = Tensor::empty(ctx, Shape::new(1, 1, 1, 1));
+    let (log_b_i, log_b_j) = uncertainty.map_or((&no_log_b, &no_log_b), |u| (u.log_b_i, u.log_b_j));
+    let (keep, with_uncertainty) = (energy.is_some().to_string(), uncertainty.is_some().to_string());
+    let sigma2 = format!("{:?}f", uncertainty.map_or(1.0, |u| u.sigma * u.sigma));
+    let typed = [("KEEP_ENERGY", "bool", keep.as_str()), ("UNCERTAINTY", "bool", with_uncertainty.as_str()), ("SIGMA2", "f32", sigma2.as_str())];
+    let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], image_j: false, energy: true };
     let kernel = ctx.specialised_kernel("geometric", "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
-    let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts, e_lin, trial, state];
+    let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b_i, log_b_j];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])
 }
 
@@ -75,12 +109,12 @@ pub fn geometric_ref(
     w: usize,
     step: usize,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let (rows, res, wts, _) = geometric_kept_ref(p0_i, jac_i, code_i, p0_j, jac_j, code_j, pair, h, w, step, EnergyRef::Off);
+    let (rows, res, wts, _) = geometric_kept_ref(p0_i, jac_i, code_i, p0_j, jac_j, code_j, pair, h, w, step, EnergyRef::Off, None);
     (rows, res, wts)
 }
 
-/// Plain-Rust reference of [`record_geometric`] with the energy rule in state `energy`:
-/// `(rows, res, wts, trial)`, `trial` empty where the rule is off.
+/// Plain-Rust reference of [`record_geometric`] with the energy rule in state `energy` and the
+/// uncertainty term when given: `(rows, res, wts, trial)`, `trial` empty where the rule is off.
 #[allow(clippy::too_many_arguments)]
 pub fn geometric_kept_ref(
     p0_i: &[f32],
@@ -94,6 +128,7 @@ pub fn geometric_kept_ref(
     w: usize,
     step: usize,
     energy: EnergyRef,
+    uncertainty: Option<GeometricUncertaintyRef>,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
     let nc = code_i.len();
     let hw = h * w;
@@ -143,7 +178,15 @@ pub fn geometric_kept_ref(
             rows[s * 2 * nc + nc + k] = -jj as f32;
         }
         res[s] = r as f32;
-        wts[s] = robust_weight_ref(pair, r.abs());
+        let mut wt = robust_weight_ref(pair, r.abs()) as f64;
+        if let Some(GeometricUncertaintyRef { log_b_i, log_b_j, sigma }) = uncertainty {
+            let bi = (log_b_i[pix] as f64).exp();
+            let b = |i: usize| (log_b_j[i] as f64).exp();
+            let bj = (b(i00) * (1.0 - fu) + b(i00 + 1) * fu) * (1.0 - fv) + (b(i00 + w) * (1.0 - fu) + b(i00 + w + 1) * fu) * fv;
+            let s2 = (sigma as f64).powi(2);
+            wt *= s2 / (s2 + 2.0 * (si * bi).powi(2) + 2.0 * bj * bj);
+        }
+        wts[s] = wt as f32;
         if !trial.is_empty() {
             trial[s] = (wts[s] as f64 * r * r) as f32;
         }

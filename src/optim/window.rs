@@ -204,10 +204,17 @@ pub fn record_optimise_level(
     record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)
 }
 
+/// The window's Gauss-Newton iterations per level, fine to coarse: the mapper's, `eval
+/// --multiview`'s and `bench`'s default. DeepFactors used 15/8/4 coarse to fine. An iteration
+/// recorded costs its dispatches' submission even after the stop rule has closed them, and with
+/// the stop rule no window measured used more than 4 at level 2 (weights_tools/MODEL_CARD.md,
+/// "Session 16": the same depth to the last digit with 4 as with 15).
+pub const WINDOW_ITERATIONS: [u32; 3] = [4, 8, 4];
+
 /// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton
-/// iterations at level l, run from the coarsest level to level 0 (DeepFactors used 15/8/4, coarse
-/// to fine: `iterations = [4, 8, 15]` for levels 0, 1, 2). `matches[p]`: keypoint matches of pair p
-/// of `pairs` (level-0 pixels), if any. Returns the levels' step-control summaries, coarse to fine.
+/// iterations at level l, run from the coarsest level to level 0 ([`WINDOW_ITERATIONS`] by
+/// default). `matches[p]`: keypoint matches of pair p of `pairs` (level-0 pixels), if any. Returns
+/// the levels' step-control summaries, coarse to fine.
 pub fn record_optimise_window(
     ctx: &GpuContext,
     rec: &mut Recorder,

@@ -13,8 +13,13 @@
 // the set gets r = 0, w = 0 even where it is valid now. Every sample writes its energy now (w r^2,
 // or e_lin; -1 outside the set) to `trial`; when step control kept the last step (state[2] == 1)
 // the energies of that step, still in `trial`, first become e_lin.
-// Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row / column), KEEP_ENERGY (bool),
-// and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl, decode_sum.wgsl for keyframes i
+// UNCERTAINTY: the weight also divides by the residual's variance under the network's depth
+// uncertainty, relative to a proximity noise SIGMA2: w *= SIGMA2 / (SIGMA2 + 2 (si b_i)^2 + 2 b_j^2),
+// with si = dr/dp_i, b_i = exp(logb_i) at x and b_j = exp(logb_j) bilinear at x' (Laplace scales of
+// the two proximities, variance 2 b^2 each). The codes cannot explain either map's own error there,
+// so where the network is unsure (depth edges, far surfaces) the factor asks less agreement.
+// Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row / column), KEEP_ENERGY,
+// UNCERTAINTY (bool), SIGMA2 (f32), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl, decode_sum.wgsl for keyframes i
 // and j, and energy.wgsl (`accepted_energy`).
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
@@ -32,6 +37,8 @@
 @group(0) @binding(10) var<storage, read_write> e_lin: array<f32>;
 @group(0) @binding(11) var<storage, read_write> trial: array<f32>;
 @group(0) @binding(12) var<storage, read> state: array<f32>;
+@group(0) @binding(13) var<storage, read> logb_i: array<f32>;
+@group(0) @binding(14) var<storage, read> logb_j: array<f32>;
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -74,6 +81,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             si = dr_dd * (-a / (p * p));
             sj = -1.0;
             w = robust_weight(abs(r));
+            if (UNCERTAINTY) {
+                let bi = exp(logb_i[pix]);
+                let bj = mix(mix(exp(logb_j[i00]), exp(logb_j[i00 + 1u]), fu), mix(exp(logb_j[i00 + W]), exp(logb_j[i00 + W + 1u]), fu), fv);
+                w *= SIGMA2 / (SIGMA2 + 2.0 * (si * bi) * (si * bi) + 2.0 * bj * bj);
+            }
         }
     }
     if (KEEP_ENERGY) {
