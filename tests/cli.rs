@@ -130,8 +130,9 @@ fn eval_and_demo_on_real_orbslam3_keyframes() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// `bench --json --iterations` on the small fixture network: every figure is there, and the optimisation is
-/// reported level by level (coarse first, as it runs), each with the dispatches it records.
+/// `bench --json --iterations` on the small fixture network: every figure is there, and the
+/// optimisation is reported level by level (coarse first, as it runs), each with the dispatches
+/// it records.
 #[test]
 fn bench_reports_the_window_level_by_level() {
     let weights = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/net_small.safetensors");

@@ -1,7 +1,7 @@
 //! The sparse geometric factor's kernel against its f64 reference on fresh random inputs (outputs
-//! poisoned first), with and without DSO's energy rule and the uncertainty term, and the reference's two-code Jacobian
-//! against central finite differences. Tolerance 1e-3 relative over samples valid in both (f32
-//! warps).
+//! poisoned first), with and without DSO's energy rule and the uncertainty term, and the
+//! reference's two-code Jacobian against central finite differences. Tolerance 1e-3 relative over
+//! samples valid in both (f32 warps).
 
 mod common;
 
@@ -214,4 +214,32 @@ fn bad_step_is_an_error() {
     assert!(e.contains("geometric factor uncertainty") && e.contains("log b of j"), "{e}");
     let e = record_geometric(ctx, &mut rec, &inp, &pair, 2, None, Some(GeometricUncertainty { log_b_i: &t, log_b_j: &t, sigma: 0.0 }), &out).unwrap_err().to_string();
     assert!(e.contains("geometric uncertainty sigma") && e.contains("must be finite and > 0"), "{e}");
+}
+
+/// A window asked for an uncertainty term whose keyframes carry no log b is an error naming the
+/// term, not a window weighed without it.
+#[test]
+fn uncertainty_terms_without_log_b_are_errors() {
+    use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
+    let ctx = ctx();
+    let (h, w, nc) = (16u32, 16u32, 2u32);
+    let k = Intrinsics::new(16.0, 16.0, 7.5, 7.5, w, h).unwrap();
+    let pose = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
+    let other = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(0.1, 0.0, 0.0)).unwrap();
+    let img = Tensor::empty(ctx, Shape::new(1, 3, h, w));
+    let p0 = Tensor::empty(ctx, Shape::new(1, 1, h, w));
+    let jac = Tensor::empty(ctx, Shape::new(nc, 1, h, w));
+    let (code_i, code_j) = (Tensor::empty(ctx, Shape::new(1, nc, 1, 1)), Tensor::empty(ctx, Shape::new(1, nc, 1, 1)));
+    let window = [
+        KeyframeLevel { pose, intrinsics: k, image: &img, prox0: &p0, jacobian: &jac, code: &code_i, log_b: None, keypoints: None },
+        KeyframeLevel { pose: other, intrinsics: k, image: &img, prox0: &p0, jacobian: &jac, code: &code_j, log_b: None, keypoints: None },
+    ];
+    let pairs = [WindowPair { i: 0, j: 1, matches: None }];
+    let geometric = GaussNewtonOptions { geometric_step: Some(4), geometric_uncertainty: Some(0.01), photometric_weight: 0.0, ..Default::default() };
+    let photometric = GaussNewtonOptions { photometric_uncertainty: Some(0.02), ..Default::default() };
+    for (options, want) in [(geometric, "geometric uncertainty"), (photometric, "photometric uncertainty")] {
+        let mut rec = ctx.recorder("test");
+        let e = record_gauss_newton(ctx, &mut rec, &window, &pairs, &options).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains(want) && e.contains("log b"), "{want}: {e:?}");
+    }
 }

@@ -14,13 +14,14 @@
 // or e_lin; -1 outside the set) to `trial`; when step control kept the last step (state[2] == 1)
 // the energies of that step, still in `trial`, first become e_lin.
 // UNCERTAINTY: the weight also divides by the residual's variance under the network's depth
-// uncertainty, relative to a proximity noise SIGMA2: w *= SIGMA2 / (SIGMA2 + 2 (si b_i)^2 + 2 b_j^2),
+// uncertainty, relative to a proximity noise SIGMA2:
+//   w *= SIGMA2 / (SIGMA2 + 2 (si b_i)^2 + 2 b_j^2),
 // with si = dr/dp_i, b_i = exp(logb_i) at x and b_j = exp(logb_j) bilinear at x' (Laplace scales of
 // the two proximities, variance 2 b^2 each). The codes cannot explain either map's own error there,
 // so where the network is unsure (depth edges, far surfaces) the factor asks less agreement.
 // Host-prepended constants: H, W, NC, STEP, SW, SH (samples per row / column), KEEP_ENERGY,
-// UNCERTAINTY (bool), SIGMA2 (f32), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl, decode_sum.wgsl for keyframes i
-// and j, and energy.wgsl (`accepted_energy`).
+// UNCERTAINTY (bool), SIGMA2 (f32), and warp.wgsl (the uniform `pair`, the warp), sample_grid.wgsl,
+// decode_sum.wgsl for keyframes i and j, and energy.wgsl (`accepted_energy`).
 // dispatch (ceil(SW / 16), ceil(SH / 16), 1).
 
 
