@@ -379,7 +379,16 @@ pub fn record_gauss_newton(
             } else {
                 Vec::new()
             };
-            Some((step, params, energies, FactorBuffers::new(ctx, sw * sh, 2 * nc, rows_per_partial)))
+            // Each pair's uncertainty term, the same in every pass.
+            let uncertainties: Vec<Option<GeometricUncertainty>> = pairs
+                .iter()
+                .map(|p| match (options.geometric_uncertainty, keyframes[p.i].log_b, keyframes[p.j].log_b) {
+                    (Some(sigma), Some(log_b_i), Some(log_b_j)) => Ok(Some(GeometricUncertainty { log_b_i, log_b_j, sigma })),
+                    (Some(_), _, _) => Err(Error::invalid("geometric uncertainty", format!("pair ({}, {}) has a keyframe without log b", p.i, p.j))),
+                    (None, _, _) => Ok(None),
+                })
+                .collect::<Result<_>>()?;
+            Some((step, params, energies, uncertainties, FactorBuffers::new(ctx, sw * sh, 2 * nc, rows_per_partial)))
         }
         None => None,
     };
@@ -480,17 +489,12 @@ pub fn record_gauss_newton(
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;
             add_block(rec, f, *i, *i, a.code)?;
         }
-        if let Some((grid_step, params, energies, buffers)) = &geometric {
+        if let Some((grid_step, params, energies, uncertainties, buffers)) = &geometric {
             for (n, (p, params)) in pairs.iter().zip(params).enumerate() {
                 let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
                 let inp = GeometricInputs { p0_i: a.prox0, jac_i: a.jacobian, code_i: a.code, p0_j: b.prox0, jac_j: b.jacobian, code_j: b.code };
                 let energy = energies.get(n).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
-                let uncertainty = match (options.geometric_uncertainty, a.log_b, b.log_b) {
-                    (Some(sigma), Some(log_b_i), Some(log_b_j)) => Some(GeometricUncertainty { log_b_i, log_b_j, sigma }),
-                    (Some(_), _, _) => return Err(Error::invalid("geometric uncertainty", format!("pair ({}, {}) has a keyframe without log b", p.i, p.j))),
-                    (None, _, _) => None,
-                };
-                record_geometric(ctx, rec, &inp, params, *grid_step, energy, uncertainty, &buffers.outputs())?;
+                record_geometric(ctx, rec, &inp, params, *grid_step, energy, uncertainties[n], &buffers.outputs())?;
                 reduce_and_add(rec, buffers, p.i, p.j, a.code)?;
             }
         }

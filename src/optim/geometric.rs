@@ -82,8 +82,14 @@ pub fn record_geometric(
     let energy_bindings = EnergyBindings::new(ctx, "geometric", samples, energy)?;
     let [e_lin, trial, state] = energy_bindings.tensors();
     // Without the uncertainty term its bindings are unread: a one-value stand-in.
-    let no_log_b = Tensor::empty(ctx, Shape::new(1, 1, 1, 1));
-    let (log_b_i, log_b_j) = uncertainty.map_or((&no_log_b, &no_log_b), |u| (u.log_b_i, u.log_b_j));
+    let no_log_b;
+    let (log_b_i, log_b_j) = match uncertainty {
+        Some(u) => (u.log_b_i, u.log_b_j),
+        None => {
+            no_log_b = Tensor::empty(ctx, Shape::new(1, 1, 1, 1));
+            (&no_log_b, &no_log_b)
+        }
+    };
     let (keep, with_uncertainty) = (energy.is_some().to_string(), uncertainty.is_some().to_string());
     let sigma2 = format!("{:?}f", uncertainty.map_or(1.0, |u| u.sigma * u.sigma));
     let typed = [("KEEP_ENERGY", "bool", keep.as_str()), ("UNCERTAINTY", "bool", with_uncertainty.as_str()), ("SIGMA2", "f32", sigma2.as_str())];
