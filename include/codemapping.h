@@ -104,7 +104,9 @@ cm_status cm_extract_mesh(cm_mapper *m, float *positions, float *normals, size_t
  * keyframes' fused intensity; cm_extract_mesh does not return them). */
 cm_status cm_write_mesh_ply(cm_mapper *m, const char *path, size_t *num_vertices, size_t *num_triangles);
 
-/* Drains the queue, stops the worker and frees the mapper (NULL is a no-op). */
+/* Drains the queue, stops the worker and frees the mapper (NULL is a no-op). Call it before the
+ * process exits: a mapper still alive then has a worker thread and a Vulkan device running while
+ * the process's static destructors (the driver's among them) run. */
 void cm_mapper_destroy(cm_mapper *m);
 
 /* Hands the library's log messages (its refinement choice, coalesced windows, device rebuilds, a

@@ -12,6 +12,7 @@
 use std::collections::HashMap;
 use std::ffi::{CStr, CString};
 use std::path::{Path, PathBuf};
+use std::cell::Cell;
 use std::sync::OnceLock;
 
 use codemapping::data::dataset::read_camera_file;
@@ -22,7 +23,7 @@ use codemapping::ffi::*;
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose, ROTATION_TOLERANCE};
 use codemapping::net::{Weights, EMBEDDED_WEIGHTS};
 use proptest::prelude::*;
-use proptest::test_runner::{Config, FileFailurePersistence};
+use proptest::test_runner::{Config, FileFailurePersistence, TestCaseError, TestRunner};
 use safetensors::tensor::TensorView;
 use safetensors::SafeTensors;
 
@@ -419,23 +420,14 @@ proptest! {
 // ---------------------------------------------------------------------------------------------
 // The C ABI
 
-/// Submissions the C ABI accepted (printed by the mesh test: the valid path was reached).
-static C_ACCEPTED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-
-struct Handle(*mut CmMapper);
-// SAFETY: the handle is used by one test at a time (behind the mutex).
-unsafe impl Send for Handle {}
-
-fn c_mapper() -> &'static std::sync::Mutex<Handle> {
-    static M: OnceLock<std::sync::Mutex<Handle>> = OnceLock::new();
-    M.get_or_init(|| {
-        std::env::set_var("XDG_RUNTIME_DIR", "/tmp");
-        let path = CString::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors").to_str().unwrap()).unwrap();
-        let opts = CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.1, truncation_voxels: 3.0, queue_capacity: 1, max_blocks: 256, retained_keyframes: 0, refinement: 0 };
-        let mut m = std::ptr::null_mut();
-        assert_eq!(unsafe { cm_mapper_create(path.as_ptr(), &opts, &mut m) }, CmStatus::Ok);
-        std::sync::Mutex::new(Handle(m))
-    })
+/// A mapper for the C ABI cases, on the small test network.
+fn c_mapper() -> *mut CmMapper {
+    std::env::set_var("XDG_RUNTIME_DIR", "/tmp");
+    let path = CString::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors").to_str().unwrap()).unwrap();
+    let opts = CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.1, truncation_voxels: 3.0, queue_capacity: 1, max_blocks: 256, retained_keyframes: 0, refinement: 0 };
+    let mut m = std::ptr::null_mut();
+    assert_eq!(unsafe { cm_mapper_create(path.as_ptr(), &opts, &mut m) }, CmStatus::Ok);
+    m
 }
 
 /// A C keyframe whose every pointer is NULL or points at a buffer of at least the stated length.
@@ -489,91 +481,104 @@ fn c_input() -> impl Strategy<Value = CInput> {
         })
 }
 
-proptest! {
-    #![proptest_config(config())]
+/// Arguments of one C call sequence: keyframes, a window and its length, a depth query's id and
+/// capacity, and which output pointers are NULL.
+type CAbiCase = (Vec<CInput>, Option<Vec<u64>>, usize, u64, usize, [bool; 4]);
 
-    #[test]
-    fn c_abi_random_arguments(inputs in prop::collection::vec(c_input(), 0..3), window in prop::option::weighted(0.9, prop::collection::vec(0u64..64, 0..10)), window_len in 0usize..11, depth_id in 0u64..64, capacity in 0usize..4000, null_outputs in any::<[bool; 4]>()) {
-        let guard = c_mapper().lock().unwrap_or_else(|p| p.into_inner());
-        let m = guard.0;
-        let obs: Vec<Vec<CmObservation>> = inputs
-            .iter()
-            .map(|i| {
-                // Most pixels land in the image (when the values are in [-1, 1]) and most depths
-                // are positive, so that valid keyframes reach the mapper too.
-                let (w, h) = (i.width as f32, i.height as f32);
-                i.observations.iter().flatten().map(|&(u, v, d, e, l)| CmObservation { u: (u.clamp(-2.0, 2.0) + 1.0) * 0.5 * (w - 1.0), v: (v.clamp(-2.0, 2.0) + 1.0) * 0.5 * (h - 1.0), depth_z: d.abs() + if l % 3 == 0 { 0.0 } else { 1.0 }, reprojection_error_px: e.abs(), landmark_id: l }).collect()
-            })
-            .collect();
-        let cov: Vec<(Vec<u64>, Vec<u32>)> = inputs.iter().map(|i| i.covisible.iter().flatten().copied().unzip()).collect();
-        let kfs: Vec<CmKeyframe> = inputs
-            .iter()
-            .zip(&obs)
-            .zip(&cov)
-            .map(|((i, o), (cid, cw))| CmKeyframe {
-                id: i.id,
-                fx: 20.0 + i.values[1].abs(),
-                fy: if i.values[2] > 0.0 || i.consistent { 20.0 } else { i.values[2] },
-                timestamp: if i.consistent { 0.0 } else { i.values[0] },
-                cx: if i.consistent { 1.0 } else { i.values[3] + 5.0 },
-                cy: if i.consistent { 1.0 } else { i.values[4] + 4.0 },
-                width: i.width,
-                height: i.height,
-                t_wc: i.t_wc,
-                gray: i.gray.as_ref().map_or(std::ptr::null(), |g| g.as_ptr()),
-                gray_len: i.gray_len,
-                observations: if i.observations.is_some() { o.as_ptr() } else { std::ptr::null() },
-                num_observations: i.num_observations,
-                covisible_ids: if i.covisible.is_some() { cid.as_ptr() } else { std::ptr::null() },
-                covisible_weights: if i.covisible.is_some() { cw.as_ptr() } else { std::ptr::null() },
-                num_covisible: if i.covisible.is_some() { cid.len() } else { 0 },
-            })
-            .collect();
-        // Often a window of the new keyframes themselves, which the mapper may accept.
-        let window = match (inputs.first(), window_len % 2) {
-            (Some(first), 0) if first.consistent => Some(inputs.iter().map(|i| i.id).collect()),
-            _ => window,
-        };
-        let window_len = window.as_ref().map_or(window_len, |w| if window_len % 2 == 0 { w.len() } else { window_len.min(w.len()) });
-        let mut coalesced = 0u32;
-        let s = unsafe {
-            cm_submit_window(m, if kfs.is_empty() { std::ptr::null() } else { kfs.as_ptr() }, kfs.len(), window.as_ref().map_or(std::ptr::null(), |w| w.as_ptr()), window_len, if null_outputs[0] { std::ptr::null_mut() } else { &mut coalesced })
-        };
-        let message = unsafe { CStr::from_ptr(cm_last_error()) }.to_string_lossy().into_owned();
-        prop_assert_ne!(s, CmStatus::ErrPanic, "{}", message);
-        prop_assert!(s == CmStatus::Ok || !message.is_empty(), "{:?} without a message", s);
-        if std::env::var("CODEMAPPING_FUZZ_VERBOSE").is_ok() {
-            eprintln!("cm_submit_window: {s:?} {message}");
-        }
-        if s == CmStatus::Ok {
-            C_ACCEPTED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        }
+fn c_abi_case() -> impl Strategy<Value = CAbiCase> {
+    (prop::collection::vec(c_input(), 0..3), prop::option::weighted(0.9, prop::collection::vec(0u64..64, 0..10)), 0usize..11, 0u64..64, 0usize..4000, any::<[bool; 4]>())
+}
 
-        let mut depth = vec![0f32; capacity];
-        let mut uncertainty = vec![0f32; capacity];
-        let (mut w, mut h, mut r) = (0u32, 0u32, 0u32);
-        let s = unsafe {
-            cm_get_depth(m, depth_id, if null_outputs[1] { std::ptr::null_mut() } else { depth.as_mut_ptr() }, if null_outputs[2] { std::ptr::null_mut() } else { uncertainty.as_mut_ptr() }, capacity, &mut w, &mut h, if null_outputs[3] { std::ptr::null_mut() } else { &mut r })
-        };
-        prop_assert_ne!(s, CmStatus::ErrPanic);
-        if s == CmStatus::Ok {
-            prop_assert!(depth[..(w * h) as usize].iter().all(|d| d.is_finite() && *d >= 0.0));
-        }
+/// `cm_submit_window` with the case's keyframes and window, then `cm_get_depth`: never a panic,
+/// never an error without a message, only finite depth.
+fn c_abi_calls(m: *mut CmMapper, (inputs, window, window_len, depth_id, capacity, null_outputs): CAbiCase, accepted: &Cell<u64>) -> Result<(), TestCaseError> {
+    let obs: Vec<Vec<CmObservation>> = inputs
+        .iter()
+        .map(|i| {
+            // Most pixels land in the image (when the values are in [-1, 1]) and most depths
+            // are positive, so that valid keyframes reach the mapper too.
+            let (w, h) = (i.width as f32, i.height as f32);
+            i.observations.iter().flatten().map(|&(u, v, d, e, l)| CmObservation { u: (u.clamp(-2.0, 2.0) + 1.0) * 0.5 * (w - 1.0), v: (v.clamp(-2.0, 2.0) + 1.0) * 0.5 * (h - 1.0), depth_z: d.abs() + if l % 3 == 0 { 0.0 } else { 1.0 }, reprojection_error_px: e.abs(), landmark_id: l }).collect()
+        })
+        .collect();
+    let cov: Vec<(Vec<u64>, Vec<u32>)> = inputs.iter().map(|i| i.covisible.iter().flatten().copied().unzip()).collect();
+    let kfs: Vec<CmKeyframe> = inputs
+        .iter()
+        .zip(&obs)
+        .zip(&cov)
+        .map(|((i, o), (cid, cw))| CmKeyframe {
+            id: i.id,
+            fx: 20.0 + i.values[1].abs(),
+            fy: if i.values[2] > 0.0 || i.consistent { 20.0 } else { i.values[2] },
+            timestamp: if i.consistent { 0.0 } else { i.values[0] },
+            cx: if i.consistent { 1.0 } else { i.values[3] + 5.0 },
+            cy: if i.consistent { 1.0 } else { i.values[4] + 4.0 },
+            width: i.width,
+            height: i.height,
+            t_wc: i.t_wc,
+            gray: i.gray.as_ref().map_or(std::ptr::null(), |g| g.as_ptr()),
+            gray_len: i.gray_len,
+            observations: if i.observations.is_some() { o.as_ptr() } else { std::ptr::null() },
+            num_observations: i.num_observations,
+            covisible_ids: if i.covisible.is_some() { cid.as_ptr() } else { std::ptr::null() },
+            covisible_weights: if i.covisible.is_some() { cw.as_ptr() } else { std::ptr::null() },
+            num_covisible: if i.covisible.is_some() { cid.len() } else { 0 },
+        })
+        .collect();
+    // Often a window of the new keyframes themselves, which the mapper may accept.
+    let window = match (inputs.first(), window_len % 2) {
+        (Some(first), 0) if first.consistent => Some(inputs.iter().map(|i| i.id).collect()),
+        _ => window,
+    };
+    let window_len = window.as_ref().map_or(window_len, |w| if window_len % 2 == 0 { w.len() } else { window_len.min(w.len()) });
+    let mut coalesced = 0u32;
+    let s = unsafe {
+        cm_submit_window(m, if kfs.is_empty() { std::ptr::null() } else { kfs.as_ptr() }, kfs.len(), window.as_ref().map_or(std::ptr::null(), |w| w.as_ptr()), window_len, if null_outputs[0] { std::ptr::null_mut() } else { &mut coalesced })
+    };
+    let message = unsafe { CStr::from_ptr(cm_last_error()) }.to_string_lossy().into_owned();
+    prop_assert_ne!(s, CmStatus::ErrPanic, "{}", message);
+    prop_assert!(s == CmStatus::Ok || !message.is_empty(), "{:?} without a message", s);
+    if std::env::var("CODEMAPPING_FUZZ_VERBOSE").is_ok() {
+        eprintln!("cm_submit_window: {s:?} {message}");
     }
+    if s == CmStatus::Ok {
+        accepted.set(accepted.get() + 1);
+    }
+
+    let mut depth = vec![0f32; capacity];
+    let mut uncertainty = vec![0f32; capacity];
+    let (mut w, mut h, mut r) = (0u32, 0u32, 0u32);
+    let s = unsafe {
+        cm_get_depth(m, depth_id, if null_outputs[1] { std::ptr::null_mut() } else { depth.as_mut_ptr() }, if null_outputs[2] { std::ptr::null_mut() } else { uncertainty.as_mut_ptr() }, capacity, &mut w, &mut h, if null_outputs[3] { std::ptr::null_mut() } else { &mut r })
+    };
+    prop_assert_ne!(s, CmStatus::ErrPanic);
+    if s == CmStatus::Ok {
+        prop_assert!(depth[..(w * h) as usize].iter().all(|d| d.is_finite() && *d >= 0.0));
+    }
+    Ok(())
 }
 
 #[test]
-fn c_abi_random_then_mesh() {
-    // Whatever the random calls above left in the mapper: a mesh with the two-call protocol.
-    let guard = c_mapper().lock().unwrap_or_else(|p| p.into_inner());
+fn c_abi_random_arguments_then_mesh() {
+    // Random calls, then a mesh of whatever they left (the two-call protocol), then the mapper is
+    // destroyed: its worker and its Vulkan device end before the process does.
+    let m = c_mapper();
+    let accepted = Cell::new(0u64);
+    let calls = TestRunner::new(config()).run(&c_abi_case(), |case| c_abi_calls(m, case, &accepted));
     let (mut nv, mut nt) = (0usize, 0usize);
-    unsafe {
-        assert_ne!(cm_flush(guard.0), CmStatus::ErrPanic);
-        let s = cm_extract_mesh(guard.0, std::ptr::null_mut(), std::ptr::null_mut(), 0, std::ptr::null_mut(), 0, &mut nv, &mut nt);
-        assert!(s == CmStatus::Ok || s == CmStatus::ErrBufferTooSmall, "{s:?}");
+    let mesh = unsafe {
+        let flushed = cm_flush(m);
+        let sized = cm_extract_mesh(m, std::ptr::null_mut(), std::ptr::null_mut(), 0, std::ptr::null_mut(), 0, &mut nv, &mut nt);
         let (mut p, mut n, mut t) = (vec![0f32; 3 * nv], vec![0f32; 3 * nv], vec![0u32; 3 * nt]);
-        assert_eq!(cm_extract_mesh(guard.0, p.as_mut_ptr(), n.as_mut_ptr(), nv, t.as_mut_ptr(), nt, &mut nv, &mut nt), CmStatus::Ok);
-        assert!(t.iter().all(|&i| (i as usize) < nv));
-    }
-    eprintln!("C ABI: {} random submissions accepted so far; mesh of {nv} vertices", C_ACCEPTED.load(std::sync::atomic::Ordering::Relaxed));
+        let filled = cm_extract_mesh(m, p.as_mut_ptr(), n.as_mut_ptr(), nv, t.as_mut_ptr(), nt, &mut nv, &mut nt);
+        (flushed, sized, filled, t.iter().all(|&i| (i as usize) < nv))
+    };
+    unsafe { cm_mapper_destroy(m) };
+    calls.unwrap();
+    let (flushed, sized, filled, indices_in_range) = mesh;
+    assert_ne!(flushed, CmStatus::ErrPanic);
+    assert!(sized == CmStatus::Ok || sized == CmStatus::ErrBufferTooSmall, "{sized:?}");
+    assert_eq!(filled, CmStatus::Ok);
+    assert!(indices_in_range);
+    eprintln!("C ABI: {} random submissions accepted; mesh of {nv} vertices", accepted.get());
 }
