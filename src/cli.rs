@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand, ValueEnum};
 use codemapping::data::shards::ShardOptions;
 use codemapping::data::{DatasetKind, NoiseMode};
 use codemapping::demo as demo_lib;
+use codemapping::keyframe::fill::InputFill;
 use codemapping::mapper::Refinement;
 use codemapping::synth::SynthOptions;
 
@@ -77,6 +78,24 @@ impl DatasetArgs {
         match self.dataset {
             DatasetChoice::Tum => DatasetKind::Tum,
             DatasetChoice::SevenScenes => DatasetKind::SevenScenes,
+        }
+    }
+}
+
+/// The fill of the network's interpolation input channel.
+#[derive(Clone, Copy, ValueEnum)]
+pub enum FillChoice {
+    /// Piecewise-linear in inverse depth over the points' Delaunay triangles
+    Linear,
+    /// Linear, but across a depth jump each pixel takes the side it reaches without crossing an image edge
+    EdgeAware,
+}
+
+impl From<FillChoice> for InputFill {
+    fn from(f: FillChoice) -> InputFill {
+        match f {
+            FillChoice::Linear => InputFill::Linear,
+            FillChoice::EdgeAware => InputFill::EdgeAware,
         }
     }
 }
@@ -177,6 +196,9 @@ pub struct EvalArgs {
     /// Weights file (the embedded weights when absent).
     #[arg(long, value_name = "FILE")]
     pub weights: Option<PathBuf>,
+    /// The network's interpolation input channel [default: the weights' `input_fill`].
+    #[arg(long, value_enum, value_name = "FILL")]
+    pub input_fill: Option<FillChoice>,
     /// One JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -270,6 +292,10 @@ pub struct ShardArgs {
     /// (gross outliers, as real SLAM has).
     #[arg(long, value_name = "F", allow_negative_numbers = true, default_value_t = ShardOptions::default().outlier_fraction)]
     pub outliers: f64,
+    /// The interpolation input channel's fill (the network trained on these shards must say the same
+    /// in its weights' `input_fill`).
+    #[arg(long, value_enum, value_name = "FILL", default_value_t = FillChoice::Linear)]
+    pub input_fill: FillChoice,
     /// Store depth as f32 (default f16).
     #[arg(long)]
     pub f32: bool,

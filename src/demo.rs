@@ -174,7 +174,7 @@ pub fn run_sequence(
         let (w, h) = (gt.width, gt.height);
         let metres = |d: &[f32]| -> Vec<f32> { d.iter().map(|&v| (v as f64 * to_metres) as f32).collect() };
         let points = SparsePoint::of_observations(&kf.observations);
-        let interp_pred = metres(&INTERP_BASELINE.predict(&points, w, h));
+        let interp_pred = metres(&INTERP_BASELINE.predict(&points, &kf.gray.data, w, h)?);
         let single_pred = metres(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth);
         let refined = metres(&result.depth);
         let classes = classify(&gt.data, w, h, &points);

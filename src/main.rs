@@ -309,7 +309,7 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, geometric_uncertainty, no_photometric_brightness, point_weight, point_huber, factors, slam, previews, gate: gates } = args;
+    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, input_fill, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, geometric_uncertainty, no_photometric_brightness, point_weight, point_huber, factors, slam, previews, gate: gates } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -325,7 +325,10 @@ fn eval(args: EvalArgs) -> Result<()> {
     }
     let dataset = Dataset::open(dataset.kind(), &dataset.path, &DatasetOptions::default())?;
     let ctx = gpu_context()?;
-    let net = Network::new(&ctx, &load_weights(weights_path.as_ref())?)?;
+    let mut net = Network::new(&ctx, &load_weights(weights_path.as_ref())?)?;
+    if let Some(fill) = input_fill {
+        net.input_fill = fill.into();
+    }
     let d = eval_lib::multiview::MultiviewOptions::default();
     let mut mv = eval_lib::multiview::MultiviewOptions {
         sim: codemapping::data::SimConfig { max_points: points, noise, seed, ..Default::default() },
@@ -413,6 +416,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     };
     let mut obj = report.to_json();
     obj["weights"] = serde_json::Value::String(weights_path.map_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string(), |p| p.display().to_string()));
+    obj["input_fill"] = serde_json::Value::String(net.input_fill.name().to_string());
     if multiview {
         let gn = &mv.gauss_newton;
         let used = [(Factor::Photometric, gn.photometric_weight > 0.0), (Factor::Reprojection, gn.reprojection_weight > 0.0), (Factor::Geometric, gn.geometric_step.is_some()), (Factor::Points, gn.point_weight > 0.0)];
@@ -499,6 +503,7 @@ fn make_training_data(args: ShardArgs) -> Result<()> {
         reproj_avg_px: args.reproj_avg_px,
         crop_probability: args.crop_probability,
         outlier_fraction: args.outliers,
+        input_fill: args.input_fill.into(),
         f16: !args.f32,
         overwrite: args.overwrite,
         ..ShardOptions::default()

@@ -15,6 +15,7 @@ use codemapping::data::shards::{
 };
 use codemapping::data::sparse_sim::camera_centres;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions};
+use codemapping::keyframe::fill::InputFill;
 use codemapping::keyframe::input::network_input_ref;
 use common::*;
 use half::f16;
@@ -192,6 +193,7 @@ fn shards_match_the_reference_and_are_deterministic() {
                 5,
                 a,
                 ar,
+                InputFill::Linear,
             )
             .unwrap();
             assert_f16_close(
@@ -316,6 +318,7 @@ fn f32_shards_equal_the_reference() {
         5,
         1.5,
         0.5,
+        InputFill::Linear,
     )
     .unwrap();
     assert_close("f32 input vs reference", &got, &want, 1e-6);

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use codemapping::data::rng::Rng;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
-use codemapping::eval::baselines::{linear_fill, nearest_fill, sparse_map};
+use codemapping::eval::baselines::{edge_aware_fill, linear_fill, nearest_fill, sparse_map};
 use codemapping::eval::delaunay::triangulate;
 use codemapping::eval::{evaluate_baselines, SparsePoint};
 
@@ -171,6 +171,56 @@ fn linear_fills_are_exact_on_planes() {
             assert!((d - lin(cx, cy)).abs() < 1e-5);
         }
     }
+}
+
+#[test]
+fn edge_aware_fill_is_the_linear_fill_without_depth_jumps() {
+    // Depth within 10% over the image (no triangle spans a jump): whatever the image, the linear fill.
+    let mut rng = Rng::new(3);
+    let gray: Vec<f32> = (0..64 * 48).map(|_| rng.below(1000) as f32 / 1000.0).collect();
+    let pts = random_points(&mut rng, 60, |u, v| 2.0 + 0.002 * u + 0.001 * v);
+    assert_eq!(edge_aware_fill(&pts, &gray, 64, 48).unwrap(), linear_fill(&pts, 64, 48, true));
+}
+
+#[test]
+fn edge_aware_fill_follows_the_image_edge_at_a_depth_jump() {
+    // A near surface (1 m, gray 0.2) left of a vertical contour, a far one (3 m, gray 0.8) right of
+    // it, at x = 30.5 where the image edge is too. Points on both sides, none within 3 px of the
+    // contour: the linear fill ramps across the gap, the edge-aware fill keeps each side's depth.
+    let (w, h) = (64u32, 48u32);
+    let depth = |x: f64| if x <= 30.0 { 1.0 } else { 3.0 };
+    let gray: Vec<f32> = (0..w * h).map(|i| if (i % w) as f64 <= 30.0 { 0.2 } else { 0.8 }).collect();
+    let mut rng = Rng::new(4);
+    let pts: Vec<SparsePoint> = random_points(&mut rng, 400, |u, _| depth(u)).into_iter().filter(|p| (p.u as f64 - 30.5).abs() > 3.0).collect();
+    let linear = linear_fill(&pts, w, h, true);
+    let edge_aware = edge_aware_fill(&pts, &gray, w, h).unwrap();
+    let (mut err_linear, mut err_edge_aware, mut n) = (0.0f64, 0.0f64, 0);
+    for y in 8..40 {
+        for x in 27..=34 {
+            let i = (y * w + x) as usize;
+            let truth = depth(x as f64);
+            err_linear += (linear[i] as f64 - truth).abs();
+            err_edge_aware += (edge_aware[i] as f64 - truth).abs();
+            n += 1;
+        }
+    }
+    let (err_linear, err_edge_aware) = (err_linear / n as f64, err_edge_aware / n as f64);
+    assert!(err_linear > 0.3, "the gap is wide enough for the linear fill to ramp: {err_linear}");
+    assert!(err_edge_aware < 0.1 * err_linear, "edge-aware {err_edge_aware} m against linear {err_linear} m");
+    // Away from the contour both fills are exact.
+    for y in 8..40 {
+        for x in [5u32, 58] {
+            let i = (y * w + x) as usize;
+            assert!((edge_aware[i] as f64 - depth(x as f64)).abs() < 1e-5 && (linear[i] as f64 - depth(x as f64)).abs() < 1e-5);
+        }
+    }
+}
+
+#[test]
+fn edge_aware_fill_needs_a_guide_of_the_fill_size() {
+    let pts = [SparsePoint { u: 1.0, v: 1.0, depth: 1.0 }];
+    let err = edge_aware_fill(&pts, &[0.5; 12], 4, 4).err().expect("a 12-pixel guide for 4x4 accepted").to_string();
+    assert!(err.contains("guide image") && err.contains("4x4"), "{err}");
 }
 
 #[test]

@@ -20,6 +20,7 @@ use codemapping::data::seven_scenes::read_pose_file;
 use codemapping::data::slam::read_slam_dump;
 use codemapping::data::tum::{parse_associations, parse_file_list, parse_groundtruth};
 use codemapping::ffi::*;
+use codemapping::keyframe::fill::InputFill;
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose, ROTATION_TOLERANCE};
 use codemapping::net::{Weights, EMBEDDED_WEIGHTS};
 use proptest::prelude::*;
@@ -72,6 +73,24 @@ fn with_metadata(meta: HashMap<String, String>) -> Vec<u8> {
     let (tensors, _) = embedded_parts();
     let views: Vec<(String, TensorView)> = tensors.iter().map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
     safetensors::serialize(views, Some(meta)).unwrap()
+}
+
+#[test]
+fn input_fill_metadata_is_read_and_checked() {
+    let (_, meta) = embedded_parts();
+    let load = |value: Option<&str>| {
+        let mut m = meta.clone();
+        m.remove("input_fill");
+        if let Some(v) = value {
+            m.insert("input_fill".into(), v.into());
+        }
+        Weights::from_bytes(&with_metadata(m), "edited")
+    };
+    assert_eq!(load(None).unwrap().input_fill, InputFill::Linear);
+    assert_eq!(load(Some("linear")).unwrap().input_fill, InputFill::Linear);
+    assert_eq!(load(Some("edge_aware")).unwrap().input_fill, InputFill::EdgeAware);
+    let err = load(Some("cubic")).err().expect("an unknown fill accepted").to_string();
+    assert!(err.contains("input_fill") && err.contains("cubic"), "{err}");
 }
 
 /// The header's length (8 bytes) + the JSON header: where most mutations matter.
@@ -206,7 +225,7 @@ proptest! {
     }
 
     #[test]
-    fn weights_metadata_values_edited(key in prop::sample::select(vec!["avg_depth", "reproj_avg_px", "code_size", "input_width", "input_height", "codemapping.version"]), value in "[-+0-9.eEinfaNx ]{0,12}") {
+    fn weights_metadata_values_edited(key in prop::sample::select(vec!["avg_depth", "reproj_avg_px", "input_fill", "code_size", "input_width", "input_height", "codemapping.version"]), value in "[-+0-9.eEinfaNx ]{0,12}") {
         let (_, meta) = embedded_parts();
         let mut meta = meta.clone();
         meta.insert(key.into(), value);

@@ -5,6 +5,7 @@
 mod common;
 
 use codemapping::gpu::Shape;
+use codemapping::keyframe::fill::InputFill;
 use codemapping::keyframe::input::{network_input_ref, record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use common::*;
@@ -40,28 +41,30 @@ fn network_input_matches_reference() {
     for &(sw, sh, n, w, h) in &[(320u32, 240u32, 800usize, 256u32, 192u32), (97, 61, 300, 256, 192), (256, 192, 50, 256, 192), (33, 17, 0, 20, 12)] {
         let (gray, obs) = random_case(&mut rng, sw, sh, n);
         let (a, ar) = (rng.uniform(1.0, 3.0), rng.uniform(0.5, 2.0));
-        let kf = KeyframeUpload::new(ctx, &gray, &obs, w, h).unwrap();
-        for c in [4u32, 5] {
-            let out = poisoned(Shape::new(1, c, h, w));
-            let mut rec = ctx.recorder("test");
-            record_network_input(ctx, &mut rec, &kf, a, ar, &out).unwrap();
-            rec.submit();
-            let got = out.download(ctx).unwrap();
-            let want = network_input_ref(&gray, &obs, w, h, c, a, ar).unwrap();
-            let plane = (w * h) as usize;
-            assert_close(&format!("gray {sw}x{sh} -> {w}x{h}"), &got[..plane], &want[..plane], 1e-5);
-            assert_close(&format!("sparse channels {sw}x{sh}, {n} points"), &got[plane..4 * plane], &want[plane..4 * plane], 1e-6);
-            if c == 5 {
-                // f32 proximity of the host fill vs the f64 reference.
-                assert_close(&format!("interpolation channel {sw}x{sh}, {n} points"), &got[4 * plane..], &want[4 * plane..], 1e-6);
-                let filled = want[4 * plane..].iter().filter(|&&p| p > 0.0).count();
-                assert_eq!(filled, if n > 0 { plane } else { 0 }, "the fill covers every pixel when a point lands");
-            }
-            let placed = want[3 * plane..4 * plane].iter().filter(|&&m| m == 1.0).count();
-            if n > 0 {
-                assert!(placed > n / 2, "only {placed} of {n} points placed");
-            } else {
-                assert_eq!(placed, 0);
+        for fill in [InputFill::Linear, InputFill::EdgeAware] {
+            let kf = KeyframeUpload::new(ctx, &gray, &obs, w, h, fill).unwrap();
+            for c in [4u32, 5] {
+                let out = poisoned(Shape::new(1, c, h, w));
+                let mut rec = ctx.recorder("test");
+                record_network_input(ctx, &mut rec, &kf, a, ar, &out).unwrap();
+                rec.submit();
+                let got = out.download(ctx).unwrap();
+                let want = network_input_ref(&gray, &obs, w, h, c, a, ar, fill).unwrap();
+                let plane = (w * h) as usize;
+                assert_close(&format!("gray {sw}x{sh} -> {w}x{h}"), &got[..plane], &want[..plane], 1e-5);
+                assert_close(&format!("sparse channels {sw}x{sh}, {n} points"), &got[plane..4 * plane], &want[plane..4 * plane], 1e-6);
+                if c == 5 {
+                    // f32 proximity of the host fill vs the f64 reference.
+                    assert_close(&format!("interpolation channel {sw}x{sh}, {n} points"), &got[4 * plane..], &want[4 * plane..], 1e-6);
+                    let filled = want[4 * plane..].iter().filter(|&&p| p > 0.0).count();
+                    assert_eq!(filled, if n > 0 { plane } else { 0 }, "the fill covers every pixel when a point lands");
+                }
+                let placed = want[3 * plane..4 * plane].iter().filter(|&&m| m == 1.0).count();
+                if n > 0 {
+                    assert!(placed > n / 2, "only {placed} of {n} points placed");
+                } else {
+                    assert_eq!(placed, 0);
+                }
             }
         }
     }
@@ -73,7 +76,7 @@ fn closest_point_wins_a_pixel() {
     let gray = GrayImage { width: 8, height: 8, data: vec![0.5; 64] };
     let obs = |d: f32, r: f32| Observation { u: 3.0, v: 4.0, depth_z: d, reprojection_error_px: r, landmark_id: 0 };
     let points = [obs(2.0, 1.0), obs(1.0, 3.0), obs(1.0, 9.0), obs(4.0, 0.0)];
-    let kf = KeyframeUpload::new(ctx, &gray, &points, 8, 8).unwrap();
+    let kf = KeyframeUpload::new(ctx, &gray, &points, 8, 8, InputFill::Linear).unwrap();
     let out = poisoned(Shape::new(1, 4, 8, 8));
     let mut rec = ctx.recorder("test");
     record_network_input(ctx, &mut rec, &kf, 2.0, 1.0, &out).unwrap();
@@ -92,7 +95,7 @@ fn bad_points_are_rejected() {
     let gray = GrayImage { width: 4, height: 4, data: vec![0.5; 16] };
     for (d, r) in [(f32::NAN, 1.0), (-1.0, 1.0), (0.0, 1.0), (f32::INFINITY, 1.0), (1.0, -2.0), (1.0, f32::NAN)] {
         let o = Observation { u: 1.0, v: 1.0, depth_z: d, reprojection_error_px: r, landmark_id: 0 };
-        let err = KeyframeUpload::new(ctx, &gray, &[o], 4, 4).err().expect("invalid point accepted").to_string();
+        let err = KeyframeUpload::new(ctx, &gray, &[o], 4, 4, InputFill::Linear).err().expect("invalid point accepted").to_string();
         assert!(err.contains("observation 0"), "{err}");
     }
 }
@@ -114,7 +117,7 @@ fn interpolation_channel_is_exact_on_a_plane() {
         .collect();
     obs.dedup_by(|a, b| a.u == b.u && a.v == b.v);
     let gray = GrayImage { width: w, height: h, data: vec![0.5; (w * h) as usize] };
-    let kf = KeyframeUpload::new(ctx, &gray, &obs, w, h).unwrap();
+    let kf = KeyframeUpload::new(ctx, &gray, &obs, w, h, InputFill::Linear).unwrap();
     let out = poisoned(Shape::new(1, 5, h, w));
     let mut rec = ctx.recorder("test");
     record_network_input(ctx, &mut rec, &kf, 2.0, 1.0, &out).unwrap();

@@ -10,6 +10,7 @@ mod common;
 use std::path::PathBuf;
 
 use codemapping::gpu::{Shape, Tensor};
+use codemapping::keyframe::fill::InputFill;
 use codemapping::net::weights::read_tensor_f32;
 use codemapping::net::{Network, Weights};
 use common::*;
@@ -53,6 +54,7 @@ fn shipped_weights_metadata() {
     assert_eq!((w.input_width, w.input_height, w.code_size), (256, 192, 32));
     assert_eq!(w.avg_depth, 2.0);
     assert_eq!(w.reproj_avg_px, 1.0);
+    assert_eq!(w.input_fill, InputFill::Linear, "trained on linear fills");
     let exp = Expected::load();
     let stored = format!("{:?}", w.tensors["enc0.weight"].stored_dtype);
     assert_eq!(stored, exp.dtype, "the fixture was made for {} weights, the shipped file holds {stored}", exp.dtype);

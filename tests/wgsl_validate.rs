@@ -8,6 +8,7 @@ use std::path::Path;
 use codemapping::gpu::common::{record_downsample2x, record_fill, record_proximity, Proximity};
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::fusion::{BlockConfig, BlockVolume, Sign, TsdfConfig, TsdfVolume};
+use codemapping::keyframe::fill::InputFill;
 use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
@@ -39,7 +40,7 @@ fn every_used_variant_validates_and_every_source_is_used() {
     // ... fed by the input kernel ...
     let gray = GrayImage { width: 320, height: 240, data: vec![0.5; 320 * 240] };
     let obs = [Observation { u: 10.0, v: 20.0, depth_z: 1.5, reprojection_error_px: 0.5, landmark_id: 1 }];
-    let kf = KeyframeUpload::new(ctx, &gray, &obs, input.shape.w, input.shape.h).unwrap();
+    let kf = KeyframeUpload::new(ctx, &gray, &obs, input.shape.w, input.shape.h, InputFill::Linear).unwrap();
     let mut rec = ctx.recorder("validate");
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input).unwrap();
     let pred = net.record_predict(ctx, &mut rec, &input).unwrap();

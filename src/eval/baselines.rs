@@ -1,8 +1,10 @@
 //! The classical baselines of `codemapping eval` (the fills of [`crate::keyframe::fill`]): the points
-//! alone (`sparse`), nearest-neighbour fill, and piecewise-linear fill in depth or in inverse depth.
+//! alone (`sparse`), nearest-neighbour fill, piecewise-linear fill in depth or in inverse depth, and
+//! the edge-aware fill in inverse depth, guided by the gray image.
 
 pub(crate) use crate::keyframe::fill::usable;
-pub use crate::keyframe::fill::{linear_fill, nearest_fill, sparse_map, SparsePoint};
+pub use crate::keyframe::fill::{edge_aware_fill, linear_fill, nearest_fill, sparse_map, SparsePoint};
+use crate::Result;
 
 /// The classical methods.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -15,15 +17,19 @@ pub enum Baseline {
     LinearDepth,
     /// Barycentric interpolation of inverse depth (exact on planes); nearest outside the hull.
     LinearInverseDepth,
+    /// [`LinearInverseDepth`](Baseline::LinearInverseDepth), but in triangles that span a depth
+    /// jump each pixel takes the depth of the vertices it reaches without crossing an image edge.
+    EdgeAware,
 }
 
 impl Baseline {
     /// All of them.
-    pub const ALL: [Baseline; 4] = [
+    pub const ALL: [Baseline; 5] = [
         Baseline::Sparse,
         Baseline::Nearest,
         Baseline::LinearDepth,
         Baseline::LinearInverseDepth,
+        Baseline::EdgeAware,
     ];
 
     /// The report name.
@@ -33,17 +39,20 @@ impl Baseline {
             Baseline::Nearest => "nearest",
             Baseline::LinearDepth => "linear_depth",
             Baseline::LinearInverseDepth => "linear_inverse_depth",
+            Baseline::EdgeAware => "edge_aware",
         }
     }
 
-    /// The dense (or, for `Sparse`, sparse) prediction at `width` x `height`.
-    pub fn predict(&self, points: &[SparsePoint], width: u32, height: u32) -> Vec<f32> {
-        match self {
+    /// The dense (or, for `Sparse`, sparse) prediction at `width` x `height`; `gray` (the same
+    /// size, in [0, 1]) guides the edge-aware fill.
+    pub fn predict(&self, points: &[SparsePoint], gray: &[f32], width: u32, height: u32) -> Result<Vec<f32>> {
+        Ok(match self {
             Baseline::Sparse => sparse_map(points, width, height),
             Baseline::Nearest => nearest_fill(points, width, height),
             Baseline::LinearDepth => linear_fill(points, width, height, false),
             Baseline::LinearInverseDepth => linear_fill(points, width, height, true),
-        }
+            Baseline::EdgeAware => edge_aware_fill(points, gray, width, height)?,
+        })
     }
 }
 

@@ -155,7 +155,7 @@ pub fn evaluate_frame_baselines(input: &EvalInput) -> Result<Vec<MetricSums>> {
     Baseline::ALL
         .iter()
         .map(|b| {
-            let pred = b.predict(&input.points, gt.width, gt.height);
+            let pred = b.predict(&input.points, &input.frame.gray.data, gt.width, gt.height)?;
             let mut s = MetricSums::default();
             s.accumulate_classified(&pred, &gt.data, &classes)?;
             Ok(s)

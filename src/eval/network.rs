@@ -20,7 +20,7 @@ pub struct DensePrediction {
 /// Runs the network on one keyframe (zero code) in one submit; downloads depth and log b.
 pub fn predict_depth(ctx: &GpuContext, net: &Network, gray: &GrayImage, obs: &[Observation]) -> Result<DensePrediction> {
     let input = Tensor::empty(ctx, net.input_shape());
-    let kf = KeyframeUpload::new(ctx, gray, obs, input.shape.w, input.shape.h)?;
+    let kf = KeyframeUpload::new(ctx, gray, obs, input.shape.w, input.shape.h, net.input_fill)?;
     let mut rec = ctx.recorder("single view");
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input)?;
     let fwd = net.record_forward(ctx, &mut rec, &input, net.zero_code())?;
@@ -79,7 +79,7 @@ pub fn evaluate_network(
         neutral.accumulate_classified(&predict_depth(ctx, net, &input.frame.gray, &flat)?.depth, &gt.data, &classes)?;
         if !gates.is_empty() {
             let sigma = crate::gpu::common::uncertainty_in_metres(&pred.depth, &pred.log_b, net.avg_depth);
-            let fill = super::INTERP_BASELINE.predict(&input.points, gt.width, gt.height);
+            let fill = super::INTERP_BASELINE.predict(&input.points, &input.frame.gray.data, gt.width, gt.height)?;
             for (g, s) in gates.iter().zip(&mut gated) {
                 s.accumulate_classified(&uncertainty_gate(&pred.depth, &sigma, &fill, *g), &gt.data, &classes)?;
             }

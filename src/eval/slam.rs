@@ -47,7 +47,7 @@ pub fn evaluate_slam(
         points += sparse.len();
         let classes = classify(&gt.data, gt.width, gt.height, &sparse);
         for (b, sums) in Baseline::ALL.iter().zip(baselines.iter_mut()) {
-            sums.accumulate_classified(&b.predict(&sparse, gt.width, gt.height), &gt.data, &classes)?;
+            sums.accumulate_classified(&b.predict(&sparse, &kf.gray.data, gt.width, gt.height)?, &gt.data, &classes)?;
         }
         single.accumulate_classified(&predict_depth(ctx, net, &kf.gray, &kf.observations)?.depth, &gt.data, &classes)?;
         neutral.accumulate_classified(&predict_depth(ctx, net, &kf.gray, &neutralised(&kf.observations))?.depth, &gt.data, &classes)?;

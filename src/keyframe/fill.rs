@@ -1,11 +1,14 @@
 //! Classical depth completion of sparse points on the CPU: the points alone, nearest-neighbour fill, and
 //! piecewise-linear fill over a Delaunay triangulation (in depth or in inverse depth, which is exact on
-//! planes), with nearest-neighbour fill outside the points' convex hull. The network's input channel is
-//! the inverse-depth fill ([`linear_fill`]); `eval` reports the same fills as baselines.
-//! Each returns a dense depth map (row-major, metres, 0 = no prediction).
+//! planes), with nearest-neighbour fill outside the points' convex hull, and the edge-aware fill
+//! ([`edge_aware_fill`]): the inverse-depth fill, except inside triangles that span a depth jump, where
+//! each pixel takes mostly the depth of the vertices it reaches without crossing an image edge.
+//! The network's input channel is one of the two inverse-depth fills ([`InputFill`]); `eval` reports
+//! the same fills as baselines. Each returns a dense depth map (row-major, metres, 0 = no prediction).
 
 use super::delaunay::triangulate;
 use super::Observation;
+use crate::{Error, Result};
 
 /// A sparse point at pixel `(u, v)` with depth (m).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -111,14 +114,87 @@ pub fn nearest_fill(points: &[SparsePoint], width: u32, height: u32) -> Vec<f32>
     out
 }
 
+/// The fill of a network's interpolation input channel (weights metadata `input_fill`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InputFill {
+    /// [`linear_fill`] in inverse depth (networks trained through session 16).
+    Linear,
+    /// [`edge_aware_fill`].
+    EdgeAware,
+}
+
+impl InputFill {
+    pub fn name(self) -> &'static str {
+        match self {
+            InputFill::Linear => "linear",
+            InputFill::EdgeAware => "edge_aware",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<InputFill> {
+        match s {
+            "linear" => Some(InputFill::Linear),
+            "edge_aware" | "edge-aware" => Some(InputFill::EdgeAware),
+            _ => None,
+        }
+    }
+}
+
+// The edge-aware rule's constants, chosen on training data only (tum_fr3_cabinet and HoloLens
+// office, eval's protocol at 1000 and 200 points; MODEL_CARD "Session 17").
+/// A triangle spans a depth jump when its vertices' depths differ by more than this ratio.
+pub const EDGE_AWARE_JUMP_RATIO: f64 = 1.3;
+/// Triangles with a longer side (pixels) keep the linear fill: across large triangles an image
+/// edge is as likely texture as a contour, and the linear guess errs less when wrong.
+pub const EDGE_AWARE_MAX_SIDE: f64 = 28.0;
+/// Gray samples, about one per pixel, along the segment from a pixel to a vertex (at most).
+pub const EDGE_AWARE_SAMPLES: u32 = 16;
+/// Gray steps up to this size (gray in [0, 1]) are texture and noise, and cost nothing.
+pub const EDGE_AWARE_STEP_FLOOR: f64 = 0.03;
+/// Scale of the crossing cost: a vertex behind an edge 0.1 stronger than the cheapest vertex's
+/// weighs e^-1 as much.
+pub const EDGE_AWARE_TAU: f64 = 0.1;
+
 /// Piecewise-linear fill over the Delaunay triangulation of the points (in inverse depth when
 /// `inverse_depth`), nearest-neighbour fill outside the convex hull.
-pub fn linear_fill(
-    points: &[SparsePoint],
-    width: u32,
-    height: u32,
-    inverse_depth: bool,
-) -> Vec<f32> {
+pub fn linear_fill(points: &[SparsePoint], width: u32, height: u32, inverse_depth: bool) -> Vec<f32> {
+    triangle_fill(points, width, height, inverse_depth, None)
+}
+
+/// The inverse-depth [`linear_fill`], except in triangles whose vertex depths differ by more than
+/// [`EDGE_AWARE_JUMP_RATIO`] and whose sides are at most [`EDGE_AWARE_MAX_SIDE`]. There a pixel
+/// blends its vertices' inverse depths with weights `max(barycentric, 1e-3) * exp(-(c_k - min c) /
+/// EDGE_AWARE_TAU)`, where `c_k` sums the steps of `gray` (`width * height`, in [0, 1]) above
+/// [`EDGE_AWARE_STEP_FLOOR`] along the straight segment from the pixel to vertex `k`: a pixel takes
+/// the depth of the vertices it reaches without crossing an image edge, as the depth of an
+/// occluding contour follows the contour in the image.
+pub fn edge_aware_fill(points: &[SparsePoint], gray: &[f32], width: u32, height: u32) -> Result<Vec<f32>> {
+    if gray.len() != width as usize * height as usize {
+        return Err(Error::invalid("edge-aware fill", format!("guide image has {} pixels, expected {width}x{height}", gray.len())));
+    }
+    Ok(triangle_fill(points, width, height, true, Some(gray)))
+}
+
+/// Sum of absolute gray steps from pixel `(x, y)` to `(vx, vy)`: one sample per pixel of distance,
+/// at most [`EDGE_AWARE_SAMPLES`], each at the nearest pixel.
+fn crossing_cost(gray: &[f32], width: u32, height: u32, x: f64, y: f64, vx: f64, vy: f64) -> f64 {
+    let steps = (vx - x).hypot(vy - y).ceil().clamp(1.0, EDGE_AWARE_SAMPLES as f64);
+    let at = |t: f64| {
+        let sx = (x + t * (vx - x)).round().clamp(0.0, width as f64 - 1.0) as usize;
+        let sy = (y + t * (vy - y)).round().clamp(0.0, height as f64 - 1.0) as usize;
+        gray[sy * width as usize + sx] as f64
+    };
+    let mut prev = at(0.0);
+    let mut cost = 0.0;
+    for i in 1..=steps as u32 {
+        let v = at(i as f64 / steps);
+        cost += ((v - prev).abs() - EDGE_AWARE_STEP_FLOOR).max(0.0);
+        prev = v;
+    }
+    cost
+}
+
+fn triangle_fill(points: &[SparsePoint], width: u32, height: u32, inverse_depth: bool, guide: Option<&[f32]>) -> Vec<f32> {
     let pts = usable(points, width, height);
     let mut out = vec![0.0f32; width as usize * height as usize];
     let xy: Vec<[f64; 2]> = pts.iter().map(|p| [p.u as f64, p.v as f64]).collect();
@@ -136,6 +212,10 @@ pub fn linear_fill(
         if area.abs() < 1e-12 {
             continue;
         }
+        let depths = t.map(|i| pts[i].depth as f64);
+        let spans_jump = depths.iter().cloned().fold(f64::MIN, f64::max) > EDGE_AWARE_JUMP_RATIO * depths.iter().cloned().fold(f64::MAX, f64::min);
+        let longest_side = [(a, b), (b, c), (c, a)].iter().map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1])).fold(0.0, f64::max);
+        let guide = guide.filter(|_| spans_jump && longest_side <= EDGE_AWARE_MAX_SIDE);
         let x0 = a[0].min(b[0]).min(c[0]).ceil().max(0.0) as u32;
         let x1 = (a[0].max(b[0]).max(c[0]).floor() as i64).min(width as i64 - 1);
         let y0 = a[1].min(b[1]).min(c[1]).ceil().max(0.0) as u32;
@@ -154,7 +234,19 @@ pub fn linear_fill(
                 if wa < EPS || wb < EPS || wc < EPS {
                     continue;
                 }
-                let v = wa * va + wb * vb + wc * vc;
+                let v = match guide {
+                    None => wa * va + wb * vb + wc * vc,
+                    Some(gray) => {
+                        let cost = [a, b, c].map(|v| crossing_cost(gray, width, height, px, py, v[0], v[1]));
+                        let cheapest = cost[0].min(cost[1]).min(cost[2]);
+                        let w = [wa, wb, wc]
+                            .iter()
+                            .zip(cost)
+                            .map(|(&bary, c)| bary.max(1e-3) * (-(c - cheapest) / EDGE_AWARE_TAU).exp())
+                            .collect::<Vec<_>>();
+                        (w[0] * va + w[1] * vb + w[2] * vc) / (w[0] + w[1] + w[2])
+                    }
+                };
                 let d = if inverse_depth { 1.0 / v } else { v };
                 out[(y * width + x) as usize] = d as f32;
             }

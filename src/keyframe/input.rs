@@ -5,11 +5,12 @@
 //!
 //! Networks with a 5-channel input (architecture v2) also get the *interpolation* channel: the
 //! piecewise-linear fill, in inverse depth, of the splatted points over their Delaunay triangulation
-//! (nearest point outside the hull), as proximity. It is the one host step of the input: the points
-//! are few (~1000), the triangulation is O(n^2) Bowyer-Watson with exact predicates, and the
-//! rasterised fill is uploaded with the image ([`interp_fill_depth`], ~1 ms per keyframe).
+//! (nearest point outside the hull), or its edge-aware form guided by the gray image at the input
+//! size ([`InputFill`]), as proximity. It is the one host step of the input: the points are few
+//! (~1000), the triangulation is O(n^2) Bowyer-Watson with exact predicates, and the rasterised
+//! fill is uploaded with the image ([`interp_fill_depth`], ~1 ms per keyframe).
 
-use super::fill::{linear_fill, SparsePoint};
+use super::fill::{edge_aware_fill, linear_fill, InputFill, SparsePoint};
 use crate::gpu::{with_constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
@@ -37,14 +38,16 @@ pub struct KeyframeUpload {
 }
 
 impl KeyframeUpload {
-    /// Validates and uploads, for a network input of `input_width x input_height`. Points with
-    /// invalid depth are an error here, not silently dropped.
+    /// Validates and uploads, for a network input of `input_width x input_height` whose
+    /// interpolation channel is `fill`. Points with invalid depth are an error here, not silently
+    /// dropped.
     pub fn new(
         ctx: &GpuContext,
         gray: &GrayImage,
         observations: &[Observation],
         input_width: u32,
         input_height: u32,
+        fill: InputFill,
     ) -> Result<KeyframeUpload> {
         gray.validate()?;
         if input_width == 0 || input_height == 0 {
@@ -69,7 +72,7 @@ impl KeyframeUpload {
         if observations.is_empty() {
             packed.extend_from_slice(&[-1.0, -1.0, 0.0, 0.0]);
         }
-        let fill = interp_fill_depth(gray.width, gray.height, observations, input_width, input_height);
+        let fill = interp_fill_depth(gray, observations, input_width, input_height, fill)?;
         Ok(KeyframeUpload {
             width: gray.width,
             height: gray.height,
@@ -173,16 +176,17 @@ fn splat_winners(
 }
 
 /// The interpolation channel's depth (m, `width * height`): the splatted points at their pixel
-/// centres, filled piecewise-linearly in inverse depth over their Delaunay triangulation, nearest
-/// point outside the hull (the `interp` baseline's rule); all 0 when no point lands.
+/// centres, filled in inverse depth over their Delaunay triangulation, piecewise-linearly (the
+/// `interp` baseline's rule) or edge-aware, guided by `gray` area-resized to the input size;
+/// nearest point outside the hull; all 0 when no point lands.
 pub fn interp_fill_depth(
-    source_width: u32,
-    source_height: u32,
+    gray: &GrayImage,
     observations: &[Observation],
     width: u32,
     height: u32,
-) -> Vec<f32> {
-    let points: Vec<SparsePoint> = splat_winners(source_width, source_height, observations, width, height)
+    fill: InputFill,
+) -> Result<Vec<f32>> {
+    let points: Vec<SparsePoint> = splat_winners(gray.width, gray.height, observations, width, height)
         .into_iter()
         .map(|(p, i)| SparsePoint {
             u: (p % width as usize) as f32,
@@ -190,11 +194,18 @@ pub fn interp_fill_depth(
             depth: observations[i].depth_z,
         })
         .collect();
-    linear_fill(&points, width, height, true)
+    match fill {
+        InputFill::Linear => Ok(linear_fill(&points, width, height, true)),
+        InputFill::EdgeAware => {
+            let guide = super::resize::resize_gray_area(gray, width, height)?;
+            edge_aware_fill(&points, &guide.data, width, height)
+        }
+    }
 }
 
 /// Plain-Rust reference of [`record_network_input`]: `[channels, height, width]` values,
-/// `channels` = 4 or 5.
+/// `channels` = 4 or 5 (the interpolation channel made with `fill`).
+#[allow(clippy::too_many_arguments)]
 pub fn network_input_ref(
     gray: &GrayImage,
     observations: &[Observation],
@@ -203,6 +214,7 @@ pub fn network_input_ref(
     channels: u32,
     avg_depth: f32,
     reproj_avg_px: f32,
+    fill: InputFill,
 ) -> Result<Vec<f32>> {
     if !(channels == 4 || channels == 5) {
         return Err(Error::invalid("network input", format!("{channels} channels, expected 4 or 5")));
@@ -219,7 +231,7 @@ pub fn network_input_ref(
         out[3 * w * h + p] = 1.0;
     }
     if channels == 5 {
-        let fill = interp_fill_depth(gray.width, gray.height, observations, width, height);
+        let fill = interp_fill_depth(gray, observations, width, height, fill)?;
         for (o, d) in out[4 * w * h..].iter_mut().zip(fill) {
             *o = if d > 0.0 { proximity(d) } else { 0.0 };
         }

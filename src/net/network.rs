@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
+use crate::keyframe::fill::InputFill;
 use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
@@ -28,6 +29,8 @@ pub struct Network {
     pub avg_depth: f32,
     /// Constant of the reprojection-error input channel (pixels).
     pub reproj_avg_px: f32,
+    /// The fill of the interpolation input channel (from the weights; callers may override it).
+    pub input_fill: InputFill,
     params: Vec<Params>,
     /// Per code-dependent conv/linear: the same layer without bias, restricted to the input
     /// channels that depend on the code (the JVP).
@@ -184,6 +187,7 @@ impl Network {
             code_tangents: Tensor::upload(ctx, Shape::new(arch.code_size, arch.code_size, 1, 1), &identity)?,
             avg_depth: weights.avg_depth,
             reproj_avg_px: weights.reproj_avg_px,
+            input_fill: weights.input_fill,
             arch,
             params,
             tangent_params,

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use safetensors::{Dtype, SafeTensors};
 
+use crate::keyframe::fill::InputFill;
 use crate::{Error, Result};
 
 use super::graph::{Architecture, Op};
@@ -30,6 +31,9 @@ pub struct Weights {
     pub avg_depth: f32,
     /// Constant `a_r` of the reprojection-error channel `a_r / (r + a_r)` (pixels).
     pub reproj_avg_px: f32,
+    /// The fill of the interpolation input channel the network was trained with (metadata
+    /// `input_fill`: `linear`, the default when absent, or `edge_aware`).
+    pub input_fill: InputFill,
     pub code_size: u32,
     pub input_width: u32,
     pub input_height: u32,
@@ -70,6 +74,11 @@ impl Weights {
             Some(_) => number("reproj_avg_px")? as f32,
             None => 1.0,
         };
+        let input_fill = match metadata.get("input_fill") {
+            None => InputFill::Linear,
+            Some(v) => InputFill::parse(v.trim())
+                .ok_or_else(|| Error::weights(name, format!("metadata 'input_fill' = '{v}' is not 'linear' or 'edge_aware'")))?,
+        };
         let code_size = number("code_size")? as u32;
         let input_width = number("input_width")? as u32;
         let input_height = number("input_height")? as u32;
@@ -95,7 +104,7 @@ impl Weights {
             }
             tensors.insert(tname.clone(), to_host(name, &tname, &view)?);
         }
-        let weights = Weights { arch, avg_depth, reproj_avg_px, code_size, input_width, input_height, tensors, metadata };
+        let weights = Weights { arch, avg_depth, reproj_avg_px, input_fill, code_size, input_width, input_height, tensors, metadata };
         weights.check_tensors().map_err(|e| match e {
             Error::Weights { what, problem } => Error::weights(format!("{name}: {what}"), problem),
             other => other,

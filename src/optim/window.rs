@@ -131,7 +131,7 @@ impl KeyframeOnGpu {
 /// Uploads `kf`'s gray image and points and records its network input (both prepare paths).
 fn record_input(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<(Tensor, KeyframeUpload)> {
     let input = Tensor::empty(ctx, net.input_shape());
-    let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h)?;
+    let upload = KeyframeUpload::new(ctx, &kf.gray, &kf.observations, input.shape.w, input.shape.h, net.input_fill)?;
     record_network_input(ctx, rec, &upload, net.avg_depth, net.reproj_avg_px, &input)?;
     Ok((input, upload))
 }

@@ -39,6 +39,7 @@ use crate::data::resize::{resize_frame, NETWORK_HEIGHT, NETWORK_WIDTH};
 use crate::data::rng::{splitmix64, Rng};
 use crate::data::sparse_sim::{simulate_frame, NoiseMode, SimConfig};
 use crate::gpu::{GpuContext, Shape, Tensor};
+use crate::keyframe::fill::InputFill;
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{DepthImage, GrayImage, Intrinsics, Observation};
 use crate::{Error, Result};
@@ -87,6 +88,8 @@ pub struct ShardOptions {
     pub overwrite: bool,
     /// Share of each sample's points made gross outliers ([`SimConfig::outlier_fraction`]).
     pub outlier_fraction: f64,
+    /// The interpolation channel's fill (default linear): must match the network's `input_fill`.
+    pub input_fill: InputFill,
 }
 
 impl Default for ShardOptions {
@@ -107,6 +110,7 @@ impl Default for ShardOptions {
             crop_scale: (0.8, 1.25),
             overwrite: false,
             outlier_fraction: 0.0,
+            input_fill: InputFill::Linear,
         }
     }
 }
@@ -165,8 +169,8 @@ impl ShardOptions {
 
     /// The metadata JSON every shard and the index carry: `version`, `dataset`, `sequence`, `noise`,
     /// `points_min`, `points_max`, `avg_depth`, `reproj_avg_px`, `seed`, `width`, `height`, and the
-    /// remaining options (`samples_per_frame`, `stride`, `crop_probability`, `crop_scale`, `dtype`, and
-    /// `outlier_fraction` when it is not 0).
+    /// remaining options (`samples_per_frame`, `stride`, `crop_probability`, `crop_scale`, `dtype`,
+    /// `outlier_fraction` when it is not 0, and `input_fill` when it is not linear).
     pub fn metadata_json(&self, dataset: &Dataset) -> serde_json::Value {
         let mut json = serde_json::json!({
             "version": SHARDS_VERSION,
@@ -189,6 +193,9 @@ impl ShardOptions {
         // Only when used, so that shards made without outliers keep their bytes.
         if self.outlier_fraction > 0.0 {
             json["outlier_fraction"] = serde_json::json!(self.outlier_fraction);
+        }
+        if self.input_fill != InputFill::Linear {
+            json["input_fill"] = serde_json::json!(self.input_fill.name());
         }
         json
     }
@@ -422,7 +429,8 @@ pub fn prepare_frame_samples(
         .collect()
 }
 
-/// The network input `[5, 192, 256]` of a prepared sample, built on the GPU by the runtime's kernel.
+/// The network input `[5, 192, 256]` of a prepared sample (interpolation channel made with `fill`),
+/// built on the GPU by the runtime's kernel.
 /// The upload is padded to `pad_to` points with off-image dummies (ignored by the kernel) so that the
 /// kernel's specialisation does not depend on the point count.
 pub fn network_input_gpu(
@@ -431,6 +439,7 @@ pub fn network_input_gpu(
     avg_depth: f32,
     reproj_avg_px: f32,
     pad_to: usize,
+    fill: InputFill,
 ) -> Result<Vec<f32>> {
     let mut obs = sample.observations.clone();
     let dummy = Observation {
@@ -441,7 +450,7 @@ pub fn network_input_gpu(
         landmark_id: u64::MAX,
     };
     obs.resize(obs.len().max(pad_to), dummy);
-    let kf = KeyframeUpload::new(ctx, &sample.view.gray, &obs, NETWORK_WIDTH, NETWORK_HEIGHT)?;
+    let kf = KeyframeUpload::new(ctx, &sample.view.gray, &obs, NETWORK_WIDTH, NETWORK_HEIGHT, fill)?;
     let out = Tensor::empty(ctx, Shape::new(1, INPUT_CHANNELS, NETWORK_HEIGHT, NETWORK_WIDTH));
     let mut rec = ctx.recorder("training shard input");
     record_network_input(ctx, &mut rec, &kf, avg_depth, reproj_avg_px, &out)?;

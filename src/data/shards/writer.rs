@@ -236,6 +236,7 @@ pub fn make_training_shards(
                     options.avg_depth,
                     options.reproj_avg_px,
                     options.points_max,
+                    options.input_fill,
                 )?;
                 buffers.push(&sample, &input, options.f16);
                 summary.samples += 1;
