@@ -300,6 +300,30 @@ pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32], setti
     Ok(Some(sums))
 }
 
+/// Median milliseconds (host) of the network input's interpolation fill with `fill`: 1000 points at
+/// random pixels of a 256x192 image whose depth and gray both step every 32 columns (1, 1.5, 2.25 m
+/// ...; 0.2 / 0.7), so that many triangles span a jump; the splat and the Delaunay triangulation
+/// included ([`crate::keyframe::input::interp_fill_depth`]).
+pub fn time_input_fill(fill: crate::keyframe::fill::InputFill, runs: usize) -> Result<f64> {
+    let (w, h) = (256u32, 192u32);
+    let stripe = |x: f32| (x / 32.0).floor() as i32;
+    let gray = GrayImage { width: w, height: h, data: (0..w * h).map(|i| if stripe((i % w) as f32) % 2 == 0 { 0.2 } else { 0.7 }).collect() };
+    let mut rng = crate::data::rng::Rng::new(17);
+    let observations: Vec<Observation> = (0..1000)
+        .map(|i| {
+            let (u, v) = (rng.below(w as u64) as f32, rng.below(h as u64) as f32);
+            Observation { u, v, depth_z: 1.5f32.powi(stripe(u) % 4), reprojection_error_px: 0.5, landmark_id: i }
+        })
+        .collect();
+    let mut samples = Vec::with_capacity(runs);
+    for _ in 0..runs + 1 {
+        let t0 = std::time::Instant::now();
+        std::hint::black_box(crate::keyframe::input::interp_fill_depth(&gray, &observations, w, h, fill)?);
+        samples.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(median(&samples[1..]))
+}
+
 /// The volume of [`time_tsdf_integrate`]: a 4 m x 3 m x 4 m room at 2 cm (200 x 150 x 200 = 6 M
 /// voxels), camera in the middle of one wall.
 pub const TSDF_BENCH_DIMS: [u32; 3] = [200, 150, 200];

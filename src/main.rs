@@ -12,6 +12,7 @@ use cli::{BenchArgs, Cli, Command, DatasetArgs, EvalArgs, Factor, FuseArgs, Mapp
 use codemapping::data::shards::ShardOptions;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
 use codemapping::gpu::GpuContext;
+use codemapping::keyframe::fill::InputFill;
 use codemapping::net::{Network, Weights};
 use codemapping::optim::gauss_newton::{GaussNewtonOptions, DEFAULT_STOP_TOLERANCE};
 use codemapping::synth::SynthOptions;
@@ -131,6 +132,8 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let keyframe_fusion_ms = bench::time_keyframe(&ctx, &net, false, 2, runs)?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
+    let fill_linear_ms = bench::time_input_fill(InputFill::Linear, runs)?;
+    let fill_edge_aware_ms = bench::time_input_fill(InputFill::EdgeAware, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
     let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1], every_iteration)? } else { None };
     if json {
@@ -147,6 +150,8 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             "tsdf_integrate_ms": tsdf_ms,
             "tsdf_voxels": bench::TSDF_BENCH_DIMS,
             "tsdf_blocks_integrate_ms": tsdf_blocks_ms,
+            "input_fill_linear_ms": fill_linear_ms,
+            "input_fill_edge_aware_ms": fill_edge_aware_ms,
             "optimise_iterations": window_iterations,
             "optimise_levels": serde_json::to_value(&levels).expect("numbers serialise"),
             "photometric_step": photometric_step,
@@ -189,6 +194,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         println!("  no refinement: {keyframe_fusion_ms:.1} ms (input, zero-code prediction and depth: what the mapper does when it does not refine)");
         println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);
         println!("tsdf blocks: {tsdf_blocks_ms:.1} ms (median of {runs}; the same map into voxel blocks, blocks found on the GPU)");
+        println!("input fill:  linear {fill_linear_ms:.2} ms, edge-aware {fill_edge_aware_ms:.2} ms (median of {runs}; host, 1000 points at 256x192 across depth steps)");
         match profile_rows {
             Some(rows) => {
                 println!("per-kernel GPU time of one forward + Jacobian (timestamp queries):");

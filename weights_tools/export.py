@@ -61,8 +61,9 @@ def save_safetensors(path: str, tensors: Dict[str, torch.Tensor], metadata: Opti
     os.replace(tmp, path)
 
 
-def metadata_for(model: CodeVAE, avg_depth: float = 2.0, reproj_avg_px: float = 1.0) -> Dict[str, str]:
-    return {
+def metadata_for(model: CodeVAE, avg_depth: float = 2.0, reproj_avg_px: float = 1.0,
+                 input_fill: str = "linear") -> Dict[str, str]:
+    md = {
         "codemapping.version": "1",
         "codemapping.arch": json.dumps(model.arch),
         "avg_depth": repr(float(avg_depth)),
@@ -71,11 +72,18 @@ def metadata_for(model: CodeVAE, avg_depth: float = 2.0, reproj_avg_px: float = 
         "input_height": str(model.height),
         "reproj_avg_px": repr(float(reproj_avg_px)),
     }
+    if input_fill not in ("linear", "edge_aware"):
+        raise ValueError(f"input fill {input_fill!r} is not 'linear' or 'edge_aware'")
+    if input_fill != "linear":
+        # The runtime reads linear when the key is absent, so linear-fill weights keep their bytes.
+        md["input_fill"] = input_fill
+    return md
 
 
 def export(model: CodeVAE, path: str, avg_depth: float = 2.0, height: Optional[int] = None,
            width: Optional[int] = None, extra_tensors: Optional[Dict[str, torch.Tensor]] = None,
-           dtype: torch.dtype = torch.float32, reproj_avg_px: float = 1.0) -> Dict[str, str]:
+           dtype: torch.dtype = torch.float32, reproj_avg_px: float = 1.0,
+           input_fill: str = "linear") -> Dict[str, str]:
     """Writes the runtime tensors (every state_dict entry except "vae.*") in `dtype`, the extra tensors
     (e.g. "fixture.*") as given, and the metadata. height/width, when given, must match the model's
     arch (the code_fc size depends on them). Returns the metadata."""
@@ -92,7 +100,7 @@ def export(model: CodeVAE, path: str, avg_depth: float = 2.0, height: Optional[i
         if k in tensors:
             raise ValueError(f"extra tensor {k} clashes with a weight")
         tensors[k] = v.detach()
-    md = metadata_for(model, avg_depth, reproj_avg_px)
+    md = metadata_for(model, avg_depth, reproj_avg_px, input_fill)
     save_safetensors(path, tensors, md)
     return md
 

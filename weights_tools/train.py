@@ -110,6 +110,8 @@ class MemoryShards:
                 break
         self.input = np.concatenate(inputs)
         self.depth = np.concatenate(depths)
+        # The interpolation channel's fill (`make-training-data --input-fill`); one per run.
+        self.input_fill = s.metadata.get("input_fill", "linear")
         if max_samples:
             self.input, self.depth = self.input[:max_samples], self.depth[:max_samples]
         self.folder = folder
@@ -127,6 +129,7 @@ class MemoryShards:
         if folders == [folder]:
             return cls(folder, avg_depth, reproj_avg_px, max_samples)
         parts = [cls(f, avg_depth, reproj_avg_px, max_samples) for f in folders]
+        check_one_input_fill(parts)
         parts[0].input = np.concatenate([p.input for p in parts])
         parts[0].depth = np.concatenate([p.depth for p in parts])
         parts[0].folder = folder
@@ -136,6 +139,16 @@ class MemoryShards:
         inp = torch.from_numpy(self.input[idx].astype(np.float32))
         depth = torch.from_numpy(self.depth[idx].astype(np.float32))
         return inp, depth
+
+
+def check_one_input_fill(sets) -> str:
+    """The one interpolation-channel fill of `sets` (MemoryShards); shards of two fills are an error:
+    the network learns one, and its weights' `input_fill` metadata names it to the runtime."""
+    fills = sorted({s.input_fill for s in sets})
+    if len(fills) != 1:
+        raise SystemExit("shards of different input fills mixed: " +
+                         ", ".join(f"{s.folder}: {s.input_fill}" for s in sets))
+    return fills[0]
 
 
 def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Generator, args, pair=None):
@@ -473,7 +486,7 @@ def ship(args):
     print(f"shipping {'f16' if use_f16 else 'f32'}")
     os.makedirs(os.path.dirname(os.path.abspath(args.ship_out)), exist_ok=True)
     export(model, args.ship_out, avg_depth=args.avg_depth, dtype=torch.float16 if use_f16 else torch.float32,
-           reproj_avg_px=args.reproj_avg_px)
+           reproj_avg_px=args.reproj_avg_px, input_fill=val.input_fill)
     t = {"fixture.input": inp16.contiguous(), "fixture.code": code.contiguous()}
     for l in range(LEVELS):
         t[f"fixture.prox0_{l}"] = p0[l].float()[0, 0].contiguous()
@@ -606,6 +619,7 @@ def main(argv=None):
     probs = np.array(weights) / sum(weights)
     val = MemoryShards(args.val, a, args.reproj_avg_px)
     extra_vals = [MemoryShards.tree(f, a, args.reproj_avg_px) for f in args.val_extra]
+    input_fill = check_one_input_fill(sets + [val] + extra_vals)
     print(f"loaded {[len(s) for s in sets]} training samples (weights {probs.round(3).tolist()}), "
           f"{len(val)} validation (+ {[len(v) for v in extra_vals]}), in {time.time() - t0:.1f} s", flush=True)
     base = val_sparse_baseline(val, a)
