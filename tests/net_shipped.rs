@@ -54,7 +54,7 @@ fn shipped_weights_metadata() {
     assert_eq!((w.input_width, w.input_height, w.code_size), (256, 192, 32));
     assert_eq!(w.avg_depth, 2.0);
     assert_eq!(w.reproj_avg_px, 1.0);
-    assert_eq!(w.input_fill, InputFill::Linear, "trained on linear fills");
+    assert_eq!(w.input_fill, InputFill::EdgeAware, "run with the edge-aware fill (MODEL_CARD, session 17)");
     let exp = Expected::load();
     let stored = format!("{:?}", w.tensors["enc0.weight"].stored_dtype);
     assert_eq!(stored, exp.dtype, "the fixture was made for {} weights, the shipped file holds {stored}", exp.dtype);

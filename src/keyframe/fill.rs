@@ -117,7 +117,7 @@ pub fn nearest_fill(points: &[SparsePoint], width: u32, height: u32) -> Vec<f32>
 /// The fill of a network's interpolation input channel (weights metadata `input_fill`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum InputFill {
-    /// [`linear_fill`] in inverse depth (networks trained through session 16).
+    /// [`linear_fill`] in inverse depth (what every network so far was trained on).
     Linear,
     /// [`edge_aware_fill`].
     EdgeAware,

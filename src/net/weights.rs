@@ -31,8 +31,9 @@ pub struct Weights {
     pub avg_depth: f32,
     /// Constant `a_r` of the reprojection-error channel `a_r / (r + a_r)` (pixels).
     pub reproj_avg_px: f32,
-    /// The fill of the interpolation input channel the network was trained with (metadata
-    /// `input_fill`: `linear`, the default when absent, or `edge_aware`).
+    /// The fill of the interpolation input channel the network runs with (metadata `input_fill`:
+    /// `linear`, the reading when absent, or `edge_aware`): its training shards' fill, or one chosen
+    /// by evaluation (`weights_tools/set_input_fill.py`).
     pub input_fill: InputFill,
     pub code_size: u32,
     pub input_width: u32,
