@@ -55,13 +55,16 @@ stamp "shards: synthetic scenes ($jobs at a time), then the real sequences"
 outliers="${CODEMAPPING_GPU_OUTLIERS:-0.05}"
 # 50-1000 points per training sample, so that the image has more to do than the fill leaves.
 points_min="${CODEMAPPING_GPU_POINTS_MIN:-50}"
-export bin work outliers points_min
+# The interpolation channel's fill: the shipped weights' (session 17); the shards record it and
+# train.py --ship writes it into the weights.
+input_fill="${CODEMAPPING_GPU_INPUT_FILL:-edge-aware}"
+export bin work outliers points_min input_fill
 ls -d "$work"/synth/scene-* "$work"/synth_kinect/scene-* | xargs -P "$jobs" -I{} sh -c \
-    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_synth/$(basename "$(dirname "$1")")_$(basename "$1")" --samples-per-frame 1 --seed 101 --outliers "$outliers" --points-min "$points_min" > /dev/null' _ {}
+    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_synth/$(basename "$(dirname "$1")")_$(basename "$1")" --samples-per-frame 1 --seed 101 --outliers "$outliers" --points-min "$points_min" --input-fill "$input_fill" > /dev/null' _ {}
 ls -d "$work"/synth_val/scene-* | xargs -P "$jobs" -I{} sh -c \
-    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_val_synth/$(basename "$1")" --samples-per-frame 1 --seed 555 > /dev/null' _ {}
-"$bin" make-training-data --dataset 7scenes --path "$data/hololens_office" --out "$work/shards_real/hololens_office" --samples-per-frame 6 --seed 3 --outliers "$outliers" --points-min "$points_min" > /dev/null
-"$bin" make-training-data --dataset 7scenes --path "$data/tum_fr3_cabinet" --out "$work/shards_val" --samples-per-frame 3 --seed 7 --crop-probability 0.0 > /dev/null
+    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_val_synth/$(basename "$1")" --samples-per-frame 1 --seed 555 --input-fill "$input_fill" > /dev/null' _ {}
+"$bin" make-training-data --dataset 7scenes --path "$data/hololens_office" --out "$work/shards_real/hololens_office" --samples-per-frame 6 --seed 3 --outliers "$outliers" --points-min "$points_min" --input-fill "$input_fill" > /dev/null
+"$bin" make-training-data --dataset 7scenes --path "$data/tum_fr3_cabinet" --out "$work/shards_val" --samples-per-frame 3 --seed 7 --crop-probability 0.0 --input-fill "$input_fill" > /dev/null
 
 # CODEMAPPING_GPU_INIT: a .safetensors or .pt to start from (default: the committed weights), or "scratch".
 init="${CODEMAPPING_GPU_INIT:-$root/assets/weights/codemapping_v2.safetensors}"

@@ -57,10 +57,16 @@ pub fn sparse_map(points: &[SparsePoint], width: u32, height: u32) -> Vec<f32> {
 /// Nearest-neighbour fill (Euclidean distance from pixel centre to point; ties: earlier point).
 /// Exact, with points bucketed on a coarse grid searched in growing rings.
 pub fn nearest_fill(points: &[SparsePoint], width: u32, height: u32) -> Vec<f32> {
-    let pts = usable(points, width, height);
     let mut out = vec![0.0f32; width as usize * height as usize];
+    nearest_fill_zeros(points, width, height, &mut out);
+    out
+}
+
+/// [`nearest_fill`] of the pixels of `out` that are 0 (the others are left as they are).
+fn nearest_fill_zeros(points: &[SparsePoint], width: u32, height: u32, out: &mut [f32]) {
+    let pts = usable(points, width, height);
     if pts.is_empty() {
-        return out;
+        return;
     }
     const CELL: f64 = 8.0;
     let gw = (width as f64 / CELL).ceil() as i64 + 1;
@@ -78,6 +84,9 @@ pub fn nearest_fill(points: &[SparsePoint], width: u32, height: u32) -> Vec<f32>
     }
     for y in 0..height {
         for x in 0..width {
+            if out[(y * width + x) as usize] != 0.0 {
+                continue;
+            }
             let (px, py) = (x as f64, y as f64);
             let (cx, cy) = cell_of(px, py);
             let mut best = (f64::INFINITY, usize::MAX);
@@ -111,7 +120,6 @@ pub fn nearest_fill(points: &[SparsePoint], width: u32, height: u32) -> Vec<f32>
             out[(y * width + x) as usize] = pts[best.1].depth;
         }
     }
-    out
 }
 
 /// The fill of a network's interpolation input channel (weights metadata `input_fill`).
@@ -253,13 +261,6 @@ fn triangle_fill(points: &[SparsePoint], width: u32, height: u32, inverse_depth:
         }
     }
     // Outside the hull: nearest neighbour.
-    if out.contains(&0.0) {
-        let nn = nearest_fill(&pts, width, height);
-        for (o, n) in out.iter_mut().zip(nn) {
-            if *o == 0.0 {
-                *o = n;
-            }
-        }
-    }
+    nearest_fill_zeros(&pts, width, height, &mut out);
     out
 }
