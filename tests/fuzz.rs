@@ -3,8 +3,8 @@
 //! Targets: the weights loader (byte mutations, truncations and splices of the embedded weights;
 //! edits of its architecture JSON), the dataset readers (random lines for association, file-list,
 //! ground-truth, pose and camera files and the SLAM CSV dumps), keyframe and pose validation
-//! (random values, NaN and inf included), and the C ABI entry points (random arguments; pointers
-//! valid or NULL, never dangling).
+//! (random values, NaN and inf included), the edge-aware fill (random points and guide images), and
+//! the C ABI entry points (random arguments; pointers valid or NULL, never dangling).
 //!
 //! CI runs 64 cases per property (seconds); `PROPTEST_CASES=N` runs N. Failures found are saved
 //! in `tests/fuzz.proptest-regressions` (committed) and replayed first on every run.
@@ -20,7 +20,7 @@ use codemapping::data::seven_scenes::read_pose_file;
 use codemapping::data::slam::read_slam_dump;
 use codemapping::data::tum::{parse_associations, parse_file_list, parse_groundtruth};
 use codemapping::ffi::*;
-use codemapping::keyframe::fill::InputFill;
+use codemapping::keyframe::fill::{edge_aware_fill, InputFill, SparsePoint};
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose, ROTATION_TOLERANCE};
 use codemapping::net::{Weights, EMBEDDED_WEIGHTS};
 use proptest::prelude::*;
@@ -397,6 +397,24 @@ fn keyframe() -> impl Strategy<Value = Keyframe> {
 
 proptest! {
     #![proptest_config(config())]
+
+    #[test]
+    fn edge_aware_fill_points(points in prop::collection::vec((value32(), value32(), value32()), 0..60), gray in prop::collection::vec(value32(), 16 * 12), guide_len in prop::option::weighted(0.9, Just(16usize * 12))) {
+        // Random points (NaN, infinities, off-image and duplicate pixels, depths of any sign) and a
+        // random guide (not only [0, 1]): an error for a guide of the wrong size or with a
+        // non-finite pixel, else finite depth >= 0 everywhere, > 0 everywhere when a usable point exists.
+        let pts: Vec<SparsePoint> = points.iter().map(|&(u, v, d)| SparsePoint { u: (u + 1.0) * 8.0, v: (v + 1.0) * 6.0, depth: d.abs() * 4.0 }).collect();
+        let guide = &gray[..guide_len.unwrap_or(7)];
+        match edge_aware_fill(&pts, guide, 16, 12) {
+            Err(e) => prop_assert!(guide.len() != 16 * 12 || guide.iter().any(|g| !g.is_finite()), "{e}"),
+            Ok(fill) => {
+                prop_assert_eq!(fill.len(), 16 * 12);
+                prop_assert!(fill.iter().all(|d| d.is_finite() && *d >= 0.0), "{:?}", fill);
+                let usable = pts.iter().any(|p| p.depth.is_finite() && p.depth > 0.0 && p.u.round() >= 0.0 && p.v.round() >= 0.0 && p.u.round() < 16.0 && p.v.round() < 12.0);
+                prop_assert_eq!(fill.iter().all(|d| *d > 0.0), usable);
+            }
+        }
+    }
 
     #[test]
     fn keyframe_validation(kf in keyframe()) {

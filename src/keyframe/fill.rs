@@ -180,11 +180,14 @@ pub fn edge_aware_fill(points: &[SparsePoint], gray: &[f32], width: u32, height:
     if gray.len() != width as usize * height as usize {
         return Err(Error::invalid("edge-aware fill", format!("guide image has {} pixels, expected {width}x{height}", gray.len())));
     }
+    if let Some(i) = gray.iter().position(|g| !g.is_finite()) {
+        return Err(Error::invalid("edge-aware fill", format!("guide pixel {i} is {}", gray[i])));
+    }
     Ok(triangle_fill(points, width, height, true, Some(gray)))
 }
 
-/// Sum of absolute gray steps from pixel `(x, y)` to `(vx, vy)`: one sample per pixel of distance,
-/// at most [`EDGE_AWARE_SAMPLES`], each at the nearest pixel.
+/// Sum of the gray steps above [`EDGE_AWARE_STEP_FLOOR`] from pixel `(x, y)` to `(vx, vy)`: one
+/// sample per pixel of distance, at most [`EDGE_AWARE_SAMPLES`], each at the nearest pixel.
 fn crossing_cost(gray: &[f32], width: u32, height: u32, x: f64, y: f64, vx: f64, vy: f64) -> f64 {
     let steps = (vx - x).hypot(vy - y).ceil().clamp(1.0, EDGE_AWARE_SAMPLES as f64);
     let at = |t: f64| {
