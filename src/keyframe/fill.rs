@@ -208,7 +208,43 @@ fn crossing_cost(gray: &[f32], width: u32, height: u32, x: f64, y: f64, vx: f64,
 fn triangle_fill(points: &[SparsePoint], width: u32, height: u32, inverse_depth: bool, guide: Option<&[f32]>) -> Vec<f32> {
     let pts = usable(points, width, height);
     let mut out = vec![0.0f32; width as usize * height as usize];
+    if out.is_empty() {
+        return out;
+    }
     let xy: Vec<[f64; 2]> = pts.iter().map(|p| [p.u as f64, p.v as f64]).collect();
+    let triangles = triangulate(&xy);
+    // Bands of rows on the host's cores (the edge-aware fill's paths are most of the work). Each band
+    // rasterises every triangle's rows inside it, in the same order: the result does not depend on
+    // the band count.
+    let bands = std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 4).min(height as usize);
+    let rows_per_band = (height as usize).div_ceil(bands) as u32;
+    std::thread::scope(|scope| {
+        for (i, band) in out.chunks_mut((rows_per_band * width) as usize).enumerate() {
+            let (pts, xy, triangles) = (&pts, &xy, &triangles);
+            let y_begin = i as u32 * rows_per_band;
+            let y_end = y_begin + (band.len() / width as usize) as u32;
+            scope.spawn(move || raster_rows(pts, xy, triangles, width, height, inverse_depth, guide, y_begin, y_end, band));
+        }
+    });
+    // Outside the hull: nearest neighbour.
+    nearest_fill_zeros(&pts, width, height, &mut out);
+    out
+}
+
+/// Rows `y_begin..y_end` of [`triangle_fill`] into `band` (those rows, row-major).
+#[allow(clippy::too_many_arguments)]
+fn raster_rows(
+    pts: &[SparsePoint],
+    xy: &[[f64; 2]],
+    triangles: &[[usize; 3]],
+    width: u32,
+    height: u32,
+    inverse_depth: bool,
+    guide: Option<&[f32]>,
+    y_begin: u32,
+    y_end: u32,
+    band: &mut [f32],
+) {
     let value = |d: f32| {
         if inverse_depth {
             1.0 / d as f64
@@ -216,7 +252,7 @@ fn triangle_fill(points: &[SparsePoint], width: u32, height: u32, inverse_depth:
             d as f64
         }
     };
-    for t in triangulate(&xy) {
+    for &t in triangles {
         let [a, b, c] = t.map(|i| xy[i]);
         let [va, vb, vc] = t.map(|i| value(pts[i].depth));
         let area = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]);
@@ -229,9 +265,9 @@ fn triangle_fill(points: &[SparsePoint], width: u32, height: u32, inverse_depth:
         let guide = guide.filter(|_| spans_jump && longest_side <= EDGE_AWARE_MAX_SIDE);
         let x0 = a[0].min(b[0]).min(c[0]).ceil().max(0.0) as u32;
         let x1 = (a[0].max(b[0]).max(c[0]).floor() as i64).min(width as i64 - 1);
-        let y0 = a[1].min(b[1]).min(c[1]).ceil().max(0.0) as u32;
-        let y1 = (a[1].max(b[1]).max(c[1]).floor() as i64).min(height as i64 - 1);
-        if x1 < 0 || y1 < 0 {
+        let y0 = (a[1].min(b[1]).min(c[1]).ceil().max(0.0) as u32).max(y_begin);
+        let y1 = (a[1].max(b[1]).max(c[1]).floor() as i64).min(y_end as i64 - 1);
+        if x1 < 0 || y1 < y0 as i64 {
             continue;
         }
         for y in y0..=y1 as u32 {
@@ -259,11 +295,8 @@ fn triangle_fill(points: &[SparsePoint], width: u32, height: u32, inverse_depth:
                     }
                 };
                 let d = if inverse_depth { 1.0 / v } else { v };
-                out[(y * width + x) as usize] = d as f32;
+                band[((y - y_begin) * width + x) as usize] = d as f32;
             }
         }
     }
-    // Outside the hull: nearest neighbour.
-    nearest_fill_zeros(&pts, width, height, &mut out);
-    out
 }

@@ -8,7 +8,7 @@
 //! (nearest point outside the hull), or its edge-aware form guided by the gray image at the input
 //! size ([`InputFill`]), as proximity. It is the one host step of the input: the points are few
 //! (~1000), the triangulation is O(n^2) Bowyer-Watson with exact predicates, and the rasterised
-//! fill is uploaded with the image ([`interp_fill_depth`], 10-30 ms per keyframe on 2 cores:
+//! fill is uploaded with the image ([`interp_fill_depth`], 6-14 ms per keyframe on 2 cores:
 //! benches/RESULTS.md, "session 17").
 
 use super::fill::{edge_aware_fill, linear_fill, InputFill, SparsePoint};
