@@ -142,7 +142,7 @@ impl InputFill {
     pub fn parse(s: &str) -> Option<InputFill> {
         match s {
             "linear" => Some(InputFill::Linear),
-            "edge_aware" | "edge-aware" => Some(InputFill::EdgeAware),
+            "edge_aware" => Some(InputFill::EdgeAware),
             _ => None,
         }
     }
@@ -259,10 +259,12 @@ fn raster_rows(
         if area.abs() < 1e-12 {
             continue;
         }
-        let depths = t.map(|i| pts[i].depth as f64);
-        let spans_jump = depths.iter().cloned().fold(f64::MIN, f64::max) > EDGE_AWARE_JUMP_RATIO * depths.iter().cloned().fold(f64::MAX, f64::min);
-        let longest_side = [(a, b), (b, c), (c, a)].iter().map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1])).fold(0.0, f64::max);
-        let guide = guide.filter(|_| spans_jump && longest_side <= EDGE_AWARE_MAX_SIDE);
+        let guide = guide.filter(|_| {
+            let depths = t.map(|i| pts[i].depth as f64);
+            let spans_jump = depths.iter().cloned().fold(f64::MIN, f64::max) > EDGE_AWARE_JUMP_RATIO * depths.iter().cloned().fold(f64::MAX, f64::min);
+            let longest_side = [(a, b), (b, c), (c, a)].iter().map(|(p, q)| (p[0] - q[0]).hypot(p[1] - q[1])).fold(0.0, f64::max);
+            spans_jump && longest_side <= EDGE_AWARE_MAX_SIDE
+        });
         let x0 = a[0].min(b[0]).min(c[0]).ceil().max(0.0) as u32;
         let x1 = (a[0].max(b[0]).max(c[0]).floor() as i64).min(width as i64 - 1);
         let y0 = (a[1].min(b[1]).min(c[1]).ceil().max(0.0) as u32).max(y_begin);
@@ -286,11 +288,8 @@ fn raster_rows(
                     Some(gray) => {
                         let cost = [a, b, c].map(|v| crossing_cost(gray, width, height, px, py, v[0], v[1]));
                         let cheapest = cost[0].min(cost[1]).min(cost[2]);
-                        let w = [wa, wb, wc]
-                            .iter()
-                            .zip(cost)
-                            .map(|(&bary, c)| bary.max(1e-3) * (-(c - cheapest) / EDGE_AWARE_TAU).exp())
-                            .collect::<Vec<_>>();
+                        let bary = [wa, wb, wc];
+                        let w: [f64; 3] = std::array::from_fn(|k| bary[k].max(1e-3) * (-(cost[k] - cheapest) / EDGE_AWARE_TAU).exp());
                         (w[0] * va + w[1] * vb + w[2] * vc) / (w[0] + w[1] + w[2])
                     }
                 };
