@@ -4,11 +4,11 @@
 //! energy rule optional. With its plain-Rust references.
 
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
-use crate::{Error, Result};
+use crate::Result;
 
 pub use super::warp::{check_grid_step, sample_grid};
 use super::warp::{assemble, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
-use super::{check_factor_shapes, Energies, EnergyBindings, EnergyRef, FactorOutputs};
+use super::{check_factor_shapes, check_uncertainty, Energies, EnergyBindings, EnergyRef, FactorOutputs};
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
 
@@ -72,12 +72,7 @@ pub fn record_geometric(
     check_factor_shapes("geometric", &expected, &checks)?;
     check_factor_shapes("geometric", &expected, &out.shape_checks(samples, 2 * nc as usize))?;
     if let Some(GeometricUncertainty { log_b_i, log_b_j, sigma }) = uncertainty {
-        if let Some((which, t)) = [("i", log_b_i), ("j", log_b_j)].into_iter().find(|(_, t)| t.shape.numel() != (h * w) as usize) {
-            return Err(Error::invalid("geometric factor uncertainty", format!("log b of {which} has shape {}, expected [1, 1, {h}, {w}] like the level", t.shape)));
-        }
-        if !(sigma.is_finite() && sigma > 0.0) {
-            return Err(Error::invalid("geometric uncertainty sigma", format!("{sigma} must be finite and > 0")));
-        }
+        check_uncertainty("geometric", &[("log b of i", log_b_i), ("log b of j", log_b_j)], sigma, h, w)?;
     }
     let energy_bindings = EnergyBindings::new(ctx, "geometric", samples, energy)?;
     let [e_lin, trial, state] = energy_bindings.tensors();

@@ -114,6 +114,18 @@ impl EnergyRef<'_> {
     }
 }
 
+/// An uncertainty term's inputs of factor `factor`: each named log-b map holds one value per pixel
+/// of the `w x h` level, and the noise `sigma` is finite and > 0.
+pub(crate) fn check_uncertainty(factor: &str, log_b: &[(&str, &Tensor)], sigma: f32, h: u32, w: u32) -> Result<()> {
+    if let Some((name, t)) = log_b.iter().find(|(_, t)| t.shape.numel() != (h * w) as usize) {
+        return Err(Error::invalid(format!("{factor} factor uncertainty"), format!("{name} has shape {}, expected [1, 1, {h}, {w}] like the level", t.shape)));
+    }
+    if !(sigma.is_finite() && sigma > 0.0) {
+        return Err(Error::invalid(format!("{factor} uncertainty sigma"), format!("{sigma} must be finite and > 0")));
+    }
+    Ok(())
+}
+
 /// The error for the first failed `(input, ok)` check of factor `factor`, naming the input and the
 /// sizes it should match (`expected`).
 pub(crate) fn check_factor_shapes(factor: &str, expected: &str, checks: &[(&str, bool)]) -> Result<()> {

@@ -8,7 +8,7 @@ use crate::{Error, Result};
 pub use super::warp::PairParams;
 use super::warp::{assemble, bilinear_ref, check_grid_step, robust_weight_ref, sample_grid, warped_grid_ref, Snippets, WarpedSample};
 pub use super::{Energies, EnergyRef};
-use super::{check_factor_shapes, EnergyBindings, FactorOutputs};
+use super::{check_factor_shapes, check_uncertainty, EnergyBindings, FactorOutputs};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
 const PHOTOMETRIC_SRC: &str = include_str!("../../wgsl/optim/photometric.wgsl");
@@ -163,12 +163,7 @@ fn record_photometric_as(
     }
     let energy_bindings = EnergyBindings::new(ctx, "photometric", samples, energy)?;
     if let Some(Uncertainty { log_b, sigma, pixels }) = uncertainty {
-        if log_b.shape.numel() != (h * w) as usize {
-            return Err(Error::invalid("photometric factor uncertainty", format!("log b has shape {}, expected [1, 1, {h}, {w}] like the level", log_b.shape)));
-        }
-        if !(sigma.is_finite() && sigma > 0.0) {
-            return Err(Error::invalid("photometric uncertainty sigma", format!("{sigma} must be finite and > 0")));
-        }
+        check_uncertainty("photometric", &[("log b", log_b)], sigma, h, w)?;
         if !(pixels.is_finite() && pixels >= 0.0) {
             return Err(Error::invalid("photometric misregistration", format!("{pixels} pixels must be finite and >= 0")));
         }
