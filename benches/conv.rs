@@ -21,21 +21,9 @@ fn main() {
     let out = Tensor::empty(&ctx, Shape::new(1, cout, ho, wo));
     let flop = 2.0 * (cout * ho * wo) as f64 * (cin * k * k) as f64;
     println!("conv {cin}->{cout} {h}x{w} k{k} s{s} on {}: {:.3} GFLOP", ctx.describe(), flop / 1e9);
-    for (nv, px, rows) in [
-        (1, 8, 3),
-        (1, 8, 4),
-        (1, 8, 6),
-        (1, 8, 8),
-        (1, 16, 4),
-        (1, 4, 4),
-        (2, 8, 2),
-        (2, 4, 3),
-        (2, 8, 3),
-        (2, 8, 4),
-        (2, 4, 4),
-        (4, 4, 2),
-        (4, 4, 1),
-    ] {
+    for (nv, px, rows) in
+        [(1, 8, 3), (1, 8, 4), (1, 8, 6), (1, 8, 8), (1, 16, 4), (1, 4, 4), (2, 8, 2), (2, 4, 3), (2, 8, 3), (2, 8, 4), (2, 4, 4), (4, 4, 2), (4, 4, 1)]
+    {
         let weights = ConvWeights::upload_for(&ctx, &wt, None, cout, cin, k, nv).unwrap();
         let mut times = Vec::new();
         for i in 0..12 {

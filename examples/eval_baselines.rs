@@ -29,11 +29,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let ds = Dataset::open(kind, &path, &DatasetOptions::default())?;
     let t = std::time::Instant::now();
     let report = evaluate_baselines(&ds, frames, points, noise, seed)?;
-    eprintln!(
-        "{} frames in {:.1} s",
-        report.frames,
-        t.elapsed().as_secs_f64()
-    );
+    eprintln!("{} frames in {:.1} s", report.frames, t.elapsed().as_secs_f64());
     println!("{}", serde_json::to_string_pretty(&report.to_json())?);
     Ok(())
 }

@@ -247,7 +247,17 @@ pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], s
                 Some(s) => s.download(ctx)?,
                 None => vec![0.0; crate::optim::gauss_newton::SUMMARY_LEN as usize],
             };
-            Ok(LevelTiming { level, iterations: iterations[level], ms, dispatches, systems: s[3] as u32, accepted: s[4] as u32, rejected: s[5] as u32, cost_first: s[6], cost_final: s[0] })
+            Ok(LevelTiming {
+                level,
+                iterations: iterations[level],
+                ms,
+                dispatches,
+                systems: s[3] as u32,
+                accepted: s[4] as u32,
+                rejected: s[5] as u32,
+                cost_first: s[6],
+                cost_final: s[0],
+            })
         })
         .collect()
 }

@@ -14,7 +14,9 @@ use codemapping::synth::SynthOptions;
 
 #[derive(Parser)]
 #[command(name = "codemapping", version, about = "codemapping: a GPU-first dense mapper for sparse visual SLAM", arg_required_else_help = true)]
-#[command(after_help = "ENVIRONMENT:\n    CODEMAPPING_ADAPTER   substring of the adapter name to use (e.g. llvmpipe)\n    WGPU_BACKEND          restrict backends (vulkan, metal, dx12, gl)")]
+#[command(
+    after_help = "ENVIRONMENT:\n    CODEMAPPING_ADAPTER   substring of the adapter name to use (e.g. llvmpipe)\n    WGPU_BACKEND          restrict backends (vulkan, metal, dx12, gl)"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -7,11 +7,11 @@
 //! (rendered training scenes), `ffi` (the C ABI).
 
 pub mod bench;
-pub mod ffi;
 pub mod data;
 pub mod demo;
 pub mod error;
 pub mod eval;
+pub mod ffi;
 pub mod fusion;
 pub mod gpu;
 pub mod keyframe;

@@ -252,11 +252,21 @@ fn run_cmd(dataset: Option<DatasetArgs>, args: MapperRunArgs) -> Result<()> {
     let m = &summary.metrics["methods"];
     for name in ["interp", "single_view", "full"] {
         let x = &m[name];
-        println!("  {name:12} MAE {:.4} m  RMSE {:.4} m  delta1 {:.3}  coverage {:.3}", x["mae"].as_f64().unwrap_or(f64::NAN), x["rmse"].as_f64().unwrap_or(f64::NAN), x["delta1"].as_f64().unwrap_or(f64::NAN), x["coverage"].as_f64().unwrap_or(f64::NAN));
+        println!(
+            "  {name:12} MAE {:.4} m  RMSE {:.4} m  delta1 {:.3}  coverage {:.3}",
+            x["mae"].as_f64().unwrap_or(f64::NAN),
+            x["rmse"].as_f64().unwrap_or(f64::NAN),
+            x["delta1"].as_f64().unwrap_or(f64::NAN),
+            x["coverage"].as_f64().unwrap_or(f64::NAN)
+        );
     }
     let mesh = &summary.metrics["mesh"];
     println!("  mesh: {} vertices, {} triangles ({:.3} m voxels)", mesh["vertices"], mesh["triangles"], mesh["voxel_size_m"].as_f64().unwrap_or(f64::NAN));
-    println!("wrote {0}/depth, {0}/uncertainty, {0}/preview, {0}/mesh.ply, {0}/mesh.png, {0}/metrics.json in {1:.1} s", out.display(), t0.elapsed().as_secs_f64());
+    println!(
+        "wrote {0}/depth, {0}/uncertainty, {0}/preview, {0}/mesh.ply, {0}/mesh.png, {0}/metrics.json in {1:.1} s",
+        out.display(),
+        t0.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
@@ -264,7 +274,7 @@ fn run_cmd(dataset: Option<DatasetArgs>, args: MapperRunArgs) -> Result<()> {
 /// input of the Open3D comparison (benches/open3d_tsdf.py).
 fn fuse(args: FuseArgs) -> Result<()> {
     use codemapping::data::resize::to_network_resolution;
-    use codemapping::fusion::{write_ply, BlockConfig, BlockVolume, Sign, extract_mesh};
+    use codemapping::fusion::{extract_mesh, write_ply, BlockConfig, BlockVolume, Sign};
     let FuseArgs { dataset, out, frames, voxel, truncation, max_depth, dump } = args;
     let trunc = truncation.unwrap_or(4.0 * voxel);
     let dataset = Dataset::open(dataset.kind(), &dataset.path, &DatasetOptions::default())?;
@@ -315,7 +325,33 @@ fn fuse(args: FuseArgs) -> Result<()> {
 }
 
 fn eval(args: EvalArgs) -> Result<()> {
-    let EvalArgs { dataset, frames, points, noise, seed, weights: weights_path, input_fill, json, multiview, stride, iterations, photometric_step, prior, photometric_huber, photometric_uncertainty, photometric_misregistration, no_photometric_uncertainty, geometric_uncertainty, no_photometric_brightness, point_weight, point_huber, factors, slam, previews, gate: gates } = args;
+    let EvalArgs {
+        dataset,
+        frames,
+        points,
+        noise,
+        seed,
+        weights: weights_path,
+        input_fill,
+        json,
+        multiview,
+        stride,
+        iterations,
+        photometric_step,
+        prior,
+        photometric_huber,
+        photometric_uncertainty,
+        photometric_misregistration,
+        no_photometric_uncertainty,
+        geometric_uncertainty,
+        no_photometric_brightness,
+        point_weight,
+        point_huber,
+        factors,
+        slam,
+        previews,
+        gate: gates,
+    } = args;
     let noise = NoiseMode::from(noise);
     let photometric_step = photometric_step.map(check_photometric_step).transpose()?;
     if slam.is_some() && !gates.is_empty() {
@@ -425,7 +461,12 @@ fn eval(args: EvalArgs) -> Result<()> {
     obj["input_fill"] = serde_json::Value::String(net.input_fill.name().to_string());
     if multiview {
         let gn = &mv.gauss_newton;
-        let used = [(Factor::Photometric, gn.photometric_weight > 0.0), (Factor::Reprojection, gn.reprojection_weight > 0.0), (Factor::Geometric, gn.geometric_step.is_some()), (Factor::Points, gn.point_weight > 0.0)];
+        let used = [
+            (Factor::Photometric, gn.photometric_weight > 0.0),
+            (Factor::Reprojection, gn.reprojection_weight > 0.0),
+            (Factor::Geometric, gn.geometric_step.is_some()),
+            (Factor::Points, gn.point_weight > 0.0),
+        ];
         let factors: Vec<Factor> = used.iter().filter(|(_, on)| *on).map(|(f, _)| *f).collect();
         let names: Vec<String> = factors.iter().map(|f| f.to_possible_value().expect("no skipped variants").get_name().to_string()).collect();
         obj["factors"] = serde_json::Value::String(names.join(","));

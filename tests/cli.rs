@@ -52,7 +52,23 @@ fn eval_json_with_the_network_and_multiview() {
     // The bundled sample with the embedded weights: the methods appear with the DESIGN.md keys.
     let sample = concat!(env!("CARGO_MANIFEST_DIR"), "/assets/tum_fr1_rpy");
     let previews = std::env::temp_dir().join(format!("codemapping-previews-{}", std::process::id()));
-    let args = ["eval", "--dataset", "tum", "--path", sample, "--frames", "6", "--multiview", "--stride", "3", "--iterations", "1,1,1", "--json", "--previews", previews.to_str().unwrap()];
+    let args = [
+        "eval",
+        "--dataset",
+        "tum",
+        "--path",
+        sample,
+        "--frames",
+        "6",
+        "--multiview",
+        "--stride",
+        "3",
+        "--iterations",
+        "1,1,1",
+        "--json",
+        "--previews",
+        previews.to_str().unwrap(),
+    ];
     let (ok, out, err) = codemapping(&args, &[]);
     assert!(ok, "{err}");
     let pngs = std::fs::read_dir(&previews).unwrap().count();
@@ -89,7 +105,23 @@ fn run_on_a_dataset_in_monocular_mode() {
     let (ok, _, err) = codemapping(&["run", "--path", sample], &[]);
     assert!(!ok && err.contains("--dataset"), "{err}");
     let dir = std::env::temp_dir().join(format!("codemapping-run-test-{}", std::process::id()));
-    let args = ["run", "--dataset", "tum", "--path", sample, "--out", dir.to_str().unwrap(), "--frames", "4", "--stride", "2", "--quiet", "--monocular", "--slam-scale", "0.3"];
+    let args = [
+        "run",
+        "--dataset",
+        "tum",
+        "--path",
+        sample,
+        "--out",
+        dir.to_str().unwrap(),
+        "--frames",
+        "4",
+        "--stride",
+        "2",
+        "--quiet",
+        "--monocular",
+        "--slam-scale",
+        "0.3",
+    ];
     let (ok, out, err) = codemapping(&args, &[]);
     assert!(ok, "{err}");
     assert!(out.contains("codemapping run"), "{out}");

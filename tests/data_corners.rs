@@ -24,16 +24,12 @@ fn square_corners_only() {
     assert!(corners.len() >= 4, "{corners:?}");
     let square_corners = [(15.0, 15.0), (24.0, 15.0), (15.0, 24.0), (24.0, 24.0)];
     for c in &corners {
-        let near = square_corners
-            .iter()
-            .any(|(x, y)| (c.x as f64 - x).abs() <= 2.0 && (c.y as f64 - y).abs() <= 2.0);
+        let near = square_corners.iter().any(|(x, y)| (c.x as f64 - x).abs() <= 2.0 && (c.y as f64 - y).abs() <= 2.0);
         assert!(near, "corner away from the square's corners: {c:?}");
         assert!(c.score > 0.1 && c.score <= 0.6 + 1e-6);
     }
     for (x, y) in square_corners {
-        assert!(corners
-            .iter()
-            .any(|c| (c.x as f64 - x).abs() <= 2.0 && (c.y as f64 - y).abs() <= 2.0));
+        assert!(corners.iter().any(|c| (c.x as f64 - x).abs() <= 2.0 && (c.y as f64 - y).abs() <= 2.0));
     }
     // Strongest first, and no two survivors are 8-neighbours.
     for w in corners.windows(2) {
@@ -52,11 +48,7 @@ fn square_corners_only() {
 fn score_is_the_largest_threshold() {
     let img = square();
     let scores = fast9_scores(&img, 0.0);
-    let (i, best) =
-        scores.iter().enumerate().fold(
-            (0, 0.0f32),
-            |acc, (i, s)| if *s > acc.1 { (i, *s) } else { acc },
-        );
+    let (i, best) = scores.iter().enumerate().fold((0, 0.0f32), |acc, (i, s)| if *s > acc.1 { (i, *s) } else { acc });
     assert!(best > 0.0);
     // Just below its score the pixel is a corner, at its score it is not.
     assert!(fast9_scores(&img, best - 1e-4)[i] > 0.0);

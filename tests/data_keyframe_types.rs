@@ -69,8 +69,7 @@ fn pose_from_matrix_and_quaternion_agree() {
     // Inverse and relative transform.
     let id = a.compose(&a.inverse());
     assert!(id.translation().length() < 1e-12 && id.rotation_angle_deg(&Pose::IDENTITY) < 1e-6);
-    let b2 = Pose::from_quat_translation(DQuat::from_rotation_y(0.3), DVec3::new(0.1, 0.0, 0.0))
-        .unwrap();
+    let b2 = Pose::from_quat_translation(DQuat::from_rotation_y(0.3), DVec3::new(0.1, 0.0, 0.0)).unwrap();
     let t_ji = Pose::relative(&a, &b2);
     let x = DVec3::new(0.2, 0.3, 2.0);
     let via_world = b2.inverse().transform_point(a.transform_point(x));
@@ -102,15 +101,12 @@ fn pose_rejects_non_rigid_matrices() {
 #[test]
 fn pose_interpolation_is_lerp_and_slerp() {
     let a = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
-    let b = Pose::from_quat_translation(DQuat::from_rotation_z(1.0), DVec3::new(2.0, 0.0, 0.0))
-        .unwrap();
+    let b = Pose::from_quat_translation(DQuat::from_rotation_z(1.0), DVec3::new(2.0, 0.0, 0.0)).unwrap();
     let m = a.interpolate(&b, 0.25);
     assert!((m.translation() - DVec3::new(0.5, 0.0, 0.0)).length() < 1e-12);
     assert!((m.rotation_angle_deg(&a) - 0.25_f64.to_degrees()).abs() < 1e-9);
     // Opposite-sign quaternion (same rotation) takes the short way.
-    let b_neg =
-        Pose::from_quat_translation(-DQuat::from_rotation_z(1.0), DVec3::new(2.0, 0.0, 0.0))
-            .unwrap();
+    let b_neg = Pose::from_quat_translation(-DQuat::from_rotation_z(1.0), DVec3::new(2.0, 0.0, 0.0)).unwrap();
     let m2 = a.interpolate(&b_neg, 0.25);
     assert!(m2.rotation_angle_deg(&m) < 1e-9);
 }
@@ -123,13 +119,7 @@ fn good_keyframe() -> Keyframe {
         intrinsics: k,
         pose: Pose::IDENTITY,
         gray: GrayImage::filled(32, 24, 0.5),
-        observations: vec![Observation {
-            u: 3.0,
-            v: 4.0,
-            depth_z: 1.5,
-            reprojection_error_px: 1.0,
-            landmark_id: 1,
-        }],
+        observations: vec![Observation { u: 3.0, v: 4.0, depth_z: 1.5, reprojection_error_px: 1.0, landmark_id: 1 }],
         covisibility: vec![(3, 10)],
     }
 }
@@ -141,10 +131,7 @@ fn keyframe_validate_accepts_good_and_names_each_fault() {
     let mut kf = good_keyframe();
     kf.gray = GrayImage::filled(30, 24, 0.5);
     let m = message(kf.validate().unwrap_err());
-    assert!(
-        m.contains("keyframe 7") && m.contains("30x24") && m.contains("32x24"),
-        "{m}"
-    );
+    assert!(m.contains("keyframe 7") && m.contains("30x24") && m.contains("32x24"), "{m}");
 
     let mut kf = good_keyframe();
     kf.gray.data.pop();
@@ -187,9 +174,7 @@ fn keyframe_validate_accepts_good_and_names_each_fault() {
 #[test]
 fn keyframe_rejects_non_rigid_pose_input() {
     // Poses come only from validating constructors; a non-rigid matrix is caught there with a clear error.
-    let shear = DMat4::from_cols_array(&[
-        1.0, 0.0, 0.0, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
-    ]);
+    let shear = DMat4::from_cols_array(&[1.0, 0.0, 0.0, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
     let e = Pose::from_matrix(&shear).unwrap_err();
     assert!(matches!(e, Error::Invalid { .. }));
     assert!(message(e).contains("not orthonormal"));

@@ -2,16 +2,12 @@
 
 use std::path::Path;
 
-use codemapping::data::resize::{
-    resize_depth_nearest_valid, resize_gray_area, to_network_resolution,
-};
+use codemapping::data::resize::{resize_depth_nearest_valid, resize_gray_area, to_network_resolution};
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions};
 use codemapping::keyframe::{DepthImage, GrayImage};
 
 fn ramp(w: u32, h: u32) -> GrayImage {
-    let data = (0..w * h)
-        .map(|i| ((i % w) as f32 * 3.0 + (i / w) as f32) / (3.0 * w as f32 + h as f32))
-        .collect();
+    let data = (0..w * h).map(|i| ((i % w) as f32 * 3.0 + (i / w) as f32) / (3.0 * w as f32 + h as f32)).collect();
     GrayImage::new(w, h, data).unwrap()
 }
 
@@ -21,11 +17,7 @@ fn area_filter_halving_is_the_2x2_box() {
     let half = resize_gray_area(&img, 4, 3).unwrap();
     for y in 0..3 {
         for x in 0..4 {
-            let box_mean = (img.get(2 * x, 2 * y)
-                + img.get(2 * x + 1, 2 * y)
-                + img.get(2 * x, 2 * y + 1)
-                + img.get(2 * x + 1, 2 * y + 1))
-                / 4.0;
+            let box_mean = (img.get(2 * x, 2 * y) + img.get(2 * x + 1, 2 * y) + img.get(2 * x, 2 * y + 1) + img.get(2 * x + 1, 2 * y + 1)) / 4.0;
             assert!((half.get(x, y) - box_mean).abs() < 1e-6);
         }
     }
@@ -37,9 +29,7 @@ fn area_filter_keeps_mean_and_linear_ramps() {
     // with the pixel-centre mapping x_in = (x_out + 0.5) * 1.25 - 0.5 (up to the staircase of the
     // pixelated input: at most 0.1 px here, where a quarter-pixel offset would show 0.25).
     let (w, h) = (320u32, 240u32);
-    let data: Vec<f32> = (0..w * h)
-        .map(|i| (i % w) as f32 / (w - 1) as f32)
-        .collect();
+    let data: Vec<f32> = (0..w * h).map(|i| (i % w) as f32 / (w - 1) as f32).collect();
     let img = GrayImage::new(w, h, data).unwrap();
     let out = resize_gray_area(&img, 256, 192).unwrap();
     let mean_in: f64 = img.data.iter().map(|v| *v as f64).sum::<f64>() / img.data.len() as f64;
@@ -48,10 +38,7 @@ fn area_filter_keeps_mean_and_linear_ramps() {
     for x in 0..256u32 {
         let x_in = (x as f64 + 0.5) * 1.25 - 0.5;
         let expected = x_in / (w - 1) as f64;
-        assert!(
-            (out.get(x, 100) as f64 - expected).abs() * (w - 1) as f64 <= 0.1 + 1e-4,
-            "x {x}"
-        );
+        assert!((out.get(x, 100) as f64 - expected).abs() * (w - 1) as f64 <= 0.1 + 1e-4, "x {x}");
     }
 }
 
@@ -75,10 +62,7 @@ fn depth_takes_nearest_valid_sample_never_a_blend() {
     let img = DepthImage::new(w, h, data).unwrap();
     let out = resize_depth_nearest_valid(&img, 16, 8).unwrap();
     assert!(out.data.iter().all(|d| *d == 0.0 || *d == 1.0 || *d == 3.0));
-    assert!(
-        out.data.iter().filter(|d| **d > 0.0).count() >= 120,
-        "few holes survive"
-    );
+    assert!(out.data.iter().filter(|d| **d > 0.0).count() >= 120, "few holes survive");
 
     // All-invalid footprint gives 0; a single valid sample in the footprint is taken even off-centre.
     let mut sparse = DepthImage::filled(4, 4, 0.0);
@@ -96,21 +80,14 @@ fn sample_frame_to_network_resolution() {
     let ds = Dataset::open(DatasetKind::Tum, &root, &DatasetOptions::default()).unwrap();
     let f = ds.frame(0).unwrap();
     let s = to_network_resolution(&f).unwrap();
-    assert_eq!(
-        (s.gray.width, s.gray.height, s.depth.width, s.depth.height),
-        (256, 192, 256, 192)
-    );
+    assert_eq!((s.gray.width, s.gray.height, s.depth.width, s.depth.height), (256, 192, 256, 192));
     assert_eq!((s.intrinsics.width, s.intrinsics.height), (256, 192));
     assert!((s.intrinsics.fx - f.intrinsics.fx * 0.8).abs() < 1e-9);
     assert!((s.intrinsics.cx - ((f.intrinsics.cx + 0.5) * 0.8 - 0.5)).abs() < 1e-9);
     // Depth values are input values (nearest valid sample).
     let mut input: Vec<u32> = f.depth.data.iter().map(|d| d.to_bits()).collect();
     input.sort_unstable();
-    assert!(s
-        .depth
-        .data
-        .iter()
-        .all(|d| input.binary_search(&d.to_bits()).is_ok()));
+    assert!(s.depth.data.iter().all(|d| input.binary_search(&d.to_bits()).is_ok()));
     let valid_in = f.depth.valid_count() as f64 / f.depth.data.len() as f64;
     let valid_out = s.depth.valid_count() as f64 / s.depth.data.len() as f64;
     assert!(valid_out >= valid_in - 0.01, "{valid_in} -> {valid_out}");

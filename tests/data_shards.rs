@@ -10,9 +10,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use codemapping::data::resize::{NETWORK_HEIGHT, NETWORK_WIDTH};
-use codemapping::data::shards::{
-    frame_indices, make_training_shards, make_view, plan_sample, prepare_sample, ShardOptions, ViewRect, METADATA_KEY,
-};
+use codemapping::data::shards::{frame_indices, make_training_shards, make_view, plan_sample, prepare_sample, ShardOptions, ViewRect, METADATA_KEY};
 use codemapping::data::sparse_sim::camera_centres;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions};
 use codemapping::keyframe::fill::InputFill;
@@ -38,38 +36,20 @@ fn fresh_dir(name: &str) -> PathBuf {
 
 /// 3 frames (0, 7, 14), 2 samples each, 4 per shard: two shards of 4 and 2 samples.
 fn small_options() -> ShardOptions {
-    ShardOptions {
-        samples_per_frame: 2,
-        frames: Some(3),
-        stride: 7,
-        samples_per_shard: 4,
-        seed: 11,
-        ..ShardOptions::default()
-    }
+    ShardOptions { samples_per_frame: 2, frames: Some(3), stride: 7, samples_per_shard: 4, seed: 11, ..ShardOptions::default() }
 }
 
 fn floats(view: &safetensors::tensor::TensorView<'_>) -> Vec<f32> {
     match view.dtype() {
-        Dtype::F16 => view
-            .data()
-            .chunks_exact(2)
-            .map(|b| f16::from_le_bytes([b[0], b[1]]).to_f32())
-            .collect(),
-        Dtype::F32 => view
-            .data()
-            .chunks_exact(4)
-            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-            .collect(),
+        Dtype::F16 => view.data().chunks_exact(2).map(|b| f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+        Dtype::F32 => view.data().chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
         d => panic!("not a float tensor: {d:?}"),
     }
 }
 
 fn ints(view: &safetensors::tensor::TensorView<'_>) -> Vec<i64> {
     assert_eq!(view.dtype(), Dtype::I64);
-    view.data()
-        .chunks_exact(8)
-        .map(|b| i64::from_le_bytes(b.try_into().unwrap()))
-        .collect()
+    view.data().chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap())).collect()
 }
 
 /// Max |got - want| with F16 rounding allowed: |err| <= 2^-11 |want| + tiny (f16 subnormals).
@@ -77,10 +57,7 @@ fn assert_f16_close(what: &str, got: &[f32], want: &[f32], extra: f32) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         let tol = w.abs() * (1.0 / 2048.0) + 6.0e-8 + extra;
-        assert!(
-            (g - w).abs() <= tol,
-            "{what}: element {i}: {g} vs {w} (tolerance {tol})"
-        );
+        assert!((g - w).abs() <= tol, "{what}: element {i}: {g} vs {w} (tolerance {tol})");
     }
 }
 
@@ -89,10 +66,7 @@ fn dir_bytes(dir: &Path) -> BTreeMap<String, Vec<u8>> {
         .unwrap()
         .map(|e| {
             let e = e.unwrap();
-            (
-                e.file_name().to_string_lossy().into_owned(),
-                fs::read(e.path()).unwrap(),
-            )
+            (e.file_name().to_string_lossy().into_owned(), fs::read(e.path()).unwrap())
         })
         .collect()
 }
@@ -133,10 +107,7 @@ fn shards_match_the_reference_and_are_deterministic() {
         assert_eq!(m["dataset"], "tum");
         assert_eq!(m["sequence"], "tum_fr1_rpy");
         assert_eq!(m["noise"], "paper");
-        assert_eq!(
-            (m["points_min"].clone(), m["points_max"].clone()),
-            (200.into(), 1000.into())
-        );
+        assert_eq!((m["points_min"].clone(), m["points_max"].clone()), (200.into(), 1000.into()));
         assert_eq!(m["avg_depth"].as_f64(), Some(2.0));
         assert_eq!(m["reproj_avg_px"].as_f64(), Some(1.0));
         assert_eq!(m["seed"], 11);
@@ -146,9 +117,7 @@ fn shards_match_the_reference_and_are_deterministic() {
         let st = SafeTensors::deserialize(&bytes).unwrap();
         let s = shard.samples;
         let check = |name: &str, dt: Dtype, shape: &[usize]| {
-            let t = st
-                .tensor(name)
-                .unwrap_or_else(|_| panic!("shard {si}: no tensor {name}"));
+            let t = st.tensor(name).unwrap_or_else(|_| panic!("shard {si}: no tensor {name}"));
             assert_eq!(t.dtype(), dt, "{name} dtype");
             assert_eq!(t.shape(), shape, "{name} shape");
             t
@@ -172,10 +141,7 @@ fn shards_match_the_reference_and_are_deterministic() {
             let plan = plan_sample(f, k, frame.gray.width, frame.gray.height, &options);
             let prep = prepare_sample(&frame, &centres, &plan, &options).unwrap();
             let r = plan.view;
-            assert_eq!(
-                &view[4 * i..4 * i + 4],
-                &[r.x0 as i64, r.y0 as i64, r.width as i64, r.height as i64]
-            );
+            assert_eq!(&view[4 * i..4 * i + 4], &[r.x0 as i64, r.y0 as i64, r.width as i64, r.height as i64]);
             assert_eq!(num_points[i] as usize, prep.observations.len());
             assert!((200..=1000).contains(&plan.points));
             assert!(prep.observations.len() <= plan.points);
@@ -185,48 +151,21 @@ fn shards_match_the_reference_and_are_deterministic() {
             let what = format!("shard {si} sample {i} (frame {f}, sample {k}, view {r:?})");
             assert_f16_close(&format!("{what}: gray"), &got[..plane], &prep.view.gray.data, 0.0);
             // The GPU kernel's sparse channels equal the reference on the same points.
-            let want = network_input_ref(
-                &prep.view.gray,
-                &prep.observations,
-                NETWORK_WIDTH,
-                NETWORK_HEIGHT,
-                5,
-                a,
-                ar,
-                InputFill::Linear,
-            )
-            .unwrap();
-            assert_f16_close(
-                &format!("{what}: gray vs reference"),
-                &got[..plane],
-                &want[..plane],
-                1e-5,
-            );
+            let want = network_input_ref(&prep.view.gray, &prep.observations, NETWORK_WIDTH, NETWORK_HEIGHT, 5, a, ar, InputFill::Linear).unwrap();
+            assert_f16_close(&format!("{what}: gray vs reference"), &got[..plane], &want[..plane], 1e-5);
             assert_f16_close(&format!("{what}: sparse channels"), &got[plane..], &want[plane..], 1e-6);
             let placed = got[3 * plane..4 * plane].iter().filter(|&&v| v == 1.0).count();
-            assert!(
-                placed * 2 > prep.observations.len(),
-                "{what}: only {placed} points placed"
-            );
+            assert!(placed * 2 > prep.observations.len(), "{what}: only {placed} points placed");
 
             let d = &depth[plane * i..plane * (i + 1)];
             assert_f16_close(&format!("{what}: depth"), d, &prep.view.depth.data, 0.0);
             let mk = &mask[plane * i..plane * (i + 1)];
-            assert!(
-                mk.iter().zip(d).all(|(m, d)| *m == u8::from(*d > 0.0)),
-                "{what}: mask != depth > 0"
-            );
-            assert!(mk
-                .iter()
-                .zip(&prep.view.depth.data)
-                .all(|(m, d)| *m == u8::from(*d > 0.0)));
+            assert!(mk.iter().zip(d).all(|(m, d)| *m == u8::from(*d > 0.0)), "{what}: mask != depth > 0");
+            assert!(mk.iter().zip(&prep.view.depth.data).all(|(m, d)| *m == u8::from(*d > 0.0)));
             let valid = mk.iter().filter(|&&m| m == 1).count();
             assert!(valid > plane / 2, "{what}: only {valid} valid depth pixels");
             let kk = prep.view.intrinsics;
-            assert_eq!(
-                &intr[4 * i..4 * i + 4],
-                &[kk.fx as f32, kk.fy as f32, kk.cx as f32, kk.cy as f32]
-            );
+            assert_eq!(&intr[4 * i..4 * i + 4], &[kk.fx as f32, kk.fy as f32, kk.cx as f32, kk.cy as f32]);
         }
     }
     assert!(expected.next().is_none());
@@ -236,40 +175,14 @@ fn shards_match_the_reference_and_are_deterministic() {
     let again = fresh_dir("again");
     make_training_shards(ctx, &dataset, &again, &options).unwrap();
     assert_eq!(dir_bytes(&out), dir_bytes(&again), "a rerun wrote different bytes");
-    let err = make_training_shards(ctx, &dataset, &again, &options)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("already holds shards") && err.contains("--overwrite"),
-        "{err}"
-    );
-    make_training_shards(
-        ctx,
-        &dataset,
-        &again,
-        &ShardOptions {
-            overwrite: true,
-            ..options.clone()
-        },
-    )
-    .unwrap();
+    let err = make_training_shards(ctx, &dataset, &again, &options).unwrap_err().to_string();
+    assert!(err.contains("already holds shards") && err.contains("--overwrite"), "{err}");
+    make_training_shards(ctx, &dataset, &again, &ShardOptions { overwrite: true, ..options.clone() }).unwrap();
     assert_eq!(dir_bytes(&out), dir_bytes(&again), "an overwrite wrote different bytes");
     // Another seed gives other samples.
     let other = fresh_dir("other");
-    make_training_shards(
-        ctx,
-        &dataset,
-        &other,
-        &ShardOptions {
-            seed: 12,
-            ..options.clone()
-        },
-    )
-    .unwrap();
-    assert_ne!(
-        dir_bytes(&out)["shard-00000.safetensors"],
-        dir_bytes(&other)["shard-00000.safetensors"]
-    );
+    make_training_shards(ctx, &dataset, &other, &ShardOptions { seed: 12, ..options.clone() }).unwrap();
+    assert_ne!(dir_bytes(&out)["shard-00000.safetensors"], dir_bytes(&other)["shard-00000.safetensors"]);
 }
 
 #[test]
@@ -300,27 +213,10 @@ fn f32_shards_equal_the_reference() {
     let got = floats(&input);
     let frame = dataset.frame(0).unwrap();
     let plan = plan_sample(0, 0, frame.gray.width, frame.gray.height, &options);
-    assert_eq!(
-        (plan.view.width, plan.view.height),
-        (256, 192),
-        "scale 1: a native crop"
-    );
+    assert_eq!((plan.view.width, plan.view.height), (256, 192), "scale 1: a native crop");
     let prep = prepare_sample(&frame, &camera_centres(&dataset.poses()), &plan, &options).unwrap();
-    assert!(
-        prep.observations.iter().all(|o| o.reprojection_error_px == 0.0),
-        "noise none: error 0"
-    );
-    let want = network_input_ref(
-        &prep.view.gray,
-        &prep.observations,
-        NETWORK_WIDTH,
-        NETWORK_HEIGHT,
-        5,
-        1.5,
-        0.5,
-        InputFill::Linear,
-    )
-    .unwrap();
+    assert!(prep.observations.iter().all(|o| o.reprojection_error_px == 0.0), "noise none: error 0");
+    let want = network_input_ref(&prep.view.gray, &prep.observations, NETWORK_WIDTH, NETWORK_HEIGHT, 5, 1.5, 0.5, InputFill::Linear).unwrap();
     assert_close("f32 input vs reference", &got, &want, 1e-6);
     // A native crop: channel 0 is the frame's pixels, exactly.
     let r = plan.view;
@@ -332,19 +228,8 @@ fn f32_shards_equal_the_reference() {
     }
     let depth = floats(&st.tensor("depth").unwrap());
     assert_eq!(depth, prep.view.depth.data);
-    let m: serde_json::Value = serde_json::from_str(
-        &SafeTensors::read_metadata(&bytes)
-            .unwrap()
-            .1
-            .metadata()
-            .as_ref()
-            .unwrap()[METADATA_KEY],
-    )
-    .unwrap();
-    assert_eq!(
-        (m["noise"].as_str(), m["dtype"].as_str(), m["avg_depth"].as_f64()),
-        (Some("none"), Some("F32"), Some(1.5))
-    );
+    let m: serde_json::Value = serde_json::from_str(&SafeTensors::read_metadata(&bytes).unwrap().1.metadata().as_ref().unwrap()[METADATA_KEY]).unwrap();
+    assert_eq!((m["noise"].as_str(), m["dtype"].as_str(), m["avg_depth"].as_f64()), (Some("none"), Some("F32"), Some(1.5)));
 }
 
 #[test]
@@ -356,63 +241,28 @@ fn views_and_plans() {
     let k = frame.intrinsics;
 
     // Native crop: pixels copied, principal point shifted, focal lengths kept.
-    let rect = ViewRect {
-        x0: 37,
-        y0: 21,
-        width: 256,
-        height: 192,
-    };
+    let rect = ViewRect { x0: 37, y0: 21, width: 256, height: 192 };
     let v = make_view(&frame, rect).unwrap();
     assert_eq!(v.gray.get(0, 0), frame.gray.get(37, 21));
     assert_eq!(v.depth.get(255, 191), frame.depth.get(37 + 255, 21 + 191));
     assert_eq!((v.intrinsics.fx, v.intrinsics.fy), (k.fx, k.fy));
     assert_eq!((v.intrinsics.cx, v.intrinsics.cy), (k.cx - 37.0, k.cy - 21.0));
     // Whole frame: the resize of DESIGN.md, intrinsics scaled.
-    let whole = make_view(
-        &frame,
-        ViewRect {
-            x0: 0,
-            y0: 0,
-            width: fw,
-            height: fh,
-        },
-    )
-    .unwrap();
+    let whole = make_view(&frame, ViewRect { x0: 0, y0: 0, width: fw, height: fh }).unwrap();
     assert_eq!(whole.intrinsics, k.scaled_to(256, 192).unwrap());
     assert_eq!(whole, codemapping::data::resize::to_network_resolution(&frame).unwrap());
     // A scaled crop: shift, then scale; a pixel's ray is unchanged.
-    let rect = ViewRect {
-        x0: 10,
-        y0: 30,
-        width: 208,
-        height: 156,
-    };
+    let rect = ViewRect { x0: 10, y0: 30, width: 208, height: 156 };
     let v = make_view(&frame, rect).unwrap();
     let s = 256.0 / 208.0;
     assert!((v.intrinsics.fx - k.fx * s).abs() < 1e-9);
     let (u, w) = (100.0, 80.0); // a source pixel
     let (cu, cw) = ((u - 10.0 + 0.5) * s - 0.5, (w - 30.0 + 0.5) * s - 0.5);
     let ray_src = ((u - k.cx) / k.fx, (w - k.cy) / k.fy);
-    let ray_view = (
-        (cu - v.intrinsics.cx) / v.intrinsics.fx,
-        (cw - v.intrinsics.cy) / v.intrinsics.fy,
-    );
+    let ray_view = ((cu - v.intrinsics.cx) / v.intrinsics.fx, (cw - v.intrinsics.cy) / v.intrinsics.fy);
     assert!((ray_src.0 - ray_view.0).abs() < 1e-12 && (ray_src.1 - ray_view.1).abs() < 1e-12);
-    let err = make_view(
-        &frame,
-        ViewRect {
-            x0: 100,
-            y0: 0,
-            width: 256,
-            height: 192
-        }
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(
-        err.contains("invalid view rectangle") && err.contains("does not lie inside the 320x240 frame"),
-        "{err}"
-    );
+    let err = make_view(&frame, ViewRect { x0: 100, y0: 0, width: 256, height: 192 }).unwrap_err().to_string();
+    assert!(err.contains("invalid view rectangle") && err.contains("does not lie inside the 320x240 frame"), "{err}");
 
     // Plans: deterministic, about half crops, inside the frame, points in range, scale in range.
     let options = ShardOptions::default();
@@ -433,39 +283,19 @@ fn views_and_plans() {
             large = large.max(r.width);
             assert_eq!(r.width * 3, r.height * 4, "{r:?}");
         } else {
-            assert_eq!(
-                r,
-                ViewRect {
-                    x0: 0,
-                    y0: 0,
-                    width: fw,
-                    height: fh
-                }
-            );
+            assert_eq!(r, ViewRect { x0: 0, y0: 0, width: fw, height: fh });
         }
     }
     let frac = crops as f64 / n as f64;
     assert!((frac - 0.5).abs() < 0.05, "crop fraction {frac}");
-    assert!(
-        (points_sum / n as f64 - 600.0).abs() < 20.0,
-        "mean points {}",
-        points_sum / n as f64
-    );
+    assert!((points_sum / n as f64 - 600.0).abs() < 20.0, "mean points {}", points_sum / n as f64);
     // Scale 0.8..1.25: crops 4k x 3k, k in 52..=80 (208x156 .. 320x240).
     assert_eq!((small, large), (208, 320), "crop widths {small}..{large}");
     // A frame too small for a crop is always resized whole.
     for i in 0..50 {
         let p = plan_sample(i, 0, 200, 150, &options);
         assert!(!p.cropped);
-        assert_eq!(
-            p.view,
-            ViewRect {
-                x0: 0,
-                y0: 0,
-                width: 200,
-                height: 150
-            }
-        );
+        assert_eq!(p.view, ViewRect { x0: 0, y0: 0, width: 200, height: 150 });
     }
 }
 
@@ -475,84 +305,20 @@ fn bad_options_are_rejected() {
     let dataset = sample_dataset();
     let base = small_options();
     let cases: Vec<(ShardOptions, &str)> = vec![
-        (
-            ShardOptions {
-                points_min: 500,
-                points_max: 400,
-                ..base.clone()
-            },
-            "minimum 500 is larger than the maximum 400",
-        ),
-        (
-            ShardOptions {
-                points_min: 0,
-                points_max: 0,
-                ..base.clone()
-            },
-            "points",
-        ),
-        (
-            ShardOptions {
-                samples_per_frame: 0,
-                ..base.clone()
-            },
-            "samples per frame",
-        ),
-        (
-            ShardOptions {
-                samples_per_shard: 0,
-                ..base.clone()
-            },
-            "samples per shard",
-        ),
-        (
-            ShardOptions {
-                stride: 0,
-                ..base.clone()
-            },
-            "stride",
-        ),
-        (
-            ShardOptions {
-                frames: Some(0),
-                ..base.clone()
-            },
-            "frames",
-        ),
-        (
-            ShardOptions {
-                avg_depth: 0.0,
-                ..base.clone()
-            },
-            "avg depth",
-        ),
-        (
-            ShardOptions {
-                reproj_avg_px: f32::NAN,
-                ..base.clone()
-            },
-            "reprojection-error constant",
-        ),
-        (
-            ShardOptions {
-                crop_probability: 1.5,
-                ..base.clone()
-            },
-            "crop probability",
-        ),
-        (
-            ShardOptions {
-                crop_scale: (1.3, 1.2),
-                ..base.clone()
-            },
-            "crop scale",
-        ),
+        (ShardOptions { points_min: 500, points_max: 400, ..base.clone() }, "minimum 500 is larger than the maximum 400"),
+        (ShardOptions { points_min: 0, points_max: 0, ..base.clone() }, "points"),
+        (ShardOptions { samples_per_frame: 0, ..base.clone() }, "samples per frame"),
+        (ShardOptions { samples_per_shard: 0, ..base.clone() }, "samples per shard"),
+        (ShardOptions { stride: 0, ..base.clone() }, "stride"),
+        (ShardOptions { frames: Some(0), ..base.clone() }, "frames"),
+        (ShardOptions { avg_depth: 0.0, ..base.clone() }, "avg depth"),
+        (ShardOptions { reproj_avg_px: f32::NAN, ..base.clone() }, "reprojection-error constant"),
+        (ShardOptions { crop_probability: 1.5, ..base.clone() }, "crop probability"),
+        (ShardOptions { crop_scale: (1.3, 1.2), ..base.clone() }, "crop scale"),
     ];
     for (i, (opts, needle)) in cases.into_iter().enumerate() {
         let out = fresh_dir(&format!("bad{i}"));
-        let err = make_training_shards(ctx, &dataset, &out, &opts)
-            .unwrap_err()
-            .to_string();
+        let err = make_training_shards(ctx, &dataset, &out, &opts).unwrap_err().to_string();
         assert!(err.contains(needle), "case {i}: '{err}' does not mention '{needle}'");
         assert!(!out.exists(), "case {i}: output folder created for bad options");
     }
@@ -561,8 +327,6 @@ fn bad_options_are_rejected() {
     fs::create_dir_all(&dir).unwrap();
     let file = dir.join("a_file");
     fs::write(&file, b"x").unwrap();
-    let err = make_training_shards(ctx, &dataset, &file.join("shards"), &base)
-        .unwrap_err()
-        .to_string();
+    let err = make_training_shards(ctx, &dataset, &file.join("shards"), &base).unwrap_err().to_string();
     assert!(err.contains("a_file"), "{err}");
 }

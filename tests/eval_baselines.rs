@@ -20,15 +20,9 @@ fn hull_area(points: &[[f64; 2]]) -> f64 {
     let mut hull: Vec<[f64; 2]> = Vec::new();
     for pass in 0..2 {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
-            Box::new(p.iter())
-        } else {
-            Box::new(p.iter().rev())
-        };
+        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 { Box::new(p.iter()) } else { Box::new(p.iter().rev()) };
         for q in iter {
-            while hull.len() >= start + 2
-                && area2(hull[hull.len() - 2], hull[hull.len() - 1], *q) <= 0.0
-            {
+            while hull.len() >= start + 2 && area2(hull[hull.len() - 2], hull[hull.len() - 1], *q) <= 0.0 {
                 hull.pop();
             }
             hull.push(*q);
@@ -49,55 +43,37 @@ fn check_delaunay(points: &[[f64; 2]]) -> Vec<[usize; 3]> {
     for t in &tris {
         let [a, b, c] = t.map(|i| points[i]);
         let ar = area2(a, b, c);
-        assert!(
-            ar > 0.0,
-            "triangles are counter-clockwise and non-degenerate"
-        );
+        assert!(ar > 0.0, "triangles are counter-clockwise and non-degenerate");
         total += ar / 2.0;
         // Empty circumcircle (in-circle determinant, exact for these small integer coordinates).
         for (i, d) in points.iter().enumerate() {
             if t.contains(&i) {
                 continue;
             }
-            let r = |p: [f64; 2]| {
-                (
-                    p[0] - d[0],
-                    p[1] - d[1],
-                    (p[0] - d[0]).powi(2) + (p[1] - d[1]).powi(2),
-                )
-            };
+            let r = |p: [f64; 2]| (p[0] - d[0], p[1] - d[1], (p[0] - d[0]).powi(2) + (p[1] - d[1]).powi(2));
             let (ax, ay, al) = r(a);
             let (bx, by, bl) = r(b);
             let (cx, cy, cl) = r(c);
-            let det =
-                ax * (by * cl - bl * cy) - ay * (bx * cl - bl * cx) + al * (bx * cy - by * cx);
+            let det = ax * (by * cl - bl * cy) - ay * (bx * cl - bl * cx) + al * (bx * cy - by * cx);
             assert!(det <= 0.0, "point {i} inside the circumcircle of {t:?}");
         }
     }
     // The triangles tile the convex hull.
-    assert!(
-        (total - hull_area(points)).abs() < 1e-6 * hull_area(points).max(1.0),
-        "area {total} vs hull {}",
-        hull_area(points)
-    );
+    assert!((total - hull_area(points)).abs() < 1e-6 * hull_area(points).max(1.0), "area {total} vs hull {}", hull_area(points));
     tris
 }
 
 #[test]
 fn delaunay_random_points() {
     let mut rng = Rng::new(9);
-    let pts: Vec<[f64; 2]> = (0..300)
-        .map(|_| [rng.below(256) as f64, rng.below(192) as f64])
-        .collect();
+    let pts: Vec<[f64; 2]> = (0..300).map(|_| [rng.below(256) as f64, rng.below(192) as f64]).collect();
     check_delaunay(&pts);
 }
 
 #[test]
 fn delaunay_grid_points_cocircular_and_collinear() {
     // A 10x8 grid: every cell is cocircular, the hull is collinear runs. 2n - 2 - h triangles.
-    let pts: Vec<[f64; 2]> = (0..80)
-        .map(|i| [(i % 10) as f64 * 3.0, (i / 10) as f64 * 3.0])
-        .collect();
+    let pts: Vec<[f64; 2]> = (0..80).map(|i| [(i % 10) as f64 * 3.0, (i / 10) as f64 * 3.0]).collect();
     let tris = check_delaunay(&pts);
     assert_eq!(tris.len(), 2 * 80 - 2 - 32);
     // Duplicates and too few points.
@@ -112,11 +88,7 @@ fn random_points(rng: &mut Rng, n: usize, depth: impl Fn(f64, f64) -> f64) -> Ve
     (0..n)
         .map(|_| {
             let (u, v) = (rng.below(64) as f64, rng.below(48) as f64);
-            SparsePoint {
-                u: u as f32,
-                v: v as f32,
-                depth: depth(u, v) as f32,
-            }
+            SparsePoint { u: u as f32, v: v as f32, depth: depth(u, v) as f32 }
         })
         .collect()
 }
@@ -136,19 +108,13 @@ fn linear_fills_are_exact_on_planes() {
             let (px, py) = (x as f64, y as f64);
             let in_hull = tris.iter().any(|t| {
                 let [a, b, c] = t.map(|i| xy[i]);
-                area2(a, b, [px, py]) >= 0.0
-                    && area2(b, c, [px, py]) >= 0.0
-                    && area2(c, a, [px, py]) >= 0.0
+                area2(a, b, [px, py]) >= 0.0 && area2(b, c, [px, py]) >= 0.0 && area2(c, a, [px, py]) >= 0.0
             });
             let d = pred[y * 64 + x];
             assert!(d > 0.0, "every pixel filled");
             if in_hull {
                 inside += 1;
-                assert!(
-                    (d as f64 / inv(px, py) - 1.0).abs() < 1e-5,
-                    "({x},{y}) {d} vs {}",
-                    inv(px, py)
-                );
+                assert!((d as f64 / inv(px, py) - 1.0).abs() < 1e-5, "({x},{y}) {d} vs {}", inv(px, py));
             }
         }
     }
@@ -161,12 +127,8 @@ fn linear_fills_are_exact_on_planes() {
     let xy: Vec<[f64; 2]> = pts.iter().map(|p| [p.u as f64, p.v as f64]).collect();
     for t in triangulate(&xy) {
         let [a, b, c] = t.map(|i| xy[i]);
-        let (cx, cy) = (
-            ((a[0] + b[0] + c[0]) / 3.0).round(),
-            ((a[1] + b[1] + c[1]) / 3.0).round(),
-        );
-        if area2(a, b, [cx, cy]) > 0.0 && area2(b, c, [cx, cy]) > 0.0 && area2(c, a, [cx, cy]) > 0.0
-        {
+        let (cx, cy) = (((a[0] + b[0] + c[0]) / 3.0).round(), ((a[1] + b[1] + c[1]) / 3.0).round());
+        if area2(a, b, [cx, cy]) > 0.0 && area2(b, c, [cx, cy]) > 0.0 && area2(c, a, [cx, cy]) > 0.0 {
             let d = pred[cy as usize * 64 + cx as usize] as f64;
             assert!((d - lin(cx, cy)).abs() < 1e-5);
         }
@@ -249,31 +211,11 @@ fn nearest_fill_matches_brute_force() {
 #[test]
 fn sparse_map_places_points() {
     let pts = [
-        SparsePoint {
-            u: 1.0,
-            v: 2.0,
-            depth: 3.0,
-        },
-        SparsePoint {
-            u: 1.2,
-            v: 1.8,
-            depth: 9.0,
-        }, // same pixel: the first wins
-        SparsePoint {
-            u: 3.0,
-            v: 0.0,
-            depth: 1.0,
-        },
-        SparsePoint {
-            u: 9.0,
-            v: 0.0,
-            depth: 1.0,
-        }, // outside
-        SparsePoint {
-            u: 0.0,
-            v: 0.0,
-            depth: f32::NAN,
-        },
+        SparsePoint { u: 1.0, v: 2.0, depth: 3.0 },
+        SparsePoint { u: 1.2, v: 1.8, depth: 9.0 }, // same pixel: the first wins
+        SparsePoint { u: 3.0, v: 0.0, depth: 1.0 },
+        SparsePoint { u: 9.0, v: 0.0, depth: 1.0 }, // outside
+        SparsePoint { u: 0.0, v: 0.0, depth: f32::NAN },
     ];
     let m = sparse_map(&pts, 4, 3);
     let mut expected = vec![0.0; 12];
@@ -293,11 +235,7 @@ fn evaluates_the_sample() {
     let interp = report.method("interp").unwrap();
     let nearest = report.method("nearest").unwrap();
     // Sparse points: about 2 % of the pixels, centimetre errors; fills cover everything.
-    assert!(
-        sparse.coverage > 0.015 && sparse.coverage < 0.03,
-        "{}",
-        sparse.coverage
-    );
+    assert!(sparse.coverage > 0.015 && sparse.coverage < 0.03, "{}", sparse.coverage);
     assert!(sparse.mae > 0.005 && sparse.mae < 0.06, "{}", sparse.mae);
     assert_eq!(interp.coverage, 1.0);
     assert!(interp.mae > 0.02 && interp.mae < 0.2, "{}", interp.mae);

@@ -65,7 +65,13 @@ fn pixel_classes_follow_the_design_rules_in_their_order() {
     let gt: Vec<f32> = (0..w * h)
         .map(|i| {
             let (x, y) = (i % w, i / w);
-            if x >= 12 { 2.0 } else if y >= 16 { 4.0 } else { 1.0 }
+            if x >= 12 {
+                2.0
+            } else if y >= 16 {
+                4.0
+            } else {
+                1.0
+            }
         })
         .collect();
     let corners = [(3.0, 3.0), (20.0, 3.0), (20.0, 16.0), (3.0, 16.0), (10.0, 9.0)];

@@ -11,7 +11,11 @@ use std::process::Command;
 fn library_dir() -> PathBuf {
     let deps = std::env::current_exe().unwrap().parent().unwrap().to_path_buf();
     let profile = deps.parent().unwrap().to_path_buf();
-    if deps.join("libcodemapping.so").exists() { deps } else { profile }
+    if deps.join("libcodemapping.so").exists() {
+        deps
+    } else {
+        profile
+    }
 }
 
 /// Compiles `source` with `compiler` against the header and the library, runs it, and checks it

@@ -67,7 +67,11 @@ fn gray_of(k: &Intrinsics, t_wc: &Pose, depth: &[f32]) -> Vec<f32> {
         .map(|i| {
             let d = depth[i as usize] as f64;
             let ray = r * k.backproject((i % k.width) as f64, (i / k.width) as f64, 1.0);
-            if d > 0.0 { texture(c + d * ray) } else { 0.0 }
+            if d > 0.0 {
+                texture(c + d * ray)
+            } else {
+                0.0
+            }
         })
         .collect()
 }
@@ -190,11 +194,7 @@ fn a_fused_sphere_meshes_within_a_voxel() {
     fuse(&volume, &maps.iter().zip(&views).map(|(d, p)| (d.as_slice(), *p, Sign::Add)).collect::<Vec<_>>());
     let mesh = extract_mesh(&volume.download(ctx()).unwrap(), 0.5);
     assert!(mesh.triangles.len() > 500, "{} triangles", mesh.triangles.len());
-    let worst = mesh
-        .positions
-        .iter()
-        .map(|p| ((DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centre).length() - radius).abs())
-        .fold(0.0f64, f64::max);
+    let worst = mesh.positions.iter().map(|p| ((DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64) - centre).length() - radius).abs()).fold(0.0f64, f64::max);
     assert!(worst < config.voxel_size as f64, "a vertex is {worst} m off the sphere (voxel {})", config.voxel_size);
     check_oriented_manifold(&mesh, false);
 }

@@ -9,10 +9,10 @@
 //! CI runs 64 cases per property (seconds); `PROPTEST_CASES=N` runs N. Failures found are saved
 //! in `tests/fuzz.proptest-regressions` (committed) and replayed first on every run.
 
+use std::cell::Cell;
 use std::collections::HashMap;
 use std::ffi::{CStr, CString};
 use std::path::{Path, PathBuf};
-use std::cell::Cell;
 use std::sync::OnceLock;
 
 use codemapping::data::dataset::read_camera_file;
@@ -103,7 +103,11 @@ enum ByteEdit {
     Set(usize, u8),
     Truncate(usize),
     /// Copy `len` bytes from `from` to `to`.
-    Splice { from: usize, to: usize, len: usize },
+    Splice {
+        from: usize,
+        to: usize,
+        len: usize,
+    },
     Insert(usize, Vec<u8>),
 }
 
@@ -370,13 +374,25 @@ fn value32() -> impl Strategy<Value = f32> {
 }
 
 fn observation() -> impl Strategy<Value = Observation> {
-    (value32(), value32(), value32(), value32(), 0u64..20).prop_map(|(u, v, d, e, l)| Observation { u: (u + 1.0) * 8.0, v: (v + 1.0) * 6.0, depth_z: d, reprojection_error_px: e, landmark_id: l })
+    (value32(), value32(), value32(), value32(), 0u64..20).prop_map(|(u, v, d, e, l)| Observation {
+        u: (u + 1.0) * 8.0,
+        v: (v + 1.0) * 6.0,
+        depth_z: d,
+        reprojection_error_px: e,
+        landmark_id: l,
+    })
 }
 
 fn keyframe() -> impl Strategy<Value = Keyframe> {
     (
         (0u64..4, value(), prop::array::uniform4(value()), 0u32..20, 0u32..16, prop_oneof![Just(None), (0usize..400).prop_map(Some)]),
-        (prop::array::uniform4(value()), prop::array::uniform3(value()), prop::collection::vec(value32(), 0..8), prop::collection::vec(observation(), 0..10), prop::collection::vec((0u64..4, any::<u32>()), 0..3)),
+        (
+            prop::array::uniform4(value()),
+            prop::array::uniform3(value()),
+            prop::collection::vec(value32(), 0..8),
+            prop::collection::vec(observation(), 0..10),
+            prop::collection::vec((0u64..4, any::<u32>()), 0..3),
+        ),
     )
         .prop_map(|((id, ts, k, w, h, len), (q, t, gray_values, observations, covisibility))| {
             let pose = Pose::from_quat_translation(glam::DQuat::from_xyzw(q[0], q[1], q[2], q[3]), glam::DVec3::from_array(t)).unwrap_or(Pose::IDENTITY);
@@ -461,7 +477,16 @@ proptest! {
 fn c_mapper() -> *mut CmMapper {
     std::env::set_var("XDG_RUNTIME_DIR", "/tmp");
     let path = CString::new(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors").to_str().unwrap()).unwrap();
-    let opts = CmOptions { volume_min: [0.0; 3], volume_max: [0.0; 3], voxel_size: 0.1, truncation_voxels: 3.0, queue_capacity: 1, max_blocks: 256, retained_keyframes: 0, refinement: 0 };
+    let opts = CmOptions {
+        volume_min: [0.0; 3],
+        volume_max: [0.0; 3],
+        voxel_size: 0.1,
+        truncation_voxels: 3.0,
+        queue_capacity: 1,
+        max_blocks: 256,
+        retained_keyframes: 0,
+        refinement: 0,
+    };
     let mut m = std::ptr::null_mut();
     assert_eq!(unsafe { cm_mapper_create(path.as_ptr(), &opts, &mut m) }, CmStatus::Ok);
     m
@@ -499,7 +524,8 @@ fn c_input() -> impl Strategy<Value = CInput> {
             let gray = if consistent { Some(gray.unwrap_or_default()) } else { gray };
             let finite = |x: f32| if x.is_finite() { x.clamp(-1.0, 1.0) } else { 0.5 };
             let observations = if consistent {
-                let mut o: Vec<_> = observations.unwrap_or_default().into_iter().map(|(u, v, d, e, l)| (finite(u), finite(v), finite(d), finite(e), l)).collect();
+                let mut o: Vec<_> =
+                    observations.unwrap_or_default().into_iter().map(|(u, v, d, e, l)| (finite(u), finite(v), finite(d), finite(e), l)).collect();
                 o.push((0.0, 0.0, 1.0, 1.0, 1));
                 Some(o)
             } else {
@@ -523,7 +549,14 @@ fn c_input() -> impl Strategy<Value = CInput> {
 type CAbiCase = (Vec<CInput>, Option<Vec<u64>>, usize, u64, usize, [bool; 4]);
 
 fn c_abi_case() -> impl Strategy<Value = CAbiCase> {
-    (prop::collection::vec(c_input(), 0..3), prop::option::weighted(0.9, prop::collection::vec(0u64..64, 0..10)), 0usize..11, 0u64..64, 0usize..4000, any::<[bool; 4]>())
+    (
+        prop::collection::vec(c_input(), 0..3),
+        prop::option::weighted(0.9, prop::collection::vec(0u64..64, 0..10)),
+        0usize..11,
+        0u64..64,
+        0usize..4000,
+        any::<[bool; 4]>(),
+    )
 }
 
 /// `cm_submit_window` with the case's keyframes and window, then `cm_get_depth`: never a panic,
@@ -535,7 +568,17 @@ fn c_abi_calls(m: *mut CmMapper, (inputs, window, window_len, depth_id, capacity
             // Most pixels land in the image (when the values are in [-1, 1]) and most depths
             // are positive, so that valid keyframes reach the mapper too.
             let (w, h) = (i.width as f32, i.height as f32);
-            i.observations.iter().flatten().map(|&(u, v, d, e, l)| CmObservation { u: (u.clamp(-2.0, 2.0) + 1.0) * 0.5 * (w - 1.0), v: (v.clamp(-2.0, 2.0) + 1.0) * 0.5 * (h - 1.0), depth_z: d.abs() + if l % 3 == 0 { 0.0 } else { 1.0 }, reprojection_error_px: e.abs(), landmark_id: l }).collect()
+            i.observations
+                .iter()
+                .flatten()
+                .map(|&(u, v, d, e, l)| CmObservation {
+                    u: (u.clamp(-2.0, 2.0) + 1.0) * 0.5 * (w - 1.0),
+                    v: (v.clamp(-2.0, 2.0) + 1.0) * 0.5 * (h - 1.0),
+                    depth_z: d.abs() + if l % 3 == 0 { 0.0 } else { 1.0 },
+                    reprojection_error_px: e.abs(),
+                    landmark_id: l,
+                })
+                .collect()
         })
         .collect();
     let cov: Vec<(Vec<u64>, Vec<u32>)> = inputs.iter().map(|i| i.covisible.iter().flatten().copied().unzip()).collect();
@@ -570,7 +613,14 @@ fn c_abi_calls(m: *mut CmMapper, (inputs, window, window_len, depth_id, capacity
     let window_len = window.as_ref().map_or(window_len, |w| if window_len % 2 == 0 { w.len() } else { window_len.min(w.len()) });
     let mut coalesced = 0u32;
     let s = unsafe {
-        cm_submit_window(m, if kfs.is_empty() { std::ptr::null() } else { kfs.as_ptr() }, kfs.len(), window.as_ref().map_or(std::ptr::null(), |w| w.as_ptr()), window_len, if null_outputs[0] { std::ptr::null_mut() } else { &mut coalesced })
+        cm_submit_window(
+            m,
+            if kfs.is_empty() { std::ptr::null() } else { kfs.as_ptr() },
+            kfs.len(),
+            window.as_ref().map_or(std::ptr::null(), |w| w.as_ptr()),
+            window_len,
+            if null_outputs[0] { std::ptr::null_mut() } else { &mut coalesced },
+        )
     };
     let message = unsafe { CStr::from_ptr(cm_last_error()) }.to_string_lossy().into_owned();
     prop_assert_ne!(s, CmStatus::ErrPanic, "{}", message);
@@ -586,7 +636,16 @@ fn c_abi_calls(m: *mut CmMapper, (inputs, window, window_len, depth_id, capacity
     let mut uncertainty = vec![0f32; capacity];
     let (mut w, mut h, mut r) = (0u32, 0u32, 0u32);
     let s = unsafe {
-        cm_get_depth(m, depth_id, if null_outputs[1] { std::ptr::null_mut() } else { depth.as_mut_ptr() }, if null_outputs[2] { std::ptr::null_mut() } else { uncertainty.as_mut_ptr() }, capacity, &mut w, &mut h, if null_outputs[3] { std::ptr::null_mut() } else { &mut r })
+        cm_get_depth(
+            m,
+            depth_id,
+            if null_outputs[1] { std::ptr::null_mut() } else { depth.as_mut_ptr() },
+            if null_outputs[2] { std::ptr::null_mut() } else { uncertainty.as_mut_ptr() },
+            capacity,
+            &mut w,
+            &mut h,
+            if null_outputs[3] { std::ptr::null_mut() } else { &mut r },
+        )
     };
     prop_assert_ne!(s, CmStatus::ErrPanic);
     if s == CmStatus::Ok {

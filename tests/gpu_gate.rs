@@ -11,12 +11,9 @@ use common::{ctx, Rng};
 fn gated_fills(rec: &mut codemapping::gpu::Recorder, target: &Tensor, counts: &[[u32; 3]]) {
     let ctx = ctx();
     let kernel = ctx
-        .specialised_kernel(
-            "fill",
-            "main",
-            codemapping::gpu::Constants { values: &[("LEN", 1), ("VALUE_BITS", 1.0f32.to_bits())], typed: &[] },
-            || include_str!("../wgsl/common/fill.wgsl").to_string(),
-        )
+        .specialised_kernel("fill", "main", codemapping::gpu::Constants { values: &[("LEN", 1), ("VALUE_BITS", 1.0f32.to_bits())], typed: &[] }, || {
+            include_str!("../wgsl/common/fill.wgsl").to_string()
+        })
         .unwrap();
     for &c in counts {
         rec.dispatch(&kernel, &[target], c).unwrap();

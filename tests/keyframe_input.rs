@@ -124,7 +124,6 @@ fn interpolation_channel_is_exact_on_a_plane() {
     rec.submit();
     let got = out.download(ctx).unwrap();
     let plane = (w * h) as usize;
-    let want: Vec<f32> =
-        (0..plane).map(|p| 2.0 / (1.0 / inv_depth((p % w as usize) as f32, (p / w as usize) as f32) + 2.0)).collect();
+    let want: Vec<f32> = (0..plane).map(|p| 2.0 / (1.0 / inv_depth((p % w as usize) as f32, (p / w as usize) as f32) + 2.0)).collect();
     assert_close("interpolated proximity of a plane", &got[4 * plane..], &want, 1e-5);
 }

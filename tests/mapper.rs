@@ -6,9 +6,9 @@ mod common;
 
 use std::path::Path;
 
+use codemapping::fusion::Mesh;
 use codemapping::fusion::{BlockConfig, TsdfConfig, VolumeConfig};
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
-use codemapping::fusion::Mesh;
 use codemapping::mapper::{Mapper, MapperEvent, MapperOptions, MapperReport, Refinement, WindowSubmission};
 use codemapping::net::Weights;
 use codemapping::optim::gauss_newton::GaussNewtonOptions;

@@ -240,9 +240,7 @@ fn check_affine(name: &str) {
         let out = f.net.forward(ctx, &f.input, &code_t).unwrap();
         for l in 0..f.net.levels() {
             let hw = p0[l].len();
-            let want: Vec<f32> = (0..hw)
-                .map(|i| (p0[l][i] as f64 + (0..k).map(|j| jac[l][j * hw + i] as f64 * code[j] as f64).sum::<f64>()) as f32)
-                .collect();
+            let want: Vec<f32> = (0..hw).map(|i| (p0[l][i] as f64 + (0..k).map(|j| jac[l][j * hw + i] as f64 * code[j] as f64).sum::<f64>()) as f32).collect();
             assert_close(&format!("p(c) vs p0 + J c, trial {trial}, level {l}"), &out.prox[l].download(ctx).unwrap(), &want, TOL);
         }
     }

@@ -272,7 +272,16 @@ fn downsample2x_matches_reference() {
     for &(nc, h, w) in &[(1u32, 192u32, 256u32), (3, 7, 9), (2, 2, 2)] {
         for masked in [false, true] {
             // Some samples invalid (<= 0) for the masked variant.
-            let x: Vec<f32> = (0..nc * h * w).map(|_| { let v = rng.uniform(-0.3, 1.0); if masked && v < 0.0 { 0.0 } else { v } }).collect();
+            let x: Vec<f32> = (0..nc * h * w)
+                .map(|_| {
+                    let v = rng.uniform(-0.3, 1.0);
+                    if masked && v < 0.0 {
+                        0.0
+                    } else {
+                        v
+                    }
+                })
+                .collect();
             let input = Tensor::upload(ctx, Shape::new(1, nc, h, w), &x).unwrap();
             let out = poisoned(Shape::new(1, nc, h / 2, w / 2));
             let mut rec = ctx.recorder("test");

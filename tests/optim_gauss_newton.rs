@@ -191,8 +191,8 @@ fn the_step_decision_matches_its_reference() {
         let mut total = rng.vec(len, -2.0, 2.0);
         let accepted_cost = rng.uniform(1.0, 10.0);
         let cost = match case % 6 {
-            0 => accepted_cost * rng.uniform(0.2, 0.99),        // lower: accepted
-            1 => accepted_cost * rng.uniform(1.01, 3.0),        // higher: rejected
+            0 => accepted_cost * rng.uniform(0.2, 0.99),         // lower: accepted
+            1 => accepted_cost * rng.uniform(1.01, 3.0),         // higher: rejected
             2 => accepted_cost * (1.0 - rng.uniform(0.0, 5e-5)), // lower by less than the tolerance
             3 => accepted_cost * (1.0 + rng.uniform(0.0, 5e-5)), // higher by less than it
             4 => f32::NAN,
@@ -206,7 +206,8 @@ fn the_step_decision_matches_its_reference() {
         let mut state = vec![accepted_cost, lambda, 0.0, if first { 0.0 } else { rng.uniform(1.0, 9.0).floor() }, 1.0, 2.0, 7.0, 0.0, undone];
         let tol = if case % 3 == 2 { None } else { Some(1e-4) };
         let lambda0 = rng.uniform(0.0, 1.0);
-        let (total_t, state_t) = (Tensor::upload(ctx, Shape::new(1, 1, 1, len as u32), &total).unwrap(), Tensor::upload(ctx, Shape::new(1, 1, 1, SUMMARY_LEN), &state).unwrap());
+        let (total_t, state_t) =
+            (Tensor::upload(ctx, Shape::new(1, 1, 1, len as u32), &total).unwrap(), Tensor::upload(ctx, Shape::new(1, 1, 1, SUMMARY_LEN), &state).unwrap());
         let old_accepted = rng.vec(len, -1.0, 1.0);
         let accepted_t = Tensor::upload(ctx, Shape::new(1, 1, 1, len as u32), &old_accepted).unwrap();
         let mut rec = ctx.recorder("decide");
@@ -217,9 +218,16 @@ fn the_step_decision_matches_its_reference() {
         let (got_state, got_accepted) = (state_t.download(ctx).unwrap(), accepted_t.download(ctx).unwrap());
         assert_eq!(got_state.len(), state.len());
         for (i, (g, w)) in got_state.iter().zip(&state).enumerate() {
-            assert!((g - w).abs() <= 1e-6 * w.abs().max(1.0) || (g.is_nan() && w.is_nan()), "case {case}: state[{i}] {g} vs reference {w} (cost {cost}, tol {tol:?})");
+            assert!(
+                (g - w).abs() <= 1e-6 * w.abs().max(1.0) || (g.is_nan() && w.is_nan()),
+                "case {case}: state[{i}] {g} vs reference {w} (cost {cost}, tol {tol:?})"
+            );
         }
-        assert_eq!(got_accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), "case {case}: accepted system");
+        assert_eq!(
+            got_accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            accepted.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            "case {case}: accepted system"
+        );
         // Rejected with an ordinary damping and a large change: only the undone-in-a-row rule stops it.
         if state[7] == 1.0 && state[2] == 0.0 && state[1] < 1e10 && !(cost - accepted_cost).abs().le(&(1e-4 * accepted_cost)) {
             assert!(state[8] >= codemapping::optim::gauss_newton::STOP_AFTER_UNDONE as f32, "case {case}: {state:?}");
@@ -265,7 +273,8 @@ fn step_control_never_leaves_a_worse_code() {
     assert!(s[0].is_finite() && s[0] <= s[6], "accepted cost {} above the first {}", s[0], s[6]);
     // The codes left behind are the accepted ones: a fresh evaluation there gives the accepted cost.
     let mut rec = ctx.recorder("evaluate");
-    let check = record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &GaussNewtonOptions { iterations: 0, ..options }).unwrap();
+    let check =
+        record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &GaussNewtonOptions { iterations: 0, ..options }).unwrap();
     rec.submit();
     let c = check.download(ctx).unwrap();
     assert!((c[6] - s[0]).abs() <= 1e-4 * s[0].abs().max(1e-12), "cost at the final codes {} vs accepted {}", c[6], s[0]);

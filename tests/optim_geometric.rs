@@ -8,8 +8,8 @@ mod common;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
 use codemapping::optim::geometric::*;
-use codemapping::optim::{Energies, EnergyRef, FactorOutputs};
 use codemapping::optim::photometric::PairParams;
+use codemapping::optim::{Energies, EnergyRef, FactorOutputs};
 use common::*;
 use glam::{DQuat, DVec3};
 
@@ -49,7 +49,8 @@ fn case(rng: &mut Rng, h: usize, w: usize, nc: usize) -> Case {
 fn geometric_factor_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("geometric_factor_matches_reference");
-    for &(h, w, nc, step, with_uncertainty) in &[(48usize, 64usize, 32usize, 4usize, false), (23, 41, 5, 3, false), (48, 64, 32, 4, true), (23, 41, 5, 3, true)] {
+    for &(h, w, nc, step, with_uncertainty) in &[(48usize, 64usize, 32usize, 4usize, false), (23, 41, 5, 3, false), (48, 64, 32, 4, true), (23, 41, 5, 3, true)]
+    {
         let c = case(&mut rng, h, w, nc);
         let (log_b_i, log_b_j) = (rng.vec(h * w, -8.0, -2.0), rng.vec(h * w, -8.0, -2.0));
         let sigma = 0.03;
@@ -73,7 +74,8 @@ fn geometric_factor_matches_reference() {
         rec.submit();
         let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
         let uncertainty_ref = with_uncertainty.then_some(GeometricUncertaintyRef { log_b_i: &log_b_i, log_b_j: &log_b_j, sigma });
-        let (r_rows, r_res, r_wts, _) = geometric_kept_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step, EnergyRef::Off, uncertainty_ref);
+        let (r_rows, r_res, r_wts, _) =
+            geometric_kept_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step, EnergyRef::Off, uncertainty_ref);
         if with_uncertainty {
             // The term must matter: weights well below the Huber weights without it, and not all alike.
             let (_, _, plain) = geometric_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step);
@@ -137,13 +139,17 @@ fn out_of_bounds_samples_keep_their_geometric_energy() {
         let state = if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin) };
         let (r_rows, r_res, r_wts, r_trial) = geometric_kept_ref(&c.p0_i, &c.jac_i, &c.code_i, &c.p0_j, &c.jac_j, &c.code_j, &c.pair, h, w, step, state, None);
         assert_close(&format!("accepted energies after the step (kept {kept})"), &e_lin_t.download(ctx).unwrap(), lin, 0.0);
-        let (g_rows, g_res, g_wts, g_trial) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap(), trial_t.download(ctx).unwrap());
+        let (g_rows, g_res, g_wts, g_trial) =
+            (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap(), trial_t.download(ctx).unwrap());
         assert!(g_rows.iter().chain(&g_res).chain(&g_wts).chain(&g_trial).all(|v| v.is_finite()), "every output written");
         // Samples whose f32 warp lands on the other side of a border than the f64 one differ in
         // validity, and so in everything: allow a few, hold the rest to the reference.
         let close = |a: f32, b: f32| (a - b).abs() <= 1e-3 * a.abs().max(b.abs()) + 1e-7;
         let agree = |s: usize| {
-            close(g_res[s], r_res[s]) && close(g_wts[s], r_wts[s]) && close(g_trial[s], r_trial[s]) && (0..2 * nc).all(|q| close(g_rows[s * 2 * nc + q], r_rows[s * 2 * nc + q]))
+            close(g_res[s], r_res[s])
+                && close(g_wts[s], r_wts[s])
+                && close(g_trial[s], r_trial[s])
+                && (0..2 * nc).all(|q| close(g_rows[s * 2 * nc + q], r_rows[s * 2 * nc + q]))
         };
         let differ = (0..m).filter(|&s| !agree(s)).count();
         assert!(differ <= m / 200 + 1, "{differ} of {m} samples differ from the reference (kept {kept}, first {first})");
@@ -170,7 +176,11 @@ fn reference_jacobian_matches_finite_differences() {
         for k in 0..nc {
             let bump = |sign: f32| {
                 let (mut ci, mut cj) = (c.code_i.clone(), c.code_j.clone());
-                if which == 0 { ci[k] += sign * eps } else { cj[k] += sign * eps }
+                if which == 0 {
+                    ci[k] += sign * eps
+                } else {
+                    cj[k] += sign * eps
+                }
                 eval(&ci, &cj)
             };
             let ((_, rp, wp), (_, rm, wm)) = (bump(1.0), bump(-1.0));
@@ -210,9 +220,13 @@ fn bad_step_is_an_error() {
     let (rows, plane) = (Tensor::empty(ctx, Shape::new(1, 1, 16, 4)), Tensor::empty(ctx, Shape::new(1, 1, 1, 16)));
     let out = FactorOutputs { rows: &rows, res: &plane, wts: &plane };
     let small = Tensor::empty(ctx, Shape::new(1, 1, 4, 4));
-    let e = record_geometric(ctx, &mut rec, &inp, &pair, 2, None, Some(GeometricUncertainty { log_b_i: &t, log_b_j: &small, sigma: 0.01 }), &out).unwrap_err().to_string();
+    let e = record_geometric(ctx, &mut rec, &inp, &pair, 2, None, Some(GeometricUncertainty { log_b_i: &t, log_b_j: &small, sigma: 0.01 }), &out)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("geometric factor uncertainty") && e.contains("log b of j"), "{e}");
-    let e = record_geometric(ctx, &mut rec, &inp, &pair, 2, None, Some(GeometricUncertainty { log_b_i: &t, log_b_j: &t, sigma: 0.0 }), &out).unwrap_err().to_string();
+    let e = record_geometric(ctx, &mut rec, &inp, &pair, 2, None, Some(GeometricUncertainty { log_b_i: &t, log_b_j: &t, sigma: 0.0 }), &out)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("geometric uncertainty sigma") && e.contains("must be finite and > 0"), "{e}");
 }
 

@@ -64,7 +64,8 @@ fn gram_reduction_matches_reference() {
         let (res, wts, extra) = (rng.vec(m, -1.0, 1.0), rng.vec(m, 0.0, 2.0), rng.vec(m + 3, 0.0, 0.5));
         let t = |v: &[f32], shape| Tensor::upload(ctx, shape, v).unwrap();
         let basis_t = t(&basis, Shape::new(k as u32, 1, h as u32, w as u32));
-        let (res_t, wts_t, extra_t) = (t(&res, Shape::new(1, 1, 1, m as u32)), t(&wts, Shape::new(1, 1, 1, m as u32)), t(&extra, Shape::new(1, 1, 1, m as u32 + 3)));
+        let (res_t, wts_t, extra_t) =
+            (t(&res, Shape::new(1, 1, 1, m as u32)), t(&wts, Shape::new(1, 1, 1, m as u32)), t(&extra, Shape::new(1, 1, 1, m as u32 + 3)));
         let out = poisoned(system_shape(m as u32, k as u32, rows));
         let mut rec = ctx.recorder("test");
         record_normal_equations_gram(ctx, &mut rec, &basis_t, &res_t, &wts_t, &extra_t, step as u32, rows, &out).unwrap();
@@ -139,8 +140,6 @@ fn bad_sizes_are_errors() {
     let solved = Tensor::empty(ctx, Shape::new(1, 1, 1, 5));
     let e = record_damped_solve(ctx, &mut rec, &t, 4, 0.0, 0.0, &solved).unwrap_err().to_string();
     assert!(e.contains("damped solve") && e.contains("holds fewer than 4x4 + 4 + 1 values"), "6 values cannot hold a 4x4 system: {e}");
-    let e = record_damped_solve(ctx, &mut rec, &t, 1, f32::NAN, 0.0, &Tensor::empty(ctx, Shape::new(1, 1, 1, 2)))
-        .unwrap_err()
-        .to_string();
+    let e = record_damped_solve(ctx, &mut rec, &t, 1, f32::NAN, 0.0, &Tensor::empty(ctx, Shape::new(1, 1, 1, 2))).unwrap_err().to_string();
     assert!(e.contains("damping lambda") && e.contains("NaN must be finite and >= 0"), "{e}");
 }

@@ -7,8 +7,8 @@ mod common;
 
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{Intrinsics, Pose};
-use codemapping::optim::photometric::*;
 use codemapping::optim::geometric::sample_grid;
+use codemapping::optim::photometric::*;
 use codemapping::optim::warp::warp_ref;
 use codemapping::optim::FactorOutputs;
 use common::*;
@@ -154,7 +154,9 @@ fn photometric_factor_matches_reference() {
 /// (rows reduced separately), on the GPU and in the references: one reduction serves both pairs.
 #[test]
 fn merged_pairs_match_the_sum_of_their_systems() {
-    use codemapping::optim::normal_equations::{normal_equations_gram_ref, normal_equations_ref, record_normal_equations, record_normal_equations_gram, system_shape};
+    use codemapping::optim::normal_equations::{
+        normal_equations_gram_ref, normal_equations_ref, record_normal_equations, record_normal_equations_gram, system_shape,
+    };
     let ctx = ctx();
     let mut rng = Rng::fresh("merged_pairs_match_the_sum_of_their_systems");
     for &(h, w, nc, step) in &[(48usize, 64usize, 32usize, 1usize), (25, 37, 8, 3)] {
@@ -175,7 +177,8 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         record_normal_equations_gram(ctx, &mut rec, &jac_t, &res, &wts, &rows, step as u32, rpp, &merged).unwrap();
         rec.submit();
         let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off, brightness: None }).collect();
+        let pair_refs: Vec<MergedPairRef> =
+            levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off, brightness: None }).collect();
         let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
         assert!(g_d.iter().chain(&g_res).chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
         // Samples whose validity agrees in both pairs (a warp within rounding of the border may not).
@@ -223,7 +226,8 @@ fn merged_pairs_match_the_sum_of_their_systems() {
             .map(|(rr, re, rw)| {
                 let t = |v: &[f32], shape| Tensor::upload(ctx, shape, v).unwrap();
                 let out = poisoned(system_shape(n as u32, nc as u32, rpp));
-                let (rows_t, res_t, wts_t) = (t(rr, Shape::new(1, 1, n as u32, nc as u32)), t(re, Shape::new(1, 1, 1, n as u32)), t(rw, Shape::new(1, 1, 1, n as u32)));
+                let (rows_t, res_t, wts_t) =
+                    (t(rr, Shape::new(1, 1, n as u32, nc as u32)), t(re, Shape::new(1, 1, 1, n as u32)), t(rw, Shape::new(1, 1, 1, n as u32)));
                 record_normal_equations(ctx, &mut rec, &rows_t, &res_t, &wts_t, nc as u32, rpp, &out).unwrap();
                 out
             })
@@ -284,16 +288,24 @@ fn out_of_bounds_samples_keep_their_energy() {
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
             let energy = Energies { e_lin: &e_lin_t[p], trial: &trial_t[p], state: &state_t };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), None, None, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), None, None, &out)
+                .unwrap();
         }
         rec.submit();
         // The accepted energies the kernel should use: the kept step's, or the old ones.
         let lin: Vec<&[f32]> = (0..2).map(|p| if kept { &trial_prev[p][..] } else { &e_lin[p][..] }).collect();
         let refs: Vec<MergedPairRef> = (0..2)
-            .map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin[p]) }, brightness: None })
+            .map(|p| MergedPairRef {
+                img_j: &levels_j[p],
+                pair: &pairs[p],
+                energy: if first { EnergyRef::FirstSystem } else { EnergyRef::Accepted(lin[p]) },
+                brightness: None,
+            })
             .collect();
         let (r_d, r_res, r_wts, r_trials) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, None, h, w, step);
-        let invalid = (0..2).map(|p| photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step).2.iter().filter(|&&v| v == 0.0).count()).collect::<Vec<_>>();
+        let invalid = (0..2)
+            .map(|p| photometric_ref(&level_i, &levels_j[p], &p0, &jac, &code, &pairs[p], h, w, step).2.iter().filter(|&&v| v == 0.0).count())
+            .collect::<Vec<_>>();
         assert!(invalid.iter().all(|&n| n > m / 10), "the motion leaves too few samples out: {invalid:?} of {m}");
         for p in 0..2 {
             assert_close(&format!("accepted energies after the step (kept {kept}), pair {p}"), &e_lin_t[p].download(ctx).unwrap(), lin[p], 0.0);
@@ -319,7 +331,8 @@ fn the_uncertainty_weight_matches_its_reference() {
     let log_b_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &log_b).unwrap();
     let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
     let n = (sw * sh) as usize;
-    let pair_refs: Vec<MergedPairRef> = levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off, brightness: None }).collect();
+    let pair_refs: Vec<MergedPairRef> =
+        levels_j.iter().zip(&pairs).map(|(l, pair)| MergedPairRef { img_j: l, pair, energy: EnergyRef::Off, brightness: None }).collect();
     let (_, _, plain_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, None, h, w, step);
     // |s| b per sample is about 1e-4 to 1e-1 here: sigma 0.01 weighs them very differently.
     for (sigma, pixels) in [(0.01f32, 0.0f32), (0.01, 0.7), (1e3, 0.0)] {
@@ -330,11 +343,13 @@ fn the_uncertainty_weight_matches_its_reference() {
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
             let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, None, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, None, &out)
+                .unwrap();
         }
         rec.submit();
         let (g_res, g_wts) = (res.download(ctx).unwrap(), wts.download(ctx).unwrap());
-        let (_, r_res, r_wts, _) = photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
+        let (_, r_res, r_wts, _) =
+            photometric_merged_ref(&level_i, &pair_refs, &p0, &jac, &code, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
         assert!(g_res.iter().chain(&g_wts).all(|v| v.is_finite()), "every output written and finite");
         let both: Vec<usize> = (0..n).filter(|&s| r_wts[s] > 0.0 && g_wts[s] > 0.0 && plain_wts[s] > 0.0).collect();
         assert!(both.len() > n / 3, "only {} of {n} samples valid", both.len());
@@ -359,7 +374,24 @@ fn the_uncertainty_weight_matches_its_reference() {
     let small = Tensor::upload(ctx, Shape::new(1, 1, 2, 2), &[0.0; 4]).unwrap();
     let mut rec = ctx.recorder("test");
     let stage = MergeStage { first: true, last: true };
-    let err = record_photometric_merged(ctx, &mut rec, &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, Some(Uncertainty { log_b: &small, sigma: 0.02, pixels: 0.0 }), None, &out).unwrap_err().to_string();
+    let err = record_photometric_merged(
+        ctx,
+        &mut rec,
+        &li,
+        &ljs[0],
+        &p0_t,
+        &jac_t,
+        &code_t,
+        &pair_ts[0],
+        step as u32,
+        stage,
+        None,
+        Some(Uncertainty { log_b: &small, sigma: 0.02, pixels: 0.0 }),
+        None,
+        &out,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("photometric factor uncertainty") && err.contains("log b"), "{err}");
 }
 
@@ -460,7 +492,8 @@ fn the_training_twin_matches_the_kernel() {
     let res = poisoned(Shape::new(1, 1, 1, n as u32));
     let wts = poisoned(Shape::new(1, 1, 1, n as u32));
     let mut rec = ctx.recorder("test");
-    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts })
+        .unwrap();
     rec.submit();
     let (r_rows, r_res, r_wts) = photometric_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, h, w, step);
     let gpu = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
@@ -485,9 +518,24 @@ fn the_training_twin_matches_the_kernel() {
     let wts = poisoned(Shape::new(1, 1, 1, n as u32));
     let mut rec = ctx.recorder("test");
     let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
-    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, uncertainty, None, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    record_photometric(
+        ctx,
+        &mut rec,
+        &li,
+        &lj,
+        &p0_t,
+        &jac_t,
+        &code_t,
+        &pair_t,
+        step as u32,
+        uncertainty,
+        None,
+        &FactorOutputs { rows: &rows, res: &res, wts: &wts },
+    )
+    .unwrap();
     rec.submit();
-    let (_, _, r_unc) = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), None, h, w, step);
+    let (_, _, r_unc) =
+        photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), None, h, w, step);
     assert!(t_unc.iter().zip(&t_wts).any(|(u, w)| *u < 0.5 * w), "the fixture's uncertainty term lowers no weight much");
     for (who, g_unc) in [("reference", r_unc), ("kernel", wts.download(ctx).unwrap())] {
         let both: Vec<usize> = (0..n).filter(|&s| g_unc[s] > 0.0 && t_unc[s] > 0.0).collect();
@@ -501,7 +549,21 @@ fn the_training_twin_matches_the_kernel() {
     let brightness_t = Tensor::upload(ctx, Shape::new(1, 1, 1, 2), &brightness).unwrap();
     let (rows, res, wts) = (poisoned(Shape::new(1, 1, n as u32, nc as u32)), poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
     let mut rec = ctx.recorder("test");
-    record_photometric(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair_t, step as u32, None, Some(&brightness_t), &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    record_photometric(
+        ctx,
+        &mut rec,
+        &li,
+        &lj,
+        &p0_t,
+        &jac_t,
+        &code_t,
+        &pair_t,
+        step as u32,
+        None,
+        Some(&brightness_t),
+        &FactorOutputs { rows: &rows, res: &res, wts: &wts },
+    )
+    .unwrap();
     rec.submit();
     let r = photometric_uncertain_ref(&level_i, &level_j, &p0, &jac.data, &code, &pair, None, Some([brightness[0], brightness[1]]), h, w, step);
     for (who, (g_rows, g_res, g_wts)) in [("reference", r), ("kernel", (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap()))] {
@@ -517,7 +579,10 @@ fn the_training_twin_matches_the_kernel() {
     use codemapping::optim::brightness::{brightness_fit_ref, record_brightness_fit};
     let (rt_fit, t_fit) = (get("rt_fit").data, get("fit").data);
     let level_exposed = image_level_ref(&get("gray_exposed").data, h, w);
-    let fit_pair = PairParams { rt: [[rt_fit[0], rt_fit[1], rt_fit[2], rt_fit[3]], [rt_fit[4], rt_fit[5], rt_fit[6], rt_fit[7]], [rt_fit[8], rt_fit[9], rt_fit[10], rt_fit[11]]], ..pair };
+    let fit_pair = PairParams {
+        rt: [[rt_fit[0], rt_fit[1], rt_fit[2], rt_fit[3]], [rt_fit[4], rt_fit[5], rt_fit[6], rt_fit[7]], [rt_fit[8], rt_fit[9], rt_fit[10], rt_fit[11]]],
+        ..pair
+    };
     let out = poisoned(Shape::new(1, 1, 1, 2));
     let exposed_t = Tensor::upload(ctx, s3, &level_exposed).unwrap();
     let mut rec = ctx.recorder("test");
@@ -553,7 +618,14 @@ fn the_brightness_fit_matches_its_reference() {
     let identity = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::ZERO).unwrap();
     // A hundredth of a pixel or so: no warp lands within rounding of a pixel or the border.
     let nudged = Pose::from_quat_translation(DQuat::IDENTITY, DVec3::new(0.003, 0.002, 0.0)).unwrap();
-    for &(h, w, nc, step, exposure) in &[(48usize, 64usize, 8usize, 1usize, false), (25, 37, 8, 2, false), (6, 7, 4, 1, false), (48, 64, 8, 1, true), (48, 64, 8, 2, true), (128, 160, 4, 1, true)] {
+    for &(h, w, nc, step, exposure) in &[
+        (48usize, 64usize, 8usize, 1usize, false),
+        (25, 37, 8, 2, false),
+        (6, 7, 4, 1, false),
+        (48, 64, 8, 1, true),
+        (48, 64, 8, 2, true),
+        (128, 160, 4, 1, true),
+    ] {
         let (gain, offset) = (rng.uniform(0.7, 1.4), rng.uniform(-0.1, 0.1));
         let (level_i, level_j) = if exposure {
             exposure_pair(&mut rng, h, w, gain, offset, 0.05)
@@ -617,7 +689,21 @@ fn the_brightness_maps_j_as_its_reference() {
     let exposed_t = Tensor::upload(ctx, Shape::new(1, 3, h as u32, w as u32), &exposed).unwrap();
     let inverse_t = Tensor::upload(ctx, Shape::new(1, 1, 1, 2), &inverse).unwrap();
     let mut rec = ctx.recorder("test");
-    record_photometric(ctx, &mut rec, &li, &exposed_t, &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, None, Some(&inverse_t), &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+    record_photometric(
+        ctx,
+        &mut rec,
+        &li,
+        &exposed_t,
+        &p0_t,
+        &jac_t,
+        &code_t,
+        &pair_ts[0],
+        step as u32,
+        None,
+        Some(&inverse_t),
+        &FactorOutputs { rows: &rows, res: &res, wts: &wts },
+    )
+    .unwrap();
     rec.submit();
     let (g_rows, g_res, g_wts) = (rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
     let both: Vec<usize> = (0..n).filter(|&s| g_wts[s] > 0.0 && r_wts[s] > 0.0).collect();
@@ -638,10 +724,27 @@ fn the_brightness_maps_j_as_its_reference() {
     for p in 0..2 {
         let stage = MergeStage { first: p == 0, last: p == 1 };
         let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
-        record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, Some(&fit_ts[p]), &out).unwrap();
+        record_photometric_merged(
+            ctx,
+            &mut rec,
+            &li,
+            &ljs[p],
+            &p0_t,
+            &jac_t,
+            &code_t,
+            &pair_ts[p],
+            step as u32,
+            stage,
+            None,
+            uncertainty,
+            Some(&fit_ts[p]),
+            &out,
+        )
+        .unwrap();
     }
     rec.submit();
-    let refs: Vec<MergedPairRef> = (0..2).map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: EnergyRef::Off, brightness: Some(fits[p]) }).collect();
+    let refs: Vec<MergedPairRef> =
+        (0..2).map(|p| MergedPairRef { img_j: &levels_j[p], pair: &pairs[p], energy: EnergyRef::Off, brightness: Some(fits[p]) }).collect();
     let (r_d, r_res, r_wts, _) = photometric_merged_ref(&level_i, &refs, &p0, &jac, &code, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
     let (g_d, g_res, g_wts) = (rows.download_prefix(ctx, n).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap());
     let both: Vec<usize> = (0..n).filter(|&s| g_wts[s] > 0.0 && r_wts[s] > 0.0).collect();
@@ -651,12 +754,39 @@ fn the_brightness_maps_j_as_its_reference() {
     assert_close("merged sums G with brightness", &g_of(&g_res, &g_wts), &g_of(&r_res, &r_wts), 1e-3);
     let cost = |d: &[f32], r: &[f32], wt: &[f32]| -> Vec<f32> { both.iter().map(|&s| d[s] + r[s] * r[s] * wt[s]).collect() };
     assert_close("merged cost with brightness", &cost(&g_d, &g_res, &g_wts), &cost(&r_d, &r_res, &r_wts), 1e-3);
-    let (_, _, plain_merged, _) = photometric_merged_ref(&level_i, &refs.iter().map(|r| MergedPairRef { brightness: None, ..*r }).collect::<Vec<_>>(), &p0, &jac, &code, Some(UncertaintyRef { log_b: &log_b, sigma, pixels }), h, w, step);
+    let (_, _, plain_merged, _) = photometric_merged_ref(
+        &level_i,
+        &refs.iter().map(|r| MergedPairRef { brightness: None, ..*r }).collect::<Vec<_>>(),
+        &p0,
+        &jac,
+        &code,
+        Some(UncertaintyRef { log_b: &log_b, sigma, pixels }),
+        h,
+        w,
+        step,
+    );
     assert!(both.iter().any(|&s| (plain_merged[s] - r_wts[s]).abs() > 1e-3 * r_wts[s].abs()), "the brightness changed no weight");
 
     // A brightness of another size is an error naming it.
     let three = Tensor::upload(ctx, Shape::new(1, 1, 1, 3), &[1.0, 0.0, 0.0]).unwrap();
     let stage = MergeStage { first: true, last: true };
-    let err = record_photometric_merged(ctx, &mut ctx.recorder("test"), &li, &ljs[0], &p0_t, &jac_t, &code_t, &pair_ts[0], step as u32, stage, None, None, Some(&three), &out).unwrap_err().to_string();
+    let err = record_photometric_merged(
+        ctx,
+        &mut ctx.recorder("test"),
+        &li,
+        &ljs[0],
+        &p0_t,
+        &jac_t,
+        &code_t,
+        &pair_ts[0],
+        step as u32,
+        stage,
+        None,
+        None,
+        Some(&three),
+        &out,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("photometric factor brightness") && err.contains("expected 2"), "{err}");
 }

@@ -34,7 +34,8 @@ fn point_factor_matches_reference() {
         let n = np.next_multiple_of(KEYPOINTS_PADDING);
         assert_eq!(keypoints_t.shape.numel(), 2 * n);
         let params_t = params.upload(ctx).unwrap();
-        let (rows, res, wts) = (poisoned(Shape::new(1, 1, n as u32, nc as u32)), poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
+        let (rows, res, wts) =
+            (poisoned(Shape::new(1, 1, n as u32, nc as u32)), poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
         let mut rec = ctx.recorder("test");
         record_points(ctx, &mut rec, &jac_t, &code_t, &keypoints_t, &params_t, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
         rec.submit();
@@ -78,7 +79,15 @@ fn the_point_factor_holds_the_depth_at_the_keypoints() {
             KeyframeLevel { pose, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_i, log_b: None, keypoints: Some(&keypoints_t) },
             KeyframeLevel { pose: other, intrinsics: k, image: &img, prox0: &p0_t, jacobian: &jac_t, code: &code_j, log_b: None, keypoints: None },
         ];
-        let options = GaussNewtonOptions { iterations: 10, prior: 0.0, photometric_weight: 0.0, reprojection_weight: 0.0, point_weight: weight, point_huber: 1.0, ..Default::default() };
+        let options = GaussNewtonOptions {
+            iterations: 10,
+            prior: 0.0,
+            photometric_weight: 0.0,
+            reprojection_weight: 0.0,
+            point_weight: weight,
+            point_huber: 1.0,
+            ..Default::default()
+        };
         let mut rec = ctx.recorder("gauss-newton");
         record_gauss_newton(ctx, &mut rec, &window, &[WindowPair { i: 0, j: 1, matches: None }], &options).unwrap();
         rec.submit();

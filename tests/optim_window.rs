@@ -127,9 +127,7 @@ fn coarse_to_fine_recovers_a_known_code() {
     assert!(with < 0.1 * norm, "exposure change, brightness fitted: code error {with} of |c*| {norm}");
     assert!(without > 2.0 * with, "exposure change: code error {without} without the brightness, {with} with it");
     let options = GaussNewtonOptions { prior: 1e-4, ..Default::default() };
-    let err = record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options)
-        .unwrap_err()
-        .to_string();
+    let err = record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options).unwrap_err().to_string();
     assert!(err.contains("iterations per level") && err.contains("2 values for 3 levels"), "{err}");
 }
 

@@ -108,7 +108,13 @@ fn keyframe(i: u64, landmarks: &[DVec3]) -> Keyframe {
         .filter_map(|(id, p)| {
             let pc = inverse.transform_point(*p);
             let uv = k.project(pc)?;
-            (pc.z > 0.2 && k.contains(uv.x, uv.y)).then(|| Observation { u: uv.x as f32, v: uv.y as f32, depth_z: pc.z as f32, reprojection_error_px: 1.0, landmark_id: id as u64 })
+            (pc.z > 0.2 && k.contains(uv.x, uv.y)).then(|| Observation {
+                u: uv.x as f32,
+                v: uv.y as f32,
+                depth_z: pc.z as f32,
+                reprojection_error_px: 1.0,
+                landmark_id: id as u64,
+            })
         })
         .collect();
     let covisibility = (i.saturating_sub(3)..i).map(|j| (j, 100)).collect();
@@ -158,7 +164,14 @@ fn soak() {
         )
         .unwrap();
         csv.flush().unwrap();
-        eprintln!("{:.0} s: {n} keyframes, RSS {rss:.0} MiB (peak {hwm:.0}), {} GPU buffers, pool free {:.1} MiB, {} blocks, host copies {:.1} MiB", start.elapsed().as_secs_f64(), s.gpu_buffers_created, mib(s.gpu_pool_free_bytes), s.tsdf_blocks, mib(s.host_keyframe_bytes));
+        eprintln!(
+            "{:.0} s: {n} keyframes, RSS {rss:.0} MiB (peak {hwm:.0}), {} GPU buffers, pool free {:.1} MiB, {} blocks, host copies {:.1} MiB",
+            start.elapsed().as_secs_f64(),
+            s.gpu_buffers_created,
+            mib(s.gpu_pool_free_bytes),
+            s.tsdf_blocks,
+            mib(s.host_keyframe_bytes)
+        );
         samples.push((n, rss, s));
     };
 
@@ -202,7 +215,12 @@ fn soak() {
     let last = samples.last().unwrap();
     assert_eq!(last.2.gpu_buffers_created, warm.2.gpu_buffers_created, "GPU buffers created after warm-up");
     assert!(samples.iter().all(|(_, _, st)| st.gpu_pool_free_bytes <= 512 << 20), "the pool's free bytes stay bounded");
-    assert!(last.2.tsdf_blocks as f64 <= warm.2.tsdf_blocks as f64 * 1.10 + 64.0, "TSDF blocks {} after the first turn, {} at the end", warm.2.tsdf_blocks, last.2.tsdf_blocks);
+    assert!(
+        last.2.tsdf_blocks as f64 <= warm.2.tsdf_blocks as f64 * 1.10 + 64.0,
+        "TSDF blocks {} after the first turn, {} at the end",
+        warm.2.tsdf_blocks,
+        last.2.tsdf_blocks
+    );
     // Host: the retention limit is reached before the warm-up ends (it must be below TURN), so the
     // copies never exceed their peak before it, and RSS stays within allocator noise of it.
     assert!(retained < TURN as usize, "CODEMAPPING_SOAK_RETAINED {retained} must be below {TURN}");

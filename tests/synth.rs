@@ -12,9 +12,7 @@ use codemapping::synth::raycast::{record_raycast, RAYCAST_CHANNELS};
 use codemapping::synth::scene::{Light, Primitive, PrimitiveKind, Scene, Textures};
 use codemapping::synth::sensor::{develop, CameraResponse, KinectModel};
 use codemapping::synth::textures::texture_set;
-use codemapping::synth::{
-    generate, look_pose, random_scene, random_trajectory, raycast, raycast_ref, scene_folder, SceneOnGpu, SynthOptions,
-};
+use codemapping::synth::{generate, look_pose, random_scene, random_trajectory, raycast, raycast_ref, scene_folder, SceneOnGpu, SynthOptions};
 use common::{ctx, poisoned, Rng};
 use glam::{DVec3, Mat3, Vec3};
 
@@ -30,23 +28,11 @@ fn cast_poisoned(scene: &Scene, textures: &Textures, k: &Intrinsics, pose: &Pose
 /// A flat (constant) texture set: texture i has value `values[i]`.
 fn flat_textures(values: &[f32]) -> Textures {
     let size = 4;
-    Textures {
-        count: values.len() as u32,
-        size,
-        data: values.iter().flat_map(|&v| vec![v; 16]).collect(),
-    }
+    Textures { count: values.len() as u32, size, data: values.iter().flat_map(|&v| vec![v; 16]).collect() }
 }
 
 fn primitive(kind: PrimitiveKind, centre: Vec3, half_extents: Vec3, texture: u32) -> Primitive {
-    Primitive {
-        kind,
-        centre,
-        rotation: Mat3::IDENTITY,
-        half_extents,
-        texture,
-        texture_scale: 1.0,
-        albedo: 1.0,
-    }
+    Primitive { kind, centre, rotation: Mat3::IDENTITY, half_extents, texture, texture_scale: 1.0, albedo: 1.0 }
 }
 
 fn room(half: Vec3) -> Primitive {
@@ -88,14 +74,8 @@ fn raycast_kernel_matches_reference_on_random_scenes() {
                 shade_ok += 1;
             }
         }
-        assert!(
-            same as f64 >= 0.995 * plane as f64,
-            "primitive ids agree at {same} of {plane} pixels"
-        );
-        assert!(
-            shade_ok as f64 >= 0.995 * same as f64,
-            "radiance agrees at {shade_ok} of {same} pixels"
-        );
+        assert!(same as f64 >= 0.995 * plane as f64, "primitive ids agree at {same} of {plane} pixels");
+        assert!(shade_ok as f64 >= 0.995 * same as f64, "radiance agrees at {shade_ok} of {same} pixels");
         assert!(want[..plane].iter().all(|&d| d > 0.0), "a closed room: every ray hits something");
     }
 }
@@ -103,10 +83,7 @@ fn raycast_kernel_matches_reference_on_random_scenes() {
 /// Expected depth inside a room from first principles: the nearest of the six wall planes the ray
 /// crosses within the room's bounds.
 fn room_depth(half: Vec3, origin: DVec3, dir: DVec3) -> f64 {
-    let (lo, hi) = (
-        DVec3::new(-half.x as f64, 0.0, -half.z as f64),
-        DVec3::new(half.x as f64, 2.0 * half.y as f64, half.z as f64),
-    );
+    let (lo, hi) = (DVec3::new(-half.x as f64, 0.0, -half.z as f64), DVec3::new(half.x as f64, 2.0 * half.y as f64, half.z as f64));
     let mut best = f64::INFINITY;
     for axis in 0..3 {
         for bound in [lo[axis], hi[axis]] {
@@ -126,11 +103,7 @@ fn room_depth(half: Vec3, origin: DVec3, dir: DVec3) -> f64 {
 #[test]
 fn room_depth_matches_analytic_planes() {
     let half = Vec3::new(2.0, 1.5, 3.0);
-    let scene = Scene {
-        primitives: vec![room(half)],
-        lights: vec![],
-        ambient: 0.5,
-    };
+    let scene = Scene { primitives: vec![room(half)], lights: vec![], ambient: 0.5 };
     let textures = flat_textures(&[0.5]);
     let k = camera(64, 48);
     // Square on to the far wall (z = 3 from z = -0.5: depth 3.5 everywhere on it), then yawed,
@@ -161,14 +134,7 @@ fn room_depth_matches_analytic_planes() {
 fn box_scene() -> (Scene, Pose, f32, f32) {
     let half = Vec3::new(2.0, 1.5, 3.0);
     let block = primitive(PrimitiveKind::Box, Vec3::new(0.0, 1.2, 1.0), Vec3::new(0.3, 0.3, 0.3), 1);
-    let scene = Scene {
-        primitives: vec![room(half), block],
-        lights: vec![Light {
-            position: Vec3::new(0.0, 2.5, -1.0),
-            intensity: 3.0,
-        }],
-        ambient: 0.2,
-    };
+    let scene = Scene { primitives: vec![room(half), block], lights: vec![Light { position: Vec3::new(0.0, 2.5, -1.0), intensity: 3.0 }], ambient: 0.2 };
     let pose = look_pose(Vec3::new(0.0, 1.2, -1.0), 0.0, 0.0, 0.0).unwrap();
     (scene, pose, 1.7, 0.3)
 }
@@ -184,10 +150,7 @@ fn box_silhouette_lies_where_projection_puts_it() {
         let d = out[(row * k.width + x) as usize];
         let off = (x as f32 - k.cx as f32).abs();
         if off < edge - 0.5 {
-            assert!(
-                (d - front).abs() < 1e-5,
-                "column {x} ({off} px from centre) should see the box at {front} m, got {d}"
-            );
+            assert!((d - front).abs() < 1e-5, "column {x} ({off} px from centre) should see the box at {front} m, got {d}");
         } else if off > edge + 0.5 {
             assert!(d > front + 1.0, "column {x} ({off} px from centre) should see the wall, got {d}");
         }
@@ -201,23 +164,13 @@ fn image_and_depth_edges_coincide() {
     let raw = cast_poisoned(&scene, &flat_textures(&[0.3, 0.9]), &k, &pose);
     let plane = (k.width * k.height) as usize;
     let mut rng = SimRng::new(5);
-    let response = CameraResponse {
-        exposure: 1.0,
-        gamma: 2.2,
-        blur_sigma: 0.8,
-        read_noise: 0.004,
-        shot_noise: 0.01,
-    };
+    let response = CameraResponse { exposure: 1.0, gamma: 2.2, blur_sigma: 0.8, read_noise: 0.004, shot_noise: 0.01 };
     let gray = develop(&raw[plane..2 * plane], k.width as usize, k.height as usize, &response, &mut rng);
     // Per row through the box: the strongest gray step and the depth step, left and right halves.
     for row in [30u32, 36, 42] {
         let at = |v: &[f32], x: u32| v[(row * k.width + x) as usize];
         for (lo, hi) in [(1u32, k.width / 2), (k.width / 2, k.width - 1)] {
-            let step = |v: &[f32]| {
-                (lo..hi)
-                    .max_by(|&a, &b| (at(v, a) - at(v, a - 1)).abs().total_cmp(&(at(v, b) - at(v, b - 1)).abs()))
-                    .unwrap()
-            };
+            let step = |v: &[f32]| (lo..hi).max_by(|&a, &b| (at(v, a) - at(v, a - 1)).abs().total_cmp(&(at(v, b) - at(v, b - 1)).abs())).unwrap();
             let (g, d) = (step(&gray), step(&raw[..plane]));
             assert!(g.abs_diff(d) <= 1, "row {row}: gray edge at column {g}, depth edge at {d}");
         }
@@ -228,21 +181,10 @@ fn image_and_depth_edges_coincide() {
 fn frames_agree_with_each_other_through_the_reader() {
     let dir = std::env::temp_dir().join(format!("codemapping_synth_consistency_{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let options = SynthOptions {
-        scenes: 2,
-        frames_per_scene: 6,
-        seed: 11,
-        width: 96,
-        height: 72,
-        ..SynthOptions::default()
-    };
+    let options = SynthOptions { scenes: 2, frames_per_scene: 6, seed: 11, width: 96, height: 72, ..SynthOptions::default() };
     let report = generate(ctx(), &dir, &options, |_, _| {}).unwrap();
     assert_eq!(report.frames, 12);
-    assert!(
-        report.depth_min_m >= 0.3,
-        "depth starts at the clearance, got {}",
-        report.depth_min_m
-    );
+    assert!(report.depth_min_m >= 0.3, "depth starts at the clearance, got {}", report.depth_min_m);
     for s in 0..2 {
         let ds = Dataset::open(DatasetKind::SevenScenes, &scene_folder(&dir, s), &DatasetOptions::default()).unwrap();
         assert_eq!(ds.len(), 6);
@@ -284,18 +226,9 @@ fn frames_agree_with_each_other_through_the_reader() {
         }
         let tested = consistent + occluded + inconsistent;
         eprintln!("scene {s}: {tested} reprojected pixels: {consistent} consistent, {occluded} occluded, {inconsistent} inconsistent");
-        assert!(
-            tested > 5 * w * h / 4,
-            "scene {s}: only {tested} pixels reproject into the next frames"
-        );
-        assert!(
-            consistent as f64 > 0.8 * tested as f64,
-            "scene {s}: {consistent} of {tested} consistent"
-        );
-        assert!(
-            inconsistent as f64 <= 0.005 * tested as f64,
-            "scene {s}: {inconsistent} of {tested} see through surfaces"
-        );
+        assert!(tested > 5 * w * h / 4, "scene {s}: only {tested} pixels reproject into the next frames");
+        assert!(consistent as f64 > 0.8 * tested as f64, "scene {s}: {consistent} of {tested} consistent");
+        assert!(inconsistent as f64 <= 0.005 * tested as f64, "scene {s}: {inconsistent} of {tested} see through surfaces");
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -353,14 +286,7 @@ fn a_steady_camera_changes_the_exposure_spread_and_nothing_else() {
 #[test]
 fn the_seed_reproduces_the_bytes() {
     let base = std::env::temp_dir().join(format!("codemapping_synth_seed_{}", std::process::id()));
-    let options = SynthOptions {
-        scenes: 2,
-        frames_per_scene: 2,
-        seed: 3,
-        width: 64,
-        height: 48,
-        ..SynthOptions::default()
-    };
+    let options = SynthOptions { scenes: 2, frames_per_scene: 2, seed: 3, width: 64, height: 48, ..SynthOptions::default() };
     let mut runs = Vec::new();
     for (name, seed) in [("a", 3), ("b", 3), ("c", 4)] {
         let dir = base.join(name);
@@ -382,11 +308,7 @@ fn kinect_model_drops_grazing_and_far_returns_and_adds_distance_noise() {
     depth[0] = 9.0; // beyond range
     let mut cos = vec![1.0f32; w * h];
     cos[1] = 0.01; // grazing
-    let model = KinectModel {
-        grazing_cos: 0.1,
-        edge_dropout: 1.0,
-        max_range_m: 8.0,
-    };
+    let model = KinectModel { grazing_cos: 0.1, edge_dropout: 1.0, max_range_m: 8.0 };
     model.degrade(&mut depth, &cos, w, h, &mut SimRng::new(1));
     assert_eq!(depth[0], 0.0, "beyond range");
     assert_eq!(depth[1], 0.0, "grazing");
@@ -408,59 +330,21 @@ fn bad_scenes_and_options_are_refused_by_name() {
     bad_texture.texture = 3;
     let mut flat_box = primitive(PrimitiveKind::Box, Vec3::ZERO, Vec3::new(1.0, 0.0, 1.0), 0);
     flat_box.albedo = 0.5;
-    for (prim, words) in [
-        (bad_rotation, "orthonormal"),
-        (bad_texture, "texture 3 of 1"),
-        (flat_box, "half extents"),
-    ] {
-        let scene = Scene {
-            primitives: vec![prim],
-            lights: vec![],
-            ambient: 0.1,
-        };
+    for (prim, words) in [(bad_rotation, "orthonormal"), (bad_texture, "texture 3 of 1"), (flat_box, "half extents")] {
+        let scene = Scene { primitives: vec![prim], lights: vec![], ambient: 0.1 };
         let e = SceneOnGpu::upload(ctx(), &scene, &textures).err().expect("refused").to_string();
         assert!(e.contains("primitive 0") && e.contains(words), "{e}");
     }
-    let empty = Scene {
-        primitives: vec![],
-        lights: vec![],
-        ambient: 0.1,
-    };
-    assert!(SceneOnGpu::upload(ctx(), &empty, &textures)
-        .err()
-        .unwrap()
-        .to_string()
-        .contains("0 primitives"));
-    for (options, words) in [
-        (
-            SynthOptions {
-                scenes: 0,
-                ..SynthOptions::default()
-            },
-            "at least 1 scene",
-        ),
-        (
-            SynthOptions {
-                width: 8,
-                ..SynthOptions::default()
-            },
-            "image size",
-        ),
-    ] {
-        let e = generate(ctx(), &std::env::temp_dir().join("codemapping_synth_never"), &options, |_, _| {})
-            .err()
-            .unwrap()
-            .to_string();
+    let empty = Scene { primitives: vec![], lights: vec![], ambient: 0.1 };
+    assert!(SceneOnGpu::upload(ctx(), &empty, &textures).err().unwrap().to_string().contains("0 primitives"));
+    for (options, words) in
+        [(SynthOptions { scenes: 0, ..SynthOptions::default() }, "at least 1 scene"), (SynthOptions { width: 8, ..SynthOptions::default() }, "image size")]
+    {
+        let e = generate(ctx(), &std::env::temp_dir().join("codemapping_synth_never"), &options, |_, _| {}).err().unwrap().to_string();
         assert!(e.contains(words), "{e}");
     }
-    let missing = SynthOptions {
-        texture_folders: vec!["/nonexistent/frames".into()],
-        ..SynthOptions::default()
-    };
-    let e = generate(ctx(), &std::env::temp_dir().join("codemapping_synth_never2"), &missing, |_, _| {})
-        .err()
-        .unwrap()
-        .to_string();
+    let missing = SynthOptions { texture_folders: vec!["/nonexistent/frames".into()], ..SynthOptions::default() };
+    let e = generate(ctx(), &std::env::temp_dir().join("codemapping_synth_never2"), &missing, |_, _| {}).err().unwrap().to_string();
     assert!(e.contains("/nonexistent/frames") && e.contains("not found"), "{e}");
 }
 
@@ -470,10 +354,7 @@ fn raycast_convenience_matches_the_recorded_kernel() {
     let k = camera(32, 24);
     let textures = flat_textures(&[0.3, 0.9]);
     let gpu = SceneOnGpu::upload(ctx(), &scene, &textures).unwrap();
-    assert_eq!(
-        raycast(ctx(), &gpu, &k, &pose).unwrap(),
-        cast_poisoned(&scene, &textures, &k, &pose)
-    );
+    assert_eq!(raycast(ctx(), &gpu, &k, &pose).unwrap(), cast_poisoned(&scene, &textures, &k, &pose));
 }
 
 #[test]
@@ -483,7 +364,8 @@ fn cli_renders_a_scene_that_make_training_data_reads() {
     let run = |args: &[&str]| common::run_cli(args, &[]);
     let out = dir.to_str().unwrap();
     let sheet = dir.join("sheet.png");
-    let (ok, stdout, err) = run(&["synth", "--out", out, "--scenes", "2", "--frames-per-scene", "2", "--seed", "9", "--contact-sheet", sheet.to_str().unwrap(), "--quiet"]);
+    let (ok, stdout, err) =
+        run(&["synth", "--out", out, "--scenes", "2", "--frames-per-scene", "2", "--seed", "9", "--contact-sheet", sheet.to_str().unwrap(), "--quiet"]);
     assert!(ok, "{err}");
     let report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(report["frames"], 4);
@@ -493,7 +375,8 @@ fn cli_renders_a_scene_that_make_training_data_reads() {
     assert!(!ok && err.contains("scene-0000") && err.contains("--overwrite"), "{err}");
     let shards = dir.join("shards");
     let scene = scene_folder(&dir, 1);
-    let (ok, stdout, err) = run(&["make-training-data", "--dataset", "7scenes", "--path", scene.to_str().unwrap(), "--out", shards.to_str().unwrap(), "--samples-per-frame", "1"]);
+    let (ok, stdout, err) =
+        run(&["make-training-data", "--dataset", "7scenes", "--path", scene.to_str().unwrap(), "--out", shards.to_str().unwrap(), "--samples-per-frame", "1"]);
     assert!(ok, "{err}");
     let shard_report: serde_json::Value = serde_json::from_str(&stdout).unwrap();
     assert_eq!(shard_report["samples"], 2, "{stdout}");
@@ -518,15 +401,39 @@ fn provenance_reaches_the_shards_and_training_refuses_held_out_sources() {
     }
     let scenes = dir.join("scenes");
     let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
-    let (ok, _, err) = common::run_cli(&["synth", "--out", &s(&scenes), "--scenes", "2", "--frames-per-scene", "2", "--seed", "5", "--width", "64", "--height", "48", "--textures", &s(&textures), "--quiet"], &[]);
+    let (ok, _, err) = common::run_cli(
+        &[
+            "synth",
+            "--out",
+            &s(&scenes),
+            "--scenes",
+            "2",
+            "--frames-per-scene",
+            "2",
+            "--seed",
+            "5",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--textures",
+            &s(&textures),
+            "--quiet",
+        ],
+        &[],
+    );
     assert!(ok, "{err}");
     let canonical = |p: &std::path::Path| p.canonicalize().unwrap().display().to_string();
-    let scene_provenance: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(scene_folder(&scenes, 1).join("provenance.json")).unwrap()).unwrap();
+    let scene_provenance: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scene_folder(&scenes, 1).join("provenance.json")).unwrap()).unwrap();
     assert_eq!(scene_provenance["derived_from"], serde_json::json!([canonical(&textures)]));
 
     let shards = |scene: u32| {
         let out = dir.join(format!("shards-{scene}"));
-        let (ok, _, err) = common::run_cli(&["make-training-data", "--dataset", "7scenes", "--path", &s(&scene_folder(&scenes, scene)), "--out", &s(&out), "--samples-per-frame", "1"], &[]);
+        let (ok, _, err) = common::run_cli(
+            &["make-training-data", "--dataset", "7scenes", "--path", &s(&scene_folder(&scenes, scene)), "--out", &s(&out), "--samples-per-frame", "1"],
+            &[],
+        );
         assert!(ok, "{err}");
         out
     };

@@ -5,15 +5,15 @@ mod common;
 
 use std::path::Path;
 
+use codemapping::fusion::{BlockConfig, BlockVolume, Sign, TsdfConfig, TsdfVolume};
 use codemapping::gpu::common::{record_downsample2x, record_fill, record_proximity, Proximity};
 use codemapping::gpu::{Shape, Tensor};
-use codemapping::fusion::{BlockConfig, BlockVolume, Sign, TsdfConfig, TsdfVolume};
 use codemapping::keyframe::fill::InputFill;
 use codemapping::keyframe::input::{record_network_input, KeyframeUpload};
 use codemapping::keyframe::{GrayImage, Observation};
 use codemapping::net::{Network, Weights};
-use codemapping::optim::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
 use codemapping::optim::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
+use codemapping::optim::normal_equations::{record_damped_solve, record_normal_equations, system_shape};
 use codemapping::optim::photometric::{record_image_level, record_photometric, PairParams};
 use codemapping::optim::FactorOutputs;
 use common::*;
@@ -72,14 +72,16 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let k = codemapping::keyframe::Intrinsics::new(200.0, 200.0, 128.0, 96.0, w, h).unwrap();
     let pose = codemapping::keyframe::Pose::from_quat_translation(glam::DQuat::IDENTITY, glam::DVec3::ZERO).unwrap();
     let pair = PairParams::new(&pose, &pose, &k, 2.0, 0.1).unwrap().upload(ctx).unwrap();
-    let (rows, res, wts) = (Tensor::empty(ctx, Shape::new(1, 1, h * w, 32)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)));
+    let (rows, res, wts) =
+        (Tensor::empty(ctx, Shape::new(1, 1, h * w, 32)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)));
     let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
     let code = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, 1, None, None, &out).unwrap();
     // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).
     let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     let keypoints = codemapping::optim::points::upload_keypoints(ctx, &[[10.0, 10.0]]).unwrap();
-    let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c, log_b: None, keypoints: keypoints.as_ref() };
+    let kf =
+        |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c, log_b: None, keypoints: keypoints.as_ref() };
     let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), photometric_brightness: true, point_weight: 1.0, ..Default::default() };
     let matches = codemapping::optim::reprojection::upload_matches(ctx, &[[10.0, 10.0, 12.0, 11.0]]).unwrap();
     let pairs = [WindowPair { i: 0, j: 1, matches: Some(&matches) }];

@@ -3,24 +3,8 @@
 use crate::keyframe::GrayImage;
 
 /// The 16 pixels of the Bresenham circle of radius 3, in order around the circle.
-const CIRCLE: [(i32, i32); 16] = [
-    (0, -3),
-    (1, -3),
-    (2, -2),
-    (3, -1),
-    (3, 0),
-    (3, 1),
-    (2, 2),
-    (1, 3),
-    (0, 3),
-    (-1, 3),
-    (-2, 2),
-    (-3, 1),
-    (-3, 0),
-    (-3, -1),
-    (-2, -2),
-    (-1, -3),
-];
+const CIRCLE: [(i32, i32); 16] =
+    [(0, -3), (1, -3), (2, -2), (3, -1), (3, 0), (3, 1), (2, 2), (1, 3), (0, 3), (-1, 3), (-2, 2), (-3, 1), (-3, 0), (-3, -1), (-2, -2), (-1, -3)];
 
 /// Contiguous arc length of FAST-9.
 const ARC: usize = 9;
@@ -48,10 +32,7 @@ pub fn fast9_scores(img: &GrayImage, threshold: f32) -> Vec<f32> {
     if w < 7 || h < 7 {
         return scores;
     }
-    let offsets: Vec<isize> = CIRCLE
-        .iter()
-        .map(|(dx, dy)| (dy * w + dx) as isize)
-        .collect();
+    let offsets: Vec<isize> = CIRCLE.iter().map(|(dx, dy)| (dy * w + dx) as isize).collect();
     let data = &img.data;
     let mut d = [0.0f32; 16];
     for y in 3..h - 3 {
@@ -118,11 +99,7 @@ pub fn detect_fast(img: &GrayImage, threshold: f32) -> Vec<Corner> {
                 }
             }
             if is_max {
-                corners.push(Corner {
-                    x: x as u32,
-                    y: y as u32,
-                    score: s,
-                });
+                corners.push(Corner { x: x as u32, y: y as u32, score: s });
             }
         }
     }

@@ -29,10 +29,7 @@ impl DatasetKind {
         match s.to_ascii_lowercase().as_str() {
             "tum" => Ok(DatasetKind::Tum),
             "7scenes" | "7-scenes" | "sevenscenes" | "scannet" => Ok(DatasetKind::SevenScenes),
-            _ => Err(Error::invalid(
-                "dataset kind",
-                format!("'{s}' is not one of: tum, 7scenes"),
-            )),
+            _ => Err(Error::invalid("dataset kind", format!("'{s}' is not one of: tum, 7scenes"))),
         }
     }
 }
@@ -59,14 +56,7 @@ impl CameraPreset {
             CameraPreset::TumFr3 => (535.4, 539.2, 320.1, 247.6),
             CameraPreset::SevenScenes => (585.0, 585.0, 320.0, 240.0),
         };
-        Intrinsics {
-            fx,
-            fy,
-            cx,
-            cy,
-            width: 640,
-            height: 480,
-        }
+        Intrinsics { fx, fy, cx, cy, width: 640, height: 480 }
     }
 
     /// Depth PNG scale of the dataset (metres = value / scale).
@@ -84,10 +74,7 @@ impl CameraPreset {
             "fr2" | "freiburg2" => Ok(CameraPreset::TumFr2),
             "fr3" | "freiburg3" => Ok(CameraPreset::TumFr3),
             "7scenes" | "7-scenes" => Ok(CameraPreset::SevenScenes),
-            _ => Err(Error::invalid(
-                "camera preset",
-                format!("'{s}' is not one of: fr1, fr2, fr3, 7scenes"),
-            )),
+            _ => Err(Error::invalid("camera preset", format!("'{s}' is not one of: fr1, fr2, fr3, 7scenes"))),
         }
     }
 
@@ -132,12 +119,7 @@ pub struct DatasetOptions {
 
 impl Default for DatasetOptions {
     fn default() -> Self {
-        DatasetOptions {
-            intrinsics: IntrinsicsSource::Auto,
-            depth_scale: None,
-            max_time_difference: 0.02,
-            max_groundtruth_gap: 0.25,
-        }
+        DatasetOptions { intrinsics: IntrinsicsSource::Auto, depth_scale: None, max_time_difference: 0.02, max_groundtruth_gap: 0.25 }
     }
 }
 
@@ -176,10 +158,7 @@ pub enum KeyframeSelection {
     EveryKth(usize),
     /// The first frame, then each frame that moved more than `translation_m` metres or rotated more
     /// than `rotation_deg` degrees from the last keyframe taken.
-    Motion {
-        translation_m: f64,
-        rotation_deg: f64,
-    },
+    Motion { translation_m: f64, rotation_deg: f64 },
 }
 
 /// A dataset: frames in time order with poses and intrinsics; images are read by [`Dataset::frame`].
@@ -195,31 +174,15 @@ pub struct Dataset {
 
 impl Dataset {
     /// Builds a dataset from an explicit frame list (all images of one size, described by `intrinsics`).
-    pub fn from_frames(
-        kind: DatasetKind,
-        root: &Path,
-        intrinsics: Intrinsics,
-        depth_scale: f64,
-        frames: Vec<FrameFiles>,
-    ) -> Result<Dataset> {
+    pub fn from_frames(kind: DatasetKind, root: &Path, intrinsics: Intrinsics, depth_scale: f64, frames: Vec<FrameFiles>) -> Result<Dataset> {
         intrinsics.validate()?;
         if !(depth_scale.is_finite() && depth_scale > 0.0) {
-            return Err(Error::dataset(
-                root,
-                format!("depth scale must be > 0, got {depth_scale}"),
-            ));
+            return Err(Error::dataset(root, format!("depth scale must be > 0, got {depth_scale}")));
         }
         if frames.is_empty() {
             return Err(Error::dataset(root, "no frames"));
         }
-        Ok(Dataset {
-            kind,
-            root: root.to_path_buf(),
-            intrinsics,
-            depth_scale,
-            frames,
-            frames_without_pose: 0,
-        })
+        Ok(Dataset { kind, root: root.to_path_buf(), intrinsics, depth_scale, frames, frames_without_pose: 0 })
     }
 
     /// The layout.
@@ -234,12 +197,7 @@ impl Dataset {
 
     /// The folder's name (e.g. `tum_fr1_rpy`).
     pub fn name(&self) -> String {
-        self.root
-            .canonicalize()
-            .unwrap_or_else(|_| self.root.clone())
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default()
+        self.root.canonicalize().unwrap_or_else(|_| self.root.clone()).file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
     }
 
     /// Intrinsics of the stored images.
@@ -289,41 +247,23 @@ impl Dataset {
 
     /// Loads frame `i`: reads both images and checks their sizes against each other and the intrinsics.
     pub fn frame(&self, i: usize) -> Result<Frame> {
-        let files = self.frames.get(i).ok_or_else(|| {
-            Error::invalid(
-                "frame index",
-                format!("{i} is out of range (dataset has {} frames)", self.len()),
-            )
-        })?;
+        let files = self.frames.get(i).ok_or_else(|| Error::invalid("frame index", format!("{i} is out of range (dataset has {} frames)", self.len())))?;
         let gray = image_io::load_gray(&files.gray)?;
         let depth = image_io::load_depth(&files.depth, self.depth_scale)?;
         let k = self.intrinsics;
         if gray.width != k.width || gray.height != k.height {
             return Err(Error::dataset(
                 &files.gray,
-                format!(
-                    "inconsistent sizes: image is {}x{} but the intrinsics are for {}x{}",
-                    gray.width, gray.height, k.width, k.height
-                ),
+                format!("inconsistent sizes: image is {}x{} but the intrinsics are for {}x{}", gray.width, gray.height, k.width, k.height),
             ));
         }
         if depth.width != gray.width || depth.height != gray.height {
             return Err(Error::dataset(
                 &files.depth,
-                format!(
-                    "inconsistent sizes: depth image is {}x{} but its gray image is {}x{}",
-                    depth.width, depth.height, gray.width, gray.height
-                ),
+                format!("inconsistent sizes: depth image is {}x{} but its gray image is {}x{}", depth.width, depth.height, gray.width, gray.height),
             ));
         }
-        Ok(Frame {
-            index: i,
-            timestamp: files.timestamp,
-            gray,
-            depth,
-            pose: files.pose,
-            intrinsics: k,
-        })
+        Ok(Frame { index: i, timestamp: files.timestamp, gray, depth, pose: files.pose, intrinsics: k })
     }
 
     /// Indices of the keyframes `selection` picks, in order.
@@ -338,34 +278,20 @@ pub fn select_keyframes(poses: &[Pose], selection: &KeyframeSelection) -> Result
         KeyframeSelection::All => Ok((0..poses.len()).collect()),
         KeyframeSelection::EveryKth(k) => {
             if k == 0 {
-                return Err(Error::invalid(
-                    "keyframe selection",
-                    "every k-th frame needs k >= 1",
-                ));
+                return Err(Error::invalid("keyframe selection", "every k-th frame needs k >= 1"));
             }
             Ok((0..poses.len()).step_by(k).collect())
         }
-        KeyframeSelection::Motion {
-            translation_m,
-            rotation_deg,
-        } => {
+        KeyframeSelection::Motion { translation_m, rotation_deg } => {
             if !(translation_m >= 0.0 && rotation_deg >= 0.0) {
-                return Err(Error::invalid(
-                    "keyframe selection",
-                    format!(
-                        "motion thresholds must be >= 0, got {translation_m} m, {rotation_deg} deg"
-                    ),
-                ));
+                return Err(Error::invalid("keyframe selection", format!("motion thresholds must be >= 0, got {translation_m} m, {rotation_deg} deg")));
             }
             let mut picked = Vec::new();
             let mut last: Option<Pose> = None;
             for (i, p) in poses.iter().enumerate() {
                 let take = match &last {
                     None => true,
-                    Some(l) => {
-                        l.translation_distance(p) > translation_m
-                            || l.rotation_angle_deg(p) > rotation_deg
-                    }
+                    Some(l) => l.translation_distance(p) > translation_m || l.rotation_angle_deg(p) > rotation_deg,
                 };
                 if take {
                     picked.push(i);
@@ -393,10 +319,7 @@ pub(crate) fn content_of(line: &str) -> Option<&str> {
 
 /// Parses whitespace- or comma-separated numbers of one line.
 pub(crate) fn parse_numbers(s: &str) -> Option<Vec<f64>> {
-    s.split(|c: char| c.is_whitespace() || c == ',')
-        .filter(|t| !t.is_empty())
-        .map(|t| t.parse::<f64>().ok())
-        .collect()
+    s.split(|c: char| c.is_whitespace() || c == ',').filter(|t| !t.is_empty()).map(|t| t.parse::<f64>().ok()).collect()
 }
 
 /// Reads a text file, naming it in the error.
@@ -421,16 +344,7 @@ pub fn read_camera_file(path: &Path) -> Result<(Intrinsics, Option<f64>)> {
     let text = read_text(path)?;
     for (n, line) in text.lines().enumerate() {
         let Some(s) = content_of(line) else { continue };
-        let bad = || {
-            Error::dataset(
-                path,
-                format!(
-                    "line {}: expected 'fx fy cx cy width height [depth_scale]', got '{}'",
-                    n + 1,
-                    line.trim()
-                ),
-            )
-        };
+        let bad = || Error::dataset(path, format!("line {}: expected 'fx fy cx cy width height [depth_scale]', got '{}'", n + 1, line.trim()));
         let v = parse_numbers(s).ok_or_else(bad)?;
         if v.len() != 6 && v.len() != 7 {
             return Err(bad());
@@ -439,31 +353,17 @@ pub fn read_camera_file(path: &Path) -> Result<(Intrinsics, Option<f64>)> {
         if !size_ok(v[4]) || !size_ok(v[5]) {
             return Err(bad());
         }
-        let k = Intrinsics {
-            fx: v[0],
-            fy: v[1],
-            cx: v[2],
-            cy: v[3],
-            width: v[4] as u32,
-            height: v[5] as u32,
-        };
-        k.validate()
-            .map_err(|e| Error::dataset(path, format!("line {}: {e}", n + 1)))?;
+        let k = Intrinsics { fx: v[0], fy: v[1], cx: v[2], cy: v[3], width: v[4] as u32, height: v[5] as u32 };
+        k.validate().map_err(|e| Error::dataset(path, format!("line {}: {e}", n + 1)))?;
         let scale = v.get(6).copied();
         if let Some(s) = scale {
             if !(s.is_finite() && s > 0.0) {
-                return Err(Error::dataset(
-                    path,
-                    format!("line {}: depth scale must be > 0, got {s}", n + 1),
-                ));
+                return Err(Error::dataset(path, format!("line {}: depth scale must be > 0, got {s}", n + 1)));
             }
         }
         return Ok((k, scale));
     }
-    Err(Error::dataset(
-        path,
-        "no 'fx fy cx cy width height [depth_scale]' line",
-    ))
+    Err(Error::dataset(path, "no 'fx fy cx cy width height [depth_scale]' line"))
 }
 
 /// Resolves intrinsics and depth scale for a dataset whose first gray image is `first_image`.
@@ -483,29 +383,18 @@ pub(crate) fn resolve_camera(
     };
     if let Some(s) = options.depth_scale {
         if !(s.is_finite() && s > 0.0) {
-            return Err(Error::invalid(
-                "depth scale",
-                format!("must be finite and > 0, got {s}"),
-            ));
+            return Err(Error::invalid("depth scale", format!("must be finite and > 0, got {s}")));
         }
     }
     let (k, scale) = if from_file {
         if !camera_file.is_file() && options.intrinsics == IntrinsicsSource::Auto {
-            return Err(Error::dataset(
-                &camera_file,
-                "file not found, and no camera preset applies to this folder: pass one (fr1, fr2, fr3, 7scenes)",
-            ));
+            return Err(Error::dataset(&camera_file, "file not found, and no camera preset applies to this folder: pass one (fr1, fr2, fr3, 7scenes)"));
         }
         let (k, scale) = read_camera_file(&camera_file)?;
         if k.width != w || k.height != h {
             return Err(Error::dataset(
                 first_image,
-                format!(
-                    "inconsistent sizes: image is {w}x{h} but {} is for {}x{}",
-                    camera_file.display(),
-                    k.width,
-                    k.height
-                ),
+                format!("inconsistent sizes: image is {w}x{h} but {} is for {}x{}", camera_file.display(), k.width, k.height),
             ));
         }
         (k, scale.unwrap_or(layout_depth_scale))
@@ -516,15 +405,9 @@ pub(crate) fn resolve_camera(
         };
         // Presets are 4:3; other shapes would need a crop we cannot guess.
         if w as u64 * 3 != h as u64 * 4 {
-            return Err(Error::dataset(
-                first_image,
-                format!("inconsistent sizes: image is {w}x{h}, not 4:3 like the {preset:?} calibration (640x480)"),
-            ));
+            return Err(Error::dataset(first_image, format!("inconsistent sizes: image is {w}x{h}, not 4:3 like the {preset:?} calibration (640x480)")));
         }
-        (
-            preset.intrinsics_640x480().scaled_to(w, h)?,
-            preset.depth_scale(),
-        )
+        (preset.intrinsics_640x480().scaled_to(w, h)?, preset.depth_scale())
     };
     Ok((k, options.depth_scale.unwrap_or(scale)))
 }

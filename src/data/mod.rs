@@ -14,8 +14,5 @@ pub mod slam;
 pub mod sparse_sim;
 pub mod tum;
 
-pub use dataset::{
-    select_keyframes, CameraPreset, Dataset, DatasetKind, DatasetOptions, Frame, FrameFiles,
-    IntrinsicsSource, KeyframeSelection,
-};
+pub use dataset::{select_keyframes, CameraPreset, Dataset, DatasetKind, DatasetOptions, Frame, FrameFiles, IntrinsicsSource, KeyframeSelection};
 pub use sparse_sim::{NoiseMode, SimConfig};

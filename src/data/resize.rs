@@ -13,7 +13,6 @@ pub const NETWORK_WIDTH: u32 = 256;
 /// Network input height (DESIGN.md).
 pub const NETWORK_HEIGHT: u32 = 192;
 
-
 /// Nearest-valid-sample resize: each output pixel takes the valid input sample (depth > 0) closest to
 /// its centre among the input pixels its footprint overlaps; 0 if none is valid.
 pub fn resize_depth_nearest_valid(img: &DepthImage, width: u32, height: u32) -> Result<DepthImage> {
@@ -50,11 +49,7 @@ pub fn resize_depth_nearest_valid(img: &DepthImage, width: u32, height: u32) -> 
             out[y as usize * width as usize + x as usize] = best.1;
         }
     }
-    Ok(DepthImage {
-        width,
-        height,
-        data: out,
-    })
+    Ok(DepthImage { width, height, data: out })
 }
 
 /// A frame resized to `width` x `height` (gray: area, depth: nearest valid, intrinsics scaled).

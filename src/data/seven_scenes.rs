@@ -5,10 +5,7 @@
 
 use std::path::Path;
 
-use crate::data::dataset::{
-    content_of, parse_numbers, read_text, resolve_camera, CameraPreset, Dataset, DatasetKind,
-    DatasetOptions, FrameFiles,
-};
+use crate::data::dataset::{content_of, parse_numbers, read_text, resolve_camera, CameraPreset, Dataset, DatasetKind, DatasetOptions, FrameFiles};
 use crate::keyframe::Pose;
 use crate::{Error, Result};
 
@@ -45,10 +42,7 @@ pub fn open(root: &Path, options: &DatasetOptions) -> Result<Dataset> {
     numbered.sort_by(|a, b| a.0.cmp(&b.0).then(b.2.cmp(&a.2)));
     numbered.dedup_by_key(|e| e.0);
     if numbered.is_empty() {
-        return Err(Error::dataset(
-            root,
-            "no frame-NNNNNN.gray.png or frame-NNNNNN.color.png images",
-        ));
+        return Err(Error::dataset(root, "no frame-NNNNNN.gray.png or frame-NNNNNN.color.png images"));
     }
 
     let mut frames = Vec::with_capacity(numbered.len());
@@ -61,12 +55,7 @@ pub fn open(root: &Path, options: &DatasetOptions) -> Result<Dataset> {
             return Err(Error::dataset(depth, "depth image not found"));
         }
         match read_pose_file(&pose_path)? {
-            Some(pose) => frames.push(FrameFiles {
-                timestamp: *number as f64 / FRAME_RATE_HZ,
-                gray: root.join(image_name),
-                depth,
-                pose,
-            }),
+            Some(pose) => frames.push(FrameFiles { timestamp: *number as f64 / FRAME_RATE_HZ, gray: root.join(image_name), depth, pose }),
             // ScanNet writes -inf poses where its tracking failed: leave those frames out.
             None => without_pose += 1,
         }
@@ -74,20 +63,8 @@ pub fn open(root: &Path, options: &DatasetOptions) -> Result<Dataset> {
     if frames.is_empty() {
         return Err(Error::dataset(root, "no frame has a finite pose"));
     }
-    let (intrinsics, depth_scale) = resolve_camera(
-        root,
-        options,
-        Some(CameraPreset::SevenScenes),
-        1000.0,
-        &frames[0].gray,
-    )?;
-    let mut ds = Dataset::from_frames(
-        DatasetKind::SevenScenes,
-        root,
-        intrinsics,
-        depth_scale,
-        frames,
-    )?;
+    let (intrinsics, depth_scale) = resolve_camera(root, options, Some(CameraPreset::SevenScenes), 1000.0, &frames[0].gray)?;
+    let mut ds = Dataset::from_frames(DatasetKind::SevenScenes, root, intrinsics, depth_scale, frames)?;
     ds.frames_without_pose = without_pose;
     Ok(ds)
 }
@@ -100,45 +77,24 @@ pub fn read_pose_file(path: &Path) -> Result<Option<Pose>> {
     let mut rows = 0;
     for (n, line) in text.lines().enumerate() {
         let Some(s) = content_of(line) else { continue };
-        let v = parse_numbers(s).ok_or_else(|| {
-            Error::dataset(
-                path,
-                format!("line {}: not a row of numbers: '{}'", n + 1, line.trim()),
-            )
-        })?;
+        let v = parse_numbers(s).ok_or_else(|| Error::dataset(path, format!("line {}: not a row of numbers: '{}'", n + 1, line.trim())))?;
         if v.len() != 4 {
-            return Err(Error::dataset(
-                path,
-                format!(
-                    "line {}: expected 4 values of a 4x4 matrix row, got {}: '{}'",
-                    n + 1,
-                    v.len(),
-                    line.trim()
-                ),
-            ));
+            return Err(Error::dataset(path, format!("line {}: expected 4 values of a 4x4 matrix row, got {}: '{}'", n + 1, v.len(), line.trim())));
         }
         rows += 1;
         if rows > 4 {
-            return Err(Error::dataset(
-                path,
-                format!("line {}: more than 4 matrix rows", n + 1),
-            ));
+            return Err(Error::dataset(path, format!("line {}: more than 4 matrix rows", n + 1)));
         }
         values.extend(v);
     }
     if rows != 4 {
-        return Err(Error::dataset(
-            path,
-            format!("expected a 4x4 matrix, got {rows} rows"),
-        ));
+        return Err(Error::dataset(path, format!("expected a 4x4 matrix, got {rows} rows")));
     }
     if values.iter().any(|v| !v.is_finite()) {
         return Ok(None);
     }
     let arr: [f64; 16] = values.try_into().expect("16 values");
-    Pose::from_row_major(&arr)
-        .map(Some)
-        .map_err(|e| Error::dataset(path, e.to_string()))
+    Pose::from_row_major(&arr).map(Some).map_err(|e| Error::dataset(path, e.to_string()))
 }
 
 /// Writes `pose` as [`read_pose_file`] reads it: 4 rows of 4 values, row-major, 9 decimals.

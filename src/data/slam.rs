@@ -76,10 +76,7 @@ impl Csv {
 
     /// Index of the first present column among `names`.
     fn column(&self, names: &[&str]) -> Result<usize> {
-        names
-            .iter()
-            .find_map(|n| self.columns.get(*n).copied())
-            .ok_or_else(|| Error::dataset(&self.path, format!("no column {}", names.join(" or "))))
+        names.iter().find_map(|n| self.columns.get(*n).copied()).ok_or_else(|| Error::dataset(&self.path, format!("no column {}", names.join(" or "))))
     }
 
     fn has(&self, name: &str) -> bool {
@@ -87,9 +84,7 @@ impl Csv {
     }
 
     fn value<T: std::str::FromStr>(&self, line: usize, row: &[String], column: usize, name: &str) -> Result<T> {
-        row[column]
-            .parse()
-            .map_err(|_| Error::dataset(&self.path, format!("line {line}: {name} '{}' is not a valid number", row[column])))
+        row[column].parse().map_err(|_| Error::dataset(&self.path, format!("line {line}: {name} '{}' is not a valid number", row[column])))
     }
 }
 
@@ -122,8 +117,8 @@ pub fn read_slam_dump(dir: &Path) -> Result<SlamDump> {
             None => None,
         };
         let m: Vec<f64> = c_pose.iter().map(|&c| kfs.value(*line, row, c, "T_wc")).collect::<Result<_>>()?;
-        let pose = Pose::from_row_major(&m.try_into().expect("16 values"))
-            .map_err(|e| Error::dataset(&kfs.path, format!("line {line}: keyframe {id}: {e}")))?;
+        let pose =
+            Pose::from_row_major(&m.try_into().expect("16 values")).map_err(|e| Error::dataset(&kfs.path, format!("line {line}: keyframe {id}: {e}")))?;
         if !(timestamp.is_finite() && k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0) {
             return Err(Error::dataset(&kfs.path, format!("line {line}: keyframe {id}: timestamp and intrinsics must be finite, fx, fy > 0")));
         }
@@ -147,7 +142,13 @@ pub fn read_slam_dump(dir: &Path) -> Result<SlamDump> {
             depth_z: obs.value(*line, row, o_d, "depth")?,
             reprojection_error_px: obs.value(*line, row, o_e, "reprojection error")?,
         };
-        if !(o.u.is_finite() && o.v.is_finite() && o.depth_z.is_finite() && o.depth_z > 0.0 && o.reprojection_error_px.is_finite() && o.reprojection_error_px >= 0.0) {
+        if !(o.u.is_finite()
+            && o.v.is_finite()
+            && o.depth_z.is_finite()
+            && o.depth_z > 0.0
+            && o.reprojection_error_px.is_finite()
+            && o.reprojection_error_px >= 0.0)
+        {
             return Err(Error::dataset(&obs.path, format!("line {line}: pixel, depth (> 0) and error (>= 0) must be finite: {o:?}")));
         }
         keyframes[k].observations.push(o);
@@ -199,7 +200,13 @@ pub fn keyframes_on_dataset(dump: &SlamDump, dataset: &Dataset) -> Result<Vec<(K
     if !missing.is_empty() {
         return Err(Error::dataset(
             &dump.dir,
-            format!("{} keyframes have no image in {} within {} ms (ids {:?})", missing.len(), dataset.root().display(), TIMESTAMP_TOLERANCE_S * 1e3, &missing[..missing.len().min(8)]),
+            format!(
+                "{} keyframes have no image in {} within {} ms (ids {:?})",
+                missing.len(),
+                dataset.root().display(),
+                TIMESTAMP_TOLERANCE_S * 1e3,
+                &missing[..missing.len().min(8)]
+            ),
         ));
     }
     let present: std::collections::HashSet<u64> = matched.iter().map(|(k, _)| k.id).collect();

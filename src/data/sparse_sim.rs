@@ -67,10 +67,7 @@ impl NoiseMode {
         match s.to_ascii_lowercase().as_str() {
             "paper" => Ok(NoiseMode::Paper),
             "none" => Ok(NoiseMode::None),
-            _ => Err(Error::invalid(
-                "noise mode",
-                format!("'{s}' is not one of: paper, none"),
-            )),
+            _ => Err(Error::invalid("noise mode", format!("'{s}' is not one of: paper, none"))),
         }
     }
 }
@@ -204,21 +201,12 @@ pub fn sample_reprojection_error(rng: &mut Rng) -> f64 {
 /// `pi(X(t)) - pi(x) = t g / (x.z + t D.z)`, `D = centre - x`,
 /// `g = (fx (D.x x.z - x.x D.z), fy (D.y x.z - x.y D.z)) / x.z`, so `|.| = r` solves in closed form:
 /// `t = r x.z / (|g| - r D.z)` (towards, needs `0 < t < 1`) or `t = -r x.z / (|g| + r D.z)` (away).
-pub fn perturb_along_line(
-    k: &Intrinsics,
-    x: DVec3,
-    centre: DVec3,
-    r: f64,
-    towards: bool,
-) -> Option<DVec3> {
+pub fn perturb_along_line(k: &Intrinsics, x: DVec3, centre: DVec3, r: f64, towards: bool) -> Option<DVec3> {
     if !(x.z > 0.0 && r >= 0.0 && x.is_finite() && centre.is_finite()) {
         return None;
     }
     let d = centre - x;
-    let g = DVec2::new(
-        k.fx * (d.x * x.z - x.x * d.z),
-        k.fy * (d.y * x.z - x.y * d.z),
-    ) / x.z;
+    let g = DVec2::new(k.fx * (d.x * x.z - x.x * d.z), k.fy * (d.y * x.z - x.y * d.z)) / x.z;
     let gn = g.length();
     let t = if towards {
         let den = gn - r * d.z;
@@ -252,13 +240,7 @@ fn synthetic_centre(rng: &mut Rng, min: f64, max: f64) -> DVec3 {
 /// Picks the virtual keyframe for a reference pose: a uniformly chosen frame whose camera centre
 /// (`centres`, world) is within `[min, max]` m, else a synthetic centre. Returns the centre in world
 /// coordinates and the frame index when a real frame was used.
-pub fn choose_virtual_centre(
-    reference: &Pose,
-    centres: &[DVec3],
-    min: f64,
-    max: f64,
-    rng: &mut Rng,
-) -> (DVec3, Option<usize>) {
+pub fn choose_virtual_centre(reference: &Pose, centres: &[DVec3], min: f64, max: f64, rng: &mut Rng) -> (DVec3, Option<usize>) {
     let here = reference.translation();
     let candidates: Vec<usize> = centres
         .iter()
@@ -284,17 +266,11 @@ fn check_frame(frame: &Frame) -> Result<()> {
     frame.gray.validate()?;
     frame.depth.validate()?;
     let k = frame.intrinsics;
-    let sizes = [
-        (frame.gray.width, frame.gray.height),
-        (frame.depth.width, frame.depth.height),
-    ];
+    let sizes = [(frame.gray.width, frame.gray.height), (frame.depth.width, frame.depth.height)];
     if sizes.iter().any(|s| *s != (k.width, k.height)) {
         return Err(Error::invalid(
             format!("frame {}", frame.index),
-            format!(
-                "inconsistent sizes: gray {}x{}, depth {}x{}, intrinsics {}x{}",
-                sizes[0].0, sizes[0].1, sizes[1].0, sizes[1].1, k.width, k.height
-            ),
+            format!("inconsistent sizes: gray {}x{}, depth {}x{}, intrinsics {}x{}", sizes[0].0, sizes[0].1, sizes[1].0, sizes[1].1, k.width, k.height),
         ));
     }
     Ok(())
@@ -317,38 +293,19 @@ pub fn select_corners(frame: &Frame, config: &SimConfig) -> Result<Vec<(u32, u32
 /// Simulates one frame's sparse points. `centres` are the world camera centres of the sequence's frames
 /// (virtual keyframe candidates; may be empty). Reproducible: the random stream depends on
 /// `config.seed` and `frame.index` only.
-pub fn simulate_frame(
-    frame: &Frame,
-    centres: &[DVec3],
-    config: &SimConfig,
-) -> Result<FrameSimulation> {
+pub fn simulate_frame(frame: &Frame, centres: &[DVec3], config: &SimConfig) -> Result<FrameSimulation> {
     config.validate()?;
     let corners = select_corners(frame, config)?;
     let mut rng = Rng::for_stream(config.seed, frame.index as u64);
     let k = frame.intrinsics;
     if config.noise == NoiseMode::None {
-        let points = corners
-            .iter()
-            .map(|&(x, y, score, d)| SimulatedPoint {
-                u: x as f32,
-                v: y as f32,
-                score,
-                sensor_depth: d,
-                depth: d,
-                error_px: 0.0,
-            })
-            .collect();
-        return Ok(FrameSimulation {
-            points,
-            virtual_centre_world: None,
-            virtual_frame: None,
-            synthetic_fallbacks: 0,
-        });
+        let points =
+            corners.iter().map(|&(x, y, score, d)| SimulatedPoint { u: x as f32, v: y as f32, score, sensor_depth: d, depth: d, error_px: 0.0 }).collect();
+        return Ok(FrameSimulation { points, virtual_centre_world: None, virtual_frame: None, synthetic_fallbacks: 0 });
     }
 
     let (min, max) = (config.virtual_min_distance_m, config.virtual_max_distance_m);
-    let (centre_world, virtual_frame) =
-        choose_virtual_centre(&frame.pose, centres, min, max, &mut rng);
+    let (centre_world, virtual_frame) = choose_virtual_centre(&frame.pose, centres, min, max, &mut rng);
     let centre_cam = frame.pose.inverse().transform_point(centre_world);
     let mut points = Vec::with_capacity(corners.len());
     let mut fallbacks = 0;
@@ -359,9 +316,7 @@ pub fn simulate_frame(
         let p = k.backproject(x as f64, y as f64, d as f64);
         let try_centre = |c: DVec3, bounded: bool| {
             let ok = |m: &DVec3| !bounded || (m.z >= p.z * 0.5 && m.z <= p.z * 2.0);
-            perturb_along_line(&k, p, c, r, towards)
-                .filter(ok)
-                .or_else(|| perturb_along_line(&k, p, c, r, !towards).filter(ok))
+            perturb_along_line(&k, p, c, r, towards).filter(ok).or_else(|| perturb_along_line(&k, p, c, r, !towards).filter(ok))
         };
         let moved = match try_centre(centre_cam, virtual_frame.is_some()) {
             Some(m) => Some(m),
@@ -373,36 +328,17 @@ pub fn simulate_frame(
         };
         // An image-plane centre always allows the move towards it; `None` only for degenerate input.
         let Some(moved) = moved else { continue };
-        points.push(SimulatedPoint {
-            u: x as f32,
-            v: y as f32,
-            score,
-            sensor_depth: d,
-            depth: moved.z as f32,
-            error_px: r as f32,
-        });
+        points.push(SimulatedPoint { u: x as f32, v: y as f32, score, sensor_depth: d, depth: moved.z as f32, error_px: r as f32 });
     }
-    Ok(FrameSimulation {
-        points,
-        virtual_centre_world: Some(centre_world),
-        virtual_frame,
-        synthetic_fallbacks: fallbacks,
-    })
+    Ok(FrameSimulation { points, virtual_centre_world: Some(centre_world), virtual_frame, synthetic_fallbacks: fallbacks })
 }
 
 /// Simulates keyframes as a sparse SLAM system would hand them over: points per frame (see
 /// [`simulate_frame`]), landmark ids shared where the same surface point is seen, error
 /// `unmatched_error_px` for points seen once, covisibility (shared landmark counts, most first).
 /// Keyframe ids are the frames' dataset indices.
-pub fn simulate_keyframes(
-    frames: &[Frame],
-    centres: &[DVec3],
-    config: &SimConfig,
-) -> Result<Vec<Keyframe>> {
-    let sims: Vec<FrameSimulation> = frames
-        .iter()
-        .map(|f| simulate_frame(f, centres, config))
-        .collect::<Result<_>>()?;
+pub fn simulate_keyframes(frames: &[Frame], centres: &[DVec3], config: &SimConfig) -> Result<Vec<Keyframe>> {
+    let sims: Vec<FrameSimulation> = frames.iter().map(|f| simulate_frame(f, centres, config)).collect::<Result<_>>()?;
     let ids = associate_landmarks(frames, &sims, config);
 
     // Observation count per landmark decides the error of points seen once.
@@ -433,18 +369,11 @@ pub fn simulate_keyframes(
                 u: p.u,
                 v: p.v,
                 depth_z: p.depth,
-                reprojection_error_px: if seen[id].len() >= 2 {
-                    p.error_px
-                } else {
-                    config.unmatched_error_px
-                },
+                reprojection_error_px: if seen[id].len() >= 2 { p.error_px } else { config.unmatched_error_px },
                 landmark_id: *id,
             })
             .collect();
-        let mut covisibility: Vec<(u64, u32)> = shared[fi]
-            .iter()
-            .map(|(other, n)| (frames[*other].index as u64, *n))
-            .collect();
+        let mut covisibility: Vec<(u64, u32)> = shared[fi].iter().map(|(other, n)| (frames[*other].index as u64, *n)).collect();
         covisibility.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
         let kf = Keyframe {
             id: frame.index as u64,
@@ -462,11 +391,7 @@ pub fn simulate_keyframes(
 }
 
 /// Landmark ids per frame and point (parallel to `sims[i].points`).
-fn associate_landmarks(
-    frames: &[Frame],
-    sims: &[FrameSimulation],
-    config: &SimConfig,
-) -> Vec<Vec<u64>> {
+fn associate_landmarks(frames: &[Frame], sims: &[FrameSimulation], config: &SimConfig) -> Vec<Vec<u64>> {
     struct Landmark {
         world: DVec3,
         last_frame: usize,
@@ -481,17 +406,10 @@ fn associate_landmarks(
         // Corners of this frame bucketed on a grid of `cell` pixels.
         let mut grid: HashMap<(i64, i64), Vec<usize>> = HashMap::new();
         for (pi, p) in sim.points.iter().enumerate() {
-            let key = (
-                (p.u as f64 / cell).floor() as i64,
-                (p.v as f64 / cell).floor() as i64,
-            );
+            let key = ((p.u as f64 / cell).floor() as i64, (p.v as f64 / cell).floor() as i64);
             grid.entry(key).or_default().push(pi);
         }
-        let oldest = if config.association_window == 0 {
-            0
-        } else {
-            fi.saturating_sub(config.association_window)
-        };
+        let oldest = if config.association_window == 0 { 0 } else { fi.saturating_sub(config.association_window) };
         let mut candidates: Vec<(f64, usize, usize)> = Vec::new();
         for (li, lm) in landmarks.iter().enumerate() {
             if lm.last_frame < oldest {
@@ -511,10 +429,8 @@ fn associate_landmarks(
                     };
                     for &pi in list {
                         let p = &sim.points[pi];
-                        let dist =
-                            ((p.u as f64 - px.x).powi(2) + (p.v as f64 - px.y).powi(2)).sqrt();
-                        let depth_ok = (p.sensor_depth as f64 - pc.z).abs()
-                            <= config.association_depth_tolerance * pc.z;
+                        let dist = ((p.u as f64 - px.x).powi(2) + (p.v as f64 - px.y).powi(2)).sqrt();
+                        let depth_ok = (p.sensor_depth as f64 - pc.z).abs() <= config.association_depth_tolerance * pc.z;
                         if dist <= radius && depth_ok {
                             candidates.push((dist, li, pi));
                         }
@@ -538,15 +454,8 @@ fn associate_landmarks(
             let id = match point_id[pi] {
                 Some(id) => id,
                 None => {
-                    let world = frame.pose.transform_point(k.backproject(
-                        p.u as f64,
-                        p.v as f64,
-                        p.sensor_depth as f64,
-                    ));
-                    landmarks.push(Landmark {
-                        world,
-                        last_frame: fi,
-                    });
+                    let world = frame.pose.transform_point(k.backproject(p.u as f64, p.v as f64, p.sensor_depth as f64));
+                    landmarks.push(Landmark { world, last_frame: fi });
                     (landmarks.len() - 1) as u64
                 }
             };

@@ -8,10 +8,7 @@ use std::path::Path;
 
 use glam::{DQuat, DVec3};
 
-use crate::data::dataset::{
-    content_of, parse_numbers, read_text, resolve_camera, CameraPreset, Dataset, DatasetKind,
-    DatasetOptions, FrameFiles,
-};
+use crate::data::dataset::{content_of, parse_numbers, read_text, resolve_camera, CameraPreset, Dataset, DatasetKind, DatasetOptions, FrameFiles};
 use crate::keyframe::Pose;
 use crate::{Error, Result};
 
@@ -34,49 +31,29 @@ pub fn open(root: &Path, options: &DatasetOptions) -> Result<Dataset> {
     let associations = if assoc_path.is_file() {
         parse_associations(&assoc_path)?
     } else {
-        let image_list = ["rgb.txt", "gray.txt"]
-            .iter()
-            .map(|n| root.join(n))
-            .find(|p| p.is_file());
+        let image_list = ["rgb.txt", "gray.txt"].iter().map(|n| root.join(n)).find(|p| p.is_file());
         let depth_list = root.join("depth.txt");
         let Some(image_list) = image_list else {
-            return Err(Error::dataset(
-                root,
-                "neither associations.txt nor rgb.txt + depth.txt found",
-            ));
+            return Err(Error::dataset(root, "neither associations.txt nor rgb.txt + depth.txt found"));
         };
         if !depth_list.is_file() {
-            return Err(Error::dataset(
-                &depth_list,
-                "file not found (needed with rgb.txt when there is no associations.txt)",
-            ));
+            return Err(Error::dataset(&depth_list, "file not found (needed with rgb.txt when there is no associations.txt)"));
         }
         let images = parse_file_list(&image_list)?;
         let depths = parse_file_list(&depth_list)?;
         associate(&images, &depths, options.max_time_difference)
             .into_iter()
-            .map(|(i, d)| Association {
-                image_time: images[i].0,
-                image: images[i].1.clone(),
-                depth_time: depths[d].0,
-                depth: depths[d].1.clone(),
-            })
+            .map(|(i, d)| Association { image_time: images[i].0, image: images[i].1.clone(), depth_time: depths[d].0, depth: depths[d].1.clone() })
             .collect()
     };
     if associations.is_empty() {
-        return Err(Error::dataset(
-            root,
-            "no image/depth pairs (empty association list)",
-        ));
+        return Err(Error::dataset(root, "no image/depth pairs (empty association list)"));
     }
     for a in &associations {
         for rel in [&a.image, &a.depth] {
             let p = root.join(rel);
             if !p.is_file() {
-                return Err(Error::dataset(
-                    p,
-                    "image file listed in the association list not found",
-                ));
+                return Err(Error::dataset(p, "image file listed in the association list not found"));
             }
         }
     }
@@ -86,39 +63,18 @@ pub fn open(root: &Path, options: &DatasetOptions) -> Result<Dataset> {
     let mut frames = Vec::with_capacity(associations.len());
     let mut without_pose = 0;
     for a in &associations {
-        match interpolate_pose(
-            &groundtruth,
-            a.image_time,
-            options.max_time_difference,
-            options.max_groundtruth_gap,
-        ) {
-            Some(pose) => frames.push(FrameFiles {
-                timestamp: a.image_time,
-                gray: root.join(&a.image),
-                depth: root.join(&a.depth),
-                pose,
-            }),
+        match interpolate_pose(&groundtruth, a.image_time, options.max_time_difference, options.max_groundtruth_gap) {
+            Some(pose) => frames.push(FrameFiles { timestamp: a.image_time, gray: root.join(&a.image), depth: root.join(&a.depth), pose }),
             None => without_pose += 1,
         }
     }
     if frames.is_empty() {
-        return Err(Error::dataset(
-            &gt_path,
-            "no image timestamp is covered by the ground truth",
-        ));
+        return Err(Error::dataset(&gt_path, "no image timestamp is covered by the ground truth"));
     }
 
     let folder = root.canonicalize().unwrap_or_else(|_| root.to_path_buf());
-    let auto = folder
-        .file_name()
-        .and_then(|n| CameraPreset::from_tum_folder_name(&n.to_string_lossy()));
-    let (intrinsics, depth_scale) = resolve_camera(
-        root,
-        options,
-        auto,
-        crate::data::image_io::TUM_DEPTH_SCALE,
-        &frames[0].gray,
-    )?;
+    let auto = folder.file_name().and_then(|n| CameraPreset::from_tum_folder_name(&n.to_string_lossy()));
+    let (intrinsics, depth_scale) = resolve_camera(root, options, auto, crate::data::image_io::TUM_DEPTH_SCALE, &frames[0].gray)?;
     let mut ds = Dataset::from_frames(DatasetKind::Tum, root, intrinsics, depth_scale, frames)?;
     ds.frames_without_pose = without_pose;
     Ok(ds)
@@ -150,19 +106,9 @@ pub fn parse_associations(path: &Path) -> Result<Vec<Association>> {
         }
         let depth_first = t[1].contains("depth") && !t[3].contains("depth");
         out.push(if depth_first {
-            Association {
-                image_time: t2,
-                image: t[3].to_string(),
-                depth_time: t0,
-                depth: t[1].to_string(),
-            }
+            Association { image_time: t2, image: t[3].to_string(), depth_time: t0, depth: t[1].to_string() }
         } else {
-            Association {
-                image_time: t0,
-                image: t[1].to_string(),
-                depth_time: t2,
-                depth: t[3].to_string(),
-            }
+            Association { image_time: t0, image: t[1].to_string(), depth_time: t2, depth: t[3].to_string() }
         });
     }
     Ok(out)
@@ -191,11 +137,7 @@ pub fn parse_file_list(path: &Path) -> Result<Vec<(f64, String)>> {
 /// Pairs two timestamped lists as TUM's associate.py does: among all pairs closer than `max_difference`
 /// seconds, take the closest first, each entry at most once. Returns `(index in a, index in b)` sorted
 /// by `a`'s timestamp.
-pub fn associate(
-    a: &[(f64, String)],
-    b: &[(f64, String)],
-    max_difference: f64,
-) -> Vec<(usize, usize)> {
+pub fn associate(a: &[(f64, String)], b: &[(f64, String)], max_difference: f64) -> Vec<(usize, usize)> {
     let mut candidates = Vec::new();
     for (i, (ta, _)) in a.iter().enumerate() {
         for (j, (tb, _)) in b.iter().enumerate() {
@@ -234,11 +176,7 @@ pub fn parse_groundtruth(path: &Path) -> Result<Vec<(f64, Pose)>> {
         if v.iter().any(|x| !x.is_finite()) {
             return Err(bad("NaN or infinite value"));
         }
-        let pose = Pose::from_quat_translation(
-            DQuat::from_xyzw(v[4], v[5], v[6], v[7]),
-            DVec3::new(v[1], v[2], v[3]),
-        )
-        .map_err(|e| bad(&e.to_string()))?;
+        let pose = Pose::from_quat_translation(DQuat::from_xyzw(v[4], v[5], v[6], v[7]), DVec3::new(v[1], v[2], v[3])).map_err(|e| bad(&e.to_string()))?;
         out.push((v[0], pose));
     }
     if out.is_empty() {
@@ -252,12 +190,7 @@ pub fn parse_groundtruth(path: &Path) -> Result<Vec<(f64, Pose)>> {
 /// the two samples around `t`. Times within `end_tolerance` of either end take the end pose; `None`
 /// outside, or where the two samples are more than `max_gap` seconds apart (unless `t` is within
 /// `end_tolerance` of one of them).
-pub fn interpolate_pose(
-    trajectory: &[(f64, Pose)],
-    t: f64,
-    end_tolerance: f64,
-    max_gap: f64,
-) -> Option<Pose> {
+pub fn interpolate_pose(trajectory: &[(f64, Pose)], t: f64, end_tolerance: f64, max_gap: f64) -> Option<Pose> {
     let (first, last) = (trajectory.first()?, trajectory.last()?);
     if t <= first.0 {
         return (first.0 - t <= end_tolerance).then_some(first.1);

@@ -24,13 +24,7 @@ pub enum Baseline {
 
 impl Baseline {
     /// All of them.
-    pub const ALL: [Baseline; 5] = [
-        Baseline::Sparse,
-        Baseline::Nearest,
-        Baseline::LinearDepth,
-        Baseline::LinearInverseDepth,
-        Baseline::EdgeAware,
-    ];
+    pub const ALL: [Baseline; 5] = [Baseline::Sparse, Baseline::Nearest, Baseline::LinearDepth, Baseline::LinearInverseDepth, Baseline::EdgeAware];
 
     /// The report name.
     pub fn name(&self) -> &'static str {
@@ -58,4 +52,3 @@ impl Baseline {
 
 /// The method reported as `interp`: the best classical one on TUM fr1/rpy (see [`crate::eval`]).
 pub const INTERP_BASELINE: Baseline = Baseline::LinearInverseDepth;
-

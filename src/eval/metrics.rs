@@ -43,24 +43,14 @@ impl MetricSums {
     /// the metrics carry the per-class MAE.
     pub fn accumulate_classified(&mut self, prediction: &[f32], ground_truth: &[f32], classes: &[PixelClass]) -> Result<()> {
         if classes.len() != ground_truth.len() {
-            return Err(Error::invalid(
-                "metrics",
-                format!("{} pixel classes for a ground truth of {} pixels", classes.len(), ground_truth.len()),
-            ));
+            return Err(Error::invalid("metrics", format!("{} pixel classes for a ground truth of {} pixels", classes.len(), ground_truth.len())));
         }
         self.accumulate_image(prediction, ground_truth, Some(classes))
     }
 
     fn accumulate_image(&mut self, prediction: &[f32], ground_truth: &[f32], classes: Option<&[PixelClass]>) -> Result<()> {
         if prediction.len() != ground_truth.len() {
-            return Err(Error::invalid(
-                "metrics",
-                format!(
-                    "prediction has {} pixels, ground truth {}",
-                    prediction.len(),
-                    ground_truth.len()
-                ),
-            ));
+            return Err(Error::invalid("metrics", format!("prediction has {} pixels, ground truth {}", prediction.len(), ground_truth.len())));
         }
         self.images += 1;
         if classes.is_some() {
@@ -122,20 +112,12 @@ impl MetricSums {
             rmse: div(self.sum_sq).sqrt(),
             absrel: div(self.sum_abs_rel),
             delta1: div(self.delta1 as f64),
-            coverage: if self.valid_gt > 0 {
-                n / self.valid_gt as f64
-            } else {
-                f64::NAN
-            },
+            coverage: if self.valid_gt > 0 { n / self.valid_gt as f64 } else { f64::NAN },
             covered_pixels: self.covered,
             valid_pixels: self.valid_gt,
             // Only when every image was classified: classes over a subset would mislead.
             classes: (self.images > 0 && self.classified_images == self.images).then(|| {
-                self.classes.map(|c| ClassMetrics {
-                    mae: (c.covered > 0).then(|| c.sum_abs / c.covered as f64),
-                    pixels: c.valid_gt,
-                    covered_pixels: c.covered,
-                })
+                self.classes.map(|c| ClassMetrics { mae: (c.covered > 0).then(|| c.sum_abs / c.covered as f64), pixels: c.valid_gt, covered_pixels: c.covered })
             }),
         }
     }

@@ -166,30 +166,15 @@ pub fn evaluate_frame_baselines(input: &EvalInput) -> Result<Vec<MetricSums>> {
 /// Evaluates the classical baselines on the first `frames` frames of `dataset` (all when `None`):
 /// each frame resized to 256x192, `points` corners simulated with `noise` (seeded), metrics against the
 /// resized sensor depth. Runs on all CPU cores; the result does not depend on their number.
-pub fn evaluate_baselines(
-    dataset: &Dataset,
-    frames: Option<usize>,
-    points: usize,
-    noise: NoiseMode,
-    seed: u64,
-) -> Result<EvalReport> {
+pub fn evaluate_baselines(dataset: &Dataset, frames: Option<usize>, points: usize, noise: NoiseMode, seed: u64) -> Result<EvalReport> {
     let n = frames.unwrap_or(dataset.len()).min(dataset.len());
     if n == 0 {
         // Metrics over no frame are all NaN: a mistake of the caller, not a result.
         return Err(Error::invalid("frames", format!("0 frames of {} selected: at least 1 is needed", dataset.root().display())));
     }
-    let config = SimConfig {
-        max_points: points,
-        noise,
-        seed,
-        ..SimConfig::default()
-    };
+    let config = SimConfig { max_points: points, noise, seed, ..SimConfig::default() };
     let centres = camera_centres(&dataset.poses());
-    let workers = std::thread::available_parallelism()
-        .map(|p| p.get())
-        .unwrap_or(1)
-        .clamp(1, 16)
-        .min(n.max(1));
+    let workers = std::thread::available_parallelism().map(|p| p.get()).unwrap_or(1).clamp(1, 16).min(n.max(1));
 
     // Each worker takes frames w, w + workers, ...; results go back in frame order.
     type FrameResult = Result<(Vec<MetricSums>, usize)>;
@@ -229,16 +214,10 @@ pub fn evaluate_baselines(
         total_points += npts;
     }
     let metric_of = |b: Baseline| {
-        let i = Baseline::ALL
-            .iter()
-            .position(|x| *x == b)
-            .expect("baseline listed");
+        let i = Baseline::ALL.iter().position(|x| *x == b).expect("baseline listed");
         sums[i].metrics()
     };
-    let mut methods = vec![
-        ("sparse".to_string(), metric_of(Baseline::Sparse)),
-        ("interp".to_string(), metric_of(INTERP_BASELINE)),
-    ];
+    let mut methods = vec![("sparse".to_string(), metric_of(Baseline::Sparse)), ("interp".to_string(), metric_of(INTERP_BASELINE))];
     for b in Baseline::ALL.iter().filter(|b| **b != Baseline::Sparse) {
         methods.push((b.name().to_string(), metric_of(*b)));
     }
@@ -249,11 +228,7 @@ pub fn evaluate_baselines(
         points_source: "simulated".to_string(),
         noise,
         points,
-        mean_points: if n > 0 {
-            total_points as f64 / n as f64
-        } else {
-            0.0
-        },
+        mean_points: if n > 0 { total_points as f64 / n as f64 } else { 0.0 },
         seed,
         width: NETWORK_WIDTH,
         height: NETWORK_HEIGHT,

@@ -128,10 +128,8 @@ pub fn evaluate_multiview_keyframes(
         // The window among the recent keyframes, by covisibility.
         let candidates: Vec<Keyframe> = recent.iter().map(|(i, _)| keyframes[*i].clone()).collect();
         let Ok(window) = select_window(kf, &candidates, WINDOW_SIZE) else { continue };
-        let members: Vec<&KeyframeOnGpu> = window
-            .iter()
-            .map(|w| &recent.iter().find(|(i, _)| keyframes[*i].id == w.id).expect("window keyframe is recent").1)
-            .collect();
+        let members: Vec<&KeyframeOnGpu> =
+            window.iter().map(|w| &recent.iter().find(|(i, _)| keyframes[*i].id == w.id).expect("window keyframe is recent").1).collect();
         let match_tensors = upload_pair_matches(ctx, &window, &consecutive_pairs(window.len()))?;
         let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
         let summaries = refine_window(ctx, &members, &matches, &options.iterations, &gn)?;

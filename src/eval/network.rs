@@ -28,12 +28,7 @@ pub fn predict_depth(ctx: &GpuContext, net: &Network, gray: &GrayImage, obs: &[O
     let depth = Tensor::empty(ctx, p0.shape);
     record_proximity(ctx, &mut rec, p0, Proximity::ToDepth, net.avg_depth, &depth)?;
     rec.submit();
-    Ok(DensePrediction {
-        width: p0.shape.w,
-        height: p0.shape.h,
-        depth: depth.download(ctx)?,
-        log_b: fwd.log_b[0].download(ctx)?,
-    })
+    Ok(DensePrediction { width: p0.shape.w, height: p0.shape.h, depth: depth.download(ctx)?, log_b: fwd.log_b[0].download(ctx)? })
 }
 
 /// The reprojection error every point gets for `no_rep_error` (the same weights with the error
@@ -105,12 +100,7 @@ pub struct NetworkMetrics {
 /// most `max_relative` of that depth, the interpolation `fill` elsewhere (and where the network
 /// gives no depth).
 pub fn uncertainty_gate(depth: &[f32], sigma: &[f32], fill: &[f32], max_relative: f32) -> Vec<f32> {
-    depth
-        .iter()
-        .zip(sigma)
-        .zip(fill)
-        .map(|((&d, &s), &f)| if d > 0.0 && s <= max_relative * d { d } else { f })
-        .collect()
+    depth.iter().zip(sigma).zip(fill).map(|((&d, &s), &f)| if d > 0.0 && s <= max_relative * d { d } else { f }).collect()
 }
 
 /// `codemapping eval --previews DIR`: side-by-side PNGs ([`super::preview::save_comparison`]) of

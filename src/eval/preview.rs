@@ -9,15 +9,8 @@ use crate::{Error, Result};
 
 /// Colour ramp: dark red -> orange -> yellow -> green -> cyan -> blue -> dark blue (t in [0, 1]).
 pub(crate) fn ramp(t: f32) -> [u8; 3] {
-    const STOPS: [[f32; 3]; 7] = [
-        [0.50, 0.00, 0.00],
-        [1.00, 0.45, 0.00],
-        [1.00, 0.90, 0.10],
-        [0.30, 0.85, 0.30],
-        [0.10, 0.80, 0.90],
-        [0.15, 0.35, 0.95],
-        [0.10, 0.05, 0.45],
-    ];
+    const STOPS: [[f32; 3]; 7] =
+        [[0.50, 0.00, 0.00], [1.00, 0.45, 0.00], [1.00, 0.90, 0.10], [0.30, 0.85, 0.30], [0.10, 0.80, 0.90], [0.15, 0.35, 0.95], [0.10, 0.05, 0.45]];
     let x = t.clamp(0.0, 1.0) * (STOPS.len() - 1) as f32;
     let i = (x.floor() as usize).min(STOPS.len() - 2);
     let f = x - i as f32;

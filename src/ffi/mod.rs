@@ -204,9 +204,7 @@ pub unsafe extern "C" fn cm_mapper_create(weights_path: *const c_char, options: 
             embedded_weights()?
         } else {
             // SAFETY: a NUL-terminated string by contract.
-            let path = unsafe { CStr::from_ptr(weights_path) }
-                .to_str()
-                .map_err(|_| Fail(CmStatus::ErrInvalid, "invalid weights path: not UTF-8".into()))?;
+            let path = unsafe { CStr::from_ptr(weights_path) }.to_str().map_err(|_| Fail(CmStatus::ErrInvalid, "invalid weights path: not UTF-8".into()))?;
             Weights::load(&PathBuf::from(path))?
         };
         let volume = if o.max_blocks > 0 {
@@ -300,7 +298,9 @@ pub unsafe extern "C" fn cm_get_depth(
             return Err(null("depth"));
         }
         let h = unsafe { handle(m)? };
-        let d = mapper(h)?.depth(id).ok_or_else(|| Fail(CmStatus::ErrNotFound, format!("keyframe {id} has no depth: not predicted yet, or frozen (retained_keyframes)")))?;
+        let d = mapper(h)?
+            .depth(id)
+            .ok_or_else(|| Fail(CmStatus::ErrNotFound, format!("keyframe {id} has no depth: not predicted yet, or frozen (retained_keyframes)")))?;
         // SAFETY: checked non-NULL.
         unsafe {
             *width = d.intrinsics.width;

@@ -150,7 +150,14 @@ impl BlockVolume {
         let s = depth.shape;
         let c = self.config;
         let constants = Constants {
-            values: &[("W", s.w), ("H", s.h), ("HAS_WEIGHT", weight.is_some() as u32), ("MAX_BLOCKS", c.max_blocks), ("TABLE", c.table_size()), ("GROUPS", GROUPS)],
+            values: &[
+                ("W", s.w),
+                ("H", s.h),
+                ("HAS_WEIGHT", weight.is_some() as u32),
+                ("MAX_BLOCKS", c.max_blocks),
+                ("TABLE", c.table_size()),
+                ("GROUPS", GROUPS),
+            ],
             typed: &[],
         };
         let kernel = |entry: &str| ctx.specialised_kernel("tsdf_blocks", entry, constants, || tsdf_source(SRC));
@@ -159,8 +166,11 @@ impl BlockVolume {
         let mut uniform = integration_uniform(&c.as_dense(), k, t_wc, sign);
         uniform[22] = f32::from_bits(self.frame);
         let params = Tensor::upload(ctx, Shape::new(1, 1, 1, 24), &uniform)?;
-        let buffers = [depth, weight.unwrap_or(depth), &params, gray, &self.pool, &self.colour, &self.keys, &self.slots, &self.stamps, &self.touched, &self.state];
-        for (entry, workgroups) in [("begin", [1, 1, 1]), ("mark", [s.w.div_ceil(16), s.h.div_ceil(16), 1]), ("validate", [GROUPS, 1, 1]), ("update", [GROUPS, 1, 1])] {
+        let buffers =
+            [depth, weight.unwrap_or(depth), &params, gray, &self.pool, &self.colour, &self.keys, &self.slots, &self.stamps, &self.touched, &self.state];
+        for (entry, workgroups) in
+            [("begin", [1, 1, 1]), ("mark", [s.w.div_ceil(16), s.h.div_ceil(16), 1]), ("validate", [GROUPS, 1, 1]), ("update", [GROUPS, 1, 1])]
+        {
             let kernel = kernel(entry)?;
             rec.dispatch(&kernel, &buffers, workgroups)?;
         }
@@ -201,7 +211,8 @@ impl BlockVolume {
     pub fn download(&self, ctx: &GpuContext) -> Result<BlockGrid> {
         let bits = |t: &Tensor| -> Result<Vec<u32>> { Ok(t.download(ctx)?.iter().map(|v| v.to_bits()).collect()) };
         let (keys, slot_plus_one) = (bits(&self.keys)?, bits(&self.slots)?);
-        let slots: HashMap<[i64; 3], u32> = keys.iter().zip(&slot_plus_one).filter(|(&k, &s)| k != 0 && s != 0).map(|(&k, &s)| (block_of_key(k), s - 1)).collect();
+        let slots: HashMap<[i64; 3], u32> =
+            keys.iter().zip(&slot_plus_one).filter(|(&k, &s)| k != 0 && s != 0).map(|(&k, &s)| (block_of_key(k), s - 1)).collect();
         let n = slots.len();
         let sums = self.pool.download_prefix(ctx, n * BLOCK_VOXELS * 2)?;
         let colour = self.colour.download_prefix(ctx, n * BLOCK_VOXELS)?;
@@ -218,7 +229,13 @@ impl BlockVolume {
         if grid.voxel_size != config.voxel_size || n > config.max_blocks as usize || !sizes_match || !slots_dense || !in_range {
             return Err(Error::invalid(
                 "TSDF block snapshot",
-                format!("{n} blocks of {} m voxels ({} sums) do not fit a pool of {} blocks of {} m", grid.voxel_size, grid.sums.len(), config.max_blocks, config.voxel_size),
+                format!(
+                    "{n} blocks of {} m voxels ({} sums) do not fit a pool of {} blocks of {} m",
+                    grid.voxel_size,
+                    grid.sums.len(),
+                    config.max_blocks,
+                    config.voxel_size
+                ),
             ));
         }
         let mut volume = BlockVolume::new(ctx, config)?;

@@ -80,7 +80,6 @@ pub fn render_mesh(mesh: &Mesh, k: &Intrinsics, t_wc: &Pose) -> Vec<u8> {
 
 /// Writes [`render_mesh`] as a PNG.
 pub fn save_mesh_png(path: &Path, mesh: &Mesh, k: &Intrinsics, t_wc: &Pose) -> Result<()> {
-    let img: ImageBuffer<Rgb<u8>, Vec<u8>> =
-        ImageBuffer::from_raw(k.width, k.height, render_mesh(mesh, k, t_wc)).expect("buffer matches the size");
+    let img: ImageBuffer<Rgb<u8>, Vec<u8>> = ImageBuffer::from_raw(k.width, k.height, render_mesh(mesh, k, t_wc)).expect("buffer matches the size");
     img.save(path).map_err(|e| Error::io(path, std::io::Error::other(e)))
 }

@@ -58,10 +58,7 @@ impl TsdfConfig {
             return Err(Error::invalid("voxel size", format!("{} must be finite and > 0", self.voxel_size)));
         }
         if !(self.truncation.is_finite() && self.truncation >= self.voxel_size) {
-            return Err(Error::invalid(
-                "truncation",
-                format!("{} m must be finite and at least one voxel ({} m)", self.truncation, self.voxel_size),
-            ));
+            return Err(Error::invalid("truncation", format!("{} m must be finite and at least one voxel ({} m)", self.truncation, self.voxel_size)));
         }
         if self.dims.iter().any(|&d| d == 0) {
             return Err(Error::invalid("TSDF dimensions", format!("{:?} has a zero axis", self.dims)));
@@ -128,7 +125,12 @@ impl TsdfVolume {
         if bytes > limit || config.num_voxels() * 2 > u32::MAX as u64 {
             return Err(Error::invalid(
                 "TSDF dimensions",
-                format!("{:?} voxels need {} MiB, over this adapter's {} MiB binding limit: use larger voxels or smaller bounds", config.dims, bytes >> 20, limit >> 20),
+                format!(
+                    "{:?} voxels need {} MiB, over this adapter's {} MiB binding limit: use larger voxels or smaller bounds",
+                    config.dims,
+                    bytes >> 20,
+                    limit >> 20
+                ),
             ));
         }
         let [nx, ny, nz] = config.dims;
@@ -191,10 +193,7 @@ pub(crate) fn check_integration_inputs(depth: &Tensor, weight: Option<&Tensor>, 
     t_wc.validate()?;
     let s = depth.shape;
     if s.n != 1 || s.c != 1 || !depth.is_contiguous() || (s.w, s.h) != (k.width, k.height) {
-        return Err(Error::invalid(
-            "depth map",
-            format!("shape {s}, expected a contiguous [1, 1, {}, {}] matching the intrinsics", k.height, k.width),
-        ));
+        return Err(Error::invalid("depth map", format!("shape {s}, expected a contiguous [1, 1, {}, {}] matching the intrinsics", k.height, k.width)));
     }
     if let Some(w) = weight {
         if w.shape != s || !w.is_contiguous() {

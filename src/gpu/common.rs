@@ -66,7 +66,11 @@ pub fn downsample2x_ref(x: &[f32], nc: usize, h: usize, w: usize, masked: bool) 
                 let s = [at(0, 0), at(0, 1), at(1, 0), at(1, 1)];
                 let v = if masked {
                     let valid: Vec<f64> = s.iter().copied().filter(|&v| v > 0.0).collect();
-                    if valid.is_empty() { 0.0 } else { valid.iter().sum::<f64>() / valid.len() as f64 }
+                    if valid.is_empty() {
+                        0.0
+                    } else {
+                        valid.iter().sum::<f64>() / valid.len() as f64
+                    }
                 } else {
                     s.iter().sum::<f64>() / 4.0
                 };

@@ -117,8 +117,8 @@ impl GpuContext {
     /// Runs `f` inside validation, out-of-memory and internal error scopes: a wgpu error it causes
     /// comes back as `Err` naming `what`, instead of going to the uncaptured-error handler.
     pub fn scoped<T>(&self, what: &str, f: impl FnOnce() -> T) -> Result<T> {
-        let scopes = [wgpu::ErrorFilter::Validation, wgpu::ErrorFilter::OutOfMemory, wgpu::ErrorFilter::Internal]
-            .map(|filter| self.device.push_error_scope(filter));
+        let scopes =
+            [wgpu::ErrorFilter::Validation, wgpu::ErrorFilter::OutOfMemory, wgpu::ErrorFilter::Internal].map(|filter| self.device.push_error_scope(filter));
         let value = f();
         // Popped innermost first; native wgpu resolves the futures at once.
         let mut first = None;
@@ -147,10 +147,7 @@ impl GpuContext {
 
     /// Blocks until all submitted work is done.
     pub fn wait(&self) -> Result<()> {
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map(|_| ())
-            .map_err(|e| Error::Gpu(format!("waiting for the device failed: {e}")))?;
+        self.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| Error::Gpu(format!("waiting for the device failed: {e}")))?;
         self.check_errors("GPU work")
     }
 
@@ -178,9 +175,7 @@ impl GpuContext {
             let _ = tx.send(r);
         });
         self.wait()?;
-        rx.recv()
-            .map_err(|_| Error::Gpu(format!("{what}: map callback never ran")))?
-            .map_err(|e| Error::Gpu(format!("{what}: mapping failed: {e}")))?;
+        rx.recv().map_err(|_| Error::Gpu(format!("{what}: map callback never ran")))?.map_err(|e| Error::Gpu(format!("{what}: mapping failed: {e}")))?;
         let mut bytes = slice.get_mapped_range().map_err(|e| Error::Gpu(format!("{what}: {e}")))?.to_vec();
         staging.unmap();
         bytes.truncate(total as usize);
@@ -237,9 +232,7 @@ fn choose_adapter(adapters: Vec<wgpu::Adapter>, wanted: Option<&str>) -> Result<
         return adapters
             .into_iter()
             .find(|a| a.get_info().name.to_lowercase().contains(&needle))
-            .ok_or_else(|| {
-                Error::Gpu(format!("{ADAPTER_ENV}='{wanted}' matches no adapter; available: {}", names.join(", ")))
-            });
+            .ok_or_else(|| Error::Gpu(format!("{ADAPTER_ENV}='{wanted}' matches no adapter; available: {}", names.join(", "))));
     }
     let best = adapters
         .into_iter()

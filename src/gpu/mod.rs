@@ -11,6 +11,6 @@ pub mod tensor;
 
 pub use context::{GpuContext, ADAPTER_ENV};
 pub use gate::{record_gate_check, DispatchGate};
-pub use pipeline::{validate_wgsl, Constants, with_constants, Binding, Kernel, PipelineCache, Recorder};
+pub use pipeline::{validate_wgsl, with_constants, Binding, Constants, Kernel, PipelineCache, Recorder};
 pub use profile::Profiler;
 pub use tensor::{Shape, Tensor, TransferCounter, Transfers};

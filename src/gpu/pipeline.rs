@@ -101,9 +101,7 @@ impl GpuContext {
         for (_, var) in module_ir.global_variables.iter() {
             let Some(binding) = &var.binding else { continue };
             let ty = match var.space {
-                naga::AddressSpace::Storage { access } => {
-                    wgpu::BufferBindingType::Storage { read_only: !access.contains(naga::StorageAccess::STORE) }
-                }
+                naga::AddressSpace::Storage { access } => wgpu::BufferBindingType::Storage { read_only: !access.contains(naga::StorageAccess::STORE) },
                 naga::AddressSpace::Uniform => wgpu::BufferBindingType::Uniform,
                 _ => continue,
             };
@@ -131,10 +129,8 @@ impl GpuContext {
                 bind_group_layouts: &[Some(&layout)],
                 immediate_size: 0,
             });
-            let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(key),
-                source: wgpu::ShaderSource::Wgsl(source.as_str().into()),
-            });
+            let module =
+                self.device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(key), source: wgpu::ShaderSource::Wgsl(source.as_str().into()) });
             let pipeline = self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(&full_key),
                 layout: Some(&pipeline_layout),
@@ -174,8 +170,7 @@ pub fn with_constants(template: &str, constants: &[(&str, u32)]) -> String {
 
 /// Parses and validates WGSL with naga (the same front end wgpu uses).
 pub fn validate_wgsl(name: &str, source: &str) -> Result<naga::Module> {
-    let module = naga::front::wgsl::parse_str(source)
-        .map_err(|e| Error::Gpu(format!("kernel {name}: WGSL parse error: {}", e.emit_to_string(source))))?;
+    let module = naga::front::wgsl::parse_str(source).map_err(|e| Error::Gpu(format!("kernel {name}: WGSL parse error: {}", e.emit_to_string(source))))?;
     naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
         .validate(&module)
         .map_err(|e| Error::Gpu(format!("kernel {name}: WGSL validation error: {e:?}")))?;
@@ -258,12 +253,7 @@ impl<'a> Recorder<'a> {
 
     fn dispatch_with(&mut self, kernel: &Kernel, buffers: &[Binding], workgroups: [u32; 3], gated: bool) -> Result<()> {
         if buffers.len() as u32 != kernel.bindings {
-            return Err(Error::Gpu(format!(
-                "kernel {} takes {} buffers, {} given",
-                kernel.key,
-                kernel.bindings,
-                buffers.len()
-            )));
+            return Err(Error::Gpu(format!("kernel {} takes {} buffers, {} given", kernel.key, kernel.bindings, buffers.len())));
         }
         let max = self.ctx.limits.max_compute_workgroups_per_dimension;
         if workgroups.iter().any(|&g| g > max) {
@@ -279,11 +269,9 @@ impl<'a> Recorder<'a> {
                 binding: i as u32,
                 resource: match b.range {
                     None => b.tensor.buffer().as_entire_binding(),
-                    Some((offset, size)) => wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: b.tensor.buffer(),
-                        offset,
-                        size: std::num::NonZeroU64::new(size),
-                    }),
+                    Some((offset, size)) => {
+                        wgpu::BindingResource::Buffer(wgpu::BufferBinding { buffer: b.tensor.buffer(), offset, size: std::num::NonZeroU64::new(size) })
+                    }
                 },
             })
             .collect();
@@ -292,10 +280,7 @@ impl<'a> Recorder<'a> {
             self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&kernel.key), layout: &kernel.layout, entries: &entries })
         })?;
         let timestamp_writes = self.profiler.as_mut().and_then(|p| p.next_pass(&kernel.key));
-        let mut pass = self.encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some(&kernel.key),
-            timestamp_writes,
-        });
+        let mut pass = self.encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&kernel.key), timestamp_writes });
         pass.set_pipeline(&kernel.pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
         match self.gate.as_mut().filter(|g| gated && (g.nominal.len() as u32) < g.capacity) {

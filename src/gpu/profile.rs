@@ -22,11 +22,7 @@ impl Profiler {
         }
         let max_dispatches = max_dispatches.clamp(1, 2048);
         let count = max_dispatches * 2;
-        let queries = ctx.device.create_query_set(&wgpu::QuerySetDescriptor {
-            label: Some("profiler"),
-            ty: wgpu::QueryType::Timestamp,
-            count,
-        });
+        let queries = ctx.device.create_query_set(&wgpu::QuerySetDescriptor { label: Some("profiler"), ty: wgpu::QueryType::Timestamp, count });
         let resolve = ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("profiler resolve"),
             size: count as u64 * 8,

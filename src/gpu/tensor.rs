@@ -221,12 +221,7 @@ impl Tensor {
         // Zero-sized buffers are not allowed; keep at least one element.
         let bytes = (shape.numel().max(1) * 4) as u64;
         let buffer = ctx.pool.take(&ctx.device, bytes);
-        Tensor {
-            storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }),
-            shape,
-            channel_offset: 0,
-            channel_stride: shape.c,
-        }
+        Tensor { storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }), shape, channel_offset: 0, channel_stride: shape.c }
     }
 
     /// A new tensor (undefined contents) in a buffer made for it, never one from the pool: for a
@@ -235,12 +230,7 @@ impl Tensor {
     pub(crate) fn fresh(ctx: &GpuContext, shape: Shape) -> Tensor {
         let bytes = (shape.numel().max(1) * 4) as u64;
         let buffer = ctx.pool.new_buffer(&ctx.device, bytes, false);
-        Tensor {
-            storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }),
-            shape,
-            channel_offset: 0,
-            channel_stride: shape.c,
-        }
+        Tensor { storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }), shape, channel_offset: 0, channel_stride: shape.c }
     }
 
     /// Uploads host data (`NCHW`, W fastest) into a new buffer. Counted as one upload.
@@ -260,12 +250,7 @@ impl Tensor {
         }
         buffer.unmap();
         ctx.transfers.count_upload((data.len() * 4) as u64);
-        Ok(Tensor {
-            storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }),
-            shape,
-            channel_offset: 0,
-            channel_stride: shape.c,
-        })
+        Ok(Tensor { storage: Arc::new(PooledBuffer { buffer: Some(buffer), pool: ctx.pool.clone() }), shape, channel_offset: 0, channel_stride: shape.c })
     }
 
     /// Overwrites the whole tensor with host data. Counted as one upload. The write happens before
@@ -273,10 +258,7 @@ impl Tensor {
     /// recorded but not yet submitted still read.
     pub fn write(&self, ctx: &GpuContext, data: &[f32]) -> Result<()> {
         if data.len() != self.shape.numel() {
-            return Err(Error::invalid(
-                "tensor upload",
-                format!("{} values for shape {} ({} values)", data.len(), self.shape, self.shape.numel()),
-            ));
+            return Err(Error::invalid("tensor upload", format!("{} values for shape {} ({} values)", data.len(), self.shape, self.shape.numel())));
         }
         if !self.is_contiguous() {
             return Err(Error::invalid("tensor upload", "cannot upload into a channel view"));

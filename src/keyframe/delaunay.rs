@@ -41,11 +41,7 @@ struct Tri {
 fn make_tri(pts: &[[i64; 2]], v: [usize; 3]) -> Tri {
     let [a, b, c] = v.map(|i| [pts[i][0] as f64, pts[i][1] as f64]);
     let d = 2.0 * (a[0] * (b[1] - c[1]) + b[0] * (c[1] - a[1]) + c[0] * (a[1] - b[1]));
-    let (a2, b2, c2) = (
-        a[0] * a[0] + a[1] * a[1],
-        b[0] * b[0] + b[1] * b[1],
-        c[0] * c[0] + c[1] * c[1],
-    );
+    let (a2, b2, c2) = (a[0] * a[0] + a[1] * a[1], b[0] * b[0] + b[1] * b[1], c[0] * c[0] + c[1] * c[1]);
     let cx = (a2 * (b[1] - c[1]) + b2 * (c[1] - a[1]) + c2 * (a[1] - b[1])) / d;
     let cy = (a2 * (c[0] - b[0]) + b2 * (a[0] - c[0]) + c2 * (b[0] - a[0])) / d;
     let r2 = (a[0] - cx).powi(2) + (a[1] - cy).powi(2);
@@ -134,8 +130,5 @@ pub fn triangulate(points: &[[f64; 2]]) -> Vec<[usize; 3]> {
             }
         }
     }
-    tris.iter()
-        .filter(|t| t.v.iter().all(|&v| v < n))
-        .map(|t| t.v.map(|v| original[v]))
-        .collect()
+    tris.iter().filter(|t| t.v.iter().all(|&v| v < n)).map(|t| t.v.map(|v| original[v])).collect()
 }

@@ -72,12 +72,8 @@ fn nearest_fill_zeros(points: &[SparsePoint], width: u32, height: u32, out: &mut
     let gw = (width as f64 / CELL).ceil() as i64 + 1;
     let gh = (height as f64 / CELL).ceil() as i64 + 1;
     let mut grid: Vec<Vec<usize>> = vec![Vec::new(); (gw * gh) as usize];
-    let cell_of = |x: f64, y: f64| {
-        (
-            ((x + 0.5) / CELL).floor().clamp(0.0, (gw - 1) as f64) as i64,
-            ((y + 0.5) / CELL).floor().clamp(0.0, (gh - 1) as f64) as i64,
-        )
-    };
+    let cell_of =
+        |x: f64, y: f64| (((x + 0.5) / CELL).floor().clamp(0.0, (gw - 1) as f64) as i64, ((y + 0.5) / CELL).floor().clamp(0.0, (gh - 1) as f64) as i64);
     for (i, p) in pts.iter().enumerate() {
         let (cx, cy) = cell_of(p.u as f64, p.v as f64);
         grid[(cy * gw + cx) as usize].push(i);

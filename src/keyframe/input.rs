@@ -60,10 +60,7 @@ impl KeyframeUpload {
                 return Err(Error::invalid(format!("observation {i}"), format!("depth {} must be finite and > 0", o.depth_z)));
             }
             if !(o.reprojection_error_px.is_finite() && o.reprojection_error_px >= 0.0) {
-                return Err(Error::invalid(
-                    format!("observation {i}"),
-                    format!("reprojection error {} must be finite and >= 0", o.reprojection_error_px),
-                ));
+                return Err(Error::invalid(format!("observation {i}"), format!("reprojection error {} must be finite and >= 0", o.reprojection_error_px)));
             }
             if !(o.u.is_finite() && o.v.is_finite()) {
                 return Err(Error::invalid(format!("observation {i}"), format!("pixel ({}, {}) is not finite", o.u, o.v)));
@@ -90,14 +87,7 @@ impl KeyframeUpload {
 /// Records the construction of the `[1, C, H, W]` network input `output` from `kf`, `C` = 4 (v1
 /// networks) or 5 (v2: plus the interpolation channel). `avg_depth` is the proximity constant `a`,
 /// `reproj_avg_px` the error channel's `a_r`.
-pub fn record_network_input(
-    ctx: &GpuContext,
-    rec: &mut Recorder,
-    kf: &KeyframeUpload,
-    avg_depth: f32,
-    reproj_avg_px: f32,
-    output: &Tensor,
-) -> Result<()> {
+pub fn record_network_input(ctx: &GpuContext, rec: &mut Recorder, kf: &KeyframeUpload, avg_depth: f32, reproj_avg_px: f32, output: &Tensor) -> Result<()> {
     let s = output.shape;
     if s.n != 1 || !(s.c == 4 || s.c == 5) || !output.is_contiguous() {
         return Err(Error::invalid("network input", format!("output shape {s}, expected a contiguous [1, 4 or 5, H, W]")));
@@ -114,33 +104,19 @@ pub fn record_network_input(
         }
     }
     let npoints = kf.num_points.max(1);
-    let key = format!(
-        "network_input_{}x{}_to_{}x{}x{}_n{}_{:08x}_{:08x}",
-        kf.width,
-        kf.height,
-        s.c,
-        s.w,
-        s.h,
-        npoints,
-        avg_depth.to_bits(),
-        reproj_avg_px.to_bits()
-    );
+    let key =
+        format!("network_input_{}x{}_to_{}x{}x{}_n{}_{:08x}_{:08x}", kf.width, kf.height, s.c, s.w, s.h, npoints, avg_depth.to_bits(), reproj_avg_px.to_bits());
     let source = || {
         format!(
             "const AVG_DEPTH: f32 = {avg_depth:?}f;\nconst REPROJ_AVG: f32 = {reproj_avg_px:?}f;\n{}",
-            with_constants(
-                SRC,
-                &[("SW", kf.width), ("SH", kf.height), ("W", s.w), ("H", s.h), ("C", s.c), ("NPOINTS", npoints)],
-            )
+            with_constants(SRC, &[("SW", kf.width), ("SH", kf.height), ("W", s.w), ("H", s.h), ("C", s.c), ("NPOINTS", npoints)],)
         )
     };
     let keys = Tensor::empty(ctx, Shape::new(1, 2, s.h, s.w));
     let buffers = [&kf.gray, &kf.points, &keys, &kf.fill, output];
     let pixels = [s.w.div_ceil(16), s.h.div_ceil(16), 1];
     let per_point = [npoints.div_ceil(64), 1, 1];
-    for (entry, groups) in
-        [("gray_and_clear", pixels), ("closest_depth", per_point), ("lowest_index", per_point), ("write_sparse", pixels)]
-    {
+    for (entry, groups) in [("gray_and_clear", pixels), ("closest_depth", per_point), ("lowest_index", per_point), ("write_sparse", pixels)] {
         let kernel = ctx.kernel_entry(&key, entry, source)?;
         rec.dispatch(&kernel, &buffers, groups)?;
     }
@@ -149,13 +125,7 @@ pub fn record_network_input(
 
 /// Output pixel of each point that wins its pixel (smallest depth, then lowest index), as
 /// `(pixel index, observation index)`, in pixel order: the splat rule of the kernel.
-fn splat_winners(
-    source_width: u32,
-    source_height: u32,
-    observations: &[Observation],
-    width: u32,
-    height: u32,
-) -> Vec<(usize, usize)> {
+fn splat_winners(source_width: u32, source_height: u32, observations: &[Observation], width: u32, height: u32) -> Vec<(usize, usize)> {
     let mut winner: Vec<Option<usize>> = vec![None; width as usize * height as usize];
     for (i, o) in observations.iter().enumerate() {
         // Same f32 arithmetic as the kernel, so that points on a pixel boundary land alike.
@@ -180,20 +150,10 @@ fn splat_winners(
 /// centres, filled in inverse depth over their Delaunay triangulation, piecewise-linearly (the
 /// `interp` baseline's rule) or edge-aware, guided by `gray` area-resized to the input size;
 /// nearest point outside the hull; all 0 when no point lands.
-pub fn interp_fill_depth(
-    gray: &GrayImage,
-    observations: &[Observation],
-    width: u32,
-    height: u32,
-    fill: InputFill,
-) -> Result<Vec<f32>> {
+pub fn interp_fill_depth(gray: &GrayImage, observations: &[Observation], width: u32, height: u32, fill: InputFill) -> Result<Vec<f32>> {
     let points: Vec<SparsePoint> = splat_winners(gray.width, gray.height, observations, width, height)
         .into_iter()
-        .map(|(p, i)| SparsePoint {
-            u: (p % width as usize) as f32,
-            v: (p / width as usize) as f32,
-            depth: observations[i].depth_z,
-        })
+        .map(|(p, i)| SparsePoint { u: (p % width as usize) as f32, v: (p / width as usize) as f32, depth: observations[i].depth_z })
         .collect();
     match fill {
         InputFill::Linear => Ok(linear_fill(&points, width, height, true)),

@@ -12,18 +12,13 @@ pub(crate) fn footprint(o: u32, n_in: u32, n_out: u32) -> (u32, Vec<f64>) {
     let b = (o as f64 + 1.0) * ratio;
     let first = a.floor() as u32;
     let last = ((b.ceil() as u32).max(first + 1) - 1).min(n_in - 1);
-    let weights = (first..=last)
-        .map(|i| (b.min(i as f64 + 1.0) - a.max(i as f64)).max(0.0))
-        .collect();
+    let weights = (first..=last).map(|i| (b.min(i as f64 + 1.0) - a.max(i as f64)).max(0.0)).collect();
     (first, weights)
 }
 
 pub(crate) fn check_size(what: &str, width: u32, height: u32) -> Result<()> {
     if width == 0 || height == 0 {
-        return Err(Error::invalid(
-            what,
-            format!("target size must be > 0, got {width}x{height}"),
-        ));
+        return Err(Error::invalid(what, format!("target size must be > 0, got {width}x{height}")));
     }
     Ok(())
 }
@@ -33,9 +28,7 @@ pub fn resize_gray_area(img: &GrayImage, width: u32, height: u32) -> Result<Gray
     img.validate()?;
     check_size("gray resize", width, height)?;
     let xs: Vec<(u32, Vec<f64>)> = (0..width).map(|x| footprint(x, img.width, width)).collect();
-    let ys: Vec<(u32, Vec<f64>)> = (0..height)
-        .map(|y| footprint(y, img.height, height))
-        .collect();
+    let ys: Vec<(u32, Vec<f64>)> = (0..height).map(|y| footprint(y, img.height, height)).collect();
     let iw = img.width as usize;
     // Horizontal pass into f64 rows, then vertical.
     let mut tmp = vec![0.0f64; width as usize * img.height as usize];
@@ -61,9 +54,5 @@ pub fn resize_gray_area(img: &GrayImage, width: u32, height: u32) -> Result<Gray
             out[y * width as usize + x] = ((acc / sum) as f32).clamp(0.0, 1.0);
         }
     }
-    Ok(GrayImage {
-        width,
-        height,
-        data: out,
-    })
+    Ok(GrayImage { width, height, data: out })
 }

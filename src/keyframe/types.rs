@@ -26,14 +26,7 @@ pub struct Intrinsics {
 impl Intrinsics {
     /// Validated intrinsics.
     pub fn new(fx: f64, fy: f64, cx: f64, cy: f64, width: u32, height: u32) -> Result<Self> {
-        let k = Intrinsics {
-            fx,
-            fy,
-            cx,
-            cy,
-            width,
-            height,
-        };
+        let k = Intrinsics { fx, fy, cx, cy, width, height };
         k.validate()?;
         Ok(k)
     }
@@ -42,37 +35,19 @@ impl Intrinsics {
     /// [`MAX_INTRINSIC`] (so that rescaling to any image size stays finite).
     pub fn validate(&self) -> Result<()> {
         if !(self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0) {
-            return Err(Error::invalid(
-                "intrinsics",
-                format!(
-                    "focal lengths must be finite and > 0, got fx {} fy {}",
-                    self.fx, self.fy
-                ),
-            ));
+            return Err(Error::invalid("intrinsics", format!("focal lengths must be finite and > 0, got fx {} fy {}", self.fx, self.fy)));
         }
         if !(self.cx.is_finite() && self.cy.is_finite()) {
-            return Err(Error::invalid(
-                "intrinsics",
-                format!(
-                    "principal point must be finite, got cx {} cy {}",
-                    self.cx, self.cy
-                ),
-            ));
+            return Err(Error::invalid("intrinsics", format!("principal point must be finite, got cx {} cy {}", self.cx, self.cy)));
         }
         if [self.fx, self.fy, self.cx, self.cy].iter().any(|v| v.abs() > MAX_INTRINSIC) {
             return Err(Error::invalid(
                 "intrinsics",
-                format!(
-                    "fx {} fy {} cx {} cy {}: values beyond {MAX_INTRINSIC:e} px are not a camera",
-                    self.fx, self.fy, self.cx, self.cy
-                ),
+                format!("fx {} fy {} cx {} cy {}: values beyond {MAX_INTRINSIC:e} px are not a camera", self.fx, self.fy, self.cx, self.cy),
             ));
         }
         if self.width == 0 || self.height == 0 {
-            return Err(Error::invalid(
-                "intrinsics",
-                format!("image size must be > 0, got {}x{}", self.width, self.height),
-            ));
+            return Err(Error::invalid("intrinsics", format!("image size must be > 0, got {}x{}", self.width, self.height)));
         }
         Ok(())
     }
@@ -84,27 +59,13 @@ impl Intrinsics {
         self.validate()?;
         let sx = width as f64 / self.width as f64;
         let sy = height as f64 / self.height as f64;
-        Intrinsics::new(
-            self.fx * sx,
-            self.fy * sy,
-            (self.cx + 0.5) * sx - 0.5,
-            (self.cy + 0.5) * sy - 0.5,
-            width,
-            height,
-        )
+        Intrinsics::new(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, width, height)
     }
 
     /// One pyramid level down (2x2 box downsampling): `f' = f/2`, `c' = (c - 0.5)/2`, sizes halved
     /// (rounded down, as a box filter drops an odd last row/column).
     pub fn half(&self) -> Result<Self> {
-        Intrinsics::new(
-            self.fx / 2.0,
-            self.fy / 2.0,
-            (self.cx - 0.5) / 2.0,
-            (self.cy - 0.5) / 2.0,
-            self.width / 2,
-            self.height / 2,
-        )
+        Intrinsics::new(self.fx / 2.0, self.fy / 2.0, (self.cx - 0.5) / 2.0, (self.cy - 0.5) / 2.0, self.width / 2, self.height / 2)
     }
 
     /// Intrinsics of pyramid level `level` (0 = these).
@@ -122,19 +83,12 @@ impl Intrinsics {
         if p.z <= 0.0 || !p.is_finite() {
             return None;
         }
-        Some(DVec2::new(
-            self.fx * p.x / p.z + self.cx,
-            self.fy * p.y / p.z + self.cy,
-        ))
+        Some(DVec2::new(self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))
     }
 
     /// `pi^-1(x, d)`: the camera-frame point at pixel `(u, v)` with depth (camera z) `d`.
     pub fn backproject(&self, u: f64, v: f64, depth: f64) -> DVec3 {
-        DVec3::new(
-            depth * (u - self.cx) / self.fx,
-            depth * (v - self.cy) / self.fy,
-            depth,
-        )
+        DVec3::new(depth * (u - self.cx) / self.fx, depth * (v - self.cy) / self.fy, depth)
     }
 
     /// Whether `(u, v)` lies on the image: within the pixel edges `[-0.5, size - 0.5]`.
@@ -166,10 +120,7 @@ impl Default for Pose {
 
 impl Pose {
     /// The identity transform.
-    pub const IDENTITY: Pose = Pose {
-        rotation: DQuat::IDENTITY,
-        translation: DVec3::ZERO,
-    };
+    pub const IDENTITY: Pose = Pose { rotation: DQuat::IDENTITY, translation: DVec3::ZERO };
 
     /// From a 4x4 homogeneous matrix; checks finiteness, bottom row `0 0 0 1`, orthonormal rotation
     /// within [`ROTATION_TOLERANCE`] and `det R = +1` (no reflection).
@@ -178,18 +129,8 @@ impl Pose {
             return Err(Error::invalid("pose", "matrix has NaN or infinite entries"));
         }
         let bottom = m.row(3);
-        if (bottom - DVec4::new(0.0, 0.0, 0.0, 1.0))
-            .abs()
-            .max_element()
-            > ROTATION_TOLERANCE
-        {
-            return Err(Error::invalid(
-                "pose",
-                format!(
-                    "bottom row must be 0 0 0 1, got {} {} {} {}",
-                    bottom.x, bottom.y, bottom.z, bottom.w
-                ),
-            ));
+        if (bottom - DVec4::new(0.0, 0.0, 0.0, 1.0)).abs().max_element() > ROTATION_TOLERANCE {
+            return Err(Error::invalid("pose", format!("bottom row must be 0 0 0 1, got {} {} {} {}", bottom.x, bottom.y, bottom.z, bottom.w)));
         }
         let r = DMat3::from_mat4(*m);
         let rtr = r.transpose() * r;
@@ -199,22 +140,13 @@ impl Pose {
             off = off.max((*col - e).abs().max_element());
         }
         if off > ROTATION_TOLERANCE {
-            return Err(Error::invalid(
-                "pose",
-                format!("rotation is not orthonormal: max |R^T R - I| = {off:.3e} (tolerance {ROTATION_TOLERANCE:e})"),
-            ));
+            return Err(Error::invalid("pose", format!("rotation is not orthonormal: max |R^T R - I| = {off:.3e} (tolerance {ROTATION_TOLERANCE:e})")));
         }
         let det = r.determinant();
         if (det - 1.0).abs() > ROTATION_TOLERANCE {
-            return Err(Error::invalid(
-                "pose",
-                format!("rotation determinant must be +1, got {det:.6} (a reflection or a scaled matrix)"),
-            ));
+            return Err(Error::invalid("pose", format!("rotation determinant must be +1, got {det:.6} (a reflection or a scaled matrix)")));
         }
-        Ok(Pose {
-            rotation: DQuat::from_mat3(&r).normalize(),
-            translation: m.w_axis.truncate(),
-        })
+        Ok(Pose { rotation: DQuat::from_mat3(&r).normalize(), translation: m.w_axis.truncate() })
     }
 
     /// From 16 values in row-major order (as pose files write them).
@@ -225,19 +157,13 @@ impl Pose {
     /// From a rotation quaternion (normalised here; it must be finite and non-zero) and a translation.
     pub fn from_quat_translation(rotation: DQuat, translation: DVec3) -> Result<Pose> {
         if !rotation.is_finite() || !translation.is_finite() {
-            return Err(Error::invalid(
-                "pose",
-                "quaternion or translation has NaN or infinite values",
-            ));
+            return Err(Error::invalid("pose", "quaternion or translation has NaN or infinite values"));
         }
         let norm = rotation.length();
         if norm < 1e-9 {
             return Err(Error::invalid("pose", "quaternion has zero length"));
         }
-        Ok(Pose {
-            rotation: rotation / norm,
-            translation,
-        })
+        Ok(Pose { rotation: rotation / norm, translation })
     }
 
     /// Checks what the constructors guarantee (finite, unit quaternion); for keyframes built elsewhere.
@@ -246,10 +172,7 @@ impl Pose {
             return Err(Error::invalid("pose", "NaN or infinite values"));
         }
         if (self.rotation.length() - 1.0).abs() > ROTATION_TOLERANCE {
-            return Err(Error::invalid(
-                "pose",
-                "rotation quaternion is not unit length",
-            ));
+            return Err(Error::invalid("pose", "rotation quaternion is not unit length"));
         }
         Ok(())
     }
@@ -282,18 +205,12 @@ impl Pose {
     /// The inverse transform.
     pub fn inverse(&self) -> Pose {
         let r = self.rotation.conjugate();
-        Pose {
-            rotation: r,
-            translation: -(r * self.translation),
-        }
+        Pose { rotation: r, translation: -(r * self.translation) }
     }
 
     /// `self * other` (apply `other` first).
     pub fn compose(&self, other: &Pose) -> Pose {
-        Pose {
-            rotation: (self.rotation * other.rotation).normalize(),
-            translation: self.rotation * other.translation + self.translation,
-        }
+        Pose { rotation: (self.rotation * other.rotation).normalize(), translation: self.rotation * other.translation + self.translation }
     }
 
     /// `T * p`.
@@ -308,10 +225,7 @@ impl Pose {
 
     /// Interpolation at `s` in [0, 1]: linear in translation, slerp (shortest arc) in rotation.
     pub fn interpolate(&self, other: &Pose, s: f64) -> Pose {
-        Pose {
-            rotation: self.rotation.slerp(other.rotation, s).normalize(),
-            translation: self.translation.lerp(other.translation, s),
-        }
+        Pose { rotation: self.rotation.slerp(other.rotation, s).normalize(), translation: self.translation.lerp(other.translation, s) }
     }
 
     /// Distance between the two translations (camera centres for `T_wc`), metres.
@@ -356,22 +270,14 @@ pub struct GrayImage {
 impl GrayImage {
     /// Validated gray image (size matches the data, values finite in [0, 1]).
     pub fn new(width: u32, height: u32, data: Vec<f32>) -> Result<Self> {
-        let img = GrayImage {
-            width,
-            height,
-            data,
-        };
+        let img = GrayImage { width, height, data };
         img.validate()?;
         Ok(img)
     }
 
     /// An image of one value.
     pub fn filled(width: u32, height: u32, value: f32) -> Self {
-        GrayImage {
-            width,
-            height,
-            data: vec![value; width as usize * height as usize],
-        }
+        GrayImage { width, height, data: vec![value; width as usize * height as usize] }
     }
 
     /// Pixel at column `x`, row `y` (panics out of range, like slice indexing).
@@ -382,19 +288,10 @@ impl GrayImage {
     /// Checks size and values.
     pub fn validate(&self) -> Result<()> {
         check_len("gray image", self.width, self.height, self.data.len())?;
-        if let Some(i) = self
-            .data
-            .iter()
-            .position(|v| !(v.is_finite() && (0.0..=1.0).contains(v)))
-        {
+        if let Some(i) = self.data.iter().position(|v| !(v.is_finite() && (0.0..=1.0).contains(v))) {
             return Err(Error::invalid(
                 "gray image",
-                format!(
-                    "pixel ({}, {}) is {}; values must be finite in [0, 1]",
-                    i % self.width as usize,
-                    i / self.width as usize,
-                    self.data[i]
-                ),
+                format!("pixel ({}, {}) is {}; values must be finite in [0, 1]", i % self.width as usize, i / self.width as usize, self.data[i]),
             ));
         }
         Ok(())
@@ -417,22 +314,14 @@ pub struct DepthImage {
 impl DepthImage {
     /// Validated depth image (size matches the data, values finite and >= 0).
     pub fn new(width: u32, height: u32, data: Vec<f32>) -> Result<Self> {
-        let img = DepthImage {
-            width,
-            height,
-            data,
-        };
+        let img = DepthImage { width, height, data };
         img.validate()?;
         Ok(img)
     }
 
     /// An image of one value (0 = all invalid).
     pub fn filled(width: u32, height: u32, value: f32) -> Self {
-        DepthImage {
-            width,
-            height,
-            data: vec![value; width as usize * height as usize],
-        }
+        DepthImage { width, height, data: vec![value; width as usize * height as usize] }
     }
 
     /// Depth at column `x`, row `y` (panics out of range, like slice indexing).
@@ -465,17 +354,11 @@ impl DepthImage {
 
 fn check_len(what: &str, width: u32, height: u32, len: usize) -> Result<()> {
     if width == 0 || height == 0 {
-        return Err(Error::invalid(
-            what,
-            format!("size must be > 0, got {width}x{height}"),
-        ));
+        return Err(Error::invalid(what, format!("size must be > 0, got {width}x{height}")));
     }
     let expected = width as usize * height as usize;
     if len != expected {
-        return Err(Error::invalid(
-            what,
-            format!("{width}x{height} needs {expected} values, got {len}"),
-        ));
+        return Err(Error::invalid(what, format!("{width}x{height} needs {expected} values, got {len}")));
     }
     Ok(())
 }
@@ -502,11 +385,7 @@ impl Keyframe {
     /// mapped to the new pixel centres (`u' = (u + 0.5) s - 0.5`).
     pub fn resized(&self, width: u32, height: u32) -> Result<Keyframe> {
         let (sx, sy) = (width as f32 / self.gray.width as f32, height as f32 / self.gray.height as f32);
-        let observations = self
-            .observations
-            .iter()
-            .map(|o| Observation { u: (o.u + 0.5) * sx - 0.5, v: (o.v + 0.5) * sy - 0.5, ..*o })
-            .collect();
+        let observations = self.observations.iter().map(|o| Observation { u: (o.u + 0.5) * sx - 0.5, v: (o.v + 0.5) * sy - 0.5, ..*o }).collect();
         Ok(Keyframe {
             gray: super::resize::resize_gray_area(&self.gray, width, height)?,
             intrinsics: self.intrinsics.scaled_to(width, height)?,
@@ -518,17 +397,12 @@ impl Keyframe {
     /// Checks everything the GPU side relies on; the error names the keyframe and the fault.
     pub fn validate(&self) -> Result<()> {
         let ctx = |e: Error| match e {
-            Error::Invalid { input, problem } => {
-                Error::invalid(format!("keyframe {}: {input}", self.id), problem)
-            }
+            Error::Invalid { input, problem } => Error::invalid(format!("keyframe {}: {input}", self.id), problem),
             other => other,
         };
         let name = format!("keyframe {}", self.id);
         if !self.timestamp.is_finite() {
-            return Err(Error::invalid(
-                name,
-                format!("timestamp is {}", self.timestamp),
-            ));
+            return Err(Error::invalid(name, format!("timestamp is {}", self.timestamp)));
         }
         self.intrinsics.validate().map_err(ctx)?;
         self.pose.validate().map_err(ctx)?;
@@ -538,55 +412,31 @@ impl Keyframe {
                 name,
                 format!(
                     "gray image is {}x{} but the intrinsics are for {}x{}",
-                    self.gray.width,
-                    self.gray.height,
-                    self.intrinsics.width,
-                    self.intrinsics.height
+                    self.gray.width, self.gray.height, self.intrinsics.width, self.intrinsics.height
                 ),
             ));
         }
         for (i, o) in self.observations.iter().enumerate() {
-            let what = format!(
-                "keyframe {} observation {i} (landmark {})",
-                self.id, o.landmark_id
-            );
+            let what = format!("keyframe {} observation {i} (landmark {})", self.id, o.landmark_id);
             if !(o.u.is_finite() && o.v.is_finite()) {
-                return Err(Error::invalid(
-                    what,
-                    format!("pixel ({}, {}) is not finite", o.u, o.v),
-                ));
+                return Err(Error::invalid(what, format!("pixel ({}, {}) is not finite", o.u, o.v)));
             }
             if !self.intrinsics.contains(o.u as f64, o.v as f64) {
                 return Err(Error::invalid(
                     what,
-                    format!(
-                        "pixel ({}, {}) is outside the {}x{} image",
-                        o.u, o.v, self.intrinsics.width, self.intrinsics.height
-                    ),
+                    format!("pixel ({}, {}) is outside the {}x{} image", o.u, o.v, self.intrinsics.width, self.intrinsics.height),
                 ));
             }
             if !(o.depth_z.is_finite() && o.depth_z > 0.0) {
-                return Err(Error::invalid(
-                    what,
-                    format!("depth_z is {}; it must be finite and > 0", o.depth_z),
-                ));
+                return Err(Error::invalid(what, format!("depth_z is {}; it must be finite and > 0", o.depth_z)));
             }
             if !(o.reprojection_error_px.is_finite() && o.reprojection_error_px >= 0.0) {
-                return Err(Error::invalid(
-                    what,
-                    format!(
-                        "reprojection_error_px is {}; it must be finite and >= 0",
-                        o.reprojection_error_px
-                    ),
-                ));
+                return Err(Error::invalid(what, format!("reprojection_error_px is {}; it must be finite and >= 0", o.reprojection_error_px)));
             }
         }
         for (other, _) in &self.covisibility {
             if *other == self.id {
-                return Err(Error::invalid(
-                    name,
-                    "covisibility lists the keyframe itself",
-                ));
+                return Err(Error::invalid(name, "covisibility lists the keyframe itself"));
             }
         }
         Ok(())

@@ -145,10 +145,15 @@ impl MapperOptions {
             return Err(Error::invalid("mapper options", format!("stop tolerance {t} must be finite and >= 0")));
         }
         let gn = &self.gauss_newton;
-        if gn.photometric_uncertainty.is_some_and(|s| !(s.is_finite() && s > 0.0)) || !(gn.photometric_misregistration.is_finite() && gn.photometric_misregistration >= 0.0) {
+        if gn.photometric_uncertainty.is_some_and(|s| !(s.is_finite() && s > 0.0))
+            || !(gn.photometric_misregistration.is_finite() && gn.photometric_misregistration >= 0.0)
+        {
             return Err(Error::invalid(
                 "mapper options",
-                format!("photometric uncertainty {:?} must be finite and > 0, misregistration {} pixels finite and >= 0", gn.photometric_uncertainty, gn.photometric_misregistration),
+                format!(
+                    "photometric uncertainty {:?} must be finite and > 0, misregistration {} pixels finite and >= 0",
+                    gn.photometric_uncertainty, gn.photometric_misregistration
+                ),
             ));
         }
         if !(self.max_fusion_depth > 0.0 && self.mesh_min_weight >= 0.0) {

@@ -109,8 +109,7 @@ impl Worker {
     fn execute(&mut self, command: Command, shared: &Shared, events: &Sender<MapperEvent>) {
         match command {
             Command::Request(Request::Mesh(reply)) => {
-                let mesh = catch_unwind(AssertUnwindSafe(|| self.mesh()))
-                    .unwrap_or_else(|_| Err(Error::Gpu("mesh extraction panicked".into())));
+                let mesh = catch_unwind(AssertUnwindSafe(|| self.mesh())).unwrap_or_else(|_| Err(Error::Gpu("mesh extraction panicked".into())));
                 let _ = reply.send(mesh);
             }
             Command::Window(w) => {
@@ -134,14 +133,18 @@ impl Worker {
                 // device and the volume in any state: start over on a new device from the host's
                 // copies. If that fails too, every later window is refused with the reason.
                 let outcome = match outcome {
-                    Err(Error::Gpu(why)) if self.broken.is_none() => match self.rebuild().inspect(|n| log::warn!("codemapping mapper: GPU fault ({why}); device recreated, {n} keyframes re-fused")) {
-                        Ok(n) if self.snapshot.is_some() => Err(Error::Gpu(format!("{why}; the device was recreated, the volume restored from its snapshot and {n} keyframes re-fused"))),
-                        Ok(n) => Err(Error::Gpu(format!("{why}; the device was recreated and {n} keyframes re-fused"))),
-                        Err(e) => {
-                            self.broken = Some(e.to_string());
-                            Err(Error::Gpu(format!("{why}; recreating the device failed: {e}")))
+                    Err(Error::Gpu(why)) if self.broken.is_none() => {
+                        match self.rebuild().inspect(|n| log::warn!("codemapping mapper: GPU fault ({why}); device recreated, {n} keyframes re-fused")) {
+                            Ok(n) if self.snapshot.is_some() => {
+                                Err(Error::Gpu(format!("{why}; the device was recreated, the volume restored from its snapshot and {n} keyframes re-fused")))
+                            }
+                            Ok(n) => Err(Error::Gpu(format!("{why}; the device was recreated and {n} keyframes re-fused"))),
+                            Err(e) => {
+                                self.broken = Some(e.to_string());
+                                Err(Error::Gpu(format!("{why}; recreating the device failed: {e}")))
+                            }
                         }
-                    },
+                    }
                     other => other,
                 };
                 match outcome {
@@ -191,7 +194,8 @@ impl Worker {
     /// A new keyframe: held at the network resolution, predicted, fused at code 0.
     fn add_keyframe(&mut self, kf: &Keyframe, window: &[u64], shared: &Shared, events: &Sender<MapperEvent>) -> Result<()> {
         let input = self.net.input_shape();
-        let record = Record { keyframe: kf.resized(input.w, input.h)?, fused: None, in_snapshot: None, last_window: self.windows_started, revision: 0, code: None };
+        let record =
+            Record { keyframe: kf.resized(input.w, input.h)?, fused: None, in_snapshot: None, last_window: self.windows_started, revision: 0, code: None };
         self.records.insert(kf.id, record);
         self.ensure_on_gpu(kf.id, window, shared)?;
         let map = self.decode(&[kf.id])?.pop().expect("one map");
@@ -254,7 +258,16 @@ impl Worker {
             let k = &self.on_gpu[id];
             let depth = k.record_depth(&self.ctx, &mut rec, a)?;
             let fusion = DepthWeights::empty(&self.ctx, &depth);
-            record_depth_weights(&self.ctx, &mut rec, &depth, &k.prediction.log_b[0], a, self.options.max_fusion_depth, self.options.uncertainty_weight, &fusion)?;
+            record_depth_weights(
+                &self.ctx,
+                &mut rec,
+                &depth,
+                &k.prediction.log_b[0],
+                a,
+                self.options.max_fusion_depth,
+                self.options.uncertainty_weight,
+                &fusion,
+            )?;
             maps.push((depth, fusion, k.code.clone()));
         }
         rec.try_submit()?;

@@ -12,9 +12,24 @@ use super::layers::{Activation, Upsample};
 /// One operation of the graph.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Op {
-    Conv2d { out_channels: u32, kernel: u32, stride: u32, act: Activation, weight: String, bias: Option<String> },
-    Linear { out_features: u32, weight: String, bias: Option<String> },
-    Reshape { c: u32, h: u32, w: u32 },
+    Conv2d {
+        out_channels: u32,
+        kernel: u32,
+        stride: u32,
+        act: Activation,
+        weight: String,
+        bias: Option<String>,
+    },
+    Linear {
+        out_features: u32,
+        weight: String,
+        bias: Option<String>,
+    },
+    Reshape {
+        c: u32,
+        h: u32,
+        w: u32,
+    },
     Upsample2x(Upsample),
     Concat,
     Mul,
@@ -156,9 +171,10 @@ impl Architecture {
                 } else if *s == code_name {
                     Source::Code
                 } else {
-                    let i = nodes.iter().position(|n| n.name == *s).ok_or_else(|| {
-                        err(&ctx, format!("input '{s}' is not an earlier node (nodes must be in execution order)"))
-                    })?;
+                    let i = nodes
+                        .iter()
+                        .position(|n| n.name == *s)
+                        .ok_or_else(|| err(&ctx, format!("input '{s}' is not an earlier node (nodes must be in execution order)")))?;
                     Source::Node(i)
                 };
                 inputs.push(src);
@@ -289,7 +305,10 @@ impl Architecture {
                     Op::Linear { .. } | Op::Reshape { .. } | Op::Upsample2x(_) | Op::Concat => true,
                 };
                 if !affine {
-                    return Err(err(&ctx, "depends on the code but is not affine in it (activation, product of two code-dependent tensors, or a code-dependent basis)"));
+                    return Err(err(
+                        &ctx,
+                        "depends on the code but is not affine in it (activation, product of two code-dependent tensors, or a code-dependent basis)",
+                    ));
                 }
             }
             nodes.push(Node { name, op, inputs, shape, code_dependent });

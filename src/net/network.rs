@@ -10,8 +10,8 @@ use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
-    record_code_basis, record_conv2d, record_eltwise, record_gated_head_jvp, record_linear, record_upsample2x, Activation,
-    ConvWeights, Eltwise, LinearWeights, Upsample,
+    record_code_basis, record_conv2d, record_eltwise, record_gated_head_jvp, record_linear, record_upsample2x, Activation, ConvWeights, Eltwise, LinearWeights,
+    Upsample,
 };
 use super::weights::Weights;
 
@@ -113,11 +113,7 @@ impl Network {
                         None => None,
                     };
                     let p = Params::Linear(LinearWeights::upload(ctx, &w.data, b, o, i)?);
-                    let t = if node.code_dependent {
-                        Params::Linear(LinearWeights::upload(ctx, &w.data, None, o, i)?)
-                    } else {
-                        Params::None
-                    };
+                    let t = if node.code_dependent { Params::Linear(LinearWeights::upload(ctx, &w.data, None, o, i)?) } else { Params::None };
                     (p, t)
                 }
                 _ => (Params::None, Params::None),
@@ -231,12 +227,7 @@ impl Network {
         let code = code.reshaped(Shape::new(1, self.arch.code_size, 1, 1))?;
         let mut values: Vec<Tensor> = Vec::with_capacity(self.arch.nodes.len());
         // Concat buffers exist before their producers run.
-        let mut concat_buffers: Vec<Option<Tensor>> = self
-            .arch
-            .nodes
-            .iter()
-            .map(|n| (n.op == Op::Concat).then(|| Tensor::empty(ctx, n.shape)))
-            .collect();
+        let mut concat_buffers: Vec<Option<Tensor>> = self.arch.nodes.iter().map(|n| (n.op == Op::Concat).then(|| Tensor::empty(ctx, n.shape))).collect();
         for (i, node) in self.arch.nodes.iter().enumerate() {
             let src = |s: Source| -> Tensor {
                 match s {

@@ -50,15 +50,12 @@ impl Weights {
 
     /// Parses a weights file held in memory; `name` is used in error messages.
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Weights> {
-        let (_, header) = SafeTensors::read_metadata(bytes)
-            .map_err(|e| Error::weights(name, format!("not a valid safetensors file (truncated or corrupt?): {e}")))?;
+        let (_, header) =
+            SafeTensors::read_metadata(bytes).map_err(|e| Error::weights(name, format!("not a valid safetensors file (truncated or corrupt?): {e}")))?;
         let metadata = header.metadata().clone().unwrap_or_default();
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| Error::weights(name, format!("not a valid safetensors file (truncated or corrupt?): {e}")))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| Error::weights(name, format!("not a valid safetensors file (truncated or corrupt?): {e}")))?;
 
-        let meta = |key: &str| -> Result<&String> {
-            metadata.get(key).ok_or_else(|| Error::weights(name, format!("metadata key '{key}' is missing")))
-        };
+        let meta = |key: &str| -> Result<&String> { metadata.get(key).ok_or_else(|| Error::weights(name, format!("metadata key '{key}' is missing"))) };
         let version = meta("codemapping.version")?;
         if version != FORMAT_VERSION {
             return Err(Error::weights(name, format!("codemapping.version is '{version}', this runtime reads '{FORMAT_VERSION}'")));
@@ -77,8 +74,9 @@ impl Weights {
         };
         let input_fill = match metadata.get("input_fill") {
             None => InputFill::Linear,
-            Some(v) => InputFill::parse(v.trim())
-                .ok_or_else(|| Error::weights(name, format!("metadata 'input_fill' = '{v}' is not 'linear' or 'edge_aware'")))?,
+            Some(v) => {
+                InputFill::parse(v.trim()).ok_or_else(|| Error::weights(name, format!("metadata 'input_fill' = '{v}' is not 'linear' or 'edge_aware'")))?
+            }
         };
         let code_size = number("code_size")? as u32;
         let input_width = number("input_width")? as u32;

@@ -70,7 +70,8 @@ pub fn record_brightness_fit(
     let (sw, sh) = sample_grid(h, w, step);
     let f = |v: f32| format!("{v:?}f");
     let (min_weight, prior, lo, hi) = (f(BRIGHTNESS_MIN_WEIGHT), f(BRIGHTNESS_PRIOR), f(BRIGHTNESS_ALPHA_RANGE.0), f(BRIGHTNESS_ALPHA_RANGE.1));
-    let typed = [("MIN_WEIGHT", "f32", min_weight.as_str()), ("PRIOR", "f32", prior.as_str()), ("ALPHA_MIN", "f32", lo.as_str()), ("ALPHA_MAX", "f32", hi.as_str())];
+    let typed =
+        [("MIN_WEIGHT", "f32", min_weight.as_str()), ("PRIOR", "f32", prior.as_str()), ("ALPHA_MIN", "f32", lo.as_str()), ("ALPHA_MAX", "f32", hi.as_str())];
     let values = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh), ("PASSES", BRIGHTNESS_PASSES)];
     let constants = Constants { values: &values, typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true, energy: false };
@@ -84,7 +85,17 @@ pub fn record_brightness_fit(
 
 /// Plain-Rust reference of [`record_brightness_fit`] (f64): `[alpha, beta]`.
 #[allow(clippy::too_many_arguments)]
-pub fn brightness_fit_ref(img_i: &[f32], img_j: &[f32], p0: &[f32], jac_i: &[f32], code_i: &[f32], pair: &PairParams, h: usize, w: usize, step: usize) -> [f32; 2] {
+pub fn brightness_fit_ref(
+    img_i: &[f32],
+    img_j: &[f32],
+    p0: &[f32],
+    jac_i: &[f32],
+    code_i: &[f32],
+    pair: &PairParams,
+    h: usize,
+    w: usize,
+    step: usize,
+) -> [f32; 2] {
     let step = brightness_fit_step(step as u32, h as u32, w as u32) as usize;
     // (x, y) = (I_j at the warp, I_i) of every valid sample.
     let samples: Vec<(f64, f64)> = warped_grid_ref(p0, jac_i, code_i, pair, h, w, step)

@@ -11,15 +11,7 @@ const SRC: &str = include_str!("../../wgsl/optim/decode.wgsl");
 
 /// Records `depth = a / (p0 + J code) - a` (0 where the proximity leaves (0, 1]): `p0`, `depth`
 /// `[1, 1, H, W]`, `jacobian` `[NC, 1, H, W]`, `code` NC values.
-pub fn record_decode_depth(
-    ctx: &GpuContext,
-    rec: &mut Recorder,
-    p0: &Tensor,
-    jacobian: &Tensor,
-    code: &Tensor,
-    avg_depth: f32,
-    depth: &Tensor,
-) -> Result<()> {
+pub fn record_decode_depth(ctx: &GpuContext, rec: &mut Recorder, p0: &Tensor, jacobian: &Tensor, code: &Tensor, avg_depth: f32, depth: &Tensor) -> Result<()> {
     let s = p0.shape;
     let nc = jacobian.shape.n;
     let ok = s.n == 1

@@ -20,11 +20,11 @@ use crate::{Error, Result};
 
 use super::brightness::record_brightness_fit;
 use super::geometric::{record_geometric, GeometricInputs, GeometricUncertainty};
-use super::points::record_points;
 use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
 use super::photometric::{record_photometric_merged, Energies, MergeStage, Uncertainty};
-use super::warp::{check_grid_step, sample_grid, PairParams};
+use super::points::record_points;
 use super::reprojection::record_reprojection;
+use super::warp::{check_grid_step, sample_grid, PairParams};
 use super::FactorOutputs;
 
 const ACCUMULATE_SRC: &str = include_str!("../../wgsl/optim/accumulate.wgsl");
@@ -272,12 +272,20 @@ pub fn step_decision_ref(state: &mut [f32], accepted: &mut [f32], total: &[f32],
 }
 
 /// The step-control kernel `entry` for `k` window unknowns of `kb` per keyframe.
-fn step_control_kernel(ctx: &GpuContext, entry: &str, k: u32, kb: u32, lambda0: f32, stop_tolerance: Option<f32>) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
+fn step_control_kernel(
+    ctx: &GpuContext,
+    entry: &str,
+    k: u32,
+    kb: u32,
+    lambda0: f32,
+    stop_tolerance: Option<f32>,
+) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
     if let Some(t) = stop_tolerance.filter(|t| !(t.is_finite() && *t >= 0.0)) {
         return Err(Error::invalid("stop tolerance", format!("{t} must be finite and >= 0")));
     }
     let (l, t) = (format!("{lambda0:?}f"), format!("{:?}f", stop_tolerance.unwrap_or(-1.0)));
-    let constants = Constants { values: &[("K", k), ("KB", kb), ("STOP_AFTER_UNDONE", STOP_AFTER_UNDONE)], typed: &[("LAMBDA0", "f32", &l), ("TOL", "f32", &t)] };
+    let constants =
+        Constants { values: &[("K", k), ("KB", kb), ("STOP_AFTER_UNDONE", STOP_AFTER_UNDONE)], typed: &[("LAMBDA0", "f32", &l), ("TOL", "f32", &t)] };
     ctx.specialised_kernel("step_control", entry, constants, || STEP_CONTROL_SRC.to_string())
 }
 
@@ -337,10 +345,7 @@ pub fn record_gauss_newton(
     // Per-pair constants and buffers: built once, reused by every iteration.
     let params_for = |p: &WindowPair, delta: f32, weight: f32| -> Result<Tensor> {
         let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
-        PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, delta)?
-            .with_weight(weight)?
-            .at_level(options.level)
-            .upload(ctx)
+        PairParams::new(&a.pose, &b.pose, &a.intrinsics, options.avg_depth, delta)?.with_weight(weight)?.at_level(options.level).upload(ctx)
     };
     // Before the grids are sized: a spacing beyond the level would underflow them.
     check_grid_step("photometric factor step", options.photometric_step, h, w)?;
@@ -351,13 +356,10 @@ pub fn record_gauss_newton(
     let (psw, psh) = sample_grid(h, w, options.photometric_step);
     // Merged per keyframe: the rows hold the 4 per-sample planes D, W, G, C, not Jacobian rows.
     let photometric = FactorBuffers::with_row_width(ctx, psw * psh, 4, nc, rows_per_partial);
-    let photometric_params: Vec<Tensor> =
-        pairs.iter().map(|p| params_for(p, options.huber_delta, options.photometric_weight)).collect::<Result<_>>()?;
+    let photometric_params: Vec<Tensor> = pairs.iter().map(|p| params_for(p, options.huber_delta, options.photometric_weight)).collect::<Result<_>>()?;
     // Each keyframe's photometric pairs, in pair order: summed per sample, reduced once.
-    let photometric_groups: Vec<(usize, Vec<usize>)> = (0..keyframes.len())
-        .map(|i| (i, (0..pairs.len()).filter(|&p| pairs[p].i == i).collect::<Vec<_>>()))
-        .filter(|(_, ps)| !ps.is_empty())
-        .collect();
+    let photometric_groups: Vec<(usize, Vec<usize>)> =
+        (0..keyframes.len()).map(|i| (i, (0..pairs.len()).filter(|&p| pairs[p].i == i).collect::<Vec<_>>())).filter(|(_, ps)| !ps.is_empty()).collect();
     // Each keyframe's uncertainty term, the same in every pass (misregistration in this level's pixels).
     let uncertainties: Vec<Option<Uncertainty>> = keyframes
         .iter()
@@ -371,14 +373,10 @@ pub fn record_gauss_newton(
     let geometric = match options.geometric_step {
         Some(step) => {
             let (sw, sh) = sample_grid(h, w, step);
-            let params: Vec<Tensor> =
-                pairs.iter().map(|p| params_for(p, options.geometric_huber, options.geometric_weight)).collect::<Result<_>>()?;
+            let params: Vec<Tensor> = pairs.iter().map(|p| params_for(p, options.geometric_huber, options.geometric_weight)).collect::<Result<_>>()?;
             // DSO's rule: per pair, each sample's energy at the accepted codes and at the current ones.
-            let energies: Vec<(Tensor, Tensor)> = if options.keep_out_of_bounds_energy {
-                pairs.iter().map(|_| energy_buffers(ctx, rec, sw * sh)).collect::<Result<_>>()?
-            } else {
-                Vec::new()
-            };
+            let energies: Vec<(Tensor, Tensor)> =
+                if options.keep_out_of_bounds_energy { pairs.iter().map(|_| energy_buffers(ctx, rec, sw * sh)).collect::<Result<_>>()? } else { Vec::new() };
             // Each pair's uncertainty term, the same in every pass.
             let uncertainties: Vec<Option<GeometricUncertainty>> = pairs
                 .iter()
@@ -439,11 +437,8 @@ pub fn record_gauss_newton(
     let summary = Tensor::empty(ctx, Shape::new(1, 1, 1, SUMMARY_LEN));
     record_fill(ctx, rec, &summary, 0.0)?;
     // DSO's rule: per pair, each sample's energy at the accepted codes and at the current ones.
-    let energies: Vec<(Tensor, Tensor)> = if options.keep_out_of_bounds_energy {
-        pairs.iter().map(|_| energy_buffers(ctx, rec, psw * psh)).collect::<Result<_>>()?
-    } else {
-        Vec::new()
-    };
+    let energies: Vec<(Tensor, Tensor)> =
+        if options.keep_out_of_bounds_energy { pairs.iter().map(|_| energy_buffers(ctx, rec, psw * psh)).collect::<Result<_>>()? } else { Vec::new() };
     // Each photometric pair's brightness, fitted once at the codes given: held for the level, so
     // that every system's cost is the same function of the codes.
     let brightness: Vec<Tensor> = if options.photometric_brightness {
@@ -483,7 +478,22 @@ pub fn record_gauss_newton(
                 let (step, params) = (options.photometric_step, &photometric_params[p]);
                 let energy = energies.get(p).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
                 let bright = brightness.get(p);
-                record_photometric_merged(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, step, stage, energy, uncertainties[*i], bright, &photometric.outputs())?;
+                record_photometric_merged(
+                    ctx,
+                    rec,
+                    a.image,
+                    b.image,
+                    a.prox0,
+                    a.jacobian,
+                    a.code,
+                    params,
+                    step,
+                    stage,
+                    energy,
+                    uncertainties[*i],
+                    bright,
+                    &photometric.outputs(),
+                )?;
             }
             let f = &photometric;
             record_normal_equations_gram(ctx, rec, a.jacobian, &f.res, &f.wts, &f.rows, options.photometric_step, rows_per_partial, &f.block)?;

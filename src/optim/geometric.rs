@@ -6,8 +6,8 @@
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::Result;
 
-pub use super::warp::{check_grid_step, sample_grid};
 use super::warp::{assemble, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
+pub use super::warp::{check_grid_step, sample_grid};
 use super::{check_factor_shapes, check_uncertainty, Energies, EnergyBindings, EnergyRef, FactorOutputs};
 
 const GEOMETRIC_SRC: &str = include_str!("../../wgsl/optim/geometric.wgsl");
@@ -137,9 +137,7 @@ pub fn geometric_kept_ref(
     let (sw, sh) = (sw as usize, sh as usize);
     let (mut rows, mut res, mut wts) = (vec![0.0f32; sw * sh * 2 * nc], vec![0.0f32; sw * sh], vec![0.0f32; sw * sh]);
     let a = pair.avg_depth as f64;
-    let prox = |p0: &[f32], jac: &[f32], code: &[f32], pix: usize| {
-        p0[pix] as f64 + (0..nc).map(|k| jac[k * hw + pix] as f64 * code[k] as f64).sum::<f64>()
-    };
+    let prox = |p0: &[f32], jac: &[f32], code: &[f32], pix: usize| p0[pix] as f64 + (0..nc).map(|k| jac[k * hw + pix] as f64 * code[k] as f64).sum::<f64>();
     let samples = warped_grid_ref(p0_i, jac_i, code_i, pair, h, w, step);
     let mut trial = vec![0.0f32; if matches!(energy, EnergyRef::Off) { 0 } else { samples.len() }];
     for (s, sample) in samples.into_iter().enumerate() {
@@ -174,8 +172,8 @@ pub fn geometric_kept_ref(
         for k in 0..nc {
             rows[s * 2 * nc + k] = (si * jac_i[k * hw + pix] as f64) as f32;
             let b = k * hw + i00;
-            let jj = (jac_j[b] as f64 * (1.0 - fu) + jac_j[b + 1] as f64 * fu) * (1.0 - fv)
-                + (jac_j[b + w] as f64 * (1.0 - fu) + jac_j[b + w + 1] as f64 * fu) * fv;
+            let jj =
+                (jac_j[b] as f64 * (1.0 - fu) + jac_j[b + 1] as f64 * fu) * (1.0 - fv) + (jac_j[b + w] as f64 * (1.0 - fu) + jac_j[b + w + 1] as f64 * fu) * fv;
             rows[s * 2 * nc + nc + k] = -jj as f32;
         }
         res[s] = r as f32;

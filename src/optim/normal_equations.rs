@@ -117,10 +117,7 @@ pub fn record_normal_equations(
         return Err(Error::invalid("normal equations", "no residuals"));
     }
     if jac.shape.numel() != (m * k) as usize || wts.shape.numel() != m as usize {
-        return Err(Error::invalid(
-            "normal equations",
-            format!("jacobian {} / weights {} do not match {m} residuals x {k} unknowns", jac.shape, wts.shape),
-        ));
+        return Err(Error::invalid("normal equations", format!("jacobian {} / weights {} do not match {m} residuals x {k} unknowns", jac.shape, wts.shape)));
     }
     let key = format!("normal_equations_m{m}_k{k}_r{rows_per_partial}");
     record_reduction(ctx, rec, &key, m, k, rows_per_partial, None, &[jac, res, wts, out])
@@ -130,7 +127,16 @@ pub fn record_normal_equations(
 /// then records its partial sums and, when there is more than one partial, their pairwise sum:
 /// both flavours of the normal equations.
 #[allow(clippy::too_many_arguments)]
-fn record_reduction(ctx: &GpuContext, rec: &mut Recorder, key: &str, m: u32, k: u32, rows_per_partial: u32, gram: Option<GramGrid>, buffers: &[&Tensor]) -> Result<()> {
+fn record_reduction(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    key: &str,
+    m: u32,
+    k: u32,
+    rows_per_partial: u32,
+    gram: Option<GramGrid>,
+    buffers: &[&Tensor],
+) -> Result<()> {
     if rows_per_partial == 0 {
         return Err(Error::invalid("normal equations", "rows per partial sum must be > 0"));
     }
@@ -174,7 +180,10 @@ pub fn record_normal_equations_gram(
     let (sw, sh) = super::warp::sample_grid(h, w, step);
     let m = sw * sh;
     if res.shape.numel() != m as usize || wts.shape.numel() != m as usize || extra.shape.numel() < m as usize {
-        return Err(Error::invalid("normal equations", format!("residuals {} / weights {} / cost addends {} for {m} samples", res.shape, wts.shape, extra.shape)));
+        return Err(Error::invalid(
+            "normal equations",
+            format!("residuals {} / weights {} / cost addends {} for {m} samples", res.shape, wts.shape, extra.shape),
+        ));
     }
     let grid = GramGrid { level_w: w, plane: h * w, step, sw };
     let key = format!("normal_equations_gram_m{m}_k{k}_r{rows_per_partial}_{w}x{h}_s{step}");
@@ -184,7 +193,16 @@ pub fn record_normal_equations_gram(
 /// Plain-Rust reference of [`record_normal_equations_gram`] (f64): `(H row-major, g, cost)` for
 /// `basis` `[k, h, w]` and per-sample `res`, `wts`, `extra` on the grid of spacing `step`.
 #[allow(clippy::too_many_arguments)]
-pub fn normal_equations_gram_ref(basis: &[f32], res: &[f32], wts: &[f32], extra: &[f32], k: usize, h: usize, w: usize, step: usize) -> (Vec<f64>, Vec<f64>, f64) {
+pub fn normal_equations_gram_ref(
+    basis: &[f32],
+    res: &[f32],
+    wts: &[f32],
+    extra: &[f32],
+    k: usize,
+    h: usize,
+    w: usize,
+    step: usize,
+) -> (Vec<f64>, Vec<f64>, f64) {
     let (sw, _) = super::warp::sample_grid(h as u32, w as u32, step as u32);
     let rows: Vec<f32> = (0..res.len())
         .flat_map(|r| {

@@ -7,8 +7,8 @@ use crate::{Error, Result};
 
 pub use super::warp::PairParams;
 use super::warp::{assemble, bilinear_ref, check_grid_step, robust_weight_ref, sample_grid, warped_grid_ref, Snippets, WarpedSample};
-pub use super::{Energies, EnergyRef};
 use super::{check_factor_shapes, check_uncertainty, EnergyBindings, FactorOutputs};
+pub use super::{Energies, EnergyRef};
 
 const SOBEL_SRC: &str = include_str!("../../wgsl/optim/sobel.wgsl");
 const PHOTOMETRIC_SRC: &str = include_str!("../../wgsl/optim/photometric.wgsl");
@@ -40,7 +40,6 @@ pub fn image_level_ref(gray: &[f32], h: usize, w: usize) -> Vec<f32> {
     }
     out
 }
-
 
 /// Records the photometric factor of keyframe i against j at one level: `img_i`, `img_j`
 /// `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i` `NC` values,
@@ -148,11 +147,7 @@ fn record_photometric_as(
         Some(_) => check_factor_shapes(
             "photometric",
             &expected,
-            &[
-                ("rows", out.rows.shape.numel() >= 4 * samples),
-                ("residuals", out.res.shape.numel() == samples),
-                ("weights", out.wts.shape.numel() == samples),
-            ],
+            &[("rows", out.rows.shape.numel() >= 4 * samples), ("residuals", out.res.shape.numel() == samples), ("weights", out.wts.shape.numel() == samples)],
         )?,
     }
     if h < 2 || w < 2 {
@@ -207,7 +202,11 @@ fn record_photometric_as(
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true, energy: true };
     let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
-    rec.dispatch(&kernel, &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t], [sw.div_ceil(16), sh.div_ceil(16), 1])
+    rec.dispatch(
+        &kernel,
+        &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t],
+        [sw.div_ceil(16), sh.div_ceil(16), 1],
+    )
 }
 
 /// The shape checks of a photometric pair's inputs at one level (img_i, img_j, p0, jac_i, code_i,

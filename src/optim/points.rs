@@ -43,18 +43,23 @@ pub fn upload_keypoints(ctx: &GpuContext, keypoints: &[[f32; 2]]) -> Result<Opti
 /// Records the point factor: `jac_i` `[NC, 1, H, W]`, `code_i`, `keypoints` from
 /// [`upload_keypoints`] and `params` from [`PairParams::upload`] (the factor's Huber threshold,
 /// weight and level scale; its pose is unused).
-pub fn record_points(ctx: &GpuContext, rec: &mut Recorder, jac_i: &Tensor, code_i: &Tensor, keypoints: &Tensor, params: &Tensor, out: &FactorOutputs) -> Result<()> {
+pub fn record_points(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    jac_i: &Tensor,
+    code_i: &Tensor,
+    keypoints: &Tensor,
+    params: &Tensor,
+    out: &FactorOutputs,
+) -> Result<()> {
     let (h, w) = (jac_i.shape.h, jac_i.shape.w);
     let nc = jac_i.shape.n;
     if keypoints.shape.numel() % 2 != 0 || keypoints.shape.numel() == 0 {
         return Err(Error::invalid("factor keypoints", format!("{} values: 2 per keypoint expected", keypoints.shape.numel())));
     }
     let np = (keypoints.shape.numel() / 2) as u32;
-    let checks = [
-        ("jacobian", jac_i.shape.c == 1 && jac_i.is_contiguous()),
-        ("code", code_i.shape.numel() == nc as usize),
-        ("parameters", params.shape.numel() == 20),
-    ];
+    let checks =
+        [("jacobian", jac_i.shape.c == 1 && jac_i.is_contiguous()), ("code", code_i.shape.numel() == nc as usize), ("parameters", params.shape.numel() == 20)];
     let expected = format!("{np} keypoints on a {w}x{h} level, {nc} code values");
     check_factor_shapes("point", &expected, &checks)?;
     check_factor_shapes("point", &expected, &out.shape_checks(np as usize, nc as usize))?;

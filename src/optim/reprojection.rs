@@ -47,7 +47,6 @@ pub fn upload_matches(ctx: &GpuContext, matches: &[[f32; 4]]) -> Result<Tensor> 
     Tensor::upload(ctx, Shape::new(1, 1, 1, flat.len() as u32), &flat)
 }
 
-
 /// Records the reprojection factor: `p0_i` `[1, 1, H, W]`, `jac_i` `[NC, 1, H, W]`, `code_i`,
 /// `matches` from [`upload_matches`], `pair` from [`PairParams::upload`] (with the level scale).
 #[allow(clippy::too_many_arguments)]
@@ -68,11 +67,8 @@ pub fn record_reprojection(
     }
     let nm = (matches.shape.numel() / 4) as u32;
     let n = 2 * nm as usize;
-    let checks = [
-        ("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)),
-        ("code", code_i.shape.numel() == nc as usize),
-        ("pair parameters", pair.shape.numel() == 20),
-    ];
+    let checks =
+        [("jacobian", jac_i.shape == Shape::new(nc, 1, h, w)), ("code", code_i.shape.numel() == nc as usize), ("pair parameters", pair.shape.numel() == 20)];
     let expected = format!("{nm} matches on a {w}x{h} level, {nc} code values");
     check_factor_shapes("reprojection", &expected, &checks)?;
     check_factor_shapes("reprojection", &expected, &out.shape_checks(n, nc as usize))?;

@@ -139,7 +139,11 @@ fn record_input(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyfra
 /// The landmark matches of keyframes `i` and `j`, uploaded (None where they share none).
 pub fn upload_matches_of(ctx: &GpuContext, i: &Keyframe, j: &Keyframe) -> Result<Option<Tensor>> {
     let m = matches_by_landmark(&i.observations, &j.observations);
-    if m.is_empty() { Ok(None) } else { upload_matches(ctx, &m).map(Some) }
+    if m.is_empty() {
+        Ok(None)
+    } else {
+        upload_matches(ctx, &m).map(Some)
+    }
 }
 
 /// [`upload_matches_of`] for each pair of `keyframes`.

@@ -17,8 +17,8 @@ use glam::{DMat4, DVec3, Vec3};
 use crate::data::dataset::write_camera_file;
 use crate::data::image_io::{save_depth_png, save_gray_png};
 use crate::data::provenance::write_provenance;
-use crate::data::seven_scenes::write_pose_file;
 use crate::data::rng::Rng;
+use crate::data::seven_scenes::write_pose_file;
 use crate::gpu::GpuContext;
 use crate::keyframe::{DepthImage, GrayImage, Intrinsics, Pose};
 use crate::{Error, Result};
@@ -56,7 +56,17 @@ pub struct SynthOptions {
 
 impl Default for SynthOptions {
     fn default() -> Self {
-        SynthOptions { scenes: 10, frames_per_scene: 20, seed: 0, width: 320, height: 240, texture_folders: Vec::new(), kinect: false, steady_camera: false, overwrite: false }
+        SynthOptions {
+            scenes: 10,
+            frames_per_scene: 20,
+            seed: 0,
+            width: 320,
+            height: 240,
+            texture_folders: Vec::new(),
+            kinect: false,
+            steady_camera: false,
+            overwrite: false,
+        }
     }
 }
 
@@ -300,7 +310,10 @@ pub fn write_contact_sheet(out: &Path, scenes: u32, columns: u32, rows: u32, pat
     for c in 0..cells {
         let dir = scene_folder(out, c);
         // Middle frame of the scene: the first often faces a wall.
-        let frames = std::fs::read_dir(&dir).map_err(|e| Error::io(&dir, e))?.filter(|e| e.as_ref().is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".gray.png"))).count();
+        let frames = std::fs::read_dir(&dir)
+            .map_err(|e| Error::io(&dir, e))?
+            .filter(|e| e.as_ref().is_ok_and(|e| e.file_name().to_string_lossy().ends_with(".gray.png")))
+            .count();
         let stem = dir.join(format!("frame-{:06}", frames / 2));
         let gray = load_gray(&stem.with_extension("gray.png"))?;
         let depth = load_depth(&stem.with_extension("depth.png"), DEPTH_SCALE)?;

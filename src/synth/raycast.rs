@@ -86,7 +86,17 @@ const EPS: f32 = 1e-4;
 const FAR: f32 = 1e30;
 
 fn safe_dir(d: Vec3) -> Vec3 {
-    let fix = |v: f32| if v.abs() < 1e-12 { if v >= 0.0 { 1e-12 } else { -1e-12 } } else { v };
+    let fix = |v: f32| {
+        if v.abs() < 1e-12 {
+            if v >= 0.0 {
+                1e-12
+            } else {
+                -1e-12
+            }
+        } else {
+            v
+        }
+    };
     Vec3::new(fix(d.x), fix(d.y), fix(d.z))
 }
 
@@ -201,9 +211,11 @@ pub fn nearest_hit(scene: &Scene, o: Vec3, d: Vec3) -> Option<(f32, usize, Vec3,
 }
 
 fn occluded(scene: &Scene, o: Vec3, d: Vec3) -> bool {
-    scene.primitives.iter().filter(|p| p.kind != PrimitiveKind::Room).any(|p| {
-        intersect(p.kind, p.half_extents, p.to_local(o - p.centre), p.to_local(d)).is_some_and(|(t, _)| t < 1.0)
-    })
+    scene
+        .primitives
+        .iter()
+        .filter(|p| p.kind != PrimitiveKind::Room)
+        .any(|p| intersect(p.kind, p.half_extents, p.to_local(o - p.centre), p.to_local(d)).is_some_and(|(t, _)| t < 1.0))
 }
 
 fn surface_uv(kind: PrimitiveKind, p: Vec3, n: Vec3, h: Vec3) -> (f32, f32) {

@@ -293,7 +293,8 @@ impl Builder<'_> {
     fn column(&mut self) {
         let room_h = 2.0 * self.half.y;
         let (radius, hh) = if self.rng.below(3) == 0 {
-            (uniform(self.rng, 0.01, 0.04), uniform(self.rng, 0.4, room_h * 0.5)) // a pole: thin structure
+            (uniform(self.rng, 0.01, 0.04), uniform(self.rng, 0.4, room_h * 0.5))
+        // a pole: thin structure
         } else {
             (uniform(self.rng, 0.05, 0.4), uniform(self.rng, 0.05, 0.75))
         };

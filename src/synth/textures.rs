@@ -88,7 +88,11 @@ pub fn procedural_texture(rng: &mut Rng, size: u32) -> Vec<f32> {
                     let (x, y) = ((i as u32 % size) as f32 / size as f32 * tiles as f32, (i as u32 / size) as f32 / size as f32 * tiles as f32);
                     let edge = x.fract().min(1.0 - x.fract()).min(y.fract()).min(1.0 - y.fract());
                     let shade = shades[(y as u32 * tiles + x as u32) as usize];
-                    if edge < grout { 0.15 } else { shade + 0.05 * noise[i] }
+                    if edge < grout {
+                        0.15
+                    } else {
+                        shade + 0.05 * noise[i]
+                    }
                 })
                 .collect()
         }
@@ -169,7 +173,11 @@ fn crop(rng: &mut Rng, img: &GrayImage, size: u32) -> Vec<f32> {
         for x in 0..size {
             let fold = |c: u32| {
                 let c2 = 2 * c;
-                if c2 < size { c2 } else { 2 * size - 1 - c2 }
+                if c2 < size {
+                    c2
+                } else {
+                    2 * size - 1 - c2
+                }
             };
             let (sx, sy) = (fold(x) * side / size, fold(y) * side / size);
             t[(y * size + x) as usize] = img.get(x0 + sx.min(side - 1), y0 + sy.min(side - 1));

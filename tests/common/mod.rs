@@ -22,9 +22,10 @@ impl Rng {
     }
     /// A seed that differs per run, printed so that a failure can be replayed.
     pub fn fresh(test: &str) -> Self {
-        let seed = std::env::var("CODEMAPPING_TEST_SEED").ok().and_then(|s| s.parse().ok()).unwrap_or_else(|| {
-            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64
-        });
+        let seed = std::env::var("CODEMAPPING_TEST_SEED")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64);
         eprintln!("{test}: CODEMAPPING_TEST_SEED={seed}");
         Rng(seed)
     }

@@ -132,13 +132,7 @@ impl ShardOptions {
             return bad("points", "the maximum must be >= 1, got 0".into());
         }
         if self.points_min > self.points_max {
-            return bad(
-                "points",
-                format!(
-                    "minimum {} is larger than the maximum {}",
-                    self.points_min, self.points_max
-                ),
-            );
+            return bad("points", format!("minimum {} is larger than the maximum {}", self.points_min, self.points_max));
         }
         if self.stride == 0 {
             return bad("stride", "must be >= 1, got 0".into());
@@ -146,19 +140,13 @@ impl ShardOptions {
         if self.frames == Some(0) {
             return bad("frames", "must be >= 1, got 0".into());
         }
-        for (what, v) in [
-            ("avg depth", self.avg_depth),
-            ("reprojection-error constant", self.reproj_avg_px),
-        ] {
+        for (what, v) in [("avg depth", self.avg_depth), ("reprojection-error constant", self.reproj_avg_px)] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(what, format!("must be finite and > 0, got {v}"));
             }
         }
         if !(0.0..=1.0).contains(&self.crop_probability) {
-            return bad(
-                "crop probability",
-                format!("must be in [0, 1], got {}", self.crop_probability),
-            );
+            return bad("crop probability", format!("must be in [0, 1], got {}", self.crop_probability));
         }
         let (lo, hi) = self.crop_scale;
         if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && lo <= hi) {
@@ -292,13 +280,7 @@ pub fn frame_indices(len: usize, options: &ShardOptions) -> Vec<usize> {
 }
 
 /// The random choices of sample `sample_index` of a `width` x `height` frame (see the module docs).
-pub fn plan_sample(
-    frame_index: usize,
-    sample_index: usize,
-    width: u32,
-    height: u32,
-    options: &ShardOptions,
-) -> SamplePlan {
+pub fn plan_sample(frame_index: usize, sample_index: usize, width: u32, height: u32, options: &ShardOptions) -> SamplePlan {
     let mut rng = Rng::new(sample_seed(options.seed, frame_index, sample_index));
     let span = (options.points_max - options.points_min) as u64 + 1;
     let points = options.points_min + rng.below(span) as usize;
@@ -317,28 +299,11 @@ pub fn plan_sample(
         let (cw, ch) = (4 * k, 3 * k);
         let x0 = rng.below((width - cw) as u64 + 1) as u32;
         let y0 = rng.below((height - ch) as u64 + 1) as u32;
-        ViewRect {
-            x0,
-            y0,
-            width: cw,
-            height: ch,
-        }
+        ViewRect { x0, y0, width: cw, height: ch }
     } else {
-        ViewRect {
-            x0: 0,
-            y0: 0,
-            width,
-            height,
-        }
+        ViewRect { x0: 0, y0: 0, width, height }
     };
-    SamplePlan {
-        frame_index,
-        sample_index,
-        view,
-        cropped: crop,
-        points,
-        sim_seed: rng.next_u64(),
-    }
+    SamplePlan { frame_index, sample_index, view, cropped: crop, points, sim_seed: rng.next_u64() }
 }
 
 /// The frame's `rect` resized to 256x192: gray by the area filter, depth by the nearest valid sample,
@@ -346,18 +311,9 @@ pub fn plan_sample(
 pub fn make_view(frame: &Frame, rect: ViewRect) -> Result<Frame> {
     let (w, h) = (frame.gray.width, frame.gray.height);
     if rect.width == 0 || rect.height == 0 || rect.x0 + rect.width > w || rect.y0 + rect.height > h {
-        return Err(Error::invalid(
-            "view rectangle",
-            format!("{rect:?} does not lie inside the {w}x{h} frame {}", frame.index),
-        ));
+        return Err(Error::invalid("view rectangle", format!("{rect:?} does not lie inside the {w}x{h} frame {}", frame.index)));
     }
-    let cropped = if rect
-        == (ViewRect {
-            x0: 0,
-            y0: 0,
-            width: w,
-            height: h,
-        }) {
+    let cropped = if rect == (ViewRect { x0: 0, y0: 0, width: w, height: h }) {
         frame.clone()
     } else {
         let rows = |data: &[f32]| {
@@ -375,14 +331,7 @@ pub fn make_view(frame: &Frame, rect: ViewRect) -> Result<Frame> {
             gray: GrayImage::new(rect.width, rect.height, rows(&frame.gray.data))?,
             depth: DepthImage::new(rect.width, rect.height, rows(&frame.depth.data))?,
             pose: frame.pose,
-            intrinsics: Intrinsics::new(
-                k.fx,
-                k.fy,
-                k.cx - rect.x0 as f64,
-                k.cy - rect.y0 as f64,
-                rect.width,
-                rect.height,
-            )?,
+            intrinsics: Intrinsics::new(k.fx, k.fy, k.cx - rect.x0 as f64, k.cy - rect.y0 as f64, rect.width, rect.height)?,
         }
     };
     resize_frame(&cropped, NETWORK_WIDTH, NETWORK_HEIGHT)
@@ -390,36 +339,17 @@ pub fn make_view(frame: &Frame, rect: ViewRect) -> Result<Frame> {
 
 /// Builds a sample's view and simulates its points (everything but the GPU input). `centres` are the
 /// sequence's camera centres ([`crate::data::sparse_sim::camera_centres`]).
-pub fn prepare_sample(
-    frame: &Frame,
-    centres: &[DVec3],
-    plan: &SamplePlan,
-    options: &ShardOptions,
-) -> Result<PreparedSample> {
+pub fn prepare_sample(frame: &Frame, centres: &[DVec3], plan: &SamplePlan, options: &ShardOptions) -> Result<PreparedSample> {
     let view = make_view(frame, plan.view)?;
-    let config = SimConfig {
-        max_points: plan.points,
-        noise: options.noise,
-        seed: plan.sim_seed,
-        outlier_fraction: options.outlier_fraction,
-        ..SimConfig::default()
-    };
+    let config =
+        SimConfig { max_points: plan.points, noise: options.noise, seed: plan.sim_seed, outlier_fraction: options.outlier_fraction, ..SimConfig::default() };
     let sim = simulate_frame(&view, centres, &config)?;
     let observations = sim.observations();
-    Ok(PreparedSample {
-        plan: *plan,
-        view,
-        observations,
-    })
+    Ok(PreparedSample { plan: *plan, view, observations })
 }
 
 /// All samples of one frame (loads it).
-pub fn prepare_frame_samples(
-    dataset: &Dataset,
-    frame_index: usize,
-    centres: &[DVec3],
-    options: &ShardOptions,
-) -> Result<Vec<PreparedSample>> {
+pub fn prepare_frame_samples(dataset: &Dataset, frame_index: usize, centres: &[DVec3], options: &ShardOptions) -> Result<Vec<PreparedSample>> {
     let frame = dataset.frame(frame_index)?;
     (0..options.samples_per_frame)
         .map(|s| {
@@ -433,22 +363,9 @@ pub fn prepare_frame_samples(
 /// built on the GPU by the runtime's kernel.
 /// The upload is padded to `pad_to` points with off-image dummies (ignored by the kernel) so that the
 /// kernel's specialisation does not depend on the point count.
-pub fn network_input_gpu(
-    ctx: &GpuContext,
-    sample: &PreparedSample,
-    avg_depth: f32,
-    reproj_avg_px: f32,
-    pad_to: usize,
-    fill: InputFill,
-) -> Result<Vec<f32>> {
+pub fn network_input_gpu(ctx: &GpuContext, sample: &PreparedSample, avg_depth: f32, reproj_avg_px: f32, pad_to: usize, fill: InputFill) -> Result<Vec<f32>> {
     let mut obs = sample.observations.clone();
-    let dummy = Observation {
-        u: -1.0e6,
-        v: -1.0e6,
-        depth_z: 1.0,
-        reprojection_error_px: 0.0,
-        landmark_id: u64::MAX,
-    };
+    let dummy = Observation { u: -1.0e6, v: -1.0e6, depth_z: 1.0, reprojection_error_px: 0.0, landmark_id: u64::MAX };
     obs.resize(obs.len().max(pad_to), dummy);
     let kf = KeyframeUpload::new(ctx, &sample.view.gray, &obs, NETWORK_WIDTH, NETWORK_HEIGHT, fill)?;
     let out = Tensor::empty(ctx, Shape::new(1, INPUT_CHANNELS, NETWORK_HEIGHT, NETWORK_WIDTH));

@@ -14,8 +14,8 @@ use crate::data::resize::{NETWORK_HEIGHT, NETWORK_WIDTH};
 use crate::data::sparse_sim::camera_centres;
 
 use super::{
-    frame_indices, network_input_gpu, prepare_frame_samples, PreparedSample, ShardInfo, ShardOptions, ShardSummary, INDEX_FILE, INPUT_CHANNELS,
-    METADATA_KEY, SHARDS_VERSION,
+    frame_indices, network_input_gpu, prepare_frame_samples, PreparedSample, ShardInfo, ShardOptions, ShardSummary, INDEX_FILE, INPUT_CHANNELS, METADATA_KEY,
+    SHARDS_VERSION,
 };
 
 /// Host buffers of the shard being filled.
@@ -59,24 +59,12 @@ impl ShardBuffers {
         push_floats(&mut self.depth, depth, as_f16);
         self.mask.extend(depth.iter().map(|d| u8::from(*d > 0.0)));
         let k = sample.view.intrinsics;
-        push_floats(
-            &mut self.intrinsics,
-            &[k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32],
-            false,
-        );
+        push_floats(&mut self.intrinsics, &[k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32], false);
         let p = &sample.plan;
         push_i64(&mut self.frame_index, &[p.frame_index as i64]);
         push_i64(&mut self.sample_index, &[p.sample_index as i64]);
         push_i64(&mut self.num_points, &[sample.observations.len() as i64]);
-        push_i64(
-            &mut self.view,
-            &[
-                p.view.x0 as i64,
-                p.view.y0 as i64,
-                p.view.width as i64,
-                p.view.height as i64,
-            ],
-        );
+        push_i64(&mut self.view, &[p.view.x0 as i64, p.view.y0 as i64, p.view.width as i64, p.view.height as i64]);
         self.samples += 1;
     }
 
@@ -85,8 +73,7 @@ impl ShardBuffers {
         let (h, w) = (NETWORK_HEIGHT as usize, NETWORK_WIDTH as usize);
         let fdt = if as_f16 { Dtype::F16 } else { Dtype::F32 };
         fn view(dt: Dtype, shape: Vec<usize>, data: &[u8]) -> Result<TensorView<'_>> {
-            TensorView::new(dt, shape, data)
-                .map_err(|e| Error::invalid("training shard", format!("tensor layout: {e}")))
+            TensorView::new(dt, shape, data).map_err(|e| Error::invalid("training shard", format!("tensor layout: {e}")))
         }
         let tensors = vec![
             ("input", view(fdt, vec![s, INPUT_CHANNELS as usize, h, w], &self.input)?),
@@ -99,8 +86,8 @@ impl ShardBuffers {
             ("view", view(Dtype::I64, vec![s, 4], &self.view)?),
         ];
         let meta = std::collections::HashMap::from([(METADATA_KEY.to_string(), metadata.to_string())]);
-        let bytes = safetensors::serialize(tensors, Some(meta))
-            .map_err(|e| Error::invalid("training shard", format!("serialising {}: {e}", path.display())))?;
+        let bytes =
+            safetensors::serialize(tensors, Some(meta)).map_err(|e| Error::invalid("training shard", format!("serialising {}: {e}", path.display())))?;
         std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
     }
 }
@@ -119,10 +106,7 @@ fn is_shard_output(name: &str) -> bool {
 fn prepare_out_dir(out_dir: &Path, overwrite: bool) -> Result<()> {
     std::fs::create_dir_all(out_dir).map_err(|e| Error::io(out_dir, e))?;
     if !out_dir.is_dir() {
-        return Err(Error::invalid(
-            "shard output folder",
-            format!("{} is not a folder", out_dir.display()),
-        ));
+        return Err(Error::invalid("shard output folder", format!("{} is not a folder", out_dir.display())));
     }
     let mut existing = Vec::new();
     for entry in std::fs::read_dir(out_dir).map_err(|e| Error::io(out_dir, e))? {
@@ -137,11 +121,7 @@ fn prepare_out_dir(out_dir: &Path, overwrite: bool) -> Result<()> {
     if !overwrite {
         return Err(Error::invalid(
             "shard output folder",
-            format!(
-                "{} already holds shards ({} files); pass --overwrite to replace them",
-                out_dir.display(),
-                existing.len()
-            ),
+            format!("{} already holds shards ({} files); pass --overwrite to replace them", out_dir.display(), existing.len()),
         ));
     }
     existing.sort();
@@ -154,12 +134,7 @@ fn prepare_out_dir(out_dir: &Path, overwrite: bool) -> Result<()> {
 /// Writes training shards of `dataset` into `out_dir` (see the module docs). Same options, same bytes.
 /// The CPU side (image loading, views, simulation) runs on all cores, frames in parallel; the network
 /// input is built on the GPU in order.
-pub fn make_training_shards(
-    ctx: &GpuContext,
-    dataset: &Dataset,
-    out_dir: &Path,
-    options: &ShardOptions,
-) -> Result<ShardSummary> {
+pub fn make_training_shards(ctx: &GpuContext, dataset: &Dataset, out_dir: &Path, options: &ShardOptions) -> Result<ShardSummary> {
     options.validate()?;
     let frames = frame_indices(dataset.len(), options);
     if frames.is_empty() {
@@ -172,10 +147,7 @@ pub fn make_training_shards(
     let metadata = options.metadata_json(dataset);
     let metadata_text = metadata.to_string();
     let centres = camera_centres(&dataset.poses());
-    let workers = std::thread::available_parallelism()
-        .map(|p| p.get())
-        .unwrap_or(1)
-        .clamp(1, 16);
+    let workers = std::thread::available_parallelism().map(|p| p.get()).unwrap_or(1).clamp(1, 16);
     let chunk = workers * 4;
 
     let mut summary = ShardSummary {
@@ -196,11 +168,7 @@ pub fn make_training_shards(
         let path = out_dir.join(&name);
         buffers.write(&path, &metadata_text, options.f16)?;
         let bytes = std::fs::metadata(&path).map_err(|e| Error::io(&path, e))?.len();
-        summary.shards.push(ShardInfo {
-            file: name,
-            samples: buffers.samples,
-            bytes,
-        });
+        summary.shards.push(ShardInfo { file: name, samples: buffers.samples, bytes });
         summary.bytes += bytes;
         *buffers = ShardBuffers::default();
         Ok(())
@@ -214,10 +182,7 @@ pub fn make_training_shards(
                 .map(|w| {
                     let centres = &centres;
                     scope.spawn(move || {
-                        (w..group.len())
-                            .step_by(workers)
-                            .map(|j| (j, prepare_frame_samples(dataset, group[j], centres, options)))
-                            .collect::<Vec<_>>()
+                        (w..group.len()).step_by(workers).map(|j| (j, prepare_frame_samples(dataset, group[j], centres, options))).collect::<Vec<_>>()
                     })
                 })
                 .collect();
@@ -230,14 +195,7 @@ pub fn make_training_shards(
         // GPU, in order.
         for samples in prepared {
             for sample in samples.expect("every frame prepared")? {
-                let input = network_input_gpu(
-                    ctx,
-                    &sample,
-                    options.avg_depth,
-                    options.reproj_avg_px,
-                    options.points_max,
-                    options.input_fill,
-                )?;
+                let input = network_input_gpu(ctx, &sample, options.avg_depth, options.reproj_avg_px, options.points_max, options.input_fill)?;
                 buffers.push(&sample, &input, options.f16);
                 summary.samples += 1;
                 summary.cropped += usize::from(sample.plan.cropped);

@@ -90,7 +90,13 @@ pub fn out_size(h: u32, w: u32, kernel: u32, stride: u32) -> (u32, u32) {
 /// small images. `cargo bench --bench conv` measured 4-8 channels x 8 px x 3 rows at 20-37 GFLOP/s
 /// on lavapipe, the other tiles tried within noise of it or slower (benches/RESULTS.md).
 pub fn default_tile(wo: u32) -> (u32, u32) {
-    let px = if wo >= 64 { 8 } else if wo >= 16 { 4 } else { 2 };
+    let px = if wo >= 64 {
+        8
+    } else if wo >= 16 {
+        4
+    } else {
+        2
+    };
     (px, 3)
 }
 
@@ -239,10 +245,7 @@ pub fn generate(spec: &ConvSpec) -> String {
                     "@group(0) @binding(0) var<storage, read> inp: array<f32>;"
                 },
             )
-            .replace(
-                "///CHANNEL_BASE",
-                if vec4_loads { "        let cb4 = (in_batch + ci * H * W) / 4u;" } else { "        let cb = in_batch + ci * H * W;" },
-            )
+            .replace("///CHANNEL_BASE", if vec4_loads { "        let cb4 = (in_batch + ci * H * W) / 4u;" } else { "        let cb = in_batch + ci * H * W;" })
             .replace("///ACTIVATION", activation)
             .replace("///GEOMETRY", &geometry)
             .replace("///ACCUMULATORS", &accumulators)
@@ -432,15 +435,7 @@ impl ConvWeights {
 }
 
 /// Records `output = act(conv(input, weights) + bias)`. `output` may be a channel view.
-pub fn record_conv2d(
-    ctx: &GpuContext,
-    rec: &mut Recorder,
-    input: &Tensor,
-    weights: &ConvWeights,
-    stride: u32,
-    act: Activation,
-    output: &Tensor,
-) -> Result<()> {
+pub fn record_conv2d(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, weights: &ConvWeights, stride: u32, act: Activation, output: &Tensor) -> Result<()> {
     record_conv2d_tiled(ctx, rec, input, weights, stride, act, output, None)
 }
 

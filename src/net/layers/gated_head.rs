@@ -29,7 +29,8 @@ pub fn record_gated_head_jvp(ctx: &GpuContext, rec: &mut Recorder, u: &Tensor, g
         return Err(Error::invalid("gated head output", format!("shape {}, expected [{}, 1, {}, {}]", output.shape, s.n, 2 * s.h, 2 * s.w)));
     }
     let values = [("N", s.n), ("C", s.c), ("H", s.h), ("W", s.w), ("G_COFF", gate.channel_offset), ("G_CSTRIDE", gate.channel_stride)];
-    let kernel = ctx.specialised_kernel("gated_head_jvp", "main", Constants { values: &values, typed: &[] }, || format!("{BILINEAR2X_SRC}\n{GATED_HEAD_SRC}"))?;
+    let kernel =
+        ctx.specialised_kernel("gated_head_jvp", "main", Constants { values: &values, typed: &[] }, || format!("{BILINEAR2X_SRC}\n{GATED_HEAD_SRC}"))?;
     rec.dispatch(&kernel, &[u, gate, weight, output], [(2 * s.w).div_ceil(64), 2 * s.h, s.n])
 }
 

@@ -50,7 +50,6 @@ pub enum Upsample {
     Bilinear,
 }
 
-
 fn check_shape(what: &str, got: Shape, want: Shape) -> Result<()> {
     if got != want {
         return Err(Error::invalid(what, format!("shape {got}, expected {want}")));
