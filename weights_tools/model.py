@@ -274,6 +274,10 @@ class VAEEncoder(nn.Module):
 # --------------------------------------------------------------------------------------------------
 # The twin
 # --------------------------------------------------------------------------------------------------
+# The environment's key for the crop window's offset (CodeVAE.features(crop=...)).
+CROP_KEY = "__crop__"
+
+
 class CodeVAE(nn.Module):
     """CodeVAE(height=192, width=256) builds v2; CodeVAE(arch=dict) builds any arch (e.g. from metadata).
     forward(inp [N,5,H,W], code [N,32]) -> (prox list fine-to-coarse, logb list), each [N,1,H_l,W_l]."""
@@ -328,6 +332,8 @@ class CodeVAE(nn.Module):
                 return F.interpolate(xs[0], scale_factor=2, mode="bilinear", align_corners=False)
             return F.interpolate(xs[0], scale_factor=2, mode="nearest")
         if op == "concat":
+            if len({tuple(x.shape[-2:]) for x in xs}) > 1:
+                xs = self._cut_to_crop(xs, env)
             return torch.cat(xs, dim=1)
         if op == "mul":
             return xs[0] * xs[1]
@@ -337,9 +343,31 @@ class CodeVAE(nn.Module):
             return (xs[0] * xs[1][:, :, None, None]).sum(1, keepdim=True)
         raise ValueError(f"unknown op {op}")
 
-    def features(self, inp: torch.Tensor) -> Dict[str, torch.Tensor]:
-        """Runs the code-independent nodes (U-Net, log b heads, gates). Returns the environment."""
+    def _cut_to_crop(self, xs: List[torch.Tensor], env: Dict[str, torch.Tensor]) -> List[torch.Tensor]:
+        """Training on crops (train.py --crop): the image's tensors are the crop's, while tensors made
+        from the code alone (v2's code grid) are the whole frame's; those are cut to the crop window.
+        Its offset, env[CROP_KEY], is in full-resolution pixels, a multiple of 16."""
+        if CROP_KEY not in env:
+            raise ValueError(f"concat of sizes {[tuple(x.shape[-2:]) for x in xs]} outside crop training")
+        y0, x0 = env[CROP_KEY]
+        h, w = min(x.shape[-2] for x in xs), min(x.shape[-1] for x in xs)
+        out = []
+        for x in xs:
+            if tuple(x.shape[-2:]) != (h, w):
+                scale = x.shape[-2] / self.height  # a whole-frame tensor at this level
+                if x.shape[-1] != round(scale * self.width):
+                    raise ValueError(f"concat: a {tuple(x.shape[-2:])} tensor is not a level of the {self.height}x{self.width} frame")
+                oy, ox = round(y0 * scale), round(x0 * scale)
+                x = x[..., oy:oy + h, ox:ox + w]
+            out.append(x)
+        return out
+
+    def features(self, inp: torch.Tensor, crop: Optional[tuple] = None) -> Dict[str, torch.Tensor]:
+        """Runs the code-independent nodes (U-Net, log b heads, gates). Returns the environment.
+        `crop` = (y0, x0): `inp` is the window of the frame at that offset (train.py --crop)."""
         env = {self.input_name: inp}
+        if crop is not None:
+            env[CROP_KEY] = crop
         for n in self.feature_nodes:
             env[n["name"]] = self._node(n, env)
         return env

@@ -181,6 +181,21 @@ def augment(inp: torch.Tensor, depth: torch.Tensor, a: float, rng: np.random.Gen
     return inp, depth, mask
 
 
+def parse_crop(text: str, args):
+    """--crop HxW -> (H, W), or None when empty."""
+    if not text:
+        return None
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise SystemExit(f"--crop {text!r}: expected HxW, e.g. 96x128")
+    if h <= 0 or w <= 0 or h % 16 or w % 16 or h > 192 or w > 256:
+        raise SystemExit(f"--crop {text}: H and W must be positive multiples of 16, at most 192x256")
+    if not args.code0_only or args.arch_version != 2 or args.pairs:
+        raise SystemExit("--crop needs v2 with --code0-only (and no --pairs)")
+    return h, w
+
+
 def depth_edge_weights(depth: torch.Tensor, mask: torch.Tensor, edge_weight: float, jump: float = 0.10,
                        radius: int = 2) -> torch.Tensor:
     """Per-pixel weights [N,1,H,W]: 1 + edge_weight within `radius` px (a (2r+1)^2 window) of a ground-truth
@@ -515,6 +530,9 @@ def main(argv=None):
     ap.add_argument("--code0-only", action="store_true",
                     help="v2 without the VAE encoder: the loss is the NLL of the code-0 prediction at every level "
                          "(+ the L1 term); what single view uses, without a fresh encoder's random codes")
+    ap.add_argument("--crop", default="",
+                    help="HxW (multiples of 16, e.g. 96x128): train on a random window of each batch (offset a "
+                         "multiple of 16; v2 with --code0-only), for more samples per second; validation stays on whole frames")
     ap.add_argument("--holdout", action="append", default=[],
                     help="dataset folder no training shard may come from, directly or through synth textures "
                          "(e.g. the evaluation sequence); the validation source is always held out")
@@ -633,6 +651,7 @@ def main(argv=None):
     v3 = args.arch_version == 3
     v4 = args.arch_version == 4
     fitted_objective = v3 or (v4 and args.v4_objective == "fit")
+    crop = parse_crop(args.crop, args)
     if v4:
         if not args.init:
             ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
@@ -790,9 +809,17 @@ def main(argv=None):
                 deps.append(d)
         inp, depth = torch.cat(inps), torch.cat(deps)
         inp, depth, mask = (t.to(DEVICE) for t in augment(inp, depth, a, rng, args))
+        crop_at = None
+        if crop:
+            # One window per batch, at a multiple of 16 so that the code grid's cells and the U-Net's
+            # strides line up with the whole frame's.
+            ch, cw = crop
+            crop_at = (16 * int(rng.integers(0, (inp.shape[-2] - ch) // 16 + 1)), 16 * int(rng.integers(0, (inp.shape[-1] - cw) // 16 + 1)))
+            window = (..., slice(crop_at[0], crop_at[0] + ch), slice(crop_at[1], crop_at[1] + cw))
+            inp, depth, mask = inp[window].contiguous(), depth[window].contiguous(), mask[window].contiguous()
         prox_gt = prox_of_depth(depth, mask, a)
         gts, masks = gt_pyramid(prox_gt, mask, LEVELS)
-        env = model.features(inp)
+        env = model.features(inp, crop=crop_at)
         logb = [env[k] for k in model.logb_names]
         nz = fit_term = l1 = torch.zeros(())
         zero0 = None  # the level-0 prediction at code 0, for the L1 term (v3 has none)
