@@ -346,6 +346,9 @@ pub struct SynthArgs {
     /// Kinect-like holes, noise and quantisation.
     #[arg(long)]
     pub kinect: bool,
+    /// RealSense-like (active stereo) depth: the right imager's shadow, correlated noise, speckle holes.
+    #[arg(long, conflicts_with = "kinect")]
+    pub realsense: bool,
     /// One camera response and exposure per scene (frames agree photometrically; for multi-view
     /// evaluation).
     #[arg(long)]

@@ -565,7 +565,7 @@ fn make_training_data(args: ShardArgs) -> Result<()> {
 }
 
 fn synth(args: SynthArgs) -> Result<()> {
-    use codemapping::synth::{generate, write_contact_sheet};
+    use codemapping::synth::{generate, write_contact_sheet, DepthSensor};
     let options = SynthOptions {
         scenes: args.scenes,
         frames_per_scene: args.frames_per_scene,
@@ -573,7 +573,11 @@ fn synth(args: SynthArgs) -> Result<()> {
         width: args.width,
         height: args.height,
         texture_folders: args.textures,
-        kinect: args.kinect,
+        depth_sensor: match (args.kinect, args.realsense) {
+            (true, _) => DepthSensor::Kinect,
+            (_, true) => DepthSensor::RealSense,
+            _ => DepthSensor::Exact,
+        },
         steady_camera: args.steady_camera,
         overwrite: args.overwrite,
     };

@@ -10,7 +10,7 @@ use codemapping::gpu::Shape;
 use codemapping::keyframe::{Intrinsics, Pose};
 use codemapping::synth::raycast::{record_raycast, RAYCAST_CHANNELS};
 use codemapping::synth::scene::{Light, Primitive, PrimitiveKind, Scene, Textures};
-use codemapping::synth::sensor::{develop, CameraResponse, KinectModel};
+use codemapping::synth::sensor::{develop, CameraResponse, KinectModel, RealSenseModel};
 use codemapping::synth::textures::texture_set;
 use codemapping::synth::{generate, look_pose, random_scene, random_trajectory, raycast, raycast_ref, scene_folder, SceneOnGpu, SynthOptions};
 use common::{ctx, poisoned, Rng};
@@ -319,6 +319,58 @@ fn kinect_model_drops_grazing_and_far_returns_and_adds_distance_noise() {
     let expected = 0.0012 + 0.0019 * 1.6f64.powi(2); // Nguyen et al. at 2 m
     assert!((mean - 2.0).abs() < 3e-3, "mean {mean}");
     assert!(sd > 0.7 * expected && sd < 1.5 * expected, "noise sd {sd} vs model {expected}");
+}
+
+#[test]
+fn realsense_model_shadows_left_of_foreground_edges() {
+    // Background at 3 m left of x = 100, foreground at 1 m from there; fx * baseline = 5 px m, so
+    // the disparities are 5/3 and 5 px and the right imager cannot see background x in (96.7, 100).
+    let (w, h, fx) = (200usize, 6usize, 100.0f32);
+    let exact: Vec<f32> = (0..w * h).map(|i| if i % w < 100 { 3.0 } else { 1.0 }).collect();
+    let mut depth = exact.clone();
+    let model = RealSenseModel { baseline_m: 0.05, disparity_sigma_px: 0.0, speckle_probability: 0.0, max_range_m: 8.0 };
+    model.degrade(&mut depth, fx, w, h, &mut SimRng::new(3));
+    for y in 0..h {
+        for x in 0..w {
+            let (got, want) = (depth[y * w + x], exact[y * w + x]);
+            if (97..100).contains(&x) {
+                assert_eq!(got, 0.0, "({x}, {y}) is in the right imager's shadow");
+            } else {
+                assert!((got - want).abs() < 1e-5, "({x}, {y}): {got} against {want}");
+            }
+        }
+    }
+    // Mirrored (the foreground on the left), nothing is hidden from the right imager.
+    let mirrored: Vec<f32> = (0..w * h).map(|i| if i % w < 100 { 1.0 } else { 3.0 }).collect();
+    let mut depth = mirrored.clone();
+    model.degrade(&mut depth, fx, w, h, &mut SimRng::new(3));
+    assert!(depth.iter().zip(&mirrored).all(|(a, b)| (a - b).abs() < 1e-5), "a shadow right of the edge");
+}
+
+#[test]
+fn realsense_model_noise_grows_with_depth_squared_and_speckle_makes_holes() {
+    let (w, h, fx) = (400usize, 200usize, 200.0f32);
+    let model = RealSenseModel { baseline_m: 0.05, disparity_sigma_px: 0.1, speckle_probability: 0.0, max_range_m: 8.0 };
+    for d in [1.0f32, 2.0, 4.0] {
+        let mut depth = vec![d; w * h];
+        model.degrade(&mut depth, fx, w, h, &mut SimRng::new(5));
+        let n = depth.len() as f64;
+        let mean = depth.iter().map(|&v| v as f64).sum::<f64>() / n;
+        let sd = (depth.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
+        let expected = model.depth_sigma(d, fx) as f64; // d^2 0.1 / 10: 1 cm at 1 m, 16 cm at 4 m
+        assert!((mean - d as f64).abs() < 0.1 * expected, "{d} m: mean {mean}");
+        assert!(sd > 0.85 * expected && sd < 1.2 * expected, "{d} m: sd {sd} against {expected}");
+    }
+    // Holes of radius 1 or 2 (5 or 13 pixels) at 1% of the pixels: about 9% of the image, less the overlaps.
+    let speckled = RealSenseModel { disparity_sigma_px: 0.0, speckle_probability: 0.01, ..model };
+    let mut depth = vec![2.0f32; w * h];
+    speckled.degrade(&mut depth, fx, w, h, &mut SimRng::new(7));
+    let lost = depth.iter().filter(|&&v| v == 0.0).count() as f64 / depth.len() as f64;
+    assert!(lost > 0.07 && lost < 0.095, "speckle lost {lost}");
+    // Beyond the range: lost.
+    let mut far = vec![9.0f32; w * h];
+    model.degrade(&mut far, fx, w, h, &mut SimRng::new(9));
+    assert!(far.iter().all(|&v| v == 0.0), "returns beyond the range");
 }
 
 #[test]

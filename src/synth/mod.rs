@@ -2,7 +2,7 @@
 //! synth`). Each scene is a furnished room (`scene`), textured with procedural patterns and crops of
 //! real gray images (`textures`), seen along a smooth hand-held trajectory. Frames are ray-cast on
 //! the GPU (`raycast`, `wgsl/synth/raycast.wgsl`); exposure, gamma, blur, noise and the optional
-//! Kinect-like depth degradations run on the host (`sensor`). Output: one 7-Scenes-layout folder per
+//! Kinect-like or RealSense-like depth degradations run on the host (`sensor`). Output: one 7-Scenes-layout folder per
 //! scene, so the dataset readers, `make-training-data` and `eval` load it unchanged.
 
 pub mod raycast;
@@ -45,8 +45,8 @@ pub struct SynthOptions {
     pub height: u32,
     /// Folders of real gray frames to crop textures from (empty: procedural textures only).
     pub texture_folders: Vec<PathBuf>,
-    /// Kinect-like holes, noise and quantisation in the depth (default: exact depth).
-    pub kinect: bool,
+    /// The depth sensor's degradations (default: exact depth).
+    pub depth_sensor: DepthSensor,
     /// One camera response and exposure per scene instead of per frame, so that frames agree
     /// photometrically (for multi-view evaluation; training data keeps the per-frame variety).
     pub steady_camera: bool,
@@ -63,9 +63,31 @@ impl Default for SynthOptions {
             width: 320,
             height: 240,
             texture_folders: Vec::new(),
-            kinect: false,
+            depth_sensor: DepthSensor::Exact,
             steady_camera: false,
             overwrite: false,
+        }
+    }
+}
+
+/// Which depth sensor the rendered depth imitates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DepthSensor {
+    /// The ray-cast depth as it is.
+    Exact,
+    /// [`sensor::KinectModel`]: structured light; holes at grazing angles and depth edges, noise, quantisation.
+    Kinect,
+    /// [`sensor::RealSenseModel`]: active stereo; the right imager's shadow, correlated noise, speckle holes.
+    RealSense,
+}
+
+impl DepthSensor {
+    /// The name in synth.json.
+    pub fn name(self) -> &'static str {
+        match self {
+            DepthSensor::Exact => "exact",
+            DepthSensor::Kinect => "kinect",
+            DepthSensor::RealSense => "realsense",
         }
     }
 }
@@ -209,7 +231,13 @@ pub fn scene_spec(seed: u64, index: u32, crops: &[Vec<f32>], options: &SynthOpti
 /// Gray image and depth of one ray-cast frame (`raw`: the kernel's 4 planes) after the camera and
 /// sensor models; `rng` is the frame's own stream. `steady`: the scene's camera response and gain
 /// (else the frame draws its own and auto-exposes).
-pub fn develop_frame(raw: &[f32], k: &Intrinsics, kinect: bool, steady: Option<(&sensor::CameraResponse, f32)>, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+pub fn develop_frame(
+    raw: &[f32],
+    k: &Intrinsics,
+    depth_sensor: DepthSensor,
+    steady: Option<(&sensor::CameraResponse, f32)>,
+    rng: &mut Rng,
+) -> (Vec<f32>, Vec<f32>) {
     let (w, h) = (k.width as usize, k.height as usize);
     let plane = w * h;
     // Drawn even for a steady camera, so that the frame's later draws (noise, Kinect model) do not move.
@@ -219,9 +247,10 @@ pub fn develop_frame(raw: &[f32], k: &Intrinsics, kinect: bool, steady: Option<(
         None => sensor::develop(&raw[plane..2 * plane], w, h, &response, rng),
     };
     let mut depth = raw[..plane].to_vec();
-    if kinect {
-        let model = sensor::KinectModel::random(rng);
-        model.degrade(&mut depth, &raw[2 * plane..3 * plane], w, h, rng);
+    match depth_sensor {
+        DepthSensor::Exact => {}
+        DepthSensor::Kinect => sensor::KinectModel::random(rng).degrade(&mut depth, &raw[2 * plane..3 * plane], w, h, rng),
+        DepthSensor::RealSense => sensor::RealSenseModel::random(rng).degrade(&mut depth, k.fx as f32, w, h, rng),
     }
     (gray, depth)
 }
@@ -262,7 +291,7 @@ pub fn generate(ctx: &GpuContext, out: &Path, options: &SynthOptions, mut progre
                 let plane = (k.width * k.height) as usize;
                 steady = Some((response, sensor::auto_exposure_gain(&raw[plane..2 * plane], &response)));
             }
-            let (gray, depth) = develop_frame(&raw, k, options.kinect, steady.as_ref().map(|(r, g)| (r, *g)), &mut rng);
+            let (gray, depth) = develop_frame(&raw, k, options.depth_sensor, steady.as_ref().map(|(r, g)| (r, *g)), &mut rng);
             valid += depth.iter().filter(|&&d| d > 0.0).count();
             pixels += depth.len();
             depths_sample.extend(depth.iter().step_by(97).copied().filter(|&d| d > 0.0));
@@ -288,7 +317,8 @@ pub fn generate(ctx: &GpuContext, out: &Path, options: &SynthOptions, mut progre
     let mut json = report.to_json();
     json["options"] = serde_json::json!({
         "scenes": options.scenes, "frames_per_scene": options.frames_per_scene, "seed": options.seed,
-        "width": options.width, "height": options.height, "kinect": options.kinect, "steady_camera": options.steady_camera,
+        "width": options.width, "height": options.height, "depth_sensor": options.depth_sensor.name(),
+        "kinect": options.depth_sensor == DepthSensor::Kinect, "steady_camera": options.steady_camera,
         "texture_folders": options.texture_folders.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
     });
     let path = out.join("synth.json");

@@ -1,5 +1,5 @@
 //! Camera and depth-sensor models applied to a ray-cast frame on the host: exposure, gamma, blur
-//! and noise for the gray image; optional Kinect-like degradations for the depth.
+//! and noise for the gray image; optional Kinect-like or RealSense-like degradations for the depth.
 
 use crate::data::rng::Rng;
 
@@ -128,6 +128,92 @@ impl KinectModel {
                 let noisy = (d + sigma * rng.normal() as f32).max(0.05);
                 let step = 2.85e-3f32;
                 depth[i] = 1.0 / (((1.0 / noisy) / step).round().max(1.0) * step);
+            }
+        }
+    }
+}
+
+/// Intel RealSense D400-like active-stereo depth (Keselman et al. 2017; Ahn et al. 2019), aligned
+/// to the left imager: the right imager's occlusion shadow left of every foreground edge, depth
+/// noise growing with d^2 from the sub-pixel disparity error (half of it shared by 4x4-pixel
+/// blocks, as the stereo matcher's windows correlate it), and speckle holes where matching fails.
+#[derive(Clone, Copy, Debug)]
+pub struct RealSenseModel {
+    /// Distance from the left to the right imager (m), along the camera's +x.
+    pub baseline_m: f32,
+    /// RMS disparity error (pixels of the image the model runs on).
+    pub disparity_sigma_px: f32,
+    /// Probability per pixel that a speckle hole (radius 1-2 px) is centred there.
+    pub speckle_probability: f32,
+    pub max_range_m: f32,
+}
+
+impl RealSenseModel {
+    /// D435-like: 50 mm baseline, 0.05-0.15 px disparity RMS (Intel's spec: < 2% at 2 m).
+    pub fn random(rng: &mut Rng) -> Self {
+        RealSenseModel {
+            baseline_m: rng.uniform_range(0.045, 0.055) as f32,
+            disparity_sigma_px: rng.uniform_range(0.05, 0.15) as f32,
+            speckle_probability: rng.uniform_range(0.001, 0.006) as f32,
+            max_range_m: rng.uniform_range(4.0, 8.0) as f32,
+        }
+    }
+
+    /// The depth noise's standard deviation (m) at depth `d` for focal length `fx` (pixels).
+    pub fn depth_sigma(&self, d: f32, fx: f32) -> f32 {
+        d * d * self.disparity_sigma_px / (fx * self.baseline_m)
+    }
+
+    /// Degrades `depth` (row-major `w` x `h`, m, 0 = none) in place; `fx` in pixels.
+    pub fn degrade(&self, depth: &mut [f32], fx: f32, w: usize, h: usize, rng: &mut Rng) {
+        let exact = depth.to_vec();
+        let fb = fx * self.baseline_m;
+        // The right imager sees a point of pixel x at x - disparity: a point is in the shadow when a
+        // nearer one to its right lands at or left of it there.
+        for y in 0..h {
+            let mut leftmost_right_view = f32::INFINITY;
+            for x in (0..w).rev() {
+                let d = exact[y * w + x];
+                if d <= 0.0 {
+                    continue;
+                }
+                let at = x as f32 - fb / d;
+                if leftmost_right_view < at {
+                    depth[y * w + x] = 0.0;
+                }
+                leftmost_right_view = leftmost_right_view.min(at);
+            }
+        }
+        let (bw, bh) = (w.div_ceil(4), h.div_ceil(4));
+        let block_noise: Vec<f32> = (0..bw * bh).map(|_| rng.normal() as f32).collect();
+        let mut holes = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                let d = depth[i];
+                if (rng.uniform() as f32) < self.speckle_probability {
+                    holes.push((x, y, if rng.coin() { 1usize } else { 2 }));
+                }
+                if d <= 0.0 {
+                    continue;
+                }
+                if d > self.max_range_m {
+                    depth[i] = 0.0;
+                    continue;
+                }
+                let e = std::f32::consts::FRAC_1_SQRT_2 * (block_noise[(y / 4) * bw + x / 4] + rng.normal() as f32);
+                let disparity = fb / d + self.disparity_sigma_px * e;
+                depth[i] = if disparity > 0.0 { fb / disparity } else { 0.0 };
+            }
+        }
+        for (cx, cy, r) in holes {
+            for y in cy.saturating_sub(r)..(cy + r + 1).min(h) {
+                for x in cx.saturating_sub(r)..(cx + r + 1).min(w) {
+                    let (dx, dy) = (x as i64 - cx as i64, y as i64 - cy as i64);
+                    if dx * dx + dy * dy <= (r * r) as i64 {
+                        depth[y * w + x] = 0.0;
+                    }
+                }
             }
         }
     }
