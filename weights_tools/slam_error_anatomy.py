@@ -55,14 +55,15 @@ def main(dump, sequence):
                   "without points > 10% off (oracle)": [q for q in pts if gt_at(q) <= 0 or abs(q[2] - gt_at(q)) < 0.1 * gt_at(q)],
                   "without reprojection error > 3 px": [q for q in pts if q[3] <= 3]}
         valid = gt > 0
-        for name, sel in chosen.items():
-            variants[name][0] += np.abs(fill(sel) - gt)[valid].sum()
+        errors = {name: np.abs(fill(sel) - gt) for name, sel in chosen.items()}
+        for name, e in errors.items():
+            variants[name][0] += e[valid].sum()
             variants[name][1] += valid.sum()
         p = np.array([q[:2] for q in pts])
         inside = (Delaunay(p).find_simplex(pix) >= 0).reshape(h, w)
         dist = cKDTree(p).query(pix)[0].reshape(h, w)
         band = np.where(~inside, 0, np.digitize(dist, [5, 10, 20]) + 1)
-        err = np.abs(fill(pts) - gt)
+        err = errors["all points"]
         for b in range(5):
             m = valid & (band == b)
             band_err[b] += err[m].sum()
