@@ -30,7 +30,8 @@ runs made validation worse).
 Validation: --val, and each --val-extra folder (e.g. rendered scenes of a seed no training used), report
 the MAE of the code-0 prediction, of the interpolation, and both within 2 px of a ground-truth depth jump
 (eval's `edge` rule). With --val-extra, best.pt keeps the lowest mean over the validation sets of
-network MAE / interp MAE, so that one Kinect scene does not choose the weights alone.
+network MAE / interp MAE, so that one Kinect scene does not choose the weights alone; with --best-by worst,
+the lowest of the largest such ratio (e.g. validation sets with few points beside the usual ones).
 
 With --arch-version 3 (the per-pixel code basis, ARCHITECTURE.md) training starts from a checkpoint
 (--init: v2 weights are upgraded by model.upgrade_v2_to_v3) and has no VAE encoder: per image the code
@@ -527,6 +528,10 @@ def main(argv=None):
     ap.add_argument("--val-extra", action="append", default=[],
                     help="a further held-out shard folder (or folder of scene folders); with any, best.pt keeps "
                          "the lowest mean over all validation sets of network MAE / interp MAE")
+    ap.add_argument("--best-by", choices=["mean", "worst"], default="mean",
+                    help="with --val-extra: best.pt keeps the lowest mean, or the lowest worst (largest), of the "
+                         "validation sets' network MAE / interp MAE (worst: no set, e.g. few points, may get worse "
+                         "for the others' gain)")
     ap.add_argument("--code0-only", action="store_true",
                     help="v2 without the VAE encoder: the loss is the NLL of the code-0 prediction at every level "
                          "(+ the L1 term); what single view uses, without a fresh encoder's random codes")
@@ -768,7 +773,7 @@ def main(argv=None):
         elif v3 or v4:
             score = 0.5 * (r["val_mae"] + oracle)
         elif extra_vals:
-            score = float(np.mean(ratios))
+            score = float(np.max(ratios)) if args.best_by == "worst" else float(np.mean(ratios))
         else:
             score = r["val_mae"]
         if score < state["best_val_mae"]:
