@@ -88,6 +88,8 @@ from provenance import check as check_provenance, LeakError, parse_train, shard_
 
 # Where the network trains (--device); shards stay in host memory and batches move there.
 DEVICE = torch.device("cpu")
+# Ground truth beyond this depth (m) is eval's `far` class (src/eval/classes.rs FAR_DEPTH).
+FAR_DEPTH = 3.0
 
 
 # --------------------------------------------------------------------------------------------------
@@ -319,6 +321,7 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
     oracle = has_code_basis(model)
     abs_sum, sq_sum, rel_sum, cnt, nll_sum, interp_sum, oracle_sum = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
     edge_sum, edge_interp_sum, edge_cnt = 0.0, 0.0, 0.0
+    far_sum, far_interp_sum, far_cnt = 0.0, 0.0, 0.0
     code_sq, code_n = 0.0, 0
     for i in range(0, len(val), batch):
         idx = np.arange(i, min(i + batch, len(val)))
@@ -337,6 +340,11 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
         edge_sum += float((err * edge).sum())
         edge_interp_sum += float((interp_err * edge).sum())
         edge_cnt += float(edge.sum())
+        # eval's `far` class: beyond FAR_DEPTH and not an edge pixel
+        far = (depth > FAR_DEPTH).to(torch.float32) * mask * (1.0 - edge)
+        far_sum += float((err * far).sum())
+        far_interp_sum += float((interp_err * far).sum())
+        far_cnt += float(far.sum())
         sq_sum += float((err ** 2).sum())
         rel_sum += float((err / depth.clamp_min(1e-6) * mask).sum())
         cnt += float(mask.sum())
@@ -350,7 +358,8 @@ def validate(model: CodeVAE, val: MemoryShards, a: float, batch: int = 8, fit_pr
     model.train()
     out = {"val_mae": abs_sum / cnt, "val_interp_mae": interp_sum / cnt, "val_rmse": math.sqrt(sq_sum / cnt), "val_absrel": rel_sum / cnt,
            "val_nll0_per_px": nll_sum / cnt,
-           "val_edge_mae": edge_sum / max(edge_cnt, 1.0), "val_edge_interp_mae": edge_interp_sum / max(edge_cnt, 1.0)}
+           "val_edge_mae": edge_sum / max(edge_cnt, 1.0), "val_edge_interp_mae": edge_interp_sum / max(edge_cnt, 1.0),
+           "val_far_mae": far_sum / max(far_cnt, 1.0), "val_far_interp_mae": far_interp_sum / max(far_cnt, 1.0)}
     if oracle:
         out["val_oracle_mae"] = oracle_sum / cnt
         # rms per dimension of the codes fitted to the ground truth: ~1 when the runtime's unit prior
@@ -743,7 +752,7 @@ def main(argv=None):
     vef = open(ve_path, "w" if not (args.resume and os.path.exists(ve_path)) else "a", newline="")
     vew = csv.writer(vef)
     if vef.tell() == 0:
-        vew.writerow(["step", "folder", "val_mae", "interp_mae", "edge_mae", "edge_interp_mae"])
+        vew.writerow(["step", "folder", "val_mae", "interp_mae", "edge_mae", "edge_interp_mae", "far_mae", "far_interp_mae"])
 
     def do_val():
         r = validate(model, val, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
@@ -761,9 +770,11 @@ def main(argv=None):
             e = validate(model, v, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
             ratios.append(e["val_mae"] / e["val_interp_mae"])
             vew.writerow([state["step"], folder, f"{e['val_mae']:.5f}", f"{e['val_interp_mae']:.5f}",
-                          f"{e['val_edge_mae']:.5f}", f"{e['val_edge_interp_mae']:.5f}"])
+                          f"{e['val_edge_mae']:.5f}", f"{e['val_edge_interp_mae']:.5f}",
+                          f"{e['val_far_mae']:.5f}", f"{e['val_far_interp_mae']:.5f}"])
             print(f"[val] {folder}: MAE {e['val_mae']:.4f} m / interp {e['val_interp_mae']:.4f} = "
-                  f"{ratios[-1]:.4f}; edge {e['val_edge_mae'] / max(e['val_edge_interp_mae'], 1e-12):.4f} x interp", flush=True)
+                  f"{ratios[-1]:.4f}; edge {e['val_edge_mae'] / max(e['val_edge_interp_mae'], 1e-12):.4f}, "
+                  f"far {e['val_far_mae'] / max(e['val_far_interp_mae'], 1e-12):.4f} x interp", flush=True)
         vef.flush()
         # v3 is kept by the mean of the code-0 and the oracle MAE: single view needs the first,
         # the window optimisation the second.
@@ -786,7 +797,8 @@ def main(argv=None):
             print(f"[val] oracle MAE {oracle:.4f} m ({oracle / r['val_mae']:.3f} of code 0), fitted codes' rms "
                   f"{r['val_code_rms']:.3f}", flush=True)
         print(f"[val] step {state['step']} elapsed {state['elapsed']:.0f}s MAE {r['val_mae']:.4f} m "
-              f"(interp {r['val_interp_mae']:.4f}; edge {r['val_edge_mae'] / max(r['val_edge_interp_mae'], 1e-12):.4f} x interp's) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
+              f"(interp {r['val_interp_mae']:.4f}; edge {r['val_edge_mae'] / max(r['val_edge_interp_mae'], 1e-12):.4f}, "
+              f"far {r['val_far_mae'] / max(r['val_far_interp_mae'], 1e-12):.4f} x interp's) RMSE {r['val_rmse']:.4f} AbsRel {r['val_absrel']:.4f} (best {state['best_val_mae']:.4f} "
               f"@ {state['best_step']})", flush=True)
 
     budget = args.minutes * 60.0
