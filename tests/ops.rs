@@ -88,7 +88,7 @@ fn conv2d_reads_and_writes_channel_views() {
 fn upsample2x_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("upsample2x_matches_reference");
-    for &(n, c, h, w) in &[(1u32, 3u32, 6u32, 8u32), (2, 2, 5, 7), (1, 1, 1, 1), (1, 4, 3, 9)] {
+    for &(n, c, h, w) in &[(1u32, 3u32, 6u32, 8u32), (2, 2, 5, 7), (1, 1, 1, 1), (1, 4, 3, 9), (1, 1, 1, 2), (2, 3, 17, 40)] {
         for mode in [Upsample::Nearest, Upsample::Bilinear] {
             let x = rng.vec((n * c * h * w) as usize, -1.0, 1.0);
             let input = Tensor::upload(ctx, Shape::new(n, c, h, w), &x).unwrap();
@@ -109,7 +109,7 @@ fn upsample2x_matches_reference() {
 fn gated_head_jvp_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("gated_head_jvp_matches_reference");
-    for (n, c, h, w) in [(1u32, 1u32, 1u32, 1u32), (3, 8, 5, 7), (32, 8, 6, 8), (2, 3, 4, 9)] {
+    for (n, c, h, w) in [(1u32, 1u32, 1u32, 1u32), (3, 8, 5, 7), (32, 8, 6, 8), (2, 3, 4, 9), (5, 4, 3, 70)] {
         let (plane, out_plane) = ((h * w) as usize, (4 * h * w) as usize);
         let u = rng.vec(n as usize * c as usize * plane, -1.0, 1.0);
         let gate = rng.vec(c as usize * out_plane, 0.0, 1.0);

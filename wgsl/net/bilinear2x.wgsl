@@ -1,7 +1,7 @@
 // PyTorch's bilinear x2 upsampling (F.interpolate, align_corners=False) at output pixel (x, y) of
 // an H x W input: the source coordinate (x + 0.5) / 2 - 0.5, clamped at 0 as PyTorch does, its
-// four neighbours and the weights between them. Prepended by the host to upsample2x.wgsl and
-// gated_head_jvp.wgsl, whose constants H and W it uses.
+// four neighbours and the weights between them. Prepended by the host to upsample2x.wgsl, whose
+// constants H and W it uses.
 
 struct Taps {
     x0: u32,

@@ -4,6 +4,7 @@
 // invocation writes one vec4 -- lavapipe stores lane by lane, wide stores are cheaper -- else 1),
 // `alias V` (vec4<f32> or f32), the channel views IN_COFF/IN_CSTRIDE, OUT_COFF/OUT_CSTRIDE; and
 // the ///STORE line, and bilinear2x.wgsl. dispatch (ceil(2W / LANES / 16), ceil(2H / 16), N * C).
+// Bilinear with an even input width runs upsample2x_bilinear_block.wgsl instead.
 
 @group(0) @binding(0) var<storage, read> inp: array<f32>;
 @group(0) @binding(1) var<storage, read_write> outp: array<V>;
@@ -31,3 +32,4 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let ob = (n * OUT_CSTRIDE + OUT_COFF + c) * 4u * H * W;
 ///STORE
 }
+

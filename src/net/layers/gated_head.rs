@@ -7,7 +7,7 @@
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
-use super::{upsample2x_ref, Upsample, BILINEAR2X_SRC};
+use super::{upsample2x_ref, Upsample};
 
 const GATED_HEAD_SRC: &str = include_str!("../../../wgsl/net/gated_head_jvp.wgsl");
 
@@ -29,9 +29,9 @@ pub fn record_gated_head_jvp(ctx: &GpuContext, rec: &mut Recorder, u: &Tensor, g
         return Err(Error::invalid("gated head output", format!("shape {}, expected [{}, 1, {}, {}]", output.shape, s.n, 2 * s.h, 2 * s.w)));
     }
     let values = [("N", s.n), ("C", s.c), ("H", s.h), ("W", s.w), ("G_COFF", gate.channel_offset), ("G_CSTRIDE", gate.channel_stride)];
-    let kernel =
-        ctx.specialised_kernel("gated_head_jvp", "main", Constants { values: &values, typed: &[] }, || format!("{BILINEAR2X_SRC}\n{GATED_HEAD_SRC}"))?;
-    rec.dispatch(&kernel, &[u, gate, weight, output], [(2 * s.w).div_ceil(64), 2 * s.h, s.n])
+    let kernel = ctx.specialised_kernel("gated_head_jvp", "main", Constants { values: &values, typed: &[] }, || GATED_HEAD_SRC.to_string())?;
+    // One invocation per low-resolution pixel and 4 tangents.
+    rec.dispatch(&kernel, &[u, gate, weight, output], [s.w.div_ceil(64), s.h, s.n.div_ceil(4)])
 }
 
 /// Plain-Rust reference of [`record_gated_head_jvp`] (`u` `[n, c, h, w]`, `gate` `[c, 2h, 2w]`),

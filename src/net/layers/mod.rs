@@ -11,7 +11,8 @@ pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
 pub use gated_head::{gated_head_jvp_ref, record_gated_head_jvp};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
-/// The bilinear x2 source taps, shared by the upsampling and the fused gated head's JVP.
+const UPSAMPLE_BLOCK_SRC: &str = include_str!("../../../wgsl/net/upsample2x_bilinear_block.wgsl");
+/// The bilinear x2 source taps of the upsampling.
 pub(crate) const BILINEAR2X_SRC: &str = include_str!("../../../wgsl/net/bilinear2x.wgsl");
 const LINEAR_SRC: &str = include_str!("../../../wgsl/net/linear.wgsl");
 const ELTWISE_SRC: &str = include_str!("../../../wgsl/net/eltwise.wgsl");
@@ -76,19 +77,27 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
         ("OUT_COFF", output.channel_offset),
         ("OUT_CSTRIDE", output.channel_stride),
     ];
-    let bilinear = bilinear.to_string();
-    let constants = Constants { values: &values, typed: &[("BILINEAR", "bool", &bilinear)] };
+    let bilinear_text = bilinear.to_string();
+    let constants = Constants { values: &values, typed: &[("BILINEAR", "bool", &bilinear_text)] };
     // LANES decides the store and the vector type, so the key (from the constants) covers them.
-    let kernel = ctx.specialised_kernel("upsample2x", "main", constants, || {
-        let store = if wide {
-            "    outp[(ob + y * 2u * W + x) / 4u] = vec4<f32>(sample(ib, x, y), sample(ib, x + 1u, y), sample(ib, x + 2u, y), sample(ib, x + 3u, y));"
-        } else {
-            "    outp[ob + y * 2u * W + x] = sample(ib, x, y);"
-        };
-        let alias = if wide { "vec4<f32>" } else { "f32" };
-        format!("alias V = {alias};\n{BILINEAR2X_SRC}\n{}", UPSAMPLE_SRC.replace("///STORE", store))
-    })?;
+    if bilinear && wide {
+        // Bilinear, even width: 4x2 output blocks.
+        let kernel = ctx.specialised_kernel("upsample2x_bilinear_block", "main", constants, || UPSAMPLE_BLOCK_SRC.to_string())?;
+        return rec.dispatch(&kernel, &[input, output], [(s.w / 2).div_ceil(16), s.h.div_ceil(16), s.n * s.c]);
+    }
+    let kernel = ctx.specialised_kernel("upsample2x", "main", constants, || upsample_src(wide))?;
     rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16 * lanes), (2 * s.h).div_ceil(16), s.n * s.c])
+}
+
+/// The upsampling kernel's source: `wide` stores vec4s.
+fn upsample_src(wide: bool) -> String {
+    let store = if wide {
+        "    outp[(ob + y * 2u * W + x) / 4u] = vec4<f32>(sample(ib, x, y), sample(ib, x + 1u, y), sample(ib, x + 2u, y), sample(ib, x + 3u, y));"
+    } else {
+        "    outp[ob + y * 2u * W + x] = sample(ib, x, y);"
+    };
+    let alias = if wide { "vec4<f32>" } else { "f32" };
+    format!("alias V = {alias};\n{BILINEAR2X_SRC}\n{}", UPSAMPLE_SRC.replace("///STORE", store))
 }
 
 /// Plain-Rust reference of [`record_upsample2x`] on `[n, c, h, w]`.
