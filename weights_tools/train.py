@@ -20,7 +20,8 @@ proximity channel is recomputed from d = a/p - a where the validity channel is s
 |p - p_gt| / b + log b summed over valid pixels at every level, plus KL of the code. With
 --zero-code-weight w > 0 the NLL of the decoder at code 0 (what `single_view` evaluates) is added with
 weight w; with --l1-weight w > 0, w x the scale-normalised L1 in depth at code 0 (the error `codemapping
-eval` measures), weighted 1 + --edge-weight within 2 px of ground-truth depth jumps (eval's edge class).
+eval` measures), weighted 1 + --edge-weight within 2 px of ground-truth depth jumps (eval's edge class)
+(+ --far-weight beyond 3 m, eval's far class).
 
 With --code0-only (v2) there is no VAE encoder at all: the loss is the NLL of the code-0 prediction at every
 level plus the L1 term. Single view is the code-0 prediction, and a fine-tune from runtime weights otherwise
@@ -563,6 +564,9 @@ def main(argv=None):
                     help="weight of the scale-normalised L1 in depth at code 0 (l1_depth_term), beside the NLL")
     ap.add_argument("--edge-weight", type=float, default=0.0,
                     help="extra L1 weight within 2 px of ground-truth depth jumps > 10%% (depth_edge_weights)")
+    ap.add_argument("--far-weight", type=float, default=0.0,
+                    help="extra L1 weight where the (augmented) ground truth is beyond FAR_DEPTH, eval's far class "
+                         "(the L1 term's per-pixel weight is 1 + edge + far)")
     ap.add_argument("--gain-jitter", type=float, default=0.2)
     ap.add_argument("--bias-jitter", type=float, default=0.1)
     ap.add_argument("--scale-min", type=float, default=0.5)
@@ -870,7 +874,10 @@ def main(argv=None):
                 total = total + args.zero_code_weight * nz
                 zero0 = prox_z[0]
         if args.l1_weight > 0 and zero0 is not None:
-            l1 = l1_depth_term(zero0, depth, mask, depth_edge_weights(depth, mask, args.edge_weight), a)
+            weights = depth_edge_weights(depth, mask, args.edge_weight)
+            if args.far_weight > 0:
+                weights = weights + args.far_weight * (depth > FAR_DEPTH).to(weights.dtype)
+            l1 = l1_depth_term(zero0, depth, mask, weights, a)
             total = total + args.l1_weight * l1
         pair_term = torch.zeros(())
         if pairs is not None:
