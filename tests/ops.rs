@@ -52,6 +52,71 @@ fn conv2d_matches_reference() {
     }
 }
 
+/// The conv over `[upsample2x(A, Nearest), B]` that reads A at its own resolution, against the
+/// reference conv of the upsampled concatenation. A is a channel view; the input's A channels are
+/// left NaN (the kernel must not read them), and so is the output before the kernel runs.
+#[test]
+fn conv2d_over_an_upsampled_source_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("conv2d_over_an_upsampled_source_matches_reference");
+    // (n, up channels, other channels, H, W, cout): vec4 and scalar row loads, 8-, 4- and 2-pixel
+    // tiles, partial tiles, one and several channel groups.
+    for &(n, up, other, h, w, cout, act) in &[
+        (1u32, 3u32, 2u32, 6u32, 8u32, 5u32, Activation::Relu),
+        (2, 5, 4, 10, 14, 8, Activation::None),
+        (1, 24, 16, 20, 72, 16, Activation::Relu),
+        (1, 4, 3, 2, 2, 3, Activation::Sigmoid),
+        (1, 7, 5, 14, 36, 24, Activation::Relu),
+    ] {
+        let cin = up + other;
+        let (lh, lw) = (h / 2, w / 2);
+        // A: channels 1..1+up of a (up + 2)-channel low-resolution buffer.
+        let a = rng.vec((n * up * lh * lw) as usize, -1.0, 1.0);
+        let mut a_buf = vec![f32::NAN; (n * (up + 2) * lh * lw) as usize];
+        let b = rng.vec((n * other * h * w) as usize, -1.0, 1.0);
+        let mut input = vec![f32::NAN; (n * cin * h * w) as usize];
+        let (lplane, plane) = ((lh * lw) as usize, (h * w) as usize);
+        for i in 0..n as usize {
+            let dst = (i * (up as usize + 2) + 1) * lplane;
+            a_buf[dst..dst + up as usize * lplane].copy_from_slice(&a[i * up as usize * lplane..(i + 1) * up as usize * lplane]);
+            let dst = (i * cin as usize + up as usize) * plane;
+            input[dst..dst + other as usize * plane].copy_from_slice(&b[i * other as usize * plane..(i + 1) * other as usize * plane]);
+        }
+        let wt = rng.vec((cout * cin * 9) as usize, -0.5, 0.5);
+        let bias = rng.vec(cout as usize, -0.5, 0.5);
+        let weights = ConvWeights::upload_upsampled(ctx, &wt, Some(&bias), cout, cin, up).unwrap();
+        let input_t = Tensor::upload(ctx, Shape::new(n, cin, h, w), &input).unwrap();
+        let a_t = Tensor::upload(ctx, Shape::new(n, up + 2, lh, lw), &a_buf).unwrap();
+        let out = poisoned(Shape::new(n, cout, h, w));
+        let mut rec = ctx.recorder("test");
+        record_conv2d_upsampled(ctx, &mut rec, &input_t, &a_t.channels(1, up), &weights, act, &out).unwrap();
+        rec.submit();
+        // The reference: upsample A, concatenate, convolve.
+        let a_up = upsample2x_ref(&a, n as usize, up as usize, lh as usize, lw as usize, Upsample::Nearest);
+        let mut cat = Vec::with_capacity(input.len());
+        for i in 0..n as usize {
+            cat.extend_from_slice(&a_up[i * up as usize * plane..(i + 1) * up as usize * plane]);
+            cat.extend_from_slice(&b[i * other as usize * plane..(i + 1) * other as usize * plane]);
+        }
+        let want = conv2d_ref(&cat, n as usize, cin as usize, h as usize, w as usize, &wt, Some(&bias), cout as usize, 3, 1, act);
+        assert_close(&format!("upsampled conv n{n} up{up}+{other} {h}x{w} co{cout}"), &out.download(ctx).unwrap(), &want, TOL);
+    }
+    // Bad input: a source of the wrong size, weights not packed for a source.
+    let weights = ConvWeights::upload_upsampled(ctx, &rng.vec(4 * 3 * 9, -0.5, 0.5), None, 4, 3, 2).unwrap();
+    let input = Tensor::upload(ctx, Shape::new(1, 3, 4, 4), &[0.0; 48]).unwrap();
+    let out = poisoned(Shape::new(1, 4, 4, 4));
+    let mut rec = ctx.recorder("test");
+    let wrong = Tensor::upload(ctx, Shape::new(1, 2, 4, 4), &[0.0; 32]).unwrap();
+    let e = record_conv2d_upsampled(ctx, &mut rec, &input, &wrong, &weights, Activation::None, &out).unwrap_err().to_string();
+    assert!(e.contains("conv2d upsampled source") && e.contains("needs [1, 2, 2, 2]"), "{e}");
+    let e = record_conv2d(ctx, &mut rec, &input, &weights, 1, Activation::None, &out).unwrap_err().to_string();
+    assert!(e.contains("record_conv2d_upsampled"), "{e}");
+    let plain = ConvWeights::upload(ctx, &rng.vec(4 * 3 * 9, -0.5, 0.5), None, 4, 3, 3).unwrap();
+    let source = Tensor::upload(ctx, Shape::new(1, 2, 2, 2), &[0.0; 8]).unwrap();
+    let e = record_conv2d_upsampled(ctx, &mut rec, &input, &source, &plain, Activation::None, &out).unwrap_err().to_string();
+    assert!(e.contains("not packed"), "{e}");
+}
+
 #[test]
 fn conv2d_reads_and_writes_channel_views() {
     // Input: channels 2..7 of a 9-channel buffer; output: channels 3..7 of an 8-channel buffer.

@@ -10,8 +10,8 @@ use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
-    record_code_basis, record_conv2d, record_eltwise, record_gated_head_jvp, record_linear, record_upsample2x, Activation, ConvWeights, Eltwise, LinearWeights,
-    Upsample,
+    record_code_basis, record_conv2d, record_conv2d_upsampled, record_eltwise, record_gated_head_jvp, record_linear, record_upsample2x, Activation,
+    ConvWeights, Eltwise, LinearWeights, Upsample,
 };
 use super::weights::Weights;
 
@@ -41,6 +41,11 @@ pub struct Network {
     gated_heads: Vec<Option<GatedHead>>,
     /// Nodes whose tangents a fused head makes unnecessary.
     fused_away: Vec<bool>,
+    /// Per 3x3 conv over `[nearest upsampling, ...]`: the upsampling node, which the conv reads
+    /// through ([`record_conv2d_upsampled`]) and the forward skips ([`find_upsampled_conv`]).
+    upsampled_convs: Vec<Option<usize>>,
+    /// Upsampling nodes whose output no kernel reads, so the forward does not compute it.
+    skipped: Vec<bool>,
     zero_code: Tensor,
     /// The code tangents: the identity, `[code_size, code_size]`.
     code_tangents: Tensor,
@@ -173,6 +178,24 @@ impl Network {
             gated_heads[p] = Some(GatedHead { source, lin, gate, head_weights });
         }
 
+        // 3x3 convs over a nearest upsampling read its low-resolution source; the conv's weights
+        // are packed again for that.
+        let mut upsampled_convs = vec![None; arch.nodes.len()];
+        let mut skipped = vec![false; arch.nodes.len()];
+        for i in 0..arch.nodes.len() {
+            let Some(u) = find_upsampled_conv(&arch, &consumers, &placement, i) else { continue };
+            let Op::Conv2d { out_channels, weight, bias, .. } = &arch.nodes[i].op else { unreachable!("find_upsampled_conv checks the conv") };
+            let (co, ci) = (*out_channels, arch.shape_of(arch.nodes[i].inputs[0]).c);
+            let w = weights.tensor(weight, &[co as usize, ci as usize, 3, 3])?;
+            let b = match bias {
+                Some(b) => Some(weights.tensor(b, &[co as usize])?.data.clone()),
+                None => None,
+            };
+            params[i] = Params::Conv(ConvWeights::upload_upsampled(ctx, &w.data, b.as_deref(), co, ci, arch.nodes[u].shape.c)?);
+            upsampled_convs[i] = Some(u);
+            skipped[u] = true;
+        }
+
         let n = arch.code_size as usize;
         let mut identity = vec![0.0f32; n * n];
         for i in 0..n {
@@ -190,6 +213,8 @@ impl Network {
             placement,
             gated_heads,
             fused_away,
+            upsampled_convs,
+            skipped,
         })
     }
 
@@ -242,6 +267,12 @@ impl Network {
                 None => Tensor::empty(ctx, node.shape),
             };
             let value = match (&node.op, &self.params[i]) {
+                (_, _) if self.skipped[i] => out,
+                (Op::Conv2d { act, .. }, Params::Conv(w)) if self.upsampled_convs[i].is_some() => {
+                    let up = self.upsampled_convs[i].expect("checked");
+                    record_conv2d_upsampled(ctx, rec, &src(node.inputs[0]), &src(self.arch.nodes[up].inputs[0]), w, *act, &out)?;
+                    out
+                }
                 (Op::Conv2d { stride, act, .. }, Params::Conv(w)) => {
                     record_conv2d(ctx, rec, &src(node.inputs[0]), w, *stride, *act, &out)?;
                     out
@@ -444,6 +475,24 @@ fn tangent_conv_weights(arch: &Architecture, node: &super::graph::Node, w: &[f32
 /// with one code-dependent input. Every node between the source and `p` must feed only the next
 /// one and be no output, since its tangent is never formed. Returns those nodes, the source, `lin`
 /// and the gate. `consumers[i]`: how many node inputs read node i.
+/// The nearest x2 upsampling that conv `i` can read through, if `i` is a code-independent 3x3
+/// stride-1 conv whose input is a concat, read by nothing else, that starts with that upsampling,
+/// itself read by nothing else and written into the concat's buffer.
+fn find_upsampled_conv(arch: &Architecture, consumers: &[usize], placement: &[Option<(usize, u32)>], i: usize) -> Option<usize> {
+    let node = &arch.nodes[i];
+    if !matches!(node.op, Op::Conv2d { kernel: 3, stride: 1, .. }) || node.code_dependent {
+        return None;
+    }
+    let Source::Node(k) = node.inputs[0] else { return None };
+    if arch.nodes[k].op != Op::Concat || consumers[k] != 1 || arch.prox.contains(&k) || arch.log_b.contains(&k) {
+        return None;
+    }
+    let Source::Node(u) = arch.nodes[k].inputs[0] else { return None };
+    let up = &arch.nodes[u];
+    let readable = up.op == Op::Upsample2x(Upsample::Nearest) && consumers[u] == 1 && placement[u] == Some((k, 0)) && !up.code_dependent;
+    readable.then_some(u)
+}
+
 fn find_gated_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option<(Vec<usize>, Source, usize, usize)> {
     let is_1x1 = |i: usize, channels: Option<u32>| {
         matches!(&arch.nodes[i].op, Op::Conv2d { kernel: 1, stride: 1, act: Activation::None, out_channels, .. }

@@ -12,11 +12,20 @@
 // (storage and workgroup-memory loads go lane by lane). Weights packed on the host per group g:
 //   wts[g_local * GSTRIDE + (ci * KK + tap) * NV + v] = w[4 NV g + 4v .. +3][ci][tap]  (0 beyond COUT)
 //   bias[g * NV + v] = b[4 NV g + 4v .. +3]
+//
+// With UP_CIN > 0 (3x3, stride 1) the first UP_CIN input channels are the nearest x2 upsampling of
+// a low-resolution source `up` (UH x UW, a channel view UP_COFF/UP_CSTRIDE), read at its own
+// resolution: each output pixel's 3x3 window covers 2x2 source pixels, so the conv over them is a
+// 2x2 conv whose weights depend on the pixel's parity (PX and ROWS are even, so a tile's parities
+// are fixed). Weights per group: the other channels' 3x3 taps at ((ci - CI_BEGIN) * KK + tap) * NV,
+// then from UP_WBASE the upsampled channels' (ci * 16 + parity * 4 + tap) * NV, each tap the sum of
+// the 3x3 weights that fall on one source pixel. The upsampled tensor is never written.
 
 ///INPUT_DECL
 @group(0) @binding(1) var<uniform> wts: array<vec4<f32>, WLEN>;
 @group(0) @binding(2) var<uniform> bias: array<vec4<f32>, BLEN>;
 ///OUTPUT_DECL
+///UP_DECL
 
 fn activate(v: vec4<f32>) -> vec4<f32> {
 ///ACTIVATION
@@ -37,10 +46,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
 ///GEOMETRY
 ///ACCUMULATORS
     let in_batch = (n * IN_CSTRIDE + IN_COFF) * H * W;
-    for (var ci = 0u; ci < CIN; ci++) {
+    for (var ci = CI_BEGIN; ci < CIN; ci++) {
 ///CHANNEL_BASE
 ///BODY
     }
+///UP_LOOP
     let out_batch = (n * OUT_CSTRIDE + OUT_COFF + g * 4u * NV) * HO * WO;
 ///STORE
 }

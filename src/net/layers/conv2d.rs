@@ -38,6 +38,11 @@ pub struct ConvSpec {
     pub groups: u32,
     /// vec4s per group in the weight buffer (padded for uniform-buffer offset alignment).
     pub gstride: u32,
+    /// Leading input channels read from a nearest x2 upsampled low-resolution source (0: none),
+    /// and that source's channel view.
+    pub up_cin: u32,
+    pub up_coff: u32,
+    pub up_cstride: u32,
 }
 
 impl ConvSpec {
@@ -54,7 +59,7 @@ impl ConvSpec {
     }
     fn key(&self) -> String {
         format!(
-            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}x{}_g{}+{}",
+            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}x{}_g{}+{}{}",
             self.n,
             self.cin,
             self.h,
@@ -71,7 +76,8 @@ impl ConvSpec {
             self.rows,
             self.nv,
             self.g0,
-            self.groups
+            self.groups,
+            if self.up_cin > 0 { format!("_up{}_{}of{}", self.up_cin, self.up_coff, self.up_cstride) } else { String::new() }
         )
     }
     pub fn workgroups(&self) -> [u32; 3] {
@@ -139,8 +145,21 @@ pub fn generate(spec: &ConvSpec) -> String {
         ("IN_CSTRIDE", spec.in_cstride),
         ("OUT_COFF", spec.out_coff),
         ("OUT_CSTRIDE", spec.out_cstride),
+        ("CI_BEGIN", spec.up_cin),
     ] {
         writeln!(src, "const {name}: u32 = {v}u;").unwrap();
+    }
+    if spec.up_cin > 0 {
+        for (name, v) in [
+            ("UP_CIN", spec.up_cin),
+            ("UH", spec.h / 2),
+            ("UW", spec.w / 2),
+            ("UP_COFF", spec.up_coff),
+            ("UP_CSTRIDE", spec.up_cstride),
+            ("UP_WBASE", (spec.cin - spec.up_cin) * kk * nv),
+        ] {
+            writeln!(src, "const {name}: u32 = {v}u;").unwrap();
+        }
     }
     let activation = match spec.act {
         Activation::None => "    return v;",
@@ -162,7 +181,7 @@ pub fn generate(spec: &ConvSpec) -> String {
         for kx in 0..k {
             let tap = ky * k + kx;
             for v in 0..nv {
-                writeln!(body, "        let w{tap}_{v} = wts[wbase + (ci * KK + {tap}u) * NV + {v}u];").unwrap();
+                writeln!(body, "        let w{tap}_{v} = wts[wbase + ((ci - CI_BEGIN) * KK + {tap}u) * NV + {v}u];").unwrap();
             }
             for r in 0..spec.rows {
                 for j in 0..spec.px {
@@ -250,9 +269,75 @@ pub fn generate(spec: &ConvSpec) -> String {
             .replace("///GEOMETRY", &geometry)
             .replace("///ACCUMULATORS", &accumulators)
             .replace("///BODY", &body)
-            .replace("///STORE", &store),
+            .replace("///STORE", &store)
+            .replace("///UP_DECL", if spec.up_cin > 0 { "@group(0) @binding(4) var<storage, read> up: array<f32>;" } else { "" })
+            .replace("///UP_LOOP", &upsampled_channels_code(spec)),
     );
     src
+}
+
+/// The loop over the channels read from the nearest x2 upsampled source (empty without them):
+/// output row r of the tile (y0 even) covers source rows r/2 + r%2 + {0, 1} counted from
+/// y0/2 - 1, and likewise for columns; the tap weights depend on the parity (r%2, j%2).
+fn upsampled_channels_code(spec: &ConvSpec) -> String {
+    if spec.up_cin == 0 {
+        return String::new();
+    }
+    let nv = spec.nv;
+    let (src_rows, src_cols) = (spec.rows / 2 + 2, spec.px / 2 + 2);
+    let mut code = String::new();
+    for r in 0..src_rows {
+        writeln!(code, "    let ur{r} = i32(y0 / 2u) - 1 + {r};").unwrap();
+        writeln!(code, "    let urv{r} = ur{r} >= 0 && ur{r} < i32(UH);").unwrap();
+        writeln!(code, "    let uro{r} = u32(clamp(ur{r}, 0, i32(UH) - 1)) * UW;").unwrap();
+    }
+    for c in 0..src_cols {
+        writeln!(code, "    let uc{c} = i32(x0 / 2u) - 1 + {c};").unwrap();
+        writeln!(code, "    let ucv{c} = uc{c} >= 0 && uc{c} < i32(UW);").unwrap();
+        writeln!(code, "    let uco{c} = u32(clamp(uc{c}, 0, i32(UW) - 1));").unwrap();
+    }
+    writeln!(code, "    let up_batch = (n * UP_CSTRIDE + UP_COFF) * UH * UW;").unwrap();
+    writeln!(code, "    for (var ci = 0u; ci < UP_CIN; ci++) {{").unwrap();
+    writeln!(code, "        let ub = up_batch + ci * UH * UW;").unwrap();
+    for r in 0..src_rows {
+        for c in 0..src_cols {
+            writeln!(code, "        let u{r}_{c} = select(0.0, up[ub + uro{r} + uco{c}], urv{r} && ucv{c});").unwrap();
+        }
+    }
+    for parity in 0..4 {
+        for tap in 0..4 {
+            for v in 0..nv {
+                writeln!(code, "        let wu{parity}_{tap}_{v} = wts[wbase + UP_WBASE + (ci * 16u + {}u) * NV + {v}u];", parity * 4 + tap).unwrap();
+            }
+        }
+    }
+    for r in 0..spec.rows {
+        for j in 0..spec.px {
+            let (pr, pj) = (r % 2, j % 2);
+            let (row, col) = (r / 2 + pr, j / 2 + pj);
+            for (ty, tx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                for v in 0..nv {
+                    writeln!(code, "        a{r}_{j}_{v} = fma(vec4<f32>(u{}_{}), wu{}_{}_{v}, a{r}_{j}_{v});", row + ty, col + tx, pr * 2 + pj, ty * 2 + tx)
+                        .unwrap();
+                }
+            }
+        }
+    }
+    writeln!(code, "    }}").unwrap();
+    code
+}
+
+/// The 3x3 taps `k` (0..3) of one axis that fall on source pixel `tap` (0: the lower, 1: the
+/// upper) of a nearest x2 upsampling at output parity `parity`: at an even output coordinate the
+/// window's first tap reads the source pixel below and the other two the pixel itself; at an odd
+/// one the first two read the pixel itself and the last the one above.
+fn upsampled_taps(parity: usize, tap: usize) -> &'static [usize] {
+    match (parity, tap) {
+        (0, 0) => &[0],
+        (0, _) => &[1, 2],
+        (_, 0) => &[0, 1],
+        _ => &[2],
+    }
 }
 
 /// Generated input addressing (outside the channel loop), per-channel loads, and the expression of
@@ -358,6 +443,8 @@ pub struct ConvWeights {
     /// Channel groups per chunk (one dispatch each).
     pub chunk_groups: u32,
     pub total_groups: u32,
+    /// Leading input channels packed for a nearest x2 upsampled source ([`record_conv2d_upsampled`]).
+    pub up_cin: u32,
     pub packed: Tensor,
     pub bias: Tensor,
 }
@@ -370,8 +457,25 @@ impl ConvWeights {
 
     /// [`ConvWeights::upload`] packed for `nv` vec4 channel groups per invocation (benchmarks).
     pub fn upload_for(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, cout: u32, cin: u32, kernel: u32, nv: u32) -> Result<Self> {
+        Self::pack(ctx, weight, bias, cout, cin, kernel, nv, 0)
+    }
+
+    /// A 3x3 conv whose first `up_cin` input channels are a nearest x2 upsampling, packed for
+    /// [`record_conv2d_upsampled`]: those channels' 16 parity taps (the template's header).
+    pub fn upload_upsampled(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, cout: u32, cin: u32, up_cin: u32) -> Result<Self> {
+        if up_cin == 0 || up_cin > cin {
+            return Err(Error::invalid("conv2d upsampled channels", format!("{up_cin} of {cin} input channels")));
+        }
+        Self::pack(ctx, weight, bias, cout, cin, 3, default_nv(cout), up_cin)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn pack(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, cout: u32, cin: u32, kernel: u32, nv: u32, up_cin: u32) -> Result<Self> {
         let kk = (kernel * kernel) as usize;
-        let (co, ci) = (cout as usize, cin as usize);
+        let (co, ci, up) = (cout as usize, cin as usize, up_cin as usize);
+        // vec4 slots per output-channel vec4: 3x3 taps of the full-resolution channels, 16 parity
+        // taps of the upsampled ones.
+        let slots = (ci - up) * kk + up * 16;
         if weight.len() != co * ci * kk {
             return Err(Error::weights("conv2d weight", format!("{} values, expected {cout}x{cin}x{kernel}x{kernel}", weight.len())));
         }
@@ -388,7 +492,7 @@ impl ConvWeights {
         // Fewer channels per invocation when one group's weights would not fit a binding.
         let mut nv = nv;
         let gstride = loop {
-            let g = (ci * kk) as u32 * nv;
+            let g = slots as u32 * nv;
             let g = g.div_ceil(align_vec4) * align_vec4;
             if g * 16 <= max_bytes {
                 break g;
@@ -409,10 +513,25 @@ impl ConvWeights {
         for o in 0..co {
             let (g, within) = (o / (4 * nvu), o % (4 * nvu));
             let (v, q) = (within / 4, within % 4);
-            for i in 0..ci {
+            let base = g * gstride as usize;
+            for i in up..ci {
                 for t in 0..kk {
-                    let vec = g * gstride as usize + (i * kk + t) * nvu + v;
+                    let vec = base + ((i - up) * kk + t) * nvu + v;
                     packed[vec * 4 + q] = weight[(o * ci + i) * kk + t];
+                }
+            }
+            let up_base = base + (ci - up) * kk * nvu;
+            for i in 0..up {
+                let w3 = &weight[(o * ci + i) * 9..(o * ci + i + 1) * 9];
+                for parity in 0..4 {
+                    for tap in 0..4 {
+                        let sum: f64 = upsampled_taps(parity / 2, tap / 2)
+                            .iter()
+                            .flat_map(|&ky| upsampled_taps(parity % 2, tap % 2).iter().map(move |&kx| w3[ky * 3 + kx] as f64))
+                            .sum();
+                        let vec = up_base + (i * 16 + parity * 4 + tap) * nvu + v;
+                        packed[vec * 4 + q] = sum as f32;
+                    }
                 }
             }
         }
@@ -428,6 +547,7 @@ impl ConvWeights {
             gstride,
             chunk_groups,
             total_groups,
+            up_cin,
             packed: Tensor::upload(ctx, Shape::new(1, 1, 1, packed.len() as u32), &packed)?,
             bias: Tensor::upload(ctx, Shape::new(1, 1, 1, b4.len() as u32), &b4)?,
         })
@@ -437,6 +557,35 @@ impl ConvWeights {
 /// Records `output = act(conv(input, weights) + bias)`. `output` may be a channel view.
 pub fn record_conv2d(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, weights: &ConvWeights, stride: u32, act: Activation, output: &Tensor) -> Result<()> {
     record_conv2d_tiled(ctx, rec, input, weights, stride, act, output, None)
+}
+
+/// Records the 3x3 stride-1 conv of `input` whose first `weights.up_cin` channels are
+/// `upsample2x(up_source, Nearest)`, reading `up_source` (`[N, up_cin, H/2, W/2]`, may be a channel
+/// view) instead: those channels of `input` are not read, so they need not be written. Weights
+/// from [`ConvWeights::upload_upsampled`].
+pub fn record_conv2d_upsampled(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    input: &Tensor,
+    up_source: &Tensor,
+    weights: &ConvWeights,
+    act: Activation,
+    output: &Tensor,
+) -> Result<()> {
+    let s = input.shape;
+    if weights.up_cin == 0 {
+        return Err(Error::invalid("conv2d upsampled source", "the weights were not packed for one (ConvWeights::upload_upsampled)"));
+    }
+    check_conv_shapes(input, weights, 1, output)?;
+    if s.h % 2 != 0 || s.w % 2 != 0 || up_source.shape != Shape::new(s.n, weights.up_cin, s.h / 2, s.w / 2) {
+        return Err(Error::invalid(
+            "conv2d upsampled source",
+            format!("shape {} for an input of {}: needs [{}, {}, {}, {}] (even input sizes)", up_source.shape, s, s.n, weights.up_cin, s.h / 2, s.w / 2),
+        ));
+    }
+    let (px, _) = default_tile(s.w);
+    // Even tiles, so that every tile starts on an even row and column.
+    record_conv2d_spec(ctx, rec, input, Some(up_source), weights, 1, act, output, (px.max(2), 2))
 }
 
 /// [`record_conv2d`] with an explicit register tile `(px, rows)` (kernel benchmarks), or the
@@ -452,22 +601,46 @@ pub fn record_conv2d_tiled(
     output: &Tensor,
     tile: Option<(u32, u32)>,
 ) -> Result<()> {
-    let (h, w) = (input.shape.h, input.shape.w);
+    check_conv_shapes(input, weights, stride, output)?;
+    let (px, rows) = tile.unwrap_or_else(|| default_tile(output.shape.w));
+    if px == 0 || rows == 0 || px > 16 || rows > 8 {
+        return Err(Error::invalid("conv2d tile", format!("{px} x {rows} (px 1..=16, rows 1..=8)")));
+    }
+    if weights.up_cin > 0 {
+        return Err(Error::invalid("conv2d weights", "packed for an upsampled source: record_conv2d_upsampled"));
+    }
+    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, (px, rows))
+}
+
+fn check_conv_shapes(input: &Tensor, weights: &ConvWeights, stride: u32, output: &Tensor) -> Result<()> {
     if input.shape.c != weights.cin {
         return Err(Error::invalid("conv2d input", format!("{} channels, weights take {}", input.shape.c, weights.cin)));
     }
     if stride != 1 && stride != 2 {
         return Err(Error::invalid("conv2d stride", format!("{stride} (1 or 2 supported)")));
     }
-    let (ho, wo) = out_size(h, w, weights.kernel, stride);
+    let (ho, wo) = out_size(input.shape.h, input.shape.w, weights.kernel, stride);
     let want = Shape::new(input.shape.n, weights.cout, ho, wo);
     if output.shape != want {
         return Err(Error::invalid("conv2d output", format!("shape {} but the conv gives {}", output.shape, want)));
     }
-    let (px, rows) = tile.unwrap_or_else(|| default_tile(wo));
-    if px == 0 || rows == 0 || px > 16 || rows > 8 {
-        return Err(Error::invalid("conv2d tile", format!("{px} x {rows} (px 1..=16, rows 1..=8)")));
-    }
+    Ok(())
+}
+
+/// The dispatches of a checked conv, one per chunk of channel groups.
+#[allow(clippy::too_many_arguments)]
+fn record_conv2d_spec(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    input: &Tensor,
+    up_source: Option<&Tensor>,
+    weights: &ConvWeights,
+    stride: u32,
+    act: Activation,
+    output: &Tensor,
+    (px, rows): (u32, u32),
+) -> Result<()> {
+    let (h, w) = (input.shape.h, input.shape.w);
     let chunk_bytes = (weights.chunk_groups * weights.gstride * 16) as u64;
     for (chunk, g0) in (0..weights.total_groups).step_by(weights.chunk_groups as usize).enumerate() {
         let spec = ConvSpec {
@@ -489,15 +662,21 @@ pub fn record_conv2d_tiled(
             g0,
             groups: weights.chunk_groups.min(weights.total_groups - g0),
             gstride: weights.gstride,
+            up_cin: weights.up_cin,
+            up_coff: up_source.map_or(0, |u| u.channel_offset),
+            up_cstride: up_source.map_or(0, |u| u.channel_stride),
         };
         let kernel = ctx.kernel(&spec.key(), || generate(&spec))?;
         // The chunk's weights are bound at its offset; the shader declares a full chunk.
-        let bindings = [
+        let mut bindings = vec![
             Binding::whole(input),
             Binding::range(&weights.packed, chunk as u64 * chunk_bytes, (spec.groups * spec.gstride * 16) as u64),
             Binding::whole(&weights.bias),
             Binding::whole(output),
         ];
+        if let Some(u) = up_source {
+            bindings.push(Binding::whole(u));
+        }
         rec.dispatch_bindings(&kernel, &bindings, spec.workgroups())?;
     }
     Ok(())

@@ -7,7 +7,7 @@ pub mod gated_head;
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
-pub use conv2d::{conv2d_ref, record_conv2d, ConvWeights};
+pub use conv2d::{conv2d_ref, record_conv2d, record_conv2d_upsampled, ConvWeights};
 pub use gated_head::{gated_head_jvp_ref, record_gated_head_jvp};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
