@@ -134,11 +134,15 @@ fn check_forward(name: &str) {
 
 #[test]
 fn forward_matches_pytorch_small() {
+    // The decoder's three U-Net convs read their nearest upsampling's source directly: this
+    // parity covers that path.
+    assert_eq!(load_net("net_small.safetensors").net.convs_over_upsampled_sources(), vec!["feat2", "feat1", "feat0"]);
     check_forward("net_small.safetensors");
 }
 
 #[test]
 fn forward_matches_pytorch_full_size() {
+    assert_eq!(load_net("net_full.safetensors").net.convs_over_upsampled_sources(), vec!["feat2", "feat1", "feat0"]);
     check_forward("net_full.safetensors");
 }
 

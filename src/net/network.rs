@@ -227,6 +227,12 @@ impl Network {
         self.gated_heads.iter().zip(&self.arch.nodes).filter(|(h, _)| h.is_some()).map(|(_, n)| n.name.as_str()).collect()
     }
 
+    /// Names of the 3x3 convs that read a nearest upsampling's source directly
+    /// ([`record_conv2d_upsampled`]; the upsampling is not run).
+    pub fn convs_over_upsampled_sources(&self) -> Vec<&str> {
+        self.upsampled_convs.iter().zip(&self.arch.nodes).filter(|(u, _)| u.is_some()).map(|(_, n)| n.name.as_str()).collect()
+    }
+
     /// `[1, channels, height, width]` of the network input.
     pub fn input_shape(&self) -> Shape {
         self.arch.shape_of(Source::Input)
@@ -469,12 +475,6 @@ fn tangent_conv_weights(arch: &Architecture, node: &super::graph::Node, w: &[f32
     (wt, chans.len() as u32)
 }
 
-/// The chain of a gated head ending at prox node `p`, if its JVP can run fused: `p` a 1x1 conv
-/// to one channel (no activation) of `mul(lin, gate)`, `lin` a 1x1 stride-1 conv (no activation)
-/// of a bilinear x2 upsampling of a code-dependent source, each link possibly through concats
-/// with one code-dependent input. Every node between the source and `p` must feed only the next
-/// one and be no output, since its tangent is never formed. Returns those nodes, the source, `lin`
-/// and the gate. `consumers[i]`: how many node inputs read node i.
 /// The nearest x2 upsampling that conv `i` can read through, if `i` is a code-independent 3x3
 /// stride-1 conv whose input is a concat, read by nothing else, that starts with that upsampling,
 /// itself read by nothing else and written into the concat's buffer.
@@ -493,6 +493,12 @@ fn find_upsampled_conv(arch: &Architecture, consumers: &[usize], placement: &[Op
     readable.then_some(u)
 }
 
+/// The chain of a gated head ending at prox node `p`, if its JVP can run fused: `p` a 1x1 conv
+/// to one channel (no activation) of `mul(lin, gate)`, `lin` a 1x1 stride-1 conv (no activation)
+/// of a bilinear x2 upsampling of a code-dependent source, each link possibly through concats
+/// with one code-dependent input. Every node between the source and `p` must feed only the next
+/// one and be no output, since its tangent is never formed. Returns those nodes, the source, `lin`
+/// and the gate. `consumers[i]`: how many node inputs read node i.
 fn find_gated_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option<(Vec<usize>, Source, usize, usize)> {
     let is_1x1 = |i: usize, channels: Option<u32>| {
         matches!(&arch.nodes[i].op, Op::Conv2d { kernel: 1, stride: 1, act: Activation::None, out_channels, .. }
