@@ -327,10 +327,10 @@ fn upsampled_channels_code(spec: &ConvSpec) -> String {
     code
 }
 
-/// The 3x3 taps `k` (0..3) of one axis that fall on source pixel `tap` (0: the lower, 1: the
-/// upper) of a nearest x2 upsampling at output parity `parity`: at an even output coordinate the
-/// window's first tap reads the source pixel below and the other two the pixel itself; at an odd
-/// one the first two read the pixel itself and the last the one above.
+/// The 3x3 taps `k` (0..3) of one axis that fall on source pixel `tap` (0: the first, 1: the
+/// second of the two) of a nearest x2 upsampling at output parity `parity`: at an even output
+/// coordinate 2i the window's first tap reads source pixel i - 1 and the other two pixel i; at an
+/// odd one 2i + 1 the first two read pixel i and the last pixel i + 1.
 fn upsampled_taps(parity: usize, tap: usize) -> &'static [usize] {
     match (parity, tap) {
         (0, 0) => &[0],
