@@ -565,7 +565,7 @@ def main(argv=None):
     ap.add_argument("--edge-weight", type=float, default=0.0,
                     help="extra L1 weight within 2 px of ground-truth depth jumps > 10%% (depth_edge_weights)")
     ap.add_argument("--far-weight", type=float, default=0.0,
-                    help="extra L1 weight where the (augmented) ground truth is beyond FAR_DEPTH, eval's far class "
+                    help="extra L1 weight where the (augmented) ground truth is beyond FAR_DEPTH, eval's far threshold "
                          "(the L1 term's per-pixel weight is 1 + edge + far)")
     ap.add_argument("--gain-jitter", type=float, default=0.2)
     ap.add_argument("--bias-jitter", type=float, default=0.1)
