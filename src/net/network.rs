@@ -89,44 +89,6 @@ impl Network {
 
     pub fn new(ctx: &GpuContext, weights: &Weights) -> Result<Network> {
         let arch = weights.arch.clone();
-        let mut params = Vec::with_capacity(arch.nodes.len());
-        let mut tangent_params = Vec::with_capacity(arch.nodes.len());
-        for node in &arch.nodes {
-            let in_shape = arch.shape_of(node.inputs[0]);
-            let (p, t) = match &node.op {
-                Op::Conv2d { out_channels, kernel, weight, bias, .. } => {
-                    let (co, ci, k) = (*out_channels, in_shape.c, *kernel);
-                    let w = weights.tensor(weight, &[co as usize, ci as usize, k as usize, k as usize])?;
-                    let b = match bias {
-                        Some(b) => Some(&weights.tensor(b, &[co as usize])?.data[..]),
-                        None => None,
-                    };
-                    let p = Params::Conv(ConvWeights::upload(ctx, &w.data, b, co, ci, k)?);
-                    let t = if node.code_dependent {
-                        let (wt, chans) = tangent_conv_weights(&arch, node, &w.data);
-                        Params::Conv(ConvWeights::upload(ctx, &wt, None, co, chans, k)?)
-                    } else {
-                        Params::None
-                    };
-                    (p, t)
-                }
-                Op::Linear { out_features, weight, bias } => {
-                    let (o, i) = (*out_features, in_shape.numel() as u32);
-                    let w = weights.tensor(weight, &[o as usize, i as usize])?;
-                    let b = match bias {
-                        Some(b) => Some(&weights.tensor(b, &[o as usize])?.data[..]),
-                        None => None,
-                    };
-                    let p = Params::Linear(LinearWeights::upload(ctx, &w.data, b, o, i)?);
-                    let t = if node.code_dependent { Params::Linear(LinearWeights::upload(ctx, &w.data, None, o, i)?) } else { Params::None };
-                    (p, t)
-                }
-                _ => (Params::None, Params::None),
-            };
-            params.push(p);
-            tangent_params.push(t);
-        }
-
         // Concatenation without copies: a node that feeds exactly one concat, and is itself a
         // computed node (not a reshape view or another concat), writes straight into its slice.
         let mut placement = vec![None; arch.nodes.len()];
@@ -156,14 +118,64 @@ impl Network {
             }
         }
 
-        let mut gated_heads: Vec<Option<GatedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
-        let mut fused_away = vec![false; arch.nodes.len()];
         let mut consumers = vec![0usize; arch.nodes.len()];
         for s in arch.nodes.iter().flat_map(|n| &n.inputs) {
             if let Source::Node(i) = s {
                 consumers[*i] += 1;
             }
         }
+        // 3x3 convs over a nearest upsampling read its low-resolution source, so their weights are
+        // packed for that and the upsampling is not run.
+        let mut upsampled_convs = vec![None; arch.nodes.len()];
+        let mut skipped = vec![false; arch.nodes.len()];
+        let mut params = Vec::with_capacity(arch.nodes.len());
+        let mut tangent_params = Vec::with_capacity(arch.nodes.len());
+        for (i, node) in arch.nodes.iter().enumerate() {
+            let in_shape = arch.shape_of(node.inputs[0]);
+            let (p, t) = match &node.op {
+                Op::Conv2d { out_channels, kernel, weight, bias, .. } => {
+                    let (co, ci, k) = (*out_channels, in_shape.c, *kernel);
+                    let w = weights.tensor(weight, &[co as usize, ci as usize, k as usize, k as usize])?;
+                    let b = match bias {
+                        Some(b) => Some(&weights.tensor(b, &[co as usize])?.data[..]),
+                        None => None,
+                    };
+                    let p = match find_upsampled_conv(&arch, &consumers, &placement, i) {
+                        Some(u) => {
+                            upsampled_convs[i] = Some(u);
+                            skipped[u] = true;
+                            ConvWeights::upload_upsampled(ctx, &w.data, b, co, ci, arch.nodes[u].shape.c)?
+                        }
+                        None => ConvWeights::upload(ctx, &w.data, b, co, ci, k)?,
+                    };
+                    let p = Params::Conv(p);
+                    let t = if node.code_dependent {
+                        let (wt, chans) = tangent_conv_weights(&arch, node, &w.data);
+                        Params::Conv(ConvWeights::upload(ctx, &wt, None, co, chans, k)?)
+                    } else {
+                        Params::None
+                    };
+                    (p, t)
+                }
+                Op::Linear { out_features, weight, bias } => {
+                    let (o, i) = (*out_features, in_shape.numel() as u32);
+                    let w = weights.tensor(weight, &[o as usize, i as usize])?;
+                    let b = match bias {
+                        Some(b) => Some(&weights.tensor(b, &[o as usize])?.data[..]),
+                        None => None,
+                    };
+                    let p = Params::Linear(LinearWeights::upload(ctx, &w.data, b, o, i)?);
+                    let t = if node.code_dependent { Params::Linear(LinearWeights::upload(ctx, &w.data, None, o, i)?) } else { Params::None };
+                    (p, t)
+                }
+                _ => (Params::None, Params::None),
+            };
+            params.push(p);
+            tangent_params.push(t);
+        }
+
+        let mut gated_heads: Vec<Option<GatedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
+        let mut fused_away = vec![false; arch.nodes.len()];
         for &p in &arch.prox {
             let Some((chain, source, lin, gate)) = find_gated_head(&arch, &consumers, p) else { continue };
             let head = &arch.nodes[p];
@@ -176,24 +188,6 @@ impl Network {
                 fused_away[i] = true;
             }
             gated_heads[p] = Some(GatedHead { source, lin, gate, head_weights });
-        }
-
-        // 3x3 convs over a nearest upsampling read its low-resolution source; the conv's weights
-        // are packed again for that.
-        let mut upsampled_convs = vec![None; arch.nodes.len()];
-        let mut skipped = vec![false; arch.nodes.len()];
-        for i in 0..arch.nodes.len() {
-            let Some(u) = find_upsampled_conv(&arch, &consumers, &placement, i) else { continue };
-            let Op::Conv2d { out_channels, weight, bias, .. } = &arch.nodes[i].op else { unreachable!("find_upsampled_conv checks the conv") };
-            let (co, ci) = (*out_channels, arch.shape_of(arch.nodes[i].inputs[0]).c);
-            let w = weights.tensor(weight, &[co as usize, ci as usize, 3, 3])?;
-            let b = match bias {
-                Some(b) => Some(weights.tensor(b, &[co as usize])?.data.clone()),
-                None => None,
-            };
-            params[i] = Params::Conv(ConvWeights::upload_upsampled(ctx, &w.data, b.as_deref(), co, ci, arch.nodes[u].shape.c)?);
-            upsampled_convs[i] = Some(u);
-            skipped[u] = true;
         }
 
         let n = arch.code_size as usize;
