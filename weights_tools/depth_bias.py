@@ -7,31 +7,20 @@ Per band (near < 1.5 m, mid 1.5-3 m, far > 3 m, eval's far threshold): the band'
 pixels; the network's mean signed error (prediction - truth, m) and MAE; the same for the fill
 channel; the network's MAE over the fill's; and the network's mean change of the fill in proximity
 (p_net - p_fill; > 0 is nearer), so a correction of one sign at every depth shows."""
-import json
 import sys
 
 import numpy as np
 import torch
 
-from export import load_checkpoint
-from model import FILL_CHANNEL, CodeVAE
-from train import MemoryShards, depth_of_prox, load_runtime_weights, safe_metadata
+from model import FILL_CHANNEL
+from train import MemoryShards, depth_of_prox, load_weights_or_checkpoint
 
 BANDS = (("near < 1.5 m", 0.0, 1.5), ("mid 1.5-3 m", 1.5, 3.0), ("far > 3 m", 3.0, float("inf")))
 
 
-def load(path: str) -> CodeVAE:
-    if path.endswith(".safetensors"):
-        model = CodeVAE(arch=json.loads(safe_metadata(path)["codemapping.arch"]), with_vae=False)
-        load_runtime_weights(model, path)
-    else:
-        model = load_checkpoint(path, 192, 256)
-    return model.eval()
-
-
 def main(weights: str, folder: str, avg_depth: float = 2.0):
     torch.set_num_threads(1)
-    model = load(weights)
+    model = load_weights_or_checkpoint(weights)
     val = MemoryShards(folder, avg_depth, 1.0)
     # per band: pixels, net signed, net abs, fill signed, fill abs, proximity change
     sums = np.zeros((len(BANDS), 6))

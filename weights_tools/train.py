@@ -405,6 +405,18 @@ def arch_node_names(arch: dict) -> set:
     return {n.get("name") for n in arch.get("nodes", [])}
 
 
+def load_weights_or_checkpoint(path: str) -> CodeVAE:
+    """The twin in eval mode, from runtime weights (`.safetensors`, e.g. weights_tools/candidates/: built
+    from their own metadata) or from a training checkpoint."""
+    if path.endswith(".safetensors"):
+        model = CodeVAE(arch=json.loads(safe_metadata(path)["codemapping.arch"]), with_vae=False)
+        load_runtime_weights(model, path)
+    else:
+        from export import load_checkpoint
+        model = load_checkpoint(path, 192, 256)
+    return model.eval()
+
+
 def safe_metadata(path: str) -> dict:
     from safetensors import safe_open
     with safe_open(path, "pt") as f:
@@ -478,14 +490,8 @@ def ship(args):
     trained float32 weights: fixture.prox0_{l}, fixture.logb{l} (code 0, every level) and
     fixture.prox_code{1,2} (at the code). So the Rust test on the f16 file checks quantisation and
     runtime together."""
-    from export import export, save_safetensors, load_checkpoint
-    if args.ship.endswith(".safetensors"):
-        # runtime weights (e.g. weights_tools/candidates/): the twin is built from their own metadata
-        model = CodeVAE(arch=json.loads(safe_metadata(args.ship)["codemapping.arch"]), with_vae=False)
-        load_runtime_weights(model, args.ship)
-        model.eval()
-    else:
-        model = load_checkpoint(args.ship, 192, 256).eval()
+    from export import export, save_safetensors
+    model = load_weights_or_checkpoint(args.ship)
     val = MemoryShards(args.val, args.avg_depth, args.reproj_avg_px)
     inp16 = torch.from_numpy(val.input[args.ship_sample:args.ship_sample + 1].astype(np.float16))
     inp = inp16.double()
