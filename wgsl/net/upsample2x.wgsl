@@ -32,4 +32,3 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let ob = (n * OUT_CSTRIDE + OUT_COFF + c) * 4u * H * W;
 ///STORE
 }
-

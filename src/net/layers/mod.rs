@@ -79,12 +79,12 @@ pub fn record_upsample2x(ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, m
     ];
     let bilinear_text = bilinear.to_string();
     let constants = Constants { values: &values, typed: &[("BILINEAR", "bool", &bilinear_text)] };
-    // LANES decides the store and the vector type, so the key (from the constants) covers them.
     if bilinear && wide {
         // Bilinear, even width: 4x2 output blocks.
         let kernel = ctx.specialised_kernel("upsample2x_bilinear_block", "main", constants, || UPSAMPLE_BLOCK_SRC.to_string())?;
         return rec.dispatch(&kernel, &[input, output], [(s.w / 2).div_ceil(16), s.h.div_ceil(16), s.n * s.c]);
     }
+    // LANES decides the store and the vector type, so the key (from the constants) covers them.
     let kernel = ctx.specialised_kernel("upsample2x", "main", constants, || upsample_src(wide))?;
     rec.dispatch(&kernel, &[input, output], [(2 * s.w).div_ceil(16 * lanes), (2 * s.h).div_ceil(16), s.n * s.c])
 }
