@@ -145,6 +145,45 @@ class MemoryShards:
         return inp, depth
 
 
+class DiskShards:
+    """MemoryShards' interface over the shard files themselves: a batch reads only its rows (safetensors
+    slices, through the page cache), so a training set may be larger than memory. Every file's header is
+    checked when the set is opened, as MemoryShards checks it."""
+
+    def __init__(self, folder: str, avg_depth: float, reproj_avg_px: float, max_subfolders: int = 0):
+        from safetensors import safe_open
+        self.rows = []  # (file, row in file)
+        self.metadata, self.input_fill = None, None
+        for f in shard_folders(folder, max_subfolders):
+            s = ShardSet(f, avg_depth=avg_depth, reproj_avg_px=reproj_avg_px, width=256, height=192)
+            fill = s.metadata.get("input_fill", "linear")
+            if self.input_fill is not None and fill != self.input_fill:
+                raise SystemExit(f"{folder}: its shard folders mix input fills ({self.input_fill}, {fill} in {f})")
+            self.metadata, self.input_fill = s.metadata, fill
+            for path, count in zip(s.files, s.counts):
+                with safe_open(path, "np") as h:
+                    shapes = {n: h.get_slice(n).get_shape() for n in ("input", "depth")}
+                if shapes["input"][0] != count or shapes["depth"][0] != count or shapes["input"][2:] != [192, 256]:
+                    raise SystemExit(f"{path}: tensor shapes {shapes} do not match its index ({count} samples, 192x256)")
+                self.rows += [(path, j) for j in range(count)]
+        self.folder = folder
+
+    def __len__(self):
+        return len(self.rows)
+
+    def batch(self, idx):
+        from safetensors import safe_open
+        inputs, depths = [], []
+        for i in idx:
+            path, j = self.rows[int(i)]
+            with safe_open(path, "np") as h:
+                inputs.append(h.get_slice("input")[j:j + 1].astype(np.float32))
+                depths.append(h.get_slice("depth")[j:j + 1].astype(np.float32))
+        depth = np.concatenate(depths)
+        depth = np.where(np.isfinite(depth) & (depth > 0) & (depth < 60.0), depth, 0).astype(np.float32)
+        return torch.from_numpy(np.concatenate(inputs)), torch.from_numpy(depth)
+
+
 def check_one_input_fill(sets) -> str:
     """The one interpolation-channel fill of `sets` (MemoryShards); shards of two fills are an error:
     the network learns one, and its weights' `input_fill` metadata names it to the runtime."""
@@ -585,6 +624,9 @@ def main(argv=None):
     ap.add_argument("--val-every", type=float, default=240.0, help="seconds between validations")
     ap.add_argument("--ckpt-every", type=float, default=300.0, help="seconds between last.pt saves")
     ap.add_argument("--max-train-samples", type=int, default=0, help="per folder (0 = all; for smoke tests)")
+    ap.add_argument("--train-from-disk", action="store_true",
+                    help="read each training batch from the shard files instead of holding the training sets in memory "
+                         "(for sets larger than memory; validation sets stay in memory)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--init", default="", help="start from this checkpoint's weights (fresh optimiser and schedule); "
                     "a .safetensors runtime file (the committed weights) gives all but the VAE encoder")
@@ -656,7 +698,12 @@ def main(argv=None):
     t0 = time.time()
     sets, weights = [], []
     for folder, w, subs in train_specs:
-        sets.append(MemoryShards.tree(folder, a, args.reproj_avg_px, args.max_train_samples, subs))
+        if args.train_from_disk:
+            if args.max_train_samples:
+                ap.error("--max-train-samples holds samples in memory; it does not go with --train-from-disk")
+            sets.append(DiskShards(folder, a, args.reproj_avg_px, subs))
+        else:
+            sets.append(MemoryShards.tree(folder, a, args.reproj_avg_px, args.max_train_samples, subs))
         weights.append(w)
     probs = np.array(weights) / sum(weights)
     val = MemoryShards(args.val, a, args.reproj_avg_px)
