@@ -30,29 +30,40 @@ struct GramGrid {
     sw: u32,
 }
 
-/// The reduction kernel's source: the template with its 8 x 8 block of accumulators unrolled.
+/// The reduction kernel's source: the template with its 8 x 8 blocks of accumulators unrolled.
 fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramGrid>) -> String {
-    let ka = (k + 1).div_ceil(8) * 8;
-    let mut acc = String::new();
-    let mut body = String::new();
-    let mut store = String::new();
-    for a in 0..8 {
-        writeln!(body, "        let x{a} = w * aug(r, i0 + {a}u);").unwrap();
-        writeln!(body, "        let y{a} = aug(r, j0 + {a}u);").unwrap();
+    let (mut diag_acc, mut diag_body, mut diag_store) = (String::new(), String::new(), String::new());
+    let (mut off_acc, mut off_body, mut off_store) = (String::new(), String::new(), String::new());
+    writeln!(diag_acc, "        var cost = 0.0;").unwrap();
+    writeln!(diag_body, "            let we = w * e;").unwrap();
+    writeln!(diag_body, "            cost = fma(we, e, cost);").unwrap();
+    if gram.is_some() {
+        writeln!(diag_body, "            if (bi == 0u) {{ cost = cost + extra[r]; }}").unwrap();
     }
     for a in 0..8 {
+        writeln!(diag_body, "            let y{a} = col(r, i0 + {a}u);").unwrap();
+        writeln!(off_body, "            let x{a} = w * col(r, i0 + {a}u);").unwrap();
+        writeln!(off_body, "            let y{a} = col(r, j0 + {a}u);").unwrap();
+    }
+    for a in 0..8 {
+        writeln!(diag_acc, "        var g{a} = 0.0;").unwrap();
+        writeln!(diag_body, "            let x{a} = w * y{a};").unwrap();
+        writeln!(diag_body, "            g{a} = fma(y{a}, we, g{a});").unwrap();
+        writeln!(diag_store, "        if (i0 + {a}u < K) {{ store(t, i0 + {a}u, K, g{a}); }}").unwrap();
+        for b in a..8 {
+            writeln!(diag_acc, "        var a{a}_{b} = 0.0;").unwrap();
+            writeln!(diag_body, "            a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
+            writeln!(diag_store, "        if (i0 + {b}u < K) {{ store(t, i0 + {a}u, i0 + {b}u, a{a}_{b}); }}").unwrap();
+        }
         for b in 0..8 {
-            writeln!(acc, "    var a{a}_{b} = 0.0;").unwrap();
-            writeln!(body, "        a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
-            writeln!(store, "    store(t, i0 + {a}u, j0 + {b}u, a{a}_{b});").unwrap();
+            writeln!(off_acc, "        var a{a}_{b} = 0.0;").unwrap();
+            writeln!(off_body, "            a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
+            writeln!(off_store, "        if (j0 + {b}u < K) {{ store(t, i0 + {a}u, j0 + {b}u, a{a}_{b}); }}").unwrap();
         }
     }
+    writeln!(diag_store, "        if (bi == 0u) {{ store(t, K, K, cost); }}").unwrap();
     let (mut decl, mut jac_index) = (String::new(), "r * K + c".to_string());
     if let Some(g) = gram {
-        // The cost entry (K, K) is accumulator (K % 8, K % 8) of the block starting at 8 (K / 8).
-        let (kc, k8) = (k / 8 * 8, k % 8);
-        writeln!(acc, "    let cost_block = i0 == {kc}u && j0 == {kc}u;").unwrap();
-        writeln!(body, "        if (cost_block) {{ a{k8}_{k8} = a{k8}_{k8} + extra[r]; }}").unwrap();
         decl = format!(
             "@group(0) @binding(4) var<storage, read> extra: array<f32>;\nconst LEVEL_W: u32 = {}u;\nconst PLANE: u32 = {}u;\nconst STEP: u32 = {}u;\nconst SW: u32 = {}u;\n{}\nfn sample_pixel(r: u32) -> u32 {{\n    let p = grid_pixel(vec2<u32>(r % SW, r / SW));\n    return p.y * LEVEL_W + p.x;\n}}\n",
             g.level_w,
@@ -67,15 +78,17 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
         &REDUCE_SRC
             .replace("///GRAM_DECL", &decl)
             .replace("///JAC_INDEX", &jac_index)
-            .replace("///ACCUMULATORS", &acc)
-            .replace("///BODY", &body)
-            .replace("///STORE", &store),
+            .replace("///DIAG_ACCUMULATORS", &diag_acc)
+            .replace("///DIAG_BODY", &diag_body)
+            .replace("///DIAG_STORE", &diag_store)
+            .replace("///OFF_ACCUMULATORS", &off_acc)
+            .replace("///OFF_BODY", &off_body)
+            .replace("///OFF_STORE", &off_store),
         &[
             ("M", m),
             ("K", k),
-            ("KA", ka),
-            ("NB", ka / 8),
-            ("BLOCKS", upper_blocks(k)),
+            ("HB", k.div_ceil(8)),
+            ("HBLOCKS", h_blocks(k)),
             ("ROWS", rows),
             ("PARTIALS", partials),
             ("GROUPS_X", partial_sum_groups(k, partials)[0]),
@@ -83,15 +96,15 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
     )
 }
 
-/// 8 x 8 blocks on or above the diagonal of the augmented `(K + 1)`-square system.
-fn upper_blocks(k: u32) -> u32 {
-    let nb = (k + 1).div_ceil(8);
+/// 8 x 8 blocks on or above the diagonal of the `k`-square `H`.
+fn h_blocks(k: u32) -> u32 {
+    let nb = k.div_ceil(8);
     nb * (nb + 1) / 2
 }
 
-/// Workgroups of `partial_sums`: one invocation per (partial, block), 64 per workgroup.
+/// Workgroups of `partial_sums`: one invocation per (block, partial), 64 per workgroup.
 fn partial_sum_groups(k: u32, partials: u32) -> [u32; 3] {
-    flat_workgroups_of(upper_blocks(k) * partials, 64)
+    flat_workgroups_of(h_blocks(k) * partials, 64)
 }
 
 /// Records the reduction of `m` residuals (`jac` `[m, k]` row-major, `res` and `wts` `[m]`) into

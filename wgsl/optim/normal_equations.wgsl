@@ -1,16 +1,16 @@
 // Normal equations of a weighted least-squares problem, accumulated deterministically (no float
 // atomics, a fixed summation order, identical bytes on every run):
 //   H = sum_r w_r J_r^T J_r,   g = sum_r w_r J_r^T e_r,   cost = sum_r w_r e_r^2
-// for M residuals e_r with weights w_r and Jacobian rows J_r of K unknowns. They are the blocks of
-// A = sum_r w_r a_r^T a_r with the augmented row a_r = [J_r, e_r, 0...] of KA (a multiple of 8)
-// values; each invocation owns one 8 x 8 block of A on or above the diagonal.
+// for M residuals e_r with weights w_r and Jacobian rows J_r of K unknowns. Each invocation owns
+// one 8 x 8 block of H on or above the diagonal (HB = ceil(K / 8) blocks per side, HBLOCKS of them);
+// a diagonal block also sums its 8 values of g, and block 0 the cost.
 // Entry points, run in order:
-//   `partial_sums`: workgroup column t sums rows [t ROWS, (t+1) ROWS) in row order into partial t;
+//   `partial_sums`: invocation (block, t) sums rows [t ROWS, (t+1) ROWS) in row order into partial t;
 //   `tree`:         one invocation per entry sums its column of partials pairwise, in place:
 //                   partial i += partial i + s for s = 1, 2, 4, ... (i a multiple of 2 s), so
 //                   partial 0 ends up with the sum in a fixed pairwise order, in one dispatch.
-// Template: src/optim/normal_equations.rs prepends M, K, KA, NB (blocks per side of A), BLOCKS
-// (NB (NB + 1) / 2), ROWS, PARTIALS, GROUPS_X and expands the ///-markers into unrolled code (named accumulators).
+// Template: src/optim/normal_equations.rs prepends M, K, HB, HBLOCKS, ROWS, PARTIALS, GROUPS_X and
+// expands the ///-markers into unrolled code (named accumulators).
 // Layouts: jac [M, K] row-major; res, wts [M]; partials [PARTIALS, K * K + K + 1] (H row-major,
 // g, cost).
 // Gram flavour (the photometric pairs of one keyframe, photometric.wgsl's MERGE): the rows are the
@@ -27,15 +27,7 @@
 
 const ENTRIES: u32 = K * K + K + 1u;
 
-// Value c of the augmented row r: J_r[c], then e_r, then zeros.
-fn aug(r: u32, c: u32) -> f32 {
-    if (c < K) {
-        return jac[///JAC_INDEX];
-    }
-    return select(0.0, res[r], c == K);
-}
-
-// Writes A[i][j] (and its mirror) into partial t's H / g / cost.
+// Writes H[i][j] and its mirror (i, j < K), g[i] (j == K) or the cost (i == j == K) into partial t.
 fn store(t: u32, i: u32, j: u32, v: f32) {
     let base = t * ENTRIES;
     if (i < K && j < K) {
@@ -48,22 +40,29 @@ fn store(t: u32, i: u32, j: u32, v: f32) {
     }
 }
 
-// One invocation per (partial, upper block bi <= bj of A), flattened so that every lane of a
-// workgroup has work (with K = 32 there are only 15 blocks: one workgroup per partial left 49 of 64
-// lanes idle). Consecutive lanes take the blocks of one partial, so they read the same rows.
-// Dispatch (GROUPS_X, ceil(BLOCKS PARTIALS / 64 / GROUPS_X), 1).
+// Value c of Jacobian row r (0 past K).
+fn col(r: u32, c: u32) -> f32 {
+    if (c < K) {
+        return jac[///JAC_INDEX];
+    }
+    return 0.0;
+}
+
+// One invocation per (block, partial), block-major, so that the lanes of a SIMD group mostly share
+// a block and take the same side of the diagonal branch (llvmpipe runs both sides of a divergent
+// branch). A diagonal block loads its 8 columns once and sums the 36 products on or above the
+// diagonal. Dispatch (GROUPS_X, ceil(HBLOCKS PARTIALS / 64 / GROUPS_X), 1).
 @compute @workgroup_size(64, 1, 1)
 fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
     let flat = gid.y * GROUPS_X * 64u + gid.x;
-    if (flat >= BLOCKS * PARTIALS) {
+    if (flat >= HBLOCKS * PARTIALS) {
         return;
     }
-    let t = flat / BLOCKS;
-    // Block index -> (bi, bj) with bi <= bj, row by row of the upper triangle.
-    var b = flat % BLOCKS;
+    let t = flat % PARTIALS;
+    var b = flat / PARTIALS;
     var bi = 0u;
-    while (b >= NB - bi) {
-        b -= NB - bi;
+    while (b >= HB - bi) {
+        b -= HB - bi;
         bi += 1u;
     }
     let bj = bi + b;
@@ -71,12 +70,22 @@ fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
     let j0 = bj * 8u;
     let first = t * ROWS;
     let last = min(first + ROWS, M);
-///ACCUMULATORS
-    for (var r = first; r < last; r++) {
-        let w = wts[r];
-///BODY
+    if (bi == bj) {
+///DIAG_ACCUMULATORS
+        for (var r = first; r < last; r++) {
+            let w = wts[r];
+            let e = res[r];
+///DIAG_BODY
+        }
+///DIAG_STORE
+    } else {
+///OFF_ACCUMULATORS
+        for (var r = first; r < last; r++) {
+            let w = wts[r];
+///OFF_BODY
+        }
+///OFF_STORE
     }
-///STORE
 }
 
 // dispatch (ceil(ENTRIES / 64), 1, 1).
