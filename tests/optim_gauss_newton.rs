@@ -392,3 +392,25 @@ fn decoded_depth_matches_reference() {
     assert!(want.iter().filter(|&&d| d == 0.0).count() >= n / 17);
     assert_close("decoded depth", &out.download(ctx).unwrap(), &want, 1e-5);
 }
+
+/// The proximity at a code (p0 + J c, what the window's factor kernels read) against its reference,
+/// on random inputs; output poisoned first. Tolerance 1e-5 relative.
+#[test]
+fn decoded_proximity_matches_reference() {
+    use codemapping::optim::decode::{decode_proximity_ref, record_decode_proximity};
+    let ctx = ctx();
+    let mut rng = Rng::fresh("decoded_proximity_matches_reference");
+    let (h, w, nc) = (29u32, 41u32, 32u32);
+    let n = (h * w) as usize;
+    let p0 = rng.vec(n, -0.2, 1.2);
+    let jac = rng.vec(n * nc as usize, -0.01, 0.01);
+    let code = rng.vec(nc as usize, -1.0, 1.0);
+    let t_p0 = Tensor::upload(ctx, Shape::new(1, 1, h, w), &p0).unwrap();
+    let t_jac = Tensor::upload(ctx, Shape::new(nc, 1, h, w), &jac).unwrap();
+    let t_code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &code).unwrap();
+    let out = poisoned(Shape::new(1, 1, h, w));
+    let mut rec = ctx.recorder("test");
+    record_decode_proximity(ctx, &mut rec, &t_p0, &t_jac, &t_code, &out).unwrap();
+    rec.submit();
+    assert_close("decoded proximity", &out.download(ctx).unwrap(), &decode_proximity_ref(&p0, &jac, &code), 1e-5);
+}

@@ -66,7 +66,7 @@ fn geometric_factor_matches_reference() {
         let rows = poisoned(Shape::new(1, 1, samples as u32, 2 * nc as u32));
         let res = poisoned(Shape::new(1, 1, 1, samples as u32));
         let wts = poisoned(Shape::new(1, 1, 1, samples as u32));
-        let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j };
+        let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j, p0_at_code: false };
         let (log_b_i_t, log_b_j_t) = (up(lvl, &log_b_i), up(lvl, &log_b_j));
         let uncertainty = with_uncertainty.then_some(GeometricUncertainty { log_b_i: &log_b_i_t, log_b_j: &log_b_j_t, sigma });
         let mut rec = ctx.recorder("test");
@@ -123,7 +123,7 @@ fn out_of_bounds_samples_keep_their_geometric_energy() {
     let (p0_i, jac_i, code_i) = (up(lvl, &c.p0_i), up(jac, &c.jac_i), up(code, &c.code_i));
     let (p0_j, jac_j, code_j) = (up(lvl, &c.p0_j), up(jac, &c.jac_j), up(code, &c.code_j));
     let pair = c.pair.upload(ctx).unwrap();
-    let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j };
+    let inp = GeometricInputs { p0_i: &p0_i, jac_i: &jac_i, code_i: &code_i, p0_j: &p0_j, jac_j: &jac_j, code_j: &code_j, p0_at_code: false };
     // (the last step kept, the level's first system); a tenth of the samples outside the set (-1).
     for (kept, first) in [(false, false), (true, false), (false, true)] {
         let energies = |rng: &mut Rng| -> Vec<f32> { (0..m).map(|_| if rng.uniform(0.0, 1.0) < 0.1 { -1.0 } else { rng.uniform(0.0, 0.01) }).collect() };
@@ -206,7 +206,7 @@ fn reference_jacobian_matches_finite_differences() {
 fn bad_step_is_an_error() {
     let ctx = ctx();
     let t = Tensor::empty(ctx, Shape::new(1, 1, 8, 8));
-    let inp = GeometricInputs { p0_i: &t, jac_i: &t, code_i: &t, p0_j: &t, jac_j: &t, code_j: &t };
+    let inp = GeometricInputs { p0_i: &t, jac_i: &t, code_i: &t, p0_j: &t, jac_j: &t, code_j: &t, p0_at_code: false };
     let out = FactorOutputs { rows: &t, res: &t, wts: &t };
     let mut rec = ctx.recorder("test");
     let e = record_geometric(ctx, &mut rec, &inp, &t, 0, None, None, &out).unwrap_err().to_string();
@@ -216,7 +216,7 @@ fn bad_step_is_an_error() {
     // The uncertainty term's inputs.
     let (jac, code) = (Tensor::empty(ctx, Shape::new(2, 1, 8, 8)), Tensor::empty(ctx, Shape::new(1, 2, 1, 1)));
     let pair = Tensor::empty(ctx, Shape::new(1, 1, 1, 20));
-    let inp = GeometricInputs { p0_i: &t, jac_i: &jac, code_i: &code, p0_j: &t, jac_j: &jac, code_j: &code };
+    let inp = GeometricInputs { p0_i: &t, jac_i: &jac, code_i: &code, p0_j: &t, jac_j: &jac, code_j: &code, p0_at_code: false };
     let (rows, plane) = (Tensor::empty(ctx, Shape::new(1, 1, 16, 4)), Tensor::empty(ctx, Shape::new(1, 1, 1, 16)));
     let out = FactorOutputs { rows: &rows, res: &plane, wts: &plane };
     let small = Tensor::empty(ctx, Shape::new(1, 1, 4, 4));
@@ -255,5 +255,47 @@ fn uncertainty_terms_without_log_b_are_errors() {
         let mut rec = ctx.recorder("test");
         let e = record_gauss_newton(ctx, &mut rec, &window, &pairs, &options).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains(want) && e.contains("log b"), "{want}: {e:?}");
+    }
+}
+
+/// The window decodes each keyframe's proximity once per system and the geometric kernel reads
+/// both (`p0_at_code`): the same bits as when it decodes them itself (with the uncertainty term).
+#[test]
+fn geometric_factor_reads_the_decoded_proximity_as_it_decodes_it() {
+    use codemapping::optim::decode::record_decode_proximity;
+    let ctx = ctx();
+    let mut rng = Rng::fresh("geometric_factor_reads_the_decoded_proximity_as_it_decodes_it");
+    let (h, w, nc, step) = (48usize, 64usize, 32usize, 4usize);
+    let c = case(&mut rng, h, w, nc);
+    let (sw, sh) = sample_grid(h as u32, w as u32, step as u32);
+    let samples = (sw * sh) as usize;
+    let lvl = Shape::new(1, 1, h as u32, w as u32);
+    let up = |s: Shape, v: &[f32]| Tensor::upload(ctx, s, v).unwrap();
+    let jac = Shape::new(nc as u32, 1, h as u32, w as u32);
+    let code = Shape::new(1, nc as u32, 1, 1);
+    let (p0_i, jac_i, code_i) = (up(lvl, &c.p0_i), up(jac, &c.jac_i), up(code, &c.code_i));
+    let (p0_j, jac_j, code_j) = (up(lvl, &c.p0_j), up(jac, &c.jac_j), up(code, &c.code_j));
+    let (log_b_i, log_b_j) = (up(lvl, &rng.vec(h * w, -8.0, -2.0)), up(lvl, &rng.vec(h * w, -8.0, -2.0)));
+    let (at_i, at_j) = (poisoned(lvl), poisoned(lvl));
+    let pair = c.pair.upload(ctx).unwrap();
+    let mut rec = ctx.recorder("test");
+    record_decode_proximity(ctx, &mut rec, &p0_i, &jac_i, &code_i, &at_i).unwrap();
+    record_decode_proximity(ctx, &mut rec, &p0_j, &jac_j, &code_j, &at_j).unwrap();
+    rec.submit();
+    let run = |decoded: bool| -> Vec<Vec<f32>> {
+        let (pi, pj) = if decoded { (&at_i, &at_j) } else { (&p0_i, &p0_j) };
+        let inp = GeometricInputs { p0_i: pi, jac_i: &jac_i, code_i: &code_i, p0_j: pj, jac_j: &jac_j, code_j: &code_j, p0_at_code: decoded };
+        let rows = poisoned(Shape::new(1, 1, samples as u32, 2 * nc as u32));
+        let (res, wts) = (poisoned(Shape::new(1, 1, 1, samples as u32)), poisoned(Shape::new(1, 1, 1, samples as u32)));
+        let uncertainty = Some(GeometricUncertainty { log_b_i: &log_b_i, log_b_j: &log_b_j, sigma: 0.03 });
+        let mut rec = ctx.recorder("test");
+        record_geometric(ctx, &mut rec, &inp, &pair, step as u32, None, uncertainty, &FactorOutputs { rows: &rows, res: &res, wts: &wts }).unwrap();
+        rec.submit();
+        vec![rows.download(ctx).unwrap(), res.download(ctx).unwrap(), wts.download(ctx).unwrap()]
+    };
+    let (own, read) = (run(false), run(true));
+    assert!(own[2].iter().filter(|&&w| w > 0.0).count() > samples / 2, "too few valid samples for the test to mean anything");
+    for (name, (a, b)) in ["rows", "residuals", "weights"].iter().zip(own.iter().zip(&read)) {
+        assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "{name} differ when the kernel reads the decoded proximity");
     }
 }

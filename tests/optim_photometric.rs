@@ -172,7 +172,8 @@ fn merged_pairs_match_the_sum_of_their_systems() {
         let mut rec = ctx.recorder("test");
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, None, None, &out).unwrap();
+            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, false, &pair_ts[p], step as u32, stage, None, None, None, &out)
+                .unwrap();
         }
         record_normal_equations_gram(ctx, &mut rec, &jac_t, &res, &wts, &rows, step as u32, rpp, &merged).unwrap();
         rec.submit();
@@ -288,8 +289,24 @@ fn out_of_bounds_samples_keep_their_energy() {
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
             let energy = Energies { e_lin: &e_lin_t[p], trial: &trial_t[p], state: &state_t };
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, Some(energy), None, None, &out)
-                .unwrap();
+            record_photometric_merged(
+                ctx,
+                &mut rec,
+                &li,
+                &ljs[p],
+                &p0_t,
+                &jac_t,
+                &code_t,
+                false,
+                &pair_ts[p],
+                step as u32,
+                stage,
+                Some(energy),
+                None,
+                None,
+                &out,
+            )
+            .unwrap();
         }
         rec.submit();
         // The accepted energies the kernel should use: the kept step's, or the old ones.
@@ -343,8 +360,24 @@ fn the_uncertainty_weight_matches_its_reference() {
         for p in 0..2 {
             let stage = MergeStage { first: p == 0, last: p == 1 };
             let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma, pixels });
-            record_photometric_merged(ctx, &mut rec, &li, &ljs[p], &p0_t, &jac_t, &code_t, &pair_ts[p], step as u32, stage, None, uncertainty, None, &out)
-                .unwrap();
+            record_photometric_merged(
+                ctx,
+                &mut rec,
+                &li,
+                &ljs[p],
+                &p0_t,
+                &jac_t,
+                &code_t,
+                false,
+                &pair_ts[p],
+                step as u32,
+                stage,
+                None,
+                uncertainty,
+                None,
+                &out,
+            )
+            .unwrap();
         }
         rec.submit();
         let (g_res, g_wts) = (res.download(ctx).unwrap(), wts.download(ctx).unwrap());
@@ -382,6 +415,7 @@ fn the_uncertainty_weight_matches_its_reference() {
         &p0_t,
         &jac_t,
         &code_t,
+        false,
         &pair_ts[0],
         step as u32,
         stage,
@@ -586,7 +620,7 @@ fn the_training_twin_matches_the_kernel() {
     let out = poisoned(Shape::new(1, 1, 1, 2));
     let exposed_t = Tensor::upload(ctx, s3, &level_exposed).unwrap();
     let mut rec = ctx.recorder("test");
-    record_brightness_fit(ctx, &mut rec, &lj, &exposed_t, &p0_t, &jac_t, &code_t, &fit_pair.upload(ctx).unwrap(), step as u32, &out).unwrap();
+    record_brightness_fit(ctx, &mut rec, &lj, &exposed_t, &p0_t, &jac_t, &code_t, false, &fit_pair.upload(ctx).unwrap(), step as u32, &out).unwrap();
     rec.submit();
     assert!((t_fit[0] - 1.25).abs() < 0.02, "the twin's fit {t_fit:?} is far from the exposure's inverse (1.25, -0.0625)");
     let r_fit = brightness_fit_ref(&level_j, &level_exposed, &p0, &jac.data, &code, &fit_pair, h, w, step);
@@ -647,7 +681,7 @@ fn the_brightness_fit_matches_its_reference() {
         let code_t = t(&code, Shape::new(1, nc as u32, 1, 1));
         let out = poisoned(Shape::new(1, 1, 1, 2));
         let mut rec = ctx.recorder("test");
-        record_brightness_fit(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, &pair.upload(ctx).unwrap(), step as u32, &out).unwrap();
+        record_brightness_fit(ctx, &mut rec, &li, &lj, &p0_t, &jac_t, &code_t, false, &pair.upload(ctx).unwrap(), step as u32, &out).unwrap();
         rec.submit();
         let got = out.download(ctx).unwrap();
         let want = brightness_fit_ref(&level_i, &level_j, &p0, &jac, &code, &pair, h, w, step);
@@ -732,6 +766,7 @@ fn the_brightness_maps_j_as_its_reference() {
             &p0_t,
             &jac_t,
             &code_t,
+            false,
             &pair_ts[p],
             step as u32,
             stage,
@@ -778,6 +813,7 @@ fn the_brightness_maps_j_as_its_reference() {
         &p0_t,
         &jac_t,
         &code_t,
+        false,
         &pair_ts[0],
         step as u32,
         stage,
@@ -789,4 +825,67 @@ fn the_brightness_maps_j_as_its_reference() {
     .unwrap_err()
     .to_string();
     assert!(err.contains("photometric factor brightness") && err.contains("expected 2"), "{err}");
+}
+
+/// The window decodes each keyframe's proximity once per system (`record_decode_proximity`) and
+/// the factor kernels read it (`p0_at_code`): the merged factor (with the uncertainty term and a
+/// brightness) and the brightness fit must give the same bits as when they decode it themselves.
+#[test]
+fn factors_read_the_decoded_proximity_as_they_decode_it() {
+    use codemapping::optim::brightness::record_brightness_fit;
+    use codemapping::optim::decode::record_decode_proximity;
+    let ctx = ctx();
+    let mut rng = Rng::fresh("factors_read_the_decoded_proximity_as_they_decode_it");
+    let (h, w, nc, step) = (40usize, 56usize, 32usize, 1usize);
+    let TwoPairs { li, ljs, p0_t, jac_t, code_t, pair_ts, .. } = TwoPairs::new(&mut rng, h, w, nc);
+    let log_b_t = Tensor::upload(ctx, Shape::new(1, 1, h as u32, w as u32), &rng.vec(h * w, -6.0, -3.0)).unwrap();
+    let at_code = poisoned(Shape::new(1, 1, h as u32, w as u32));
+    let mut rec = ctx.recorder("test");
+    record_decode_proximity(ctx, &mut rec, &p0_t, &jac_t, &code_t, &at_code).unwrap();
+    rec.submit();
+    let n = h * w;
+    let run = |decoded: bool| -> Vec<Vec<f32>> {
+        let p0 = if decoded { &at_code } else { &p0_t };
+        let rows = poisoned(Shape::new(1, 1, n as u32, 4));
+        let (res, wts) = (poisoned(Shape::new(1, 1, 1, n as u32)), poisoned(Shape::new(1, 1, 1, n as u32)));
+        let fits: Vec<Tensor> = (0..2).map(|_| poisoned(Shape::new(1, 1, 1, 2))).collect();
+        let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
+        let mut rec = ctx.recorder("test");
+        for p in 0..2 {
+            record_brightness_fit(ctx, &mut rec, &li, &ljs[p], p0, &jac_t, &code_t, decoded, &pair_ts[p], step as u32, &fits[p]).unwrap();
+            let stage = MergeStage { first: p == 0, last: p == 1 };
+            let uncertainty = Some(Uncertainty { log_b: &log_b_t, sigma: 0.02, pixels: 0.5 });
+            record_photometric_merged(
+                ctx,
+                &mut rec,
+                &li,
+                &ljs[p],
+                p0,
+                &jac_t,
+                &code_t,
+                decoded,
+                &pair_ts[p],
+                step as u32,
+                stage,
+                None,
+                uncertainty,
+                Some(&fits[p]),
+                &out,
+            )
+            .unwrap();
+        }
+        rec.submit();
+        vec![
+            fits[0].download(ctx).unwrap(),
+            fits[1].download(ctx).unwrap(),
+            rows.download(ctx).unwrap(),
+            res.download(ctx).unwrap(),
+            wts.download(ctx).unwrap(),
+        ]
+    };
+    let (own, read) = (run(false), run(true));
+    assert!(own[4].iter().filter(|&&w| w > 0.0).count() > n / 3, "too few valid samples for the test to mean anything");
+    for (name, (a, b)) in ["fit 0", "fit 1", "rows", "residuals", "weights"].iter().zip(own.iter().zip(&read)) {
+        assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()), "{name} differ when the kernel reads the decoded proximity");
+    }
 }

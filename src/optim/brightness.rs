@@ -43,7 +43,7 @@ pub fn brightness_fit_step(step: u32, h: u32, w: u32) -> u32 {
 /// beta): `img_i`, `img_j` `[1, 3, H, W]` image levels, `p0` `[1, 1, H, W]`, `jac_i`
 /// `[NC, 1, H, W]`, `code_i`, the photometric `pair` uniform (its Huber threshold weighs the
 /// fit), for the photometric factor's sample grid of spacing `step` (the fit's is
-/// [`brightness_fit_step`]).
+/// [`brightness_fit_step`]). With `p0_at_code`, `p0` holds the proximity at `code_i` already.
 #[allow(clippy::too_many_arguments)]
 pub fn record_brightness_fit(
     ctx: &GpuContext,
@@ -53,6 +53,7 @@ pub fn record_brightness_fit(
     p0: &Tensor,
     jac_i: &Tensor,
     code_i: &Tensor,
+    p0_at_code: bool,
     pair: &Tensor,
     step: u32,
     out: &Tensor,
@@ -74,8 +75,9 @@ pub fn record_brightness_fit(
         [("MIN_WEIGHT", "f32", min_weight.as_str()), ("PRIOR", "f32", prior.as_str()), ("ALPHA_MIN", "f32", lo.as_str()), ("ALPHA_MAX", "f32", hi.as_str())];
     let values = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh), ("PASSES", BRIGHTNESS_PASSES)];
     let constants = Constants { values: &values, typed: &typed };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true, energy: false };
-    let kernel = |entry| ctx.specialised_kernel("brightness", entry, constants, || assemble(BRIGHTNESS_SRC, snippets));
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], current: p0_at_code, image_j: true, energy: false };
+    let name = if p0_at_code { "brightness_at_code" } else { "brightness" };
+    let kernel = |entry| ctx.specialised_kernel(name, entry, constants, || assemble(BRIGHTNESS_SRC, snippets));
     let samples_j = Tensor::empty(ctx, Shape::new(1, 1, sh, sw));
     let buffers = [img_i, img_j, p0, jac_i, code_i, pair, out, &samples_j];
     let (sample, fit) = (kernel("sample")?, kernel("fit")?);

@@ -12,29 +12,47 @@ const SRC: &str = include_str!("../../wgsl/optim/decode.wgsl");
 /// Records `depth = a / (p0 + J code) - a` (0 where the proximity leaves (0, 1]): `p0`, `depth`
 /// `[1, 1, H, W]`, `jacobian` `[NC, 1, H, W]`, `code` NC values.
 pub fn record_decode_depth(ctx: &GpuContext, rec: &mut Recorder, p0: &Tensor, jacobian: &Tensor, code: &Tensor, avg_depth: f32, depth: &Tensor) -> Result<()> {
+    if !(avg_depth.is_finite() && avg_depth > 0.0) {
+        return Err(Error::invalid("average depth", format!("{avg_depth} (must be finite and > 0)")));
+    }
+    record_decode(ctx, rec, p0, jacobian, code, Some(avg_depth), depth)
+}
+
+/// Records the proximity at a code, `out = p0 + J code` (shapes as [`record_decode_depth`]'s): the
+/// window decodes each keyframe once per system, and its factor kernels read it.
+pub fn record_decode_proximity(ctx: &GpuContext, rec: &mut Recorder, p0: &Tensor, jacobian: &Tensor, code: &Tensor, out: &Tensor) -> Result<()> {
+    record_decode(ctx, rec, p0, jacobian, code, None, out)
+}
+
+/// Depth with `avg_depth`, else proximity.
+fn record_decode(ctx: &GpuContext, rec: &mut Recorder, p0: &Tensor, jacobian: &Tensor, code: &Tensor, avg_depth: Option<f32>, out: &Tensor) -> Result<()> {
     let s = p0.shape;
     let nc = jacobian.shape.n;
     let ok = s.n == 1
         && s.c == 1
-        && depth.shape == s
+        && out.shape == s
         && jacobian.shape.c == 1
         && (jacobian.shape.h, jacobian.shape.w) == (s.h, s.w)
         && code.shape.numel() == nc as usize
-        && [p0, jacobian, code, depth].iter().all(|t| t.is_contiguous());
+        && [p0, jacobian, code, out].iter().all(|t| t.is_contiguous());
     if !ok {
         return Err(Error::invalid(
             "code decoding",
-            format!("p0 {s}, jacobian {}, code {}, depth {}: expected [1,1,H,W], [NC,1,H,W], NC, [1,1,H,W]", jacobian.shape, code.shape, depth.shape),
+            format!("p0 {s}, jacobian {}, code {}, output {}: expected [1,1,H,W], [NC,1,H,W], NC, [1,1,H,W]", jacobian.shape, code.shape, out.shape),
         ));
     }
-    if !(avg_depth.is_finite() && avg_depth > 0.0) {
-        return Err(Error::invalid("average depth", format!("{avg_depth} (must be finite and > 0)")));
-    }
-    let a = format!("{avg_depth:?}f");
-    let constants = Constants { values: &[("H", s.h), ("W", s.w), ("NC", nc)], typed: &[("AVG_DEPTH", "f32", &a)] };
+    let a = format!("{:?}f", avg_depth.unwrap_or(1.0));
+    let proximity = avg_depth.is_none().to_string();
+    let constants = Constants { values: &[("H", s.h), ("W", s.w), ("NC", nc)], typed: &[("AVG_DEPTH", "f32", &a), ("PROXIMITY", "bool", &proximity)] };
     let snippets = Snippets { decoded: &["i"], ..Snippets::default() };
     let kernel = ctx.specialised_kernel("decode", "main", constants, || assemble(SRC, snippets))?;
-    rec.dispatch(&kernel, &[p0, jacobian, code, depth], flat_workgroups(s.hw() as u32))
+    rec.dispatch(&kernel, &[p0, jacobian, code, out], flat_workgroups(s.hw() as u32))
+}
+
+/// Plain-Rust reference of [`record_decode_proximity`] (f64 sums).
+pub fn decode_proximity_ref(p0: &[f32], jacobian: &[f32], code: &[f32]) -> Vec<f32> {
+    let len = p0.len();
+    (0..len).map(|i| (p0[i] as f64 + code.iter().enumerate().map(|(k, &c)| jacobian[k * len + i] as f64 * c as f64).sum::<f64>()) as f32).collect()
 }
 
 /// Plain-Rust reference of [`record_decode_depth`] (f64).

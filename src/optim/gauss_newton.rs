@@ -19,6 +19,7 @@ use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
 use super::brightness::record_brightness_fit;
+use super::decode::record_decode_proximity;
 use super::geometric::{record_geometric, GeometricInputs, GeometricUncertainty};
 use super::normal_equations::{record_damped_solve, record_normal_equations, record_normal_equations_gram, system_shape};
 use super::photometric::{record_photometric_merged, Energies, MergeStage, Uncertainty};
@@ -439,22 +440,19 @@ pub fn record_gauss_newton(
     // DSO's rule: per pair, each sample's energy at the accepted codes and at the current ones.
     let energies: Vec<(Tensor, Tensor)> =
         if options.keep_out_of_bounds_energy { pairs.iter().map(|_| energy_buffers(ctx, rec, psw * psh)).collect::<Result<_>>()? } else { Vec::new() };
-    // Each photometric pair's brightness, fitted once at the codes given: held for the level, so
-    // that every system's cost is the same function of the codes.
-    let brightness: Vec<Tensor> = if options.photometric_brightness {
-        pairs
-            .iter()
-            .zip(&photometric_params)
-            .map(|(p, params)| -> Result<Tensor> {
-                let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
-                let out = Tensor::empty(ctx, Shape::new(1, 1, 1, 2));
-                record_brightness_fit(ctx, rec, a.image, b.image, a.prox0, a.jacobian, a.code, params, options.photometric_step, &out)?;
-                Ok(out)
-            })
-            .collect::<Result<_>>()?
-    } else {
-        Vec::new()
+    // Each keyframe's proximity at its current code, decoded once per system: the photometric,
+    // brightness and geometric kernels read it instead of decoding it per pair and sample.
+    let at_code: Vec<Tensor> = keyframes.iter().map(|kf| Tensor::empty(ctx, kf.prox0.shape)).collect();
+    let decode_all = |rec: &mut Recorder| -> Result<()> {
+        for (kf, p) in keyframes.iter().zip(&at_code) {
+            record_decode_proximity(ctx, rec, kf.prox0, kf.jacobian, kf.code, p)?;
+        }
+        Ok(())
     };
+    // Each photometric pair's brightness, fitted once in the first pass, at the codes given: held
+    // for the level, so that every system's cost is the same function of the codes.
+    let brightness: Vec<Tensor> =
+        if options.photometric_brightness { pairs.iter().map(|_| Tensor::empty(ctx, Shape::new(1, 1, 1, 2))).collect() } else { Vec::new() };
     let code_acc: Vec<Tensor> = keyframes.iter().map(|_| Tensor::empty(ctx, Shape::new(1, nc, 1, 1))).collect();
     let control = |entry: &str| step_control_kernel(ctx, entry, k, nc, options.lambda, options.stop_tolerance);
     let (decide, keep_code, damp) = (control("decide")?, control("keep_code")?, control("damp")?);
@@ -462,7 +460,8 @@ pub fn record_gauss_newton(
     // Each pass builds the system at the current codes and decides on the last step; all but the
     // last pass then solve and step (so `iterations` steps, each checked). With a stop tolerance,
     // the passes after the first are gated: once decide sets the stop flag, the gate check closes
-    // every dispatch that follows, and the codes stay the accepted ones.
+    // every dispatch that follows, and the codes stay the accepted ones. The first pass's dispatch
+    // count (with the brightness fits, which later passes lack) bounds the gate's.
     let mut pass_dispatches = 0;
     for pass in 0..=options.iterations {
         if pass == 1 && options.stop_tolerance.is_some() {
@@ -470,6 +469,13 @@ pub fn record_gauss_newton(
         }
         let pass_start = rec.dispatches();
         record_fill(ctx, rec, &total, 0.0)?;
+        decode_all(rec)?;
+        if pass == 0 {
+            for ((p, params), out) in pairs.iter().zip(&photometric_params).zip(&brightness) {
+                let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
+                record_brightness_fit(ctx, rec, a.image, b.image, &at_code[p.i], a.jacobian, a.code, true, params, options.photometric_step, out)?;
+            }
+        }
         for (i, group) in &photometric_groups {
             let a = &keyframes[*i];
             for (n, &p) in group.iter().enumerate() {
@@ -483,9 +489,10 @@ pub fn record_gauss_newton(
                     rec,
                     a.image,
                     b.image,
-                    a.prox0,
+                    &at_code[*i],
                     a.jacobian,
                     a.code,
+                    true,
                     params,
                     step,
                     stage,
@@ -502,7 +509,8 @@ pub fn record_gauss_newton(
         if let Some((grid_step, params, energies, uncertainties, buffers)) = &geometric {
             for (n, (p, params)) in pairs.iter().zip(params).enumerate() {
                 let (a, b) = (&keyframes[p.i], &keyframes[p.j]);
-                let inp = GeometricInputs { p0_i: a.prox0, jac_i: a.jacobian, code_i: a.code, p0_j: b.prox0, jac_j: b.jacobian, code_j: b.code };
+                let (p0_i, p0_j) = (&at_code[p.i], &at_code[p.j]);
+                let inp = GeometricInputs { p0_i, jac_i: a.jacobian, code_i: a.code, p0_j, jac_j: b.jacobian, code_j: b.code, p0_at_code: true };
                 let energy = energies.get(n).map(|(e_lin, trial)| Energies { e_lin, trial, state: &summary });
                 record_geometric(ctx, rec, &inp, params, *grid_step, energy, uncertainties[n], &buffers.outputs())?;
                 reduce_and_add(rec, buffers, p.i, p.j, a.code)?;

@@ -20,6 +20,9 @@ pub struct GeometricInputs<'a> {
     pub p0_j: &'a Tensor,
     pub jac_j: &'a Tensor,
     pub code_j: &'a Tensor,
+    /// `p0_i` and `p0_j` hold the proximity at the codes already (`decode::record_decode_proximity`):
+    /// the kernel reads them instead of decoding them.
+    pub p0_at_code: bool,
 }
 
 /// The geometric weight's uncertainty term (`geometric.wgsl`'s UNCERTAINTY): both keyframes'
@@ -89,8 +92,9 @@ pub fn record_geometric(
     let sigma2 = format!("{:?}f", uncertainty.map_or(1.0, |u| u.sigma * u.sigma));
     let typed = [("KEEP_ENERGY", "bool", keep.as_str()), ("UNCERTAINTY", "bool", with_uncertainty.as_str()), ("SIGMA2", "f32", sigma2.as_str())];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], image_j: false, energy: true };
-    let kernel = ctx.specialised_kernel("geometric", "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], current: inp.p0_at_code, image_j: false, energy: true };
+    let name = if inp.p0_at_code { "geometric_at_code" } else { "geometric" };
+    let kernel = ctx.specialised_kernel(name, "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
     let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b_i, log_b_j];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])
 }

@@ -62,7 +62,7 @@ pub fn record_photometric(
     brightness: Option<&Tensor>,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, None, None, uncertainty, brightness, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], false, step, None, None, uncertainty, brightness, out)
 }
 
 /// The photometric weight's uncertainty term (`photometric.wgsl`'s UNCERTAINTY): keyframe i's
@@ -100,7 +100,9 @@ pub struct MergeStage {
 /// With `energy` ([`Energies`]), DSO's rule: a sample not valid now counts its energy at the
 /// accepted codes instead of nothing (see `photometric.wgsl`). With `uncertainty`, the weights
 /// also divide by the residual's variance under keyframe i's depth uncertainty; with
-/// `brightness`, the pair's affine brightness maps j's intensity.
+/// `brightness`, the pair's affine brightness maps j's intensity. With `p0_at_code`, `p0` holds
+/// keyframe i's proximity at `code_i` already (`decode::record_decode_proximity`), and the kernel
+/// reads it instead of decoding it.
 #[allow(clippy::too_many_arguments)]
 pub fn record_photometric_merged(
     ctx: &GpuContext,
@@ -110,6 +112,7 @@ pub fn record_photometric_merged(
     p0: &Tensor,
     jac_i: &Tensor,
     code_i: &Tensor,
+    p0_at_code: bool,
     pair: &Tensor,
     step: u32,
     stage: MergeStage,
@@ -118,7 +121,7 @@ pub fn record_photometric_merged(
     brightness: Option<&Tensor>,
     out: &FactorOutputs,
 ) -> Result<()> {
-    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], step, Some(stage), energy, uncertainty, brightness, out)
+    record_photometric_as(ctx, rec, [img_i, img_j, p0, jac_i, code_i, pair], p0_at_code, step, Some(stage), energy, uncertainty, brightness, out)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -126,6 +129,7 @@ fn record_photometric_as(
     ctx: &GpuContext,
     rec: &mut Recorder,
     inputs: [&Tensor; 6],
+    p0_at_code: bool,
     step: u32,
     merge: Option<MergeStage>,
     energy: Option<Energies>,
@@ -200,8 +204,9 @@ fn record_photometric_as(
         ("PIXEL2", "f32", pixel2.as_str()),
     ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
-    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], image_j: true, energy: true };
-    let kernel = ctx.specialised_kernel("photometric", "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
+    let snippets = Snippets { warp: true, grid: true, decoded: &["i"], current: p0_at_code, image_j: true, energy: true };
+    let name = if p0_at_code { "photometric_at_code" } else { "photometric" };
+    let kernel = ctx.specialised_kernel(name, "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
     rec.dispatch(
         &kernel,
         &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t],

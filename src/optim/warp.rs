@@ -11,6 +11,7 @@ use crate::{Error, Result};
 
 const WARP_SRC: &str = include_str!("../../wgsl/optim/warp.wgsl");
 const DECODE_SUM_SRC: &str = include_str!("../../wgsl/optim/decode_sum.wgsl");
+const DECODED_SUM_SRC: &str = include_str!("../../wgsl/optim/decoded_sum.wgsl");
 const IMAGE_J_SRC: &str = include_str!("../../wgsl/optim/image_j.wgsl");
 const ENERGY_SRC: &str = include_str!("../../wgsl/optim/energy.wgsl");
 pub(crate) const SAMPLE_GRID_SRC: &str = include_str!("../../wgsl/optim/sample_grid.wgsl");
@@ -24,6 +25,9 @@ pub(crate) struct Snippets {
     pub grid: bool,
     /// The decode sum `prox_<role>(pix)` for each keyframe role, "i" or "j" (`decode_sum.wgsl`).
     pub decoded: &'static [&'static str],
+    /// The roles' `p0_<role>` bindings hold the proximity at the code already
+    /// (`decode::record_decode_proximity`): `prox_<role>` reads it (`decoded_sum.wgsl`).
+    pub current: bool,
     /// The bilinear sample of keyframe j's image level `img_j` (`image_j.wgsl`).
     pub image_j: bool,
     /// DSO's energy rule, `accepted_energy` (`energy.wgsl`).
@@ -43,7 +47,7 @@ pub(crate) fn assemble(kernel: &str, snippets: Snippets) -> String {
         src += "\n";
     }
     for role in snippets.decoded {
-        src += &DECODE_SUM_SRC.replace("_KF", &format!("_{role}"));
+        src += &if snippets.current { DECODED_SUM_SRC } else { DECODE_SUM_SRC }.replace("_KF", &format!("_{role}"));
         src += "\n";
     }
     if snippets.image_j {

@@ -1,6 +1,7 @@
 // Depth at a code (the decoder is affine in it): p = p0 + sum_k J_k c_k, d = a / p - a, and 0 where
 // p is outside (0, 1] (as proximity.wgsl's ToDepth). The code's depth without a second forward pass.
-// Host-prepended constants: H, W, NC (code size), AVG_DEPTH (f32), and decode_sum.wgsl.
+// PROXIMITY: writes p itself instead (what the window's factor kernels read, decoded once per system).
+// Host-prepended constants: H, W, NC (code size), AVG_DEPTH (f32), PROXIMITY (bool), and decode_sum.wgsl.
 // Layouts: p0_i [H, W]; jac_i [NC, H, W]; code_i [NC]; depth [H, W]. dispatch (ceil(H W / 256), 1, 1)
 // folded into 2-D as fill.wgsl does.
 
@@ -16,6 +17,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     let p = prox_i(i);
+    if (PROXIMITY) {
+        depth[i] = p;
+        return;
+    }
     var d = 0.0;
     if (p > 0.0 && p <= 1.0) {
         d = AVG_DEPTH / p - AVG_DEPTH;
