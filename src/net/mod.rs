@@ -15,7 +15,7 @@ pub use weights::Weights;
 pub const EMBEDDED_WEIGHTS: &[u8] = include_bytes!("../../assets/weights/codemapping_v2.safetensors");
 /// One line saying what [`EMBEDDED_WEIGHTS`] are.
 pub const EMBEDDED_WEIGHTS_NOTE: &str =
-    "embedded v2 weights (edge-aware interpolation channel + residual heads; real data + 710 rendered scenes, weights_tools/MODEL_CARD.md)";
+    "embedded v2 weights (edge-aware interpolation channel + residual heads; real data + 1450 rendered scenes, weights_tools/MODEL_CARD.md)";
 
 /// [`EMBEDDED_WEIGHTS`], loaded.
 pub fn embedded_weights() -> crate::Result<Weights> {
