@@ -147,8 +147,9 @@ class MemoryShards:
 
 class DiskShards:
     """MemoryShards' interface over the shard files themselves: a batch reads only its rows (safetensors
-    slices, through the page cache), so a training set may be larger than memory. Every file's header is
-    checked when the set is opened, as MemoryShards checks it."""
+    slices, through the page cache), so a training set may be larger than memory. Opening checks each
+    folder's index and each file's input and depth shapes against it (MemoryShards, which reads every
+    file whole, also checks each file's metadata and mask)."""
 
     def __init__(self, folder: str, avg_depth: float, reproj_avg_px: float, max_subfolders: int = 0):
         from safetensors import safe_open
