@@ -9,7 +9,7 @@ use crate::{Error, Result};
 
 use super::check_factor_shapes;
 use super::photometric::pair_input_checks;
-use super::warp::{assemble, bilinear_ref, check_grid_step, sample_grid, warped_grid_ref, PairParams, Snippets};
+use super::warp::{assembled_kernel, bilinear_ref, check_grid_step, sample_grid, warped_grid_ref, PairParams, Snippets};
 
 const BRIGHTNESS_SRC: &str = include_str!("../../wgsl/optim/brightness.wgsl");
 
@@ -76,8 +76,7 @@ pub fn record_brightness_fit(
     let values = [("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh), ("PASSES", BRIGHTNESS_PASSES)];
     let constants = Constants { values: &values, typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"], current: p0_at_code, image_j: true, energy: false };
-    let name = if p0_at_code { "brightness_at_code" } else { "brightness" };
-    let kernel = |entry| ctx.specialised_kernel(name, entry, constants, || assemble(BRIGHTNESS_SRC, snippets));
+    let kernel = |entry| assembled_kernel(ctx, "brightness", entry, constants, BRIGHTNESS_SRC, snippets);
     let samples_j = Tensor::empty(ctx, Shape::new(1, 1, sh, sw));
     let buffers = [img_i, img_j, p0, jac_i, code_i, pair, out, &samples_j];
     let (sample, fit) = (kernel("sample")?, kernel("fit")?);

@@ -4,7 +4,7 @@
 use crate::gpu::common::flat_workgroups;
 use crate::gpu::{Constants, GpuContext, Recorder, Tensor};
 
-use super::warp::{assemble, Snippets};
+use super::warp::{assembled_kernel, Snippets};
 use crate::{Error, Result};
 
 const SRC: &str = include_str!("../../wgsl/optim/decode.wgsl");
@@ -45,28 +45,23 @@ fn record_decode(ctx: &GpuContext, rec: &mut Recorder, p0: &Tensor, jacobian: &T
     let proximity = avg_depth.is_none().to_string();
     let constants = Constants { values: &[("H", s.h), ("W", s.w), ("NC", nc)], typed: &[("AVG_DEPTH", "f32", &a), ("PROXIMITY", "bool", &proximity)] };
     let snippets = Snippets { decoded: &["i"], ..Snippets::default() };
-    let kernel = ctx.specialised_kernel("decode", "main", constants, || assemble(SRC, snippets))?;
+    let kernel = assembled_kernel(ctx, "decode", "main", constants, SRC, snippets)?;
     rec.dispatch(&kernel, &[p0, jacobian, code, out], flat_workgroups(s.hw() as u32))
+}
+
+/// `p0 + J code` per pixel, in f64: what both references decode.
+fn proximity_f64<'a>(p0: &'a [f32], jacobian: &'a [f32], code: &'a [f32]) -> impl Iterator<Item = f64> + 'a {
+    let len = p0.len();
+    (0..len).map(move |i| p0[i] as f64 + code.iter().enumerate().map(|(k, &c)| jacobian[k * len + i] as f64 * c as f64).sum::<f64>())
 }
 
 /// Plain-Rust reference of [`record_decode_proximity`] (f64 sums).
 pub fn decode_proximity_ref(p0: &[f32], jacobian: &[f32], code: &[f32]) -> Vec<f32> {
-    let len = p0.len();
-    (0..len).map(|i| (p0[i] as f64 + code.iter().enumerate().map(|(k, &c)| jacobian[k * len + i] as f64 * c as f64).sum::<f64>()) as f32).collect()
+    proximity_f64(p0, jacobian, code).map(|p| p as f32).collect()
 }
 
 /// Plain-Rust reference of [`record_decode_depth`] (f64).
 pub fn decode_depth_ref(p0: &[f32], jacobian: &[f32], code: &[f32], avg_depth: f32) -> Vec<f32> {
-    let len = p0.len();
     let a = avg_depth as f64;
-    (0..len)
-        .map(|i| {
-            let p = p0[i] as f64 + code.iter().enumerate().map(|(k, &c)| jacobian[k * len + i] as f64 * c as f64).sum::<f64>();
-            if p > 0.0 && p <= 1.0 {
-                (a / p - a) as f32
-            } else {
-                0.0
-            }
-        })
-        .collect()
+    proximity_f64(p0, jacobian, code).map(|p| if p > 0.0 && p <= 1.0 { (a / p - a) as f32 } else { 0.0 }).collect()
 }

@@ -6,7 +6,7 @@
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::Result;
 
-use super::warp::{assemble, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
+use super::warp::{assembled_kernel, robust_weight_ref, warped_grid_ref, PairParams, Snippets, WarpedSample};
 pub use super::warp::{check_grid_step, sample_grid};
 use super::{check_factor_shapes, check_uncertainty, Energies, EnergyBindings, EnergyRef, FactorOutputs};
 
@@ -93,8 +93,7 @@ pub fn record_geometric(
     let typed = [("KEEP_ENERGY", "bool", keep.as_str()), ("UNCERTAINTY", "bool", with_uncertainty.as_str()), ("SIGMA2", "f32", sigma2.as_str())];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i", "j"], current: inp.p0_at_code, image_j: false, energy: true };
-    let name = if inp.p0_at_code { "geometric_at_code" } else { "geometric" };
-    let kernel = ctx.specialised_kernel(name, "main", constants, || assemble(GEOMETRIC_SRC, snippets))?;
+    let kernel = assembled_kernel(ctx, "geometric", "main", constants, GEOMETRIC_SRC, snippets)?;
     let b = [inp.p0_i, inp.jac_i, inp.code_i, inp.p0_j, inp.jac_j, inp.code_j, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b_i, log_b_j];
     rec.dispatch(&kernel, &b, [sw.div_ceil(16), sh.div_ceil(16), 1])
 }

@@ -6,7 +6,7 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use super::warp::PairParams;
-use super::warp::{assemble, bilinear_ref, check_grid_step, robust_weight_ref, sample_grid, warped_grid_ref, Snippets, WarpedSample};
+use super::warp::{assembled_kernel, bilinear_ref, check_grid_step, robust_weight_ref, sample_grid, warped_grid_ref, Snippets, WarpedSample};
 use super::{check_factor_shapes, check_uncertainty, EnergyBindings, FactorOutputs};
 pub use super::{Energies, EnergyRef};
 
@@ -205,8 +205,7 @@ fn record_photometric_as(
     ];
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("STEP", step), ("SW", sw), ("SH", sh)], typed: &typed };
     let snippets = Snippets { warp: true, grid: true, decoded: &["i"], current: p0_at_code, image_j: true, energy: true };
-    let name = if p0_at_code { "photometric_at_code" } else { "photometric" };
-    let kernel = ctx.specialised_kernel(name, "main", constants, || assemble(PHOTOMETRIC_SRC, snippets))?;
+    let kernel = assembled_kernel(ctx, "photometric", "main", constants, PHOTOMETRIC_SRC, snippets)?;
     rec.dispatch(
         &kernel,
         &[img_i, img_j, p0, jac_i, code_i, pair, out.rows, out.res, out.wts, e_lin, trial, state, log_b, brightness_t],

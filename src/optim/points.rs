@@ -6,7 +6,7 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::Observation;
 use crate::{Error, Result};
 
-use super::warp::{assemble, inside_ref, robust_weight_ref, PairParams, Snippets};
+use super::warp::{assembled_kernel, inside_ref, robust_weight_ref, PairParams, Snippets};
 use super::{check_factor_shapes, FactorOutputs};
 
 const POINTS_SRC: &str = include_str!("../../wgsl/optim/points.wgsl");
@@ -65,7 +65,7 @@ pub fn record_points(
     check_factor_shapes("point", &expected, &out.shape_checks(np as usize, nc as usize))?;
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("NP", np)], typed: &[] };
     let snippets = Snippets { warp: true, ..Default::default() };
-    let kernel = ctx.specialised_kernel("points", "main", constants, || assemble(POINTS_SRC, snippets))?;
+    let kernel = assembled_kernel(ctx, "points", "main", constants, POINTS_SRC, snippets)?;
     rec.dispatch(&kernel, &[jac_i, code_i, keypoints, params, out.rows, out.res, out.wts], [np.div_ceil(64), 1, 1])
 }
 

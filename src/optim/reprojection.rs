@@ -7,7 +7,7 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::Observation;
 use crate::{Error, Result};
 
-use super::warp::{assemble, inside_ref, robust_weight_ref, warp_ref, PairParams, Snippets};
+use super::warp::{assembled_kernel, inside_ref, robust_weight_ref, warp_ref, PairParams, Snippets};
 use super::{check_factor_shapes, FactorOutputs};
 
 const REPROJECTION_SRC: &str = include_str!("../../wgsl/optim/reprojection.wgsl");
@@ -74,7 +74,7 @@ pub fn record_reprojection(
     check_factor_shapes("reprojection", &expected, &out.shape_checks(n, nc as usize))?;
     let constants = Constants { values: &[("H", h), ("W", w), ("NC", nc), ("NM", nm)], typed: &[] };
     let snippets = Snippets { warp: true, decoded: &["i"], ..Default::default() };
-    let kernel = ctx.specialised_kernel("reprojection", "main", constants, || assemble(REPROJECTION_SRC, snippets))?;
+    let kernel = assembled_kernel(ctx, "reprojection", "main", constants, REPROJECTION_SRC, snippets)?;
     rec.dispatch(&kernel, &[p0_i, jac_i, code_i, matches, pair, out.rows, out.res, out.wts], [nm.div_ceil(64), 1, 1])
 }
 

@@ -5,7 +5,9 @@
 //! what every factor's host side shares: the per-pair constants ([`PairParams`]) and the sample
 //! grid.
 
-use crate::gpu::{GpuContext, Shape, Tensor};
+use std::sync::Arc;
+
+use crate::gpu::{Constants, GpuContext, Kernel, Shape, Tensor};
 use crate::keyframe::{Intrinsics, Pose};
 use crate::{Error, Result};
 
@@ -34,9 +36,17 @@ pub(crate) struct Snippets {
     pub energy: bool,
 }
 
+/// The factor kernel `name` at `entry`, assembled from its `kernel` source and `snippets` and
+/// specialised by `constants`. Kernels that read the proximity at the code (`snippets.current`) are
+/// keyed `<name>_at_code`, since the pipeline key holds only the constants.
+pub(crate) fn assembled_kernel(ctx: &GpuContext, name: &str, entry: &str, constants: Constants, kernel: &str, snippets: Snippets) -> Result<Arc<Kernel>> {
+    let key = if snippets.current { format!("{name}_at_code") } else { name.to_string() };
+    ctx.specialised_kernel(&key, entry, constants, || assemble(kernel, snippets))
+}
+
 /// A kernel's template: the snippets it uses, then the kernel (its constants come first, from
 /// [`crate::gpu::Constants`]).
-pub(crate) fn assemble(kernel: &str, snippets: Snippets) -> String {
+fn assemble(kernel: &str, snippets: Snippets) -> String {
     let mut src = String::new();
     if snippets.warp {
         src += WARP_SRC;
