@@ -1090,6 +1090,34 @@ static CASES: &[Case] = &[
         },
     },
     Case {
+        name: "weights constant given an input",
+        layer: Api,
+        expect: E(&["node 'code0'", "takes 0 input(s), has 1"]),
+        run: |_| {
+            weights_error(&edit_arch(
+                "net_small_v4.safetensors",
+                r#""name": "code0", "op": "constant", "inputs": []"#,
+                r#""name": "code0", "op": "constant", "inputs": ["input"]"#,
+            ))
+        },
+    },
+    Case {
+        name: "weights constant whose tensor has another shape",
+        layer: Api,
+        expect: E(&["code0.weight", "shape [8, 192], the architecture needs [8, 12, 16]"]),
+        run: |_| {
+            weights_error(&rewrite_weights_of("net_small_v4.safetensors", |t, _| {
+                t.iter_mut().find(|(n, ..)| n == "code0.weight").unwrap().2 = vec![8, 192]
+            }))
+        },
+    },
+    Case {
+        name: "weights constant without its tensor",
+        layer: Api,
+        expect: E(&["code0.weight", "missing from the weights file"]),
+        run: |_| weights_error(&rewrite_weights_of("net_small_v4.safetensors", |t, _| t.retain(|(n, ..)| n != "code0.weight"))),
+    },
+    Case {
         name: "weights file missing",
         layer: Api,
         expect: E(&["/nonexistent/w.safetensors", "No such file"]),

@@ -92,7 +92,7 @@ def export(model: CodeVAE, path: str, avg_depth: float = 2.0, height: Optional[i
     if model.code_size != CODE_SIZE:
         raise ValueError(f"code size {model.code_size} != {CODE_SIZE}")
     sd = model.runtime_state_dict()
-    want = {n[k] for n in model.nodes if n["op"] in ("conv2d", "linear") for k in ("weight", "bias")}
+    want = {n[k] for n in model.nodes for k in ("weight", "bias") if k in n}
     if set(sd) != want:
         raise ValueError(f"state_dict keys differ from the arch's tensor names: {sorted(set(sd) ^ want)}")
     tensors = {k: v.detach().to(dtype) for k, v in sd.items()}
@@ -133,6 +133,8 @@ def main():
     ap.add_argument("--width", type=int, default=256)
     ap.add_argument("--avg-depth", type=float, default=2.0)
     ap.add_argument("--reproj-avg-px", type=float, default=1.0)
+    ap.add_argument("--input-fill", choices=("linear", "edge_aware"), default="linear",
+                    help="the interpolation channel's fill the network was trained on (its shards' input_fill)")
     a = ap.parse_args()
     if a.checkpoint:
         model = load_checkpoint(a.checkpoint, a.height, a.width)
@@ -141,7 +143,7 @@ def main():
         model = CodeVAE(a.height, a.width, with_vae=False)
         init_weights(model, bias_std=0.1)
     export(model, a.out, avg_depth=a.avg_depth, extra_tensors=None,
-           dtype=torch.float16 if a.f16 else torch.float32, reproj_avg_px=a.reproj_avg_px)
+           dtype=torch.float16 if a.f16 else torch.float32, reproj_avg_px=a.reproj_avg_px, input_fill=a.input_fill)
     n = sum(v.numel() for v in model.runtime_state_dict().values())
     print(f"wrote {a.out}: {n} parameters, {os.path.getsize(a.out)} bytes, "
           f"{model.width}x{model.height}, {'f16' if a.f16 else 'f32'}")

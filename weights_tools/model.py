@@ -29,7 +29,7 @@ INPUT_CHANNELS = 5  # gray, sparse proximity, error proximity, validity, interpo
 FILL_CHANNEL = 4
 LEVELS = 3
 ACTS = ("none", "relu", "sigmoid")
-OPS = ("conv2d", "linear", "reshape", "upsample2x", "concat", "mul", "act", "code_basis")
+OPS = ("conv2d", "linear", "reshape", "upsample2x", "concat", "mul", "act", "code_basis", "constant")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -62,6 +62,9 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
 
     def mul(name, a, b):
         nodes.append({"name": name, "op": "mul", "inputs": [a, b]})
+
+    def constant(name, shape):
+        nodes.append({"name": name, "op": "constant", "inputs": [], "shape": list(shape), "weight": f"{name}.weight"})
 
     # U-Net features (code-independent)
     conv("enc0", "input", 16, 3)
@@ -126,7 +129,15 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
         # conv3x3 of the features (at level 0 also of the input), 32 maps; prox_l = conv1x1
         # [h_l, base_l, y_l]. Why: v2's code reached the depth only through a 12x16 grid, and the
         # code fitted to the ground truth improved it by 0.0003% (MODEL_CARD.md).
-        gated_head(2, "feat2", 3)
+        if version == 3:
+            gated_head(2, "feat2", 3)
+        else:
+            # v4 keeps v2's level-2 head input: what v2's code grid is at code 0 (its bias, upsampled
+            # to level 2) is a constant here, so a v4 built from v2 weights (upgrade_v2_to_v4)
+            # predicts exactly what they do at code 0.
+            constant("code0", (CODE_CHANNELS, height // 4, width // 4))
+            cat("ccat2", ["code0", "feat2"])
+            gated_head(2, "ccat2", 3)
         from_coarser(1)
         gated_head(1, "ccat1", 3)
         from_coarser(0)
@@ -175,7 +186,11 @@ def infer_shapes(arch: dict) -> Dict[str, tuple]:
             if i not in shapes:
                 raise ValueError(f"node {name}: input {i!r} not defined before use")
         xs = [shapes[i] for i in n["inputs"]]
-        if op == "conv2d":
+        if op == "constant":
+            if xs or len(n["shape"]) != 3 or min(n["shape"]) <= 0:
+                raise ValueError(f"node {name}: constant takes no inputs and a [C, H, W] shape")
+            out = tuple(n["shape"])
+        elif op == "conv2d":
             (c, h, w), k, s = xs[0], n["kernel"], n["stride"]
             if k not in (1, 3) or s not in (1, 2) or n["act"] not in ACTS:
                 raise ValueError(f"node {name}: bad conv2d fields")
@@ -307,6 +322,13 @@ class CodeVAE(nn.Module):
             elif n["op"] == "linear":
                 fin = math.prod(self.shapes[n["inputs"][0]])
                 m = nn.Linear(fin, n["out_features"])
+            elif n["op"] == "constant":
+                if n["weight"] != f"{n['name']}.weight":
+                    raise ValueError(f"node {n['name']}: its tensor's name must be <node>.weight")
+                m = nn.Module()
+                m.weight = nn.Parameter(torch.zeros(n["shape"]))
+                self.add_module(n["name"], m)
+                continue
             else:
                 continue
             if n["weight"] != f"{n['name']}.weight" or n["bias"] != f"{n['name']}.bias":
@@ -341,6 +363,8 @@ class CodeVAE(nn.Module):
             return _act(xs[0], n["act"])
         if op == "code_basis":
             return (xs[0] * xs[1][:, :, None, None]).sum(1, keepdim=True)
+        if op == "constant":
+            return self.get_parameter(n["weight"]).unsqueeze(0).expand(env[self.input_name].shape[0], -1, -1, -1)
         raise ValueError(f"unknown op {op}")
 
     def _cut_to_crop(self, xs: List[torch.Tensor], env: Dict[str, torch.Tensor]) -> List[torch.Tensor]:
@@ -503,10 +527,13 @@ class CodeVAE(nn.Module):
 def init_weights(model: CodeVAE, bias_std: float = 0.0, generator: Optional[torch.Generator] = None):
     """He-normal init for ReLU convs (std sqrt(2/fan_in)), LeCun-normal (std sqrt(1/fan_in)) for act "none"
     convs and linear layers, 4x LeCun for sigmoid gates (so the gates spread over ~(0.2, 0.8) instead of
-    sitting at 0.5), biases N(0, bias_std^2) (0 = zero biases). Keeps activations O(1) through the U-Net
+    sitting at 0.5), biases and constants N(0, bias_std^2) (0 = zeros). Keeps activations O(1) through the U-Net
     and the decoder; for random-weight fixtures see also calibrate_code_path."""
     with torch.no_grad():
         for n in model.nodes:
+            if n["op"] == "constant":
+                c = model.get_parameter(n["weight"])
+                c.copy_(torch.randn(c.shape, generator=generator) * bias_std)
             if n["op"] not in ("conv2d", "linear"):
                 continue
             w = model.get_parameter(n["weight"])
@@ -581,9 +608,10 @@ def v4_fix_code_path(model: CodeVAE) -> None:
 
 def upgrade_v2_to_v4(v2: CodeVAE, basis_std: float = 0.01, with_vae: bool = True,
                      generator: Optional[torch.Generator] = None) -> CodeVAE:
-    """A v4 network initialised from trained v2 weights: the U-Net, bases, gates and lin_l copied (lin2
-    without its code-grid columns), prox_l's weights kept, the basis N(0, basis_std^2) with zero bias,
-    the pooling and the unit weights on y_l set (v4_fix_code_path); a fresh VAE encoder when with_vae."""
+    """A v4 network initialised from trained v2 weights that predicts what they do at code 0: the U-Net,
+    bases, gates and lin_l copied, v2's code grid at code 0 as the constant code0, prox_l's weights
+    kept, the basis N(0, basis_std^2) with zero bias, the pooling and the unit weights on y_l set
+    (v4_fix_code_path); a fresh VAE encoder when with_vae."""
     v4 = CodeVAE(v2.height, v2.width, with_vae=with_vae, version=4)
     sd2 = v2.runtime_state_dict()
     with torch.no_grad():
@@ -594,8 +622,11 @@ def upgrade_v2_to_v4(v2: CodeVAE, basis_std: float = 0.01, with_vae: bool = True
                 p.copy_(torch.randn(p.shape, generator=generator) * basis_std if name.endswith("weight") else torch.zeros_like(p))
             elif name in V4_FIXED:
                 continue
-            elif name == "lin2.weight":
-                p.copy_(sd2[name][:, CODE_CHANNELS:])
+            elif name == "code0.weight":
+                grid = sd2["code_fc.bias"].reshape(1, CODE_CHANNELS, v2.height // 16, v2.width // 16)
+                for _ in range(2):
+                    grid = F.interpolate(grid, scale_factor=2, mode="bilinear", align_corners=False)
+                p.copy_(grid[0])
             elif name.startswith("prox") and name.endswith("weight"):
                 p.zero_()
                 p[:, :-1] = sd2[name]

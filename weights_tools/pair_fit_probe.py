@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from factors import ViewPairs, image_level, photometric, photometric_gauss_newton, sample_grid
-from model import CodeVAE, fit_code
-from train import depth_of_prox, load_runtime_weights, prox_of_depth
+from model import fit_code
+from train import depth_of_prox, load_weights_or_checkpoint, prox_of_depth
 
 
 def main(argv=None):
@@ -42,9 +42,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     a = args.avg_depth
-    model = CodeVAE(192, 256, with_vae=False, version=4)
-    load_runtime_weights(model, args.weights)
-    model.eval()
+    model = load_weights_or_checkpoint(args.weights)
     pairs = ViewPairs(args.pairs, a, 1.0, gaps=tuple(int(g) for g in args.gaps.split(",")))
     n = min(args.count, len(pairs))
     b = pairs.batch(np.random.default_rng(0).choice(len(pairs), n, replace=False))

@@ -441,10 +441,6 @@ def load_runtime_weights(model: CodeVAE, path: str):
         raise SystemExit(f"{path}: does not fit the model: missing {missing}, unexpected {unexpected}")
 
 
-def arch_node_names(arch: dict) -> set:
-    return {n.get("name") for n in arch.get("nodes", [])}
-
-
 def load_weights_or_checkpoint(path: str) -> CodeVAE:
     """The twin in eval mode, from runtime weights (`.safetensors`, e.g. weights_tools/candidates/: built
     from their own metadata) or from a training checkpoint."""
@@ -729,14 +725,12 @@ def main(argv=None):
             ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
         from export import load_checkpoint
         if args.init.endswith(".safetensors"):
-            arch = json.loads(safe_metadata(args.init).get("codemapping.arch", "{}"))
             # v4 runtime weights (e.g. weights_tools/candidates/) as they are; anything else must be v2
-            start = CodeVAE(192, 256, with_vae=False, version=4 if "y1" in arch_node_names(arch) else 2)
-            load_runtime_weights(start, args.init)
+            start = load_weights_or_checkpoint(args.init)
         else:
             start = load_checkpoint(args.init, 192, 256)
         if "y1" in start.shapes:
-            model = CodeVAE(192, 256, with_vae=args.v4_objective == "vae", version=4)
+            model = CodeVAE(arch=start.arch, with_vae=args.v4_objective == "vae")
             model.load_state_dict(start.state_dict(), strict=False)
         else:
             model = upgrade_v2_to_v4(start, basis_std=1e-3, with_vae=args.v4_objective == "vae",

@@ -36,6 +36,10 @@ pub enum Op {
     Act(Activation),
     /// `sum_k code_k basis_k`: inputs `[basis (code_size channels), code]`, one output channel.
     CodeBasis,
+    /// A stored `[C, H, W]` tensor, no inputs (v4's code-0 grid from v2's weights).
+    Constant {
+        weight: String,
+    },
 }
 
 /// A node: its op, the indices of its inputs (see [`Source`]) and its inferred output shape
@@ -141,6 +145,19 @@ fn positive(v: &Option<u32>, key: &str, ctx: &str) -> Result<u32> {
     nonzero(required(v, key, ctx)?, key, ctx)
 }
 
+/// The `[C, H, W]` of a node's 'shape' field, each entry a positive u32 (no silent truncation).
+fn chw_shape(n: &NodeJson, ctx: &str) -> Result<[u32; 3]> {
+    let dims = required(&n.shape, "shape", ctx)?;
+    if dims.len() != 3 {
+        return Err(err(ctx, "'shape' must be [C, H, W]"));
+    }
+    let d: Vec<u32> = dims.iter().map(|&x| if x <= u32::MAX as u64 { x as u32 } else { 0 }).collect();
+    if d.contains(&0) {
+        return Err(err(ctx, "'shape' entries must be positive integers below 2^32"));
+    }
+    Ok([d[0], d[1], d[2]])
+}
+
 fn activation(n: &NodeJson, ctx: &str) -> Result<Activation> {
     let s = required(&n.act, "act", ctx)?;
     Activation::parse(&s).ok_or_else(|| err(ctx, format!("unknown activation '{s}' (none, relu, sigmoid)")))
@@ -220,20 +237,20 @@ impl Architecture {
                 }
                 "reshape" => {
                     arity(1)?;
-                    let dims = required(&nv.shape, "shape", &ctx)?;
-                    if dims.len() != 3 {
-                        return Err(err(&ctx, "'shape' must be [C, H, W]"));
-                    }
-                    // Each entry a u32 (no silent truncation), the product in u64 (no overflow).
-                    let d: Vec<u32> = dims.iter().map(|&x| if x <= u32::MAX as u64 { x as u32 } else { 0 }).collect();
-                    if d.contains(&0) {
-                        return Err(err(&ctx, "'shape' entries must be positive integers below 2^32"));
-                    }
+                    let [c, h, w] = chw_shape(nv, &ctx)?;
                     let s = shape_of(inputs[0]);
-                    if d.iter().map(|&v| v as u64).product::<u64>() != s.numel() as u64 {
-                        return Err(err(&ctx, format!("cannot reshape {} values to {:?}", s.numel(), d)));
+                    if [c, h, w].iter().map(|&v| v as u64).product::<u64>() != s.numel() as u64 {
+                        return Err(err(&ctx, format!("cannot reshape {} values to {:?}", s.numel(), [c, h, w])));
                     }
-                    (Op::Reshape { c: d[0], h: d[1], w: d[2] }, Shape::new(1, d[0], d[1], d[2]))
+                    (Op::Reshape { c, h, w }, Shape::new(1, c, h, w))
+                }
+                "constant" => {
+                    arity(0)?;
+                    let [c, h, w] = chw_shape(nv, &ctx)?;
+                    if [c, h, w].iter().map(|&v| v as u64).product::<u64>() > u32::MAX as u64 {
+                        return Err(err(&ctx, format!("a constant of shape {:?} is too large", [c, h, w])));
+                    }
+                    (Op::Constant { weight: required(&nv.weight, "weight", &ctx)? }, Shape::new(1, c, h, w))
                 }
                 "upsample2x" => {
                     arity(1)?;
@@ -303,6 +320,7 @@ impl Architecture {
                     Op::Mul => dependent_inputs == 1,
                     Op::CodeBasis => !depends(inputs[0]),
                     Op::Linear { .. } | Op::Reshape { .. } | Op::Upsample2x(_) | Op::Concat => true,
+                    Op::Constant { .. } => unreachable!("a constant has no inputs"),
                 };
                 if !affine {
                     return Err(err(

@@ -20,6 +20,8 @@ enum Params {
     None,
     Conv(ConvWeights),
     Linear(LinearWeights),
+    /// A constant node's value, uploaded once.
+    Constant(Tensor),
 }
 
 /// The network, ready to run. All weights are uploaded once, at load.
@@ -109,7 +111,7 @@ impl Network {
             let mut offset = 0;
             for s in &node.inputs {
                 if let Source::Node(i) = *s {
-                    let placeable = feeds[i] == 1 && !matches!(arch.nodes[i].op, Op::Reshape { .. } | Op::Concat);
+                    let placeable = feeds[i] == 1 && !matches!(arch.nodes[i].op, Op::Reshape { .. } | Op::Concat | Op::Constant { .. });
                     if placeable && node.inputs.iter().filter(|&&x| x == *s).count() == 1 {
                         placement[i] = Some((k, offset));
                     }
@@ -131,10 +133,10 @@ impl Network {
         let mut params = Vec::with_capacity(arch.nodes.len());
         let mut tangent_params = Vec::with_capacity(arch.nodes.len());
         for (i, node) in arch.nodes.iter().enumerate() {
-            let in_shape = arch.shape_of(node.inputs[0]);
+            let in_shape = || arch.shape_of(node.inputs[0]);
             let (p, t) = match &node.op {
                 Op::Conv2d { out_channels, kernel, weight, bias, .. } => {
-                    let (co, ci, k) = (*out_channels, in_shape.c, *kernel);
+                    let (co, ci, k) = (*out_channels, in_shape().c, *kernel);
                     let w = weights.tensor(weight, &[co as usize, ci as usize, k as usize, k as usize])?;
                     let b = match bias {
                         Some(b) => Some(&weights.tensor(b, &[co as usize])?.data[..]),
@@ -158,7 +160,7 @@ impl Network {
                     (p, t)
                 }
                 Op::Linear { out_features, weight, bias } => {
-                    let (o, i) = (*out_features, in_shape.numel() as u32);
+                    let (o, i) = (*out_features, in_shape().numel() as u32);
                     let w = weights.tensor(weight, &[o as usize, i as usize])?;
                     let b = match bias {
                         Some(b) => Some(&weights.tensor(b, &[o as usize])?.data[..]),
@@ -167,6 +169,11 @@ impl Network {
                     let p = Params::Linear(LinearWeights::upload(ctx, &w.data, b, o, i)?);
                     let t = if node.code_dependent { Params::Linear(LinearWeights::upload(ctx, &w.data, None, o, i)?) } else { Params::None };
                     (p, t)
+                }
+                Op::Constant { weight } => {
+                    let s = node.shape;
+                    let v = weights.tensor(weight, &[s.c as usize, s.h as usize, s.w as usize])?;
+                    (Params::Constant(Tensor::upload(ctx, s, &v.data)?), Params::None)
                 }
                 _ => (Params::None, Params::None),
             };
@@ -261,6 +268,10 @@ impl Network {
                     Source::Node(j) => values[j].clone(),
                 }
             };
+            if let Params::Constant(value) = &self.params[i] {
+                values.push(value.clone());
+                continue;
+            }
             let out = match self.placement[i] {
                 Some((k, off)) => concat_buffers[k].as_ref().expect("concat buffer").channels(off, node.shape.c),
                 None if node.op == Op::Concat => concat_buffers[i].take().expect("concat buffer"),

@@ -114,20 +114,24 @@ impl Weights {
     /// Every tensor the architecture names is present with the shape its node needs.
     fn check_tensors(&self) -> Result<()> {
         for node in &self.arch.nodes {
-            let input = self.arch.shape_of(node.inputs[0]);
+            let input = || self.arch.shape_of(node.inputs[0]);
             match &node.op {
                 Op::Conv2d { out_channels, kernel, weight, bias, .. } => {
-                    let (co, ci, k) = (*out_channels as usize, input.c as usize, *kernel as usize);
+                    let (co, ci, k) = (*out_channels as usize, input().c as usize, *kernel as usize);
                     self.tensor(weight, &[co, ci, k, k])?;
                     if let Some(b) = bias {
                         self.tensor(b, &[co])?;
                     }
                 }
                 Op::Linear { out_features, weight, bias } => {
-                    self.tensor(weight, &[*out_features as usize, input.numel()])?;
+                    self.tensor(weight, &[*out_features as usize, input().numel()])?;
                     if let Some(b) = bias {
                         self.tensor(b, &[*out_features as usize])?;
                     }
+                }
+                Op::Constant { weight } => {
+                    let s = node.shape;
+                    self.tensor(weight, &[s.c as usize, s.h as usize, s.w as usize])?;
                 }
                 _ => {}
             }
