@@ -641,6 +641,8 @@ def main(argv=None):
     ap.add_argument("--arch-version", type=int, default=2, choices=[2, 3, 4],
                     help="3: the per-pixel code basis (ARCHITECTURE.md), trained by the fitted-code objective "
                          "from a v2 checkpoint (--init); no VAE encoder")
+    ap.add_argument("--freeze-trunk", action="store_true",
+                    help="v4: train only the basis (and the VAE encoder): the code-0 prediction stays --init's")
     ap.add_argument("--fit-prior", type=float, default=1.0, help="v3: zero-code prior of the per-image code fit")
     ap.add_argument("--fit-huber", type=float, default=0.002, help="v3: Huber threshold of the fit (proximity)")
     ap.add_argument("--fit-weight", type=float, default=1.0, help="v3: weight of the fitted-code term")
@@ -720,6 +722,8 @@ def main(argv=None):
     v4 = args.arch_version == 4
     fitted_objective = v3 or (v4 and args.v4_objective == "fit")
     crop = parse_crop(args.crop, args)
+    if args.freeze_trunk and not v4:
+        ap.error("--freeze-trunk goes with --arch-version 4")
     if v4:
         if not args.init:
             ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
@@ -735,9 +739,14 @@ def main(argv=None):
         else:
             model = upgrade_v2_to_v4(start, basis_std=1e-3, with_vae=args.v4_objective == "vae",
                                      generator=torch.Generator().manual_seed(args.seed))
-        print(f"v4 from {args.init}", flush=True)
+        print(f"v4 from {args.init}{' (trunk frozen)' if args.freeze_trunk else ''}", flush=True)
         basis = [p for n, p in model.named_parameters() if n.startswith("basis") or n.startswith("vae.")]
         rest = [p for n, p in model.named_parameters() if not (n.startswith("basis") or n.startswith("vae."))]
+        if args.freeze_trunk:
+            # The code-0 prediction stays the --init weights' exactly; only the basis (and encoder) learn.
+            for p in rest:
+                p.requires_grad_(False)
+            rest = []
         opt = torch.optim.Adam([{"params": rest, "lr_mult": 1.0}, {"params": basis, "lr_mult": args.basis_lr_mult}], lr=args.lr)
     elif v3:
         if not args.init:
