@@ -202,6 +202,21 @@ fn decoder_is_affine_in_the_code_v4() {
 }
 
 #[test]
+fn forward_matches_pytorch_v4_hidden_basis() {
+    check_forward("net_small_v4h.safetensors");
+}
+
+#[test]
+fn jacobian_matches_jacfwd_v4_hidden_basis() {
+    check_jacobian("net_small_v4h.safetensors");
+}
+
+#[test]
+fn decoder_is_affine_in_the_code_v4_hidden_basis() {
+    check_affine("net_small_v4h.safetensors");
+}
+
+#[test]
 fn v4_coarse_jacobians_are_the_pooled_basis() {
     // One code means one depth change at every level: J_{l+1} is the 2x2 mean of J_l, as the
     // runtime computes it (not only as the fixture stores it).

@@ -7,6 +7,7 @@
   net_full.safetensors   the same at 256x192 without fixture.jac*
   net_small_v3.safetensors  the same as net_small for architecture v3 (per-pixel code basis)
   net_small_v4.safetensors  the same for architecture v4 (one per-pixel basis, pooled to the coarser levels)
+  net_small_v4h.safetensors v4 whose basis has a hidden layer (8 channels; model.add_basis_hidden's graph)
   ops.safetensors        per-op cases op.<case>.{x,x2,w,b,y}; case descriptions in metadata key "ops"
 
 All references are computed in float64 from the float32 values that are stored, then stored as float32.
@@ -54,9 +55,9 @@ def fixture_input(height: int, width: int, density: float = 0.05) -> torch.Tenso
     return torch.cat([gray, prox * mask, err * mask, mask, fill], dim=1).contiguous()
 
 
-def make_net(height: int, width: int, with_jac: bool, report: bool, version: int = 2):
+def make_net(height: int, width: int, with_jac: bool, report: bool, version: int = 2, basis_hidden: int = 0):
     torch.manual_seed(0)
-    model = CodeVAE(height, width, with_vae=False, version=version)
+    model = CodeVAE(height, width, with_vae=False, version=version, basis_hidden=basis_hidden)
     init_weights(model, bias_std=0.1)
     inp = fixture_input(height, width)
     code = torch.randn(1, model.code_size)
@@ -227,11 +228,12 @@ def main():
     torch.set_num_threads(1)  # fixed reduction order, so reruns give the same bytes
     os.makedirs(a.out, exist_ok=True)
 
-    for fname, (h, w), with_jac, version in (("net_small.safetensors", (48, 64), True, 2),
-                                              ("net_full.safetensors", (192, 256), False, 2),
-                                              ("net_small_v3.safetensors", (48, 64), True, 3),
-                                              ("net_small_v4.safetensors", (48, 64), True, 4)):
-        model, extra, d32 = make_net(h, w, with_jac, a.report, version)
+    for fname, (h, w), with_jac, version, hidden in (("net_small.safetensors", (48, 64), True, 2, 0),
+                                                      ("net_full.safetensors", (192, 256), False, 2, 0),
+                                                      ("net_small_v3.safetensors", (48, 64), True, 3, 0),
+                                                      ("net_small_v4.safetensors", (48, 64), True, 4, 0),
+                                                      ("net_small_v4h.safetensors", (48, 64), True, 4, 8)):
+        model, extra, d32 = make_net(h, w, with_jac, a.report, version, hidden)
         path = os.path.join(a.out, fname)
         export(model, path, avg_depth=AVG_DEPTH, height=h, width=w, extra_tensors=extra,
                dtype=torch.float32, reproj_avg_px=REPROJ_AVG_PX)
@@ -242,7 +244,8 @@ def main():
     save_safetensors(path, tensors, md)
     print(f"{path}: {os.path.getsize(path)} bytes, {len(OP_CASES)} cases")
 
-    for name in ("net_small.safetensors", "net_small_v3.safetensors", "net_small_v4.safetensors"):
+    for name in ("net_small.safetensors", "net_small_v3.safetensors", "net_small_v4.safetensors",
+                 "net_small_v4h.safetensors"):
         self_check_net(os.path.join(a.out, name))
     self_check_ops(a.out)
     total = sum(os.path.getsize(os.path.join(a.out, f)) for f in os.listdir(a.out))

@@ -35,9 +35,10 @@ OPS = ("conv2d", "linear", "reshape", "upsample2x", "concat", "mul", "act", "cod
 # --------------------------------------------------------------------------------------------------
 # The architecture (v2) as metadata
 # --------------------------------------------------------------------------------------------------
-def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
-    """The exact `codemapping.arch` dict of architecture `version` (2 or 3) for an input of
-    `height` x `width` (v3: see ARCHITECTURE.md and the comment below).
+def arch_json(height: int = 192, width: int = 256, version: int = 2, basis_hidden: int = 0) -> dict:
+    """The exact `codemapping.arch` dict of architecture `version` (2, 3 or 4) for an input of
+    `height` x `width` (v3, v4: see ARCHITECTURE.md and the comment below). `basis_hidden` > 0 (v4
+    only) gives the basis a hidden layer of that many channels.
     The v2 architecture:
     v2 = v1 (U-Net + gated code decoder) with the interpolation channel in the input and residual
     heads: prox_l = conv1x1([h_l, base_l]) where base_0 is the input itself and base_1, base_2 are
@@ -47,6 +48,8 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
         raise ValueError(f"input size {width}x{height} must be divisible by 16")
     if version not in (2, 3, 4):
         raise ValueError(f"architecture version {version} (2, 3 or 4)")
+    if basis_hidden < 0 or (basis_hidden and version != 4):
+        raise ValueError(f"basis_hidden {basis_hidden}: a count >= 0, and only for architecture v4")
     nodes: List[dict] = []
 
     def conv(name, inp, cout, k, s=1, act="relu"):
@@ -154,7 +157,16 @@ def arch_json(height: int = 192, width: int = 256, version: int = 2) -> dict:
             # of y_{l-1}, a fixed stride-2 conv; weight 1 on y_l in the heads). So J_1, J_2 are the
             # 2x2 means of J_0: one code means one depth change at every level of the
             # coarse-to-fine schedule (v3's levels each had their own).
-            conv("basis0", "bcat0", CODE_SIZE, 3, 1, "none")
+            if basis_hidden:
+                # The basis with a hidden layer of its own: a frozen trunk's features reach it through
+                # a nonlinearity. basis0 = conv1x1 [bpre0, bhid0], so [I | 0] there is bpre0 alone
+                # (add_basis_hidden starts from a trained plain basis that way).
+                conv("bpre0", "bcat0", CODE_SIZE, 3, 1, "none")
+                conv("bhid0", "bcat0", basis_hidden, 3, 1, "relu")
+                cat("bmix0", ["bpre0", "bhid0"])
+                conv("basis0", "bmix0", CODE_SIZE, 1, 1, "none")
+            else:
+                conv("basis0", "bcat0", CODE_SIZE, 3, 1, "none")
             nodes.append({"name": "y0", "op": "code_basis", "inputs": ["basis0", "code"]})
             conv("y1", "y0", 1, 3, 2, "none")
             conv("y2", "y1", 1, 3, 2, "none")
@@ -298,9 +310,9 @@ class CodeVAE(nn.Module):
     forward(inp [N,5,H,W], code [N,32]) -> (prox list fine-to-coarse, logb list), each [N,1,H_l,W_l]."""
 
     def __init__(self, height: int = 192, width: int = 256, arch: Optional[dict] = None,
-                 with_vae: bool = True, vae_feature: str = "feat0", version: int = 2):
+                 with_vae: bool = True, vae_feature: str = "feat0", version: int = 2, basis_hidden: int = 0):
         super().__init__()
-        self.arch = copy.deepcopy(arch) if arch is not None else arch_json(height, width, version)
+        self.arch = copy.deepcopy(arch) if arch is not None else arch_json(height, width, version, basis_hidden)
         self.shapes = infer_shapes(self.arch)
         check_affinity(self.arch)
         self.height = self.arch["input"]["height"]
@@ -634,6 +646,41 @@ def upgrade_v2_to_v4(v2: CodeVAE, basis_std: float = 0.01, with_vae: bool = True
                 p.copy_(sd2[name])
     v4_fix_code_path(v4)
     return v4
+
+
+BASIS_PREFIXES = ("basis", "bpre", "bhid")
+
+
+def is_basis_parameter(name: str) -> bool:
+    """The parameters of v3/v4's code basis (what --freeze-trunk trains)."""
+    return name.startswith(BASIS_PREFIXES)
+
+
+def add_basis_hidden(v4: CodeVAE, hidden: int, generator: Optional[torch.Generator] = None) -> CodeVAE:
+    """The v4 network with a hidden basis layer of `hidden` channels that predicts exactly what `v4`
+    does at every code: its basis0 becomes bpre0, the new 1x1 basis0 is [I | 0], and bhid0 is drawn
+    He-normal (it starts unused, and learns once basis0's zero columns move)."""
+    if "bhid0" in v4.shapes:
+        raise ValueError("the network's basis already has a hidden layer")
+    new = CodeVAE(v4.height, v4.width, with_vae=v4.vae is not None, version=4, basis_hidden=hidden)
+    old = dict(v4.named_parameters())
+    with torch.no_grad():
+        for name, p in new.named_parameters():
+            if name.startswith("bpre0."):
+                p.copy_(old["basis0." + name.split(".", 1)[1]])
+            elif name == "basis0.weight":
+                p.zero_()
+                p[:, :CODE_SIZE, 0, 0] = torch.eye(CODE_SIZE)
+            elif name == "basis0.bias":
+                p.zero_()
+            elif name == "bhid0.weight":
+                fan_in = p.shape[1] * p.shape[2] * p.shape[3]
+                p.copy_(torch.randn(p.shape, generator=generator) * math.sqrt(2.0 / fan_in))
+            elif name == "bhid0.bias":
+                p.zero_()
+            else:
+                p.copy_(old[name])
+    return new
 
 
 def fit_code(basis: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, prior: float,

@@ -81,7 +81,8 @@ import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from model import (CodeVAE, FILL_CHANNEL, init_weights, loss as vae_loss, LEVELS, gt_pyramid, residual_init,  # noqa: E402
-                   fit_code, upgrade_v2_to_v3, upgrade_v2_to_v4, v4_fix_code_path)
+                   add_basis_hidden, fit_code, is_basis_parameter, upgrade_v2_to_v3, upgrade_v2_to_v4,
+                   v4_fix_code_path)
 from shards import ShardSet  # noqa: E402
 from factors import ViewPairs, fit_code_photometric  # noqa: E402
 from provenance import check as check_provenance, LeakError, parse_train, shard_folders  # noqa: E402
@@ -643,6 +644,9 @@ def main(argv=None):
                          "from a v2 checkpoint (--init); no VAE encoder")
     ap.add_argument("--freeze-trunk", action="store_true",
                     help="v4: train only the basis (and the VAE encoder): the code-0 prediction stays --init's")
+    ap.add_argument("--basis-hidden", type=int, default=0,
+                    help="v4: give a plain basis a hidden layer of this many channels (model.add_basis_hidden: "
+                         "the network starts predicting exactly what --init does)")
     ap.add_argument("--fit-prior", type=float, default=1.0, help="v3: zero-code prior of the per-image code fit")
     ap.add_argument("--fit-huber", type=float, default=0.002, help="v3: Huber threshold of the fit (proximity)")
     ap.add_argument("--fit-weight", type=float, default=1.0, help="v3: weight of the fitted-code term")
@@ -724,6 +728,8 @@ def main(argv=None):
     crop = parse_crop(args.crop, args)
     if args.freeze_trunk and not v4:
         ap.error("--freeze-trunk goes with --arch-version 4")
+    if args.basis_hidden and not v4:
+        ap.error("--basis-hidden goes with --arch-version 4")
     if v4:
         if not args.init:
             ap.error("--arch-version 4 starts from a checkpoint (--init, v2 or v4)")
@@ -739,9 +745,15 @@ def main(argv=None):
         else:
             model = upgrade_v2_to_v4(start, basis_std=1e-3, with_vae=args.v4_objective == "vae",
                                      generator=torch.Generator().manual_seed(args.seed))
-        print(f"v4 from {args.init}{' (trunk frozen)' if args.freeze_trunk else ''}", flush=True)
-        basis = [p for n, p in model.named_parameters() if n.startswith("basis") or n.startswith("vae.")]
-        rest = [p for n, p in model.named_parameters() if not (n.startswith("basis") or n.startswith("vae."))]
+        if args.basis_hidden and "bhid0" not in model.shapes:
+            model = add_basis_hidden(model, args.basis_hidden, generator=torch.Generator().manual_seed(args.seed))
+        print(f"v4 from {args.init}{' (trunk frozen)' if args.freeze_trunk else ''}"
+              f"{', basis hidden layer ' + str(model.shapes['bhid0'][0]) if 'bhid0' in model.shapes else ''}", flush=True)
+
+        def learns_as_basis(name):
+            return is_basis_parameter(name) or name.startswith("vae.")
+        basis = [p for n, p in model.named_parameters() if learns_as_basis(n)]
+        rest = [p for n, p in model.named_parameters() if not learns_as_basis(n)]
         if args.freeze_trunk:
             # The code-0 prediction stays the --init weights' exactly; only the basis (and encoder) learn.
             for p in rest:
