@@ -176,16 +176,22 @@ pub const WINDOW_MISREGISTRATION: f32 = 1.0;
 pub const WINDOW_POINT_WEIGHT: f32 = 100.0;
 pub const WINDOW_POINT_HUBER: f32 = 0.01;
 
+/// The window's zero-code prior weight by default ([`GaussNewtonOptions::window`]): of the weights
+/// tried on rendered validation scenes, the one with the lowest error at 200 points among those
+/// that made no scene worse at 1000 (weights_tools/MODEL_CARD.md, "Session 22"). A calibrated
+/// basis makes 1 the textbook value, but the factors' weights are not calibrated likelihoods.
+pub const WINDOW_PRIOR: f32 = 0.3;
+
 impl GaussNewtonOptions {
     /// What the mapper, `eval --multiview` and the benchmark window run: the photometric factor
     /// with its uncertainty term and brightness, the sparse geometric factor on every 8th pixel,
-    /// the point factor at the keyframes' SLAM points, a unit prior, and no reprojection factor: on
+    /// the point factor at the keyframes' SLAM points, the prior [`WINDOW_PRIOR`], and no reprojection factor: on
     /// real ORB-SLAM3 keyframes and rendered scenes it made depth worse wherever it was measured
     /// (weights_tools/MODEL_CARD.md, "Session 13"; a weight of 0 skips its kernels).
     pub fn window() -> GaussNewtonOptions {
         GaussNewtonOptions {
             geometric_step: Some(8),
-            prior: 1.0,
+            prior: WINDOW_PRIOR,
             reprojection_weight: 0.0,
             photometric_uncertainty: Some(WINDOW_PHOTOMETRIC_NOISE),
             photometric_misregistration: WINDOW_MISREGISTRATION,
