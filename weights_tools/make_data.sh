@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# Re-makes, in one command, the data every training and evaluation in MODEL_CARD.md since session 20
+# reads: the four validation sets, the rendered scenes of the multi-view evaluations, HoloLens shards,
+# and SCENES new rendered training scenes (60% exact, 20% RealSense-like, 20% Kinect-like; shards with
+# 50-1000 points in even-numbered scenes, 50-400 in odd ones). About 12 minutes for 300 scenes on 2 cores.
+#
+#   weights_tools/make_data.sh DATA WORK [SCENES] [SEED]
+#
+# DATA: the data folder (../shared/data on the development machines); WORK: an empty scratch folder.
+# SEED (default 71) seeds the training scenes: SEED, SEED+1 and SEED+2 for the three sensor kinds.
+# Validation and held-out scenes keep their fixed seeds (555 and 999), which no training run uses.
+set -euo pipefail
+
+if [ $# -lt 2 ]; then
+    echo "usage: $0 DATA WORK [SCENES] [SEED]" >&2
+    exit 2
+fi
+DATA=$1
+WORK=$2
+SCENES=${3:-300}
+SEED=${4:-71}
+CM=${CODEMAPPING:-$(dirname "$0")/../target/release/codemapping}
+for need in "$DATA/7scenes_redkitchen" "$DATA/hololens_office" "$DATA/tum_fr3_cabinet"; do
+    [ -d "$need" ] || { echo "$0: $need is not a folder (DATA must hold 7scenes_redkitchen, hololens_office, tum_fr3_cabinet)" >&2; exit 1; }
+done
+[ -x "$CM" ] || { echo "$0: $CM is not built (cargo build --release, or set CODEMAPPING)" >&2; exit 1; }
+if ! [[ "$SCENES" =~ ^[0-9]+$ ]] || [ "$SCENES" -lt 5 ]; then
+    echo "$0: SCENES '$SCENES' must be a whole number of at least 5" >&2
+    exit 1
+fi
+mkdir -p "$WORK"
+TEX=(--textures "$DATA/7scenes_redkitchen" --textures "$DATA/hololens_office")
+shards() { "$CM" make-training-data --dataset 7scenes "$@" > /dev/null; }
+
+# Multi-view evaluation scenes: validation (seed 555) and held out (seed 999), steady camera and exposure changes.
+"$CM" synth --out "$WORK/val_steady" --scenes 3 --frames-per-scene 20 --steady-camera --seed 555 --quiet "${TEX[@]}" > /dev/null
+"$CM" synth --out "$WORK/heldout_steady" --scenes 3 --frames-per-scene 20 --steady-camera --seed 999 --quiet "${TEX[@]}" > /dev/null
+"$CM" synth --out "$WORK/heldout" --scenes 3 --frames-per-scene 20 --seed 999 --quiet "${TEX[@]}" > /dev/null
+
+# The four validation sets of train.py (--val and three --val-extra).
+"$CM" synth --out "$WORK/synth_val" --scenes 3 --frames-per-scene 20 --seed 555 --quiet "${TEX[@]}" > /dev/null
+for d in "$WORK"/synth_val/scene-*; do
+    shards --path "$d" --out "$WORK/shards_val_synth/$(basename "$d")" --samples-per-frame 1 --seed 555 --input-fill edge-aware
+    shards --path "$d" --out "$WORK/val_low_synth/$(basename "$d")" --samples-per-frame 1 --seed 556 --points-min 100 --points-max 250 --input-fill edge-aware
+done
+shards --path "$DATA/tum_fr3_cabinet" --out "$WORK/shards/tum_fr3_cabinet" --samples-per-frame 3 --seed 7 --crop-probability 0.0 --input-fill edge-aware
+shards --path "$DATA/tum_fr3_cabinet" --out "$WORK/val_low_cabinet" --samples-per-frame 3 --seed 8 --crop-probability 0.0 --points-min 100 --points-max 250 --input-fill edge-aware
+
+# Real training data (HoloLens), at both point ranges.
+shards --path "$DATA/hololens_office" --out "$WORK/shards/hololens_office" --samples-per-frame 6 --seed 3 --outliers 0.05 --points-min 50 --input-fill edge-aware
+shards --path "$DATA/hololens_office" --out "$WORK/shards_low_holo/hololens_office" --samples-per-frame 3 --seed 4 --outliers 0.05 --points-min 50 --points-max 400 --input-fill edge-aware
+echo "validation, evaluation and HoloLens data in $WORK ($(date +%T))"
+
+# Rendered training scenes and their shards.
+exact=$((SCENES * 3 / 5)); realsense=$((SCENES / 5)); kinect=$((SCENES - exact - realsense))
+"$CM" synth --out "$WORK/synth_e" --scenes "$exact" --frames-per-scene 20 --seed "$SEED" --quiet "${TEX[@]}" > /dev/null
+"$CM" synth --out "$WORK/synth_r" --scenes "$realsense" --frames-per-scene 20 --seed $((SEED + 1)) --realsense --quiet "${TEX[@]}" > /dev/null
+"$CM" synth --out "$WORK/synth_k" --scenes "$kinect" --frames-per-scene 20 --seed $((SEED + 2)) --kinect --quiet "${TEX[@]}" > /dev/null
+for kind in e r k; do
+    for d in "$WORK/synth_$kind"/scene-*; do
+        n=$((10#${d##*-}))
+        points_max=1000
+        if (( n % 2 )); then points_max=400; fi
+        shards --path "$d" --out "$WORK/shards_new/${kind}_$(basename "$d")" --samples-per-frame 1 --seed "$SEED" \
+            --outliers 0.05 --points-min 50 --points-max "$points_max" --input-fill edge-aware
+    done
+done
+echo "$SCENES rendered training scenes' shards in $WORK/shards_new ($(date +%T))"
