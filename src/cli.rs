@@ -216,7 +216,7 @@ pub struct EvalArgs {
     /// Level-0 photometric residuals every N pixels (1 to 16).
     #[arg(long, value_name = "N")]
     pub photometric_step: Option<u32>,
-    /// Weight of the zero-code prior [default: 0.3].
+    /// Weight of the zero-code prior [default: 1].
     #[arg(long, value_name = "W", allow_negative_numbers = true)]
     pub prior: Option<f32>,
     /// Huber threshold of the photometric residual (intensity in [0, 1]).

@@ -176,11 +176,10 @@ pub const WINDOW_MISREGISTRATION: f32 = 1.0;
 pub const WINDOW_POINT_WEIGHT: f32 = 100.0;
 pub const WINDOW_POINT_HUBER: f32 = 0.01;
 
-/// The window's zero-code prior weight by default ([`GaussNewtonOptions::window`]): of the weights
-/// tried on rendered validation scenes, the one with the lowest error at 200 points among those
-/// that made no scene worse at 1000 (weights_tools/MODEL_CARD.md, "Session 22"). A calibrated
-/// basis makes 1 the textbook value, but the factors' weights are not calibrated likelihoods.
-pub const WINDOW_PRIOR: f32 = 0.3;
+/// The window's zero-code prior weight by default ([`GaussNewtonOptions::window`]). On rendered
+/// scenes a weaker prior (0.3) gains more, but on real images (tum_fr3_cabinet, the real ORB-SLAM3
+/// keyframes) it makes the window's depth worse (weights_tools/MODEL_CARD.md, "Session 22").
+pub const WINDOW_PRIOR: f32 = 1.0;
 
 impl GaussNewtonOptions {
     /// What the mapper, `eval --multiview` and the benchmark window run: the photometric factor
