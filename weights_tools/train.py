@@ -745,6 +745,9 @@ def main(argv=None):
         else:
             model = upgrade_v2_to_v4(start, basis_std=1e-3, with_vae=args.v4_objective == "vae",
                                      generator=torch.Generator().manual_seed(args.seed))
+        if args.basis_hidden and "bhid0" in model.shapes and model.shapes["bhid0"][0] != args.basis_hidden:
+            ap.error(f"--basis-hidden {args.basis_hidden}: {args.init}'s basis already has a hidden layer of "
+                     f"{model.shapes['bhid0'][0]} channels")
         if args.basis_hidden and "bhid0" not in model.shapes:
             model = add_basis_hidden(model, args.basis_hidden, generator=torch.Generator().manual_seed(args.seed))
         print(f"v4 from {args.init}{' (trunk frozen)' if args.freeze_trunk else ''}"
