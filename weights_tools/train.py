@@ -745,11 +745,12 @@ def main(argv=None):
         else:
             model = upgrade_v2_to_v4(start, basis_std=1e-3, with_vae=args.v4_objective == "vae",
                                      generator=torch.Generator().manual_seed(args.seed))
-        if args.basis_hidden and "bhid0" in model.shapes and model.shapes["bhid0"][0] != args.basis_hidden:
-            ap.error(f"--basis-hidden {args.basis_hidden}: {args.init}'s basis already has a hidden layer of "
-                     f"{model.shapes['bhid0'][0]} channels")
-        if args.basis_hidden and "bhid0" not in model.shapes:
-            model = add_basis_hidden(model, args.basis_hidden, generator=torch.Generator().manual_seed(args.seed))
+        if args.basis_hidden:
+            if "bhid0" not in model.shapes:
+                model = add_basis_hidden(model, args.basis_hidden, generator=torch.Generator().manual_seed(args.seed))
+            elif model.shapes["bhid0"][0] != args.basis_hidden:
+                ap.error(f"--basis-hidden {args.basis_hidden}: {args.init}'s basis already has a hidden layer of "
+                         f"{model.shapes['bhid0'][0]} channels")
         print(f"v4 from {args.init}{' (trunk frozen)' if args.freeze_trunk else ''}"
               f"{', basis hidden layer ' + str(model.shapes['bhid0'][0]) if 'bhid0' in model.shapes else ''}", flush=True)
 
@@ -771,8 +772,8 @@ def main(argv=None):
         model = start if has_code_basis(start) else upgrade_v2_to_v3(start, generator=torch.Generator().manual_seed(args.seed))
         model.vae = None
         print(f"v3 from {args.init}", flush=True)
-        basis = [p for n, p in model.named_parameters() if n.startswith("basis")]
-        rest = [p for n, p in model.named_parameters() if not n.startswith("basis")]
+        basis = [p for n, p in model.named_parameters() if is_basis_parameter(n)]
+        rest = [p for n, p in model.named_parameters() if not is_basis_parameter(n)]
         opt = torch.optim.Adam([{"params": rest, "lr_mult": 1.0}, {"params": basis, "lr_mult": args.basis_lr_mult}], lr=args.lr)
     else:
         model = CodeVAE(192, 256, with_vae=not args.code0_only)
