@@ -144,7 +144,8 @@ pub fn run_sequence(
     // Mapper units -> metres, for metrics against the sensor depth.
     let to_metres = 1.0 / (align * options.slam_scale);
     let blocks = BlockConfig { voxel_size: options.voxel_size, truncation: 4.0 * options.voxel_size, max_blocks: DEMO_MAX_BLOCKS };
-    let mapper_options = MapperOptions { refinement: options.refinement, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
+    // The mapper predicts as `net` does, so that its depth and `single_view` come from one setting.
+    let mapper_options = MapperOptions { refinement: options.refinement, flip_average: net.flip_average, ..MapperOptions::new(VolumeConfig::Blocks(blocks)) };
     let mut mapper = Mapper::new(weights.clone(), mapper_options)?;
     let refinement_note = mapper.refinement_note();
 

@@ -130,6 +130,11 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let levels = bench::time_window_levels(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
     let keyframe_ms = bench::time_keyframe(&ctx, &net, true, 2, runs)?;
     let keyframe_fusion_ms = bench::time_keyframe(&ctx, &net, false, 2, runs)?;
+    // The mapper's default: the image and its mirror image through the network.
+    let mut flip_net = Network::new(&ctx, &weights)?;
+    flip_net.flip_average = true;
+    let keyframe_flip_ms = bench::time_keyframe(&ctx, &flip_net, true, 2, runs)?;
+    let keyframe_fusion_flip_ms = bench::time_keyframe(&ctx, &flip_net, false, 2, runs)?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
     let fill_linear_ms = bench::time_input_fill(InputFill::Linear, runs)?;
@@ -147,6 +152,8 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             "window_ms": window_ms,
             "keyframe_ms": keyframe_ms,
             "keyframe_fusion_only_ms": keyframe_fusion_ms,
+            "keyframe_flip_average_ms": keyframe_flip_ms,
+            "keyframe_fusion_only_flip_average_ms": keyframe_fusion_flip_ms,
             "tsdf_integrate_ms": tsdf_ms,
             "tsdf_voxels": bench::TSDF_BENCH_DIMS,
             "tsdf_blocks_integrate_ms": tsdf_blocks_ms,
@@ -192,6 +199,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         println!("window:      {window_ms:.1} ms (median of {}; 4 inputs, predictions with Jacobians and pyramids + the optimisation)", runs.min(5));
         println!("keyframe:    {keyframe_ms:.1} ms (median of {runs}; input, prediction, Jacobian, pyramid and depth: a refining mapper's keyframe)");
         println!("  no refinement: {keyframe_fusion_ms:.1} ms (input, zero-code prediction and depth: what the mapper does when it does not refine)");
+        println!("  with the flip average (the mapper's default): {keyframe_flip_ms:.1} ms refining, {keyframe_fusion_flip_ms:.1} ms not");
         println!("tsdf:        {tsdf_ms:.1} ms (median of {runs}; one 256x192 depth map into {:?} voxels at 2 cm)", bench::TSDF_BENCH_DIMS);
         println!("tsdf blocks: {tsdf_blocks_ms:.1} ms (median of {runs}; the same map into voxel blocks, blocks found on the GPU)");
         println!("input fill:  linear {fill_linear_ms:.2} ms, edge-aware {fill_edge_aware_ms:.2} ms (median of {runs}; host, 1000 points at 256x192 across depth steps)");
@@ -242,7 +250,8 @@ fn run_cmd(dataset: Option<DatasetArgs>, args: MapperRunArgs) -> Result<()> {
     };
     let ctx = gpu_context()?;
     let weights = load_weights(weights_path.as_ref())?;
-    let net = Network::new(&ctx, &weights)?;
+    let mut net = Network::new(&ctx, &weights)?;
+    net.flip_average = !args.no_flip_average;
     let t0 = std::time::Instant::now();
     let summary = demo_lib::run_sequence(&ctx, &net, &weights, &note, kind, &path, &out, &options)?;
     let what = if demo { "the bundled TUM fr1/rpy sample".to_string() } else { path.display().to_string() };
@@ -333,6 +342,7 @@ fn eval(args: EvalArgs) -> Result<()> {
         seed,
         weights: weights_path,
         input_fill,
+        no_flip_average,
         json,
         multiview,
         stride,
@@ -371,6 +381,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     if let Some(fill) = input_fill {
         net.input_fill = fill.into();
     }
+    net.flip_average = !no_flip_average;
     let d = eval_lib::multiview::MultiviewOptions::default();
     let mut mv = eval_lib::multiview::MultiviewOptions {
         sim: codemapping::data::SimConfig { max_points: points, noise, seed, ..Default::default() },
@@ -459,6 +470,7 @@ fn eval(args: EvalArgs) -> Result<()> {
     let mut obj = report.to_json();
     obj["weights"] = serde_json::Value::String(weights_path.map_or_else(|| DEFAULT_WEIGHTS_NOTE.to_string(), |p| p.display().to_string()));
     obj["input_fill"] = serde_json::Value::String(net.input_fill.name().to_string());
+    obj["flip_average"] = serde_json::Value::Bool(net.flip_average);
     if multiview {
         let gn = &mv.gauss_newton;
         let used = [
@@ -496,7 +508,7 @@ fn eval_table(report: &serde_json::Value) -> String {
     use codemapping::eval::PixelClass;
     let num = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
     let mut out = format!(
-        "{} {}: {} frames, {} points ({}, {:.0} per frame), weights {}\n",
+        "{} {}: {} frames, {} points ({}, {:.0} per frame), weights {}{}\n",
         report["dataset"].as_str().unwrap_or("?"),
         report["sequence"].as_str().unwrap_or("?"),
         report["frames"],
@@ -504,6 +516,7 @@ fn eval_table(report: &serde_json::Value) -> String {
         report["noise"].as_str().unwrap_or("?"),
         num(&report["mean_points"]),
         report["weights"].as_str().unwrap_or("?"),
+        if report["flip_average"].as_bool() == Some(false) { ", no flip average" } else { "" },
     );
     out += &format!("{:22} {:>8} {:>8} {:>7} {:>8}", "method", "MAE m", "RMSE m", "delta1", "coverage");
     for class in PixelClass::ALL {

@@ -1106,9 +1106,7 @@ static CASES: &[Case] = &[
         layer: Api,
         expect: E(&["code0.weight", "shape [8, 192], the architecture needs [8, 12, 16]"]),
         run: |_| {
-            weights_error(&rewrite_weights_of("net_small_v4.safetensors", |t, _| {
-                t.iter_mut().find(|(n, ..)| n == "code0.weight").unwrap().2 = vec![8, 192]
-            }))
+            weights_error(&rewrite_weights_of("net_small_v4.safetensors", |t, _| t.iter_mut().find(|(n, ..)| n == "code0.weight").unwrap().2 = vec![8, 192]))
         },
     },
     Case {

@@ -264,3 +264,44 @@ fn check_affine(name: &str) {
         }
     }
 }
+
+/// The flip average: the prediction (p0, log b, J at every level) is the mean of the plain one
+/// and the mirror image's, mirrored back; both of which the tests above hold to the twin.
+fn check_flip_average(name: &str) {
+    let ctx = ctx();
+    let mut f = load_net(name);
+    let x = f.input.download(ctx).unwrap();
+    let w = f.input.shape.w as usize;
+    let mirrored_input = Tensor::upload(ctx, f.input.shape, &flip_ref(&x, &x, w, false)).unwrap();
+    let plain = f.net.predict(ctx, &f.input).unwrap();
+    let mirrored = f.net.predict(ctx, &mirrored_input).unwrap();
+    f.net.flip_average = true;
+    let averaged = f.net.predict(ctx, &f.input).unwrap();
+    let mut rec = ctx.recorder("test");
+    let zero_code_only = f.net.record_zero_code_prediction(ctx, &mut rec, &f.input).unwrap();
+    rec.submit();
+    for (what, a, b, got) in [
+        ("p0", &plain.prox0, &mirrored.prox0, &averaged.prox0),
+        ("log b", &plain.log_b, &mirrored.log_b, &averaged.log_b),
+        ("J", &plain.jacobian, &mirrored.jacobian, &averaged.jacobian),
+    ] {
+        assert_eq!(got.len(), f.net.levels(), "{name} {what}");
+        for l in 0..f.net.levels() {
+            let (a, b) = (a[l].download(ctx).unwrap(), b[l].download(ctx).unwrap());
+            let want = flip_ref(&a, &b, got[l].shape.w as usize, true);
+            assert_close(&format!("{name} flip-averaged {what}, level {l}"), &got[l].download(ctx).unwrap(), &want, TOL);
+        }
+    }
+    assert_close(
+        &format!("{name} flip-averaged zero-code p0"),
+        &zero_code_only.prox0[0].download(ctx).unwrap(),
+        &averaged.prox0[0].download(ctx).unwrap(),
+        0.0,
+    );
+}
+
+#[test]
+fn flip_average_is_the_mean_of_the_image_and_its_mirror_image() {
+    check_flip_average("net_small.safetensors");
+    check_flip_average("net_small_v4h.safetensors");
+}

@@ -262,6 +262,42 @@ fn eltwise_matches_reference() {
     }
 }
 
+/// The flip kernel's two modes against the reference, at odd and even widths, with `b` and the
+/// output as channel views of larger buffers.
+#[test]
+fn flip_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("flip_matches_reference");
+    for s in [Shape::new(1, 5, 7, 9), Shape::new(32, 1, 6, 8), Shape::new(2, 3, 1, 1), Shape::new(1, 1, 3, 70)] {
+        let plane = (s.h * s.w) as usize;
+        let a = rng.vec(s.numel(), -3.0, 3.0);
+        let a_t = Tensor::upload(ctx, s, &a).unwrap();
+        // b: channels [1, 1 + C) of C + 2.
+        let big = rng.vec((s.n * (s.c + 2)) as usize * plane, -3.0, 3.0);
+        let big_t = Tensor::upload(ctx, Shape::new(s.n, s.c + 2, s.h, s.w), &big).unwrap();
+        let b: Vec<f32> = (0..s.n as usize).flat_map(|n| big[(n * (s.c as usize + 2) + 1) * plane..][..s.c as usize * plane].to_vec()).collect();
+        let b_t = big_t.channels(1, s.c);
+        for average in [false, true] {
+            let out_big = poisoned(Shape::new(s.n, s.c + 1, s.h, s.w));
+            let out = out_big.channels(1, s.c);
+            let mut rec = ctx.recorder("test");
+            if average {
+                record_flip_average(ctx, &mut rec, &a_t, &b_t, &out).unwrap();
+            } else {
+                record_flip_x(ctx, &mut rec, &b_t, &out).unwrap();
+            }
+            rec.submit();
+            let got_big = out_big.download(ctx).unwrap();
+            let got: Vec<f32> = (0..s.n as usize).flat_map(|n| got_big[(n * (s.c as usize + 1) + 1) * plane..][..s.c as usize * plane].to_vec()).collect();
+            assert_close(&format!("flip average={average} {s}"), &got, &flip_ref(&a, &b, s.w as usize, average), TOL);
+        }
+    }
+    // Mismatched shapes are refused, naming the operand.
+    let (x, y) = (poisoned(Shape::new(1, 1, 4, 4)), poisoned(Shape::new(1, 1, 4, 5)));
+    let err = record_flip_average(ctx, &mut ctx.recorder("test"), &x, &y, &x).unwrap_err().to_string();
+    assert!(err.contains("flipped operand"), "{err}");
+}
+
 #[test]
 fn concat_by_channel_offsets() {
     // Two producers write into their slices of one buffer; the result equals torch.cat.

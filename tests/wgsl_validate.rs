@@ -45,7 +45,9 @@ fn every_used_variant_validates_and_every_source_is_used() {
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input).unwrap();
     let pred = net.record_predict(ctx, &mut rec, &input).unwrap();
     // ... architecture v3's ops (code_basis) ...
-    let v3 = Network::new(ctx, &Weights::load(&path.with_file_name("net_small_v3.safetensors")).unwrap()).unwrap();
+    // (with the flip average: flip.wgsl) ...
+    let mut v3 = Network::new(ctx, &Weights::load(&path.with_file_name("net_small_v3.safetensors")).unwrap()).unwrap();
+    v3.flip_average = true;
     v3.record_predict(ctx, &mut rec, &Tensor::empty(ctx, v3.input_shape())).unwrap();
     // ... and the shared kernels, as the later stages use them.
     let p0 = &pred.prox0[0];

@@ -17,18 +17,19 @@ pub struct DensePrediction {
     pub log_b: Vec<f32>,
 }
 
-/// Runs the network on one keyframe (zero code) in one submit; downloads depth and log b.
+/// Runs the network on one keyframe (zero code; with its flip average when `net.flip_average`) in
+/// one submit; downloads depth and log b.
 pub fn predict_depth(ctx: &GpuContext, net: &Network, gray: &GrayImage, obs: &[Observation]) -> Result<DensePrediction> {
     let input = Tensor::empty(ctx, net.input_shape());
     let kf = KeyframeUpload::new(ctx, gray, obs, input.shape.w, input.shape.h, net.input_fill)?;
     let mut rec = ctx.recorder("single view");
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input)?;
-    let fwd = net.record_forward(ctx, &mut rec, &input, net.zero_code())?;
-    let p0 = &fwd.prox[0];
+    let prediction = net.record_zero_code_prediction(ctx, &mut rec, &input)?;
+    let p0 = &prediction.prox0[0];
     let depth = Tensor::empty(ctx, p0.shape);
     record_proximity(ctx, &mut rec, p0, Proximity::ToDepth, net.avg_depth, &depth)?;
     rec.submit();
-    Ok(DensePrediction { width: p0.shape.w, height: p0.shape.h, depth: depth.download(ctx)?, log_b: fwd.log_b[0].download(ctx)? })
+    Ok(DensePrediction { width: p0.shape.w, height: p0.shape.h, depth: depth.download(ctx)?, log_b: prediction.log_b[0].download(ctx)? })
 }
 
 /// The reprojection error every point gets for `no_rep_error` (the same weights with the error

@@ -31,9 +31,9 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 
 use crate::fusion::{Mesh, VolumeConfig};
-use crate::gpu::Transfers;
+use crate::gpu::{GpuContext, Transfers};
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
-use crate::net::Weights;
+use crate::net::{Network, Weights};
 use crate::optim::gauss_newton::GaussNewtonOptions;
 use crate::{Error, Result};
 
@@ -72,6 +72,17 @@ pub struct MapperOptions {
     pub retained_keyframes: usize,
     /// Whether windows refine their codes; see [`Refinement`].
     pub refinement: Refinement,
+    /// Predict each keyframe from its image and from its mirror image, and average
+    /// ([`Network::flip_average`]): 1.2-1.6% lower depth error on the validation sets, at twice
+    /// the network's time per keyframe (weights_tools/MODEL_CARD.md, session 23).
+    pub flip_average: bool,
+}
+
+/// The worker's network for `weights`, set up as `options` ask.
+fn mapper_network(ctx: &GpuContext, weights: &Weights, options: &MapperOptions) -> Result<Network> {
+    let mut net = Network::new(ctx, weights)?;
+    net.flip_average = options.flip_average;
+    Ok(net)
 }
 
 /// Whether the mapper refines each window's codes, or only predicts and fuses (a window of one
@@ -124,6 +135,7 @@ impl MapperOptions {
             uncertainty_weight: None,
             retained_keyframes: 128,
             refinement: Refinement::Auto,
+            flip_average: true,
         }
     }
 

@@ -7,7 +7,6 @@ use std::sync::Arc;
 use crate::fusion::{Sign, Volume};
 use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::Keyframe;
-use crate::net::Network;
 use crate::Result;
 
 use super::{lock, Shared, Worker};
@@ -82,7 +81,7 @@ impl Worker {
     /// again when needed). Returns how many keyframes were re-fused.
     pub(super) fn rebuild(&mut self) -> Result<usize> {
         let ctx = GpuContext::new()?;
-        let net = Network::new(&ctx, &self.weights)?;
+        let net = super::mapper_network(&ctx, &self.weights, &self.options)?;
         let mut volume = match &self.snapshot {
             Some(snapshot) => Volume::restore(&ctx, self.options.volume, snapshot)?,
             None => Volume::new(&ctx, self.options.volume)?,

@@ -54,7 +54,7 @@ impl Worker {
     /// `refines`: the mapper's [`Refinement::decide`] for these weights.
     pub(super) fn new(weights: &Weights, options: MapperOptions, refines: bool) -> Result<Worker> {
         let ctx = GpuContext::new()?;
-        let net = Network::new(&ctx, weights)?;
+        let net = super::mapper_network(&ctx, weights, &options)?;
         let volume = Volume::new(&ctx, options.volume)?;
         Ok(Worker {
             refines,

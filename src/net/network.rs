@@ -10,8 +10,8 @@ use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
-    record_code_basis, record_conv2d, record_conv2d_upsampled, record_eltwise, record_gated_head_jvp, record_linear, record_upsample2x, Activation,
-    ConvWeights, Eltwise, LinearWeights, Upsample,
+    record_code_basis, record_conv2d, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head_jvp, record_linear,
+    record_upsample2x, Activation, ConvWeights, Eltwise, LinearWeights, Upsample,
 };
 use super::weights::Weights;
 
@@ -33,6 +33,11 @@ pub struct Network {
     pub reproj_avg_px: f32,
     /// The fill of the interpolation input channel (from the weights; callers may override it).
     pub input_fill: InputFill,
+    /// Whether predictions ([`Network::record_predict`], [`Network::record_zero_code_prediction`])
+    /// average the outputs for the input and for its mirror image, mirrored back: proximity, log b
+    /// and the Jacobian, at twice the network's cost. Off from [`Network::new`]; the mapper and the
+    /// CLI turn it on by default (`MapperOptions::flip_average`).
+    pub flip_average: bool,
     params: Vec<Params>,
     /// Per code-dependent conv/linear: the same layer without bias, restricted to the input
     /// channels that depend on the code (the JVP).
@@ -208,6 +213,7 @@ impl Network {
             avg_depth: weights.avg_depth,
             reproj_avg_px: weights.reproj_avg_px,
             input_fill: weights.input_fill,
+            flip_average: false,
             arch,
             params,
             tangent_params,
@@ -442,16 +448,46 @@ impl Network {
 
     /// Records the zero-code forward and the Jacobian: everything a keyframe needs.
     pub fn record_predict(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor) -> Result<Prediction> {
-        let fwd = self.record_forward(ctx, rec, input, &self.zero_code)?;
-        let jacobian = self.record_jacobian(ctx, rec, &fwd)?;
-        Ok(Prediction { prox0: fwd.prox, log_b: fwd.log_b, jacobian })
+        self.record_prediction(ctx, rec, input, true)
     }
 
     /// Records the zero-code forward alone (`jacobian` left empty): all a keyframe needs when its
     /// code is never refined, at about half the cost of [`Network::record_predict`].
     pub fn record_zero_code_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor) -> Result<Prediction> {
+        self.record_prediction(ctx, rec, input, false)
+    }
+
+    fn record_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, with_jacobian: bool) -> Result<Prediction> {
+        let plain = self.record_plain_prediction(ctx, rec, input, with_jacobian)?;
+        if !self.flip_average {
+            return Ok(plain);
+        }
+        // The network is not mirror-symmetric (nor is v2's code grid), so the mirror image gives a
+        // second estimate; trained with flips, it is about as good, and the mean is better.
+        let mirrored_input = Tensor::empty(ctx, input.shape);
+        record_flip_x(ctx, rec, input, &mirrored_input)?;
+        let mirrored = self.record_plain_prediction(ctx, rec, &mirrored_input, with_jacobian)?;
+        let average = |rec: &mut Recorder, a: &[Tensor], b: &[Tensor]| -> Result<Vec<Tensor>> {
+            a.iter()
+                .zip(b)
+                .map(|(a, b)| {
+                    let out = Tensor::empty(ctx, a.shape);
+                    record_flip_average(ctx, rec, a, b, &out)?;
+                    Ok(out)
+                })
+                .collect()
+        };
+        Ok(Prediction {
+            prox0: average(rec, &plain.prox0, &mirrored.prox0)?,
+            log_b: average(rec, &plain.log_b, &mirrored.log_b)?,
+            jacobian: average(rec, &plain.jacobian, &mirrored.jacobian)?,
+        })
+    }
+
+    fn record_plain_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, with_jacobian: bool) -> Result<Prediction> {
         let fwd = self.record_forward(ctx, rec, input, &self.zero_code)?;
-        Ok(Prediction { prox0: fwd.prox, log_b: fwd.log_b, jacobian: Vec::new() })
+        let jacobian = if with_jacobian { self.record_jacobian(ctx, rec, &fwd)? } else { Vec::new() };
+        Ok(Prediction { prox0: fwd.prox, log_b: fwd.log_b, jacobian })
     }
 
     /// [`Network::record_predict`] in one submit.

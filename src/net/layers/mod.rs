@@ -2,12 +2,14 @@
 //! written to the same spec, which the tests hold the kernel to.
 
 pub mod conv2d;
+pub mod flip;
 pub mod gated_head;
 
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use conv2d::{conv2d_ref, record_conv2d, record_conv2d_upsampled, ConvWeights};
+pub use flip::{flip_ref, record_flip_average, record_flip_x};
 pub use gated_head::{gated_head_jvp_ref, record_gated_head_jvp};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
