@@ -47,6 +47,9 @@ typedef struct cm_options {
     uint32_t refinement;      /* 0: auto (refine windows when the weights' code has a per-pixel
                                  basis; the embedded v2 weights have none, and refining them
                                  changes nothing), 1: always, 2: never */
+    uint32_t flip_average;    /* 0: default (on), 1: on, 2: off. On: each keyframe is predicted
+                                 from its image and its mirror image, averaged (a little more
+                                 accurate, twice the network's time) */
 } cm_options;
 
 typedef struct cm_observation {

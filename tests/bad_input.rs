@@ -144,6 +144,7 @@ fn c_options() -> CmOptions {
         max_blocks: 1024,
         retained_keyframes: 0,
         refinement: 0,
+        flip_average: 0,
     }
 }
 
@@ -1602,6 +1603,12 @@ static CASES: &[Case] = &[
         layer: CAbi,
         expect: E(&["ErrInvalid", "invalid refinement: 7"]),
         run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { refinement: 7, ..c_options() }),
+    },
+    Case {
+        name: "C: flip average mode unknown",
+        layer: CAbi,
+        expect: E(&["ErrInvalid", "invalid flip_average: 3"]),
+        run: |_| c_create(Some(&fixture("net_small.safetensors")), CmOptions { flip_average: 3, ..c_options() }),
     },
     Case {
         name: "C: truncation below one voxel",

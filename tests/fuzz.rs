@@ -486,6 +486,7 @@ fn c_mapper() -> *mut CmMapper {
         max_blocks: 256,
         retained_keyframes: 0,
         refinement: 0,
+        flip_average: 0,
     };
     let mut m = std::ptr::null_mut();
     assert_eq!(unsafe { cm_mapper_create(path.as_ptr(), &opts, &mut m) }, CmStatus::Ok);

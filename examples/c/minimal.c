@@ -62,8 +62,8 @@ int main(void) {
     if (s != CM_OK) return fail("cm_set_log_callback", s);
     /* Voxel blocks on demand (max_blocks > 0): no bounds needed. */
     /* refinement 1 (always): auto (0) skips it for the embedded weights, whose code has no per-pixel
-     * basis; this example shows a refined window. */
-    cm_options opt = {{0, 0, 0}, {0, 0, 0}, 0.04f, 4.0f, 0, 4096, 0, 1};
+     * basis; this example shows a refined window. flip_average 0: the default (on). */
+    cm_options opt = {{0, 0, 0}, {0, 0, 0}, 0.04f, 4.0f, 0, 4096, 0, 1, 0};
     cm_mapper *m = NULL;
     s = cm_mapper_create(NULL, &opt, &m);
     if (s != CM_OK) return fail("cm_mapper_create", s);

@@ -42,6 +42,7 @@ pub struct CmOptions {
     pub max_blocks: u32,
     pub retained_keyframes: u32,
     pub refinement: u32,
+    pub flip_average: u32,
 }
 
 #[repr(C)]
@@ -227,6 +228,11 @@ pub unsafe extern "C" fn cm_mapper_create(weights_path: *const c_char, options: 
             1 => Refinement::Always,
             2 => Refinement::Never,
             r => return Err(Fail(CmStatus::ErrInvalid, format!("invalid refinement: {r} (0 auto, 1 always, 2 never)"))),
+        };
+        mo.flip_average = match o.flip_average {
+            0 | 1 => true,
+            2 => false,
+            f => return Err(Fail(CmStatus::ErrInvalid, format!("invalid flip_average: {f} (0 default, 1 on, 2 off)"))),
         };
         let mapper = Mapper::new(weights, mo)?;
         let h = Box::new(CmMapper { mapper: Some(mapper), pending_mesh: None });
