@@ -69,6 +69,7 @@ outputs of tests/net_shipped.rs); see ship().
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import json
 import math
@@ -460,10 +461,10 @@ def safe_metadata(path: str) -> dict:
         return f.metadata() or {}
 
 
-def save_ckpt(path, model, opt, state, args):
+def save_ckpt(path, model, opt, state, args, ema=None):
     tmp = path + ".tmp"
     torch.save({"model": model.state_dict(), "arch": model.arch, "opt": opt.state_dict() if opt else None,
-                "state": state, "args": vars(args),
+                "state": state, "args": vars(args), "ema": ema.state_dict() if ema is not None else None,
                 "torch_rng": torch.get_rng_state()}, tmp)
     os.replace(tmp, path)
 
@@ -625,6 +626,9 @@ def main(argv=None):
     ap.add_argument("--train-from-disk", action="store_true",
                     help="read each training batch from the shard files instead of holding the training sets in memory "
                          "(for sets larger than memory; validation sets stay in memory)")
+    ap.add_argument("--ema", type=float, default=0.0,
+                    help="keep an exponential moving average of the weights with this decay per step (e.g. 0.999; 0 = off): "
+                         "validation, best.pt and --ship then use the average")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--init", default="", help="start from this checkpoint's weights (fresh optimiser and schedule); "
                     "a .safetensors runtime file (the committed weights) gives all but the VAE encoder")
@@ -797,6 +801,7 @@ def main(argv=None):
             model.load_state_dict(weights)
             print(f"initialised from {args.init} (step {ck['state']['step']})", flush=True)
     model.to(DEVICE)  # in place: the optimiser's parameters are the moved ones
+    ck = {}
     if args.resume and os.path.exists(last_path):
         ck = torch.load(last_path, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
@@ -805,6 +810,15 @@ def main(argv=None):
         torch.set_rng_state(ck["torch_rng"])
         rng = np.random.default_rng(args.seed + 1000003 * state["step"])
         print(f"resumed at step {state['step']}, {state['elapsed']:.0f} s trained", flush=True)
+    if not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema {args.ema}: the decay must be in [0, 1)")
+    # The weights' moving average, when asked for: what validation scores and best.pt keeps.
+    ema = None
+    if args.ema > 0:
+        ema = copy.deepcopy(model).requires_grad_(False)
+        if ck.get("ema") is not None:
+            ema.load_state_dict(ck["ema"])
+    scored = ema if ema is not None else model
     with open(os.path.join(args.out, "config.json"), "w") as f:
         json.dump({"args": vars(args), "train_samples": [len(s) for s in sets], "val_samples": len(val),
                    "val_baseline": base,
@@ -832,9 +846,9 @@ def main(argv=None):
         vew.writerow(["step", "folder", "val_mae", "interp_mae", "edge_mae", "edge_interp_mae", "far_mae", "far_interp_mae"])
 
     def do_val():
-        r = validate(model, val, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
+        r = validate(scored, val, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
         if val_pairs is not None:
-            r.update(validate_pairs(model, val_pairs, a, args))
+            r.update(validate_pairs(scored, val_pairs, a, args))
         oracle = r.get("val_oracle_mae", float("nan"))
         vaw.writerow([state["step"], f"{state['elapsed']:.1f}", state["samples"], f"{r['val_mae']:.5f}",
                       f"{r['val_rmse']:.5f}", f"{r['val_absrel']:.5f}", f"{r['val_nll0_per_px']:.5f}",
@@ -844,7 +858,7 @@ def main(argv=None):
         vaf.flush()
         ratios = [r["val_mae"] / r["val_interp_mae"]]
         for folder, v in zip(args.val_extra, extra_vals):
-            e = validate(model, v, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
+            e = validate(scored, v, a, fit_prior=args.fit_prior, fit_huber=args.fit_huber)
             ratios.append(e["val_mae"] / e["val_interp_mae"])
             vew.writerow([state["step"], folder, f"{e['val_mae']:.5f}", f"{e['val_interp_mae']:.5f}",
                           f"{e['val_edge_mae']:.5f}", f"{e['val_edge_interp_mae']:.5f}",
@@ -866,7 +880,7 @@ def main(argv=None):
             score = r["val_mae"]
         if score < state["best_val_mae"]:
             state["best_val_mae"], state["best_step"] = score, state["step"]
-            save_ckpt(best_path, model, None, state, args)
+            save_ckpt(best_path, scored, None, state, args)
         if val_pairs is not None:
             print(f"[val] pairs: MAE at code 0 {r['pair_zero_mae']:.4f} m, at the photometric fit {r['pair_fit_mae']:.4f} "
                   f"({r['pair_fit_mae'] / r['pair_zero_mae']:.4f}x), its codes' rms {r['pair_code_rms']:.3f}", flush=True)
@@ -972,6 +986,13 @@ def main(argv=None):
         opt.step()
         if v4:
             v4_fix_code_path(model)
+        if ema is not None:
+            with torch.no_grad():
+                for e, m in zip(ema.state_dict().values(), model.state_dict().values()):
+                    if e.dtype.is_floating_point:
+                        e.mul_(args.ema).add_(m, alpha=1.0 - args.ema)
+                    else:
+                        e.copy_(m)
         dt = time.time() - ts
         state["elapsed"] += dt
         state["step"] += 1
@@ -997,13 +1018,13 @@ def main(argv=None):
             do_val()
             last_val = time.time()
         if now - last_ck >= args.ckpt_every:
-            save_ckpt(last_path, model, opt, state, args)
+            save_ckpt(last_path, model, opt, state, args, ema)
             if args.plot:
                 plot(args.out, args.plot)
             last_ck = time.time()
     trf.flush()
     do_val()
-    save_ckpt(last_path, model, opt, state, args)
+    save_ckpt(last_path, model, opt, state, args, ema)
     plot(args.out, os.path.join(args.out, "loss.png"))
     if args.plot:
         plot(args.out, args.plot)
