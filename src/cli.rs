@@ -179,8 +179,8 @@ pub struct MapperRunArgs {
     /// Multi-view refinement: auto skips it for weights whose code has no per-pixel basis.
     #[arg(long, value_enum, default_value_t = RefineChoice::Auto)]
     pub refine: RefineChoice,
-    /// Predict from the image alone, not also from its mirror image (the flip average halves the
-    /// network's time and costs 1.2-1.6% depth error on the validation sets).
+    /// Predict from the image alone, not also from its mirror image: half the network's time, and
+    /// 0.2-0.6% more depth error on TUM fr1/rpy (weights_tools/MODEL_CARD.md, session 23).
     #[arg(long)]
     pub no_flip_average: bool,
 }
@@ -205,8 +205,8 @@ pub struct EvalArgs {
     /// The network's interpolation input channel [default: the weights' `input_fill`].
     #[arg(long, value_enum, value_name = "FILL")]
     pub input_fill: Option<FillChoice>,
-    /// Predict from the image alone, not also from its mirror image (the flip average halves the
-    /// network's time and costs 1.2-1.6% depth error on the validation sets).
+    /// Predict from the image alone, not also from its mirror image: half the network's time, and
+    /// 0.2-0.6% more depth error on TUM fr1/rpy (weights_tools/MODEL_CARD.md, session 23).
     #[arg(long)]
     pub no_flip_average: bool,
     /// One JSON object instead of the table.

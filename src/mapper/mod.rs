@@ -73,8 +73,9 @@ pub struct MapperOptions {
     /// Whether windows refine their codes; see [`Refinement`].
     pub refinement: Refinement,
     /// Predict each keyframe from its image and from its mirror image, and average
-    /// ([`Network::flip_average`]): 1.2-1.6% lower depth error on the validation sets, at twice
-    /// the network's time per keyframe (weights_tools/MODEL_CARD.md, session 23).
+    /// ([`Network::flip_average`]): 0.2-0.6% lower depth error on TUM fr1/rpy (1.2-1.6% on the
+    /// validation sets), at twice the network's time per keyframe (weights_tools/MODEL_CARD.md,
+    /// session 23).
     pub flip_average: bool,
 }
 
