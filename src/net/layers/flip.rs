@@ -1,8 +1,9 @@
 //! Horizontal flips for the network's flip average (`wgsl/net/flip.wgsl`): the input mirrored, and
 //! a mirrored prediction mirrored back and averaged with the plain one.
 
+use super::check_shape;
 use crate::gpu::{Constants, GpuContext, Recorder, Tensor};
-use crate::{Error, Result};
+use crate::Result;
 
 const FLIP_SRC: &str = include_str!("../../../wgsl/net/flip.wgsl");
 
@@ -18,11 +19,8 @@ pub fn record_flip_average(ctx: &GpuContext, rec: &mut Recorder, a: &Tensor, b: 
 
 fn record_flip(ctx: &GpuContext, rec: &mut Recorder, average: u32, a: &Tensor, b: &Tensor, output: &Tensor) -> Result<()> {
     let s = output.shape;
-    for (name, t) in [("flip input", a), ("flipped operand", b)] {
-        if t.shape != s {
-            return Err(Error::invalid(name, format!("shape {} does not match the output's {s}", t.shape)));
-        }
-    }
+    check_shape("flip input", a.shape, s)?;
+    check_shape("flipped operand", b.shape, s)?;
     let values = [
         ("AVERAGE", average),
         ("N", s.n),
