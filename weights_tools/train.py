@@ -679,6 +679,8 @@ def main(argv=None):
         return ship(args)
     if not args.train or not args.out:
         ap.error("--train and --out are required for training")
+    if not 0.0 <= args.ema < 1.0:
+        ap.error(f"--ema {args.ema}: the decay must be in [0, 1)")
 
     torch.set_num_threads(args.threads)
     global DEVICE
@@ -810,8 +812,6 @@ def main(argv=None):
         torch.set_rng_state(ck["torch_rng"])
         rng = np.random.default_rng(args.seed + 1000003 * state["step"])
         print(f"resumed at step {state['step']}, {state['elapsed']:.0f} s trained", flush=True)
-    if not 0.0 <= args.ema < 1.0:
-        ap.error(f"--ema {args.ema}: the decay must be in [0, 1)")
     # The weights' moving average, when asked for: what validation scores and best.pt keeps.
     ema = None
     if args.ema > 0:
