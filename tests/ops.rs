@@ -60,13 +60,14 @@ fn conv2d_over_an_upsampled_source_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("conv2d_over_an_upsampled_source_matches_reference");
     // (n, up channels, other channels, H, W, cout): vec4 and scalar row loads, 8-, 4- and 2-pixel
-    // tiles, partial tiles, one and several channel groups.
+    // tiles, 4- and 8-row tiles, partial tiles, one and several channel groups.
     for &(n, up, other, h, w, cout, act) in &[
         (1u32, 3u32, 2u32, 6u32, 8u32, 5u32, Activation::Relu),
         (2, 5, 4, 10, 14, 8, Activation::None),
         (1, 24, 16, 20, 72, 16, Activation::Relu),
         (1, 4, 3, 2, 2, 3, Activation::Sigmoid),
         (1, 7, 5, 14, 36, 24, Activation::Relu),
+        (1, 3, 2, 196, 16, 4, Activation::Relu),
     ] {
         let cin = up + other;
         let (lh, lw) = (h / 2, w / 2);
@@ -87,10 +88,6 @@ fn conv2d_over_an_upsampled_source_matches_reference() {
         let weights = ConvWeights::upload_upsampled(ctx, &wt, Some(&bias), cout, cin, up).unwrap();
         let input_t = Tensor::upload(ctx, Shape::new(n, cin, h, w), &input).unwrap();
         let a_t = Tensor::upload(ctx, Shape::new(n, up + 2, lh, lw), &a_buf).unwrap();
-        let out = poisoned(Shape::new(n, cout, h, w));
-        let mut rec = ctx.recorder("test");
-        record_conv2d_upsampled(ctx, &mut rec, &input_t, &a_t.channels(1, up), &weights, act, &out).unwrap();
-        rec.submit();
         // The reference: upsample A, concatenate, convolve.
         let a_up = upsample2x_ref(&a, n as usize, up as usize, lh as usize, lw as usize, Upsample::Nearest);
         let mut cat = Vec::with_capacity(input.len());
@@ -99,7 +96,14 @@ fn conv2d_over_an_upsampled_source_matches_reference() {
             cat.extend_from_slice(&b[i * other as usize * plane..(i + 1) * other as usize * plane]);
         }
         let want = conv2d_ref(&cat, n as usize, cin as usize, h as usize, w as usize, &wt, Some(&bias), cout as usize, 3, 1, act);
-        assert_close(&format!("upsampled conv n{n} up{up}+{other} {h}x{w} co{cout}"), &out.download(ctx).unwrap(), &want, TOL);
+        // The default tile, and 16 pixels x 4 rows (two vec4 source loads per row, partial tiles).
+        for tile in [None, Some((16, 4))] {
+            let out = poisoned(Shape::new(n, cout, h, w));
+            let mut rec = ctx.recorder("test");
+            record_conv2d_upsampled_tiled(ctx, &mut rec, &input_t, &a_t.channels(1, up), &weights, act, &out, tile).unwrap();
+            rec.submit();
+            assert_close(&format!("upsampled conv n{n} up{up}+{other} {h}x{w} co{cout} tile {tile:?}"), &out.download(ctx).unwrap(), &want, TOL);
+        }
     }
     // Bad input: a source of the wrong size, weights not packed for a source.
     let weights = ConvWeights::upload_upsampled(ctx, &rng.vec(4 * 3 * 9, -0.5, 0.5), None, 4, 3, 2).unwrap();

@@ -53,6 +53,11 @@ impl ConvSpec {
     fn vec4_loads(&self) -> bool {
         self.w % 4 == 0 && self.px % 4 == 0
     }
+    /// The upsampled source's rows can be read as vec4: a tile's PX/2 inner source columns start
+    /// on a vec4 (PX a multiple of 8) and the source's rows are whole vec4s.
+    fn up_vec4_loads(&self) -> bool {
+        self.up_cin > 0 && self.px % 8 == 0 && (self.w / 2) % 4 == 0
+    }
     /// Output rows as vec4 stores: whole vec4 rows, tiles starting on one.
     fn vec4_stores(&self) -> bool {
         self.out_hw().1 % 4 == 0 && self.px % 4 == 0
@@ -104,6 +109,18 @@ pub fn default_tile(wo: u32) -> (u32, u32) {
         2
     };
     (px, 3)
+}
+
+/// Output rows per invocation of the conv over an upsampled source: a tile of R rows reads R/2 + 2
+/// source rows, so taller tiles reuse each load more. `cargo bench --bench conv -- CIN COUT H W 3 1
+/// UP_CIN` on the decoder's three shapes (benches/RESULTS.md, session 24): 8 rows fastest at 192 rows
+/// (46 against 28 GFLOP/s at 2 rows), 4 rows at 96 and 48 (taller tiles leave too few workgroups).
+pub fn default_upsampled_rows(h: u32) -> u32 {
+    if h >= 192 {
+        8
+    } else {
+        4
+    }
 }
 
 /// vec4 output-channel groups per invocation (1 or 2): more channels per invocation reuse each
@@ -270,7 +287,16 @@ pub fn generate(spec: &ConvSpec) -> String {
             .replace("///ACCUMULATORS", &accumulators)
             .replace("///BODY", &body)
             .replace("///STORE", &store)
-            .replace("///UP_DECL", if spec.up_cin > 0 { "@group(0) @binding(4) var<storage, read> up: array<f32>;" } else { "" })
+            .replace(
+                "///UP_DECL",
+                if spec.up_cin == 0 {
+                    ""
+                } else if spec.up_vec4_loads() {
+                    "@group(0) @binding(4) var<storage, read> up: array<vec4<f32>>;"
+                } else {
+                    "@group(0) @binding(4) var<storage, read> up: array<f32>;"
+                },
+            )
             .replace("///UP_LOOP", &upsampled_channels_code(spec)),
     );
     src
@@ -296,12 +322,36 @@ fn upsampled_channels_code(spec: &ConvSpec) -> String {
         writeln!(code, "    let ucv{c} = uc{c} >= 0 && uc{c} < i32(UW);").unwrap();
         writeln!(code, "    let uco{c} = u32(clamp(uc{c}, 0, i32(UW) - 1));").unwrap();
     }
+    if spec.up_vec4_loads() {
+        for q in 0..spec.px / 8 {
+            writeln!(code, "    let uqv{q} = x0 / 8u + {q}u < UW / 4u;").unwrap();
+            writeln!(code, "    let uq{q} = min(x0 / 8u + {q}u, UW / 4u - 1u);").unwrap();
+        }
+    }
     writeln!(code, "    let up_batch = (n * UP_CSTRIDE + UP_COFF) * UH * UW;").unwrap();
     writeln!(code, "    for (var ci = 0u; ci < UP_CIN; ci++) {{").unwrap();
     writeln!(code, "        let ub = up_batch + ci * UH * UW;").unwrap();
-    for r in 0..src_rows {
-        for c in 0..src_cols {
-            writeln!(code, "        let u{r}_{c} = select(0.0, up[ub + uro{r} + uco{c}], urv{r} && ucv{c});").unwrap();
+    if spec.up_vec4_loads() {
+        // Source columns x0/2 - 1 (the .w of the vec4 before), x0/2 .. x0/2 + PX/2 - 1 (whole,
+        // aligned vec4s; the image's last ones may lie outside a partial tile), and x0/2 + PX/2
+        // (the .x of the vec4 after).
+        writeln!(code, "        let ub4 = ub / 4u;").unwrap();
+        let last = src_cols - 1;
+        for r in 0..src_rows {
+            writeln!(code, "        let u{r}_0 = select(0.0, up[ub4 + uro{r} / 4u + uco0 / 4u].w, urv{r} && ucv0);").unwrap();
+            for q in 0..spec.px / 8 {
+                writeln!(code, "        let um{r}_{q} = select(vec4<f32>(0.0), up[ub4 + uro{r} / 4u + uq{q}], urv{r} && uqv{q});").unwrap();
+                for (i, comp) in COMPONENTS.iter().enumerate() {
+                    writeln!(code, "        let u{r}_{} = um{r}_{q}.{comp};", 1 + 4 * q + i as u32).unwrap();
+                }
+            }
+            writeln!(code, "        let u{r}_{last} = select(0.0, up[ub4 + uro{r} / 4u + uco{last} / 4u].x, urv{r} && ucv{last});").unwrap();
+        }
+    } else {
+        for r in 0..src_rows {
+            for c in 0..src_cols {
+                writeln!(code, "        let u{r}_{c} = select(0.0, up[ub + uro{r} + uco{c}], urv{r} && ucv{c});").unwrap();
+            }
         }
     }
     for parity in 0..4 {
@@ -463,10 +513,16 @@ impl ConvWeights {
     /// A 3x3 conv whose first `up_cin` input channels are a nearest x2 upsampling, packed for
     /// [`record_conv2d_upsampled`]: those channels' 16 parity taps (the template's header).
     pub fn upload_upsampled(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, cout: u32, cin: u32, up_cin: u32) -> Result<Self> {
+        Self::upload_upsampled_for(ctx, weight, bias, cout, cin, up_cin, default_nv(cout))
+    }
+
+    /// [`ConvWeights::upload_upsampled`] packed for `nv` vec4 channel groups per invocation
+    /// (benchmarks).
+    pub fn upload_upsampled_for(ctx: &GpuContext, weight: &[f32], bias: Option<&[f32]>, cout: u32, cin: u32, up_cin: u32, nv: u32) -> Result<Self> {
         if up_cin == 0 || up_cin > cin {
             return Err(Error::invalid("conv2d upsampled channels", format!("{up_cin} of {cin} input channels")));
         }
-        Self::pack(ctx, weight, bias, cout, cin, 3, default_nv(cout), up_cin)
+        Self::pack(ctx, weight, bias, cout, cin, 3, nv, up_cin)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -572,6 +628,22 @@ pub fn record_conv2d_upsampled(
     act: Activation,
     output: &Tensor,
 ) -> Result<()> {
+    record_conv2d_upsampled_tiled(ctx, rec, input, up_source, weights, act, output, None)
+}
+
+/// [`record_conv2d_upsampled`] with an explicit register tile `(px, rows)`, both even (kernel
+/// benchmarks), or the default for the shape.
+#[allow(clippy::too_many_arguments)]
+pub fn record_conv2d_upsampled_tiled(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    input: &Tensor,
+    up_source: &Tensor,
+    weights: &ConvWeights,
+    act: Activation,
+    output: &Tensor,
+    tile: Option<(u32, u32)>,
+) -> Result<()> {
     let s = input.shape;
     if weights.up_cin == 0 {
         return Err(Error::invalid("conv2d upsampled source", "the weights were not packed for one (ConvWeights::upload_upsampled)"));
@@ -583,9 +655,12 @@ pub fn record_conv2d_upsampled(
             format!("shape {} for an input of {}: needs [{}, {}, {}, {}] (even input sizes)", up_source.shape, s, s.n, weights.up_cin, s.h / 2, s.w / 2),
         ));
     }
-    let (px, _) = default_tile(s.w);
     // Even tiles, so that every tile starts on an even row and column.
-    record_conv2d_spec(ctx, rec, input, Some(up_source), weights, 1, act, output, (px.max(2), 2))
+    let (px, rows) = tile.unwrap_or_else(|| (default_tile(s.w).0.max(2), default_upsampled_rows(s.h)));
+    if px == 0 || rows == 0 || px % 2 != 0 || rows % 2 != 0 || px > 16 || rows > 8 {
+        return Err(Error::invalid("conv2d upsampled tile", format!("{px} x {rows} (even; px 2..=16, rows 2..=8)")));
+    }
+    record_conv2d_spec(ctx, rec, input, Some(up_source), weights, 1, act, output, (px, rows))
 }
 
 /// [`record_conv2d`] with an explicit register tile `(px, rows)` (kernel benchmarks), or the
