@@ -105,7 +105,7 @@ fn conv2d_over_an_upsampled_source_matches_reference() {
             assert_close(&format!("upsampled conv n{n} up{up}+{other} {h}x{w} co{cout} tile {tile:?}"), &out.download(ctx).unwrap(), &want, TOL);
         }
     }
-    // Bad input: a source of the wrong size, weights not packed for a source.
+    // Bad input: a source of the wrong size, weights not packed for a source, an odd tile.
     let weights = ConvWeights::upload_upsampled(ctx, &rng.vec(4 * 3 * 9, -0.5, 0.5), None, 4, 3, 2).unwrap();
     let input = Tensor::upload(ctx, Shape::new(1, 3, 4, 4), &[0.0; 48]).unwrap();
     let out = poisoned(Shape::new(1, 4, 4, 4));
@@ -119,6 +119,8 @@ fn conv2d_over_an_upsampled_source_matches_reference() {
     let source = Tensor::upload(ctx, Shape::new(1, 2, 2, 2), &[0.0; 8]).unwrap();
     let e = record_conv2d_upsampled(ctx, &mut rec, &input, &source, &plain, Activation::None, &out).unwrap_err().to_string();
     assert!(e.contains("not packed"), "{e}");
+    let e = record_conv2d_upsampled_tiled(ctx, &mut rec, &input, &source, &weights, Activation::None, &out, Some((3, 2))).unwrap_err().to_string();
+    assert!(e.contains("conv2d upsampled tile") && e.contains("3 x 2"), "{e}");
 }
 
 #[test]
