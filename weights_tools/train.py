@@ -51,7 +51,8 @@ best.pt keeps the lowest of the latter.
 
 Adam; learning rate: linear warm-up over --warmup steps, then cosine decay from --lr to --lr-min over
 the wall-time budget (--minutes; the schedule follows elapsed training time, so a resumed run continues
-where it stopped). Validation every --val-every seconds: MAE in metres of the zero-code level-0 prediction
+where it stopped; a step that takes more than 10x the median of the last 50, as when the process is
+paused with SIGSTOP for a benchmark, counts as that median, from the 11th step on). Validation every --val-every seconds: MAE in metres of the zero-code level-0 prediction
 on the --val folder (all samples, no augmentation); the best-on-validation weights are kept in best.pt.
 
 Output folder (--out, keep it out of git): last.pt (resumable: model, optimiser, step, elapsed time, RNG),
@@ -574,6 +575,17 @@ def ship(args):
 # --------------------------------------------------------------------------------------------------
 # Main loop
 # --------------------------------------------------------------------------------------------------
+def counted_step_time(dt: float, recent: list[float]) -> float:
+    """The part of a step's wall time that counts towards the budget and the schedule: the step's own
+    time, or the median of the last 50 when it took more than 10x that (the process was paused, e.g.
+    by SIGSTOP while a benchmark ran). `recent` is updated in place."""
+    median = float(np.median(recent)) if len(recent) >= 10 else None
+    counted = median if median is not None and dt > 10.0 * median else dt
+    recent.append(counted)
+    del recent[:-50]
+    return counted
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--train", action="append",
@@ -896,6 +908,7 @@ def main(argv=None):
     if state["step"] == 0:
         do_val()
     last_val = last_ck = time.time()
+    recent_dts: list[float] = []
     model.train()
     while state["elapsed"] < budget and (not args.max_steps or state["step"] < args.max_steps):
         ts = time.time()
@@ -994,7 +1007,7 @@ def main(argv=None):
                     else:
                         e.copy_(m)
         dt = time.time() - ts
-        state["elapsed"] += dt
+        state["elapsed"] += counted_step_time(dt, recent_dts)
         state["step"] += 1
         state["samples"] += args.batch
         npx = sum(float(m.sum()) for m in masks) / args.batch
