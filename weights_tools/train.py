@@ -53,7 +53,8 @@ Adam; learning rate: linear warm-up over --warmup steps, then cosine decay from 
 the wall-time budget (--minutes; the schedule follows elapsed training time, so a resumed run continues
 where it stopped; a step that takes more than 10x the median of the last 50, as when the process is
 paused with SIGSTOP for a benchmark, counts as that median, from the 11th step on). Validation every
---val-every seconds: MAE in metres of the zero-code level-0 prediction on the --val folder (all samples, no augmentation); the best-on-validation weights are kept in best.pt.
+--val-every seconds: MAE in metres of the zero-code level-0 prediction on the --val folder (all
+samples, no augmentation); the best-on-validation weights are kept in best.pt.
 
 Output folder (--out, keep it out of git): last.pt (resumable: model, optimiser, step, elapsed time, RNG),
 best.pt, train.csv (per step), val.csv (per validation), loss.png (if matplotlib is installed).
