@@ -317,7 +317,9 @@ fn upsampled_channels_code(spec: &ConvSpec) -> String {
         writeln!(code, "    let urv{r} = ur{r} >= 0 && ur{r} < i32(UH);").unwrap();
         writeln!(code, "    let uro{r} = u32(clamp(ur{r}, 0, i32(UH) - 1)) * UW;").unwrap();
     }
-    for c in 0..src_cols {
+    // With vec4 loads only the outer two columns are addressed one by one.
+    let scalar_columns: Vec<u32> = if spec.up_vec4_loads() { vec![0, src_cols - 1] } else { (0..src_cols).collect() };
+    for c in scalar_columns {
         writeln!(code, "    let uc{c} = i32(x0 / 2u) - 1 + {c};").unwrap();
         writeln!(code, "    let ucv{c} = uc{c} >= 0 && uc{c} < i32(UW);").unwrap();
         writeln!(code, "    let uco{c} = u32(clamp(uc{c}, 0, i32(UW) - 1));").unwrap();
