@@ -134,6 +134,34 @@ pub fn profile_network(ctx: &GpuContext, net: &Network) -> Result<Option<Vec<(St
     Ok(Some(profiler.read(ctx)?))
 }
 
+/// Per-kernel GPU time of integrating `frames` (depth, gray, intrinsics, pose) one by one into a
+/// fresh voxel-block volume: each dispatch's median over the frames, in dispatch order. `None` when
+/// the adapter has no timestamp queries.
+pub fn profile_block_integration(
+    ctx: &GpuContext,
+    config: crate::fusion::BlockConfig,
+    frames: &[(Tensor, Tensor, Intrinsics, Pose)],
+) -> Result<Option<Vec<(String, f64)>>> {
+    use crate::fusion::{BlockVolume, Sign};
+    let mut volume = BlockVolume::new(ctx, config)?;
+    let Some(mut profiler) = Profiler::new(ctx, 16) else { return Ok(None) };
+    let mut per_dispatch: Vec<(String, Vec<f64>)> = Vec::new();
+    for (depth, gray, k, pose) in frames {
+        let mut rec = ctx.recorder("profile tsdf blocks").with_profiler(&mut profiler);
+        volume.record_integrate(ctx, &mut rec, depth, None, gray, k, pose, Sign::Add)?;
+        rec.submit();
+        ctx.wait()?;
+        for (i, (label, ms)) in profiler.read(ctx)?.into_iter().enumerate() {
+            if i == per_dispatch.len() {
+                per_dispatch.push((label, Vec::new()));
+            }
+            per_dispatch[i].1.push(ms);
+        }
+    }
+    volume.check(ctx)?;
+    Ok(Some(per_dispatch.into_iter().map(|(label, ms)| (label, median(&ms))).collect()))
+}
+
 /// The benchmark window: 4 keyframes of the sample input, poses 3 cm apart along x, consecutive
 /// pairs both ways, photometric (on level 0's grid of spacing `photometric_step`) + geometric factors.
 /// The keyframes share no landmark, so there are no reprojection factors.

@@ -332,6 +332,10 @@ pub struct FuseArgs {
     /// Also write the exact depth input and frames.json, for another fusion implementation.
     #[arg(long, value_name = "DIR")]
     pub dump: Option<PathBuf>,
+    /// Also fuse the frames again into a second volume with timestamp queries, and report each
+    /// kernel's median GPU time per frame (the timed integrations stay unprofiled).
+    #[arg(long)]
+    pub profile: bool,
 }
 
 #[derive(clap::Args)]

@@ -284,7 +284,7 @@ fn run_cmd(dataset: Option<DatasetArgs>, args: MapperRunArgs) -> Result<()> {
 fn fuse(args: FuseArgs) -> Result<()> {
     use codemapping::data::resize::to_network_resolution;
     use codemapping::fusion::{extract_mesh, write_ply, BlockConfig, BlockVolume, Sign};
-    let FuseArgs { dataset, out, frames, voxel, truncation, max_depth, dump } = args;
+    let FuseArgs { dataset, out, frames, voxel, truncation, max_depth, dump, profile } = args;
     let trunc = truncation.unwrap_or(4.0 * voxel);
     let dataset = Dataset::open(dataset.kind(), &dataset.path, &DatasetOptions::default())?;
     let mut dumped = Vec::new();
@@ -293,8 +293,10 @@ fn fuse(args: FuseArgs) -> Result<()> {
     }
     let n = frames.unwrap_or(dataset.len()).min(dataset.len());
     let ctx = gpu_context()?;
-    let mut volume = BlockVolume::new(&ctx, BlockConfig { voxel_size: voxel, truncation: trunc, max_blocks: 32768 })?;
+    let config = BlockConfig { voxel_size: voxel, truncation: trunc, max_blocks: 32768 };
+    let mut volume = BlockVolume::new(&ctx, config)?;
     let mut ms = Vec::with_capacity(n);
+    let mut inputs = Vec::new();
     for i in 0..n {
         let f = to_network_resolution(&dataset.frame(i)?)?;
         let depth: Vec<f32> = f.depth.data.iter().map(|&d| if d > 0.0 && d <= max_depth { d } else { 0.0 }).collect();
@@ -316,7 +318,11 @@ fn fuse(args: FuseArgs) -> Result<()> {
         ctx.wait()?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
         volume.check(&ctx).map_err(|e| Error::invalid(format!("frame {i}"), e.to_string()))?;
+        if profile {
+            inputs.push((t, gray, f.intrinsics, f.pose));
+        }
     }
+    let profile_ms = if profile { Some(bench::profile_block_integration(&ctx, config, &inputs)?) } else { None };
     let t0 = std::time::Instant::now();
     let mesh = extract_mesh(&volume.download(&ctx)?, 0.5);
     let mesh_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -325,11 +331,14 @@ fn fuse(args: FuseArgs) -> Result<()> {
         let text = serde_json::to_string_pretty(&dumped).expect("JSON");
         std::fs::write(d.join("frames.json"), text).map_err(|e| Error::io(d.join("frames.json"), e))?;
     }
-    println!(
-        "{}",
-        serde_json::json!({"frames": n, "voxel_m": voxel, "truncation_m": trunc, "integrate_ms_median": bench::median(&ms),
-            "blocks": volume.allocated(), "mesh_ms": mesh_ms, "vertices": mesh.positions.len(), "triangles": mesh.triangles.len(), "mesh": out})
-    );
+    let mut report = serde_json::json!({"frames": n, "voxel_m": voxel, "truncation_m": trunc, "integrate_ms_median": bench::median(&ms),
+        "blocks": volume.allocated(), "mesh_ms": mesh_ms, "vertices": mesh.positions.len(), "triangles": mesh.triangles.len(), "mesh": out});
+    match profile_ms {
+        Some(Some(rows)) => report["profile_ms_median"] = rows.iter().map(|(k, ms)| serde_json::json!([k, ms])).collect(),
+        Some(None) => report["profile_ms_median"] = serde_json::Value::Null,
+        None => {}
+    }
+    println!("{report}");
     Ok(())
 }
 

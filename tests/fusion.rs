@@ -478,7 +478,8 @@ fn a_full_block_pool_refuses_the_map_and_changes_nothing() {
 }
 
 /// The mark kernel finds exactly the reference's blocks: random depths with holes and jumps, from
-/// random poses, voxel size and truncation varied, after poisoning the list it writes. Every block is
+/// random poses, voxel size and truncation varied, image sizes even and odd, after poisoning the
+/// list it writes. Every block is
 /// listed once per map, and the table holds each listed block with a distinct slot.
 #[test]
 fn the_gpu_block_search_matches_the_reference() {
@@ -486,8 +487,10 @@ fn the_gpu_block_search_matches_the_reference() {
     use codemapping::gpu::common::record_fill;
     use std::collections::{HashMap, HashSet};
     let mut rng = Rng::fresh("the_gpu_block_search_matches_the_reference");
-    let k = intrinsics();
+    // Odd sizes too: the mark kernel's last runs of rows and columns are partial.
+    let odd = Intrinsics::new(60.0, 60.0, 34.5, 22.0, 70, 45).unwrap();
     for round in 0..4 {
+        let k = if round % 2 == 0 { intrinsics() } else { odd };
         // Every pixel a depth jump: coarse voxels keep the blocks within the pool.
         let voxel = rng.uniform(0.03, 0.06);
         let config = BlockConfig { voxel_size: voxel, truncation: voxel * rng.uniform(2.0, 6.0), max_blocks: 1 << 14 };

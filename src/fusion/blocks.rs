@@ -26,8 +26,10 @@ const BLOCK_VOXELS: usize = 512;
 /// Block coordinates the table addresses, per axis: [-RANGE, RANGE).
 pub const RANGE: i64 = 512;
 const OCCUPIED: u32 = 0x4000_0000;
-/// Workgroups of the validate and update loops over the listed blocks.
-const GROUPS: u32 = 512;
+/// Pixels of a column one mark invocation takes.
+const MARK_RUN: u32 = 8;
+/// Workgroups of the update loop over the listed blocks.
+const GROUPS: u32 = 64;
 /// Words of the kernels' `state` (tsdf_blocks.wgsl).
 const STATE_WORDS: usize = 8;
 const POOL_FULL: u32 = 1;
@@ -157,6 +159,7 @@ impl BlockVolume {
                 ("MAX_BLOCKS", c.max_blocks),
                 ("TABLE", c.table_size()),
                 ("GROUPS", GROUPS),
+                ("RUN", MARK_RUN),
             ],
             typed: &[],
         };
@@ -169,7 +172,7 @@ impl BlockVolume {
         let buffers =
             [depth, weight.unwrap_or(depth), &params, gray, &self.pool, &self.colour, &self.keys, &self.slots, &self.stamps, &self.touched, &self.state];
         for (entry, workgroups) in
-            [("begin", [1, 1, 1]), ("mark", [s.w.div_ceil(16), s.h.div_ceil(16), 1]), ("validate", [GROUPS, 1, 1]), ("update", [GROUPS, 1, 1])]
+            [("begin", [1, 1, 1]), ("mark", [s.w.div_ceil(64), s.h.div_ceil(MARK_RUN), 1]), ("validate", [1, 1, 1]), ("update", [GROUPS, 1, 1])]
         {
             let kernel = kernel(entry)?;
             rec.dispatch(&kernel, &buffers, workgroups)?;

@@ -12,10 +12,10 @@
 //
 // One integration is four dispatches, in order:
 //   begin     clears the frame's touched count and refusal;
-//   mark      one invocation per pixel: the blocks the pixel's truncation band comes near (the rule
-//             of blocks.rs's touched_blocks_ref), each found or (adding) put in the table, and
-//             listed once in `touched` (the entry's stamp is the frame number);
-//   validate  adding: a listed block without a slot refuses the frame (the pool is full);
+//   mark      one invocation per run of RUN pixels down a column: the blocks each pixel's truncation
+//             band comes near (the rule of blocks.rs's touched_blocks_ref), each found or (adding)
+//             put in the table, and listed once in `touched` (the entry's stamp is the frame number);
+//   validate  one workgroup, adding: a listed block without a slot refuses the frame (the pool is full);
 //   update    one workgroup per listed block (a loop over GROUPS workgroups), one invocation per
 //             (x, y) column of 8 voxels, the shared voxel rule; nothing when the frame is refused.
 // Listed blocks are distinct, so updates are race-free and deterministic. A refused frame changes
@@ -24,7 +24,7 @@
 // touches, [2] frames refused since the host last looked, [3] this frame is refused, [4] why
 // (bits: 1 pool full, 2 outside the addressable range, 4 table full).
 // Removing (sign -1) only looks blocks up: a block not in the table holds nothing of the map.
-// Host-prepended constants: W, H, HAS_WEIGHT (tsdf_update.wgsl), MAX_BLOCKS, TABLE, GROUPS.
+// Host-prepended constants: W, H, HAS_WEIGHT (tsdf_update.wgsl), MAX_BLOCKS, TABLE, GROUPS, RUN.
 
 @group(0) @binding(4) var<storage, read_write> voxels: array<vec2<f32>>;   // [MAX_BLOCKS, 512]
 @group(0) @binding(5) var<storage, read_write> colour: array<f32>;         // [MAX_BLOCKS, 512]
@@ -66,6 +66,12 @@ fn begin() {
     atomicStore(&state[3], 0u);
 }
 
+// The table key of block b, each coordinate in [-RANGE, RANGE): 10 bits per axis and OCCUPIED.
+fn block_key(b: vec3<i32>) -> u32 {
+    let e = vec3<u32>(b + vec3<i32>(RANGE));
+    return OCCUPIED | (e.z << 20u) | (e.y << 10u) | e.x;
+}
+
 // Finds (or, adding, inserts) block b and lists it once for this frame.
 fn visit(b: vec3<i32>) {
     if (any(b < vec3<i32>(-RANGE)) || any(b >= vec3<i32>(RANGE))) {
@@ -74,8 +80,7 @@ fn visit(b: vec3<i32>) {
         }
         return;
     }
-    let e = vec3<u32>(b + vec3<i32>(RANGE));
-    let key = OCCUPIED | (e.z << 20u) | (e.y << 10u) | e.x;
+    let key = block_key(b);
     var h = hash(key) & (TABLE - 1u);
     var probes = 0u;
     // Bounded: every entry probed once, plus a retry for each spurious compare-exchange failure.
@@ -124,17 +129,65 @@ fn list(h: u32) {
     touched[atomicAdd(&state[1], 1u)] = h;
 }
 
-// The blocks the truncation band of pixel (u, v) comes near: the segment of its ray from depth
+// A mark invocation takes RUN pixels down a column, and remembers the blocks it visited:
+// neighbouring pixels mostly touch the same blocks, so a run visits the table about once per block
+// instead of once per pixel and block (lavapipe runs the table's atomics lane by lane).
+var<private> recent_lo: vec4<u32>;
+var<private> recent_hi: vec4<u32>;
+var<private> recent_next: u32;
+
+// Visits block b unless this invocation did so among its last 8 distinct blocks.
+fn visit_once(b: vec3<i32>) {
+    let key = block_key(b);
+    if (any(recent_lo == vec4<u32>(key)) || any(recent_hi == vec4<u32>(key))) {
+        return;
+    }
+    visit(b);
+    let slot = vec4<u32>(recent_next) == vec4<u32>(0u, 1u, 2u, 3u);
+    let slot_hi = vec4<u32>(recent_next) == vec4<u32>(4u, 5u, 6u, 7u);
+    recent_lo = select(recent_lo, vec4<u32>(key), slot);
+    recent_hi = select(recent_hi, vec4<u32>(key), slot_hi);
+    recent_next = (recent_next + 1u) & 7u;
+}
+
+// The interval of the segment's parameter t in which p0 + t step lies between lo and hi along one
+// axis (the slab test's factor for that axis; empty as (1, 0) when the segment runs parallel to
+// the slab outside it).
+fn slab(p0: f32, step: f32, lo: f32, hi: f32) -> vec2<f32> {
+    if (step == 0.0) {
+        if (p0 < lo || p0 > hi) {
+            return vec2<f32>(1.0, 0.0);
+        }
+        return vec2<f32>(0.0, 1.0);
+    }
+    let ta = (lo - p0) / step;
+    let tb = (hi - p0) / step;
+    return vec2<f32>(min(ta, tb), max(ta, tb));
+}
+
+// Each invocation marks a run of RUN pixels of one column (mark_pixel), its visits deduplicated.
+@compute @workgroup_size(64, 1, 1)
+fn mark(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if (gid.x >= W) {
+        return;
+    }
+    recent_lo = vec4<u32>(0u);
+    recent_hi = vec4<u32>(0u);
+    recent_next = 0u;
+    let y0 = gid.y * RUN;
+    for (var y = y0; y < min(y0 + RUN, H); y++) {
+        mark_pixel(gid.x, y);
+    }
+}
+
+// The blocks the truncation band of pixel (x, y) comes near: the segment of its ray from depth
 // z0 = max(d - truncation, 1e-6) to z1 = d + truncation, widened by m = half a voxel plus the
 // pixel's footprint at z1, so that every voxel whose centre falls on that pixel within the band is
 // covered: block B is touched when the segment meets B's box grown by m on every side (a slab test
-// over the candidates of the segment's grown bounding box).
-@compute @workgroup_size(16, 16, 1)
-fn mark(@builtin(global_invocation_id) gid: vec3<u32>) {
-    if (gid.x >= W || gid.y >= H) {
-        return;
-    }
-    let d = depth[gid.y * W + gid.x];
+// over the candidates of the segment's grown bounding box, its factors computed once per plane,
+// row and block of candidates).
+fn mark_pixel(x: u32, y: u32) {
+    let d = depth[y * W + x];
     if (!(d > 0.0 && d < 3.0e38)) {
         return;
     }
@@ -143,7 +196,7 @@ fn mark(@builtin(global_invocation_id) gid: vec3<u32>) {
     let block = 8.0 * voxel;
     let trunc = integ.truncation;
     // Camera centre and the pixel's ray (unit camera z) in the world: R_cw^T (dir - t_cw).
-    let dir = vec3<f32>((f32(gid.x) - k.z) / k.x, (f32(gid.y) - k.w) / k.y, 1.0);
+    let dir = vec3<f32>((f32(x) - k.z) / k.x, (f32(y) - k.w) / k.y, 1.0);
     let ray = dir.x * integ.r0.xyz + dir.y * integ.r1.xyz + dir.z * integ.r2.xyz;
     let centre = -(integ.r0.w * integ.r0.xyz + integ.r1.w * integ.r1.xyz + integ.r2.w * integ.r2.xyz);
     let z0 = max(d - trunc, 1e-6);
@@ -164,34 +217,27 @@ fn mark(@builtin(global_invocation_id) gid: vec3<u32>) {
     let hi = vec3<i32>(hi_f);
     let step = p1 - p0;
     for (var bz = lo.z; bz <= hi.z; bz++) {
+        let tz = slab(p0.z, step.z, f32(bz) * block - m, f32(bz + 1) * block + m);
+        let in_z = max(0.0, tz.x);
+        let out_z = min(1.0, tz.y);
+        if (in_z > out_z) {
+            continue;
+        }
         for (var by = lo.y; by <= hi.y; by++) {
+            let ty = slab(p0.y, step.y, f32(by) * block - m, f32(by + 1) * block + m);
+            let in_y = max(in_z, ty.x);
+            let out_y = min(out_z, ty.y);
+            if (in_y > out_y) {
+                continue;
+            }
             for (var bx = lo.x; bx <= hi.x; bx++) {
-                let b = vec3<i32>(bx, by, bz);
-                if (segment_meets_box(p0, step, vec3<f32>(b) * block - vec3<f32>(m), vec3<f32>(b + vec3<i32>(1)) * block + vec3<f32>(m))) {
-                    visit(b);
+                let tx = slab(p0.x, step.x, f32(bx) * block - m, f32(bx + 1) * block + m);
+                if (max(in_y, tx.x) <= min(out_y, tx.y)) {
+                    visit_once(vec3<i32>(bx, by, bz));
                 }
             }
         }
     }
-}
-
-// Whether p0 + t step, t in [0, 1], meets the box [lo, hi] (slab test).
-fn segment_meets_box(p0: vec3<f32>, step: vec3<f32>, lo: vec3<f32>, hi: vec3<f32>) -> bool {
-    var t_in = 0.0;
-    var t_out = 1.0;
-    for (var a = 0u; a < 3u; a++) {
-        if (step[a] == 0.0) {
-            if (p0[a] < lo[a] || p0[a] > hi[a]) {
-                return false;
-            }
-        } else {
-            let ta = (lo[a] - p0[a]) / step[a];
-            let tb = (hi[a] - p0[a]) / step[a];
-            t_in = max(t_in, min(ta, tb));
-            t_out = min(t_out, max(ta, tb));
-        }
-    }
-    return t_in <= t_out;
 }
 
 @compute @workgroup_size(64, 1, 1)
@@ -200,7 +246,7 @@ fn validate(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     let n = atomicLoad(&state[1]);
-    for (var i = gid.x; i < n; i += 64u * GROUPS) {
+    for (var i = gid.x; i < n; i += 64u) {
         if (slots[touched[i]] == 0u) {
             refuse(POOL_FULL);
         }
