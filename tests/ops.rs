@@ -220,6 +220,88 @@ fn gated_head_jvp_matches_reference() {
     assert!(e.contains("gated head gate") && e.contains("need [1, 2, 4, 4]"), "{e}");
 }
 
+/// The fused gated head against its reference, and the reference against the unfused ops (1x1
+/// convs, sigmoid, product, concat, head conv); the inner conv fused or read, h written or not,
+/// every input and output a channel view of a larger buffer, outputs poisoned.
+#[test]
+fn gated_head_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("gated_head_matches_reference");
+    // (C, CX of the fused inner conv or None, CY, K, H, W, write h)
+    for (c, cx, cy, k, h, w, write_h) in
+        [(8u32, Some(24u32), 16u32, 5u32, 7u32, 9u32, false), (8, None, 32, 1, 6, 8, true), (4, Some(3), 2, 2, 1, 1, true), (8, None, 24, 3, 5, 70, false)]
+    {
+        let hw = (h * w) as usize;
+        let lin_in = cx.unwrap_or(c);
+        let x = rng.vec(lin_in as usize * hw, -1.0, 1.0);
+        let y = rng.vec(cy as usize * hw, -1.0, 1.0);
+        let base = rng.vec(k as usize * hw, -1.0, 1.0);
+        let (lw, lb) = (rng.vec((c * lin_in) as usize, -0.5, 0.5), rng.vec(c as usize, -0.5, 0.5));
+        let (gw, gb) = (rng.vec((c * cy) as usize, -0.5, 0.5), rng.vec(c as usize, -0.5, 0.5));
+        let head = rng.vec((c + k) as usize, -1.0, 1.0);
+        let head_bias = rng.uniform(-0.5, 0.5);
+        let lin = cx.map(|inputs| Conv1x1 { weight: &lw, bias: &lb, inputs });
+        let gate = Conv1x1 { weight: &gw, bias: &gb, inputs: cy };
+        let (head_h, head_base) = head.split_at(c as usize);
+        let (want_gate, want_h, want_prox) = gated_head_ref(&x, &y, &base, lin.as_ref(), &gate, head_h, head_base, head_bias, hw);
+
+        // The unfused composition, from the existing references.
+        let lin_out = match cx {
+            Some(_) => conv2d_ref(&x, 1, lin_in as usize, h as usize, w as usize, &lw, Some(&lb), c as usize, 1, 1, Activation::None),
+            None => x.clone(),
+        };
+        let gate_ref = conv2d_ref(&y, 1, cy as usize, h as usize, w as usize, &gw, Some(&gb), c as usize, 1, 1, Activation::Sigmoid);
+        let h_ref = eltwise_ref(Eltwise::Mul, &lin_out, Some(&gate_ref), 1);
+        let res: Vec<f32> = h_ref.iter().chain(&base).copied().collect();
+        let prox_ref = conv2d_ref(&res, 1, (c + k) as usize, h as usize, w as usize, &head, Some(&[head_bias]), 1, 1, 1, Activation::None);
+        assert_close("gated head reference: gate vs the unfused ops", &want_gate, &gate_ref, 1e-6);
+        assert_close("gated head reference: h vs the unfused ops", &want_h, &h_ref, 1e-6);
+        assert_close("gated head reference: prox vs the unfused ops", &want_prox, &prox_ref, 1e-5);
+
+        // Inputs at channel 2 of buffers with 3 extra channels; outputs likewise, poisoned.
+        let view_of = |data: &[f32], channels: u32| -> Tensor {
+            let mut big = rng_fill(channels + 3, hw);
+            big[2 * hw..(2 + channels as usize) * hw].copy_from_slice(data);
+            Tensor::upload(ctx, Shape::new(1, channels + 3, h, w), &big).unwrap().channels(2, channels)
+        };
+        let (x_t, y_t, base_t) = (view_of(&x, lin_in), view_of(&y, cy), view_of(&base, k));
+        let weights = GatedHeadWeights::upload(ctx, c, lin, gate, head_h, head_base, head_bias).unwrap();
+        let (gate_big, h_big, prox_big) = (poisoned(Shape::new(1, c + 3, h, w)), poisoned(Shape::new(1, c + 3, h, w)), poisoned(Shape::new(1, 4, h, w)));
+        let (gate_t, h_t, prox_t) = (gate_big.channels(2, c), h_big.channels(1, c), prox_big.channels(3, 1));
+        let mut rec = ctx.recorder("test");
+        record_gated_head(ctx, &mut rec, &x_t, &y_t, &base_t, &weights, &gate_t, write_h.then_some(&h_t), &prox_t).unwrap();
+        rec.submit();
+        let case = format!("C {c} CX {cx:?} CY {cy} K {k} {h}x{w} h written {write_h}");
+        let plane = |t: &Tensor, from: usize, channels: usize| t.download(ctx).unwrap()[from * hw..(from + channels) * hw].to_vec();
+        assert_close(&format!("gated head gate, {case}"), &plane(&gate_big, 2, c as usize), &want_gate, TOL);
+        assert_close(&format!("gated head prox, {case}"), &plane(&prox_big, 3, 1), &want_prox, TOL);
+        if write_h {
+            assert_close(&format!("gated head h, {case}"), &plane(&h_big, 1, c as usize), &want_h, TOL);
+        }
+        // Nothing outside the output views is written.
+        assert!(plane(&prox_big, 0, 3).iter().all(|v| v.is_nan()), "{case}: prox written outside its view");
+        assert!(plane(&gate_big, 0, 2).iter().chain(&plane(&gate_big, 2 + c as usize, 1)).all(|v| v.is_nan()), "{case}: gate written outside its view");
+        if !write_h {
+            assert!(h_big.download(ctx).unwrap().iter().all(|v| v.is_nan()), "{case}: h written though not asked for");
+        }
+    }
+    let bad = Tensor::upload(ctx, Shape::new(1, 8, 2, 2), &[0.0; 32]).unwrap();
+    let (lw, gw, b8, h8) = ([0.0f32; 64], [0.0f32; 64], [0.0f32; 8], [0.0f32; 8]);
+    let weights = GatedHeadWeights::upload(ctx, 8, Some(Conv1x1 { weight: &lw, bias: &b8, inputs: 8 }), Conv1x1 { weight: &gw, bias: &b8, inputs: 8 }, &h8, &[1.0], 0.0).unwrap();
+    let mut rec = ctx.recorder("test");
+    let e = record_gated_head(ctx, &mut rec, &bad, &bad, &bad.channels(0, 1), &weights, &bad, None, &poisoned(Shape::new(1, 1, 2, 3))).unwrap_err().to_string();
+    assert!(e.contains("gated head input") && e.contains("expected [1, 8, 2, 3]"), "{e}");
+    let e = GatedHeadWeights::upload(ctx, 6, None, Conv1x1 { weight: &gw[..48], bias: &b8[..6], inputs: 8 }, &h8[..6], &[1.0], 0.0).err().expect("6 channels").to_string();
+    assert!(e.contains("multiple of 4"), "{e}");
+    let e = GatedHeadWeights::upload(ctx, 8, None, Conv1x1 { weight: &gw, bias: &b8, inputs: 8 }, &h8, &[], 0.0).err().expect("no base").to_string();
+    assert!(e.contains("base"), "{e}");
+}
+
+/// Random values for a buffer of `channels` planes of `hw` pixels (the parts views leave out).
+fn rng_fill(channels: u32, hw: usize) -> Vec<f32> {
+    Rng::fresh("rng_fill").vec(channels as usize * hw, -9.0, 9.0)
+}
+
 #[test]
 fn linear_matches_reference() {
     let ctx = ctx();

@@ -10,8 +10,8 @@ use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
-    record_code_basis, record_conv2d, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head_jvp, record_linear,
-    record_upsample2x, Activation, ConvWeights, Eltwise, LinearWeights, Upsample,
+    record_code_basis, record_conv2d, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head, record_gated_head_jvp,
+    record_linear, record_upsample2x, Activation, Conv1x1, ConvWeights, Eltwise, GatedHeadWeights, LinearWeights, Upsample,
 };
 use super::weights::Weights;
 
@@ -53,6 +53,11 @@ pub struct Network {
     upsampled_convs: Vec<Option<usize>>,
     /// Upsampling nodes whose output no kernel reads, so the forward does not compute it.
     skipped: Vec<bool>,
+    /// Per head node: its level's gated head, run as one kernel in the forward ([`find_fused_head`]).
+    fused_heads: Vec<Option<FusedHead>>,
+    /// Nodes a fused head computes (the gate, the product) or makes unnecessary (the concat, a
+    /// fused 1x1 inner conv): the forward records no kernel for them.
+    in_fused_head: Vec<bool>,
     zero_code: Tensor,
     /// The code tangents: the identity, `[code_size, code_size]`.
     code_tangents: Tensor,
@@ -69,6 +74,22 @@ struct GatedHead {
     gate: usize,
     /// The head's weights on the gated channels, `[C]`.
     head_weights: Tensor,
+}
+
+/// A level's gated head run as one kernel in the forward ([`record_gated_head`]):
+/// `head(concat[lin * gate, base])` with `gate` a 1x1 sigmoid conv, and `lin` fused too when it is a
+/// 1x1 conv.
+struct FusedHead {
+    /// What the kernel reads as `x`: the inner conv's input when it is fused, else its output.
+    x: Source,
+    /// The gate conv's input.
+    y: Source,
+    base: Source,
+    gate: usize,
+    mul: usize,
+    /// Whether a node besides the head reads the product (the kernel writes it then).
+    write_h: bool,
+    weights: GatedHeadWeights,
 }
 
 /// Outputs of a forward pass, fine to coarse: proximity and log b, each `[1, 1, H_l, W_l]`.
@@ -202,6 +223,46 @@ impl Network {
             gated_heads[p] = Some(GatedHead { source, lin, gate, head_weights });
         }
 
+        let mut fused_heads: Vec<Option<FusedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
+        let mut in_fused_head = vec![false; arch.nodes.len()];
+        for &p in &arch.prox {
+            let Some(found) = find_fused_head(&arch, &consumers, p) else { continue };
+            let conv = |i: usize| -> Result<(Vec<f32>, Vec<f32>, u32)> {
+                let Op::Conv2d { out_channels, kernel, weight, bias, .. } = &arch.nodes[i].op else { unreachable!("find_fused_head checks the convs") };
+                let ci = arch.shape_of(arch.nodes[i].inputs[0]).c;
+                let w = weights.tensor(weight, &[*out_channels as usize, ci as usize, *kernel as usize, *kernel as usize])?.data.clone();
+                let b = match bias {
+                    Some(b) => weights.tensor(b, &[*out_channels as usize])?.data.clone(),
+                    None => vec![0.0; *out_channels as usize],
+                };
+                Ok((w, b, ci))
+            };
+            let c = arch.nodes[found.gate].shape.c;
+            let (gw, gb, gi) = conv(found.gate)?;
+            let lin = if found.lin_fused { Some(conv(found.lin)?) } else { None };
+            let (head_w, head_b, _) = conv(p)?;
+            // The head's weights in its concat's order: [h, base] or [base, h].
+            let split = if found.h_first { c as usize } else { head_w.len() - c as usize };
+            let (first, second) = head_w.split_at(split);
+            let (head_h, head_base) = if found.h_first { (first, second) } else { (second, first) };
+            let lin_conv = lin.as_ref().map(|(w, b, i)| Conv1x1 { weight: w, bias: b, inputs: *i });
+            let head_weights = GatedHeadWeights::upload(ctx, c, lin_conv, Conv1x1 { weight: &gw, bias: &gb, inputs: gi }, head_h, head_base, head_b[0])?;
+            let x = if found.lin_fused { arch.nodes[found.lin].inputs[0] } else { Source::Node(found.lin) };
+            for i in [found.gate, found.mul, found.concat] {
+                in_fused_head[i] = true;
+            }
+            in_fused_head[found.lin] = found.lin_fused;
+            fused_heads[p] = Some(FusedHead {
+                x,
+                y: arch.nodes[found.gate].inputs[0],
+                base: found.base,
+                gate: found.gate,
+                mul: found.mul,
+                write_h: consumers[found.mul] > 1,
+                weights: head_weights,
+            });
+        }
+
         let n = arch.code_size as usize;
         let mut identity = vec![0.0f32; n * n];
         for i in 0..n {
@@ -222,6 +283,8 @@ impl Network {
             fused_away,
             upsampled_convs,
             skipped,
+            fused_heads,
+            in_fused_head,
         })
     }
 
@@ -232,6 +295,12 @@ impl Network {
     /// Names of the output heads whose Jacobian runs fused ([`record_gated_head_jvp`]).
     pub fn fused_jacobian_heads(&self) -> Vec<&str> {
         self.gated_heads.iter().zip(&self.arch.nodes).filter(|(h, _)| h.is_some()).map(|(_, n)| n.name.as_str()).collect()
+    }
+
+    /// Names of the output heads whose level runs as one gated-head kernel in the forward
+    /// ([`record_gated_head`]).
+    pub fn fused_forward_heads(&self) -> Vec<&str> {
+        self.fused_heads.iter().zip(&self.arch.nodes).filter(|(h, _)| h.is_some()).map(|(_, n)| n.name.as_str()).collect()
     }
 
     /// Names of the 3x3 convs that read a nearest upsampling's source directly
@@ -283,8 +352,14 @@ impl Network {
                 None if node.op == Op::Concat => concat_buffers[i].take().expect("concat buffer"),
                 None => Tensor::empty(ctx, node.shape),
             };
+            if let Some(head) = &self.fused_heads[i] {
+                let h = head.write_h.then(|| values[head.mul].clone());
+                record_gated_head(ctx, rec, &src(head.x), &src(head.y), &src(head.base), &head.weights, &values[head.gate], h.as_ref(), &out)?;
+                values.push(out);
+                continue;
+            }
             let value = match (&node.op, &self.params[i]) {
-                (_, _) if self.skipped[i] => out,
+                (_, _) if self.skipped[i] || self.in_fused_head[i] => out,
                 (Op::Conv2d { act, .. }, Params::Conv(w)) if self.upsampled_convs[i].is_some() => {
                     let up = self.upsampled_convs[i].expect("checked");
                     record_conv2d_upsampled(ctx, rec, &src(node.inputs[0]), &src(self.arch.nodes[up].inputs[0]), w, *act, &out)?;
@@ -532,6 +607,54 @@ fn find_upsampled_conv(arch: &Architecture, consumers: &[usize], placement: &[Op
     let up = &arch.nodes[u];
     let readable = up.op == Op::Upsample2x(Upsample::Nearest) && consumers[u] == 1 && placement[u] == Some((k, 0)) && !up.code_dependent;
     readable.then_some(u)
+}
+
+/// The nodes of a level's gated head ending at prox node `p`, if the forward can run it as one
+/// kernel: `p` a 1x1 conv to one channel (no activation) of a concat of exactly `h = mul(lin,
+/// gate)` and one code-independent `base`; `gate` a 1x1 stride-1 sigmoid conv, `lin` a stride-1
+/// conv without activation (fused too when 1x1), both with C channels, C a multiple of 4. The
+/// gate, `lin` and the concat feed only the next node, none of them is an output, and every other
+/// reader of `h` comes after `p` (the kernel writes `h` at `p`'s turn).
+struct FoundHead {
+    lin: usize,
+    lin_fused: bool,
+    gate: usize,
+    mul: usize,
+    concat: usize,
+    base: Source,
+    /// Whether the concat holds `h` before `base`.
+    h_first: bool,
+}
+
+fn find_fused_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option<FoundHead> {
+    let is_output = |i: usize| arch.prox.contains(&i) || arch.log_b.contains(&i);
+    let conv = |i: usize| match &arch.nodes[i].op {
+        Op::Conv2d { kernel, stride: 1, act, out_channels, .. } => Some((*kernel, *act, *out_channels)),
+        _ => None,
+    };
+    if conv(p) != Some((1, Activation::None, 1)) {
+        return None;
+    }
+    let Source::Node(concat) = arch.nodes[p].inputs[0] else { return None };
+    let cat = &arch.nodes[concat];
+    if cat.op != Op::Concat || cat.inputs.len() != 2 || consumers[concat] != 1 || is_output(concat) {
+        return None;
+    }
+    let is_mul = |s: Source| matches!(s, Source::Node(i) if arch.nodes[i].op == Op::Mul);
+    let (h, base, h_first) = if is_mul(cat.inputs[0]) { (cat.inputs[0], cat.inputs[1], true) } else { (cat.inputs[1], cat.inputs[0], false) };
+    let Source::Node(mul) = h else { return None };
+    if !is_mul(h) || arch.depends_on_code(base) || cat.inputs[0] == cat.inputs[1] || is_output(mul) {
+        return None;
+    }
+    let later_readers_only = arch.nodes.iter().enumerate().all(|(j, n)| j > p || j == concat || !n.inputs.contains(&h));
+    let (a, b) = (arch.nodes[mul].inputs[0], arch.nodes[mul].inputs[1]);
+    let (Source::Node(a), Source::Node(b)) = (a, b) else { return None };
+    let is_gate = |i: usize| conv(i).is_some_and(|(k, act, _)| k == 1 && act == Activation::Sigmoid) && !arch.nodes[i].code_dependent;
+    let (gate, lin) = if is_gate(b) { (b, a) } else if is_gate(a) { (a, b) } else { return None };
+    let (lin_kernel, lin_act, c) = conv(lin)?;
+    let single_use = |i: usize| consumers[i] == 1 && !is_output(i);
+    let fits = lin_act == Activation::None && arch.nodes[gate].shape.c == c && c % 4 == 0 && single_use(gate) && single_use(lin) && gate != lin;
+    (fits && later_readers_only).then_some(FoundHead { lin, lin_fused: lin_kernel == 1, gate, mul, concat, base, h_first })
 }
 
 /// The chain of a gated head ending at prox node `p`, if its JVP can run fused: `p` a 1x1 conv

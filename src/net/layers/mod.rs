@@ -10,7 +10,7 @@ use crate::{Error, Result};
 
 pub use conv2d::{conv2d_ref, record_conv2d, record_conv2d_upsampled, record_conv2d_upsampled_tiled, ConvWeights};
 pub use flip::{flip_ref, record_flip_average, record_flip_x};
-pub use gated_head::{gated_head_jvp_ref, record_gated_head_jvp};
+pub use gated_head::{gated_head_jvp_ref, gated_head_ref, record_gated_head, record_gated_head_jvp, Conv1x1, GatedHeadWeights};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
 const UPSAMPLE_BLOCK_SRC: &str = include_str!("../../../wgsl/net/upsample2x_bilinear_block.wgsl");
@@ -204,7 +204,7 @@ pub enum Eltwise {
 /// Elements per invocation of the per-plane kernels (eltwise, code_basis) for `hw` pixels: whole
 /// vec4s when the plane allows (every network level), else scalars. `(lanes, hw / lanes, the WGSL
 /// alias of V)`.
-fn plane_vectors(hw: u32) -> (u32, u32, &'static str) {
+pub(crate) fn plane_vectors(hw: u32) -> (u32, u32, &'static str) {
     if hw % 4 == 0 {
         (4, hw / 4, "alias V = vec4<f32>;\n")
     } else {
