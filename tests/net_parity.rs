@@ -135,11 +135,11 @@ fn check_forward(name: &str) {
 #[test]
 fn forward_matches_pytorch_small() {
     // The decoder's three U-Net convs read their nearest upsampling's source directly, and each
-    // level's gated head runs as one kernel (level 0's with its inner 1x1 conv): this parity covers
-    // those paths, at the code and at code 0.
+    // level's gated head runs as one kernel with its log b head (level 0's with its inner 1x1 conv
+    // too): this parity covers those paths, at the code and at code 0.
     let net = load_net("net_small.safetensors").net;
     assert_eq!(net.convs_over_upsampled_sources(), vec!["feat2", "feat1", "feat0"]);
-    assert_eq!(net.fused_forward_heads(), vec!["prox2", "prox1", "prox0"]);
+    assert_eq!(net.fused_forward_heads(), vec![("prox2", Some("logb2")), ("prox1", Some("logb1")), ("prox0", Some("logb0"))]);
     check_forward("net_small.safetensors");
 }
 
@@ -147,7 +147,7 @@ fn forward_matches_pytorch_small() {
 fn forward_matches_pytorch_full_size() {
     let net = load_net("net_full.safetensors").net;
     assert_eq!(net.convs_over_upsampled_sources(), vec!["feat2", "feat1", "feat0"]);
-    assert_eq!(net.fused_forward_heads(), vec!["prox2", "prox1", "prox0"]);
+    assert_eq!(net.fused_forward_heads(), vec![("prox2", Some("logb2")), ("prox1", Some("logb1")), ("prox0", Some("logb0"))]);
     check_forward("net_full.safetensors");
 }
 

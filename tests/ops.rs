@@ -221,16 +221,21 @@ fn gated_head_jvp_matches_reference() {
 }
 
 /// The fused gated head against its reference, and the reference against the unfused ops (1x1
-/// convs, sigmoid, product, concat, head conv); the inner conv fused or read, h written or not,
-/// every input and output a channel view of a larger buffer, outputs poisoned.
+/// convs, sigmoid, product, concat, head conv, side head); the inner conv fused or read, h
+/// written or not, with and without the side head, every input and output a channel view of a
+/// larger buffer, outputs poisoned (and nothing outside them written).
 #[test]
 fn gated_head_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("gated_head_matches_reference");
-    // (C, CX of the fused inner conv or None, CY, K, H, W, write h)
-    for (c, cx, cy, k, h, w, write_h) in
-        [(8u32, Some(24u32), 16u32, 5u32, 7u32, 9u32, false), (8, None, 32, 1, 6, 8, true), (4, Some(3), 2, 2, 1, 1, true), (8, None, 24, 3, 5, 70, false)]
-    {
+    // (C, CX of the fused inner conv or None, CY, K, H, W, write h, side head)
+    let cases = [
+        (8u32, Some(24u32), 16u32, 5u32, 7u32, 9u32, false, true),
+        (8, None, 32, 1, 6, 8, true, true),
+        (4, Some(3), 2, 2, 1, 1, true, false),
+        (8, None, 24, 3, 5, 70, false, false),
+    ];
+    for (c, cx, cy, k, h, w, write_h, with_side) in cases {
         let hw = (h * w) as usize;
         let lin_in = cx.unwrap_or(c);
         let x = rng.vec(lin_in as usize * hw, -1.0, 1.0);
@@ -238,25 +243,38 @@ fn gated_head_matches_reference() {
         let base = rng.vec(k as usize * hw, -1.0, 1.0);
         let (lw, lb) = (rng.vec((c * lin_in) as usize, -0.5, 0.5), rng.vec(c as usize, -0.5, 0.5));
         let (gw, gb) = (rng.vec((c * cy) as usize, -0.5, 0.5), rng.vec(c as usize, -0.5, 0.5));
+        let (sw, sb) = (rng.vec(cy as usize, -0.5, 0.5), rng.vec(1, -0.5, 0.5));
         let head = rng.vec((c + k) as usize, -1.0, 1.0);
         let head_bias = rng.uniform(-0.5, 0.5);
-        let lin = cx.map(|inputs| Conv1x1 { weight: &lw, bias: &lb, inputs });
-        let gate = Conv1x1 { weight: &gw, bias: &gb, inputs: cy };
         let (head_h, head_base) = head.split_at(c as usize);
-        let (want_gate, want_h, want_prox) = gated_head_ref(&x, &y, &base, lin.as_ref(), &gate, head_h, head_base, head_bias, hw);
+        let params = GatedHeadParams {
+            channels: c,
+            lin: cx.map(|inputs| Conv1x1 { weight: &lw, bias: &lb, inputs }),
+            gate: Conv1x1 { weight: &gw, bias: &gb, inputs: cy },
+            head_h,
+            head_base,
+            head_bias,
+            side: with_side.then(|| Conv1x1 { weight: &sw, bias: &sb, inputs: cy }),
+        };
+        let want = gated_head_ref(&x, &y, &base, &params, hw);
 
         // The unfused composition, from the existing references.
+        let (hh, ww) = (h as usize, w as usize);
         let lin_out = match cx {
-            Some(_) => conv2d_ref(&x, 1, lin_in as usize, h as usize, w as usize, &lw, Some(&lb), c as usize, 1, 1, Activation::None),
+            Some(_) => conv2d_ref(&x, 1, lin_in as usize, hh, ww, &lw, Some(&lb), c as usize, 1, 1, Activation::None),
             None => x.clone(),
         };
-        let gate_ref = conv2d_ref(&y, 1, cy as usize, h as usize, w as usize, &gw, Some(&gb), c as usize, 1, 1, Activation::Sigmoid);
+        let gate_ref = conv2d_ref(&y, 1, cy as usize, hh, ww, &gw, Some(&gb), c as usize, 1, 1, Activation::Sigmoid);
         let h_ref = eltwise_ref(Eltwise::Mul, &lin_out, Some(&gate_ref), 1);
         let res: Vec<f32> = h_ref.iter().chain(&base).copied().collect();
-        let prox_ref = conv2d_ref(&res, 1, (c + k) as usize, h as usize, w as usize, &head, Some(&[head_bias]), 1, 1, 1, Activation::None);
-        assert_close("gated head reference: gate vs the unfused ops", &want_gate, &gate_ref, 1e-6);
-        assert_close("gated head reference: h vs the unfused ops", &want_h, &h_ref, 1e-6);
-        assert_close("gated head reference: prox vs the unfused ops", &want_prox, &prox_ref, 1e-5);
+        let prox_ref = conv2d_ref(&res, 1, (c + k) as usize, hh, ww, &head, Some(&[head_bias]), 1, 1, 1, Activation::None);
+        assert_close("gated head reference: gate vs the unfused ops", &want.gate, &gate_ref, 1e-6);
+        assert_close("gated head reference: h vs the unfused ops", &want.h, &h_ref, 1e-6);
+        assert_close("gated head reference: prox vs the unfused ops", &want.prox, &prox_ref, 1e-5);
+        if with_side {
+            let side_ref = conv2d_ref(&y, 1, cy as usize, hh, ww, &sw, Some(&sb), 1, 1, 1, Activation::None);
+            assert_close("gated head reference: side head vs its conv", &want.side, &side_ref, 1e-6);
+        }
 
         // Inputs at channel 2 of buffers with 3 extra channels; outputs likewise, poisoned.
         let view_of = |data: &[f32], channels: u32| -> Tensor {
@@ -265,36 +283,53 @@ fn gated_head_matches_reference() {
             Tensor::upload(ctx, Shape::new(1, channels + 3, h, w), &big).unwrap().channels(2, channels)
         };
         let (x_t, y_t, base_t) = (view_of(&x, lin_in), view_of(&y, cy), view_of(&base, k));
-        let weights = GatedHeadWeights::upload(ctx, c, lin, gate, head_h, head_base, head_bias).unwrap();
-        let (gate_big, h_big, prox_big) = (poisoned(Shape::new(1, c + 3, h, w)), poisoned(Shape::new(1, c + 3, h, w)), poisoned(Shape::new(1, 4, h, w)));
-        let (gate_t, h_t, prox_t) = (gate_big.channels(2, c), h_big.channels(1, c), prox_big.channels(3, 1));
+        let weights = GatedHeadWeights::upload(ctx, &params).unwrap();
+        let (gate_big, h_big, prox_big, side_big) =
+            (poisoned(Shape::new(1, c + 3, h, w)), poisoned(Shape::new(1, c + 3, h, w)), poisoned(Shape::new(1, 4, h, w)), poisoned(Shape::new(1, 2, h, w)));
+        let (gate_t, h_t, prox_t, side_t) = (gate_big.channels(2, c), h_big.channels(1, c), prox_big.channels(3, 1), side_big.channels(1, 1));
+        let outputs = GatedHeadOutputs { gate: &gate_t, h: write_h.then_some(&h_t), prox: &prox_t, side: with_side.then_some(&side_t) };
         let mut rec = ctx.recorder("test");
-        record_gated_head(ctx, &mut rec, &x_t, &y_t, &base_t, &weights, &gate_t, write_h.then_some(&h_t), &prox_t).unwrap();
+        record_gated_head(ctx, &mut rec, &x_t, &y_t, &base_t, &weights, &outputs).unwrap();
         rec.submit();
-        let case = format!("C {c} CX {cx:?} CY {cy} K {k} {h}x{w} h written {write_h}");
+        let case = format!("C {c} CX {cx:?} CY {cy} K {k} {h}x{w} h written {write_h} side head {with_side}");
         let plane = |t: &Tensor, from: usize, channels: usize| t.download(ctx).unwrap()[from * hw..(from + channels) * hw].to_vec();
-        assert_close(&format!("gated head gate, {case}"), &plane(&gate_big, 2, c as usize), &want_gate, TOL);
-        assert_close(&format!("gated head prox, {case}"), &plane(&prox_big, 3, 1), &want_prox, TOL);
+        assert_close(&format!("gated head gate, {case}"), &plane(&gate_big, 2, c as usize), &want.gate, TOL);
+        assert_close(&format!("gated head prox, {case}"), &plane(&prox_big, 3, 1), &want.prox, TOL);
         if write_h {
-            assert_close(&format!("gated head h, {case}"), &plane(&h_big, 1, c as usize), &want_h, TOL);
-        }
-        // Nothing outside the output views is written.
-        assert!(plane(&prox_big, 0, 3).iter().all(|v| v.is_nan()), "{case}: prox written outside its view");
-        assert!(plane(&gate_big, 0, 2).iter().chain(&plane(&gate_big, 2 + c as usize, 1)).all(|v| v.is_nan()), "{case}: gate written outside its view");
-        if !write_h {
+            assert_close(&format!("gated head h, {case}"), &plane(&h_big, 1, c as usize), &want.h, TOL);
+        } else {
             assert!(h_big.download(ctx).unwrap().iter().all(|v| v.is_nan()), "{case}: h written though not asked for");
         }
+        if with_side {
+            assert_close(&format!("gated head side head, {case}"), &plane(&side_big, 1, 1), &want.side, TOL);
+            assert!(plane(&side_big, 0, 1).iter().all(|v| v.is_nan()), "{case}: side head written outside its view");
+        }
+        assert!(plane(&prox_big, 0, 3).iter().all(|v| v.is_nan()), "{case}: prox written outside its view");
+        assert!(plane(&gate_big, 0, 2).iter().chain(&plane(&gate_big, 2 + c as usize, 1)).all(|v| v.is_nan()), "{case}: gate written outside its view");
     }
+    // Bad shapes and weights are errors that name them.
     let bad = Tensor::upload(ctx, Shape::new(1, 8, 2, 2), &[0.0; 32]).unwrap();
-    let (lw, gw, b8, h8) = ([0.0f32; 64], [0.0f32; 64], [0.0f32; 8], [0.0f32; 8]);
-    let weights = GatedHeadWeights::upload(ctx, 8, Some(Conv1x1 { weight: &lw, bias: &b8, inputs: 8 }), Conv1x1 { weight: &gw, bias: &b8, inputs: 8 }, &h8, &[1.0], 0.0).unwrap();
+    let (w64, b8, h8) = ([0.0f32; 64], [0.0f32; 8], [0.0f32; 8]);
+    let conv8 = || Conv1x1 { weight: &w64, bias: &b8, inputs: 8 };
+    let params = GatedHeadParams { channels: 8, lin: Some(conv8()), gate: conv8(), head_h: &h8, head_base: &[1.0], head_bias: 0.0, side: None };
+    let weights = GatedHeadWeights::upload(ctx, &params).unwrap();
+    let prox = poisoned(Shape::new(1, 1, 2, 3));
     let mut rec = ctx.recorder("test");
-    let e = record_gated_head(ctx, &mut rec, &bad, &bad, &bad.channels(0, 1), &weights, &bad, None, &poisoned(Shape::new(1, 1, 2, 3))).unwrap_err().to_string();
+    let outputs = GatedHeadOutputs { gate: &bad, h: None, prox: &prox, side: None };
+    let e = record_gated_head(ctx, &mut rec, &bad, &bad, &bad.channels(0, 1), &weights, &outputs).unwrap_err().to_string();
     assert!(e.contains("gated head input") && e.contains("expected [1, 8, 2, 3]"), "{e}");
-    let e = GatedHeadWeights::upload(ctx, 6, None, Conv1x1 { weight: &gw[..48], bias: &b8[..6], inputs: 8 }, &h8[..6], &[1.0], 0.0).err().expect("6 channels").to_string();
+    let prox = poisoned(Shape::new(1, 1, 2, 2));
+    let outputs = GatedHeadOutputs { gate: &bad, h: None, prox: &prox, side: Some(&prox) };
+    let e = record_gated_head(ctx, &mut rec, &bad, &bad, &bad.channels(0, 1), &weights, &outputs).unwrap_err().to_string();
+    assert!(e.contains("side output"), "{e}");
+    let e = GatedHeadWeights::upload(ctx, &GatedHeadParams { channels: 6, lin: None, ..params }).err().expect("6 channels").to_string();
     assert!(e.contains("multiple of 4"), "{e}");
-    let e = GatedHeadWeights::upload(ctx, 8, None, Conv1x1 { weight: &gw, bias: &b8, inputs: 8 }, &h8, &[], 0.0).err().expect("no base").to_string();
+    let params = GatedHeadParams { channels: 8, lin: None, gate: conv8(), head_h: &h8, head_base: &[], head_bias: 0.0, side: None };
+    let e = GatedHeadWeights::upload(ctx, &params).err().expect("no base").to_string();
     assert!(e.contains("base"), "{e}");
+    let side = Conv1x1 { weight: &w64[..4], bias: &b8[..1], inputs: 4 };
+    let e = GatedHeadWeights::upload(ctx, &GatedHeadParams { head_base: &[1.0], side: Some(side), ..params }).err().expect("side inputs").to_string();
+    assert!(e.contains("side head") && e.contains("the gate reads 8"), "{e}");
 }
 
 /// Random values for a buffer of `channels` planes of `hw` pixels (the parts views leave out).

@@ -11,7 +11,7 @@ use crate::{Error, Result};
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
     record_code_basis, record_conv2d, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head, record_gated_head_jvp,
-    record_linear, record_upsample2x, Activation, Conv1x1, ConvWeights, Eltwise, GatedHeadWeights, LinearWeights, Upsample,
+    record_linear, record_upsample2x, Activation, Conv1x1, ConvWeights, Eltwise, GatedHeadOutputs, GatedHeadParams, GatedHeadWeights, LinearWeights, Upsample,
 };
 use super::weights::Weights;
 
@@ -89,6 +89,8 @@ struct FusedHead {
     mul: usize,
     /// Whether a node besides the head reads the product (the kernel writes it then).
     write_h: bool,
+    /// A log b head over the gate's input, computed beside.
+    side: Option<usize>,
     weights: GatedHeadWeights,
 }
 
@@ -238,17 +240,18 @@ impl Network {
                 Ok((w, b, ci))
             };
             let c = arch.nodes[found.gate].shape.c;
-            let (gw, gb, gi) = conv(found.gate)?;
+            let gate = conv(found.gate)?;
             let lin = if found.lin_fused { Some(conv(found.lin)?) } else { None };
+            let side = found.side.map(conv).transpose()?;
             let (head_w, head_b, _) = conv(p)?;
             // The head's weights in its concat's order: [h, base] or [base, h].
             let split = if found.h_first { c as usize } else { head_w.len() - c as usize };
             let (first, second) = head_w.split_at(split);
             let (head_h, head_base) = if found.h_first { (first, second) } else { (second, first) };
-            let lin_conv = lin.as_ref().map(|(w, b, i)| Conv1x1 { weight: w, bias: b, inputs: *i });
-            let head_weights = GatedHeadWeights::upload(ctx, c, lin_conv, Conv1x1 { weight: &gw, bias: &gb, inputs: gi }, head_h, head_base, head_b[0])?;
+            let params =
+                GatedHeadParams { channels: c, lin: lin.as_ref().map(as_conv), gate: as_conv(&gate), head_h, head_base, head_bias: head_b[0], side: side.as_ref().map(as_conv) };
             let x = if found.lin_fused { arch.nodes[found.lin].inputs[0] } else { Source::Node(found.lin) };
-            for i in [found.gate, found.mul, found.concat] {
+            for i in [found.gate, found.mul, found.concat].into_iter().chain(found.side) {
                 in_fused_head[i] = true;
             }
             in_fused_head[found.lin] = found.lin_fused;
@@ -259,7 +262,8 @@ impl Network {
                 gate: found.gate,
                 mul: found.mul,
                 write_h: consumers[found.mul] > 1,
-                weights: head_weights,
+                side: found.side,
+                weights: GatedHeadWeights::upload(ctx, &params)?,
             });
         }
 
@@ -298,9 +302,10 @@ impl Network {
     }
 
     /// Names of the output heads whose level runs as one gated-head kernel in the forward
-    /// ([`record_gated_head`]).
-    pub fn fused_forward_heads(&self) -> Vec<&str> {
-        self.fused_heads.iter().zip(&self.arch.nodes).filter(|(h, _)| h.is_some()).map(|(_, n)| n.name.as_str()).collect()
+    /// ([`record_gated_head`]), each with the log b head computed beside it, if any.
+    pub fn fused_forward_heads(&self) -> Vec<(&str, Option<&str>)> {
+        let name = |i: usize| self.arch.nodes[i].name.as_str();
+        self.fused_heads.iter().enumerate().filter_map(|(i, h)| h.as_ref().map(|h| (name(i), h.side.map(name)))).collect()
     }
 
     /// Names of the 3x3 convs that read a nearest upsampling's source directly
@@ -353,8 +358,13 @@ impl Network {
                 None => Tensor::empty(ctx, node.shape),
             };
             if let Some(head) = &self.fused_heads[i] {
-                let h = head.write_h.then(|| values[head.mul].clone());
-                record_gated_head(ctx, rec, &src(head.x), &src(head.y), &src(head.base), &head.weights, &values[head.gate], h.as_ref(), &out)?;
+                let outputs = GatedHeadOutputs {
+                    gate: &values[head.gate],
+                    h: head.write_h.then(|| &values[head.mul]),
+                    prox: &out,
+                    side: head.side.map(|j| &values[j]),
+                };
+                record_gated_head(ctx, rec, &src(head.x), &src(head.y), &src(head.base), &head.weights, &outputs)?;
                 values.push(out);
                 continue;
             }
@@ -594,6 +604,11 @@ fn tangent_conv_weights(arch: &Architecture, node: &super::graph::Node, w: &[f32
 /// The nearest x2 upsampling that conv `i` can read through, if `i` is a code-independent 3x3
 /// stride-1 conv whose input is a concat, read by nothing else, that starts with that upsampling,
 /// itself read by nothing else and written into the concat's buffer.
+/// A conv's weights, bias and input channels as [`Conv1x1`] borrows them.
+fn as_conv((weight, bias, inputs): &(Vec<f32>, Vec<f32>, u32)) -> Conv1x1<'_> {
+    Conv1x1 { weight, bias, inputs: *inputs }
+}
+
 fn find_upsampled_conv(arch: &Architecture, consumers: &[usize], placement: &[Option<(usize, u32)>], i: usize) -> Option<usize> {
     let node = &arch.nodes[i];
     if !matches!(node.op, Op::Conv2d { kernel: 3, stride: 1, .. }) || node.code_dependent {
@@ -614,7 +629,9 @@ fn find_upsampled_conv(arch: &Architecture, consumers: &[usize], placement: &[Op
 /// gate)` and one code-independent `base`; `gate` a 1x1 stride-1 sigmoid conv, `lin` a stride-1
 /// conv without activation (fused too when 1x1), both with C channels, C a multiple of 4. The
 /// gate, `lin` and the concat feed only the next node, none of them is an output, and every other
-/// reader of `h` comes after `p` (the kernel writes `h` at `p`'s turn).
+/// reader of `h` comes after `p` (the kernel writes `h` at `p`'s turn). A log b output that is a 1x1
+/// conv to one channel (no activation) of the gate's input, read by no node before `p`, is
+/// computed beside (`side`).
 struct FoundHead {
     lin: usize,
     lin_fused: bool,
@@ -624,6 +641,7 @@ struct FoundHead {
     base: Source,
     /// Whether the concat holds `h` before `base`.
     h_first: bool,
+    side: Option<usize>,
 }
 
 fn find_fused_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option<FoundHead> {
@@ -654,7 +672,10 @@ fn find_fused_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option
     let (lin_kernel, lin_act, c) = conv(lin)?;
     let single_use = |i: usize| consumers[i] == 1 && !is_output(i);
     let fits = lin_act == Activation::None && arch.nodes[gate].shape.c == c && c % 4 == 0 && single_use(gate) && single_use(lin) && gate != lin;
-    (fits && later_readers_only).then_some(FoundHead { lin, lin_fused: lin_kernel == 1, gate, mul, concat, base, h_first })
+    let y = arch.nodes[gate].inputs[0];
+    let read_after_p = |l: usize| arch.nodes.iter().enumerate().all(|(j, n)| j > p || !n.inputs.contains(&Source::Node(l)));
+    let side = arch.log_b.iter().copied().find(|&l| conv(l) == Some((1, Activation::None, 1)) && arch.nodes[l].inputs[0] == y && read_after_p(l));
+    (fits && later_readers_only).then_some(FoundHead { lin, lin_fused: lin_kernel == 1, gate, mul, concat, base, h_first, side })
 }
 
 /// The chain of a gated head ending at prox node `p`, if its JVP can run fused: `p` a 1x1 conv

@@ -51,21 +51,6 @@ pub fn gated_head_jvp_ref(u: &[f32], gate: &[f32], weight: &[f32], n: usize, c: 
 
 const GATED_HEAD_FORWARD_SRC: &str = include_str!("../../../wgsl/net/gated_head.wgsl");
 
-/// The parameters of a fused gated head ([`record_gated_head`]) on the device, laid out as
-/// `wgsl/net/gated_head.wgsl` reads them.
-pub struct GatedHeadWeights {
-    /// Gated channels C (a multiple of 4).
-    pub channels: u32,
-    /// Input channels of the inner 1x1 conv when it is fused (`None`: the kernel reads its output).
-    pub lin_inputs: Option<u32>,
-    /// Input channels of the gate's 1x1 conv.
-    pub gate_inputs: u32,
-    /// Channels of the head's other input (`base`).
-    pub base_channels: u32,
-    /// All of them in the kernel's order (`wgsl/net/gated_head.wgsl`), as a uniform array of vec4s.
-    vectors: Tensor,
-}
-
 /// One 1x1 conv's weights `[out, in]` and bias `[out]`.
 pub struct Conv1x1<'a> {
     pub weight: &'a [f32],
@@ -73,85 +58,123 @@ pub struct Conv1x1<'a> {
     pub inputs: u32,
 }
 
+/// What a gated head computes ([`record_gated_head`]).
+pub struct GatedHeadParams<'a> {
+    /// Gated channels C (a multiple of 4).
+    pub channels: u32,
+    /// The inner 1x1 conv when it is fused (`None`: the kernel reads its output).
+    pub lin: Option<Conv1x1<'a>>,
+    /// The gate's 1x1 conv (sigmoid).
+    pub gate: Conv1x1<'a>,
+    /// The head's weights on h's C channels and on base's channels, and its bias.
+    pub head_h: &'a [f32],
+    pub head_base: &'a [f32],
+    pub head_bias: f32,
+    /// A one-channel 1x1 conv over the gate's input, computed beside (v2's log b head).
+    pub side: Option<Conv1x1<'a>>,
+}
+
+/// The parameters of a gated head on the device, laid out as `wgsl/net/gated_head.wgsl` reads them.
+pub struct GatedHeadWeights {
+    pub channels: u32,
+    /// Input channels of the inner 1x1 conv when it is fused.
+    pub lin_inputs: Option<u32>,
+    /// Input channels of the gate's 1x1 conv.
+    pub gate_inputs: u32,
+    /// Channels of the head's other input (`base`).
+    pub base_channels: u32,
+    /// Whether the side head is computed.
+    pub side: bool,
+    /// All of them in the kernel's order, as a uniform array of vec4s.
+    vectors: Tensor,
+}
+
 impl GatedHeadWeights {
-    /// `lin`: the inner 1x1 conv when it is fused; `gate`: the gate's conv (sigmoid); `head_h` and
-    /// `head_base`: the head's weights on h's C channels and on base's channels, `head_bias` its bias.
-    pub fn upload(ctx: &GpuContext, channels: u32, lin: Option<Conv1x1>, gate: Conv1x1, head_h: &[f32], head_base: &[f32], head_bias: f32) -> Result<Self> {
-        let c = channels as usize;
+    pub fn upload(ctx: &GpuContext, params: &GatedHeadParams) -> Result<Self> {
+        let c = params.channels as usize;
         if c == 0 || c % 4 != 0 {
             return Err(Error::weights("gated head", format!("{c} gated channels, expected a multiple of 4")));
         }
-        let check = |what: &str, conv: &Conv1x1| -> Result<()> {
-            if conv.weight.len() != c * conv.inputs as usize || conv.bias.len() != c {
-                return Err(Error::weights(what, format!("{} weights and {} biases for {c}x{} channels", conv.weight.len(), conv.bias.len(), conv.inputs)));
+        let check = |what: &str, conv: &Conv1x1, outputs: usize| -> Result<()> {
+            if conv.weight.len() != outputs * conv.inputs as usize || conv.bias.len() != outputs {
+                return Err(Error::weights(what, format!("{} weights and {} biases for {outputs}x{} channels", conv.weight.len(), conv.bias.len(), conv.inputs)));
             }
             Ok(())
         };
-        if let Some(l) = &lin {
-            check("gated head inner conv", l)?;
+        if let Some(l) = &params.lin {
+            check("gated head inner conv", l, c)?;
         }
-        check("gated head gate", &gate)?;
-        if head_h.len() != c {
-            return Err(Error::weights("gated head", format!("{} head weights on the gated channels, expected {c}", head_h.len())));
+        check("gated head gate", &params.gate, c)?;
+        if let Some(side) = &params.side {
+            check("gated head side head", side, 1)?;
+            if side.inputs != params.gate.inputs {
+                return Err(Error::weights("gated head side head", format!("{} inputs, the gate reads {}", side.inputs, params.gate.inputs)));
+            }
         }
-        if head_base.is_empty() {
+        if params.head_h.len() != c {
+            return Err(Error::weights("gated head", format!("{} head weights on the gated channels, expected {c}", params.head_h.len())));
+        }
+        if params.head_base.is_empty() {
             return Err(Error::weights("gated head", "the head has no base channels (it must be a 1x1 conv over [h, base])"));
         }
         let mut vectors = Vec::new();
-        for conv in lin.iter().chain([&gate]) {
+        for conv in params.lin.iter().chain([&params.gate]).chain(&params.side) {
             vectors.extend_from_slice(conv.weight);
             vectors.extend_from_slice(conv.bias);
         }
-        vectors.extend_from_slice(head_h);
-        vectors.extend_from_slice(head_base);
-        vectors.push(head_bias);
+        vectors.extend_from_slice(params.head_h);
+        vectors.extend_from_slice(params.head_base);
+        vectors.push(params.head_bias);
         vectors.resize(vectors.len().div_ceil(4) * 4, 0.0);
         let bytes = 4 * vectors.len() as u64;
         if bytes > ctx.limits.max_uniform_buffer_binding_size {
             return Err(Error::weights("gated head", format!("{bytes} bytes of weights exceed one uniform binding")));
         }
         Ok(GatedHeadWeights {
-            channels,
-            lin_inputs: lin.map(|l| l.inputs),
-            gate_inputs: gate.inputs,
-            base_channels: head_base.len() as u32,
+            channels: params.channels,
+            lin_inputs: params.lin.as_ref().map(|l| l.inputs),
+            gate_inputs: params.gate.inputs,
+            base_channels: params.head_base.len() as u32,
+            side: params.side.is_some(),
             vectors: Tensor::upload(ctx, Shape::new(1, 1, 1, vectors.len() as u32), &vectors)?,
         })
     }
 }
 
+/// The tensors a gated head writes: the gate, h (when another node reads it), the proximity, and
+/// the side head's output (when the weights have one). Each `[1, channels, H, W]`, may be a view.
+pub struct GatedHeadOutputs<'a> {
+    pub gate: &'a Tensor,
+    pub h: Option<&'a Tensor>,
+    pub prox: &'a Tensor,
+    pub side: Option<&'a Tensor>,
+}
+
 /// Records a gated head (`wgsl/net/gated_head.wgsl`): `gate = sigmoid(W_gate y + b_gate)`,
 /// `h = lin * gate` with `lin = W_lin x + b_lin` when the weights hold the inner conv (else `x`
-/// is lin), and `prox = w_h . h + w_base . base + b`. Writes `gate_out`, `h_out` when given, and
-/// `prox_out`. Every tensor has batch 1 and the same H, W, and may be a channel view.
-#[allow(clippy::too_many_arguments)]
-pub fn record_gated_head(
-    ctx: &GpuContext,
-    rec: &mut Recorder,
-    x: &Tensor,
-    y: &Tensor,
-    base: &Tensor,
-    weights: &GatedHeadWeights,
-    gate_out: &Tensor,
-    h_out: Option<&Tensor>,
-    prox_out: &Tensor,
-) -> Result<()> {
+/// is lin), `prox = w_h . h + w_base . base + b`, and the side head `W_side y + b_side`. Every
+/// tensor has batch 1 and the same H, W, and may be a channel view.
+pub fn record_gated_head(ctx: &GpuContext, rec: &mut Recorder, x: &Tensor, y: &Tensor, base: &Tensor, weights: &GatedHeadWeights, out: &GatedHeadOutputs) -> Result<()> {
     let c = weights.channels;
-    let (h, w) = (prox_out.shape.h, prox_out.shape.w);
-    let cx = weights.lin_inputs.unwrap_or(c);
+    let (h, w) = (out.prox.shape.h, out.prox.shape.w);
     let expect = |what: &str, t: &Tensor, channels: u32| -> Result<()> {
         if t.shape != Shape::new(1, channels, h, w) {
             return Err(Error::invalid(what, format!("shape {}, expected [1, {channels}, {h}, {w}]", t.shape)));
         }
         Ok(())
     };
-    expect("gated head input", x, cx)?;
+    expect("gated head input", x, weights.lin_inputs.unwrap_or(c))?;
     expect("gated head gate input", y, weights.gate_inputs)?;
     expect("gated head base", base, weights.base_channels)?;
-    expect("gated head gate output", gate_out, c)?;
-    expect("gated head output", prox_out, 1)?;
-    if let Some(t) = h_out {
+    expect("gated head gate output", out.gate, c)?;
+    expect("gated head output", out.prox, 1)?;
+    if let Some(t) = out.h {
         expect("gated head h output", t, c)?;
+    }
+    match (out.side, weights.side) {
+        (Some(t), true) => expect("gated head side output", t, 1)?,
+        (None, false) => {}
+        _ => return Err(Error::invalid("gated head side output", "given exactly when the weights have a side head")),
     }
     // LANES keys the kernel by its vector type (HWV alone can coincide).
     let (lanes, hwv, alias) = super::plane_vectors(h * w);
@@ -159,22 +182,26 @@ pub fn record_gated_head(
         ("HWV", hwv),
         ("LANES", lanes),
         ("C", c),
-        ("CX", cx),
+        ("CX", weights.lin_inputs.unwrap_or(c)),
         ("CY", weights.gate_inputs),
         ("K", weights.base_channels),
         ("NV", weights.vectors.shape.numel() as u32 / 4),
         ("LIN_1X1", weights.lin_inputs.is_some() as u32),
-        ("WRITE_H", h_out.is_some() as u32),
+        ("WRITE_H", out.h.is_some() as u32),
+        ("SIDE", weights.side as u32),
         ("X_COFF", x.channel_offset),
         ("Y_COFF", y.channel_offset),
         ("BASE_COFF", base.channel_offset),
-        ("GATE_COFF", gate_out.channel_offset),
-        ("H_COFF", h_out.map_or(0, |t| t.channel_offset)),
-        ("PROX_COFF", prox_out.channel_offset),
+        ("GATE_COFF", out.gate.channel_offset),
+        ("H_COFF", out.h.map_or(0, |t| t.channel_offset)),
+        ("PROX_COFF", out.prox.channel_offset),
+        ("SIDE_COFF", out.side.map_or(0, |t| t.channel_offset)),
     ];
-    let kernel = ctx.specialised_kernel("gated_head", "main", Constants { values: &values, typed: &[] }, || format!("{alias}{}", gated_head_src(weights, h_out.is_some())))?;
-    // Without h, the gate's buffer stands in for it (the kernel does not write it then).
-    rec.dispatch(&kernel, &[x, y, base, &weights.vectors, gate_out, h_out.unwrap_or(gate_out), prox_out], [hwv.div_ceil(64), 1, 1])
+    let source = || format!("{alias}{}", gated_head_src(weights, out.h.is_some()));
+    let kernel = ctx.specialised_kernel("gated_head", "main", Constants { values: &values, typed: &[] }, source)?;
+    // Outputs not written are bound to the gate's or the proximity's buffer.
+    let buffers = [x, y, base, &weights.vectors, out.gate, out.h.unwrap_or(out.gate), out.prox, out.side.unwrap_or(out.prox)];
+    rec.dispatch(&kernel, &buffers, [hwv.div_ceil(64), 1, 1])
 }
 
 /// The kernel's source with its channel loops unrolled for these weights.
@@ -206,17 +233,29 @@ fn gated_head_src(weights: &GatedHeadWeights, write_h: bool) -> String {
         }
     }
     let cy = weights.gate_inputs as usize;
+    let side = at + c * cy + c;
     let mut gate = String::new();
     for o in 0..c {
         gate += &format!("    var g{o} = V({});\n", w(at + c * cy + o));
+    }
+    if weights.side {
+        gate += &format!("    var side = V({});\n", w(side + cy));
     }
     for i in 0..cy {
         gate += &format!("    let y{i} = {};\n", load("y", "Y_COFF", i));
         for o in 0..c {
             gate += &format!("    g{o} += y{i} * {};\n", w(at + o * cy + i));
         }
+        if weights.side {
+            gate += &format!("    side += y{i} * {};\n", w(side + i));
+        }
     }
-    at += c * cy + c;
+    if weights.side {
+        gate += "    side_out[SIDE_COFF * HWV + p] = side;\n";
+        at = side + cy + 1;
+    } else {
+        at = side;
+    }
     let k = weights.base_channels as usize;
     let mut store = format!("    var prox = V({});\n", w(at + c + k));
     for o in 0..c {
@@ -233,41 +272,42 @@ fn gated_head_src(weights: &GatedHeadWeights, write_h: bool) -> String {
     GATED_HEAD_FORWARD_SRC.replace("///LIN\n", &lin).replace("///GATE\n", &gate).replace("///STORE\n", &store).replace("///BASE\n", &base)
 }
 
-/// Plain-Rust reference of [`record_gated_head`] on planes of `hw` pixels (accumulated in f64):
-/// `(gate, h, prox)`. `x` has `lin`'s input channels when `lin` is given, else C channels (lin).
-#[allow(clippy::too_many_arguments)]
-pub fn gated_head_ref(
-    x: &[f32],
-    y: &[f32],
-    base: &[f32],
-    lin: Option<&Conv1x1>,
-    gate: &Conv1x1,
-    head_h: &[f32],
-    head_base: &[f32],
-    head_bias: f32,
-    hw: usize,
-) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let c = head_h.len();
+/// What [`gated_head_ref`] computes: each `[channels, hw]`.
+pub struct GatedHeadRef {
+    pub gate: Vec<f32>,
+    pub h: Vec<f32>,
+    pub prox: Vec<f32>,
+    /// Empty without a side head.
+    pub side: Vec<f32>,
+}
+
+/// Plain-Rust reference of [`record_gated_head`] on planes of `hw` pixels (accumulated in f64).
+/// `x` has the inner conv's input channels when `params.lin` is given, else C channels (lin).
+pub fn gated_head_ref(x: &[f32], y: &[f32], base: &[f32], params: &GatedHeadParams, hw: usize) -> GatedHeadRef {
+    let c = params.channels as usize;
     let conv = |conv: &Conv1x1, input: &[f32], o: usize, p: usize| -> f64 {
         conv.bias[o] as f64 + (0..conv.inputs as usize).map(|i| conv.weight[o * conv.inputs as usize + i] as f64 * input[i * hw + p] as f64).sum::<f64>()
     };
-    let (mut g, mut h, mut prox) = (vec![0.0f32; c * hw], vec![0.0f32; c * hw], vec![0.0f32; hw]);
+    let mut out = GatedHeadRef { gate: vec![0.0; c * hw], h: vec![0.0; c * hw], prox: vec![0.0; hw], side: Vec::new() };
     for p in 0..hw {
-        let mut acc = head_bias as f64;
+        let mut acc = params.head_bias as f64;
         for o in 0..c {
-            let l = match lin {
+            let l = match &params.lin {
                 Some(l) => conv(l, x, o, p),
                 None => x[o * hw + p] as f64,
             };
-            let gv = super::Activation::Sigmoid.apply_f64(conv(gate, y, o, p));
-            g[o * hw + p] = gv as f32;
-            h[o * hw + p] = (l * gv) as f32;
-            acc += head_h[o] as f64 * l * gv;
+            let g = super::Activation::Sigmoid.apply_f64(conv(&params.gate, y, o, p));
+            out.gate[o * hw + p] = g as f32;
+            out.h[o * hw + p] = (l * g) as f32;
+            acc += params.head_h[o] as f64 * l * g;
         }
-        for (k, &wb) in head_base.iter().enumerate() {
+        for (k, &wb) in params.head_base.iter().enumerate() {
             acc += wb as f64 * base[k * hw + p] as f64;
         }
-        prox[p] = acc as f32;
+        out.prox[p] = acc as f32;
+        if let Some(side) = &params.side {
+            out.side.push(conv(side, y, 0, p) as f32);
+        }
     }
-    (g, h, prox)
+    out
 }

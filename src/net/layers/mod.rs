@@ -10,7 +10,9 @@ use crate::{Error, Result};
 
 pub use conv2d::{conv2d_ref, record_conv2d, record_conv2d_upsampled, record_conv2d_upsampled_tiled, ConvWeights};
 pub use flip::{flip_ref, record_flip_average, record_flip_x};
-pub use gated_head::{gated_head_jvp_ref, gated_head_ref, record_gated_head, record_gated_head_jvp, Conv1x1, GatedHeadWeights};
+pub use gated_head::{
+    gated_head_jvp_ref, gated_head_ref, record_gated_head, record_gated_head_jvp, Conv1x1, GatedHeadOutputs, GatedHeadParams, GatedHeadRef, GatedHeadWeights,
+};
 
 const UPSAMPLE_SRC: &str = include_str!("../../../wgsl/net/upsample2x.wgsl");
 const UPSAMPLE_BLOCK_SRC: &str = include_str!("../../../wgsl/net/upsample2x_bilinear_block.wgsl");
