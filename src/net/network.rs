@@ -601,14 +601,14 @@ fn tangent_conv_weights(arch: &Architecture, node: &super::graph::Node, w: &[f32
     (wt, chans.len() as u32)
 }
 
-/// The nearest x2 upsampling that conv `i` can read through, if `i` is a code-independent 3x3
-/// stride-1 conv whose input is a concat, read by nothing else, that starts with that upsampling,
-/// itself read by nothing else and written into the concat's buffer.
 /// A conv's weights, bias and input channels as [`Conv1x1`] borrows them.
 fn as_conv((weight, bias, inputs): &(Vec<f32>, Vec<f32>, u32)) -> Conv1x1<'_> {
     Conv1x1 { weight, bias, inputs: *inputs }
 }
 
+/// The nearest x2 upsampling that conv `i` can read through, if `i` is a code-independent 3x3
+/// stride-1 conv whose input is a concat, read by nothing else, that starts with that upsampling,
+/// itself read by nothing else and written into the concat's buffer.
 fn find_upsampled_conv(arch: &Architecture, consumers: &[usize], placement: &[Option<(usize, u32)>], i: usize) -> Option<usize> {
     let node = &arch.nodes[i];
     if !matches!(node.op, Op::Conv2d { kernel: 3, stride: 1, .. }) || node.code_dependent {

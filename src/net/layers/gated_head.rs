@@ -1,6 +1,11 @@
-//! The Jacobian's most expensive pattern, fused (`wgsl/net/gated_head_jvp.wgsl`): a 1-channel 1x1
-//! head over a gated 1x1 conv of a bilinear x2 upsampling of code tangents (v2's level 0:
-//! `prox0 = head(lin0(up(h1)) * gate0)`). Its JVP is
+//! v2's gated heads, each as one kernel.
+//!
+//! The forward's ([`record_gated_head`], `wgsl/net/gated_head.wgsl`): a level's gate conv, product,
+//! concat and 1x1 head (and a 1x1 inner conv, and the log b head beside) in one pass over its pixels.
+//!
+//! The Jacobian's most expensive pattern ([`record_gated_head_jvp`], `wgsl/net/gated_head_jvp.wgsl`):
+//! a 1-channel 1x1 head over a gated 1x1 conv of a bilinear x2 upsampling of code tangents (v2's
+//! level 0: `prox0 = head(lin0(up(h1)) * gate0)`). Its JVP is
 //! `J[n] = sum_c w_c gate_c up(u)[n, c]` with `u = lin(tangent)` at the low resolution, since a
 //! 1x1 conv commutes with the upsampling.
 
