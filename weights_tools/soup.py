@@ -5,13 +5,16 @@
 Every input must hold the same tensors with the same shapes and the same metadata (architecture,
 input fill, scales): averaging is only meaningful for networks fine-tuned from one start point, and a
 file whose metadata differs would be run with the wrong input. Weights default to equal shares and are
-normalised to sum to 1. The output is float32 with the first input's metadata.
+normalised to sum to 1. The output is float32 with the first input's metadata, written by
+export.py's deterministic writer, metadata keys sorted (the same inputs give the same bytes).
 """
 import sys
 
 import numpy as np
+import torch
 from safetensors import safe_open
-from safetensors.numpy import save_file
+
+from export import save_safetensors
 
 
 def parse(arg: str):
@@ -48,7 +51,8 @@ def main(argv):
                 if k in total and total[k].shape != t.shape:
                     raise SystemExit(f"soup: {path}'s {k} has shape {t.shape}, not {total[k].shape}")
                 total[k] = total.get(k, 0.0) + share * t
-    save_file({k: v.astype(np.float32) for k, v in total.items()}, out, metadata=metadata)
+    # safetensors reads metadata back in no fixed order: sorted, the bytes do not depend on it.
+    save_safetensors(out, {k: torch.from_numpy(v.astype(np.float32)) for k, v in total.items()}, dict(sorted(metadata.items())))
     print(f"soup: {out} = " + " + ".join(f"{s:.3f} x {p}" for (p, _), s in zip(inputs, shares)))
 
 
