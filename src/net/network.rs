@@ -158,6 +158,16 @@ impl Network {
         // packed for that and the upsampling is not run.
         let mut upsampled_convs = vec![None; arch.nodes.len()];
         let mut skipped = vec![false; arch.nodes.len()];
+        // Each level's gated head runs as one kernel in the forward, which holds the weights of its
+        // convs (the head, the gate, a fused inner conv, the log b head beside): they need no
+        // weights of their own for the forward.
+        let found_heads: Vec<(usize, FoundHead)> = arch.prox.iter().filter_map(|&p| Some((p, find_fused_head(&arch, &consumers, p)?))).collect();
+        let mut in_fused_head = vec![false; arch.nodes.len()];
+        for (_, found) in &found_heads {
+            for i in [found.gate, found.mul, found.concat].into_iter().chain(found.side).chain(found.lin_fused.then_some(found.lin)) {
+                in_fused_head[i] = true;
+            }
+        }
         let mut params = Vec::with_capacity(arch.nodes.len());
         let mut tangent_params = Vec::with_capacity(arch.nodes.len());
         for (i, node) in arch.nodes.iter().enumerate() {
@@ -171,14 +181,14 @@ impl Network {
                         None => None,
                     };
                     let p = match find_upsampled_conv(&arch, &consumers, &placement, i) {
+                        _ if in_fused_head[i] || found_heads.iter().any(|(p, _)| *p == i) => Params::None,
                         Some(u) => {
                             upsampled_convs[i] = Some(u);
                             skipped[u] = true;
-                            ConvWeights::upload_upsampled(ctx, &w.data, b, co, ci, arch.nodes[u].shape.c)?
+                            Params::Conv(ConvWeights::upload_upsampled(ctx, &w.data, b, co, ci, arch.nodes[u].shape.c)?)
                         }
-                        None => ConvWeights::upload(ctx, &w.data, b, co, ci, k)?,
+                        None => Params::Conv(ConvWeights::upload(ctx, &w.data, b, co, ci, k)?),
                     };
-                    let p = Params::Conv(p);
                     let t = if node.code_dependent {
                         let (wt, chans) = tangent_conv_weights(&arch, node, &w.data);
                         Params::Conv(ConvWeights::upload(ctx, &wt, None, co, chans, k)?)
@@ -226,9 +236,7 @@ impl Network {
         }
 
         let mut fused_heads: Vec<Option<FusedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
-        let mut in_fused_head = vec![false; arch.nodes.len()];
-        for &p in &arch.prox {
-            let Some(found) = find_fused_head(&arch, &consumers, p) else { continue };
+        for (p, found) in found_heads {
             let conv = |i: usize| -> Result<(Vec<f32>, Vec<f32>, u32)> {
                 let Op::Conv2d { out_channels, kernel, weight, bias, .. } = &arch.nodes[i].op else { unreachable!("find_fused_head checks the convs") };
                 let ci = arch.shape_of(arch.nodes[i].inputs[0]).c;
@@ -251,10 +259,6 @@ impl Network {
             let params =
                 GatedHeadParams { channels: c, lin: lin.as_ref().map(as_conv), gate: as_conv(&gate), head_h, head_base, head_bias: head_b[0], side: side.as_ref().map(as_conv) };
             let x = if found.lin_fused { arch.nodes[found.lin].inputs[0] } else { Source::Node(found.lin) };
-            for i in [found.gate, found.mul, found.concat].into_iter().chain(found.side) {
-                in_fused_head[i] = true;
-            }
-            in_fused_head[found.lin] = found.lin_fused;
             fused_heads[p] = Some(FusedHead {
                 x,
                 y: arch.nodes[found.gate].inputs[0],
