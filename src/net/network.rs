@@ -173,24 +173,20 @@ impl Network {
         for (i, node) in arch.nodes.iter().enumerate() {
             let in_shape = || arch.shape_of(node.inputs[0]);
             let (p, t) = match &node.op {
-                Op::Conv2d { out_channels, kernel, weight, bias, .. } => {
+                Op::Conv2d { out_channels, kernel, .. } => {
                     let (co, ci, k) = (*out_channels, in_shape().c, *kernel);
-                    let w = weights.tensor(weight, &[co as usize, ci as usize, k as usize, k as usize])?;
-                    let b = match bias {
-                        Some(b) => Some(&weights.tensor(b, &[co as usize])?.data[..]),
-                        None => None,
-                    };
+                    let (w, b) = conv_tensors(&arch, weights, i)?;
                     let p = match find_upsampled_conv(&arch, &consumers, &placement, i) {
                         _ if in_fused_head[i] || found_heads.iter().any(|(p, _)| *p == i) => Params::None,
                         Some(u) => {
                             upsampled_convs[i] = Some(u);
                             skipped[u] = true;
-                            Params::Conv(ConvWeights::upload_upsampled(ctx, &w.data, b, co, ci, arch.nodes[u].shape.c)?)
+                            Params::Conv(ConvWeights::upload_upsampled(ctx, w, b, co, ci, arch.nodes[u].shape.c)?)
                         }
-                        None => Params::Conv(ConvWeights::upload(ctx, &w.data, b, co, ci, k)?),
+                        None => Params::Conv(ConvWeights::upload(ctx, w, b, co, ci, k)?),
                     };
                     let t = if node.code_dependent {
-                        let (wt, chans) = tangent_conv_weights(&arch, node, &w.data);
+                        let (wt, chans) = tangent_conv_weights(&arch, node, w);
                         Params::Conv(ConvWeights::upload(ctx, &wt, None, co, chans, k)?)
                     } else {
                         Params::None
@@ -223,11 +219,8 @@ impl Network {
         let mut fused_away = vec![false; arch.nodes.len()];
         for &p in &arch.prox {
             let Some((chain, source, lin, gate)) = find_gated_head(&arch, &consumers, p) else { continue };
-            let head = &arch.nodes[p];
-            let Op::Conv2d { weight, .. } = &head.op else { unreachable!("find_gated_head checks the head") };
-            let ci = arch.shape_of(head.inputs[0]).c as usize;
-            let w = weights.tensor(weight, &[1, ci, 1, 1])?;
-            let (wt, chans) = tangent_conv_weights(&arch, head, &w.data);
+            let (w, _) = conv_tensors(&arch, weights, p)?;
+            let (wt, chans) = tangent_conv_weights(&arch, &arch.nodes[p], w);
             let head_weights = Tensor::upload(ctx, Shape::new(1, chans, 1, 1), &wt)?;
             for i in chain {
                 fused_away[i] = true;
@@ -238,14 +231,9 @@ impl Network {
         let mut fused_heads: Vec<Option<FusedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
         for (p, found) in found_heads {
             let conv = |i: usize| -> Result<(Vec<f32>, Vec<f32>, u32)> {
-                let Op::Conv2d { out_channels, kernel, weight, bias, .. } = &arch.nodes[i].op else { unreachable!("find_fused_head checks the convs") };
-                let ci = arch.shape_of(arch.nodes[i].inputs[0]).c;
-                let w = weights.tensor(weight, &[*out_channels as usize, ci as usize, *kernel as usize, *kernel as usize])?.data.clone();
-                let b = match bias {
-                    Some(b) => weights.tensor(b, &[*out_channels as usize])?.data.clone(),
-                    None => vec![0.0; *out_channels as usize],
-                };
-                Ok((w, b, ci))
+                let (w, b) = conv_tensors(&arch, weights, i)?;
+                let b = b.map_or_else(|| vec![0.0; arch.nodes[i].shape.c as usize], <[f32]>::to_vec);
+                Ok((w.to_vec(), b, arch.shape_of(arch.nodes[i].inputs[0]).c))
             };
             let c = arch.nodes[found.gate].shape.c;
             let gate = conv(found.gate)?;
@@ -586,6 +574,15 @@ impl Network {
         rec.submit();
         Ok(p)
     }
+}
+
+/// A conv node's weight `[co, ci, k, k]` and bias `[co]` (if any), checked against the graph's shapes.
+fn conv_tensors<'a>(arch: &Architecture, weights: &'a Weights, i: usize) -> Result<(&'a [f32], Option<&'a [f32]>)> {
+    let Op::Conv2d { out_channels: co, kernel: k, weight, bias, .. } = &arch.nodes[i].op else { unreachable!("a conv node") };
+    let ci = arch.shape_of(arch.nodes[i].inputs[0]).c;
+    let w = weights.tensor(weight, &[*co as usize, ci as usize, *k as usize, *k as usize])?;
+    let b = bias.as_ref().map(|b| weights.tensor(b, &[*co as usize])).transpose()?;
+    Ok((&w.data, b.map(|b| &b.data[..])))
 }
 
 /// The JVP weights of a code-dependent conv: only the weight columns of its code-dependent input
