@@ -20,6 +20,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from slam_dump_with_gt_poses import write_dump_with_poses
+
 
 def read_gray_png(path):
     """An 8- or 16-bit grayscale, non-interlaced PNG as a float64 array (the sequences' images; no PIL here)."""
@@ -189,10 +191,10 @@ def read_camera(folder):
     return (fx, fy, cx, cy), scale
 
 
-def copy_files(src, out, skip):
+def copy_files_but_poses(src, out):
     os.makedirs(out, exist_ok=True)
     for name in os.listdir(src):
-        if not skip(name) and os.path.isfile(os.path.join(src, name)):
+        if not name.endswith(".pose.txt") and os.path.isfile(os.path.join(src, name)):
             shutil.copy(os.path.join(src, name), out)
 
 
@@ -210,15 +212,7 @@ def slam_dump(dump, sequence, out, cell):
         g, d = frames[rows[i]["timestamp"]]
         return torch.tensor(read_gray_png(g) / 255.0), torch.tensor(read_gray_png(d) / scale)
     aligned = align_chain(poses, images, k, [f"kf {r['kf_id']}" for r in rows], cell)
-    copy_files(dump, out, lambda name: name == "keyframes.csv")
-    for r, p in zip(rows, aligned):
-        for i in range(4):
-            for j in range(4):
-                r[f"T_wc_{i}{j}"] = repr(float(p[i, j]))
-    with open(os.path.join(out, "keyframes.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-        w.writeheader()
-        w.writerows(rows)
+    write_dump_with_poses(dump, out, rows, aligned)
     print(f"wrote {out}: {len(rows)} keyframes")
 
 
@@ -231,7 +225,7 @@ def seven_scenes_folder(folder, out, cell):
         base = os.path.join(folder, stems[i])
         return torch.tensor(read_gray_png(base + ".gray.png") / 255.0), torch.tensor(read_gray_png(base + ".depth.png") / scale)
     aligned = align_chain(poses, images, k, stems, cell)
-    copy_files(folder, out, lambda name: name.endswith(".pose.txt"))
+    copy_files_but_poses(folder, out)
     for s, p in zip(stems, aligned):
         np.savetxt(os.path.join(out, f"{s}.pose.txt"), p)
     print(f"wrote {out}: {len(stems)} frames")

@@ -36,6 +36,23 @@ def pose_at(gt, t):
     return pose
 
 
+def write_dump_with_poses(dump, out, rows, poses):
+    """Copies the SLAM dump `dump` to `out` with `keyframes.csv`'s rows (as read by csv.DictReader)
+    given the camera-to-world `poses` (4x4, one per row); every other file unchanged."""
+    os.makedirs(out, exist_ok=True)
+    for name in os.listdir(dump):
+        if name != "keyframes.csv" and os.path.isfile(os.path.join(dump, name)):
+            shutil.copy(os.path.join(dump, name), out)
+    for r, pose in zip(rows, poses):
+        for i in range(4):
+            for j in range(4):
+                r[f"T_wc_{i}{j}"] = repr(float(pose[i, j]))
+    with open(os.path.join(out, "keyframes.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        w.writerows(rows)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("dump")
@@ -43,21 +60,9 @@ def main():
     ap.add_argument("out")
     a = ap.parse_args()
     gt = np.array([[float(x) for x in line.split()] for line in open(a.groundtruth) if line.strip() and not line.startswith("#")])
-    os.makedirs(a.out, exist_ok=True)
-    for name in os.listdir(a.dump):
-        if name != "keyframes.csv" and os.path.isfile(os.path.join(a.dump, name)):
-            shutil.copy(os.path.join(a.dump, name), a.out)
     rows = list(csv.DictReader(open(os.path.join(a.dump, "keyframes.csv"))))
     first_inv = np.linalg.inv(pose_at(gt, float(rows[0]["timestamp"])))
-    for r in rows:
-        pose = first_inv @ pose_at(gt, float(r["timestamp"]))
-        for i in range(4):
-            for j in range(4):
-                r[f"T_wc_{i}{j}"] = repr(float(pose[i, j]))
-    with open(os.path.join(a.out, "keyframes.csv"), "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-        w.writeheader()
-        w.writerows(rows)
+    write_dump_with_poses(a.dump, a.out, rows, [first_inv @ pose_at(gt, float(r["timestamp"])) for r in rows])
     print(f"wrote {a.out}: {len(rows)} keyframes with motion-capture poses")
 
 
