@@ -60,6 +60,7 @@ fn info() -> Result<()> {
     println!("backend:  {:?}", i.backend);
     println!("type:     {:?}", i.device_type);
     println!("driver:   {} {}", i.driver, i.driver_info);
+    println!("host cpu: {}", codemapping::gpu::context::host_cpu().describe());
     if let Some(warning) = ctx.slow_driver_warning() {
         println!("warning:  {warning}");
     }
@@ -141,9 +142,12 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let fill_edge_aware_ms = bench::time_input_fill(InputFill::EdgeAware, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
     let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1], every_iteration)? } else { None };
+    let host = codemapping::gpu::context::host_cpu();
     if json {
         let mut obj = serde_json::json!({
             "adapter": t.adapter,
+            "host_cpu": host.describe(),
+            "host_avx512": host.avx512,
             "forward_ms": t.forward_ms,
             "jacobian_ms": t.jacobian_ms,
             "optimise_ms": optimise_ms,
@@ -175,6 +179,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         println!("{obj}");
     } else {
         println!("adapter:     {}", t.adapter);
+        println!("host cpu:    {}", host.describe());
         println!("forward:     {:.2} ms (median of {runs}; {:.2} GFLOP)", t.forward_ms, net.arch.flops() as f64 / 1e9);
         println!("jacobian:    {:.2} ms (median of {runs}; {} code tangents)", t.jacobian_ms, net.code_size());
         println!(

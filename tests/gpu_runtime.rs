@@ -112,3 +112,20 @@ fn the_mesa_release_is_read_from_lavapipes_driver_string() {
     // Another vendor's driver is never called slow, whatever its version string says.
     assert_eq!(slow_driver_warning("AMD Radeon (RADV)", "Mesa 22.3.6", false), None);
 }
+
+#[test]
+fn the_host_cpu_is_read_from_proc_cpuinfo() {
+    use codemapping::gpu::context::{parse_cpuinfo, HostCpu};
+    // Two processors: the first one's fields are read, "model" is not confused with "model name".
+    let amd = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n\n\
+               processor\t: 1\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: other\n";
+    assert_eq!(parse_cpuinfo(amd), (Some("AMD EPYC".to_string()), Some(25), Some(1)));
+    let intel = "processor : 0\nmodel name : Intel(R) Xeon(R) Processor\ncpu family : 6\nmodel : 143\n";
+    assert_eq!(parse_cpuinfo(intel), (Some("Intel(R) Xeon(R) Processor".to_string()), Some(6), Some(143)));
+    // An ARM cpuinfo has none of the three.
+    assert_eq!(parse_cpuinfo("processor\t: 0\nBogoMIPS\t: 50.00\nCPU implementer\t: 0x41\n"), (None, None, None));
+    let cpu = HostCpu { model: "AMD EPYC".into(), family: Some(25), model_number: Some(1), cores: 2, avx512: false };
+    assert_eq!(cpu.describe(), "AMD EPYC (family 25, model 1), 2 cores, AVX-512: no");
+    let bare = HostCpu { model: "unknown".into(), family: None, model_number: None, cores: 1, avx512: true };
+    assert_eq!(bare.describe(), "unknown, 1 core, AVX-512: yes");
+}

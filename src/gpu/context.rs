@@ -270,6 +270,60 @@ pub fn cpu_has_avx512() -> bool {
     }
 }
 
+/// The host CPU, as a benchmark report names it: lavapipe runs every kernel on it, and the same
+/// binary ran 2-3x slower on an AVX2-only EPYC than on one with AVX-512 (benches/RESULTS.md), while
+/// the adapter's name and driver string read the same on both.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct HostCpu {
+    /// `/proc/cpuinfo`'s model name ("unknown" where it cannot be read).
+    pub model: String,
+    /// x86 family and model numbers, which tell CPUs with one model name apart (AMD EPYC family 25
+    /// is Zen 3, family 26 Zen 5).
+    pub family: Option<u32>,
+    pub model_number: Option<u32>,
+    /// Cores this process may use.
+    pub cores: usize,
+    pub avx512: bool,
+}
+
+impl HostCpu {
+    /// One line, e.g. "AMD EPYC (family 25, model 1), 2 cores, AVX-512: no".
+    pub fn describe(&self) -> String {
+        let numbers = match (self.family, self.model_number) {
+            (Some(f), Some(m)) => format!(" (family {f}, model {m})"),
+            (Some(f), None) => format!(" (family {f})"),
+            _ => String::new(),
+        };
+        let plural = if self.cores == 1 { "" } else { "s" };
+        format!("{}{numbers}, {} core{plural}, AVX-512: {}", self.model, self.cores, if self.avx512 { "yes" } else { "no" })
+    }
+}
+
+/// The model name, family and model numbers of the first processor in a `/proc/cpuinfo` text.
+pub fn parse_cpuinfo(text: &str) -> (Option<String>, Option<u32>, Option<u32>) {
+    let first = text.split("\n\n").next().unwrap_or("");
+    let field = |key: &str| {
+        first.lines().find_map(|line| {
+            let (k, v) = line.split_once(':')?;
+            (k.trim() == key).then(|| v.trim().to_string())
+        })
+    };
+    let number = |key: &str| field(key).and_then(|v| v.parse().ok());
+    (field("model name").filter(|m| !m.is_empty()), number("cpu family"), number("model"))
+}
+
+/// This machine's CPU ([`HostCpu`]).
+pub fn host_cpu() -> HostCpu {
+    let (model, family, model_number) = std::fs::read_to_string("/proc/cpuinfo").map(|t| parse_cpuinfo(&t)).unwrap_or((None, None, None));
+    HostCpu {
+        model: model.unwrap_or_else(|| "unknown".to_string()),
+        family,
+        model_number,
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        avx512: cpu_has_avx512(),
+    }
+}
+
 /// See [`GpuContext::slow_driver_warning`]; the adapter's name and driver string, and whether the
 /// CPU has AVX-512.
 pub fn slow_driver_warning(adapter_name: &str, driver_info: &str, cpu_has_avx512: bool) -> Option<String> {

@@ -244,8 +244,15 @@ impl Network {
             let split = if found.h_first { c as usize } else { head_w.len() - c as usize };
             let (first, second) = head_w.split_at(split);
             let (head_h, head_base) = if found.h_first { (first, second) } else { (second, first) };
-            let params =
-                GatedHeadParams { channels: c, lin: lin.as_ref().map(as_conv), gate: as_conv(&gate), head_h, head_base, head_bias: head_b[0], side: side.as_ref().map(as_conv) };
+            let params = GatedHeadParams {
+                channels: c,
+                lin: lin.as_ref().map(as_conv),
+                gate: as_conv(&gate),
+                head_h,
+                head_base,
+                head_bias: head_b[0],
+                side: side.as_ref().map(as_conv),
+            };
             let x = if found.lin_fused { arch.nodes[found.lin].inputs[0] } else { Source::Node(found.lin) };
             fused_heads[p] = Some(FusedHead {
                 x,
@@ -350,12 +357,8 @@ impl Network {
                 None => Tensor::empty(ctx, node.shape),
             };
             if let Some(head) = &self.fused_heads[i] {
-                let outputs = GatedHeadOutputs {
-                    gate: &values[head.gate],
-                    h: head.write_h.then(|| &values[head.mul]),
-                    prox: &out,
-                    side: head.side.map(|j| &values[j]),
-                };
+                let outputs =
+                    GatedHeadOutputs { gate: &values[head.gate], h: head.write_h.then(|| &values[head.mul]), prox: &out, side: head.side.map(|j| &values[j]) };
                 record_gated_head(ctx, rec, &src(head.x), &src(head.y), &src(head.base), &head.weights, &outputs)?;
                 values.push(out);
                 continue;
@@ -669,7 +672,13 @@ fn find_fused_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option
     let (a, b) = (arch.nodes[mul].inputs[0], arch.nodes[mul].inputs[1]);
     let (Source::Node(a), Source::Node(b)) = (a, b) else { return None };
     let is_gate = |i: usize| conv(i).is_some_and(|(k, act, _)| k == 1 && act == Activation::Sigmoid) && !arch.nodes[i].code_dependent;
-    let (gate, lin) = if is_gate(b) { (b, a) } else if is_gate(a) { (a, b) } else { return None };
+    let (gate, lin) = if is_gate(b) {
+        (b, a)
+    } else if is_gate(a) {
+        (a, b)
+    } else {
+        return None;
+    };
     let (lin_kernel, lin_act, c) = conv(lin)?;
     let single_use = |i: usize| consumers[i] == 1 && !is_output(i);
     let fits = lin_act == Activation::None && arch.nodes[gate].shape.c == c && c % 4 == 0 && single_use(gate) && single_use(lin) && gate != lin;

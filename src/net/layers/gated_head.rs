@@ -102,7 +102,10 @@ impl GatedHeadWeights {
         }
         let check = |what: &str, conv: &Conv1x1, outputs: usize| -> Result<()> {
             if conv.weight.len() != outputs * conv.inputs as usize || conv.bias.len() != outputs {
-                return Err(Error::weights(what, format!("{} weights and {} biases for {outputs}x{} channels", conv.weight.len(), conv.bias.len(), conv.inputs)));
+                return Err(Error::weights(
+                    what,
+                    format!("{} weights and {} biases for {outputs}x{} channels", conv.weight.len(), conv.bias.len(), conv.inputs),
+                ));
             }
             Ok(())
         };
@@ -159,7 +162,15 @@ pub struct GatedHeadOutputs<'a> {
 /// `h = lin * gate` with `lin = W_lin x + b_lin` when the weights hold the inner conv (else `x`
 /// is lin), `prox = w_h . h + w_base . base + b`, and the side head `W_side y + b_side`. Every
 /// tensor has batch 1 and the same H, W, and may be a channel view.
-pub fn record_gated_head(ctx: &GpuContext, rec: &mut Recorder, x: &Tensor, y: &Tensor, base: &Tensor, weights: &GatedHeadWeights, out: &GatedHeadOutputs) -> Result<()> {
+pub fn record_gated_head(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    x: &Tensor,
+    y: &Tensor,
+    base: &Tensor,
+    weights: &GatedHeadWeights,
+    out: &GatedHeadOutputs,
+) -> Result<()> {
     let c = weights.channels;
     let (h, w) = (out.prox.shape.h, out.prox.shape.w);
     let expect = |what: &str, t: &Tensor, channels: u32| -> Result<()> {
