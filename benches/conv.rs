@@ -5,6 +5,7 @@
 //! UP_CIN input channels are read from a nearest x2 upsampled source at half resolution, as the
 //! decoder's convs do (`record_conv2d_upsampled`). Prints the median of 10 runs after 2 warm-ups per
 //! tile; GFLOP/s counts the MACs the kernel does (4 per upsampled channel and output, not 9).
+//! `CONV_TILES="NV,PX,ROWS;..."` times those tiles, in that order, instead of the built-in list.
 
 use std::time::Instant;
 
@@ -33,7 +34,10 @@ fn main() {
     let flop = 2.0 * (cout * ho * wo) as f64 * macs_per_output as f64;
     let upsampled = if up > 0 { format!(", {up} channels upsampled") } else { String::new() };
     println!("conv {cin}->{cout} {h}x{w} k{k} s{s}{upsampled} on {}: {:.3} GFLOP", ctx.describe(), flop / 1e9);
-    let tiles: &[(u32, u32, u32)] = if up > 0 {
+    let listed = std::env::var("CONV_TILES").ok().map(|v| parse_tiles(&v));
+    let tiles: &[(u32, u32, u32)] = if let Some(listed) = &listed {
+        listed
+    } else if up > 0 {
         &[(1, 8, 2), (1, 8, 4), (1, 16, 2), (2, 8, 2), (2, 8, 4), (2, 8, 6), (2, 8, 8), (2, 16, 2), (2, 16, 4), (2, 4, 2), (2, 4, 4), (1, 4, 4)]
     } else {
         &[
@@ -76,4 +80,20 @@ fn main() {
         let m = median(&times);
         println!("  {:2} channels x {px:2} px x {rows} rows: {m:7.2} ms  {:6.1} GFLOP/s", 4 * weights.nv, flop / m / 1e6);
     }
+}
+
+/// `CONV_TILES="NV,PX,ROWS;..."`: the tiles to time instead of the built-in list, in this order (a
+/// tile may repeat, so that alternating runs show the machine's drift).
+fn parse_tiles(list: &str) -> Vec<(u32, u32, u32)> {
+    list.split(';')
+        .filter(|t| !t.trim().is_empty())
+        .map(|t| {
+            let v: Vec<u32> = t.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+            if v.len() != 3 {
+                eprintln!("CONV_TILES: {t:?} is not NV,PX,ROWS");
+                std::process::exit(2);
+            }
+            (v[0], v[1], v[2])
+        })
+        .collect()
 }
