@@ -218,7 +218,7 @@ pub struct EvalArgs {
     /// Keyframe stride of --multiview.
     #[arg(long, value_name = "K")]
     pub stride: Option<usize>,
-    /// Gauss-Newton iterations per level, fine to coarse (default 4,8,4).
+    /// Gauss-Newton iterations per level, fine to coarse (default 0,8,4).
     #[arg(long, value_name = "I0,I1,I2", value_delimiter = ',')]
     pub iterations: Option<Vec<u32>>,
     /// Level-0 photometric residuals every N pixels (1 to 16).
@@ -389,7 +389,7 @@ pub struct BenchArgs {
     /// Level-0 photometric residuals every N pixels (1 to 16).
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub photometric_step: u32,
-    /// The window's Gauss-Newton iterations per level, fine to coarse (default 4,8,4).
+    /// The window's Gauss-Newton iterations per level, fine to coarse (default 0,8,4).
     #[arg(long, value_name = "I0,I1,I2", value_delimiter = ',')]
     pub iterations: Option<Vec<u32>>,
 }

@@ -209,11 +209,14 @@ pub fn record_optimise_level(
 }
 
 /// The window's Gauss-Newton iterations per level, fine to coarse: the mapper's, `eval
-/// --multiview`'s and `bench`'s default. DeepFactors used 15/8/4 coarse to fine. An iteration
-/// recorded costs its dispatches' submission even after the stop rule has closed them, and with
-/// the stop rule no window measured used more than 4 at level 2 (weights_tools/MODEL_CARD.md,
-/// "Session 16": the same depth to the last digit with 4 as with 15).
-pub const WINDOW_ITERATIONS: [u32; 3] = [4, 8, 4];
+/// --multiview`'s and `bench`'s default. None at full resolution: there, on real images, the
+/// photometric factor fits what the poses' error and the sensor make of fine texture, and the
+/// window made depth worse (V3 on tum_fr3_cabinet 1.0080x the single view with 4 iterations,
+/// 0.9879x with none; the real ORB-SLAM3 keyframes 1.0033x and 0.9994x); rendered scenes give up
+/// about half their gain (weights_tools/MODEL_CARD.md, "Session 28"). Level 0 still builds its system
+/// once, so the summary reports its cost. With the stop rule no window measured used more than 4
+/// at level 2 ("Session 16": the same depth to the last digit with 4 as with 15).
+pub const WINDOW_ITERATIONS: [u32; 3] = [0, 8, 4];
 
 /// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton
 /// iterations at level l, run from the coarsest level to level 0 ([`WINDOW_ITERATIONS`] by
