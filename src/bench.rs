@@ -244,7 +244,8 @@ pub struct LevelTiming {
     pub ms: f64,
     /// Dispatches recorded for them (gated ones included: a stopped level records them all).
     pub dispatches: usize,
-    /// Systems built (normal equations evaluated): `iterations + 1` unless the level stopped.
+    /// Systems built (normal equations evaluated): `iterations + 1` unless the level stopped; none
+    /// for a level with no iterations, which the window skips.
     pub systems: u32,
     /// Steps kept and undone by the step control.
     pub accepted: u32,

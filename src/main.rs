@@ -188,6 +188,10 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         );
         println!("  every iteration: {optimise_all_ms:.1} ms (no stop rule)");
         for l in &levels {
+            if l.iterations == 0 {
+                println!("  level {}:   no iterations: no system built", l.level);
+                continue;
+            }
             println!(
                 "  level {}:   {:.1} ms, {} of {} systems built ({} steps kept, {} undone), {} dispatches recorded; cost {:.6e} -> {:.6e}",
                 l.level,

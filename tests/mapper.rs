@@ -334,8 +334,8 @@ fn refinement_is_skipped_for_a_code_without_authority_unless_asked_for() {
 }
 
 /// Once its keyframes are on the GPU, a window uploads none of their data: only the optimisation's
-/// constants (per level: each pair's photometric and geometric factor; the stop gate of each level
-/// that iterates) and the TSDF's per-integration uniforms (one to remove a keyframe's map, one to
+/// constants (per level that iterates: each pair's photometric and geometric factor and the stop
+/// gate) and the TSDF's per-integration uniforms (one to remove a keyframe's map, one to
 /// add the new one). It reads back the window's maps and codes in one download, and the block
 /// volume's state once per map.
 #[test]
@@ -343,11 +343,11 @@ fn a_window_of_cached_keyframes_uploads_nothing_and_reads_back_once() {
     let volume = VolumeConfig::Blocks(BlockConfig { voxel_size: 0.05, truncation: 0.15, max_blocks: 4096 });
     let mut mapper = Mapper::new(weights(), refining(volume)).unwrap();
     let mut rng = Rng::fresh("a_window_of_cached_keyframes");
-    let levels = 3;
-    // Per level: each pair's photometric and geometric constants and each member's point-factor
-    // constants (every keyframe here has points); and the stop gate of each level that iterates.
-    let gated_levels = codemapping::optim::window::WINDOW_ITERATIONS.iter().filter(|&&n| n > 0).count() as u64;
-    let window_constants = |members: u64| ((members - 1) * 2 * 2 + members) * levels + gated_levels;
+    // Per level that iterates: each pair's photometric and geometric constants, each member's
+    // point-factor constants (every keyframe here has points) and the stop gate. A level with no
+    // iterations builds no system, so it uploads nothing.
+    let levels = codemapping::optim::window::WINDOW_ITERATIONS.iter().filter(|&&n| n > 0).count() as u64;
+    let window_constants = |members: u64| ((members - 1) * 2 * 2 + members + 1) * levels;
     let mut deltas = Vec::new();
     for i in 0..5u64 {
         let before = mapper.stats().transfers;

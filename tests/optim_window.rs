@@ -127,6 +127,18 @@ fn coarse_to_fine_recovers_a_known_code() {
     assert!(with < 0.1 * norm, "exposure change, brightness fitted: code error {with} of |c*| {norm}");
     assert!(without > 2.0 * with, "exposure change: code error {without} without the brightness, {with} with it");
     let options = GaussNewtonOptions { prior: 1e-4, ..Default::default() };
+    // A level with no iterations builds no system: one dispatch (its summary's zeros), the codes
+    // untouched; a level the pyramid lacks is still an error.
+    let start = rng.vec(nc, -1.0, 1.0);
+    kf_i.code.write(ctx, &start).unwrap();
+    let mut rec = ctx.recorder("level 0, no iterations");
+    let summary = record_optimise_level(ctx, &mut rec, &[&kf_i, &kf_j], &[(0, 1)], &[None], 0, 0, &options).unwrap();
+    assert_eq!(rec.dispatches(), 1, "a level with no iterations records only its summary");
+    rec.submit();
+    assert_eq!(summary.download(ctx).unwrap(), vec![0.0; codemapping::optim::gauss_newton::SUMMARY_LEN as usize]);
+    assert_eq!(kf_i.code.download(ctx).unwrap(), start, "no iterations, no change");
+    let err = record_optimise_level(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], 3, 0, &options).err().map(|e| e.to_string());
+    assert!(err.as_deref().is_some_and(|e| e.contains("pyramid level") && e.contains("3 of 3 levels")), "{err:?}");
     let err = record_optimise_window(ctx, &mut ctx.recorder("x"), &[&kf_i, &kf_j], &[(0, 1)], &[None], &[6, 6], &options).unwrap_err().to_string();
     assert!(err.contains("iterations per level") && err.contains("2 values for 3 levels"), "{err}");
 }

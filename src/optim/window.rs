@@ -2,7 +2,7 @@
 //! between consecutive keyframes in both directions, and the coarse-to-fine Gauss-Newton over the
 //! pyramid. Each keyframe's GPU data (image levels, p0, J, code) is built once and stays resident.
 
-use crate::gpu::common::{record_downsample2x, record_proximity, Proximity};
+use crate::gpu::common::{record_downsample2x, record_fill, record_proximity, Proximity};
 use crate::gpu::{GpuContext, Recorder, Shape, Tensor};
 use crate::keyframe::input::{record_network_input, KeyframeUpload};
 use crate::keyframe::{Intrinsics, Keyframe, Pose};
@@ -10,7 +10,7 @@ use crate::net::{Network, Prediction};
 use crate::{Error, Result};
 
 use super::decode::record_decode_depth;
-use super::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair};
+use super::gauss_newton::{record_gauss_newton, GaussNewtonOptions, KeyframeLevel, WindowPair, SUMMARY_LEN};
 use super::photometric::record_image_level;
 use super::points::{factor_keypoints, upload_keypoints};
 use super::reprojection::{matches_by_landmark, upload_matches};
@@ -171,7 +171,9 @@ pub fn refine_window(
 
 /// Records `iterations` Gauss-Newton iterations of the window's codes at pyramid `level` alone
 /// (one step of [`record_optimise_window`]; the benchmark times the levels with it). Returns the
-/// level's step-control summary (`gauss_newton::SUMMARY_LEN` values, not read back).
+/// level's step-control summary (`gauss_newton::SUMMARY_LEN` values, not read back). A level
+/// with no iterations builds no system (its codes could not change) and reports zeros: no cost,
+/// no system built.
 #[allow(clippy::too_many_arguments)]
 pub fn record_optimise_level(
     ctx: &GpuContext,
@@ -203,6 +205,11 @@ pub fn record_optimise_level(
             })
         })
         .collect::<Result<_>>()?;
+    if iterations == 0 {
+        let summary = Tensor::empty(ctx, Shape::new(1, 1, 1, SUMMARY_LEN));
+        record_fill(ctx, rec, &summary, 0.0)?;
+        return Ok(summary);
+    }
     let photometric_step = if level == 0 { options.photometric_step } else { 1 };
     let opts = GaussNewtonOptions { iterations, level: level as u32, photometric_step, ..*options };
     record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)
@@ -213,9 +220,9 @@ pub fn record_optimise_level(
 /// photometric factor fits what the poses' error and the sensor make of fine texture, and the
 /// window made depth worse (V3 on tum_fr3_cabinet 1.0080x the single view with 4 iterations,
 /// 0.9879x with none; the real ORB-SLAM3 keyframes 1.0033x and 0.9994x); rendered scenes give up
-/// about half their gain (weights_tools/MODEL_CARD.md, "Session 28"). Level 0 still builds its system
-/// once, so the summary reports its cost. With the stop rule no window measured used more than 4
-/// at level 2 ("Session 16": the same depth to the last digit with 4 as with 15).
+/// about half their gain (weights_tools/MODEL_CARD.md, "Session 28"). With the stop rule no window
+/// measured used more than 4 at level 2 ("Session 16": the same depth to the last digit with 4 as
+/// with 15).
 pub const WINDOW_ITERATIONS: [u32; 3] = [0, 8, 4];
 
 /// Records the coarse-to-fine optimisation of the window's codes: `iterations[l]` Gauss-Newton
