@@ -18,12 +18,11 @@ use codemapping::optim::gauss_newton::{GaussNewtonOptions, DEFAULT_STOP_TOLERANC
 use codemapping::synth::SynthOptions;
 use codemapping::{bench, demo as demo_lib, eval as eval_lib, Error, Result};
 
-/// Weights used when none are given: architecture v2 trained on 7-Scenes redkitchen, HoloLens office
-/// and 50 synthetic scenes, then fine-tuned at code 0 on HoloLens office and 400 more
-/// (weights_tools/MODEL_CARD.md), f16, 327 KB.
+// What the reports name as the weights when none are given (weights_tools/MODEL_CARD.md).
 use codemapping::net::EMBEDDED_WEIGHTS_NOTE as DEFAULT_WEIGHTS_NOTE;
 
 fn main() -> ExitCode {
+    restore_default_sigpipe();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {
@@ -629,4 +628,14 @@ fn synth(args: SynthArgs) -> Result<()> {
     }
     println!("{}", serde_json::to_string_pretty(&report.to_json()).expect("JSON"));
     Ok(())
+}
+
+/// A reader that closes the pipe (`codemapping info | head -3`) ends the process quietly, as it
+/// does other Unix tools, instead of making the next print panic: Rust ignores SIGPIPE by default.
+fn restore_default_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: called once, first thing in main, before any thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
 }

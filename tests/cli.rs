@@ -201,3 +201,20 @@ fn bench_reports_the_window_level_by_level() {
     let d: Vec<u64> = levels.iter().map(|l| l["dispatches"].as_u64().unwrap()).collect();
     assert!(d[1] > d[0] && d[0] > d[2], "{d:?}");
 }
+
+/// A reader that stops reading (`codemapping info | head -1`) ends the command by SIGPIPE, as it
+/// does other Unix tools, with no panic. The reader here exits before the command starts, so the
+/// command's first print meets a closed pipe.
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_ends_the_command_quietly() {
+    let bin = env!("CARGO_BIN_EXE_codemapping");
+    let out = std::process::Command::new("sh")
+        .args(["-c", r#"(sleep 1; "$0" info; echo "exit status $?" >&2) | :"#, bin])
+        .env("XDG_RUNTIME_DIR", "/tmp")
+        .output()
+        .expect("run sh");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(err.contains("exit status 141"), "killed by SIGPIPE (128 + 13): {err}");
+}

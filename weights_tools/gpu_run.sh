@@ -1,28 +1,36 @@
 #!/usr/bin/env bash
 # The [depth-learning] training run for a machine with an NVIDIA GPU, PyTorch with CUDA and Vulkan,
 # started bare and offline. One command does everything:
-#   1. renders SCENES synthetic scenes on that GPU (`codemapping synth`, textures cropped from the
-#      training sequences in the bundle only),
-#   2. makes training shards of them and of the bundle's real sequences (`make-training-data`),
-#   3. trains for MINUTES of wall time (train.py on CUDA when PyTorch sees a GPU), from the committed
-#      weights (CODEMAPPING_GPU_INIT), with the Laplace NLL plus the edge-weighted L1 in depth at code 0.
-#      CODEMAPPING_GPU_MODE picks the recipe: code0 (default: v2 without the VAE encoder, session 10's
-#      R1), vae (v2 with its VAE encoder, sessions 6-9), v4 (the pooled per-pixel basis, fitted-code
-#      objective). Validation: tum_fr3_cabinet and 3 rendered scenes of a seed no training uses.
-#   4. writes the checkpoint, its logs and run.log into OUT (at most 8 files: what the device tool
+#   1. makes the data with weights_tools/make_data.sh on the bundle's sequences: SCENES new rendered
+#      training scenes (rendered on that GPU; 60% exact, 20% RealSense-like, 20% Kinect-like, seeds
+#      SEED..SEED+2), their shards JOBS at a time, HoloLens shards and the validation sets;
+#   2. trains for MINUTES of wall time (train.py on CUDA when PyTorch sees a GPU) from the committed
+#      weights (CODEMAPPING_GPU_INIT), with the recipe of the shipped weights (session 20's R6,
+#      weights_tools/MODEL_CARD.md): Laplace NLL plus edge-, far- and L1-weighted depth at code 0, the
+#      new scenes at weight 1.5 beside HoloLens (0.6 at 50-1000 points, 0.4 at 50-400), and best.pt
+#      chosen by the worst of four validation sets (tum_fr3_cabinet and 3 rendered scenes of a seed
+#      no training uses, each at the shards' points and at 100-250). CODEMAPPING_GPU_MODE picks the
+#      network: code0 (default: v2 without the VAE encoder, as R6), vae (v2 with its encoder) or v4
+#      (the pooled per-pixel basis, fitted-code objective);
+#   3. writes the checkpoint, its logs and run.log into OUT (at most 8 files: what the device tool
 #      brings back).
 # Usage: weights_tools/gpu_run.sh BUNDLE OUT [MINUTES] [SCENES] [JOBS]
 #   BUNDLE: made by weights_tools/gpu_bundle.sh (binary + small real data, under 64 MiB).
-#   Defaults: MINUTES 6, SCENES 300, JOBS = the machine's cores. The whole run must end inside the
-#   device's 10-minute command limit: 6 training minutes leave ~3 for rendering, shards and loading.
-# The checkpoint ships only through the usual rules (train.py --ship, validation, provenance,
+#   Defaults: MINUTES 5, SCENES 300, JOBS = the machine's cores. The whole run must end inside the
+#   device's 10-minute command limit: 5 training minutes leave ~4 for the data (on 2 CPU cores with 5
+#   scenes they took 3.7 minutes, mostly the validation and HoloLens shards, made one at a time) and
+#   loading; run.log's time stamps say how long each part took.
+#   Environment: CODEMAPPING_GPU_SEED (the scenes' seed, default 121: no earlier run rendered it),
+#   CODEMAPPING_GPU_LR (default 1.5e-4, R6's; from scratch 1e-3), CODEMAPPING_GPU_BATCH (default 32),
+#   CODEMAPPING_GPU_WORK (scratch folder, default /tmp/codemapping-gpu-run).
+# The checkpoint ships only through the usual rules (train.py --ship, held-out evaluation, provenance,
 # MODEL_CARD.md); this script never writes into the repository.
-# Tested on the CPU (no GPU, 2 cores shared with two training runs) with: weights_tools/gpu_run.sh BUNDLE OUT 1 4 1,
-# for CODEMAPPING_GPU_MODE code0 and v4 (session 10).
+# Tested on the CPU (no GPU, 2 cores) with: weights_tools/gpu_run.sh BUNDLE OUT 1 5 2, for
+# CODEMAPPING_GPU_MODE code0 (session 30).
 set -euo pipefail
 bundle="$(cd "${1:?usage: gpu_run.sh BUNDLE OUT [MINUTES] [SCENES] [JOBS]}" && pwd)"
 out="${2:?usage: gpu_run.sh BUNDLE OUT [MINUTES] [SCENES] [JOBS]}"
-minutes="${3:-6}"
+minutes="${3:-5}"
 scenes="${4:-300}"
 jobs="${5:-$(nproc)}"
 root="$(cd "$(dirname "$0")/.." && pwd)"
@@ -35,41 +43,18 @@ exec > >(tee -a "$out/run.log") 2>&1
 export XDG_RUNTIME_DIR="${XDG_RUNTIME_DIR:-/tmp}" PYTHONUNBUFFERED=1
 stamp() { echo "[$(date +%T), ${SECONDS} s] $*"; }
 
-stamp "bundle: $(cat "$bundle/provenance.txt" | tr '\n' ';')"
-"$bin" info | head -4
+stamp "bundle: $(tr '\n' ';' < "$bundle/provenance.txt")"
+"$bin" info
 python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())"
 device="$(python3 -c "import torch; print('cuda' if torch.cuda.is_available() else 'cpu')")"
-data="$bundle/data"
 
-stamp "rendering $scenes scenes (half Kinect-like) and 3 validation scenes"
-half=$((scenes / 2))
-"$bin" synth --out "$work/synth" --scenes "$((scenes - half))" --frames-per-scene 20 --seed 101 --quiet \
-    --textures "$data/7scenes_redkitchen" --textures "$data/hololens_office"
-"$bin" synth --out "$work/synth_kinect" --scenes "$half" --frames-per-scene 20 --seed 102 --kinect --quiet \
-    --textures "$data/7scenes_redkitchen" --textures "$data/hololens_office"
-"$bin" synth --out "$work/synth_val" --scenes 3 --frames-per-scene 20 --seed 555 --quiet \
-    --textures "$data/7scenes_redkitchen" --textures "$data/hololens_office"
-
-stamp "shards: synthetic scenes ($jobs at a time), then the real sequences"
-# Gross outliers in the training points (not in validation), so the reprojection-error channel means something.
-outliers="${CODEMAPPING_GPU_OUTLIERS:-0.05}"
-# 50-1000 points per training sample, so that the image has more to do than the fill leaves.
-points_min="${CODEMAPPING_GPU_POINTS_MIN:-50}"
-# The interpolation channel's fill: the shipped weights' (session 17); the shards record it and
-# train.py --ship writes it into the weights.
-input_fill="${CODEMAPPING_GPU_INPUT_FILL:-edge-aware}"
-export bin work outliers points_min input_fill
-ls -d "$work"/synth/scene-* "$work"/synth_kinect/scene-* | xargs -P "$jobs" -I{} sh -c \
-    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_synth/$(basename "$(dirname "$1")")_$(basename "$1")" --samples-per-frame 1 --seed 101 --outliers "$outliers" --points-min "$points_min" --input-fill "$input_fill" > /dev/null' _ {}
-ls -d "$work"/synth_val/scene-* | xargs -P "$jobs" -I{} sh -c \
-    '"$bin" make-training-data --dataset 7scenes --path "$1" --out "$work/shards_val_synth/$(basename "$1")" --samples-per-frame 1 --seed 555 --input-fill "$input_fill" > /dev/null' _ {}
-"$bin" make-training-data --dataset 7scenes --path "$data/hololens_office" --out "$work/shards_real/hololens_office" --samples-per-frame 6 --seed 3 --outliers "$outliers" --points-min "$points_min" --input-fill "$input_fill" > /dev/null
-"$bin" make-training-data --dataset 7scenes --path "$data/tum_fr3_cabinet" --out "$work/shards_val" --samples-per-frame 3 --seed 7 --crop-probability 0.0 --input-fill "$input_fill" > /dev/null
+stamp "data: $scenes rendered training scenes, $jobs at a time, and the validation sets"
+CODEMAPPING="$bin" JOBS="$jobs" "$root/weights_tools/make_data.sh" "$bundle/data" "$work" "$scenes" "${CODEMAPPING_GPU_SEED:-121}"
 
 # CODEMAPPING_GPU_INIT: a .safetensors or .pt to start from (default: the committed weights), or "scratch".
 init="${CODEMAPPING_GPU_INIT:-$root/assets/weights/codemapping_v2.safetensors}"
 init_args=()
-lr="${CODEMAPPING_GPU_LR:-2e-4}"  # a fine-tune's (session 6); from scratch, 1e-3 (the v2 base run)
+lr="${CODEMAPPING_GPU_LR:-1.5e-4}"
 [ "$init" = scratch ] && lr="${CODEMAPPING_GPU_LR:-1e-3}"
 [ "$init" = scratch ] || init_args=(--init "$init")
 mode="${CODEMAPPING_GPU_MODE:-code0}"
@@ -82,10 +67,11 @@ case "$mode" in
 esac
 stamp "training ($mode) for $minutes minutes on $device, from ${init}"
 python3 "$root/weights_tools/train.py" --device "$device" --threads "$jobs" "${init_args[@]}" "${mode_args[@]}" \
-    --train "$work/shards_synth:1.5" --train "$work/shards_real/hololens_office:1.0" \
-    --val "$work/shards_val" --val-extra "$work/shards_val_synth" --out "$work/ckpt" --minutes "$minutes" --batch "${CODEMAPPING_GPU_BATCH:-32}" \
-    --lr "$lr" --lr-min 1e-5 --warmup 100 --val-every 60 --ckpt-every 120 \
-    --l1-weight "${CODEMAPPING_GPU_L1:-20}" --edge-weight "${CODEMAPPING_GPU_EDGE:-2}"
+    --train "$work/shards_new:1.5" --train "$work/shards/hololens_office:0.6" --train "$work/shards_low_holo/hololens_office:0.4" \
+    --val "$work/shards/tum_fr3_cabinet" --val-extra "$work/shards_val_synth" --val-extra "$work/val_low_cabinet" \
+    --val-extra "$work/val_low_synth" --best-by worst --out "$work/ckpt" --minutes "$minutes" \
+    --batch "${CODEMAPPING_GPU_BATCH:-32}" --lr "$lr" --lr-min 1e-5 --warmup 50 --val-every 60 --ckpt-every 120 \
+    --l1-weight 40 --edge-weight 4 --far-weight 3 --seed 31
 
 for f in best.pt train.csv val.csv val_extra.csv config.json; do cp "$work/ckpt/$f" "$out/"; done
 stamp "done: $(ls "$out" | tr '\n' ' ')"

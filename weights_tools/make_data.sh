@@ -13,6 +13,7 @@
 # TRAIN_TEXTURES (default "7scenes_redkitchen hololens_office"): the DATA folders the training scenes
 # crop their textures from. Use "hololens_office" when val_low_7scenes is a validation set: train.py
 # refuses training scenes textured from a validation sequence.
+# JOBS (default 1): training scenes sharded at a time (weights_tools/gpu_run.sh uses every core).
 set -euo pipefail
 
 if [ $# -lt 2 ]; then
@@ -23,6 +24,7 @@ DATA=$1
 WORK=$2
 SCENES=${3:-300}
 SEED=${4:-71}
+JOBS=${JOBS:-1}
 CM=${CODEMAPPING:-$(dirname "$0")/../target/release/codemapping}
 for need in "$DATA/7scenes_redkitchen" "$DATA/hololens_office" "$DATA/tum_fr3_cabinet"; do
     [ -d "$need" ] || { echo "$0: $need is not a folder (DATA must hold 7scenes_redkitchen, hololens_office, tum_fr3_cabinet)" >&2; exit 1; }
@@ -30,6 +32,10 @@ done
 [ -x "$CM" ] || { echo "$0: $CM is not built (cargo build --release, or set CODEMAPPING)" >&2; exit 1; }
 if ! [[ "$SCENES" =~ ^[0-9]+$ ]] || [ "$SCENES" -lt 5 ]; then
     echo "$0: SCENES '$SCENES' must be a whole number of at least 5" >&2
+    exit 1
+fi
+if ! [[ "$JOBS" =~ ^[0-9]+$ ]] || [ "$JOBS" -lt 1 ]; then
+    echo "$0: JOBS '$JOBS' must be a whole number of at least 1" >&2
     exit 1
 fi
 mkdir -p "$WORK"
@@ -70,13 +76,15 @@ exact=$((SCENES * 3 / 5)); realsense=$((SCENES / 5)); kinect=$((SCENES - exact -
 "$CM" synth --out "$WORK/synth_e" --scenes "$exact" --frames-per-scene 20 --seed "$SEED" --quiet "${TRAIN_TEX[@]}" > /dev/null
 "$CM" synth --out "$WORK/synth_r" --scenes "$realsense" --frames-per-scene 20 --seed $((SEED + 1)) --realsense --quiet "${TRAIN_TEX[@]}" > /dev/null
 "$CM" synth --out "$WORK/synth_k" --scenes "$kinect" --frames-per-scene 20 --seed $((SEED + 2)) --kinect --quiet "${TRAIN_TEX[@]}" > /dev/null
+# Each scene as (folder, kind, points), JOBS scenes at a time; xargs fails if any scene's shards do.
 for kind in e r k; do
     for d in "$WORK/synth_$kind"/scene-*; do
         n=$((10#${d##*-}))
         points_max=1000
         if (( n % 2 )); then points_max=400; fi
-        shards --path "$d" --out "$WORK/shards_new/${kind}_$(basename "$d")" --samples-per-frame 1 --seed "$SEED" \
-            --outliers 0.05 --points-min 50 --points-max "$points_max" --input-fill edge-aware
+        printf '%s\0%s\0%s\0' "$d" "$kind" "$points_max"
     done
-done
+done | CM="$CM" WORK="$WORK" SEED="$SEED" xargs -0 -n 3 -P "$JOBS" sh -c \
+    '"$CM" make-training-data --dataset 7scenes --path "$1" --out "$WORK/shards_new/${2}_$(basename "$1")" --samples-per-frame 1 --seed "$SEED" \
+        --outliers 0.05 --points-min 50 --points-max "$3" --input-fill edge-aware > /dev/null' _
 echo "$SCENES rendered training scenes' shards in $WORK/shards_new ($(date +%T))"
