@@ -231,7 +231,7 @@ pub struct EvalArgs {
     #[arg(long, value_name = "DELTA", allow_negative_numbers = true)]
     pub photometric_huber: Option<f32>,
     /// Weigh each photometric residual by its variance under the network's depth uncertainty and
-    /// the poses' misregistration, against image noise SIGMA (intensity in [0, 1]) [default: 0.02].
+    /// the poses' misregistration, against image noise SIGMA (intensity in [0, 1]) [default: 0.08].
     #[arg(long, value_name = "SIGMA", allow_negative_numbers = true, conflicts_with = "no_photometric_uncertainty")]
     pub photometric_uncertainty: Option<f32>,
     /// The misregistration of the fixed poses (level-0 pixels) in the uncertainty term [default: 1].

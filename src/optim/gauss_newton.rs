@@ -167,8 +167,10 @@ pub struct GaussNewtonOptions {
 
 /// The window's photometric noise model by default ([`GaussNewtonOptions::window`]): image noise
 /// (intensity) and the fixed poses' misregistration (level-0 pixels). Measured in
-/// weights_tools/MODEL_CARD.md, "Session 12".
-pub const WINDOW_PHOTOMETRIC_NOISE: f32 = 0.02;
+/// weights_tools/MODEL_CARD.md, "Session 12"; the noise re-chosen with no level-0 iterations
+/// (0.02 -> 0.08: the validation sets gain, tum_fr3_cabinet 0.9879 -> 0.9866 and the rendered
+/// scenes 0.9913 -> 0.9777 of the single view), "Session 30".
+pub const WINDOW_PHOTOMETRIC_NOISE: f32 = 0.08;
 pub const WINDOW_MISREGISTRATION: f32 = 1.0;
 
 /// The window's point factor by default ([`GaussNewtonOptions::window`]): weight and Huber
