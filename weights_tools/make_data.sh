@@ -46,6 +46,7 @@ for t in ${TRAIN_TEXTURES:-7scenes_redkitchen hololens_office}; do
     TRAIN_TEX+=(--textures "$DATA/$t")
 done
 shards() { "$CM" make-training-data --dataset 7scenes "$@" > /dev/null; }
+export -f shards  # the parallel training-scene workers below call it too
 
 # Multi-view evaluation scenes: validation (seed 555) and held out (seed 999), steady camera and exposure changes.
 "$CM" synth --out "$WORK/val_steady" --scenes 3 --frames-per-scene 20 --steady-camera --seed 555 --quiet "${TEX[@]}" > /dev/null
@@ -84,7 +85,7 @@ for kind in e r k; do
         if (( n % 2 )); then points_max=400; fi
         printf '%s\0%s\0%s\0' "$d" "$kind" "$points_max"
     done
-done | CM="$CM" WORK="$WORK" SEED="$SEED" xargs -0 -n 3 -P "$JOBS" sh -c \
-    '"$CM" make-training-data --dataset 7scenes --path "$1" --out "$WORK/shards_new/${2}_$(basename "$1")" --samples-per-frame 1 --seed "$SEED" \
-        --outliers 0.05 --points-min 50 --points-max "$3" --input-fill edge-aware > /dev/null' _
+done | CM="$CM" WORK="$WORK" SEED="$SEED" xargs -0 -n 3 -P "$JOBS" bash -c \
+    'shards --path "$1" --out "$WORK/shards_new/${2}_$(basename "$1")" --samples-per-frame 1 --seed "$SEED" \
+        --outliers 0.05 --points-min 50 --points-max "$3" --input-fill edge-aware' _
 echo "$SCENES rendered training scenes' shards in $WORK/shards_new ($(date +%T))"
