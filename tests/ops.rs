@@ -180,7 +180,11 @@ fn upsample2x_matches_reference() {
 fn gated_head_jvp_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("gated_head_jvp_matches_reference");
-    for (n, c, h, w) in [(1u32, 1u32, 1u32, 1u32), (3, 8, 5, 7), (32, 8, 6, 8), (2, 3, 4, 9), (5, 4, 3, 70)] {
+    // Widths that are not a multiple of 4 take gated_head_jvp.wgsl, the others its vec4-row
+    // variant (W = 4: one strip touching both borders).
+    for (n, c, h, w) in
+        [(1u32, 1u32, 1u32, 1u32), (3, 8, 5, 7), (2, 3, 4, 9), (5, 4, 3, 70), (32, 8, 6, 8), (1, 1, 1, 4), (3, 3, 5, 4), (6, 8, 7, 12), (2, 5, 9, 72)]
+    {
         let (plane, out_plane) = ((h * w) as usize, (4 * h * w) as usize);
         let u = rng.vec(n as usize * c as usize * plane, -1.0, 1.0);
         let gate = rng.vec(c as usize * out_plane, 0.0, 1.0);

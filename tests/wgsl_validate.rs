@@ -60,6 +60,11 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let odd = Tensor::empty(ctx, Shape::new(1, 2, 3, 5));
     let odd_up = Tensor::empty(ctx, Shape::new(1, 2, 6, 10));
     codemapping::net::layers::record_upsample2x(ctx, &mut rec, &odd, codemapping::net::layers::Upsample::Nearest, &odd_up).unwrap();
+    // ... as does the gated head's JVP.
+    let gate = Tensor::empty(ctx, Shape::new(1, 2, 6, 10));
+    let head_weights = Tensor::empty(ctx, Shape::new(1, 2, 1, 1));
+    let jvp = Tensor::empty(ctx, Shape::new(1, 1, 6, 10));
+    codemapping::net::layers::record_gated_head_jvp(ctx, &mut rec, &odd, &gate, &head_weights, &jvp).unwrap();
     // The optimiser's reduction and solve on a small system.
     let jac = Tensor::empty(ctx, Shape::new(1, 1, 10, 4));
     let res = Tensor::empty(ctx, Shape::new(1, 1, 1, 10));

@@ -64,16 +64,19 @@ pub struct Network {
 }
 
 /// A 1x1 head whose JVP runs fused ([`record_gated_head_jvp`]): `head(lin(up(source)) * gate)`,
-/// through concats that carry one code-dependent input.
+/// through concats that carry one code-dependent input. Its JVP
+/// `sum_c h_c gate_c sum_k L_ck up(t_k)` is `sum_k up(t_k) G_k` with `G_k = sum_c h_c L_ck gate_c`: the
+/// head's and the inner conv's weights fold into the gate once per Jacobian, instead of the inner
+/// conv running on every tangent.
 struct GatedHead {
     /// The low-resolution tangent the upsampling reads.
     source: Source,
-    /// The inner 1x1 conv (its tangent weights are applied before the upsampling).
-    lin: usize,
     /// The code-independent gate node.
     gate: usize,
-    /// The head's weights on the gated channels, `[C]`.
-    head_weights: Tensor,
+    /// `G = folded(gate)`: a 1x1 conv (no bias) with weights `[k][c] = h_c L_ck`.
+    folded: ConvWeights,
+    /// Ones, `[K]`: the fused kernel's per-channel weights once `G` holds them.
+    ones: Tensor,
 }
 
 /// A level's gated head run as one kernel in the forward ([`record_gated_head`]):
@@ -220,12 +223,23 @@ impl Network {
         for &p in &arch.prox {
             let Some((chain, source, lin, gate)) = find_gated_head(&arch, &consumers, p) else { continue };
             let (w, _) = conv_tensors(&arch, weights, p)?;
-            let (wt, chans) = tangent_conv_weights(&arch, &arch.nodes[p], w);
-            let head_weights = Tensor::upload(ctx, Shape::new(1, chans, 1, 1), &wt)?;
+            let (head, gated) = tangent_conv_weights(&arch, &arch.nodes[p], w);
+            let (w, _) = conv_tensors(&arch, weights, lin)?;
+            let (inner, tangent_channels) = tangent_conv_weights(&arch, &arch.nodes[lin], w);
+            let (c_n, k_n) = (gated as usize, tangent_channels as usize);
+            if inner.len() != c_n * k_n {
+                return Err(Error::weights(
+                    format!("gated head {}", arch.nodes[p].name),
+                    format!("inner conv of {} weights for {c_n} gated channels", inner.len()),
+                ));
+            }
+            let folded: Vec<f32> = (0..k_n).flat_map(|k| (0..c_n).map(move |c| (k, c))).map(|(k, c)| head[c] * inner[c * k_n + k]).collect();
+            let folded = ConvWeights::upload(ctx, &folded, None, tangent_channels, gated, 1)?;
+            let ones = Tensor::upload(ctx, Shape::new(1, tangent_channels, 1, 1), &vec![1.0; k_n])?;
             for i in chain {
                 fused_away[i] = true;
             }
-            gated_heads[p] = Some(GatedHead { source, lin, gate, head_weights });
+            gated_heads[p] = Some(GatedHead { source, gate, folded, ones });
         }
 
         let mut fused_heads: Vec<Option<FusedHead>> = (0..arch.nodes.len()).map(|_| None).collect();
@@ -439,12 +453,11 @@ impl Network {
             let batched = |s: Shape| Shape { n: t, ..s };
             if let Some(head) = &self.gated_heads[i] {
                 let source = tan(head.source);
-                let Params::Conv(lin) = &self.tangent_params[head.lin] else { unreachable!("the inner conv has tangent weights") };
-                let lin_shape = self.arch.nodes[head.lin].shape;
-                let u = Tensor::empty(ctx, Shape::new(t, lin_shape.c, source.shape.h, source.shape.w));
-                record_conv2d(ctx, rec, &source, lin, 1, Activation::None, &u)?;
+                let gate = &fwd.values[head.gate];
+                let folded = Tensor::empty(ctx, Shape::new(1, head.folded.cout, gate.shape.h, gate.shape.w));
+                record_conv2d(ctx, rec, gate, &head.folded, 1, Activation::None, &folded)?;
                 let out = Tensor::empty(ctx, batched(node.shape));
-                record_gated_head_jvp(ctx, rec, &u, &fwd.values[head.gate], &head.head_weights, &out)?;
+                record_gated_head_jvp(ctx, rec, &source, &folded, &head.ones, &out)?;
                 tangents.push(Some(out));
                 continue;
             }

@@ -3,7 +3,8 @@
 //! The forward's ([`record_gated_head`], `wgsl/net/gated_head.wgsl`): a level's gate conv, product,
 //! concat and 1x1 head (and a 1x1 inner conv, and the log b head beside) in one pass over its pixels.
 //!
-//! The Jacobian's most expensive pattern ([`record_gated_head_jvp`], `wgsl/net/gated_head_jvp.wgsl`):
+//! The Jacobian's most expensive pattern ([`record_gated_head_jvp`], `wgsl/net/gated_head_jvp_rows4.wgsl`,
+//! or `gated_head_jvp.wgsl` where rows are not whole vec4s):
 //! a 1-channel 1x1 head over a gated 1x1 conv of a bilinear x2 upsampling of code tangents (v2's
 //! level 0: `prox0 = head(lin0(up(h1)) * gate0)`). Its JVP is
 //! `J[n] = sum_c w_c gate_c up(u)[n, c]` with `u = lin(tangent)` at the low resolution, since a
@@ -15,6 +16,7 @@ use crate::{Error, Result};
 use super::{upsample2x_ref, Upsample};
 
 const GATED_HEAD_SRC: &str = include_str!("../../../wgsl/net/gated_head_jvp.wgsl");
+const GATED_HEAD_ROWS4_SRC: &str = include_str!("../../../wgsl/net/gated_head_jvp_rows4.wgsl");
 
 /// Records `output[n, 0] = sum_c weight[c] * gate[0, c] * up(u)[n, c]` for `u` `[N, C, H, W]`
 /// (contiguous), `gate` `[1, C, 2H, 2W]` (may be a channel view), `weight` `[C]` and `output`
@@ -34,9 +36,16 @@ pub fn record_gated_head_jvp(ctx: &GpuContext, rec: &mut Recorder, u: &Tensor, g
         return Err(Error::invalid("gated head output", format!("shape {}, expected [{}, 1, {}, {}]", output.shape, s.n, 2 * s.h, 2 * s.w)));
     }
     let values = [("N", s.n), ("C", s.c), ("H", s.h), ("W", s.w), ("G_COFF", gate.channel_offset), ("G_CSTRIDE", gate.channel_stride)];
-    let kernel = ctx.specialised_kernel("gated_head_jvp", "main", Constants { values: &values, typed: &[] }, || GATED_HEAD_SRC.to_string())?;
-    // One invocation per low-resolution pixel and 4 tangents.
-    rec.dispatch(&kernel, &[u, gate, weight, output], [s.w.div_ceil(64), s.h, s.n.div_ceil(4)])
+    let constants = Constants { values: &values, typed: &[] };
+    if s.w % 4 == 0 {
+        // Rows of whole vec4s: one invocation per 4 low-resolution pixels and 4 tangents.
+        let kernel = ctx.specialised_kernel("gated_head_jvp_rows4", "main", constants, || GATED_HEAD_ROWS4_SRC.to_string())?;
+        rec.dispatch(&kernel, &[u, gate, weight, output], [(s.w / 4).div_ceil(16), s.h.div_ceil(4), s.n.div_ceil(4)])
+    } else {
+        // One invocation per low-resolution pixel and 4 tangents.
+        let kernel = ctx.specialised_kernel("gated_head_jvp", "main", constants, || GATED_HEAD_SRC.to_string())?;
+        rec.dispatch(&kernel, &[u, gate, weight, output], [s.w.div_ceil(64), s.h, s.n.div_ceil(4)])
+    }
 }
 
 /// Plain-Rust reference of [`record_gated_head_jvp`] (`u` `[n, c, h, w]`, `gate` `[c, 2h, 2w]`),
