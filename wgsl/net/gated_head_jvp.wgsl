@@ -1,9 +1,10 @@
 // The JVP of a gated 1x1 head over a bilinear x2 upsampling, in one pass:
 //   out[n, 0, y, x] = sum_c WEIGHT[c] * gate[0, c, y, x] * up(u)[n, c, y, x]
 // with `up` PyTorch's bilinear x2 (align_corners=False, as bilinear2x.wgsl) and `u` the
-// low-resolution tangents after the head's inner 1x1 conv (a 1x1 conv commutes with the
-// upsampling, so it runs on 4x fewer pixels). It replaces the upsampling, the conv, the gating and
-// the head conv of N full-resolution tangents, and writes only the Jacobian.
+// low-resolution tangents (src/net/network.rs folds the head's weights and its inner 1x1 conv into
+// the gate). It replaces the upsampling, the conv, the gating and the head conv of N
+// full-resolution tangents, and writes only the Jacobian. Widths that are whole vec4s take
+// gated_head_jvp_rows4.wgsl.
 //
 // Each invocation computes the 2x2 output block over low-resolution pixel (i, j) for 4 tangents:
 // at x2 the block's four outputs all interpolate the 3x3 neighbourhood of (i, j) with weights

@@ -1,8 +1,8 @@
 // gated_head_jvp.wgsl for tangents whose rows are whole vec4s (W % 4 == 0: every level of the
 // network), in one pass:
 //   out[n, 0, y, x] = sum_c WEIGHT[c] * gate[0, c, y, x] * up(u)[n, c, y, x]
-// with `up` PyTorch's bilinear x2 (align_corners=False) and `u` the low-resolution tangents after
-// the head's inner 1x1 conv.
+// with `up` PyTorch's bilinear x2 (align_corners=False) and `u` the low-resolution tangents (the
+// network folds the head's weights and inner 1x1 conv into the gate, src/net/network.rs).
 //
 // Each invocation computes the 2 x 8 output block over low-resolution pixels (4 q .. 4 q + 3, j) for
 // 4 tangents. Its rows interpolate low-resolution rows j - 1, j, j + 1 (weights 3/4 and 1/4), and

@@ -8,7 +8,8 @@
 //! a 1-channel 1x1 head over a gated 1x1 conv of a bilinear x2 upsampling of code tangents (v2's
 //! level 0: `prox0 = head(lin0(up(h1)) * gate0)`). Its JVP is
 //! `J[n] = sum_c w_c gate_c up(u)[n, c]` with `u = lin(tangent)` at the low resolution, since a
-//! 1x1 conv commutes with the upsampling.
+//! 1x1 conv commutes with the upsampling; the network folds `w` and `lin` into the gate instead
+//! (`w = 1`, `u` the tangent itself), so that no conv runs on the tangents.
 
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
