@@ -233,12 +233,21 @@ impl Network {
                     format!("inner conv of {} weights for {c_n} gated channels", inner.len()),
                 ));
             }
-            let folded: Vec<f32> = (0..k_n).flat_map(|k| (0..c_n).map(move |c| (k, c))).map(|(k, c)| head[c] * inner[c * k_n + k]).collect();
+            let mut folded = Vec::with_capacity(k_n * c_n);
+            for k in 0..k_n {
+                for c in 0..c_n {
+                    folded.push(head[c] * inner[c * k_n + k]);
+                }
+            }
             let folded = ConvWeights::upload(ctx, &folded, None, tangent_channels, gated, 1)?;
             let ones = Tensor::upload(ctx, Shape::new(1, tangent_channels, 1, 1), &vec![1.0; k_n])?;
+            // The JVP forms neither the chain's tangents nor runs the head as a conv, so their
+            // tangent weights are not kept (the inner conv's and the head's are in `folded`).
             for i in chain {
                 fused_away[i] = true;
+                tangent_params[i] = Params::None;
             }
+            tangent_params[p] = Params::None;
             gated_heads[p] = Some(GatedHead { source, gate, folded, ones });
         }
 
