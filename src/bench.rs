@@ -59,7 +59,7 @@ pub fn sample_input(net: &Network) -> Vec<f32> {
 
 /// Keyframe `index` of the benchmark window: [`sample_input`]'s gray image and sparse points
 /// (landmark ids unique to the keyframe), 3 cm along x per index.
-fn sample_keyframe(net: &Network, index: usize) -> Result<Keyframe> {
+pub fn sample_keyframe(net: &Network, index: usize) -> Result<Keyframe> {
     let x = sample_input(net);
     let s = net.input_shape();
     let (w, h) = (s.w as usize, s.h as usize);
@@ -302,6 +302,38 @@ pub fn time_keyframe(ctx: &GpuContext, net: &Network, for_refinement: bool, warm
         on_gpu.record_depth(ctx, rec, net.avg_depth)?;
         Ok(())
     })
+}
+
+/// One refining keyframe's path ([`time_keyframe`]'s) after a warm-up: the host's milliseconds to
+/// record it (input fill and uploads included), from the submit to the end of the GPU work, and
+/// the GPU time of each kernel (timestamp queries), so that what is neither kernel time nor
+/// recording shows as the difference. `None` without timestamp queries.
+pub fn profile_keyframe(ctx: &GpuContext, net: &Network) -> Result<Option<KeyframeProfile>> {
+    let kf = sample_keyframe(net, 0)?;
+    let mut rec = ctx.recorder("bench keyframe warm-up");
+    KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf)?.record_depth(ctx, &mut rec, net.avg_depth)?;
+    rec.submit();
+    ctx.wait()?;
+    let Some(mut profiler) = Profiler::new(ctx, 512) else { return Ok(None) };
+    let t0 = Instant::now();
+    let mut rec = ctx.recorder("profile keyframe").with_profiler(&mut profiler);
+    let on_gpu = KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf)?;
+    let depth = on_gpu.record_depth(ctx, &mut rec, net.avg_depth)?;
+    let t1 = Instant::now();
+    rec.submit();
+    ctx.wait()?;
+    let t2 = Instant::now();
+    drop((on_gpu, depth));
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    Ok(Some(KeyframeProfile { record_ms: ms(t0, t1), submit_to_done_ms: ms(t1, t2), kernels: profiler.read(ctx)? }))
+}
+
+/// [`profile_keyframe`]'s result.
+#[derive(Clone, Debug)]
+pub struct KeyframeProfile {
+    pub record_ms: f64,
+    pub submit_to_done_ms: f64,
+    pub kernels: Vec<(String, f64)>,
 }
 
 /// Median milliseconds of a whole window from scratch: 4 network predictions (forward +

@@ -141,6 +141,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let fill_edge_aware_ms = bench::time_input_fill(InputFill::EdgeAware, runs)?;
     // One iteration per level: the profile's composition per iteration, within the query limit.
     let window_profile = if profile { bench::profile_window(&ctx, &net, &[1, 1, 1], every_iteration)? } else { None };
+    let keyframe_profile = if profile { bench::profile_keyframe(&ctx, &net)? } else { None };
     let host = codemapping::gpu::context::host_cpu();
     if json {
         let mut obj = serde_json::json!({
@@ -227,6 +228,18 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             println!("GPU time per kernel family of one window optimisation with 1 iteration per level:");
             for (k, ms) in &rows {
                 println!("  {ms:9.2} ms  {k}");
+            }
+        }
+        if let Some(p) = keyframe_profile {
+            let total: f64 = p.kernels.iter().map(|r| r.1).sum();
+            println!(
+                "one refining keyframe: {:.1} ms recording (host), {:.1} ms from submit to done, of which {total:.1} ms in {} kernels:",
+                p.record_ms,
+                p.submit_to_done_ms,
+                p.kernels.len()
+            );
+            for (k, ms) in &p.kernels {
+                println!("  {ms:8.3} ms  {k}");
             }
         }
     }

@@ -70,6 +70,28 @@ fn network_input_matches_reference() {
     }
 }
 
+/// The point count is read at run time: keyframes with new counts share the pipelines (a new one
+/// costs more than a whole prediction on lavapipe), and each is still its reference.
+#[test]
+fn new_point_counts_compile_no_new_pipeline() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("new_point_counts_compile_no_new_pipeline");
+    // A source size no other test uses, so that their pipelines do not count here.
+    let (sw, sh, w, h) = (41u32, 23u32, 40u32, 24u32);
+    let compiled = || ctx.pipelines.sources().iter().filter(|(key, _)| key.starts_with(&format!("network_input_{sw}x{sh}_"))).count();
+    for n in [0usize, 1, 7, 120, 121, 500] {
+        let (gray, obs) = random_case(&mut rng, sw, sh, n);
+        let kf = KeyframeUpload::new(ctx, &gray, &obs, w, h, InputFill::Linear).unwrap();
+        let out = poisoned(Shape::new(1, 5, h, w));
+        let mut rec = ctx.recorder("test");
+        record_network_input(ctx, &mut rec, &kf, 2.0, 1.0, &out).unwrap();
+        rec.submit();
+        let want = network_input_ref(&gray, &obs, w, h, 5, 2.0, 1.0, InputFill::Linear).unwrap();
+        assert_close(&format!("network input, {} points", obs.len()), &out.download(ctx).unwrap(), &want, 1e-5);
+        assert_eq!(compiled(), 4, "after {} points: one pipeline per entry point, whatever the count", obs.len());
+    }
+}
+
 #[test]
 fn closest_point_wins_a_pixel() {
     let ctx = ctx();

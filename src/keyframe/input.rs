@@ -103,13 +103,20 @@ pub fn record_network_input(ctx: &GpuContext, rec: &mut Recorder, kf: &KeyframeU
             return Err(Error::invalid(name, format!("{v} must be finite and > 0")));
         }
     }
+    // The point count stays out of the key (the kernel reads it from the buffer): real keyframes each
+    // have their own, and a new pipeline costs more than the whole prediction on lavapipe.
     let npoints = kf.num_points.max(1);
-    let key =
-        format!("network_input_{}x{}_to_{}x{}x{}_n{}_{:08x}_{:08x}", kf.width, kf.height, s.c, s.w, s.h, npoints, avg_depth.to_bits(), reproj_avg_px.to_bits());
+    if kf.points.shape.numel() != 4 * npoints as usize || kf.points.buffer().size() != 16 * npoints as u64 {
+        return Err(Error::invalid(
+            "network input",
+            format!("the points tensor holds {} values in a {}-byte buffer, expected 4 per point for {npoints}", kf.points.shape.numel(), kf.points.buffer().size()),
+        ));
+    }
+    let key = format!("network_input_{}x{}_to_{}x{}x{}_{:08x}_{:08x}", kf.width, kf.height, s.c, s.w, s.h, avg_depth.to_bits(), reproj_avg_px.to_bits());
     let source = || {
         format!(
             "const AVG_DEPTH: f32 = {avg_depth:?}f;\nconst REPROJ_AVG: f32 = {reproj_avg_px:?}f;\n{}",
-            with_constants(SRC, &[("SW", kf.width), ("SH", kf.height), ("W", s.w), ("H", s.h), ("C", s.c), ("NPOINTS", npoints)],)
+            with_constants(SRC, &[("SW", kf.width), ("SH", kf.height), ("W", s.w), ("H", s.h), ("C", s.c)],)
         )
     };
     let keys = Tensor::empty(ctx, Shape::new(1, 2, s.h, s.w));

@@ -10,7 +10,9 @@
 // pixel the closest (smallest depth) wins, ties to the lowest index: deterministic, integer atomics
 // only. Entry points run in order: `gray_and_clear` (per output pixel), `closest_depth` and
 // `lowest_index` (per point), `write_sparse` (per output pixel).
-// Host-prepended constants: SW, SH, W, H, C (4 or 5), NPOINTS (>= 1), AVG_DEPTH, REPROJ_AVG (f32).
+// Host-prepended constants: SW, SH, W, H, C (4 or 5), AVG_DEPTH, REPROJ_AVG (f32). The point count
+// is the points buffer's length (at least one entry), read at run time: a keyframe with a new count
+// must not compile a new pipeline.
 
 @group(0) @binding(0) var<storage, read> gray: array<f32>;
 @group(0) @binding(1) var<storage, read> points: array<vec4<f32>>;
@@ -73,7 +75,7 @@ fn target_pixel(i: u32) -> u32 {
 @compute @workgroup_size(64, 1, 1)
 fn closest_depth(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = gid.x;
-    if (i >= NPOINTS) {
+    if (i >= arrayLength(&points)) {
         return;
     }
     let p = target_pixel(i);
@@ -86,7 +88,7 @@ fn closest_depth(@builtin(global_invocation_id) gid: vec3<u32>) {
 @compute @workgroup_size(64, 1, 1)
 fn lowest_index(@builtin(global_invocation_id) gid: vec3<u32>) {
     let i = gid.x;
-    if (i >= NPOINTS) {
+    if (i >= arrayLength(&points)) {
         return;
     }
     let p = target_pixel(i);
