@@ -304,6 +304,32 @@ pub fn time_keyframe(ctx: &GpuContext, net: &Network, for_refinement: bool, warm
     })
 }
 
+/// Records, and never submits, the GPU work of a mapper's and `eval`'s keyframes with `weights`: the
+/// prediction with and without the flip average and the Jacobian, the depth and its fusion weights
+/// (`max_fusion_depth`), the benchmark window's optimisation with the window's defaults, and a
+/// depth map's integration into voxel blocks of `blocks`. Afterwards `ctx.pipelines` holds every
+/// kernel they use (`codemapping warmup` compiles them ahead of time).
+pub fn record_kernel_set(ctx: &GpuContext, weights: &crate::net::Weights, max_fusion_depth: f32, blocks: crate::fusion::BlockConfig) -> Result<()> {
+    use crate::fusion::{record_depth_weights, BlockVolume, DepthWeights, Sign};
+    let mut rec = ctx.recorder("kernel set");
+    for flip_average in [false, true] {
+        let mut net = Network::new(ctx, weights)?;
+        net.flip_average = flip_average;
+        let kf = sample_keyframe(&net, 0)?;
+        for on_gpu in [KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf)?, KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf)?] {
+            let depth = on_gpu.record_depth(ctx, &mut rec, net.avg_depth)?;
+            let fusion = DepthWeights::empty(ctx, &depth);
+            record_depth_weights(ctx, &mut rec, &depth, &on_gpu.prediction.log_b[0], net.avg_depth, max_fusion_depth, None, &fusion)?;
+            let mut volume = BlockVolume::new(ctx, blocks)?;
+            volume.record_integrate(ctx, &mut rec, &fusion.fused_depth, None, &on_gpu.gray, &kf.intrinsics, &kf.pose, Sign::Add)?;
+        }
+        let bench = BenchWindow::new(&net, WindowSetting { photometric_step: 1, stop_tolerance: GaussNewtonOptions::window().stop_tolerance })?;
+        let window = bench.record_keyframes(ctx, &mut rec, &net)?;
+        bench.record_optimise(ctx, &mut rec, &window, &crate::optim::window::WINDOW_ITERATIONS)?;
+    }
+    Ok(())
+}
+
 /// One refining keyframe's path ([`time_keyframe`]'s) after a warm-up: the host's milliseconds to
 /// record it (input fill and uploads included), from the submit to the end of the GPU work, and
 /// the GPU time of each kernel (timestamp queries), so that what is neither kernel time nor

@@ -53,6 +53,24 @@ pub enum Command {
     Info,
     /// Network, window-optimisation and TSDF timings (medians).
     Bench(BenchArgs),
+    /// Compiles the mapper's GPU kernels ahead of their first use, in parallel.
+    ///
+    /// Lavapipe compiles each kernel when it first runs and Mesa caches the result on disk: on a
+    /// new machine (or a new driver or codemapping) the first keyframe otherwise waits minutes.
+    /// Run it once after installing, e.g. while building a container image.
+    Warmup(WarmupArgs),
+}
+
+#[derive(clap::Args)]
+pub struct WarmupArgs {
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<PathBuf>,
+    /// Compiling threads, one GPU context each (default: the host's cores).
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
+    /// TSDF voxel size in metres that the mapper will use (its kernels depend on it).
+    #[arg(long, value_name = "M", default_value_t = 0.02)]
+    pub voxel: f32,
 }
 
 /// `--dataset tum|7scenes --path DIR` of the dataset commands.

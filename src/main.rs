@@ -7,7 +7,7 @@ use clap::{Parser, ValueEnum};
 
 mod cli;
 
-use cli::{BenchArgs, Cli, Command, DatasetArgs, EvalArgs, Factor, FuseArgs, MapperRunArgs, ShardArgs, SynthArgs};
+use cli::{BenchArgs, Cli, Command, DatasetArgs, EvalArgs, Factor, FuseArgs, MapperRunArgs, ShardArgs, SynthArgs, WarmupArgs};
 
 use codemapping::data::shards::ShardOptions;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
@@ -42,6 +42,7 @@ fn main() -> ExitCode {
         Command::MakeTrainingData(args) => make_training_data(args),
         Command::Bench(args) => bench_cmd(args),
         Command::Synth(args) => synth(args),
+        Command::Warmup(args) => warmup(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -244,6 +245,45 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn warmup(args: WarmupArgs) -> Result<()> {
+    use codemapping::fusion::{BlockConfig, VolumeConfig};
+    use codemapping::mapper::MapperOptions;
+    let WarmupArgs { weights: weights_path, threads, voxel } = args;
+    if threads == Some(0) {
+        return Err(Error::invalid("--threads", "must be at least 1"));
+    }
+    let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let blocks = BlockConfig { voxel_size: voxel, truncation: 4.0 * voxel, max_blocks: demo_lib::DEMO_MAX_BLOCKS };
+    blocks.validate()?;
+    let t0 = std::time::Instant::now();
+    let ctx = gpu_context()?;
+    let weights = load_weights(weights_path.as_ref())?;
+    bench::record_kernel_set(&ctx, &weights, MapperOptions::new(VolumeConfig::Blocks(blocks)).max_fusion_depth, blocks)?;
+    let kernels = codemapping::gpu::warmup::compiled_kernels(&ctx);
+    drop(ctx);
+    eprintln!("compiling {} kernels on {threads} threads ({})", kernels.len(), shader_cache_note());
+    // Progress only on a terminal, like the other commands' progress bars.
+    let terminal = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    codemapping::gpu::warmup::compile_in_parallel(&kernels, threads, &|done, total| {
+        if terminal {
+            eprint!("\r{done} / {total}");
+        }
+    })?;
+    if terminal {
+        eprintln!();
+    }
+    println!("warmup: {} kernels compiled in {:.1} s", kernels.len(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// Where Mesa keeps what `warmup` compiles.
+fn shader_cache_note() -> String {
+    match std::env::var("MESA_SHADER_CACHE_DIR") {
+        Ok(dir) => format!("Mesa's shader cache: {dir}"),
+        Err(_) => "Mesa's shader cache: ~/.cache/mesa_shader_cache_db unless MESA_SHADER_CACHE_DIR is set".to_string(),
+    }
 }
 
 /// `demo` (the bundled sample) and `run` (a dataset): the same pipeline.

@@ -1774,6 +1774,8 @@ static CASES: &[Case] = &[
     },
     Case { name: "CLI: option without its value", layer: Cli, expect: E(&["--runs", "a value is required"]), run: |_| cli(&["bench", "--runs"]) },
     Case { name: "CLI: option value not a number", layer: Cli, expect: E(&["--runs", "invalid value 'many'"]), run: |_| cli(&["bench", "--runs", "many"]) },
+    Case { name: "CLI: warmup on 0 threads", layer: Cli, expect: E(&["--threads", "must be at least 1"]), run: |_| cli(&["warmup", "--threads", "0"]) },
+    Case { name: "CLI: warmup for voxels of -1 m", layer: Cli, expect: E(&["voxel size", "must be finite and > 0"]), run: |_| cli(&["warmup", "--voxel=-1"]) },
     Case {
         name: "CLI: zero-code prior 0",
         layer: Cli,

@@ -129,3 +129,58 @@ fn the_host_cpu_is_read_from_proc_cpuinfo() {
     let bare = HostCpu { model: "unknown".into(), family: None, model_number: None, cores: 1, avx512: true };
     assert_eq!(bare.describe(), "unknown, 1 core, AVX-512: yes");
 }
+
+/// A kernel with one storage binding that writes its invocation index (unique per `tag`).
+fn tiny_kernel(tag: u32) -> String {
+    format!("@group(0) @binding(0) var<storage, read_write> out: array<u32>;\n@compute @workgroup_size(64, 1, 1)\nfn main(@builtin(global_invocation_id) gid: vec3<u32>) {{\n    out[gid.x] = gid.x + {tag}u;\n}}\n")
+}
+
+#[test]
+fn warm_up_compiles_each_kernel_once_on_its_workers() {
+    std::env::set_var("XDG_RUNTIME_DIR", "/tmp");
+    let kernels: Vec<(String, String)> = (0..5).map(|i| (format!("warm_up_test_{i}@main"), tiny_kernel(i))).collect();
+    let seen = std::sync::Mutex::new(Vec::new());
+    codemapping::gpu::warmup::compile_in_parallel(&kernels, 2, &|done, total| seen.lock().unwrap().push((done, total))).unwrap();
+    let mut seen = seen.into_inner().unwrap();
+    seen.sort();
+    assert_eq!(seen, (1..=5).map(|d| (d, 5)).collect::<Vec<_>>(), "one progress report per kernel");
+}
+
+#[test]
+fn warm_up_names_a_kernel_that_does_not_compile() {
+    std::env::set_var("XDG_RUNTIME_DIR", "/tmp");
+    let kernels = vec![("warm_up_good@main".to_string(), tiny_kernel(7)), ("warm_up_broken@main".to_string(), "fn main() { let x: u32 = 1.5; }".to_string())];
+    let err = codemapping::gpu::warmup::compile_in_parallel(&kernels, 2, &|_, _| {}).unwrap_err().to_string();
+    assert!(err.contains("warm_up_broken"), "{err}");
+    let err = codemapping::gpu::warmup::compile_in_parallel(&[("no_entry".to_string(), tiny_kernel(1))], 1, &|_, _| {}).unwrap_err().to_string();
+    assert!(err.contains("no_entry") && err.contains("@entry"), "{err}");
+}
+
+/// `codemapping warmup` compiles what `record_kernel_set` records: every stage of a refining and a
+/// fusing mapper's keyframe must be in it.
+#[test]
+fn the_warm_up_kernel_set_covers_every_stage() {
+    use codemapping::fusion::BlockConfig;
+    let ctx = &own_ctx();
+    let weights = codemapping::net::embedded_weights().unwrap();
+    codemapping::bench::record_kernel_set(ctx, &weights, 4.0, BlockConfig { voxel_size: 0.02, truncation: 0.08, max_blocks: 4096 }).unwrap();
+    let keys: Vec<String> = codemapping::gpu::warmup::compiled_kernels(ctx).into_iter().map(|(k, _)| k).collect();
+    for stage in [
+        "network_input_",
+        "conv2d_",
+        "gated_head_",
+        "gated_head_jvp",
+        "flip_",
+        "sobel_",
+        "decode_",
+        "photometric_",
+        "geometric_",
+        "points_",
+        "normal_equations_gram_",
+        "cholesky_",
+        "depth_weights_",
+        "tsdf_blocks_",
+    ] {
+        assert!(keys.iter().any(|k| k.starts_with(stage)), "no {stage} kernel among the {} recorded: {keys:?}", keys.len());
+    }
+}

@@ -8,6 +8,7 @@ pub mod gate;
 pub mod pipeline;
 pub mod profile;
 pub mod tensor;
+pub mod warmup;
 
 pub use context::{GpuContext, ADAPTER_ENV};
 pub use gate::{record_gate_check, DispatchGate};

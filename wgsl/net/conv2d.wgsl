@@ -46,7 +46,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
 ///GEOMETRY
 ///ACCUMULATORS
     let in_batch = (n * IN_CSTRIDE + IN_COFF) * H * W;
-    for (var ci = CI_BEGIN; ci < CIN; ci++) {
+    // CIN as the compiler cannot see it (a binding is never empty), so that it keeps the loop: fully
+    // unrolled over the channels, the tile's body took lavapipe's LLVM twice as long to compile
+    // (a minute for the largest conv, once per machine and driver).
+    let cin_end = select(CIN, 0u, arrayLength(&inp) == 0u);
+    for (var ci = CI_BEGIN; ci < cin_end; ci++) {
 ///CHANNEL_BASE
 ///BODY
     }

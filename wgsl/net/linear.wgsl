@@ -14,7 +14,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         return;
     }
     var acc = bias[o];
-    for (var i = 0u; i < IN; i++) {
+    // IN as the compiler cannot see it (a binding is never empty): unrolled, this loop took
+    // lavapipe's LLVM 16x as long to compile (conv2d.wgsl).
+    let in_end = select(IN, 0u, arrayLength(&inp) == 0u);
+    for (var i = 0u; i < in_end; i++) {
         acc = fma(wts[o * IN + i], inp[n * IN + i], acc);
     }
     outp[n * OUT + o] = acc;

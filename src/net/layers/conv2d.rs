@@ -331,7 +331,9 @@ fn upsampled_channels_code(spec: &ConvSpec) -> String {
         }
     }
     writeln!(code, "    let up_batch = (n * UP_CSTRIDE + UP_COFF) * UH * UW;").unwrap();
-    writeln!(code, "    for (var ci = 0u; ci < UP_CIN; ci++) {{").unwrap();
+    // Kept a loop, as the main channel loop is (conv2d.wgsl).
+    writeln!(code, "    let up_end = select(UP_CIN, 0u, arrayLength(&up) == 0u);").unwrap();
+    writeln!(code, "    for (var ci = 0u; ci < up_end; ci++) {{").unwrap();
     writeln!(code, "        let ub = up_batch + ci * UH * UW;").unwrap();
     if spec.up_vec4_loads() {
         // Source columns x0/2 - 1 (the .w of the vec4 before), x0/2 .. x0/2 + PX/2 - 1 (whole,
