@@ -280,6 +280,9 @@ fn warmup(args: WarmupArgs) -> Result<()> {
 
 /// Where Mesa keeps what `warmup` compiles.
 fn shader_cache_note() -> String {
+    if std::env::var("MESA_SHADER_CACHE_DISABLE").is_ok_and(|v| v == "true" || v == "1") {
+        return "MESA_SHADER_CACHE_DISABLE is set: Mesa keeps nothing, so this only costs time".to_string();
+    }
     match std::env::var("MESA_SHADER_CACHE_DIR") {
         Ok(dir) => format!("Mesa's shader cache: {dir}"),
         Err(_) => "Mesa's shader cache: ~/.cache/mesa_shader_cache_db unless MESA_SHADER_CACHE_DIR is set".to_string(),

@@ -109,7 +109,11 @@ pub fn record_network_input(ctx: &GpuContext, rec: &mut Recorder, kf: &KeyframeU
     if kf.points.shape.numel() != 4 * npoints as usize || kf.points.buffer().size() != 16 * npoints as u64 {
         return Err(Error::invalid(
             "network input",
-            format!("the points tensor holds {} values in a {}-byte buffer, expected 4 per point for {npoints}", kf.points.shape.numel(), kf.points.buffer().size()),
+            format!(
+                "the points tensor holds {} values in a {}-byte buffer, expected 4 per point for {npoints}",
+                kf.points.shape.numel(),
+                kf.points.buffer().size()
+            ),
         ));
     }
     let key = format!("network_input_{}x{}_to_{}x{}x{}_{:08x}_{:08x}", kf.width, kf.height, s.c, s.w, s.h, avg_depth.to_bits(), reproj_avg_px.to_bits());
