@@ -312,10 +312,10 @@ pub fn time_keyframe(ctx: &GpuContext, net: &Network, for_refinement: bool, warm
 pub fn record_kernel_set(ctx: &GpuContext, weights: &crate::net::Weights, max_fusion_depth: f32, blocks: crate::fusion::BlockConfig) -> Result<()> {
     use crate::fusion::{record_depth_weights, BlockVolume, DepthWeights, Sign};
     let mut rec = ctx.recorder("kernel set");
+    let mut net = Network::new(ctx, weights)?;
+    let kf = sample_keyframe(&net, 0)?;
     for flip_average in [false, true] {
-        let mut net = Network::new(ctx, weights)?;
         net.flip_average = flip_average;
-        let kf = sample_keyframe(&net, 0)?;
         for on_gpu in [KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf)?, KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf)?] {
             let depth = on_gpu.record_depth(ctx, &mut rec, net.avg_depth)?;
             let fusion = DepthWeights::empty(ctx, &depth);

@@ -261,7 +261,7 @@ fn warmup(args: WarmupArgs) -> Result<()> {
     let ctx = gpu_context()?;
     let weights = load_weights(weights_path.as_ref())?;
     bench::record_kernel_set(&ctx, &weights, MapperOptions::new(VolumeConfig::Blocks(blocks)).max_fusion_depth, blocks)?;
-    let kernels = codemapping::gpu::warmup::compiled_kernels(&ctx);
+    let kernels = ctx.pipelines.sources();
     drop(ctx);
     eprintln!("compiling {} kernels on {threads} threads ({})", kernels.len(), shader_cache_note());
     // Progress only on a terminal, like the other commands' progress bars.

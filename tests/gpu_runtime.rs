@@ -164,7 +164,7 @@ fn the_warm_up_kernel_set_covers_every_stage() {
     let ctx = &own_ctx();
     let weights = codemapping::net::embedded_weights().unwrap();
     codemapping::bench::record_kernel_set(ctx, &weights, 4.0, BlockConfig { voxel_size: 0.02, truncation: 0.08, max_blocks: 4096 }).unwrap();
-    let keys: Vec<String> = codemapping::gpu::warmup::compiled_kernels(ctx).into_iter().map(|(k, _)| k).collect();
+    let keys: Vec<String> = ctx.pipelines.sources().into_iter().map(|(k, _)| k).collect();
     for stage in [
         "network_input_",
         "conv2d_",

@@ -14,13 +14,8 @@ use crate::{Error, Result};
 /// one size serves every storage and uniform binding of a kernel.
 const SCRATCH_VALUES: u32 = 16384;
 
-/// The kernels compiled on `ctx` so far, as `(key@entry, specialised source)`, sorted by key: the
-/// input of [`compile_in_parallel`].
-pub fn compiled_kernels(ctx: &GpuContext) -> Vec<(String, String)> {
-    ctx.pipelines.sources()
-}
-
-/// Compiles each `(key@entry, source)` on one of `workers` new contexts (threads), dispatching it
+/// Compiles each `(key@entry, source)` (as [`super::PipelineCache::sources`] lists a context's
+/// kernels) on one of `workers` new contexts (threads), dispatching it
 /// once (one workgroup, zeroed scratch buffers) so that the driver compiles it completely.
 /// `progress(done, total)` is called after each. A kernel that fails is an error naming it.
 pub fn compile_in_parallel(kernels: &[(String, String)], workers: usize, progress: &(dyn Fn(usize, usize) + Sync)) -> Result<()> {
