@@ -61,6 +61,11 @@ pub struct Network {
     zero_code: Tensor,
     /// The code tangents: the identity, `[code_size, code_size]`.
     code_tangents: Tensor,
+    /// Per node: whether its tangent depends on the weights alone (the code tangents through
+    /// linear layers that no gate or basis has touched yet), so it is computed once, at load.
+    constant_tangent: Vec<bool>,
+    /// The constant tangents a Jacobian reads (those of nodes feeding a varying tangent).
+    constant_tangents: Vec<Option<Tensor>>,
 }
 
 /// A 1x1 head whose JVP runs fused ([`record_gated_head_jvp`]): `head(lin(up(source)) * gate)`,
@@ -289,12 +294,13 @@ impl Network {
             });
         }
 
+        let constant_tangent = constant_tangent_nodes(&arch, &fused_away, &gated_heads);
         let n = arch.code_size as usize;
         let mut identity = vec![0.0f32; n * n];
         for i in 0..n {
             identity[i * n + i] = 1.0;
         }
-        Ok(Network {
+        let mut network = Network {
             zero_code: Tensor::upload(ctx, Shape::new(1, arch.code_size, 1, 1), &vec![0.0; n])?,
             code_tangents: Tensor::upload(ctx, Shape::new(arch.code_size, arch.code_size, 1, 1), &identity)?,
             avg_depth: weights.avg_depth,
@@ -311,7 +317,39 @@ impl Network {
             skipped,
             fused_heads,
             in_fused_head,
-        })
+            constant_tangent,
+            constant_tangents: Vec::new(),
+        };
+        network.constant_tangents = network.compute_constant_tangents(ctx)?;
+        Ok(network)
+    }
+
+    /// Runs the constant part of the JVP once and keeps the tangents that varying nodes, fused
+    /// heads or the outputs read.
+    fn compute_constant_tangents(&self, ctx: &GpuContext) -> Result<Vec<Option<Tensor>>> {
+        let mut rec = ctx.recorder("constant tangents");
+        let mut tangents = self.record_tangents(ctx, &mut rec, None)?;
+        rec.submit();
+        let is_varying = |j: usize| self.arch.nodes[j].code_dependent && !self.constant_tangent[j] && !self.fused_away[j];
+        let mut read = vec![false; tangents.len()];
+        for (j, node) in self.arch.nodes.iter().enumerate() {
+            if is_varying(j) {
+                for s in node.inputs.iter().chain(self.gated_heads[j].as_ref().map(|h| &h.source)) {
+                    if let Source::Node(i) = *s {
+                        read[i] = true;
+                    }
+                }
+            }
+        }
+        for &p in &self.arch.prox {
+            read[p] = true;
+        }
+        for (t, read) in tangents.iter_mut().zip(read) {
+            if !read {
+                *t = None;
+            }
+        }
+        Ok(tangents)
     }
 
     pub fn code_size(&self) -> u32 {
@@ -445,99 +483,115 @@ impl Network {
     /// nodes, all `code_size` tangents batched. Needs the forward's gates (`fwd`); since the decoder
     /// is affine in the code, the code `fwd` was run at does not matter.
     pub fn record_jacobian(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: &ForwardOutputs) -> Result<Vec<Tensor>> {
-        let t = self.arch.code_size;
+        let tangents = self.record_tangents(ctx, rec, Some(fwd))?;
+        Ok(self.arch.prox.iter().map(|&i| tangents[i].clone().expect("prox depends on the code")).collect())
+    }
+
+    /// Records the tangents of the code-dependent nodes: without `fwd` the constant ones (at
+    /// load), with it the varying ones, which read the constant ones kept at load.
+    fn record_tangents(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: Option<&ForwardOutputs>) -> Result<Vec<Option<Tensor>>> {
         let mut tangents: Vec<Option<Tensor>> = Vec::with_capacity(self.arch.nodes.len());
         for (i, node) in self.arch.nodes.iter().enumerate() {
-            if !node.code_dependent || self.fused_away[i] {
-                tangents.push(None);
-                continue;
-            }
-            let tan = |s: Source| -> Tensor {
-                match s {
-                    Source::Code => self.code_tangents.clone(),
-                    Source::Node(j) => tangents[j].clone().expect("tangent of a code-dependent node"),
-                    Source::Input => unreachable!("the input does not depend on the code"),
-                }
+            let value = match (fwd, self.constant_tangent[i]) {
+                _ if !node.code_dependent || self.fused_away[i] => None,
+                (Some(_), true) => self.constant_tangents[i].clone(),
+                (None, true) | (Some(_), false) => Some(self.record_tangent(ctx, rec, i, &tangents, fwd)?),
+                (None, false) => None,
             };
-            let batched = |s: Shape| Shape { n: t, ..s };
-            if let Some(head) = &self.gated_heads[i] {
-                let source = tan(head.source);
-                let gate = &fwd.values[head.gate];
-                let folded = Tensor::empty(ctx, Shape::new(1, head.folded.cout, gate.shape.h, gate.shape.w));
-                record_conv2d(ctx, rec, gate, &head.folded, 1, Activation::None, &folded)?;
-                let out = Tensor::empty(ctx, batched(node.shape));
-                record_gated_head_jvp(ctx, rec, &source, &folded, &head.ones, &out)?;
-                tangents.push(Some(out));
-                continue;
-            }
-            let value = match (&node.op, &self.tangent_params[i]) {
-                (Op::Conv2d { stride, .. }, Params::Conv(w)) => {
-                    let out = Tensor::empty(ctx, batched(node.shape));
-                    record_conv2d(ctx, rec, &tan(node.inputs[0]), w, *stride, Activation::None, &out)?;
-                    out
-                }
-                (Op::Linear { .. }, Params::Linear(w)) => {
-                    let out = Tensor::empty(ctx, batched(node.shape));
-                    record_linear(ctx, rec, &tan(node.inputs[0]), w, &out)?;
-                    out
-                }
-                (Op::Reshape { c, h, w }, _) => tan(node.inputs[0]).reshaped(Shape::new(t, *c, *h, *w))?,
-                (Op::Upsample2x(mode), _) => {
-                    let out = Tensor::empty(ctx, batched(node.shape));
-                    record_upsample2x(ctx, rec, &tan(node.inputs[0]), *mode, &out)?;
-                    out
-                }
-                (Op::Concat, _) => {
-                    // The tangent holds only the code-dependent inputs, in order (see code_channels).
-                    let dependent: Vec<Source> = node.inputs.iter().copied().filter(|&s| self.arch.depends_on_code(s)).collect();
-                    if dependent.len() == 1 {
-                        tan(dependent[0])
-                    } else {
-                        let c: u32 = dependent.iter().map(|&s| tan(s).shape.c).sum();
-                        let out = Tensor::empty(ctx, Shape::new(t, c, node.shape.h, node.shape.w));
-                        let mut offset = 0;
-                        for s in dependent {
-                            let ts = tan(s);
-                            record_eltwise(ctx, rec, Eltwise::Copy, &ts, None, &out.channels(offset, ts.shape.c))?;
-                            offset += ts.shape.c;
-                        }
-                        out
-                    }
-                }
-                (Op::Mul, _) => {
-                    let (a, b) = (node.inputs[0], node.inputs[1]);
-                    let (varying, constant) = if self.arch.depends_on_code(a) { (a, b) } else { (b, a) };
-                    let factor = match constant {
-                        Source::Node(j) => fwd.values[j].clone(),
-                        _ => return Err(Error::invalid("network graph", format!("node '{}': gate must be a node", node.name))),
-                    };
-                    let ta = tan(varying);
-                    let out = Tensor::empty(ctx, ta.shape);
-                    record_eltwise(ctx, rec, Eltwise::Mul, &ta, Some(&factor), &out)?;
-                    out
-                }
-                (Op::Act(_), _) => tan(node.inputs[0]), // affinity check: only "none" gets here
-                (Op::CodeBasis, _) => {
-                    // Along code dimension k the tangent is basis_k itself: the forward's basis
-                    // seen as `[code_size, 1, H, W]`, no work (a copy only for a channel view).
-                    let basis = match node.inputs[0] {
-                        Source::Node(j) => fwd.values[j].clone(),
-                        _ => unreachable!("graph check: the basis is a node's output"),
-                    };
-                    let basis = if basis.is_contiguous() {
-                        basis
-                    } else {
-                        let copy = Tensor::empty(ctx, basis.shape);
-                        record_eltwise(ctx, rec, Eltwise::Copy, &basis, None, &copy)?;
-                        copy
-                    };
-                    basis.reshaped(Shape::new(t, 1, node.shape.h, node.shape.w))?
-                }
-                _ => unreachable!("tangent parameters are built per op in Network::new"),
-            };
-            tangents.push(Some(value));
+            tangents.push(value);
         }
-        Ok(self.arch.prox.iter().map(|&i| tangents[i].clone().expect("prox depends on the code")).collect())
+        Ok(tangents)
+    }
+
+    /// Records node `i`'s tangent from its inputs' (`tangents`); `fwd` is needed unless the
+    /// tangent is constant.
+    fn record_tangent(&self, ctx: &GpuContext, rec: &mut Recorder, i: usize, tangents: &[Option<Tensor>], fwd: Option<&ForwardOutputs>) -> Result<Tensor> {
+        let t = self.arch.code_size;
+        let node = &self.arch.nodes[i];
+        let fwd = || fwd.expect("a varying tangent is recorded with its forward");
+        let tan = |s: Source| -> Tensor {
+            match s {
+                Source::Code => self.code_tangents.clone(),
+                Source::Node(j) => tangents[j].clone().expect("tangent of a code-dependent node"),
+                Source::Input => unreachable!("the input does not depend on the code"),
+            }
+        };
+        let batched = |s: Shape| Shape { n: t, ..s };
+        if let Some(head) = &self.gated_heads[i] {
+            let source = tan(head.source);
+            let gate = &fwd().values[head.gate];
+            let folded = Tensor::empty(ctx, Shape::new(1, head.folded.cout, gate.shape.h, gate.shape.w));
+            record_conv2d(ctx, rec, gate, &head.folded, 1, Activation::None, &folded)?;
+            let out = Tensor::empty(ctx, batched(node.shape));
+            record_gated_head_jvp(ctx, rec, &source, &folded, &head.ones, &out)?;
+            return Ok(out);
+        }
+        let value = match (&node.op, &self.tangent_params[i]) {
+            (Op::Conv2d { stride, .. }, Params::Conv(w)) => {
+                let out = Tensor::empty(ctx, batched(node.shape));
+                record_conv2d(ctx, rec, &tan(node.inputs[0]), w, *stride, Activation::None, &out)?;
+                out
+            }
+            (Op::Linear { .. }, Params::Linear(w)) => {
+                let out = Tensor::empty(ctx, batched(node.shape));
+                record_linear(ctx, rec, &tan(node.inputs[0]), w, &out)?;
+                out
+            }
+            (Op::Reshape { c, h, w }, _) => tan(node.inputs[0]).reshaped(Shape::new(t, *c, *h, *w))?,
+            (Op::Upsample2x(mode), _) => {
+                let out = Tensor::empty(ctx, batched(node.shape));
+                record_upsample2x(ctx, rec, &tan(node.inputs[0]), *mode, &out)?;
+                out
+            }
+            (Op::Concat, _) => {
+                // The tangent holds only the code-dependent inputs, in order (see code_channels).
+                let dependent: Vec<Source> = node.inputs.iter().copied().filter(|&s| self.arch.depends_on_code(s)).collect();
+                if dependent.len() == 1 {
+                    tan(dependent[0])
+                } else {
+                    let c: u32 = dependent.iter().map(|&s| tan(s).shape.c).sum();
+                    let out = Tensor::empty(ctx, Shape::new(t, c, node.shape.h, node.shape.w));
+                    let mut offset = 0;
+                    for s in dependent {
+                        let ts = tan(s);
+                        record_eltwise(ctx, rec, Eltwise::Copy, &ts, None, &out.channels(offset, ts.shape.c))?;
+                        offset += ts.shape.c;
+                    }
+                    out
+                }
+            }
+            (Op::Mul, _) => {
+                let (a, b) = (node.inputs[0], node.inputs[1]);
+                let (varying, constant) = if self.arch.depends_on_code(a) { (a, b) } else { (b, a) };
+                let factor = match constant {
+                    Source::Node(j) => fwd().values[j].clone(),
+                    _ => return Err(Error::invalid("network graph", format!("node '{}': gate must be a node", node.name))),
+                };
+                let ta = tan(varying);
+                let out = Tensor::empty(ctx, ta.shape);
+                record_eltwise(ctx, rec, Eltwise::Mul, &ta, Some(&factor), &out)?;
+                out
+            }
+            (Op::Act(_), _) => tan(node.inputs[0]), // affinity check: only "none" gets here
+            (Op::CodeBasis, _) => {
+                // Along code dimension k the tangent is basis_k itself: the forward's basis
+                // seen as `[code_size, 1, H, W]`, no work (a copy only for a channel view).
+                let basis = match node.inputs[0] {
+                    Source::Node(j) => fwd().values[j].clone(),
+                    _ => unreachable!("graph check: the basis is a node's output"),
+                };
+                let basis = if basis.is_contiguous() {
+                    basis
+                } else {
+                    let copy = Tensor::empty(ctx, basis.shape);
+                    record_eltwise(ctx, rec, Eltwise::Copy, &basis, None, &copy)?;
+                    copy
+                };
+                basis.reshaped(Shape::new(t, 1, node.shape.h, node.shape.w))?
+            }
+            _ => unreachable!("tangent parameters are built per op in Network::new"),
+        };
+        Ok(value)
     }
 
     /// Runs the forward pass at `code` in one submit; returns proximity and log b, fine to coarse.
@@ -764,6 +818,22 @@ fn find_gated_head(arch: &Architecture, consumers: &[usize], p: usize) -> Option
     }
     let source = arch.nodes[up].inputs[0];
     arch.depends_on_code(source).then_some((chain, source, lin, gate))
+}
+
+/// Per node: whether its tangent is constant, i.e. depends on the weights alone. It is when every
+/// code-dependent input's tangent is (the code's is the identity) and the node is linear in them
+/// without reading the forward: no gate, no basis, not a fused head.
+fn constant_tangent_nodes(arch: &Architecture, fused_away: &[bool], gated_heads: &[Option<GatedHead>]) -> Vec<bool> {
+    let mut constant = vec![false; arch.nodes.len()];
+    for (i, node) in arch.nodes.iter().enumerate() {
+        let linear = matches!(node.op, Op::Conv2d { .. } | Op::Linear { .. } | Op::Reshape { .. } | Op::Upsample2x(_) | Op::Concat | Op::Act(_));
+        let inputs_constant = node.inputs.iter().all(|&s| match s {
+            Source::Node(j) => !arch.nodes[j].code_dependent || constant[j],
+            Source::Code | Source::Input => true,
+        });
+        constant[i] = node.code_dependent && linear && inputs_constant && !fused_away[i] && gated_heads[i].is_none();
+    }
+    constant
 }
 
 /// Channels of `s` that depend on the code, in the order the JVP's tangent of `s` holds them.
