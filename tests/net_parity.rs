@@ -170,7 +170,11 @@ fn check_jacobian(name: &str) {
 fn jacobian_matches_jacfwd() {
     // v2's level-0 head runs fused (upsampling, 1x1 conv, gate and head in one kernel): this
     // parity covers that path too.
-    assert_eq!(load_net("net_small.safetensors").net.fused_jacobian_heads(), vec!["prox0"]);
+    // Its code path up to the first gate depends on the weights alone, computed at load: the
+    // parity covers those tangents as well.
+    let net = load_net("net_small.safetensors").net;
+    assert_eq!(net.fused_jacobian_heads(), vec!["prox0"]);
+    assert_eq!(net.constant_tangent_nodes(), vec!["code_fc", "code_grid", "code_up16", "code_up8", "ccat2", "lin2"]);
     check_jacobian("net_small.safetensors");
 }
 

@@ -361,6 +361,11 @@ impl Network {
         self.gated_heads.iter().zip(&self.arch.nodes).filter(|(h, _)| h.is_some()).map(|(_, n)| n.name.as_str()).collect()
     }
 
+    /// Names of the nodes whose tangents are computed once, at load ([`constant_tangent_nodes`]).
+    pub fn constant_tangent_nodes(&self) -> Vec<&str> {
+        self.arch.nodes.iter().zip(&self.constant_tangent).filter(|(_, &c)| c).map(|(n, _)| n.name.as_str()).collect()
+    }
+
     /// Names of the output heads whose level runs as one gated-head kernel in the forward
     /// ([`record_gated_head`]), each with the log b head computed beside it, if any.
     pub fn fused_forward_heads(&self) -> Vec<(&str, Option<&str>)> {
