@@ -57,7 +57,7 @@ fn reduction_matches_reference_and_is_deterministic() {
 fn gram_reduction_matches_reference() {
     let ctx = ctx();
     let mut rng = Rng::fresh("gram_reduction_matches_reference");
-    for &(k, h, w, step, rows) in &[(32usize, 24usize, 32usize, 1usize, 64u32), (8, 13, 17, 3, 16), (5, 6, 7, 2, 1), (33, 9, 11, 1, 256)] {
+    for &(k, h, w, step, rows) in &[(32usize, 24usize, 32usize, 1usize, 64u32), (16, 12, 20, 1, 96), (8, 13, 17, 3, 16), (5, 6, 7, 2, 1), (33, 9, 11, 1, 256)] {
         let (sw, sh) = codemapping::optim::warp::sample_grid(h as u32, w as u32, step as u32);
         let m = (sw * sh) as usize;
         let basis = rng.vec(k * h * w, -1.0, 1.0);

@@ -30,39 +30,112 @@ struct GramGrid {
     sw: u32,
 }
 
+/// How the reduction loads its Jacobian rows.
+#[derive(Clone, Copy, PartialEq)]
+enum Loads {
+    /// One value at a time.
+    Scalar,
+    /// Row-major rows, K a multiple of 4: a block's 8 columns of a row as two vec4s.
+    RowVec4,
+    /// Planar (gram) rows that are consecutive pixels (step 1; planes, tiles and M multiples of
+    /// 4): one column of 4 consecutive rows as a vec4.
+    ColumnVec4,
+}
+
+/// The loads for a reduction of `m` rows of `k` unknowns in tiles of `rows` rows. llvmpipe loads
+/// storage lane by lane, so a vec4 load costs about what one scalar load does.
+fn loads(m: u32, k: u32, rows: u32, gram: Option<GramGrid>) -> Loads {
+    match gram {
+        None if k % 4 == 0 => Loads::RowVec4,
+        Some(g) if g.step == 1 && g.plane % 4 == 0 && m % 4 == 0 && rows % 4 == 0 => Loads::ColumnVec4,
+        _ => Loads::Scalar,
+    }
+}
+
 /// The reduction kernel's source: the template with its 8 x 8 blocks of accumulators unrolled.
 fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramGrid>) -> String {
-    let (mut diag_acc, mut diag_body, mut diag_store) = (String::new(), String::new(), String::new());
-    let (mut off_acc, mut off_body, mut off_store) = (String::new(), String::new(), String::new());
+    let loads = loads(m, k, rows, gram);
+    let (mut diag_acc, mut diag_store, mut off_acc, mut off_store) = (String::new(), String::new(), String::new(), String::new());
+    // The body of one row `r`, with the block's columns already loaded into c0..c7 (i0's) and
+    // d0..d7 (j0's) when `preloaded`.
+    let row_body = |diag: bool, preloaded: Option<usize>| -> String {
+        let mut body = String::new();
+        let value = |v: &str, a: usize, base: &str| match preloaded {
+            Some(q) => format!("{v}{a}.{}", ["x", "y", "z", "w"][q]),
+            None if loads == Loads::RowVec4 => format!("{v}{}.{}", a / 4, ["x", "y", "z", "w"][a % 4]),
+            None => format!("col(r, {base} + {a}u)"),
+        };
+        if loads == Loads::RowVec4 {
+            for (v, base) in [("c", "i0"), ("d", "j0")].into_iter().take(if diag { 1 } else { 2 }) {
+                writeln!(body, "            let {v}0 = col4(r, {base});").unwrap();
+                writeln!(body, "            let {v}1 = col4(r, {base} + 4u);").unwrap();
+            }
+        }
+        writeln!(body, "            let w = wts[r];").unwrap();
+        if diag {
+            writeln!(body, "            let e = res[r];").unwrap();
+            writeln!(body, "            let we = w * e;").unwrap();
+            writeln!(body, "            cost = fma(we, e, cost);").unwrap();
+            if gram.is_some() {
+                writeln!(body, "            if (bi == 0u) {{ cost = cost + extra[r]; }}").unwrap();
+            }
+        }
+        for a in 0..8 {
+            if diag {
+                writeln!(body, "            let y{a} = {};", value("c", a, "i0")).unwrap();
+            } else {
+                writeln!(body, "            let x{a} = w * {};", value("c", a, "i0")).unwrap();
+                writeln!(body, "            let y{a} = {};", value("d", a, "j0")).unwrap();
+            }
+        }
+        for a in 0..8 {
+            if diag {
+                writeln!(body, "            let x{a} = w * y{a};").unwrap();
+                writeln!(body, "            g{a} = fma(y{a}, we, g{a});").unwrap();
+            }
+            for b in if diag { a..8 } else { 0..8 } {
+                writeln!(body, "            a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
+            }
+        }
+        body
+    };
+    // The loop over a tile's rows: 4 at a time when a column of 4 rows loads as one vec4.
+    let rows_loop = |diag: bool| -> String {
+        if loads != Loads::ColumnVec4 {
+            return format!("        for (var r = first; r < last; r++) {{\n{}        }}\n", row_body(diag, None));
+        }
+        let mut body = String::new();
+        for (v, base) in [("c", "i0"), ("d", "j0")].into_iter().take(if diag { 1 } else { 2 }) {
+            for a in 0..8 {
+                writeln!(body, "            let {v}{a} = col4(r4, {base} + {a}u);").unwrap();
+            }
+        }
+        for q in 0..4 {
+            writeln!(body, "            {{\n            let r = r4 + {q}u;").unwrap();
+            body.push_str(&row_body(diag, Some(q)));
+            writeln!(body, "            }}").unwrap();
+        }
+        format!("        for (var r4 = first; r4 < last; r4 += 4u) {{\n{body}        }}\n")
+    };
     writeln!(diag_acc, "        var cost = 0.0;").unwrap();
-    writeln!(diag_body, "            let we = w * e;").unwrap();
-    writeln!(diag_body, "            cost = fma(we, e, cost);").unwrap();
-    if gram.is_some() {
-        writeln!(diag_body, "            if (bi == 0u) {{ cost = cost + extra[r]; }}").unwrap();
-    }
-    for a in 0..8 {
-        writeln!(diag_body, "            let y{a} = col(r, i0 + {a}u);").unwrap();
-        writeln!(off_body, "            let x{a} = w * col(r, i0 + {a}u);").unwrap();
-        writeln!(off_body, "            let y{a} = col(r, j0 + {a}u);").unwrap();
-    }
     for a in 0..8 {
         writeln!(diag_acc, "        var g{a} = 0.0;").unwrap();
-        writeln!(diag_body, "            let x{a} = w * y{a};").unwrap();
-        writeln!(diag_body, "            g{a} = fma(y{a}, we, g{a});").unwrap();
         writeln!(diag_store, "        if (i0 + {a}u < K) {{ store(t, i0 + {a}u, K, g{a}); }}").unwrap();
         for b in a..8 {
             writeln!(diag_acc, "        var a{a}_{b} = 0.0;").unwrap();
-            writeln!(diag_body, "            a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
             writeln!(diag_store, "        if (i0 + {b}u < K) {{ store(t, i0 + {a}u, i0 + {b}u, a{a}_{b}); }}").unwrap();
         }
         for b in 0..8 {
             writeln!(off_acc, "        var a{a}_{b} = 0.0;").unwrap();
-            writeln!(off_body, "            a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
             writeln!(off_store, "        if (j0 + {b}u < K) {{ store(t, i0 + {a}u, j0 + {b}u, a{a}_{b}); }}").unwrap();
         }
     }
     writeln!(diag_store, "        if (bi == 0u) {{ store(t, K, K, cost); }}").unwrap();
-    let (mut decl, mut jac_index) = (String::new(), "r * K + c".to_string());
+    let mut decl = String::new();
+    let (jac_type, jac_index, jac4_index) = match gram {
+        None => (if loads == Loads::RowVec4 { "vec4<f32>" } else { "f32" }, "r * K + c", "(r * K + c) / 4u"),
+        Some(_) => (if loads == Loads::ColumnVec4 { "vec4<f32>" } else { "f32" }, "c * PLANE + sample_pixel(r)", "(c * PLANE + r) / 4u"),
+    };
     if let Some(g) = gram {
         decl = format!(
             "@group(0) @binding(4) var<storage, read> extra: array<f32>;\nconst LEVEL_W: u32 = {}u;\nconst PLANE: u32 = {}u;\nconst STEP: u32 = {}u;\nconst SW: u32 = {}u;\n{}\nfn sample_pixel(r: u32) -> u32 {{\n    let p = grid_pixel(vec2<u32>(r % SW, r / SW));\n    return p.y * LEVEL_W + p.x;\n}}\n",
@@ -72,17 +145,24 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
             g.sw,
             super::warp::SAMPLE_GRID_SRC
         );
-        jac_index = "c * PLANE + sample_pixel(r)".to_string();
     }
+    let column_fn = if loads == Loads::Scalar {
+        format!("// Value c of Jacobian row r (0 past K).\nfn col(r: u32, c: u32) -> f32 {{\n    if (c < K) {{\n        return jac[{jac_index}];\n    }}\n    return 0.0;\n}}\n")
+    } else if loads == Loads::RowVec4 {
+        format!("// Values c..c+3 of Jacobian row r (c a multiple of 4; 0 past K).\nfn col4(r: u32, c: u32) -> vec4<f32> {{\n    if (c < K) {{\n        return jac[{jac4_index}];\n    }}\n    return vec4<f32>(0.0);\n}}\n")
+    } else {
+        format!("// Value c of Jacobian rows r..r+3 (r a multiple of 4; 0 past K).\nfn col4(r: u32, c: u32) -> vec4<f32> {{\n    if (c < K) {{\n        return jac[{jac4_index}];\n    }}\n    return vec4<f32>(0.0);\n}}\n")
+    };
     with_constants(
         &REDUCE_SRC
+            .replace("///JAC_TYPE", jac_type)
             .replace("///GRAM_DECL", &decl)
-            .replace("///JAC_INDEX", &jac_index)
+            .replace("///COLUMN_FN", &column_fn)
             .replace("///DIAG_ACCUMULATORS", &diag_acc)
-            .replace("///DIAG_BODY", &diag_body)
+            .replace("///DIAG_LOOP", &rows_loop(true))
             .replace("///DIAG_STORE", &diag_store)
             .replace("///OFF_ACCUMULATORS", &off_acc)
-            .replace("///OFF_BODY", &off_body)
+            .replace("///OFF_LOOP", &rows_loop(false))
             .replace("///OFF_STORE", &off_store),
         &[
             ("M", m),

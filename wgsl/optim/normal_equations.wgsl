@@ -10,7 +10,10 @@
 //                   partial i += partial i + s for s = 1, 2, 4, ... (i a multiple of 2 s), so
 //                   partial 0 ends up with the sum in a fixed pairwise order, in one dispatch.
 // Template: src/optim/normal_equations.rs prepends M, K, HB, HBLOCKS, ROWS, PARTIALS, GROUPS_X and
-// expands the ///-markers into unrolled code (named accumulators).
+// expands the ///-markers into unrolled code (named accumulators) and picks the loads: llvmpipe
+// loads storage lane by lane, so where rows allow it a vec4 load takes four values at the cost of
+// one (a row's 8 block columns as two vec4s, or one column of 4 consecutive gram rows). Either way
+// each accumulator sums its rows in row order, so every flavour gives the same bytes.
 // Layouts: jac [M, K] row-major; res, wts [M]; partials [PARTIALS, K * K + K + 1] (H row-major,
 // g, cost).
 // Gram flavour (the photometric pairs of one keyframe, photometric.wgsl's MERGE): the rows are the
@@ -19,7 +22,7 @@
 // the cost gains extra[r] = C - G^2 / W per row, so that H = sum W J J^T, g = sum G J and cost =
 // sum C.
 
-@group(0) @binding(0) var<storage, read> jac: array<f32>;
+@group(0) @binding(0) var<storage, read> jac: array<///JAC_TYPE>;
 @group(0) @binding(1) var<storage, read> res: array<f32>;
 @group(0) @binding(2) var<storage, read> wts: array<f32>;
 @group(0) @binding(3) var<storage, read_write> partials: array<f32>;
@@ -40,14 +43,7 @@ fn store(t: u32, i: u32, j: u32, v: f32) {
     }
 }
 
-// Value c of Jacobian row r (0 past K).
-fn col(r: u32, c: u32) -> f32 {
-    if (c < K) {
-        return jac[///JAC_INDEX];
-    }
-    return 0.0;
-}
-
+///COLUMN_FN
 // One invocation per (block, partial), block-major, so that the lanes of a SIMD group mostly share
 // a block and take the same side of the diagonal branch (llvmpipe runs both sides of a divergent
 // branch). A diagonal block loads its 8 columns once and sums the 36 products on or above the
@@ -72,18 +68,11 @@ fn partial_sums(@builtin(global_invocation_id) gid: vec3<u32>) {
     let last = min(first + ROWS, M);
     if (bi == bj) {
 ///DIAG_ACCUMULATORS
-        for (var r = first; r < last; r++) {
-            let w = wts[r];
-            let e = res[r];
-///DIAG_BODY
-        }
+///DIAG_LOOP
 ///DIAG_STORE
     } else {
 ///OFF_ACCUMULATORS
-        for (var r = first; r < last; r++) {
-            let w = wts[r];
-///OFF_BODY
-        }
+///OFF_LOOP
 ///OFF_STORE
     }
 }
