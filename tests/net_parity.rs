@@ -175,6 +175,8 @@ fn jacobian_matches_jacfwd() {
     let net = load_net("net_small.safetensors").net;
     assert_eq!(net.fused_jacobian_heads(), vec!["prox0"]);
     assert_eq!(net.constant_tangent_nodes(), vec!["code_fc", "code_grid", "code_up16", "code_up8", "ccat2", "lin2"]);
+    // Level 1's 3x3 tangent conv runs with its gate and head in one pass.
+    assert_eq!(net.gated_tangent_convs(), vec![("lin1", Some("prox1"))]);
     check_jacobian("net_small.safetensors");
 }
 

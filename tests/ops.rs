@@ -52,6 +52,63 @@ fn conv2d_matches_reference() {
     }
 }
 
+/// The gated conv (`conv(x) * gate`, and a 1x1 head's sum over the gated channels) against its
+/// reference, and the reference against the unfused conv and product; the gate a channel view,
+/// scalar and vec4 stores, 3x3 and 1x1, batches, outputs poisoned.
+#[test]
+fn gated_conv2d_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("gated_conv2d_matches_reference");
+    for &(n, cin, h, w, cout, k, stride, head) in &[
+        (4u32, 8u32, 12u32, 16u32, 8u32, 3u32, 1u32, true),
+        (3, 5, 7, 9, 6, 3, 1, true),
+        (2, 3, 10, 64, 4, 1, 1, true),
+        (1, 4, 9, 20, 12, 3, 2, false),
+        (5, 8, 6, 8, 8, 3, 1, false),
+    ] {
+        let x = rng.vec((n * cin * h * w) as usize, -1.0, 1.0);
+        let wt = rng.vec((cout * cin * k * k) as usize, -0.5, 0.5);
+        let (ho, wo) = conv2d::out_size(h, w, k, stride);
+        let plane = (ho * wo) as usize;
+        let gate = rng.vec(cout as usize * plane, 0.0, 1.0);
+        let hw = rng.vec(cout as usize, -1.0, 1.0);
+        let (want, want_head) =
+            conv2d_gated_ref(&x, n as usize, cin as usize, h as usize, w as usize, &wt, cout as usize, k as usize, stride as usize, &gate, &hw);
+        let plain = conv2d_ref(&x, n as usize, cin as usize, h as usize, w as usize, &wt, None, cout as usize, k as usize, stride as usize, Activation::None);
+        let unfused: Vec<f32> = plain.iter().enumerate().map(|(i, v)| v * gate[i % (cout as usize * plane)]).collect();
+        assert_close("gated conv reference vs conv then product", &want, &unfused, 1e-6);
+        // The gate at channels [2, 2 + cout) of cout + 3.
+        let mut big = rng.vec((cout as usize + 3) * plane, 0.0, 1.0);
+        big[2 * plane..(2 + cout as usize) * plane].copy_from_slice(&gate);
+        let big_t = Tensor::upload(ctx, Shape::new(1, cout + 3, ho, wo), &big).unwrap();
+        let input = Tensor::upload(ctx, Shape::new(n, cin, h, w), &x).unwrap();
+        let weights = ConvWeights::upload(ctx, &wt, None, cout, cin, k).unwrap();
+        let hw_t = Tensor::upload(ctx, Shape::new(1, cout, 1, 1), &hw).unwrap();
+        let out = poisoned(Shape::new(n, cout, ho, wo));
+        let head_out = poisoned(Shape::new(n, 1, ho, wo));
+        let g = ConvGate { gate: &big_t.channels(2, cout), head: head.then_some((&hw_t, &head_out)) };
+        let mut rec = ctx.recorder("test");
+        record_conv2d_gated(ctx, &mut rec, &input, &weights, stride, Activation::None, &g, &out).unwrap();
+        rec.submit();
+        let what = format!("gated conv n{n} ci{cin} {h}x{w} co{cout} k{k} s{stride}");
+        assert_close(&what, &out.download(ctx).unwrap(), &want, TOL);
+        if head {
+            assert_close(&format!("{what} head"), &head_out.download(ctx).unwrap(), &want_head, TOL);
+        }
+    }
+    // A head over more channels than one group holds is refused, naming the input.
+    let input = Tensor::upload(ctx, Shape::new(1, 2, 4, 4), &[0.0; 32]).unwrap();
+    let weights = ConvWeights::upload(ctx, &[0.0; 24 * 2], None, 24, 2, 1).unwrap();
+    let gate = Tensor::upload(ctx, Shape::new(1, 24, 4, 4), &[0.0; 24 * 16]).unwrap();
+    let hw = Tensor::upload(ctx, Shape::new(1, 24, 1, 1), &[0.0; 24]).unwrap();
+    let (out, head_out) = (poisoned(Shape::new(1, 24, 4, 4)), poisoned(Shape::new(1, 1, 4, 4)));
+    let mut rec = ctx.recorder("test");
+    let e = record_conv2d_gated(ctx, &mut rec, &input, &weights, 1, Activation::None, &ConvGate { gate: &gate, head: Some((&hw, &head_out)) }, &out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("conv2d gated head") && e.contains("24 output channels"), "{e}");
+}
+
 /// The conv over `[upsample2x(A, Nearest), B]` that reads A at its own resolution, against the
 /// reference conv of the upsampled concatenation. A is a channel view; the input's A channels are
 /// left NaN (the kernel must not read them), and so is the output before the kernel runs.

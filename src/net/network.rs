@@ -10,8 +10,9 @@ use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
 use super::layers::{
-    record_code_basis, record_conv2d, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head, record_gated_head_jvp,
-    record_linear, record_upsample2x, Activation, Conv1x1, ConvWeights, Eltwise, GatedHeadOutputs, GatedHeadParams, GatedHeadWeights, LinearWeights, Upsample,
+    record_code_basis, record_conv2d, record_conv2d_gated, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head,
+    record_gated_head_jvp, record_linear, record_upsample2x, Activation, Conv1x1, ConvGate, ConvWeights, Eltwise, GatedHeadOutputs, GatedHeadParams,
+    GatedHeadWeights, LinearWeights, Upsample,
 };
 use super::weights::Weights;
 
@@ -66,6 +67,20 @@ pub struct Network {
     constant_tangent: Vec<bool>,
     /// The constant tangents a Jacobian reads (those of nodes feeding a varying tangent).
     constant_tangents: Vec<Option<Tensor>>,
+    /// Per conv node: its JVP run with the gate that multiplies it, and the level's head, in one
+    /// pass ([`find_gated_conv`]).
+    gated_convs: Vec<Option<GatedConv>>,
+}
+
+/// `mul = lin * gate` with `lin` a conv read by nothing else: `lin`'s tangent conv multiplies by
+/// the gate as it stores, so the tangent of `lin` is never formed and the product is no pass of
+/// its own; with `head`, a 1x1 head over `[mul, base]` (`base` code-independent) sums the gated
+/// tangents in the same pass.
+struct GatedConv {
+    mul: usize,
+    gate: usize,
+    /// The head node and its weights on the gated channels, `[C]`.
+    head: Option<(usize, Tensor)>,
 }
 
 /// A 1x1 head whose JVP runs fused ([`record_gated_head_jvp`]): `head(lin(up(source)) * gate)`,
@@ -295,6 +310,20 @@ impl Network {
         }
 
         let constant_tangent = constant_tangent_nodes(&arch, &fused_away, &gated_heads);
+        let mut gated_convs: Vec<Option<GatedConv>> = (0..arch.nodes.len()).map(|_| None).collect();
+        for (lin, t) in tangent_params.iter().enumerate() {
+            let Params::Conv(w) = t else { continue };
+            let Some((mul, gate, head)) = find_gated_conv(&arch, &consumers, &constant_tangent, &fused_away, &gated_heads, lin) else { continue };
+            let head = match head {
+                Some(p) if w.total_groups == 1 => {
+                    let (hw, _) = conv_tensors(&arch, weights, p)?;
+                    let (hw, _) = tangent_conv_weights(&arch, &arch.nodes[p], hw);
+                    Some((p, Tensor::upload(ctx, Shape::new(1, hw.len() as u32, 1, 1), &hw)?))
+                }
+                _ => None,
+            };
+            gated_convs[lin] = Some(GatedConv { mul, gate, head });
+        }
         let n = arch.code_size as usize;
         let mut identity = vec![0.0f32; n * n];
         for i in 0..n {
@@ -319,6 +348,7 @@ impl Network {
             in_fused_head,
             constant_tangent,
             constant_tangents: Vec::new(),
+            gated_convs,
         };
         network.constant_tangents = network.compute_constant_tangents(ctx)?;
         Ok(network)
@@ -364,6 +394,12 @@ impl Network {
     /// Names of the nodes whose tangents are computed once, at load ([`constant_tangent_nodes`]).
     pub fn constant_tangent_nodes(&self) -> Vec<&str> {
         self.arch.nodes.iter().zip(&self.constant_tangent).filter(|(_, &c)| c).map(|(n, _)| n.name.as_str()).collect()
+    }
+
+    /// Names of the convs whose JVP runs gated ([`GatedConv`]), each with its head, if any.
+    pub fn gated_tangent_convs(&self) -> Vec<(&str, Option<&str>)> {
+        let name = |i: usize| self.arch.nodes[i].name.as_str();
+        self.gated_convs.iter().enumerate().filter_map(|(i, g)| Some((name(i), g.as_ref()?.head.as_ref().map(|(p, _)| name(*p))))).collect()
     }
 
     /// Names of the output heads whose level runs as one gated-head kernel in the forward
@@ -496,16 +532,45 @@ impl Network {
     /// load), with it the varying ones, which read the constant ones kept at load.
     fn record_tangents(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: Option<&ForwardOutputs>) -> Result<Vec<Option<Tensor>>> {
         let mut tangents: Vec<Option<Tensor>> = Vec::with_capacity(self.arch.nodes.len());
+        // Tangents a gated conv recorded ahead of their nodes' turn (the product, the head).
+        let mut ahead: Vec<Option<Tensor>> = vec![None; self.arch.nodes.len()];
         for (i, node) in self.arch.nodes.iter().enumerate() {
             let value = match (fwd, self.constant_tangent[i]) {
                 _ if !node.code_dependent || self.fused_away[i] => None,
                 (Some(_), true) => self.constant_tangents[i].clone(),
-                (None, true) | (Some(_), false) => Some(self.record_tangent(ctx, rec, i, &tangents, fwd)?),
+                (None, true) => Some(self.record_tangent(ctx, rec, i, &tangents, None)?),
+                (Some(fwd), false) => match (ahead[i].take(), &self.gated_convs[i]) {
+                    (Some(t), _) => Some(t),
+                    (None, Some(gated)) => {
+                        let Params::Conv(w) = &self.tangent_params[i] else { unreachable!("a gated conv has tangent weights") };
+                        let Op::Conv2d { stride, .. } = node.op else { unreachable!("a gated conv is a conv") };
+                        let out = Tensor::empty(ctx, Shape { n: self.arch.code_size, ..node.shape });
+                        let head =
+                            gated.head.as_ref().map(|(p, hw)| (*p, hw, Tensor::empty(ctx, Shape { n: self.arch.code_size, ..self.arch.nodes[*p].shape })));
+                        let gate = ConvGate { gate: &fwd.values[gated.gate], head: head.as_ref().map(|(_, hw, out)| (*hw, out)) };
+                        record_conv2d_gated(ctx, rec, &self.tangent_of(node.inputs[0], &tangents), w, stride, Activation::None, &gate, &out)?;
+                        ahead[gated.mul] = Some(out);
+                        if let Some((p, _, out)) = head {
+                            ahead[p] = Some(out);
+                        }
+                        None
+                    }
+                    (None, None) => Some(self.record_tangent(ctx, rec, i, &tangents, Some(fwd))?),
+                },
                 (None, false) => None,
             };
             tangents.push(value);
         }
         Ok(tangents)
+    }
+
+    /// The tangent of `s`, from the nodes' tangents so far.
+    fn tangent_of(&self, s: Source, tangents: &[Option<Tensor>]) -> Tensor {
+        match s {
+            Source::Code => self.code_tangents.clone(),
+            Source::Node(j) => tangents[j].clone().expect("tangent of a code-dependent node"),
+            Source::Input => unreachable!("the input does not depend on the code"),
+        }
     }
 
     /// Records node `i`'s tangent from its inputs' (`tangents`); `fwd` is needed unless the
@@ -514,13 +579,7 @@ impl Network {
         let t = self.arch.code_size;
         let node = &self.arch.nodes[i];
         let fwd = || fwd.expect("a varying tangent is recorded with its forward");
-        let tan = |s: Source| -> Tensor {
-            match s {
-                Source::Code => self.code_tangents.clone(),
-                Source::Node(j) => tangents[j].clone().expect("tangent of a code-dependent node"),
-                Source::Input => unreachable!("the input does not depend on the code"),
-            }
-        };
+        let tan = |s: Source| self.tangent_of(s, tangents);
         let batched = |s: Shape| Shape { n: t, ..s };
         if let Some(head) = &self.gated_heads[i] {
             let source = tan(head.source);
@@ -839,6 +898,44 @@ fn constant_tangent_nodes(arch: &Architecture, fused_away: &[bool], gated_heads:
         constant[i] = node.code_dependent && linear && inputs_constant && !fused_away[i] && gated_heads[i].is_none();
     }
     constant
+}
+
+/// The product and gate of conv `lin`'s gated JVP ([`GatedConv`]), and the head over the product
+/// if there is one: `lin` a varying code-dependent conv read only by `mul = lin * gate` with
+/// `gate` code-independent and of `lin`'s shape; the head a 1x1 conv to one channel (no
+/// activation) of a concat of exactly `[mul, base]` or `[base, mul]`, read by nothing else, with
+/// `base` code-independent.
+fn find_gated_conv(
+    arch: &Architecture,
+    consumers: &[usize],
+    constant: &[bool],
+    fused_away: &[bool],
+    gated_heads: &[Option<GatedHead>],
+    lin: usize,
+) -> Option<(usize, usize, Option<usize>)> {
+    let varying = |i: usize| arch.nodes[i].code_dependent && !constant[i] && !fused_away[i] && gated_heads[i].is_none();
+    if !matches!(arch.nodes[lin].op, Op::Conv2d { .. }) || !varying(lin) || consumers[lin] != 1 || arch.prox.contains(&lin) || arch.log_b.contains(&lin) {
+        return None;
+    }
+    let mul = arch.nodes.iter().position(|n| n.op == Op::Mul && n.inputs.contains(&Source::Node(lin)))?;
+    let Some(&Source::Node(gate)) = arch.nodes[mul].inputs.iter().find(|&&s| s != Source::Node(lin)) else { return None };
+    if !varying(mul) || arch.nodes[gate].code_dependent || arch.nodes[gate].shape != arch.nodes[lin].shape {
+        return None;
+    }
+    let head = arch.nodes.iter().enumerate().find_map(|(cat, n)| {
+        let base = match n.inputs[..] {
+            [a, b] if a == Source::Node(mul) => b,
+            [a, b] if b == Source::Node(mul) => a,
+            _ => return None,
+        };
+        if n.op != Op::Concat || arch.depends_on_code(base) || consumers[cat] != 1 || arch.prox.contains(&cat) || arch.log_b.contains(&cat) {
+            return None;
+        }
+        let p = arch.nodes.iter().position(|h| h.inputs == [Source::Node(cat)])?;
+        let is_head = matches!(arch.nodes[p].op, Op::Conv2d { kernel: 1, stride: 1, act: Activation::None, out_channels: 1, .. });
+        (is_head && varying(p)).then_some(p)
+    });
+    Some((mul, gate, head))
 }
 
 /// Channels of `s` that depend on the code, in the order the JVP's tangent of `s` holds them.

@@ -20,12 +20,18 @@
 // are fixed). Weights per group: the other channels' 3x3 taps at ((ci - CI_BEGIN) * KK + tap) * NV,
 // then from UP_WBASE the upsampled channels' (ci * 16 + parity * 4 + tap) * NV, each tap the sum of
 // the 3x3 weights that fall on one source pixel. The upsampled tensor is never written.
+//
+// Gated (JVPs of `head(conv(x) * gate)`): each output is multiplied by the gate `gt` (the same
+// for every batch item; channels from G_COFF of a [1, C, HO, WO] buffer) before it is stored, and
+// with a head the sum over channels c of hw[c] * output_c goes to `hout` [N, 1, HO, WO] (all
+// output channels in one group then), so neither the product nor the head is a pass of its own.
 
 ///INPUT_DECL
 @group(0) @binding(1) var<uniform> wts: array<vec4<f32>, WLEN>;
 @group(0) @binding(2) var<uniform> bias: array<vec4<f32>, BLEN>;
 ///OUTPUT_DECL
 ///UP_DECL
+///GATE_DECL
 
 fn activate(v: vec4<f32>) -> vec4<f32> {
 ///ACTIVATION

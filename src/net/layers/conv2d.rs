@@ -43,6 +43,11 @@ pub struct ConvSpec {
     pub up_cin: u32,
     pub up_coff: u32,
     pub up_cstride: u32,
+    /// The output multiplied by a gate `[1, COUT, HO, WO]` (the same for every batch item) at
+    /// this channel offset, and whether a 1x1 head's sum over the gated channels
+    /// is written beside ([`record_conv2d_gated`]).
+    pub gate: Option<u32>,
+    pub head: bool,
 }
 
 impl ConvSpec {
@@ -64,7 +69,7 @@ impl ConvSpec {
     }
     fn key(&self) -> String {
         format!(
-            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}x{}_g{}+{}{}",
+            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}x{}_g{}+{}{}{}",
             self.n,
             self.cin,
             self.h,
@@ -82,7 +87,11 @@ impl ConvSpec {
             self.nv,
             self.g0,
             self.groups,
-            if self.up_cin > 0 { format!("_up{}_{}of{}", self.up_cin, self.up_coff, self.up_cstride) } else { String::new() }
+            if self.up_cin > 0 { format!("_up{}_{}of{}", self.up_cin, self.up_coff, self.up_cstride) } else { String::new() },
+            match self.gate {
+                Some(coff) => format!("_gate{coff}{}", if self.head { "_head" } else { "" }),
+                None => String::new(),
+            }
         )
     }
     pub fn workgroups(&self) -> [u32; 3] {
@@ -178,6 +187,9 @@ pub fn generate(spec: &ConvSpec) -> String {
             writeln!(src, "const {name}: u32 = {v}u;").unwrap();
         }
     }
+    if let Some(coff) = spec.gate {
+        writeln!(src, "const G_COFF: u32 = {coff}u;").unwrap();
+    }
     let activation = match spec.act {
         Activation::None => "    return v;",
         Activation::Relu => "    return max(v, vec4<f32>(0.0));",
@@ -230,6 +242,9 @@ pub fn generate(spec: &ConvSpec) -> String {
             for j4 in 0..spec.px / 4 {
                 writeln!(store, "        if (x0 + {}u < WO) {{", 4 * j4).unwrap();
                 writeln!(store, "            let p{r}_{j4} = (out_batch + (y0 + {r}u) * WO + x0) / 4u + {j4}u;").unwrap();
+                if spec.head {
+                    writeln!(store, "            var hp{r}_{j4} = vec4<f32>(0.0);").unwrap();
+                }
                 for v in 0..nv {
                     for j in 4 * j4..4 * j4 + 4 {
                         writeln!(store, "            let o{r}_{j}_{v} = activate(a{r}_{j}_{v} + bv{v});").unwrap();
@@ -237,12 +252,21 @@ pub fn generate(spec: &ConvSpec) -> String {
                     for (q, comp) in COMPONENTS.iter().enumerate() {
                         let j = 4 * j4;
                         let c = 4 * v as usize + q;
-                        let line = format!(
-                            "outp[p{r}_{j4} + {c}u * HO * WO / 4u] = vec4<f32>(o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp});",
-                            j, j + 1, j + 2, j + 3
-                        );
+                        let mut value =
+                            format!("vec4<f32>(o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp})", j, j + 1, j + 2, j + 3);
+                        if spec.gate.is_some() {
+                            value = format!("{value} * gt[(G_COFF + g * 4u * NV + {c}u) * HO * WO / 4u + ((y0 + {r}u) * WO + x0) / 4u + {j4}u]");
+                        }
+                        let line = if spec.head {
+                            format!("{{ let s = {value}; outp[p{r}_{j4} + {c}u * HO * WO / 4u] = s; hp{r}_{j4} = fma(vec4<f32>(hw[{c}u]), s, hp{r}_{j4}); }}")
+                        } else {
+                            format!("outp[p{r}_{j4} + {c}u * HO * WO / 4u] = {value};")
+                        };
                         store.push_str(&guarded(v, q, line));
                     }
+                }
+                if spec.head {
+                    writeln!(store, "            hout[(n * HO * WO + (y0 + {r}u) * WO + x0) / 4u + {j4}u] = hp{r}_{j4};").unwrap();
                 }
                 writeln!(store, "        }}").unwrap();
             }
@@ -250,12 +274,27 @@ pub fn generate(spec: &ConvSpec) -> String {
             for j in 0..spec.px {
                 writeln!(store, "        if (x0 + {j}u < WO) {{").unwrap();
                 writeln!(store, "            let p{r}_{j} = out_batch + (y0 + {r}u) * WO + x0 + {j}u;").unwrap();
+                if spec.head {
+                    writeln!(store, "            var hp{r}_{j} = 0.0;").unwrap();
+                }
                 for v in 0..nv {
                     writeln!(store, "            let o{r}_{j}_{v} = activate(a{r}_{j}_{v} + bv{v});").unwrap();
                     for (q, comp) in COMPONENTS.iter().enumerate() {
                         let c = 4 * v as usize + q;
-                        store.push_str(&guarded(v, q, format!("outp[p{r}_{j} + {c}u * HO * WO] = o{r}_{j}_{v}.{comp};")));
+                        let mut value = format!("o{r}_{j}_{v}.{comp}");
+                        if spec.gate.is_some() {
+                            value = format!("{value} * gt[(G_COFF + g * 4u * NV + {c}u) * HO * WO + (y0 + {r}u) * WO + x0 + {j}u]");
+                        }
+                        let line = if spec.head {
+                            format!("{{ let s = {value}; outp[p{r}_{j} + {c}u * HO * WO] = s; hp{r}_{j} = fma(hw[{c}u], s, hp{r}_{j}); }}")
+                        } else {
+                            format!("outp[p{r}_{j} + {c}u * HO * WO] = {value};")
+                        };
+                        store.push_str(&guarded(v, q, line));
                     }
+                }
+                if spec.head {
+                    writeln!(store, "            hout[n * HO * WO + (y0 + {r}u) * WO + x0 + {j}u] = hp{r}_{j};").unwrap();
                 }
                 writeln!(store, "        }}").unwrap();
             }
@@ -297,9 +336,25 @@ pub fn generate(spec: &ConvSpec) -> String {
                     "@group(0) @binding(4) var<storage, read> up: array<f32>;"
                 },
             )
-            .replace("///UP_LOOP", &upsampled_channels_code(spec)),
+            .replace("///UP_LOOP", &upsampled_channels_code(spec))
+            .replace("///GATE_DECL", &gate_declarations(spec)),
     );
     src
+}
+
+/// The gate's and the head's bindings (after the upsampled source's, if any).
+fn gate_declarations(spec: &ConvSpec) -> String {
+    if spec.gate.is_none() {
+        return String::new();
+    }
+    let b = if spec.up_cin > 0 { 5 } else { 4 };
+    let ty = if spec.vec4_stores() { "vec4<f32>" } else { "f32" };
+    let mut decl = format!("@group(0) @binding({b}) var<storage, read> gt: array<{ty}>;\n");
+    if spec.head {
+        decl.push_str(&format!("@group(0) @binding({}) var<storage, read> hw: array<f32>;\n", b + 1));
+        decl.push_str(&format!("@group(0) @binding({}) var<storage, read_write> hout: array<{ty}>;\n", b + 2));
+    }
+    decl
 }
 
 /// The loop over the channels read from the nearest x2 upsampled source (empty without them):
@@ -664,7 +719,7 @@ pub fn record_conv2d_upsampled_tiled(
     if px == 0 || rows == 0 || px % 2 != 0 || rows % 2 != 0 || px > 16 || rows > 8 {
         return Err(Error::invalid("conv2d upsampled tile", format!("{px} x {rows} (even; px 2..=16, rows 2..=8)")));
     }
-    record_conv2d_spec(ctx, rec, input, Some(up_source), weights, 1, act, output, (px, rows))
+    record_conv2d_spec(ctx, rec, input, Some(up_source), weights, 1, act, output, (px, rows), None)
 }
 
 /// [`record_conv2d`] with an explicit register tile `(px, rows)` (kernel benchmarks), or the
@@ -688,7 +743,86 @@ pub fn record_conv2d_tiled(
     if weights.up_cin > 0 {
         return Err(Error::invalid("conv2d weights", "packed for an upsampled source: record_conv2d_upsampled"));
     }
-    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, (px, rows))
+    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, (px, rows), None)
+}
+
+/// The gate of [`record_conv2d_gated`], and the head's weights `[cout]` and output `[N, 1, HO, WO]`.
+pub struct ConvGate<'a> {
+    pub gate: &'a Tensor,
+    pub head: Option<(&'a Tensor, &'a Tensor)>,
+}
+
+/// Records `output = act(conv(input)) * gate`, `gate.gate` `[1, cout, HO, WO]` (a channel view
+/// may be) multiplying every batch item alike, and with `gate.head = (weight, out)` also
+/// `out[n] = sum_c weight[c] * output[n, c]`: a 1x1 head over a gated conv, as the JVP of a
+/// level's head needs it, in one pass. The head needs every output channel in one channel group
+/// (`cout <= 4 * weights.nv`).
+#[allow(clippy::too_many_arguments)]
+pub fn record_conv2d_gated(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    input: &Tensor,
+    weights: &ConvWeights,
+    stride: u32,
+    act: Activation,
+    gate: &ConvGate,
+    output: &Tensor,
+) -> Result<()> {
+    check_conv_shapes(input, weights, stride, output)?;
+    if weights.up_cin > 0 {
+        return Err(Error::invalid("conv2d gated", "weights packed for an upsampled source are not supported"));
+    }
+    let s = output.shape;
+    if gate.gate.shape != Shape::new(1, s.c, s.h, s.w) {
+        return Err(Error::invalid("conv2d gate", format!("shape {}, the output {} needs [1, {}, {}, {}]", gate.gate.shape, s, s.c, s.h, s.w)));
+    }
+    if let Some((weight, out)) = gate.head {
+        if weights.total_groups != 1 {
+            return Err(Error::invalid(
+                "conv2d gated head",
+                format!("{} output channels in {} groups: the head needs one", weights.cout, weights.total_groups),
+            ));
+        }
+        if weight.shape.numel() != s.c as usize {
+            return Err(Error::invalid("conv2d gated head weight", format!("{} values for {} channels", weight.shape.numel(), s.c)));
+        }
+        if out.shape != Shape::new(s.n, 1, s.h, s.w) || !out.is_contiguous() {
+            return Err(Error::invalid("conv2d gated head output", format!("shape {}, expected [{}, 1, {}, {}] (contiguous)", out.shape, s.n, s.h, s.w)));
+        }
+    }
+    let tile = default_tile(s.w);
+    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, tile, Some(gate))
+}
+
+/// Plain-Rust reference of [`record_conv2d_gated`] from [`conv2d_ref`]: the gated output, and the
+/// head's sum over channels with `head` weights.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_gated_ref(
+    x: &[f32],
+    n: usize,
+    cin: usize,
+    h: usize,
+    w: usize,
+    weight: &[f32],
+    cout: usize,
+    kernel: usize,
+    stride: usize,
+    gate: &[f32],
+    head: &[f32],
+) -> (Vec<f32>, Vec<f32>) {
+    let mut y = conv2d_ref(x, n, cin, h, w, weight, None, cout, kernel, stride, Activation::None);
+    let plane = y.len() / (n * cout);
+    let mut sum = vec![0.0f32; n * plane];
+    for b in 0..n {
+        for c in 0..cout {
+            for p in 0..plane {
+                let v = &mut y[(b * cout + c) * plane + p];
+                *v *= gate[c * plane + p];
+                sum[b * plane + p] += head[c] * *v;
+            }
+        }
+    }
+    (y, sum)
 }
 
 fn check_conv_shapes(input: &Tensor, weights: &ConvWeights, stride: u32, output: &Tensor) -> Result<()> {
@@ -718,6 +852,7 @@ fn record_conv2d_spec(
     act: Activation,
     output: &Tensor,
     (px, rows): (u32, u32),
+    gate: Option<&ConvGate>,
 ) -> Result<()> {
     let (h, w) = (input.shape.h, input.shape.w);
     let chunk_bytes = (weights.chunk_groups * weights.gstride * 16) as u64;
@@ -744,6 +879,8 @@ fn record_conv2d_spec(
             up_cin: weights.up_cin,
             up_coff: up_source.map_or(0, |u| u.channel_offset),
             up_cstride: up_source.map_or(0, |u| u.channel_stride),
+            gate: gate.map(|g| g.gate.channel_offset),
+            head: gate.is_some_and(|g| g.head.is_some()),
         };
         let kernel = ctx.kernel(&spec.key(), || generate(&spec))?;
         // The chunk's weights are bound at its offset; the shader declares a full chunk.
@@ -755,6 +892,12 @@ fn record_conv2d_spec(
         ];
         if let Some(u) = up_source {
             bindings.push(Binding::whole(u));
+        }
+        if let Some(g) = gate {
+            bindings.push(Binding::whole(g.gate));
+            if let Some((weight, out)) = g.head {
+                bindings.extend([Binding::whole(weight), Binding::whole(out)]);
+            }
         }
         rec.dispatch_bindings(&kernel, &bindings, spec.workgroups())?;
     }

@@ -8,7 +8,9 @@ pub mod gated_head;
 use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
-pub use conv2d::{conv2d_ref, record_conv2d, record_conv2d_upsampled, record_conv2d_upsampled_tiled, ConvWeights};
+pub use conv2d::{
+    conv2d_gated_ref, conv2d_ref, record_conv2d, record_conv2d_gated, record_conv2d_upsampled, record_conv2d_upsampled_tiled, ConvGate, ConvWeights,
+};
 pub use flip::{flip_ref, record_flip_average, record_flip_x};
 pub use gated_head::{
     gated_head_jvp_ref, gated_head_ref, record_gated_head, record_gated_head_jvp, Conv1x1, GatedHeadOutputs, GatedHeadParams, GatedHeadRef, GatedHeadWeights,
