@@ -132,9 +132,16 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
     }
     writeln!(diag_store, "        if (bi == 0u) {{ store(t, K, K, cost); }}").unwrap();
     let mut decl = String::new();
-    let (jac_type, jac_index, jac4_index) = match gram {
-        None => (if loads == Loads::RowVec4 { "vec4<f32>" } else { "f32" }, "r * K + c", "(r * K + c) / 4u"),
-        Some(_) => (if loads == Loads::ColumnVec4 { "vec4<f32>" } else { "f32" }, "c * PLANE + sample_pixel(r)", "(c * PLANE + r) / 4u"),
+    let col4 = |what: &str, index: &str| {
+        format!("// {what} (0 past K).\nfn col4(r: u32, c: u32) -> vec4<f32> {{\n    if (c < K) {{\n        return jac[{index}];\n    }}\n    return vec4<f32>(0.0);\n}}\n")
+    };
+    let (jac_type, column_fn) = match loads {
+        Loads::Scalar => {
+            let index = if gram.is_some() { "c * PLANE + sample_pixel(r)" } else { "r * K + c" };
+            ("f32", format!("// Value c of Jacobian row r (0 past K).\nfn col(r: u32, c: u32) -> f32 {{\n    if (c < K) {{\n        return jac[{index}];\n    }}\n    return 0.0;\n}}\n"))
+        }
+        Loads::RowVec4 => ("vec4<f32>", col4("Values c..c+3 of Jacobian row r (c a multiple of 4)", "(r * K + c) / 4u")),
+        Loads::ColumnVec4 => ("vec4<f32>", col4("Value c of Jacobian rows r..r+3 (r a multiple of 4)", "(c * PLANE + r) / 4u")),
     };
     if let Some(g) = gram {
         decl = format!(
@@ -146,13 +153,6 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
             super::warp::SAMPLE_GRID_SRC
         );
     }
-    let column_fn = if loads == Loads::Scalar {
-        format!("// Value c of Jacobian row r (0 past K).\nfn col(r: u32, c: u32) -> f32 {{\n    if (c < K) {{\n        return jac[{jac_index}];\n    }}\n    return 0.0;\n}}\n")
-    } else if loads == Loads::RowVec4 {
-        format!("// Values c..c+3 of Jacobian row r (c a multiple of 4; 0 past K).\nfn col4(r: u32, c: u32) -> vec4<f32> {{\n    if (c < K) {{\n        return jac[{jac4_index}];\n    }}\n    return vec4<f32>(0.0);\n}}\n")
-    } else {
-        format!("// Value c of Jacobian rows r..r+3 (r a multiple of 4; 0 past K).\nfn col4(r: u32, c: u32) -> vec4<f32> {{\n    if (c < K) {{\n        return jac[{jac4_index}];\n    }}\n    return vec4<f32>(0.0);\n}}\n")
-    };
     with_constants(
         &REDUCE_SRC
             .replace("///JAC_TYPE", jac_type)

@@ -227,6 +227,16 @@ pub fn generate(spec: &ConvSpec) -> String {
     for v in 0..nv {
         writeln!(store, "    let bv{v} = bias[g * NV + {v}u];").unwrap();
     }
+    // One channel's store of `value` at `out_index`: times the gate at `gate_index` and added
+    // into the head's accumulator `acc` with weight `weight` when the spec has them.
+    let gated_store = |value: String, out_index: String, gate_index: String, acc: String, weight: String| {
+        let value = if spec.gate.is_some() { format!("{value} * gt[{gate_index}]") } else { value };
+        if spec.head {
+            format!("{{ let s = {value}; outp[{out_index}] = s; {acc} = fma({weight}, s, {acc}); }}")
+        } else {
+            format!("outp[{out_index}] = {value};")
+        }
+    };
     let guarded = |v: u32, q: usize, line: String| {
         if spec.cout % (4 * nv) != 0 {
             format!("            if (g * 4u * NV + {}u < COUT) {{ {line} }}\n", 4 * v as usize + q)
@@ -252,16 +262,13 @@ pub fn generate(spec: &ConvSpec) -> String {
                     for (q, comp) in COMPONENTS.iter().enumerate() {
                         let j = 4 * j4;
                         let c = 4 * v as usize + q;
-                        let mut value =
-                            format!("vec4<f32>(o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp})", j, j + 1, j + 2, j + 3);
-                        if spec.gate.is_some() {
-                            value = format!("{value} * gt[(G_COFF + g * 4u * NV + {c}u) * HO * WO / 4u + ((y0 + {r}u) * WO + x0) / 4u + {j4}u]");
-                        }
-                        let line = if spec.head {
-                            format!("{{ let s = {value}; outp[p{r}_{j4} + {c}u * HO * WO / 4u] = s; hp{r}_{j4} = fma(vec4<f32>(hw[{c}u]), s, hp{r}_{j4}); }}")
-                        } else {
-                            format!("outp[p{r}_{j4} + {c}u * HO * WO / 4u] = {value};")
-                        };
+                        let line = gated_store(
+                            format!("vec4<f32>(o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp}, o{r}_{}_{v}.{comp})", j, j + 1, j + 2, j + 3),
+                            format!("p{r}_{j4} + {c}u * HO * WO / 4u"),
+                            format!("(G_COFF + g * 4u * NV + {c}u) * HO * WO / 4u + ((y0 + {r}u) * WO + x0) / 4u + {j4}u"),
+                            format!("hp{r}_{j4}"),
+                            format!("vec4<f32>(hw[{c}u])"),
+                        );
                         store.push_str(&guarded(v, q, line));
                     }
                 }
@@ -281,15 +288,13 @@ pub fn generate(spec: &ConvSpec) -> String {
                     writeln!(store, "            let o{r}_{j}_{v} = activate(a{r}_{j}_{v} + bv{v});").unwrap();
                     for (q, comp) in COMPONENTS.iter().enumerate() {
                         let c = 4 * v as usize + q;
-                        let mut value = format!("o{r}_{j}_{v}.{comp}");
-                        if spec.gate.is_some() {
-                            value = format!("{value} * gt[(G_COFF + g * 4u * NV + {c}u) * HO * WO + (y0 + {r}u) * WO + x0 + {j}u]");
-                        }
-                        let line = if spec.head {
-                            format!("{{ let s = {value}; outp[p{r}_{j} + {c}u * HO * WO] = s; hp{r}_{j} = fma(hw[{c}u], s, hp{r}_{j}); }}")
-                        } else {
-                            format!("outp[p{r}_{j} + {c}u * HO * WO] = {value};")
-                        };
+                        let line = gated_store(
+                            format!("o{r}_{j}_{v}.{comp}"),
+                            format!("p{r}_{j} + {c}u * HO * WO"),
+                            format!("(G_COFF + g * 4u * NV + {c}u) * HO * WO + (y0 + {r}u) * WO + x0 + {j}u"),
+                            format!("hp{r}_{j}"),
+                            format!("hw[{c}u]"),
+                        );
                         store.push_str(&guarded(v, q, line));
                     }
                 }
