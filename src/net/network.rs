@@ -311,8 +311,8 @@ impl Network {
 
         let constant_tangent = constant_tangent_nodes(&arch, &fused_away, &gated_heads);
         let mut gated_convs: Vec<Option<GatedConv>> = (0..arch.nodes.len()).map(|_| None).collect();
-        for (lin, t) in tangent_params.iter().enumerate() {
-            let Params::Conv(w) = t else { continue };
+        for lin in 0..arch.nodes.len() {
+            let Params::Conv(w) = &tangent_params[lin] else { continue };
             let Some((mul, gate, head)) = find_gated_conv(&arch, &consumers, &constant_tangent, &fused_away, &gated_heads, lin) else { continue };
             let head = match head {
                 Some(p) if w.total_groups == 1 => {
@@ -322,6 +322,10 @@ impl Network {
                 }
                 _ => None,
             };
+            // The head's tangent is the gated conv's sum: its own tangent weights are not kept.
+            if let Some((p, _)) = &head {
+                tangent_params[*p] = Params::None;
+            }
             gated_convs[lin] = Some(GatedConv { mul, gate, head });
         }
         let n = arch.code_size as usize;
