@@ -56,8 +56,9 @@ fn loads(m: u32, k: u32, rows: u32, gram: Option<GramGrid>) -> Loads {
 fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramGrid>) -> String {
     let loads = loads(m, k, rows, gram);
     let (mut diag_acc, mut diag_store, mut off_acc, mut off_store) = (String::new(), String::new(), String::new(), String::new());
-    // The body of one row `r`, with the block's columns already loaded into c0..c7 (i0's) and
-    // d0..d7 (j0's) when `preloaded`.
+    // The body of one row `r`. With `preloaded = Some(q)` the block's columns of 4 rows are
+    // already in c0..c7 (i0's) and d0..d7 (j0's) and row r is their component q; with RowVec4 the
+    // body loads the row's columns itself as the vec4s c0, c1 (and d0, d1).
     let row_body = |diag: bool, preloaded: Option<usize>| -> String {
         let mut body = String::new();
         let value = |v: &str, a: usize, base: &str| match preloaded {
