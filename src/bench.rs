@@ -7,7 +7,7 @@ use crate::gpu::{GpuContext, Profiler, Recorder, Tensor};
 use crate::keyframe::{GrayImage, Intrinsics, Keyframe, Observation, Pose};
 use crate::net::Network;
 use crate::optim::gauss_newton::GaussNewtonOptions;
-use crate::optim::window::{consecutive_pairs, record_optimise_level, record_optimise_window, KeyframeOnGpu, WINDOW_SIZE};
+use crate::optim::window::{consecutive_pairs, record_optimise_level, record_optimise_window, KeyframeOnGpu, WINDOW_ITERATIONS, WINDOW_SIZE};
 use crate::Result;
 
 /// Timings of the network stages (milliseconds, medians).
@@ -15,7 +15,11 @@ use crate::Result;
 pub struct NetworkTimings {
     pub adapter: String,
     pub forward_ms: f64,
+    /// Dense at every level (what PyTorch's 32-tangent JVP computes).
     pub jacobian_ms: f64,
+    /// As a keyframe for the benchmark's window gets it: deferred at the levels with no
+    /// iterations ([`Network::record_jacobian_for_window`]).
+    pub jacobian_window_ms: f64,
     pub forward_samples: Vec<f64>,
     pub jacobian_samples: Vec<f64>,
 }
@@ -86,11 +90,13 @@ pub fn sample_keyframe(net: &Network, index: usize) -> Result<Keyframe> {
     })
 }
 
-/// Times the forward pass (zero code) and the Jacobian: `warmup` unmeasured runs, then `runs`.
-pub fn time_network(ctx: &GpuContext, net: &Network, warmup: usize, runs: usize) -> Result<NetworkTimings> {
+/// Times the forward pass (zero code), the dense Jacobian and the Jacobian for a window with
+/// `iterations` per level: `warmup` unmeasured runs, then `runs`.
+pub fn time_network(ctx: &GpuContext, net: &Network, iterations: &[u32], warmup: usize, runs: usize) -> Result<NetworkTimings> {
     let input = Tensor::upload(ctx, net.input_shape(), &sample_input(net))?;
     let mut forward_samples = Vec::new();
     let mut jacobian_samples = Vec::new();
+    let mut window_samples = Vec::new();
     for i in 0..warmup + runs {
         let t0 = Instant::now();
         let mut rec = ctx.recorder("bench forward");
@@ -103,16 +109,23 @@ pub fn time_network(ctx: &GpuContext, net: &Network, warmup: usize, runs: usize)
         rec.submit();
         ctx.wait()?;
         let t2 = Instant::now();
-        drop((fwd, jac));
+        let mut rec = ctx.recorder("bench window jacobian");
+        let window_jac = net.record_jacobian_for_window(ctx, &mut rec, &fwd, iterations)?;
+        rec.submit();
+        ctx.wait()?;
+        let t3 = Instant::now();
+        drop((fwd, jac, window_jac));
         if i >= warmup {
             forward_samples.push((t1 - t0).as_secs_f64() * 1e3);
             jacobian_samples.push((t2 - t1).as_secs_f64() * 1e3);
+            window_samples.push((t3 - t2).as_secs_f64() * 1e3);
         }
     }
     Ok(NetworkTimings {
         adapter: ctx.describe(),
         forward_ms: median(&forward_samples),
         jacobian_ms: median(&jacobian_samples),
+        jacobian_window_ms: median(&window_samples),
         forward_samples,
         jacobian_samples,
     })
@@ -183,17 +196,18 @@ impl BenchWindow {
     }
 
     /// The window and its 4 keyframes on the GPU, submitted: the setup the timings start from.
-    fn prepared(ctx: &GpuContext, net: &Network, setting: WindowSetting) -> Result<(BenchWindow, Vec<KeyframeOnGpu>)> {
+    fn prepared(ctx: &GpuContext, net: &Network, setting: WindowSetting, iterations: &[u32]) -> Result<(BenchWindow, Vec<KeyframeOnGpu>)> {
         let bench = BenchWindow::new(net, setting)?;
         let mut rec = ctx.recorder("bench window setup");
-        let window = bench.record_keyframes(ctx, &mut rec, net)?;
+        let window = bench.record_keyframes(ctx, &mut rec, net, iterations)?;
         rec.submit();
         Ok((bench, window))
     }
 
-    /// Records the 4 keyframes' inputs, predictions and image pyramids (the mapper's path).
-    fn record_keyframes(&self, ctx: &GpuContext, rec: &mut Recorder, net: &Network) -> Result<Vec<KeyframeOnGpu>> {
-        self.keyframes.iter().map(|kf| KeyframeOnGpu::prepare(ctx, rec, net, kf)).collect()
+    /// Records the 4 keyframes' inputs, predictions and image pyramids for `iterations` per level
+    /// (the mapper's path).
+    fn record_keyframes(&self, ctx: &GpuContext, rec: &mut Recorder, net: &Network, iterations: &[u32]) -> Result<Vec<KeyframeOnGpu>> {
+        self.keyframes.iter().map(|kf| KeyframeOnGpu::prepare(ctx, rec, net, kf, iterations)).collect()
     }
 
     fn record_optimise(&self, ctx: &GpuContext, rec: &mut Recorder, window: &[KeyframeOnGpu], iterations: &[u32]) -> Result<()> {
@@ -231,7 +245,7 @@ fn median_ms(ctx: &GpuContext, warmup: usize, runs: usize, mut f: impl FnMut(&mu
 /// (fine to coarse). The predictions are made once, outside the timing: this is the cost of the
 /// Gauss-Newton itself.
 pub fn time_window(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting, warmup: usize, runs: usize) -> Result<f64> {
-    let (bench, window) = BenchWindow::prepared(ctx, net, setting)?;
+    let (bench, window) = BenchWindow::prepared(ctx, net, setting, iterations)?;
     median_ms(ctx, warmup, runs, |rec| bench.record_optimise(ctx, rec, &window, iterations))
 }
 
@@ -258,7 +272,7 @@ pub struct LevelTiming {
 /// [`time_window`] level by level: each level's `iterations[level]` iterations alone, from the
 /// same predictions (coarse levels first, as the optimisation runs them).
 pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting, warmup: usize, runs: usize) -> Result<Vec<LevelTiming>> {
-    let (bench, window) = BenchWindow::prepared(ctx, net, setting)?;
+    let (bench, window) = BenchWindow::prepared(ctx, net, setting, iterations)?;
     let refs: Vec<&KeyframeOnGpu> = window.iter().collect();
     let matches = vec![None; bench.pairs.len()];
     (0..iterations.len())
@@ -292,13 +306,14 @@ pub fn time_window_levels(ctx: &GpuContext, net: &Network, iterations: &[u32], s
 }
 
 /// Median milliseconds of one keyframe as the mapper prepares it, from the host keyframe to its
-/// level-0 depth on the GPU: network input, prediction, and (`for_refinement`) the Jacobian and
-/// the image pyramid, or (otherwise) the zero-code prediction alone, as a mapper that does not
-/// refine does.
-pub fn time_keyframe(ctx: &GpuContext, net: &Network, for_refinement: bool, warmup: usize, runs: usize) -> Result<f64> {
+/// level-0 depth on the GPU: network input, prediction, and (`for_refinement`) the Jacobian for a
+/// window with `iterations` per level and the image pyramid, or (otherwise) the zero-code
+/// prediction alone, as a mapper that does not refine does.
+pub fn time_keyframe(ctx: &GpuContext, net: &Network, for_refinement: bool, iterations: &[u32], warmup: usize, runs: usize) -> Result<f64> {
     let kf = sample_keyframe(net, 0)?;
     median_ms(ctx, warmup, runs, |rec| {
-        let on_gpu = if for_refinement { KeyframeOnGpu::prepare(ctx, rec, net, &kf)? } else { KeyframeOnGpu::prepare_for_fusion(ctx, rec, net, &kf)? };
+        let on_gpu =
+            if for_refinement { KeyframeOnGpu::prepare(ctx, rec, net, &kf, iterations)? } else { KeyframeOnGpu::prepare_for_fusion(ctx, rec, net, &kf)? };
         on_gpu.record_depth(ctx, rec, net.avg_depth)?;
         Ok(())
     })
@@ -316,7 +331,7 @@ pub fn record_kernel_set(ctx: &GpuContext, weights: &crate::net::Weights, max_fu
     let kf = sample_keyframe(&net, 0)?;
     for flip_average in [false, true] {
         net.flip_average = flip_average;
-        for on_gpu in [KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf)?, KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf)?] {
+        for on_gpu in [KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf)?, KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf, &WINDOW_ITERATIONS)?] {
             let depth = on_gpu.record_depth(ctx, &mut rec, net.avg_depth)?;
             let fusion = DepthWeights::empty(ctx, &depth);
             record_depth_weights(ctx, &mut rec, &depth, &on_gpu.prediction.log_b[0], net.avg_depth, max_fusion_depth, None, &fusion)?;
@@ -324,8 +339,8 @@ pub fn record_kernel_set(ctx: &GpuContext, weights: &crate::net::Weights, max_fu
             volume.record_integrate(ctx, &mut rec, &fusion.fused_depth, None, &on_gpu.gray, &kf.intrinsics, &kf.pose, Sign::Add)?;
         }
         let bench = BenchWindow::new(&net, WindowSetting { photometric_step: 1, stop_tolerance: GaussNewtonOptions::window().stop_tolerance })?;
-        let window = bench.record_keyframes(ctx, &mut rec, &net)?;
-        bench.record_optimise(ctx, &mut rec, &window, &crate::optim::window::WINDOW_ITERATIONS)?;
+        let window = bench.record_keyframes(ctx, &mut rec, &net, &WINDOW_ITERATIONS)?;
+        bench.record_optimise(ctx, &mut rec, &window, &WINDOW_ITERATIONS)?;
     }
     Ok(())
 }
@@ -337,13 +352,13 @@ pub fn record_kernel_set(ctx: &GpuContext, weights: &crate::net::Weights, max_fu
 pub fn profile_keyframe(ctx: &GpuContext, net: &Network) -> Result<Option<KeyframeProfile>> {
     let kf = sample_keyframe(net, 0)?;
     let mut rec = ctx.recorder("bench keyframe warm-up");
-    KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf)?.record_depth(ctx, &mut rec, net.avg_depth)?;
+    KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf, &WINDOW_ITERATIONS)?.record_depth(ctx, &mut rec, net.avg_depth)?;
     rec.submit();
     ctx.wait()?;
     let Some(mut profiler) = Profiler::new(ctx, 512) else { return Ok(None) };
     let t0 = Instant::now();
     let mut rec = ctx.recorder("profile keyframe").with_profiler(&mut profiler);
-    let on_gpu = KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf)?;
+    let on_gpu = KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf, &WINDOW_ITERATIONS)?;
     let depth = on_gpu.record_depth(ctx, &mut rec, net.avg_depth)?;
     let t1 = Instant::now();
     rec.submit();
@@ -367,7 +382,7 @@ pub struct KeyframeProfile {
 pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting, warmup: usize, runs: usize) -> Result<f64> {
     let bench = BenchWindow::new(net, setting)?;
     median_ms(ctx, warmup, runs, |rec| {
-        let window = bench.record_keyframes(ctx, rec, net)?;
+        let window = bench.record_keyframes(ctx, rec, net, iterations)?;
         bench.record_optimise(ctx, rec, &window, iterations)
     })
 }
@@ -376,7 +391,7 @@ pub fn time_window_from_scratch(ctx: &GpuContext, net: &Network, iterations: &[u
 /// optimisation with `iterations` per level after a warm-up (keep them small: at most 2048
 /// dispatches are timed); `None` without timestamp queries.
 pub fn profile_window(ctx: &GpuContext, net: &Network, iterations: &[u32], setting: WindowSetting) -> Result<Option<Vec<(String, f64)>>> {
-    let (bench, window) = BenchWindow::prepared(ctx, net, setting)?;
+    let (bench, window) = BenchWindow::prepared(ctx, net, setting, iterations)?;
     let mut rec = ctx.recorder("bench window warm-up");
     bench.record_optimise(ctx, &mut rec, &window, iterations)?;
     rec.submit();

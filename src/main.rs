@@ -120,22 +120,22 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
     let ctx = gpu_context()?;
     let weights = load_weights(weights_path.as_ref())?;
     let net = Network::new(&ctx, &weights)?;
-    let t = bench::time_network(&ctx, &net, 3, runs)?;
-    let profile_rows = if profile { bench::profile_network(&ctx, &net)? } else { None };
     let window_iterations = iterations.unwrap_or(codemapping::optim::window::WINDOW_ITERATIONS.to_vec());
+    let t = bench::time_network(&ctx, &net, &window_iterations, 3, runs)?;
+    let profile_rows = if profile { bench::profile_network(&ctx, &net)? } else { None };
     let setting = bench::WindowSetting { photometric_step, stop_tolerance: Some(DEFAULT_STOP_TOLERANCE) };
     let every_iteration = bench::WindowSetting { stop_tolerance: None, ..setting };
     let optimise_ms = bench::time_window(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
     let optimise_all_ms = bench::time_window(&ctx, &net, &window_iterations, every_iteration, 1, runs.min(5))?;
     let window_ms = bench::time_window_from_scratch(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
     let levels = bench::time_window_levels(&ctx, &net, &window_iterations, setting, 1, runs.min(5))?;
-    let keyframe_ms = bench::time_keyframe(&ctx, &net, true, 2, runs)?;
-    let keyframe_fusion_ms = bench::time_keyframe(&ctx, &net, false, 2, runs)?;
+    let keyframe_ms = bench::time_keyframe(&ctx, &net, true, &window_iterations, 2, runs)?;
+    let keyframe_fusion_ms = bench::time_keyframe(&ctx, &net, false, &window_iterations, 2, runs)?;
     // The mapper's default: the image and its mirror image through the network.
     let mut flip_net = Network::new(&ctx, &weights)?;
     flip_net.flip_average = true;
-    let keyframe_flip_ms = bench::time_keyframe(&ctx, &flip_net, true, 2, runs)?;
-    let keyframe_fusion_flip_ms = bench::time_keyframe(&ctx, &flip_net, false, 2, runs)?;
+    let keyframe_flip_ms = bench::time_keyframe(&ctx, &flip_net, true, &window_iterations, 2, runs)?;
+    let keyframe_fusion_flip_ms = bench::time_keyframe(&ctx, &flip_net, false, &window_iterations, 2, runs)?;
     let tsdf_ms = bench::time_tsdf_integrate(&ctx, 2, runs)?;
     let tsdf_blocks_ms = bench::time_tsdf_blocks_integrate(&ctx, 2, runs)?;
     let fill_linear_ms = bench::time_input_fill(InputFill::Linear, runs)?;
@@ -151,6 +151,7 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
             "host_avx512": host.avx512,
             "forward_ms": t.forward_ms,
             "jacobian_ms": t.jacobian_ms,
+            "jacobian_window_ms": t.jacobian_window_ms,
             "optimise_ms": optimise_ms,
             "optimise_every_iteration_ms": optimise_all_ms,
             "stop_tolerance": DEFAULT_STOP_TOLERANCE,
@@ -182,7 +183,12 @@ fn bench_cmd(args: BenchArgs) -> Result<()> {
         println!("adapter:     {}", t.adapter);
         println!("host cpu:    {}", host.describe());
         println!("forward:     {:.2} ms (median of {runs}; {:.2} GFLOP)", t.forward_ms, net.arch.flops() as f64 / 1e9);
-        println!("jacobian:    {:.2} ms (median of {runs}; {} code tangents)", t.jacobian_ms, net.code_size());
+        println!("jacobian:    {:.2} ms (median of {runs}; {} code tangents, dense at every level)", t.jacobian_ms, net.code_size());
+        println!(
+            "  for the window: {:.2} ms (deferred at levels {:?}, which get no iterations: a code is decoded there by a 1-tangent JVP)",
+            t.jacobian_window_ms,
+            net.deferrable_levels().into_iter().filter(|&l| window_iterations.get(l) == Some(&0)).collect::<Vec<_>>()
+        );
         println!(
             "optimise:    {optimise_ms:.1} ms (median of {}; 4-keyframe window, 6 pairs, photometric (level-0 step {photometric_step}) + geometric, at most {window_iterations:?} iterations at levels 0/1/2, stopping below a {DEFAULT_STOP_TOLERANCE:e} relative cost change)",
             runs.min(5)

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::net::layers::*;
 use codemapping::net::weights::read_tensor_f32;
-use codemapping::net::{Network, Weights};
+use codemapping::net::{Network, Prediction, Weights};
 use common::*;
 use safetensors::SafeTensors;
 
@@ -161,7 +161,7 @@ fn check_jacobian(name: &str) {
     let f = load_net(name);
     let pred = f.net.predict(ctx, &f.input).unwrap();
     for l in 0..f.net.levels() {
-        let got = pred.jacobian[l].download(ctx).unwrap();
+        let got = pred.jacobian[l].dense().unwrap().download(ctx).unwrap();
         assert_close(&format!("{name} J level {l}"), &got, &expected(&f, &format!("fixture.jac{l}")), TOL);
     }
 }
@@ -236,9 +236,9 @@ fn v4_coarse_jacobians_are_the_pooled_basis() {
     let pred = f.net.predict(ctx, &f.input).unwrap();
     let k = f.net.code_size() as usize;
     for l in 0..f.net.levels() - 1 {
-        let fine = pred.jacobian[l].download(ctx).unwrap();
-        let coarse = pred.jacobian[l + 1].download(ctx).unwrap();
-        let (w, h) = (pred.jacobian[l].shape.w as usize, pred.jacobian[l].shape.h as usize);
+        let fine = pred.jacobian[l].dense().unwrap().download(ctx).unwrap();
+        let coarse = pred.jacobian[l + 1].dense().unwrap().download(ctx).unwrap();
+        let (w, h) = (pred.jacobian[l].shape().w as usize, pred.jacobian[l].shape().h as usize);
         let (wc, hc) = (w / 2, h / 2);
         assert_eq!(coarse.len(), k * wc * hc);
         let mut want = vec![0f32; coarse.len()];
@@ -261,7 +261,7 @@ fn check_affine(name: &str) {
     let f = load_net(name);
     let pred = f.net.predict(ctx, &f.input).unwrap();
     let p0: Vec<Vec<f32>> = pred.prox0.iter().map(|t| t.download(ctx).unwrap()).collect();
-    let jac: Vec<Vec<f32>> = pred.jacobian.iter().map(|t| t.download(ctx).unwrap()).collect();
+    let jac: Vec<Vec<f32>> = pred.jacobian.iter().map(|j| j.dense().unwrap().download(ctx).unwrap()).collect();
     let mut rng = Rng::fresh(&format!("decoder_is_affine_in_the_code {name}"));
     let k = f.net.code_size() as usize;
     for trial in 0..3 {
@@ -291,10 +291,11 @@ fn check_flip_average(name: &str) {
     let mut rec = ctx.recorder("test");
     let zero_code_only = f.net.record_zero_code_prediction(ctx, &mut rec, &f.input).unwrap();
     rec.submit();
+    let dense = |p: &Prediction| p.jacobian.iter().map(|j| j.dense().unwrap().clone()).collect::<Vec<Tensor>>();
     for (what, a, b, got) in [
         ("p0", &plain.prox0, &mirrored.prox0, &averaged.prox0),
         ("log b", &plain.log_b, &mirrored.log_b, &averaged.log_b),
-        ("J", &plain.jacobian, &mirrored.jacobian, &averaged.jacobian),
+        ("J", &dense(&plain), &dense(&mirrored), &dense(&averaged)),
     ] {
         assert_eq!(got.len(), f.net.levels(), "{name} {what}");
         for l in 0..f.net.levels() {
@@ -315,4 +316,48 @@ fn check_flip_average(name: &str) {
 fn flip_average_is_the_mean_of_the_image_and_its_mirror_image() {
     check_flip_average("net_small.safetensors");
     check_flip_average("net_small_v4h.safetensors");
+}
+
+/// A deferred level's Jacobian ([`codemapping::net::Jacobian::Deferred`]): its expansion is the
+/// dense prediction's bit for bit, the other levels are untouched, and `J c` by the 1-tangent JVP
+/// is the dense `J`'s product with fresh random codes, with and without the flip average.
+#[test]
+fn a_deferred_jacobian_expands_and_multiplies_as_the_dense_one() {
+    let ctx = ctx();
+    let mut f = load_net("net_small.safetensors");
+    assert_eq!(f.net.deferrable_levels(), vec![0], "v2's level 0 ends in a gated head");
+    assert!(load_net("net_small_v3.safetensors").net.deferrable_levels().is_empty(), "v3's levels end in its basis");
+    let k = f.net.code_size() as usize;
+    let mut rng = Rng::fresh("a_deferred_jacobian_expands_and_multiplies_as_the_dense_one");
+    for flip_average in [false, true] {
+        f.net.flip_average = flip_average;
+        let dense = f.net.predict(ctx, &f.input).unwrap();
+        let mut rec = ctx.recorder("deferred");
+        let deferred = f.net.record_predict_for_window(ctx, &mut rec, &f.input, &[0, 8, 4]).unwrap();
+        let expanded = deferred.jacobian[0].record_dense(ctx, &mut rec).unwrap();
+        let codes: Vec<Vec<f32>> = (0..3).map(|_| rng.vec(k, -2.0, 2.0)).collect();
+        let code_tensors: Vec<Tensor> = codes.iter().map(|c| Tensor::upload(ctx, Shape::new(1, k as u32, 1, 1), c).unwrap()).collect();
+        let products: Vec<(Tensor, Tensor)> =
+            code_tensors.iter().map(|c| deferred.jacobian[0].record_code_product(ctx, &mut rec, c).unwrap().expect("deferred")).collect();
+        rec.submit();
+        assert!(deferred.jacobian[0].is_deferred() && deferred.jacobian[0].dense().is_none());
+        assert_eq!(deferred.jacobian[0].shape(), dense.jacobian[0].shape());
+        let bits = |t: &Tensor| t.download(ctx).unwrap().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+        let j0 = dense.jacobian[0].dense().unwrap();
+        assert_eq!(bits(&expanded), bits(j0), "flip {flip_average}: expanded J0 is the dense J0");
+        for l in 1..f.net.levels() {
+            assert_eq!(bits(deferred.jacobian[l].dense().unwrap()), bits(dense.jacobian[l].dense().unwrap()), "flip {flip_average}: level {l}");
+            assert!(dense.jacobian[l].record_code_product(ctx, &mut ctx.recorder("x"), &code_tensors[0]).unwrap().is_none(), "a dense level has no product");
+        }
+        let j0 = j0.download(ctx).unwrap();
+        let hw = j0.len() / k;
+        for (code, (product, unit)) in codes.iter().zip(&products) {
+            assert_eq!(unit.download(ctx).unwrap(), vec![1.0]);
+            let want: Vec<f32> = (0..hw).map(|i| (0..k).map(|j| j0[j * hw + i] as f64 * code[j] as f64).sum::<f64>() as f32).collect();
+            assert_close(&format!("flip {flip_average}: J0 c"), &product.download(ctx).unwrap(), &want, TOL);
+        }
+        let wrong = Tensor::upload(ctx, Shape::new(1, 3, 1, 1), &[0.0; 3]).unwrap();
+        let err = deferred.jacobian[0].record_code_product(ctx, &mut ctx.recorder("x"), &wrong).err().map(|e| e.to_string());
+        assert!(err.as_deref().is_some_and(|e| e.contains("3 values") && e.contains(&format!("{k} code dimensions"))), "{err:?}");
+    }
 }

@@ -6,7 +6,7 @@ mod common;
 use codemapping::gpu::common::downsample2x_ref;
 use codemapping::gpu::{Shape, Tensor};
 use codemapping::keyframe::{GrayImage, Intrinsics, Keyframe, Pose};
-use codemapping::net::Prediction;
+use codemapping::net::{Jacobian, Prediction};
 use codemapping::optim::gauss_newton::GaussNewtonOptions;
 use codemapping::optim::window::*;
 use common::*;
@@ -90,7 +90,7 @@ fn coarse_to_fine_recovers_a_known_code() {
                 ww /= 2;
             }
             prox0.push(Tensor::upload(ctx, Shape::new(1, 1, hh as u32, ww as u32), &p).unwrap());
-            jacobian.push(Tensor::upload(ctx, Shape::new(nc as u32, 1, hh as u32, ww as u32), &j).unwrap());
+            jacobian.push(Jacobian::Dense(Tensor::upload(ctx, Shape::new(nc as u32, 1, hh as u32, ww as u32), &j).unwrap()));
             log_b.push(Tensor::upload(ctx, Shape::new(1, 1, hh as u32, ww as u32), &vec![0.0; hh * ww]).unwrap());
         }
         Prediction { prox0, log_b, jacobian }
@@ -143,21 +143,13 @@ fn coarse_to_fine_recovers_a_known_code() {
     assert!(err.contains("iterations per level") && err.contains("2 values for 3 levels"), "{err}");
 }
 
-/// The window step the mapper runs (`refine_window`) on 4 keyframes put on the GPU by
-/// `KeyframeOnGpu::prepare`, with shared landmarks so that every pair has matches: nothing is read
-/// back, and the only uploads are each pair's matches and, once per level, the constants of each of
-/// its three factors (photometric, geometric, reprojection) and the stop gate's workgroup counts.
-#[test]
-fn a_window_reads_nothing_back() {
-    // Its own context: the transfer counter must see this test's transfers only.
-    let ctx = codemapping::gpu::GpuContext::new().unwrap();
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
-    let net = codemapping::net::Network::new(&ctx, &codemapping::net::Weights::load(&path).unwrap()).unwrap();
+/// 4 keyframes at the network's resolution, 2 cm apart along x, sharing 40 landmarks.
+fn window_keyframes(net: &codemapping::net::Network, seed: &str) -> Vec<Keyframe> {
     let s = net.input_shape();
     let (w, h) = (s.w, s.h);
     let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0, h as f64 / 2.0, w, h).unwrap();
-    let mut rng = Rng::fresh("a_window_reads_nothing_back");
-    let keyframes: Vec<Keyframe> = (0..4u64)
+    let mut rng = Rng::fresh(seed);
+    (0..4u64)
         .map(|i| Keyframe {
             id: i,
             timestamp: i as f64,
@@ -175,9 +167,22 @@ fn a_window_reads_nothing_back() {
                 .collect(),
             covisibility: Vec::new(),
         })
-        .collect();
+        .collect()
+}
+
+/// The window step the mapper runs (`refine_window`) on 4 keyframes put on the GPU by
+/// `KeyframeOnGpu::prepare`, with shared landmarks so that every pair has matches: nothing is read
+/// back, and the only uploads are each pair's matches and, once per level, the constants of each of
+/// its three factors (photometric, geometric, reprojection) and the stop gate's workgroup counts.
+#[test]
+fn a_window_reads_nothing_back() {
+    // Its own context: the transfer counter must see this test's transfers only.
+    let ctx = codemapping::gpu::GpuContext::new().unwrap();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
+    let net = codemapping::net::Network::new(&ctx, &codemapping::net::Weights::load(&path).unwrap()).unwrap();
+    let keyframes = window_keyframes(&net, "a_window_reads_nothing_back");
     let mut rec = ctx.recorder("prepare");
-    let on_gpu: Vec<KeyframeOnGpu> = keyframes.iter().map(|kf| KeyframeOnGpu::prepare(&ctx, &mut rec, &net, kf).unwrap()).collect();
+    let on_gpu: Vec<KeyframeOnGpu> = keyframes.iter().map(|kf| KeyframeOnGpu::prepare(&ctx, &mut rec, &net, kf, &[2, 2, 2]).unwrap()).collect();
     rec.submit();
     ctx.wait().unwrap();
     let members: Vec<&KeyframeOnGpu> = on_gpu.iter().collect();
@@ -224,7 +229,7 @@ fn a_keyframe_prepared_for_fusion_gives_the_same_depth() {
         covisibility: Vec::new(),
     };
     let mut rec = ctx.recorder("prepare");
-    let full = KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf).unwrap();
+    let full = KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf, &WINDOW_ITERATIONS).unwrap();
     let fusion = KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf).unwrap();
     let (d_full, d_fusion) = (full.record_depth(ctx, &mut rec, net.avg_depth).unwrap(), fusion.record_depth(ctx, &mut rec, net.avg_depth).unwrap());
     rec.submit();
@@ -235,4 +240,53 @@ fn a_keyframe_prepared_for_fusion_gives_the_same_depth() {
     assert_eq!(got, bits(&d_full), "the same depth bytes as the optimisation's keyframe at code 0");
     let err = refine_window(ctx, &[&full, &fusion], &[None, None], &[1, 1, 1], &GaussNewtonOptions::default()).unwrap_err().to_string();
     assert!(err.contains("pyramid level") && err.contains("of 0 levels"), "{err}");
+}
+
+/// Level 0's Jacobian deferred (a window with no level-0 iterations, v2's gated head): the window
+/// refines the same codes, bit for bit, as with the dense Jacobian, and the depth decoded at them
+/// by the 1-tangent JVP is the dense decoding's, within float rounding. A window that iterates at
+/// level 0 refuses such keyframes with a clear error.
+#[test]
+fn a_deferred_level_zero_jacobian_refines_and_decodes_as_the_dense_one() {
+    let ctx = ctx();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
+    let mut net = codemapping::net::Network::new(ctx, &codemapping::net::Weights::load(&path).unwrap()).unwrap();
+    assert_eq!(net.deferrable_levels(), vec![0]);
+    let keyframes = window_keyframes(&net, "a_deferred_level_zero_jacobian_refines_and_decodes_as_the_dense_one");
+    let refs: Vec<&Keyframe> = keyframes.iter().collect();
+    let pairs = consecutive_pairs(4);
+    let match_tensors = upload_pair_matches(ctx, &refs, &pairs).unwrap();
+    let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
+    let options = GaussNewtonOptions { avg_depth: net.avg_depth, geometric_step: Some(4), ..Default::default() };
+    for flip_average in [false, true] {
+        net.flip_average = flip_average;
+        let refined = |prepared_for: &[u32]| {
+            let mut rec = ctx.recorder("prepare");
+            let on_gpu: Vec<KeyframeOnGpu> = keyframes.iter().map(|kf| KeyframeOnGpu::prepare(ctx, &mut rec, &net, kf, prepared_for).unwrap()).collect();
+            rec.submit();
+            let members: Vec<&KeyframeOnGpu> = on_gpu.iter().collect();
+            refine_window(ctx, &members, &matches, &[0, 3, 3], &options).unwrap();
+            let mut rec = ctx.recorder("depth");
+            let depths: Vec<Tensor> = on_gpu.iter().map(|k| k.record_depth(ctx, &mut rec, net.avg_depth).unwrap()).collect();
+            rec.submit();
+            let codes: Vec<Vec<f32>> = on_gpu.iter().map(|k| k.code.download(ctx).unwrap()).collect();
+            let depths: Vec<Vec<f32>> = depths.iter().map(|d| d.download(ctx).unwrap()).collect();
+            (on_gpu, codes, depths)
+        };
+        let (deferred, codes, depths) = refined(&[0, 3, 3]);
+        let (dense, dense_codes, dense_depths) = refined(&[3, 3, 3]);
+        assert!(deferred.iter().all(|k| k.prediction.jacobian[0].is_deferred() && !k.prediction.jacobian[1].is_deferred()), "level 0 deferred");
+        assert!(dense.iter().all(|k| k.prediction.jacobian.iter().all(|j| !j.is_deferred())), "nothing deferred");
+        assert_eq!(codes, dense_codes, "flip {flip_average}: the same refined codes");
+        assert!(codes.iter().any(|c| c.iter().any(|&v| v != 0.0)), "the window moved some code");
+        // Compared as proximity: a far pixel's depth magnifies rounding by 1 / p^2.
+        let proximity = |d: &[f32]| d.iter().map(|&d| net.avg_depth / (d + net.avg_depth)).collect::<Vec<f32>>();
+        for (i, (got, want)) in depths.iter().zip(&dense_depths).enumerate() {
+            assert!(got.iter().zip(want).all(|(g, w)| (*g > 0.0) == (*w > 0.0)), "flip {flip_average}: keyframe {i}: the same valid pixels");
+            assert_close(&format!("flip {flip_average}: keyframe {i}'s proximity at its refined code"), &proximity(got), &proximity(want), 1e-5);
+        }
+        let members: Vec<&KeyframeOnGpu> = deferred.iter().collect();
+        let err = refine_window(ctx, &members, &matches, &[1, 3, 3], &options).unwrap_err().to_string();
+        assert!(err.contains("pyramid level 0") && err.contains("prepared without its Jacobian"), "{err}");
+    }
 }

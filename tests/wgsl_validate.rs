@@ -44,6 +44,9 @@ fn every_used_variant_validates_and_every_source_is_used() {
     let mut rec = ctx.recorder("validate");
     record_network_input(ctx, &mut rec, &kf, net.avg_depth, net.reproj_avg_px, &input).unwrap();
     let pred = net.record_predict(ctx, &mut rec, &input).unwrap();
+    // (and with level 0's Jacobian deferred, decoded at a code by a 1-tangent JVP) ...
+    let deferred = net.record_predict_for_window(ctx, &mut rec, &input, &[0, 1, 1]).unwrap();
+    deferred.jacobian[0].record_code_product(ctx, &mut rec, net.zero_code()).unwrap().expect("v2's level 0 is deferred");
     // ... architecture v3's ops (code_basis) ...
     // (with the flip average: flip.wgsl) ...
     let mut v3 = Network::new(ctx, &Weights::load(&path.with_file_name("net_small_v3.safetensors")).unwrap()).unwrap();
@@ -51,6 +54,7 @@ fn every_used_variant_validates_and_every_source_is_used() {
     v3.record_predict(ctx, &mut rec, &Tensor::empty(ctx, v3.input_shape())).unwrap();
     // ... and the shared kernels, as the later stages use them.
     let p0 = &pred.prox0[0];
+    let j0 = pred.jacobian[0].dense().unwrap();
     let small = Tensor::empty(ctx, Shape::new(1, 1, p0.shape.h / 2, p0.shape.w / 2));
     record_downsample2x(ctx, &mut rec, p0, true, &small).unwrap();
     let depth = Tensor::empty(ctx, p0.shape);
@@ -83,19 +87,18 @@ fn every_used_variant_validates_and_every_source_is_used() {
         (Tensor::empty(ctx, Shape::new(1, 1, h * w, 32)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)), Tensor::empty(ctx, Shape::new(1, 1, 1, h * w)));
     let out = FactorOutputs { rows: &rows, res: &res, wts: &wts };
     let code = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
-    record_photometric(ctx, &mut rec, &level, &level, p0, &pred.jacobian[0], &code, &pair, 1, None, None, &out).unwrap();
+    record_photometric(ctx, &mut rec, &level, &level, p0, j0, &code, &pair, 1, None, None, &out).unwrap();
     // One Gauss-Newton iteration over a two-keyframe window (assembly, prior, step).
     let code2 = Tensor::empty(ctx, Shape::new(1, 32, 1, 1));
     let keypoints = codemapping::optim::points::upload_keypoints(ctx, &[[10.0, 10.0]]).unwrap();
-    let kf =
-        |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: &pred.jacobian[0], code: c, log_b: None, keypoints: keypoints.as_ref() };
+    let kf = |c| KeyframeLevel { pose, intrinsics: k, image: &level, prox0: p0, jacobian: j0, code: c, log_b: None, keypoints: keypoints.as_ref() };
     let options = GaussNewtonOptions { iterations: 1, geometric_step: Some(8), photometric_brightness: true, point_weight: 1.0, ..Default::default() };
     let matches = codemapping::optim::reprojection::upload_matches(ctx, &[[10.0, 10.0, 12.0, 11.0]]).unwrap();
     let pairs = [WindowPair { i: 0, j: 1, matches: Some(&matches) }];
     record_gauss_newton(ctx, &mut rec, &[kf(&code), kf(&code2)], &pairs, &options).unwrap();
     // The refined depth at a code, made ready for fusion, and fusion into both volume kinds.
     let refined = Tensor::empty(ctx, p0.shape);
-    codemapping::optim::decode::record_decode_depth(ctx, &mut rec, p0, &pred.jacobian[0], &code, 2.0, &refined).unwrap();
+    codemapping::optim::decode::record_decode_depth(ctx, &mut rec, p0, j0, &code, 2.0, &refined).unwrap();
     let dense = TsdfVolume::new(ctx, TsdfConfig::covering([-1.0; 3], [1.0; 3], 0.1, 3.0).unwrap()).unwrap();
     let ones = vec![1.0f32; (h * w) as usize];
     let ones_t = Tensor::upload(ctx, Shape::new(1, 1, h, w), &ones).unwrap();

@@ -116,7 +116,7 @@ pub fn evaluate_multiview_keyframes(
     for (idx, kf) in keyframes.iter().enumerate() {
         // Prediction and image pyramid, once per keyframe.
         let mut rec = ctx.recorder("keyframe");
-        let on_gpu = KeyframeOnGpu::prepare(ctx, &mut rec, net, kf)?;
+        let on_gpu = KeyframeOnGpu::prepare(ctx, &mut rec, net, kf, &options.iterations)?;
         rec.try_submit()?;
         recent.push_back((idx, on_gpu));
         if recent.len() > options.recent {

@@ -22,7 +22,7 @@ impl Worker {
         let mut rec = self.ctx.recorder("mapper keyframe");
         // A mapper that does not refine needs no Jacobian and no pyramid: half the GPU time.
         let on_gpu = if self.refines {
-            KeyframeOnGpu::prepare(&self.ctx, &mut rec, &self.net, kf)?
+            KeyframeOnGpu::prepare(&self.ctx, &mut rec, &self.net, kf, &self.options.iterations)?
         } else {
             KeyframeOnGpu::prepare_for_fusion(&self.ctx, &mut rec, &self.net, kf)?
         };

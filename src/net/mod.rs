@@ -2,11 +2,13 @@
 //! architecture graph, the network forward pass and its Jacobian w.r.t. the code.
 
 pub mod graph;
+pub mod jacobian;
 pub mod layers;
 pub mod network;
 pub mod weights;
 
 pub use graph::Architecture;
+pub use jacobian::{DeferredJacobian, GatedHeadFactors, Jacobian};
 pub use network::{ForwardOutputs, Network, Prediction};
 pub use weights::Weights;
 

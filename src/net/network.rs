@@ -9,6 +9,7 @@ use crate::keyframe::fill::InputFill;
 use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
+use super::jacobian::{DeferredJacobian, GatedHeadFactors, Jacobian};
 use super::layers::{
     record_code_basis, record_conv2d, record_conv2d_gated, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head,
     record_gated_head_jvp, record_linear, record_upsample2x, Activation, Conv1x1, ConvGate, ConvWeights, Eltwise, GatedHeadOutputs, GatedHeadParams,
@@ -40,6 +41,8 @@ pub struct Network {
     /// CLI turn it on by default (`MapperOptions::flip_average`).
     pub flip_average: bool,
     params: Vec<Params>,
+    /// `[1]` = 1, for deferred Jacobians ([`DeferredJacobian`]).
+    unit: Tensor,
     /// Per code-dependent conv/linear: the same layer without bias, restricted to the input
     /// channels that depend on the code (the JVP).
     tangent_params: Vec<Params>,
@@ -127,12 +130,13 @@ pub struct ForwardOutputs {
 
 /// What a keyframe needs from the network, fine to coarse: zero-code proximity `p0`
 /// `[1, 1, H_l, W_l]`, log b `[1, 1, H_l, W_l]`, and `J = dp/dc` `[code_size, 1, H_l, W_l]`
-/// (one planar image per code dimension; empty for a zero-code-only prediction, see
-/// [`Network::record_zero_code_prediction`]). `p(c) = p0 + J c`.
+/// (empty for a zero-code-only prediction, see [`Network::record_zero_code_prediction`]; deferred
+/// at the levels a window does not iterate at, see [`Network::record_predict_for_window`]).
+/// `p(c) = p0 + J c`.
 pub struct Prediction {
     pub prox0: Vec<Tensor>,
     pub log_b: Vec<Tensor>,
-    pub jacobian: Vec<Tensor>,
+    pub jacobian: Vec<Jacobian>,
 }
 
 impl Network {
@@ -335,6 +339,7 @@ impl Network {
         }
         let mut network = Network {
             zero_code: Tensor::upload(ctx, Shape::new(1, arch.code_size, 1, 1), &vec![0.0; n])?,
+            unit: Tensor::upload(ctx, Shape::new(1, 1, 1, 1), &[1.0])?,
             code_tangents: Tensor::upload(ctx, Shape::new(arch.code_size, arch.code_size, 1, 1), &identity)?,
             avg_depth: weights.avg_depth,
             reproj_avg_px: weights.reproj_avg_px,
@@ -362,7 +367,7 @@ impl Network {
     /// heads or the outputs read.
     fn compute_constant_tangents(&self, ctx: &GpuContext) -> Result<Vec<Option<Tensor>>> {
         let mut rec = ctx.recorder("constant tangents");
-        let mut tangents = self.record_tangents(ctx, &mut rec, None)?;
+        let mut tangents = self.record_tangents(ctx, &mut rec, None, &[])?;
         rec.submit();
         let is_varying = |j: usize| self.arch.nodes[j].code_dependent && !self.constant_tangent[j] && !self.fused_away[j];
         let mut read = vec![false; tangents.len()];
@@ -528,19 +533,62 @@ impl Network {
     /// nodes, all `code_size` tangents batched. Needs the forward's gates (`fwd`); since the decoder
     /// is affine in the code, the code `fwd` was run at does not matter.
     pub fn record_jacobian(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: &ForwardOutputs) -> Result<Vec<Tensor>> {
-        let tangents = self.record_tangents(ctx, rec, Some(fwd))?;
-        Ok(self.arch.prox.iter().map(|&i| tangents[i].clone().expect("prox depends on the code")).collect())
+        let levels = self.record_jacobian_for_window(ctx, rec, fwd, &[])?;
+        Ok(levels.into_iter().map(|j| j.dense().expect("no level deferred").clone()).collect())
+    }
+
+    /// [`Network::record_jacobian`] for a window with `iterations` per level (fine to coarse):
+    /// the levels with none are left as their gated heads' factors where the network has them
+    /// ([`Network::deferrable_levels`]).
+    pub fn record_jacobian_for_window(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: &ForwardOutputs, iterations: &[u32]) -> Result<Vec<Jacobian>> {
+        let deferred_nodes: Vec<usize> = self.deferrable_levels().into_iter().filter(|&l| iterations.get(l) == Some(&0)).map(|l| self.arch.prox[l]).collect();
+        let tangents = self.record_tangents(ctx, rec, Some(fwd), &deferred_nodes)?;
+        self.arch
+            .prox
+            .iter()
+            .map(|&p| {
+                if !deferred_nodes.contains(&p) {
+                    return Ok(Jacobian::Dense(tangents[p].clone().expect("prox depends on the code")));
+                }
+                let head = self.gated_heads[p].as_ref().expect("a deferrable level ends in a gated head");
+                let gate = self.record_folded_gate(ctx, rec, head, fwd)?;
+                let factors = GatedHeadFactors { tangents: self.tangent_of(head.source, &tangents), gate, weight: head.ones.clone() };
+                Ok(Jacobian::Deferred(DeferredJacobian::new(factors, self.unit.clone())?))
+            })
+            .collect()
+    }
+
+    /// Levels whose Jacobian can be deferred: those whose output is a gated head's JVP
+    /// ([`record_gated_head_jvp`]) that no other tangent reads. v2: level 0.
+    pub fn deferrable_levels(&self) -> Vec<usize> {
+        let read = |p: usize| {
+            self.arch
+                .nodes
+                .iter()
+                .enumerate()
+                .any(|(j, n)| n.code_dependent && n.inputs.iter().chain(self.gated_heads[j].as_ref().map(|h| &h.source)).any(|&s| s == Source::Node(p)))
+        };
+        self.arch.prox.iter().enumerate().filter(|&(_, &p)| self.gated_heads[p].is_some() && !read(p)).map(|(l, _)| l).collect()
+    }
+
+    /// `G`, the gated head's gate with its weights folded in.
+    fn record_folded_gate(&self, ctx: &GpuContext, rec: &mut Recorder, head: &GatedHead, fwd: &ForwardOutputs) -> Result<Tensor> {
+        let gate = &fwd.values[head.gate];
+        let folded = Tensor::empty(ctx, Shape::new(1, head.folded.cout, gate.shape.h, gate.shape.w));
+        record_conv2d(ctx, rec, gate, &head.folded, 1, Activation::None, &folded)?;
+        Ok(folded)
     }
 
     /// Records the tangents of the code-dependent nodes: without `fwd` the constant ones (at
-    /// load), with it the varying ones, which read the constant ones kept at load.
-    fn record_tangents(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: Option<&ForwardOutputs>) -> Result<Vec<Option<Tensor>>> {
+    /// load), with it the varying ones, which read the constant ones kept at load. The nodes of
+    /// `skip` (outputs no tangent reads) get none.
+    fn record_tangents(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: Option<&ForwardOutputs>, skip: &[usize]) -> Result<Vec<Option<Tensor>>> {
         let mut tangents: Vec<Option<Tensor>> = Vec::with_capacity(self.arch.nodes.len());
         // Tangents a gated conv recorded ahead of their nodes' turn (the product, the head).
         let mut ahead: Vec<Option<Tensor>> = vec![None; self.arch.nodes.len()];
         for (i, node) in self.arch.nodes.iter().enumerate() {
             let value = match (fwd, self.constant_tangent[i]) {
-                _ if !node.code_dependent || self.fused_away[i] => None,
+                _ if !node.code_dependent || self.fused_away[i] || skip.contains(&i) => None,
                 (Some(_), true) => self.constant_tangents[i].clone(),
                 (None, true) => Some(self.record_tangent(ctx, rec, i, &tangents, None)?),
                 (Some(fwd), false) => match (ahead[i].take(), &self.gated_convs[i]) {
@@ -587,9 +635,7 @@ impl Network {
         let batched = |s: Shape| Shape { n: t, ..s };
         if let Some(head) = &self.gated_heads[i] {
             let source = tan(head.source);
-            let gate = &fwd().values[head.gate];
-            let folded = Tensor::empty(ctx, Shape::new(1, head.folded.cout, gate.shape.h, gate.shape.w));
-            record_conv2d(ctx, rec, gate, &head.folded, 1, Activation::None, &folded)?;
+            let folded = self.record_folded_gate(ctx, rec, head, fwd())?;
             let out = Tensor::empty(ctx, batched(node.shape));
             record_gated_head_jvp(ctx, rec, &source, &folded, &head.ones, &out)?;
             return Ok(out);
@@ -670,19 +716,29 @@ impl Network {
         Ok(out)
     }
 
-    /// Records the zero-code forward and the Jacobian: everything a keyframe needs.
+    /// Records the zero-code forward and the dense Jacobian at every level.
     pub fn record_predict(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor) -> Result<Prediction> {
-        self.record_prediction(ctx, rec, input, true)
+        self.record_predict_for_window(ctx, rec, input, &[])
+    }
+
+    /// Records what a keyframe refined with `iterations` per level (fine to coarse) needs: the
+    /// zero-code forward and the Jacobian, deferred ([`Jacobian::Deferred`]) at the levels with
+    /// no iterations where the network allows it ([`Network::deferrable_levels`]). Decoding a
+    /// code there costs a 1-tangent JVP; v2's level 0 saves about half of the Jacobian.
+    pub fn record_predict_for_window(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, iterations: &[u32]) -> Result<Prediction> {
+        self.record_prediction(ctx, rec, input, Some(iterations))
     }
 
     /// Records the zero-code forward alone (`jacobian` left empty): all a keyframe needs when its
     /// code is never refined, at about half the cost of [`Network::record_predict`].
     pub fn record_zero_code_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor) -> Result<Prediction> {
-        self.record_prediction(ctx, rec, input, false)
+        self.record_prediction(ctx, rec, input, None)
     }
 
-    fn record_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, with_jacobian: bool) -> Result<Prediction> {
-        let plain = self.record_plain_prediction(ctx, rec, input, with_jacobian)?;
+    /// `window`: the window's iterations per level ([`Network::record_jacobian_for_window`]);
+    /// `None`: no Jacobian.
+    fn record_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, window: Option<&[u32]>) -> Result<Prediction> {
+        let plain = self.record_plain_prediction(ctx, rec, input, window)?;
         if !self.flip_average {
             return Ok(plain);
         }
@@ -690,27 +746,33 @@ impl Network {
         // second estimate; trained with flips, it is about as good, and the mean is better.
         let mirrored_input = Tensor::empty(ctx, input.shape);
         record_flip_x(ctx, rec, input, &mirrored_input)?;
-        let mirrored = self.record_plain_prediction(ctx, rec, &mirrored_input, with_jacobian)?;
-        let average = |rec: &mut Recorder, a: &[Tensor], b: &[Tensor]| -> Result<Vec<Tensor>> {
-            a.iter()
-                .zip(b)
-                .map(|(a, b)| {
-                    let out = Tensor::empty(ctx, a.shape);
-                    record_flip_average(ctx, rec, a, b, &out)?;
-                    Ok(out)
-                })
-                .collect()
+        let mirrored = self.record_plain_prediction(ctx, rec, &mirrored_input, window)?;
+        let average = |rec: &mut Recorder, a: &Tensor, b: &Tensor| -> Result<Tensor> {
+            let out = Tensor::empty(ctx, a.shape);
+            record_flip_average(ctx, rec, a, b, &out)?;
+            Ok(out)
         };
-        Ok(Prediction {
-            prox0: average(rec, &plain.prox0, &mirrored.prox0)?,
-            log_b: average(rec, &plain.log_b, &mirrored.log_b)?,
-            jacobian: average(rec, &plain.jacobian, &mirrored.jacobian)?,
-        })
+        let average_all =
+            |rec: &mut Recorder, a: &[Tensor], b: &[Tensor]| -> Result<Vec<Tensor>> { a.iter().zip(b).map(|(a, b)| average(rec, a, b)).collect() };
+        let jacobian = plain
+            .jacobian
+            .into_iter()
+            .zip(mirrored.jacobian)
+            .map(|pair| match pair {
+                (Jacobian::Dense(a), Jacobian::Dense(b)) => Ok(Jacobian::Dense(average(rec, &a, &b)?)),
+                (Jacobian::Deferred(a), Jacobian::Deferred(b)) => Ok(Jacobian::Deferred(a.flip_average(b)?)),
+                _ => unreachable!("both predictions defer the same levels"),
+            })
+            .collect::<Result<_>>()?;
+        Ok(Prediction { prox0: average_all(rec, &plain.prox0, &mirrored.prox0)?, log_b: average_all(rec, &plain.log_b, &mirrored.log_b)?, jacobian })
     }
 
-    fn record_plain_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, with_jacobian: bool) -> Result<Prediction> {
+    fn record_plain_prediction(&self, ctx: &GpuContext, rec: &mut Recorder, input: &Tensor, window: Option<&[u32]>) -> Result<Prediction> {
         let fwd = self.record_forward(ctx, rec, input, &self.zero_code)?;
-        let jacobian = if with_jacobian { self.record_jacobian(ctx, rec, &fwd)? } else { Vec::new() };
+        let jacobian = match window {
+            Some(iterations) => self.record_jacobian_for_window(ctx, rec, &fwd, iterations)?,
+            None => Vec::new(),
+        };
         Ok(Prediction { prox0: fwd.prox, log_b: fwd.log_b, jacobian })
     }
 

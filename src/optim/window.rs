@@ -63,12 +63,14 @@ pub struct KeyframeOnGpu {
 }
 
 impl KeyframeOnGpu {
-    /// Puts `kf` (at the network resolution) on the device: its network input, the prediction
-    /// and the image pyramid. The gray image is uploaded once, and the pyramid is built from the
-    /// input kernel's copy. The mapper, `eval --multiview` and the benchmark all start here.
-    pub fn prepare(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe) -> Result<KeyframeOnGpu> {
+    /// Puts `kf` (at the network resolution) on the device for windows refined with `iterations`
+    /// per level (fine to coarse): its network input, the prediction (the Jacobian deferred at the
+    /// levels with no iterations, [`Network::record_predict_for_window`]) and the image pyramid.
+    /// The gray image is uploaded once, and the pyramid is built from the input kernel's copy.
+    /// The mapper, `eval --multiview` and the benchmark all start here.
+    pub fn prepare(ctx: &GpuContext, rec: &mut Recorder, net: &Network, kf: &Keyframe, iterations: &[u32]) -> Result<KeyframeOnGpu> {
         let (input, upload) = record_input(ctx, rec, net, kf)?;
-        let prediction = net.record_predict(ctx, rec, &input)?;
+        let prediction = net.record_predict_for_window(ctx, rec, &input, iterations)?;
         let mut on_gpu = KeyframeOnGpu::record(ctx, rec, kf.pose, kf.intrinsics, &upload.gray, prediction)?;
         on_gpu.keypoints = upload_keypoints(ctx, &factor_keypoints(&kf.observations))?;
         Ok(on_gpu)
@@ -95,7 +97,10 @@ impl KeyframeOnGpu {
         let p0 = &self.prediction.prox0[0];
         let depth = Tensor::empty(ctx, p0.shape);
         match self.prediction.jacobian.first() {
-            Some(jacobian) => record_decode_depth(ctx, rec, p0, jacobian, &self.code, avg_depth, &depth)?,
+            Some(jacobian) => match jacobian.record_code_product(ctx, rec, &self.code)? {
+                Some((product, unit)) => record_decode_depth(ctx, rec, p0, &product, &unit, avg_depth, &depth)?,
+                None => record_decode_depth(ctx, rec, p0, jacobian.dense().expect("a level not deferred"), &self.code, avg_depth, &depth)?,
+            },
             None => record_proximity(ctx, rec, p0, Proximity::ToDepth, avg_depth, &depth)?,
         }
         Ok(depth)
@@ -122,7 +127,7 @@ impl KeyframeOnGpu {
             record_image_level(ctx, rec, &level_gray, &image)?;
             images.push(image);
         }
-        let nc = prediction.jacobian[0].shape.n;
+        let nc = prediction.jacobian.first().ok_or_else(|| Error::invalid("keyframe prediction", "has no Jacobian: a keyframe to refine needs one"))?.shape().n;
         let code = Tensor::upload(ctx, Shape::new(1, nc, 1, 1), &vec![0.0; nc as usize])?;
         Ok(KeyframeOnGpu { pose, intrinsics, images, gray: gray.clone(), prediction, code, keypoints: None })
     }
@@ -188,28 +193,32 @@ pub fn record_optimise_level(
     if matches.len() != pairs.len() {
         return Err(Error::invalid("matches", format!("{} lists for {} pairs", matches.len(), pairs.len())));
     }
+    if let Some(k) = window.iter().find(|k| k.images.len() <= level) {
+        return Err(Error::invalid("pyramid level", format!("{level} of {} levels", k.images.len())));
+    }
+    if iterations == 0 {
+        let summary = Tensor::empty(ctx, Shape::new(1, 1, 1, SUMMARY_LEN));
+        record_fill(ctx, rec, &summary, 0.0)?;
+        return Ok(summary);
+    }
     let window_pairs: Vec<WindowPair> = pairs.iter().zip(matches).map(|(&(i, j), m)| WindowPair { i, j, matches: *m }).collect();
     let kfs: Vec<KeyframeLevel> = window
         .iter()
         .map(|k| -> Result<KeyframeLevel> {
-            let image = k.images.get(level).ok_or_else(|| Error::invalid("pyramid level", format!("{level} of {} levels", k.images.len())))?;
             Ok(KeyframeLevel {
                 pose: k.pose,
                 intrinsics: k.intrinsics.pyramid_level(level as u32)?,
-                image,
+                image: &k.images[level],
                 prox0: &k.prediction.prox0[level],
-                jacobian: &k.prediction.jacobian[level],
+                jacobian: k.prediction.jacobian.get(level).and_then(|j| j.dense()).ok_or_else(|| {
+                    Error::invalid(format!("pyramid level {level}"), "the keyframe was prepared without its Jacobian there (for no iterations at that level)")
+                })?,
                 code: &k.code,
                 log_b: k.prediction.log_b.get(level),
                 keypoints: k.keypoints.as_ref(),
             })
         })
         .collect::<Result<_>>()?;
-    if iterations == 0 {
-        let summary = Tensor::empty(ctx, Shape::new(1, 1, 1, SUMMARY_LEN));
-        record_fill(ctx, rec, &summary, 0.0)?;
-        return Ok(summary);
-    }
     let photometric_step = if level == 0 { options.photometric_step } else { 1 };
     let opts = GaussNewtonOptions { iterations, level: level as u32, photometric_step, ..*options };
     record_gauss_newton(ctx, rec, &kfs, &window_pairs, &opts)
