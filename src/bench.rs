@@ -314,7 +314,7 @@ pub fn time_keyframe(ctx: &GpuContext, net: &Network, for_refinement: bool, iter
     median_ms(ctx, warmup, runs, |rec| {
         let on_gpu =
             if for_refinement { KeyframeOnGpu::prepare(ctx, rec, net, &kf, iterations)? } else { KeyframeOnGpu::prepare_for_fusion(ctx, rec, net, &kf)? };
-        on_gpu.record_depth(ctx, rec, net.avg_depth)?;
+        on_gpu.record_depth(ctx, rec, net)?;
         Ok(())
     })
 }
@@ -332,7 +332,7 @@ pub fn record_kernel_set(ctx: &GpuContext, weights: &crate::net::Weights, max_fu
     for flip_average in [false, true] {
         net.flip_average = flip_average;
         for on_gpu in [KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf)?, KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf, &WINDOW_ITERATIONS)?] {
-            let depth = on_gpu.record_depth(ctx, &mut rec, net.avg_depth)?;
+            let depth = on_gpu.record_depth(ctx, &mut rec, &net)?;
             let fusion = DepthWeights::empty(ctx, &depth);
             record_depth_weights(ctx, &mut rec, &depth, &on_gpu.prediction.log_b[0], net.avg_depth, max_fusion_depth, None, &fusion)?;
             let mut volume = BlockVolume::new(ctx, blocks)?;
@@ -352,14 +352,14 @@ pub fn record_kernel_set(ctx: &GpuContext, weights: &crate::net::Weights, max_fu
 pub fn profile_keyframe(ctx: &GpuContext, net: &Network) -> Result<Option<KeyframeProfile>> {
     let kf = sample_keyframe(net, 0)?;
     let mut rec = ctx.recorder("bench keyframe warm-up");
-    KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf, &WINDOW_ITERATIONS)?.record_depth(ctx, &mut rec, net.avg_depth)?;
+    KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf, &WINDOW_ITERATIONS)?.record_depth(ctx, &mut rec, net)?;
     rec.submit();
     ctx.wait()?;
     let Some(mut profiler) = Profiler::new(ctx, 512) else { return Ok(None) };
     let t0 = Instant::now();
     let mut rec = ctx.recorder("profile keyframe").with_profiler(&mut profiler);
     let on_gpu = KeyframeOnGpu::prepare(ctx, &mut rec, net, &kf, &WINDOW_ITERATIONS)?;
-    let depth = on_gpu.record_depth(ctx, &mut rec, net.avg_depth)?;
+    let depth = on_gpu.record_depth(ctx, &mut rec, net)?;
     let t1 = Instant::now();
     rec.submit();
     ctx.wait()?;

@@ -319,7 +319,7 @@ fn flip_average_is_the_mean_of_the_image_and_its_mirror_image() {
 }
 
 /// A deferred level's Jacobian ([`codemapping::net::Jacobian::Deferred`]): its expansion is the
-/// dense prediction's bit for bit, the other levels are untouched, and `J c` by the 1-tangent JVP
+/// dense prediction's bit for bit, the other levels are untouched, and `J c` by the JVP along `c`
 /// is the dense `J`'s product with fresh random codes, with and without the flip average.
 #[test]
 fn a_deferred_jacobian_expands_and_multiplies_as_the_dense_one() {
@@ -334,11 +334,11 @@ fn a_deferred_jacobian_expands_and_multiplies_as_the_dense_one() {
         let dense = f.net.predict(ctx, &f.input).unwrap();
         let mut rec = ctx.recorder("deferred");
         let deferred = f.net.record_predict_for_window(ctx, &mut rec, &f.input, &[0, 8, 4]).unwrap();
-        let expanded = deferred.jacobian[0].record_dense(ctx, &mut rec).unwrap();
+        let expanded = f.net.record_dense_jacobian(ctx, &mut rec, &deferred.jacobian[0]).unwrap();
         let codes: Vec<Vec<f32>> = (0..3).map(|_| rng.vec(k, -2.0, 2.0)).collect();
         let code_tensors: Vec<Tensor> = codes.iter().map(|c| Tensor::upload(ctx, Shape::new(1, k as u32, 1, 1), c).unwrap()).collect();
         let products: Vec<(Tensor, Tensor)> =
-            code_tensors.iter().map(|c| deferred.jacobian[0].record_code_product(ctx, &mut rec, c).unwrap().expect("deferred")).collect();
+            code_tensors.iter().map(|c| f.net.record_code_product(ctx, &mut rec, &deferred.jacobian[0], c).unwrap().expect("deferred")).collect();
         rec.submit();
         assert!(deferred.jacobian[0].is_deferred() && deferred.jacobian[0].dense().is_none());
         assert_eq!(deferred.jacobian[0].shape(), dense.jacobian[0].shape());
@@ -347,7 +347,10 @@ fn a_deferred_jacobian_expands_and_multiplies_as_the_dense_one() {
         assert_eq!(bits(&expanded), bits(j0), "flip {flip_average}: expanded J0 is the dense J0");
         for l in 1..f.net.levels() {
             assert_eq!(bits(deferred.jacobian[l].dense().unwrap()), bits(dense.jacobian[l].dense().unwrap()), "flip {flip_average}: level {l}");
-            assert!(dense.jacobian[l].record_code_product(ctx, &mut ctx.recorder("x"), &code_tensors[0]).unwrap().is_none(), "a dense level has no product");
+            assert!(
+                f.net.record_code_product(ctx, &mut ctx.recorder("x"), &dense.jacobian[l], &code_tensors[0]).unwrap().is_none(),
+                "a dense level has no product"
+            );
         }
         let j0 = j0.download(ctx).unwrap();
         let hw = j0.len() / k;
@@ -357,7 +360,7 @@ fn a_deferred_jacobian_expands_and_multiplies_as_the_dense_one() {
             assert_close(&format!("flip {flip_average}: J0 c"), &product.download(ctx).unwrap(), &want, TOL);
         }
         let wrong = Tensor::upload(ctx, Shape::new(1, 3, 1, 1), &[0.0; 3]).unwrap();
-        let err = deferred.jacobian[0].record_code_product(ctx, &mut ctx.recorder("x"), &wrong).err().map(|e| e.to_string());
+        let err = f.net.record_code_product(ctx, &mut ctx.recorder("x"), &deferred.jacobian[0], &wrong).err().map(|e| e.to_string());
         assert!(err.as_deref().is_some_and(|e| e.contains("3 values") && e.contains(&format!("{k} code dimensions"))), "{err:?}");
     }
 }

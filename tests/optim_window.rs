@@ -231,7 +231,7 @@ fn a_keyframe_prepared_for_fusion_gives_the_same_depth() {
     let mut rec = ctx.recorder("prepare");
     let full = KeyframeOnGpu::prepare(ctx, &mut rec, &net, &kf, &WINDOW_ITERATIONS).unwrap();
     let fusion = KeyframeOnGpu::prepare_for_fusion(ctx, &mut rec, &net, &kf).unwrap();
-    let (d_full, d_fusion) = (full.record_depth(ctx, &mut rec, net.avg_depth).unwrap(), fusion.record_depth(ctx, &mut rec, net.avg_depth).unwrap());
+    let (d_full, d_fusion) = (full.record_depth(ctx, &mut rec, &net).unwrap(), fusion.record_depth(ctx, &mut rec, &net).unwrap());
     rec.submit();
     assert!(fusion.prediction.jacobian.is_empty() && fusion.images.is_empty(), "no Jacobian, no pyramid");
     let bits = |t: &Tensor| t.download(ctx).unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
@@ -267,7 +267,7 @@ fn a_deferred_level_zero_jacobian_refines_and_decodes_as_the_dense_one() {
             let members: Vec<&KeyframeOnGpu> = on_gpu.iter().collect();
             refine_window(ctx, &members, &matches, &[0, 3, 3], &options).unwrap();
             let mut rec = ctx.recorder("depth");
-            let depths: Vec<Tensor> = on_gpu.iter().map(|k| k.record_depth(ctx, &mut rec, net.avg_depth).unwrap()).collect();
+            let depths: Vec<Tensor> = on_gpu.iter().map(|k| k.record_depth(ctx, &mut rec, &net).unwrap()).collect();
             rec.submit();
             let codes: Vec<Vec<f32>> = on_gpu.iter().map(|k| k.code.download(ctx).unwrap()).collect();
             let depths: Vec<Vec<f32>> = depths.iter().map(|d| d.download(ctx).unwrap()).collect();

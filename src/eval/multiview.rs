@@ -144,7 +144,7 @@ pub fn evaluate_multiview_keyframes(
         // Refined and zero-code depth of the new keyframe.
         let newest = &recent.back().expect("just pushed").1;
         let mut rec = ctx.recorder("window depth");
-        let d_full = newest.record_depth(ctx, &mut rec, net.avg_depth)?;
+        let d_full = newest.record_depth(ctx, &mut rec, net)?;
         let d_single = Tensor::empty(ctx, newest.prediction.prox0[0].shape);
         record_proximity(ctx, &mut rec, &newest.prediction.prox0[0], Proximity::ToDepth, net.avg_depth, &d_single)?;
         rec.try_submit()?;

@@ -256,7 +256,7 @@ impl Worker {
         let mut maps = Vec::new();
         for id in ids {
             let k = &self.on_gpu[id];
-            let depth = k.record_depth(&self.ctx, &mut rec, a)?;
+            let depth = k.record_depth(&self.ctx, &mut rec, &self.net)?;
             let fusion = DepthWeights::empty(&self.ctx, &depth);
             record_depth_weights(
                 &self.ctx,

@@ -8,7 +8,7 @@ pub mod network;
 pub mod weights;
 
 pub use graph::Architecture;
-pub use jacobian::{DeferredJacobian, GatedHeadFactors, Jacobian};
+pub use jacobian::{DeferredJacobian, Jacobian, TangentGates};
 pub use network::{ForwardOutputs, Network, Prediction};
 pub use weights::Weights;
 

@@ -9,7 +9,7 @@ use crate::keyframe::fill::InputFill;
 use crate::{Error, Result};
 
 use super::graph::{Architecture, Op, Source};
-use super::jacobian::{DeferredJacobian, GatedHeadFactors, Jacobian};
+use super::jacobian::{DeferredJacobian, Jacobian, TangentGates};
 use super::layers::{
     record_code_basis, record_conv2d, record_conv2d_gated, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head,
     record_gated_head_jvp, record_linear, record_upsample2x, Activation, Conv1x1, ConvGate, ConvWeights, Eltwise, GatedHeadOutputs, GatedHeadParams,
@@ -84,6 +84,19 @@ struct GatedConv {
     gate: usize,
     /// The head node and its weights on the gated channels, `[C]`.
     head: Option<(usize, Tensor)>,
+}
+
+/// What a tangent pass computes ([`Network::record_tangents`]).
+#[derive(Clone, Copy)]
+enum Pass<'a> {
+    /// At load: the tangents that depend on the weights alone, along every code dimension.
+    Constant,
+    /// A keyframe's Jacobian along every code dimension: the varying tangents, from `gates` and
+    /// the constant tangents kept at load; the nodes of `skip` get none.
+    Jacobian { gates: &'a TangentGates, skip: &'a [usize] },
+    /// The tangents of the `needed` nodes along the directions of `code` (`[n, code_size, 1, 1]`),
+    /// constant ones included (along one direction they cost next to nothing).
+    Along { gates: &'a TangentGates, code: &'a Tensor, needed: &'a [bool] },
 }
 
 /// A 1x1 head whose JVP runs fused ([`record_gated_head_jvp`]): `head(lin(up(source)) * gate)`,
@@ -367,7 +380,7 @@ impl Network {
     /// heads or the outputs read.
     fn compute_constant_tangents(&self, ctx: &GpuContext) -> Result<Vec<Option<Tensor>>> {
         let mut rec = ctx.recorder("constant tangents");
-        let mut tangents = self.record_tangents(ctx, &mut rec, None, &[])?;
+        let mut tangents = self.record_tangents(ctx, &mut rec, Pass::Constant)?;
         rec.submit();
         let is_varying = |j: usize| self.arch.nodes[j].code_dependent && !self.constant_tangent[j] && !self.fused_away[j];
         let mut read = vec![false; tangents.len()];
@@ -538,106 +551,205 @@ impl Network {
     }
 
     /// [`Network::record_jacobian`] for a window with `iterations` per level (fine to coarse):
-    /// the levels with none are left as their gated heads' factors where the network has them
-    /// ([`Network::deferrable_levels`]).
+    /// the levels with none are deferred where the network allows it ([`Network::deferrable_levels`]).
     pub fn record_jacobian_for_window(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: &ForwardOutputs, iterations: &[u32]) -> Result<Vec<Jacobian>> {
-        let deferred_nodes: Vec<usize> = self.deferrable_levels().into_iter().filter(|&l| iterations.get(l) == Some(&0)).map(|l| self.arch.prox[l]).collect();
-        let tangents = self.record_tangents(ctx, rec, Some(fwd), &deferred_nodes)?;
-        self.arch
+        let gates = self.record_tangent_gates(ctx, rec, fwd)?;
+        let deferred: Vec<usize> = self.deferrable_levels().into_iter().filter(|&l| iterations.get(l) == Some(&0)).map(|l| self.arch.prox[l]).collect();
+        let tangents = self.record_tangents(ctx, rec, Pass::Jacobian { gates: &gates, skip: &deferred })?;
+        Ok(self
+            .arch
             .prox
             .iter()
-            .map(|&p| {
-                if !deferred_nodes.contains(&p) {
-                    return Ok(Jacobian::Dense(tangents[p].clone().expect("prox depends on the code")));
-                }
-                let head = self.gated_heads[p].as_ref().expect("a deferrable level ends in a gated head");
-                let gate = self.record_folded_gate(ctx, rec, head, fwd)?;
-                let factors = GatedHeadFactors { tangents: self.tangent_of(head.source, &tangents), gate, weight: head.ones.clone() };
-                Ok(Jacobian::Deferred(DeferredJacobian::new(factors, self.unit.clone())?))
+            .map(|&p| match deferred.contains(&p) {
+                false => Jacobian::Dense(tangents[p].clone().expect("prox depends on the code")),
+                true => Jacobian::Deferred(DeferredJacobian {
+                    node: p,
+                    parts: vec![gates.clone()],
+                    shape: Shape { n: self.arch.code_size, ..self.arch.nodes[p].shape },
+                }),
             })
-            .collect()
+            .collect())
     }
 
     /// Levels whose Jacobian can be deferred: those whose output is a gated head's JVP
-    /// ([`record_gated_head_jvp`]) that no other tangent reads. v2: level 0.
+    /// ([`record_gated_head_jvp`]) that no other tangent reads, with no code basis on the way
+    /// (its tangent along a code is not a view). v2: level 0.
     pub fn deferrable_levels(&self) -> Vec<usize> {
-        let read = |p: usize| {
-            self.arch
-                .nodes
-                .iter()
-                .enumerate()
-                .any(|(j, n)| n.code_dependent && n.inputs.iter().chain(self.gated_heads[j].as_ref().map(|h| &h.source)).any(|&s| s == Source::Node(p)))
-        };
-        self.arch.prox.iter().enumerate().filter(|&(_, &p)| self.gated_heads[p].is_some() && !read(p)).map(|(l, _)| l).collect()
+        let read = |p: usize| self.arch.nodes.iter().enumerate().any(|(j, n)| n.code_dependent && self.tangent_inputs(j).any(|s| s == Source::Node(p)));
+        let through_basis = |p: usize| self.tangent_ancestors(p).iter().zip(&self.arch.nodes).any(|(&a, n)| a && n.op == Op::CodeBasis);
+        self.arch.prox.iter().enumerate().filter(|&(_, &p)| self.gated_heads[p].is_some() && !read(p) && !through_basis(p)).map(|(l, _)| l).collect()
     }
 
-    /// `G`, the gated head's gate with its weights folded in.
-    fn record_folded_gate(&self, ctx: &GpuContext, rec: &mut Recorder, head: &GatedHead, fwd: &ForwardOutputs) -> Result<Tensor> {
-        let gate = &fwd.values[head.gate];
-        let folded = Tensor::empty(ctx, Shape::new(1, head.folded.cout, gate.shape.h, gate.shape.w));
-        record_conv2d(ctx, rec, gate, &head.folded, 1, Activation::None, &folded)?;
-        Ok(folded)
+    /// Records `J c` at a deferred level for a `[1, code_size]` code: `[1, 1, H, W]`, with the
+    /// `[1]` code 1 that decodes it as a 1-dimensional Jacobian (`p0 + (J c) 1`), so that callers
+    /// decode both kinds of level with one kernel. `None` for a dense level. `J c` is the JVP
+    /// along `c` alone: every tangent recorded for one direction instead of `code_size`.
+    pub fn record_code_product(&self, ctx: &GpuContext, rec: &mut Recorder, jacobian: &Jacobian, code: &Tensor) -> Result<Option<(Tensor, Tensor)>> {
+        let Jacobian::Deferred(d) = jacobian else { return Ok(None) };
+        if code.shape.numel() != self.arch.code_size as usize {
+            return Err(Error::invalid("code", format!("{} values for a Jacobian of {} code dimensions", code.shape.numel(), self.arch.code_size)));
+        }
+        let code = code.reshaped(Shape::new(1, self.arch.code_size, 1, 1))?;
+        Ok(Some((self.record_along(ctx, rec, d, &code)?, self.unit.clone())))
     }
 
-    /// Records the tangents of the code-dependent nodes: without `fwd` the constant ones (at
-    /// load), with it the varying ones, which read the constant ones kept at load. The nodes of
-    /// `skip` (outputs no tangent reads) get none.
-    fn record_tangents(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: Option<&ForwardOutputs>, skip: &[usize]) -> Result<Vec<Option<Tensor>>> {
+    /// Records a level's dense `J` (a dense level: itself, no work); a deferred level's is the
+    /// dense prediction's bit for bit, at about the cost of the Jacobian pass.
+    pub fn record_dense_jacobian(&self, ctx: &GpuContext, rec: &mut Recorder, jacobian: &Jacobian) -> Result<Tensor> {
+        match jacobian {
+            Jacobian::Dense(t) => Ok(t.clone()),
+            Jacobian::Deferred(d) => self.record_along(ctx, rec, d, &self.code_tangents),
+        }
+    }
+
+    /// The deferred level's tangent along the directions of `code` (`[n, code_size, 1, 1]`), flip
+    /// averaged as the prediction was.
+    fn record_along(&self, ctx: &GpuContext, rec: &mut Recorder, d: &DeferredJacobian, code: &Tensor) -> Result<Tensor> {
+        let needed = self.tangent_ancestors(d.node);
+        let mut parts = Vec::with_capacity(d.parts.len());
+        for gates in &d.parts {
+            if gates.values.len() != self.arch.nodes.len() {
+                return Err(Error::invalid("deferred Jacobian", "made by another network"));
+            }
+            let tangents = self.record_tangents(ctx, rec, Pass::Along { gates, code, needed: &needed })?;
+            parts.push(tangents[d.node].clone().expect("the deferred node is needed"));
+        }
+        if parts.len() == 1 {
+            return Ok(parts.remove(0));
+        }
+        let out = Tensor::empty(ctx, parts[0].shape);
+        record_flip_average(ctx, rec, &parts[0], &parts[1], &out)?;
+        Ok(out)
+    }
+
+    /// The sources node `i`'s tangent is computed from (a gated head's: its low-resolution
+    /// source, past the nodes it fuses).
+    fn tangent_inputs(&self, i: usize) -> impl Iterator<Item = Source> + '_ {
+        self.arch.nodes[i].inputs.iter().copied().chain(self.gated_heads[i].as_ref().map(|h| h.source))
+    }
+
+    /// Per node: whether node `p`'s tangent depends on its tangent (`p` included).
+    fn tangent_ancestors(&self, p: usize) -> Vec<bool> {
+        let mut needed = vec![false; self.arch.nodes.len()];
+        needed[p] = true;
+        for i in (0..=p).rev() {
+            if needed[i] {
+                for s in self.tangent_inputs(i).collect::<Vec<_>>() {
+                    if let Source::Node(j) = s {
+                        needed[j] = true;
+                    }
+                }
+            }
+        }
+        needed
+    }
+
+    /// What the varying tangents read from `fwd` ([`TangentGates`]): the forward's values they
+    /// multiply by, and each gated head's gate with the head's weights folded in.
+    fn record_tangent_gates(&self, ctx: &GpuContext, rec: &mut Recorder, fwd: &ForwardOutputs) -> Result<TangentGates> {
+        let mut values = vec![None; self.arch.nodes.len()];
+        let mut folded = vec![None; self.arch.nodes.len()];
+        for (i, node) in self.arch.nodes.iter().enumerate() {
+            if !node.code_dependent || self.constant_tangent[i] || self.fused_away[i] {
+                continue;
+            }
+            if let Some(head) = &self.gated_heads[i] {
+                let gate = &fwd.values[head.gate];
+                let g = Tensor::empty(ctx, Shape::new(1, head.folded.cout, gate.shape.h, gate.shape.w));
+                record_conv2d(ctx, rec, gate, &head.folded, 1, Activation::None, &g)?;
+                folded[i] = Some(g);
+            } else if let Some(gated) = &self.gated_convs[i] {
+                values[gated.gate] = Some(fwd.values[gated.gate].clone());
+            } else if matches!(node.op, Op::Mul | Op::CodeBasis) {
+                for s in &node.inputs {
+                    if let Source::Node(j) = *s {
+                        if !self.arch.depends_on_code(*s) {
+                            values[j] = Some(fwd.values[j].clone());
+                        }
+                    }
+                }
+            }
+        }
+        Ok(TangentGates { values, folded })
+    }
+
+    /// Records the tangents of the code-dependent nodes that `pass` asks for.
+    fn record_tangents(&self, ctx: &GpuContext, rec: &mut Recorder, pass: Pass) -> Result<Vec<Option<Tensor>>> {
+        let batch = self.batch(pass);
         let mut tangents: Vec<Option<Tensor>> = Vec::with_capacity(self.arch.nodes.len());
         // Tangents a gated conv recorded ahead of their nodes' turn (the product, the head).
         let mut ahead: Vec<Option<Tensor>> = vec![None; self.arch.nodes.len()];
         for (i, node) in self.arch.nodes.iter().enumerate() {
-            let value = match (fwd, self.constant_tangent[i]) {
-                _ if !node.code_dependent || self.fused_away[i] || skip.contains(&i) => None,
-                (Some(_), true) => self.constant_tangents[i].clone(),
-                (None, true) => Some(self.record_tangent(ctx, rec, i, &tangents, None)?),
-                (Some(fwd), false) => match (ahead[i].take(), &self.gated_convs[i]) {
-                    (Some(t), _) => Some(t),
-                    (None, Some(gated)) => {
-                        let Params::Conv(w) = &self.tangent_params[i] else { unreachable!("a gated conv has tangent weights") };
-                        let Op::Conv2d { stride, .. } = node.op else { unreachable!("a gated conv is a conv") };
-                        let out = Tensor::empty(ctx, Shape { n: self.arch.code_size, ..node.shape });
-                        let head =
-                            gated.head.as_ref().map(|(p, hw)| (*p, hw, Tensor::empty(ctx, Shape { n: self.arch.code_size, ..self.arch.nodes[*p].shape })));
-                        let gate = ConvGate { gate: &fwd.values[gated.gate], head: head.as_ref().map(|(_, hw, out)| (*hw, out)) };
-                        record_conv2d_gated(ctx, rec, &self.tangent_of(node.inputs[0], &tangents), w, stride, Activation::None, &gate, &out)?;
-                        ahead[gated.mul] = Some(out);
-                        if let Some((p, _, out)) = head {
-                            ahead[p] = Some(out);
-                        }
-                        None
+            let wanted = node.code_dependent
+                && !self.fused_away[i]
+                && match pass {
+                    Pass::Constant => self.constant_tangent[i],
+                    Pass::Jacobian { skip, .. } => !skip.contains(&i),
+                    Pass::Along { needed, .. } => needed[i],
+                };
+            let value = match (pass, ahead[i].take(), &self.gated_convs[i]) {
+                _ if !wanted => None,
+                (Pass::Jacobian { .. }, _, _) if self.constant_tangent[i] => self.constant_tangents[i].clone(),
+                (_, Some(t), _) => Some(t),
+                (_, None, Some(gated)) => {
+                    let Params::Conv(w) = &self.tangent_params[i] else { unreachable!("a gated conv has tangent weights") };
+                    let Op::Conv2d { stride, .. } = node.op else { unreachable!("a gated conv is a conv") };
+                    let out = Tensor::empty(ctx, Shape { n: batch, ..node.shape });
+                    let head = gated.head.as_ref().map(|(p, hw)| (*p, hw, Tensor::empty(ctx, Shape { n: batch, ..self.arch.nodes[*p].shape })));
+                    let gate = ConvGate { gate: self.gate_value(pass, gated.gate), head: head.as_ref().map(|(_, hw, out)| (*hw, out)) };
+                    record_conv2d_gated(ctx, rec, &self.tangent_of(node.inputs[0], &tangents, pass), w, stride, Activation::None, &gate, &out)?;
+                    ahead[gated.mul] = Some(out);
+                    if let Some((p, _, out)) = head {
+                        ahead[p] = Some(out);
                     }
-                    (None, None) => Some(self.record_tangent(ctx, rec, i, &tangents, Some(fwd))?),
-                },
-                (None, false) => None,
+                    None
+                }
+                (_, None, None) => Some(self.record_tangent(ctx, rec, i, &tangents, pass)?),
             };
             tangents.push(value);
         }
         Ok(tangents)
     }
 
-    /// The tangent of `s`, from the nodes' tangents so far.
-    fn tangent_of(&self, s: Source, tangents: &[Option<Tensor>]) -> Tensor {
-        match s {
-            Source::Code => self.code_tangents.clone(),
-            Source::Node(j) => tangents[j].clone().expect("tangent of a code-dependent node"),
-            Source::Input => unreachable!("the input does not depend on the code"),
+    /// Tangents per node in `pass`: one per code dimension, or one per direction.
+    fn batch(&self, pass: Pass) -> u32 {
+        match pass {
+            Pass::Along { code, .. } => code.shape.n,
+            _ => self.arch.code_size,
         }
     }
 
-    /// Records node `i`'s tangent from its inputs' (`tangents`); `fwd` is needed unless the
-    /// tangent is constant.
-    fn record_tangent(&self, ctx: &GpuContext, rec: &mut Recorder, i: usize, tangents: &[Option<Tensor>], fwd: Option<&ForwardOutputs>) -> Result<Tensor> {
-        let t = self.arch.code_size;
+    /// The forward value node `j` a varying tangent reads.
+    fn gate_value<'a>(&self, pass: Pass<'a>, j: usize) -> &'a Tensor {
+        match pass {
+            Pass::Jacobian { gates, .. } | Pass::Along { gates, .. } => gates.values[j].as_ref().expect("a gate kept for the tangents"),
+            Pass::Constant => unreachable!("a constant tangent reads no gate"),
+        }
+    }
+
+    /// The tangent of `s`, from the nodes' tangents so far.
+    fn tangent_of(&self, s: Source, tangents: &[Option<Tensor>], pass: Pass) -> Tensor {
+        match (s, pass) {
+            (Source::Code, Pass::Along { code, .. }) => code.clone(),
+            (Source::Code, _) => self.code_tangents.clone(),
+            (Source::Node(j), _) => tangents[j].clone().expect("tangent of a code-dependent node"),
+            (Source::Input, _) => unreachable!("the input does not depend on the code"),
+        }
+    }
+
+    /// Records node `i`'s tangent from its inputs' (`tangents`).
+    fn record_tangent(&self, ctx: &GpuContext, rec: &mut Recorder, i: usize, tangents: &[Option<Tensor>], pass: Pass) -> Result<Tensor> {
+        let t = self.batch(pass);
         let node = &self.arch.nodes[i];
-        let fwd = || fwd.expect("a varying tangent is recorded with its forward");
-        let tan = |s: Source| self.tangent_of(s, tangents);
+        let tan = |s: Source| self.tangent_of(s, tangents, pass);
         let batched = |s: Shape| Shape { n: t, ..s };
         if let Some(head) = &self.gated_heads[i] {
-            let source = tan(head.source);
-            let folded = self.record_folded_gate(ctx, rec, head, fwd())?;
+            let folded = match pass {
+                Pass::Jacobian { gates, .. } | Pass::Along { gates, .. } => gates.folded[i].as_ref().expect("a gated head's folded gate"),
+                Pass::Constant => unreachable!("a gated head's tangent is not constant"),
+            };
             let out = Tensor::empty(ctx, batched(node.shape));
-            record_gated_head_jvp(ctx, rec, &source, &folded, &head.ones, &out)?;
+            record_gated_head_jvp(ctx, rec, &tan(head.source), folded, &head.ones, &out)?;
             return Ok(out);
         }
         let value = match (&node.op, &self.tangent_params[i]) {
@@ -678,7 +790,7 @@ impl Network {
                 let (a, b) = (node.inputs[0], node.inputs[1]);
                 let (varying, constant) = if self.arch.depends_on_code(a) { (a, b) } else { (b, a) };
                 let factor = match constant {
-                    Source::Node(j) => fwd().values[j].clone(),
+                    Source::Node(j) => self.gate_value(pass, j).clone(),
                     _ => return Err(Error::invalid("network graph", format!("node '{}': gate must be a node", node.name))),
                 };
                 let ta = tan(varying);
@@ -687,11 +799,14 @@ impl Network {
                 out
             }
             (Op::Act(_), _) => tan(node.inputs[0]), // affinity check: only "none" gets here
+            (Op::CodeBasis, _) if matches!(pass, Pass::Along { .. }) => {
+                unreachable!("deferrable_levels: no code basis on a deferred level's way")
+            }
             (Op::CodeBasis, _) => {
                 // Along code dimension k the tangent is basis_k itself: the forward's basis
                 // seen as `[code_size, 1, H, W]`, no work (a copy only for a channel view).
                 let basis = match node.inputs[0] {
-                    Source::Node(j) => fwd().values[j].clone(),
+                    Source::Node(j) => self.gate_value(pass, j).clone(),
                     _ => unreachable!("graph check: the basis is a node's output"),
                 };
                 let basis = if basis.is_contiguous() {
@@ -760,7 +875,7 @@ impl Network {
             .zip(mirrored.jacobian)
             .map(|pair| match pair {
                 (Jacobian::Dense(a), Jacobian::Dense(b)) => Ok(Jacobian::Dense(average(rec, &a, &b)?)),
-                (Jacobian::Deferred(a), Jacobian::Deferred(b)) => Ok(Jacobian::Deferred(a.flip_average(b)?)),
+                (Jacobian::Deferred(a), Jacobian::Deferred(b)) => Ok(Jacobian::Deferred(DeferredJacobian { parts: [a.parts, b.parts].concat(), ..a })),
                 _ => unreachable!("both predictions defer the same levels"),
             })
             .collect::<Result<_>>()?;

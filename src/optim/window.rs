@@ -91,13 +91,14 @@ impl KeyframeOnGpu {
         Ok(KeyframeOnGpu { pose: kf.pose, intrinsics: kf.intrinsics, images: Vec::new(), gray: upload.gray, prediction, code, keypoints: None })
     }
 
-    /// Records level-0 depth (metres) at the current code, `a / (p0 + J c) - a` (at code 0, and
-    /// for a keyframe prepared for fusion only, `a / p0 - a`: the same values).
-    pub fn record_depth(&self, ctx: &GpuContext, rec: &mut Recorder, avg_depth: f32) -> Result<Tensor> {
-        let p0 = &self.prediction.prox0[0];
+    /// Records level-0 depth (metres) at the current code, `a / (p0 + J c) - a` with `a` the
+    /// network's `avg_depth` (at code 0, and for a keyframe prepared for fusion only, `a / p0 - a`:
+    /// the same values). `net` is the network that made the prediction.
+    pub fn record_depth(&self, ctx: &GpuContext, rec: &mut Recorder, net: &Network) -> Result<Tensor> {
+        let (p0, avg_depth) = (&self.prediction.prox0[0], net.avg_depth);
         let depth = Tensor::empty(ctx, p0.shape);
         match self.prediction.jacobian.first() {
-            Some(jacobian) => match jacobian.record_code_product(ctx, rec, &self.code)? {
+            Some(jacobian) => match net.record_code_product(ctx, rec, jacobian, &self.code)? {
                 Some((product, unit)) => record_decode_depth(ctx, rec, p0, &product, &unit, avg_depth, &depth)?,
                 None => record_decode_depth(ctx, rec, p0, jacobian.dense().expect("a level not deferred"), &self.code, avg_depth, &depth)?,
             },
