@@ -184,3 +184,43 @@ fn the_warm_up_kernel_set_covers_every_stage() {
         assert!(keys.iter().any(|k| k.starts_with(stage)), "no {stage} kernel among the {} recorded: {keys:?}", keys.len());
     }
 }
+
+/// A buffer dropped while a recording that writes it is not yet submitted must not serve another
+/// thread's tensor: that thread may submit and keep it before the first recording runs and
+/// overwrites it. Here thread A fills a temporary with 1 and drops it before submitting; thread B
+/// then makes a tensor of the same size, fills it with 2 and submits first; B's tensor must still
+/// hold 2 after A's work has run.
+#[test]
+fn a_buffer_freed_before_its_recording_is_submitted_serves_no_other_thread() {
+    use codemapping::gpu::common::record_fill;
+    use std::sync::mpsc::channel;
+    let ctx = &own_ctx();
+    let shape = Shape::new(1, 1, 64, 64);
+    let (a_dropped, b_waits) = channel();
+    let (b_submitted, a_waits) = channel();
+    let (a_done, b_reads) = channel();
+    std::thread::scope(|scope| {
+        scope.spawn(move || {
+            let mut rec = ctx.recorder("thread a");
+            let temporary = Tensor::empty(ctx, shape);
+            record_fill(ctx, &mut rec, &temporary, 1.0).unwrap();
+            drop(temporary);
+            a_dropped.send(()).unwrap();
+            a_waits.recv().unwrap();
+            rec.submit();
+            ctx.wait().unwrap();
+            a_done.send(()).unwrap();
+        });
+        scope.spawn(move || {
+            b_waits.recv().unwrap();
+            let kept = Tensor::empty(ctx, shape);
+            let mut rec = ctx.recorder("thread b");
+            record_fill(ctx, &mut rec, &kept, 2.0).unwrap();
+            rec.submit();
+            ctx.wait().unwrap();
+            b_submitted.send(()).unwrap();
+            b_reads.recv().unwrap();
+            assert!(kept.download(ctx).unwrap().iter().all(|&v| v == 2.0), "thread a's fill landed in thread b's tensor");
+        });
+    });
+}

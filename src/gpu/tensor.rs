@@ -83,9 +83,14 @@ impl std::ops::Sub for Transfers {
 /// lists vary per keyframe) and would otherwise pile up for ever, as would the surplus of uploaded
 /// depth maps over the outputs of that size. Dropping a buffer is safe while a recorded command
 /// still uses it (wgpu keeps it alive until that work is done).
+///
+/// Free buffers are kept per thread: a buffer dropped while a recording that uses it is not yet
+/// submitted must not serve another thread's recording, which may submit first and keep it, as the
+/// first recording's commands would then overwrite it when they run. One thread's recordings
+/// submit in order, so its own later outputs may take it.
 #[derive(Default)]
 pub struct BufferPool {
-    free: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
+    free: Mutex<HashMap<(std::thread::ThreadId, u64), Vec<wgpu::Buffer>>>,
     /// Sizes requested by [`Tensor::empty`].
     wanted: Mutex<std::collections::HashSet<u64>>,
     allocated: AtomicU64,
@@ -99,7 +104,7 @@ pub const POOL_PER_SIZE: usize = 64;
 impl BufferPool {
     fn take(&self, device: &wgpu::Device, bytes: u64) -> wgpu::Buffer {
         self.wanted.lock().unwrap().insert(bytes);
-        if let Some(buf) = self.free.lock().unwrap().get_mut(&bytes).and_then(|v| v.pop()) {
+        if let Some(buf) = self.free.lock().unwrap().get_mut(&(std::thread::current().id(), bytes)).and_then(|v| v.pop()) {
             return buf;
         }
         self.grown.fetch_add(1, Ordering::Relaxed);
@@ -126,7 +131,7 @@ impl BufferPool {
             return; // dropped: no kernel output of this size
         }
         let mut free = self.free.lock().unwrap();
-        let list = free.entry(buf.size()).or_default();
+        let list = free.entry((std::thread::current().id(), buf.size())).or_default();
         if list.len() < POOL_PER_SIZE {
             list.push(buf);
         }
@@ -139,7 +144,7 @@ impl BufferPool {
     /// Buffers and bytes held free in the pool now.
     pub fn free(&self) -> (usize, u64) {
         let free = self.free.lock().unwrap();
-        (free.values().map(Vec::len).sum(), free.iter().map(|(size, v)| size * v.len() as u64).sum())
+        (free.values().map(Vec::len).sum(), free.iter().map(|((_, size), v)| size * v.len() as u64).sum())
     }
     /// How many buffers were ever created (not recycled).
     pub fn allocated(&self) -> u64 {
