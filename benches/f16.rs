@@ -111,6 +111,7 @@ fn main() {
         up_cstride: 0,
         gate: None,
         head: false,
+        bilinear: false,
     };
     let flop = 2.0 * (cout * ho * wo) as f64 * (cin * 9) as f64;
     println!("conv {cin}->{cout} {h}x{w} k3, {} channels x {px} px x {rows} rows, on {}: {:.3} GFLOP", 4 * weights.nv, ctx.describe(), flop / 1e9);

@@ -177,6 +177,8 @@ fn jacobian_matches_jacfwd() {
     assert_eq!(net.constant_tangent_nodes(), vec!["code_fc", "code_grid", "code_up16", "code_up8", "ccat2", "lin2"]);
     // Level 1's 3x3 tangent conv runs with its gate and head in one pass.
     assert_eq!(net.gated_tangent_convs(), vec![("lin1", Some("prox1"))]);
+    // ... reading the bilinear upsampling of its input from the source (hup1's tangents never formed).
+    assert_eq!(net.gated_tangent_convs_over_bilinear_sources(), vec!["lin1"]);
     check_jacobian("net_small.safetensors");
 }
 

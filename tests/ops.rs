@@ -109,6 +109,65 @@ fn gated_conv2d_matches_reference() {
     assert!(e.contains("conv2d gated head") && e.contains("24 output channels"), "{e}");
 }
 
+/// The gated conv over the bilinear x2 upsampling of a low-resolution source, interpolated as it
+/// loads (`record_conv2d_gated_bilinear`; the source a channel view), against the reference conv
+/// of the upsampled source:
+/// tiles whose first row is even and odd, partial row and column tiles, the image's borders, one
+/// and several channel groups, with and without the head; outputs poisoned.
+#[test]
+fn gated_conv2d_over_a_bilinear_source_matches_reference() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("gated_conv2d_over_a_bilinear_source_matches_reference");
+    for &(n, cin, h, w, cout, head) in &[
+        (3u32, 8u32, 12u32, 64u32, 8u32, true),
+        (2, 5, 10, 128, 6, true),
+        (1, 4, 6, 64, 12, false),
+        (2, 3, 2, 192, 4, true),
+        (1, 2, 8, 8, 4, true),
+        (2, 8, 14, 40, 8, true),
+    ] {
+        let (sh, sw) = (h / 2, w / 2);
+        let source = rng.vec((n * cin * sh * sw) as usize, -1.0, 1.0);
+        let up = upsample2x_ref(&source, n as usize, cin as usize, sh as usize, sw as usize, Upsample::Bilinear);
+        let wt = rng.vec((cout * cin * 9) as usize, -0.5, 0.5);
+        let plane = (h * w) as usize;
+        let gate = rng.vec(cout as usize * plane, 0.0, 1.0);
+        let hw = rng.vec(cout as usize, -1.0, 1.0);
+        let (want, want_head) = conv2d_gated_ref(&up, n as usize, cin as usize, h as usize, w as usize, &wt, cout as usize, 3, 1, &gate, &hw);
+        // The source at channels [1, 1 + cin) of cin + 2, the others NaN: the kernel must not read them.
+        let splane = (cin * sh * sw) as usize;
+        let mut padded = vec![f32::NAN; n as usize * (splane + 2 * (sh * sw) as usize)];
+        for i in 0..n as usize {
+            let dst = i * (splane + 2 * (sh * sw) as usize) + (sh * sw) as usize;
+            padded[dst..dst + splane].copy_from_slice(&source[i * splane..(i + 1) * splane]);
+        }
+        let source_t = Tensor::upload(ctx, Shape::new(n, cin + 2, sh, sw), &padded).unwrap().channels(1, cin);
+        let gate_t = Tensor::upload(ctx, Shape::new(1, cout, h, w), &gate).unwrap();
+        let weights = ConvWeights::upload(ctx, &wt, None, cout, cin, 3).unwrap();
+        let hw_t = Tensor::upload(ctx, Shape::new(1, cout, 1, 1), &hw).unwrap();
+        let out = poisoned(Shape::new(n, cout, h, w));
+        let head_out = poisoned(Shape::new(n, 1, h, w));
+        let g = ConvGate { gate: &gate_t, head: head.then_some((&hw_t, &head_out)) };
+        let mut rec = ctx.recorder("test");
+        record_conv2d_gated_bilinear(ctx, &mut rec, &source_t, &weights, Activation::None, &g, &out).unwrap();
+        rec.submit();
+        let what = format!("gated conv over a bilinear source n{n} ci{cin} {h}x{w} co{cout}");
+        assert_close(&what, &out.download(ctx).unwrap(), &want, TOL);
+        if head {
+            assert_close(&format!("{what} head"), &head_out.download(ctx).unwrap(), &want_head, TOL);
+        }
+    }
+    // A width the kernel's tiles cannot cover is refused, naming the input.
+    let source = Tensor::upload(ctx, Shape::new(1, 2, 4, 6), &[0.0; 48]).unwrap();
+    let weights = ConvWeights::upload(ctx, &[0.0; 4 * 2 * 9], None, 4, 2, 3).unwrap();
+    let gate = Tensor::upload(ctx, Shape::new(1, 4, 8, 12), &[0.0; 4 * 96]).unwrap();
+    let out = poisoned(Shape::new(1, 4, 8, 12));
+    let e = record_conv2d_gated_bilinear(ctx, &mut ctx.recorder("test"), &source, &weights, Activation::None, &ConvGate { gate: &gate, head: None }, &out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bilinear source") && e.contains("multiple of 8"), "{e}");
+}
+
 /// The conv over `[upsample2x(A, Nearest), B]` that reads A at its own resolution, against the
 /// reference conv of the upsampled concatenation. A is a channel view; the input's A channels are
 /// left NaN (the kernel must not read them), and so is the output before the kernel runs.

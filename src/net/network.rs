@@ -11,9 +11,9 @@ use crate::{Error, Result};
 use super::graph::{Architecture, Op, Source};
 use super::jacobian::{DeferredJacobian, Jacobian, TangentGates};
 use super::layers::{
-    record_code_basis, record_conv2d, record_conv2d_gated, record_conv2d_upsampled, record_eltwise, record_flip_average, record_flip_x, record_gated_head,
-    record_gated_head_jvp, record_linear, record_upsample2x, Activation, Conv1x1, ConvGate, ConvWeights, Eltwise, GatedHeadOutputs, GatedHeadParams,
-    GatedHeadWeights, LinearWeights, Upsample,
+    record_code_basis, record_conv2d, record_conv2d_gated, record_conv2d_gated_bilinear, record_conv2d_upsampled, record_eltwise, record_flip_average,
+    record_flip_x, record_gated_head, record_gated_head_jvp, record_linear, record_upsample2x, Activation, Conv1x1, ConvGate, ConvWeights, Eltwise,
+    GatedHeadOutputs, GatedHeadParams, GatedHeadWeights, LinearWeights, Upsample,
 };
 use super::weights::Weights;
 
@@ -84,6 +84,10 @@ struct GatedConv {
     gate: usize,
     /// The head node and its weights on the gated channels, `[C]`.
     head: Option<(usize, Tensor)>,
+    /// Where the conv's input tangent is a bilinear x2 upsampling that nothing else reads: the
+    /// upsampling's source, which the conv reads at its own resolution
+    /// ([`record_conv2d_gated_bilinear`]; the upsampled tangents are never formed).
+    bilinear_source: Option<Source>,
 }
 
 /// What a tangent pass computes ([`Network::record_tangents`]).
@@ -343,7 +347,14 @@ impl Network {
             if let Some((p, _)) = &head {
                 tangent_params[*p] = Params::None;
             }
-            gated_convs[lin] = Some(GatedConv { mul, gate, head });
+            let bilinear = find_bilinear_source(&arch, &constant_tangent, &fused_away, &gated_heads, lin);
+            let bilinear_source = bilinear.map(|(skipped, source)| {
+                for i in skipped {
+                    fused_away[i] = true;
+                }
+                source
+            });
+            gated_convs[lin] = Some(GatedConv { mul, gate, head, bilinear_source });
         }
         let n = arch.code_size as usize;
         let mut identity = vec![0.0f32; n * n];
@@ -422,6 +433,13 @@ impl Network {
     pub fn gated_tangent_convs(&self) -> Vec<(&str, Option<&str>)> {
         let name = |i: usize| self.arch.nodes[i].name.as_str();
         self.gated_convs.iter().enumerate().filter_map(|(i, g)| Some((name(i), g.as_ref()?.head.as_ref().map(|(p, _)| name(*p))))).collect()
+    }
+
+    /// Names of the gated tangent convs that read their input's bilinear upsampling from its source
+    /// ([`record_conv2d_gated_bilinear`]).
+    pub fn gated_tangent_convs_over_bilinear_sources(&self) -> Vec<&str> {
+        let name = |i: usize| self.arch.nodes[i].name.as_str();
+        self.gated_convs.iter().enumerate().filter(|(_, g)| g.as_ref().is_some_and(|g| g.bilinear_source.is_some())).map(|(i, _)| name(i)).collect()
     }
 
     /// Names of the output heads whose level runs as one gated-head kernel in the forward
@@ -697,7 +715,10 @@ impl Network {
                     let out = Tensor::empty(ctx, Shape { n: batch, ..node.shape });
                     let head = gated.head.as_ref().map(|(p, hw)| (*p, hw, Tensor::empty(ctx, Shape { n: batch, ..self.arch.nodes[*p].shape })));
                     let gate = ConvGate { gate: self.gate_value(pass, gated.gate), head: head.as_ref().map(|(_, hw, out)| (*hw, out)) };
-                    record_conv2d_gated(ctx, rec, &self.tangent_of(node.inputs[0], &tangents, pass), w, stride, Activation::None, &gate, &out)?;
+                    match gated.bilinear_source {
+                        Some(s) => record_conv2d_gated_bilinear(ctx, rec, &self.tangent_of(s, &tangents, pass), w, Activation::None, &gate, &out)?,
+                        None => record_conv2d_gated(ctx, rec, &self.tangent_of(node.inputs[0], &tangents, pass), w, stride, Activation::None, &gate, &out)?,
+                    }
                     ahead[gated.mul] = Some(out);
                     if let Some((p, _, out)) = head {
                         ahead[p] = Some(out);
@@ -1117,6 +1138,51 @@ fn find_gated_conv(
         (is_head && varying(p)).then_some(p)
     });
     Some((mul, gate, head))
+}
+
+/// The bilinear x2 upsampling whose tangent is gated conv `lin`'s input tangent (directly or as the
+/// only code-dependent input of a concat) and that no other tangent reads: the nodes whose
+/// tangents the conv then makes unnecessary, and the upsampling's source. The source's tangent
+/// must be varying (recorded per keyframe, not kept from load). Needs a 3x3 stride-1 conv whose
+/// output width is a multiple of 8 ([`record_conv2d_gated_bilinear`]).
+fn find_bilinear_source(
+    arch: &Architecture,
+    constant: &[bool],
+    fused_away: &[bool],
+    gated_heads: &[Option<GatedHead>],
+    lin: usize,
+) -> Option<(Vec<usize>, Source)> {
+    let Op::Conv2d { kernel: 3, stride: 1, .. } = arch.nodes[lin].op else { return None };
+    let shape = arch.nodes[lin].shape;
+    if shape.w % 8 != 0 || shape.h % 2 != 0 {
+        return None;
+    }
+    let tangent_readers = |j: usize| {
+        arch.nodes
+            .iter()
+            .enumerate()
+            .filter(|(i, n)| n.code_dependent && n.inputs.iter().copied().chain(gated_heads[*i].as_ref().map(|h| h.source)).any(|s| s == Source::Node(j)))
+            .count()
+    };
+    let varying = |i: usize| arch.nodes[i].code_dependent && !constant[i] && !fused_away[i] && gated_heads[i].is_none();
+    let mut skipped = Vec::new();
+    let Source::Node(mut u) = arch.nodes[lin].inputs[0] else { return None };
+    if arch.nodes[u].op == Op::Concat {
+        let dependent: Vec<Source> = arch.nodes[u].inputs.iter().copied().filter(|&s| arch.depends_on_code(s)).collect();
+        let [Source::Node(only)] = dependent[..] else { return None };
+        if tangent_readers(u) != 1 {
+            return None;
+        }
+        skipped.push(u);
+        u = only;
+    }
+    let (Op::Upsample2x(Upsample::Bilinear), [source]) = (&arch.nodes[u].op, &arch.nodes[u].inputs[..]) else { return None };
+    let source_varying = matches!(*source, Source::Node(j) if varying(j));
+    if !varying(u) || tangent_readers(u) != 1 || !source_varying {
+        return None;
+    }
+    skipped.push(u);
+    Some((skipped, *source))
 }
 
 /// Channels of `s` that depend on the code, in the order the JVP's tangent of `s` holds them.

@@ -21,6 +21,11 @@
 // then from UP_WBASE the upsampled channels' (ci * 16 + parity * 4 + tap) * NV, each tap the sum of
 // the 3x3 weights that fall on one source pixel. The upsampled tensor is never written.
 //
+// With a bilinear input (3x3, stride 1, PX a multiple of 8) `inp` holds the low-resolution source
+// [N, CIN, H/2, W/2] of a bilinear x2 upsampling (PyTorch's, align_corners=False; SW4 vec4s per
+// source row), and each tile interpolates the fine rows and columns it needs as it loads them
+// (src/net/layers/conv2d.rs, bilinear_input_code): the upsampled tensor is never written.
+//
 // Gated (JVPs of `head(conv(x) * gate)`): each output is multiplied by the gate `gt` (the same
 // for every batch item; channels from G_COFF of a [1, C, HO, WO] buffer) before it is stored, and
 // with a head the sum over channels c of hw[c] * output_c goes to `hout` [N, 1, HO, WO] (all

@@ -48,6 +48,10 @@ pub struct ConvSpec {
     /// is written beside ([`record_conv2d_gated`]).
     pub gate: Option<u32>,
     pub head: bool,
+    /// The input is the low-resolution source (`[N, CIN, H/2, W/2]`) of a bilinear x2 upsampling
+    /// (PyTorch's, align_corners=False), interpolated as it is loaded: the upsampled tensor is
+    /// never written ([`record_conv2d_gated_bilinear`]; 3x3, stride 1, PX a multiple of 8).
+    pub bilinear: bool,
 }
 
 impl ConvSpec {
@@ -69,7 +73,7 @@ impl ConvSpec {
     }
     fn key(&self) -> String {
         format!(
-            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}x{}_g{}+{}{}{}",
+            "conv2d_n{}_ci{}_{}x{}_co{}_k{}_s{}_{:?}_in{}of{}_out{}of{}_t{}x{}x{}_g{}+{}{}{}{}",
             self.n,
             self.cin,
             self.h,
@@ -91,7 +95,8 @@ impl ConvSpec {
             match self.gate {
                 Some(coff) => format!("_gate{coff}{}", if self.head { "_head" } else { "" }),
                 None => String::new(),
-            }
+            },
+            if self.bilinear { "_bilinear" } else { "" }
         )
     }
     pub fn workgroups(&self) -> [u32; 3] {
@@ -189,6 +194,9 @@ pub fn generate(spec: &ConvSpec) -> String {
     }
     if let Some(coff) = spec.gate {
         writeln!(src, "const G_COFF: u32 = {coff}u;").unwrap();
+    }
+    if spec.bilinear {
+        writeln!(src, "const SW4: u32 = {}u;", spec.w / 8).unwrap();
     }
     let activation = match spec.act {
         Activation::None => "    return v;",
@@ -325,7 +333,16 @@ pub fn generate(spec: &ConvSpec) -> String {
                     "@group(0) @binding(0) var<storage, read> inp: array<f32>;"
                 },
             )
-            .replace("///CHANNEL_BASE", if vec4_loads { "        let cb4 = (in_batch + ci * H * W) / 4u;" } else { "        let cb = in_batch + ci * H * W;" })
+            .replace(
+                "///CHANNEL_BASE",
+                if spec.bilinear {
+                    "        let cb4 = (n * IN_CSTRIDE + IN_COFF + ci) * (H / 2u) * SW4;"
+                } else if vec4_loads {
+                    "        let cb4 = (in_batch + ci * H * W) / 4u;"
+                } else {
+                    "        let cb = in_batch + ci * H * W;"
+                },
+            )
             .replace("///ACTIVATION", activation)
             .replace("///GEOMETRY", &geometry)
             .replace("///ACCUMULATORS", &accumulators)
@@ -463,6 +480,9 @@ struct InputCode {
 }
 
 fn input_code(spec: &ConvSpec) -> InputCode {
+    if spec.bilinear {
+        return bilinear_input_code(spec);
+    }
     let k = spec.kernel;
     let s = spec.stride;
     let pad = k / 2;
@@ -542,6 +562,86 @@ fn input_code(spec: &ConvSpec) -> InputCode {
         Box::new(|r, c| format!("v{r}_{c}"))
     };
     InputCode { geometry, loads, val }
+}
+
+/// [`input_code`] for a bilinear x2 upsampled input read from its low-resolution source
+/// (`spec.bilinear`; 3x3, stride 1, PX a multiple of 8, source rows whole vec4s). The tile's fine
+/// rows y0 - 1 .. y0 + ROWS interpolate source rows (y0 / 2) - 1 .. (y0 / 2) + ROWS / 2 + 1
+/// (clamped, as PyTorch clamps the source coordinate), and its fine columns x0 - 1 .. x0 + PX the
+/// source columns x0 / 2 - 1 .. x0 / 2 + PX / 2: per source row PX / 8 vec4s and the neighbours'
+/// edge components. Fine pixel Y takes rows floor((Y - 1) / 2) and the next with weights 3/4, 1/4
+/// (Y odd) or 1/4, 3/4 (Y even). Columns have a fixed parity per tile (x0 is even); rows do not
+/// (ROWS may be odd), so each fine row is the select of its two cases on y0's parity. Fine pixels
+/// outside the image are the conv's zero padding.
+fn bilinear_input_code(spec: &ConvSpec) -> InputCode {
+    assert!(spec.kernel == 3 && spec.stride == 1 && spec.px % 8 == 0 && (spec.w / 2) % 4 == 0 && spec.up_cin == 0, "checked by the caller");
+    let (px, rows) = (spec.px, spec.rows);
+    let pxv = px / 8;
+    let in_rows = rows + 2;
+    let source_rows = rows / 2 + 3;
+    let mut geometry = String::new();
+    writeln!(geometry, "    let q0 = x0 / 8u;").unwrap();
+    writeln!(geometry, "    let lfirst = q0 == 0u;").unwrap();
+    writeln!(geometry, "    let lq = select(q0 - 1u, 0u, lfirst);").unwrap();
+    writeln!(geometry, "    let rlast = q0 + {pxv}u >= SW4;").unwrap();
+    writeln!(geometry, "    let rq = min(q0 + {pxv}u, SW4 - 1u);").unwrap();
+    writeln!(geometry, "    let sb = i32(y0 / 2u) - 1;").unwrap();
+    for j in 0..source_rows {
+        writeln!(geometry, "    let so{j} = u32(clamp(sb + {j}, 0, i32(H / 2u) - 1)) * SW4;").unwrap();
+    }
+    writeln!(geometry, "    let odd = (y0 & 1u) == 1u;").unwrap();
+    for r in 0..in_rows {
+        writeln!(geometry, "    let fy{r} = i32(y0) - 1 + {r};").unwrap();
+        writeln!(geometry, "    let rv{r} = fy{r} >= 0 && fy{r} < i32(H);").unwrap();
+    }
+    writeln!(geometry, "    let cl = x0 > 0u;").unwrap();
+    writeln!(geometry, "    let cr = x0 + {px}u < W;").unwrap();
+    let mut loads = String::new();
+    for j in 0..source_rows {
+        for v in 0..pxv {
+            writeln!(loads, "        let sm{j}_{v} = inp[cb4 + so{j} + q0 + {v}u];").unwrap();
+        }
+        writeln!(loads, "        let sl{j} = select(inp[cb4 + so{j} + lq].w, sm{j}_0.x, lfirst);").unwrap();
+        writeln!(loads, "        let sr{j} = select(inp[cb4 + so{j} + rq].x, sm{j}_{}.w, rlast);", pxv - 1).unwrap();
+    }
+    // Source column i of the tile's list: the left neighbour, PX / 2 inner columns, the right one.
+    let column = |j: u32, i: u32| {
+        if i == 0 {
+            format!("sl{j}")
+        } else if i <= px / 2 {
+            format!("sm{j}_{}.{}", (i - 1) / 4, COMPONENTS[((i - 1) % 4) as usize])
+        } else {
+            format!("sr{j}")
+        }
+    };
+    // Fine column c (x = x0 - 1 + c) of source row j: odd x (c even) weighs the next column 1/4.
+    for j in 0..source_rows {
+        for c in 0..px + 2 {
+            let t = if c % 2 == 0 { "0.25" } else { "0.75" };
+            writeln!(loads, "        let h{j}_{c} = mix({}, {}, {t});", column(j, c / 2), column(j, c / 2 + 1)).unwrap();
+        }
+    }
+    // Fine row r (y = y0 - 1 + r): with y0 even it starts at source row r / 2 and y is odd for
+    // even r; with y0 odd at (r + 1) / 2, y odd for odd r.
+    for r in 0..in_rows {
+        let (lo_e, t_e) = (r / 2, if r % 2 == 0 { "0.25" } else { "0.75" });
+        let (lo_o, t_o) = ((r + 1) / 2, if r % 2 == 0 { "0.75" } else { "0.25" });
+        for c in 0..px + 2 {
+            let valid = match c {
+                0 => format!("rv{r} && cl"),
+                c if c == px + 1 => format!("rv{r} && cr"),
+                _ => format!("rv{r}"),
+            };
+            writeln!(
+                loads,
+                "        let f{r}_{c} = select(0.0, select(mix(h{lo_e}_{c}, h{}_{c}, {t_e}), mix(h{lo_o}_{c}, h{}_{c}, {t_o}), odd), {valid});",
+                lo_e + 1,
+                lo_o + 1
+            )
+            .unwrap();
+        }
+    }
+    InputCode { geometry, loads, val: Box::new(|r, c| format!("f{r}_{c}")) }
 }
 
 /// Conv weights on the device, packed for the kernel (see the template's header), in chunks of
@@ -724,7 +824,7 @@ pub fn record_conv2d_upsampled_tiled(
     if px == 0 || rows == 0 || px % 2 != 0 || rows % 2 != 0 || px > 16 || rows > 8 {
         return Err(Error::invalid("conv2d upsampled tile", format!("{px} x {rows} (even; px 2..=16, rows 2..=8)")));
     }
-    record_conv2d_spec(ctx, rec, input, Some(up_source), weights, 1, act, output, (px, rows), None)
+    record_conv2d_spec(ctx, rec, input, Some(up_source), weights, 1, act, output, (px, rows), None, false)
 }
 
 /// [`record_conv2d`] with an explicit register tile `(px, rows)` (kernel benchmarks), or the
@@ -748,7 +848,7 @@ pub fn record_conv2d_tiled(
     if weights.up_cin > 0 {
         return Err(Error::invalid("conv2d weights", "packed for an upsampled source: record_conv2d_upsampled"));
     }
-    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, (px, rows), None)
+    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, (px, rows), None, false)
 }
 
 /// The gate of [`record_conv2d_gated`], and the head's weights `[cout]` and output `[N, 1, HO, WO]`.
@@ -774,6 +874,47 @@ pub fn record_conv2d_gated(
     output: &Tensor,
 ) -> Result<()> {
     check_conv_shapes(input, weights, stride, output)?;
+    check_gate(weights, gate, output)?;
+    let tile = default_tile(output.shape.w);
+    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, tile, Some(gate), false)
+}
+
+/// [`record_conv2d_gated`] (3x3, stride 1) over the bilinear x2 upsampling (PyTorch's,
+/// align_corners=False) of `source` `[N, cin, H/2, W/2]`, interpolated as the conv loads it: the
+/// upsampled tensor is never formed. `output` is `[N, cout, H, W]`; needs `W % 8 == 0` (8-pixel
+/// tiles on whole source vec4s). `source` may be a channel view.
+#[allow(clippy::too_many_arguments)]
+pub fn record_conv2d_gated_bilinear(
+    ctx: &GpuContext,
+    rec: &mut Recorder,
+    source: &Tensor,
+    weights: &ConvWeights,
+    act: Activation,
+    gate: &ConvGate,
+    output: &Tensor,
+) -> Result<()> {
+    let s = output.shape;
+    let want = Shape::new(s.n, weights.cin, s.h / 2, s.w / 2);
+    if weights.kernel != 3 || s.h % 2 != 0 || s.w % 8 != 0 || source.shape != want {
+        return Err(Error::invalid(
+            "conv2d over a bilinear source",
+            format!(
+                "source {}, {}x{} weights, output {s}: needs a 3x3 conv, a source {want} and an output width that is a multiple of 8",
+                source.shape, weights.kernel, weights.kernel
+            ),
+        ));
+    }
+    if weights.cout != s.c {
+        return Err(Error::invalid("conv2d output", format!("{} channels, weights give {}", s.c, weights.cout)));
+    }
+    check_gate(weights, gate, output)?;
+    // 8 pixels per invocation at every width: the source's vec4s hold a tile's columns.
+    let tile = (8, default_tile(s.w).1);
+    record_conv2d_spec(ctx, rec, source, None, weights, 1, act, output, tile, Some(gate), true)
+}
+
+/// The gate's and the head's shapes against the conv's output.
+fn check_gate(weights: &ConvWeights, gate: &ConvGate, output: &Tensor) -> Result<()> {
     if weights.up_cin > 0 {
         return Err(Error::invalid("conv2d gated", "weights packed for an upsampled source are not supported"));
     }
@@ -795,8 +936,7 @@ pub fn record_conv2d_gated(
             return Err(Error::invalid("conv2d gated head output", format!("shape {}, expected [{}, 1, {}, {}] (contiguous)", out.shape, s.n, s.h, s.w)));
         }
     }
-    let tile = default_tile(s.w);
-    record_conv2d_spec(ctx, rec, input, None, weights, stride, act, output, tile, Some(gate))
+    Ok(())
 }
 
 /// Plain-Rust reference of [`record_conv2d_gated`] from [`conv2d_ref`]: the gated output, and the
@@ -858,8 +998,10 @@ fn record_conv2d_spec(
     output: &Tensor,
     (px, rows): (u32, u32),
     gate: Option<&ConvGate>,
+    bilinear: bool,
 ) -> Result<()> {
-    let (h, w) = (input.shape.h, input.shape.w);
+    // A bilinear source is read at half the conv's input resolution.
+    let (h, w) = if bilinear { (2 * input.shape.h, 2 * input.shape.w) } else { (input.shape.h, input.shape.w) };
     let chunk_bytes = (weights.chunk_groups * weights.gstride * 16) as u64;
     for (chunk, g0) in (0..weights.total_groups).step_by(weights.chunk_groups as usize).enumerate() {
         let spec = ConvSpec {
@@ -886,6 +1028,7 @@ fn record_conv2d_spec(
             up_cstride: up_source.map_or(0, |u| u.channel_stride),
             gate: gate.map(|g| g.gate.channel_offset),
             head: gate.is_some_and(|g| g.head.is_some()),
+            bilinear,
         };
         let kernel = ctx.kernel(&spec.key(), || generate(&spec))?;
         // The chunk's weights are bound at its offset; the shader declares a full chunk.

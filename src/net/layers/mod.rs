@@ -9,7 +9,8 @@ use crate::gpu::{Constants, GpuContext, Recorder, Shape, Tensor};
 use crate::{Error, Result};
 
 pub use conv2d::{
-    conv2d_gated_ref, conv2d_ref, record_conv2d, record_conv2d_gated, record_conv2d_upsampled, record_conv2d_upsampled_tiled, ConvGate, ConvWeights,
+    conv2d_gated_ref, conv2d_ref, record_conv2d, record_conv2d_gated, record_conv2d_gated_bilinear, record_conv2d_upsampled, record_conv2d_upsampled_tiled,
+    ConvGate, ConvWeights,
 };
 pub use flip::{flip_ref, record_flip_average, record_flip_x};
 pub use gated_head::{
