@@ -395,10 +395,10 @@ impl Network {
         rec.submit();
         let is_varying = |j: usize| self.arch.nodes[j].code_dependent && !self.constant_tangent[j] && !self.fused_away[j];
         let mut read = vec![false; tangents.len()];
-        for (j, node) in self.arch.nodes.iter().enumerate() {
+        for j in 0..self.arch.nodes.len() {
             if is_varying(j) {
-                for s in node.inputs.iter().chain(self.gated_heads[j].as_ref().map(|h| &h.source)) {
-                    if let Source::Node(i) = *s {
+                for s in self.tangent_inputs(j) {
+                    if let Source::Node(i) = s {
                         read[i] = true;
                     }
                 }
@@ -593,7 +593,7 @@ impl Network {
     /// ([`record_gated_head_jvp`]) that no other tangent reads, with no code basis on the way
     /// (its tangent along a code is not a view). v2: level 0.
     pub fn deferrable_levels(&self) -> Vec<usize> {
-        let read = |p: usize| self.arch.nodes.iter().enumerate().any(|(j, n)| n.code_dependent && self.tangent_inputs(j).any(|s| s == Source::Node(p)));
+        let read = |p: usize| tangent_readers(&self.arch, &self.gated_heads, p) > 0;
         let through_basis = |p: usize| self.tangent_ancestors(p).iter().zip(&self.arch.nodes).any(|(&a, n)| a && n.op == Op::CodeBasis);
         self.arch.prox.iter().enumerate().filter(|&(_, &p)| self.gated_heads[p].is_some() && !read(p) && !through_basis(p)).map(|(l, _)| l).collect()
     }
@@ -643,7 +643,7 @@ impl Network {
     /// The sources node `i`'s tangent is computed from (a gated head's: its low-resolution
     /// source, past the nodes it fuses).
     fn tangent_inputs(&self, i: usize) -> impl Iterator<Item = Source> + '_ {
-        self.arch.nodes[i].inputs.iter().copied().chain(self.gated_heads[i].as_ref().map(|h| h.source))
+        tangent_inputs(&self.arch, &self.gated_heads, i)
     }
 
     /// Per node: whether node `p`'s tangent depends on its tangent (`p` included).
@@ -1140,6 +1140,17 @@ fn find_gated_conv(
     Some((mul, gate, head))
 }
 
+/// The sources node `i`'s tangent is computed from (a gated head's: its low-resolution source,
+/// past the nodes it fuses).
+fn tangent_inputs<'a>(arch: &'a Architecture, gated_heads: &'a [Option<GatedHead>], i: usize) -> impl Iterator<Item = Source> + 'a {
+    arch.nodes[i].inputs.iter().copied().chain(gated_heads[i].as_ref().map(|h| h.source))
+}
+
+/// How many code-dependent nodes' tangents read node `j`'s tangent.
+fn tangent_readers(arch: &Architecture, gated_heads: &[Option<GatedHead>], j: usize) -> usize {
+    (0..arch.nodes.len()).filter(|&i| arch.nodes[i].code_dependent && tangent_inputs(arch, gated_heads, i).any(|s| s == Source::Node(j))).count()
+}
+
 /// The bilinear x2 upsampling whose tangent is gated conv `lin`'s input tangent (directly or as the
 /// only code-dependent input of a concat) and that no other tangent reads: the nodes whose
 /// tangents the conv then makes unnecessary, and the upsampling's source. The source's tangent
@@ -1157,13 +1168,7 @@ fn find_bilinear_source(
     if shape.w % 8 != 0 || shape.h % 2 != 0 {
         return None;
     }
-    let tangent_readers = |j: usize| {
-        arch.nodes
-            .iter()
-            .enumerate()
-            .filter(|(i, n)| n.code_dependent && n.inputs.iter().copied().chain(gated_heads[*i].as_ref().map(|h| h.source)).any(|s| s == Source::Node(j)))
-            .count()
-    };
+    let tangent_readers = |j: usize| tangent_readers(arch, gated_heads, j);
     let varying = |i: usize| arch.nodes[i].code_dependent && !constant[i] && !fused_away[i] && gated_heads[i].is_none();
     let mut skipped = Vec::new();
     let Source::Node(mut u) = arch.nodes[lin].inputs[0] else { return None };
