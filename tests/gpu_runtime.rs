@@ -224,3 +224,53 @@ fn a_buffer_freed_before_its_recording_is_submitted_serves_no_other_thread() {
         });
     });
 }
+
+/// A recorder puts its dispatches into one compute pass (a pass each when profiled): each dispatch
+/// must still see every earlier one's writes, read-after-write and write-after-read, in place or
+/// across buffers. A random chain of `b = 2 a + 1` and in-place `a = a - b` steps, against the host.
+#[test]
+fn the_dispatches_of_one_recording_see_each_others_writes_in_order() {
+    let ctx = &own_ctx();
+    let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos() as u64;
+    let mut state = seed | 1;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let src = "@group(0) @binding(0) var<storage, read_write> a: array<f32>;\n@group(0) @binding(1) var<storage, read_write> b: array<f32>;\n\
+               @compute @workgroup_size(64, 1, 1)\nfn double(@builtin(global_invocation_id) g: vec3<u32>) {\n    if (g.x < arrayLength(&a)) { b[g.x] = 2.0 * a[g.x] + 1.0; }\n}\n\
+               @compute @workgroup_size(64, 1, 1)\nfn subtract(@builtin(global_invocation_id) g: vec3<u32>) {\n    if (g.x < arrayLength(&a)) { a[g.x] = a[g.x] - b[g.x]; }\n}\n";
+    let double = ctx.kernel_entry("recording_order_test", "double", || src.to_string()).unwrap();
+    let subtract = ctx.kernel_entry("recording_order_test", "subtract", || src.to_string()).unwrap();
+    let n = 200;
+    let shape = Shape::new(1, 1, 1, n as u32);
+    for profiled in [false, true] {
+        let a0: Vec<f32> = (0..n).map(|_| (next() % 1000) as f32 / 100.0 - 5.0).collect();
+        let steps: Vec<bool> = (0..40).map(|_| next() % 2 == 0).collect();
+        let (a, b) = (Tensor::upload(ctx, shape, &a0).unwrap(), Tensor::upload(ctx, shape, &vec![f32::NAN; n]).unwrap());
+        let mut profiler = codemapping::gpu::profile::Profiler::new(ctx, 64);
+        let mut rec = match profiler.as_mut().filter(|_| profiled) {
+            Some(p) => ctx.recorder("order test").with_profiler(p),
+            None => ctx.recorder("order test"),
+        };
+        // The first step doubles, so that b holds no NaN when a subtraction reads it.
+        for (i, &is_double) in steps.iter().enumerate() {
+            rec.dispatch(if i == 0 || is_double { &double } else { &subtract }, &[&a, &b], [n.div_ceil(64) as u32, 1, 1]).unwrap();
+        }
+        rec.try_submit().unwrap();
+        let (mut want_a, mut want_b) = (a0.clone(), vec![0.0f32; n]);
+        for (i, &is_double) in steps.iter().enumerate() {
+            for (x, y) in want_a.iter_mut().zip(want_b.iter_mut()) {
+                if i == 0 || is_double {
+                    *y = 2.0 * *x + 1.0;
+                } else {
+                    *x -= *y;
+                }
+            }
+        }
+        assert_eq!(a.download(ctx).unwrap(), want_a, "a (profiled: {profiled}, seed {seed})");
+        assert_eq!(b.download(ctx).unwrap(), want_b, "b (profiled: {profiled}, seed {seed})");
+    }
+}

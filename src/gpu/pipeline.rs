@@ -150,6 +150,7 @@ impl GpuContext {
     pub fn recorder(&self, label: &str) -> Recorder<'_> {
         Recorder {
             ctx: self,
+            pass: None,
             encoder: self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) }),
             dispatches: 0,
             profiler: None,
@@ -196,6 +197,11 @@ impl<'t> Binding<'t> {
 /// Records the dispatches of one stage into one encoder; [`Recorder::submit`] submits them at once.
 pub struct Recorder<'a> {
     ctx: &'a GpuContext,
+    /// The compute pass every dispatch goes into (one per recorder: on lavapipe a pass per dispatch
+    /// cost ~50 us more per dispatch, benches/RESULTS.md "session 35"). Profiled dispatches get a
+    /// pass each instead, since timestamps are written at pass boundaries. Declared before the
+    /// encoder, so that a recorder dropped unsubmitted ends its pass first.
+    pass: Option<wgpu::ComputePass<'static>>,
     encoder: wgpu::CommandEncoder,
     dispatches: usize,
     profiler: Option<&'a mut super::profile::Profiler>,
@@ -279,8 +285,14 @@ impl<'a> Recorder<'a> {
         let bind_group = self.ctx.scoped(&format!("kernel {}: binding its buffers failed", kernel.key), || {
             self.ctx.device.create_bind_group(&wgpu::BindGroupDescriptor { label: Some(&kernel.key), layout: &kernel.layout, entries: &entries })
         })?;
-        let timestamp_writes = self.profiler.as_mut().and_then(|p| p.next_pass(&kernel.key));
-        let mut pass = self.encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&kernel.key), timestamp_writes });
+        let mut own_pass = None;
+        let pass = match self.profiler.as_mut() {
+            Some(profiler) => {
+                let timestamp_writes = profiler.next_pass(&kernel.key);
+                own_pass.insert(self.encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&kernel.key), timestamp_writes }).forget_lifetime())
+            }
+            None => self.pass.get_or_insert_with(|| self.encoder.begin_compute_pass(&wgpu::ComputePassDescriptor::default()).forget_lifetime()),
+        };
         pass.set_pipeline(&kernel.pipeline);
         pass.set_bind_group(0, &bind_group, &[]);
         match self.gate.as_mut().filter(|g| gated && (g.nominal.len() as u32) < g.capacity) {
@@ -290,7 +302,7 @@ impl<'a> Recorder<'a> {
             }
             None => pass.dispatch_workgroups(workgroups[0], workgroups[1], workgroups[2]),
         }
-        drop(pass);
+        drop(own_pass);
         self.dispatches += 1;
         Ok(())
     }
@@ -321,6 +333,8 @@ impl<'a> Recorder<'a> {
 
     fn submit_inner(mut self) -> (wgpu::SubmissionIndex, Option<String>) {
         let gate_error = self.close_gate().err().map(|e| e.to_string());
+        // The encoder stays locked while its pass is open.
+        drop(self.pass.take());
         if let Some(p) = self.profiler.as_mut() {
             p.resolve(&mut self.encoder);
         }
