@@ -149,3 +149,19 @@ fn interpolation_channel_is_exact_on_a_plane() {
     let want: Vec<f32> = (0..plane).map(|p| 2.0 / (1.0 / inv_depth((p % w as usize) as f32, (p / w as usize) as f32) + 2.0)).collect();
     assert_close("interpolated proximity of a plane", &got[4 * plane..], &want, 1e-5);
 }
+
+/// The edge-aware fill's path samples round without `f64::round` (a libm call on x86-64's baseline
+/// target): the pixel must be `round().clamp()`'s for every value, halves, negatives, values past
+/// the image and NaN included.
+#[test]
+fn the_fill_rounds_path_samples_as_f64_round_does() {
+    use codemapping::keyframe::fill::round_into;
+    let mut rng = Rng::fresh("the_fill_rounds_path_samples_as_f64_round_does");
+    let max = 255.0;
+    let mut values: Vec<f64> = vec![0.0, -0.0, 0.5, 1.5, 2.5, -0.5, -1.5, 254.5, 255.5, 300.0, -300.0, 0.49999999999999994, 1e300, -1e300, f64::NAN];
+    values.extend((0..256).flat_map(|i| [i as f64 + 0.5, i as f64 + 0.5 - 1e-12, i as f64 - 1e-12]));
+    values.extend((0..20000).map(|_| rng.uniform(-20.0, 280.0) as f64 + rng.uniform(0.0, 1.0) as f64 * 1e-3));
+    for v in values {
+        assert_eq!(round_into(v, max), v.round().clamp(0.0, max) as usize, "v = {v:e}");
+    }
+}

@@ -182,13 +182,22 @@ pub fn edge_aware_fill(points: &[SparsePoint], gray: &[f32], width: u32, height:
     Ok(triangle_fill(points, width, height, true, Some(gray)))
 }
 
+/// `v.round().clamp(0.0, max) as usize`, bit for bit, without `f64::round`: on x86-64's baseline
+/// target (no SSE4.1) that is a libm call, and the edge-aware fill makes two per path sample (most
+/// of its time). Truncation toward zero is exact here, and any `v` below 0 ends at 0 either way.
+pub fn round_into(v: f64, max: f64) -> usize {
+    let truncated = v as i64 as f64;
+    let rounded = if v - truncated >= 0.5 { truncated + 1.0 } else { truncated };
+    rounded.clamp(0.0, max) as usize
+}
+
 /// Sum of the gray steps above [`EDGE_AWARE_STEP_FLOOR`] from pixel `(x, y)` to `(vx, vy)`: one
 /// sample per pixel of distance, at most [`EDGE_AWARE_SAMPLES`], each at the nearest pixel.
 fn crossing_cost(gray: &[f32], width: u32, height: u32, x: f64, y: f64, vx: f64, vy: f64) -> f64 {
     let steps = (vx - x).hypot(vy - y).ceil().clamp(1.0, EDGE_AWARE_SAMPLES as f64);
     let at = |t: f64| {
-        let sx = (x + t * (vx - x)).round().clamp(0.0, width as f64 - 1.0) as usize;
-        let sy = (y + t * (vy - y)).round().clamp(0.0, height as f64 - 1.0) as usize;
+        let sx = round_into(x + t * (vx - x), width as f64 - 1.0);
+        let sy = round_into(y + t * (vy - y), height as f64 - 1.0);
         gray[sy * width as usize + sx] as f64
     };
     let mut prev = at(0.0);
