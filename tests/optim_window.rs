@@ -144,11 +144,10 @@ fn coarse_to_fine_recovers_a_known_code() {
 }
 
 /// 4 keyframes at the network's resolution, 2 cm apart along x, sharing 40 landmarks.
-fn window_keyframes(net: &codemapping::net::Network, seed: &str) -> Vec<Keyframe> {
+fn window_keyframes(net: &codemapping::net::Network, rng: &mut Rng) -> Vec<Keyframe> {
     let s = net.input_shape();
     let (w, h) = (s.w, s.h);
     let k = Intrinsics::new(0.8 * w as f64, 0.8 * w as f64, w as f64 / 2.0, h as f64 / 2.0, w, h).unwrap();
-    let mut rng = Rng::fresh(seed);
     (0..4u64)
         .map(|i| Keyframe {
             id: i,
@@ -180,7 +179,7 @@ fn a_window_reads_nothing_back() {
     let ctx = codemapping::gpu::GpuContext::new().unwrap();
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
     let net = codemapping::net::Network::new(&ctx, &codemapping::net::Weights::load(&path).unwrap()).unwrap();
-    let keyframes = window_keyframes(&net, "a_window_reads_nothing_back");
+    let keyframes = window_keyframes(&net, &mut Rng::fresh("a_window_reads_nothing_back"));
     let mut rec = ctx.recorder("prepare");
     let on_gpu: Vec<KeyframeOnGpu> = keyframes.iter().map(|kf| KeyframeOnGpu::prepare(&ctx, &mut rec, &net, kf, &[2, 2, 2]).unwrap()).collect();
     rec.submit();
@@ -252,41 +251,59 @@ fn a_deferred_level_zero_jacobian_refines_and_decodes_as_the_dense_one() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net_small.safetensors");
     let mut net = codemapping::net::Network::new(ctx, &codemapping::net::Weights::load(&path).unwrap()).unwrap();
     assert_eq!(net.deferrable_levels(), vec![0]);
-    let keyframes = window_keyframes(&net, "a_deferred_level_zero_jacobian_refines_and_decodes_as_the_dense_one");
+    // Some draws give windows whose every step raises the cost, so that no code moves and the
+    // comparison would hold trivially: such a draw is checked too, then replaced, up to 5 draws.
+    let mut rng = Rng::fresh("a_deferred_level_zero_jacobian_refines_and_decodes_as_the_dense_one");
+    let mut moved = false;
+    for _draw in 0..5 {
+        let keyframes = window_keyframes(&net, &mut rng);
+        moved = true;
+        for flip_average in [false, true] {
+            net.flip_average = flip_average;
+            moved &= deferred_window_matches_dense(ctx, &net, &keyframes);
+        }
+        if moved {
+            break;
+        }
+    }
+    assert!(moved, "no draw of 5 gave a window that moved a code in both flip settings");
+}
+
+/// [`a_deferred_level_zero_jacobian_refines_and_decodes_as_the_dense_one`] for one set of
+/// keyframes and `net`'s flip setting; whether the window moved any code.
+fn deferred_window_matches_dense(ctx: &codemapping::gpu::GpuContext, net: &codemapping::net::Network, keyframes: &[Keyframe]) -> bool {
+    let flip_average = net.flip_average;
     let refs: Vec<&Keyframe> = keyframes.iter().collect();
     let pairs = consecutive_pairs(4);
     let match_tensors = upload_pair_matches(ctx, &refs, &pairs).unwrap();
     let matches: Vec<Option<&Tensor>> = match_tensors.iter().map(|m| m.as_ref()).collect();
     let options = GaussNewtonOptions { avg_depth: net.avg_depth, geometric_step: Some(4), ..Default::default() };
-    for flip_average in [false, true] {
-        net.flip_average = flip_average;
-        let refined = |prepared_for: &[u32]| {
-            let mut rec = ctx.recorder("prepare");
-            let on_gpu: Vec<KeyframeOnGpu> = keyframes.iter().map(|kf| KeyframeOnGpu::prepare(ctx, &mut rec, &net, kf, prepared_for).unwrap()).collect();
-            rec.submit();
-            let members: Vec<&KeyframeOnGpu> = on_gpu.iter().collect();
-            refine_window(ctx, &members, &matches, &[0, 3, 3], &options).unwrap();
-            let mut rec = ctx.recorder("depth");
-            let depths: Vec<Tensor> = on_gpu.iter().map(|k| k.record_depth(ctx, &mut rec, &net).unwrap()).collect();
-            rec.submit();
-            let codes: Vec<Vec<f32>> = on_gpu.iter().map(|k| k.code.download(ctx).unwrap()).collect();
-            let depths: Vec<Vec<f32>> = depths.iter().map(|d| d.download(ctx).unwrap()).collect();
-            (on_gpu, codes, depths)
-        };
-        let (deferred, codes, depths) = refined(&[0, 3, 3]);
-        let (dense, dense_codes, dense_depths) = refined(&[3, 3, 3]);
-        assert!(deferred.iter().all(|k| k.prediction.jacobian[0].is_deferred() && !k.prediction.jacobian[1].is_deferred()), "level 0 deferred");
-        assert!(dense.iter().all(|k| k.prediction.jacobian.iter().all(|j| !j.is_deferred())), "nothing deferred");
-        assert_eq!(codes, dense_codes, "flip {flip_average}: the same refined codes");
-        assert!(codes.iter().any(|c| c.iter().any(|&v| v != 0.0)), "the window moved some code");
-        // Compared as proximity: a far pixel's depth magnifies rounding by 1 / p^2.
-        let proximity = |d: &[f32]| d.iter().map(|&d| net.avg_depth / (d + net.avg_depth)).collect::<Vec<f32>>();
-        for (i, (got, want)) in depths.iter().zip(&dense_depths).enumerate() {
-            assert!(got.iter().zip(want).all(|(g, w)| (*g > 0.0) == (*w > 0.0)), "flip {flip_average}: keyframe {i}: the same valid pixels");
-            assert_close(&format!("flip {flip_average}: keyframe {i}'s proximity at its refined code"), &proximity(got), &proximity(want), 1e-5);
-        }
-        let members: Vec<&KeyframeOnGpu> = deferred.iter().collect();
-        let err = refine_window(ctx, &members, &matches, &[1, 3, 3], &options).unwrap_err().to_string();
-        assert!(err.contains("pyramid level 0") && err.contains("prepared without its Jacobian"), "{err}");
+    let refined = |prepared_for: &[u32]| {
+        let mut rec = ctx.recorder("prepare");
+        let on_gpu: Vec<KeyframeOnGpu> = keyframes.iter().map(|kf| KeyframeOnGpu::prepare(ctx, &mut rec, net, kf, prepared_for).unwrap()).collect();
+        rec.submit();
+        let members: Vec<&KeyframeOnGpu> = on_gpu.iter().collect();
+        refine_window(ctx, &members, &matches, &[0, 3, 3], &options).unwrap();
+        let mut rec = ctx.recorder("depth");
+        let depths: Vec<Tensor> = on_gpu.iter().map(|k| k.record_depth(ctx, &mut rec, net).unwrap()).collect();
+        rec.submit();
+        let codes: Vec<Vec<f32>> = on_gpu.iter().map(|k| k.code.download(ctx).unwrap()).collect();
+        let depths: Vec<Vec<f32>> = depths.iter().map(|d| d.download(ctx).unwrap()).collect();
+        (on_gpu, codes, depths)
+    };
+    let (deferred, codes, depths) = refined(&[0, 3, 3]);
+    let (dense, dense_codes, dense_depths) = refined(&[3, 3, 3]);
+    assert!(deferred.iter().all(|k| k.prediction.jacobian[0].is_deferred() && !k.prediction.jacobian[1].is_deferred()), "level 0 deferred");
+    assert!(dense.iter().all(|k| k.prediction.jacobian.iter().all(|j| !j.is_deferred())), "nothing deferred");
+    assert_eq!(codes, dense_codes, "flip {flip_average}: the same refined codes");
+    // Compared as proximity: a far pixel's depth magnifies rounding by 1 / p^2.
+    let proximity = |d: &[f32]| d.iter().map(|&d| net.avg_depth / (d + net.avg_depth)).collect::<Vec<f32>>();
+    for (i, (got, want)) in depths.iter().zip(&dense_depths).enumerate() {
+        assert!(got.iter().zip(want).all(|(g, w)| (*g > 0.0) == (*w > 0.0)), "flip {flip_average}: keyframe {i}: the same valid pixels");
+        assert_close(&format!("flip {flip_average}: keyframe {i}'s proximity at its refined code"), &proximity(got), &proximity(want), 1e-5);
     }
+    let members: Vec<&KeyframeOnGpu> = deferred.iter().collect();
+    let err = refine_window(ctx, &members, &matches, &[1, 3, 3], &options).unwrap_err().to_string();
+    assert!(err.contains("pyramid level 0") && err.contains("prepared without its Jacobian"), "{err}");
+    codes.iter().any(|c| c.iter().any(|&v| v != 0.0))
 }
