@@ -78,6 +78,33 @@ fn gram_reduction_matches_reference() {
     }
 }
 
+/// The gram flavour that sums the whole triangle per invocation (column loads, K <= 32) takes the
+/// same products in the same order as the 8 x 8 blocks of the row-major flavour: with no cost
+/// addend, the same rows give the same bytes (one partial, and several).
+#[test]
+fn whole_triangle_gram_sums_the_bytes_that_the_blocks_do() {
+    let ctx = ctx();
+    let mut rng = Rng::fresh("whole_triangle_gram_sums_the_bytes_that_the_blocks_do");
+    for &(k, h, w, rows) in &[(32usize, 24usize, 32usize, 64u32), (12, 12, 20, 16), (16, 12, 20, 512)] {
+        let m = h * w;
+        let basis = rng.vec(k * h * w, -1.0, 1.0);
+        let (res, wts, extra) = (rng.vec(m, -1.0, 1.0), rng.vec(m, 0.0, 2.0), vec![0.0f32; m]);
+        let t = |v: &[f32], shape| Tensor::upload(ctx, shape, v).unwrap();
+        let (res_t, wts_t) = (t(&res, Shape::new(1, 1, 1, m as u32)), t(&wts, Shape::new(1, 1, 1, m as u32)));
+        let gram = poisoned(system_shape(m as u32, k as u32, rows));
+        let mut rec = ctx.recorder("test");
+        let basis_t = t(&basis, Shape::new(k as u32, 1, h as u32, w as u32));
+        let extra_t = t(&extra, Shape::new(1, 1, 1, m as u32));
+        record_normal_equations_gram(ctx, &mut rec, &basis_t, &res_t, &wts_t, &extra_t, 1, rows, &gram).unwrap();
+        rec.submit();
+        let row_major: Vec<f32> = (0..m).flat_map(|r| (0..k).map(move |c| (r, c))).map(|(r, c)| basis[c * m + r]).collect();
+        let blocks = reduce(&Problem { jac: row_major, res, wts, k }, rows).1;
+        let gram = gram.download_prefix(ctx, k * k + k + 1).unwrap();
+        let differ = gram.iter().zip(&blocks).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(differ, 0, "k={k} {w}x{h} rows={rows}: {differ} of {} values differ from the blocks' sums", blocks.len());
+    }
+}
+
 #[test]
 fn damped_solve_matches_reference() {
     let ctx = ctx();

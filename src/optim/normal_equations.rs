@@ -15,9 +15,10 @@ const CHOLESKY_SRC: &str = include_str!("../../wgsl/optim/cholesky.wgsl");
 pub const MAX_UNKNOWNS: u32 = 256;
 
 /// Shape of the reduction buffer for `m` residuals, `k` unknowns, `rows_per_partial` rows per tile:
-/// per tile `H` (k x k), `g` (k), cost (1).
+/// per tile `H` (k x k), `g` (k), cost (1), and one row more (room for the packed partials of the
+/// whole-triangle reduction after the result's row).
 pub fn system_shape(m: u32, k: u32, rows_per_partial: u32) -> Shape {
-    Shape::new(1, 1, m.div_ceil(rows_per_partial.max(1)), k * k + k + 1)
+    Shape::new(1, 1, m.div_ceil(rows_per_partial.max(1)) + 1, k * k + k + 1)
 }
 
 /// The gram flavour's grid: samples of a level of width `level_w` and `plane` pixels on the
@@ -52,9 +53,67 @@ fn loads(m: u32, k: u32, rows: u32, gram: Option<GramGrid>) -> Loads {
     }
 }
 
-/// The reduction kernel's source: the template with its 8 x 8 blocks of accumulators unrolled.
+/// Largest K whose whole upper triangle one invocation accumulates (`whole_triangle`: 528
+/// accumulators at 32).
+const WHOLE_TRIANGLE_MAX_K: u32 = 32;
+
+/// Whether the reduction runs `whole_triangle` and `packed_tree` instead of `partial_sums` and
+/// `tree`: the gram flavour with column loads (each Jacobian value then loaded once per partial)
+/// and at most [`WHOLE_TRIANGLE_MAX_K`] unknowns.
+fn whole_triangle(m: u32, k: u32, rows: u32, gram: Option<GramGrid>) -> bool {
+    gram.is_some() && loads(m, k, rows, gram) == Loads::ColumnVec4 && k <= WHOLE_TRIANGLE_MAX_K
+}
+
+/// `whole_triangle`'s body: every entry on or above the diagonal, g and the cost as named
+/// accumulators, with `partial_sums`' products in its order (`row_body` there), stored packed.
+fn whole_triangle_body(k: u32) -> String {
+    let mut body = String::new();
+    writeln!(body, "    var cost = 0.0;").unwrap();
+    for a in 0..k {
+        writeln!(body, "    var g{a} = 0.0;").unwrap();
+        for b in a..k {
+            writeln!(body, "    var a{a}_{b} = 0.0;").unwrap();
+        }
+    }
+    writeln!(body, "    for (var r4 = first; r4 < last; r4 += 4u) {{").unwrap();
+    for a in 0..k {
+        writeln!(body, "        let c{a} = col4(r4, {a}u);").unwrap();
+    }
+    for (q, comp) in ["x", "y", "z", "w"].iter().enumerate() {
+        writeln!(body, "        {{\n        let r = r4 + {q}u;\n        let w = wts[r];\n        let e = res[r];\n        let we = w * e;").unwrap();
+        writeln!(body, "        cost = fma(we, e, cost);\n        cost = cost + extra[r];").unwrap();
+        for a in 0..k {
+            writeln!(body, "        let y{a} = c{a}.{comp};\n        let x{a} = w * y{a};\n        g{a} = fma(y{a}, we, g{a});").unwrap();
+        }
+        for a in 0..k {
+            for b in a..k {
+                writeln!(body, "        a{a}_{b} = fma(x{a}, y{b}, a{a}_{b});").unwrap();
+            }
+        }
+        writeln!(body, "        }}").unwrap();
+    }
+    writeln!(body, "    }}").unwrap();
+    writeln!(body, "    var packed: array<f32, PACKED>;").unwrap();
+    let mut e = 0;
+    for a in 0..k {
+        for b in a..k {
+            writeln!(body, "    packed[{e}] = a{a}_{b};").unwrap();
+            e += 1;
+        }
+    }
+    for a in 0..k {
+        writeln!(body, "    packed[{}] = g{a};", e + a).unwrap();
+    }
+    writeln!(body, "    packed[{}] = cost;", e + k).unwrap();
+    writeln!(body, "    for (var i = 0u; i < PACKED; i++) {{\n        partials[ENTRIES + i * PARTIALS + t] = packed[i];\n    }}").unwrap();
+    body
+}
+
+/// The reduction kernel's source: the template with its 8 x 8 blocks of accumulators unrolled (and
+/// `whole_triangle`'s body where [`whole_triangle`] holds).
 fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramGrid>) -> String {
     let loads = loads(m, k, rows, gram);
+    let whole_body = if whole_triangle(m, k, rows, gram) { whole_triangle_body(k) } else { String::new() };
     let (mut diag_acc, mut diag_store, mut off_acc, mut off_store) = (String::new(), String::new(), String::new(), String::new());
     // The body of one row `r`. With `preloaded = Some(q)` the block's columns of 4 rows are
     // already in c0..c7 (i0's) and d0..d7 (j0's) and row r is their component q; with RowVec4 the
@@ -164,7 +223,8 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
             .replace("///DIAG_STORE", &diag_store)
             .replace("///OFF_ACCUMULATORS", &off_acc)
             .replace("///OFF_LOOP", &rows_loop(false))
-            .replace("///OFF_STORE", &off_store),
+            .replace("///OFF_STORE", &off_store)
+            .replace("///WHOLE_BODY", &whole_body),
         &[
             ("M", m),
             ("K", k),
@@ -173,6 +233,7 @@ fn reduction_source(m: u32, k: u32, rows: u32, partials: u32, gram: Option<GramG
             ("ROWS", rows),
             ("PARTIALS", partials),
             ("GROUPS_X", partial_sum_groups(k, partials)[0]),
+            ("WHOLE_GROUPS_X", flat_workgroups_of(partials, 8)[0]),
         ],
     )
 }
@@ -218,8 +279,8 @@ pub fn record_normal_equations(
 }
 
 /// Checks the tiling and the output (`buffers`' 4th) of a reduction of `m` rows of `k` unknowns,
-/// then records its partial sums and, when there is more than one partial, their pairwise sum:
-/// both flavours of the normal equations.
+/// then records its partial sums and their pairwise sum (`tree` only when there is more than one
+/// partial; `packed_tree` always, since it also unpacks): both flavours of the normal equations.
 #[allow(clippy::too_many_arguments)]
 fn record_reduction(
     ctx: &GpuContext,
@@ -240,6 +301,12 @@ fn record_reduction(
     }
     let partials = m.div_ceil(rows_per_partial);
     let source = || reduction_source(m, k, rows_per_partial, partials, gram);
+    if whole_triangle(m, k, rows_per_partial, gram) {
+        let kernel = ctx.kernel_entry(key, "whole_triangle", source)?;
+        rec.dispatch(&kernel, buffers, flat_workgroups_of(partials, 8))?;
+        let kernel = ctx.kernel_entry(key, "packed_tree", source)?;
+        return rec.dispatch(&kernel, buffers, [(k * (k + 1) / 2 + k + 1).div_ceil(64), 1, 1]);
+    }
     let kernel = ctx.kernel_entry(key, "partial_sums", source)?;
     rec.dispatch(&kernel, buffers, partial_sum_groups(k, partials))?;
     if partials > 1 {
