@@ -5,7 +5,7 @@ use std::path::Path;
 use codemapping::data::rng::Rng;
 use codemapping::data::{Dataset, DatasetKind, DatasetOptions, NoiseMode};
 use codemapping::eval::baselines::{edge_aware_fill, linear_fill, nearest_fill, sparse_map};
-use codemapping::eval::delaunay::triangulate;
+use codemapping::eval::delaunay::{triangulate, triangulate_by_scan};
 use codemapping::eval::{evaluate_baselines, SparsePoint};
 
 fn area2(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> f64 {
@@ -82,6 +82,32 @@ fn delaunay_grid_points_cocircular_and_collinear() {
     assert_eq!(triangulate(&dup).len(), tris.len());
     assert!(triangulate(&pts[..2]).is_empty());
     assert!(triangulate(&[[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]).is_empty());
+}
+
+/// The cavity search finds the triangles the full scan finds, so the triangulations are the same
+/// triangles in the same order (the fills' pixels on shared edges depend on it): random points at
+/// 1/16 px, in raster order (as the network input lists them), clustered, on a grid (cocircular),
+/// with duplicates, and few.
+#[test]
+fn delaunay_cavity_search_gives_the_scans_triangles_in_order() {
+    let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
+    let mut rng = Rng::new(seed);
+    let mut at = |n: usize, w: u64, h: u64| -> Vec<[f64; 2]> { (0..n).map(|_| [rng.below(w * 16) as f64 / 16.0, rng.below(h * 16) as f64 / 16.0]).collect() };
+    let random = at(1000, 256, 192);
+    let mut raster: Vec<[f64; 2]> = at(800, 256, 192).into_iter().map(|p| [p[0].round(), p[1].round()]).collect();
+    raster.sort_by(|a, b| a[1].total_cmp(&b[1]).then(a[0].total_cmp(&b[0])));
+    let mut clustered: Vec<[f64; 2]> = at(400, 8, 6).into_iter().map(|p| [p[0] + 100.0, p[1] + 50.0]).collect();
+    clustered.extend(at(60, 256, 192));
+    let grid: Vec<[f64; 2]> = (0..600).map(|i| [(i % 30) as f64 * 4.0, (i / 30) as f64 * 4.0]).collect();
+    let mut duplicates = at(300, 64, 48);
+    duplicates.extend_from_within(..150);
+    let mut sets = vec![random, raster, clustered, grid, duplicates];
+    sets.extend((3..12).map(|n| at(n, 32, 24)));
+    for (i, points) in sets.iter().enumerate() {
+        let (fast, scan) = (triangulate(points), triangulate_by_scan(points));
+        assert!(i >= 5 || scan.len() > points.len() / 2, "set {i} (seed {seed}) has triangles");
+        assert_eq!(fast, scan, "set {i} ({} points, seed {seed})", points.len());
+    }
 }
 
 fn random_points(rng: &mut Rng, n: usize, depth: impl Fn(f64, f64) -> f64) -> Vec<SparsePoint> {

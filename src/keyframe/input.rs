@@ -7,7 +7,7 @@
 //! piecewise-linear fill, in inverse depth, of the splatted points over their Delaunay triangulation
 //! (nearest point outside the hull), or its edge-aware form guided by the gray image at the input
 //! size ([`InputFill`]), as proximity. It is the one host step of the input: the points are few
-//! (~1000), the triangulation is O(n^2) Bowyer-Watson with exact predicates, and the rasterised
+//! (~1000), the triangulation is Bowyer-Watson with exact predicates, and the rasterised
 //! fill is uploaded with the image ([`interp_fill_depth`], 6-14 ms per keyframe on 2 cores:
 //! benches/RESULTS.md, "session 17").
 
