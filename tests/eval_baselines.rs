@@ -1,5 +1,7 @@
 //! Classical baselines: Delaunay triangulation, nearest and linear fills, and the dataset evaluation.
 
+mod common;
+
 use std::path::Path;
 
 use codemapping::data::rng::Rng;
@@ -90,7 +92,8 @@ fn delaunay_grid_points_cocircular_and_collinear() {
 /// with duplicates, and few.
 #[test]
 fn delaunay_cavity_search_gives_the_scans_triangles_in_order() {
-    let seed = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
+    // The tests' fresh seed (printed; CODEMAPPING_TEST_SEED replays it) drives the point sampler.
+    let seed = common::Rng::fresh("delaunay_cavity_search_gives_the_scans_triangles_in_order").next_u64();
     let mut rng = Rng::new(seed);
     let mut at = |n: usize, w: u64, h: u64| -> Vec<[f64; 2]> { (0..n).map(|_| [rng.below(w * 16) as f64 / 16.0, rng.below(h * 16) as f64 / 16.0]).collect() };
     let random = at(1000, 256, 192);
